@@ -1,0 +1,1 @@
+"""biomech package."""

@@ -1,0 +1,1 @@
+"""mechanical package."""

@@ -1,0 +1,122 @@
+"""The gimbal-suspended mechanical eye: three rotations with return springs and damping (seed 001, Mechanical Setup).
+
+Each axis obeys ``I θ'' = τ - k θ - c θ'`` with I in kg·mm², k in N·mm/rad, c in N·mm·s/rad and τ in N·mm, so
+``θ'' = 1000 (τ - k θ - c θ') / I`` in rad/s². The axes are treated as decoupled (the rings are light next to the
+eyeball, and the angles stay within about 20 degrees). A step holds the input constant over ``dt`` and advances the
+linear system exactly (matrix exponential), so the twin is stable at any step and matches the analytic response.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg import expm
+
+from mechanical.rig import GimbalSpec
+from mechanical.transforms import gimbal_rotation, make_T
+
+# The surgeon's hands, when they drive the eye to a scripted target, act as a stiff spring-damper on top of the
+# return springs: 50 times the spring stiffness and critically damped, so the eye lags a target by a few ms.
+HAND_STIFFNESS_RATIO = 50.0
+
+
+@dataclass(frozen=True)
+class GimbalState:
+    """Angles (3,) in rad and angular rates (3,) in rad/s of the gimbal axes x, y, z."""
+
+    angles_rad: np.ndarray
+    rates_rad_s: np.ndarray
+
+
+class GimbalError(ValueError):
+    """A torque or target the gimbal cannot take (non-finite, or beyond its mechanical stops)."""
+
+
+class GimbalEye:
+    """The eye on its gimbal, bound to one :class:`GimbalSpec`.
+
+    Args:
+        spec: springs, damping, inertia and stops of the three axes.
+        center_mm: the centre of rotation (the eye centre) in the rig frame, mm.
+    """
+
+    def __init__(self, spec: GimbalSpec, center_mm: np.ndarray):
+        self.spec = spec
+        self.center_mm = np.asarray(center_mm, dtype=float)
+        k, c, inertia = spec.stiffness_nmm_per_rad, spec.damping_nmms_per_rad, spec.inertia_kgmm2
+        self.k_hand = HAND_STIFFNESS_RATIO * k
+        self.c_hand = np.maximum(2.0 * np.sqrt((k + self.k_hand) * inertia / 1000.0) - c, 0.0)
+
+    def rest(self) -> GimbalState:
+        """The rest state: all angles and rates zero."""
+        return GimbalState(np.zeros(3), np.zeros(3))
+
+    @property
+    def natural_frequency_rad_s(self) -> np.ndarray:
+        """Undamped natural angular frequency ω0 = sqrt(1000 k / I) per axis (3,), rad/s."""
+        return np.sqrt(1000.0 * self.spec.stiffness_nmm_per_rad / self.spec.inertia_kgmm2)
+
+    @property
+    def damping_ratio(self) -> np.ndarray:
+        """ζ = c / (2 sqrt(k I / 1000)) per axis (3,), dimensionless."""
+        s = self.spec
+        return s.damping_nmms_per_rad / (2.0 * np.sqrt(s.stiffness_nmm_per_rad * s.inertia_kgmm2 / 1000.0))
+
+    def step(self, state: GimbalState, dt: float, torque_nmm: np.ndarray | None = None,
+             target_rad: np.ndarray | None = None, target_rate_rad_s: np.ndarray | None = None) -> GimbalState:
+        """Advance by ``dt`` seconds under a constant external torque, or driven towards scripted target angles.
+
+        Args:
+            state: the state at the start of the step.
+            dt: step in seconds (> 0).
+            torque_nmm: external torque per axis (3,), N·mm; zero if None.
+            target_rad: if given, the hands drive the eye to these angles (3,), rad, compensating the springs.
+            target_rate_rad_s: the target's rate (3,), rad/s, used as feed-forward with ``target_rad``.
+
+        Raises:
+            GimbalError: a non-finite input, or a target beyond the mechanical stops.
+        """
+        if not dt > 0:
+            raise GimbalError(f"dt = {dt}: must be > 0")
+        s = self.spec
+        torque = np.zeros(3) if torque_nmm is None else np.asarray(torque_nmm, dtype=float)
+        if not np.all(np.isfinite(torque)):
+            raise GimbalError(f"torque {torque.tolist()} N·mm is not finite")
+        k, c = s.stiffness_nmm_per_rad, s.damping_nmms_per_rad
+        if target_rad is not None:
+            target = np.asarray(target_rad, dtype=float)
+            rate = np.zeros(3) if target_rate_rad_s is None else np.asarray(target_rate_rad_s, dtype=float)
+            if not (np.all(np.isfinite(target)) and np.all(np.isfinite(rate))):
+                raise GimbalError(f"target {target.tolist()} rad is not finite")
+            if np.any(np.abs(target) > s.limits_rad):
+                raise GimbalError(f"target {np.round(target, 4).tolist()} rad is beyond the gimbal stops "
+                                  f"±{s.limits_rad.tolist()} rad")
+            # The hands cancel the return spring and damper (feed-forward) and add their own stiff coupling.
+            torque = torque + (k + self.k_hand) * target + (c + self.c_hand) * rate
+            k, c = k + self.k_hand, c + self.c_hand
+        angles = np.empty(3)
+        rates = np.empty(3)
+        for i in range(3):
+            phi = _discrete_system(float(k[i]), float(c[i]), float(s.inertia_kgmm2[i]), float(dt))
+            x = phi @ np.array([state.angles_rad[i], state.rates_rad_s[i], torque[i]])
+            angles[i], rates[i] = x[0], x[1]
+        over = np.abs(angles) > s.limits_rad
+        if np.any(over):  # a mechanical stop: the ring halts there
+            angles[over] = np.sign(angles[over]) * s.limits_rad[over]
+            rates[over] = 0.0
+        return GimbalState(angles, rates)
+
+    def T_rig_eye(self, angles_rad: np.ndarray) -> np.ndarray:
+        """4x4 transform eye -> rig for gimbal angles (3,) rad, turning about the eye centre."""
+        R = gimbal_rotation(angles_rad)
+        return make_T(R, self.center_mm - R @ self.center_mm)
+
+
+@lru_cache(maxsize=64)
+def _discrete_system(k: float, c: float, inertia: float, dt: float) -> np.ndarray:
+    """3x3 map of (θ, θ', τ) over dt for ``θ'' = 1000 (τ - k θ - c θ') / I`` with τ held constant."""
+    a = 1000.0 / inertia
+    M = np.array([[0.0, 1.0, 0.0], [-a * k, -a * c, a], [0.0, 0.0, 0.0]])
+    return expm(M * dt)

@@ -1,0 +1,390 @@
+"""The rig description: ``rig.toml`` and the mrcal camera models it names.
+
+Every length is in millimetres. ``[eye]`` and ``[[cameras]]`` extrinsics are in the ``rig`` frame; ``[leds]`` and
+``[trocars]`` are in the ``eye`` frame (equal to ``rig`` at rest). The keys DESIGN.md promises are always present;
+the loader refuses a file that lacks one, naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
+EQUATOR_LEDS = ("eye_a", "eye_b")
+TROCARS = ("light", "tool")
+INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps")
+SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
+
+# How far (mm) a marker or trocar may sit off the eye sphere before the rig is refused: the LEDs are glued on the
+# shell and the trocars pierce it, so anything further is a typing error, not a build tolerance.
+ON_SPHERE_TOLERANCE_MM = 0.5
+
+
+class RigError(ValueError):
+    """A rig description that cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class GimbalSpec:
+    """The gimbal's three rotational axes (x, y, z of the rig frame, applied ``Rx Ry Rz``).
+
+    Attributes:
+        stiffness_nmm_per_rad: return-spring stiffness per axis (3,), N·mm/rad.
+        damping_nmms_per_rad: viscous damping per axis (3,), N·mm·s/rad.
+        inertia_kgmm2: moment of inertia per axis (3,), kg·mm².
+        limits_rad: mechanical stop per axis (3,), rad (symmetric).
+    """
+
+    stiffness_nmm_per_rad: np.ndarray
+    damping_nmms_per_rad: np.ndarray
+    inertia_kgmm2: np.ndarray
+    limits_rad: np.ndarray
+
+
+@dataclass(frozen=True)
+class InstrumentSpec:
+    """One instrument's shaft.
+
+    Attributes:
+        name: key in ``[instruments]``.
+        kind: one of ``light_pipe``, ``vitrector``, ``forceps``.
+        length_mm: shaft length from the tip to the hand piece, mm.
+        radius_mm: shaft radius, mm (23 G is 0.32 mm).
+        jaw_length_mm: forceps jaw length, mm (0 for other kinds).
+        port_offset_mm: vitrector port distance from the tip, mm (0 for other kinds).
+    """
+
+    name: str
+    kind: str
+    length_mm: float
+    radius_mm: float
+    jaw_length_mm: float = 0.0
+    port_offset_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A tracking camera: its name and its mrcal model (extrinsics ``rt_cam_ref`` relative to the rig frame, mm)."""
+
+    name: str
+    model_path: str
+    model: Any = field(repr=False)
+
+    @property
+    def imagersize(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        w, h = self.model.imagersize()
+        return int(w), int(h)
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The whole rig. Build with :func:`load_rig` or :func:`default_rig`.
+
+    Attributes:
+        eye_radius_mm: radius of the eye sphere, mm.
+        eye_center_mm: centre of the eye sphere in the rig frame (3,), mm; the gimbal turns about it.
+        gimbal: the gimbal's springs, damping and inertia.
+        leds: equator LEDs, name -> position (3,) in the eye frame, mm.
+        led_emission_half_angle_rad: half-angle of the equator LEDs' emission cone, rad.
+        led_tilt_rad: how far below the horizontal the equator LEDs point, rad.
+        trocars: trocar name (``light``, ``tool``) -> position (3,) in the eye frame, mm.
+        instruments: instrument name -> spec.
+        mount: trocar name -> the instrument name inserted there at start.
+        cameras: the tracking cameras, in index order.
+        source: the ``rig.toml`` this was read from, or None for the built-in default.
+    """
+
+    eye_radius_mm: float
+    eye_center_mm: np.ndarray
+    gimbal: GimbalSpec
+    leds: dict[str, np.ndarray]
+    led_emission_half_angle_rad: float
+    led_tilt_rad: float
+    trocars: dict[str, np.ndarray]
+    instruments: dict[str, InstrumentSpec]
+    mount: dict[str, str]
+    cameras: list[CameraSpec]
+    source: Path | None = None
+
+    def with_cameras(self, cameras: list[CameraSpec]) -> Rig:
+        """The same rig with other camera models (after a calibration, say)."""
+        return replace(self, cameras=cameras)
+
+    def to_toml(self) -> str:
+        """The ``rig.toml`` text of this rig; camera models are referenced as ``cameras/<i>.cameramodel``."""
+        return _to_toml(self)
+
+    def camera_model_texts(self) -> dict[str, str]:
+        """``cameras/<i>.cameramodel`` -> the model's text, as written by mrcal."""
+        out = {}
+        for i, cam in enumerate(self.cameras):
+            buf = io.StringIO()
+            cam.model.write(buf, note=f"ocusim camera {i} ({cam.name}); extrinsics rt_cam_ref are rt_cam_rig, mm")
+            out[f"cameras/{i}.cameramodel"] = buf.getvalue()
+        return out
+
+    def save(self, directory: Path) -> Path:
+        """Write ``rig.toml`` and ``cameras/<i>.cameramodel`` into ``directory``; return the ``rig.toml`` path."""
+        directory = Path(directory)
+        (directory / "cameras").mkdir(parents=True, exist_ok=True)
+        for rel, text in self.camera_model_texts().items():
+            (directory / rel).write_text(text)
+        path = directory / "rig.toml"
+        path.write_text(self.to_toml())
+        return path
+
+
+def default_rig_path() -> Path:
+    """Path of the ``rig.toml`` shipped in the package."""
+    return Path(str(resources.files("mechanical") / "data" / "rig.toml"))
+
+
+def default_rig() -> Rig:
+    """The rig shipped with ocusim (eye radius 12 mm, two trocars, three cameras under the eye)."""
+    return load_rig(default_rig_path())
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read and check a ``rig.toml``; camera ``model`` paths are relative to its folder.
+
+    Raises:
+        RigError: a missing or malformed key, a marker or trocar off the eye sphere, a camera model that does not
+            parse; the message names the file and key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError as e:
+        raise RigError(f"{path}: no such rig file") from e
+    return parse_rig(text, source=path)
+
+
+def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None) -> Rig:
+    """Parse ``rig.toml`` text (see :func:`load_rig`).
+
+    Args:
+        text: the TOML text.
+        source: names the file in errors; camera model paths are relative to its folder.
+        model_texts: ``model path -> text`` to use instead of files (a stream's attachments); a path missing from
+            it is an error rather than a silent read from disk.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise RigError(f"{source}: not valid TOML: {e}") from e
+    r = _Reader(doc, source)
+
+    radius = r.positive("eye", "radius_mm")
+    center = r.vec3("eye", "center_mm")
+    gimbal = GimbalSpec(
+        stiffness_nmm_per_rad=r.positive_vec3("gimbal", "stiffness_nmm_per_rad"),
+        damping_nmms_per_rad=r.nonnegative_vec3("gimbal", "damping_nmms_per_rad"),
+        inertia_kgmm2=r.positive_vec3("gimbal", "inertia_kgmm2"),
+        limits_rad=r.positive_vec3("gimbal", "limits_rad"),
+    )
+    leds = {name: r.vec3("leds", name) for name in EQUATOR_LEDS}
+    for name, p in leds.items():
+        _check_on_sphere(source, "leds", name, p, center, radius)
+        if abs(p[2] - center[2]) > ON_SPHERE_TOLERANCE_MM:
+            raise RigError(f"{source}: [leds] {name} = {list(p)} is not on the equator (z must be {center[2]} mm)")
+    if np.linalg.norm(np.cross(leds["eye_a"] - center, leds["eye_b"] - center)) < 1e-3 * radius**2:
+        raise RigError(f"{source}: [leds] eye_a and eye_b are collinear with the eye centre: the eye's rotation "
+                       "could not be recovered from them")
+    half_angle = r.positive("leds", "emission_half_angle_rad")
+    tilt = r.number("leds", "tilt_rad")
+    trocars = {name: r.vec3("trocars", name) for name in TROCARS}
+    for name, p in trocars.items():
+        _check_on_sphere(source, "trocars", name, p, center, radius)
+
+    instruments = {}
+    for name, spec in r.table("instruments").items():
+        key = f"instruments.{name}"
+        kind = r.string(key, "kind", spec)
+        if kind not in INSTRUMENT_KINDS:
+            raise RigError(f"{source}: [{key}] kind = {kind!r}: must be one of {', '.join(INSTRUMENT_KINDS)}")
+        instruments[name] = InstrumentSpec(
+            name=name, kind=kind, length_mm=r.positive(key, "length_mm", spec), radius_mm=r.positive(key, "radius_mm",
+                                                                                                     spec),
+            jaw_length_mm=r.positive(key, "jaw_length_mm", spec) if kind == "forceps" else 0.0,
+            port_offset_mm=r.positive(key, "port_offset_mm", spec) if kind == "vitrector" else 0.0,
+        )
+    mount = {t: r.string("mount", t) for t in TROCARS}
+    for t, name in mount.items():
+        if name not in instruments:
+            raise RigError(f"{source}: [mount] {t} = {name!r}: no such instrument in [instruments]")
+    if instruments[mount["light"]].kind != "light_pipe":
+        raise RigError(f"{source}: [mount] light = {mount['light']!r}: the light trocar holds a light_pipe")
+
+    cams = doc.get("cameras")
+    if not isinstance(cams, list) or not cams:
+        raise RigError(f"{source}: [[cameras]]: missing (at least two camera entries with a model path)")
+    if len(cams) < 2:
+        raise RigError(f"{source}: [[cameras]]: {len(cams)} camera; triangulation needs at least two")
+    cameras = []
+    for i, entry in enumerate(cams):
+        key = f"cameras[{i}]"
+        rel = r.string(key, "model", entry)
+        cameras.append(CameraSpec(name=str(entry.get("name", f"cam{i}")), model_path=rel,
+                                  model=_load_model(source, key, rel, model_texts)))
+    return Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
+               led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
+               instruments=instruments, mount=mount, cameras=cameras, source=source)
+
+
+def load_camera_model(path_or_text: str | Path, what: str = "camera model") -> Any:
+    """Read an mrcal ``.cameramodel`` from a path or from its text, refusing unsupported or broken models.
+
+    Raises:
+        RigError: the model does not parse, has no image size, or uses a lens model ocusim does not project.
+    """
+    import mrcal
+
+    try:
+        if isinstance(path_or_text, Path):
+            model = mrcal.cameramodel(str(path_or_text))
+        else:
+            model = mrcal.cameramodel(io.StringIO(path_or_text))
+    except FileNotFoundError as e:
+        raise RigError(f"{what}: no such file") from e
+    except Exception as e:  # mrcal raises bare Exception for every parse failure
+        first = str(e).split(". Errors for each attempt")[0]
+        raise RigError(f"{what}: not a valid mrcal camera model ({first})") from e
+    lensmodel = model.intrinsics()[0]
+    if lensmodel not in SUPPORTED_LENSMODELS and not lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC"):
+        raise RigError(f"{what}: lens model {lensmodel} is not supported")
+    if not np.all(np.isfinite(model.intrinsics()[1])) or not np.all(np.isfinite(model.rt_cam_ref())):
+        raise RigError(f"{what}: intrinsics or extrinsics are not finite")
+    return model
+
+
+def _load_model(source: Path, key: str, rel: str, model_texts: dict[str, str] | None) -> Any:
+    what = f"{source}: [{key}] model = {rel!r}"
+    if model_texts is None:
+        return load_camera_model(source.parent / rel, what)
+    if rel not in model_texts:
+        raise RigError(f"{what}: not among the attached camera models ({', '.join(sorted(model_texts)) or 'none'})")
+    return load_camera_model(model_texts[rel], what)
+
+
+def _check_on_sphere(source: Path, table: str, key: str, p: np.ndarray, center: np.ndarray, radius: float) -> None:
+    d = float(np.linalg.norm(p - center))
+    if abs(d - radius) > ON_SPHERE_TOLERANCE_MM:
+        raise RigError(f"{source}: [{table}] {key} = {[float(x) for x in p]} is {d:.3f} mm from the eye centre; "
+                       f"it must lie on the eye sphere (radius {radius} mm, within {ON_SPHERE_TOLERANCE_MM} mm)")
+
+
+class _Reader:
+    """Typed access to a parsed TOML document, raising :class:`RigError` that names file and key."""
+
+    def __init__(self, doc: dict, source: Path):
+        self.doc, self.source = doc, source
+
+    def _get(self, table: str, key: str, within: dict | None) -> Any:
+        t = within if within is not None else self.doc.get(table)
+        if not isinstance(t, dict):
+            raise RigError(f"{self.source}: [{table}]: missing table")
+        if key not in t:
+            raise RigError(f"{self.source}: [{table}] {key}: missing key")
+        return t[key]
+
+    def table(self, table: str) -> dict:
+        t = self.doc.get(table)
+        if not isinstance(t, dict) or not t:
+            raise RigError(f"{self.source}: [{table}]: missing table")
+        return t
+
+    def number(self, table: str, key: str, within: dict | None = None) -> float:
+        v = self._get(table, key, within)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected a finite number")
+        return float(v)
+
+    def positive(self, table: str, key: str, within: dict | None = None) -> float:
+        v = self.number(table, key, within)
+        if v <= 0:
+            raise RigError(f"{self.source}: [{table}] {key} = {v}: must be > 0")
+        return v
+
+    def string(self, table: str, key: str, within: dict | None = None) -> str:
+        v = self._get(table, key, within)
+        if not isinstance(v, str):
+            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected a string")
+        return v
+
+    def vec3(self, table: str, key: str, within: dict | None = None) -> np.ndarray:
+        v = self._get(table, key, within)
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected three finite numbers")
+        return np.array(v, dtype=float)
+
+    def positive_vec3(self, table: str, key: str) -> np.ndarray:
+        v = self.vec3(table, key)
+        if np.any(v <= 0):
+            raise RigError(f"{self.source}: [{table}] {key} = {list(v)}: every value must be > 0")
+        return v
+
+    def nonnegative_vec3(self, table: str, key: str) -> np.ndarray:
+        v = self.vec3(table, key)
+        if np.any(v < 0):
+            raise RigError(f"{self.source}: [{table}] {key} = {list(v)}: every value must be >= 0")
+        return v
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(float(v))
+
+
+def _to_toml(rig: Rig) -> str:
+    g = rig.gimbal
+    lines = [
+        "# ocusim rig description. Lengths in mm; [eye] and camera extrinsics in the rig frame,",
+        "# [leds] and [trocars] in the eye frame (equal to the rig frame at rest).",
+        "",
+        "[eye]",
+        f"radius_mm = {_fmt(rig.eye_radius_mm)}",
+        f"center_mm = {_fmt(rig.eye_center_mm)}",
+        "",
+        "# Gimbal axes x, y, z (R = Rx Ry Rz): return springs, damping and inertia per axis.",
+        "[gimbal]",
+        f"stiffness_nmm_per_rad = {_fmt(g.stiffness_nmm_per_rad)}",
+        f"damping_nmms_per_rad = {_fmt(g.damping_nmms_per_rad)}",
+        f"inertia_kgmm2 = {_fmt(g.inertia_kgmm2)}",
+        f"limits_rad = {_fmt(g.limits_rad)}",
+        "",
+        "[leds]",
+        *(f"{name} = {_fmt(p)}" for name, p in rig.leds.items()),
+        f"emission_half_angle_rad = {_fmt(rig.led_emission_half_angle_rad)}",
+        f"tilt_rad = {_fmt(rig.led_tilt_rad)}",
+        "",
+        "[trocars]",
+        *(f"{name} = {_fmt(p)}" for name, p in rig.trocars.items()),
+        "",
+        "[mount]",
+        *(f"{t} = {_fmt(name)}" for t, name in rig.mount.items()),
+    ]
+    for name, ins in rig.instruments.items():
+        lines += ["", f"[instruments.{name}]", f"kind = {_fmt(ins.kind)}", f"length_mm = {_fmt(ins.length_mm)}",
+                  f"radius_mm = {_fmt(ins.radius_mm)}"]
+        if ins.kind == "forceps":
+            lines.append(f"jaw_length_mm = {_fmt(ins.jaw_length_mm)}")
+        if ins.kind == "vitrector":
+            lines.append(f"port_offset_mm = {_fmt(ins.port_offset_mm)}")
+    for i, cam in enumerate(rig.cameras):
+        lines += ["", "[[cameras]]", f"name = {_fmt(cam.name)}", f'model = "cameras/{i}.cameramodel"']
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,221 @@
+"""The virtual tracking cameras: what each camera of the rig would see of the LEDs.
+
+For a rig state, every LED is projected through each camera's mrcal model. A camera that sees the LED (emission
+cone, no shell or shaft in the way, inside the image) records a spot: a pixel-integrated Gaussian of the LED's flux,
+with photon shot noise, read noise, a background level and saturation at the sensor's full scale. Besides the image,
+the twin emits the centroid-only view a camera's DSP would send (sub-pixel centre, background-subtracted flux and
+area, with the centroid noise such an image implies), and the ground truth.
+
+Flux falls with the square of the distance from a reference distance; an equator LED's flux also falls with the
+cosine of the angle off its axis. Counts are electrons divided by the gain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import erf
+
+from mechanical.occlusion import occlusion_reason
+from mechanical.rig import EQUATOR_LEDS, Rig
+from mechanical.transforms import T_from_rt, invert_T
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """The sensor and optics of the tracking cameras (the default noise of the issue's targets).
+
+    Attributes:
+        bits: ADC depth; saturation at 2**bits - 1 counts.
+        gain_e_per_count: electrons per count.
+        background_e: mean background per pixel, electrons (stray light and dark current).
+        read_noise_e: read noise per pixel, electrons RMS.
+        psf_sigma_px: Gaussian spot sigma, pixels.
+        flux_e: an LED's total signal at ``reference_distance_mm`` on its axis, electrons.
+        tip_flux_ratio: a fibre tip's flux relative to an equator LED's.
+        reference_distance_mm: distance at which an LED gives ``flux_e``, mm.
+        window_radius_px: half-size of the window a spot is drawn in (and its centroid noise is computed for), px.
+        detect_sigma: a pixel counts towards a spot's area above background + this many noise sigmas.
+    """
+
+    bits: int = 12
+    gain_e_per_count: float = 2.0
+    background_e: float = 120.0
+    read_noise_e: float = 5.0
+    psf_sigma_px: float = 1.3
+    flux_e: float = 60000.0
+    tip_flux_ratio: float = 0.6
+    reference_distance_mm: float = 110.0
+    window_radius_px: int = 5
+    detect_sigma: float = 6.0
+
+    @property
+    def full_scale(self) -> int:
+        """Saturation level in counts."""
+        return 2**self.bits - 1
+
+    @property
+    def pixel_noise_e(self) -> float:
+        """Background noise per pixel (shot + read), electrons RMS."""
+        return float(np.sqrt(self.background_e + self.read_noise_e**2))
+
+    def centroid_sigma_px(self, flux_e: float) -> float:
+        """RMS error (px, per axis) of a background-subtracted intensity-weighted centroid of a spot of ``flux_e``.
+
+        Shot noise of the spot (sigma² / N) plus the background noise of the window's pixels weighted by their
+        squared distance from the centre.
+        """
+        w = self.window_radius_px
+        n = 2 * w + 1
+        moment = n * w * (w + 1) * (2 * w + 1) / 3.0
+        return float(np.sqrt(self.psf_sigma_px**2 / flux_e + self.pixel_noise_e**2 * moment / flux_e**2))
+
+
+@dataclass
+class CameraFrame:
+    """One exposure of one camera.
+
+    Attributes:
+        camera: camera index.
+        frame: exposure number (the same across cameras for one hardware-synchronised exposure).
+        t: mid-exposure time, s.
+        spots: the centroid-only view (N, 4): u, v (px), flux (background-subtracted counts), area (px), in raster
+            order (by v, then u), unlabelled as a camera's DSP sends them.
+        image: the raw frame (H, W) uint16, or None when not synthesised this frame.
+        truth_q: LED name -> true projection (2,) px, for the LEDs this camera sees.
+        reason: LED name -> why it is or is not seen (``visible``, ``emission cone``, ``upper shell``,
+            ``light shaft``, ``tool shaft``, ``outside image``, ``behind camera``).
+        truth_labels: label of each row of ``spots`` (ground truth, for tests and benchmarks).
+    """
+
+    camera: int
+    frame: int
+    t: float
+    spots: np.ndarray
+    image: np.ndarray | None
+    truth_q: dict[str, np.ndarray] = field(default_factory=dict)
+    reason: dict[str, str] = field(default_factory=dict)
+    truth_labels: list[str] = field(default_factory=list)
+
+
+class VirtualCameras:
+    """The rig's cameras, synthesising spots and frames for a rig state.
+
+    Args:
+        rig: the rig (camera models, LEDs, shell, shafts).
+        sensor: the sensor model.
+        seed: seeds the noise; the noise of camera ``i`` at frame ``k`` depends only on (seed, i, k).
+    """
+
+    def __init__(self, rig: Rig, sensor: SensorSpec | None = None, seed: int = 0):
+        self.rig, self.sensor, self.seed = rig, sensor or SensorSpec(), seed
+        self.rt_cam_rig = [np.asarray(c.model.rt_cam_ref(), dtype=float) for c in rig.cameras]
+        self.centers_mm = [invert_T(T_from_rt(rt))[:3, 3] for rt in self.rt_cam_rig]
+        self.intrinsics = [c.model.intrinsics() for c in rig.cameras]
+        self.sizes = [c.imagersize for c in rig.cameras]
+
+    def project(self, camera: int, p_rig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project points (N, 3) in the rig frame (mm) through camera ``camera``; return q (N, 2) px and depth (N,)."""
+        import mrcal
+
+        p_cam = mrcal.transform_point_rt(self.rt_cam_rig[camera], np.asarray(p_rig, dtype=float))
+        lensmodel, intr = self.intrinsics[camera]
+        return mrcal.project(p_cam, lensmodel, intr), p_cam[..., 2]
+
+    def led_flux_e(self, camera: int, name: str, p_rig: np.ndarray, state) -> float:
+        """Expected total signal (electrons) of LED ``name`` at ``p_rig`` in camera ``camera``."""
+        from mechanical.occlusion import led_normal
+
+        s = self.sensor
+        v = self.centers_mm[camera] - p_rig
+        d = float(np.linalg.norm(v))
+        flux = s.flux_e * (s.reference_distance_mm / d) ** 2
+        if name in EQUATOR_LEDS:
+            flux *= max(float(led_normal(self.rig, name, state.T_rig_eye) @ v) / d, 0.0)
+        else:
+            flux *= s.tip_flux_ratio
+        return flux
+
+    def observe(self, state, frame: int, t: float, images: bool = False) -> list[CameraFrame]:
+        """What every camera sees of ``state`` (a :class:`mechanical.twin.RigState`) at exposure ``frame``.
+
+        Args:
+            state: the rig state at mid-exposure.
+            frame: exposure number.
+            t: mid-exposure time, s.
+            images: also synthesise the raw frames (costly: a full frame of noise per camera).
+        """
+        names = list(state.leds)
+        p = np.array([state.leds[n] for n in names])
+        out = []
+        for i in range(len(self.rig.cameras)):
+            rng = np.random.default_rng([self.seed, i, frame])
+            q, depth = self.project(i, p)
+            w, h = self.sizes[i]
+            seen: list[tuple[str, np.ndarray, float]] = []
+            reason = {}
+            for j, name in enumerate(names):
+                if depth[j] <= 0:
+                    reason[name] = "behind camera"
+                    continue
+                if not (0.0 <= q[j, 0] <= w - 1 and 0.0 <= q[j, 1] <= h - 1):
+                    reason[name] = "outside image"
+                    continue
+                reason[name] = occlusion_reason(self.rig, state, name, self.centers_mm[i])
+                if reason[name] == "visible":
+                    seen.append((name, q[j], self.led_flux_e(i, name, p[j], state)))
+            image = self.synthesise_image(i, [(qq, f) for _, qq, f in seen], rng) if images else None
+            spots, labels = self._centroid_view(seen, rng)
+            out.append(CameraFrame(camera=i, frame=frame, t=t, spots=spots, image=image,
+                                   truth_q={n: qq for n, qq, _ in seen}, reason=reason, truth_labels=labels))
+        return out
+
+    def _centroid_view(self, seen: list[tuple[str, np.ndarray, float]],
+                       rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+        s = self.sensor
+        rows, labels = [], []
+        noise_e = s.pixel_noise_e
+        for name, q, flux in seen:
+            sigma_c = s.centroid_sigma_px(flux)
+            uv = q + rng.normal(0.0, sigma_c, size=2)
+            flux_counts = (flux + rng.normal(0.0, np.sqrt(flux))) / s.gain_e_per_count
+            peak = flux / (2 * np.pi * s.psf_sigma_px**2)
+            thr = s.detect_sigma * noise_e
+            area = 2 * np.pi * s.psf_sigma_px**2 * np.log(peak / thr) if peak > thr else 1.0
+            rows.append([uv[0], uv[1], flux_counts, max(round(area), 1)])
+            labels.append(name)
+        if not rows:
+            return np.zeros((0, 4)), []
+        arr = np.array(rows)
+        order = np.lexsort((arr[:, 0], arr[:, 1]))
+        return arr[order], [labels[k] for k in order]
+
+    def synthesise_image(self, camera: int, spots: list[tuple[np.ndarray, float]],
+                         rng: np.random.Generator) -> np.ndarray:
+        """A raw frame (H, W) uint16 with the given spots ((u, v) px, flux electrons), noise and saturation.
+
+        Pixel (row, col) covers [col - 0.5, col + 0.5] x [row - 0.5, row + 0.5] (mrcal's pixel centres).
+        """
+        s = self.sensor
+        w, h = self.sizes[camera]
+        electrons = rng.poisson(s.background_e, size=(h, w)).astype(np.float32)
+        r = s.window_radius_px + int(np.ceil(3 * s.psf_sigma_px))
+        for (u, v), flux in spots:
+            c0, c1 = max(int(np.floor(u)) - r, 0), min(int(np.floor(u)) + r + 1, w)
+            r0, r1 = max(int(np.floor(v)) - r, 0), min(int(np.floor(v)) + r + 1, h)
+            if c0 >= c1 or r0 >= r1:
+                continue
+            gx = _pixel_gaussian(np.arange(c0, c1), u, s.psf_sigma_px)
+            gy = _pixel_gaussian(np.arange(r0, r1), v, s.psf_sigma_px)
+            mean = flux * np.outer(gy, gx)
+            electrons[r0:r1, c0:c1] += rng.poisson(mean)
+        electrons += rng.normal(0.0, s.read_noise_e, size=(h, w)).astype(np.float32)
+        counts = np.rint(electrons / s.gain_e_per_count)
+        return np.clip(counts, 0, s.full_scale).astype(np.uint16)
+
+
+def _pixel_gaussian(centres: np.ndarray, mu: float, sigma: float) -> np.ndarray:
+    """The share of a unit 1-D Gaussian (mean ``mu``, ``sigma`` px) falling in each pixel centred at ``centres``."""
+    k = 1.0 / (np.sqrt(2.0) * sigma)
+    return 0.5 * (erf((centres + 0.5 - mu) * k) - erf((centres - 0.5 - mu) * k))

@@ -1,0 +1,240 @@
+"""The ``ocusim`` command line. Arguments are parsed before anything heavy is imported, so ``--help`` is instant."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+VERSION = "0.1.0"
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class CliError(Exception):
+    """An error to print as one line, with the exit code to leave with."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ocusim",
+        description="ocusim: an open-source eye-surgery training simulator (vitrectomy with optical tracking, "
+                    "retinal laser photocoagulation). Lengths in mm, times in s, rig frame unless said.",
+    )
+    p.add_argument("--version", action="version", version=f"ocusim {VERSION}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="run a scripted maneuver through the simulator and record it",
+                          description="Run a scripted maneuver (default: peel) through everything that exists - "
+                                      "the virtual rig and its three cameras - and record an LED stream "
+                                      "(OUT/stream.mcap). Ctrl-C stops early and keeps a readable file.")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
+    demo.add_argument("--maneuver", help="built-in maneuver (peel, navigate) or a maneuver TOML file")
+    demo.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the maneuver's 5 s)")
+    demo.add_argument("--seed", type=int, help="seed of tremor and sensor noise (default 0)")
+    demo.add_argument("--images-every", type=float, metavar="S",
+                      help="write raw camera frames at frame 0 and every S seconds (0: none; default 1)")
+    demo.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
+    demo.add_argument("--config", type=Path, help="configuration TOML ([loop], [demo], [sensor], rig)")
+    demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    stream = sub.add_parser("stream", help="inspect LED streams (MCAP)", description="Inspect LED streams.")
+    ssub = stream.add_subparsers(dest="stream_command", metavar="ACTION")
+    info = ssub.add_parser("info", help="what a stream holds: cameras, frames, duration, channels",
+                           description="Print what an LED stream holds: cameras, frames, duration, channels with "
+                                       "message counts, attachments, and where a damaged file breaks.")
+    info.add_argument("file", type=Path, help="the .mcap file")
+    info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    rig = sub.add_parser("rig", help="the rig description", description="Work with rig descriptions.")
+    rsub = rig.add_subparsers(dest="rig_command", metavar="ACTION")
+    export = rsub.add_parser("export", help="write the built-in rig.toml and camera models",
+                             description="Write the built-in rig.toml and its three mrcal camera models into DIR.")
+    export.add_argument("dir", type=Path, help="output folder")
+    export.add_argument("--force", action="store_true", help="overwrite an existing rig.toml")
+    check = rsub.add_parser("check", help="load a rig.toml and its camera models, and report",
+                            description="Load and check a rig.toml and the camera models it names.")
+    check.add_argument("file", type=Path, help="the rig.toml")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code (0 ok, 1 error, 2 usage, 130 interrupted)."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = _parser()
+    args = parser.parse_args(argv)
+    handlers = {"demo": _demo, "stream": _stream, "rig": _rig}
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return handlers[args.command](args, parser, argv)
+    except CliError as e:
+        print(f"ocusim: error: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        print("ocusim: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _known_errors() -> tuple[type[Exception], ...]:
+    from mechanical.gimbal import GimbalError
+    from mechanical.instruments import PoseError
+    from mechanical.maneuvers import ManeuverError
+    from mechanical.rig import RigError
+    from ocusim.config import ConfigError
+    from tracking.stream import StreamError
+
+    return RigError, ManeuverError, ConfigError, StreamError, GimbalError, PoseError
+
+
+def _stamp(argv: list[str]) -> dict[str, str]:
+    return {"command": shlex.join(["ocusim", *argv]), "version": VERSION}
+
+
+def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from ocusim.config import apply, load_config
+    from ocusim.demo import run_demo
+
+    errors = _known_errors()
+    console = Console(stderr=True)
+    try:
+        config = load_config(args.config)
+        overrides: dict = {"demo": {}}
+        for key, value in (("maneuver", args.maneuver), ("duration_s", args.duration), ("seed", args.seed),
+                           ("images_every_s", args.images_every)):
+            if value is not None:
+                overrides["demo"][key] = value
+        if args.rig is not None:
+            overrides["rig"] = str(args.rig)
+        config = apply(config, overrides, "command line")
+        if not config.demo.duration_s > 0:
+            raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
+        stamp = _stamp(argv) | {"seed": str(config.demo.seed)}
+        with Progress(TextColumn("[bold]demo[/] {task.description}"), BarColumn(),
+                      TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
+                      console=console, disable=args.quiet, transient=True) as bar:
+            task = bar.add_task(config.demo.maneuver, total=config.demo.duration_s)
+            result = run_demo(config, args.out, stamp, lambda done, total: bar.update(task, completed=done))
+    except errors as e:
+        raise CliError(str(e)) from e
+    summary = {
+        "stream": str(result.stream), "maneuver": result.maneuver, "simulated_s": round(result.simulated_s, 6),
+        "frames": result.frames, "wall_s": round(result.wall_s, 3), "interrupted": result.interrupted,
+        "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
+                    "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
+        "visible_frames": result.visible_counts,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_demo(console, summary)
+    if result.interrupted:
+        console.print(f"[yellow]interrupted[/] after {result.simulated_s:.3f} s simulated; "
+                      f"{result.frames} frames kept in {result.stream}")
+        return EXIT_INTERRUPTED
+    return 0
+
+
+def _print_demo(console, s: dict) -> None:
+    from rich.table import Table
+
+    console.print(f"[bold]{s['maneuver']}[/]: {s['simulated_s']:.3f} s simulated in {s['wall_s']:.2f} s wall, "
+                  f"{s['frames']} camera frames -> {s['stream']}")
+    table = Table(title="stages", title_justify="left")
+    for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    for st in s["stages"]:
+        table.add_row(st["stage"], f"{st['rate_hz']:g}", str(st["calls"]), f"{st['mean_ms']:.3f}",
+                      f"{st['max_ms']:.2f}", f"{st['total_s']:.2f}")
+    console.print(table)
+    vis = Table(title="frames in which each camera saw each LED", title_justify="left")
+    vis.add_column("LED")
+    n = len(next(iter(s["visible_frames"].values()), []))
+    for i in range(n):
+        vis.add_column(f"cam {i}", justify="right")
+    for name, counts in s["visible_frames"].items():
+        vis.add_row(name, *(str(c) for c in counts))
+    console.print(vis)
+
+
+def _stream(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    if args.stream_command != "info":
+        parser.parse_args(["stream", "--help"])
+    from tracking.stream import StreamError, stream_info
+
+    try:
+        info = stream_info(args.file)
+    except StreamError as e:
+        raise CliError(str(e)) from e
+    if args.json:
+        print(json.dumps(info))
+    else:
+        _print_info(info)
+    if not info["complete"]:
+        print(f"ocusim: error: {info['file']}: damaged at byte {info['broken_at_byte']} ({info['error']}); "
+              "everything before it is listed above", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_info(info: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    console.print(f"[bold]{info['file']}[/] ({info['bytes']:,} bytes)")
+    stamp = info["metadata"].get("ocusim", {})
+    if stamp:
+        console.print(f"made by: {stamp.get('command', '?')} (ocusim {stamp.get('version', '?')})")
+    console.print(f"cameras: {', '.join(map(str, info['cameras'])) or 'none'}; frames: {info['frames']} "
+                  f"(per camera {info['frames_per_camera']}); duration: {info['duration_s']:.3f} s")
+    table = Table(title="channels", title_justify="left")
+    for col in ("topic", "messages", "first s", "last s"):
+        table.add_column(col, justify="left" if col == "topic" else "right")
+    for topic, c in info["channels"].items():
+        table.add_row(topic, str(c["messages"]), "-" if c["first_s"] is None else f"{c['first_s']:.4f}",
+                      "-" if c["last_s"] is None else f"{c['last_s']:.4f}")
+    console.print(table)
+    console.print("attachments: " + (", ".join(f"{k} ({v:,} B)" for k, v in info["attachments"].items()) or "none"))
+
+
+def _rig(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from mechanical.rig import RigError, default_rig, load_rig
+
+    if args.rig_command == "export":
+        target = args.dir / "rig.toml"
+        if target.exists() and not args.force:
+            raise CliError(f"{target} exists; pass --force to overwrite it")
+        path = default_rig().save(args.dir)
+        print(path)
+        for i in range(3):
+            print(args.dir / "cameras" / f"{i}.cameramodel")
+        return 0
+    if args.rig_command == "check":
+        try:
+            rig = load_rig(args.file)
+        except RigError as e:
+            raise CliError(str(e)) from e
+        cams = ", ".join(f"{c.name} {c.imagersize[0]}x{c.imagersize[1]} {c.model.intrinsics()[0]}"
+                         for c in rig.cameras)
+        print(f"{args.file}: ok: eye radius {rig.eye_radius_mm} mm, {len(rig.cameras)} cameras ({cams}), "
+              f"instruments {', '.join(rig.instruments)}")
+        return 0
+    parser.parse_args(["rig", "--help"])
+    return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

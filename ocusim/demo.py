@@ -1,0 +1,82 @@
+"""``ocusim demo``: a scripted maneuver through everything that exists, recorded as an LED stream."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from mechanical.maneuvers import load_maneuver
+from mechanical.rig import Rig, default_rig, load_rig
+from mechanical.twin import VirtualRig
+from mechanical.virtual_cameras import VirtualCameras
+from ocusim.config import Config
+from ocusim.loop import StageTiming
+from ocusim.vitrectomy import SimState, build_loop
+from tracking.stream import StreamWriter
+
+
+@dataclass
+class DemoResult:
+    """What a demo run did: where it wrote, how far it got, and the stages' timings."""
+
+    stream: Path
+    maneuver: str
+    simulated_s: float
+    frames: int
+    timings: list[StageTiming]
+    visible_counts: dict
+    wall_s: float
+    interrupted: bool = False
+
+
+def load_rig_for(config: Config) -> Rig:
+    """The rig the configuration names, or the built-in one."""
+    return load_rig(config.rig) if config.rig else default_rig()
+
+
+def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
+             progress: Callable[[float, float], None] | None = None) -> DemoResult:
+    """Run the demo maneuver and record ``out_dir/stream.mcap``.
+
+    The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt): the
+    result then has ``interrupted`` set, and everything simulated so far is in the file.
+
+    Args:
+        config: the configuration (loop rates, maneuver, duration, seed, sensor).
+        out_dir: created if missing.
+        stamp: stored in the stream's metadata (the command line, seed, version).
+        progress: called with (simulated s, total s) about 50 times a simulated second.
+    """
+    import time
+
+    rig = load_rig_for(config)
+    maneuver = load_maneuver(config.demo.maneuver, rig.eye_radius_mm, seed=config.demo.seed)
+    vrig = VirtualRig(rig, maneuver)
+    vrig.validate(1.0 / config.loop.physics_hz)
+    cameras = VirtualCameras(rig, config.sensor, seed=config.demo.seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "stream.mcap"
+    image_every = round(config.demo.images_every_s * config.loop.camera_hz) if config.demo.images_every_s > 0 else 0
+    ticks = int(round(config.demo.duration_s * config.loop.physics_hz))
+    every = max(config.loop.physics_hz // 50, 1)
+    start = time.perf_counter()
+    interrupted = False
+    with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
+        loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every)
+
+        def on_tick(k: int) -> None:
+            if progress is not None and (k + 1) % every == 0:
+                progress((k + 1) / config.loop.physics_hz, config.demo.duration_s)
+
+        try:
+            loop.run(ticks, sim, on_tick)
+        except KeyboardInterrupt:
+            interrupted = True
+    return _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
+
+
+def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, interrupted: bool) -> DemoResult:
+    return DemoResult(stream=path, maneuver=name, simulated_s=loop.t, frames=sim.recorded_frames,
+                      timings=loop.timings(), visible_counts={k: v.tolist() for k, v in sim.visible_counts.items()},
+                      wall_s=wall_s, interrupted=interrupted)

@@ -1,0 +1,109 @@
+"""The fixed-timestep loop (DESIGN.md, The loop).
+
+The loop ticks at a base rate (the physics rate). Stages are registered in order, each with its own rate at or below
+the base rate; at every tick the stages that are due run in registration order. A stage of rate r runs at tick k when
+``floor(k r / base)`` advances, so rates need not divide the base rate and the schedule is exact in integers. Each
+stage keeps its own timing. Nothing here reads a clock to decide what runs: given the same inputs and seed, a run
+is the same.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Any, Protocol
+
+
+class Stage(Protocol):
+    """One stage of the loop: ``run(tick, sim)`` reads and writes the shared :class:`SimState`."""
+
+    name: str
+
+    def run(self, tick: Tick, sim: Any) -> None: ...
+
+
+@dataclass(frozen=True)
+class Tick:
+    """When a stage runs: base tick index, simulated time (s), the stage's own call index and step (s)."""
+
+    index: int
+    t: float
+    call: int
+    dt: float
+
+
+@dataclass
+class StageTiming:
+    """Wall time a stage spent: calls, total and worst seconds."""
+
+    name: str
+    rate_hz: float
+    calls: int = 0
+    total_s: float = 0.0
+    max_s: float = 0.0
+
+    @property
+    def mean_ms(self) -> float:
+        """Mean wall time per call, ms."""
+        return 1000.0 * self.total_s / self.calls if self.calls else 0.0
+
+
+@dataclass
+class _Entry:
+    stage: Stage
+    ratio: Fraction
+    timing: StageTiming
+    calls: int = 0
+
+
+@dataclass
+class Loop:
+    """A fixed-timestep loop at ``base_hz`` ticks per second of simulated time."""
+
+    base_hz: int
+    _entries: list[_Entry] = field(default_factory=list)
+    tick_index: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.base_hz, int) or self.base_hz <= 0:
+            raise ValueError(f"base_hz = {self.base_hz!r}: must be a positive integer")
+
+    def add(self, stage: Stage, rate_hz: float) -> None:
+        """Register ``stage`` to run ``rate_hz`` times per simulated second (0 < rate_hz <= base_hz)."""
+        ratio = Fraction(rate_hz).limit_denominator(1_000_000) / self.base_hz
+        if not 0 < ratio <= 1:
+            raise ValueError(f"stage {stage.name!r}: rate {rate_hz} Hz must be in (0, {self.base_hz}] Hz")
+        if any(e.stage.name == stage.name for e in self._entries):
+            raise ValueError(f"stage {stage.name!r} is registered twice")
+        self._entries.append(_Entry(stage, ratio, StageTiming(stage.name, float(rate_hz))))
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the next tick, s."""
+        return self.tick_index / self.base_hz
+
+    def run(self, ticks: int, sim: Any, on_tick: Callable[[int], None] | None = None) -> None:
+        """Run ``ticks`` base ticks; ``on_tick(k)`` is called after each (for progress)."""
+        for _ in range(ticks):
+            k = self.tick_index
+            t = k / self.base_hz
+            for e in self._entries:
+                due = k == 0 or (k * e.ratio).__floor__() != ((k - 1) * e.ratio).__floor__()
+                if not due:
+                    continue
+                start = time.perf_counter()
+                e.stage.run(Tick(index=k, t=t, call=e.calls, dt=float(1 / (e.ratio * self.base_hz))), sim)
+                spent = time.perf_counter() - start
+                e.calls += 1
+                e.timing.calls += 1
+                e.timing.total_s += spent
+                e.timing.max_s = max(e.timing.max_s, spent)
+            self.tick_index += 1
+            if on_tick is not None:
+                on_tick(k)
+
+    def timings(self) -> list[StageTiming]:
+        """Per-stage timings, in registration order."""
+        return [e.timing for e in self._entries]

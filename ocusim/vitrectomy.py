@@ -1,0 +1,95 @@
+"""The vitrectomy mode's loop: the rig's twin, the tracking cameras and the recorder, as stages.
+
+Each later part (tracking, tissue, rendering) joins as a stage of its own; the stages share one :class:`SimState`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mechanical.twin import RigState, VirtualRig
+from mechanical.virtual_cameras import CameraFrame, VirtualCameras
+from ocusim.loop import Loop, Tick
+from tracking.stream import StreamWriter
+
+
+@dataclass
+class SimState:
+    """What the stages exchange each tick.
+
+    Attributes:
+        rig: the rig's state at this tick (twin), rig frame, mm.
+        frame: the last camera exposure number, -1 before the first.
+        cameras: that exposure's frames, one per camera.
+        recorded_frames: exposures written to the stream so far.
+        visible_counts: LED name -> per-camera count of exposures in which that camera saw it.
+    """
+
+    rig: RigState | None = None
+    frame: int = -1
+    cameras: list[CameraFrame] | None = None
+    recorded_frames: int = 0
+    visible_counts: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class RigStage:
+    """Advances the virtual rig (gimbal physics and instrument kinematics) every base tick."""
+
+    name = "rig"
+
+    def __init__(self, vrig: VirtualRig):
+        self.vrig = vrig
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        sim.rig = self.vrig.state if tick.index == 0 else self.vrig.step(tick.dt)
+
+
+class CameraStage:
+    """Exposes the three virtual cameras; raw frames every ``image_every`` exposures (0: never)."""
+
+    name = "cameras"
+
+    def __init__(self, cameras: VirtualCameras, image_every: int):
+        self.cameras, self.image_every = cameras, image_every
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        frame = tick.call
+        images = self.image_every > 0 and frame % self.image_every == 0
+        sim.frame = frame
+        sim.cameras = self.cameras.observe(sim.rig, frame, tick.t, images=images)
+        for cam in sim.cameras:
+            for name, reason in cam.reason.items():
+                counts = sim.visible_counts.setdefault(name, np.zeros(len(sim.cameras), dtype=int))
+                counts[cam.camera] += reason == "visible"
+
+
+class RecorderStage:
+    """Writes each exposure to the LED stream: spots, raw frames when present, and the ground truth."""
+
+    name = "recorder"
+
+    def __init__(self, writer: StreamWriter):
+        self.writer = writer
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        w = self.writer
+        for cam in sim.cameras:
+            w.spots(cam.camera, cam.frame, tick.t, cam.spots)
+            if cam.image is not None:
+                w.image(cam.camera, cam.frame, tick.t, cam.image)
+        visible = {name: [c.camera for c in sim.cameras if c.reason.get(name) == "visible"] for name in sim.rig.leds}
+        w.truth(sim.frame, tick.t, sim.rig.leds, visible)
+        sim.recorded_frames += 1
+
+
+def build_loop(vrig: VirtualRig, cameras: VirtualCameras, writer: StreamWriter | None, physics_hz: int,
+               camera_hz: float, image_every: int) -> tuple[Loop, SimState]:
+    """The vitrectomy loop: rig at ``physics_hz``, cameras and recorder at ``camera_hz``."""
+    loop = Loop(physics_hz)
+    loop.add(RigStage(vrig), physics_hz)
+    loop.add(CameraStage(cameras, image_every), camera_hz)
+    if writer is not None:
+        loop.add(RecorderStage(writer), camera_hz)
+    return loop, SimState()

@@ -1,0 +1,139 @@
+"""The command line end to end: help, demo, stream info, rig export, Ctrl-C, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mechanical.rig import load_rig
+from tracking.stream import stream_info
+
+OCUSIM = [sys.executable, "-m", "ocusim"]
+
+
+def run(args, cwd=None, check=True, **kw):
+    p = subprocess.run([*OCUSIM, *args], cwd=cwd, capture_output=True, text=True, timeout=600, **kw)
+    if check and p.returncode != 0:
+        raise AssertionError(f"ocusim {args} exited {p.returncode}:\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.mark.parametrize("args", [[], ["demo"], ["stream"], ["stream", "info"], ["rig"], ["rig", "export"],
+                                  ["rig", "check"]])
+def test_help_is_instant_and_imports_nothing_heavy(args):
+    code = (f"import sys, runpy; sys.argv = ['ocusim', *{args!r}, '--help']\n"
+            "try:\n    runpy.run_module('ocusim', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+            "heavy = [m for m in ('mrcal', 'cv2', 'warp', 'torch', 'pyrender', 'scipy', 'mcap') if m in sys.modules]\n"
+            "assert not heavy, heavy\n")
+    start = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "usage: ocusim" in p.stdout
+    assert time.perf_counter() - start < 5.0
+
+
+def test_demo_stream_info_and_summary(tmp_path):
+    p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet"])
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 100
+    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "recorder"]
+    assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "recorder": 100}
+    info = run(["stream", "info", str(tmp_path / "stream.mcap"), "--json"])
+    info = json.loads(info.stdout)
+    assert info["cameras"] == [0, 1, 2] and info["frames"] == 100 and info["complete"]
+    assert info["channels"]["/cameras/1/image"]["messages"] == 2
+    assert info["duration_s"] == pytest.approx(99 / 250)
+    assert "rig.toml" in info["attachments"]
+    table = run(["stream", "info", str(tmp_path / "stream.mcap")]).stdout
+    assert "/cameras/2/spots" in table and "frames: 100" in table
+
+
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        (tmp_path / name).mkdir()
+        run(["demo", "--out", "out", "--duration", "0.3", "--seed", str(seed), "--images-every", "0.1", "--quiet"],
+            cwd=tmp_path / name)
+    a, b, c = ((tmp_path / n / "out" / "stream.mcap").read_bytes() for n in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_rig_export_and_check(tmp_path):
+    p = run(["rig", "export", str(tmp_path)])
+    assert "rig.toml" in p.stdout
+    rig = load_rig(tmp_path / "rig.toml")
+    assert len(rig.cameras) == 3
+    assert run(["rig", "export", str(tmp_path)], check=False).returncode == 1
+    run(["rig", "export", str(tmp_path), "--force"])
+    assert "ok" in run(["rig", "check", str(tmp_path / "rig.toml")]).stdout
+    (tmp_path / "cameras" / "0.cameramodel").write_text("not a model")
+    p = run(["rig", "check", str(tmp_path / "rig.toml")], check=False)
+    assert p.returncode == 1 and "cameras/0.cameramodel" in p.stderr and "not a valid mrcal camera model" in p.stderr
+    p = run(["demo", "--rig", str(tmp_path / "rig.toml"), "--out", str(tmp_path / "o"), "--quiet"], check=False)
+    assert p.returncode == 1 and "not a valid mrcal camera model" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_bad_config_and_maneuver_are_named(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[demo]\nduraton_s = 3\n")
+    p = run(["demo", "--config", str(cfg), "--out", str(tmp_path)], check=False)
+    assert p.returncode == 1 and "[demo] duraton_s: unknown key" in p.stderr
+    p = run(["demo", "--maneuver", "pirouette", "--out", str(tmp_path)], check=False)
+    assert p.returncode == 1 and "pirouette" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_ctrl_c_leaves_a_readable_stream(tmp_path):
+    proc = subprocess.Popen([*OCUSIM, "demo", "--out", str(tmp_path), "--duration", "60", "--images-every", "0.5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"COLUMNS": "120"})
+    stream = tmp_path / "stream.mcap"
+    deadline = time.time() + 120
+    while time.time() < deadline and not stream.exists():
+        time.sleep(0.1)
+    time.sleep(4.0)  # a few simulated seconds: several chunks and image frames written
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    info = stream_info(stream)
+    assert info["complete"], info
+    assert 10 < info["frames"] < 60 * 250
+    # The official reader agrees, using the summary section that the interrupted run still wrote.
+    from mcap.reader import make_reader
+
+    with open(stream, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0
+
+
+def test_stream_info_on_a_truncated_file(tmp_path):
+    run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--quiet"])
+    data = (tmp_path / "stream.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    p = run(["stream", "info", str(cut), "--json"], check=False)
+    assert p.returncode == 1
+    info = json.loads(p.stdout)
+    assert not info["complete"] and info["broken_at_byte"] > 0 and 0 < info["frames"] < 100
+    assert f"damaged at byte {info['broken_at_byte']}" in p.stderr
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"this is not mcap at all" * 10)
+    p = run(["stream", "info", str(garbage)], check=False)
+    assert p.returncode == 1 and "not an MCAP file" in p.stderr
+    p = run(["stream", "info", str(tmp_path / "missing.mcap")], check=False)
+    assert p.returncode == 1 and "no such file" in p.stderr
+
+
+def test_module_entry_matches_script():
+    exe = Path(sys.executable).parent / "ocusim"
+    if exe.exists():
+        p = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+        assert p.stdout.strip().startswith("ocusim ")
