@@ -37,6 +37,9 @@ class SensorSpec:
         reference_distance_mm: distance at which an LED gives ``flux_e``, mm.
         window_radius_px: half-size of the window a spot is drawn in (and its centroid noise is computed for), px.
         detect_sigma: a pixel counts towards a spot's area above background + this many noise sigmas.
+        spurious_per_frame: mean number of spurious spots (reflections off the instruments, stray light) per camera
+            and exposure, Poisson; placed uniformly over the image.
+        spurious_flux_e: mean flux of a spurious spot, electrons (exponentially distributed).
     """
 
     bits: int = 12
@@ -49,6 +52,8 @@ class SensorSpec:
     reference_distance_mm: float = 110.0
     window_radius_px: int = 5
     detect_sigma: float = 6.0
+    spurious_per_frame: float = 0.0
+    spurious_flux_e: float = 15000.0
 
     @property
     def full_scale(self) -> int:
@@ -86,7 +91,8 @@ class CameraFrame:
         truth_q: LED name -> true projection (2,) px, for the LEDs this camera sees.
         reason: LED name -> why it is or is not seen (``visible``, ``emission cone``, ``upper shell``,
             ``light shaft``, ``tool shaft``, ``outside image``, ``behind camera``).
-        truth_labels: label of each row of ``spots`` (ground truth, for tests and benchmarks).
+        truth_labels: label of each row of ``spots`` (ground truth, for tests and benchmarks; ``spurious`` for a
+            reflection).
     """
 
     camera: int
@@ -165,10 +171,15 @@ class VirtualCameras:
                 reason[name] = occlusion_reason(self.rig, state, name, self.centers_mm[i])
                 if reason[name] == "visible":
                     seen.append((name, q[j], self.led_flux_e(i, name, p[j], state)))
+            if self.sensor.spurious_per_frame > 0:
+                for _ in range(rng.poisson(self.sensor.spurious_per_frame)):
+                    seen.append(("spurious", rng.uniform([0.0, 0.0], [w - 1.0, h - 1.0]),
+                                 float(rng.exponential(self.sensor.spurious_flux_e)) + 1000.0))
             image = self.synthesise_image(i, [(qq, f) for _, qq, f in seen], rng) if images else None
             spots, labels = self._centroid_view(seen, rng)
             out.append(CameraFrame(camera=i, frame=frame, t=t, spots=spots, image=image,
-                                   truth_q={n: qq for n, qq, _ in seen}, reason=reason, truth_labels=labels))
+                                   truth_q={n: qq for n, qq, _ in seen if n != "spurious"}, reason=reason,
+                                   truth_labels=labels))
         return out
 
     def _centroid_view(self, seen: list[tuple[str, np.ndarray, float]],

@@ -46,6 +46,40 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    record = sub.add_parser("record", help="record an LED stream from the virtual rig",
+                            description="Record an LED stream (MCAP, the contract of DESIGN.md) from the virtual "
+                                        "rig running a maneuver: spots of every exposure, raw frames every "
+                                        "--images-every seconds, and the ground truth.")
+    record.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
+    record.add_argument("--maneuver", help="built-in maneuver (peel, navigate) or a maneuver TOML file")
+    record.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the maneuver's)")
+    record.add_argument("--seed", type=int, help="seed of tremor and sensor noise (default 0)")
+    record.add_argument("--images-every", type=float, metavar="S", help="raw frames every S seconds (0: none)")
+    record.add_argument("--spurious", type=float, metavar="N", help="mean spurious spots (reflections) per camera "
+                                                                      "and exposure (default 0)")
+    record.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
+    record.add_argument("--config", type=Path, help="configuration TOML")
+    record.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    replay = sub.add_parser("replay", help="replay a recorded LED stream through the tracker",
+                            description="Replay an LED stream through the tracker and write one record per "
+                                        "exposure (DESIGN.md, Replay output) to OUT.jsonl, or as channels to "
+                                        "OUT.mcap. With /truth/leds in the stream, print the error against it. A "
+                                        "damaged stream replays every readable frame, then names where it broke "
+                                        "and exits 1.")
+    replay.add_argument("stream", type=Path, help="the .mcap LED stream")
+    replay.add_argument("--out", type=Path, help="OUT.jsonl or OUT.mcap")
+    replay.add_argument("--rig", type=Path, help="rig.toml with camera models (for streams without attachments)")
+    replay.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    replay.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    bench = sub.add_parser("bench", help="benchmarks, printing JSON",
+                           description="Run a benchmark: a readable table on stderr, one JSON object as the last "
+                                       "line of stdout (DESIGN.md, Benchmark output).")
+    bench.add_argument("name", choices=["tracking"], help="what to measure")
+    bench.add_argument("--quick", action="store_true", help="the smallest sizes (under a minute)")
+    bench.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device for the batch paths")
+
     stream = sub.add_parser("stream", help="inspect LED streams (MCAP)", description="Inspect LED streams.")
     ssub = stream.add_subparsers(dest="stream_command", metavar="ACTION")
     info = ssub.add_parser("info", help="what a stream holds: cameras, frames, duration, channels",
@@ -71,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = _parser()
     args = parser.parse_args(argv)
-    handlers = {"demo": _demo, "stream": _stream, "rig": _rig}
+    handlers = {"demo": _demo, "record": _record, "replay": _replay, "bench": _bench, "stream": _stream, "rig": _rig}
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
@@ -102,32 +136,17 @@ def _stamp(argv: list[str]) -> dict[str, str]:
 
 def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from ocusim.config import apply, load_config
     from ocusim.demo import run_demo
 
-    errors = _known_errors()
     console = Console(stderr=True)
     try:
-        config = load_config(args.config)
-        overrides: dict = {"demo": {}}
-        for key, value in (("maneuver", args.maneuver), ("duration_s", args.duration), ("seed", args.seed),
-                           ("images_every_s", args.images_every)):
-            if value is not None:
-                overrides["demo"][key] = value
-        if args.rig is not None:
-            overrides["rig"] = str(args.rig)
-        config = apply(config, overrides, "command line")
-        if not config.demo.duration_s > 0:
-            raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
+        config = _run_config(args)
         stamp = _stamp(argv) | {"seed": str(config.demo.seed)}
-        with Progress(TextColumn("[bold]demo[/] {task.description}"), BarColumn(),
-                      TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
-                      console=console, disable=args.quiet, transient=True) as bar:
+        with _sim_progress(console, args.quiet) as bar:
             task = bar.add_task(config.demo.maneuver, total=config.demo.duration_s)
             result = run_demo(config, args.out, stamp, lambda done, total: bar.update(task, completed=done))
-    except errors as e:
+    except _known_errors() as e:
         raise CliError(str(e)) from e
     summary = {
         "stream": str(result.stream), "maneuver": result.maneuver, "simulated_s": round(result.simulated_s, 6),
@@ -135,6 +154,8 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
                     "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
         "visible_frames": result.visible_counts,
+        "tracking": result.tracking,
+        "poses": str(args.out / "poses.jsonl"),
     }
     if args.json:
         print(json.dumps(summary))
@@ -144,6 +165,123 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         console.print(f"[yellow]interrupted[/] after {result.simulated_s:.3f} s simulated; "
                       f"{result.frames} frames kept in {result.stream}")
         return EXIT_INTERRUPTED
+    return 0
+
+
+def _run_config(args: argparse.Namespace):
+    from ocusim.config import apply, load_config
+
+    config = load_config(args.config)
+    overrides: dict = {"demo": {}}
+    for key, value in (("maneuver", args.maneuver), ("duration_s", args.duration), ("seed", args.seed),
+                       ("images_every_s", args.images_every)):
+        if value is not None:
+            overrides["demo"][key] = value
+    if getattr(args, "spurious", None) is not None:
+        overrides["sensor"] = {"spurious_per_frame": args.spurious}
+    if args.rig is not None:
+        overrides["rig"] = str(args.rig)
+    config = apply(config, overrides, "command line")
+    if not config.demo.duration_s > 0:
+        raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
+    return config
+
+
+def _sim_progress(console, quiet: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(),
+                    TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
+                    console=console, disable=quiet, transient=True)
+
+
+def _record(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from rich.console import Console
+
+    from ocusim.demo import run_demo
+
+    console = Console(stderr=True)
+    if args.out.suffix != ".mcap":
+        raise CliError(f"--out {args.out}: an LED stream is an .mcap file", EXIT_USAGE)
+    try:
+        config = _run_config(args)
+        stamp = _stamp(argv) | {"seed": str(config.demo.seed)}
+        with _sim_progress(console, args.quiet) as bar:
+            task = bar.add_task(f"record {config.demo.maneuver}", total=config.demo.duration_s)
+            result = run_demo(config, args.out.parent, stamp, lambda done, total: bar.update(task, completed=done),
+                              track=False, stream_name=args.out.name)
+    except _known_errors() as e:
+        raise CliError(str(e)) from e
+    console.print(f"{result.frames} exposures of {len(result.visible_counts.get('eye_a', []))} cameras, "
+                  f"{result.simulated_s:.3f} s -> {result.stream}")
+    return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _replay(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn
+
+    from tracking.replay import replay
+
+    console = Console(stderr=True)
+    try:
+        with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
+                      disable=args.quiet, transient=True) as bar:
+            task = bar.add_task("replay", total=None)
+            result = replay(args.stream, args.out, args.rig, _stamp(argv),
+                            progress=lambda n: bar.update(task, completed=n) if n % 50 == 0 else None)
+    except _known_errors() as e:
+        raise CliError(str(e)) from e
+    summary = {"stream": str(args.stream), "out": None if args.out is None else str(args.out),
+               "frames": result.frames, "last_frame": result.last_frame, "truth": result.truth,
+               "broken_at_byte": result.broken_at_byte, "error": result.error}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        console.print(f"replayed {result.frames} frames of {args.stream}"
+                      + (f" -> {args.out}" if args.out else ""))
+        if result.truth:
+            _print_truth(console, result.truth)
+    if result.broken_at_byte is not None:
+        print(f"ocusim: error: {args.stream}: broken at byte {result.broken_at_byte} after frame "
+              f"{result.last_frame} ({result.error}); the {result.frames} frames before it were replayed",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_truth(console, truth: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"error against the truth ({truth['frames']} frames, every LED tracked in "
+                        f"{100 * truth['all_tracked_share']:.2f} %)", title_justify="left")
+    for col in ("LED", "RMS in-plane mm", "RMS depth mm", "tracked frames"):
+        table.add_column(col, justify="left" if col == "LED" else "right")
+    for name, e in truth["leds"].items():
+        table.add_row(name, "-" if e["rms_inplane_mm"] is None else f"{e['rms_inplane_mm']:.4f}",
+                      "-" if e["rms_depth_mm"] is None else f"{e['rms_depth_mm']:.4f}", str(e["tracked_frames"]))
+    console.print(table)
+
+
+def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from ocusim import bench
+
+    console = Console(stderr=True)
+    report = bench.run(args.name, quick=args.quick, device=args.device,
+                       log=lambda msg: console.print(f"[dim]{msg}[/]"))
+    table = Table(title=f"bench {report['benchmark']} ({report['machine']}, {report['device']})",
+                  title_justify="left")
+    for col in ("case", "metric", "value", "unit", "target", "ok"):
+        table.add_column(col, justify="left" if col in ("case", "metric") else "right")
+    for r in report["results"]:
+        ok = "" if r.get("target") is None else ("yes" if bench.meets(r) else "NO")
+        table.add_row(r["case"], r["metric"], f"{r['value']:.4g}", r["unit"],
+                      "" if r.get("target") is None else f"{r['target']:g}", ok)
+    console.print(table)
+    print(json.dumps(report))
     return 0
 
 
@@ -167,6 +305,9 @@ def _print_demo(console, s: dict) -> None:
     for name, counts in s["visible_frames"].items():
         vis.add_row(name, *(str(c) for c in counts))
     console.print(vis)
+    if s.get("tracking"):
+        _print_truth(console, s["tracking"])
+        console.print(f"tracked poses -> {s['poses']}")
 
 
 def _stream(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,7 @@ from ocusim.config import Config
 from ocusim.loop import StageTiming
 from ocusim.vitrectomy import SimState, build_loop
 from tracking.stream import StreamWriter
+from tracking.tracker import Tracker
 
 
 @dataclass
@@ -28,6 +30,7 @@ class DemoResult:
     visible_counts: dict
     wall_s: float
     interrupted: bool = False
+    tracking: dict | None = None
 
 
 def load_rig_for(config: Config) -> Rig:
@@ -36,8 +39,10 @@ def load_rig_for(config: Config) -> Rig:
 
 
 def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
-             progress: Callable[[float, float], None] | None = None) -> DemoResult:
-    """Run the demo maneuver and record ``out_dir/stream.mcap``.
+             progress: Callable[[float, float], None] | None = None, track: bool = True,
+             stream_name: str = "stream.mcap") -> DemoResult:
+    """Run the demo maneuver, record ``out_dir/stream.mcap`` and (``track``) write the tracked poses
+    ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md).
 
     The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt): the
     result then has ``interrupted`` set, and everything simulated so far is in the file.
@@ -56,14 +61,16 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     vrig.validate(1.0 / config.loop.physics_hz)
     cameras = VirtualCameras(rig, config.sensor, seed=config.demo.seed)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "stream.mcap"
+    path = out_dir / stream_name
     image_every = round(config.demo.images_every_s * config.loop.camera_hz) if config.demo.images_every_s > 0 else 0
     ticks = int(round(config.demo.duration_s * config.loop.physics_hz))
     every = max(config.loop.physics_hz // 50, 1)
     start = time.perf_counter()
     interrupted = False
     with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
-        loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every)
+        tracker = Tracker(rig) if track else None
+        loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every,
+                               tracker)
 
         def on_tick(k: int) -> None:
             if progress is not None and (k + 1) % every == 0:
@@ -73,10 +80,15 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
             loop.run(ticks, sim, on_tick)
         except KeyboardInterrupt:
             interrupted = True
+    if track:
+        with open(out_dir / "poses.jsonl", "w") as f:
+            for tracked in sim.tracked_frames:
+                f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
     return _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
 
 
 def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, interrupted: bool) -> DemoResult:
     return DemoResult(stream=path, maneuver=name, simulated_s=loop.t, frames=sim.recorded_frames,
                       timings=loop.timings(), visible_counts={k: v.tolist() for k, v in sim.visible_counts.items()},
-                      wall_s=wall_s, interrupted=interrupted)
+                      wall_s=wall_s, interrupted=interrupted,
+                      tracking=sim.truth_error.summary() if sim.truth_error.frames else None)

@@ -12,7 +12,9 @@ import numpy as np
 from mechanical.twin import RigState, VirtualRig
 from mechanical.virtual_cameras import CameraFrame, VirtualCameras
 from ocusim.loop import Loop, Tick
+from tracking.replay import TruthError
 from tracking.stream import StreamWriter
+from tracking.tracker import TrackedFrame, Tracker
 
 
 @dataclass
@@ -25,6 +27,8 @@ class SimState:
         cameras: that exposure's frames, one per camera.
         recorded_frames: exposures written to the stream so far.
         visible_counts: LED name -> per-camera count of exposures in which that camera saw it.
+        tracked: the tracker's output for the last exposure (when tracking runs); tracked_frames: all of them.
+        truth_error: the tracking error against the twin's truth so far.
     """
 
     rig: RigState | None = None
@@ -32,6 +36,9 @@ class SimState:
     cameras: list[CameraFrame] | None = None
     recorded_frames: int = 0
     visible_counts: dict[str, np.ndarray] = field(default_factory=dict)
+    tracked: TrackedFrame | None = None
+    tracked_frames: list[TrackedFrame] = field(default_factory=list)
+    truth_error: TruthError = field(default_factory=TruthError)
 
 
 class RigStage:
@@ -65,6 +72,21 @@ class CameraStage:
                 counts[cam.camera] += reason == "visible"
 
 
+class TrackingStage:
+    """Tracks each exposure's spots (what the cameras' DSPs send) into LED positions and poses."""
+
+    name = "tracking"
+
+    def __init__(self, tracker: Tracker, keep: bool = True):
+        self.tracker, self.keep = tracker, keep
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        sim.tracked = self.tracker.track(sim.frame, tick.t, [cam.spots for cam in sim.cameras])
+        sim.truth_error.add(sim.tracked, sim.rig.leds)
+        if self.keep:
+            sim.tracked_frames.append(sim.tracked)
+
+
 class RecorderStage:
     """Writes each exposure to the LED stream: spots, raw frames when present, and the ground truth."""
 
@@ -85,11 +107,13 @@ class RecorderStage:
 
 
 def build_loop(vrig: VirtualRig, cameras: VirtualCameras, writer: StreamWriter | None, physics_hz: int,
-               camera_hz: float, image_every: int) -> tuple[Loop, SimState]:
-    """The vitrectomy loop: rig at ``physics_hz``, cameras and recorder at ``camera_hz``."""
+               camera_hz: float, image_every: int, tracker: Tracker | None = None) -> tuple[Loop, SimState]:
+    """The vitrectomy loop: rig at ``physics_hz``; cameras, tracking (if given) and recorder at ``camera_hz``."""
     loop = Loop(physics_hz)
     loop.add(RigStage(vrig), physics_hz)
     loop.add(CameraStage(cameras, image_every), camera_hz)
+    if tracker is not None:
+        loop.add(TrackingStage(tracker), camera_hz)
     if writer is not None:
         loop.add(RecorderStage(writer), camera_hz)
     return loop, SimState()

@@ -22,7 +22,7 @@ from tracking.schemas import COMPRESSED_IMAGE_SCHEMA, SPOTS_SCHEMA, TRUTH_SCHEMA
 PROFILE = "ocusim"
 RIG_ATTACHMENT = "rig.toml"
 # Small chunks: an interrupted recording loses at most one chunk, and a reader can stop at a break cleanly.
-CHUNK_SIZE = 256 * 1024
+CHUNK_SIZE = 32 * 1024
 
 
 class StreamError(RuntimeError):

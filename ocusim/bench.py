@@ -1,0 +1,215 @@
+"""Benchmarks (``ocusim bench NAME``): each returns the JSON object of DESIGN.md, Benchmark output.
+
+``tracking``: accuracy on the virtual rig (RMS in-plane and depth per LED, with and without one camera occluded for
+one LED, the share of frames with every LED tracked, and the ratio to a maximum-likelihood triangulation of the same
+observations), the rate and per-frame latency from centroid streams, and from images (3 x 1280x1024, full-frame and
+region-of-interest detection).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+SEED_TRACKING = "4 LEDs at 17 Hz, 0.1 mm in-plane, 0.3 mm depth, 14 ms a spot (001_...)"
+
+
+def machine() -> str:
+    """``N cores, CPU model, Python`` of this machine."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {model}, Python {platform.python_version()}"
+
+
+def meets(result: dict) -> bool:
+    """Whether a result meets its target."""
+    if result.get("target") is None:
+        return True
+    if result["better"] == "lower":
+        return result["value"] <= result["target"]
+    return result["value"] >= result["target"]
+
+
+def _r(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
+       seed: str | None = None) -> dict:
+    out = {"case": case, "metric": metric, "value": float(value), "unit": unit, "target": target, "better": better}
+    if seed:
+        out["seed"] = seed
+    return out
+
+
+def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str], None] = lambda m: None) -> dict:
+    """Run benchmark ``name`` and return its report."""
+    if name == "tracking":
+        results = bench_tracking(quick, device, log)
+    else:
+        raise ValueError(f"unknown benchmark {name!r}")
+    return {"benchmark": name, "machine": machine(), "device": device, "results": results}
+
+
+def _simulate(rig, frames: int, seed: int, images_every: int = 0):
+    from mechanical.maneuvers import load_maneuver
+    from mechanical.twin import VirtualRig
+    from mechanical.virtual_cameras import VirtualCameras
+
+    vrig = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=seed))
+    cams = VirtualCameras(rig, seed=seed)
+    out = []
+    duration_ticks = int(vrig.maneuver.duration_s * 1000)
+    for k in range(frames):
+        for _ in range(4):
+            if vrig.t * 1000 >= duration_ticks - 1:
+                vrig = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=seed + k))
+            vrig.step(1e-3)
+        images = images_every > 0 and k % images_every == 0
+        out.append((vrig.state, cams.observe(vrig.state, k, k / 250.0, images=images)))
+    return out
+
+
+def bench_tracking(quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
+    """The tracking benchmark's results (see the module docstring)."""
+    from mechanical.rig import default_rig
+    from tracking.replay import TruthError
+    from tracking.tracker import Tracker
+    from tracking.triangulate import Triangulator, triangulate_ml
+
+    rig = default_rig()
+    n = 400 if quick else 2500
+    log(f"simulating {n} exposures of the peel maneuver")
+    sim = _simulate(rig, n, seed=21)
+    results = []
+
+    # Accuracy, all cameras.
+    tracker = Tracker(rig)
+    err = TruthError()
+    latencies = []
+    for k, (state, frames) in enumerate(sim):
+        spots = [f.spots for f in frames]
+        t0 = time.perf_counter()
+        tracked = tracker.track(k, k / 250.0, spots)
+        latencies.append(time.perf_counter() - t0)
+        err.add(tracked, state.leds)
+    s = err.summary()
+    worst_xy = max(v["rms_inplane_mm"] for v in s["leds"].values())
+    worst_z = max(v["rms_depth_mm"] for v in s["leds"].values())
+    for led, v in s["leds"].items():
+        results.append(_r(f"{led}, 3 cameras", "rms_inplane_mm", v["rms_inplane_mm"], "mm", 0.02, "lower"))
+        results.append(_r(f"{led}, 3 cameras", "rms_depth_mm", v["rms_depth_mm"], "mm", 0.06, "lower"))
+    results.append(_r("worst LED, 3 cameras", "rms_inplane_mm", worst_xy, "mm", 0.02, "lower", "0.1 mm (001_...)"))
+    results.append(_r("worst LED, 3 cameras", "rms_depth_mm", worst_z, "mm", 0.06, "lower", "0.3 mm (001_...)"))
+    results.append(_r("3 cameras", "all_leds_tracked_share", s["all_tracked_share"], "fraction", None, "higher"))
+    lat = np.array(latencies[10:]) * 1000
+    results.append(_r("centroid stream, per frame", "frames_per_s", 1000.0 / lat.mean(), "1/s", 5000, "higher"))
+    results.append(_r("centroid stream, per frame", "latency_p99_ms", float(np.percentile(lat, 99)), "ms", None,
+                      "lower"))
+
+    # One camera occluded for one LED, a different (camera, LED) drawn every frame.
+    log("one camera occluded per LED")
+    rng = np.random.default_rng(5)
+    tracker = Tracker(rig)
+    err = TruthError()
+    for k, (state, frames) in enumerate(sim):
+        cam, led = int(rng.integers(3)), ["eye_a", "eye_b", "light_tip", "tool_tip"][int(rng.integers(4))]
+        spots = []
+        for f in frames:
+            keep = [j for j, lab in enumerate(f.truth_labels) if not (f.camera == cam and lab == led)]
+            spots.append(f.spots[keep])
+        err.add(tracker.track(k, k / 250.0, spots), state.leds)
+    s1 = err.summary()
+    results.append(_r("one camera occluded for one LED", "all_leds_tracked_share", s1["all_tracked_share"],
+                      "fraction", 0.999, "higher"))
+    results.append(_r("one camera occluded for one LED", "rms_inplane_mm",
+                      max(v["rms_inplane_mm"] for v in s1["leds"].values()), "mm", None, "lower"))
+    results.append(_r("one camera occluded for one LED", "rms_depth_mm",
+                      max(v["rms_depth_mm"] for v in s1["leds"].values()), "mm", None, "lower"))
+
+    # Against the maximum-likelihood triangulation of the same (truth-labelled) observations.
+    log("maximum-likelihood reference")
+    models = [c.model for c in rig.cameras]
+    tri = Triangulator(models)
+    m = min(len(sim), 300 if quick else 1000)
+    q = np.full((m * 4, 3, 2), np.nan)
+    truth = np.zeros((m * 4, 3))
+    names = ["eye_a", "eye_b", "light_tip", "tool_tip"]
+    for k, (state, frames) in enumerate(sim[:m]):
+        for i, name in enumerate(names):
+            truth[k * 4 + i] = state.leds[name]
+            for f in frames:
+                if name in f.truth_labels:
+                    q[k * 4 + i, f.camera] = f.spots[f.truth_labels.index(name), :2]
+    ours = tri.triangulate(q, refine=True).p_mm
+    ml = triangulate_ml(models, q)
+    e_ours = np.sqrt(np.nanmean(np.sum((ours - truth) ** 2, axis=1)))
+    e_ml = np.sqrt(np.nanmean(np.sum((ml - truth) ** 2, axis=1)))
+    results.append(_r("refined vs maximum likelihood", "rms_error_ratio", e_ours / e_ml, "ratio", 1.10, "lower"))
+    t0 = time.perf_counter()
+    reps = 5
+    for _ in range(reps):
+        tri.triangulate(q, refine=True)
+    per_frame = (time.perf_counter() - t0) / reps / m
+    results.append(_r("triangulation only, batched", "frames_per_s", 1.0 / per_frame, "1/s", None, "higher"))
+
+    results += _bench_images(rig, quick, device, log)
+    return results
+
+
+def _bench_images(rig, quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
+    from tracking.spots import detect_spots
+    from tracking.tracker import Tracker
+
+    n = 12 if quick else 40
+    log(f"synthesising {n} exposures of 3 x 1280x1024 frames")
+    sim = _simulate(rig, n, seed=8, images_every=1)
+    results = []
+    for mode in ("full-frame", "ROI"):
+        tracker = Tracker(rig)
+        lat, err = [], []
+        for k, (state, frames) in enumerate(sim):
+            t0 = time.perf_counter()
+            spots = []
+            for c, f in enumerate(frames):
+                rois = None
+                if mode == "ROI" and tracker._expected is not None:
+                    e = tracker._expected[:, c]
+                    rois = e[np.all(np.isfinite(e), axis=1)]
+                spots.append(detect_spots(f.image, rois=rois) if rois is None or len(rois) else
+                             detect_spots(f.image))
+            tracked = tracker.track(k, k / 250.0, spots)
+            lat.append(time.perf_counter() - t0)
+            for name, p in state.leds.items():
+                if tracked.leds[name] is not None:
+                    err.append(tracked.leds[name] - p)
+        lat_ms = np.array(lat[2:]) * 1000
+        results.append(_r(f"images 3x1280x1024, {mode}", "frames_per_s", 1000.0 / lat_ms.mean(), "1/s",
+                          250 if mode == "ROI" else None, "higher", "17 Hz (001_...)"))
+        results.append(_r(f"images 3x1280x1024, {mode}", "latency_mean_ms", lat_ms.mean(), "ms",
+                          4.0 if mode == "ROI" else None, "lower", "14 ms a spot (001_...)"))
+        e = np.array(err)
+        results.append(_r(f"images 3x1280x1024, {mode}", "rms_inplane_mm", np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)),
+                          "mm", 0.02, "lower"))
+        results.append(_r(f"images 3x1280x1024, {mode}", "rms_depth_mm", np.sqrt(np.mean(e[:, 2] ** 2)), "mm", 0.06,
+                          "lower"))
+    try:
+        from tracking.spots_torch import detect_spots_batch
+
+        images = np.stack([f.image for _, frames in sim for f in frames])
+        detect_spots_batch(images[:3], device=device)
+        t0 = time.perf_counter()
+        detect_spots_batch(images, device=device)
+        dt = time.perf_counter() - t0
+        results.append(_r(f"images, batched detection (torch, {device})", "frames_per_s", len(sim) / dt, "1/s", None,
+                          "higher"))
+    except ImportError as e:
+        log(f"batched detection skipped: {e}")
+    return results

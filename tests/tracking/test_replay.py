@@ -1,0 +1,140 @@
+"""Replay regression over the recorded streams in tests/data, occlusion switching frame by frame, and damaged input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tracking.replay import replay
+from tracking.stream import StreamError
+
+DATA = Path(__file__).parent.parent / "data"
+OCUSIM = [sys.executable, "-m", "ocusim"]
+
+
+def _read(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _truth(stream: Path) -> dict[int, dict]:
+    from tracking.stream import scan_stream
+
+    return {m["frame"]: m for topic, _, m in scan_stream(stream) if topic == "/truth/leds"}
+
+
+def _assert_same(got: list[dict], expected: list[dict]) -> None:
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        assert g["frame"] == e["frame"] and g["views"] == e["views"] and g["method"] == e["method"]
+        for name, p in e["leds"].items():
+            if p is None:
+                assert g["leds"][name] is None
+            else:
+                np.testing.assert_allclose(g["leds"][name], p, atol=1e-6)
+        np.testing.assert_allclose(g["eye_rotation"], e["eye_rotation"], atol=1e-8)
+
+
+@pytest.mark.parametrize("name", ["peel_short", "dropout"])
+def test_replay_matches_expected_output_and_truth(tmp_path, name):
+    out = tmp_path / "out.jsonl"
+    result = replay(DATA / f"{name}.mcap", out)
+    assert result.frames == 100 and result.broken_at_byte is None
+    got = _read(out)
+    _assert_same(got, _read(DATA / f"{name}.expected.jsonl"))
+    truth = _truth(DATA / f"{name}.mcap")
+    for rec in got:
+        for led, p in truth[rec["frame"]]["leds"].items():
+            assert np.linalg.norm(np.array(rec["leds"][led]) - p) < 0.01, (rec["frame"], led)
+    assert result.truth["all_tracked_share"] == 1.0
+
+
+def test_occlusion_switching_frame_by_frame(tmp_path):
+    """dropout.mcap: camera 1 silent for frames 30-49, camera 2 loses tool_tip 60-79, camera 0 loses eye_a 70-89."""
+    result = replay(DATA / "dropout.mcap", tmp_path / "o.jsonl")
+    assert result.frames == 100
+    for rec in _read(tmp_path / "o.jsonl"):
+        k, views = rec["frame"], rec["views"]
+        expect_tool = {0, 1, 2} - ({1} if 30 <= k < 50 else set()) - ({2} if 60 <= k < 80 else set())
+        expect_eye_a = {0, 1, 2} - ({1} if 30 <= k < 50 else set()) - ({0} if 70 <= k < 90 else set())
+        assert set(views["tool_tip"]) == expect_tool, k
+        assert set(views["eye_a"]) == expect_eye_a, k
+        assert rec["missing_cameras"] == ([1] if 30 <= k < 50 else [])
+        assert rec["rejected_spots"] == (2 if k == 5 else 0)
+        assert all(rec["leds"][n] is not None for n in rec["leds"])
+
+
+def test_cli_replay_to_mcap_and_jsonl(tmp_path):
+    p = subprocess.run([*OCUSIM, "replay", str(DATA / "peel_short.mcap"), "--out", str(tmp_path / "o.mcap"),
+                        "--json", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary["frames"] == 100 and summary["truth"]["leds"]["tool_tip"]["rms_inplane_mm"] < 0.005
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "o.mcap", "rb") as f:
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    assert topics.count("/tracking/leds") == 100 and topics.count("/tracking/tools") == 100
+    p = subprocess.run([*OCUSIM, "replay", str(DATA / "peel_short.mcap"), "--out", str(tmp_path / "o.jsonl")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "RMS in-plane" in p.stderr
+    _assert_same(_read(tmp_path / "o.jsonl"), _read(DATA / "peel_short.expected.jsonl"))
+    p = subprocess.run([*OCUSIM, "replay", str(DATA / "peel_short.mcap"), "--out", str(tmp_path / "o.txt")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1 and "must end in .jsonl or .mcap" in p.stderr
+
+
+def test_truncated_stream_replays_every_good_frame(tmp_path):
+    data = (DATA / "peel_short.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    p = subprocess.run([*OCUSIM, "replay", str(cut), "--out", str(tmp_path / "o.jsonl"), "--json", "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1
+    summary = json.loads(p.stdout)
+    assert 0 < summary["frames"] < 100 and summary["broken_at_byte"] > 0
+    assert f"broken at byte {summary['broken_at_byte']} after frame {summary['last_frame']}" in p.stderr
+    got = _read(tmp_path / "o.jsonl")
+    assert len(got) == summary["frames"]
+    expected = _read(DATA / "peel_short.expected.jsonl")
+    # Every frame before the break is replayed exactly; the last may have lost a camera's message to the cut.
+    _assert_same(got[:-1], expected[: len(got) - 1])
+
+
+def test_stream_without_models_asks_for_rig(tmp_path, rig):
+    from mcap.writer import Writer
+
+    from tracking.stream import scan_stream
+
+    bare = tmp_path / "bare.mcap"
+    with open(bare, "wb") as f:
+        w = Writer(f)
+        w.start()
+        chans = {}
+        for topic, _, msg in scan_stream(DATA / "peel_short.mcap"):
+            if topic not in chans:
+                sid = w.register_schema(topic, "jsonschema", b"{}")
+                chans[topic] = w.register_channel(topic, "json", sid)
+            w.add_message(chans[topic], int(msg["t"] * 1e9), json.dumps(msg).encode(), int(msg["t"] * 1e9))
+        w.finish()
+    with pytest.raises(StreamError, match="no rig.toml or camera models attached; pass --rig"):
+        replay(bare, None)
+    rig.save(tmp_path / "rig")
+    result = replay(bare, tmp_path / "o.jsonl", rig_path=tmp_path / "rig" / "rig.toml")
+    assert result.frames == 100
+    _assert_same(_read(tmp_path / "o.jsonl"), _read(DATA / "peel_short.expected.jsonl"))
+
+
+def test_corrupt_bytes_in_the_middle(tmp_path):
+    data = bytearray((DATA / "peel_short.mcap").read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = b"\xff" * 64
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    result = replay(bad, tmp_path / "o.jsonl")
+    assert result.broken_at_byte is not None and result.error
+    assert 0 < result.frames < 100

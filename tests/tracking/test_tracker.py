@@ -1,0 +1,86 @@
+"""The tracker on the virtual rig: labels from scratch, bad centroids, LEDs nobody sees, one-camera equator LEDs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mechanical.maneuvers import load_maneuver
+from mechanical.twin import VirtualRig
+from mechanical.virtual_cameras import SensorSpec, VirtualCameras
+from tracking.tracker import Tracker
+
+
+def _frames(rig, n, seed=4, sensor=None):
+    vrig = VirtualRig(rig, load_maneuver("navigate", rig.eye_radius_mm, seed=seed))
+    cams = VirtualCameras(rig, sensor, seed=seed)
+    for k in range(n):
+        for _ in range(20):
+            vrig.step(1e-3)
+        yield k, vrig.state, cams.observe(vrig.state, k, vrig.state.t)
+
+
+def test_labels_from_scratch_each_frame_with_reflections(rig):
+    """A fresh tracker on every frame (no history) names all four LEDs right, despite spurious spots."""
+    for k, state, frames in _frames(rig, 25, sensor=SensorSpec(spurious_per_frame=2.0)):
+        out = Tracker(rig).track(k, state.t, [f.spots for f in frames])
+        for name, p in state.leds.items():
+            assert out.leds[name] is not None, (k, name)
+            assert np.linalg.norm(out.leds[name] - p) < 0.01, (k, name)
+        R = out.R_rig_eye
+        assert np.degrees(np.arccos(np.clip((np.trace(R.T @ state.T_rig_eye[:3, :3]) - 1) / 2, -1, 1))) < 0.1
+        for trocar in ("light", "tool"):
+            truth = state.instruments[trocar]
+            assert np.degrees(np.arccos(out.tools[trocar].axis @ truth.axis)) < 0.2
+            assert abs(out.tools[trocar].depth_mm - truth.depth_mm) < 0.02
+
+
+def test_bad_centroids_are_rejected_and_counted(rig):
+    tracker = Tracker(rig)
+    k, state, frames = next(_frames(rig, 1))
+    spots = [f.spots for f in frames]
+    spots[0] = np.vstack([spots[0], [np.nan, 10.0, 5.0, 3.0], [np.inf, 0.0, 1.0, 1.0], [-20.0, 5.0, 9.0, 3.0]])
+    out = tracker.track(k, state.t, spots)
+    assert out.rejected_spots == 3
+    assert all(out.leds[n] is not None for n in state.leds)
+
+
+def test_led_seen_by_no_camera_is_null_and_reacquired(rig):
+    tracker = Tracker(rig)
+    gen = _frames(rig, 12)
+    for k, state, frames in gen:
+        spots = [f.spots for f in frames]
+        hide = 3 <= k < 6
+        if hide:  # the tool tip vanishes from every camera
+            spots = [f.spots[[j for j, lab in enumerate(f.truth_labels) if lab != "tool_tip"]] for f in frames]
+        out = tracker.track(k, state.t, spots)
+        if hide:
+            assert out.leds["tool_tip"] is None and out.views["tool_tip"] == [] and "tool" not in out.tools
+        else:
+            assert np.linalg.norm(out.leds["tool_tip"] - state.leds["tool_tip"]) < 0.01
+        assert np.linalg.norm(out.leds["light_tip"] - state.leds["light_tip"]) < 0.01
+
+
+def test_equator_led_in_one_camera_goes_on_the_sphere(rig):
+    tracker = Tracker(rig)
+    for k, state, frames in _frames(rig, 6):
+        spots = [f.spots for f in frames]
+        if k >= 3:  # only camera 2 still sees eye_b
+            spots = [f.spots[[j for j, lab in enumerate(f.truth_labels) if not (lab == "eye_b" and f.camera != 2)]]
+                     for f in frames]
+        out = tracker.track(k, state.t, spots)
+        if k >= 3:
+            assert out.method["eye_b"] == "sphere" and out.views["eye_b"] == [2]
+            p = out.leds["eye_b"]
+            assert abs(np.linalg.norm(p - rig.eye_center_mm) - rig.eye_radius_mm) < 1e-6
+            assert np.linalg.norm(p - state.leds["eye_b"]) < 0.05
+
+
+def test_missing_camera_message(rig):
+    tracker = Tracker(rig)
+    for k, state, frames in _frames(rig, 4):
+        spots = [f.spots for f in frames]
+        if k == 2:
+            spots[0] = None
+        out = tracker.track(k, state.t, spots)
+        assert out.missing_cameras == ([0] if k == 2 else [])
+        assert all(np.linalg.norm(out.leds[n] - state.leds[n]) < 0.01 for n in state.leds)

@@ -1,0 +1,179 @@
+"""Which spot is which LED: frame-to-frame association, and acquisition from scratch by epipolar geometry.
+
+Tracking keeps, per camera, where each LED is expected (its last pixel, or the projection of its last 3-D position
+where that camera lost it); the spots of a new exposure are assigned to the nearest expectation within a gate, each
+spot to one LED at most. Spots that match nothing (reflections, noise) are left out and counted.
+
+Acquisition (the first frame, or an LED lost everywhere) matches spots across camera pairs: a pair whose
+triangulation reprojects within a pixel in both cameras is epipolar-consistent; a third camera joins if one of its
+spots lies on the projection. The 3-D candidates are then labelled by the rig's geometry: equator LEDs lie on the
+eye sphere (which of the two is ``eye_a`` is the assignment that needs the smaller eye rotation from rest), tips lie
+inside the eye; which tip is the light pipe's is the assignment with the smaller total insertion depth (each
+instrument reaches in from its own side) whose depths fit the shafts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations, permutations
+
+import numpy as np
+
+from mechanical.rig import Rig
+from tracking.poses import eye_rotation
+from tracking.triangulate import Triangulator
+
+# A pair of spots is epipolar-consistent when their triangulation reprojects this close in both cameras (px).
+EPIPOLAR_PX = 1.0
+# A third camera's spot joins a candidate when it lies this close to the candidate's projection (px).
+JOIN_PX = 2.0
+# A candidate is on the eye sphere (an equator LED) within this distance (mm), inside it (a tip) beyond this depth.
+SPHERE_TOLERANCE_MM = 0.4
+
+
+def associate(expected: np.ndarray, spots: np.ndarray, gate_px: float) -> np.ndarray:
+    """Assign spots to expected LED positions in one camera, nearest first.
+
+    Args:
+        expected: (L, 2) px where each LED is expected; NaN rows for LEDs with no expectation.
+        spots: (N, 4) the camera's spots.
+        gate_px: the farthest a spot may lie from its expectation.
+
+    Returns:
+        (L,) int: the spot index of each LED, -1 where none.
+    """
+    L = len(expected)
+    out = np.full(L, -1, dtype=int)
+    if len(spots) == 0:
+        return out
+    d = np.linalg.norm(expected[:, None, :] - spots[None, :, :2], axis=2)
+    d[~np.isfinite(d)] = np.inf
+    taken = set()
+    for flat in np.argsort(d, axis=None):
+        i, j = divmod(int(flat), len(spots))
+        if d[i, j] > gate_px:
+            break
+        if out[i] < 0 and j not in taken:
+            out[i] = j
+            taken.add(j)
+    return out
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A 3-D point from acquisition: position (3,) mm, residual px, and the spot index used in each camera."""
+
+    p_mm: np.ndarray
+    residual_px: float
+    spots: tuple[int, ...]  # per camera, -1 where unused
+
+
+def acquire(tri: Triangulator, spots: list[np.ndarray]) -> list[Candidate]:
+    """Epipolar-consistent 3-D points from unlabelled spots of all cameras, each spot used once.
+
+    Args:
+        tri: the triangulator of the rig's cameras.
+        spots: per camera, (N_c, 4) spots (only u, v are used).
+    """
+    C = len(spots)
+    rows: list[list[int]] = []
+    for i, j in combinations(range(C), 2):
+        for a in range(len(spots[i])):
+            for b in range(len(spots[j])):
+                r = [-1] * C
+                r[i], r[j] = a, b
+                rows.append(r)
+    if not rows:
+        return []
+    idx = np.array(rows)
+    tr = tri.triangulate(_gather(spots, idx), refine=True)
+    ok = np.isfinite(tr.residual_px) & (tr.residual_px < EPIPOLAR_PX)
+    idx, p = idx[ok], tr.p_mm[ok]
+    if len(idx) == 0:
+        return []
+    # Let the remaining camera(s) join where one of their spots lies on the projection.
+    q = tri.project(p)
+    for k in range(C):
+        if len(spots[k]) == 0:
+            continue
+        d = np.linalg.norm(q[:, k, None, :] - spots[k][None, :, :2], axis=2)
+        best = np.argmin(d, axis=1)
+        join = (idx[:, k] < 0) & (d[np.arange(len(idx)), best] < JOIN_PX)
+        idx[join, k] = best[join]
+    tr = tri.triangulate(_gather(spots, idx), refine=True)
+    order = sorted(range(len(idx)), key=lambda n: (-int(np.sum(idx[n] >= 0)), float(tr.residual_px[n])))
+    used = [set() for _ in range(C)]
+    out = []
+    for n in order:
+        if not np.isfinite(tr.residual_px[n]) or tr.residual_px[n] > EPIPOLAR_PX * 1.5:
+            continue
+        if any(idx[n, c] >= 0 and idx[n, c] in used[c] for c in range(C)):
+            continue
+        for c in range(C):
+            if idx[n, c] >= 0:
+                used[c].add(int(idx[n, c]))
+        out.append(Candidate(tr.p_mm[n], float(tr.residual_px[n]), tuple(int(x) for x in idx[n])))
+    return out
+
+
+def _gather(spots: list[np.ndarray], idx: np.ndarray) -> np.ndarray:
+    q = np.full((len(idx), len(spots), 2), np.nan)
+    for c, s in enumerate(spots):
+        m = idx[:, c] >= 0
+        if m.any():
+            q[m, c] = s[idx[m, c], :2]
+    return q
+
+
+def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dict[str, Candidate]:
+    """Name acquired candidates by the rig's geometry (see the module's docstring).
+
+    Args:
+        candidates: from :func:`acquire`.
+        rig: the rig (eye sphere, equator LEDs, trocars).
+        tools: trocar name (``light``, ``tool``) -> the shaft length (mm) of the instrument in it.
+
+    Returns:
+        LED name -> candidate, for the LEDs it could name; ambiguous or implausible candidates are left out.
+    """
+    c, R = rig.eye_center_mm, rig.eye_radius_mm
+    on_sphere = [k for k in candidates if abs(np.linalg.norm(k.p_mm - c) - R) < SPHERE_TOLERANCE_MM]
+    inside = [k for k in candidates if np.linalg.norm(k.p_mm - c) < R - SPHERE_TOLERANCE_MM]
+    out: dict[str, Candidate] = {}
+    names = list(rig.leds)
+    rest_angle = _angle(rig.leds[names[0]] - c, rig.leds[names[1]] - c)
+    best = None
+    for a, b in permutations(on_sphere, 2):
+        if abs(_angle(a.p_mm - c, b.p_mm - c) - rest_angle) > np.radians(5.0):
+            continue
+        Rot = eye_rotation({names[0]: a.p_mm, names[1]: b.p_mm}, rig.leds, c)
+        turn = np.arccos(np.clip((np.trace(Rot) - 1) / 2, -1, 1))
+        if best is None or turn < best[0]:
+            best = (turn, a, b, Rot)
+    Rot = np.eye(3)
+    if best is not None:
+        _, a, b, Rot = best
+        out[names[0]], out[names[1]] = a, b
+    elif len(on_sphere) == 1:
+        return out  # one equator LED alone cannot be named without a history
+    trocars = {t: c + Rot @ (rig.trocars[t] - c) for t in ("light", "tool")}
+    best_tips = None
+    for light, tool in permutations(inside, 2):
+        dl = np.linalg.norm(light.p_mm - trocars["light"])
+        dt = np.linalg.norm(tool.p_mm - trocars["tool"])
+        if dl > tools["light"] or dt > tools["tool"]:
+            continue
+        if best_tips is None or dl + dt < best_tips[0]:
+            best_tips = (dl + dt, light, tool)
+    if best_tips is not None:
+        out["light_tip"], out["tool_tip"] = best_tips[1], best_tips[2]
+    elif len(inside) == 1:
+        k = inside[0]
+        d = {t: np.linalg.norm(k.p_mm - trocars[t]) for t in trocars}
+        t = min(d, key=d.get)
+        out[f"{t}_tip"] = k
+    return out
+
+
+def _angle(u: np.ndarray, v: np.ndarray) -> float:
+    return float(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1.0, 1.0)))

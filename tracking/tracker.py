@@ -1,0 +1,220 @@
+"""The tracker: spots of three cameras in, labelled LEDs and poses of eye and instruments out, frame by frame.
+
+Each frame: clean the spots (non-finite or out-of-image centroids are rejected and counted), assign them to the LEDs
+expected in each camera (:func:`tracking.correspond.associate`), triangulate every LED from the cameras that see it
+(best pair, refined over all; a camera that lost the LED is simply absent, so the remaining pair takes over in the
+same frame; an equator LED seen by one camera only is put on the eye sphere and flagged), acquire from scratch any
+LED still missing, and compute the poses. The expectations for the next frame are the projections of this frame's
+LEDs into every camera, so an LED that reappears in a camera is picked up again at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mechanical.rig import EQUATOR_LEDS, LED_NAMES, Rig
+from tracking import correspond
+from tracking.poses import ToolPose, eye_rotation, quaternion, tool_pose
+from tracking.triangulate import METHOD_NONE, METHOD_PAIR, METHOD_REFINED, METHOD_SPHERE, Triangulator
+
+METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
+
+
+@dataclass
+class TrackedFrame:
+    """The tracker's output for one exposure (rig frame, mm).
+
+    Attributes:
+        frame, t: exposure number and mid-exposure time (s).
+        leds: LED name -> position (3,) or None when no camera saw it (never invented).
+        views: LED name -> the camera indices used.
+        residual_px: LED name -> RMS reprojection residual over the used cameras (None where not tracked).
+        method: LED name -> ``pair``, ``refined``, ``sphere`` (one camera, on the eye sphere) or None.
+        R_rig_eye: the eye's rotation (3, 3), or None before the equator LEDs were ever seen.
+        tools: trocar name -> :class:`ToolPose`, for the tips tracked.
+        rejected_spots: spots refused as non-finite or outside the image.
+        unmatched_spots: spots that matched no LED (reflections, noise).
+        missing_cameras: cameras that sent nothing this frame.
+    """
+
+    frame: int
+    t: float
+    leds: dict[str, np.ndarray | None]
+    views: dict[str, list[int]]
+    residual_px: dict[str, float | None]
+    method: dict[str, str | None]
+    R_rig_eye: np.ndarray | None
+    tools: dict[str, ToolPose] = field(default_factory=dict)
+    rejected_spots: int = 0
+    unmatched_spots: int = 0
+    missing_cameras: list[int] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        """The replay-output record of DESIGN.md (plus ``residual_px``, ``method``, depths and spot counts)."""
+        tools = {}
+        for name in ("light", "tool"):
+            pose = self.tools.get(name)
+            tools[name] = None if pose is None else {"tip": _l(pose.tip_mm), "axis": _l(pose.axis),
+                                                     "depth_mm": pose.depth_mm}
+        return {
+            "frame": self.frame, "t": self.t,
+            "leds": {n: None if p is None else _l(p) for n, p in self.leds.items()},
+            "views": self.views,
+            "eye_rotation": None if self.R_rig_eye is None else quaternion(self.R_rig_eye),
+            "tools": tools,
+            "residual_px": self.residual_px,
+            "method": self.method,
+            "rejected_spots": self.rejected_spots,
+            "unmatched_spots": self.unmatched_spots,
+            "missing_cameras": self.missing_cameras,
+        }
+
+
+def _l(v: np.ndarray) -> list[float]:
+    return [float(x) for x in v]
+
+
+class Tracker:
+    """Tracks the rig's four LEDs from per-camera spots; keeps the history that association needs.
+
+    Args:
+        rig: the rig (camera models, eye sphere, LEDs, trocars, the instruments mounted).
+        gate_px: how far (px) a spot may lie from where its LED is expected.
+        max_residual_px: an observation reprojecting worse than this (px) is dropped as an outlier.
+    """
+
+    def __init__(self, rig: Rig, gate_px: float = 8.0, max_residual_px: float = 2.0):
+        self.rig = rig
+        self.tri = Triangulator([c.model for c in rig.cameras])
+        self.sizes = [c.imagersize for c in rig.cameras]
+        self.gate_px, self.max_residual_px = gate_px, max_residual_px
+        self.names = list(LED_NAMES)
+        self._expected: np.ndarray | None = None  # (L, C, 2) px
+        self._R: np.ndarray | None = None
+        self._shaft = {t: rig.instruments[rig.mount[t]].length_mm for t in ("light", "tool")}
+        from mechanical.transforms import T_from_rt, invert_T
+
+        self._centers = [invert_T(T_from_rt(c.model.rt_cam_ref()))[:3, 3] for c in rig.cameras]
+        self._last: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        """Forget the history (the next frame is acquired from scratch)."""
+        self._expected, self._R = None, None
+        self._last = {}
+
+    def _clean(self, spots: list[np.ndarray | None]) -> tuple[list[np.ndarray], int, list[int]]:
+        out, rejected, missing = [], 0, []
+        for c, s in enumerate(spots):
+            if s is None:
+                missing.append(c)
+                out.append(np.zeros((0, 4)))
+                continue
+            s = np.asarray(s, dtype=float).reshape(-1, 4)
+            w, h = self.sizes[c]
+            ok = (np.all(np.isfinite(s), axis=1) & (s[:, 0] >= -0.5) & (s[:, 0] <= w - 0.5)
+                  & (s[:, 1] >= -0.5) & (s[:, 1] <= h - 0.5))
+            rejected += int(np.sum(~ok))
+            out.append(s[ok])
+        return out, rejected, missing
+
+    def track(self, frame: int, t: float, spots: list[np.ndarray | None]) -> TrackedFrame:
+        """Track one exposure.
+
+        Args:
+            frame: exposure number.
+            t: mid-exposure time, s.
+            spots: per camera, its (N, 4) spots [u, v, flux, area], or None if the camera sent nothing.
+        """
+        if len(spots) != len(self.sizes):
+            raise ValueError(f"spots: expected {len(self.sizes)} cameras, got {len(spots)}")
+        clean, rejected, missing = self._clean(spots)
+        L, C = len(self.names), len(clean)
+        assigned = np.full((L, C), -1, dtype=int)
+        if self._expected is not None:
+            for c in range(C):
+                assigned[:, c] = correspond.associate(self._expected[:, c], clean[c], self.gate_px)
+        tr = self._solve(clean, assigned)
+        lost = [i for i in range(L) if not np.isfinite(tr.p_mm[i, 0])]
+        if lost:
+            free = [np.delete(clean[c], assigned[:, c][assigned[:, c] >= 0], axis=0) for c in range(C)]
+            keep = [np.setdiff1d(np.arange(len(clean[c])), assigned[:, c]) for c in range(C)]
+            named = correspond.label(correspond.acquire(self.tri, free), self.rig, self._shaft)
+            changed = False
+            for name, cand in named.items():
+                i = self.names.index(name)
+                if i in lost:
+                    assigned[i] = [keep[c][s] if s >= 0 else -1 for c, s in enumerate(cand.spots)]
+                    changed = True
+            if changed:
+                tr = self._solve(clean, assigned)
+        return self._frame(frame, t, clean, assigned, tr, rejected, missing)
+
+    def _solve(self, clean: list[np.ndarray], assigned: np.ndarray):
+        L, C = assigned.shape
+        q = np.full((L, C, 2), np.nan)
+        for c in range(C):
+            m = assigned[:, c] >= 0
+            q[m, c] = clean[c][assigned[m, c], :2]
+        tr = self.tri.triangulate(q, refine=True, sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
+                                  max_residual_px=self.max_residual_px)
+        for i, name in enumerate(self.names):
+            if tr.method[i] != METHOD_SPHERE:
+                continue
+            if name not in EQUATOR_LEDS:
+                tr.p_mm[i] = np.nan  # a tip is inside the eye: one camera cannot place it
+                tr.method[i] = METHOD_NONE
+                tr.used[i] = False
+                tr.residual_px[i] = np.nan
+            else:
+                tr.p_mm[i] = self._sphere_root(name, int(np.nonzero(tr.used[i])[0][0]), tr.p_mm[i])
+        return tr
+
+    def _sphere_root(self, name: str, camera: int, p: np.ndarray) -> np.ndarray:
+        """Of the two places a camera ray meets the eye sphere, the one where the equator LED can be.
+
+        The ray usually crosses the transparent lower shell before reaching an LED on the far side, so the nearer
+        intersection is not always right: take the one nearest the LED's last position, or, without a history, the
+        one nearest the equator of the last known eye rotation.
+        """
+        C = self._centers[camera]
+        c, R = self.rig.eye_center_mm, self.rig.eye_radius_mm
+        u = (p - C) / np.linalg.norm(p - C)
+        m = C - c
+        b = float(m @ u)
+        disc = max(b * b - (float(m @ m) - R * R), 0.0)
+        roots = [C + (-b - np.sqrt(disc)) * u, C + (-b + np.sqrt(disc)) * u]
+        if name in self._last:
+            return min(roots, key=lambda r: float(np.linalg.norm(r - self._last[name])))
+        axis = (self._R if self._R is not None else np.eye(3))[:, 2]
+        return min(roots, key=lambda r: abs(float((r - c) @ axis)))
+
+    def _frame(self, frame, t, clean, assigned, tr, rejected, missing) -> TrackedFrame:
+        leds, views, res, meth = {}, {}, {}, {}
+        for i, name in enumerate(self.names):
+            ok = np.isfinite(tr.p_mm[i, 0])
+            leds[name] = tr.p_mm[i].copy() if ok else None
+            if ok:
+                self._last[name] = leds[name]
+            views[name] = [int(c) for c in np.nonzero(tr.used[i])[0]] if ok else []
+            res[name] = float(tr.residual_px[i]) if ok and np.isfinite(tr.residual_px[i]) else None
+            meth[name] = METHOD_NAMES[int(tr.method[i])] if ok else None
+        c = self.rig.eye_center_mm
+        self._R = eye_rotation({n: leds[n] for n in EQUATOR_LEDS if leds[n] is not None}, self.rig.leds, c, self._R)
+        tools = {}
+        if self._R is not None:
+            for trocar in ("light", "tool"):
+                tip = leds[f"{trocar}_tip"]
+                if tip is not None:
+                    tools[trocar] = tool_pose(tip, self.rig.trocars[trocar], self._R, c)
+        used_spots = sum(int(np.sum(assigned[:, k][tr.used[:, k]] >= 0)) for k in range(assigned.shape[1]))
+        unmatched = sum(len(s) for s in clean) - used_spots
+        # Expect each tracked LED where it projects; an LED lost everywhere is expected nowhere (acquired again).
+        p = np.where(np.isfinite(tr.p_mm), tr.p_mm, 0.0)
+        expected = self.tri.project(p)
+        expected[~np.isfinite(tr.p_mm[:, 0])] = np.nan
+        self._expected = expected
+        return TrackedFrame(frame=frame, t=t, leds=leds, views=views, residual_px=res, method=meth,
+                            R_rig_eye=None if self._R is None else self._R.copy(), tools=tools,
+                            rejected_spots=rejected, unmatched_spots=unmatched, missing_cameras=missing)

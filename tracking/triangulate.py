@@ -1,0 +1,458 @@
+"""Triangulation of LED observations from the rig's calibrated cameras.
+
+A point seen by two or more cameras is triangulated from the best-conditioned pair of rays (Lee and Civera's Mid2,
+``mrcal.triangulate_leecivera_mid2``) and then refined to the maximum-likelihood estimate under isotropic Gaussian pixel
+noise: a few Gauss-Newton steps on the reprojection error over every camera that sees it. Which cameras contribute is
+decided per point and per call, so a camera that loses a LED (occlusion) is simply left out of that frame: this is the
+camera switching. A point seen by one camera only can be placed on a known sphere (the eye's equator LEDs); otherwise it
+is reported as missing, never guessed.
+
+Everything is vectorised over points: the only Python loops run over cameras, camera pairs and solver iterations.
+
+Frames and units: points in the ``rig`` frame, mm; pixels follow mrcal (centre of the top-left pixel is (0, 0)); the
+models' extrinsics ``rt_cam_ref`` are ``rt_cam_rig`` in mm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from itertools import combinations
+
+import mrcal
+import numpy as np
+
+METHOD_NONE, METHOD_PAIR, METHOD_REFINED, METHOD_SPHERE = 0, 1, 2, 3
+
+# Gauss-Newton starts within ~1e-3 mm of the optimum. With sub-pixel residuals it contracts the error by ~1e-4 or
+# better per step, so once a step is below 1e-6 mm the point is within ~1e-10 mm of the optimum: usually two steps.
+# The cap only bounds pathological cases.
+_MAX_ITERATIONS = 10
+_STEP_TOL_MM = 1e-6
+
+
+@dataclass
+class Triangulation:
+    """Result of :meth:`Triangulator.triangulate` for N points and C cameras.
+
+    Attributes:
+        p_mm: (N, 3) points in the rig frame, mm; NaN where the point could not be triangulated.
+        used: (N, C) bool, the cameras whose observation contributed to each point.
+        residual_px: (N,) RMS over the used cameras of the reprojection error norm, px; NaN where no point.
+        method: (N,) int8, one of ``METHOD_NONE``, ``METHOD_PAIR``, ``METHOD_REFINED``, ``METHOD_SPHERE``.
+    """
+
+    p_mm: np.ndarray
+    used: np.ndarray
+    residual_px: np.ndarray
+    method: np.ndarray
+
+
+class Triangulator:
+    """Triangulates points observed by a fixed set of cameras.
+
+    Args:
+        models: the C camera models (``mrcal.cameramodel``), in camera index order; their extrinsics ``rt_cam_ref`` are
+            ``rt_cam_rig`` in mm. Any mrcal lens model works.
+
+    Attributes:
+        n_cameras: C.
+        rt_cam_rig: (C, 6) extrinsics, mrcal rt form, mm.
+        centers_mm: (C, 3) camera centres in the rig frame, mm.
+    """
+
+    def __init__(self, models: Sequence[mrcal.cameramodel]):
+        models = list(models)
+        if not models:
+            raise ValueError("models: need at least one camera model")
+        for i, m in enumerate(models):
+            if not (hasattr(m, "intrinsics") and hasattr(m, "rt_cam_ref")):
+                raise ValueError(f"models[{i}]: not an mrcal.cameramodel (got {type(m).__name__})")
+        self.models = models
+        self.n_cameras = len(models)
+        self._lens = [m.intrinsics() for m in models]
+        self.rt_cam_rig = np.array([m.rt_cam_ref() for m in models], dtype=float)
+        if not np.all(np.isfinite(self.rt_cam_rig)):
+            raise ValueError("models: extrinsics rt_cam_ref are not finite")
+        self._R_cam_rig = mrcal.R_from_r(self.rt_cam_rig[:, :3])
+        self._t_cam_rig = self.rt_cam_rig[:, 3:].copy()
+        self.centers_mm = mrcal.invert_rt(self.rt_cam_rig)[:, 3:].copy()
+        # Rig-frame optical axes: harmless stand-ins for the rays of missing observations, so that no NaN reaches mrcal.
+        self._axes_rig = self._R_cam_rig[:, 2, :].copy()
+        pairs = np.array(list(combinations(range(self.n_cameras), 2)), dtype=np.intp).reshape(-1, 2)
+        self._pair_i, self._pair_j = pairs[:, 0], pairs[:, 1]
+        self._t_pair = self.centers_mm[self._pair_j] - self.centers_mm[self._pair_i]
+
+    # ------------------------------------------------------------------ public
+
+    def triangulate(
+        self,
+        q: np.ndarray,
+        *,
+        refine: bool = True,
+        sphere: tuple[np.ndarray, float] | None = None,
+        max_residual_px: float | None = None,
+    ) -> Triangulation:
+        """Triangulate N points from their observations in the C cameras.
+
+        Two or more cameras: the pair of visible rays closest to perpendicular gives a Mid2 estimate (``METHOD_PAIR``,
+        ``used`` = that pair); with ``refine`` it is refined by Gauss-Newton to the minimum of the summed squared
+        reprojection error over every camera that sees the point (``METHOD_REFINED``, ``used`` = those cameras). Exactly
+        one camera and ``sphere`` given: the nearer intersection of its ray with the sphere (``METHOD_SPHERE``).
+        Otherwise, or when the rays do not meet in front of the cameras: NaN and ``METHOD_NONE``.
+
+        Args:
+            q: (N, C, 2) observed pixels, NaN where camera c does not see point n (a NaN in either coordinate counts as
+                unseen).
+            refine: refine the pair estimate over all cameras that see the point.
+            sphere: (center (3,) mm in the rig frame, radius mm) on which single-camera points are known to lie.
+            max_residual_px: if given (requires ``refine``), the observation with the largest reprojection residual
+                above this limit, px, is dropped and the point re-solved from the rest, until none exceeds it. A point
+                down to two cameras that still exceed it is rejected (NaN, ``METHOD_NONE``): two rays cannot say which
+                of them is wrong. Dropping never falls back to the sphere.
+
+        Returns:
+            The :class:`Triangulation`.
+
+        Raises:
+            ValueError: a malformed argument (shape, dtype, infinite values, bad sphere or limit).
+        """
+        q = self._check_q(q)
+        center, radius = _check_sphere(sphere)
+        if max_residual_px is not None:
+            max_residual_px = float(max_residual_px)
+            if not (np.isfinite(max_residual_px) and max_residual_px > 0):
+                raise ValueError(f"max_residual_px: must be a positive finite number, got {max_residual_px}")
+            if not refine:
+                raise ValueError("max_residual_px: outlier rejection needs refine=True (it judges the refined point)")
+
+        n, c = q.shape[:2]
+        visible = np.all(~np.isnan(q), axis=-1)
+        n_visible = visible.sum(axis=1)
+        p = np.full((n, 3), np.nan)
+        used = np.zeros((n, c), dtype=bool)
+        residual = np.full(n, np.nan)
+        method = np.full(n, METHOD_NONE, dtype=np.int8)
+        if n == 0:
+            return Triangulation(p, used, residual, method)
+        rays = self._rays_rig(q, visible)
+
+        todo = np.flatnonzero(n_visible >= 2)
+        allowed = visible[todo]
+        # Each pass drops at most one observation per point, so it ends after C - 2 re-solves.
+        for _ in range(c):
+            if todo.size == 0:
+                break
+            pk, usedk, resk, errk, ok = self._solve(q[todo], rays[todo], allowed, refine)
+            p[todo] = np.where(ok[:, None], pk, np.nan)
+            used[todo] = usedk & ok[:, None]
+            residual[todo] = np.where(ok, resk, np.nan)
+            method[todo] = np.where(ok, METHOD_REFINED if refine else METHOD_PAIR, METHOD_NONE)
+            if max_residual_px is None:
+                break
+            errk = np.where(used[todo], errk, -np.inf)
+            bad = ok & (errk.max(axis=1) > max_residual_px)
+            if not bad.any():
+                break
+            n_used = used[todo].sum(axis=1)
+            reject = bad & (n_used <= 2)
+            rows = todo[reject]
+            p[rows], used[rows], residual[rows], method[rows] = np.nan, False, np.nan, METHOD_NONE
+            drop = bad & (n_used > 2)
+            worst = np.argmax(errk, axis=1)
+            allowed = allowed[drop]
+            allowed[np.arange(allowed.shape[0]), worst[drop]] = False
+            todo = todo[drop]
+
+        if center is not None:
+            single = np.flatnonzero(n_visible == 1)
+            if single.size:
+                cam = np.argmax(visible[single], axis=1)
+                ps, ok = self._on_sphere(rays[single, cam], cam, center, radius)
+                p[single] = ps
+                used[single[ok], cam[ok]] = True
+                method[single[ok]] = METHOD_SPHERE
+                q_hat = self._project_cam(ps[ok], cam[ok])
+                residual[single[ok]] = np.linalg.norm(q[single[ok], cam[ok]] - q_hat, axis=-1)
+        return Triangulation(p, used, residual, method)
+
+    def project(self, p_mm: np.ndarray) -> np.ndarray:
+        """Project points through every camera.
+
+        Args:
+            p_mm: (N, 3) points in the rig frame, mm.
+
+        Returns:
+            (N, C, 2) pixels; NaN where the point is not in front of the camera (or is NaN).
+        """
+        p_mm = _check_points(p_mm, "p_mm")
+        out = np.full((p_mm.shape[0], self.n_cameras, 2), np.nan)
+        for c in range(self.n_cameras):
+            pc = p_mm @ self._R_cam_rig[c].T + self._t_cam_rig[c]
+            front = pc[:, 2] > 0
+            out[front, c] = mrcal.project(pc[front], *self._lens[c])
+        return out
+
+    def ray_angle(self, i: int, j: int, p_mm: np.ndarray) -> np.ndarray:
+        """Angle between the rays from cameras i and j to each point.
+
+        Args:
+            i: a camera index.
+            j: another camera index.
+            p_mm: (N, 3) points in the rig frame, mm.
+
+        Returns:
+            (N,) angles in [0, pi], rad; 90 degrees is the best-conditioned pair.
+        """
+        for name, k in (("i", i), ("j", j)):
+            if not (isinstance(k, int | np.integer) and 0 <= k < self.n_cameras):
+                raise ValueError(f"{name}: camera index must be an int in [0, {self.n_cameras}), got {k!r}")
+        p_mm = _check_points(p_mm, "p_mm")
+        a = p_mm - self.centers_mm[i]
+        b = p_mm - self.centers_mm[j]
+        # atan2 of |a x b| and a.b keeps full precision near 0 and pi, where arccos does not.
+        return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.einsum("ni,ni->n", a, b))
+
+    # ------------------------------------------------------------------ internals
+
+    def _check_q(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q)
+        if not (np.issubdtype(q.dtype, np.floating) or np.issubdtype(q.dtype, np.integer)):
+            raise ValueError(f"q: must hold real numbers, got dtype {q.dtype}")
+        if q.ndim != 3 or q.shape[1] != self.n_cameras or q.shape[2] != 2:
+            raise ValueError(f"q: must have shape (N, {self.n_cameras}, 2), got {q.shape}")
+        q = q.astype(np.float64, copy=False)
+        if np.isinf(q).any():
+            raise ValueError("q: infinite pixel coordinates (use NaN for 'not seen')")
+        return q
+
+    def _rays_rig(self, q: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        """(N, C, 3) unit rays in the rig frame; a missing observation gets its camera's optical axis."""
+        rays = np.empty(q.shape[:2] + (3,))
+        for c in range(self.n_cameras):
+            vis = visible[:, c]
+            rays[:, c] = self._axes_rig[c]
+            if vis.any():
+                v = mrcal.unproject(q[vis, c], *self._lens[c])
+                # mrcal.unproject(normalize=True) turns a failed unprojection into (0, 0, 0); keep NaN instead.
+                v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+                rays[vis, c] = v @ self._R_cam_rig[c]
+        bad = visible & ~np.all(np.isfinite(rays), axis=-1)
+        if bad.any():
+            # mrcal could not unproject these pixels (far outside the lens model's valid region). Quietly treating them
+            # as unseen would hide a broken detector or calibration.
+            n, c = np.argwhere(bad)[0]
+            raise ValueError(f"q: pixel {q[n, c].tolist()} of point {n} cannot be unprojected by camera {c}")
+        return rays
+
+    def _solve(
+        self, q: np.ndarray, rays: np.ndarray, allowed: np.ndarray, refine: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pair estimate (then refinement) for M points from the allowed observations (>= 2 each).
+
+        Returns p (M, 3) mm, used (M, C), RMS residual (M,) px, per-camera residual norm (M, C) px, ok (M,).
+        """
+        m = q.shape[0]
+        pi, pj = self._pair_i, self._pair_j
+        score = np.abs(np.einsum("mpi,mpi->mp", rays[:, pi], rays[:, pj]))
+        score[~(allowed[:, pi] & allowed[:, pj])] = np.inf
+        p = np.full((m, 3), np.nan)
+        ok = np.zeros(m, dtype=bool)
+        pair = np.zeros(m, dtype=np.intp)
+        pending = np.arange(m)
+        # Mid2 only for the best pair of each point; the next best is tried where it fails, which is rare.
+        for _ in range(pi.size):
+            best = np.argmin(score[pending], axis=1)
+            live = np.isfinite(score[pending, best])
+            pending, best = pending[live], best[live]
+            if pending.size == 0:
+                break
+            i, j = pi[best], pj[best]
+            # In the rig orientation with the origin at camera i (Mid2 is rotation invariant), one broadcast call
+            # serves points whose best pairs differ.
+            p_rel = mrcal.triangulate_leecivera_mid2(rays[pending, i], rays[pending, j], self._t_pair[best])
+            # Mid2 reports rays that do not converge in front of both cameras as exactly (0, 0, 0).
+            good = np.any(p_rel != 0, axis=-1)
+            rows = pending[good]
+            p[rows] = self.centers_mm[i[good]] + p_rel[good]
+            ok[rows], pair[rows] = True, best[good]
+            score[pending[~good], best[~good]] = np.inf
+            pending = pending[~good]
+        rows = np.arange(m)
+        if refine:
+            used = allowed & ok[:, None]
+            p = self._refine(p, q, used)
+        else:
+            used = np.zeros_like(allowed)
+            used[rows, pi[pair]] = ok
+            used[rows, pj[pair]] = ok
+        err, front = self._reprojection_error(p, q, used)
+        ok &= front
+        n_used = np.maximum(used.sum(axis=1), 1)
+        rms = np.sqrt(np.sum(np.where(used, err, 0.0) ** 2, axis=1) / n_used)
+        return p, used, rms, err, ok
+
+    def _refine(self, p: np.ndarray, q: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on the reprojection error over the used cameras; rows with fewer than two are left as they are.
+
+        The normal equations are kept as (3, 3, M) and (3, M) arrays: elementwise products over a long last axis run
+        about ten times faster than batched einsum/matmul/solve on (M, 3, 3).
+        """
+        active = used.sum(axis=1) >= 2
+        if not active.any():
+            return p
+        p = p.copy()
+        pa, qa, ua = p[active], q[active], used[active]
+        w = ua.astype(float)
+        qa = np.where(ua[..., None], qa, 0.0)
+        for _ in range(_MAX_ITERATIONS):
+            jtj = np.zeros((3, 3, pa.shape[0]))
+            jtr = np.zeros((3, pa.shape[0]))
+            for c in range(self.n_cameras):
+                if not ua[:, c].any():
+                    continue
+                pc = pa @ self._R_cam_rig[c].T + self._t_cam_rig[c]
+                q_hat, dq_dpc, _ = mrcal.project(pc, *self._lens[c], get_gradients=True)
+                jac = (dq_dpc @ self._R_cam_rig[c]).transpose(1, 2, 0) * w[:, c]
+                r = (qa[:, c] - q_hat).T * w[:, c]
+                jtj += np.sum(jac[:, :, None, :] * jac[:, None, :, :], axis=0)
+                jtr += np.sum(jac * r[:, None, :], axis=0)
+            dp = _solve_sym3(jtj, jtr).T
+            pa += dp
+            # NaN steps (degenerate normal equations) end up as NaN points, which the front-of-camera test rejects.
+            if not np.any(np.abs(dp) >= _STEP_TOL_MM):
+                break
+        p[active] = pa
+        return p
+
+    def _reprojection_error(self, p: np.ndarray, q: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-camera residual norms (M, C) px (NaN where unused) and whether p is in front of every used camera."""
+        err = np.full(used.shape, np.nan)
+        front = np.ones(used.shape[0], dtype=bool)
+        for c in range(self.n_cameras):
+            u = used[:, c]
+            if not u.any():
+                continue
+            pc = p[u] @ self._R_cam_rig[c].T + self._t_cam_rig[c]
+            err[u, c] = np.linalg.norm(q[u, c] - mrcal.project(pc, *self._lens[c]), axis=-1)
+            front[u] &= pc[:, 2] > 0
+        return err, front
+
+    def _project_cam(self, p: np.ndarray, cam: np.ndarray) -> np.ndarray:
+        """(M, 2) pixels of points p (M, 3) each through its own camera cam (M,)."""
+        out = np.empty((p.shape[0], 2))
+        for c in np.unique(cam):
+            sel = cam == c
+            pc = p[sel] @ self._R_cam_rig[c].T + self._t_cam_rig[c]
+            out[sel] = mrcal.project(pc, *self._lens[c])
+        return out
+
+    def _on_sphere(
+        self, rays: np.ndarray, cam: np.ndarray, center: np.ndarray, radius: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Nearer forward intersection of unit rays (M, 3) from cameras cam (M,) with a sphere; NaN where none."""
+        o = self.centers_mm[cam] - center
+        b = np.einsum("mi,mi->m", rays, o)
+        disc = b * b - (np.einsum("mi,mi->m", o, o) - radius * radius)
+        root = np.sqrt(np.maximum(disc, 0.0))
+        near, far = -b - root, -b + root
+        # A camera inside the sphere sees it from within: only the far root lies ahead of it.
+        s = np.where(near > 0, near, far)
+        ok = (disc >= 0) & (s > 0)
+        p = np.where(ok[:, None], self.centers_mm[cam] + s[:, None] * rays, np.nan)
+        return p, ok
+
+
+def triangulate_ml(models: Sequence[mrcal.cameramodel], q: np.ndarray) -> np.ndarray:
+    """Reference maximum-likelihood triangulation, one point at a time (slow: for tests and benchmarks only).
+
+    Minimises the summed squared reprojection error over all cameras that see each point with
+    ``scipy.optimize.least_squares``, from the linear least-squares closest point to all the rays.
+
+    Args:
+        models: the C camera models (extrinsics ``rt_cam_ref`` = ``rt_cam_rig``, mm).
+        q: (N, C, 2) observed pixels, NaN where unseen.
+
+    Returns:
+        (N, 3) points in the rig frame, mm; NaN where fewer than two cameras see the point.
+    """
+    from scipy.optimize import least_squares
+
+    models = list(models)
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 3 or q.shape[1] != len(models) or q.shape[2] != 2:
+        raise ValueError(f"q: must have shape (N, {len(models)}, 2), got {q.shape}")
+    if np.isinf(q).any():
+        raise ValueError("q: infinite pixel coordinates (use NaN for 'not seen')")
+    rts = [np.asarray(m.rt_cam_ref(), dtype=float) for m in models]
+    lens = [m.intrinsics() for m in models]
+    rt_rig_cam = [mrcal.invert_rt(rt) for rt in rts]
+    out = np.full((q.shape[0], 3), np.nan)
+    for n in range(q.shape[0]):
+        cams = [c for c in range(len(models)) if np.all(np.isfinite(q[n, c]))]
+        if len(cams) < 2:
+            continue
+        # Closest point to all rays: sum_c (I - d d^T) (x - o) = 0.
+        a, rhs = np.zeros((3, 3)), np.zeros(3)
+        for c in cams:
+            d = mrcal.rotate_point_r(rt_rig_cam[c][:3], mrcal.unproject(q[n, c], *lens[c], normalize=True))
+            proj = np.eye(3) - np.outer(d, d)
+            a += proj
+            rhs += proj @ rt_rig_cam[c][3:]
+        x0 = np.linalg.solve(a, rhs)
+
+        def residual(x: np.ndarray, n: int = n, cams: list[int] = cams) -> np.ndarray:
+            return np.concatenate(
+                [mrcal.project(mrcal.transform_point_rt(rts[c], x), *lens[c]) - q[n, c] for c in cams]
+            )
+
+        out[n] = least_squares(residual, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    return out
+
+
+def _solve_sym3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve symmetric 3x3 systems a (3, 3, M) x = b (3, M) by cofactors; (3, M), NaN/inf where a is singular."""
+    a00, a01, a02, a11, a12, a22 = a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+        return np.stack(
+            [
+                (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv_det,
+                (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv_det,
+                (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det,
+            ]
+        )
+
+
+def _check_points(p: np.ndarray, name: str) -> np.ndarray:
+    p = np.asarray(p)
+    if not (np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)):
+        raise ValueError(f"{name}: must hold real numbers, got dtype {p.dtype}")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name}: must have shape (N, 3), got {p.shape}")
+    p = p.astype(np.float64, copy=False)
+    if np.isinf(p).any():
+        raise ValueError(f"{name}: infinite coordinates")
+    return p
+
+
+def _check_sphere(sphere: tuple[np.ndarray, float] | None) -> tuple[np.ndarray | None, float]:
+    if sphere is None:
+        return None, np.nan
+    try:
+        center, radius = sphere
+    except (TypeError, ValueError):
+        raise ValueError("sphere: must be (center (3,) mm, radius mm)") from None
+    center = np.asarray(center, dtype=float)
+    if center.shape != (3,) or not np.all(np.isfinite(center)):
+        raise ValueError(f"sphere: center must be 3 finite numbers (mm), got {center!r}")
+    radius = float(radius)
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"sphere: radius must be a positive finite number (mm), got {radius}")
+    return center, radius
