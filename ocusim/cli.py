@@ -59,6 +59,12 @@ def _parser() -> argparse.ArgumentParser:
                                                                       "and exposure (default 0)")
     record.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
     record.add_argument("--config", type=Path, help="configuration TOML")
+    record.add_argument("--camera", action="append", metavar="SRC",
+                        help="record live from OpenCV capture sources instead, one per camera in order (a device "
+                             "number or a video file); needs --rig unless the built-in rig's models fit")
+    record.add_argument("--frames", type=int, metavar="N", help="with --camera: stop after N exposures")
+    record.add_argument("--sync-tolerance", type=float, default=1.0, metavar="MS",
+                        help="with --camera: largest spread of capture times in one exposure set (default 1 ms)")
     record.add_argument("--quiet", action="store_true", help="no progress bar")
 
     replay = sub.add_parser("replay", help="replay a recorded LED stream through the tracker",
@@ -70,6 +76,10 @@ def _parser() -> argparse.ArgumentParser:
     replay.add_argument("stream", type=Path, help="the .mcap LED stream")
     replay.add_argument("--out", type=Path, help="OUT.jsonl or OUT.mcap")
     replay.add_argument("--rig", type=Path, help="rig.toml with camera models (for streams without attachments)")
+    replay.add_argument("--smooth", action="store_true",
+                        help="smooth the LED positions with a One-Euro filter (adds latency: see README)")
+    replay.add_argument("--smooth-cutoff", type=float, default=5.0, metavar="HZ", help="One-Euro min cutoff (5 Hz)")
+    replay.add_argument("--smooth-beta", type=float, default=0.5, metavar="B", help="One-Euro beta (0.5 Hz per mm/s)")
     replay.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -203,6 +213,8 @@ def _record(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: lis
     console = Console(stderr=True)
     if args.out.suffix != ".mcap":
         raise CliError(f"--out {args.out}: an LED stream is an .mcap file", EXIT_USAGE)
+    if args.camera:
+        return _record_live(args, argv, console)
     try:
         config = _run_config(args)
         stamp = _stamp(argv) | {"seed": str(config.demo.seed)}
@@ -217,6 +229,37 @@ def _record(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: lis
     return EXIT_INTERRUPTED if result.interrupted else 0
 
 
+def _record_live(args: argparse.Namespace, argv: list[str], console) -> int:
+    from rich.progress import Progress, SpinnerColumn, TextColumn
+
+    from mechanical.rig import default_rig, load_rig
+    from tracking.live import CameraSources, CaptureError, record_live
+
+    try:
+        rig = load_rig(args.rig) if args.rig else default_rig()
+        sources = CameraSources(args.camera, [c.imagersize for c in rig.cameras], args.sync_tolerance)
+    except (CaptureError, *_known_errors()) as e:
+        raise CliError(str(e)) from e
+    every = 0 if not args.images_every else max(int(args.images_every), 1)
+    try:
+        with Progress(SpinnerColumn(), TextColumn("recording: {task.completed} exposures"), console=console,
+                      disable=args.quiet, transient=True) as bar:
+            task = bar.add_task("record", total=None)
+            n = record_live(sources, rig, args.out, _stamp(argv), args.frames, every,
+                            progress=lambda k: bar.update(task, completed=k))
+    except CaptureError as e:
+        raise CliError(str(e)) from e
+    finally:
+        sources.close()
+    st = sources.stats
+    console.print(f"{n} exposures -> {args.out}; {st.read} sets read, {st.out_of_sync} dropped out of sync "
+                  f"(worst spread {st.worst_spread_ms:.2f} ms, tolerance {args.sync_tolerance} ms)")
+    if st.read and st.synced == 0:
+        raise CliError(f"no exposure set was in sync within {args.sync_tolerance} ms: the cameras are not "
+                       "synchronised")
+    return 0
+
+
 def _replay(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn
@@ -228,8 +271,9 @@ def _replay(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: lis
         with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
                       disable=args.quiet, transient=True) as bar:
             task = bar.add_task("replay", total=None)
+            smoothing = {"min_cutoff_hz": args.smooth_cutoff, "beta": args.smooth_beta} if args.smooth else None
             result = replay(args.stream, args.out, args.rig, _stamp(argv),
-                            progress=lambda n: bar.update(task, completed=n) if n % 50 == 0 else None)
+                            progress=lambda n: bar.update(task, completed=n), smoothing=smoothing)
     except _known_errors() as e:
         raise CliError(str(e)) from e
     summary = {"stream": str(args.stream), "out": None if args.out is None else str(args.out),

@@ -42,17 +42,24 @@ def associate(expected: np.ndarray, spots: np.ndarray, gate_px: float) -> np.nda
     Returns:
         (L,) int: the spot index of each LED, -1 where none.
     """
-    L = len(expected)
-    out = np.full(L, -1, dtype=int)
+    out = np.full(len(expected), -1, dtype=int)
     if len(spots) == 0:
         return out
-    d = np.linalg.norm(expected[:, None, :] - spots[None, :, :2], axis=2)
-    d[~np.isfinite(d)] = np.inf
+    # A handful of LEDs and spots: plain Python beats numpy's per-call overhead here, and this runs per camera per
+    # frame in replay.
+    gate2 = gate_px * gate_px
+    pairs = []
+    su, sv = spots[:, 0].tolist(), spots[:, 1].tolist()
+    for i, (eu, ev) in enumerate(expected.tolist()):
+        if eu != eu or ev != ev:  # NaN: no expectation
+            continue
+        for j in range(len(su)):
+            d2 = (su[j] - eu) ** 2 + (sv[j] - ev) ** 2
+            if d2 <= gate2:
+                pairs.append((d2, i, j))
+    pairs.sort()
     taken = set()
-    for flat in np.argsort(d, axis=None):
-        i, j = divmod(int(flat), len(spots))
-        if d[i, j] > gate_px:
-            break
+    for _, i, j in pairs:
         if out[i] < 0 and j not in taken:
             out[i] = j
             taken.add(j)

@@ -57,6 +57,30 @@ def eye_rotation(observed: dict[str, np.ndarray], leds_eye: dict[str, np.ndarray
     return previous
 
 
+def eye_rotation_batch(a_rig: np.ndarray, b_rig: np.ndarray, a_eye: np.ndarray, b_eye: np.ndarray,
+                       center_mm: np.ndarray) -> np.ndarray:
+    """Rotations (B, 3, 3) eye -> rig from both equator LEDs seen in each of B frames (the two-LED case of
+    :func:`eye_rotation`, vectorised).
+
+    Args:
+        a_rig, b_rig: (B, 3) observed positions of the two equator LEDs, rig frame, mm.
+        a_eye, b_eye: (3,) their eye-frame positions, mm.
+        center_mm: the eye centre (3,).
+    """
+    def unit(v):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    ua, ub = unit(a_eye - center_mm), unit(b_eye - center_mm)
+    A = np.stack([ua, ub, np.cross(ua, ub)])  # (3, 3) rows
+    oa, ob = unit(a_rig - center_mm), unit(b_rig - center_mm)
+    Bm = np.stack([oa, ob, np.cross(oa, ob)], axis=1)  # (B, 3, 3) rows
+    H = np.einsum("bki,kj->bij", Bm, A)  # sum_k b_k a_k^T
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
 def _align(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The smallest rotation taking direction u onto direction v (3, 3)."""
     u = u / np.linalg.norm(u)

@@ -125,6 +125,10 @@ class ReplayResult:
     last_frame: int | None
 
 
+# Exposures tracked per batch: the triangulation is vectorised over a block (see Tracker.track_many).
+REPLAY_BLOCK = 256
+
+
 class _JsonlSink:
     def __init__(self, path: Path):
         self.f: IO[str] = open(path, "w")  # noqa: SIM115 - closed in close()
@@ -171,8 +175,11 @@ class _McapSink:
 
 
 def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | None = None,
-           stamp: dict[str, str] | None = None, progress: Callable[[int], None] | None = None) -> ReplayResult:
+           stamp: dict[str, str] | None = None, progress: Callable[[int], None] | None = None,
+           smoothing: dict[str, float] | None = None) -> ReplayResult:
     """Replay ``stream`` through a fresh :class:`Tracker`, writing ``out`` (``.jsonl`` or ``.mcap``; None: none).
+
+    ``smoothing``: One-Euro parameters for the tracker (see :class:`tracking.tracker.Tracker`), or None.
 
     Raises:
         StreamError: not a stream at all, or no rig to track with (see :func:`rig_from_stream`).
@@ -194,19 +201,30 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     truth = TruthError()
     frames, last = 0, None
     tracker = None
-    try:
-        for f in read_frames(stream, result, n_cameras):
-            if tracker is None:
-                tracker = Tracker(state["rig"])
-            tracked = tracker.track(f.frame, f.t, f.spots)
+    pending: list[StreamFrame] = []
+
+    def flush() -> None:
+        nonlocal frames, last
+        for f, tracked in zip(pending, tracker.track_many([(f.frame, f.t, f.spots) for f in pending]), strict=True):
             if sink is not None:
                 sink.write(tracked)
             if f.truth is not None:
                 truth.add(tracked, f.truth)
             frames += 1
             last = f.frame
-            if progress is not None:
-                progress(frames)
+        pending.clear()
+        if progress is not None:
+            progress(frames)
+
+    try:
+        for f in read_frames(stream, result, n_cameras):
+            if tracker is None:
+                tracker = Tracker(state["rig"], smoothing=smoothing)
+            pending.append(f)
+            if len(pending) >= REPLAY_BLOCK:
+                flush()
+        if pending:
+            flush()
     finally:
         if sink is not None:
             sink.close()

@@ -16,7 +16,8 @@ import numpy as np
 
 from mechanical.rig import EQUATOR_LEDS, LED_NAMES, Rig
 from tracking import correspond
-from tracking.poses import ToolPose, eye_rotation, quaternion, tool_pose
+from tracking.filter import OneEuro
+from tracking.poses import ToolPose, eye_rotation, eye_rotation_batch, quaternion, tool_pose
 from tracking.triangulate import METHOD_NONE, METHOD_PAIR, METHOD_REFINED, METHOD_SPHERE, Triangulator
 
 METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
@@ -83,10 +84,14 @@ class Tracker:
         rig: the rig (camera models, eye sphere, LEDs, trocars, the instruments mounted).
         gate_px: how far (px) a spot may lie from where its LED is expected.
         max_residual_px: an observation reprojecting worse than this (px) is dropped as an outlier.
+        smoothing: One-Euro parameters (``min_cutoff_hz``, ``beta``, ``d_cutoff_hz``) to smooth the output LED
+            positions (and so the poses) with; None for none. Association always uses the unsmoothed positions.
     """
 
-    def __init__(self, rig: Rig, gate_px: float = 8.0, max_residual_px: float = 2.0):
+    def __init__(self, rig: Rig, gate_px: float = 8.0, max_residual_px: float = 2.0,
+                 smoothing: dict[str, float] | None = None):
         self.rig = rig
+        self._filters = {n: OneEuro(**smoothing) for n in LED_NAMES} if smoothing is not None else None
         self.tri = Triangulator([c.model for c in rig.cameras])
         self.sizes = [c.imagersize for c in rig.cameras]
         self.gate_px, self.max_residual_px = gate_px, max_residual_px
@@ -103,6 +108,8 @@ class Tracker:
         """Forget the history (the next frame is acquired from scratch)."""
         self._expected, self._R = None, None
         self._last = {}
+        for f in (self._filters or {}).values():
+            f.reset()
 
     def _clean(self, spots: list[np.ndarray | None]) -> tuple[list[np.ndarray], int, list[int]]:
         out, rejected, missing = [], 0, []
@@ -151,6 +158,80 @@ class Tracker:
                 tr = self._solve(clean, assigned)
         return self._frame(frame, t, clean, assigned, tr, rejected, missing)
 
+    def track_many(self, frames: list[tuple[int, float, list[np.ndarray | None]]],
+                   block: int = 64) -> list[TrackedFrame]:
+        """Track many exposures in order, as :meth:`track` would, batching the triangulation (for replay).
+
+        Within a block, each frame's spots are assigned to where the LED was seen in the previous frame of the same
+        camera (to its projection at the block's start where that camera had lost it), and all the block's LEDs are
+        triangulated in one vectorised call. A frame in which an LED is lost goes through :meth:`track`, which
+        acquires it again. The result differs from frame-by-frame tracking only in when a camera that lost an LED
+        picks it up again (at the latest, the next block).
+
+        Args:
+            frames: (frame, t, spots per camera) in order; see :meth:`track`.
+            block: frames per batch.
+        """
+        out: list[TrackedFrame] = []
+        i = 0
+        while i < len(frames):
+            if self._expected is None:
+                out.append(self.track(*frames[i]))
+                i += 1
+                continue
+            done = self._track_block(frames[i:i + block])
+            out.extend(done)
+            i += len(done)
+            if i < len(frames) and len(done) < block:
+                out.append(self.track(*frames[i]))
+                i += 1
+        return out
+
+    def _track_block(self, chunk: list[tuple[int, float, list[np.ndarray | None]]]) -> list[TrackedFrame]:
+        L, C = len(self.names), len(self.sizes)
+        B = len(chunk)
+        expected = self._expected.copy()
+        q = np.full((B, L, C, 2), np.nan)
+        prepared = []
+        for j, (_, _, spots) in enumerate(chunk):
+            if len(spots) != C:
+                raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
+            clean, rejected, missing = self._clean(spots)
+            assigned = np.full((L, C), -1, dtype=int)
+            for c in range(C):
+                a = correspond.associate(expected[:, c], clean[c], self.gate_px)
+                m = a >= 0
+                q[j, m, c] = clean[c][a[m], :2]
+                expected[m, c] = q[j, m, c]
+                assigned[:, c] = a
+            prepared.append((clean, assigned, rejected, missing))
+        tr = self.tri.triangulate(q.reshape(B * L, C, 2), refine=True,
+                                  sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
+                                  max_residual_px=self.max_residual_px)
+        out = []
+        p = tr.p_mm.reshape(B, L, 3)
+        ia, ib = self.names.index(EQUATOR_LEDS[0]), self.names.index(EQUATOR_LEDS[1])
+        both = np.isfinite(p[:, ia, 0]) & np.isfinite(p[:, ib, 0])
+        rotations = np.full((B, 3, 3), np.nan)
+        if both.any():
+            rotations[both] = eye_rotation_batch(p[both, ia], p[both, ib], self.rig.leds[EQUATOR_LEDS[0]],
+                                                 self.rig.leds[EQUATOR_LEDS[1]], self.rig.eye_center_mm)
+        for j, (frame, t, _) in enumerate(chunk):
+            part = _Slice(tr, j * L, (j + 1) * L)
+            if np.any(part.method == METHOD_SPHERE):
+                self._fix_sphere(part)
+                rotations[j] = np.nan
+            if not np.all(np.isfinite(part.p_mm[:, 0])):
+                break
+            clean, assigned, rejected, missing = prepared[j]
+            R = rotations[j] if np.isfinite(rotations[j, 0, 0]) else None
+            out.append(self._frame(frame, t, clean, assigned, part, rejected, missing, project=False, R=R))
+        if out:
+            last = out[-1]
+            p = np.array([last.leds[n] for n in self.names])
+            self._expected = self.tri.project(p)
+        return out
+
     def _solve(self, clean: list[np.ndarray], assigned: np.ndarray):
         L, C = assigned.shape
         q = np.full((L, C, 2), np.nan)
@@ -159,6 +240,10 @@ class Tracker:
             q[m, c] = clean[c][assigned[m, c], :2]
         tr = self.tri.triangulate(q, refine=True, sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
+        self._fix_sphere(tr)
+        return tr
+
+    def _fix_sphere(self, tr) -> None:
         for i, name in enumerate(self.names):
             if tr.method[i] != METHOD_SPHERE:
                 continue
@@ -169,7 +254,6 @@ class Tracker:
                 tr.residual_px[i] = np.nan
             else:
                 tr.p_mm[i] = self._sphere_root(name, int(np.nonzero(tr.used[i])[0][0]), tr.p_mm[i])
-        return tr
 
     def _sphere_root(self, name: str, camera: int, p: np.ndarray) -> np.ndarray:
         """Of the two places a camera ray meets the eye sphere, the one where the equator LED can be.
@@ -190,18 +274,27 @@ class Tracker:
         axis = (self._R if self._R is not None else np.eye(3))[:, 2]
         return min(roots, key=lambda r: abs(float((r - c) @ axis)))
 
-    def _frame(self, frame, t, clean, assigned, tr, rejected, missing) -> TrackedFrame:
+    def _frame(self, frame, t, clean, assigned, tr, rejected, missing, project: bool = True,
+               R: np.ndarray | None = None) -> TrackedFrame:
         leds, views, res, meth = {}, {}, {}, {}
         for i, name in enumerate(self.names):
             ok = np.isfinite(tr.p_mm[i, 0])
             leds[name] = tr.p_mm[i].copy() if ok else None
             if ok:
                 self._last[name] = leds[name]
+                if self._filters is not None:
+                    leds[name] = self._filters[name](t, leds[name])
+            elif self._filters is not None:
+                self._filters[name].reset()
             views[name] = [int(c) for c in np.nonzero(tr.used[i])[0]] if ok else []
             res[name] = float(tr.residual_px[i]) if ok and np.isfinite(tr.residual_px[i]) else None
             meth[name] = METHOD_NAMES[int(tr.method[i])] if ok else None
         c = self.rig.eye_center_mm
-        self._R = eye_rotation({n: leds[n] for n in EQUATOR_LEDS if leds[n] is not None}, self.rig.leds, c, self._R)
+        if R is not None and self._filters is None:
+            self._R = R
+        else:
+            self._R = eye_rotation({n: leds[n] for n in EQUATOR_LEDS if leds[n] is not None}, self.rig.leds, c,
+                                   self._R)
         tools = {}
         if self._R is not None:
             for trocar in ("light", "tool"):
@@ -210,11 +303,20 @@ class Tracker:
                     tools[trocar] = tool_pose(tip, self.rig.trocars[trocar], self._R, c)
         used_spots = sum(int(np.sum(assigned[:, k][tr.used[:, k]] >= 0)) for k in range(assigned.shape[1]))
         unmatched = sum(len(s) for s in clean) - used_spots
-        # Expect each tracked LED where it projects; an LED lost everywhere is expected nowhere (acquired again).
-        p = np.where(np.isfinite(tr.p_mm), tr.p_mm, 0.0)
-        expected = self.tri.project(p)
-        expected[~np.isfinite(tr.p_mm[:, 0])] = np.nan
-        self._expected = expected
+        if project:
+            # Expect each tracked LED where it projects; an LED lost everywhere is expected nowhere (acquired again).
+            p = np.where(np.isfinite(tr.p_mm), tr.p_mm, 0.0)
+            expected = self.tri.project(p)
+            expected[~np.isfinite(tr.p_mm[:, 0])] = np.nan
+            self._expected = expected
         return TrackedFrame(frame=frame, t=t, leds=leds, views=views, residual_px=res, method=meth,
                             R_rig_eye=None if self._R is None else self._R.copy(), tools=tools,
                             rejected_spots=rejected, unmatched_spots=unmatched, missing_cameras=missing)
+
+
+class _Slice:
+    """Rows [a, b) of a :class:`Triangulation`, as views (edits write through)."""
+
+    def __init__(self, tr, a: int, b: int):
+        self.p_mm, self.used = tr.p_mm[a:b], tr.used[a:b]
+        self.residual_px, self.method = tr.residual_px[a:b], tr.method[a:b]

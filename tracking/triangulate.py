@@ -138,31 +138,14 @@ class Triangulator:
         rays = self._rays_rig(q, visible)
 
         todo = np.flatnonzero(n_visible >= 2)
-        allowed = visible[todo]
-        # Each pass drops at most one observation per point, so it ends after C - 2 re-solves.
-        for _ in range(c):
-            if todo.size == 0:
-                break
-            pk, usedk, resk, errk, ok = self._solve(q[todo], rays[todo], allowed, refine)
-            p[todo] = np.where(ok[:, None], pk, np.nan)
-            used[todo] = usedk & ok[:, None]
-            residual[todo] = np.where(ok, resk, np.nan)
+        if todo.size:
+            pk, usedk, resk, errk, ok = self._solve(q[todo], rays[todo], visible[todo], refine)
+            p[todo], used[todo], residual[todo] = pk, usedk, resk
             method[todo] = np.where(ok, METHOD_REFINED if refine else METHOD_PAIR, METHOD_NONE)
-            if max_residual_px is None:
-                break
-            errk = np.where(used[todo], errk, -np.inf)
-            bad = ok & (errk.max(axis=1) > max_residual_px)
-            if not bad.any():
-                break
-            n_used = used[todo].sum(axis=1)
-            reject = bad & (n_used <= 2)
-            rows = todo[reject]
-            p[rows], used[rows], residual[rows], method[rows] = np.nan, False, np.nan, METHOD_NONE
-            drop = bad & (n_used > 2)
-            worst = np.argmax(errk, axis=1)
-            allowed = allowed[drop]
-            allowed[np.arange(allowed.shape[0]), worst[drop]] = False
-            todo = todo[drop]
+            if max_residual_px is not None:
+                self._reject_outliers(q, rays, todo, errk, max_residual_px, p, used, residual, method)
+        failed = method == METHOD_NONE
+        p[failed], used[failed], residual[failed] = np.nan, False, np.nan
 
         if center is not None:
             single = np.flatnonzero(n_visible == 1)
@@ -225,6 +208,58 @@ class Triangulator:
         if np.isinf(q).any():
             raise ValueError("q: infinite pixel coordinates (use NaN for 'not seen')")
         return q
+
+    def _reject_outliers(
+        self,
+        q: np.ndarray,
+        rays: np.ndarray,
+        rows: np.ndarray,
+        err: np.ndarray,
+        max_residual_px: float,
+        p: np.ndarray,
+        used: np.ndarray,
+        residual: np.ndarray,
+        method: np.ndarray,
+    ) -> None:
+        """Drop one observation at a time from refined points whose worst residual exceeds the limit; in place.
+
+        The camera dropped is not simply the one with the largest residual: with three cameras the ML point spreads a
+        gross error over all of them (each observation carries about half the fit), and the outlier is often not the
+        worst. Instead every leave-one-out subset is solved and the most self-consistent one (least RMS residual) wins.
+        An error along an epipolar line of the outlier and one good camera is undetectable by any method; this picks
+        the smaller-residual explanation.
+        """
+        c = self.n_cameras
+        for _ in range(c - 2):
+            worst = np.where(used[rows], err, -np.inf).max(axis=1)
+            bad = (method[rows] != METHOD_NONE) & (worst > max_residual_px)
+            rows, err = rows[bad], err[bad]
+            n_used = used[rows].sum(axis=1)
+            # Two rays that disagree cannot say which of them is wrong.
+            method[rows[n_used <= 2]] = METHOD_NONE
+            rows, err = rows[n_used > 2], err[n_used > 2]
+            if rows.size == 0:
+                return
+            best_rms = np.full(rows.size, np.inf)
+            best = (p[rows].copy(), used[rows].copy(), residual[rows].copy(), err.copy())
+            for k in range(c):
+                has_k = used[rows, k]
+                if not has_k.any():
+                    continue
+                sub = rows[has_k]
+                allowed = used[sub].copy()
+                allowed[:, k] = False
+                pk, usedk, resk, errk, ok = self._solve(q[sub], rays[sub], allowed, True)
+                better = np.zeros(rows.size, dtype=bool)
+                better[has_k] = ok & (resk < best_rms[has_k])
+                take = better[has_k]
+                best_rms[better] = resk[take]
+                for dst, src in zip(best, (pk, usedk, resk, errk), strict=True):
+                    dst[better] = src[take]
+            p[rows], used[rows], residual[rows], err = best
+            method[rows[~np.isfinite(best_rms)]] = METHOD_NONE
+        worst = np.where(used[rows], err, -np.inf).max(axis=1)
+        method[rows[(method[rows] != METHOD_NONE) & (worst > max_residual_px)]] = METHOD_NONE
 
     def _rays_rig(self, q: np.ndarray, visible: np.ndarray) -> np.ndarray:
         """(N, C, 3) unit rays in the rig frame; a missing observation gets its camera's optical axis."""

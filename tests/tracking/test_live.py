@@ -1,0 +1,95 @@
+"""Live input through OpenCV VideoCapture: real capture sources (lossless video files), sync check, bad sources."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from mechanical.maneuvers import load_maneuver
+from mechanical.twin import VirtualRig
+from mechanical.virtual_cameras import SensorSpec, VirtualCameras
+
+OCUSIM = [sys.executable, "-m", "ocusim"]
+FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory, rig):
+    """Three FFV1 (lossless) videos of the virtual cameras, 8-bit, 30 fps, and the true LED positions per frame."""
+    d = tmp_path_factory.mktemp("live")
+    # An 8-bit camera: the 12-bit frames scaled down by 16, with the LED flux raised so spots stay well exposed.
+    cams = VirtualCameras(rig, SensorSpec(flux_e=4.0e5), seed=9)
+    vrig = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=9))
+    writers = [cv2.VideoWriter(str(d / f"cam{i}.avi"), cv2.VideoWriter_fourcc(*"FFV1"), 30, (1280, 1024),
+                               isColor=False) for i in range(3)]
+    odd = cv2.VideoWriter(str(d / "odd.avi"), cv2.VideoWriter_fourcc(*"FFV1"), 24, (1280, 1024), isColor=False)
+    truth = []
+    for k in range(FRAMES):
+        for _ in range(33):
+            vrig.step(1e-3)
+        frames = cams.observe(vrig.state, k, vrig.state.t, images=True)
+        for w, f in zip(writers, frames, strict=True):
+            w.write(np.clip(f.image // 16, 0, 255).astype(np.uint8))
+        odd.write(np.clip(frames[2].image // 16, 0, 255).astype(np.uint8))
+        truth.append(vrig.state.leds)
+    for w in [*writers, odd]:
+        w.release()
+    return d, truth
+
+
+def test_record_live_from_capture_sources_then_replay(videos, tmp_path):
+    d, truth = videos
+    out = tmp_path / "live.mcap"
+    p = subprocess.run([*OCUSIM, "record", "--out", str(out), "--quiet",
+                        *sum((["--camera", str(d / f"cam{i}.avi")] for i in range(3)), [])],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert f"{FRAMES} exposures" in p.stderr and "0 dropped out of sync" in p.stderr
+    p = subprocess.run([*OCUSIM, "replay", str(out), "--out", str(tmp_path / "o.jsonl"), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    recs = [json.loads(line) for line in (tmp_path / "o.jsonl").read_text().splitlines()]
+    assert len(recs) == FRAMES
+    for rec, leds in zip(recs, truth, strict=True):
+        for name, pos in leds.items():
+            assert np.linalg.norm(np.array(rec["leds"][name]) - pos) < 0.05, (rec["frame"], name)
+
+
+def test_sync_check_drops_sets_that_drift(videos, rig):
+    from tracking.live import CameraSources
+
+    d, _ = videos
+    src = CameraSources([str(d / "cam0.avi"), str(d / "cam1.avi"), str(d / "odd.avi")],
+                        [c.imagersize for c in rig.cameras], sync_tolerance_ms=1.0)
+    got = list(src.frames())
+    src.close()
+    # 30 fps against 24 fps: the capture times part by 8.3 ms a frame, so only the first set is in sync.
+    assert len(got) == 1 and src.stats.out_of_sync == FRAMES - 1
+    assert src.stats.worst_spread_ms == pytest.approx((FRAMES - 1) * (1000 / 24 - 1000 / 30), rel=1e-3)
+
+
+def test_bad_sources(videos, rig, tmp_path):
+    from tracking.live import CameraSources, CaptureError
+
+    d, _ = videos
+    sizes = [c.imagersize for c in rig.cameras]
+    with pytest.raises(CaptureError, match="'nowhere.avi': cannot be opened"):
+        CameraSources([str(d / "cam0.avi"), "nowhere.avi", str(d / "cam2.avi")], sizes)
+    with pytest.raises(CaptureError, match="2 camera sources for a rig of 3 cameras"):
+        CameraSources([str(d / "cam0.avi"), str(d / "cam1.avi")], sizes)
+    small = tmp_path / "small.avi"
+    w = cv2.VideoWriter(str(small), cv2.VideoWriter_fourcc(*"FFV1"), 30, (640, 480), isColor=False)
+    w.write(np.zeros((480, 640), np.uint8))
+    w.release()
+    src = CameraSources([str(d / "cam0.avi"), str(small), str(d / "cam2.avi")], sizes)
+    with pytest.raises(CaptureError, match="frame is 640x480, the camera model expects 1280x1024"):
+        list(src.frames())
+    src.close()
+    p = subprocess.run([*OCUSIM, "record", "--out", str(tmp_path / "x.mcap"), "--camera", "nowhere.avi",
+                        "--camera", "b", "--camera", "c"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "cannot be opened" in p.stderr and "Traceback" not in p.stderr
