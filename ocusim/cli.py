@@ -278,12 +278,18 @@ def _replay(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: lis
         raise CliError(str(e)) from e
     summary = {"stream": str(args.stream), "out": None if args.out is None else str(args.out),
                "frames": result.frames, "last_frame": result.last_frame, "truth": result.truth,
+               "rejected_spots": result.rejected_spots, "unmatched_spots": result.unmatched_spots,
+               "missing_camera_frames": result.missing_camera_frames, "untracked_frames": result.untracked,
                "broken_at_byte": result.broken_at_byte, "error": result.error}
     if args.json:
         print(json.dumps(summary))
     else:
         console.print(f"replayed {result.frames} frames of {args.stream}"
                       + (f" -> {args.out}" if args.out else ""))
+        console.print(f"spots rejected (non-finite or outside the image): {result.rejected_spots}; unmatched "
+                      f"(reflections, noise): {result.unmatched_spots}; camera messages missing: "
+                      f"{result.missing_camera_frames}; frames with an LED seen by no camera: "
+                      + ", ".join(f"{k} {v}" for k, v in result.untracked.items()))
         if result.truth:
             _print_truth(console, result.truth)
     if result.broken_at_byte is not None:

@@ -123,6 +123,10 @@ class ReplayResult:
     broken_at_byte: int | None
     error: str | None
     last_frame: int | None
+    rejected_spots: int = 0
+    unmatched_spots: int = 0
+    missing_camera_frames: int = 0
+    untracked: dict[str, int] = field(default_factory=dict)
 
 
 # Exposures tracked per batch: the triangulation is vectorised over a block (see Tracker.track_many).
@@ -202,12 +206,19 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     frames, last = 0, None
     tracker = None
     pending: list[StreamFrame] = []
+    counts = {"rejected": 0, "unmatched": 0, "missing": 0}
+    untracked = dict.fromkeys(LED_NAMES, 0)
 
     def flush() -> None:
         nonlocal frames, last
         for f, tracked in zip(pending, tracker.track_many([(f.frame, f.t, f.spots) for f in pending]), strict=True):
             if sink is not None:
                 sink.write(tracked)
+            counts["rejected"] += tracked.rejected_spots
+            counts["unmatched"] += tracked.unmatched_spots
+            counts["missing"] += len(tracked.missing_cameras)
+            for name, p in tracked.leds.items():
+                untracked[name] += p is None
             if f.truth is not None:
                 truth.add(tracked, f.truth)
             frames += 1
@@ -231,4 +242,6 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     if frames == 0 and "rig" not in state and result.broken_at is None:
         rig_from_stream(result, stream, Path(rig_path) if rig_path else None)  # say why nothing was replayed
     return ReplayResult(frames=frames, truth=truth.summary() if truth.frames else None,
-                        broken_at_byte=result.broken_at, error=result.error, last_frame=last)
+                        broken_at_byte=result.broken_at, error=result.error, last_frame=last,
+                        rejected_spots=counts["rejected"], unmatched_spots=counts["unmatched"],
+                        missing_camera_frames=counts["missing"], untracked=untracked)

@@ -43,8 +43,13 @@ def test_demo_stream_info_and_summary(tmp_path):
     p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet"])
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["frames"] == 100
-    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "recorder"]
-    assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "recorder": 100}
+    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "recorder"]
+    assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "tracking": 100,
+                                                                   "recorder": 100}
+    poses = [json.loads(line) for line in (tmp_path / "poses.jsonl").read_text().splitlines()]
+    assert len(poses) == 100 and set(poses[0]) >= {"frame", "t", "leds", "views", "eye_rotation", "tools"}
+    assert summary["tracking"]["all_tracked_share"] == 1.0
+    assert max(e["rms_inplane_mm"] for e in summary["tracking"]["leds"].values()) < 0.01
     info = run(["stream", "info", str(tmp_path / "stream.mcap"), "--json"])
     info = json.loads(info.stdout)
     assert info["cameras"] == [0, 1, 2] and info["frames"] == 100 and info["complete"]

@@ -138,3 +138,33 @@ def test_corrupt_bytes_in_the_middle(tmp_path):
     result = replay(bad, tmp_path / "o.jsonl")
     assert result.broken_at_byte is not None and result.error
     assert 0 < result.frames < 100
+
+
+def test_nan_and_out_of_image_centroids_are_rejected_with_a_count(tmp_path):
+    """JSON streams from other tools may carry NaN tokens; they are refused and counted, the frame still tracked."""
+    from mcap.writer import Writer
+
+    from tracking.stream import ScanResult, scan_stream
+
+    src = ScanResult()
+    msgs = list(scan_stream(DATA / "peel_short.mcap", src))
+    bad = tmp_path / "nan.mcap"
+    with open(bad, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ocusim")
+        for name, data in src.attachments.items():
+            w.add_attachment(0, 0, name, "text/plain", data)
+        chans = {}
+        for topic, _, msg in msgs:
+            if topic not in chans:
+                chans[topic] = w.register_channel(topic, "json", w.register_schema(topic, "jsonschema", b"{}"))
+            text = json.dumps(msg)
+            if topic == "/cameras/1/spots" and msg["frame"] in (10, 11):
+                text = text.replace('"spots": [', '"spots": [[NaN, 3.0, 10.0, 4.0], [1e9, 3.0, 10.0, 4.0], ', 1)
+            w.add_message(chans[topic], int(msg["t"] * 1e9), text.encode(), int(msg["t"] * 1e9))
+        w.finish()
+    p = subprocess.run([*OCUSIM, "replay", str(bad), "--json", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary["rejected_spots"] == 4 and summary["frames"] == 100
+    assert summary["truth"]["all_tracked_share"] == 1.0
