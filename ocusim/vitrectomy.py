@@ -29,6 +29,11 @@ class SimState:
         visible_counts: LED name -> per-camera count of exposures in which that camera saw it.
         tracked: the tracker's output for the last exposure (when tracking runs); tracked_frames: all of them.
         truth_error: the tracking error against the twin's truth so far.
+        tissue: the membrane for drawing, plain arrays (``render`` never imports ``biomech``): ``vertices`` (N, 3)
+            float32 mm rig frame, ``triangles`` (M, 3) int32 (only intact triangles: a tear shows as a hole),
+            ``detached`` (N,) float32 0..1 (how far each node has come off the retina), ``contact_force_n`` ()
+            float (instrument tip on the retina, N); None before the membrane stage runs.
+        views: the last rendered stereo pair: ``left``, ``right`` (H, W, 3) uint8; None before rendering runs.
     """
 
     rig: RigState | None = None
@@ -39,6 +44,8 @@ class SimState:
     tracked: TrackedFrame | None = None
     tracked_frames: list[TrackedFrame] = field(default_factory=list)
     truth_error: TruthError = field(default_factory=TruthError)
+    tissue: dict[str, np.ndarray] | None = None
+    views: dict[str, np.ndarray] | None = None
 
 
 class RigStage:
