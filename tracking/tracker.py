@@ -35,6 +35,7 @@ class TrackedFrame:
         method: LED name -> ``pair``, ``refined``, ``sphere`` (one camera, on the eye sphere) or None.
         R_rig_eye: the eye's rotation (3, 3), or None before the equator LEDs were ever seen.
         tools: trocar name -> :class:`ToolPose`, for the tips tracked.
+        q_wxyz: the eye's rotation as a quaternion (w, x, y, z), when already computed (else from ``R_rig_eye``).
         rejected_spots: spots refused as non-finite or outside the image.
         unmatched_spots: spots that matched no LED (reflections, noise).
         missing_cameras: cameras that sent nothing this frame.
@@ -51,6 +52,7 @@ class TrackedFrame:
     rejected_spots: int = 0
     unmatched_spots: int = 0
     missing_cameras: list[int] = field(default_factory=list)
+    q_wxyz: np.ndarray | None = None
 
     def to_json(self) -> dict:
         """The replay-output record of DESIGN.md (plus ``residual_px``, ``method``, depths and spot counts)."""
@@ -63,7 +65,8 @@ class TrackedFrame:
             "frame": self.frame, "t": self.t,
             "leds": {n: None if p is None else _l(p) for n, p in self.leds.items()},
             "views": self.views,
-            "eye_rotation": None if self.R_rig_eye is None else quaternion(self.R_rig_eye),
+            "eye_rotation": (None if self.R_rig_eye is None else
+                             _l(self.q_wxyz) if self.q_wxyz is not None else quaternion(self.R_rig_eye)),
             "tools": tools,
             "residual_px": self.residual_px,
             "method": self.method,
@@ -208,28 +211,65 @@ class Tracker:
         tr = self.tri.triangulate(q.reshape(B * L, C, 2), refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
-        out = []
+        return self._block_frames(chunk, prepared, tr)
+
+    def _block_frames(self, chunk, prepared, tr) -> list[TrackedFrame]:
+        """Turn a block's triangulation into frames, in order, up to the first frame with an LED lost.
+
+        The poses of the common frames (every LED triangulated, none on the sphere, no smoothing) are computed for
+        the whole block at once; the others go through :meth:`_frame` one by one.
+        """
+        from scipy.spatial.transform import Rotation
+
+        L, C, B = len(self.names), len(self.sizes), len(chunk)
+        c = self.rig.eye_center_mm
         p = tr.p_mm.reshape(B, L, 3)
+        used = tr.used.reshape(B, L, C)
+        meth = tr.method.reshape(B, L)
+        res = tr.residual_px.reshape(B, L)
+        finite = np.all(np.isfinite(p[..., 0]), axis=1)
+        fast = finite & ~np.any(meth == METHOD_SPHERE, axis=1) & (self._filters is None)
         ia, ib = self.names.index(EQUATOR_LEDS[0]), self.names.index(EQUATOR_LEDS[1])
-        both = np.isfinite(p[:, ia, 0]) & np.isfinite(p[:, ib, 0])
-        rotations = np.full((B, 3, 3), np.nan)
-        if both.any():
-            rotations[both] = eye_rotation_batch(p[both, ia], p[both, ib], self.rig.leds[EQUATOR_LEDS[0]],
-                                                 self.rig.leds[EQUATOR_LEDS[1]], self.rig.eye_center_mm)
+        R = np.full((B, 3, 3), np.nan)
+        quat = np.full((B, 4), np.nan)
+        if fast.any():
+            R[fast] = eye_rotation_batch(p[fast, ia], p[fast, ib], self.rig.leds[EQUATOR_LEDS[0]],
+                                         self.rig.leds[EQUATOR_LEDS[1]], c)
+            qf = Rotation.from_matrix(R[fast]).as_quat(scalar_first=True)
+            quat[fast] = qf * np.where(qf[:, :1] < 0, -1.0, 1.0)
+        tools = {}
+        for trocar in ("light", "tool"):
+            tip = p[:, self.names.index(f"{trocar}_tip")]
+            troc = c + np.einsum("bij,j->bi", R, self.rig.trocars[trocar] - c)
+            d = tip - troc
+            depth = np.linalg.norm(d, axis=1)
+            tools[trocar] = (tip, troc, d / depth[:, None], depth.tolist())
+        used_l, res_l, meth_l = used.tolist(), res.tolist(), meth.tolist()
+        out: list[TrackedFrame] = []
         for j, (frame, t, _) in enumerate(chunk):
-            part = _Slice(tr, j * L, (j + 1) * L)
-            if np.any(part.method == METHOD_SPHERE):
-                self._fix_sphere(part)
-                rotations[j] = np.nan
-            if not np.all(np.isfinite(part.p_mm[:, 0])):
-                break
             clean, assigned, rejected, missing = prepared[j]
-            R = rotations[j] if np.isfinite(rotations[j, 0, 0]) else None
-            out.append(self._frame(frame, t, clean, assigned, part, rejected, missing, project=False, R=R))
+            if not fast[j]:
+                part = _Slice(tr, j * L, (j + 1) * L)
+                self._fix_sphere(part)
+                if not np.all(np.isfinite(part.p_mm[:, 0])):
+                    break
+                out.append(self._frame(frame, t, clean, assigned, part, rejected, missing, project=False))
+                continue
+            leds = {n: p[j, i] for i, n in enumerate(self.names)}
+            views = {n: [k for k in range(C) if used_l[j][i][k]] for i, n in enumerate(self.names)}
+            n_used = sum(1 for i in range(L) for k in range(C) if used_l[j][i][k] and assigned[i, k] >= 0)
+            poses = {tr_: ToolPose(tip_mm=v[0][j], axis=v[2][j], depth_mm=v[3][j], trocar_mm=v[1][j])
+                     for tr_, v in tools.items()}
+            out.append(TrackedFrame(
+                frame=frame, t=t, leds=leds, views=views,
+                residual_px={n: res_l[j][i] for i, n in enumerate(self.names)},
+                method={n: METHOD_NAMES[meth_l[j][i]] for i, n in enumerate(self.names)},
+                R_rig_eye=R[j], tools=poses, rejected_spots=rejected,
+                unmatched_spots=sum(len(s) for s in clean) - n_used, missing_cameras=missing, q_wxyz=quat[j]))
+            self._last.update(leds)
+            self._R = R[j]
         if out:
-            last = out[-1]
-            p = np.array([last.leds[n] for n in self.names])
-            self._expected = self.tri.project(p)
+            self._expected = self.tri.project(np.array([self._last[n] for n in self.names]))
         return out
 
     def _solve(self, clean: list[np.ndarray], assigned: np.ndarray):
