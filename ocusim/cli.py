@@ -319,7 +319,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list
 
     from ocusim import bench
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, width=150)
     report = bench.run(args.name, quick=args.quick, device=args.device,
                        log=lambda msg: console.print(f"[dim]{msg}[/]"))
     table = Table(title=f"bench {report['benchmark']} ({report['machine']}, {report['device']})",
