@@ -168,3 +168,29 @@ def test_nan_and_out_of_image_centroids_are_rejected_with_a_count(tmp_path):
     summary = json.loads(p.stdout)
     assert summary["rejected_spots"] == 4 and summary["frames"] == 100
     assert summary["truth"]["all_tracked_share"] == 1.0
+
+
+def test_corrupt_camera_model_attachment(tmp_path):
+    from mcap.writer import Writer
+
+    from tracking.stream import ScanResult, scan_stream
+
+    src = ScanResult()
+    msgs = list(scan_stream(DATA / "peel_short.mcap", src))
+    bad = tmp_path / "badmodel.mcap"
+    with open(bad, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ocusim")
+        for name, data in src.attachments.items():
+            w.add_attachment(0, 0, name, "text/plain", b"{ 'lensmodel': 'LENS" if name == "cameras/1.cameramodel"
+                             else data)
+        chans = {}
+        for topic, _, msg in msgs[:20]:
+            if topic not in chans:
+                chans[topic] = w.register_channel(topic, "json", w.register_schema(topic, "jsonschema", b"{}"))
+            w.add_message(chans[topic], int(msg["t"] * 1e9), json.dumps(msg).encode(), int(msg["t"] * 1e9))
+        w.finish()
+    p = subprocess.run([*OCUSIM, "replay", str(bad)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1
+    assert "cameras/1.cameramodel" in p.stderr and "not a valid mrcal camera model" in p.stderr
+    assert "pass --rig" in p.stderr and "Traceback" not in p.stderr
