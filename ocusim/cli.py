@@ -90,6 +90,10 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="the smallest sizes (under a minute)")
     bench.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device for the batch paths")
 
+    from ocusim import calibrate_cmd
+
+    calibrate_cmd.add_parser(sub)
+
     stream = sub.add_parser("stream", help="inspect LED streams (MCAP)", description="Inspect LED streams.")
     ssub = stream.add_subparsers(dest="stream_command", metavar="ACTION")
     info = ssub.add_parser("info", help="what a stream holds: cameras, frames, duration, channels",
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = _parser()
     args = parser.parse_args(argv)
-    handlers = {"demo": _demo, "record": _record, "replay": _replay, "bench": _bench, "stream": _stream, "rig": _rig}
+    handlers = {"demo": _demo, "record": _record, "replay": _replay, "bench": _bench, "stream": _stream, "rig": _rig,
+                "calibrate": _calibrate}
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
@@ -227,6 +232,12 @@ def _record(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: lis
     console.print(f"{result.frames} exposures of {len(result.visible_counts.get('eye_a', []))} cameras, "
                   f"{result.simulated_s:.3f} s -> {result.stream}")
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _calibrate(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    from ocusim import calibrate_cmd
+
+    return calibrate_cmd.run(args)
 
 
 def _record_live(args: argparse.Namespace, argv: list[str], console) -> int:

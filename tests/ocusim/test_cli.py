@@ -25,8 +25,8 @@ def run(args, cwd=None, check=True, **kw):
     return p
 
 
-@pytest.mark.parametrize("args", [[], ["demo"], ["stream"], ["stream", "info"], ["rig"], ["rig", "export"],
-                                  ["rig", "check"]])
+@pytest.mark.parametrize("args", [[], ["demo"], ["record"], ["replay"], ["bench"], ["calibrate"], ["stream"],
+                                  ["stream", "info"], ["rig"], ["rig", "export"], ["rig", "check"]])
 def test_help_is_instant_and_imports_nothing_heavy(args):
     code = (f"import sys, runpy; sys.argv = ['ocusim', *{args!r}, '--help']\n"
             "try:\n    runpy.run_module('ocusim', run_name='__main__')\nexcept SystemExit:\n    pass\n"

@@ -1,0 +1,301 @@
+"""``ocusim calibrate``: board images of the rig's cameras in, camera models in the rig frame and a report out.
+
+Wire into ``ocusim/cli.py`` with ``calibrate_cmd.add_parser(sub)`` and ``"calibrate": lambda a, p, v:
+calibrate_cmd.run(a)``. Arguments are parsed before anything heavy is imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+
+DESCRIPTION = """\
+Calibrate the rig's cameras jointly with mrcal from synchronised images of a chessboard or ChArUco board, and put
+the result in the rig frame.
+
+Input: one SOURCE per camera, in camera order: a folder of images or a quoted glob ('cam0/*.png'). Images of one
+capture share the digits of their file names (cam0/frame012.png and cam1/frame012.png). Views where the board is not
+found, or only partly seen, are listed and skipped.
+
+Output, in --out: cameras/<i>.cameramodel (mrcal models; extrinsics rt_cam_ref are rt_cam_rig in mm when
+--register is given, else relative to camera 0), rig.toml (with --register and a rig), corners.vnl (the corners, for
+`mrcal-calibrate-cameras --corners-cache corners.vnl --corners-cache-has-weights`), report.txt and report.json
+(per-camera RMS and worst residuals, rejected views and why, intrinsics and positions with their standard deviations,
+mrcal's projection uncertainty across the image and over the tracking volume, the triangulation uncertainty in mm at
+the eye centre), and PNG plots (residuals-<i>.png, uncertainty-<i>.png).
+
+Rig registration (--register SWEEP.mcap): an LED stream recorded while the eye is swept through its rotations,
+starting at rest; the gimbal centre is fitted to the equator LEDs (sphere fit) and the axes to the rest pose.
+
+--demo renders a synthetic calibration set through the virtual rig's models (and records a registration sweep), then
+calibrates it and compares with the truth.
+"""
+
+EPILOG = """\
+examples:
+  ocusim calibrate --demo --out out/calibration
+  ocusim calibrate cam0/ cam1/ cam2/ --board 11x8 --square 2.5 --register sweep.mcap --out out/cal
+  ocusim calibrate 'left*.jpg' 'right*.jpg' --board 9x6 --square 25 --lensmodel LENSMODEL_OPENCV5
+exit codes: 0 ok, 1 an error (one line naming the file and what is wrong), 2 usage, 130 interrupted.
+"""
+
+
+def add_parser(subparsers) -> None:
+    """Register the ``calibrate`` subcommand on an argparse ``add_subparsers()`` object."""
+    p = subparsers.add_parser("calibrate", help="calibrate the rig's cameras with mrcal (board images -> models)",
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sources", nargs="*", metavar="SOURCE", help="per camera, a folder of images or a quoted glob")
+    board = p.add_argument_group("board")
+    board.add_argument("--board", metavar="WxH", help="inner corners across x down, e.g. 11x8")
+    board.add_argument("--square", type=float, metavar="MM", help="square side, mm")
+    board.add_argument("--charuco", action="store_true", help="a ChArUco board (found even when partly in view)")
+    board.add_argument("--marker", type=float, metavar="MM", help="ChArUco marker side, mm")
+    board.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary (default DICT_4X4_50)")
+    board.add_argument("--board-file", type=Path, metavar="BOARD.toml",
+                       help="the board as TOML: [board] kind, width_n, height_n, spacing_mm, marker_mm, dictionary")
+    solve = p.add_argument_group("solve")
+    solve.add_argument("--lensmodel", default="LENSMODEL_OPENCV8",
+                       help="mrcal lens model (default LENSMODEL_OPENCV8; or "
+                            "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=30)")
+    solve.add_argument("--focal", type=float, metavar="PX", help="focal length seed, px (default: estimated)")
+    solve.add_argument("--corners-cache", type=Path, metavar="CORNERS.vnl",
+                       help="read the corners from this mrcal corners.vnl instead of detecting them")
+    solve.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
+                       help="with --corners-cache and no images at hand: the image size, px")
+    solve.add_argument("--max-rms", type=float, default=2.0, metavar="PX",
+                       help="a final RMS residual above this is a failed solve (default 2 px)")
+    reg = p.add_argument_group("registration")
+    reg.add_argument("--register", type=Path, metavar="SWEEP.mcap", help="LED stream of the eye swept from rest")
+    reg.add_argument("--rest-frames", type=int, default=50, metavar="N",
+                     help="exposures at rest at the start of the sweep (default 50)")
+    reg.add_argument("--rig", type=Path, metavar="RIG.toml", help="the rig description (default: the built-in rig)")
+    demo = p.add_argument_group("demo")
+    demo.add_argument("--demo", action="store_true", help="calibrate a synthetic set rendered from the virtual rig")
+    demo.add_argument("--views", type=int, default=40, help="--demo: board views (default 40)")
+    demo.add_argument("--seed", type=int, default=0, help="--demo: seed of the poses and noise (default 0)")
+    p.add_argument("--out", type=Path, default=Path("out/calibration"), help="output folder (default out/calibration)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+class _Fail(Exception):
+    pass
+
+
+def _board(args):
+    from calibration.boards import Board, load_board
+
+    if args.board_file is not None:
+        return load_board(args.board_file)
+    if args.board is None or args.square is None:
+        raise _Fail("the board is needed: --board WxH --square MM, or --board-file BOARD.toml")
+    try:
+        w, h = (int(x) for x in args.board.lower().split("x"))
+    except ValueError as e:
+        raise _Fail(f"--board {args.board!r}: expected inner corners as WxH, e.g. 11x8") from e
+    return Board(width_n=w, height_n=h, spacing_mm=args.square, kind="charuco" if args.charuco else "chessboard",
+                 marker_mm=args.marker, dictionary=args.dictionary)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``ocusim calibrate``; return the exit code (0 ok, 1 error, 130 interrupted)."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    command = shlex.join(["ocusim", *sys.argv[1:]]) if sys.argv and sys.argv[0] else "ocusim calibrate"
+    try:
+        return _run(args, console, command)
+    except KeyboardInterrupt:
+        console.print("ocusim calibrate: interrupted")
+        return 130
+    except _Fail as e:
+        print(f"ocusim calibrate: error: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:
+        if not isinstance(e, _known_errors()):
+            raise
+        print(f"ocusim calibrate: error: {e}", file=sys.stderr)  # one line, never wrapped
+        return 1
+
+
+def _known_errors() -> tuple[type[Exception], ...]:
+    from calibration.boards import BoardError
+    from calibration.registration import RegistrationError
+    from calibration.solve import CalibrationError, ConvergenceError
+    from mechanical.rig import RigError
+    from tracking.stream import StreamError
+
+    return BoardError, CalibrationError, ConvergenceError, RegistrationError, RigError, StreamError
+
+
+def _progress(console, quiet: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+
+
+def _run(args: argparse.Namespace, console, command: str) -> int:
+    import json
+
+    from calibration.boards import detect_views, read_corners_vnl, write_corners_vnl
+
+    out = args.out
+    rig = None
+    if args.rig is not None or args.demo or args.register is not None:
+        from mechanical.rig import default_rig, load_rig
+
+        rig = load_rig(args.rig) if args.rig is not None else default_rig()
+    timings: dict[str, float] = {}
+    truth = None
+    sweep, rest_frames = args.register, args.rest_frames
+    if args.demo:
+        if args.sources or args.corners_cache:
+            raise _Fail("--demo makes its own images: give no SOURCE or --corners-cache")
+        from calibration.synthetic import make_synthetic_set, record_sweep
+
+        truth = make_synthetic_set(rig, args.views, seed=args.seed)
+        board = truth.board
+        t0 = time.perf_counter()
+        with _progress(console, args.quiet) as prog:
+            task = prog.add_task("rendering", total=truth.n_views * len(rig.cameras))
+            folders = truth.write_images(out / "images", seed=args.seed,
+                                         progress=lambda done, total: prog.update(task, completed=done))
+        timings["render_s"] = time.perf_counter() - t0
+        sources = [str(f) for f in folders]
+        out.mkdir(parents=True, exist_ok=True)
+        if sweep is None:
+            sweep, rest_frames = record_sweep(rig, out / "sweep.mcap", seed=args.seed)
+    else:
+        board = _board(args)
+        sources = args.sources
+        if not sources and args.corners_cache is None:
+            raise _Fail("no images: give one SOURCE per camera (a folder or a quoted glob), or --demo")
+    from calibration.solve import check_lensmodel
+
+    lensmodel = check_lensmodel(args.lensmodel)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if args.corners_cache is not None:
+        n = len(sources) or None
+        sizes = [tuple(args.imagersize)] * (n or 1) if args.imagersize else None
+        detections = read_corners_vnl(args.corners_cache, board, sources=sources or None, imagersizes=sizes)
+    else:
+        from calibration.boards import images_of
+
+        total = sum(len(images_of(s)) for s in sources)
+        with _progress(console, args.quiet) as prog:
+            task = prog.add_task("finding corners", total=total)
+            detections = detect_views(sources, board, progress=lambda done, total: prog.update(task, completed=done))
+        write_corners_vnl(out / "corners.vnl", detections, note=f"made by: {command}\n{board.describe()}")
+    timings["corners_s"] = time.perf_counter() - t0
+    for d in detections.skipped():
+        console.print(f"skipped {d.path} (camera {d.camera}): {d.reason}", markup=False, highlight=False)
+
+    from calibration.solve import calibrate
+
+    with console.status("solving", spinner="dots") if not args.quiet else _Null() as status:
+        def stage(name: str) -> None:
+            if status is not None:
+                status.update(f"solving: {name}")
+
+        cal = calibrate(detections, lensmodel=lensmodel, focal_px=args.focal, max_rms_px=args.max_rms,
+                        progress=stage)
+    timings["solve_s"] = cal.solve_s
+
+    import mrcal
+
+    from calibration.report import make_report, write_report
+
+    registration, models, frame, centre_ref = None, cal.models, "camera 0", None
+    if sweep is not None:
+        from calibration.registration import models_in_rig_frame, read_sweep, register
+
+        t0 = time.perf_counter()
+        with console.status("registering the rig frame", spinner="dots") if not args.quiet else _Null():
+            reg = register(cal.models, read_sweep(sweep, cal.n_cameras), rig, rest_frames=rest_frames)
+        timings["registration_s"] = time.perf_counter() - t0
+        registration = reg.summary()
+        models = models_in_rig_frame(cal.models, reg.rt_rig_ref)
+        frame = "rig"
+        centre_ref = mrcal.transform_point_rt(mrcal.invert_rt(reg.rt_rig_ref), rig.eye_center_mm)
+    t0 = time.perf_counter()
+    with console.status("uncertainty", spinner="dots") if not args.quiet else _Null():
+        report = make_report(cal, eye_center_ref_mm=centre_ref, out_dir=out, registration=registration,
+                             output_models=models, frame=frame, command=command)
+    timings["report_s"] = time.perf_counter() - t0
+    (out / "cameras").mkdir(exist_ok=True)
+    for c, m in enumerate(models):
+        m.write(str(out / "cameras" / f"{c}.cameramodel"),
+                note=f"made by: {command}\nocusim camera {c}; extrinsics rt_cam_ref are rt_cam_{frame.replace(' ', '')}"
+                     f", mm; RMS {cal.rms_px[c]:.3f} px")
+    if rig is not None and frame == "rig":
+        from mechanical.rig import CameraSpec
+
+        rig.with_cameras([CameraSpec(s.name, f"cameras/{c}.cameramodel", models[c])
+                          for c, s in enumerate(rig.cameras[:len(models)])]).save(out)
+    payload = report.to_json() | {"timings": timings}
+    if truth is not None:
+        payload["truth"] = compare_with_truth(models if frame == "rig" else cal.models, truth.rig, frame)
+    write_report(report, out)
+    (out / "report.json").write_text(json.dumps(payload, indent=1) + "\n")
+    console.print(report.to_text(), markup=False, highlight=False)
+    console.print(", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timings.items()), markup=False)
+    if truth is not None:
+        t = payload["truth"]
+        console.print(f"against the truth: focal {t['focal_error_pct_max']:.3f} % max, principal point "
+                      f"{t['principal_point_error_px_max']:.2f} px max, camera position "
+                      f"{t['position_error_mm_max']:.4f} mm max", markup=False)
+    console.print(f"wrote {out}/cameras/*.cameramodel, report.txt, report.json, corners.vnl and plots",
+                  markup=False, highlight=False)
+    if args.json:
+        print(json.dumps(payload))
+    return 0
+
+
+def compare_with_truth(models: list, truth_rig, frame: str) -> dict:
+    """Errors of solved models against the truth rig's: focal (%), principal point (px), camera centre (mm)."""
+    import mrcal
+    import numpy as np
+
+    t_models = [c.model for c in truth_rig.cameras]
+    if frame != "rig":
+        rt_0_rig = t_models[0].rt_cam_ref()
+        truth_pos = [mrcal.invert_rt(mrcal.compose_rt(m.rt_cam_ref(), mrcal.invert_rt(rt_0_rig)))[3:]
+                     for m in t_models]
+    else:
+        truth_pos = [mrcal.invert_rt(m.rt_cam_ref())[3:] for m in t_models]
+    f_err, pp_err, pos_err = [], [], []
+    for m, tm, tp in zip(models, t_models, truth_pos, strict=True):
+        a, b = m.intrinsics()[1], tm.intrinsics()[1]
+        f_err.append(float(np.max(np.abs(a[:2] / b[:2] - 1)) * 100))
+        pp_err.append(float(np.linalg.norm(a[2:4] - b[2:4])))
+        pos_err.append(float(np.linalg.norm(mrcal.invert_rt(m.rt_cam_ref())[3:] - tp)))
+    return {"focal_error_pct": f_err, "principal_point_error_px": pp_err, "position_error_mm": pos_err,
+            "focal_error_pct_max": max(f_err), "principal_point_error_px_max": max(pp_err),
+            "position_error_mm_max": max(pos_err)}
+
+
+class _Null:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry (``python -m ocusim.calibrate_cmd``) until ``ocusim/cli.py`` registers the subcommand."""
+    parser = argparse.ArgumentParser(prog="ocusim")
+    sub = parser.add_subparsers(dest="command")
+    add_parser(sub)
+    args = parser.parse_args(["calibrate", *(sys.argv[1:] if argv is None else argv)])
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

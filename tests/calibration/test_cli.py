@@ -1,0 +1,47 @@
+"""``ocusim calibrate`` as a user runs it: instant help, one-line errors, and the demo's outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+CMD = [sys.executable, "-m", "ocusim", "calibrate"]
+
+
+def test_help_is_instant_and_complete():
+    t = time.perf_counter()
+    p = subprocess.run([*CMD, "--help"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "--register" in p.stdout and "corners.vnl" in p.stdout
+    assert time.perf_counter() - t < 5
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["nowhere/"], "the board is needed"),
+    (["nowhere/", "--board", "9x6", "--square", "25"], "nowhere/: no images"),
+    (["--board", "9x6", "--square", "25", "x/", "--lensmodel", "LENSMODEL_NOPE"], "lens model LENSMODEL_NOPE"),
+])
+def test_errors_are_one_line(tmp_path, args, message):
+    p = subprocess.run([*CMD, *args, "--out", str(tmp_path), "--quiet"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and message in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def test_corners_cache_run_writes_models_report_plots(tmp_path, synthetic):
+    from calibration.boards import write_corners_vnl
+
+    write_corners_vnl(tmp_path / "corners.vnl", synthetic.detections(0.3, seed=2))
+    out = tmp_path / "out"
+    p = subprocess.run([*CMD, "cam0/*.png", "cam1/*.png", "cam2/*.png", "--corners-cache", "corners.vnl",
+                        "--imagersize", "1280", "1024", "--board", "11x8", "--square", "2.5", "--out", str(out),
+                        "--json", "--quiet"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert len(rep["cameras"]) == 3 and rep["frame"] == "camera 0" and "--corners-cache" in rep["command"]
+    for c in range(3):
+        assert (out / "cameras" / f"{c}.cameramodel").read_text().count("made by: ocusim") == 1
+        assert (out / f"residuals-{c}.png").stat().st_size > 1000
+        assert (out / f"uncertainty-{c}.png").stat().st_size > 1000
+    assert "triangulation at the eye centre" in (out / "report.txt").read_text()
