@@ -53,6 +53,10 @@ def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str]
     """Run benchmark ``name`` and return its report."""
     if name == "tracking":
         results = bench_tracking(quick, device, log)
+    elif name == "membrane":
+        from ocusim.bench_membrane import bench
+
+        results = bench(quick, device, log)
     else:
         raise ValueError(f"unknown benchmark {name!r}")
     return {"benchmark": name, "machine": machine(), "device": device, "results": results}

@@ -43,6 +43,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="write raw camera frames at frame 0 and every S seconds (0: none; default 1)")
     demo.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
     demo.add_argument("--config", type=Path, help="configuration TOML ([loop], [demo], [sensor], rig)")
+    demo.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -86,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks, printing JSON",
                            description="Run a benchmark: a readable table on stderr, one JSON object as the last "
                                        "line of stdout (DESIGN.md, Benchmark output).")
-    bench.add_argument("name", choices=["tracking"], help="what to measure")
+    bench.add_argument("name", choices=["tracking", "membrane"], help="what to measure")
     bench.add_argument("--quick", action="store_true", help="the smallest sizes (under a minute)")
     bench.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device for the batch paths")
 
@@ -140,9 +141,10 @@ def _known_errors() -> tuple[type[Exception], ...]:
     from mechanical.maneuvers import ManeuverError
     from mechanical.rig import RigError
     from ocusim.config import ConfigError
+    from ocusim.membrane_stage import MembraneStageError
     from tracking.stream import StreamError
 
-    return RigError, ManeuverError, ConfigError, StreamError, GimbalError, PoseError
+    return RigError, ManeuverError, ConfigError, StreamError, GimbalError, PoseError, MembraneStageError
 
 
 def _stamp(argv: list[str]) -> dict[str, str]:
@@ -170,6 +172,7 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
                     "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
         "visible_frames": result.visible_counts,
         "tracking": result.tracking,
+        "tissue": result.tissue,
         "poses": str(args.out / "poses.jsonl"),
     }
     if args.json:
@@ -196,6 +199,8 @@ def _run_config(args: argparse.Namespace):
         overrides["sensor"] = {"spurious_per_frame": args.spurious}
     if args.rig is not None:
         overrides["rig"] = str(args.rig)
+    if getattr(args, "device", None) is not None:
+        overrides["device"] = args.device
     config = apply(config, overrides, "command line")
     if not config.demo.duration_s > 0:
         raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
@@ -369,6 +374,11 @@ def _print_demo(console, s: dict) -> None:
     if s.get("tracking"):
         _print_truth(console, s["tracking"])
         console.print(f"tracked poses -> {s['poses']}")
+    if s.get("tissue"):
+        t = s["tissue"]
+        console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "
+                      f"{100 * t['detached_share']:.1f} % peeled off, {t['grasped_nodes']} nodes in the forceps, "
+                      f"{t['torn_springs']} springs torn; tip on the retina {1000 * t['contact_force_n']:.2f} mN")
 
 
 def _stream(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[str]) -> int:

@@ -38,12 +38,18 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The whole configuration; ``rig`` is a ``rig.toml`` path, or empty for the built-in rig."""
+    """The whole configuration; ``rig`` is a ``rig.toml`` path, or empty for the built-in rig.
+
+    ``membrane`` holds the ``[membrane]`` table as it stands (tissue and solver settings, checked by the membrane
+    stage, which refuses unknown keys); ``device`` is the Warp device of the physics (``cpu`` or ``cuda``).
+    """
 
     loop: LoopConfig = field(default_factory=LoopConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
     sensor: SensorSpec = field(default_factory=SensorSpec)
+    membrane: dict = field(default_factory=dict)
     rig: str = ""
+    device: str = "cpu"
 
 
 _SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec}
@@ -68,14 +74,20 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
     """Overlay a parsed TOML document (or a dict of overrides) on ``config``."""
     updates: dict[str, Any] = {}
     for section, values in doc.items():
-        if section == "rig":
+        if section in ("rig", "device"):
             if not isinstance(values, str):
-                raise ConfigError(f"{source}: rig = {values!r}: expected a path to a rig.toml")
-            updates["rig"] = values
+                raise ConfigError(f"{source}: {section} = {values!r}: expected a string")
+            updates[section] = values
+            continue
+        if section == "membrane":
+            if not isinstance(values, dict):
+                raise ConfigError(f"{source}: [membrane]: expected a table")
+            updates["membrane"] = config.membrane | values
             continue
         cls = _SECTIONS.get(section)
         if cls is None:
-            raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(_SECTIONS)}, rig)")
+            raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(_SECTIONS)}, membrane, rig, "
+                              "device)")
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: [{section}]: expected a table")
         current = getattr(config, section)

@@ -31,6 +31,7 @@ class DemoResult:
     wall_s: float
     interrupted: bool = False
     tracking: dict | None = None
+    tissue: dict | None = None
 
 
 def load_rig_for(config: Config) -> Rig:
@@ -40,9 +41,10 @@ def load_rig_for(config: Config) -> Rig:
 
 def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
              progress: Callable[[float, float], None] | None = None, track: bool = True,
-             stream_name: str = "stream.mcap") -> DemoResult:
+             stream_name: str = "stream.mcap", membrane: bool = True) -> DemoResult:
     """Run the demo maneuver, record ``out_dir/stream.mcap`` and (``track``) write the tracked poses
-    ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md).
+    ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md). With ``track`` and ``membrane`` the tracked
+    instruments also drive the epiretinal membrane.
 
     The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt): the
     result then has ``interrupted`` set, and everything simulated so far is in the file.
@@ -69,8 +71,9 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     interrupted = False
     with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
         tracker = Tracker(rig) if track else None
+        stage = _membrane_stage(rig, config) if track and membrane else None
         loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every,
-                               tracker)
+                               tracker, membrane=stage)
 
         def on_tick(k: int) -> None:
             if progress is not None and (k + 1) % every == 0:
@@ -87,8 +90,27 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     return _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
 
 
+def _membrane_stage(rig: Rig, config: Config):
+    import warp as wp
+
+    wp.config.quiet = True  # Warp's start-up banner would land on stdout, which carries --json
+    from ocusim.membrane_stage import MembraneStage
+
+    return MembraneStage(rig, config.membrane, device=config.device)
+
+
+def _tissue_summary(sim: SimState) -> dict | None:
+    t = sim.tissue
+    if t is None:
+        return None
+    return {"nodes": int(len(t["vertices"])), "triangles": int(len(t["triangles"])),
+            "detached_share": float((t["detached"] > 0.5).mean()), "grasped_nodes": int(t.get("grasped_nodes", 0)),
+            "torn_springs": int(t.get("torn_springs", 0)), "contact_force_n": float(t["contact_force_n"])}
+
+
 def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, interrupted: bool) -> DemoResult:
     return DemoResult(stream=path, maneuver=name, simulated_s=loop.t, frames=sim.recorded_frames,
                       timings=loop.timings(), visible_counts={k: v.tolist() for k, v in sim.visible_counts.items()},
                       wall_s=wall_s, interrupted=interrupted,
-                      tracking=sim.truth_error.summary() if sim.truth_error.frames else None)
+                      tracking=sim.truth_error.summary() if sim.truth_error.frames else None,
+                      tissue=_tissue_summary(sim))

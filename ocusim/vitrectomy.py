@@ -114,13 +114,20 @@ class RecorderStage:
 
 
 def build_loop(vrig: VirtualRig, cameras: VirtualCameras, writer: StreamWriter | None, physics_hz: int,
-               camera_hz: float, image_every: int, tracker: Tracker | None = None) -> tuple[Loop, SimState]:
-    """The vitrectomy loop: rig at ``physics_hz``; cameras, tracking (if given) and recorder at ``camera_hz``."""
+               camera_hz: float, image_every: int, tracker: Tracker | None = None, membrane=None,
+               render=None, display_hz: float = 30.0) -> tuple[Loop, SimState]:
+    """The vitrectomy loop, stages in this order: rig at ``physics_hz``; cameras and tracking (if given) at
+    ``camera_hz``; the membrane stage (if given) at ``physics_hz``; the render stage (if given) at ``display_hz``;
+    the recorder at ``camera_hz``."""
     loop = Loop(physics_hz)
     loop.add(RigStage(vrig), physics_hz)
     loop.add(CameraStage(cameras, image_every), camera_hz)
     if tracker is not None:
         loop.add(TrackingStage(tracker), camera_hz)
+    if membrane is not None:
+        loop.add(membrane, physics_hz)
+    if render is not None:
+        loop.add(render, display_hz)
     if writer is not None:
         loop.add(RecorderStage(writer), camera_hz)
     return loop, SimState()

@@ -1,0 +1,68 @@
+"""Tearing and the topology it leaves: springs that break above their strain, and the triangles that go with them.
+
+A structural spring stretched past its tear strain breaks. A triangle is intact while its three edges are, so a
+broken edge removes the (one or two) triangles on either side, and the renderer, which draws intact triangles only,
+shows the tear as a gap a triangle wide. An edge left with no intact triangle, and a bending spring that lost either
+of the two triangles it spans, break too: what no triangle holds carries nothing. This is element deletion rather
+than node splitting; it keeps the node arrays (and the renderer's buffers) fixed in size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from biomech import kernels_membrane as K
+from biomech.membrane import record
+from biomech.model import Model, State
+
+
+class Tearing:
+    """Applies tearing to a state in place, and keeps which triangles are intact.
+
+    Attributes:
+        tri_intact: (M,) int on the device, 1 for triangles still whole (after the last :meth:`apply`).
+        torn: (1,) int on the device, springs broken by strain so far.
+    """
+
+    def __init__(self, model: Model):
+        self.model = model
+        self.tri_intact = wp.ones(model.tri_count, dtype=int, device=model.device)
+        self.torn = wp.zeros(1, dtype=int, device=model.device)
+        self._cmds: dict[int, list] = {}
+        self._torn_host = self.torn.numpy() if model.device.is_cpu else None  # a view on the CPU
+        self._seen: dict[int, int] = {}
+
+    def apply(self, state: State) -> None:
+        """Break the springs of ``state`` stretched past their tear strain, then update triangles and orphans."""
+        cmds = self._cmds.get(id(state))
+        if cmds is None:
+            m, d = self.model, self.model.device
+            cmds = self._cmds[id(state)] = [
+                record(K.tear_by_strain, m.spring_count,
+                       [state.particle_q, m.spring_indices, m.spring_rest, m.spring_tear_strain, m.spring_kind],
+                       [state.spring_intact, self.torn], d),
+                record(K.triangles_intact, m.tri_count, [m.tri_edges, state.spring_intact], [self.tri_intact], d),
+                record(K.springs_orphaned, m.spring_count, [m.spring_tris, m.spring_kind, self.tri_intact],
+                       [state.spring_intact], d),
+            ]
+        cmds[0].launch()
+        if self.model.tri_count == 0:
+            return
+        if self._torn_host is not None and not self.model.device.is_capturing:
+            # On the CPU the counter is read for free: update the topology only when something tore.
+            now = int(self._torn_host[0])
+            if now == self._seen.get(id(state), 0):
+                return
+            self._seen[id(state)] = now
+        for cmd in cmds[1:]:
+            cmd.launch()
+
+    def torn_count(self) -> int:
+        """Springs broken by strain so far (reads the device)."""
+        return int(self.torn.numpy()[0])
+
+    def intact_triangles(self) -> np.ndarray:
+        """(M', 3) int32 node indices of the triangles still whole."""
+        keep = self.tri_intact.numpy().astype(bool)
+        return self.model.tri_indices_np[keep].astype(np.int32)

@@ -1,0 +1,159 @@
+"""``ocusim bench render``: ms per stereo frame and stereo frames/s, with and without the lamp's shadows, at
+640x480, 800x600 and 1280x1024 per eye, and where the time goes.
+
+The scene is the peel maneuver at 2 s (forceps near the macula, light pipe, membrane). Each case renders a few
+warm-up frames, then times frames and reports the median wall time (the CPU is shared; the median is robust to
+the odd slow frame). The breakdown at 800x600 with shadows times pyrender's stock ``OffscreenRenderer`` on the same
+scene (two views a stereo frame, as a naive scene does) and then our renderer with one optimisation taken back at a
+time, so each one's share is visible.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+SIZES = ((640, 480), (800, 600), (1280, 1024))
+SEED_RENDER = "12 Hz stereo, 25 Hz mono with shadows (001_..., Pentium 400 with hardware OpenGL)"
+
+
+def _r(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
+       seed: str | None = None) -> dict:
+    out = {"case": case, "metric": metric, "value": float(value), "unit": unit, "target": target, "better": better}
+    if seed:
+        out["seed"] = seed
+    return out
+
+
+def _peel_scene(width: int, height: int):
+    from mechanical.maneuvers import load_maneuver
+    from mechanical.rig import default_rig
+    from mechanical.twin import VirtualRig
+    from render.microscope import Microscope, MicroscopeSettings
+    from render.scene import EyeScene
+    from render.tissue import membrane_disc
+
+    rig = default_rig()
+    vr = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=0))
+    for _ in range(2000):
+        st = vr.step(1e-3)
+    sc = EyeScene(rig, Microscope(MicroscopeSettings(width, height), rig.eye_radius_mm, rig.eye_center_mm))
+    sc.set_eye(st.T_rig_eye[:3, :3])
+    for trocar in ("light", "tool"):
+        ip = st.instruments[trocar]
+        sc.set_instrument(ip.name, ip.tip_mm, ip.axis)
+    sc.set_jaw(st.instruments["tool"].jaw_opening)
+    return sc, membrane_disc(rig.eye_radius_mm)
+
+
+def _time(fn: Callable[[], object], frames: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1000.0 * statistics.median(ts)
+
+
+def bench(quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
+    """The render benchmark's results (DESIGN.md, Benchmark output)."""
+    from render.renderer import ensure_offscreen_platform
+
+    ensure_offscreen_platform()
+    from render.stereo import RenderSettings, StereoRenderer
+
+    gpu = device == "cuda"
+    sizes = SIZES[:1] if quick and not gpu else SIZES
+    frames = 5 if quick else 20
+    results = []
+    for w, h in sizes:
+        sc, membrane = _peel_scene(w, h)
+        with StereoRenderer(sc, RenderSettings(shadows=True, msaa_samples=4 if gpu else 0)) as r:
+            r.set_membrane(membrane)
+            log(f"render {w}x{h} on {r.gl.gl_renderer_name()}")
+            for shadows in (True, False):
+                r.settings = RenderSettings(shadows=shadows, msaa_samples=r.settings.msaa_samples)
+                ms = _time(r.render, frames)
+                label = f"{w}x{h} per eye, {'shadows' if shadows else 'no shadows'}"
+                target = None
+                if shadows and (w, h) == (640, 480) and not gpu:
+                    target = 15.0
+                if shadows and (w, h) == (1280, 1024) and gpu:
+                    target = 120.0
+                results.append(_r(label, "ms_per_stereo_frame", ms, "ms",
+                                  None if target is None else 1000.0 / target, "lower"))
+                results.append(_r(label, "stereo_frames_per_s", 1000.0 / ms, "1/s", target, "higher",
+                                  SEED_RENDER if shadows else None))
+                log(f"  {label}: {ms:.1f} ms, {1000.0 / ms:.1f} stereo frames/s")
+    results += _breakdown(800, 600, 3 if quick else 10, log)
+    return results
+
+
+def _breakdown(w: int, h: int, frames: int, log: Callable[[str], None]) -> list[dict]:
+    """Where the time goes at ``w`` x ``h`` with shadows: stock pyrender, ours, and ours less one change each."""
+    import pyrender
+
+    from render.stereo import RenderSettings, StereoRenderer
+
+    out = []
+    sc, membrane = _peel_scene(w, h)
+    stock = pyrender.OffscreenRenderer(w, h)
+    try:
+        def naive():
+            for eye in ("left", "right"):
+                sc.use_camera(eye)
+                stock.render(sc.scene, pyrender.RenderFlags.SHADOWS_SPOT)
+
+        ms = _time(naive, max(2, frames // 3), warmup=1)
+        out.append(_r(f"breakdown {w}x{h}: stock pyrender OffscreenRenderer", "ms_per_stereo_frame", ms, "ms", None,
+                      "lower"))
+        log(f"  stock pyrender: {ms:.1f} ms")
+    finally:
+        stock.delete()
+
+    sc, membrane = _peel_scene(w, h)
+    with StereoRenderer(sc, RenderSettings(shadows=True)) as r:
+        r.set_membrane(membrane)
+        fr = r.gl.renderer
+
+        def per_eye_shadow():
+            r.render_eye("left", True)
+            r.render_eye("right", True)
+
+        variants: list[tuple[str, Callable[[], None], Callable[[], object], Callable[[], None]]] = [
+            ("ours", lambda: None, r.render, lambda: None),
+            ("ours, 4x MSAA", lambda: setattr(fr, "msaa_samples", 4), r.render,
+             lambda: setattr(fr, "msaa_samples", 0)),
+            ("ours, shadow pass per eye", lambda: None, per_eye_shadow, lambda: None),
+            ("ours, every mesh casts", lambda: setattr(fr, "shadow_casters", None), r.render,
+             lambda: setattr(fr, "shadow_casters", sc.casters)),
+            ("ours, RGB readback", lambda: setattr(fr, "readback_rgba", False), r.render,
+             lambda: setattr(fr, "readback_rgba", True)),
+            ("ours, depth readback", lambda: setattr(fr, "read_depth", True), r.render,
+             lambda: setattr(fr, "read_depth", False)),
+            ("ours, pyrender's draw order", lambda: setattr(fr, "draw_order", None), r.render,
+             lambda: setattr(fr, "draw_order", {"eye/body": 1, "eye/retina": 2})),
+            ("ours, pyrender's shaders", lambda: _stock_shaders(fr, True), r.render,
+             lambda: _stock_shaders(fr, False)),
+            ("ours, no shadows", lambda: setattr(r, "settings", RenderSettings(shadows=False)), r.render,
+             lambda: setattr(r, "settings", RenderSettings(shadows=True))),
+        ]
+        for name, setup, fn, teardown in variants:
+            setup()
+            fr._main_fb_dims = (None, None)  # rebuild the framebuffer for the sample count
+            try:
+                ms = _time(fn, frames)
+            finally:
+                teardown()
+                fr._main_fb_dims = (None, None)
+            out.append(_r(f"breakdown {w}x{h}: {name}", "ms_per_stereo_frame", ms, "ms", None, "lower"))
+            log(f"  {name}: {ms:.1f} ms")
+    return out
+
+
+def _stock_shaders(renderer, stock: bool) -> None:
+    renderer._program_cache.own = not stock
+    renderer._program_cache.clear()
