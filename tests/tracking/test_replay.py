@@ -106,21 +106,7 @@ def test_truncated_stream_replays_every_good_frame(tmp_path):
 
 
 def test_stream_without_models_asks_for_rig(tmp_path, rig):
-    from mcap.writer import Writer
-
-    from tracking.stream import scan_stream
-
-    bare = tmp_path / "bare.mcap"
-    with open(bare, "wb") as f:
-        w = Writer(f)
-        w.start()
-        chans = {}
-        for topic, _, msg in scan_stream(DATA / "peel_short.mcap"):
-            if topic not in chans:
-                sid = w.register_schema(topic, "jsonschema", b"{}")
-                chans[topic] = w.register_channel(topic, "json", sid)
-            w.add_message(chans[topic], int(msg["t"] * 1e9), json.dumps(msg).encode(), int(msg["t"] * 1e9))
-        w.finish()
+    bare = _rewrite(tmp_path / "bare.mcap", attachments=False)
     with pytest.raises(StreamError, match="no rig.toml or camera models attached; pass --rig"):
         replay(bare, None)
     rig.save(tmp_path / "rig")
@@ -140,29 +126,41 @@ def test_corrupt_bytes_in_the_middle(tmp_path):
     assert 0 < result.frames < 100
 
 
-def test_nan_and_out_of_image_centroids_are_rejected_with_a_count(tmp_path):
-    """JSON streams from other tools may carry NaN tokens; they are refused and counted, the frame still tracked."""
+def _rewrite(dst: Path, attachments: bool = True, edit_attachment=None, edit_message=None, limit=None) -> Path:
+    """Copy peel_short.mcap to ``dst`` message by message, optionally without attachments or with edits."""
     from mcap.writer import Writer
 
     from tracking.stream import ScanResult, scan_stream
 
     src = ScanResult()
-    msgs = list(scan_stream(DATA / "peel_short.mcap", src))
-    bad = tmp_path / "nan.mcap"
-    with open(bad, "wb") as f:
+    msgs = list(scan_stream(DATA / "peel_short.mcap", src))[:limit]
+    with open(dst, "wb") as f:
         w = Writer(f)
         w.start(profile="ocusim")
-        for name, data in src.attachments.items():
-            w.add_attachment(0, 0, name, "text/plain", data)
+        if attachments:
+            for name, data in src.attachments.items():
+                w.add_attachment(0, 0, name, "text/plain", edit_attachment(name, data) if edit_attachment else data)
         chans = {}
         for topic, _, msg in msgs:
             if topic not in chans:
                 chans[topic] = w.register_channel(topic, "json", w.register_schema(topic, "jsonschema", b"{}"))
             text = json.dumps(msg)
-            if topic == "/cameras/1/spots" and msg["frame"] in (10, 11):
-                text = text.replace('"spots": [', '"spots": [[NaN, 3.0, 10.0, 4.0], [1e9, 3.0, 10.0, 4.0], ', 1)
+            if edit_message is not None:
+                text = edit_message(topic, msg, text)
             w.add_message(chans[topic], int(msg["t"] * 1e9), text.encode(), int(msg["t"] * 1e9))
         w.finish()
+    return dst
+
+
+def test_nan_and_out_of_image_centroids_are_rejected_with_a_count(tmp_path):
+    """JSON streams from other tools may carry NaN tokens; they are refused and counted, the frame still tracked."""
+
+    def poison(topic, msg, text):
+        if topic == "/cameras/1/spots" and msg["frame"] in (10, 11):
+            return text.replace('"spots": [', '"spots": [[NaN, 3.0, 10.0, 4.0], [1e9, 3.0, 10.0, 4.0], ', 1)
+        return text
+
+    bad = _rewrite(tmp_path / "nan.mcap", edit_message=poison)
     p = subprocess.run([*OCUSIM, "replay", str(bad), "--json", "--quiet"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     summary = json.loads(p.stdout)
@@ -171,25 +169,9 @@ def test_nan_and_out_of_image_centroids_are_rejected_with_a_count(tmp_path):
 
 
 def test_corrupt_camera_model_attachment(tmp_path):
-    from mcap.writer import Writer
-
-    from tracking.stream import ScanResult, scan_stream
-
-    src = ScanResult()
-    msgs = list(scan_stream(DATA / "peel_short.mcap", src))
-    bad = tmp_path / "badmodel.mcap"
-    with open(bad, "wb") as f:
-        w = Writer(f)
-        w.start(profile="ocusim")
-        for name, data in src.attachments.items():
-            w.add_attachment(0, 0, name, "text/plain", b"{ 'lensmodel': 'LENS" if name == "cameras/1.cameramodel"
-                             else data)
-        chans = {}
-        for topic, _, msg in msgs[:20]:
-            if topic not in chans:
-                chans[topic] = w.register_channel(topic, "json", w.register_schema(topic, "jsonschema", b"{}"))
-            w.add_message(chans[topic], int(msg["t"] * 1e9), json.dumps(msg).encode(), int(msg["t"] * 1e9))
-        w.finish()
+    bad = _rewrite(tmp_path / "badmodel.mcap", limit=20,
+                   edit_attachment=lambda name, data: b"{ 'lensmodel': 'LENS" if name == "cameras/1.cameramodel"
+                   else data)
     p = subprocess.run([*OCUSIM, "replay", str(bad)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 1
     assert "cameras/1.cameramodel" in p.stderr and "not a valid mrcal camera model" in p.stderr
