@@ -1,0 +1,291 @@
+"""Image tests of the stereo microscope view (offscreen EGL; Mesa llvmpipe on a CPU).
+
+References are independent of the renderer: shadow positions from ray-sphere intersection of rays from the lamp
+through the instrument's shaft, disparity from the closed form of a toed-in pair, tip positions measured in a
+segmentation image by area (sub-pixel), and the reference PNGs committed under ``reference/``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from render.renderer import ensure_offscreen_platform
+
+ensure_offscreen_platform()
+
+from mechanical.maneuvers import retina_point  # noqa: E402
+from render.microscope import Microscope, MicroscopeSettings  # noqa: E402
+from render.scene import LAMP_OUTER_RAD, EyeScene  # noqa: E402
+from render.sinks import read_png, write_png  # noqa: E402
+from render.stereo import RenderSettings, StereoRenderer  # noqa: E402
+from render.tissue import membrane_disc  # noqa: E402
+
+REFERENCE = Path(__file__).with_name("reference")
+UPDATE = os.environ.get("OCUSIM_UPDATE_REFERENCE") == "1"
+# Reference images: mean absolute difference (levels of 255) and the share of pixels off by more than 40 levels.
+REF_MEAN_TOL = 2.0
+REF_OUTLIER_TOL = 0.005
+
+
+@pytest.fixture(scope="module")
+def stereo(rig):
+    scene = EyeScene(rig, Microscope(MicroscopeSettings(640, 480), rig.eye_radius_mm, rig.eye_center_mm),
+                     texture_px=1024)
+    with StereoRenderer(scene, RenderSettings(shadows=True)) as r:
+        yield r
+
+
+def _reset(r: StereoRenderer) -> None:
+    sc = r.scene
+    sc.set_eye(np.eye(3))
+    for name in list(sc.posed):
+        sc.hide(name)
+    sc.set_tool("forceps")
+    sc.set_jaw(0.0)
+    r.set_membrane(None)
+    r.settings = RenderSettings(shadows=True)
+
+
+def _pose_through_trocar(r: StereoRenderer, trocar: str, instrument: str, tip: np.ndarray) -> np.ndarray:
+    p = r.scene.rig.trocars[trocar]
+    axis = (tip - p) / np.linalg.norm(tip - p)
+    r.scene.set_instrument(instrument, tip, axis)
+    return axis
+
+
+def _ray_sphere(origin: np.ndarray, direction: np.ndarray, radius: float) -> np.ndarray:
+    """First intersection beyond ``origin`` (inside the sphere) of rays with the sphere at the origin."""
+    d = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    b = d @ origin
+    c = origin @ origin - radius**2
+    t = -b + np.sqrt(b * b - c)
+    return origin + t[:, None] * d
+
+
+def _shadow_pixels(r: StereoRenderer, lamp: np.ndarray, tip: np.ndarray, axis: np.ndarray, eye: str) -> np.ndarray:
+    """Pixels (K, 2) where the shaft's shadow must fall, from 0.5 to 3 mm behind the tip, inside the lamp's
+    cone and not under an instrument."""
+    shaft = tip[None] - np.linspace(0.5, 3.0, 26)[:, None] * axis[None]
+    on_retina = _ray_sphere(lamp, shaft - lamp, r.scene.rig.eye_radius_mm - 0.01)
+    lamp_axis = (lamp - r.scene.rig.trocars["light"]) / np.linalg.norm(lamp - r.scene.rig.trocars["light"])
+    ray = (on_retina - lamp) / np.linalg.norm(on_retina - lamp, axis=1, keepdims=True)
+    on_retina = on_retina[ray @ lamp_axis > math.cos(LAMP_OUTER_RAD)]
+    cam = r.scene.microscope.left if eye == "left" else r.scene.microscope.right
+    q = cam.project(on_retina)
+    mask = _instrument_mask(r, eye)
+    keep = []
+    for u, v in q:
+        iu, iv = int(round(u)), int(round(v))
+        if 3 <= iu < cam.width - 3 and 3 <= iv < cam.height - 3 and not mask[iv - 3:iv + 4, iu - 3:iu + 4].any():
+            keep.append((iu, iv))
+    return np.array(keep)
+
+
+def _instrument_mask(r: StereoRenderer, eye: str) -> np.ndarray:
+    nodes = {n: (255, 255, 255) for n in r.scene.nodes if n.split("/")[0] in r.scene.kind_of
+             and r.scene.nodes[n].mesh is not None and r.scene.nodes[n].mesh.is_visible}
+    return r.segmentation(eye, nodes)[..., 0] > 0
+
+
+def _luma(img: np.ndarray, px: np.ndarray) -> np.ndarray:
+    return img[px[:, 1], px[:, 0]].astype(float).mean(axis=1)
+
+
+def test_shadow_present_absent_and_moving(stereo, rig):
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    tip = retina_point(R, 3.0, 0.0, 1.2)
+    axis = _pose_through_trocar(r, "tool", "forceps", tip)
+    lamps = [retina_point(R, 18.0, 100.0, 5.0), retina_point(R, 14.0, 180.0, 5.0)]
+    images = {}
+    for k, lamp in enumerate(lamps):
+        _pose_through_trocar(r, "light", "light_pipe", lamp)
+        for shadows in (True, False):
+            r.settings = RenderSettings(shadows=shadows)
+            images[k, shadows] = r.render_eye("left")
+        px = _shadow_pixels(r, lamp, tip, axis, "left")
+        px = px[_luma(images[k, False], px) > 50.0]  # well lit without shadows
+        assert len(px) >= 8, "too few shadow pixels in view to test"
+        images[k, "px"] = px
+    for k in range(2):
+        px = images[k, "px"]
+        on, off = _luma(images[k, True], px), _luma(images[k, False], px)
+        # Present with shadows on: the predicted shadow is much darker than the same pixels unshadowed.
+        assert np.median(on / off) < 0.5, f"lamp {k}: no shadow where predicted ({np.median(on / off):.2f})"
+        # Absent with shadows off: those pixels are as bright as their neighbours 12 px across.
+        side = np.clip(px + [0, 12], 0, [639, 479])
+        assert np.median(off / _luma(images[k, False], side)) > 0.75
+    # Moves with the light pipe: where lamp 0 put it, lamp 1 leaves the retina lit, and the other way round.
+    for k, other in ((0, 1), (1, 0)):
+        px = images[k, "px"]
+        away = np.array([p for p in px if np.min(np.abs(images[other, "px"] - p).sum(axis=1)) > 10])
+        assert len(away) >= 5
+        ratio = _luma(images[other, True], away) / _luma(images[other, False], away)
+        assert np.median(ratio) > 0.85, f"lamp {other}: still dark where lamp {k}'s shadow was"
+    if UPDATE or not (REFERENCE / "shadow_left.png").exists():
+        write_png(REFERENCE / "shadow_left.png", images[0, True][::2, ::2])
+    _compare_reference(images[0, True][::2, ::2], "shadow_left.png")
+
+
+def _stripe_center_u(mask: np.ndarray, rows: np.ndarray) -> float:
+    us = []
+    for v in rows:
+        cols = np.flatnonzero(mask[v])
+        assert len(cols) > 2, f"row {v}: the shaft is not in view"
+        us.append((cols[0] + cols[-1]) / 2.0)
+    return float(np.mean(us))
+
+
+@pytest.mark.parametrize("below_mm", [-8.0, -4.0, 0.0])
+def test_disparity_of_a_point_at_known_depth(stereo, below_mm):
+    """A vertical shaft crossing the microscope's axis at ``below_mm`` below the convergence point."""
+    r = stereo
+    _reset(r)
+    ms = r.scene.microscope
+    z = ms.settings.height_mm - ms.convergence_mm - below_mm
+    distance = ms.settings.height_mm - z
+    r.scene.set_tool("vitrector")
+    r.scene.set_instrument("vitrector", np.array([0.0, 2.0, z]), np.array([0.0, 1.0, 0.0]))
+    rows = np.arange(int(ms.left.cy) - 3, int(ms.left.cy) + 5)
+    u = {eye: _stripe_center_u(_instrument_mask(r, eye), rows) for eye in ("left", "right")}
+    expected = ms.expected_disparity_px(distance)
+    assert abs((u["left"] - u["right"]) - expected) < 0.5, (u, expected)
+    if below_mm == 0.0:
+        assert abs(expected) < 1e-9
+    else:
+        assert np.sign(expected) == -np.sign(below_mm) and abs(expected) > 5.0
+
+
+def _tip_from_mask(mask: np.ndarray) -> np.ndarray:
+    """The end of a shaft that runs from the image's left towards its tip, measured by area (sub-pixel)."""
+    vs, us = np.nonzero(mask)
+    end = us.max()
+    # Column-wise centre and width over the last 40 px before the end.
+    cols = np.arange(end - 40, end - 4)
+    width = np.array([np.count_nonzero(mask[:, c]) for c in cols], float)
+    centre = np.array([vs[us == c].mean() for c in cols])
+    s0 = end - 4
+    area = np.count_nonzero(mask[:, s0:])
+    w_end = np.polyval(np.polyfit(cols, width, 1), s0)
+    u_tip = s0 - 0.5 + area / w_end
+    v_tip = np.polyval(np.polyfit(cols, centre, 1), u_tip)
+    return np.array([u_tip, v_tip])
+
+
+@pytest.mark.parametrize("where", [(0.0, 0.0, -9.0), (1.5, -1.0, -8.0), (-1.0, 1.2, -10.0)])
+def test_tip_position_matches_projection(stereo, where):
+    """The vitrector side-on to each camera; its rendered tip within 1 px of the camera's projection."""
+    r = stereo
+    _reset(r)
+    r.scene.set_tool("vitrector")
+    tip = np.array(where)
+    for cam in r.scene.microscope.cameras:
+        ray = tip - cam.T_rig_cam[:3, 3]
+        y_cam = cam.T_rig_cam[:3, 1]
+        axis = np.cross(y_cam, ray)
+        axis /= np.linalg.norm(axis)  # perpendicular to the ray and along the image's +u
+        r.scene.set_instrument("vitrector", tip, axis)
+        q_render = _tip_from_mask(_instrument_mask(r, cam.name))
+        q = cam.project(tip)
+        assert np.linalg.norm(q_render - q) < 1.0, (cam.name, q_render, q)
+
+
+def test_torn_membrane_renders_with_hole(stereo, rig):
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    _pose_through_trocar(r, "light", "light_pipe", retina_point(R, 20.0, 160.0, 5.0))
+    none = r.render_eye("left")
+    intact = membrane_disc(R, center_polar_deg=4.0, extent_mm=2.5)
+    c = intact["vertices"][0]
+    torn = membrane_disc(R, center_polar_deg=4.0, extent_mm=2.5, hole=(float(c[0]), float(c[1]), 0.9))
+    r.set_membrane(intact)
+    node = r.scene.membrane_node
+    n_nodes = len(r.scene.scene.mesh_nodes)
+    img_intact = r.render_eye("left")
+    r.set_membrane(torn)
+    assert r.scene.membrane_node is node and len(r.scene.scene.mesh_nodes) == n_nodes  # refilled, not rebuilt
+    assert r.scene.membrane.n_triangles < len(intact["triangles"])
+    img_torn = r.render_eye("left")
+    cam = r.scene.microscope.left
+    uc, vc = cam.project(c)
+    px_per_mm = cam.fx / cam.depth_mm(c)
+    yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+    rr = np.hypot(xx - uc, yy - vc) / px_per_mm
+    hole = rr < 0.5
+    ring = (rr > 1.5) & (rr < 2.2)
+
+    def diff(a, b, m):
+        return float(np.abs(a.astype(float) - b.astype(float))[m].mean())
+
+    assert diff(img_intact, none, hole) > 8.0  # the membrane is visible
+    assert diff(img_torn, none, hole) < 2.0  # through the hole one sees the bare retina
+    assert diff(img_torn, img_intact, ring) < 2.0  # the rest of the membrane is still there
+    if UPDATE or not (REFERENCE / "membrane_torn_left.png").exists():
+        write_png(REFERENCE / "membrane_torn_left.png", img_torn[::2, ::2])
+    _compare_reference(img_torn[::2, ::2], "membrane_torn_left.png")
+
+
+def test_forceps_jaws_open(stereo, rig):
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    _pose_through_trocar(r, "tool", "forceps", retina_point(R, 3.0, 0.0, 1.5))
+    closed = _instrument_mask(r, "left").sum()
+    r.scene.set_jaw(1.0)
+    opened = _instrument_mask(r, "left").sum()
+    assert opened > closed + 20
+
+
+def test_peel_view_matches_reference(stereo, rig):
+    """The peel maneuver at 2 s, both eyes: the committed reference pair within its tolerance."""
+    from mechanical.maneuvers import load_maneuver
+    from mechanical.twin import VirtualRig
+
+    r = stereo
+    _reset(r)
+    vr = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=0))
+    for _ in range(2000):
+        st = vr.step(1e-3)
+    r.scene.set_eye(st.T_rig_eye[:3, :3])
+    for trocar in ("light", "tool"):
+        ip = st.instruments[trocar]
+        r.scene.set_instrument(ip.name, ip.tip_mm, ip.axis)
+    r.scene.set_jaw(st.instruments["tool"].jaw_opening)
+    r.set_membrane(membrane_disc(rig.eye_radius_mm))
+    views = r.render()
+    for eye in ("left", "right"):
+        img = views[eye][::2, ::2]
+        name = f"peel_{eye}.png"
+        if UPDATE or not (REFERENCE / name).exists():
+            write_png(REFERENCE / name, img)
+        _compare_reference(img, name)
+
+
+def _compare_reference(img: np.ndarray, name: str) -> None:
+    ref = read_png(REFERENCE / name)
+    assert ref.shape == img.shape, name
+    d = np.abs(ref.astype(int) - img.astype(int)).max(axis=2)
+    assert d.mean() <= REF_MEAN_TOL, f"{name}: mean difference {d.mean():.2f} > {REF_MEAN_TOL}"
+    assert (d > 40).mean() <= REF_OUTLIER_TOL, f"{name}: {(d > 40).mean():.4f} of pixels off by > 40"
+
+
+def test_microscope_geometry():
+    ms = Microscope(MicroscopeSettings(640, 480, baseline_mm=4.0, height_mm=36.0))
+    # Both optical axes pass through the convergence point, which projects to the principal point.
+    p = np.array([0.0, 0.0, 36.0 - ms.convergence_mm])
+    for cam in ms.cameras:
+        assert np.allclose(cam.project(p), [cam.cx, cam.cy], atol=1e-9)
+    assert math.isclose(np.linalg.norm(ms.left.T_rig_cam[:3, 3] - ms.right.T_rig_cam[:3, 3]), 4.0)
+    # The image's +u is the rig's +x, +v the rig's -y.
+    q0 = ms.left.project(np.array([0.0, 0.0, -12.0]))
+    assert ms.left.project(np.array([1.0, 0.0, -12.0]))[0] > q0[0]
+    assert ms.left.project(np.array([0.0, 1.0, -12.0]))[1] < q0[1]
+    zoomed = ms.with_settings(zoom=2.0)
+    assert math.isclose(zoomed.left.fx, 2.0 * ms.left.fx)
