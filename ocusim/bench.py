@@ -57,6 +57,10 @@ def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str]
         from ocusim.bench_membrane import bench
 
         results = bench(quick, device, log)
+    elif name == "render":
+        from ocusim.bench_render import bench
+
+        results = bench(quick, device, log)
     else:
         raise ValueError(f"unknown benchmark {name!r}")
     return {"benchmark": name, "machine": machine(), "device": device, "results": results}

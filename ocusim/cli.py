@@ -44,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
     demo.add_argument("--config", type=Path, help="configuration TOML ([loop], [demo], [sensor], rig)")
     demo.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
+    demo.add_argument("--no-render", action="store_true", help="skip the microscope view (no video, no PNGs)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -87,7 +88,7 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks, printing JSON",
                            description="Run a benchmark: a readable table on stderr, one JSON object as the last "
                                        "line of stdout (DESIGN.md, Benchmark output).")
-    bench.add_argument("name", choices=["tracking", "membrane"], help="what to measure")
+    bench.add_argument("name", choices=["tracking", "membrane", "render"], help="what to measure")
     bench.add_argument("--quick", action="store_true", help="the smallest sizes (under a minute)")
     bench.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device for the batch paths")
 
@@ -174,6 +175,8 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         "tracking": result.tracking,
         "tissue": result.tissue,
         "poses": str(args.out / "poses.jsonl"),
+        "video": None if result.video is None else str(result.video),
+        "snapshots": [str(p) for p in result.snapshots or []],
     }
     if args.json:
         print(json.dumps(summary))
@@ -201,6 +204,8 @@ def _run_config(args: argparse.Namespace):
         overrides["rig"] = str(args.rig)
     if getattr(args, "device", None) is not None:
         overrides["device"] = args.device
+    if getattr(args, "no_render", False):
+        overrides["render"] = {"enabled": False}
     config = apply(config, overrides, "command line")
     if not config.demo.duration_s > 0:
         raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
@@ -374,6 +379,8 @@ def _print_demo(console, s: dict) -> None:
     if s.get("tracking"):
         _print_truth(console, s["tracking"])
         console.print(f"tracked poses -> {s['poses']}")
+    if s.get("video") or s.get("snapshots"):
+        console.print(f"microscope view -> {s['video'] or '(no video)'}; snapshots: {', '.join(s['snapshots'])}")
     if s.get("tissue"):
         t = s["tissue"]
         console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "

@@ -37,6 +37,22 @@ class DemoConfig:
 
 
 @dataclass(frozen=True)
+class RenderConfig:
+    """The microscope view in the demo: pixels per eye, the display rate, shadows, and what is written.
+
+    ``snapshots_at_s``: simulated times (s) of the PNG snapshots; ``video``: a side-by-side stereo video.
+    """
+
+    enabled: bool = True
+    width: int = 640
+    height: int = 480
+    display_hz: float = 30.0
+    shadows: bool = True
+    video: bool = True
+    snapshots_at_s: list = field(default_factory=lambda: [1.0, 2.5, 4.0])
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; ``rig`` is a ``rig.toml`` path, or empty for the built-in rig.
 
@@ -47,12 +63,13 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
     sensor: SensorSpec = field(default_factory=SensorSpec)
+    render: RenderConfig = field(default_factory=RenderConfig)
     membrane: dict = field(default_factory=dict)
     rig: str = ""
     device: str = "cpu"
 
 
-_SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec}
+_SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec, "render": RenderConfig}
 
 
 def _coerce(source: str, section: str, key: str, value: Any, default: Any) -> Any:

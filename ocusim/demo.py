@@ -32,6 +32,8 @@ class DemoResult:
     interrupted: bool = False
     tracking: dict | None = None
     tissue: dict | None = None
+    video: Path | None = None
+    snapshots: list[Path] | None = None
 
 
 def load_rig_for(config: Config) -> Rig:
@@ -72,8 +74,9 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
         tracker = Tracker(rig) if track else None
         stage = _membrane_stage(rig, config) if track and membrane else None
+        view = _render_stage(rig, config, out_dir) if track and config.render.enabled else None
         loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every,
-                               tracker, membrane=stage)
+                               tracker, membrane=stage, render=view, display_hz=config.render.display_hz)
 
         def on_tick(k: int) -> None:
             if progress is not None and (k + 1) % every == 0:
@@ -83,11 +86,18 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
             loop.run(ticks, sim, on_tick)
         except KeyboardInterrupt:
             interrupted = True
+        finally:
+            if view is not None:
+                view.close()
     if track:
         with open(out_dir / "poses.jsonl", "w") as f:
             for tracked in sim.tracked_frames:
                 f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
-    return _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
+    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
+    if view is not None:
+        result.video = view.video.path if view.video is not None else None
+        result.snapshots = list(view.snapshots)
+    return result
 
 
 def _membrane_stage(rig: Rig, config: Config):
@@ -97,6 +107,14 @@ def _membrane_stage(rig: Rig, config: Config):
     from ocusim.membrane_stage import MembraneStage
 
     return MembraneStage(rig, config.membrane, device=config.device)
+
+
+def _render_stage(rig: Rig, config: Config, out_dir: Path):
+    from ocusim.render_stage import RenderStage
+
+    r = config.render
+    return RenderStage(rig, out_dir, width=r.width, height=r.height, shadows=r.shadows, video=r.video,
+                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz)
 
 
 def _tissue_summary(sim: SimState) -> dict | None:

@@ -40,12 +40,26 @@ def test_help_is_instant_and_imports_nothing_heavy(args):
 
 
 def test_demo_stream_info_and_summary(tmp_path):
-    p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet"])
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[render]\nsnapshots_at_s = [0.2]\nwidth = 320\nheight = 240\n")
+    p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet",
+             "--config", str(cfg)])
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["frames"] == 100
-    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "recorder"]
+    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "membrane", "render", "recorder"]
     assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "tracking": 100,
-                                                                   "recorder": 100}
+                                                                   "membrane": 400, "render": 12, "recorder": 100}
+    # The microscope view: a side-by-side stereo video and PNG snapshots of each eye.
+    import cv2
+
+    video = cv2.VideoCapture(summary["video"])
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    ok, frame = video.read()
+    assert ok and frame.shape == (240, 640, 3)
+    assert sorted(Path(p).name for p in summary["snapshots"]) == ["snapshot_0.20s_left.png", "snapshot_0.20s_right.png"]
+    for snap in summary["snapshots"]:
+        img = cv2.imread(snap)
+        assert img.shape == (240, 320, 3) and img.std() > 10  # a picture, not a blank
     poses = [json.loads(line) for line in (tmp_path / "poses.jsonl").read_text().splitlines()]
     assert len(poses) == 100 and set(poses[0]) >= {"frame", "t", "leds", "views", "eye_rotation", "tools"}
     assert summary["tracking"]["all_tracked_share"] == 1.0
@@ -63,8 +77,8 @@ def test_demo_stream_info_and_summary(tmp_path):
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
         (tmp_path / name).mkdir()
-        run(["demo", "--out", "out", "--duration", "0.3", "--seed", str(seed), "--images-every", "0.1", "--quiet"],
-            cwd=tmp_path / name)
+        run(["demo", "--out", "out", "--duration", "0.3", "--seed", str(seed), "--images-every", "0.1", "--quiet",
+             "--no-render"], cwd=tmp_path / name)
     a, b, c = ((tmp_path / n / "out" / "stream.mcap").read_bytes() for n in "abc")
     assert a == b
     assert a != c
@@ -96,7 +110,8 @@ def test_bad_config_and_maneuver_are_named(tmp_path):
 
 
 def test_ctrl_c_leaves_a_readable_stream(tmp_path):
-    proc = subprocess.Popen([*OCUSIM, "demo", "--out", str(tmp_path), "--duration", "60", "--images-every", "0.5"],
+    proc = subprocess.Popen([*OCUSIM, "demo", "--out", str(tmp_path), "--duration", "60", "--images-every", "0.5",
+                             "--no-render"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ | {"COLUMNS": "120"})
     stream = tmp_path / "stream.mcap"
@@ -120,7 +135,7 @@ def test_ctrl_c_leaves_a_readable_stream(tmp_path):
 
 
 def test_stream_info_on_a_truncated_file(tmp_path):
-    run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--quiet"])
+    run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--quiet", "--no-render"])
     data = (tmp_path / "stream.mcap").read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
