@@ -1,31 +1,31 @@
 """The membrane's two integrators, each bound to one Model: ``solver.step(state_in, state_out, control, dt)``.
 
-``SolverEuler``: semi-implicit (symplectic) Euler, seed equation 1 as it stands. Cheap (three kernels a step) and
-energy-conserving without damping, but only stable while ``dt < 2 / omega_max``: stiffer tissue needs more substeps,
-which is what made the seed's membrane unstable.
+``SolverEuler``: semi-implicit (symplectic) Euler, seed equation 1 as it stands. Cheap and energy-conserving without
+damping, but only stable while ``dt < 2 / omega_max``: stiffer tissue needs more substeps, which is what made the
+seed's membrane unstable.
 
 ``SolverImplicit``: linearised backward Euler (Baraff & Witkin), ``(M + h D + h² K) v1 = M v0 + h f(x0)``, solved
 by conjugate gradients preconditioned with the diagonal, warm-started from the old velocities. Chosen over XPBD and
 VBD because its fixed point is the exact static equilibrium whatever the stiffness or iteration count (XPBD's drifts
 with the ratio of stiffness to substep, which would bias the peel force the scoring reads), because it stays a
 mass-spring model with the seed's constants and drag rather than a model of constraints, and because each CG
-iteration is three data-parallel kernels with no host round trip, so a fixed count replays as a CUDA graph. The
-compressive part of each spring's geometric stiffness is dropped so the matrix stays positive definite; a step then
-damps rather than amplifies for any stiffness and any ``h`` (unconditionally stable), at the price of numerical
-damping of fast modes.
+iteration is data-parallel with no host round trip, so a whole step replays as a graph. The compressive part of each
+spring's geometric stiffness is dropped so the matrix stays positive definite; a step then damps rather than
+amplifies for any stiffness and any ``h`` (unconditionally stable), at the price of numerical damping of fast modes.
 
-Kernel launches are recorded once per (state_in, state_out, control, dt) and replayed (``wp.Launch``): a Python
-``wp.launch`` costs about 25 µs on the CPU, a replay about 5 µs, and the 1,500-node budget is 500 µs per simulated ms.
+How a step is launched depends on the device (see ``kernels_solver``): on the CPU, one launch of one thread runs the
+whole step, CG and its stopping test included; on a GPU, one kernel a phase, one thread an element. The arguments are
+gathered once per (state_in, state_out, control, dt) and the launches recorded (``wp.Launch``) and replayed.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from biomech import kernels_membrane as K
+from biomech import kernels_solver as KS
 from biomech.model import Control, Model, State
 
-# Per-iteration partial sums for the CG dot products: thread i adds to slot i % SLOTS (see kernels_membrane).
+# Per-iteration partial sums for the CG dot products on a GPU: thread i adds to slot i % SLOTS (see kernels_solver).
 GPU_SLOTS = 64
 
 
@@ -41,8 +41,7 @@ def record(kernel, count: int, inputs: list, outputs: list, device) -> wp.Launch
 class _Recorder:
     """Caches recorded launches by key, so that each step replays them instead of packing arguments again."""
 
-    def __init__(self, device):
-        self.device = device
+    def __init__(self):
         self._cache: dict = {}
 
     def get(self, key, make):
@@ -53,8 +52,21 @@ class _Recorder:
             cmds = self._cache[key] = make()
         return cmds
 
-    def launch(self, kernel, count, inputs, outputs):
-        return record(kernel, count, inputs, outputs, self.device)
+
+def step_args(model: Model, si: State, so: State, c: Control, f: wp.array) -> KS.StepArgs:
+    """The arguments of a step from ``si`` into ``so`` under ``c``, forces into ``f``."""
+    a = KS.StepArgs()
+    a.q, a.qd, a.adh_in, a.intact_in = si.particle_q, si.particle_qd, si.adhesion_intact, si.spring_intact
+    a.mass, a.inv_mass, a.damping = model.particle_mass, model.particle_inv_mass, model.particle_damping
+    a.anchor, a.adh_k, a.adh_break = model.particle_q0, model.adhesion_stiffness, model.adhesion_break
+    a.springs, a.k, a.rest = model.spring_indices, model.spring_stiffness, model.spring_rest
+    a.gravity, a.wall_r = model.gravity, float(model.wall_radius_mm)
+    a.port, a.suction, a.suction_r = c.suction_port, c.suction_force, float(c.suction_radius_mm)
+    a.kinematic, a.kinematic_qd = c.kinematic, c.kinematic_qd
+    a.shaft_a, a.shaft_b, a.shaft_r = c.shaft_a, c.shaft_b, c.shaft_radius
+    a.f, a.adh_out, a.intact_out = f, so.adhesion_intact, so.spring_intact
+    a.q_out, a.qd_out = so.particle_q, so.particle_qd
+    return a
 
 
 class SolverEuler:
@@ -69,7 +81,7 @@ class SolverEuler:
     def __init__(self, model: Model):
         self.model = model
         self.particle_f = wp.zeros(model.particle_count, dtype=wp.vec3, device=model.device)
-        self._rec = _Recorder(model.device)
+        self._rec = _Recorder()
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         """Advance ``dt`` seconds from ``state_in`` into ``state_out`` (distinct objects)."""
@@ -78,20 +90,14 @@ class SolverEuler:
             cmd.launch()
 
     def _record(self, si: State, so: State, c: Control, dt: float) -> list:
-        m, r, f = self.model, self._rec, self.particle_f
-        return [
-            r.launch(K.node_forces, m.particle_count,
-                     [si.particle_q, si.particle_qd, m.particle_mass, m.particle_damping, 1, m.particle_q0,
-                      m.adhesion_stiffness, m.adhesion_break, si.adhesion_intact, m.gravity, c.suction_port,
-                      c.suction_force, c.suction_radius_mm], [f, so.adhesion_intact]),
-            r.launch(K.spring_forces, m.spring_count,
-                     [si.particle_q, m.spring_indices, m.spring_stiffness, m.spring_rest, si.spring_intact],
-                     [f, so.spring_intact]),
-            r.launch(K.integrate_euler, m.particle_count,
-                     [si.particle_q, si.particle_qd, f, m.particle_inv_mass, c.kinematic, c.kinematic_qd,
-                      m.wall_radius_mm, c.shaft_a, c.shaft_b, c.shaft_radius, dt],
-                     [so.particle_q, so.particle_qd]),
-        ]
+        m = self.model
+        a = step_args(m, si, so, c, self.particle_f)
+        n, s, d = m.particle_count, m.spring_count, m.device
+        if d.is_cpu:
+            return [wp.launch(KS.euler_step_serial, 1, inputs=[a, dt, n, s], device=d, record_cmd=True)]
+        return [wp.launch(KS.euler_nodes, n, inputs=[a], device=d, record_cmd=True),
+                wp.launch(KS.euler_springs, s, inputs=[a], device=d, record_cmd=True),
+                wp.launch(KS.euler_integrate_nodes, n, inputs=[a, dt], device=d, record_cmd=True)]
 
 
 class SolverImplicit:
@@ -100,13 +106,12 @@ class SolverImplicit:
     Args:
         model: the membrane.
         iterations: CG iterations at most per step.
-        tolerance: stop when ``r·z`` has fallen below ``tolerance²`` times its first value; checked on the CPU only
-            (reading it costs nothing there) and never while a graph is being captured, so a CUDA step, or one
-            replayed from a graph, always runs ``iterations``.
+        tolerance: stop when ``r·z`` has fallen below ``tolerance²`` times its first value (0: always run
+            ``iterations``). The test runs on the device, on the CPU and on a GPU alike, inside graphs too; on a GPU
+            the iterations past it are still launched but return at once.
 
     Attributes:
         particle_f: (N,) vec3 mN, the forces at the start of the last step.
-        last_iterations: CG iterations the last step used.
     """
 
     name = "implicit"
@@ -117,74 +122,51 @@ class SolverImplicit:
         if not tolerance >= 0:
             raise ValueError(f"tolerance = {tolerance}: must be >= 0")
         self.model, self.iterations, self.tolerance = model, int(iterations), float(tolerance)
-        d, n = model.device, model.particle_count
-        self.slots = 1 if d.is_cpu else GPU_SLOTS
-        self.check = d.is_cpu and tolerance > 0
+        d, n, s = model.device, model.particle_count, model.spring_count
+        slots = 1 if d.is_cpu else GPU_SLOTS
         self.particle_f = wp.zeros(n, dtype=wp.vec3, device=d)
-        self._v, self._r, self._z, self._p, self._ap, self._y, self._pc = (
-            wp.zeros(n, dtype=wp.vec3, device=d) for _ in range(7))
-        self._a_node = wp.zeros(n, dtype=float, device=d)
-        self._block = wp.zeros(model.spring_count, dtype=wp.mat33, device=d)
-        self._rz = wp.zeros((self.iterations + 2, self.slots), dtype=float, device=d)
-        self._pap = wp.zeros((self.iterations + 2, self.slots), dtype=float, device=d)
-        self._rz_host = self._rz.numpy() if d.is_cpu else None  # a view on the CPU: no copy
-        self._rec = _Recorder(d)
-        self.last_iterations = 0
+        c = self._cg = KS.CgArrays()
+        c.a_node = wp.zeros(n, dtype=float, device=d)
+        c.precond, c.v, c.y, c.r, c.z, c.p, c.ap = (wp.zeros(n, dtype=wp.vec3, device=d) for _ in range(7))
+        c.kdir = wp.zeros(s, dtype=wp.vec4, device=d)
+        c.rz = wp.zeros((self.iterations + 2, slots), dtype=float, device=d)
+        c.pap = wp.zeros((self.iterations + 2, slots), dtype=float, device=d)
+        c.iters = wp.zeros(1, dtype=int, device=d)
+        self._rec = _Recorder()
+
+    @property
+    def last_iterations(self) -> int:
+        """CG iterations the last step used (reads the device)."""
+        return int(self._cg.iters.numpy()[0])
 
     def step(self, state_in: State, state_out: State, control: Control, dt: float) -> None:
         """Advance ``dt`` seconds from ``state_in`` into ``state_out`` (distinct objects)."""
         key = (id(state_in), id(state_out), id(control), float(dt))
-        head, iters, tail = self._rec.get(key, lambda: self._record(state_in, state_out, control, float(dt)))
-        self._rz.zero_()
-        self._pap.zero_()
-        for cmd in head:
-            cmd.launch()
-        tol2 = self.tolerance**2
-        done = self.iterations
-        check = self.check and not self.model.device.is_capturing
-        for k, cmds in enumerate(iters):
-            for cmd in cmds:
+        for cmd in self._rec.get(key, lambda: self._record(state_in, state_out, control, float(dt))):
+            if cmd is None:
+                self._cg.rz.zero_()
+                self._cg.pap.zero_()
+            else:
                 cmd.launch()
-            if check:
-                rz = self._rz_host
-                if rz[k + 1].sum() <= tol2 * rz[0].sum():
-                    done = k + 1
-                    break
-        self.last_iterations = done
-        for cmd in tail:
-            cmd.launch()
 
-    def _record(self, si: State, so: State, c: Control, h: float):
-        m, r, f = self.model, self._rec, self.particle_f
-        n, s = m.particle_count, m.spring_count
-        head = [
-            r.launch(K.implicit_nodes, n,
-                     [si.particle_q, si.particle_qd, m.particle_mass, m.particle_damping, m.particle_q0,
-                      m.adhesion_stiffness, m.adhesion_break, si.adhesion_intact, m.gravity, c.suction_port,
-                      c.suction_force, c.suction_radius_mm, c.kinematic, c.kinematic_qd, h],
-                     [f, so.adhesion_intact, self._a_node, self._pc, self._v, self._y]),
-            r.launch(K.implicit_springs, s,
-                     [si.particle_q, m.spring_indices, m.spring_stiffness, m.spring_rest, si.spring_intact, self._v,
-                      h * h], [f, self._block, self._pc, self._y, so.spring_intact]),
-            r.launch(K.cg_init, n,
-                     [si.particle_qd, m.particle_mass, f, self._y, self._a_node, self._pc, c.kinematic, h, self.slots],
-                     [self._r, self._z, self._p, self._ap, self._rz, self._pap]),
-        ]
-        iters = []
+    def _record(self, si: State, so: State, c: Control, h: float) -> list:
+        m, cg = self.model, self._cg
+        a = step_args(m, si, so, c, self.particle_f)
+        n, s, d = m.particle_count, m.spring_count, m.device
+        tol2 = self.tolerance**2
+        if d.is_cpu:
+            return [wp.launch(KS.implicit_step_serial, 1, inputs=[a, cg, h, self.iterations, tol2, n, s], device=d,
+                              record_cmd=True)]
+        cmds = [None,  # zero the partial sums
+                wp.launch(KS.implicit_nodes, n, inputs=[a, cg, h], device=d, record_cmd=True),
+                wp.launch(KS.implicit_springs, s, inputs=[a, cg, h * h], device=d, record_cmd=True),
+                wp.launch(KS.cg_init, n, inputs=[a, cg, h], device=d, record_cmd=True)]
         for k in range(self.iterations):
-            iters.append([
-                r.launch(K.cg_springs, s, [m.spring_indices, self._block, self._p, k, self.slots],
-                         [self._ap, self._pap]),
-                r.launch(K.cg_update, n,
-                         [self._p, self._ap, self._pc, c.kinematic, self._rz, self._pap, k, self.slots],
-                         [self._v, self._r, self._z, self._rz]),
-                r.launch(K.cg_direction, n, [self._z, self._a_node, self._rz, k, self.slots],
-                         [self._p, self._ap, self._pap]),
-            ])
-        tail = [r.launch(K.integrate_implicit, n,
-                         [si.particle_q, self._v, c.kinematic, m.wall_radius_mm, c.shaft_a, c.shaft_b,
-                          c.shaft_radius, h], [so.particle_q, so.particle_qd])]
-        return head, iters, tail
+            cmds += [wp.launch(KS.cg_springs, s, inputs=[a, cg, k, tol2], device=d, record_cmd=True),
+                     wp.launch(KS.cg_update, n, inputs=[a, cg, k, tol2], device=d, record_cmd=True),
+                     wp.launch(KS.cg_direction, n, inputs=[cg, k, tol2], device=d, record_cmd=True)]
+        cmds.append(wp.launch(KS.implicit_integrate_nodes, n, inputs=[a, cg, h], device=d, record_cmd=True))
+        return cmds
 
 
 SOLVERS = {"euler": SolverEuler, "implicit": SolverImplicit}

@@ -30,7 +30,11 @@ class SimParams:
         integrator: ``implicit`` (implicit Euler + CG, unconditionally stable) or ``euler`` (semi-implicit Euler).
         substeps: solver steps per :meth:`MembraneSim.step`; 0 for the default (5 for euler, stable to about 1.5x
             the default stiffness in 1 ms steps; 1 for implicit).
-        cg_iterations, cg_tolerance: the implicit solver's CG limits (see ``SolverImplicit``).
+        cg_iterations, cg_tolerance: the implicit solver's CG limits (see ``SolverImplicit``). Two iterations by
+            default: that is what fits the CPU's budget for 1,500 nodes (0.5 ms a simulated ms), and against a
+            converged solve over a 600 ms peel it gave the same tears, one more node detached, positions within
+            6 µm and a peak forceps force 1.4 % high (symplectic Euler with 5 substeps: 2.3 % high, 0.6 mm off).
+            Raise it where accuracy matters more than time (the tests that check forces use 40).
         grasp_radius_mm: nodes this close to the closing jaws are held, mm.
         jaw_closed_below: jaw opening (0 closed .. 1 open) below which the forceps hold.
         suction_force_mn: the vitrector's pull at its port at full suction, mN.
@@ -38,13 +42,13 @@ class SimParams:
         retina_stiffness_mn_per_mm: how hard the retina pushes back on an instrument tip pressed into it, mN/mm.
         tearing: whether springs tear.
         use_graph: replay each step as a captured graph (CUDA graphs; Warp's APIC graphs on the CPU), which removes
-            Python's launch overhead (about 5-20 µs a kernel). The implicit solver on the CPU never uses one: inside a
-            graph it would run its full ``cg_iterations``, where on the CPU it stops at ``cg_tolerance``.
+            Python's launch overhead (about 4-20 µs a kernel). The CG's stopping test runs on the device, so a graph
+            stops at ``cg_tolerance`` as a direct launch does.
     """
 
     integrator: str = "implicit"
     substeps: int = 0
-    cg_iterations: int = 24
+    cg_iterations: int = 2
     cg_tolerance: float = 1e-3
     grasp_radius_mm: float = 0.25
     jaw_closed_below: float = 0.3
@@ -99,8 +103,9 @@ class Instrument:
 
 def _quat_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w: Warp's order) of the smallest rotation taking unit ``a`` to unit ``b``."""
-    c = np.cross(a, b)
-    w = 1.0 + float(np.dot(a, b))
+    # written out: np.cross costs ~10 µs, a tenth of the CPU's budget for a step
+    c = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    w = 1.0 + float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
     if w < 1e-8:  # opposite: half a turn about any axis across a
         axis = np.cross(a, [1.0, 0.0, 0.0])
         if np.linalg.norm(axis) < 1e-6:
@@ -144,25 +149,29 @@ class MembraneSim:
         self._tool = wp.zeros(1, dtype=wp.vec3, device=d)
         self._tool_rot = wp.array([[0.0, 0.0, 0.0, 1.0]], dtype=wp.quat, device=d)
         self._held = wp.zeros(1, dtype=wp.vec3, device=d)
+        self._held_host = self._held.numpy() if self._cpu else None  # a view on the CPU
         self._count = wp.zeros(1, dtype=int, device=d)
         self._holding = False
         self._axis0 = np.array([0.0, 0.0, -1.0])
         self.grasped_count = 0
         self.grasp_force_mn = np.zeros(3)
         self.contact_force_mn: dict[str, float] = {}
+        self._views: dict = {}
         self._cmds: dict = {}
         self._cmd_dt: dict = {}
         self._graphs: dict = {}
         self._final_of: dict = {}
         self._steps_done = 0
-        # On the CPU the implicit solver's tolerance check saves more than a graph would, and it cannot run in one.
-        self._graph_ok = params.use_graph and not (self._cpu and params.integrator == "implicit")
+        self._graph_ok = params.use_graph
 
     # --- instruments ---
 
     def _upload(self, arr: wp.array, values) -> None:
         if self._cpu:
-            arr.numpy()[...] = values  # a view: no copy, no launch
+            view = self._views.get(id(arr))
+            if view is None:
+                view = self._views[id(arr)] = arr.numpy()  # a view: no copy, no launch (kept: making one costs µs)
+            view[...] = values
         else:
             arr.assign(np.asarray(values))
 
@@ -267,7 +276,7 @@ class MembraneSim:
         else:
             self.state, self._spare = self._run(dt)
         self._steps_done += 1
-        held = self._held.numpy()[0] if self._holding else np.zeros(3)
+        held = (self._held_host if self._cpu else self._held.numpy())[0] if self._holding else np.zeros(3)
         self.grasp_force_mn = np.asarray(held, dtype=float)
 
     def _tool_hold_free(self) -> None:

@@ -29,12 +29,15 @@ class Tearing:
         self.model = model
         self.tri_intact = wp.ones(model.tri_count, dtype=int, device=model.device)
         self.torn = wp.zeros(1, dtype=int, device=model.device)
+        self._seen = wp.zeros(1, dtype=int, device=model.device)  # tears the topology has been updated for
         self._cmds: dict[int, list] = {}
-        self._torn_host = self.torn.numpy() if model.device.is_cpu else None  # a view on the CPU
-        self._seen: dict[int, int] = {}
 
     def apply(self, state: State) -> None:
-        """Break the springs of ``state`` stretched past their tear strain, then update triangles and orphans."""
+        """Break the springs of ``state`` stretched past their tear strain, then update triangles and orphans.
+
+        The topology kernels return at once unless something tore since they last ran (tested on the device), so a
+        step replayed from a graph pays for them only when a spring breaks.
+        """
         cmds = self._cmds.get(id(state))
         if cmds is None:
             m, d = self.model, self.model.device
@@ -42,20 +45,18 @@ class Tearing:
                 record(K.tear_by_strain, m.spring_count,
                        [state.particle_q, m.spring_indices, m.spring_rest, m.spring_tear_strain, m.spring_kind],
                        [state.spring_intact, self.torn], d),
-                record(K.triangles_intact, m.tri_count, [m.tri_edges, state.spring_intact], [self.tri_intact], d),
-                record(K.springs_orphaned, m.spring_count, [m.spring_tris, m.spring_kind, self.tri_intact],
-                       [state.spring_intact], d),
             ]
-        cmds[0].launch()
-        if self.model.tri_count == 0:
-            return
-        if self._torn_host is not None and not self.model.device.is_capturing:
-            # On the CPU the counter is read for free: update the topology only when something tore.
-            now = int(self._torn_host[0])
-            if now == self._seen.get(id(state), 0):
-                return
-            self._seen[id(state)] = now
-        for cmd in cmds[1:]:
+            if m.tri_count:
+                cmds += [
+                    record(K.triangles_intact, m.tri_count, [m.tri_edges, state.spring_intact, self.torn, self._seen],
+                           [self.tri_intact], d),
+                    record(K.springs_orphaned, m.spring_count,
+                           [m.spring_tris, m.spring_kind, self.tri_intact, self.torn, self._seen],
+                           [state.spring_intact], d),
+                    wp.launch(K.topology_seen, 1, inputs=[self.torn], outputs=[self._seen], device=d,
+                              record_cmd=True),
+                ]
+        for cmd in cmds:
             cmd.launch()
 
     def torn_count(self) -> int:

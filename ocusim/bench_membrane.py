@@ -34,8 +34,10 @@ def _sim(nodes: int, integrator: str, device: str, scale: float = 1.0, free: boo
     params = MembraneParams(spacing_mm=spacing_for_nodes(nodes, base.radius_mm), stiffness_scale=scale,
                             **({"adhesion_stiffness_per_mm2": 0.0} if free else {}))
     if integrator == "euler" and substeps == 0:
-        # finer meshes are lighter per node: the explicit limit dt < 2/omega shrinks with the spacing
-        substeps = int(np.ceil(5 * base.spacing_mm / params.spacing_mm))
+        # finer meshes are lighter per node: the explicit limit dt < 2/omega shrinks with the spacing. Rounded, not
+        # ceiled: the default's 5 substeps hold to about 1.5x its stiffness (a 20 % margin in omega), and the
+        # 1,500-node mesh, 0.3 % finer than the default, would otherwise get a sixth
+        substeps = max(5, round(5 * base.spacing_mm / params.spacing_mm))
     model, _ = build_membrane(12.0, params, device)
     return MembraneSim(model, SimParams(integrator=integrator, substeps=substeps, tearing=tearing), eye_radius_mm=12.0)
 
