@@ -41,12 +41,16 @@ def meets(result: dict) -> bool:
     return result["value"] >= result["target"]
 
 
-def _r(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
-       seed: str | None = None) -> dict:
+def result(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
+           seed: str | None = None) -> dict:
+    """One benchmark result in the form of DESIGN.md (``better``: ``lower`` or ``higher``; ``target`` may be None)."""
     out = {"case": case, "metric": metric, "value": float(value), "unit": unit, "target": target, "better": better}
     if seed:
         out["seed"] = seed
     return out
+
+
+_r = result
 
 
 def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str], None] = lambda m: None) -> dict:

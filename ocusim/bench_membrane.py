@@ -13,16 +13,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ocusim.bench import result as _r
+
 SEED = "one step of 1,500 nodes < 10 ms; unstable for stiffer tissue, rim pinned (001_...)"
 INTEGRATORS = ("euler", "implicit")
 
 
-def _r(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
-       seed: str | None = None) -> dict:
-    out = {"case": case, "metric": metric, "value": float(value), "unit": unit, "target": target, "better": better}
-    if seed:
-        out["seed"] = seed
-    return out
 
 
 def _sim(nodes: int, integrator: str, device: str, scale: float = 1.0, free: bool = False, substeps: int = 0,

@@ -1,18 +1,27 @@
-"""The offscreen GL renderer: an EGL context and a pyrender renderer trimmed for a stereo pair at interactive rates.
+"""The offscreen GL renderer: an EGL context and a lean forward pass for a stereo pair at interactive rates.
 
 pyrender's stock ``OffscreenRenderer`` measured about 340 ms a view at 800x600 with spot shadows on Mesa llvmpipe
-(about 1.5 stereo frames/s). Where that time goes, and what this renderer does instead (``ocusim bench render``
-shows each one's share):
+(about 1.5 stereo frames/s). On a CPU rasteriser the fragment shader is the cost that counts, then the pixels
+drawn twice; where that time went, and what this renderer does instead (``ocusim bench render`` shows each one's
+share):
 
 - a 4x multisampled framebuffer, resolved by a blit every view: samples are a setting here, 0 on the CPU;
 - a 2048x2048 shadow map rendered from every mesh, once per view, so twice per stereo frame: here once per stereo
-  frame (the light and the geometry are the same for both eyes), at ``shadow_map_px`` (1024 by default), and only
+  frame (the light and the geometry are the same for both eyes), at ``shadow_map_px`` (512 by default), and only
   from the meshes that cast shadows (the instruments; the eye shell receives them but never shadows itself from a
   light inside it);
-- a 3x3 PCF of bilinear shadow taps (36 depth fetches a fragment) and a full PBR BRDF: our shaders
-  (``render/shaders``) take 4 fetches and a Blinn-Phong lobe;
-- the depth buffer read back and linearised in numpy for every view though nobody asked for it: colour only here;
-- a per-vertex matrix inverse for normals: poses are rigid, so the rotation part is used.
+- a full PBR BRDF per fragment with a 3x3 PCF of bilinear shadow taps (36 depth fetches) for each of 26 possible
+  spot lights: our shaders (``render/shaders``) are compiled for the lamps that are on, take one hardware depth
+  comparison with bilinear filtering (a 2x2 PCF in one fetch) at a shadow coordinate interpolated from the
+  vertices, and a Blinn-Phong lobe; the dense matte meshes (``vertex_lit``: retina, iris, sclera) are lit per
+  vertex, so their fragments only fetch the texture and the shadow;
+- opaque meshes drawn far to near with blending on: here without blending, in the scene's ``draw_order``
+  (instruments, then the iris, then the retina behind it), so the depth test rejects hidden fragments before they
+  are shaded;
+- uniforms looked up by name and set one call each, per draw: locations are cached, per-view values set once per
+  program;
+- the depth buffer read back and linearised in numpy for every view though nobody asked for it: colour only here,
+  into a preallocated buffer.
 
 Scenes are plain pyrender data (:class:`pyrender.Scene`, nodes, meshes, lights, cameras); the renderer owns the GL
 state and uploads a mesh once, when it first appears. OpenGL is imported only here, inside functions, so
@@ -29,7 +38,8 @@ from typing import Any
 import numpy as np
 
 SHADER_DIR = Path(__file__).with_name("shaders")
-MAX_LIGHTS_PER_KIND = 2  # directional, spot and point lights each
+MAX_LIGHTS_PER_KIND = 2  # directional, spot and point lights each, in pyrender's segmentation pass
+MAX_SPOT_LIGHTS = 2  # lamps that are on, in our forward pass (render/shaders/mesh.frag unrolls them)
 
 
 def ensure_offscreen_platform() -> str:
@@ -47,49 +57,122 @@ def ensure_offscreen_platform() -> str:
     return platform
 
 
+def _shadow_bias_matrix(bias: float) -> np.ndarray:
+    """Light clip coordinates -> shadow-map texture coordinates and depth (``[0, 1]``), the depth less ``bias``."""
+    B = np.diag([0.5, 0.5, 0.5, 1.0])
+    B[:3, 3] = [0.5, 0.5, 0.5 - bias]
+    return B
+
+
+# Depth bias in normalised light depth; the shadow pass also applies a slope-scaled polygon offset.
+SHADOW_BIAS = 2e-5
+SHADOW_BIAS_MATRIX = _shadow_bias_matrix(SHADOW_BIAS)
+TEXTURE_UNIT_BASE_COLOR = 0
+TEXTURE_UNIT_EMISSIVE = 1
+TEXTURE_UNIT_SHADOW = 2  # and up, one a spot light
+
+
+def material_constants(material: Any) -> dict[str, Any]:
+    """The per-draw uniforms of a pyrender ``MetallicRoughnessMaterial``, derived as pyrender's shader derives them
+    per fragment: a Blinn-Phong exponent from the roughness (``2 / alpha^2 - 2``, ``alpha = roughness^2``), its
+    normalisation, the diffuse weight ``1 - metallic`` and the untextured ``f0``."""
+    metallic = float(np.clip(material.metallicFactor, 0.0, 1.0))
+    alpha = max(float(material.roughnessFactor) ** 2, 0.03)
+    shininess = float(np.clip(2.0 / (alpha * alpha) - 2.0, 1.0, 1024.0))
+    base = np.asarray(material.baseColorFactor, np.float32)
+    return {
+        "base_color_factor": base,
+        "emissive_factor": np.asarray(material.emissiveFactor, np.float32),
+        "diffuse_factor": np.full(3, 1.0 - metallic, np.float32),
+        "f0_factor": (0.04 * (1.0 - metallic) + base[:3] * metallic).astype(np.float32),
+        "metallic": metallic,
+        "shininess": shininess,
+        "spec_norm": (shininess + 8.0) / 25.13,
+    }
+
+
 def _renderer_class() -> type:
     """The pyrender ``Renderer`` subclass (built lazily: pyrender imports OpenGL)."""
     import pyrender
     from OpenGL import GL
-    from pyrender.constants import RenderFlags
+    from pyrender.constants import BufFlags, RenderFlags, TexFlags
     from pyrender.shader_program import ShaderProgramCache
 
     class _ShaderCache(ShaderProgramCache):
         """Our shaders where we have them (forward and shadow passes), pyrender's for the rest (segmentation)."""
-
-        own = True  # False: pyrender's stock shaders (the benchmark's comparison)
 
         def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
             def pick(name):
                 if name is None:
                     return None
                 ours = SHADER_DIR / name
-                if not self.own:
-                    return str(Path(pyrender.__file__).with_name("shaders") / name)
                 return str(ours) if ours.exists() else str(Path(pyrender.__file__).with_name("shaders") / name)
 
             return super().get_program(pick(vertex_shader), pick(fragment_shader), pick(geometry_shader), defines)
 
+    class _Uniforms:
+        """A linked program's uniform locations, looked up once; setters that skip what the program lacks."""
+
+        def __init__(self, program):
+            self.program = program
+            self._loc: dict[str, int] = {}
+
+        def loc(self, name: str) -> int:
+            loc = self._loc.get(name)
+            if loc is None:
+                loc = self._loc[name] = GL.glGetUniformLocation(self.program._program_id, name)
+            return loc
+
+        def mat4(self, name: str, m: np.ndarray) -> None:
+            loc = self.loc(name)
+            if loc >= 0:
+                m = np.ascontiguousarray(m, np.float32)
+                GL.glUniformMatrix4fv(loc, m.size // 16, GL.GL_TRUE, m)
+
+        def vec(self, name: str, v: np.ndarray) -> None:
+            """A vecN or an array of them: ``v`` (N,) or (K, N), N in 2..4."""
+            loc = self.loc(name)
+            if loc >= 0:
+                v = np.ascontiguousarray(v, np.float32)
+                fn = {2: GL.glUniform2fv, 3: GL.glUniform3fv, 4: GL.glUniform4fv}[v.shape[-1]]
+                fn(loc, v.size // v.shape[-1], v)
+
+        def float(self, name: str, x: float) -> None:
+            loc = self.loc(name)
+            if loc >= 0:
+                GL.glUniform1f(loc, x)
+
+        def ints(self, name: str, xs: list[int]) -> None:
+            loc = self.loc(name)
+            if loc >= 0:
+                GL.glUniform1iv(loc, len(xs), np.asarray(xs, np.int32))
+
     class FastRenderer(pyrender.Renderer):
-        """pyrender's renderer with settable multisampling and shadow-map size, one shadow pass per stereo frame,
-        shadow casters chosen, fixed light clip planes and colour-only readback."""
+        """pyrender's renderer with our forward and shadow passes (see the module docstring): settable
+        multisampling and shadow-map size, one shadow pass per stereo frame from the chosen casters, per-vertex
+        lighting for the chosen meshes, a front-to-back draw order, fixed light clip planes and colour-only
+        readback into a preallocated buffer. Segmentation images still go through pyrender's pass."""
 
         def __init__(self, width: int, height: int, msaa_samples: int, shadow_map_px: int):
             super().__init__(width, height)
             self._program_cache = _ShaderCache()
             self.msaa_samples = int(msaa_samples)
             self.shadow_map_px = int(shadow_map_px)
-            self.shadow_casters: set | None = None
+            self.shadow_casters: set | None = None  # None: every opaque mesh casts
+            self.vertex_lit: set = set()  # meshes lit per vertex
+            self.unshadowed: set = set()  # meshes that receive no shadows (they never face a lamp that could cast)
             self.light_clip_mm: dict[int, tuple[float, float]] = {}
-            self.read_depth = False
-            self.readback_rgba = True
             self.draw_order: dict | None = None
             self._compare_textures: set[int] = set()
-            self.last_depth: np.ndarray | None = None
+            self._uniforms: dict[int, _Uniforms] = {}
+            self._pixels: np.ndarray | None = None
 
         # -- passes ---------------------------------------------------------------------------------------------
         def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:
             """Render one view into the offscreen framebuffer and return its colour (H, W, 3) uint8."""
+            if scene.directional_light_nodes or scene.point_light_nodes:
+                raise ValueError("scene: directional and point lights are not drawn by the ocusim renderer "
+                                 "(spot lights and ambient only)")
             for light in scene.lights:
                 if isinstance(light, pyrender.SpotLight) and light.shadow_texture is None:
                     light._generate_shadow_texture(size=self.shadow_map_px)
@@ -98,10 +181,15 @@ def _renderer_class() -> type:
                 tex = getattr(light, "shadow_texture", None)
                 if tex is not None and tex._texid not in self._compare_textures:
                     self._setup_shadow_texture(tex)
-            if shadow_pass and flags & RenderFlags.SHADOWS_SPOT:
-                for ln in scene.spot_light_nodes:
+            lamps = [ln for ln in scene.spot_light_nodes if ln.light.intensity > 0.0]
+            if len(lamps) > MAX_SPOT_LIGHTS:
+                raise ValueError(f"scene: {len(lamps)} spot lights on, the ocusim renderer draws {MAX_SPOT_LIGHTS}")
+            shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
+            if shadow_pass and shadows:
+                for ln in lamps:
                     self._shadow_pass(scene, ln)
-            return self._forward_pass(scene, flags | RenderFlags.OFFSCREEN)
+            self._lit_pass(scene, lamps, shadows)
+            return self._read_main_framebuffer(scene, flags)
 
         def _setup_shadow_texture(self, tex) -> None:
             # Hardware depth comparison with bilinear filtering: a 2x2 PCF in one fetch. Outside the map the
@@ -116,6 +204,12 @@ def _renderer_class() -> type:
             GL.glTexParameterfv(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_BORDER_COLOR, np.ones(4, np.float32))
             tex._unbind()
             self._compare_textures.add(tex._texid)
+
+        def _uniforms_of(self, program) -> _Uniforms:
+            u = self._uniforms.get(program._program_id)
+            if u is None:
+                u = self._uniforms[program._program_id] = _Uniforms(program)
+            return u
 
         def _shadow_pass(self, scene, light_node) -> None:
             light = light_node.light
@@ -145,20 +239,17 @@ def _renderer_class() -> type:
                     continue
                 if self.shadow_casters is not None and mesh not in self.shadow_casters:
                     continue
-                pose = scene.get_pose(node)
+                M = scene.get_pose(node)
                 for primitive in mesh.primitives:
-                    program = self._get_primitive_program(primitive, 0, 0)
-                    program._bind()
-                    program.set_uniform("V", V)
-                    program.set_uniform("P", P)
-                    program.set_uniform("M", pose)
-                    primitive._bind()
-                    n = primitive.indices.size if primitive.indices is not None else len(primitive.positions)
-                    if primitive.indices is not None:
-                        GL.glDrawElementsInstanced(primitive.mode, n, GL.GL_UNSIGNED_INT, GL.ctypes.c_void_p(0), 1)
-                    else:
-                        GL.glDrawArraysInstanced(primitive.mode, 0, n, 1)
-                    primitive._unbind()
+                    p = self._get_primitive_program(primitive, 0, 0)
+                    if p is not program:
+                        program = p
+                        program._bind()
+                        u = self._uniforms_of(program)
+                        u.mat4("V", V)
+                        u.mat4("P", P)
+                    u.mat4("M", M)
+                    self._draw(primitive)
             if program is not None:
                 program._unbind()
             GL.glDisable(GL.GL_POLYGON_OFFSET_FILL)
@@ -177,6 +268,137 @@ def _renderer_class() -> type:
             P[3, 2] = -1.0
             V = np.linalg.inv(scene.get_pose(light_node))
             return V, P
+
+        def _lamp_uniforms(self, scene, lamps, shadows: bool) -> dict[str, np.ndarray]:
+            """The spot lights' per-view uniforms, arrays over ``lamps`` (pyrender's cone convention)."""
+            out: dict[str, list] = {k: [] for k in ("spot_position", "spot_direction", "spot_radiance", "spot_cone",
+                                                    "spot_shadow_matrix")}
+            for ln in lamps:
+                light = ln.light
+                pose = scene.get_pose(ln)
+                scale = 1.0 / max(0.001, np.cos(light.innerConeAngle) - np.cos(light.outerConeAngle))
+                out["spot_position"].append(pose[:3, 3])
+                out["spot_direction"].append(-pose[:3, 2])
+                out["spot_radiance"].append(np.asarray(light.color) * light.intensity)
+                out["spot_cone"].append([scale, -np.cos(light.outerConeAngle) * scale])
+                V, P = self._get_light_cam_matrices(scene, ln, 0)
+                out["spot_shadow_matrix"].append(SHADOW_BIAS_MATRIX @ P @ V)
+            return {k: np.asarray(v, np.float32) for k, v in out.items()}
+
+        def _mesh_program(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool):
+            # Attribute locations in the order pyrender's primitive lays out its buffers.
+            defines: dict[str, int] = {}
+            loc = 1
+            for flag, name in ((BufFlags.NORMAL, "NORMAL_LOC"), (BufFlags.TANGENT, None),
+                               (BufFlags.TEXCOORD_0, "TEXCOORD_0_LOC"), (BufFlags.TEXCOORD_1, None),
+                               (BufFlags.COLOR_0, "COLOR_0_LOC"), (BufFlags.JOINTS_0, None),
+                               (BufFlags.WEIGHTS_0, None)):
+                if primitive.buf_flags & flag:
+                    if name is not None:
+                        defines[name] = loc
+                    loc += 1
+            defines["INST_M_LOC"] = loc
+            defines["N_SPOT_LIGHTS"] = n_lamps
+            if shadows:
+                defines["SPOT_LIGHT_SHADOWS"] = 1
+            if vertex_lit:
+                defines["VERTEX_LIGHTING"] = 1
+            tf = primitive.material.tex_flags
+            if tf & TexFlags.BASE_COLOR:
+                defines["HAS_BASE_COLOR_TEX"] = 1
+            if tf & TexFlags.EMISSIVE:
+                defines["HAS_EMISSIVE_TEX"] = 1
+            program = self._program_cache.get_program("mesh.vert", "mesh.frag", defines=defines)
+            if not program._in_context():
+                program._add_to_context()
+            return program
+
+        def _lit_pass(self, scene, lamps, shadows: bool) -> None:
+            self._configure_forward_pass_viewport(RenderFlags.OFFSCREEN)
+            GL.glClearColor(*scene.bg_color)
+            GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+            if self.msaa_samples > 0:
+                GL.glEnable(GL.GL_MULTISAMPLE)
+            GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
+            V, P = self._get_camera_matrices(scene)
+            cam_pos = scene.get_pose(scene.main_camera_node)[:3, 3]
+            view = self._lamp_uniforms(scene, lamps, shadows)
+            view_set: set[int] = set()
+            if shadows:
+                for i, ln in enumerate(lamps):
+                    GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
+                    GL.glBindTexture(GL.GL_TEXTURE_2D, ln.light.shadow_texture._texid)
+            program = None
+            blend = None
+            for node in self._sorted_mesh_nodes(scene):
+                mesh = node.mesh
+                if not mesh.is_visible:
+                    continue
+                M = scene.get_pose(node)
+                for primitive in mesh.primitives:
+                    p = self._mesh_program(primitive, len(lamps), shadows and mesh not in self.unshadowed,
+                                           mesh in self.vertex_lit)
+                    if p is not program:
+                        program = p
+                        program._bind()
+                    u = self._uniforms_of(program)
+                    if program._program_id not in view_set:
+                        view_set.add(program._program_id)
+                        u.mat4("V", V)
+                        u.mat4("P", P)
+                        u.vec("cam_pos", cam_pos)
+                        u.vec("ambient_light", scene.ambient_light)
+                        if lamps:
+                            for name, value in view.items():
+                                if name == "spot_shadow_matrix":
+                                    u.mat4(name, value)
+                                else:
+                                    u.vec(name, value)
+                        u.ints("base_color_texture", [TEXTURE_UNIT_BASE_COLOR])
+                        u.ints("emissive_texture", [TEXTURE_UNIT_EMISSIVE])
+                        u.ints("spot_shadow_map", [TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))])
+                    u.mat4("M", M)
+                    material = primitive.material
+                    for name, value in material_constants(material).items():
+                        if isinstance(value, float):
+                            u.float(name, value)
+                        else:
+                            u.vec(name, value)
+                    if material.baseColorTexture is not None:
+                        GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_BASE_COLOR)
+                        GL.glBindTexture(GL.GL_TEXTURE_2D, material.baseColorTexture._texid)
+                    if material.emissiveTexture is not None:
+                        GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_EMISSIVE)
+                        GL.glBindTexture(GL.GL_TEXTURE_2D, material.emissiveTexture._texid)
+                    want_blend = material.alphaMode == "BLEND"
+                    if want_blend != blend:
+                        blend = want_blend
+                        if blend:
+                            GL.glEnable(GL.GL_BLEND)
+                            GL.glBlendFunc(GL.GL_SRC_ALPHA, GL.GL_ONE_MINUS_SRC_ALPHA)
+                        else:
+                            GL.glDisable(GL.GL_BLEND)
+                    if material.doubleSided:
+                        GL.glDisable(GL.GL_CULL_FACE)
+                    else:
+                        GL.glEnable(GL.GL_CULL_FACE)
+                        GL.glCullFace(GL.GL_BACK)
+                    self._draw(primitive)
+            if program is not None:
+                program._unbind()
+            GL.glDisable(GL.GL_BLEND)
+            GL.glActiveTexture(GL.GL_TEXTURE0)
+
+        @staticmethod
+        def _draw(primitive) -> None:
+            primitive._bind()
+            n_instances = 1 if primitive.poses is None else len(primitive.poses)
+            if primitive.indices is not None:
+                GL.glDrawElementsInstanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT,
+                                           GL.ctypes.c_void_p(0), n_instances)
+            else:
+                GL.glDrawArraysInstanced(primitive.mode, 0, len(primitive.positions), n_instances)
+            primitive._unbind()
 
         def _sorted_mesh_nodes(self, scene):
             # pyrender draws opaque meshes far to near, the most overdraw there is. Opaque ones go first in the
@@ -197,7 +419,7 @@ def _renderer_class() -> type:
 
         def _compute_max_n_lights(self, flags):
             # pyrender sizes the light arrays by the free texture units (26 spot lights with shadows), and every
-            # fragment then carries 26 shadow samplers; our scenes have one lamp.
+            # fragment then carries 26 shadow samplers; its segmentation pass is all that still asks.
             return [MAX_LIGHTS_PER_KIND] * 3
 
         # -- framebuffer ------------------------------------------------------------------------------------------
@@ -251,26 +473,15 @@ def _renderer_class() -> type:
             if self._main_fb_ms != self._main_fb:
                 GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
                 GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
-                bits = GL.GL_COLOR_BUFFER_BIT | (GL.GL_DEPTH_BUFFER_BIT if self.read_depth else 0)
-                GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, bits, GL.GL_NEAREST)
+                GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
             GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-            if self.readback_rgba:
-                # The framebuffer's own layout: a copy, where RGB asks the driver to repack every pixel.
-                buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
-                color = np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 4)[::-1, :, :3]
-            else:
-                buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
-                color = np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 3)[::-1]
-            if self.read_depth:
-                z = np.frombuffer(GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT),
-                                  dtype=np.float32).reshape(h, w)[::-1]
-                cam = scene.main_camera_node.camera
-                n, f = cam.znear, cam.zfar
-                ndc = 2.0 * z - 1.0
-                depth = (2.0 * n * f) / (f + n - ndc * (f - n))
-                self.last_depth = np.where(z >= 1.0, 0.0, depth).astype(np.float32)
-            return np.ascontiguousarray(color)
+            if self._pixels is None or self._pixels.shape != (h, w, 3):
+                self._pixels = np.empty((h, w, 3), np.uint8)
+            # RGB from the driver (it packs at memory speed) and a flip by whole rows: dropping the alpha in numpy
+            # (a strided copy) took 20 times as long.
+            GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, self._pixels)
+            return self._pixels[::-1].copy()
 
     return FastRenderer
 

@@ -82,19 +82,31 @@ class EyeScene:
         self.scene = s
         self.nodes: dict[str, Any] = {}
         self.casters: set = set()  # meshes that cast the lamp's shadow
+        self.vertex_lit: set = set()  # dense matte meshes, lit per vertex
+        # Meshes that receive no shadow: the iris's front and the sclera's outside face away from a lamp inside
+        # the eye, and the lens rim is a faint translucent ring.
+        self.unshadowed: set = set()
+        # Opaque meshes are drawn in this order (others first): the instruments, then the iris in front of the
+        # retina, so the depth test rejects the retina's hidden fragments before they are shaded.
+        self.draw_order = {"eye/body": 1, "eye/retina": 2}
 
         T_eye = np.eye(4)
         T_eye[:3, 3] = rig.eye_center_mm
         eye = self._add(pyrender.Node(name="eye", matrix=T_eye))
         r = retina_mesh(self.anatomy)
-        self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
-                                            texture=retina_texture(texture_px), roughness=0.75), eye)
+        n = self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
+                                                texture=retina_texture(texture_px), roughness=0.75), eye)
+        self.vertex_lit.add(n.mesh)
         b = body_mesh(self.anatomy, [rig.trocars[t] for t in ("light", "tool")])
-        self._add_mesh("eye/body", _mesh("body", b.vertices, b.normals, b.faces, colors=b.colors, roughness=0.55),
-                       eye)
+        n = self._add_mesh("eye/body", _mesh("body", b.vertices, b.normals, b.faces, colors=b.colors,
+                                              roughness=0.55), eye)
+        self.vertex_lit.add(n.mesh)
+        self.unshadowed.add(n.mesh)
         lr = lens_rim_mesh(self.anatomy)
-        self._add_mesh("eye/lens_rim", _mesh("lens_rim", lr.vertices, lr.normals, lr.faces,
-                                              rgba=(0.85, 0.85, 0.8, 0.3), roughness=0.2, blend=True), eye)
+        n = self._add_mesh("eye/lens_rim", _mesh("lens_rim", lr.vertices, lr.normals, lr.faces,
+                                                  rgba=(0.85, 0.85, 0.8, 0.3), roughness=0.2, blend=True), eye)
+        self.vertex_lit.add(n.mesh)
+        self.unshadowed.add(n.mesh)
 
         # Instruments: every kind the rig knows, the mounted ones shown.
         self.kind_of: dict[str, str] = {}

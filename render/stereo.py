@@ -40,6 +40,9 @@ class StereoRenderer:
         self.gl = OffscreenGL(ms.width, ms.height, settings.msaa_samples, settings.shadow_map_px)
         r = self.gl.renderer
         r.shadow_casters = scene.casters
+        r.vertex_lit = scene.vertex_lit
+        r.unshadowed = scene.unshadowed
+        r.draw_order = scene.draw_order
         r.light_clip_mm[id(scene.lamp)] = (0.2, 4.0 * scene.rig.eye_radius_mm)
 
     @property

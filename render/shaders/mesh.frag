@@ -1,64 +1,52 @@
 #version 330 core
-// ocusim forward-pass fragment shader: Lambert diffuse plus a normalised Blinn-Phong lobe per light (skipped for
-// matte surfaces), the spot lights' shadows by one hardware depth comparison with bilinear filtering (a 2x2 PCF;
-// pyrender's shader takes a 3x3 PCF of hand-filtered taps, 36 fetches), weak ambient, emission, and a display gamma
-// of 2 (square and square root: pow() is costly on a CPU rasteriser). Uniform names are pyrender's, so its renderer
-// binds them unchanged.
+// ocusim forward-pass fragment shader: Lambert diffuse plus a normalised Blinn-Phong lobe per spot light (per
+// fragment, or interpolated from the vertices with VERTEX_LIGHTING), the spot lights' shadows by one hardware depth
+// comparison with bilinear filtering (a 2x2 PCF in one fetch), weak ambient, emission, and a display gamma of 2
+// (square and square root: pow() is costly on a CPU rasteriser). Material constants that pyrender's shader derives
+// per fragment (shininess, the lobe's normalisation, diffuse and f0) come precomputed as uniforms. At most two
+// spot lights (MAX_SPOT_LIGHTS in render/renderer.py).
 
-struct SpotLight {
-    vec3 color;
-    float intensity;
-    float range;
-    vec3 position;
-    vec3 direction;
-    float light_angle_scale;
-    float light_angle_offset;
-#ifdef SPOT_LIGHT_SHADOWS
-    sampler2DShadow shadow_map;
-    mat4 light_matrix;
-#endif
-};
-
-struct DirectionalLight {
-    vec3 color;
-    float intensity;
-    vec3 direction;
-};
-
-struct PointLight {
-    vec3 color;
-    float intensity;
-    float range;
-    vec3 position;
-};
-
-struct Material {
-    vec3 emissive_factor;
-    vec4 base_color_factor;
-    float metallic_factor;
-    float roughness_factor;
+uniform vec4 base_color_factor;
+uniform vec3 emissive_factor;
+uniform vec3 diffuse_factor;  // 1 - metallic
+uniform vec3 f0_factor;  // mix(0.04, base, metallic) without the texture
+uniform float metallic;
+uniform vec3 ambient_light;
 #ifdef HAS_BASE_COLOR_TEX
-    sampler2D base_color_texture;
+uniform sampler2D base_color_texture;
 #endif
 #ifdef HAS_EMISSIVE_TEX
-    sampler2D emissive_texture;
+uniform sampler2D emissive_texture;
 #endif
-};
 
-uniform Material material;
-uniform PointLight point_lights[MAX_POINT_LIGHTS];
-uniform int n_point_lights;
-uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
-uniform int n_directional_lights;
-uniform SpotLight spot_lights[MAX_SPOT_LIGHTS];
-uniform int n_spot_lights;
+#if N_SPOT_LIGHTS > 0
+in vec4 shadow_coord[N_SPOT_LIGHTS];
+#ifdef SPOT_LIGHT_SHADOWS
+uniform sampler2DShadow spot_shadow_map[N_SPOT_LIGHTS];
+#endif
+#endif
+
+#ifdef VERTEX_LIGHTING
+#if N_SPOT_LIGHTS > 0
+in vec3 lamp_diffuse[N_SPOT_LIGHTS];
+in vec3 lamp_specular[N_SPOT_LIGHTS];
+#endif
+#else
 uniform vec3 cam_pos;
-uniform vec3 ambient_light;
-
+uniform float shininess;
+uniform float spec_norm;
+#if N_SPOT_LIGHTS > 0
+uniform vec3 spot_position[N_SPOT_LIGHTS];
+uniform vec3 spot_direction[N_SPOT_LIGHTS];
+uniform vec3 spot_radiance[N_SPOT_LIGHTS];
+uniform vec2 spot_cone[N_SPOT_LIGHTS];
+#endif
 in vec3 frag_position;
 #ifdef NORMAL_LOC
 in vec3 frag_normal;
 #endif
+#endif
+
 #ifdef TEXCOORD_0_LOC
 in vec2 uv_0;
 #endif
@@ -68,52 +56,58 @@ in vec4 color_multiplier;
 
 out vec4 frag_color;
 
-// Depth bias in normalised light depth; the shadow pass also applies a slope-scaled polygon offset.
-const float SHADOW_BIAS = 2e-5;
-
 #ifdef SPOT_LIGHT_SHADOWS
-float lit_fraction(mat4 light_matrix, sampler2DShadow shadow_map)
+// Behind the lamp or beyond its far plane nothing casts; outside its frustum the map's border (depth 1) compares
+// as lit.
+float lit_fraction(sampler2DShadow shadow_map, vec4 p)
 {
-    vec4 p = light_matrix * vec4(frag_position, 1.0);
-    if (p.w <= 0.0) {
-        return 1.0;
-    }
-    vec3 q = p.xyz / p.w * 0.5 + 0.5;
-    if (q.z >= 1.0) {
-        return 1.0;
-    }
-    // The texture's border compares as lit: outside the light's frustum nothing casts.
-    return texture(shadow_map, vec3(q.xy, q.z - SHADOW_BIAS));
+    return p.w > 0.0 && p.z < p.w ? textureProj(shadow_map, p) : 1.0;
 }
 #endif
 
-vec3 shade(vec3 n, vec3 v, vec3 l, vec3 radiance, vec3 diffuse, vec3 f0, float shininess)
+#if N_SPOT_LIGHTS > 0
+// Lamp i's light reflected towards the camera, unshadowed.
+#ifdef VERTEX_LIGHTING
+vec3 lamp(int i, vec3 diffuse, vec3 f0)
 {
-    float nl = max(dot(n, l), 0.0);
-    if (shininess < 8.0) {
-        return radiance * nl * diffuse;
-    }
-    vec3 h = normalize(l + v);
-    float spec = pow(max(dot(n, h), 0.0), shininess) * (shininess + 8.0) / 25.13;
-    return radiance * nl * (diffuse + f0 * spec);
+    return lamp_diffuse[i] * diffuse + lamp_specular[i] * f0;
 }
+#else
+vec3 lamp(int i, vec3 n, vec3 v, vec3 diffuse, vec3 f0)
+{
+    vec3 to_light = spot_position[i] - frag_position;
+    float dist2 = max(dot(to_light, to_light), 1e-6);
+    vec3 l = to_light * inversesqrt(dist2);
+    float cone = clamp(dot(spot_direction[i], -l) * spot_cone[i].x + spot_cone[i].y, 0.0, 1.0);
+    vec3 e = spot_radiance[i] * (cone * cone / dist2 * max(dot(n, l), 0.0));
+    vec3 c = e * diffuse;
+    if (shininess >= 8.0) {
+        vec3 h = normalize(l + v);
+        c += e * f0 * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
+    }
+    return c;
+}
+#endif
+#endif
 
 void main()
 {
-    vec4 base = material.base_color_factor;
+    vec4 base = base_color_factor;
 #ifdef HAS_BASE_COLOR_TEX
-    vec4 texel = texture(material.base_color_texture, uv_0);
+    vec4 texel = texture(base_color_texture, uv_0);
     base *= vec4(texel.rgb * texel.rgb, texel.a);
 #endif
 #ifdef COLOR_0_LOC
     base *= color_multiplier;
 #endif
-    float metallic = clamp(material.metallic_factor, 0.0, 1.0);
-    float alpha = max(material.roughness_factor * material.roughness_factor, 0.03);
-    float shininess = clamp(2.0 / (alpha * alpha) - 2.0, 1.0, 1024.0);
-    vec3 diffuse = base.rgb * (1.0 - metallic);
-    vec3 f0 = mix(vec3(0.04), base.rgb, metallic);
+    vec3 diffuse = base.rgb * diffuse_factor;
+    vec3 color = base.rgb * ambient_light;
 
+#if N_SPOT_LIGHTS > 0
+#ifdef VERTEX_LIGHTING
+#define LAMP(i) lamp(i, diffuse, f0_factor)
+#else
+    vec3 f0 = mix(vec3(0.04), base.rgb, metallic);
 #ifdef NORMAL_LOC
     vec3 n = normalize(frag_normal);
 #else
@@ -123,37 +117,23 @@ void main()
         n = -n;
     }
     vec3 v = normalize(cam_pos - frag_position);
-    vec3 color = base.rgb * ambient_light;
-
-    for (int i = 0; i < n_spot_lights; i++) {
-        vec3 to_light = spot_lights[i].position - frag_position;
-        float dist2 = max(dot(to_light, to_light), 1e-6);
-        vec3 l = to_light * inversesqrt(dist2);
-        float cone = clamp(dot(spot_lights[i].direction, -l) * spot_lights[i].light_angle_scale
-                           + spot_lights[i].light_angle_offset, 0.0, 1.0);
-        vec3 radiance = spot_lights[i].color * spot_lights[i].intensity * cone * cone / dist2;
-        vec3 c = shade(n, v, l, radiance, diffuse, f0, shininess);
-#ifdef SPOT_LIGHT_SHADOWS
-        if (dot(c, c) > 0.0) {
-            c *= lit_fraction(spot_lights[i].light_matrix, spot_lights[i].shadow_map);
-        }
+#define LAMP(i) lamp(i, n, v, diffuse, f0)
 #endif
-        color += c;
-    }
-    for (int i = 0; i < n_directional_lights; i++) {
-        vec3 radiance = directional_lights[i].color * directional_lights[i].intensity;
-        color += shade(n, v, -directional_lights[i].direction, radiance, diffuse, f0, shininess);
-    }
-    for (int i = 0; i < n_point_lights; i++) {
-        vec3 to_light = point_lights[i].position - frag_position;
-        float dist2 = max(dot(to_light, to_light), 1e-6);
-        vec3 radiance = point_lights[i].color * point_lights[i].intensity / dist2;
-        color += shade(n, v, to_light * inversesqrt(dist2), radiance, diffuse, f0, shininess);
-    }
+// Unrolled by hand: GLSL 3.30 indexes sampler arrays with constants only.
+#ifdef SPOT_LIGHT_SHADOWS
+#define SHADOWED(i) * lit_fraction(spot_shadow_map[i], shadow_coord[i])
+#else
+#define SHADOWED(i)
+#endif
+    color += LAMP(0) SHADOWED(0);
+#if N_SPOT_LIGHTS > 1
+    color += LAMP(1) SHADOWED(1);
+#endif
+#endif
 
-    vec3 emissive = material.emissive_factor;
+    vec3 emissive = emissive_factor;
 #ifdef HAS_EMISSIVE_TEX
-    vec3 e = texture(material.emissive_texture, uv_0).rgb;
+    vec3 e = texture(emissive_texture, uv_0).rgb;
     emissive *= e * e;
 #endif
     color += emissive;

@@ -1,6 +1,13 @@
 #version 330 core
-// ocusim forward-pass vertex shader. Attribute locations follow pyrender's defines. Poses are rigid (no scale), so
-// the normal matrix is the rotation part of the model matrix: no per-vertex inverse.
+// ocusim forward-pass vertex shader. Attribute locations follow pyrender's primitive layout. Poses are rigid (no
+// scale), so the normal matrix is the rotation part of the model matrix.
+//
+// Every spot light's shadow-map coordinate is computed here: it is a linear function of the position, so its
+// perspective-correct interpolation is exact and the fragment shader only divides and compares. With
+// VERTEX_LIGHTING the lamps' diffuse and specular terms are computed here too (Gouraud shading): the dense, matte
+// meshes of the eye (retina, iris, sclera) are tessellated finely enough that the spot's cone and fall-off
+// interpolate smoothly, and it takes the lighting out of the fragment shader, which on a CPU rasteriser is the
+// cost that counts (the shadow stays per fragment, so it is as sharp as the shadow map).
 
 layout(location = 0) in vec3 position;
 #ifdef NORMAL_LOC
@@ -18,10 +25,30 @@ uniform mat4 M;
 uniform mat4 V;
 uniform mat4 P;
 
+#if N_SPOT_LIGHTS > 0
+uniform mat4 spot_shadow_matrix[N_SPOT_LIGHTS];  // world -> shadow-map texture coordinates (bias included)
+out vec4 shadow_coord[N_SPOT_LIGHTS];
+#endif
+
+#ifdef VERTEX_LIGHTING
+uniform vec3 cam_pos;
+uniform float shininess;  // Blinn-Phong exponent; below 8 the surface is matte (no specular term)
+uniform float spec_norm;
+#if N_SPOT_LIGHTS > 0
+uniform vec3 spot_position[N_SPOT_LIGHTS];
+uniform vec3 spot_direction[N_SPOT_LIGHTS];
+uniform vec3 spot_radiance[N_SPOT_LIGHTS];  // colour times intensity
+uniform vec2 spot_cone[N_SPOT_LIGHTS];  // cone = clamp(cos(angle to axis) * x + y, 0, 1)
+out vec3 lamp_diffuse[N_SPOT_LIGHTS];  // irradiance times n.l
+out vec3 lamp_specular[N_SPOT_LIGHTS];  // the lobe, times f0 in the fragment shader
+#endif
+#else
 out vec3 frag_position;
 #ifdef NORMAL_LOC
 out vec3 frag_normal;
 #endif
+#endif
+
 #ifdef TEXCOORD_0_LOC
 out vec2 uv_0;
 #endif
@@ -34,9 +61,38 @@ void main()
     mat4 model = M * inst_m;
     vec4 world = model * vec4(position, 1.0);
     gl_Position = P * V * world;
+#if N_SPOT_LIGHTS > 0
+    for (int i = 0; i < N_SPOT_LIGHTS; i++) {
+        shadow_coord[i] = spot_shadow_matrix[i] * world;
+    }
+#endif
+#ifdef VERTEX_LIGHTING
+#ifdef NORMAL_LOC
+    vec3 n = normalize(mat3(model) * normal);
+#else
+    vec3 n = normalize(cam_pos - world.xyz);
+#endif
+#if N_SPOT_LIGHTS > 0
+    vec3 v = normalize(cam_pos - world.xyz);
+    for (int i = 0; i < N_SPOT_LIGHTS; i++) {
+        vec3 to_light = spot_position[i] - world.xyz;
+        float dist2 = max(dot(to_light, to_light), 1e-6);
+        vec3 l = to_light * inversesqrt(dist2);
+        float cone = clamp(dot(spot_direction[i], -l) * spot_cone[i].x + spot_cone[i].y, 0.0, 1.0);
+        vec3 e = spot_radiance[i] * (cone * cone / dist2 * max(dot(n, l), 0.0));
+        lamp_diffuse[i] = e;
+        lamp_specular[i] = vec3(0.0);
+        if (shininess >= 8.0) {
+            vec3 h = normalize(l + v);
+            lamp_specular[i] = e * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
+        }
+    }
+#endif
+#else
     frag_position = world.xyz;
 #ifdef NORMAL_LOC
     frag_normal = mat3(model) * normal;
+#endif
 #endif
 #ifdef TEXCOORD_0_LOC
     uv_0 = texcoord_0;
