@@ -3,13 +3,14 @@
 
 The scene is the peel maneuver at 2 s (forceps near the macula, light pipe, membrane). Each case renders a few
 warm-up frames, then times frames and reports the median wall time (the CPU is shared; the median is robust to
-the odd slow frame). The breakdown at 800x600 with shadows times pyrender's stock ``OffscreenRenderer`` on the same
-scene (two views a stereo frame, as a naive scene does) and then our renderer with one optimisation taken back at a
-time, so each one's share is visible.
+the odd slow frame; the load average is reported beside). The breakdown at 800x600 with shadows times pyrender's
+stock ``OffscreenRenderer`` on the same scene (two views a stereo frame, as a naive scene does) and then our
+renderer with one optimisation taken back at a time, so each one's share is visible.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -67,6 +68,7 @@ def bench(quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
 
     gpu = device == "cuda"
     sizes = SIZES[:1] if quick and not gpu else SIZES
+    load = os.getloadavg()[0]
     frames = 5 if quick else 20
     results = []
     for w, h in sizes:
@@ -89,6 +91,10 @@ def bench(quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
                                   SEED_RENDER if shadows else None))
                 log(f"  {label}: {ms:.1f} ms, {1000.0 / ms:.1f} stereo frames/s")
     results += _breakdown(800, 600, 3 if quick else 10, log)
+    # Other jobs on the machine slow a CPU rasteriser in proportion: the load says how quiet it was.
+    results.append(_r("machine load during the render benchmark", "load_average_1min",
+                      max(load, os.getloadavg()[0]), "", None, "lower"))
+    log(f"  load average (1 min): {results[-1]['value']:.2f}")
     return results
 
 
@@ -123,21 +129,24 @@ def _breakdown(w: int, h: int, frames: int, log: Callable[[str], None]) -> list[
             r.render_eye("left", True)
             r.render_eye("right", True)
 
+        def one_at_a_time():
+            r.render_eye("left", True)
+            r.render_eye("right", False)
+
+        def knob(label: str, name: str, value) -> tuple:
+            kept = getattr(fr, name)
+            return label, lambda: setattr(fr, name, value), r.render, lambda: setattr(fr, name, kept)
+
         variants: list[tuple[str, Callable[[], None], Callable[[], object], Callable[[], None]]] = [
             ("ours", lambda: None, r.render, lambda: None),
-            ("ours, 4x MSAA", lambda: setattr(fr, "msaa_samples", 4), r.render,
-             lambda: setattr(fr, "msaa_samples", 0)),
+            knob("ours, 4x MSAA", "msaa_samples", 4),
             ("ours, shadow pass per eye", lambda: None, per_eye_shadow, lambda: None),
-            ("ours, every mesh casts", lambda: setattr(fr, "shadow_casters", None), r.render,
-             lambda: setattr(fr, "shadow_casters", sc.casters)),
-            ("ours, RGB readback", lambda: setattr(fr, "readback_rgba", False), r.render,
-             lambda: setattr(fr, "readback_rgba", True)),
-            ("ours, depth readback", lambda: setattr(fr, "read_depth", True), r.render,
-             lambda: setattr(fr, "read_depth", False)),
-            ("ours, pyrender's draw order", lambda: setattr(fr, "draw_order", None), r.render,
-             lambda: setattr(fr, "draw_order", {"eye/body": 1, "eye/retina": 2})),
-            ("ours, pyrender's shaders", lambda: _stock_shaders(fr, True), r.render,
-             lambda: _stock_shaders(fr, False)),
+            ("ours, one view at a time (no side-by-side framebuffer)", lambda: None, one_at_a_time, lambda: None),
+            knob("ours, every mesh casts", "shadow_casters", None),
+            knob("ours, pyrender's draw order", "draw_order", None),
+            knob("ours, the whole retina drawn (no pupil culling)", "cullers", {}),
+            knob("ours, every mesh lit per fragment", "vertex_lit", set()),
+            knob("ours, every mesh shadowed", "unshadowed", set()),
             ("ours, no shadows", lambda: setattr(r, "settings", RenderSettings(shadows=False)), r.render,
              lambda: setattr(r, "settings", RenderSettings(shadows=True))),
         ]
@@ -153,7 +162,3 @@ def _breakdown(w: int, h: int, frames: int, log: Callable[[str], None]) -> list[
             log(f"  {name}: {ms:.1f} ms")
     return out
 
-
-def _stock_shaders(renderer, stock: bool) -> None:
-    renderer._program_cache.own = not stock
-    renderer._program_cache.clear()

@@ -270,14 +270,15 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -
 
 @dataclass
 class MeshData:
-    """Plain triangle-mesh arrays: vertices (N, 3) mm, normals (N, 3), faces (M, 3) int, optional uv (N, 2) and
-    colors (N, 4) float 0..1."""
+    """Plain triangle-mesh arrays: vertices (N, 3) mm, normals (N, 3), faces (M, 3) int, optional uv (N, 2),
+    colors (N, 4) float 0..1 and chunks (K + 1,) face offsets of patches (see :mod:`render.culling`)."""
 
     vertices: np.ndarray
     normals: np.ndarray
     faces: np.ndarray
     uv: np.ndarray | None = None
     colors: np.ndarray | None = None
+    chunks: np.ndarray | None = None
 
     @staticmethod
     def concat(parts: list[MeshData]) -> MeshData:
@@ -288,12 +289,24 @@ class MeshData:
                         colors=np.concatenate([p.colors for p in parts]))
 
 
-def retina_mesh(anatomy: EyeAnatomy, n_polar: int = 72, n_phi: int = 128) -> MeshData:
-    """The inner shell from the posterior pole to the iris root, normals inwards, with retina texture uv."""
+def retina_mesh(anatomy: EyeAnatomy, n_polar: int = 72, n_phi: int = 128, patch_rings: int = 8,
+                patch_sectors: int = 16) -> MeshData:
+    """The inner shell from the posterior pole to the iris root, normals inwards, with retina texture uv.
+
+    The faces are grouped into patches (``patch_rings`` rings of quads by ``n_phi / patch_sectors`` of them), so a
+    renderer can draw only the patches seen through the pupil; ``chunks`` holds the face offsets.
+    """
     polar = np.linspace(0.0, anatomy.cut_polar_rad, n_polar)
     v, tp, faces = _ring_grid(polar, n_phi, anatomy.radius_mm)
     n = -v / anatomy.radius_mm
-    return MeshData(v, n, orient_faces(v, faces, n), uv=retina_uv(tp[:, 0], tp[:, 1]))
+    # _grid_faces lists the quads' first triangles, then their second ones, ring by ring.
+    quad = np.arange(len(faces)) % ((n_polar - 1) * n_phi)
+    per_sector = -(-n_phi // patch_sectors)
+    patch = (quad // n_phi) // patch_rings * patch_sectors + (quad % n_phi) // per_sector
+    order = np.argsort(patch, kind="stable")
+    n_patches = int(patch.max()) + 1
+    chunks = np.searchsorted(patch[order], np.arange(n_patches + 1))
+    return MeshData(v, n, orient_faces(v, faces[order], n), uv=retina_uv(tp[:, 0], tp[:, 1]), chunks=chunks)
 
 
 def _annulus(r0: float, r1: float, z: float, n_r: int, n_phi: int, up: bool) -> tuple[MeshData, np.ndarray]:

@@ -13,15 +13,19 @@ share):
 - a full PBR BRDF per fragment with a 3x3 PCF of bilinear shadow taps (36 depth fetches) for each of 26 possible
   spot lights: our shaders (``render/shaders``) are compiled for the lamps that are on, take one hardware depth
   comparison with bilinear filtering (a 2x2 PCF in one fetch) at a shadow coordinate interpolated from the
-  vertices, and a Blinn-Phong lobe; the dense matte meshes (``vertex_lit``: retina, iris, sclera) are lit per
-  vertex, so their fragments only fetch the texture and the shadow;
+  vertices, and a Blinn-Phong lobe compiled in for glossy materials only (a CPU rasteriser runs both sides of a
+  branch); the large meshes that no lamp lights to a sharp spot (``vertex_lit``: iris, sclera, lens rim) are lit
+  per vertex, and those that face away from every lamp (``unshadowed``) skip the shadow fetch;
 - opaque meshes drawn far to near with blending on: here without blending, in the scene's ``draw_order``
   (instruments, then the iris, then the retina behind it), so the depth test rejects hidden fragments before they
-  are shaded;
+  are shaded; and the retina seen only through the pupil: per view, only the patches the pupil can show are drawn
+  (``cullers``, :mod:`render.culling`);
+- two views, each with its own framebuffer set-up, clear and readback, the CPU rasteriser idle while the next view
+  is prepared: here side by side in one framebuffer (``render_views``), each flushed before the next is set up;
 - uniforms looked up by name and set one call each, per draw: locations are cached, per-view values set once per
   program;
 - the depth buffer read back and linearised in numpy for every view though nobody asked for it: colour only here,
-  into a preallocated buffer.
+  RGB into a preallocated buffer.
 
 Scenes are plain pyrender data (:class:`pyrender.Scene`, nodes, meshes, lights, cameras); the renderer owns the GL
 state and uploads a mesh once, when it first appears. OpenGL is imported only here, inside functions, so
@@ -67,6 +71,7 @@ def _shadow_bias_matrix(bias: float) -> np.ndarray:
 # Depth bias in normalised light depth; the shadow pass also applies a slope-scaled polygon offset.
 SHADOW_BIAS = 2e-5
 SHADOW_BIAS_MATRIX = _shadow_bias_matrix(SHADOW_BIAS)
+MIN_SHININESS = 8.0  # a duller Blinn-Phong lobe is left out (matte)
 TEXTURE_UNIT_BASE_COLOR = 0
 TEXTURE_UNIT_EMISSIVE = 1
 TEXTURE_UNIT_SHADOW = 2  # and up, one a spot light
@@ -75,7 +80,7 @@ TEXTURE_UNIT_SHADOW = 2  # and up, one a spot light
 def material_constants(material: Any) -> dict[str, Any]:
     """The per-draw uniforms of a pyrender ``MetallicRoughnessMaterial``, derived as pyrender's shader derives them
     per fragment: a Blinn-Phong exponent from the roughness (``2 / alpha^2 - 2``, ``alpha = roughness^2``), its
-    normalisation, the diffuse weight ``1 - metallic`` and the untextured ``f0``."""
+    normalisation, the diffuse weight ``1 - metallic`` and the untextured ``f0``; arrays float32."""
     metallic = float(np.clip(material.metallicFactor, 0.0, 1.0))
     alpha = max(float(material.roughnessFactor) ** 2, 0.03)
     shininess = float(np.clip(2.0 / (alpha * alpha) - 2.0, 1.0, 1024.0))
@@ -161,15 +166,49 @@ def _renderer_class() -> type:
             self.shadow_casters: set | None = None  # None: every opaque mesh casts
             self.vertex_lit: set = set()  # meshes lit per vertex
             self.unshadowed: set = set()  # meshes that receive no shadows (they never face a lamp that could cast)
+            # mesh -> object whose face_runs(camera centre (3,) in the mesh's frame) lists (first face, n faces) to
+            # draw (render.culling.PortalCuller); the mesh's one primitive holds its faces in that order.
+            self.cullers: dict = {}
             self.light_clip_mm: dict[int, tuple[float, float]] = {}
             self.draw_order: dict | None = None
             self._compare_textures: set[int] = set()
             self._uniforms: dict[int, _Uniforms] = {}
-            self._pixels: np.ndarray | None = None
+            # id(material) -> (material, its uniforms): materials are not changed once drawn (the scene changes
+            # poses, vertex arrays and visibility).
+            self._materials: dict[int, tuple[Any, dict[str, Any]]] = {}
+            self._pixels: dict[int, np.ndarray] = {}  # readback buffers by width
+            self.max_views = 2  # views side by side in the framebuffer
 
         # -- passes ---------------------------------------------------------------------------------------------
         def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:
             """Render one view into the offscreen framebuffer and return its colour (H, W, 3) uint8."""
+            lamps, shadows = self._prepare(scene, flags, shadow_pass)
+            self._clear(scene)
+            self._lit_pass(scene, lamps, shadows, 0)
+            return self._read_main_framebuffer(scene, flags)
+
+        def render_views(self, scene, flags: int, camera_nodes: list) -> list[np.ndarray]:
+            """Render the views of ``camera_nodes`` side by side into one framebuffer (one shadow pass, one clear,
+            one readback) and return their colours, each (H, W, 3) uint8. Each view is flushed before the next is
+            set up, so a CPU rasteriser's threads draw one while the main thread prepares the next."""
+            if len(camera_nodes) > self.max_views:
+                raise ValueError(f"{len(camera_nodes)} views: the framebuffer holds {self.max_views}")
+            lamps, shadows = self._prepare(scene, flags, True)
+            self._clear(scene)
+            main = scene.main_camera_node
+            try:
+                for k, node in enumerate(camera_nodes):
+                    scene.main_camera_node = node
+                    self._lit_pass(scene, lamps, shadows, k)
+                    GL.glFlush()
+            finally:
+                scene.main_camera_node = main
+            pixels = self._read_pixels(len(camera_nodes) * self.viewport_width)
+            w = self.viewport_width
+            return [pixels[::-1, k * w:(k + 1) * w].copy() for k in range(len(camera_nodes))]
+
+        def _prepare(self, scene, flags: int, shadow_pass: bool):
+            """Upload what is new, render the shadow maps; the lamps that are on and whether they cast."""
             if scene.directional_light_nodes or scene.point_light_nodes:
                 raise ValueError("scene: directional and point lights are not drawn by the ocusim renderer "
                                  "(spot lights and ambient only)")
@@ -188,8 +227,7 @@ def _renderer_class() -> type:
             if shadow_pass and shadows:
                 for ln in lamps:
                     self._shadow_pass(scene, ln)
-            self._lit_pass(scene, lamps, shadows)
-            return self._read_main_framebuffer(scene, flags)
+            return lamps, shadows
 
         def _setup_shadow_texture(self, tex) -> None:
             # Hardware depth comparison with bilinear filtering: a 2x2 PCF in one fetch. Outside the map the
@@ -204,6 +242,12 @@ def _renderer_class() -> type:
             GL.glTexParameterfv(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_BORDER_COLOR, np.ones(4, np.float32))
             tex._unbind()
             self._compare_textures.add(tex._texid)
+
+        def _material_constants(self, material) -> dict[str, Any]:
+            entry = self._materials.get(id(material))
+            if entry is None or entry[0] is not material:
+                entry = self._materials[id(material)] = (material, material_constants(material))
+            return entry[1]
 
         def _uniforms_of(self, program) -> _Uniforms:
             u = self._uniforms.get(program._program_id)
@@ -303,6 +347,8 @@ def _renderer_class() -> type:
                 defines["SPOT_LIGHT_SHADOWS"] = 1
             if vertex_lit:
                 defines["VERTEX_LIGHTING"] = 1
+            if self._material_constants(primitive.material)["shininess"] >= MIN_SHININESS:
+                defines["SPECULAR"] = 1
             tf = primitive.material.tex_flags
             if tf & TexFlags.BASE_COLOR:
                 defines["HAS_BASE_COLOR_TEX"] = 1
@@ -313,10 +359,17 @@ def _renderer_class() -> type:
                 program._add_to_context()
             return program
 
-        def _lit_pass(self, scene, lamps, shadows: bool) -> None:
-            self._configure_forward_pass_viewport(RenderFlags.OFFSCREEN)
+        def _clear(self, scene) -> None:
+            self._configure_main_framebuffer()
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb_ms)
+            GL.glDepthMask(GL.GL_TRUE)
             GL.glClearColor(*scene.bg_color)
             GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+
+        def _lit_pass(self, scene, lamps, shadows: bool, slot: int) -> None:
+            """Draw the scene from its main camera into the framebuffer's ``slot``-th view (left to right)."""
+            self._configure_forward_pass_viewport(RenderFlags.OFFSCREEN)
+            GL.glViewport(slot * self.viewport_width, 0, self.viewport_width, self.viewport_height)
             if self.msaa_samples > 0:
                 GL.glEnable(GL.GL_MULTISAMPLE)
             GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
@@ -335,6 +388,12 @@ def _renderer_class() -> type:
                 if not mesh.is_visible:
                     continue
                 M = scene.get_pose(node)
+                runs = None
+                culler = self.cullers.get(mesh)
+                if culler is not None:
+                    runs = culler.face_runs(np.linalg.solve(M, np.append(cam_pos, 1.0))[:3])
+                    if not runs:
+                        continue
                 for primitive in mesh.primitives:
                     p = self._mesh_program(primitive, len(lamps), shadows and mesh not in self.unshadowed,
                                            mesh in self.vertex_lit)
@@ -359,7 +418,7 @@ def _renderer_class() -> type:
                         u.ints("spot_shadow_map", [TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))])
                     u.mat4("M", M)
                     material = primitive.material
-                    for name, value in material_constants(material).items():
+                    for name, value in self._material_constants(material).items():
                         if isinstance(value, float):
                             u.float(name, value)
                         else:
@@ -383,17 +442,22 @@ def _renderer_class() -> type:
                     else:
                         GL.glEnable(GL.GL_CULL_FACE)
                         GL.glCullFace(GL.GL_BACK)
-                    self._draw(primitive)
+                    self._draw(primitive, runs)
             if program is not None:
                 program._unbind()
             GL.glDisable(GL.GL_BLEND)
             GL.glActiveTexture(GL.GL_TEXTURE0)
 
         @staticmethod
-        def _draw(primitive) -> None:
+        def _draw(primitive, runs: list[tuple[int, int]] | None = None) -> None:
+            """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given)."""
             primitive._bind()
             n_instances = 1 if primitive.poses is None else len(primitive.poses)
-            if primitive.indices is not None:
+            if runs is not None:
+                for first, n in runs:
+                    GL.glDrawElementsInstanced(primitive.mode, 3 * n, GL.GL_UNSIGNED_INT,
+                                               GL.ctypes.c_void_p(12 * first), n_instances)
+            elif primitive.indices is not None:
                 GL.glDrawElementsInstanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT,
                                            GL.ctypes.c_void_p(0), n_instances)
             else:
@@ -424,7 +488,7 @@ def _renderer_class() -> type:
 
         # -- framebuffer ------------------------------------------------------------------------------------------
         def _configure_main_framebuffer(self):
-            dims = (self.viewport_width, self.viewport_height)
+            dims = (self.max_views * self.viewport_width, self.viewport_height)
             if self._main_fb is not None and self._main_fb_dims == dims:
                 return
             self._delete_main_framebuffer()
@@ -469,19 +533,25 @@ def _renderer_class() -> type:
             self._main_fb_dims = (None, None)
 
         def _read_main_framebuffer(self, scene, flags):
-            w, h = self._main_fb_dims
+            # The first view (pyrender's segmentation pass and render_view draw there).
+            return self._read_pixels(self.viewport_width)[::-1].copy()
+
+        def _read_pixels(self, w: int) -> np.ndarray:
+            """The framebuffer's ``w`` leftmost columns (H, w, 3) uint8, bottom row first (a reused buffer)."""
+            h = self.viewport_height
             if self._main_fb_ms != self._main_fb:
                 GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
                 GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
                 GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
             GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-            if self._pixels is None or self._pixels.shape != (h, w, 3):
-                self._pixels = np.empty((h, w, 3), np.uint8)
-            # RGB from the driver (it packs at memory speed) and a flip by whole rows: dropping the alpha in numpy
-            # (a strided copy) took 20 times as long.
-            GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, self._pixels)
-            return self._pixels[::-1].copy()
+            pixels = self._pixels.get(w)
+            if pixels is None or pixels.shape != (h, w, 3):
+                pixels = self._pixels[w] = np.empty((h, w, 3), np.uint8)
+            # RGB from the driver (it packs at memory speed), flipped by whole rows by the caller: dropping the
+            # alpha in numpy (a strided copy) took 20 times as long.
+            GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, pixels)
+            return pixels
 
     return FastRenderer
 
@@ -498,7 +568,7 @@ class OffscreenGL:
     The EGL device is ``EGL_DEVICE_ID`` (default 0), as in pyrender.
     """
 
-    def __init__(self, width: int, height: int, msaa_samples: int = 0, shadow_map_px: int = 1024):
+    def __init__(self, width: int, height: int, msaa_samples: int = 0, shadow_map_px: int = 512):
         if width <= 0 or height <= 0:
             raise ValueError(f"image size {width}x{height}: must be positive")
         if shadow_map_px <= 0 or shadow_map_px & (shadow_map_px - 1):
@@ -533,6 +603,12 @@ class OffscreenGL:
         """Render ``scene`` from its main camera; colour (H, W, 3) uint8, row 0 at the top."""
         self._platform.make_current()
         return self.renderer.render_view(scene, flags, shadow_pass)
+
+    def render_views(self, scene: Any, flags: int, camera_nodes: list) -> list[np.ndarray]:
+        """Render ``scene`` from each of ``camera_nodes`` (at most two; one shadow pass for all); colours (H, W, 3)
+        uint8, row 0 at the top. The scene's main camera is left as it was."""
+        self._platform.make_current()
+        return self.renderer.render_views(scene, flags, camera_nodes)
 
     def render_segmentation(self, scene: Any, seg_node_map: dict) -> np.ndarray:
         """A segmentation image (H, W, 3) uint8 of the nodes in ``seg_node_map`` (node -> RGB), others black."""

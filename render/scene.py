@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from mechanical.rig import Rig
+from render.culling import PortalCuller
 from render.eye import EyeAnatomy, body_mesh, lens_rim_mesh, retina_mesh, retina_texture
 from render.instruments import Part, forceps_parts, jaw_poses, light_pipe_parts, tip_pose, vitrector_parts
 from render.microscope import Microscope
@@ -47,7 +48,13 @@ def _mesh(name: str, vertices, normals, faces, *, rgba=(1.0, 1.0, 1.0, 1.0), col
 
     tex = None
     if texture is not None:
-        tex = pyrender.Texture(source=texture, source_channels="RGB")
+        # RGBA, mipmapped, one mip level a fetch: a CPU rasteriser samples four-byte texels on its fast path and a
+        # bilinear fetch costs half a trilinear one.
+        from pyrender.constants import GLTF
+
+        texels = np.concatenate([texture, np.full(texture.shape[:2] + (1,), 255, np.uint8)], axis=2)
+        sampler = pyrender.Sampler(magFilter=GLTF.LINEAR, minFilter=GLTF.LINEAR_MIPMAP_NEAREST)
+        tex = pyrender.Texture(source=texels, source_channels="RGBA", sampler=sampler)
     mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=rgba, metallicFactor=metallic,
                                              roughnessFactor=roughness, emissiveFactor=emissive,
                                              baseColorTexture=tex, alphaMode="BLEND" if blend else "OPAQUE",
@@ -82,7 +89,9 @@ class EyeScene:
         self.scene = s
         self.nodes: dict[str, Any] = {}
         self.casters: set = set()  # meshes that cast the lamp's shadow
-        self.vertex_lit: set = set()  # dense matte meshes, lit per vertex
+        # Meshes lit per vertex: the iris, sclera and lens rim, large on screen, never lit to a sharp spot from the
+        # microscope's side. The retina is lit per fragment: a lamp near it makes a spot smaller than its mesh.
+        self.vertex_lit: set = set()
         # Meshes that receive no shadow: the iris's front and the sclera's outside face away from a lamp inside
         # the eye, and the lens rim is a faint translucent ring.
         self.unshadowed: set = set()
@@ -96,7 +105,9 @@ class EyeScene:
         r = retina_mesh(self.anatomy)
         n = self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
                                                 texture=retina_texture(texture_px), roughness=0.75), eye)
-        self.vertex_lit.add(n.mesh)
+        # The retina is seen only through the pupil: per view, only the patches the pupil shows are drawn.
+        self.cullers = {n.mesh: PortalCuller(r.vertices, r.faces, r.chunks, self.anatomy.iris_z_mm,
+                                             self.anatomy.pupil_radius_mm)}
         b = body_mesh(self.anatomy, [rig.trocars[t] for t in ("light", "tool")])
         n = self._add_mesh("eye/body", _mesh("body", b.vertices, b.normals, b.faces, colors=b.colors,
                                               roughness=0.55), eye)

@@ -1,7 +1,7 @@
 """The stereo pair: one offscreen context, one scene, two views a frame.
 
 The lamp's shadow map depends on the light and the instruments, not on the eye that looks, so it is rendered once
-for the left view and reused for the right one.
+a stereo frame; the two views are drawn side by side into one framebuffer and read back at once.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class RenderSettings:
 
     shadows: bool = True
     msaa_samples: int = 0
-    shadow_map_px: int = 1024
+    shadow_map_px: int = 512
 
 
 class StereoRenderer:
@@ -42,6 +42,7 @@ class StereoRenderer:
         r.shadow_casters = scene.casters
         r.vertex_lit = scene.vertex_lit
         r.unshadowed = scene.unshadowed
+        r.cullers = scene.cullers
         r.draw_order = scene.draw_order
         r.light_clip_mm[id(scene.lamp)] = (0.2, 4.0 * scene.rig.eye_radius_mm)
 
@@ -58,9 +59,9 @@ class StereoRenderer:
         return self.gl.render(self.scene.scene, self.flags, shadow_pass=shadow_pass)
 
     def render(self) -> dict[str, np.ndarray]:
-        """Both views: ``{"left": (H, W, 3) uint8, "right": ...}``."""
-        left = self.render_eye("left", shadow_pass=True)
-        right = self.render_eye("right", shadow_pass=False)
+        """Both views: ``{"left": (H, W, 3) uint8, "right": ...}``, drawn side by side in one framebuffer."""
+        nodes = [self.scene.nodes[f"camera/{name}"] for name in ("left", "right")]
+        left, right = self.gl.render_views(self.scene.scene, self.flags, nodes)
         return {"left": left, "right": right}
 
     def segmentation(self, name: str, nodes: dict[str, tuple[int, int, int]]) -> np.ndarray:

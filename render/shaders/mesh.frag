@@ -3,8 +3,9 @@
 // fragment, or interpolated from the vertices with VERTEX_LIGHTING), the spot lights' shadows by one hardware depth
 // comparison with bilinear filtering (a 2x2 PCF in one fetch), weak ambient, emission, and a display gamma of 2
 // (square and square root: pow() is costly on a CPU rasteriser). Material constants that pyrender's shader derives
-// per fragment (shininess, the lobe's normalisation, diffuse and f0) come precomputed as uniforms. At most two
-// spot lights (MAX_SPOT_LIGHTS in render/renderer.py).
+// per fragment (shininess, the lobe's normalisation, diffuse and f0) come precomputed as uniforms; SPECULAR is
+// defined for glossy materials only (a CPU rasteriser runs both sides of a branch). At most two spot lights
+// (MAX_SPOT_LIGHTS in render/renderer.py).
 
 uniform vec4 base_color_factor;
 uniform vec3 emissive_factor;
@@ -81,10 +82,10 @@ vec3 lamp(int i, vec3 n, vec3 v, vec3 diffuse, vec3 f0)
     float cone = clamp(dot(spot_direction[i], -l) * spot_cone[i].x + spot_cone[i].y, 0.0, 1.0);
     vec3 e = spot_radiance[i] * (cone * cone / dist2 * max(dot(n, l), 0.0));
     vec3 c = e * diffuse;
-    if (shininess >= 8.0) {
-        vec3 h = normalize(l + v);
-        c += e * f0 * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
-    }
+#ifdef SPECULAR
+    vec3 h = normalize(l + v);
+    c += e * f0 * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
+#endif
     return c;
 }
 #endif

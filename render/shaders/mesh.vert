@@ -32,7 +32,7 @@ out vec4 shadow_coord[N_SPOT_LIGHTS];
 
 #ifdef VERTEX_LIGHTING
 uniform vec3 cam_pos;
-uniform float shininess;  // Blinn-Phong exponent; below 8 the surface is matte (no specular term)
+uniform float shininess;  // Blinn-Phong exponent (SPECULAR: 8 or more; below, the surface is matte)
 uniform float spec_norm;
 #if N_SPOT_LIGHTS > 0
 uniform vec3 spot_position[N_SPOT_LIGHTS];
@@ -81,11 +81,12 @@ void main()
         float cone = clamp(dot(spot_direction[i], -l) * spot_cone[i].x + spot_cone[i].y, 0.0, 1.0);
         vec3 e = spot_radiance[i] * (cone * cone / dist2 * max(dot(n, l), 0.0));
         lamp_diffuse[i] = e;
+#ifdef SPECULAR
+        vec3 h = normalize(l + v);
+        lamp_specular[i] = e * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
+#else
         lamp_specular[i] = vec3(0.0);
-        if (shininess >= 8.0) {
-            vec3 h = normalize(l + v);
-            lamp_specular[i] = e * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
-        }
+#endif
     }
 #endif
 #else

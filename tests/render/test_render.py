@@ -289,3 +289,30 @@ def test_microscope_geometry():
     assert ms.left.project(np.array([0.0, 1.0, -12.0]))[1] < q0[1]
     zoomed = ms.with_settings(zoom=2.0)
     assert math.isclose(zoomed.left.fx, 2.0 * ms.left.fx)
+
+
+def test_pupil_culling_changes_no_pixel(stereo, rig):
+    """Drawing only the retina patches the pupil shows gives the image of drawing them all (the eye turned, so the
+    pupil is off the axis), and leaves most of the retina out."""
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    a = math.radians(12.0)
+    r.scene.set_eye(np.array([[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]]))
+    _pose_through_trocar(r, "light", "light_pipe", retina_point(R, 20.0, 160.0, 5.0))
+    culled = r.render()
+    fr = r.gl.renderer
+    kept = fr.cullers
+    try:
+        fr.cullers = {}
+        full = r.render()
+    finally:
+        fr.cullers = kept
+    for eye in ("left", "right"):
+        assert np.array_equal(culled[eye], full[eye]), eye
+    retina = r.scene.nodes["eye/retina"]
+    culler = kept[retina.mesh]
+    cam = r.scene.scene.get_pose(r.scene.nodes["camera/left"])[:3, 3]
+    cam_eye = np.linalg.solve(r.scene.scene.get_pose(retina), np.append(cam, 1.0))[:3]
+    drawn = sum(n for _, n in culler.face_runs(cam_eye))
+    assert drawn < 0.6 * culler.chunks[-1]
