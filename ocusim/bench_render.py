@@ -15,16 +15,11 @@ import statistics
 import time
 from collections.abc import Callable
 
+from ocusim.bench import result as _r
+
 SIZES = ((640, 480), (800, 600), (1280, 1024))
 SEED_RENDER = "12 Hz stereo, 25 Hz mono with shadows (001_..., Pentium 400 with hardware OpenGL)"
 
-
-def _r(case: str, metric: str, value: float, unit: str, target: float | None, better: str,
-       seed: str | None = None) -> dict:
-    out = {"case": case, "metric": metric, "value": float(value), "unit": unit, "target": target, "better": better}
-    if seed:
-        out["seed"] = seed
-    return out
 
 
 def _peel_scene(width: int, height: int):
