@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from mechanical.maneuvers import peel
     from mechanical.rig import default_rig
     from mechanical.twin import VirtualRig

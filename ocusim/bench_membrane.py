@@ -84,7 +84,7 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
     """The membrane benchmark's results (DESIGN.md, Benchmark output)."""
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     results = []
     sizes = [1500] if quick else [1500, 10_000, 100_000]
     for nodes in sizes:

@@ -103,7 +103,7 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
 def _membrane_stage(rig: Rig, config: Config):
     import warp as wp
 
-    wp.config.quiet = True  # Warp's start-up banner would land on stdout, which carries --json
+    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner would land on stdout, which carries --json
     from ocusim.membrane_stage import MembraneStage
 
     return MembraneStage(rig, config.membrane, device=config.device)

@@ -44,7 +44,7 @@ def test_demo_stream_info_and_summary(tmp_path):
     cfg.write_text("[render]\nsnapshots_at_s = [0.2]\nwidth = 320\nheight = 240\n")
     p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet",
              "--config", str(cfg)])
-    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    summary = json.loads(p.stdout)  # nothing but the JSON on stdout (no library banners)
     assert summary["frames"] == 100
     assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "membrane", "render", "recorder"]
     assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "tracking": 100,
