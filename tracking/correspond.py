@@ -42,15 +42,18 @@ def associate(expected: np.ndarray, spots: np.ndarray, gate_px: float) -> np.nda
     Returns:
         (L,) int: the spot index of each LED, -1 where none.
     """
-    out = np.full(len(expected), -1, dtype=int)
     if len(spots) == 0:
-        return out
-    # A handful of LEDs and spots: plain Python beats numpy's per-call overhead here, and this runs per camera per
-    # frame in replay.
-    gate2 = gate_px * gate_px
+        return np.full(len(expected), -1, dtype=int)
+    a = associate_lists(expected.tolist(), spots[:, 0].tolist(), spots[:, 1].tolist(), gate_px * gate_px)
+    return np.array(a, dtype=int)
+
+
+def associate_lists(expected: list[list[float]], su: list[float], sv: list[float], gate2: float) -> list[int]:
+    """:func:`associate` on plain lists (the replay hot path): expected [[u, v], ...] (NaN for none), spot
+    coordinates ``su``, ``sv``, and the squared gate (px²)."""
+    # A handful of LEDs and spots: plain Python beats numpy's per-call overhead here.
     pairs = []
-    su, sv = spots[:, 0].tolist(), spots[:, 1].tolist()
-    for i, (eu, ev) in enumerate(expected.tolist()):
+    for i, (eu, ev) in enumerate(expected):
         if eu != eu or ev != ev:  # NaN: no expectation
             continue
         for j in range(len(su)):
@@ -58,6 +61,7 @@ def associate(expected: np.ndarray, spots: np.ndarray, gate_px: float) -> np.nda
             if d2 <= gate2:
                 pairs.append((d2, i, j))
     pairs.sort()
+    out = [-1] * len(expected)
     taken = set()
     for _, i, j in pairs:
         if out[i] < 0 and j not in taken:

@@ -121,12 +121,20 @@ class Tracker:
                 missing.append(c)
                 out.append(np.zeros((0, 4)))
                 continue
-            s = np.asarray(s, dtype=float).reshape(-1, 4)
+            if not (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.ndim == 2 and s.shape[1] == 4):
+                s = np.asarray(s, dtype=float).reshape(-1, 4)
+            if len(s) == 0:
+                out.append(s)
+                continue
             w, h = self.sizes[c]
-            ok = (np.all(np.isfinite(s), axis=1) & (s[:, 0] >= -0.5) & (s[:, 0] <= w - 0.5)
-                  & (s[:, 1] >= -0.5) & (s[:, 1] <= h - 0.5))
-            rejected += int(np.sum(~ok))
-            out.append(s[ok])
+            u, v = s[:, 0], s[:, 1]
+            # Comparisons with NaN are false, so a NaN or infinite centroid fails the bounds by itself.
+            ok = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5) & np.isfinite(s[:, 2:]).all(axis=1)
+            if ok.all():
+                out.append(s)
+            else:
+                rejected += int(np.count_nonzero(~ok))
+                out.append(s[ok])
         return out, rejected, missing
 
     def track(self, frame: int, t: float, spots: list[np.ndarray | None]) -> TrackedFrame:
@@ -192,23 +200,32 @@ class Tracker:
 
     def _track_block(self, chunk: list[tuple[int, float, list[np.ndarray | None]]]) -> list[TrackedFrame]:
         L, C = len(self.names), len(self.sizes)
-        B = len(chunk)
-        expected = self._expected.copy()
-        q = np.full((B, L, C, 2), np.nan)
+        gate2 = self.gate_px**2
+        nan = float("nan")
+        # Plain lists in this per-frame loop: a handful of numbers per camera, where numpy's per-call cost dominates.
+        exp = self._expected.tolist()
+        expected = [[exp[i][c] for i in range(L)] for c in range(C)]
+        rows: list[list[list[float]]] = []
         prepared = []
-        for j, (_, _, spots) in enumerate(chunk):
+        for _, _, spots in chunk:
             if len(spots) != C:
                 raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
             clean, rejected, missing = self._clean(spots)
-            assigned = np.full((L, C), -1, dtype=int)
+            frame_rows = [[[nan, nan] for _ in range(C)] for _ in range(L)]
+            assigned = []
             for c in range(C):
-                a = correspond.associate(expected[:, c], clean[c], self.gate_px)
-                m = a >= 0
-                q[j, m, c] = clean[c][a[m], :2]
-                expected[m, c] = q[j, m, c]
-                assigned[:, c] = a
-            prepared.append((clean, assigned, rejected, missing))
-        tr = self.tri.triangulate(q.reshape(B * L, C, 2), refine=True,
+                su, sv = clean[c][:, 0].tolist(), clean[c][:, 1].tolist()
+                a = correspond.associate_lists(expected[c], su, sv, gate2)
+                for i, k in enumerate(a):
+                    if k >= 0:
+                        uv = [su[k], sv[k]]
+                        frame_rows[i][c] = uv
+                        expected[c][i] = uv
+                assigned.append(a)
+            rows.extend(frame_rows)
+            prepared.append((clean, np.array(assigned, dtype=int).T, rejected, missing))
+        q = np.array(rows, dtype=float)
+        tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
         return self._block_frames(chunk, prepared, tr)
