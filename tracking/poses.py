@@ -44,8 +44,8 @@ def eye_rotation(observed: dict[str, np.ndarray], leds_eye: dict[str, np.ndarray
         b = np.array([observed[n] - center_mm for n in names])
         a /= np.linalg.norm(a, axis=1, keepdims=True)
         b /= np.linalg.norm(b, axis=1, keepdims=True)
-        a = np.vstack([a, np.cross(a[0], a[1])])
-        b = np.vstack([b, np.cross(b[0], b[1])])
+        a = np.vstack([a, _cross(a[0], a[1])])
+        b = np.vstack([b, _cross(b[0], b[1])])
         U, _, Vt = np.linalg.svd(b.T @ a)
         D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
         return U @ D @ Vt
@@ -81,11 +81,16 @@ def eye_rotation_batch(a_rig: np.ndarray, b_rig: np.ndarray, a_eye: np.ndarray, 
     return U @ Vt
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v of two 3-vectors (np.cross costs more than the arithmetic for one pair, per frame)."""
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
 def _align(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The smallest rotation taking direction u onto direction v (3, 3)."""
     u = u / np.linalg.norm(u)
     v = v / np.linalg.norm(v)
-    axis = np.cross(u, v)
+    axis = _cross(u, v)
     s, c = np.linalg.norm(axis), float(u @ v)
     if s < 1e-12:
         return np.eye(3)
