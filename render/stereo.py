@@ -23,11 +23,15 @@ class RenderSettings:
         shadows: the lamp's shadow (spot-light shadow mapping).
         msaa_samples: multisampling (0 on the CPU; 4 is affordable on a GPU).
         shadow_map_px: the shadow map's side, pixels.
+        pupil_culling: draw only the retina patches the pupil can show; None chooses by renderer: on for software
+            GL (llvmpipe, where fragments are dear), off on a GPU, where the culling's CPU cost outweighs the
+            fragments it saves (on an H100 at 800x600: 10.8 ms a stereo frame with it, 7.7 ms without).
     """
 
     shadows: bool = True
     msaa_samples: int = 0
     shadow_map_px: int = 512
+    pupil_culling: bool | None = None
 
 
 class StereoRenderer:
@@ -42,7 +46,11 @@ class StereoRenderer:
         r.shadow_casters = scene.casters
         r.vertex_lit = scene.vertex_lit
         r.unshadowed = scene.unshadowed
-        r.cullers = scene.cullers
+        culling = self.settings.pupil_culling
+        if culling is None:
+            name = self.gl.gl_renderer_name().lower()
+            culling = any(soft in name for soft in ("llvmpipe", "softpipe", "swrast"))
+        r.cullers = scene.cullers if culling else {}
         r.draw_order = scene.draw_order
         r.light_clip_mm[id(scene.lamp)] = (0.2, 4.0 * scene.rig.eye_radius_mm)
 

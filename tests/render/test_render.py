@@ -316,3 +316,10 @@ def test_pupil_culling_changes_no_pixel(stereo, rig):
     cam_eye = np.linalg.solve(r.scene.scene.get_pose(retina), np.append(cam, 1.0))[:3]
     drawn = sum(n for _, n in culler.face_runs(cam_eye))
     assert drawn < 0.6 * culler.chunks[-1]
+
+
+def test_pupil_culling_is_chosen_by_renderer(stereo):
+    """By default the pupil culling is on exactly on software GL (this machine's llvmpipe), off on a GPU."""
+    name = stereo.gl.gl_renderer_name().lower()
+    assert stereo.settings.pupil_culling is None
+    assert ("llvmpipe" in name) == bool(stereo.gl.renderer.cullers)
