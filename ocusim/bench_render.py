@@ -136,7 +136,7 @@ def _breakdown(w: int, h: int, frames: int, log: Callable[[str], None]) -> list[
             ("ours", lambda: None, r.render, lambda: None),
             knob("ours, 4x MSAA", "msaa_samples", 4),
             ("ours, shadow pass per eye", lambda: None, per_eye_shadow, lambda: None),
-            ("ours, one view at a time (no side-by-side framebuffer)", lambda: None, one_at_a_time, lambda: None),
+            ("ours, one view at a time (no stacked framebuffer)", lambda: None, one_at_a_time, lambda: None),
             knob("ours, every mesh casts", "shadow_casters", None),
             knob("ours, pyrender's draw order", "draw_order", None),
             knob("ours, the whole retina drawn (no pupil culling)", "cullers", {}),

@@ -21,11 +21,17 @@ share):
   are shaded; and the retina seen only through the pupil: per view, only the patches the pupil can show are drawn
   (``cullers``, :mod:`render.culling`);
 - two views, each with its own framebuffer set-up, clear and readback, the CPU rasteriser idle while the next view
-  is prepared: here side by side in one framebuffer (``render_views``), each flushed before the next is set up;
-- uniforms looked up by name and set one call each, per draw: locations are cached, per-view values set once per
-  program;
-- the depth buffer read back and linearised in numpy for every view though nobody asked for it: colour only here,
-  RGB into a preallocated buffer.
+  is prepared: here stacked in one framebuffer (``render_views``), each flushed before the next is set up;
+- uniforms looked up by name and set, every draw, through PyOpenGL's wrappers, which convert each numpy argument
+  and check ``glGetError`` after each call (about 11-13 us for one ``glUniformMatrix4fv``, measured on this
+  project's CPU; a frame makes a few hundred such calls): here locations are looked up once, a program's
+  uniforms are set only when they change (samplers once, lamps once a frame, camera once a view, a material's
+  constants when the program last drew another), and the calls of the draw loop go through ctypes with
+  addresses (:class:`_RawGL`, about 1-2 us a call), errors checked once a frame;
+- pyrender's scene walk for every ``get_pose`` (several times a node a frame): here once a node a frame;
+- the depth buffer read back and linearised in numpy for every view though nobody asked for it, the colour
+  flipped bottom to top by a copy: colour only here, RGB, rendered upside down so that ``glReadPixels`` returns
+  the rows top first, each view a contiguous part of the one array read back.
 
 Scenes are plain pyrender data (:class:`pyrender.Scene`, nodes, meshes, lights, cameras); the renderer owns the GL
 state and uploads a mesh once, when it first appears. OpenGL is imported only here, inside functions, so
@@ -72,6 +78,7 @@ def _shadow_bias_matrix(bias: float) -> np.ndarray:
 SHADOW_BIAS = 2e-5
 SHADOW_BIAS_MATRIX = _shadow_bias_matrix(SHADOW_BIAS)
 MIN_SHININESS = 8.0  # a duller Blinn-Phong lobe is left out (matte)
+READBACK_POOL = 4  # readback arrays kept for reuse
 TEXTURE_UNIT_BASE_COLOR = 0
 TEXTURE_UNIT_EMISSIVE = 1
 TEXTURE_UNIT_SHADOW = 2  # and up, one a spot light
@@ -96,6 +103,157 @@ def material_constants(material: Any) -> dict[str, Any]:
     }
 
 
+class _RawGL:
+    """The GL entry points of the per-draw path, called through ctypes with plain integer and pointer arguments.
+
+    PyOpenGL's wrappers convert every numpy argument and check ``glGetError`` after every call: about 13 us for a
+    ``glUniformMatrix4fv`` from a numpy array, against about 1 us here. The frame's few hundred calls made that the
+    largest cost of a GPU frame. Errors of these calls are checked once a frame instead (:meth:`error`), or after
+    every call with ``checked`` (``OCUSIM_GL_DEBUG=1``), which names the call.
+    """
+
+    def __init__(self, checked: bool = False):
+        import ctypes as c
+
+        from OpenGL import platform
+
+        def entry(name: str, restype, *argtypes):
+            f = getattr(platform.PLATFORM.GL, name, None)
+            addr = c.cast(f, c.c_void_p).value if f is not None else None
+            if not addr:
+                addr = platform.PLATFORM.getExtensionProcedure(name.encode())
+            if not addr:
+                raise RuntimeError(f"OpenGL: no entry point {name}")
+            return c.CFUNCTYPE(restype, *argtypes)(addr)
+
+        get_error = entry("glGetError", c.c_uint)
+
+        def fn(name: str, restype, *argtypes):
+            f = entry(name, restype, *argtypes)
+            if not checked:
+                return f
+
+            def call(*args):
+                out = f(*args)
+                err = get_error()
+                if err:
+                    raise RuntimeError(f"OpenGL error 0x{err:04x} in {name}{args}")
+                return out
+
+            return call
+
+        i, u, f, p = c.c_int, c.c_uint, c.c_float, c.c_void_p
+        self.uniform_matrix4fv = fn("glUniformMatrix4fv", None, i, i, c.c_ubyte, p)
+        self.uniform1f = fn("glUniform1f", None, i, f)
+        self.uniform1iv = fn("glUniform1iv", None, i, i, p)
+        self.uniformfv = {n: fn(f"glUniform{n}fv", None, i, i, p) for n in (2, 3, 4)}
+        self.use_program = fn("glUseProgram", None, u)
+        self.bind_vertex_array = fn("glBindVertexArray", None, u)
+        self.draw_elements_instanced = fn("glDrawElementsInstanced", None, u, i, u, p, i)
+        self.draw_arrays_instanced = fn("glDrawArraysInstanced", None, u, i, i, i)
+        self.active_texture = fn("glActiveTexture", None, u)
+        self.bind_texture = fn("glBindTexture", None, u, u)
+        self.enable = fn("glEnable", None, u)
+        self.disable = fn("glDisable", None, u)
+        self.blend_func = fn("glBlendFunc", None, u, u)
+        self.cull_face = fn("glCullFace", None, u)
+        self.get_error = get_error
+
+    def error(self) -> int:
+        """The first pending GL error (0: none), all of them cleared."""
+        first = 0
+        for _ in range(64):
+            e = self.get_error()
+            if not e:
+                break
+            first = first or e
+        return first
+
+
+class _Program:
+    """A linked program, its uniform locations (looked up once) and the values it holds.
+
+    A program keeps its uniforms between draws and frames, so what is set once stays: the sampler units and the
+    ambient light until they change, the lamps once a frame, the camera once a view, a material's constants only
+    when the program's last draw had another material. ``M`` alone is set every draw.
+    """
+
+    def __init__(self, program, gl: _RawGL):
+        from OpenGL import GL
+
+        self.program = program
+        self.pid = int(program._program_id)
+        self.gl = gl
+        self._gl_get = GL.glGetUniformLocation
+        self._loc: dict[str, int] = {}
+        self.view = None  # the view key its camera uniforms were set for
+        self.frame = None  # the frame key of its lamp uniforms
+        self.material = None  # the material whose constants it holds
+        self.constants: dict[str, Any] = {}  # name -> value last set (samplers, ambient)
+        self.M = self.loc("M")
+
+    def loc(self, name: str) -> int:
+        loc = self._loc.get(name)
+        if loc is None:
+            loc = self._loc[name] = int(self._gl_get(self.pid, name))
+        return loc
+
+    def mat4(self, name: str, m: np.ndarray) -> None:
+        """``m`` (..., 4, 4) float32 C-contiguous, row-major (transposed by GL)."""
+        loc = self.loc(name)
+        if loc >= 0:
+            self.gl.uniform_matrix4fv(loc, m.size // 16, 1, m.ctypes.data)
+
+    def vec(self, name: str, v: np.ndarray) -> None:
+        """A vecN or an array of them: ``v`` (N,) or (K, N) float32 C-contiguous, N in 2..4."""
+        loc = self.loc(name)
+        if loc >= 0:
+            n = v.shape[-1]
+            self.gl.uniformfv[n](loc, v.size // n, v.ctypes.data)
+
+    def float(self, name: str, x: float) -> None:
+        loc = self.loc(name)
+        if loc >= 0:
+            self.gl.uniform1f(loc, x)
+
+    def ints(self, name: str, xs: tuple[int, ...]) -> None:
+        """Set once per value (samplers)."""
+        if self.constants.get(name) == xs:
+            return
+        self.constants[name] = xs
+        loc = self.loc(name)
+        if loc >= 0:
+            a = np.asarray(xs, np.int32)
+            self.gl.uniform1iv(loc, len(xs), a.ctypes.data)
+
+    def set_material(self, material, packed: list[tuple[str, int, int, Any]]) -> None:
+        """The material's constants, ``packed`` by :func:`pack_uniforms`, unless this program holds them already."""
+        if self.material is material:
+            return
+        self.material = material
+        for name, n, count, value in packed:
+            loc = self.loc(name)
+            if loc < 0:
+                continue
+            if n == 1:
+                self.gl.uniform1f(loc, value)
+            else:
+                self.gl.uniformfv[n](loc, count, value)
+
+
+def pack_uniforms(constants: dict[str, Any]) -> list[tuple[str, int, int, Any]]:
+    """Uniform values as (name, components, count, float or address of float32 data) for :class:`_Program`; the
+    arrays are kept alive in the returned list's owner (the caller keeps ``constants``)."""
+    out = []
+    for name, value in constants.items():
+        if isinstance(value, float):
+            out.append((name, 1, 1, value))
+        else:
+            n = value.shape[-1]
+            out.append((name, n, value.size // n, value.ctypes.data))
+    return out
+
+
 def _renderer_class() -> type:
     """The pyrender ``Renderer`` subclass (built lazily: pyrender imports OpenGL)."""
     import pyrender
@@ -115,48 +273,16 @@ def _renderer_class() -> type:
 
             return super().get_program(pick(vertex_shader), pick(fragment_shader), pick(geometry_shader), defines)
 
-    class _Uniforms:
-        """A linked program's uniform locations, looked up once; setters that skip what the program lacks."""
-
-        def __init__(self, program):
-            self.program = program
-            self._loc: dict[str, int] = {}
-
-        def loc(self, name: str) -> int:
-            loc = self._loc.get(name)
-            if loc is None:
-                loc = self._loc[name] = GL.glGetUniformLocation(self.program._program_id, name)
-            return loc
-
-        def mat4(self, name: str, m: np.ndarray) -> None:
-            loc = self.loc(name)
-            if loc >= 0:
-                m = np.ascontiguousarray(m, np.float32)
-                GL.glUniformMatrix4fv(loc, m.size // 16, GL.GL_TRUE, m)
-
-        def vec(self, name: str, v: np.ndarray) -> None:
-            """A vecN or an array of them: ``v`` (N,) or (K, N), N in 2..4."""
-            loc = self.loc(name)
-            if loc >= 0:
-                v = np.ascontiguousarray(v, np.float32)
-                fn = {2: GL.glUniform2fv, 3: GL.glUniform3fv, 4: GL.glUniform4fv}[v.shape[-1]]
-                fn(loc, v.size // v.shape[-1], v)
-
-        def float(self, name: str, x: float) -> None:
-            loc = self.loc(name)
-            if loc >= 0:
-                GL.glUniform1f(loc, x)
-
-        def ints(self, name: str, xs: list[int]) -> None:
-            loc = self.loc(name)
-            if loc >= 0:
-                GL.glUniform1iv(loc, len(xs), np.asarray(xs, np.int32))
+    # The forward pass renders upside down (image row 0 at GL row 0) so that glReadPixels returns the rows top
+    # first, as images are stored: no flip, no copy. The mirror turns the winding, so front faces are clockwise.
+    FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
 
     class FastRenderer(pyrender.Renderer):
         """pyrender's renderer with our forward and shadow passes (see the module docstring): settable
         multisampling and shadow-map size, one shadow pass per stereo frame from the chosen casters, per-vertex
-        lighting for the chosen meshes, a front-to-back draw order, fixed light clip planes and colour-only
-        readback into a preallocated buffer. Segmentation images still go through pyrender's pass."""
+        lighting for the chosen meshes, a front-to-back draw order, fixed light clip planes, uniforms set only when
+        they change, the per-draw calls made through :class:`_RawGL`, and colour-only readback, views stacked in
+        one framebuffer and read back at once. Segmentation images still go through pyrender's pass."""
 
         def __init__(self, width: int, height: int, msaa_samples: int, shadow_map_px: int):
             super().__init__(width, height)
@@ -171,43 +297,71 @@ def _renderer_class() -> type:
             self.cullers: dict = {}
             self.light_clip_mm: dict[int, tuple[float, float]] = {}
             self.draw_order: dict | None = None
+            self.max_views = 2  # views stacked in the framebuffer
+            self._gl = _RawGL(checked=os.environ.get("OCUSIM_GL_DEBUG", "") not in ("", "0"))
             self._compare_textures: set[int] = set()
-            self._uniforms: dict[int, _Uniforms] = {}
-            # id(material) -> (material, its uniforms): materials are not changed once drawn (the scene changes
-            # poses, vertex arrays and visibility).
-            self._materials: dict[int, tuple[Any, dict[str, Any]]] = {}
-            self._pixels: dict[int, np.ndarray] = {}  # readback buffers by width
-            self.max_views = 2  # views side by side in the framebuffer
+            self._programs: dict[int, _Program] = {}
+            # id(material) -> (material, its uniforms, packed): materials are not changed once drawn (the scene
+            # changes poses, vertex arrays and visibility).
+            self._materials: dict[int, tuple[Any, dict[str, Any], list]] = {}
+            # A draw's model matrix, float32, staged here and passed by address (glUniform copies it at once; a
+            # numpy array's address costs 2 us to ask for, a copy into this buffer 0.4 us).
+            self._model = np.zeros((4, 4), np.float32)
+            self._model_addr = self._model.ctypes.data
+            # (id(primitive), lamps, shadowed, vertex lit) -> (primitive, program): the defines, worked out once.
+            self._primitive_programs: dict[tuple, tuple[Any, Any]] = {}
+            self._frame = 0
+            self._pool: list[np.ndarray] = []  # readback arrays (see _free_buffer)
 
         # -- passes ---------------------------------------------------------------------------------------------
         def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:
-            """Render one view into the offscreen framebuffer and return its colour (H, W, 3) uint8."""
-            lamps, shadows = self._prepare(scene, flags, shadow_pass)
-            self._clear(scene)
-            self._lit_pass(scene, lamps, shadows, 0)
-            return self._read_main_framebuffer(scene, flags)
+            """Render one view from the scene's main camera; its colour (H, W, 3) uint8, row 0 at the top."""
+            return self.render_views(scene, flags, [scene.main_camera_node], shadow_pass)[0]
 
-        def render_views(self, scene, flags: int, camera_nodes: list) -> list[np.ndarray]:
-            """Render the views of ``camera_nodes`` side by side into one framebuffer (one shadow pass, one clear,
-            one readback) and return their colours, each (H, W, 3) uint8. Each view is flushed before the next is
-            set up, so a CPU rasteriser's threads draw one while the main thread prepares the next."""
-            if len(camera_nodes) > self.max_views:
-                raise ValueError(f"{len(camera_nodes)} views: the framebuffer holds {self.max_views}")
-            lamps, shadows = self._prepare(scene, flags, True)
-            self._clear(scene)
-            main = scene.main_camera_node
-            try:
-                for k, node in enumerate(camera_nodes):
-                    scene.main_camera_node = node
-                    self._lit_pass(scene, lamps, shadows, k)
-                    GL.glFlush()
-            finally:
-                scene.main_camera_node = main
-            pixels = self._read_pixels(len(camera_nodes) * self.viewport_width)
-            w = self.viewport_width
-            return [pixels[::-1, k * w:(k + 1) * w].copy() for k in range(len(camera_nodes))]
+        def render_views(self, scene, flags: int, camera_nodes: list, shadow_pass: bool = True) -> list[np.ndarray]:
+            """Render the views of ``camera_nodes`` stacked in one framebuffer (one shadow pass, one clear, one
+            readback) and return their colours, each (H, W, 3) uint8, row 0 at the top: contiguous parts of one new
+            array, the caller's to keep. Each view is flushed before the next is set up, so a CPU rasteriser's
+            threads draw one while the main thread prepares the next.
 
-        def _prepare(self, scene, flags: int, shadow_pass: bool):
+            Raises:
+                RuntimeError: GL reported an error in the shadow pass or a view's lit pass (PyOpenGL's own
+                    ``GLError`` for the calls it makes).
+            """
+            if not 0 < len(camera_nodes) <= self.max_views:
+                raise ValueError(f"{len(camera_nodes)} views: the framebuffer holds 1 to {self.max_views}")
+            self._frame += 1
+            poses: dict = {}
+            lamps, shadows = self._prepare(scene, flags, shadow_pass, poses)
+            self._clear(scene)
+            for k, node in enumerate(camera_nodes):
+                self._lit_pass(scene, node, lamps, shadows, k, poses)
+                GL.glFlush()
+            pixels = self._read_rows(len(camera_nodes) * self.viewport_height)
+            h = self.viewport_height
+            return [pixels[k * h:(k + 1) * h] for k in range(len(camera_nodes))]
+
+        def _check(self, where: str) -> None:
+            """Raise if a call of the per-draw path (unchecked, :class:`_RawGL`) failed since the last check."""
+            err = self._gl.error()
+            if err:
+                raise RuntimeError(f"OpenGL error 0x{err:04x} in {where} of frame {self._frame} (OCUSIM_GL_DEBUG=1 "
+                                   "checks every call and names the one that failed)")
+
+        def _stage_model(self, pose: np.ndarray) -> int:
+            """``pose`` copied into the model-matrix buffer; its address (valid until the next call)."""
+            self._model[...] = pose
+            return self._model_addr
+
+        @staticmethod
+        def _pose(scene, node, poses: dict) -> np.ndarray:
+            """The node's world pose, once a frame (pyrender walks the tree on every ``get_pose``)."""
+            pose = poses.get(node)
+            if pose is None:
+                pose = poses[node] = scene.get_pose(node)
+            return pose
+
+        def _prepare(self, scene, flags: int, shadow_pass: bool, poses: dict):
             """Upload what is new, render the shadow maps; the lamps that are on and whether they cast."""
             if scene.directional_light_nodes or scene.point_light_nodes:
                 raise ValueError("scene: directional and point lights are not drawn by the ocusim renderer "
@@ -226,7 +380,7 @@ def _renderer_class() -> type:
             shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
             if shadow_pass and shadows:
                 for ln in lamps:
-                    self._shadow_pass(scene, ln)
+                    self._shadow_pass(scene, ln, poses)
             return lamps, shadows
 
         def _setup_shadow_texture(self, tex) -> None:
@@ -243,19 +397,27 @@ def _renderer_class() -> type:
             tex._unbind()
             self._compare_textures.add(tex._texid)
 
-        def _material_constants(self, material) -> dict[str, Any]:
+        def _material(self, material) -> tuple[Any, dict[str, Any], list]:
             entry = self._materials.get(id(material))
             if entry is None or entry[0] is not material:
-                entry = self._materials[id(material)] = (material, material_constants(material))
-            return entry[1]
+                constants = {k: v if isinstance(v, float) else np.ascontiguousarray(v, np.float32)
+                             for k, v in material_constants(material).items()}
+                entry = self._materials[id(material)] = (material, constants, pack_uniforms(constants))
+            return entry
 
-        def _uniforms_of(self, program) -> _Uniforms:
-            u = self._uniforms.get(program._program_id)
-            if u is None:
-                u = self._uniforms[program._program_id] = _Uniforms(program)
-            return u
+        def _material_constants(self, material) -> dict[str, Any]:
+            return self._material(material)[1]
 
-        def _shadow_pass(self, scene, light_node) -> None:
+        def _program_of(self, program) -> _Program:
+            p = self._programs.get(program._program_id)
+            if p is None or p.program is not program:
+                if not program._in_context():
+                    program._add_to_context()
+                p = self._programs[program._program_id] = _Program(program, self._gl)
+            return p
+
+        def _shadow_pass(self, scene, light_node, poses: dict) -> None:
+            gl = self._gl
             light = light_node.light
             if self._shadow_fb is None:
                 self._shadow_fb = GL.glGenFramebuffers(1)
@@ -275,30 +437,30 @@ def _renderer_class() -> type:
             # Slope-scaled bias against shadow acne on grazing surfaces.
             GL.glEnable(GL.GL_POLYGON_OFFSET_FILL)
             GL.glPolygonOffset(1.5, 4.0)
-            V, P = self._get_light_cam_matrices(scene, light_node, 0)
-            program = None
+            V, P = self._get_light_cam_matrices(scene, light_node, 0, poses)
+            VP = np.ascontiguousarray(P @ V, np.float32)
+            current = None
             for node in scene.mesh_nodes:
                 mesh = node.mesh
                 if not mesh.is_visible or mesh.is_transparent:
                     continue
                 if self.shadow_casters is not None and mesh not in self.shadow_casters:
                     continue
-                M = scene.get_pose(node)
+                M = self._stage_model(self._pose(scene, node, poses))
                 for primitive in mesh.primitives:
-                    p = self._get_primitive_program(primitive, 0, 0)
-                    if p is not program:
-                        program = p
-                        program._bind()
-                        u = self._uniforms_of(program)
-                        u.mat4("V", V)
-                        u.mat4("P", P)
-                    u.mat4("M", M)
+                    p = self._depth_program(primitive)
+                    if p is not current:
+                        current = p
+                        gl.use_program(p.pid)
+                        p.mat4("VP", VP)
+                    gl.uniform_matrix4fv(p.M, 1, 1, M)
                     self._draw(primitive)
-            if program is not None:
-                program._unbind()
+            gl.bind_vertex_array(0)
+            gl.use_program(0)
+            self._check("the shadow pass")
             GL.glDisable(GL.GL_POLYGON_OFFSET_FILL)
 
-        def _get_light_cam_matrices(self, scene, light_node, flags):
+        def _get_light_cam_matrices(self, scene, light_node, flags, poses: dict | None = None):
             # Fixed clip planes per light (pyrender scales them with the scene's bounding box, which moves with the
             # instruments): stable shadow depth precision from frame to frame.
             light = light_node.light
@@ -310,26 +472,37 @@ def _renderer_class() -> type:
             P[2, 2] = (far + near) / (near - far)
             P[2, 3] = 2.0 * far * near / (near - far)
             P[3, 2] = -1.0
-            V = np.linalg.inv(scene.get_pose(light_node))
-            return V, P
+            pose = scene.get_pose(light_node) if poses is None else self._pose(scene, light_node, poses)
+            return np.linalg.inv(pose), P
 
-        def _lamp_uniforms(self, scene, lamps, shadows: bool) -> dict[str, np.ndarray]:
-            """The spot lights' per-view uniforms, arrays over ``lamps`` (pyrender's cone convention)."""
+        def _lamp_uniforms(self, scene, lamps, poses: dict) -> dict[str, np.ndarray]:
+            """The spot lights' uniforms, arrays over ``lamps`` (pyrender's cone convention)."""
             out: dict[str, list] = {k: [] for k in ("spot_position", "spot_direction", "spot_radiance", "spot_cone",
                                                     "spot_shadow_matrix")}
             for ln in lamps:
                 light = ln.light
-                pose = scene.get_pose(ln)
+                pose = self._pose(scene, ln, poses)
                 scale = 1.0 / max(0.001, np.cos(light.innerConeAngle) - np.cos(light.outerConeAngle))
                 out["spot_position"].append(pose[:3, 3])
                 out["spot_direction"].append(-pose[:3, 2])
                 out["spot_radiance"].append(np.asarray(light.color) * light.intensity)
                 out["spot_cone"].append([scale, -np.cos(light.outerConeAngle) * scale])
-                V, P = self._get_light_cam_matrices(scene, ln, 0)
+                V, P = self._get_light_cam_matrices(scene, ln, 0, poses)
                 out["spot_shadow_matrix"].append(SHADOW_BIAS_MATRIX @ P @ V)
-            return {k: np.asarray(v, np.float32) for k, v in out.items()}
+            return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
 
-        def _mesh_program(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool):
+        def _depth_program(self, primitive) -> _Program:
+            key = (id(primitive), "depth")
+            entry = self._primitive_programs.get(key)
+            if entry is None or entry[0] is not primitive:
+                entry = self._primitive_programs[key] = (primitive, self._get_primitive_program(primitive, 0, 0))
+            return self._program_of(entry[1])
+
+        def _mesh_program(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool) -> _Program:
+            key = (id(primitive), n_lamps, shadows, vertex_lit)
+            entry = self._primitive_programs.get(key)
+            if entry is not None and entry[0] is primitive:
+                return self._program_of(entry[1])
             # Attribute locations in the order pyrender's primitive lays out its buffers.
             defines: dict[str, int] = {}
             loc = 1
@@ -355,9 +528,8 @@ def _renderer_class() -> type:
             if tf & TexFlags.EMISSIVE:
                 defines["HAS_EMISSIVE_TEX"] = 1
             program = self._program_cache.get_program("mesh.vert", "mesh.frag", defines=defines)
-            if not program._in_context():
-                program._add_to_context()
-            return program
+            self._primitive_programs[key] = (primitive, program)
+            return self._program_of(program)
 
         def _clear(self, scene) -> None:
             self._configure_main_framebuffer()
@@ -366,116 +538,126 @@ def _renderer_class() -> type:
             GL.glClearColor(*scene.bg_color)
             GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
 
-        def _lit_pass(self, scene, lamps, shadows: bool, slot: int) -> None:
-            """Draw the scene from its main camera into the framebuffer's ``slot``-th view (left to right)."""
+        def _lit_pass(self, scene, camera_node, lamps, shadows: bool, slot: int, poses: dict) -> None:
+            """Draw the scene from ``camera_node`` into the framebuffer's ``slot``-th view (bottom to top)."""
+            gl = self._gl
             self._configure_forward_pass_viewport(RenderFlags.OFFSCREEN)
-            GL.glViewport(slot * self.viewport_width, 0, self.viewport_width, self.viewport_height)
+            GL.glViewport(0, slot * self.viewport_height, self.viewport_width, self.viewport_height)
             if self.msaa_samples > 0:
                 GL.glEnable(GL.GL_MULTISAMPLE)
             GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
-            V, P = self._get_camera_matrices(scene)
-            cam_pos = scene.get_pose(scene.main_camera_node)[:3, 3]
-            view = self._lamp_uniforms(scene, lamps, shadows)
-            view_set: set[int] = set()
+            GL.glFrontFace(GL.GL_CW)
+            cam_pose = self._pose(scene, camera_node, poses)
+            P = camera_node.camera.get_projection_matrix(width=self.viewport_width, height=self.viewport_height)
+            VP = np.ascontiguousarray(FLIP_Y @ P @ np.linalg.inv(cam_pose), np.float32)
+            cam_pos = np.ascontiguousarray(cam_pose[:3, 3], np.float32)
+            ambient = tuple(float(x) for x in scene.ambient_light)
+            ambient_v = np.asarray(ambient, np.float32)
+            view_key = (self._frame, slot)
+            lamp_values = self._lamp_uniforms(scene, lamps, poses) if lamps else {}
+            samplers = (TEXTURE_UNIT_SHADOW + np.arange(len(lamps))).tolist()
             if shadows:
                 for i, ln in enumerate(lamps):
-                    GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
-                    GL.glBindTexture(GL.GL_TEXTURE_2D, ln.light.shadow_texture._texid)
-            program = None
-            blend = None
-            for node in self._sorted_mesh_nodes(scene):
+                    gl.active_texture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
+                    gl.bind_texture(GL.GL_TEXTURE_2D, ln.light.shadow_texture._texid)
+            current = None
+            blend = cull = None
+            bound = {TEXTURE_UNIT_BASE_COLOR: None, TEXTURE_UNIT_EMISSIVE: None}
+            for node in self._view_order(scene, cam_pose[:3, 3], poses):
                 mesh = node.mesh
-                if not mesh.is_visible:
-                    continue
-                M = scene.get_pose(node)
+                pose = self._pose(scene, node, poses)
                 runs = None
                 culler = self.cullers.get(mesh)
                 if culler is not None:
-                    runs = culler.face_runs(np.linalg.solve(M, np.append(cam_pos, 1.0))[:3])
+                    runs = culler.face_runs(np.linalg.solve(pose, np.append(cam_pose[:3, 3], 1.0))[:3])
                     if not runs:
                         continue
+                M = self._stage_model(pose)
                 for primitive in mesh.primitives:
                     p = self._mesh_program(primitive, len(lamps), shadows and mesh not in self.unshadowed,
                                            mesh in self.vertex_lit)
-                    if p is not program:
-                        program = p
-                        program._bind()
-                    u = self._uniforms_of(program)
-                    if program._program_id not in view_set:
-                        view_set.add(program._program_id)
-                        u.mat4("V", V)
-                        u.mat4("P", P)
-                        u.vec("cam_pos", cam_pos)
-                        u.vec("ambient_light", scene.ambient_light)
-                        if lamps:
-                            for name, value in view.items():
+                    if p is not current:
+                        current = p
+                        gl.use_program(p.pid)
+                    if p.view != view_key:
+                        p.view = view_key
+                        p.mat4("VP", VP)
+                        p.vec("cam_pos", cam_pos)
+                        if p.constants.get("ambient_light") != ambient:
+                            p.constants["ambient_light"] = ambient
+                            p.vec("ambient_light", ambient_v)
+                        if lamps and p.frame != self._frame:
+                            p.frame = self._frame
+                            for name, value in lamp_values.items():
                                 if name == "spot_shadow_matrix":
-                                    u.mat4(name, value)
+                                    p.mat4(name, value)
                                 else:
-                                    u.vec(name, value)
-                        u.ints("base_color_texture", [TEXTURE_UNIT_BASE_COLOR])
-                        u.ints("emissive_texture", [TEXTURE_UNIT_EMISSIVE])
-                        u.ints("spot_shadow_map", [TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))])
-                    u.mat4("M", M)
+                                    p.vec(name, value)
+                        p.ints("base_color_texture", (TEXTURE_UNIT_BASE_COLOR,))
+                        p.ints("emissive_texture", (TEXTURE_UNIT_EMISSIVE,))
+                        p.ints("spot_shadow_map", tuple(samplers))
+                    gl.uniform_matrix4fv(p.M, 1, 1, M)
                     material = primitive.material
-                    for name, value in self._material_constants(material).items():
-                        if isinstance(value, float):
-                            u.float(name, value)
-                        else:
-                            u.vec(name, value)
-                    if material.baseColorTexture is not None:
-                        GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_BASE_COLOR)
-                        GL.glBindTexture(GL.GL_TEXTURE_2D, material.baseColorTexture._texid)
-                    if material.emissiveTexture is not None:
-                        GL.glActiveTexture(GL.GL_TEXTURE0 + TEXTURE_UNIT_EMISSIVE)
-                        GL.glBindTexture(GL.GL_TEXTURE_2D, material.emissiveTexture._texid)
+                    p.set_material(material, self._material(material)[2])
+                    for unit, tex in ((TEXTURE_UNIT_BASE_COLOR, material.baseColorTexture),
+                                      (TEXTURE_UNIT_EMISSIVE, material.emissiveTexture)):
+                        if tex is not None and bound[unit] != tex._texid:
+                            bound[unit] = tex._texid
+                            gl.active_texture(GL.GL_TEXTURE0 + unit)
+                            gl.bind_texture(GL.GL_TEXTURE_2D, tex._texid)
                     want_blend = material.alphaMode == "BLEND"
                     if want_blend != blend:
                         blend = want_blend
                         if blend:
-                            GL.glEnable(GL.GL_BLEND)
-                            GL.glBlendFunc(GL.GL_SRC_ALPHA, GL.GL_ONE_MINUS_SRC_ALPHA)
+                            gl.enable(GL.GL_BLEND)
+                            gl.blend_func(GL.GL_SRC_ALPHA, GL.GL_ONE_MINUS_SRC_ALPHA)
                         else:
-                            GL.glDisable(GL.GL_BLEND)
-                    if material.doubleSided:
-                        GL.glDisable(GL.GL_CULL_FACE)
-                    else:
-                        GL.glEnable(GL.GL_CULL_FACE)
-                        GL.glCullFace(GL.GL_BACK)
+                            gl.disable(GL.GL_BLEND)
+                    want_cull = not material.doubleSided
+                    if want_cull != cull:
+                        cull = want_cull
+                        if cull:
+                            gl.enable(GL.GL_CULL_FACE)
+                            gl.cull_face(GL.GL_BACK)
+                        else:
+                            gl.disable(GL.GL_CULL_FACE)
                     self._draw(primitive, runs)
-            if program is not None:
-                program._unbind()
-            GL.glDisable(GL.GL_BLEND)
-            GL.glActiveTexture(GL.GL_TEXTURE0)
+            gl.bind_vertex_array(0)
+            gl.use_program(0)
+            gl.disable(GL.GL_BLEND)
+            gl.active_texture(GL.GL_TEXTURE0)
+            self._check(f"the lit pass of view {slot}")
+            GL.glFrontFace(GL.GL_CCW)
 
-        @staticmethod
-        def _draw(primitive, runs: list[tuple[int, int]] | None = None) -> None:
-            """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given)."""
-            primitive._bind()
+        def _draw(self, primitive, runs: list[tuple[int, int]] | None = None) -> None:
+            """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given); leaves its
+            vertex array bound."""
+            gl = self._gl
+            if primitive._vaid is None:
+                raise ValueError("a primitive not added to the GL context")
+            gl.bind_vertex_array(primitive._vaid)
             n_instances = 1 if primitive.poses is None else len(primitive.poses)
             if runs is not None:
                 for first, n in runs:
-                    GL.glDrawElementsInstanced(primitive.mode, 3 * n, GL.GL_UNSIGNED_INT,
-                                               GL.ctypes.c_void_p(12 * first), n_instances)
+                    gl.draw_elements_instanced(primitive.mode, 3 * n, GL.GL_UNSIGNED_INT, 12 * first, n_instances)
             elif primitive.indices is not None:
-                GL.glDrawElementsInstanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT,
-                                           GL.ctypes.c_void_p(0), n_instances)
+                gl.draw_elements_instanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT, None,
+                                           n_instances)
             else:
-                GL.glDrawArraysInstanced(primitive.mode, 0, len(primitive.positions), n_instances)
-            primitive._unbind()
+                gl.draw_arrays_instanced(primitive.mode, 0, len(primitive.positions), n_instances)
 
-        def _sorted_mesh_nodes(self, scene):
-            # pyrender draws opaque meshes far to near, the most overdraw there is. Opaque ones go first in the
-            # given order (occluders such as the iris before the retina behind them, so early depth tests reject
-            # hidden fragments), then the translucent ones far to near.
+        def _view_order(self, scene, cam: np.ndarray, poses: dict) -> list:
+            # The visible mesh nodes in drawing order. pyrender draws opaque meshes far to near, the most overdraw
+            # there is. Opaque ones go first in the given order (occluders such as the iris before the retina
+            # behind them, so early depth tests reject hidden fragments), then the translucent ones far to near.
             order = self.draw_order or {}
-            cam = scene.get_pose(scene.main_camera_node)[:3, 3]
             solid, clear = [], []
             for node in scene.mesh_nodes:
-                (clear if node.mesh.is_transparent else solid).append(node)
+                if node.mesh.is_visible:
+                    (clear if node.mesh.is_transparent else solid).append(node)
 
             def dist(n):
-                return float(np.linalg.norm(scene.get_pose(n)[:3, 3] - cam))
+                return float(np.linalg.norm(self._pose(scene, n, poses)[:3, 3] - cam))
 
             solid.sort(key=lambda n: (order.get(n.name, 0), dist(n)))
             clear.sort(key=lambda n: -dist(n))
@@ -488,7 +670,7 @@ def _renderer_class() -> type:
 
         # -- framebuffer ------------------------------------------------------------------------------------------
         def _configure_main_framebuffer(self):
-            dims = (self.max_views * self.viewport_width, self.viewport_height)
+            dims = (self.viewport_width, self.max_views * self.viewport_height)
             if self._main_fb is not None and self._main_fb_dims == dims:
                 return
             self._delete_main_framebuffer()
@@ -533,25 +715,37 @@ def _renderer_class() -> type:
             self._main_fb_dims = (None, None)
 
         def _read_main_framebuffer(self, scene, flags):
-            # The first view (pyrender's segmentation pass and render_view draw there).
-            return self._read_pixels(self.viewport_width)[::-1].copy()
+            # pyrender's segmentation pass draws the first view right side up: flipped here.
+            return self._read_rows(self.viewport_height)[::-1].copy()
 
-        def _read_pixels(self, w: int) -> np.ndarray:
-            """The framebuffer's ``w`` leftmost columns (H, w, 3) uint8, bottom row first (a reused buffer)."""
-            h = self.viewport_height
+        def _read_rows(self, h: int) -> np.ndarray:
+            """The framebuffer's ``h`` bottom rows (h, W, 3) uint8, bottom row first, into a new array."""
+            w = self.viewport_width
             if self._main_fb_ms != self._main_fb:
                 GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
                 GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
                 GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
             GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-            pixels = self._pixels.get(w)
-            if pixels is None or pixels.shape != (h, w, 3):
-                pixels = self._pixels[w] = np.empty((h, w, 3), np.uint8)
-            # RGB from the driver (it packs at memory speed), flipped by whole rows by the caller: dropping the
-            # alpha in numpy (a strided copy) took 20 times as long.
+            # RGB from the driver (it packs at memory speed): dropping the alpha in numpy (a strided copy) took 20
+            # times as long.
+            pixels = self._free_buffer((h, w, 3))
             GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, pixels)
             return pixels
+
+        def _free_buffer(self, shape: tuple[int, int, int]) -> np.ndarray:
+            """A uint8 array of ``shape`` that nobody else holds: a pooled one whose images (views of it) were all
+            dropped, else a new one (pooled from then on). A frame's images are the caller's; reusing their memory
+            once released saves the page faults of a new allocation every frame (a stereo pair at 1280x1024 is
+            7.9 MB)."""
+            for buf in self._pool:
+                # References: the pool's list, this loop's variable and getrefcount's argument. Every view of a
+                # pooled array, and every view of a view, holds the array itself as its base.
+                if buf.shape == shape and sys.getrefcount(buf) <= 3:
+                    return buf
+            buf = np.empty(shape, np.uint8)
+            self._pool = [b for b in self._pool if b.shape == shape][-(READBACK_POOL - 1):] + [buf]
+            return buf
 
     return FastRenderer
 

@@ -1,7 +1,7 @@
 """The stereo pair: one offscreen context, one scene, two views a frame.
 
 The lamp's shadow map depends on the light and the instruments, not on the eye that looks, so it is rendered once
-a stereo frame; the two views are drawn side by side into one framebuffer and read back at once.
+a stereo frame; the two views are drawn stacked in one framebuffer and read back at once.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class StereoRenderer:
         return self.gl.render(self.scene.scene, self.flags, shadow_pass=shadow_pass)
 
     def render(self) -> dict[str, np.ndarray]:
-        """Both views: ``{"left": (H, W, 3) uint8, "right": ...}``, drawn side by side in one framebuffer."""
+        """Both views: ``{"left": (H, W, 3) uint8, "right": ...}``, drawn stacked in one framebuffer."""
         nodes = [self.scene.nodes[f"camera/{name}"] for name in ("left", "right")]
         left, right = self.gl.render_views(self.scene.scene, self.flags, nodes)
         return {"left": left, "right": right}

@@ -22,8 +22,7 @@ layout(location = COLOR_0_LOC) in vec4 color_0;
 layout(location = INST_M_LOC) in mat4 inst_m;
 
 uniform mat4 M;
-uniform mat4 V;
-uniform mat4 P;
+uniform mat4 VP;  // projection times view
 
 #if N_SPOT_LIGHTS > 0
 uniform mat4 spot_shadow_matrix[N_SPOT_LIGHTS];  // world -> shadow-map texture coordinates (bias included)
@@ -60,7 +59,7 @@ void main()
 {
     mat4 model = M * inst_m;
     vec4 world = model * vec4(position, 1.0);
-    gl_Position = P * V * world;
+    gl_Position = VP * world;
 #if N_SPOT_LIGHTS > 0
     for (int i = 0; i < N_SPOT_LIGHTS; i++) {
         shadow_coord[i] = spot_shadow_matrix[i] * world;

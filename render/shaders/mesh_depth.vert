@@ -4,10 +4,9 @@ layout(location = 0) in vec3 position;
 layout(location = INST_M_LOC) in mat4 inst_m;
 
 uniform mat4 M;
-uniform mat4 V;
-uniform mat4 P;
+uniform mat4 VP;  // projection times view
 
 void main()
 {
-    gl_Position = P * V * M * inst_m * vec4(position, 1.0);
+    gl_Position = VP * M * inst_m * vec4(position, 1.0);
 }
