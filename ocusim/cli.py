@@ -45,6 +45,12 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--config", type=Path, help="configuration TOML ([loop], [demo], [sensor], rig)")
     demo.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
     demo.add_argument("--no-render", action="store_true", help="skip the microscope view (no video, no PNGs)")
+    demo.add_argument("--window", nargs="?", const="side_by_side", choices=["side_by_side", "two"],
+                      help="show the microscope view live: one window, the pair side by side (default), or two "
+                           "windows, one an eye, for a stereo viewer; needs a display; runs in real time; closing "
+                           "the window ends the run")
+    demo.add_argument("--realtime", action="store_true",
+                      help="hold simulated time to the wall clock (default: as fast as the machine goes)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -143,9 +149,10 @@ def _known_errors() -> tuple[type[Exception], ...]:
     from mechanical.rig import RigError
     from ocusim.config import ConfigError
     from ocusim.membrane_stage import MembraneStageError
+    from render.sinks import WindowError
     from tracking.stream import StreamError
 
-    return RigError, ManeuverError, ConfigError, StreamError, GimbalError, PoseError, MembraneStageError
+    return RigError, ManeuverError, ConfigError, StreamError, GimbalError, PoseError, MembraneStageError, WindowError
 
 
 def _stamp(argv: list[str]) -> dict[str, str]:
@@ -169,6 +176,7 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
     summary = {
         "stream": str(result.stream), "maneuver": result.maneuver, "simulated_s": round(result.simulated_s, 6),
         "frames": result.frames, "wall_s": round(result.wall_s, 3), "interrupted": result.interrupted,
+        "stopped_by": result.stopped_by,
         "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
                     "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
         "visible_frames": result.visible_counts,
@@ -177,11 +185,16 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         "poses": str(args.out / "poses.jsonl"),
         "video": None if result.video is None else str(result.video),
         "snapshots": [str(p) for p in result.snapshots or []],
+        "window": result.window,
     }
     if args.json:
         print(json.dumps(summary))
     else:
         _print_demo(console, summary)
+    if result.stopped_by == "window closed":
+        console.print(f"window closed after {result.simulated_s:.3f} s simulated; "
+                      f"{result.frames} frames kept in {result.stream}")
+        return 0
     if result.interrupted:
         console.print(f"[yellow]interrupted[/] after {result.simulated_s:.3f} s simulated; "
                       f"{result.frames} frames kept in {result.stream}")
@@ -204,8 +217,14 @@ def _run_config(args: argparse.Namespace):
         overrides["rig"] = str(args.rig)
     if getattr(args, "device", None) is not None:
         overrides["device"] = args.device
+    if getattr(args, "realtime", False):
+        overrides["demo"]["realtime"] = True
     if getattr(args, "no_render", False):
+        if getattr(args, "window", None):
+            raise CliError("--window with --no-render: the window shows the render", EXIT_USAGE)
         overrides["render"] = {"enabled": False}
+    elif getattr(args, "window", None):
+        overrides["render"] = {"window": args.window}
     config = apply(config, overrides, "command line")
     if not config.demo.duration_s > 0:
         raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
@@ -381,6 +400,9 @@ def _print_demo(console, s: dict) -> None:
         console.print(f"tracked poses -> {s['poses']}")
     if s.get("video") or s.get("snapshots"):
         console.print(f"microscope view -> {s['video'] or '(no video)'}; snapshots: {', '.join(s['snapshots'])}")
+    if s.get("window"):
+        w = s["window"]
+        console.print(f"window ({w['mode']}): {w['shown']} frames shown, {w['dropped']} skipped while it was busy")
     if s.get("tissue"):
         t = s["tissue"]
         console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "

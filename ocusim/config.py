@@ -28,19 +28,23 @@ class DemoConfig:
     """What ``ocusim demo`` runs: a maneuver (built-in name or TOML file) for ``duration_s`` seconds.
 
     ``images_every_s``: raw frames are written at frame 0 and then every this many seconds (0: none).
+    ``realtime``: hold simulated time to the wall clock (it never runs ahead; a slow machine falls behind);
+    otherwise as fast as the machine goes.
     """
 
     maneuver: str = "peel"
     duration_s: float = 5.0
     seed: int = 0
     images_every_s: float = 1.0
+    realtime: bool = False
 
 
 @dataclass(frozen=True)
 class RenderConfig:
     """The microscope view in the demo: pixels per eye, the display rate, shadows, and what is written.
 
-    ``snapshots_at_s``: simulated times (s) of the PNG snapshots; ``video``: a side-by-side stereo video.
+    ``snapshots_at_s``: simulated times (s) of the PNG snapshots; ``video``: a side-by-side stereo video;
+    ``window``: a live window, ``side_by_side`` or ``two`` (one a display, for a stereo viewer), or empty for none.
     """
 
     enabled: bool = True
@@ -50,6 +54,7 @@ class RenderConfig:
     shadows: bool = True
     video: bool = True
     snapshots_at_s: list = field(default_factory=lambda: [1.0, 2.5, 4.0])
+    window: str = ""
 
 
 @dataclass(frozen=True)

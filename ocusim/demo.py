@@ -13,6 +13,7 @@ from mechanical.twin import VirtualRig
 from mechanical.virtual_cameras import VirtualCameras
 from ocusim.config import Config
 from ocusim.loop import StageTiming
+from ocusim.render_stage import WindowClosed
 from ocusim.vitrectomy import SimState, build_loop
 from tracking.stream import StreamWriter
 from tracking.tracker import Tracker
@@ -30,10 +31,12 @@ class DemoResult:
     visible_counts: dict
     wall_s: float
     interrupted: bool = False
+    stopped_by: str | None = None  # what ended the run early: "interrupt" (Ctrl-C) or "window closed"
     tracking: dict | None = None
     tissue: dict | None = None
     video: Path | None = None
     snapshots: list[Path] | None = None
+    window: dict | None = None  # frames the live window was handed ("shown") and skipped while busy ("dropped")
 
 
 def load_rig_for(config: Config) -> Rig:
@@ -48,8 +51,9 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md). With ``track`` and ``membrane`` the tracked
     instruments also drive the epiretinal membrane.
 
-    The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt): the
-    result then has ``interrupted`` set, and everything simulated so far is in the file.
+    The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt, or the
+    live window closed): the result then has ``interrupted`` and ``stopped_by`` set, and everything simulated so far
+    is in the file. With ``config.demo.realtime`` (or a window) simulated time is held to the wall clock.
 
     Args:
         config: the configuration (loop rates, maneuver, duration, seed, sensor).
@@ -69,8 +73,9 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     image_every = round(config.demo.images_every_s * config.loop.camera_hz) if config.demo.images_every_s > 0 else 0
     ticks = int(round(config.demo.duration_s * config.loop.physics_hz))
     every = max(config.loop.physics_hz // 50, 1)
+    realtime = config.demo.realtime or bool(config.render.window)
     start = time.perf_counter()
-    interrupted = False
+    stopped_by = None
     with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
         tracker = Tracker(rig) if track else None
         stage = _membrane_stage(rig, config) if track and membrane else None
@@ -79,13 +84,22 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
                                tracker, membrane=stage, render=view, display_hz=config.render.display_hz)
 
         def on_tick(k: int) -> None:
-            if progress is not None and (k + 1) % every == 0:
-                progress((k + 1) / config.loop.physics_hz, config.demo.duration_s)
+            if (k + 1) % every:
+                return
+            simulated = (k + 1) / config.loop.physics_hz
+            if progress is not None:
+                progress(simulated, config.demo.duration_s)
+            if realtime:
+                ahead = simulated - (time.perf_counter() - start)
+                if ahead > 0:
+                    time.sleep(ahead)
 
         try:
             loop.run(ticks, sim, on_tick)
         except KeyboardInterrupt:
-            interrupted = True
+            stopped_by = "interrupt"
+        except WindowClosed:
+            stopped_by = "window closed"
         finally:
             if view is not None:
                 view.close()
@@ -93,10 +107,13 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
         with open(out_dir / "poses.jsonl", "w") as f:
             for tracked in sim.tracked_frames:
                 f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
-    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, interrupted)
+    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, stopped_by is not None)
+    result.stopped_by = stopped_by
     if view is not None:
         result.video = view.video.path if view.video is not None else None
         result.snapshots = list(view.snapshots)
+        if view.window is not None:
+            result.window = {"mode": view.window.mode, "shown": view.window.shown, "dropped": view.window.dropped}
     return result
 
 
@@ -114,7 +131,7 @@ def _render_stage(rig: Rig, config: Config, out_dir: Path):
 
     r = config.render
     return RenderStage(rig, out_dir, width=r.width, height=r.height, shadows=r.shadows, video=r.video,
-                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz)
+                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz, window=r.window or None)
 
 
 def _tissue_summary(sim: SimState) -> dict | None:

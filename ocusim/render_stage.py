@@ -4,7 +4,8 @@ Each call (the display rate, e.g. 30 Hz): the eye from ``sim.tracked.R_rig_eye``
 ``sim.tracked.tools`` (the last pose is held while a tool is not tracked; one never tracked is hidden), the tool's
 kind and the forceps jaw from ``sim.rig.instruments["tool"]``, the membrane from ``sim.tissue``; writes
 ``sim.views`` and, with an output folder, appends to ``stereo.mp4`` (side by side) and writes
-``snapshot_<t>s_{left,right}.png`` at the given times.
+``snapshot_<t>s_{left,right}.png`` at the given times; with ``window``, shows the pair live (a closed window raises
+:class:`WindowClosed`, which ends the run as Ctrl-C does).
 """
 
 from __future__ import annotations
@@ -14,6 +15,12 @@ from typing import Any
 
 from mechanical.rig import Rig
 from ocusim.loop import Tick
+
+WINDOW_MODES = ("side_by_side", "two")
+
+
+class WindowClosed(Exception):
+    """The user closed the live window: the run stops (everything so far is kept)."""
 
 
 class RenderStage:
@@ -27,13 +34,18 @@ class RenderStage:
         video: write ``stereo.mp4`` in ``out_dir``.
         snapshots_at_s: simulated times (s) at which PNG snapshots are written (the first frame at or after each).
         fps: the video's frame rate (the rate the stage runs at).
+        window: ``side_by_side`` or ``two`` for a live window (:class:`render.sinks.WindowSink`), None for none.
+
+    Raises:
+        ValueError: an unknown window mode.
+        render.sinks.WindowError: the window could not be opened (no display).
     """
 
     name = "render"
 
     def __init__(self, rig: Rig, out_dir: Path | None, width: int = 640, height: int = 480, shadows: bool = True,
                  video: bool = True, snapshots_at_s: list[float] | tuple[float, ...] = (1.0, 2.5, 4.0),
-                 fps: float = 30.0):
+                 fps: float = 30.0, window: str | None = None):
         from render.microscope import Microscope, MicroscopeSettings
         from render.renderer import ensure_offscreen_platform
 
@@ -41,6 +53,8 @@ class RenderStage:
         from render.scene import EyeScene
         from render.stereo import RenderSettings, StereoRenderer
 
+        if window and window not in WINDOW_MODES:
+            raise ValueError(f"window {window!r}: one of {', '.join(WINDOW_MODES)}")
         self.rig = rig
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.scene = EyeScene(rig, Microscope(MicroscopeSettings(width=width, height=height), rig.eye_radius_mm,
@@ -51,6 +65,15 @@ class RenderStage:
             from render.sinks import VideoWriter
 
             self.video = VideoWriter(self.out_dir / "stereo.mp4", fps)
+        self.window = None
+        if window:
+            from render.sinks import WindowSink
+
+            try:
+                self.window = WindowSink(width, height, mode=window)
+            except BaseException:
+                self.close()
+                raise
         self._snapshots = sorted(float(t) for t in snapshots_at_s) if self.out_dir is not None else []
         self.snapshots: list[Path] = []
         self.frames = 0
@@ -76,6 +99,8 @@ class RenderStage:
         self.frames += 1
         if self.video is not None:
             self.video.write(views)
+        if self.window is not None and not self.window.show(views):
+            raise WindowClosed("the window was closed")
         while self._snapshots and tick.t + 1e-9 >= self._snapshots[0]:
             from render.sinks import write_png
 
@@ -84,7 +109,9 @@ class RenderStage:
                 self.snapshots.append(write_png(self.out_dir / f"snapshot_{t:.2f}s_{eye}.png", views[eye]))
 
     def close(self) -> None:
-        """Finish the video and free the GL context."""
+        """Finish the video, close the window and free the GL context."""
+        if getattr(self, "window", None) is not None:
+            self.window.close()
         if self.video is not None:
             self.video.close()
         self.renderer.close()

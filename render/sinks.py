@@ -5,6 +5,7 @@ A frame is ``{"left": (H, W, 3) uint8, "right": (H, W, 3) uint8}``, row 0 at the
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -106,52 +107,156 @@ class VideoWriter:
             self._writer = None
 
 
-class WindowSink:
-    """A pyglet window showing the pair side by side, or two windows (``mode="two"``) for a stereo viewer with one
-    display per eye.
+class WindowError(RuntimeError):
+    """A window that could not be opened (no display, no GL); the message says why."""
 
-    Opening needs a display; nothing is imported from pyglet before. ``show`` returns False once the user closed
-    a window.
+
+class WindowSink:
+    """Pyglet windows showing the pair side by side, or two windows (``mode="two"``) for a stereo viewer with one
+    display per eye, drawn by a viewer process of their own (:mod:`render.viewer`: a window's GL context and the
+    renderer's do not mix in one thread, and the loop never waits on the display).
+
+    ``show`` hands a frame over through shared memory and returns at once; a frame that finds the viewer still
+    busy with the two before it is dropped (counted in ``dropped``). ``show`` returns False once the user closed
+    a window or the viewer went away.
+
+    Raises:
+        WindowError: the window could not be opened (no display, no GL), with the viewer's reason.
+        ValueError: an unknown mode or a bad size.
     """
 
-    def __init__(self, width: int, height: int, mode: str = "side_by_side", title: str = "ocusim microscope"):
+    def __init__(self, width: int, height: int, mode: str = "side_by_side", title: str = "ocusim microscope",
+                 start_timeout_s: float = 30.0):
+        import subprocess
+        import sys
+        from multiprocessing import shared_memory
+
+        from render import viewer
+
         if mode not in ("side_by_side", "two"):
             raise ValueError(f"window mode {mode!r}: side_by_side or two")
-        import pyglet
-
-        self._pyglet = pyglet
-        self.mode = mode
+        if width <= 0 or height <= 0:
+            raise ValueError(f"window size {width}x{height}: must be positive")
+        self.width, self.height, self.mode = int(width), int(height), mode
         self.closed = False
-        if mode == "side_by_side":
-            self.windows = {"both": pyglet.window.Window(2 * width, height, caption=title)}
-        else:
-            self.windows = {k: pyglet.window.Window(width, height, caption=f"{title} ({k})") for k in ("left", "right")}
-        for w in self.windows.values():
-            w.on_close = self._on_close
+        self.shown = 0
+        self.dropped = 0
+        self._shm = shared_memory.SharedMemory(create=True, size=2 * 2 * self.height * self.width * 3)
+        self._frames: Any = viewer.slots(self._shm, self.height, self.width)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self._proc: Any = subprocess.Popen(
+            [sys.executable, "-m", "render.viewer", self._shm.name, str(self.width), str(self.height), mode, title],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._out = b""
+        self._free = [0, 1]
+        line = self._read_line(start_timeout_s)
+        if line != "ready":
+            if line is None:
+                why = f"no answer within {start_timeout_s:g} s" if self._proc.poll() is None else \
+                    f"the viewer process exited with code {self._proc.returncode}"
+            else:
+                why = line.removeprefix("error ")
+            self.close()
+            raise WindowError(f"window: could not open ({why}); a window needs a display "
+                               f"(DISPLAY={os.environ.get('DISPLAY')!r})")
+        os.set_blocking(self._proc.stdout.fileno(), False)
 
-    def _on_close(self) -> None:
-        self.closed = True
+    @property
+    def pid(self) -> int | None:
+        """The viewer process's id (None once closed)."""
+        return None if self._proc is None else self._proc.pid
+
+    def _read_line(self, timeout_s: float) -> str | None:
+        """The viewer's first line, waiting up to ``timeout_s`` (None: none came)."""
+        import select
+        import time
+
+        end = time.monotonic() + timeout_s
+        fd = self._proc.stdout.fileno()
+        while b"\n" not in self._out:
+            left = end - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return None
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                return None
+            self._out += chunk
+        line, self._out = self._out.split(b"\n", 1)
+        return line.decode(errors="replace")
+
+    def _drain(self) -> None:
+        """Read what the viewer said since the last frame (free slots, a closed window)."""
+        try:
+            chunk = self._proc.stdout.read()
+        except OSError:
+            chunk = None
+        if chunk:
+            self._out += chunk
+            *lines, self._out = self._out.split(b"\n")
+            for line in lines:
+                if line.startswith(b"shown "):
+                    self._free.append(int(line.split()[1]))
+                elif line == b"closed":
+                    self.closed = True
+        if self._proc.poll() is not None:
+            self.closed = True
 
     def show(self, views: dict[str, np.ndarray]) -> bool:
-        """Draw one stereo frame; False when a window was closed."""
+        """Hand one stereo frame to the window; False when a window was closed (or the viewer died).
+
+        Raises:
+            ValueError: views that are not (H, W, 3) uint8 of the window's size.
+        """
+        for k in ("left", "right"):
+            v = views.get(k)
+            if v is None or v.shape != (self.height, self.width, 3) or v.dtype != np.uint8:
+                got = "missing" if v is None else f"shape {v.shape} dtype {v.dtype}"
+                raise ValueError(f"views[{k!r}]: {got}, the window shows ({self.height}, {self.width}, 3) uint8")
+        if self.closed or self._proc is None:
+            return False
+        self._drain()
         if self.closed:
             return False
-        pyglet = self._pyglet
-        images = {"both": side_by_side(views)} if self.mode == "side_by_side" else views
-        for key, win in self.windows.items():
-            img = images[key]
-            h, w = img.shape[:2]
-            win.switch_to()
-            win.dispatch_events()
-            win.clear()
-            # pyglet's rows run bottom-up.
-            data = np.ascontiguousarray(img[::-1]).tobytes()
-            pyglet.image.ImageData(w, h, "RGB", data, pitch=w * 3).blit(0, 0)
-            win.flip()
-        return not self.closed
+        if not self._free:
+            self.dropped += 1
+            return True
+        slot = self._free.pop(0)
+        self._frames[slot, 0] = views["left"]
+        self._frames[slot, 1] = views["right"]
+        try:
+            self._proc.stdin.write(f"frame {slot}\n".encode())
+            self._proc.stdin.flush()
+        except OSError:
+            self.closed = True
+            return False
+        self.shown += 1
+        return True
 
     def close(self) -> None:
-        """Close the windows."""
-        for w in self.windows.values():
-            w.close()
+        """Close the windows and end the viewer."""
+        if self._proc is None:
+            return
+        import subprocess
+
+        try:
+            self._proc.stdin.write(b"quit\n")
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(5.0)
+        self._proc.stdout.close()
+        self._frames = None
+        self._shm.close()
+        self._shm.unlink()
+        self._proc = None
         self.closed = True
+
+    def __enter__(self) -> WindowSink:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

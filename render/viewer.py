@@ -1,0 +1,126 @@
+"""The window's process: pyglet windows showing the stereo frames that :class:`render.sinks.WindowSink` sends.
+
+The window lives in a process of its own. A window's GL context (GLX) and the renderer's EGL context do not mix
+in one thread: drawn from the render thread, the window stayed black (checked under Xvfb). A process of its own
+also keeps the simulation loop from waiting on the display: frames go through shared memory, two slots, and a
+frame that finds both slots still being shown is dropped, not waited for.
+
+The viewer is ``python -m render.viewer SHM WIDTH HEIGHT MODE TITLE``, a fresh interpreter (no GL state, no
+threads, no re-run of the caller's main script). Lines on its stdin: ``frame SLOT``, ``quit``; on its stdout:
+``ready`` or ``error TEXT`` once at start, ``shown SLOT`` when a slot is free again, ``closed`` when the user closed
+a window. It also ends when its stdin closes (the parent went away).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import sys
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+POLL_S = 0.004  # the viewer's wait for a message between event dispatches
+
+
+def slots(shm: shared_memory.SharedMemory, height: int, width: int) -> np.ndarray:
+    """The shared frames: (2 slots, 2 eyes, H, W, 3) uint8 over ``shm``'s buffer."""
+    return np.ndarray((2, 2, height, width, 3), np.uint8, buffer=shm.buf)
+
+
+def _say(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def main(shm_name: str, width: int, height: int, mode: str, title: str) -> int:
+    """The viewer process: open the windows, then show each frame announced on stdin until told to quit, stdin
+    closes or a window is closed."""
+    try:
+        import pyglet
+
+        shm = shared_memory.SharedMemory(name=shm_name)
+        # The parent owns the memory: Python 3.12 registers an attached segment with this process's resource
+        # tracker too, which would unlink it when the viewer ends.
+        resource_tracker.unregister(shm._name, "shared_memory")
+        if mode == "side_by_side":
+            windows = {"both": pyglet.window.Window(2 * width, height, caption=title)}
+        else:
+            # One display per eye where there are two screens, else side by side on the one.
+            screens = pyglet.display.get_display().get_screens()
+            windows = {}
+            for i, k in enumerate(("left", "right")):
+                screen = screens[i] if len(screens) > 1 else screens[0]
+                w = windows[k] = pyglet.window.Window(width, height, caption=f"{title} ({k})", screen=screen)
+                w.set_location(screen.x + (0 if len(screens) > 1 else i * width), screen.y)
+    except Exception as e:  # noqa: BLE001 - any failure to open is reported to the parent, which raises it
+        _say(f"error {type(e).__name__}: {e}".replace("\n", " "))
+        return 1
+    closed: list[bool] = []
+    for w in windows.values():
+        w.on_close = lambda: closed.append(True)
+    frames = slots(shm, height, width)
+    _say("ready")
+    try:
+        _show_frames(pyglet, windows, frames, mode, closed)
+        if closed:
+            _say("closed")
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # the parent went away: nobody to tell
+    finally:
+        for w in windows.values():
+            w.close()
+        del frames
+        shm.close()
+    return 0
+
+
+class _Lines:
+    """Lines from a file descriptor, without blocking (Python's buffered readers hide lines from ``select``)."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self.buf = b""
+        self.eof = False
+
+    def read(self, timeout_s: float) -> list[bytes]:
+        """The complete lines that arrived within ``timeout_s`` (all of those waiting, none if none came)."""
+        if select.select([self.fd], [], [], timeout_s)[0]:
+            chunk = os.read(self.fd, 65536)
+            if not chunk:
+                self.eof = True
+            self.buf += chunk
+        *lines, self.buf = self.buf.split(b"\n")
+        return lines
+
+
+def _show_frames(pyglet, windows: dict, frames: np.ndarray, mode: str, closed: list) -> None:
+    stdin = _Lines(sys.stdin.fileno())
+    while not closed:
+        for w in windows.values():
+            w.dispatch_events()
+        lines = stdin.read(POLL_S)
+        if b"quit" in lines or stdin.eof:
+            return
+        slots_waiting = [int(line.split()[1]) for line in lines if line.startswith(b"frame ")]
+        if not slots_waiting:
+            continue
+        # Only the newest of the frames waiting is drawn; the older ones' slots are handed back at once.
+        k = slots_waiting[-1]
+        left, right = frames[k, 0].copy(), frames[k, 1].copy()
+        for slot in slots_waiting:
+            _say(f"shown {slot}")
+        image = {"both": np.concatenate([left, right], axis=1)} if mode == "side_by_side" else \
+            {"left": left, "right": right}
+        for key, w in windows.items():
+            img = image[key]
+            h, wd = img.shape[:2]
+            w.switch_to()
+            w.clear()
+            # pyglet's rows run bottom-up: a negative pitch gives them top-down.
+            pyglet.image.ImageData(wd, h, "RGB", img.tobytes(), pitch=-wd * 3).blit(0, 0)
+            w.flip()
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5]))
