@@ -25,7 +25,8 @@ class RenderSettings:
         shadow_map_px: the shadow map's side, pixels.
         pupil_culling: draw only the retina patches the pupil can show; None chooses by renderer: on for software
             GL (llvmpipe, where fragments are dear), off on a GPU, where the culling's CPU cost outweighs the
-            fragments it saves (on an H100 at 800x600: 10.8 ms a stereo frame with it, 7.7 ms without).
+            fragments it saves (on an H100 at 800x600: 10.8 ms a stereo frame with it, 7.7 ms without, measured
+            before the draw loop went through ctypes).
     """
 
     shadows: bool = True
