@@ -100,3 +100,57 @@ def test_a_burst_never_blocks_and_the_newest_frame_is_shown(xdisplay, monkeypatc
             time.sleep(0.01)
         got = _wait_for(xdisplay, np.s_[:h, :2 * w], np.concatenate([last["left"], last["right"]], axis=1))
         np.testing.assert_array_equal(got[:, :w], last["left"])
+
+
+def _close_window(display: str, title: str) -> int:
+    """Ask the top-level windows named ``title`` to close, as a window manager's close button does
+    (``WM_DELETE_WINDOW``); how many were asked."""
+    import ctypes
+
+    from pyglet.libs.x11 import xlib
+
+    d = xlib.XOpenDisplay(display.encode())
+    assert d, f"cannot open {display}"
+    try:
+        root = xlib.XDefaultRootWindow(d)
+        root_ret, parent = xlib.Window(), xlib.Window()
+        children = ctypes.POINTER(xlib.Window)()
+        n = ctypes.c_uint()
+        xlib.XQueryTree(d, root, ctypes.byref(root_ret), ctypes.byref(parent), ctypes.byref(children),
+                        ctypes.byref(n))
+        protocols = xlib.XInternAtom(d, b"WM_PROTOCOLS", False)
+        delete = xlib.XInternAtom(d, b"WM_DELETE_WINDOW", False)
+        asked = 0
+        for i in range(n.value):
+            name = ctypes.c_char_p()
+            if not xlib.XFetchName(d, children[i], ctypes.byref(name)) or not name.value:
+                continue
+            if name.value.decode() == title:
+                ev = xlib.XEvent()
+                ev.xclient.type = xlib.ClientMessage
+                ev.xclient.window = children[i]
+                ev.xclient.message_type = protocols
+                ev.xclient.format = 32
+                ev.xclient.data.l[0] = delete
+                ev.xclient.data.l[1] = xlib.CurrentTime
+                xlib.XSendEvent(d, children[i], False, xlib.NoEventMask, ctypes.byref(ev))
+                asked += 1
+        if children:
+            xlib.XFree(children)
+        xlib.XFlush(d)
+        return asked
+    finally:
+        xlib.XCloseDisplay(d)
+
+
+def test_closing_the_window_is_seen_and_the_viewer_ends(xdisplay, monkeypatch):
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    with WindowSink(64, 48, title="ocusim close test") as sink:
+        assert sink.show(_frame(48, 64, 0))
+        proc = sink._proc
+        assert _close_window(xdisplay, "ocusim close test") == 1
+        end = time.monotonic() + 10.0
+        while sink.show(_frame(48, 64, 1)) and time.monotonic() < end:
+            time.sleep(0.02)
+        assert sink.closed
+        assert proc.wait(10) == 0  # the viewer ended by itself, cleanly
