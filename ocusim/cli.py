@@ -195,6 +195,10 @@ def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser, argv: list[
         console.print(f"window closed after {result.simulated_s:.3f} s simulated; "
                       f"{result.frames} frames kept in {result.stream}")
         return 0
+    if result.stopped_by and result.stopped_by.startswith("window lost"):
+        console.print(f"[red]{result.stopped_by}[/] after {result.simulated_s:.3f} s simulated; "
+                      f"{result.frames} frames kept in {result.stream}")
+        return 1
     if result.interrupted:
         console.print(f"[yellow]interrupted[/] after {result.simulated_s:.3f} s simulated; "
                       f"{result.frames} frames kept in {result.stream}")
@@ -226,6 +230,9 @@ def _run_config(args: argparse.Namespace):
     elif getattr(args, "window", None):
         overrides["render"] = {"window": args.window}
     config = apply(config, overrides, "command line")
+    if config.render.window and not config.render.enabled:
+        raise CliError(f"a window ({config.render.window}) shows the render, which is off ([render] enabled = "
+                       "false)", EXIT_USAGE)
     if not config.demo.duration_s > 0:
         raise CliError(f"--duration {config.demo.duration_s}: must be > 0", EXIT_USAGE)
     return config

@@ -9,6 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from mechanical.virtual_cameras import SensorSpec
+from render.sinks import WINDOW_MODES as SINK_WINDOW_MODES
+
+WINDOW_MODES = ("", *SINK_WINDOW_MODES)  # [render] window: "" for none
 
 
 class ConfigError(ValueError):
@@ -119,6 +122,9 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
             if key not in known:
                 raise ConfigError(f"{source}: [{section}] {key}: unknown key (known: {', '.join(sorted(known))})")
             changed[key] = _coerce(source, section, key, value, getattr(current, key))
+        if section == "render" and changed.get("window", "") not in WINDOW_MODES:
+            raise ConfigError(f"{source}: [render] window = {changed['window']!r}: one of "
+                              f"{', '.join(repr(m) for m in WINDOW_MODES)}")
         updates[section] = replace(current, **changed)
     return replace(config, **updates)
 

@@ -31,7 +31,8 @@ class DemoResult:
     visible_counts: dict
     wall_s: float
     interrupted: bool = False
-    stopped_by: str | None = None  # what ended the run early: "interrupt" (Ctrl-C) or "window closed"
+    # What ended the run early: "interrupt" (Ctrl-C), "window closed" (by the user) or "window lost: <how>".
+    stopped_by: str | None = None
     tracking: dict | None = None
     tissue: dict | None = None
     video: Path | None = None
@@ -73,13 +74,13 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     image_every = round(config.demo.images_every_s * config.loop.camera_hz) if config.demo.images_every_s > 0 else 0
     ticks = int(round(config.demo.duration_s * config.loop.physics_hz))
     every = max(config.loop.physics_hz // 50, 1)
-    realtime = config.demo.realtime or bool(config.render.window)
     start = time.perf_counter()
     stopped_by = None
     with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
         tracker = Tracker(rig) if track else None
         stage = _membrane_stage(rig, config) if track and membrane else None
         view = _render_stage(rig, config, out_dir) if track and config.render.enabled else None
+        realtime = config.demo.realtime or (view is not None and view.window is not None)
         loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every,
                                tracker, membrane=stage, render=view, display_hz=config.render.display_hz)
 
@@ -90,16 +91,17 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
             if progress is not None:
                 progress(simulated, config.demo.duration_s)
             if realtime:
-                ahead = simulated - (time.perf_counter() - start)
+                ahead = simulated - (time.perf_counter() - run_start)
                 if ahead > 0:
                     time.sleep(ahead)
 
+        run_start = time.perf_counter()
         try:
             loop.run(ticks, sim, on_tick)
         except KeyboardInterrupt:
             stopped_by = "interrupt"
-        except WindowClosed:
-            stopped_by = "window closed"
+        except WindowClosed as e:
+            stopped_by = "window closed" if e.failure is None else f"window lost: {e.failure}"
         finally:
             if view is not None:
                 view.close()

@@ -16,11 +16,14 @@ from typing import Any
 from mechanical.rig import Rig
 from ocusim.loop import Tick
 
-WINDOW_MODES = ("side_by_side", "two")
-
 
 class WindowClosed(Exception):
-    """The user closed the live window: the run stops (everything so far is kept)."""
+    """The live window is gone: the user closed it (``failure`` None) or its viewer ended otherwise (``failure``
+    says how). The run stops; everything so far is kept."""
+
+    def __init__(self, failure: str | None):
+        super().__init__("the window was closed" if failure is None else f"the window was lost: {failure}")
+        self.failure = failure
 
 
 class RenderStage:
@@ -53,8 +56,6 @@ class RenderStage:
         from render.scene import EyeScene
         from render.stereo import RenderSettings, StereoRenderer
 
-        if window and window not in WINDOW_MODES:
-            raise ValueError(f"window {window!r}: one of {', '.join(WINDOW_MODES)}")
         self.rig = rig
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.scene = EyeScene(rig, Microscope(MicroscopeSettings(width=width, height=height), rig.eye_radius_mm,
@@ -100,7 +101,7 @@ class RenderStage:
         if self.video is not None:
             self.video.write(views)
         if self.window is not None and not self.window.show(views):
-            raise WindowClosed("the window was closed")
+            raise WindowClosed(self.window.failure)
         while self._snapshots and tick.t + 1e-9 >= self._snapshots[0]:
             from render.sinks import write_png
 

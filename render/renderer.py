@@ -160,6 +160,7 @@ class _RawGL:
         self.disable = fn("glDisable", None, u)
         self.blend_func = fn("glBlendFunc", None, u, u)
         self.cull_face = fn("glCullFace", None, u)
+        self.front_face = fn("glFrontFace", None, u)
         self.get_error = get_error
 
     def error(self) -> int:
@@ -257,6 +258,11 @@ def pack_uniforms(constants: dict[str, Any]) -> list[tuple[str, int, int, Any]]:
     return out
 
 
+def _reference_counts(arrays: list[np.ndarray]) -> list[int]:
+    """``sys.getrefcount`` of each array in ``arrays`` (the list's reference and this function's included)."""
+    return [sys.getrefcount(a) for a in arrays]
+
+
 def _renderer_class() -> type:
     """The pyrender ``Renderer`` subclass (built lazily: pyrender imports OpenGL)."""
     import pyrender
@@ -315,6 +321,7 @@ def _renderer_class() -> type:
             self._primitive_programs: dict[tuple, tuple[Any, Any]] = {}
             self._frame = 0
             self._pool: list[np.ndarray] = []  # readback arrays (see _free_buffer)
+            self._idle_refs: int | None = None
 
         # -- passes ---------------------------------------------------------------------------------------------
         def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:
@@ -441,7 +448,17 @@ def _renderer_class() -> type:
             GL.glEnable(GL.GL_POLYGON_OFFSET_FILL)
             GL.glPolygonOffset(1.5, 4.0)
             V, P = self._get_light_cam_matrices(scene, light_node, 0, poses)
-            VP = np.ascontiguousarray(P @ V, np.float32)
+            try:
+                self._shadow_draws(scene, np.ascontiguousarray(P @ V, np.float32), poses)
+            finally:
+                # Left as pyrender's passes expect it, also when a draw failed (they run after this one).
+                gl.bind_vertex_array(0)
+                gl.use_program(0)
+                gl.disable(GL.GL_POLYGON_OFFSET_FILL)
+            self._check("the shadow pass")
+
+        def _shadow_draws(self, scene, VP: np.ndarray, poses: dict) -> None:
+            gl = self._gl
             current = None
             for node in scene.mesh_nodes:
                 mesh = node.mesh
@@ -458,10 +475,6 @@ def _renderer_class() -> type:
                         p.mat4("VP", VP)
                     gl.uniform_matrix4fv(p.M, 1, 1, M)
                     self._draw(primitive)
-            gl.bind_vertex_array(0)
-            gl.use_program(0)
-            self._check("the shadow pass")
-            GL.glDisable(GL.GL_POLYGON_OFFSET_FILL)
 
         def _get_light_cam_matrices(self, scene, light_node, flags, poses: dict | None = None):
             # Fixed clip planes per light (pyrender scales them with the scene's bounding box, which moves with the
@@ -495,14 +508,15 @@ def _renderer_class() -> type:
             return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
 
         def _depth_program(self, primitive) -> _Program:
-            key = (id(primitive), "depth")
+            key = (id(primitive), int(primitive.buf_flags), "depth")
             entry = self._primitive_programs.get(key)
             if entry is None or entry[0] is not primitive:
                 entry = self._primitive_programs[key] = (primitive, self._get_primitive_program(primitive, 0, 0))
             return self._program_of(entry[1])
 
         def _mesh_program(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool) -> _Program:
-            key = (id(primitive), n_lamps, shadows, vertex_lit)
+            # The defines follow the primitive's buffers and material too (textures, gloss): both in the key.
+            key = (id(primitive), id(primitive.material), int(primitive.buf_flags), n_lamps, shadows, vertex_lit)
             entry = self._primitive_programs.get(key)
             if entry is not None and entry[0] is primitive:
                 return self._program_of(entry[1])
@@ -550,6 +564,19 @@ def _renderer_class() -> type:
                 GL.glEnable(GL.GL_MULTISAMPLE)
             GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
             GL.glFrontFace(GL.GL_CW)
+            try:
+                self._lit_draws(scene, camera_node, lamps, shadows, slot, poses)
+            finally:
+                # Left as pyrender's passes expect it, also when a draw failed (segmentation may come next).
+                gl.bind_vertex_array(0)
+                gl.use_program(0)
+                gl.disable(GL.GL_BLEND)
+                gl.active_texture(GL.GL_TEXTURE0)
+                gl.front_face(GL.GL_CCW)
+            self._check(f"the lit pass of view {slot}")
+
+        def _lit_draws(self, scene, camera_node, lamps, shadows: bool, slot: int, poses: dict) -> None:
+            gl = self._gl
             cam_pose = self._pose(scene, camera_node, poses)
             P = camera_node.camera.get_projection_matrix(width=self.viewport_width, height=self.viewport_height)
             VP = np.ascontiguousarray(FLIP_Y @ P @ np.linalg.inv(cam_pose), np.float32)
@@ -625,12 +652,6 @@ def _renderer_class() -> type:
                         else:
                             gl.disable(GL.GL_CULL_FACE)
                     self._draw(primitive, runs)
-            gl.bind_vertex_array(0)
-            gl.use_program(0)
-            gl.disable(GL.GL_BLEND)
-            gl.active_texture(GL.GL_TEXTURE0)
-            self._check(f"the lit pass of view {slot}")
-            GL.glFrontFace(GL.GL_CCW)
 
         def _draw(self, primitive, runs: list[tuple[int, int]] | None = None) -> None:
             """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given); leaves its
@@ -740,11 +761,13 @@ def _renderer_class() -> type:
             """A uint8 array of ``shape`` that nobody else holds: a pooled one whose images (views of it) were all
             dropped, else a new one (pooled from then on). A frame's images are the caller's; reusing their memory
             once released saves the page faults of a new allocation every frame (a stereo pair at 1280x1024 is
-            7.9 MB)."""
-            for buf in self._pool:
-                # References: the pool's list, this loop's variable and getrefcount's argument. Every view of a
-                # pooled array, and every view of a view, holds the array itself as its base.
-                if buf.shape == shape and sys.getrefcount(buf) <= 3:
+            7.9 MB). Every view of a pooled array, and every view of a view, holds the array itself as its base, so
+            the array's reference count says whether any image of it is alive; the count of an unheld one is
+            measured once, through the same function (counts differ between Python versions)."""
+            if self._idle_refs is None:
+                self._idle_refs = _reference_counts([np.empty(1, np.uint8)])[0]
+            for buf, refs in zip(self._pool, _reference_counts(self._pool), strict=True):
+                if buf.shape == shape and refs <= self._idle_refs:
                     return buf
             buf = np.empty(shape, np.uint8)
             self._pool = [b for b in self._pool if b.shape == shape][-(READBACK_POOL - 1):] + [buf]

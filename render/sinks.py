@@ -107,6 +107,9 @@ class VideoWriter:
             self._writer = None
 
 
+WINDOW_MODES = ("side_by_side", "two")  # one window with the pair; one window an eye
+
+
 class WindowError(RuntimeError):
     """A window that could not be opened (no display, no GL); the message says why."""
 
@@ -118,7 +121,8 @@ class WindowSink:
 
     ``show`` hands a frame over through shared memory and returns at once; a frame that finds the viewer still
     busy with the two before it is dropped (counted in ``dropped``). ``show`` returns False once the user closed
-    a window or the viewer went away.
+    a window (``closed_by_user``) or the viewer ended otherwise (``failure`` says how: it crashed, was killed, lost
+    its display).
 
     Raises:
         WindowError: the window could not be opened (no display, no GL), with the viewer's reason.
@@ -133,33 +137,39 @@ class WindowSink:
 
         from render import viewer
 
-        if mode not in ("side_by_side", "two"):
-            raise ValueError(f"window mode {mode!r}: side_by_side or two")
+        if mode not in WINDOW_MODES:
+            raise ValueError(f"window mode {mode!r}: one of {', '.join(WINDOW_MODES)}")
         if width <= 0 or height <= 0:
             raise ValueError(f"window size {width}x{height}: must be positive")
         self.width, self.height, self.mode = int(width), int(height), mode
         self.closed = False
+        self.closed_by_user = False
+        self.failure: str | None = None
         self.shown = 0
         self.dropped = 0
-        self._shm = shared_memory.SharedMemory(create=True, size=2 * 2 * self.height * self.width * 3)
-        self._frames: Any = viewer.slots(self._shm, self.height, self.width)
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-        self._proc: Any = subprocess.Popen(
-            [sys.executable, "-m", "render.viewer", self._shm.name, str(self.width), str(self.height), mode, title],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._proc: Any = None
         self._out = b""
         self._free = [0, 1]
-        line = self._read_line(start_timeout_s)
-        if line != "ready":
-            if line is None:
-                why = f"no answer within {start_timeout_s:g} s" if self._proc.poll() is None else \
-                    f"the viewer process exited with code {self._proc.returncode}"
-            else:
-                why = line.removeprefix("error ")
-            self.close()
-            raise WindowError(f"window: could not open ({why}); a window needs a display "
-                               f"(DISPLAY={os.environ.get('DISPLAY')!r})")
-        os.set_blocking(self._proc.stdout.fileno(), False)
+        self._shm: Any = shared_memory.SharedMemory(create=True, size=2 * 2 * self.height * self.width * 3)
+        try:
+            self._frames: Any = viewer.slots(self._shm, self.height, self.width)
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "render.viewer", self._shm.name, str(self.width), str(self.height), mode,
+                 title], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+            line = self._read_line(start_timeout_s)
+            if line != "ready":
+                if line is None:
+                    why = f"no answer within {start_timeout_s:g} s" if self._proc.poll() is None else \
+                        f"the viewer process exited with code {self._proc.returncode}"
+                else:
+                    why = line.removeprefix("error ")
+                raise WindowError(f"window: could not open ({why}); a window needs a display "
+                                  f"(DISPLAY={os.environ.get('DISPLAY')!r})")
+            os.set_blocking(self._proc.stdout.fileno(), False)
+        except BaseException:
+            self.close()  # no viewer left running, no shared memory left behind
+            raise
 
     @property
     def pid(self) -> int | None:
@@ -185,7 +195,8 @@ class WindowSink:
         return line.decode(errors="replace")
 
     def _drain(self) -> None:
-        """Read what the viewer said since the last frame (free slots, a closed window)."""
+        """Read what the viewer said since the last frame (free slots, a closed window), and whether it ended."""
+        code = self._proc.poll()  # first: once it has ended, all it wrote is in the pipe
         try:
             chunk = self._proc.stdout.read()
         except OSError:
@@ -197,12 +208,15 @@ class WindowSink:
                 if line.startswith(b"shown "):
                     self._free.append(int(line.split()[1]))
                 elif line == b"closed":
-                    self.closed = True
-        if self._proc.poll() is not None:
+                    self.closed = self.closed_by_user = True
+        if code is not None and not self.closed_by_user:
             self.closed = True
+            self.failure = f"the viewer process ended with code {code}" + (
+                f" (signal {-code})" if code < 0 else "")
 
     def show(self, views: dict[str, np.ndarray]) -> bool:
-        """Hand one stereo frame to the window; False when a window was closed (or the viewer died).
+        """Hand one stereo frame to the window; False when a window was closed or the viewer ended (see
+        ``closed_by_user`` and ``failure``).
 
         Raises:
             ValueError: views that are not (H, W, 3) uint8 of the window's size.
@@ -226,33 +240,35 @@ class WindowSink:
         try:
             self._proc.stdin.write(f"frame {slot}\n".encode())
             self._proc.stdin.flush()
-        except OSError:
+        except OSError as e:
             self.closed = True
+            self.failure = self.failure or f"the viewer stopped reading ({e})"
             return False
         self.shown += 1
         return True
 
     def close(self) -> None:
         """Close the windows and end the viewer."""
-        if self._proc is None:
-            return
         import subprocess
 
-        try:
-            self._proc.stdin.write(b"quit\n")
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(5.0)
-        self._proc.stdout.close()
-        self._frames = None
-        self._shm.close()
-        self._shm.unlink()
-        self._proc = None
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            try:
+                proc.stdin.write(b"quit\n")
+                proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+            proc.stdout.close()
+        if self._shm is not None:
+            self._frames = None
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
         self.closed = True
 
     def __enter__(self) -> WindowSink:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import sys
 from multiprocessing import resource_tracker, shared_memory
 
@@ -36,6 +37,9 @@ def _say(line: str) -> None:
 def main(shm_name: str, width: int, height: int, mode: str, title: str) -> int:
     """The viewer process: open the windows, then show each frame announced on stdin until told to quit, stdin
     closes or a window is closed."""
+    # Ctrl-C in the terminal reaches the whole process group: the parent decides, and ends the viewer with
+    # ``quit`` or by closing its stdin.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import pyglet
 

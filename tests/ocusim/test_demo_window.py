@@ -52,7 +52,7 @@ def _viewer_pids() -> list[int]:
     return out
 
 
-def test_window_gone_ends_the_run_and_keeps_the_stream(xdisplay, tmp_path, monkeypatch):
+def test_window_lost_ends_the_run_and_keeps_the_stream(xdisplay, tmp_path, monkeypatch):
     monkeypatch.setenv("DISPLAY", xdisplay)
     config = apply(load_config(None), SMALL | {"render": SMALL["render"] | {"window": "two"},
                                                "demo": {"duration_s": 3.0}}, "test")
@@ -62,11 +62,13 @@ def test_window_gone_ends_the_run_and_keeps_the_stream(xdisplay, tmp_path, monke
         if done >= 0.3 and not killed:
             pids = _viewer_pids()
             assert len(pids) == 1
-            os.kill(pids[0], signal.SIGKILL)  # as if the window were closed
+            os.kill(pids[0], signal.SIGKILL)  # a viewer that crashed, or was killed
             killed.append(time.perf_counter())
 
     result = run_demo(config, tmp_path, {"command": "test"}, progress)
-    assert killed and result.stopped_by == "window closed" and result.interrupted
+    # Not the user's close: a lost window says how it went.
+    assert killed and result.interrupted
+    assert result.stopped_by == "window lost: the viewer process ended with code -9 (signal 9)"
     assert 0.3 <= result.simulated_s < 1.0
     info = stream_info(result.stream)
     assert info["complete"] and info["frames"] == result.frames > 0
@@ -84,3 +86,13 @@ def test_window_without_display_is_a_clear_error(tmp_path, monkeypatch, capsys):
 def test_window_with_no_render_is_a_usage_error(tmp_path, capsys):
     assert main(["demo", "--window", "--no-render", "--out", str(tmp_path)]) == 2
     assert "--window with --no-render" in capsys.readouterr().err
+
+
+def test_window_mode_and_render_off_are_checked(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[render]\nwindow = \"three\"\n")
+    assert main(["demo", "--config", str(cfg), "--out", str(tmp_path)]) == 1
+    assert f"{cfg}: [render] window = 'three': one of '', 'side_by_side', 'two'" in capsys.readouterr().err
+    cfg.write_text("[render]\nenabled = false\n")
+    assert main(["demo", "--window", "two", "--config", str(cfg), "--out", str(tmp_path)]) == 2
+    assert "a window (two) shows the render, which is off" in capsys.readouterr().err

@@ -89,3 +89,27 @@ def test_gl_debug_mode_names_the_call(rig, monkeypatch):
             p.M = 987_654
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in glUniformMatrix4fv\(987654, 1, 1, "):
             r.render()
+
+
+def test_a_failed_pass_leaves_gl_as_pyrender_expects(rig):
+    # pyrender's segmentation pass runs in the same context after ours: a lit pass that fails half way must not
+    # leave it with our clockwise front faces (it would cull the front of every mesh), blending or a bound program.
+    from OpenGL import GL
+
+    with _renderer(rig) as r:
+        r.render()
+        nodes = {"forceps/shaft": (255, 0, 0), "eye/retina": (0, 255, 0)}
+        before = r.segmentation("left", nodes)
+        fr = r.gl.renderer
+        lit = {entry[1]._program_id for key, entry in fr._primitive_programs.items() if key[-1] != "depth"}
+        kept = {pid: fr._programs[pid].M for pid in lit}
+        for pid in lit:
+            fr._programs[pid].M = 987_654
+        with pytest.raises(RuntimeError, match="in the lit pass of view 0"):
+            r.render()
+        for pid, loc in kept.items():
+            fr._programs[pid].M = loc
+        assert GL.glGetIntegerv(GL.GL_FRONT_FACE) == GL.GL_CCW
+        assert not GL.glIsEnabled(GL.GL_BLEND)
+        assert GL.glGetIntegerv(GL.GL_CURRENT_PROGRAM) == 0
+        np.testing.assert_array_equal(r.segmentation("left", nodes), before)

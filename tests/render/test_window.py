@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from render.sinks import WindowSink
+from render.sinks import WindowError, WindowSink
 
 
 def _screen(display: str) -> np.ndarray:
@@ -63,7 +63,8 @@ def test_viewer_gone_means_closed_not_an_error(xdisplay, monkeypatch):
         end = time.monotonic() + 10.0
         while sink.show(_frame(48, 64, 1)) and time.monotonic() < end:
             time.sleep(0.05)
-        assert sink.closed
+        assert sink.closed and not sink.closed_by_user
+        assert sink.failure == "the viewer process ended with code -9 (signal 9)"
         assert not sink.show(_frame(48, 64, 2))
 
 
@@ -152,5 +153,27 @@ def test_closing_the_window_is_seen_and_the_viewer_ends(xdisplay, monkeypatch):
         end = time.monotonic() + 10.0
         while sink.show(_frame(48, 64, 1)) and time.monotonic() < end:
             time.sleep(0.02)
-        assert sink.closed
+        assert sink.closed and sink.closed_by_user and sink.failure is None
         assert proc.wait(10) == 0  # the viewer ended by itself, cleanly
+
+
+def test_ctrl_c_in_the_terminal_is_the_callers_to_handle(xdisplay, monkeypatch):
+    # The terminal sends SIGINT to the whole process group: the viewer leaves it to the caller, which ends the
+    # run and then closes the window.
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    with WindowSink(64, 48) as sink:
+        assert sink.show(_frame(48, 64, 0))
+        os.kill(sink.pid, signal.SIGINT)
+        time.sleep(0.3)
+        views = _frame(48, 64, 1)
+        assert sink.show(views) and not sink.closed
+        got = _wait_for(xdisplay, np.s_[:48, :128], np.concatenate([views["left"], views["right"]], axis=1))
+        np.testing.assert_array_equal(got[:, :64], views["left"])
+
+
+def test_a_failed_start_leaves_no_viewer_and_no_shared_memory(monkeypatch):
+    before = set(os.listdir("/dev/shm"))
+    monkeypatch.setenv("DISPLAY", ":9874")
+    with pytest.raises(WindowError):
+        WindowSink(64, 48, start_timeout_s=20.0)
+    assert set(os.listdir("/dev/shm")) - before == set()
