@@ -46,7 +46,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -109,10 +109,11 @@ def material_constants(material: Any) -> dict[str, Any]:
 class _RawGL:
     """The GL entry points of the per-draw path, called through ctypes with plain integer and pointer arguments.
 
-    PyOpenGL's wrappers convert every numpy argument and check ``glGetError`` after every call: about 13 us for a
-    ``glUniformMatrix4fv`` from a numpy array, against about 1 us here. The frame's few hundred calls made that the
-    largest cost of a GPU frame. Errors of these calls are checked once a frame instead (:meth:`error`), or after
-    every call with ``checked`` (``OCUSIM_GL_DEBUG=1``), which names the call.
+    PyOpenGL's wrappers convert every numpy argument and check ``glGetError`` after every call: 11-13 us for a
+    ``glUniformMatrix4fv`` from a numpy array, against 2.3 us here with an address (1 us for a ``glEnable``; on
+    llvmpipe, this project's CPU). The frame's few hundred calls made that the largest cost of a GPU frame. Errors
+    of these calls are checked once a pass instead (:meth:`error`), or after every call with ``checked``
+    (``OCUSIM_GL_DEBUG=1``), which names the call.
     """
 
     def __init__(self, checked: bool = False):
@@ -174,6 +175,18 @@ class _RawGL:
         return first
 
 
+class _View(NamedTuple):
+    """One view's uniforms: ``key`` (frame, slot) tells views apart, ``frame`` frames; float32 arrays."""
+
+    key: tuple[int, int]
+    frame: int
+    VP: np.ndarray  # projection times view (times the flip of the forward pass)
+    cam_pos: np.ndarray
+    ambient: tuple[float, ...]
+    lamps: dict[str, np.ndarray]  # the spot lights' arrays (FastRenderer._lamp_uniforms)
+    shadow_units: tuple[int, ...]  # texture units of the lamps' shadow maps
+
+
 class _Program:
     """A linked program, its uniform locations (looked up once) and the values it holds.
 
@@ -215,11 +228,6 @@ class _Program:
             n = v.shape[-1]
             self.gl.uniformfv[n](loc, v.size // n, v.ctypes.data)
 
-    def float(self, name: str, x: float) -> None:
-        loc = self.loc(name)
-        if loc >= 0:
-            self.gl.uniform1f(loc, x)
-
     def ints(self, name: str, xs: tuple[int, ...]) -> None:
         """Set once per value (samplers)."""
         if self.constants.get(name) == xs:
@@ -229,6 +237,28 @@ class _Program:
         if loc >= 0:
             a = np.asarray(xs, np.int32)
             self.gl.uniform1iv(loc, len(xs), a.ctypes.data)
+
+    def set_view(self, v: _View) -> None:
+        """The camera's uniforms once a view, the lamps' once a frame, ambient light and samplers when they
+        change."""
+        if self.view == v.key:
+            return
+        self.view = v.key
+        self.mat4("VP", v.VP)
+        self.vec("cam_pos", v.cam_pos)
+        if self.constants.get("ambient_light") != v.ambient:
+            self.constants["ambient_light"] = v.ambient
+            self.vec("ambient_light", np.asarray(v.ambient, np.float32))
+        if v.lamps and self.frame != v.frame:
+            self.frame = v.frame
+            for name, value in v.lamps.items():
+                if name == "spot_shadow_matrix":
+                    self.mat4(name, value)
+                else:
+                    self.vec(name, value)
+        self.ints("base_color_texture", (TEXTURE_UNIT_BASE_COLOR,))
+        self.ints("emissive_texture", (TEXTURE_UNIT_EMISSIVE,))
+        self.ints("spot_shadow_map", v.shadow_units)
 
     def set_material(self, material, packed: list[tuple[str, int, int, Any]]) -> None:
         """The material's constants, ``packed`` by :func:`pack_uniforms`, unless this program holds them already."""
@@ -579,13 +609,12 @@ def _renderer_class() -> type:
             gl = self._gl
             cam_pose = self._pose(scene, camera_node, poses)
             P = camera_node.camera.get_projection_matrix(width=self.viewport_width, height=self.viewport_height)
-            VP = np.ascontiguousarray(FLIP_Y @ P @ np.linalg.inv(cam_pose), np.float32)
-            cam_pos = np.ascontiguousarray(cam_pose[:3, 3], np.float32)
-            ambient = tuple(float(x) for x in scene.ambient_light)
-            ambient_v = np.asarray(ambient, np.float32)
-            view_key = (self._frame, slot)
-            lamp_values = self._lamp_uniforms(scene, lamps, poses) if lamps else {}
-            samplers = (TEXTURE_UNIT_SHADOW + np.arange(len(lamps))).tolist()
+            view = _View(key=(self._frame, slot), frame=self._frame,
+                         VP=np.ascontiguousarray(FLIP_Y @ P @ np.linalg.inv(cam_pose), np.float32),
+                         cam_pos=np.ascontiguousarray(cam_pose[:3, 3], np.float32),
+                         ambient=tuple(float(x) for x in scene.ambient_light),
+                         lamps=self._lamp_uniforms(scene, lamps, poses) if lamps else {},
+                         shadow_units=tuple(TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))))
             if shadows:
                 for i, ln in enumerate(lamps):
                     gl.active_texture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
@@ -609,23 +638,7 @@ def _renderer_class() -> type:
                     if p is not current:
                         current = p
                         gl.use_program(p.pid)
-                    if p.view != view_key:
-                        p.view = view_key
-                        p.mat4("VP", VP)
-                        p.vec("cam_pos", cam_pos)
-                        if p.constants.get("ambient_light") != ambient:
-                            p.constants["ambient_light"] = ambient
-                            p.vec("ambient_light", ambient_v)
-                        if lamps and p.frame != self._frame:
-                            p.frame = self._frame
-                            for name, value in lamp_values.items():
-                                if name == "spot_shadow_matrix":
-                                    p.mat4(name, value)
-                                else:
-                                    p.vec(name, value)
-                        p.ints("base_color_texture", (TEXTURE_UNIT_BASE_COLOR,))
-                        p.ints("emissive_texture", (TEXTURE_UNIT_EMISSIVE,))
-                        p.ints("spot_shadow_map", tuple(samplers))
+                    p.set_view(view)
                     gl.uniform_matrix4fv(p.M, 1, 1, M)
                     material = primitive.material
                     p.set_material(material, self._material(material)[2])
