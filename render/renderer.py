@@ -758,17 +758,23 @@ def _renderer_class() -> type:
         def _read_rows(self, h: int) -> np.ndarray:
             """The framebuffer's ``h`` bottom rows (h, W, 3) uint8, bottom row first, into a new array."""
             w = self.viewport_width
+            self._bind_for_readback(h)
+            # RGB from the driver (it packs at memory speed): dropping the alpha in numpy (a strided copy) took 20
+            # times as long.
+            pixels = self._free_buffer((h, w, 3))
+            GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, pixels)
+            return pixels
+
+        def _bind_for_readback(self, h: int) -> None:
+            """Resolve the multisampled framebuffer's ``h`` bottom rows (when there is one) and bind the result for
+            reading, rows packed without padding."""
+            w = self.viewport_width
             if self._main_fb_ms != self._main_fb:
                 GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
                 GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
                 GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
             GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-            # RGB from the driver (it packs at memory speed): dropping the alpha in numpy (a strided copy) took 20
-            # times as long.
-            pixels = self._free_buffer((h, w, 3))
-            GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, pixels)
-            return pixels
 
         def _free_buffer(self, shape: tuple[int, int, int]) -> np.ndarray:
             """A uint8 array of ``shape`` that nobody else holds: a pooled one whose images (views of it) were all

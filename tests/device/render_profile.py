@@ -92,11 +92,7 @@ def profile(msaa: int, out: dict) -> dict:
 
         def pbo_read(h):
             w = fr.viewport_width
-            if fr._main_fb_ms != fr._main_fb:
-                GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, fr._main_fb_ms)
-                GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fr._main_fb)
-                GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
-            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, fr._main_fb)
+            fr._bind_for_readback(h)
             GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, pbos[k[0] % 2])
             GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, ctypes.c_void_p(0))
             GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, pbos[(k[0] + 1) % 2])
