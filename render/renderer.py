@@ -34,7 +34,8 @@ share):
   the rows top first, each view a contiguous part of the one array read back.
 
 On a GPU the per-draw calls were the cost that counted: on one H100 at 1280x1024 per eye with 4x MSAA a stereo frame
-took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run).
+took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run;
+5.7 ms in a later run).
 
 Scenes are plain pyrender data (:class:`pyrender.Scene`, nodes, meshes, lights, cameras); the renderer owns the GL
 state and uploads a mesh once, when it first appears. OpenGL is imported only here, inside functions, so
