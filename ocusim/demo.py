@@ -109,8 +109,7 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
         with open(out_dir / "poses.jsonl", "w") as f:
             for tracked in sim.tracked_frames:
                 f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
-    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, stopped_by is not None)
-    result.stopped_by = stopped_by
+    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, stopped_by)
     if view is not None:
         result.video = view.video.path if view.video is not None else None
         result.snapshots = list(view.snapshots)
@@ -145,9 +144,9 @@ def _tissue_summary(sim: SimState) -> dict | None:
             "torn_springs": int(t.get("torn_springs", 0)), "contact_force_n": float(t["contact_force_n"])}
 
 
-def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, interrupted: bool) -> DemoResult:
+def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, stopped_by: str | None) -> DemoResult:
     return DemoResult(stream=path, maneuver=name, simulated_s=loop.t, frames=sim.recorded_frames,
                       timings=loop.timings(), visible_counts={k: v.tolist() for k, v in sim.visible_counts.items()},
-                      wall_s=wall_s, interrupted=interrupted,
+                      wall_s=wall_s, interrupted=stopped_by is not None, stopped_by=stopped_by,
                       tracking=sim.truth_error.summary() if sim.truth_error.frames else None,
                       tissue=_tissue_summary(sim))

@@ -111,7 +111,7 @@ class RenderStage:
 
     def close(self) -> None:
         """Finish the video, close the window and free the GL context."""
-        if getattr(self, "window", None) is not None:
+        if self.window is not None:
             self.window.close()
         if self.video is not None:
             self.video.close()

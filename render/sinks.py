@@ -148,7 +148,7 @@ class WindowSink:
         self.shown = 0
         self.dropped = 0
         self._proc: Any = None
-        self._out = b""
+        self._lines: Any = None
         self._free = [0, 1]
         self._shm: Any = shared_memory.SharedMemory(create=True, size=2 * 2 * self.height * self.width * 3)
         try:
@@ -157,7 +157,8 @@ class WindowSink:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "render.viewer", self._shm.name, str(self.width), str(self.height), mode,
                  title], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-            line = self._read_line(start_timeout_s)
+            self._lines = viewer.LineReader(self._proc.stdout.fileno())
+            line = self._first_line(start_timeout_s)
             if line != "ready":
                 if line is None:
                     why = f"no answer within {start_timeout_s:g} s" if self._proc.poll() is None else \
@@ -166,7 +167,6 @@ class WindowSink:
                     why = line.removeprefix("error ")
                 raise WindowError(f"window: could not open ({why}); a window needs a display "
                                   f"(DISPLAY={os.environ.get('DISPLAY')!r})")
-            os.set_blocking(self._proc.stdout.fileno(), False)
         except BaseException:
             self.close()  # no viewer left running, no shared memory left behind
             raise
@@ -176,39 +176,29 @@ class WindowSink:
         """The viewer process's id (None once closed)."""
         return None if self._proc is None else self._proc.pid
 
-    def _read_line(self, timeout_s: float) -> str | None:
+    def _first_line(self, timeout_s: float) -> str | None:
         """The viewer's first line, waiting up to ``timeout_s`` (None: none came)."""
-        import select
         import time
 
         end = time.monotonic() + timeout_s
-        fd = self._proc.stdout.fileno()
-        while b"\n" not in self._out:
-            left = end - time.monotonic()
-            if left <= 0 or not select.select([fd], [], [], left)[0]:
-                return None
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                return None
-            self._out += chunk
-        line, self._out = self._out.split(b"\n", 1)
-        return line.decode(errors="replace")
+        while not self._lines.eof and (left := end - time.monotonic()) > 0:
+            lines = self._lines.read(left)
+            if lines:
+                return lines[0].decode(errors="replace")
+        return None
 
     def _drain(self) -> None:
         """Read what the viewer said since the last frame (free slots, a closed window), and whether it ended."""
         code = self._proc.poll()  # first: once it has ended, all it wrote is in the pipe
         try:
-            chunk = self._proc.stdout.read()
+            lines = self._lines.read(0.0)
         except OSError:
-            chunk = None
-        if chunk:
-            self._out += chunk
-            *lines, self._out = self._out.split(b"\n")
-            for line in lines:
-                if line.startswith(b"shown "):
-                    self._free.append(int(line.split()[1]))
-                elif line == b"closed":
-                    self.closed = self.closed_by_user = True
+            lines = []
+        for line in lines:
+            if line.startswith(b"shown "):
+                self._free.append(int(line.split()[1]))
+            elif line == b"closed":
+                self.closed = self.closed_by_user = True
         if code is not None and not self.closed_by_user:
             self.closed = True
             self.failure = f"the viewer process ended with code {code}" + (

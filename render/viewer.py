@@ -79,8 +79,9 @@ def main(shm_name: str, width: int, height: int, mode: str, title: str) -> int:
     return 0
 
 
-class _Lines:
-    """Lines from a file descriptor, without blocking (Python's buffered readers hide lines from ``select``)."""
+class LineReader:
+    """Lines from a file descriptor, without blocking (Python's buffered readers hide lines from ``select``); both
+    ends of the viewer's pipes read with it."""
 
     def __init__(self, fd: int):
         self.fd = fd
@@ -99,7 +100,7 @@ class _Lines:
 
 
 def _show_frames(pyglet, windows: dict, frames: np.ndarray, mode: str, closed: list) -> None:
-    stdin = _Lines(sys.stdin.fileno())
+    stdin = LineReader(sys.stdin.fileno())
     while not closed:
         for w in windows.values():
             w.dispatch_events()
