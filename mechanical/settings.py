@@ -1,0 +1,165 @@
+"""Typed, range-checked settings: one way to declare what a key of a TOML table may hold, and one check.
+
+A settings dataclass declares each field with :func:`setting` (its default, range or choices, unit); :func:`load`
+overlays a parsed TOML table on the defaults and refuses, in one line naming the source and key, an unknown key, a
+wrong type, a value that is not finite, out of its range or not among its choices. The config (``ocusim``), the
+sensor (``mechanical.virtual_cameras``) and the tissues (``biomech``) use it, so every key is checked where it enters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from mechanical.errors import MechanicalError, OcusimError
+
+__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting"]
+
+
+class SettingsError(MechanicalError):
+    """A settings table or value that cannot be used; the message names the source and the key."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """What a setting may hold: ``lo``/``hi`` bounds (None: unbounded; ``lo_open``/``hi_open``: excluded), or
+    ``choices``; ``unit`` for the messages; ``items``: the range of each element of a list setting."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple | None = None
+    unit: str = ""
+    items: bool = False
+
+    def describe(self) -> str:
+        """The allowed values in words, e.g. ``(0, 1e6] Hz`` or ``one of 'cpu', 'cuda'``."""
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        text = f"{'(' if self.lo_open or self.lo is None else '['}{lo}, {hi}{')' if self.hi_open or self.hi is None else ']'}"
+        return f"{text} {self.unit}".rstrip() + (" each" if self.items else "")
+
+    def why_not(self, value: Any) -> str | None:
+        """None if ``value`` is allowed, else what is wrong with it."""
+        if self.choices is not None:
+            return None if value in self.choices else f"must be {self.describe()}"
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return None
+        if not math.isfinite(value):
+            return f"must be finite, in {self.describe()}"
+        if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
+            return f"out of range: must be in {self.describe()}"
+        if self.hi is not None and (value > self.hi or (self.hi_open and value == self.hi)):
+            return f"out of range: must be in {self.describe()}"
+        return None
+
+
+def setting(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False, hi_open: bool = False, choices: Sequence | None = None, unit: str = "",
+            items: bool = False, default_factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field with its allowed values (see :class:`Range`)."""
+    rng = Range(lo, hi, lo_open, hi_open, None if choices is None else tuple(choices), unit, items)
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata={"range": rng})
+    return dataclasses.field(default=default, metadata={"range": rng})
+
+
+def range_of(cls: type, key: str) -> Range | None:
+    """The declared range of field ``key`` of settings class ``cls``, or None."""
+    for f in dataclasses.fields(cls):
+        if f.name == key:
+            return f.metadata.get("range")
+    return None
+
+
+def _type_ok(value: Any, default: Any) -> tuple[bool, Any]:
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(default, bool), value
+    if isinstance(default, int):
+        return isinstance(value, int), value
+    if isinstance(default, float):
+        return isinstance(value, int | float), float(value) if isinstance(value, int | float) else value
+    if isinstance(default, list | tuple):
+        return isinstance(value, list | tuple), list(value) if isinstance(value, list | tuple) else value
+    return isinstance(value, type(default)), value
+
+
+def _type_name(default: Any) -> str:
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a number"
+    if isinstance(default, list | tuple):
+        return "a list"
+    if isinstance(default, str):
+        return "a string"
+    return type(default).__name__
+
+
+def check_value(where: str, key: str, value: Any, default: Any, rng: Range | None,
+                error: type[OcusimError] = SettingsError) -> Any:
+    """``value`` of ``key`` coerced to the type of ``default`` and checked against ``rng``; else ``error`` naming
+    ``where`` and ``key``."""
+    ok, value = _type_ok(value, default)
+    if not ok:
+        raise error(f"{where} {key} = {value!r}: expected {_type_name(default)}")
+    if rng is None:
+        return value
+    if isinstance(value, list):
+        if rng.items:
+            for i, item in enumerate(value):
+                if isinstance(item, bool) or not isinstance(item, int | float):
+                    raise error(f"{where} {key}[{i}] = {item!r}: expected a number")
+                why = rng.why_not(item)
+                if why:
+                    raise error(f"{where} {key}[{i}] = {item!r}: {why}")
+        return value
+    why = rng.why_not(value)
+    if why:
+        raise error(f"{where} {key} = {value!r}: {why}")
+    return value
+
+
+def load(cls: type, values: Any, source: str, section: str, base: Any = None,
+         error: type[OcusimError] = SettingsError) -> Any:
+    """``base`` (default: ``cls()``) with the keys of the table ``values`` replaced, each checked.
+
+    Args:
+        cls: a settings dataclass whose fields carry :func:`setting` ranges (fields without one are type-checked).
+        values: the parsed TOML table.
+        source: the file (or ``command line``) the table came from, for the messages.
+        section: the table's name, e.g. ``loop`` (messages read ``source: [loop] key = value: ...``).
+        error: the error class to raise (a subclass of :class:`mechanical.errors.OcusimError`).
+
+    Raises:
+        error: the table is not a table, a key is unknown, or a value has the wrong type or is out of range.
+    """
+    base = cls() if base is None else base
+    where = f"{source}: [{section}]"
+    if not isinstance(values, dict):
+        raise error(f"{where}: expected a table, got {values!r}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    changed = {}
+    for key, value in values.items():
+        f = known.get(key)
+        if f is None:
+            raise error(f"{where} {key}: unknown key (known: {', '.join(sorted(known))})")
+        changed[key] = check_value(where, key, value, getattr(base, key), f.metadata.get("range"), error)
+    return dataclasses.replace(base, **changed)
+
+
+def check(obj: Any, source: str, section: str, error: type[OcusimError] = SettingsError) -> None:
+    """Check every field of the settings dataclass ``obj`` against its declared range (for values built in code)."""
+    where = f"{source}: [{section}]"
+    for f in dataclasses.fields(obj):
+        rng = f.metadata.get("range")
+        if rng is not None:
+            check_value(where, f.name, getattr(obj, f.name), getattr(obj, f.name), rng, error)
