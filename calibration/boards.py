@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.errors import CalibrationError
+
 BOARD_KINDS = ("chessboard", "charuco")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 # A view of a ChArUco board with fewer than this share of its corners is skipped: too few to pin the board's pose.
@@ -31,7 +33,7 @@ MIN_WEIGHT = 0.2
 MAX_REFINE_SHIFT_PX = 1.0
 
 
-class BoardError(ValueError):
+class BoardError(CalibrationError):
     """A board description, image or corners file that cannot be used; the message names the file and what is wrong."""
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.errors import CalibrationError
 from mechanical.rig import ON_SPHERE_TOLERANCE_MM, Rig
 
 # A triangulated point is on the equator sphere within this distance (mm).
@@ -27,7 +28,7 @@ TRACK_GATE_MM = 1.0
 MIN_TRACK_POINTS = 20
 
 
-class RegistrationError(ValueError):
+class RegistrationError(CalibrationError):
     """A sweep the rig frame cannot be found from; the message says what was missing."""
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from calibration.boards import Board, Detection, DetectionSet
+from calibration.errors import CalibrationError
 
 DEFAULT_LENSMODEL = "LENSMODEL_OPENCV8"
 LENSMODEL_FAMILIES = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8",
@@ -36,11 +37,7 @@ MIN_INLIER_SHARE = 0.5
 MAX_RMS_PX = 2.0
 
 
-class CalibrationError(ValueError):
-    """Input a calibration cannot start from: the message names the camera, file or argument."""
-
-
-class ConvergenceError(RuntimeError):
+class ConvergenceError(CalibrationError, RuntimeError):
     """The solve ended without fitting the observations; ``residuals`` has per-camera RMS and worst residuals."""
 
     def __init__(self, message: str, residuals: dict):

@@ -14,6 +14,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.linalg import expm
 
+from mechanical.errors import MechanicalError
 from mechanical.rig import GimbalSpec
 from mechanical.transforms import gimbal_rotation, make_T
 
@@ -30,7 +31,7 @@ class GimbalState:
     rates_rad_s: np.ndarray
 
 
-class GimbalError(ValueError):
+class GimbalError(MechanicalError, ValueError):
     """A torque or target the gimbal cannot take (non-finite, or beyond its mechanical stops)."""
 
 

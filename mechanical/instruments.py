@@ -10,10 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mechanical.errors import MechanicalError
 from mechanical.rig import InstrumentSpec
 
 
-class PoseError(ValueError):
+class PoseError(MechanicalError, ValueError):
     """An instrument pose that the rig cannot take: a tip outside the eye, a non-finite number, too deep."""
 
 

@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from mechanical.errors import MechanicalError
+
 TREMOR_TERMS = 6
 
 
-class ManeuverError(ValueError):
+class ManeuverError(MechanicalError, ValueError):
     """A maneuver that cannot be built or driven: a bad file, or a pose it reaches at some time (named)."""
 
 

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from mechanical.errors import MechanicalError
+
 LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
 EQUATOR_LEDS = ("eye_a", "eye_b")
 TROCARS = ("light", "tool")
@@ -28,7 +30,7 @@ SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPE
 ON_SPHERE_TOLERANCE_MM = 0.5
 
 
-class RigError(ValueError):
+class RigError(MechanicalError, ValueError):
     """A rig description that cannot be used; the message names the file and the key."""
 
 

@@ -7,7 +7,9 @@ leaving out other components' pixels, and Gaussian fit for windows clipped by th
 Connected components are labelled on the sparse set of above-threshold pixels (min-label propagation along their
 8-neighbour edges, with pointer jumping), which costs in proportion to the lit pixels; ``kornia.contrib.
 connected_components`` max-pools the whole dense frame once per pixel of component diameter, far slower for a few
-small spots in a large frame. torch is imported inside the function: importing it takes seconds.
+small spots in a large frame. torch is imported inside the function: importing it takes seconds, and it is an
+optional dependency (the ``gpu`` extra: ``uv sync --extra gpu``); without it, :func:`detect_spots_batch` raises
+:class:`tracking.errors.MissingExtraError` saying so.
 """
 
 from __future__ import annotations
@@ -16,10 +18,20 @@ import math
 
 import numpy as np
 
+from tracking.errors import MissingExtraError
 from tracking.spots import _P_HI, _P_LO, _P_MID, _RECENTRE_ITERATIONS, background_stride
 
 _FIT_ITERATIONS = 30
 _NEIGHBOURS = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
+
+
+def _import_torch():
+    """The ``torch`` module, or a :class:`MissingExtraError` naming the extra that installs it."""
+    try:
+        import torch
+    except ImportError as e:
+        raise MissingExtraError("tracking.spots_torch needs torch, in the gpu extra: uv sync --extra gpu") from e
+    return torch
 
 
 def detect_spots_batch(images, *, threshold_sigma: float = 6.0, min_area: int = 3, max_area: int = 2000,
@@ -42,8 +54,9 @@ def detect_spots_batch(images, *, threshold_sigma: float = 6.0, min_area: int = 
 
     Raises:
         ValueError: bad shape, dtype or value of an argument (named), NaN / inf in a float frame.
+        MissingExtraError: torch is not installed (the ``gpu`` extra).
     """
-    import torch
+    torch = _import_torch()
 
     for value, name, minimum in ((min_area, "min_area", 1), (max_area, "max_area", min_area),
                                  (window_radius, "window_radius", 1)):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import mrcal
 import numpy as np
 import pytest
@@ -10,11 +12,18 @@ from scipy.special import erf
 from mechanical.maneuvers import load_maneuver
 from mechanical.twin import VirtualRig
 from mechanical.virtual_cameras import SensorSpec, VirtualCameras
+from tracking.errors import MissingExtraError, TrackingError
 from tracking.spots import SPOT_COLUMNS, detect_spots, estimate_background
 from tracking.spots_torch import detect_spots_batch
 
 SIGMA_PX = 1.3
 LEVEL, NOISE = 60.0, 6.0  # counts: the default sensor's background and noise (SensorSpec)
+
+
+@pytest.fixture
+def torch():
+    """torch, or a skip when it is not installed (it comes with the gpu extra)."""
+    return pytest.importorskip("torch", reason="the batched detector needs torch: the gpu extra (uv sync --extra gpu)")
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +159,7 @@ def test_close_spots():
     assert np.allclose(spots[0, :2], (41.0, 30.0), atol=0.05)
 
 
-def test_batch_agrees_with_single_frame(twin_frames):
+def test_batch_agrees_with_single_frame(twin_frames, torch):
     images = np.stack([im for im, _ in twin_frames])
     for batch in (images, images.astype(np.float32)):
         out = detect_spots_batch(batch, device="cpu")
@@ -163,14 +172,12 @@ def test_batch_agrees_with_single_frame(twin_frames):
             assert np.allclose(spots_b[:, 2], spots[:, 2], rtol=1e-6)
 
 
-def test_batch_agrees_on_border_saturated_and_8bit_frames():
+def test_batch_agrees_on_border_saturated_and_8bit_frames(torch):
     rng = np.random.default_rng(4)
     sat = [(u, v, 300000.0) for u, v in ((30.3, 40.7), (1.7, 30.4), (97.6, 58.2))]
     frames = [_render((160, 200), BORDER_SPOTS, rng)[:60, :100], _render((60, 100), sat, rng),
               _render((60, 100), [], rng)]
     images = np.stack(frames)
-    import torch
-
     for batch in (images, torch.from_numpy(images), (images // 16).astype(np.uint8)):
         out = detect_spots_batch(batch)
         for image, spots_b in zip(np.asarray(batch), out, strict=True):
@@ -218,10 +225,14 @@ def test_8bit_and_16bit_inputs(twin_frames):
     np.testing.assert_allclose(spots_f[:, :2], detect_spots(image)[:, :2], atol=1e-3)
 
 
+def _background_frames(rig, sensor):
+    cams = VirtualCameras(rig, sensor=sensor, seed=0)
+    return [cams.synthesise_image(0, [], np.random.default_rng(s)) for s in range(3)]
+
+
 def test_background_only_frame(rig):
     sensor = SensorSpec()
-    cams = VirtualCameras(rig, sensor=sensor, seed=0)
-    frames = [cams.synthesise_image(0, [], np.random.default_rng(s)) for s in range(3)]
+    frames = _background_frames(rig, sensor)
     assert frames[0].shape == (1024, 1280)
     for image in frames:
         level, sigma = estimate_background(image)
@@ -229,7 +240,10 @@ def test_background_only_frame(rig):
         assert abs(level - sensor.background_e / sensor.gain_e_per_count) < 0.3
         assert abs(sigma - expect_sigma) < 0.2
         assert detect_spots(image).shape == (0, 4)
-    assert [len(s) for s in detect_spots_batch(np.stack(frames))] == [0, 0, 0]
+
+
+def test_background_only_frames_batch(rig, torch):
+    assert [len(s) for s in detect_spots_batch(np.stack(_background_frames(rig, SensorSpec())))] == [0, 0, 0]
 
 
 def test_constant_frames_give_no_spots():
@@ -264,11 +278,24 @@ def test_nan_raises():
         detect_spots(image)
     with pytest.raises(ValueError, match="image: contains NaN"):
         estimate_background(image)
+
+
+def test_batch_nan_raises(torch):
+    image = np.zeros((20, 30), np.float32)
+    image[4, 7] = np.nan
     with pytest.raises(ValueError, match=r"images: contains NaN or inf \(first at frame 1, row 4, column 7\)"):
         detect_spots_batch(np.stack([np.zeros_like(image), image]))
 
 
-def test_batch_bad_inputs():
+def test_batch_without_torch_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)  # what an install without the gpu extra sees
+    with pytest.raises(MissingExtraError, match=r"^tracking.spots_torch needs torch, in the gpu extra: "
+                                                r"uv sync --extra gpu$") as e:
+        detect_spots_batch(np.zeros((1, 20, 30), np.uint16))
+    assert isinstance(e.value, TrackingError) and isinstance(e.value, ImportError)
+
+
+def test_batch_bad_inputs(torch):
     with pytest.raises(ValueError, match=r"images: expected a 3-D array \(B, H, W\), got shape \(20, 30\)"):
         detect_spots_batch(np.zeros((20, 30), np.uint16))
     with pytest.raises(ValueError, match="images: expected dtype uint8, uint16, float32 or float64, got int16"):
