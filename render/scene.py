@@ -14,9 +14,13 @@
     ├── forceps                 tip pose; shaft, hand
     │   ├── forceps/jaw_upper   hinge pose (opening)
     │   └── forceps/jaw_lower
-    ├── membrane                rig frame (its vertices are rig-frame arrays); refilled, never re-added
-    ├── camera/left, camera/right
-    └── (nothing else: the vitreous and retinal marks join as layers of render.tissue)
+    ├── camera/left, camera/right, and any added with add_camera (a contact lens's mirrors)
+    └── (nothing else: the vitreous joins as a layer of render.tissue)
+
+The membrane's node hangs under ``eye`` (it is attached to the eyeball; its vertices are eye-frame arrays), at
+``-center_mm`` (the eye node's children are centred on the eye centre, the eye frame's origin is the rig's); added
+on the first :meth:`EyeScene.set_membrane`, refilled afterwards, never re-added. The retina's texture is a writable
+layer (``scene.retina``, :class:`render.retina.RetinaLayer`).
 
 Only one of ``vitrector`` and ``forceps`` is shown: the instrument in the tool trocar. An instrument never posed is
 hidden.
@@ -24,16 +28,20 @@ hidden.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from mechanical.rig import Rig
+from mechanical.rig import TROCARS, Rig
 from render.culling import PortalCuller
+from render.errors import SceneError
 from render.eye import EyeAnatomy, body_mesh, lens_rim_mesh, retina_mesh, retina_texture
+from render.hints import DrawHints
 from render.instruments import Part, forceps_parts, jaw_poses, light_pipe_parts, tip_pose, vitrector_parts
-from render.microscope import Microscope
-from render.tissue import MembraneLayer
+from render.microscope import Microscope, StereoCamera
+from render.retina import RetinaLayer
+from render.tissue import MembraneLayer, MembraneSurface, MeshUpdate, surface_from_rig_tissue
 
 AMBIENT = 0.035  # weak: in the operating room only the light pipe lights the fundus
 LAMP_INTENSITY = 160.0  # radiance scale: a surface 12 mm away along the axis gets about 1.1
@@ -71,12 +79,21 @@ def _part_mesh(name: str, part: Part) -> Any:
 
 
 class EyeScene:
-    """The eye, the instruments, the light pipe's lamp, the membrane and the two microscope cameras.
+    """The eye, the instruments, the light pipe's lamp, the membrane and the microscope's cameras.
 
     Args:
         rig: the rig (eye radius and centre, trocars, the instruments' dimensions).
         microscope: the stereo pair.
         texture_px: side of the retina texture, pixels.
+
+    Attributes:
+        scene: the pyrender scene.
+        nodes: name -> pyrender node (see the module docstring).
+        draw_hints: what the renderer may skip (:class:`render.hints.DrawHints`), fixed once built.
+        retina: the retina's writable texture (:class:`render.retina.RetinaLayer`).
+        membrane: the membrane's layer (:class:`render.tissue.MembraneLayer`); ``membrane_node`` its node once
+            drawn.
+        views: the cameras' names, in the order they were added (``left``, ``right`` first).
     """
 
     def __init__(self, rig: Rig, microscope: Microscope, texture_px: int = 2048):
@@ -88,16 +105,14 @@ class EyeScene:
         s = pyrender.Scene(ambient_light=np.full(3, AMBIENT), bg_color=np.zeros(4))
         self.scene = s
         self.nodes: dict[str, Any] = {}
-        self.casters: set = set()  # meshes that cast the lamp's shadow
+        casters: set = set()  # meshes that cast the lamp's shadow
         # Meshes lit per vertex: the iris, sclera and lens rim, large on screen, never lit to a sharp spot from the
         # microscope's side. The retina is lit per fragment: a lamp near it makes a spot smaller than its mesh.
-        self.vertex_lit: set = set()
+        vertex_lit: set = set()
         # Meshes that receive no shadow: the iris's front and the sclera's outside face away from a lamp inside
         # the eye, and the lens rim is a faint translucent ring.
-        self.unshadowed: set = set()
-        # Opaque meshes are drawn in this order (others first): the instruments, then the iris in front of the
-        # retina, so the depth test rejects the retina's hidden fragments before they are shaded.
-        self.draw_order = {"eye/body": 1, "eye/retina": 2}
+        unshadowed: set = set()
+        lamps: list = []
 
         T_eye = np.eye(4)
         T_eye[:3, 3] = rig.eye_center_mm
@@ -106,18 +121,19 @@ class EyeScene:
         n = self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
                                                 texture=retina_texture(texture_px), roughness=0.75), eye)
         # The retina is seen only through the pupil: per view, only the patches the pupil shows are drawn.
-        self.cullers = {n.mesh: PortalCuller(r.vertices, r.faces, r.chunks, self.anatomy.iris_z_mm,
-                                             self.anatomy.pupil_radius_mm)}
-        b = body_mesh(self.anatomy, [rig.trocars[t] for t in ("light", "tool")])
+        cullers = {n.mesh: PortalCuller(r.vertices, r.faces, r.chunks, self.anatomy.iris_z_mm,
+                                        self.anatomy.pupil_radius_mm)}
+        self.retina = RetinaLayer(n.mesh.primitives[0].material.baseColorTexture, rig.eye_center_mm)
+        b = body_mesh(self.anatomy, [rig.trocars[t] for t in TROCARS])
         n = self._add_mesh("eye/body", _mesh("body", b.vertices, b.normals, b.faces, colors=b.colors,
                                               roughness=0.55), eye)
-        self.vertex_lit.add(n.mesh)
-        self.unshadowed.add(n.mesh)
+        vertex_lit.add(n.mesh)
+        unshadowed.add(n.mesh)
         lr = lens_rim_mesh(self.anatomy)
         n = self._add_mesh("eye/lens_rim", _mesh("lens_rim", lr.vertices, lr.normals, lr.faces,
                                                   rgba=(0.85, 0.85, 0.8, 0.3), roughness=0.2, blend=True), eye)
-        self.vertex_lit.add(n.mesh)
-        self.unshadowed.add(n.mesh)
+        vertex_lit.add(n.mesh)
+        unshadowed.add(n.mesh)
 
         # Instruments: every kind the rig knows, the mounted ones shown.
         self.kind_of: dict[str, str] = {}
@@ -137,12 +153,12 @@ class EyeScene:
                 self._jaw_nodes[name] = []
                 for label, jaw, T in zip(("jaw_upper", "jaw_lower"), jaws, jaw_poses(spec, 0.0), strict=True):
                     jn = self._add_mesh(f"{name}/{label}", _part_mesh(label, jaw), node, T)
-                    self.casters.add(jn.mesh)
+                    casters.add(jn.mesh)
                     self._jaw_nodes[name].append(jn)
             for label, part in zip(labels, parts, strict=True):
                 n = self._add_mesh(f"{name}/{label}", _part_mesh(label, part), node)
                 if label != "glow":
-                    self.casters.add(n.mesh)
+                    casters.add(n.mesh)
             if spec.kind == "light_pipe":
                 lamp = pyrender.SpotLight(color=np.array([1.0, 0.97, 0.9]), intensity=LAMP_INTENSITY,
                                           innerConeAngle=LAMP_INNER_RAD, outerConeAngle=LAMP_OUTER_RAD)
@@ -150,6 +166,7 @@ class EyeScene:
                 self._add(pyrender.Node(name=f"{name}/lamp", light=lamp, matrix=np.diag([1.0, 1.0, -1.0, 1.0])
                                         @ np.diag([-1.0, 1.0, 1.0, 1.0])), node)
                 self.lamp = lamp
+                lamps.append(lamp)
             self._set_visible(name, False)
         self.light_name = rig.mount["light"]
         self.tool_name = rig.mount["tool"]
@@ -157,12 +174,43 @@ class EyeScene:
 
         self.membrane = MembraneLayer()
         self.membrane_node = None
+        self._rig_tissue: tuple[Any, int] | None = None  # the dict path: last triangles seen, their topology
 
+        self.views: list[str] = []
         for cam in microscope.cameras:
-            fx, fy, cx, cy = cam.gl_intrinsics()
-            c = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=microscope.settings.znear_mm,
-                                          zfar=microscope.settings.zfar_mm)
-            self._add(pyrender.Node(name=f"camera/{cam.name}", camera=c, matrix=cam.gl_pose()))
+            self.add_camera(cam)
+
+        self.draw_hints = DrawHints(
+            shadow_casters=frozenset(casters), vertex_lit=frozenset(vertex_lit), unshadowed=frozenset(unshadowed),
+            cullers=cullers,
+            # Opaque meshes are drawn in this order (others first): the instruments, then the iris in front of the
+            # retina, so the depth test rejects the retina's hidden fragments before they are shaded.
+            draw_order={"eye/body": 1, "eye/retina": 2},
+            # The lamp's shadow map spans the eye from the light pipe's tip: fixed clip planes.
+            light_clip_mm={lamp: (0.2, 4.0 * rig.eye_radius_mm) for lamp in lamps})
+
+    def add_camera(self, camera: StereoCamera, znear_mm: float | None = None, zfar_mm: float | None = None) -> None:
+        """Add a view: a pinhole ``camera`` (intrinsics in pixels, mrcal's convention; ``T_rig_cam`` a rigid pose,
+        rig frame, mm) as node ``camera/<camera.name>``, rendered by :meth:`render.stereo.StereoRenderer.render_views`
+        stacked with the others. Clip planes default to the microscope's (mm).
+
+        Raises:
+            SceneError: a name already taken, or an image size other than the microscope's (the views share one
+                framebuffer).
+        """
+        import pyrender
+
+        ms = self.microscope.settings
+        if f"camera/{camera.name}" in self.nodes:
+            raise SceneError(f"camera {camera.name!r}: a view of that name exists")
+        if (camera.width, camera.height) != (ms.width, ms.height):
+            raise SceneError(f"camera {camera.name!r}: {camera.width}x{camera.height} px, the views are "
+                             f"{ms.width}x{ms.height}")
+        fx, fy, cx, cy = camera.gl_intrinsics()
+        c = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=ms.znear_mm if znear_mm is None else znear_mm,
+                                      zfar=ms.zfar_mm if zfar_mm is None else zfar_mm)
+        self._add(pyrender.Node(name=f"camera/{camera.name}", camera=c, matrix=camera.gl_pose()))
+        self.views.append(camera.name)
 
     # -- tree --------------------------------------------------------------------------------------------------------
     def _add(self, node, parent=None):
@@ -230,21 +278,60 @@ class EyeScene:
         self.posed.discard(instrument)
         self._set_visible(instrument, False)
 
-    def set_membrane(self, tissue: dict[str, np.ndarray] | None, gl: Any) -> None:
-        """Draw the membrane of ``tissue`` (``SimState.tissue`` arrays; None hides it). The node is added on the
-        first call and refilled afterwards."""
+    def T_rig_eye(self) -> np.ndarray:
+        """The eye's pose now: (4, 4) eye frame -> rig frame, mm (a rotation about the eye centre)."""
+        T = self.scene.get_pose(self.nodes["eye"]).copy()
+        T[:3, 3] -= T[:3, :3] @ self.rig.eye_center_mm
+        return T
+
+    def set_membrane(self, surface: MembraneSurface | Mapping[str, Any] | None) -> MeshUpdate | None:
+        """Draw ``surface`` (a :class:`render.tissue.MembraneSurface`, eye frame) in the eye's node; None hides it.
+
+        The node is added on the first call; later calls return the arrays for the renderer to refill it with
+        (:meth:`render.stereo.StereoRenderer.set_membrane` does that): the scene holds no GL.
+
+        A mapping is the transition path: a ``SimState.tissue`` dict whose ``vertices`` are in the rig frame, taken
+        back to the eye frame with the eye's pose now (:func:`render.tissue.surface_from_rig_tissue`; its topology
+        changes when its ``triangles`` do).
+
+        Raises:
+            SceneError: see :func:`render.tissue.check_membrane`.
+        """
         import pyrender
 
-        if tissue is None:
+        if surface is None:
             if self.membrane_node is not None:
                 self.membrane_node.mesh.is_visible = False
-            return
+            return None
+        if isinstance(surface, Mapping):
+            surface = self._from_rig_tissue(surface)
         if self.membrane_node is None:
-            mesh = self.membrane.build(tissue)
-            self.membrane_node = self._add(pyrender.Node(name="membrane", mesh=mesh, matrix=np.eye(4)))
+            mesh = self.membrane.build(surface)
+            T = np.eye(4)
+            T[:3, 3] = -self.rig.eye_center_mm
+            self.membrane_node = self._add(pyrender.Node(name="membrane", mesh=mesh, matrix=T), self.nodes["eye"])
+            return None
+        return self.membrane.update(surface)
+
+    def _from_rig_tissue(self, tissue: Mapping[str, Any]) -> MembraneSurface:
+        triangles = tissue.get("triangles")
+        last = self._rig_tissue
+        if last is None:
+            topology = 0
+        elif triangles is last[0] or np.array_equal(triangles, last[0]):
+            topology = last[1]
         else:
-            self.membrane.update(tissue, gl)
+            topology = last[1] + 1
+        self._rig_tissue = (triangles, topology)
+        return surface_from_rig_tissue(tissue, self.T_rig_eye(), topology)
 
     def use_camera(self, name: str) -> None:
-        """Make ``camera/<name>`` (``left`` or ``right``) the one that renders."""
-        self.scene.main_camera_node = self.nodes[f"camera/{name}"]
+        """Make ``camera/<name>`` (``left``, ``right`` or an added view) the one that renders.
+
+        Raises:
+            SceneError: no such view.
+        """
+        node = self.nodes.get(f"camera/{name}")
+        if node is None or node.camera is None:
+            raise SceneError(f"view {name!r}: none of that name ({', '.join(self.views)})")
+        self.scene.main_camera_node = node

@@ -1,23 +1,27 @@
-"""The stereo pair: one offscreen context, one scene, two views a frame.
+"""The microscope's views: one offscreen context, one scene, the stereo pair (or any number of views) a frame.
 
 The lamp's shadow map depends on the light and the instruments, not on the eye that looks, so it is rendered once
-a stereo frame; the two views are drawn stacked in one framebuffer and read back at once.
+a frame; the views are drawn stacked in one framebuffer and read back at once. Before each frame the retina's
+written part, if any, is uploaded; the membrane's arrays are uploaded when they are set.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from render.errors import SceneError
 from render.renderer import OffscreenGL
 from render.scene import EyeScene
+from render.tissue import MembraneSurface
 
 
 @dataclass(frozen=True)
 class RenderSettings:
-    """How the pair is drawn.
+    """How the views are drawn.
 
     Attributes:
         shadows: the lamp's shadow (spot-light shadow mapping).
@@ -36,24 +40,27 @@ class RenderSettings:
 
 
 class StereoRenderer:
-    """Renders :class:`EyeScene` from both microscope cameras into numpy images."""
+    """Renders :class:`render.scene.EyeScene` from its cameras into numpy images.
+
+    Args:
+        scene: the scene (its ``draw_hints`` are handed to the renderer).
+        settings: how to draw.
+
+    Attributes:
+        gl: the :class:`render.renderer.OffscreenGL` (context and passes).
+    """
 
     def __init__(self, scene: EyeScene, settings: RenderSettings = RenderSettings()):
         ms = scene.microscope.settings
         self.scene = scene
         self.settings = settings
         self.gl = OffscreenGL(ms.width, ms.height, settings.msaa_samples, settings.shadow_map_px)
-        r = self.gl.renderer
-        r.shadow_casters = scene.casters
-        r.vertex_lit = scene.vertex_lit
-        r.unshadowed = scene.unshadowed
         culling = self.settings.pupil_culling
         if culling is None:
             name = self.gl.gl_renderer_name().lower()
             culling = any(soft in name for soft in ("llvmpipe", "softpipe", "swrast"))
-        r.cullers = scene.cullers if culling else {}
-        r.draw_order = scene.draw_order
-        r.light_clip_mm[id(scene.lamp)] = (0.2, 4.0 * scene.rig.eye_radius_mm)
+        hints = scene.draw_hints
+        self.gl.set_hints(hints if culling else replace(hints, cullers={}))
 
     @property
     def flags(self) -> int:
@@ -62,16 +69,42 @@ class StereoRenderer:
 
         return RenderFlags.SHADOWS_SPOT if self.settings.shadows else RenderFlags.NONE
 
+    def _upload_retina(self) -> None:
+        retina = self.scene.retina
+        if retina.dirty is None:
+            return
+        x, y, w, h = region = retina.take_dirty()
+        self.gl.update_texture(retina.texture, retina.texture.source[y:y + h, x:x + w], region)
+
     def render_eye(self, name: str, shadow_pass: bool = True) -> np.ndarray:
-        """One view (H, W, 3) uint8 from camera ``left`` or ``right``."""
+        """One view (H, W, 3) uint8 from camera ``name`` (``left``, ``right`` or an added view)."""
         self.scene.use_camera(name)
+        self._upload_retina()
         return self.gl.render(self.scene.scene, self.flags, shadow_pass=shadow_pass)
 
     def render(self) -> dict[str, np.ndarray]:
-        """Both views: ``{"left": (H, W, 3) uint8, "right": ...}``, drawn stacked in one framebuffer."""
-        nodes = [self.scene.nodes[f"camera/{name}"] for name in ("left", "right")]
-        left, right = self.gl.render_views(self.scene.scene, self.flags, nodes)
-        return {"left": left, "right": right}
+        """The stereo pair: ``{"left": (H, W, 3) uint8, "right": ...}``, drawn stacked in one framebuffer."""
+        return self.render_views(("left", "right"))
+
+    def render_views(self, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """The views ``names`` (default: every camera of the scene, in ``scene.views`` order), drawn stacked in one
+        framebuffer with one shadow pass: ``{name: (H, W, 3) uint8}``, row 0 at the top, the caller's to keep.
+
+        Raises:
+            SceneError: no views, a name twice, or one the scene has no camera of.
+        """
+        names = list(self.scene.views if names is None else names)
+        if len(set(names)) != len(names):
+            raise SceneError(f"render_views: a view named twice in {names}")
+        nodes = []
+        for name in names:
+            node = self.scene.nodes.get(f"camera/{name}")
+            if node is None or node.camera is None:
+                raise SceneError(f"view {name!r}: none of that name ({', '.join(self.scene.views)})")
+            nodes.append(node)
+        self._upload_retina()
+        images = self.gl.render_views(self.scene.scene, self.flags, nodes)
+        return dict(zip(names, images, strict=True))
 
     def segmentation(self, name: str, nodes: dict[str, tuple[int, int, int]]) -> np.ndarray:
         """Segmentation image (H, W, 3) uint8 from camera ``name`` of the named nodes (name -> RGB), others black,
@@ -80,9 +113,17 @@ class StereoRenderer:
         seg = {self.scene.nodes[k]: np.array(c) for k, c in nodes.items()}
         return self.gl.render_segmentation(self.scene.scene, seg)
 
-    def set_membrane(self, tissue: dict[str, np.ndarray] | None) -> None:
-        """See :meth:`EyeScene.set_membrane`."""
-        self.scene.set_membrane(tissue, self.gl)
+    def set_membrane(self, surface: MembraneSurface | Mapping[str, Any] | None) -> None:
+        """Draw the membrane ``surface`` (:class:`render.tissue.MembraneSurface`, eye frame: it turns with the eye;
+        None hides it); its arrays are uploaded now, its triangles only when ``surface.topology`` changed. A
+        ``SimState.tissue`` dict of rig-frame arrays is still taken (see :meth:`render.scene.EyeScene.set_membrane`).
+
+        Raises:
+            SceneError: see :func:`render.tissue.check_membrane`.
+        """
+        update = self.scene.set_membrane(surface)
+        if update is not None:
+            self.gl.update_mesh(*update)
 
     def close(self) -> None:
         """Free the GL context."""

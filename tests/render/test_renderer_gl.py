@@ -72,7 +72,7 @@ def test_gl_error_in_the_draw_path_names_the_pass(rig):
         r.render()
         r.settings = RenderSettings(shadows=False)
         r.render()  # every program compiled (a compile mid-pass is a PyOpenGL call: it would raise first)
-        for p in r.gl.renderer._programs.values():
+        for p in r.gl.renderer.programs.programs.values():
             p.M = 987_654  # no such uniform location: glUniformMatrix4fv fails with GL_INVALID_OPERATION
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the lit pass of view 0 of frame 3"):
             r.render()
@@ -85,7 +85,7 @@ def test_gl_debug_mode_names_the_call(rig, monkeypatch):
     monkeypatch.setenv("OCUSIM_GL_DEBUG", "1")
     with _renderer(rig, 64, 48) as r:
         r.render()
-        for p in r.gl.renderer._programs.values():
+        for p in r.gl.renderer.programs.programs.values():
             p.M = 987_654
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in glUniformMatrix4fv\(987654, 1, 1, "):
             r.render()
@@ -101,14 +101,14 @@ def test_a_failed_pass_leaves_gl_as_pyrender_expects(rig):
         nodes = {"forceps/shaft": (255, 0, 0), "eye/retina": (0, 255, 0)}
         before = r.segmentation("left", nodes)
         fr = r.gl.renderer
-        lit = {entry[1]._program_id for key, entry in fr._primitive_programs.items() if key[-1] != "depth"}
-        kept = {pid: fr._programs[pid].M for pid in lit}
+        lit = {entry[1]._program_id for key, entry in fr.programs.primitive_programs.items() if key[-1] != "depth"}
+        kept = {pid: fr.programs.programs[pid].M for pid in lit}
         for pid in lit:
-            fr._programs[pid].M = 987_654
+            fr.programs.programs[pid].M = 987_654
         with pytest.raises(RuntimeError, match="in the lit pass of view 0"):
             r.render()
         for pid, loc in kept.items():
-            fr._programs[pid].M = loc
+            fr.programs.programs[pid].M = loc
         assert GL.glGetIntegerv(GL.GL_FRONT_FACE) == GL.GL_CCW
         assert not GL.glIsEnabled(GL.GL_BLEND)
         assert GL.glGetIntegerv(GL.GL_CURRENT_PROGRAM) == 0

@@ -1,0 +1,38 @@
+"""Draw hints: what a scene knows about its meshes that lets the renderer draw less, handed over as one value.
+
+The scene builds them once (:attr:`render.scene.EyeScene.draw_hints`); the renderer holds them
+(:attr:`render.passes.FastRenderer.hints`) and reads them every frame. None of them changes what a correct
+renderer would draw, only what it may skip: a wrong hint shows as a missing shadow or a retina patch left out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["DrawHints"]
+
+
+@dataclass(frozen=True)
+class DrawHints:
+    """How to draw a scene's meshes (pyrender ``Mesh`` and ``Light`` objects as keys, by identity).
+
+    Attributes:
+        shadow_casters: the meshes that cast the lamps' shadows; None: every opaque mesh.
+        vertex_lit: meshes lit per vertex (large ones no lamp lights to a sharp spot).
+        unshadowed: meshes that receive no shadow (they never face a lamp that could cast one on them).
+        cullers: mesh -> an object whose ``face_runs(camera centre (3,) in the mesh's frame, mm)`` lists the
+            ``(first face, n faces)`` runs to draw (:class:`render.culling.PortalCuller`); the mesh's one primitive
+            holds its faces in that order. Empty: draw every face.
+        draw_order: node name -> rank; opaque meshes are drawn by rank (unnamed ones rank 0), then near to far, so
+            occluders go before what they hide; None: near to far alone.
+        light_clip_mm: spot light -> (near, far) clip planes of its shadow map, mm; others get (0.2, 50).
+    """
+
+    shadow_casters: frozenset | None = None
+    vertex_lit: frozenset = frozenset()
+    unshadowed: frozenset = frozenset()
+    cullers: Mapping[Any, Any] = field(default_factory=dict)
+    draw_order: Mapping[str, int] | None = None
+    light_clip_mm: Mapping[Any, tuple[float, float]] = field(default_factory=dict)

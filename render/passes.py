@@ -1,0 +1,657 @@
+"""The render passes: pyrender's ``Renderer`` with our shadow and lit passes, stacked views and pooled readback.
+
+pyrender's stock ``OffscreenRenderer`` measured about 340 ms a view at 800x600 with spot shadows on Mesa llvmpipe
+(about 1.5 stereo frames/s). On a CPU rasteriser the fragment shader is the cost that counts, then the pixels
+drawn twice; where that time went, and what this renderer does instead (``ocusim bench render`` shows each one's
+share):
+
+- a 4x multisampled framebuffer, resolved by a blit every view: samples are a setting here, 0 on the CPU;
+- a 2048x2048 shadow map rendered from every mesh, once per view, so twice per stereo frame: here once per frame
+  of any number of views (the light and the geometry are the same for every view), at ``shadow_map_px`` (512 by
+  default), and only from the meshes that cast shadows (the instruments; the eye shell receives them but never
+  shadows itself from a light inside it);
+- a full PBR BRDF per fragment with a 3x3 PCF of bilinear shadow taps (36 depth fetches) for each of 26 possible
+  spot lights: our shaders (``render/shaders``, :mod:`render.programs`) are compiled for the lamps that are on,
+  take one hardware depth comparison with bilinear filtering (a 2x2 PCF in one fetch) at a shadow coordinate
+  interpolated from the vertices, and a Blinn-Phong lobe compiled in for glossy materials only (a CPU rasteriser
+  runs both sides of a branch); the large meshes that no lamp lights to a sharp spot (``vertex_lit``: iris, sclera,
+  lens rim) are lit per vertex, and those that face away from every lamp (``unshadowed``) skip the shadow fetch;
+- opaque meshes drawn far to near with blending on: here without blending, in the scene's ``draw_order``
+  (instruments, then the iris, then the retina behind it), so the depth test rejects hidden fragments before they
+  are shaded; and the retina seen only through the pupil: per view, only the patches the pupil can show are drawn
+  (``cullers``, :mod:`render.culling`);
+- each view with its own framebuffer set-up, clear and readback, the CPU rasteriser idle while the next view
+  is prepared: here the views are stacked in one framebuffer (``render_views``), each flushed before the next is
+  set up;
+- uniforms looked up by name and set, every draw, through PyOpenGL's wrappers, which convert each numpy argument
+  and check ``glGetError`` after each call (about 11-13 us for one ``glUniformMatrix4fv``, measured on this
+  project's CPU; a frame makes a few hundred such calls): here locations are looked up once, a program's
+  uniforms are set only when they change (:class:`render.programs.Program`), and the calls of the draw loop go
+  through ctypes with addresses (:class:`render.gl.RawGL`, about 1-2 us a call), errors checked once a pass;
+- pyrender's scene walk for every ``get_pose`` (several times a node a frame): here once a node a frame;
+- the depth buffer read back and linearised in numpy for every view though nobody asked for it, the colour
+  flipped bottom to top by a copy: colour only here, RGB, rendered upside down so that ``glReadPixels`` returns
+  the rows top first, each view a contiguous part of the one array read back, into pooled arrays.
+
+On a GPU the per-draw calls were the cost that counted: on one H100 at 1280x1024 per eye with 4x MSAA a stereo frame
+took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run;
+5.7 ms in a later run).
+
+Scenes are plain pyrender data; the renderer owns the GL state: it uploads a mesh when it first appears, and only
+it changes what is uploaded (:meth:`FastRenderer.update_mesh`, :meth:`FastRenderer.update_texture`).
+
+Importing this module imports pyrender and OpenGL (after :func:`render.platform.ensure_offscreen_platform`).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+from render.platform import ensure_offscreen_platform
+
+ensure_offscreen_platform()  # before pyrender imports OpenGL
+
+import pyrender  # noqa: E402
+from OpenGL import GL  # noqa: E402
+from pyrender.constants import RenderFlags  # noqa: E402
+
+from render.errors import SceneError  # noqa: E402
+from render.gl import RawGL, check, debug_enabled  # noqa: E402
+from render.hints import DrawHints  # noqa: E402
+from render.programs import (  # noqa: E402
+    TEXTURE_UNIT_BASE_COLOR,
+    TEXTURE_UNIT_EMISSIVE,
+    TEXTURE_UNIT_SHADOW,
+    ProgramCache,
+    ShaderCache,
+    View,
+)
+
+__all__ = ["FastRenderer", "MAX_SPOT_LIGHTS"]
+
+MAX_LIGHTS_PER_KIND = 2  # directional, spot and point lights each, in pyrender's segmentation pass
+MAX_SPOT_LIGHTS = 2  # lamps that are on, in our lit pass (render/shaders/mesh.frag unrolls them)
+READBACK_POOL = 4  # readback arrays kept for reuse
+DEFAULT_LIGHT_CLIP_MM = (0.2, 50.0)
+
+
+def _shadow_bias_matrix(bias: float) -> np.ndarray:
+    """Light clip coordinates -> shadow-map texture coordinates and depth (``[0, 1]``), the depth less ``bias``."""
+    B = np.diag([0.5, 0.5, 0.5, 1.0])
+    B[:3, 3] = [0.5, 0.5, 0.5 - bias]
+    return B
+
+
+# Depth bias in normalised light depth; the shadow pass also applies a slope-scaled polygon offset.
+SHADOW_BIAS = 2e-5
+SHADOW_BIAS_MATRIX = _shadow_bias_matrix(SHADOW_BIAS)
+# The lit pass renders upside down (image row 0 at GL row 0) so that glReadPixels returns the rows top first, as
+# images are stored: no flip, no copy. The mirror turns the winding, so front faces are clockwise.
+FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
+
+
+def _reference_counts(arrays: list[np.ndarray]) -> list[int]:
+    """``sys.getrefcount`` of each array in ``arrays`` (the list's reference and this function's included)."""
+    return [sys.getrefcount(a) for a in arrays]
+
+
+def _hint(name: str) -> property:
+    """A field of :attr:`FastRenderer.hints`, read and replaced by name (the benchmark's knobs)."""
+
+    def get(self):
+        return getattr(self.hints, name)
+
+    def put(self, value):
+        self.hints = replace(self.hints, **{name: value})
+
+    return property(get, put, doc=f"``hints.{name}`` (setting it replaces the hints).")
+
+
+class FastRenderer(pyrender.Renderer):
+    """pyrender's renderer with our shadow and lit passes (see the module docstring).
+
+    Segmentation images still go through pyrender's own pass.
+
+    Args:
+        width, height: one view's size, pixels.
+        msaa_samples: multisampling (0: none).
+        shadow_map_px: spot-light shadow-map side, pixels.
+
+    Attributes:
+        hints: the scene's :class:`render.hints.DrawHints` (replace them whole; the fields are also settable one
+            by one as attributes of the renderer, which replaces the hints).
+        msaa_samples: multisampling; the framebuffer follows it on the next frame whose size changed (set
+            ``_main_fb_dims = (None, None)`` to rebuild it at once).
+        stack: views the framebuffer holds (grows to the largest frame asked for).
+    """
+
+    shadow_casters = _hint("shadow_casters")
+    vertex_lit = _hint("vertex_lit")
+    unshadowed = _hint("unshadowed")
+    cullers = _hint("cullers")
+    draw_order = _hint("draw_order")
+    light_clip_mm = _hint("light_clip_mm")
+
+    def __init__(self, width: int, height: int, msaa_samples: int, shadow_map_px: int):
+        super().__init__(width, height)
+        self._program_cache = ShaderCache()
+        self.msaa_samples = int(msaa_samples)
+        self.shadow_map_px = int(shadow_map_px)
+        self.hints = DrawHints()
+        self.stack = 2
+        self._gl = RawGL(checked=debug_enabled())
+        self.programs = ProgramCache(self._gl, self._program_cache,
+                                     lambda primitive: self._get_primitive_program(primitive, 0, 0))
+        self._compare_textures: set[int] = set()
+        # A draw's model matrix, float32, staged here and passed by address (glUniform copies it at once; a
+        # numpy array's address costs 2 us to ask for, a copy into this buffer 0.4 us).
+        self._model = np.zeros((4, 4), np.float32)
+        self._model_addr = self._model.ctypes.data
+        self._frame = 0
+        self._pool: list[np.ndarray] = []  # readback arrays (see _free_buffer)
+        self._idle_refs: int | None = None
+        self._max_rows: int | None = None
+
+    # -- what the scene changes ---------------------------------------------------------------------------------
+    def update_mesh(self, mesh, positions: np.ndarray, normals: np.ndarray | None = None,
+                    colors: np.ndarray | None = None, triangles: np.ndarray | None = None) -> None:
+        """New vertex arrays for ``mesh`` (a pyrender ``Mesh`` of one primitive), and new triangles when the
+        topology changed; uploaded at once when the mesh is in the context, else with it on the next frame.
+
+        The same vertex count refills the buffers in place (``glBufferSubData``); another count rebuilds them.
+
+        Args:
+            mesh: the mesh.
+            positions: (N, 3) float, the mesh's frame, mm.
+            normals: (N, 3) float, required exactly when the primitive has normals.
+            colors: (N, 4) float 0..1, required exactly when the primitive has vertex colours.
+            triangles: (M, 3) integer vertex indices, M >= 1; None: the triangles stay.
+
+        Raises:
+            SceneError: a mesh of several primitives, an array of the wrong shape, or indices out of range.
+        """
+        if len(mesh.primitives) != 1:
+            raise SceneError(f"update_mesh: mesh {mesh.name!r} has {len(mesh.primitives)} primitives, expected 1")
+        prim = mesh.primitives[0]
+        v = np.asarray(positions, np.float32)
+        n_old = len(prim.positions)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise SceneError(f"update_mesh: positions of shape {v.shape}, expected (N, 3)")
+        for name, arr, have, width in (("normals", normals, prim.normals is not None, 3),
+                                       ("colors", colors, prim.color_0 is not None, 4)):
+            if (arr is None) == have:
+                raise SceneError(f"update_mesh: {name} {'missing' if have else 'given'}: mesh {mesh.name!r} "
+                                 f"{'has' if have else 'has no'} vertex {name}")
+            if arr is not None and np.shape(arr) != (len(v), width):
+                raise SceneError(f"update_mesh: {name} of shape {np.shape(arr)}, expected ({len(v)}, {width})")
+        if len(v) != n_old and (prim.texcoord_0 is not None or prim.texcoord_1 is not None or
+                                prim.tangents is not None):
+            raise SceneError(f"update_mesh: mesh {mesh.name!r} has texture coordinates or tangents: its vertex "
+                             f"count cannot change ({n_old} -> {len(v)})")
+        if triangles is None and len(v) != n_old:
+            raise SceneError(f"update_mesh: the vertex count changed ({n_old} -> {len(v)}) without new triangles")
+        t = None
+        if triangles is not None:
+            t = np.asarray(triangles)
+            if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0 or not np.issubdtype(t.dtype, np.integer):
+                raise SceneError(f"update_mesh: triangles of shape {t.shape} dtype {t.dtype}, expected (M >= 1, 3) "
+                                 "integers")
+            if t.min() < 0 or t.max() >= len(v):
+                raise SceneError(f"update_mesh: triangle indices in [{t.min()}, {t.max()}] outside [0, {len(v)})")
+        prim.positions = v
+        if normals is not None:
+            prim.normals = normals
+        if colors is not None:
+            prim.color_0 = colors
+        if t is not None:
+            prim.indices = t
+        mesh._bounds = None
+        if prim._vaid is None:
+            return
+        if len(v) != n_old:
+            prim._remove_from_context()
+            prim._add_to_context()
+            return
+        # One interleaved buffer, in the order pyrender lays it out (positions, normals, colours: what a mesh of
+        # changing shape has).
+        cols = [prim.positions, prim.normals, prim.color_0]
+        data = np.concatenate([a for a in cols if a is not None], axis=1, dtype=np.float32)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, prim._buffers[0])
+        GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, data.nbytes, data)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, 0)
+        if t is not None:
+            # The element buffer is the vertex array's state: bound with it.
+            GL.glBindVertexArray(prim._vaid)
+            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, prim._buffers[-1])
+            GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, 4 * t.size, np.ascontiguousarray(t, np.uint32),
+                            GL.GL_DYNAMIC_DRAW)
+            GL.glBindVertexArray(0)
+        check(self._gl, f"update_mesh of {mesh.name!r}", self._frame)
+
+    def update_texture(self, texture, image: np.ndarray, region: tuple[int, int, int, int] | None = None) -> None:
+        """Write ``image`` into ``texture`` (a pyrender ``Texture`` with a uint8 source) at ``region``, and upload
+        that part alone (``glTexSubImage2D``) when the texture is in the context, its mipmaps regenerated.
+
+        Args:
+            texture: the texture; its ``source`` (H, W, C) uint8, row 0 at the top, is written too.
+            image: (h, w, C) uint8, row 0 at the top.
+            region: (x, y, w, h) texels, ``x`` the column and ``y`` the row of the part's top-left texel in the
+                source; None: the whole texture.
+
+        Raises:
+            SceneError: a texture without a uint8 source, an image of the wrong shape or dtype, or a region
+                outside the texture.
+        """
+        src = texture.source
+        if not isinstance(src, np.ndarray) or src.dtype != np.uint8 or src.ndim != 3:
+            raise SceneError("update_texture: the texture has no (H, W, C) uint8 source")
+        H, W, C = src.shape
+        x, y, w, h = (0, 0, W, H) if region is None else (int(k) for k in region)
+        if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
+            raise SceneError(f"update_texture: region {(x, y, w, h)} outside the {W}x{H} texture")
+        img = np.asarray(image)
+        if img.shape != (h, w, C) or img.dtype != np.uint8:
+            raise SceneError(f"update_texture: image of shape {img.shape} dtype {img.dtype}, expected ({h}, {w}, "
+                             f"{C}) uint8")
+        src[y:y + h, x:x + w] = img
+        if texture._texid is None:
+            return
+        fmt = {1: GL.GL_RED, 2: GL.GL_RG, 3: GL.GL_RGB, 4: GL.GL_RGBA}[C]
+        # GL's row 0 is the source's last (pyrender uploads the source flipped).
+        data = np.ascontiguousarray(src[y:y + h, x:x + w][::-1])
+        GL.glBindTexture(GL.GL_TEXTURE_2D, texture._texid)
+        GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+        GL.glTexSubImage2D(GL.GL_TEXTURE_2D, 0, x, H - y - h, w, h, fmt, GL.GL_UNSIGNED_BYTE, data)
+        GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 4)
+        GL.glGenerateMipmap(GL.GL_TEXTURE_2D)
+        GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
+        check(self._gl, "update_texture", self._frame)
+
+    # -- passes ---------------------------------------------------------------------------------------------
+    def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:
+        """Render one view from the scene's main camera; its colour (H, W, 3) uint8, row 0 at the top."""
+        return self.render_views(scene, flags, [scene.main_camera_node], shadow_pass)[0]
+
+    def render_views(self, scene, flags: int, camera_nodes: list, shadow_pass: bool = True) -> list[np.ndarray]:
+        """Render the views of ``camera_nodes`` (any number, at least one) stacked in one framebuffer (one shadow
+        pass, one clear, one readback) and return their colours, each (H, W, 3) uint8, row 0 at the top:
+        contiguous parts of one new array, the caller's to keep. Each view is flushed before the next is set up,
+        so a CPU rasteriser's threads draw one while the main thread prepares the next.
+
+        Raises:
+            SceneError: no views, or more than the GL's largest framebuffer holds.
+            GLError: GL reported an error in the shadow pass or a view's lit pass (PyOpenGL's own ``GLError``
+                for the calls it makes).
+        """
+        n = len(camera_nodes)
+        if n == 0:
+            raise SceneError("render_views: no camera nodes")
+        if n > self.stack:
+            if self._max_rows is None:
+                self._max_rows = int(min(GL.glGetIntegerv(GL.GL_MAX_RENDERBUFFER_SIZE),
+                                         GL.glGetIntegerv(GL.GL_MAX_VIEWPORT_DIMS)[1]))
+            if n * self.viewport_height > self._max_rows:
+                raise SceneError(f"render_views: {n} views of {self.viewport_height} rows exceed this GL's "
+                                 f"largest framebuffer ({self._max_rows} rows)")
+            self.stack = n
+        self._frame += 1
+        poses: dict = {}
+        lamps, shadows = self._prepare(scene, flags, shadow_pass, poses)
+        self._clear(scene)
+        for k, node in enumerate(camera_nodes):
+            self._lit_pass(scene, node, lamps, shadows, k, poses)
+            GL.glFlush()
+        pixels = self._read_rows(n * self.viewport_height)
+        h = self.viewport_height
+        return [pixels[k * h:(k + 1) * h] for k in range(n)]
+
+    def _stage_model(self, pose: np.ndarray) -> int:
+        """``pose`` copied into the model-matrix buffer; its address (valid until the next call)."""
+        self._model[...] = pose
+        return self._model_addr
+
+    @staticmethod
+    def _pose(scene, node, poses: dict) -> np.ndarray:
+        """The node's world pose, once a frame (pyrender walks the tree on every ``get_pose``)."""
+        pose = poses.get(node)
+        if pose is None:
+            pose = poses[node] = scene.get_pose(node)
+        return pose
+
+    def _prepare(self, scene, flags: int, shadow_pass: bool, poses: dict):
+        """Upload what is new, render the shadow maps; the lamps that are on and whether they cast."""
+        if scene.directional_light_nodes or scene.point_light_nodes:
+            raise SceneError("scene: directional and point lights are not drawn by the ocusim renderer "
+                             "(spot lights and ambient only)")
+        for light in scene.lights:
+            if isinstance(light, pyrender.SpotLight) and light.shadow_texture is None:
+                light._generate_shadow_texture(size=self.shadow_map_px)
+        self._update_context(scene, flags)
+        for light in scene.lights:
+            tex = getattr(light, "shadow_texture", None)
+            if tex is not None and tex._texid not in self._compare_textures:
+                self._setup_shadow_texture(tex)
+        lamps = [ln for ln in scene.spot_light_nodes if ln.light.intensity > 0.0]
+        if len(lamps) > MAX_SPOT_LIGHTS:
+            raise SceneError(f"scene: {len(lamps)} spot lights on, the ocusim renderer draws {MAX_SPOT_LIGHTS}")
+        shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
+        if shadow_pass and shadows:
+            for ln in lamps:
+                self._shadow_pass(scene, ln, poses)
+        return lamps, shadows
+
+    def _setup_shadow_texture(self, tex) -> None:
+        # Hardware depth comparison with bilinear filtering: a 2x2 PCF in one fetch. Outside the map the border
+        # (depth 1) compares as lit.
+        tex._bind()
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_COMPARE_MODE, GL.GL_COMPARE_REF_TO_TEXTURE)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_COMPARE_FUNC, GL.GL_LEQUAL)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_S, GL.GL_CLAMP_TO_BORDER)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_T, GL.GL_CLAMP_TO_BORDER)
+        GL.glTexParameterfv(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_BORDER_COLOR, np.ones(4, np.float32))
+        tex._unbind()
+        self._compare_textures.add(tex._texid)
+
+    def _shadow_pass(self, scene, light_node, poses: dict) -> None:
+        gl = self._gl
+        light = light_node.light
+        if self._shadow_fb is None:
+            self._shadow_fb = GL.glGenFramebuffers(1)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self._shadow_fb)
+        light.shadow_texture._bind()
+        light.shadow_texture._bind_as_depth_attachment()
+        GL.glDrawBuffer(GL.GL_NONE)
+        GL.glReadBuffer(GL.GL_NONE)
+        size = light.shadow_texture.width
+        GL.glViewport(0, 0, size, size)
+        GL.glClear(GL.GL_DEPTH_BUFFER_BIT)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDisable(GL.GL_CULL_FACE)
+        GL.glDisable(GL.GL_BLEND)
+        # Slope-scaled bias against shadow acne on grazing surfaces.
+        GL.glEnable(GL.GL_POLYGON_OFFSET_FILL)
+        GL.glPolygonOffset(1.5, 4.0)
+        V, P = self._get_light_cam_matrices(scene, light_node, 0, poses)
+        try:
+            self._shadow_draws(scene, np.ascontiguousarray(P @ V, np.float32), poses)
+        finally:
+            # Left as pyrender's passes expect it, also when a draw failed (they run after this one).
+            gl.bind_vertex_array(0)
+            gl.use_program(0)
+            gl.disable(GL.GL_POLYGON_OFFSET_FILL)
+        check(gl, "the shadow pass", self._frame)
+
+    def _shadow_draws(self, scene, VP: np.ndarray, poses: dict) -> None:
+        gl = self._gl
+        casters = self.hints.shadow_casters
+        depth = self.programs.depth
+        current = None
+        for node in scene.mesh_nodes:
+            mesh = node.mesh
+            if not mesh.is_visible or mesh.is_transparent:
+                continue
+            if casters is not None and mesh not in casters:
+                continue
+            M = self._stage_model(self._pose(scene, node, poses))
+            for primitive in mesh.primitives:
+                p = depth(primitive)
+                if p is not current:
+                    current = p
+                    gl.use_program(p.pid)
+                    p.mat4("VP", VP)
+                gl.uniform_matrix4fv(p.M, 1, 1, M)
+                self._draw(primitive)
+
+    def _get_light_cam_matrices(self, scene, light_node, flags, poses: dict | None = None):
+        # Fixed clip planes per light (pyrender scales them with the scene's bounding box, which moves with the
+        # instruments): stable shadow depth precision from frame to frame.
+        light = light_node.light
+        near, far = self.hints.light_clip_mm.get(light, DEFAULT_LIGHT_CLIP_MM)
+        fov = min(2.0 * light.outerConeAngle + 0.1, np.pi - 0.05)
+        f = 1.0 / np.tan(fov / 2.0)
+        P = np.zeros((4, 4))
+        P[0, 0] = P[1, 1] = f
+        P[2, 2] = (far + near) / (near - far)
+        P[2, 3] = 2.0 * far * near / (near - far)
+        P[3, 2] = -1.0
+        pose = scene.get_pose(light_node) if poses is None else self._pose(scene, light_node, poses)
+        return np.linalg.inv(pose), P
+
+    def _lamp_uniforms(self, scene, lamps, poses: dict) -> dict[str, np.ndarray]:
+        """The spot lights' uniforms, arrays over ``lamps`` (pyrender's cone convention)."""
+        out: dict[str, list] = {k: [] for k in ("spot_position", "spot_direction", "spot_radiance", "spot_cone",
+                                                "spot_shadow_matrix")}
+        for ln in lamps:
+            light = ln.light
+            pose = self._pose(scene, ln, poses)
+            scale = 1.0 / max(0.001, np.cos(light.innerConeAngle) - np.cos(light.outerConeAngle))
+            out["spot_position"].append(pose[:3, 3])
+            out["spot_direction"].append(-pose[:3, 2])
+            out["spot_radiance"].append(np.asarray(light.color) * light.intensity)
+            out["spot_cone"].append([scale, -np.cos(light.outerConeAngle) * scale])
+            V, P = self._get_light_cam_matrices(scene, ln, 0, poses)
+            out["spot_shadow_matrix"].append(SHADOW_BIAS_MATRIX @ P @ V)
+        return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
+
+    def _clear(self, scene) -> None:
+        self._configure_main_framebuffer()
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb_ms)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glClearColor(*scene.bg_color)
+        GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+
+    def _lit_pass(self, scene, camera_node, lamps, shadows: bool, slot: int, poses: dict) -> None:
+        """Draw the scene from ``camera_node`` into the framebuffer's ``slot``-th view (bottom to top)."""
+        gl = self._gl
+        self._configure_forward_pass_viewport(RenderFlags.OFFSCREEN)
+        GL.glViewport(0, slot * self.viewport_height, self.viewport_width, self.viewport_height)
+        if self.msaa_samples > 0:
+            GL.glEnable(GL.GL_MULTISAMPLE)
+        GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
+        GL.glFrontFace(GL.GL_CW)
+        try:
+            self._lit_draws(scene, camera_node, lamps, shadows, slot, poses)
+        finally:
+            # Left as pyrender's passes expect it, also when a draw failed (segmentation may come next).
+            gl.bind_vertex_array(0)
+            gl.use_program(0)
+            gl.disable(GL.GL_BLEND)
+            gl.active_texture(GL.GL_TEXTURE0)
+            gl.front_face(GL.GL_CCW)
+        check(gl, f"the lit pass of view {slot}", self._frame)
+
+    def _lit_draws(self, scene, camera_node, lamps, shadows: bool, slot: int, poses: dict) -> None:
+        gl = self._gl
+        hints = self.hints
+        cullers, unshadowed, vertex_lit = hints.cullers, hints.unshadowed, hints.vertex_lit
+        programs = self.programs
+        cam_pose = self._pose(scene, camera_node, poses)
+        P = camera_node.camera.get_projection_matrix(width=self.viewport_width, height=self.viewport_height)
+        view = View(key=(self._frame, slot), frame=self._frame,
+                    VP=np.ascontiguousarray(FLIP_Y @ P @ np.linalg.inv(cam_pose), np.float32),
+                    cam_pos=np.ascontiguousarray(cam_pose[:3, 3], np.float32),
+                    ambient=tuple(float(x) for x in scene.ambient_light),
+                    lamps=self._lamp_uniforms(scene, lamps, poses) if lamps else {},
+                    shadow_units=tuple(TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))))
+        if shadows:
+            for i, ln in enumerate(lamps):
+                gl.active_texture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
+                gl.bind_texture(GL.GL_TEXTURE_2D, ln.light.shadow_texture._texid)
+        current = None
+        blend = cull = None
+        bound = {TEXTURE_UNIT_BASE_COLOR: None, TEXTURE_UNIT_EMISSIVE: None}
+        for node in self._view_order(scene, cam_pose[:3, 3], poses):
+            mesh = node.mesh
+            pose = self._pose(scene, node, poses)
+            runs = None
+            culler = cullers.get(mesh)
+            if culler is not None:
+                runs = culler.face_runs(np.linalg.solve(pose, np.append(cam_pose[:3, 3], 1.0))[:3])
+                if not runs:
+                    continue
+            M = self._stage_model(pose)
+            for primitive in mesh.primitives:
+                p = programs.lit(primitive, len(lamps), shadows and mesh not in unshadowed, mesh in vertex_lit)
+                if p is not current:
+                    current = p
+                    gl.use_program(p.pid)
+                p.set_view(view)
+                gl.uniform_matrix4fv(p.M, 1, 1, M)
+                material = primitive.material
+                p.set_material(material, programs.material(material)[2])
+                for unit, tex in ((TEXTURE_UNIT_BASE_COLOR, material.baseColorTexture),
+                                  (TEXTURE_UNIT_EMISSIVE, material.emissiveTexture)):
+                    if tex is not None and bound[unit] != tex._texid:
+                        bound[unit] = tex._texid
+                        gl.active_texture(GL.GL_TEXTURE0 + unit)
+                        gl.bind_texture(GL.GL_TEXTURE_2D, tex._texid)
+                want_blend = material.alphaMode == "BLEND"
+                if want_blend != blend:
+                    blend = want_blend
+                    if blend:
+                        gl.enable(GL.GL_BLEND)
+                        gl.blend_func(GL.GL_SRC_ALPHA, GL.GL_ONE_MINUS_SRC_ALPHA)
+                    else:
+                        gl.disable(GL.GL_BLEND)
+                want_cull = not material.doubleSided
+                if want_cull != cull:
+                    cull = want_cull
+                    if cull:
+                        gl.enable(GL.GL_CULL_FACE)
+                        gl.cull_face(GL.GL_BACK)
+                    else:
+                        gl.disable(GL.GL_CULL_FACE)
+                self._draw(primitive, runs)
+
+    def _draw(self, primitive, runs: list[tuple[int, int]] | None = None) -> None:
+        """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given); leaves its
+        vertex array bound."""
+        gl = self._gl
+        if primitive._vaid is None:
+            raise SceneError("a primitive not added to the GL context")
+        gl.bind_vertex_array(primitive._vaid)
+        n_instances = 1 if primitive.poses is None else len(primitive.poses)
+        if runs is not None:
+            for first, n in runs:
+                gl.draw_elements_instanced(primitive.mode, 3 * n, GL.GL_UNSIGNED_INT, 12 * first, n_instances)
+        elif primitive.indices is not None:
+            gl.draw_elements_instanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT, None,
+                                       n_instances)
+        else:
+            gl.draw_arrays_instanced(primitive.mode, 0, len(primitive.positions), n_instances)
+
+    def _view_order(self, scene, cam: np.ndarray, poses: dict) -> list:
+        # The visible mesh nodes in drawing order. pyrender draws opaque meshes far to near, the most overdraw
+        # there is. Opaque ones go first in the given order (occluders such as the iris before the retina behind
+        # them, so early depth tests reject hidden fragments), then the translucent ones far to near.
+        order = self.hints.draw_order or {}
+        solid, clear = [], []
+        for node in scene.mesh_nodes:
+            if node.mesh.is_visible:
+                (clear if node.mesh.is_transparent else solid).append(node)
+
+        def dist(n):
+            return float(np.linalg.norm(self._pose(scene, n, poses)[:3, 3] - cam))
+
+        solid.sort(key=lambda n: (order.get(n.name, 0), dist(n)))
+        clear.sort(key=lambda n: -dist(n))
+        return solid + clear
+
+    def _compute_max_n_lights(self, flags):
+        # pyrender sizes the light arrays by the free texture units (26 spot lights with shadows), and every
+        # fragment then carries 26 shadow samplers; its segmentation pass is all that still asks.
+        return [MAX_LIGHTS_PER_KIND] * 3
+
+    # -- framebuffer ------------------------------------------------------------------------------------------
+    def _configure_main_framebuffer(self):
+        dims = (self.viewport_width, self.stack * self.viewport_height)
+        if self._main_fb is not None and self._main_fb_dims == dims:
+            return
+        self._delete_main_framebuffer()
+        w, h = dims
+        self._main_cb, self._main_db = GL.glGenRenderbuffers(2)
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._main_cb)
+        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA8, w, h)
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._main_db)
+        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, w, h)
+        self._main_fb = GL.glGenFramebuffers(1)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
+        GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER,
+                                     self._main_cb)
+        GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER,
+                                     self._main_db)
+        if self.msaa_samples > 0:
+            self._main_cb_ms, self._main_db_ms = GL.glGenRenderbuffers(2)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._main_cb_ms)
+            GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, self.msaa_samples, GL.GL_RGBA8, w, h)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._main_db_ms)
+            GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, self.msaa_samples, GL.GL_DEPTH_COMPONENT24,
+                                                w, h)
+            self._main_fb_ms = GL.glGenFramebuffers(1)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb_ms)
+            GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER,
+                                         self._main_cb_ms)
+            GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER,
+                                         self._main_db_ms)
+        else:
+            self._main_fb_ms = self._main_fb
+        self._main_fb_dims = dims
+
+    def _delete_main_framebuffer(self):
+        fbs = {x for x in (self._main_fb, self._main_fb_ms) if x is not None}
+        rbs = [x for x in (self._main_cb, self._main_db, self._main_cb_ms, self._main_db_ms) if x is not None]
+        if fbs:
+            GL.glDeleteFramebuffers(len(fbs), list(fbs))
+        if rbs:
+            GL.glDeleteRenderbuffers(len(rbs), rbs)
+        self._main_fb = self._main_cb = self._main_db = None
+        self._main_fb_ms = self._main_cb_ms = self._main_db_ms = None
+        self._main_fb_dims = (None, None)
+
+    def _read_main_framebuffer(self, scene, flags):
+        # pyrender's segmentation pass draws the first view right side up: flipped here.
+        return self._read_rows(self.viewport_height)[::-1].copy()
+
+    def _read_rows(self, h: int) -> np.ndarray:
+        """The framebuffer's ``h`` bottom rows (h, W, 3) uint8, bottom row first, into a new array."""
+        w = self.viewport_width
+        self._bind_for_readback(h)
+        # RGB from the driver (it packs at memory speed): dropping the alpha in numpy (a strided copy) took 20
+        # times as long.
+        pixels = self._free_buffer((h, w, 3))
+        GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, pixels)
+        return pixels
+
+    def _bind_for_readback(self, h: int) -> None:
+        """Resolve the multisampled framebuffer's ``h`` bottom rows (when there is one) and bind the result for
+        reading, rows packed without padding."""
+        w = self.viewport_width
+        if self._main_fb_ms != self._main_fb:
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
+            GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+
+    def _free_buffer(self, shape: tuple[int, int, int]) -> np.ndarray:
+        """A uint8 array of ``shape`` that nobody else holds: a pooled one whose images (views of it) were all
+        dropped, else a new one (pooled from then on). A frame's images are the caller's; reusing their memory
+        once released saves the page faults of a new allocation every frame (a stereo pair at 1280x1024 is
+        7.9 MB). Every view of a pooled array, and every view of a view, holds the array itself as its base, so
+        the array's reference count says whether any image of it is alive; the count of an unheld one is measured
+        once, through the same function (counts differ between Python versions)."""
+        if self._idle_refs is None:
+            self._idle_refs = _reference_counts([np.empty(1, np.uint8)])[0]
+        for buf, refs in zip(self._pool, _reference_counts(self._pool), strict=True):
+            if buf.shape == shape and refs <= self._idle_refs:
+                return buf
+        buf = np.empty(shape, np.uint8)
+        self._pool = [b for b in self._pool if b.shape == shape][-(READBACK_POOL - 1):] + [buf]
+        return buf
