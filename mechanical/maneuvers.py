@@ -13,14 +13,21 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from mechanical import settings
 from mechanical.errors import MechanicalError
+from mechanical.settings import setting
 
 TREMOR_TERMS = 6
+# Eye angles a keyframe may ask for, degrees: beyond a quarter turn the trocars would face the cameras; the rig's
+# gimbal stops (far smaller) are checked when the maneuver is driven.
+MAX_EYE_DEG = 90.0
+FILE_KEYS = ("name", "tool", "tremor", "keyframes")
+KEYFRAME_KEYS = ("t", "eye_deg", "light_tip", "tool_tip", "jaw")
 
 
 class ManeuverError(MechanicalError, ValueError):
@@ -53,11 +60,17 @@ class ManeuverSample:
 
 @dataclass(frozen=True)
 class Tremor:
-    """Tremor amplitudes: RMS of each tip coordinate (mm) and of each eye angle (rad), in a frequency band (Hz)."""
+    """Tremor amplitudes: RMS of each tip coordinate (mm) and of each eye angle (rad), in a frequency band (Hz).
 
-    tip_rms_mm: float = 0.015
-    eye_rms_rad: float = 0.0003
-    band_hz: tuple[float, float] = (6.0, 12.0)
+    Attributes:
+        tip_rms_mm: RMS of each tip coordinate, mm, [0, 1] (a surgeon's physiological tremor is ~0.01-0.1 mm).
+        eye_rms_rad: RMS of each eye angle, rad, [0, 0.05].
+        band_hz: (low, high) of the tremor band, Hz, each in (0, 100], low < high.
+    """
+
+    tip_rms_mm: float = setting(0.015, lo=0.0, hi=1.0, unit="mm")
+    eye_rms_rad: float = setting(0.0003, lo=0.0, hi=0.05, unit="rad")
+    band_hz: tuple[float, float] = setting((6.0, 12.0), lo=0.0, lo_open=True, hi=100.0, unit="Hz", items=True)
 
 
 class Maneuver:
@@ -170,48 +183,98 @@ BUILTIN = {"navigate": navigate, "peel": peel}
 def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuver:
     """A built-in maneuver by name, or one read from a TOML file.
 
-    The file holds ``name``, ``tool``, an optional ``[tremor]`` table (``tip_rms_mm``, ``eye_rms_rad``,
-    ``band_hz``) and ``[[keyframes]]`` with ``t`` (s), ``eye_deg`` (3), ``light_tip`` (3, eye frame mm),
-    ``tool_tip`` (3, eye frame mm) and ``jaw`` (0..1).
+    The file holds ``name`` (a string; default: the file's stem), ``tool`` (the instrument in the tool trocar, a key
+    of the rig's ``[instruments]``), an optional ``[tremor]`` table (``tip_rms_mm``, ``eye_rms_rad``, ``band_hz``:
+    see :class:`Tremor` for units and ranges) and ``[[keyframes]]`` with ``t`` (s, the first 0, increasing),
+    ``eye_deg`` (3 angles, degrees, each within +-90), ``light_tip`` (3, eye frame mm), ``tool_tip`` (3, eye frame mm)
+    and ``jaw`` (0..1). No other key is accepted. Whether the tips stay inside the eye is checked when the maneuver is
+    driven (:meth:`mechanical.twin.VirtualRig.validate`), naming the time.
 
     Raises:
-        ManeuverError: unknown name, unreadable file, or a missing or malformed key (named).
+        ManeuverError: unknown name, unreadable file, or a missing, unknown, mistyped or out-of-range key; the message
+            names the file and the key.
     """
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path](radius_mm, seed)
     path = Path(name_or_path)
     if not path.exists():
         raise ManeuverError(f"{name_or_path!r}: neither a built-in maneuver ({', '.join(BUILTIN)}) nor a file")
+    if not path.is_file():
+        raise ManeuverError(f"{path}: not a file (a maneuver is a TOML file)")
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ManeuverError(f"{path}: not a text file (a maneuver is a TOML file): {e.reason} at byte {e.start}") from e
+    except OSError as e:
+        raise ManeuverError(f"{path}: cannot be read: {e.strerror or e}") from e
     except tomllib.TOMLDecodeError as e:
         raise ManeuverError(f"{path}: not valid TOML: {e}") from e
+    return _parse(doc, path, seed)
 
-    def vec(entry: dict, key: str, where: str, n: int = 3) -> np.ndarray:
-        v = entry.get(key)
-        if not isinstance(v, list) or len(v) != n or not all(isinstance(x, int | float) for x in v):
-            raise ManeuverError(f"{path}: {where} {key} = {v!r}: expected {n} numbers")
+
+def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
+    def fail(where: str, key: str, value, why: str) -> ManeuverError:
+        return ManeuverError(f"{path}: {where}{key} = {value!r}: {why}")
+
+    def vec(entry: dict, key: str, where: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+        if key not in entry:
+            raise ManeuverError(f"{path}: {where}{key}: missing key")
+        v = entry[key]
+        if not isinstance(v, list) or len(v) != 3 or not all(_is_number(x) for x in v):
+            raise fail(where, key, v, "expected 3 numbers")
+        if not all(math.isfinite(x) for x in v):
+            raise fail(where, key, v, "expected 3 finite numbers")
+        if lo is not None and not all(lo <= x <= hi for x in v):
+            raise fail(where, key, v, f"out of range: each must be in [{lo:g}, {hi:g}]")
         return np.array(v, dtype=float)
 
-    def num(entry: dict, key: str, where: str) -> float:
-        v = entry.get(key)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ManeuverError(f"{path}: {where} {key} = {v!r}: expected a finite number")
+    def num(entry: dict, key: str, where: str, lo: float, hi: float) -> float:
+        if key not in entry:
+            raise ManeuverError(f"{path}: {where}{key}: missing key")
+        v = entry[key]
+        if not _is_number(v):
+            raise fail(where, key, v, "expected a number")
+        if not math.isfinite(v):
+            raise fail(where, key, v, "expected a finite number")
+        if not lo <= v <= hi:
+            raise fail(where, key, v, f"out of range: must be in [{lo:g}, {hi:g}]")
         return float(v)
 
-    tool = doc.get("tool")
-    if not isinstance(tool, str):
-        raise ManeuverError(f"{path}: tool: missing (the instrument in the tool trocar)")
+    for key in doc:
+        if key not in FILE_KEYS:
+            raise ManeuverError(f"{path}: {key}: unknown key (known: {', '.join(FILE_KEYS)})")
+    name = doc.get("name", path.stem)
+    if not isinstance(name, str) or not name:
+        raise fail("", "name", name, "expected a non-empty string")
+    if "tool" not in doc:
+        raise ManeuverError(f"{path}: tool: missing key (the instrument in the tool trocar)")
+    tool = doc["tool"]
+    if not isinstance(tool, str) or not tool:
+        raise fail("", "tool", tool, "expected the name of an instrument of the rig (a string)")
     entries = doc.get("keyframes")
-    if not isinstance(entries, list) or not entries:
+    if entries is None:
         raise ManeuverError(f"{path}: [[keyframes]]: missing")
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+        raise fail("", "keyframes", entries, "expected [[keyframes]] tables")
     kfs = []
     for i, e in enumerate(entries):
-        where = f"[[keyframes]] #{i}"
-        kfs.append(_kf(num(e, "t", where), tuple(vec(e, "eye_deg", where)), vec(e, "light_tip", where),
-                       vec(e, "tool_tip", where), num(e, "jaw", where)))
-    trem_doc = doc.get("tremor", {})
-    tremor = Tremor(tip_rms_mm=float(trem_doc.get("tip_rms_mm", Tremor.tip_rms_mm)),
-                    eye_rms_rad=float(trem_doc.get("eye_rms_rad", Tremor.eye_rms_rad)),
-                    band_hz=tuple(trem_doc.get("band_hz", Tremor.band_hz)))
-    return Maneuver(str(doc.get("name", path.stem)), tool, kfs, tremor, seed)
+        where = f"[[keyframes]] #{i} "
+        for key in e:
+            if key not in KEYFRAME_KEYS:
+                raise ManeuverError(f"{path}: {where}{key}: unknown key (known: {', '.join(KEYFRAME_KEYS)})")
+        t = num(e, "t", where, 0.0, math.inf)
+        if i == 0 and t != 0.0:
+            raise fail(where, "t", e["t"], "the first keyframe is at t = 0")
+        if i > 0 and t <= kfs[-1].t:
+            raise fail(where, "t", e["t"], f"keyframe times must increase (the one before is at {kfs[-1].t:g} s)")
+        kfs.append(_kf(t, tuple(vec(e, "eye_deg", where, -MAX_EYE_DEG, MAX_EYE_DEG)), vec(e, "light_tip", where),
+                       vec(e, "tool_tip", where), num(e, "jaw", where, 0.0, 1.0)))
+    tremor = settings.load(Tremor, doc.get("tremor", {}), str(path), "tremor", error=ManeuverError)
+    if len(tremor.band_hz) != 2 or not tremor.band_hz[0] < tremor.band_hz[1]:
+        raise fail("[tremor] ", "band_hz", tremor.band_hz, "expected [low, high] in Hz with low < high")
+    tremor = replace(tremor, band_hz=(float(tremor.band_hz[0]), float(tremor.band_hz[1])))
+    return Maneuver(name, tool, kfs, tremor, seed)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)

@@ -163,10 +163,16 @@ def load_rig(path: str | Path) -> Rig:
             parse; the message names the file and key.
     """
     path = Path(path)
+    if path.is_dir():
+        raise RigError(f"{path}: a directory, not a rig file (rig.toml)")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError as e:
         raise RigError(f"{path}: no such rig file") from e
+    except UnicodeDecodeError as e:
+        raise RigError(f"{path}: not a text file (a rig file is TOML): {e.reason} at byte {e.start}") from e
+    except OSError as e:
+        raise RigError(f"{path}: cannot be read: {e.strerror or e}") from e
     return parse_rig(text, source=path)
 
 
@@ -191,18 +197,18 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         stiffness_nmm_per_rad=r.positive_vec3("gimbal", "stiffness_nmm_per_rad"),
         damping_nmms_per_rad=r.nonnegative_vec3("gimbal", "damping_nmms_per_rad"),
         inertia_kgmm2=r.positive_vec3("gimbal", "inertia_kgmm2"),
-        limits_rad=r.positive_vec3("gimbal", "limits_rad"),
+        limits_rad=r.positive_vec3("gimbal", "limits_rad", hi=math.pi / 2),
     )
     leds = {name: r.vec3("leds", name) for name in EQUATOR_LEDS}
     for name, p in leds.items():
         _check_on_sphere(source, "leds", name, p, center, radius)
         if abs(p[2] - center[2]) > ON_SPHERE_TOLERANCE_MM:
-            raise RigError(f"{source}: [leds] {name} = {list(p)} is not on the equator (z must be {center[2]} mm)")
+            raise RigError(f"{source}: [leds] {name} = {p.tolist()} is not on the equator (z must be {center[2]} mm)")
     if np.linalg.norm(np.cross(leds["eye_a"] - center, leds["eye_b"] - center)) < 1e-3 * radius**2:
         raise RigError(f"{source}: [leds] eye_a and eye_b are collinear with the eye centre: the eye's rotation "
                        "could not be recovered from them")
-    half_angle = r.positive("leds", "emission_half_angle_rad")
-    tilt = r.number("leds", "tilt_rad")
+    half_angle = r.positive("leds", "emission_half_angle_rad", hi=math.pi)
+    tilt = r.number("leds", "tilt_rad", lo=-math.pi / 2, hi=math.pi / 2)
     trocars = {name: r.vec3("trocars", name) for name in TROCARS}
     for name, p in trocars.items():
         _check_on_sphere(source, "trocars", name, p, center, radius)
@@ -210,14 +216,18 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     instruments = {}
     for name, spec in r.table("instruments").items():
         key = f"instruments.{name}"
+        if not isinstance(spec, dict):
+            raise RigError(f"{source}: [instruments] {name} = {spec!r}: expected a table [instruments.{name}]")
         kind = r.string(key, "kind", spec)
         if kind not in INSTRUMENT_KINDS:
             raise RigError(f"{source}: [{key}] kind = {kind!r}: must be one of {', '.join(INSTRUMENT_KINDS)}")
+        length = r.positive(key, "length_mm", spec)
+        # A shaft as thick as the eye could not pass a trocar; a jaw or port beyond the shaft's length is no tip.
         instruments[name] = InstrumentSpec(
-            name=name, kind=kind, length_mm=r.positive(key, "length_mm", spec), radius_mm=r.positive(key, "radius_mm",
-                                                                                                     spec),
-            jaw_length_mm=r.positive(key, "jaw_length_mm", spec) if kind == "forceps" else 0.0,
-            port_offset_mm=r.positive(key, "port_offset_mm", spec) if kind == "vitrector" else 0.0,
+            name=name, kind=kind, length_mm=length,
+            radius_mm=r.positive(key, "radius_mm", spec, hi=radius, hi_open=True),
+            jaw_length_mm=r.positive(key, "jaw_length_mm", spec, hi=length) if kind == "forceps" else 0.0,
+            port_offset_mm=r.positive(key, "port_offset_mm", spec, hi=length) if kind == "vitrector" else 0.0,
         )
     mount = {t: r.string("mount", t) for t in TROCARS}
     for t, name in mount.items():
@@ -234,9 +244,11 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     cameras = []
     for i, entry in enumerate(cams):
         key = f"cameras[{i}]"
+        if not isinstance(entry, dict):
+            raise RigError(f"{source}: [[cameras]] #{i} = {entry!r}: expected a table with a model path")
         rel = r.string(key, "model", entry)
-        cameras.append(CameraSpec(name=str(entry.get("name", f"cam{i}")), model_path=rel,
-                                  model=_load_model(source, key, rel, model_texts)))
+        name = r.string(key, "name", entry) if "name" in entry else f"cam{i}"
+        cameras.append(CameraSpec(name=name, model_path=rel, model=_load_model(source, key, rel, model_texts)))
     return Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
                led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
                instruments=instruments, mount=mount, cameras=cameras, source=source)
@@ -292,28 +304,39 @@ class _Reader:
 
     def _get(self, table: str, key: str, within: dict | None) -> Any:
         t = within if within is not None else self.doc.get(table)
-        if not isinstance(t, dict):
+        if t is None:
             raise RigError(f"{self.source}: [{table}]: missing table")
+        if not isinstance(t, dict):
+            raise RigError(f"{self.source}: {table} = {t!r}: expected a table [{table}]")
         if key not in t:
             raise RigError(f"{self.source}: [{table}] {key}: missing key")
         return t[key]
 
     def table(self, table: str) -> dict:
         t = self.doc.get(table)
-        if not isinstance(t, dict) or not t:
+        if t is not None and not isinstance(t, dict):
+            raise RigError(f"{self.source}: {table} = {t!r}: expected a table [{table}]")
+        if not t:
             raise RigError(f"{self.source}: [{table}]: missing table")
         return t
 
-    def number(self, table: str, key: str, within: dict | None = None) -> float:
+    def number(self, table: str, key: str, within: dict | None = None, lo: float = -math.inf,
+               hi: float = math.inf) -> float:
         v = self._get(table, key, within)
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected a finite number")
+        if not lo <= v <= hi:
+            raise RigError(f"{self.source}: [{table}] {key} = {v}: out of range: must be in [{lo:g}, {hi:g}]")
         return float(v)
 
-    def positive(self, table: str, key: str, within: dict | None = None) -> float:
+    def positive(self, table: str, key: str, within: dict | None = None, hi: float = math.inf,
+                 hi_open: bool = False) -> float:
         v = self.number(table, key, within)
         if v <= 0:
             raise RigError(f"{self.source}: [{table}] {key} = {v}: must be > 0")
+        if v > hi or (hi_open and v == hi):
+            raise RigError(f"{self.source}: [{table}] {key} = {v}: out of range: must be {'<' if hi_open else '<='} "
+                           f"{hi:g}")
         return v
 
     def string(self, table: str, key: str, within: dict | None = None) -> str:
@@ -329,16 +352,18 @@ class _Reader:
             raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected three finite numbers")
         return np.array(v, dtype=float)
 
-    def positive_vec3(self, table: str, key: str) -> np.ndarray:
+    def positive_vec3(self, table: str, key: str, hi: float = math.inf) -> np.ndarray:
         v = self.vec3(table, key)
         if np.any(v <= 0):
-            raise RigError(f"{self.source}: [{table}] {key} = {list(v)}: every value must be > 0")
+            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: every value must be > 0")
+        if np.any(v > hi):
+            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: out of range: each must be <= {hi:g}")
         return v
 
     def nonnegative_vec3(self, table: str, key: str) -> np.ndarray:
         v = self.vec3(table, key)
         if np.any(v < 0):
-            raise RigError(f"{self.source}: [{table}] {key} = {list(v)}: every value must be >= 0")
+            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: every value must be >= 0")
         return v
 
 

@@ -17,43 +17,48 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import erf
 
+from mechanical import settings
 from mechanical.occlusion import occlusion_reason
 from mechanical.rig import EQUATOR_LEDS, Rig
+from mechanical.settings import setting
 from mechanical.transforms import T_from_rt, invert_T
 
 
 @dataclass(frozen=True)
 class SensorSpec:
-    """The sensor and optics of the tracking cameras (the default noise of the issue's targets).
+    """The sensor and optics of the tracking cameras (the default noise of the issue's targets); the config's
+    ``[sensor]`` table (:func:`load_sensor`). Each field's range is declared with :func:`mechanical.settings.setting`.
 
     Attributes:
-        bits: ADC depth; saturation at 2**bits - 1 counts.
-        gain_e_per_count: electrons per count.
-        background_e: mean background per pixel, electrons (stray light and dark current).
-        read_noise_e: read noise per pixel, electrons RMS.
-        psf_sigma_px: Gaussian spot sigma, pixels.
-        flux_e: an LED's total signal at ``reference_distance_mm`` on its axis, electrons.
-        tip_flux_ratio: a fibre tip's flux relative to an equator LED's.
-        reference_distance_mm: distance at which an LED gives ``flux_e``, mm.
-        window_radius_px: half-size of the window a spot is drawn in (and its centroid noise is computed for), px.
-        detect_sigma: a pixel counts towards a spot's area above background + this many noise sigmas.
+        bits: ADC depth, 1..16 bits (frames are uint16); saturation at 2**bits - 1 counts.
+        gain_e_per_count: electrons per count, (0, 1000].
+        background_e: mean background per pixel, electrons (stray light and dark current), [0, 1e6].
+        read_noise_e: read noise per pixel, electrons RMS, [0, 1000].
+        psf_sigma_px: Gaussian spot sigma, pixels, [0.3, 10] (below 0.3 px a spot falls in one pixel and has no
+            sub-pixel centroid).
+        flux_e: an LED's total signal at ``reference_distance_mm`` on its axis, electrons, (0, 1e9].
+        tip_flux_ratio: a fibre tip's flux relative to an equator LED's, (0, 100].
+        reference_distance_mm: distance at which an LED gives ``flux_e``, mm, (0, 10000].
+        window_radius_px: half-size of the window a spot is drawn in (and its centroid noise is computed for), px,
+            1..50.
+        detect_sigma: a pixel counts towards a spot's area above background + this many noise sigmas, (0, 100].
         spurious_per_frame: mean number of spurious spots (reflections off the instruments, stray light) per camera
-            and exposure, Poisson; placed uniformly over the image.
-        spurious_flux_e: mean flux of a spurious spot, electrons (exponentially distributed).
+            and exposure, Poisson; placed uniformly over the image; [0, 1000].
+        spurious_flux_e: mean flux of a spurious spot, electrons (exponentially distributed), (0, 1e9].
     """
 
-    bits: int = 12
-    gain_e_per_count: float = 2.0
-    background_e: float = 120.0
-    read_noise_e: float = 5.0
-    psf_sigma_px: float = 1.3
-    flux_e: float = 60000.0
-    tip_flux_ratio: float = 0.6
-    reference_distance_mm: float = 110.0
-    window_radius_px: int = 5
-    detect_sigma: float = 6.0
-    spurious_per_frame: float = 0.0
-    spurious_flux_e: float = 15000.0
+    bits: int = setting(12, lo=1, hi=16, unit="bits")
+    gain_e_per_count: float = setting(2.0, lo=0.0, lo_open=True, hi=1000.0, unit="e/count")
+    background_e: float = setting(120.0, lo=0.0, hi=1e6, unit="e")
+    read_noise_e: float = setting(5.0, lo=0.0, hi=1000.0, unit="e")
+    psf_sigma_px: float = setting(1.3, lo=0.3, hi=10.0, unit="px")
+    flux_e: float = setting(60000.0, lo=0.0, lo_open=True, hi=1e9, unit="e")
+    tip_flux_ratio: float = setting(0.6, lo=0.0, lo_open=True, hi=100.0)
+    reference_distance_mm: float = setting(110.0, lo=0.0, lo_open=True, hi=10000.0, unit="mm")
+    window_radius_px: int = setting(5, lo=1, hi=50, unit="px")
+    detect_sigma: float = setting(6.0, lo=0.0, lo_open=True, hi=100.0)
+    spurious_per_frame: float = setting(0.0, lo=0.0, hi=1000.0)
+    spurious_flux_e: float = setting(15000.0, lo=0.0, lo_open=True, hi=1e9, unit="e")
 
     @property
     def full_scale(self) -> int:
@@ -75,6 +80,22 @@ class SensorSpec:
         n = 2 * w + 1
         moment = n * w * (w + 1) * (2 * w + 1) / 3.0
         return float(np.sqrt(self.psf_sigma_px**2 / flux_e + self.pixel_noise_e**2 * moment / flux_e**2))
+
+
+def load_sensor(table: dict, source: str, base: SensorSpec | None = None) -> SensorSpec:
+    """A :class:`SensorSpec` from a parsed ``[sensor]`` table (keys as its fields), over ``base`` (default: the
+    defaults).
+
+    Args:
+        table: the parsed TOML table.
+        source: the file the table came from, named in errors.
+        base: the values the table's keys replace.
+
+    Raises:
+        mechanical.settings.SettingsError: an unknown key, a wrong type, a value that is not finite or out of its
+            range; the message names ``source``, ``[sensor]`` and the key.
+    """
+    return settings.load(SensorSpec, table, source, "sensor", base=base)
 
 
 @dataclass
