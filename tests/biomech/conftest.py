@@ -16,7 +16,7 @@ def _warp():
 
 def chain(n: int, k: float, m: float, spacing: float = 1.0, damping: float = 0.0, gravity=(0.0, 0.0, 0.0)):
     """A vertical chain: node 0 pinned at the origin, nodes 1..n-1 hanging below along -z, springs between."""
-    from biomech.model import ModelBuilder
+    from biomech.membrane import ModelBuilder
 
     b = ModelBuilder(gravity=gravity)
     for i in range(n):
@@ -29,7 +29,7 @@ def chain(n: int, k: float, m: float, spacing: float = 1.0, damping: float = 0.0
 def strip(n: int, spacing: float = 0.1, k: float = 20.0, m: float = 1e-6, damping: float = 2e-4,
           adhesion_k: float = 5.0, adhesion_break: float = 0.1):
     """A row of ``n`` nodes along +x at z = 0, each held by adhesion; springs between neighbours."""
-    from biomech.model import ModelBuilder
+    from biomech.membrane import ModelBuilder
 
     b = ModelBuilder()
     for i in range(n):
@@ -38,6 +38,15 @@ def strip(n: int, spacing: float = 0.1, k: float = 20.0, m: float = 1e-6, dampin
     for i in range(n - 1):
         b.add_spring(i, i + 1, k)
     return b
+
+
+def world_with(model, params=None, eye_radius_mm: float = 0.0):
+    """A world on the model's device holding one membrane: ``(world, membrane)``."""
+    from biomech import Membrane, MembraneSolverParams, World
+
+    world = World(model.device)
+    membrane = world.add(Membrane(model, params or MembraneSolverParams(), eye_radius_mm))
+    return world, membrane
 
 
 def zero_crossings(t: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from biomech.model import ModelBuilder, ModelError
-from biomech.tissue import MembraneParams, build_membrane
+from biomech import ModelError
+from biomech.membrane import MembraneParams, ModelBuilder, build_membrane
 
 
 def triangle_builder(p2=(0.0, 1.0, 0.0)) -> ModelBuilder:

@@ -1,6 +1,6 @@
 """Warp kernels of the membrane outside the integrators (cpu and cuda alike): contact, tearing, instruments. The
-integrators' kernels are in ``kernels_solver.py``; orchestration lives in ``membrane.py``, ``tearing.py`` and
-``simulation.py``.
+integrators' kernels are in ``kernels_solver.py``; orchestration lives in ``solver.py``, ``tearing.py`` and
+``membrane.py``.
 
 Units: mm, s, kg, mN (see ``model.py``). Inputs come first, outputs after the ``# outputs`` comment.
 
@@ -14,10 +14,15 @@ from __future__ import annotations
 
 import warp as wp
 
+from biomech.instruments import SLOTS
+
 wp.set_module_options({"enable_backward": False})
 
 # A spring shorter than this (mm) has no direction: it exerts nothing rather than a NaN.
 MIN_LENGTH_MM = 1e-9
+
+# How many instrument slots the shared arrays hold: a constant, so that loops over them unroll.
+SLOT_COUNT = wp.constant(len(SLOTS))
 
 
 @wp.func(inline=True)
@@ -57,8 +62,9 @@ def tear_by_strain(q: wp.array(dtype=wp.vec3), springs: wp.array2d(dtype=int), r
                    tear_strain: wp.array(dtype=float), kind: wp.array(dtype=int),
                    count: int, chunk: int,
                    # outputs
-                   intact: wp.array(dtype=int), torn: wp.array(dtype=int)):
-    """A structural spring stretched past its tear strain breaks (``intact`` updated in place; ``torn[0]`` counts)."""
+                   intact: wp.array(dtype=int), torn: wp.array(dtype=int), torn_rest: wp.array(dtype=float)):
+    """A structural spring stretched past its tear strain breaks (``intact`` updated in place; ``torn[0]`` counts,
+    ``torn_rest[0]`` sums their rest lengths, mm)."""
     t = wp.tid()
     s = t * chunk - 1
     end = wp.min(t * chunk + chunk, count)
@@ -72,6 +78,7 @@ def tear_by_strain(q: wp.array(dtype=wp.vec3), springs: wp.array2d(dtype=int), r
         if strain > tear_strain[s]:
             intact[s] = 0
             wp.atomic_add(torn, 0, 1)
+            wp.atomic_add(torn_rest, 0, rest[s])
 
 
 @wp.kernel
@@ -179,14 +186,15 @@ def grasp_offsets(q: wp.array(dtype=wp.vec3), grasped: wp.array(dtype=int), tip:
 
 @wp.kernel
 def kinematic_targets(q: wp.array(dtype=wp.vec3), q0: wp.array(dtype=wp.vec3), fixed: wp.array(dtype=int),
-                      grasped: wp.array(dtype=int), offset: wp.array(dtype=wp.vec3), tool: wp.array(dtype=wp.vec3),
-                      tool_rot: wp.array(dtype=wp.quat), dt: float,
+                      grasped: wp.array(dtype=int), offset: wp.array(dtype=wp.vec3), tips: wp.array(dtype=wp.vec3),
+                      slot: wp.array(dtype=int), tool_rot: wp.array(dtype=wp.quat), dt: float,
                       count: int, chunk: int,
                       # outputs
                       kinematic: wp.array(dtype=int), kinematic_qd: wp.array(dtype=wp.vec3)):
     """The velocity (mm/s) that brings each pinned node to its rest position and each grasped node to its place in
-    the jaws (tip ``tool[0]``, rotation ``tool_rot[0]``) by the end of a step of ``dt`` seconds."""
+    the jaws (tip ``tips[slot[0]]``, rotation ``tool_rot[0]``) by the end of a step of ``dt`` seconds."""
     t = wp.tid()
+    tip = tips[slot[0]]
     i = t * chunk - 1
     end = wp.min(t * chunk + chunk, count)
     while i < end - 1:
@@ -196,7 +204,7 @@ def kinematic_targets(q: wp.array(dtype=wp.vec3), q0: wp.array(dtype=wp.vec3), f
             kinematic_qd[i] = (q0[i] - q[i]) / dt
         elif grasped[i] != 0:
             kinematic[i] = 1
-            kinematic_qd[i] = (tool[0] + wp.quat_rotate(tool_rot[0], offset[i]) - q[i]) / dt
+            kinematic_qd[i] = (tip + wp.quat_rotate(tool_rot[0], offset[i]) - q[i]) / dt
         else:
             kinematic[i] = 0
             kinematic_qd[i] = wp.vec3(0.0)

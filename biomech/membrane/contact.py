@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["tip_retina_force_mn"]
+
 
 def tip_retina_force_mn(tip_mm: np.ndarray, tip_radius_mm: float, retina_radius_mm: float,
                         stiffness_mn_per_mm: float) -> float:

@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+__all__ = ["lattice_disc", "vessel_adhesion", "wrap_on_sphere"]
+
 
 def lattice_disc(radius_mm: float, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """A disc of equilateral triangles: nodes (N, 2) mm and triangles (M, 3) (counter-clockwise in ``u, v``).

@@ -1,4 +1,4 @@
-"""Warp kernels of the two integrators (cpu and cuda alike); orchestration lives in ``membrane.py``.
+"""Warp kernels of the two integrators (cpu and cuda alike); orchestration lives in ``solver.py``.
 
 Units: mm, s, kg, mN (see ``model.py``). Inputs come first, outputs after the ``# outputs`` comment.
 
@@ -23,19 +23,21 @@ from __future__ import annotations
 
 import warp as wp
 
-from biomech.kernels_membrane import MIN_LENGTH_MM, wall_and_shafts
+from biomech.membrane.kernels import MIN_LENGTH_MM, SLOT_COUNT, wall_and_shafts
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.struct
 class StepArgs:
-    """Everything a step reads and writes, gathered once per (state_in, state_out, control) (see ``membrane.py``).
+    """Everything a step reads and writes, gathered once per (state_in, state_out, control) (see ``solver.py``).
 
     Model: ``mass``, ``inv_mass`` (N,) kg, 1/kg; ``damping`` (N,) mN·s/mm; ``anchor`` (N,) mm; ``adh_k`` (N,) mN/mm;
     ``adh_break`` (N,) mN; ``springs`` (S, 2); ``k`` (S,) mN/mm; ``rest`` (S,) mm; ``gravity`` mm/s²; ``wall_r`` mm.
     State in: ``q`` mm, ``qd`` mm/s, ``adh_in``, ``intact_in``. Control: ``kinematic``, ``kinematic_qd`` mm/s,
-    ``port`` mm, ``suction`` mN, ``suction_r`` mm, ``shaft_a``, ``shaft_b`` mm, ``shaft_r`` mm.
+    ``port`` (T,) mm and ``suction`` (T,) 0..1 float64 of each instrument slot, ``pull`` mN at full suction
+    (float64: the pull rounds once, from the product of doubles), ``suction_r`` mm, ``shaft_a``, ``shaft_b`` mm,
+    ``shaft_r`` mm (the shared instruments, ``biomech.instruments``).
     Outputs: ``f`` (N,) mN (the forces at the start of the step), ``adh_out``, ``intact_out``, ``q_out``, ``qd_out``.
     """
 
@@ -54,7 +56,8 @@ class StepArgs:
     intact_in: wp.array(dtype=int)
     gravity: wp.vec3
     port: wp.array(dtype=wp.vec3)
-    suction: wp.array(dtype=float)
+    suction: wp.array(dtype=wp.float64)
+    pull: wp.float64
     suction_r: float
     kinematic: wp.array(dtype=int)
     kinematic_qd: wp.array(dtype=wp.vec3)
@@ -107,13 +110,14 @@ def node_load(a: StepArgs, i: int, x: wp.vec3) -> wp.vec3:
         else:
             fi = fi + fa
     a.adh_out[i] = held
-    s = a.suction[0]
-    if s > 0.0:
-        d = a.port[0] - x
-        ln = wp.length(d)
-        if ln < a.suction_r and ln > MIN_LENGTH_MM:
-            w = 1.0 - ln / a.suction_r
-            fi = fi + (s * w * w / ln) * d
+    for c in range(SLOT_COUNT):
+        s = wp.float32(a.pull * a.suction[c])
+        if s > 0.0:
+            d = a.port[c] - x
+            ln = wp.length(d)
+            if ln < a.suction_r and ln > MIN_LENGTH_MM:
+                w = 1.0 - ln / a.suction_r
+                fi = fi + (s * w * w / ln) * d
     return fi
 
 

@@ -1,4 +1,4 @@
-"""The integrators against analytic results: spring-mass frequency, energy conservation, static sag of a string."""
+"""The two solvers against analytic results: spring-mass frequency, energy conservation, static sag of a string."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from biomech.membrane import make_solver
-from biomech.simulation import energy
+from biomech.membrane import energy, make_solver
 from tests.biomech.conftest import chain, zero_crossings
 
 
@@ -22,7 +21,6 @@ def run(model, integrator: str, dt: float, steps: int, record=None, **options):
         if record is not None:
             out.append(record(a))
     return a, out
-
 
 
 @pytest.mark.parametrize("integrator, rtol", [("euler", 2e-3), ("implicit", 1e-2)])
@@ -89,3 +87,12 @@ def test_static_sag_of_a_hanging_string(integrator, dt, steps):
     np.testing.assert_allclose(z, expected, atol=2e-4 * np.abs(expected).max())
     sag = expected[-1] + (n - 1)  # total extra length, mm
     assert abs(sag) > 0.05  # the load is not negligible
+
+
+def test_unknown_integrator_refused():
+    from biomech import BiomechError, ModelError
+
+    model = chain(2, 1.0, 1e-5).finalize()
+    with pytest.raises(ModelError, match="integrator = 'rk4': must be one of euler, implicit") as e:
+        make_solver(model, "rk4")
+    assert isinstance(e.value, BiomechError) and isinstance(e.value, ValueError)

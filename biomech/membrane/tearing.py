@@ -12,9 +12,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from biomech import kernels_membrane as K
-from biomech.membrane import record
-from biomech.model import Model, State
+from biomech.membrane import kernels as K
+from biomech.membrane.model import Model, State
+from biomech.membrane.solver import record
+
+__all__ = ["Tearing"]
 
 
 class Tearing:
@@ -23,12 +25,14 @@ class Tearing:
     Attributes:
         tri_intact: (M,) int on the device, 1 for triangles still whole (after the last :meth:`apply`).
         torn: (1,) int on the device, springs broken by strain so far.
+        torn_rest: (1,) float on the device, the sum of their rest lengths, mm (a tear's size).
     """
 
     def __init__(self, model: Model):
         self.model = model
         self.tri_intact = wp.ones(model.tri_count, dtype=int, device=model.device)
         self.torn = wp.zeros(1, dtype=int, device=model.device)
+        self.torn_rest = wp.zeros(1, dtype=float, device=model.device)
         self._seen = wp.zeros(1, dtype=int, device=model.device)  # tears the topology has been updated for
         self._cmds: dict[int, list] = {}
 
@@ -44,7 +48,7 @@ class Tearing:
             cmds = self._cmds[id(state)] = [
                 record(K.tear_by_strain, m.spring_count,
                        [state.particle_q, m.spring_indices, m.spring_rest, m.spring_tear_strain, m.spring_kind],
-                       [state.spring_intact, self.torn], d),
+                       [state.spring_intact, self.torn, self.torn_rest], d),
             ]
             if m.tri_count:
                 cmds += [

@@ -22,8 +22,11 @@ from __future__ import annotations
 
 import warp as wp
 
-from biomech import kernels_solver as KS
-from biomech.model import Control, Model, State
+from biomech.errors import ModelError
+from biomech.membrane import kernels_solver as KS
+from biomech.membrane.model import Control, Model, State
+
+__all__ = ["SOLVERS", "SolverEuler", "SolverImplicit", "make_solver", "record"]
 
 # Per-iteration partial sums for the CG dot products on a GPU: thread i adds to slot i % SLOTS (see kernels_solver).
 GPU_SLOTS = 64
@@ -31,7 +34,7 @@ GPU_SLOTS = 64
 
 def record(kernel, count: int, inputs: list, outputs: list, device) -> wp.Launch:
     """A recorded launch of ``kernel`` over ``count`` elements (``count`` and ``chunk`` appended to ``inputs``): one
-    thread an element on a GPU, one thread for all of them on the CPU (see ``kernels_membrane``)."""
+    thread an element on a GPU, one thread for all of them on the CPU (see ``biomech.membrane.kernels``)."""
     device = wp.get_device(device)
     chunk = max(count, 1) if device.is_cpu else 1
     dim = (count + chunk - 1) // chunk
@@ -61,9 +64,11 @@ def step_args(model: Model, si: State, so: State, c: Control, f: wp.array) -> KS
     a.anchor, a.adh_k, a.adh_break = model.particle_q0, model.adhesion_stiffness, model.adhesion_break
     a.springs, a.k, a.rest = model.spring_indices, model.spring_stiffness, model.spring_rest
     a.gravity, a.wall_r = model.gravity, float(model.wall_radius_mm)
-    a.port, a.suction, a.suction_r = c.suction_port, c.suction_force, float(c.suction_radius_mm)
+    ins = c.instruments
+    a.port, a.suction = ins.port, ins.suction
+    a.pull, a.suction_r = wp.float64(c.suction_pull_mn), float(c.suction_radius_mm)
     a.kinematic, a.kinematic_qd = c.kinematic, c.kinematic_qd
-    a.shaft_a, a.shaft_b, a.shaft_r = c.shaft_a, c.shaft_b, c.shaft_radius
+    a.shaft_a, a.shaft_b, a.shaft_r = ins.shaft_a, ins.shaft_b, ins.shaft_radius
     a.f, a.adh_out, a.intact_out = f, so.adhesion_intact, so.spring_intact
     a.q_out, a.qd_out = so.particle_q, so.particle_qd
     return a
@@ -118,9 +123,9 @@ class SolverImplicit:
 
     def __init__(self, model: Model, iterations: int = 24, tolerance: float = 1e-3):
         if iterations < 1:
-            raise ValueError(f"iterations = {iterations}: must be >= 1")
+            raise ModelError(f"iterations = {iterations}: must be >= 1")
         if not tolerance >= 0:
-            raise ValueError(f"tolerance = {tolerance}: must be >= 0")
+            raise ModelError(f"tolerance = {tolerance}: must be >= 0")
         self.model, self.iterations, self.tolerance = model, int(iterations), float(tolerance)
         d, n, s = model.device, model.particle_count, model.spring_count
         slots = 1 if d.is_cpu else GPU_SLOTS
@@ -176,8 +181,8 @@ def make_solver(model: Model, integrator: str, **options) -> SolverEuler | Solve
     """The solver named ``integrator`` (``euler`` or ``implicit``) for ``model``; ``options`` go to its constructor.
 
     Raises:
-        ValueError: an unknown integrator.
+        ModelError: an unknown integrator (also a ``ValueError``).
     """
     if integrator not in SOLVERS:
-        raise ValueError(f"integrator = {integrator!r}: must be one of {', '.join(SOLVERS)}")
+        raise ModelError(f"integrator = {integrator!r}: must be one of {', '.join(SOLVERS)}")
     return SOLVERS[integrator](model, **options)

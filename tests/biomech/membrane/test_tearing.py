@@ -5,14 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from biomech.model import ModelBuilder
-from biomech.simulation import Instrument, MembraneSim, SimParams
-from biomech.tearing import Tearing
-from tests.biomech.conftest import strip
+from biomech import Instrument, MembraneSolverParams
+from biomech.membrane import ModelBuilder, Tearing
+from tests.biomech.conftest import strip, world_with
 
 
-def forceps(tip, jaw: float) -> Instrument:
-    return Instrument("forceps", np.asarray(tip, float), np.array([0.0, 0.0, -1.0]), radius_mm=0.05,
+def forceps(tip, jaw: float, radius_mm: float = 0.05) -> Instrument:
+    return Instrument("forceps", np.asarray(tip, float), np.array([0.0, 0.0, -1.0]), radius_mm=radius_mm,
                       length_mm=5.0, jaw_opening=jaw, jaw_length_mm=0.05)
 
 
@@ -20,16 +19,18 @@ def forceps(tip, jaw: float) -> Instrument:
 def test_peel_force_rises_to_the_adhesion_threshold_then_drops_as_the_front_advances(integrator):
     n, f_break = 12, 0.1  # nodes, mN
     model = strip(n, adhesion_break=f_break).finalize()
-    sim = MembraneSim(model, SimParams(integrator=integrator, substeps=20 if integrator == "euler" else 1,
-                                       grasp_radius_mm=0.03, cg_iterations=40, cg_tolerance=1e-5))
-    sim.step(1e-3, forceps([0.0, 0.0, 0.0], 0.0))  # the jaws close on node 0
-    assert sim.grasped_count == 1
+    world, membrane = world_with(model, MembraneSolverParams(integrator=integrator,
+                                                             substeps=20 if integrator == "euler" else 1,
+                                                             grasp_radius_mm=0.03, cg_iterations=40,
+                                                             cg_tolerance=1e-5))
+    world.step(1e-3, {"tool": forceps([0.0, 0.0, 0.0], 0.0)})  # the jaws close on node 0
+    assert membrane.status().grasped_nodes == 1
     speed = 2.0  # mm/s, away from the retina
     forces, attached = [], []
     for k in range(1, 1500):
-        sim.step(1e-3, forceps([0.0, 0.0, speed * k * 1e-3], 0.0))
-        forces.append(float(np.linalg.norm(sim.grasp_force_mn)))
-        attached.append(sim.state.adhesion_intact.numpy().copy())
+        world.step(1e-3, {"tool": forceps([0.0, 0.0, speed * k * 1e-3], 0.0)})
+        forces.append(float(np.linalg.norm(membrane.status().grasp_force_mn)))
+        attached.append(membrane.state.adhesion_intact.numpy().copy())
     forces, attached = np.array(forces), np.array(attached)
     # when each node let go (first step it is no longer attached)
     let_go = np.array([np.argmax(~attached[:, i].astype(bool)) if not attached[:, i].all() else -1 for i in range(n)])
@@ -110,12 +111,12 @@ def test_pulled_sheet_tears_only_in_its_weak_band():
     for i in range(len(q0)):
         b._fixed[i] = q0[i, 0] < 1e-9
     model = b.finalize()
-    sim = MembraneSim(model, SimParams(integrator="implicit", cg_iterations=40))
+    world, membrane = world_with(model, MembraneSolverParams(integrator="implicit", cg_iterations=40))
     right = np.flatnonzero(np.abs(q0[:, 0] - (nx - 1) * h) < 1e-9)
-    sim.grasp_nodes(right, [1.0, 0.15, 0.0])
-    for k in range(1, 400):  # pull the right edge 0.4 mm along +x
-        sim_pull(sim, [1.0 + 1e-3 * k, 0.15, 0.0])
-    intact = sim.state.spring_intact.numpy().astype(bool)
+    membrane.grasp_nodes(right, [1.0, 0.15, 0.0])
+    for k in range(1, 400):  # pull the right edge 0.4 mm along +x: closed jaws with no shaft (radius 0)
+        world.step(1e-3, {"tool": forceps([1.0 + 1e-3 * k, 0.15, 0.0], 0.0, radius_mm=0.0)})
+    intact = membrane.state.spring_intact.numpy().astype(bool)
     s = model.spring_indices_np
     lo = np.minimum(q0[s[:, 0], 0], q0[s[:, 1], 0])
     hi = np.maximum(q0[s[:, 0], 0], q0[s[:, 1], 0])
@@ -123,12 +124,7 @@ def test_pulled_sheet_tears_only_in_its_weak_band():
     assert (~intact).sum() > 0, "the pull tears the sheet"
     structural = model.spring_kind_np == 0
     assert np.all(intact[structural & ~in_band]), "only edges in the weak band go"
-    gone = ~sim.tearing.tri_intact.numpy().astype(bool)
+    gone = ~membrane.tearing.tri_intact.numpy().astype(bool)
     cx = q0[model.tri_indices_np, 0].mean(axis=1)
     assert gone.sum() > 0 and np.all((cx[gone] > 0.4) & (cx[gone] < 0.5)), "only triangles in the band go"
 
-
-def sim_pull(sim: MembraneSim, tip) -> None:
-    """Step with the held nodes following ``tip`` (held by :meth:`grasp_nodes`, no jaws to reopen)."""
-    sim._upload(sim._tool, np.asarray(tip, np.float32).reshape(1, 3))
-    sim.state, sim._spare = sim._run(1e-3)

@@ -18,15 +18,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from biomech.errors import ModelError
+
+__all__ = ["SPRING_BENDING", "SPRING_STRUCTURAL", "Control", "Model", "ModelBuilder", "ModelError", "State"]
+
 SPRING_STRUCTURAL = 0  # a triangle edge: it tears above its strain threshold
 SPRING_BENDING = 1  # across an edge shared by two triangles: it resists folding and goes when either triangle goes
 
 # Below this area (mm²) a triangle is degenerate: its normal and its edges' directions are meaningless.
 MIN_TRIANGLE_AREA_MM2 = 1e-10
-
-
-class ModelError(ValueError):
-    """A membrane that cannot be built: a degenerate triangle or a parameter out of range (named)."""
 
 
 @dataclass
@@ -274,9 +274,9 @@ class Model:
         """A fresh State: every node at rest where it was built, every adhesion and spring intact."""
         return State(self)
 
-    def control(self) -> Control:
-        """A fresh Control: nothing grasped or aspirated, no shafts in the eye."""
-        return Control(self)
+    def control(self, instruments=None) -> Control:
+        """A fresh Control on ``instruments`` (None: a private set, empty): nothing grasped, no suction."""
+        return Control(self, instruments)
 
 
 class State:
@@ -301,29 +301,39 @@ class State:
             wp.copy(getattr(self, name), getattr(other, name))
 
 
-MAX_SHAFTS = 2
-
-
 class Control:
-    """What the instruments drive, on the device (written by the caller once per tick).
+    """What the instruments drive on the membrane, on the device: the shared instruments (shafts, ports, tips) and
+    the membrane's own response to them (which nodes are held, where).
+
+    Args:
+        model: the membrane.
+        instruments: the world's shared instruments (see :class:`biomech.instruments.Instruments`); None for a
+            private set with no instrument in the eye (a solver run on its own, as the tests do).
 
     Attributes:
+        instruments: the shared instruments (shafts, tips, ports, suction levels), eye frame, mm.
         kinematic: (N,) int, 1 for nodes moved by an instrument or pinned (they ignore forces).
         kinematic_qd: (N,) vec3 mm/s, their velocity over the step.
-        shaft_a, shaft_b: (MAX_SHAFTS,) vec3 mm, capsule axis ends (tip, hand end) of each shaft in the eye.
-        shaft_radius: (MAX_SHAFTS,) mm; a radius of 0 is a shaft not in the eye.
-        suction_port: (1,) vec3 mm, the vitrector port; suction_force: (1,) mN, the pull at the port (0: off).
-        suction_radius_mm: float, how far suction reaches, mm.
+        grasped: (N,) int, 1 for nodes the forceps hold. grasp_offset: (N,) vec3 mm, each held node in the jaws'
+            frame (tip at the origin, the axis as when they closed).
+        grasp_slot: (1,) int, the instruments' slot of the forceps that hold. grasp_rot: (1,) quat (x, y, z, w), the
+            jaws' turn since they closed.
+        suction_pull_mn: the pull at a vitrector's port at full suction, mN. suction_radius_mm: how far it reaches.
     """
 
-    def __init__(self, model: Model):
+    def __init__(self, model: Model, instruments=None):
+        from biomech.instruments import Instruments
+
         d = model.device
         n = model.particle_count
+        self.instruments = Instruments(d) if instruments is None else instruments
+        if self.instruments.device != d:
+            raise ModelError(f"instruments on {self.instruments.device}, membrane on {d}: must be one device")
         self.kinematic = wp.array(model.particle_fixed_np, dtype=int, device=d)
         self.kinematic_qd = wp.zeros(n, dtype=wp.vec3, device=d)
-        self.shaft_a = wp.zeros(MAX_SHAFTS, dtype=wp.vec3, device=d)
-        self.shaft_b = wp.zeros(MAX_SHAFTS, dtype=wp.vec3, device=d)
-        self.shaft_radius = wp.zeros(MAX_SHAFTS, dtype=float, device=d)
-        self.suction_port = wp.zeros(1, dtype=wp.vec3, device=d)
-        self.suction_force = wp.zeros(1, dtype=float, device=d)
+        self.grasped = wp.zeros(n, dtype=int, device=d)
+        self.grasp_offset = wp.zeros(n, dtype=wp.vec3, device=d)
+        self.grasp_slot = wp.zeros(1, dtype=int, device=d)
+        self.grasp_rot = wp.array([[0.0, 0.0, 0.0, 1.0]], dtype=wp.quat, device=d)
+        self.suction_pull_mn = 0.0
         self.suction_radius_mm = 0.5
