@@ -16,7 +16,7 @@ from scipy.linalg import expm
 
 from mechanical.errors import MechanicalError
 from mechanical.rig import GimbalSpec
-from mechanical.transforms import gimbal_rotation, make_T
+from mechanical.transforms import T_about, gimbal_rotation
 
 # The surgeon's hands, when they drive the eye to a scripted target, act as a stiff spring-damper on top of the
 # return springs: 50 times the spring stiffness and critically damped, so the eye lags a target by a few ms.
@@ -111,8 +111,7 @@ class GimbalEye:
 
     def T_rig_eye(self, angles_rad: np.ndarray) -> np.ndarray:
         """4x4 transform eye -> rig for gimbal angles (3,) rad, turning about the eye centre."""
-        R = gimbal_rotation(angles_rad)
-        return make_T(R, self.center_mm - R @ self.center_mm)
+        return T_about(gimbal_rotation(angles_rad), self.center_mm)
 
 
 @lru_cache(maxsize=64)

@@ -36,6 +36,13 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def T_about(R: np.ndarray, center_mm: np.ndarray) -> np.ndarray:
+    """4x4 transform that turns points by the rotation ``R`` (3, 3) about ``center_mm`` (3,), mm: ``[R | c - R c]``,
+    so ``p -> R (p - c) + c`` and the centre stays put (``T_rig_eye`` of an eye turned about its gimbal centre)."""
+    c = np.asarray(center_mm, dtype=float)
+    return make_T(R, c - R @ c)
+
+
 def apply_T(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to points (..., 3) in mm."""
     p = np.asarray(p, dtype=float)

@@ -19,7 +19,7 @@ from itertools import combinations, permutations
 
 import numpy as np
 
-from mechanical.rig import Rig
+from mechanical.rig import TROCARS, Rig
 from tracking.poses import eye_rotation
 from tracking.triangulate import Triangulator
 
@@ -167,7 +167,7 @@ def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dic
         out[names[0]], out[names[1]] = a, b
     elif len(on_sphere) == 1:
         return out  # one equator LED alone cannot be named without a history
-    trocars = {t: c + Rot @ (rig.trocars[t] - c) for t in ("light", "tool")}
+    trocars = {t: c + Rot @ (rig.trocars[t] - c) for t in TROCARS}
     best_tips = None
     for light, tool in permutations(inside, 2):
         dl = np.linalg.norm(light.p_mm - trocars["light"])

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mechanical.rig import EQUATOR_LEDS, LED_NAMES, Rig
+from mechanical.rig import EQUATOR_LEDS, LED_NAMES, TROCARS, Rig
 from tracking import correspond
 from tracking.filter import OneEuro
 from tracking.poses import ToolPose, eye_rotation, eye_rotation_batch, quaternion, tool_pose
@@ -57,7 +57,7 @@ class TrackedFrame:
     def to_json(self) -> dict:
         """The replay-output record of DESIGN.md (plus ``residual_px``, ``method``, depths and spot counts)."""
         tools = {}
-        for name in ("light", "tool"):
+        for name in TROCARS:
             pose = self.tools.get(name)
             tools[name] = None if pose is None else {"tip": _l(pose.tip_mm), "axis": _l(pose.axis),
                                                      "depth_mm": pose.depth_mm}
@@ -101,7 +101,7 @@ class Tracker:
         self.names = list(LED_NAMES)
         self._expected: np.ndarray | None = None  # (L, C, 2) px
         self._R: np.ndarray | None = None
-        self._shaft = {t: rig.instruments[rig.mount[t]].length_mm for t in ("light", "tool")}
+        self._shaft = {t: rig.instruments[rig.mount[t]].length_mm for t in TROCARS}
         from mechanical.transforms import T_from_rt, invert_T
 
         self._centers = [invert_T(T_from_rt(c.model.rt_cam_ref()))[:3, 3] for c in rig.cameras]
@@ -113,6 +113,25 @@ class Tracker:
         self._last = {}
         for f in (self._filters or {}).values():
             f.reset()
+
+    def regions_of_interest(self, camera: int) -> np.ndarray | None:
+        """Where camera ``camera`` should look for the LEDs in the next exposure: the projections (K, 2) of the LEDs
+        tracked so far, (u, v) px, one row per LED it expects (for :func:`tracking.spots.detect_spots`'s ``rois``).
+
+        Returns:
+            The (K, 2) centres, K >= 1, or None when the tracker expects nothing in that camera (before the first
+            frame, after :meth:`reset`, or with every LED lost there): the whole frame must be searched.
+
+        Raises:
+            ValueError: ``camera`` is not the index of one of the rig's cameras.
+        """
+        if isinstance(camera, bool) or not isinstance(camera, int | np.integer) or not 0 <= camera < len(self.sizes):
+            raise ValueError(f"camera: expected a camera index 0..{len(self.sizes) - 1}, got {camera!r}")
+        if self._expected is None:
+            return None
+        e = self._expected[:, camera]
+        e = e[np.all(np.isfinite(e), axis=1)]
+        return e if len(e) else None
 
     def _clean(self, spots: list[np.ndarray | None]) -> tuple[list[np.ndarray], int, list[int]]:
         out, rejected, missing = [], 0, []
@@ -255,7 +274,7 @@ class Tracker:
             qf = Rotation.from_matrix(R[fast]).as_quat(scalar_first=True)
             quat[fast] = qf * np.where(qf[:, :1] < 0, -1.0, 1.0)
         tools = {}
-        for trocar in ("light", "tool"):
+        for trocar in TROCARS:
             tip = p[:, self.names.index(f"{trocar}_tip")]
             troc = c + np.einsum("bij,j->bi", R, self.rig.trocars[trocar] - c)
             d = tip - troc
@@ -354,7 +373,7 @@ class Tracker:
                                    self._R)
         tools = {}
         if self._R is not None:
-            for trocar in ("light", "tool"):
+            for trocar in TROCARS:
                 tip = leds[f"{trocar}_tip"]
                 if tip is not None:
                     tools[trocar] = tool_pose(tip, self.rig.trocars[trocar], self._R, c)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import mrcal
 import numpy as np
+import pytest
 
 from mechanical.maneuvers import load_maneuver
+from mechanical.rig import TROCARS
 from mechanical.twin import VirtualRig
 from mechanical.virtual_cameras import SensorSpec, VirtualCameras
 from tracking.tracker import Tracker
@@ -28,7 +31,7 @@ def test_labels_from_scratch_each_frame_with_reflections(rig):
             assert np.linalg.norm(out.leds[name] - p) < 0.01, (k, name)
         R = out.R_rig_eye
         assert np.degrees(np.arccos(np.clip((np.trace(R.T @ state.T_rig_eye[:3, :3]) - 1) / 2, -1, 1))) < 0.1
-        for trocar in ("light", "tool"):
+        for trocar in TROCARS:
             truth = state.instruments[trocar]
             assert np.degrees(np.arccos(out.tools[trocar].axis @ truth.axis)) < 0.2
             assert abs(out.tools[trocar].depth_mm - truth.depth_mm) < 0.02
@@ -84,3 +87,27 @@ def test_missing_camera_message(rig):
         out = tracker.track(k, state.t, spots)
         assert out.missing_cameras == ([0] if k == 2 else [])
         assert all(np.linalg.norm(out.leds[n] - state.leds[n]) < 0.01 for n in state.leds)
+
+
+def test_regions_of_interest_are_where_the_leds_project(rig):
+    """After each frame, a camera's regions of interest are the tracked LEDs' projections: compared with mrcal's
+    projection of the twin's true LED positions, and the next frame's spots lie inside them."""
+    tracker = Tracker(rig)
+    assert all(tracker.regions_of_interest(c) is None for c in range(len(rig.cameras)))
+    for k, state, frames in _frames(rig, 5):
+        if k > 0:
+            for f in frames:  # every spot of this frame lies near one region predicted from the last frame
+                rois = tracker.regions_of_interest(f.camera)
+                for uv in f.spots[:, :2]:
+                    assert np.min(np.linalg.norm(rois - uv, axis=1)) < 3.0, (k, f.camera)
+        tracker.track(k, state.t, [f.spots for f in frames])
+        truth = np.array([state.leds[n] for n in tracker.names])
+        for c, cam in enumerate(rig.cameras):
+            q = mrcal.project(mrcal.transform_point_rt(cam.model.rt_cam_ref(), truth), *cam.model.intrinsics())
+            rois = tracker.regions_of_interest(c)
+            assert rois.shape == (len(truth), 2)
+            assert np.abs(rois - q).max() < 0.2, (k, c)
+    tracker.reset()
+    assert tracker.regions_of_interest(0) is None
+    with pytest.raises(ValueError, match="camera: expected a camera index 0..2, got 3"):
+        tracker.regions_of_interest(3)
