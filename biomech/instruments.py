@@ -100,7 +100,9 @@ class Instruments:
         words = 13 * t + (13 * t) % 2 + 2 * t
         d = self.device
         self._buf = wp.zeros(words, dtype=wp.float32, device=d)
-        self._stage = self._buf if d.is_cpu else wp.zeros(words, dtype=wp.float32, device="cpu", pinned=True)
+        # pageable, not pinned, on purpose: a copy from pageable memory returns once the source has been read, so the
+        # next tick may rewrite it while the GPU still runs this one (from pinned memory the copy is asynchronous)
+        self._stage = self._buf if d.is_cpu else wp.zeros(words, dtype=wp.float32, device="cpu")
         self._host = self._stage.numpy()  # a view, no copy
 
         def view(word: int, dtype, n: int) -> wp.array:
