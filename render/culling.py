@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from render.errors import SceneError
+
 
 class PortalCuller:
     """The patches of a chunked mesh visible through a disc in the plane ``z = portal_z_mm`` of the mesh's frame.
@@ -27,7 +29,7 @@ class PortalCuller:
         margin_mm: added to the radius (the occluder's rim is a polygon, edges are anti-aliased).
 
     Raises:
-        ValueError: a vertex at or above the portal plane, or chunk offsets that do not cover ``faces``.
+        SceneError: a vertex at or above the portal plane, or chunk offsets that do not cover ``faces``.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, chunks: np.ndarray, portal_z_mm: float,
@@ -36,10 +38,10 @@ class PortalCuller:
         f = np.asarray(faces)
         c = np.asarray(chunks, np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or v[:, 2].max() > portal_z_mm + 1e-6:
-            raise ValueError(f"vertices: shape {v.shape}, must be (N, 3) and below the portal plane z = "
+            raise SceneError(f"vertices: shape {v.shape}, must be (N, 3) and below the portal plane z = "
                              f"{portal_z_mm} mm (highest {v[:, 2].max():.3f} mm)")
         if c.ndim != 1 or len(c) < 2 or c[0] != 0 or c[-1] != len(f) or np.any(np.diff(c) < 0):
-            raise ValueError(f"chunks: {len(c)} offsets must rise from 0 to the face count {len(f)}")
+            raise SceneError(f"chunks: {len(c)} offsets must rise from 0 to the face count {len(f)}")
         self.vertices = v
         self.chunks = c
         self.portal_z_mm = float(portal_z_mm)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mechanical.rig import InstrumentSpec
+from render.errors import SceneError
 
 JAW_MAX_ANGLE_RAD = math.radians(18.0)  # each forceps jaw, fully open, from the axis
 STEEL = (0.78, 0.78, 0.80, 1.0)
@@ -28,13 +29,13 @@ def tip_pose(tip_mm: np.ndarray, axis: np.ndarray) -> np.ndarray:
     (or ``+y`` when the axis is vertical), so the jaws open in a plane containing the axis and the vertical.
 
     Raises:
-        ValueError: a non-finite tip or axis, or a zero axis.
+        SceneError: a non-finite tip or axis, or a zero axis.
     """
     tip = np.asarray(tip_mm, dtype=float)
     a = np.asarray(axis, dtype=float)
     n = float(np.linalg.norm(a))
     if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(a))) or n < 1e-9:
-        raise ValueError(f"instrument pose: tip {tip.tolist()} and axis {a.tolist()} must be finite, axis non-zero")
+        raise SceneError(f"instrument pose: tip {tip.tolist()} and axis {a.tolist()} must be finite, axis non-zero")
     z = a / n
     ref = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
     x = np.cross(z, ref)
@@ -150,10 +151,10 @@ def jaw_poses(spec: InstrumentSpec, opening: float) -> list[np.ndarray]:
     """Poses (instrument <- hinge) of the two jaws for ``opening`` 0 (closed) .. 1 (open), each a 4x4.
 
     Raises:
-        ValueError: ``opening`` outside [0, 1] or not finite.
+        SceneError: ``opening`` outside [0, 1] or not finite.
     """
     if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
-        raise ValueError(f"jaw opening {opening}: must be in [0, 1]")
+        raise SceneError(f"jaw opening {opening}: must be in [0, 1]")
     out = []
     for side in (1.0, -1.0):
         a = side * opening * JAW_MAX_ANGLE_RAD

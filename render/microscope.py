@@ -24,6 +24,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from render.errors import SceneError
+
 
 @dataclass(frozen=True)
 class MicroscopeSettings:
@@ -120,11 +122,11 @@ class Microscope:
                  eye_center_mm: np.ndarray | None = None):
         s = settings
         if s.width <= 0 or s.height <= 0:
-            raise ValueError(f"microscope: image size {s.width}x{s.height} must be positive")
+            raise SceneError(f"microscope: image size {s.width}x{s.height} must be positive")
         if s.zoom <= 0 or not 0 < s.fov_deg < 170:
-            raise ValueError(f"microscope: zoom {s.zoom} must be > 0 and fov_deg {s.fov_deg} in (0, 170)")
+            raise SceneError(f"microscope: zoom {s.zoom} must be > 0 and fov_deg {s.fov_deg} in (0, 170)")
         if s.baseline_mm < 0:
-            raise ValueError(f"microscope: baseline_mm {s.baseline_mm} must be >= 0")
+            raise SceneError(f"microscope: baseline_mm {s.baseline_mm} must be >= 0")
         self.settings = s
         self.eye_center_mm = np.zeros(3) if eye_center_mm is None else np.asarray(eye_center_mm, float)
         self.eye_radius_mm = float(eye_radius_mm)
@@ -132,7 +134,7 @@ class Microscope:
         self.focus_mm = float(s.focus_mm if s.focus_mm is not None else s.height_mm + eye_radius_mm)
         self.convergence_mm = float(s.convergence_mm if s.convergence_mm is not None else self.focus_mm)
         if self.focus_mm <= 0 or self.convergence_mm <= 0:
-            raise ValueError(f"microscope: focus {self.focus_mm} mm and convergence {self.convergence_mm} mm must "
+            raise SceneError(f"microscope: focus {self.focus_mm} mm and convergence {self.convergence_mm} mm must "
                              "be positive")
         f = s.zoom * (s.width / 2.0) / math.tan(math.radians(s.fov_deg) / 2.0)
         cx, cy = (s.width - 1) / 2.0, (s.height - 1) / 2.0

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -96,6 +97,15 @@ FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
 def _reference_counts(arrays: list[np.ndarray]) -> list[int]:
     """``sys.getrefcount`` of each array in ``arrays`` (the list's reference and this function's included)."""
     return [sys.getrefcount(a) for a in arrays]
+
+
+def _halve(a: np.ndarray) -> np.ndarray:
+    """The next mipmap level of ``a`` (2h, 2w, C) uint8, filtered as Mesa's ``glGenerateMipmap`` does (llvmpipe,
+    measured texel for texel): each row's pairs averaged rounding up, then the two rows' averages, rounding up."""
+    x = a.astype(np.uint16)
+    top = (x[0::2, 0::2] + x[0::2, 1::2] + 1) >> 1
+    bottom = (x[1::2, 0::2] + x[1::2, 1::2] + 1) >> 1
+    return ((top + bottom + 1) >> 1).astype(np.uint8)
 
 
 def _hint(name: str) -> property:
@@ -154,6 +164,7 @@ class FastRenderer(pyrender.Renderer):
         self._pool: list[np.ndarray] = []  # readback arrays (see _free_buffer)
         self._idle_refs: int | None = None
         self._max_rows: int | None = None
+        self._mips: dict[int, tuple[Any, list[np.ndarray]]] = {}  # id(texture) -> (texture, its levels)
 
     # -- what the scene changes ---------------------------------------------------------------------------------
     def update_mesh(self, mesh, positions: np.ndarray, normals: np.ndarray | None = None,
@@ -233,7 +244,9 @@ class FastRenderer(pyrender.Renderer):
 
     def update_texture(self, texture, image: np.ndarray, region: tuple[int, int, int, int] | None = None) -> None:
         """Write ``image`` into ``texture`` (a pyrender ``Texture`` with a uint8 source) at ``region``, and upload
-        that part alone (``glTexSubImage2D``) when the texture is in the context, its mipmaps regenerated.
+        that part alone (``glTexSubImage2D``) when the texture is in the context, with the texels of its mipmap levels
+        over that part (worked out here from a copy of the levels: regenerating a 2048x2048 texture's whole chain
+        cost 35 ms on llvmpipe).
 
         Args:
             texture: the texture; its ``source`` (H, W, C) uint8, row 0 at the top, is written too.
@@ -256,19 +269,48 @@ class FastRenderer(pyrender.Renderer):
         if img.shape != (h, w, C) or img.dtype != np.uint8:
             raise SceneError(f"update_texture: image of shape {img.shape} dtype {img.dtype}, expected ({h}, {w}, "
                              f"{C}) uint8")
-        src[y:y + h, x:x + w] = img
+        view = src[y:y + h, x:x + w]
+        if not (img.ctypes.data == view.ctypes.data and img.strides == view.strides):
+            view[...] = img
         if texture._texid is None:
             return
         fmt = {1: GL.GL_RED, 2: GL.GL_RG, 3: GL.GL_RGB, 4: GL.GL_RGBA}[C]
-        # GL's row 0 is the source's last (pyrender uploads the source flipped).
-        data = np.ascontiguousarray(src[y:y + h, x:x + w][::-1])
+        levels = self._mip_levels(texture)
         GL.glBindTexture(GL.GL_TEXTURE_2D, texture._texid)
         GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
-        GL.glTexSubImage2D(GL.GL_TEXTURE_2D, 0, x, H - y - h, w, h, fmt, GL.GL_UNSIGNED_BYTE, data)
-        GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 4)
-        GL.glGenerateMipmap(GL.GL_TEXTURE_2D)
-        GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
+        try:
+            x0, y0, x1, y1 = x, y, x + w, y + h
+            for level, a in enumerate(levels or [src]):
+                if level:
+                    # The level's texels over the region, from the finer level's 2x2 blocks.
+                    x0, y0, x1, y1 = x0 // 2, y0 // 2, -(-x1 // 2), -(-y1 // 2)
+                    a[y0:y1, x0:x1] = _halve(levels[level - 1][2 * y0:2 * y1, 2 * x0:2 * x1])
+                # GL's row 0 is the source's last (pyrender uploads the source flipped).
+                data = np.ascontiguousarray(a[y0:y1, x0:x1][::-1])
+                GL.glTexSubImage2D(GL.GL_TEXTURE_2D, level, x0, a.shape[0] - y1, x1 - x0, y1 - y0, fmt,
+                                   GL.GL_UNSIGNED_BYTE, data)
+            if levels is None:
+                GL.glGenerateMipmap(GL.GL_TEXTURE_2D)
+        finally:
+            GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 4)
+            GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
         check(self._gl, "update_texture", self._frame)
+
+    def _mip_levels(self, texture) -> list[np.ndarray] | None:
+        """The texture's mipmap levels as this renderer keeps them on the CPU (level 0 is the source itself), so a
+        region's coarser texels can be worked out and uploaded alone; None for a texture whose side is not a power
+        of two (its whole mipmap chain is regenerated instead: on llvmpipe that took 35 ms for 2048x2048)."""
+        entry = self._mips.get(id(texture))
+        if entry is None or entry[0] is not texture or entry[1][0] is not texture.source:
+            src = texture.source
+            side = src.shape[0]
+            if src.shape[1] != side or side & (side - 1):
+                return None
+            levels = [src]
+            while levels[-1].shape[0] > 1:
+                levels.append(_halve(levels[-1]))
+            entry = self._mips[id(texture)] = (texture, levels)
+        return entry[1]
 
     # -- passes ---------------------------------------------------------------------------------------------
     def render_view(self, scene, flags: int, shadow_pass: bool) -> np.ndarray:

@@ -40,6 +40,7 @@ from render.eye import EyeAnatomy, body_mesh, lens_rim_mesh, retina_mesh, retina
 from render.hints import DrawHints
 from render.instruments import Part, forceps_parts, jaw_poses, light_pipe_parts, tip_pose, vitrector_parts
 from render.microscope import Microscope, StereoCamera
+from render.platform import ensure_offscreen_platform
 from render.retina import RetinaLayer
 from render.tissue import MembraneLayer, MembraneSurface, MeshUpdate, surface_from_rig_tissue
 
@@ -97,6 +98,7 @@ class EyeScene:
     """
 
     def __init__(self, rig: Rig, microscope: Microscope, texture_px: int = 2048):
+        ensure_offscreen_platform()  # pyrender imports OpenGL
         import pyrender
 
         self.rig = rig
@@ -235,11 +237,11 @@ class EyeScene:
         """Turn the eye: ``R_rig_eye`` (3, 3) about the eye centre.
 
         Raises:
-            ValueError: not a finite rotation matrix.
+            SceneError: not a finite rotation matrix.
         """
         R = np.asarray(R_rig_eye, dtype=float)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R @ R.T - np.eye(3)).max() > 1e-5:
-            raise ValueError(f"R_rig_eye: not a finite rotation matrix: {R.tolist()}")
+            raise SceneError(f"R_rig_eye: not a finite rotation matrix: {R.tolist()}")
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = self.rig.eye_center_mm
@@ -257,7 +259,7 @@ class EyeScene:
     def set_tool(self, instrument: str) -> None:
         """Mount ``instrument`` (a name in ``rig.instruments``) in the tool trocar (shown once posed)."""
         if instrument not in self.kind_of:
-            raise ValueError(f"tool {instrument!r}: not an instrument of the rig ({', '.join(self.kind_of)})")
+            raise SceneError(f"tool {instrument!r}: not an instrument of the rig ({', '.join(self.kind_of)})")
         if instrument == self.tool_name:
             return
         self._set_visible(self.tool_name, False)
@@ -284,7 +286,8 @@ class EyeScene:
         T[:3, 3] -= T[:3, :3] @ self.rig.eye_center_mm
         return T
 
-    def set_membrane(self, surface: MembraneSurface | Mapping[str, Any] | None) -> MeshUpdate | None:
+    def set_membrane(self, surface: MembraneSurface | Mapping[str, Any] | None, _gl: object = None
+                     ) -> MeshUpdate | None:
         """Draw ``surface`` (a :class:`render.tissue.MembraneSurface`, eye frame) in the eye's node; None hides it.
 
         The node is added on the first call; later calls return the arrays for the renderer to refill it with
@@ -292,7 +295,8 @@ class EyeScene:
 
         A mapping is the transition path: a ``SimState.tissue`` dict whose ``vertices`` are in the rig frame, taken
         back to the eye frame with the eye's pose now (:func:`render.tissue.surface_from_rig_tissue`; its topology
-        changes when its ``triangles`` do).
+        changes when its ``triangles`` do). ``_gl`` is ignored: the old signature's GL context (callers that still
+        pass one work unchanged).
 
         Raises:
             SceneError: see :func:`render.tissue.check_membrane`.

@@ -11,22 +11,24 @@ from typing import Any
 
 import numpy as np
 
+from render.errors import SceneError, WindowError
+
 
 def side_by_side(views: dict[str, np.ndarray], gap_px: int = 0) -> np.ndarray:
     """The pair as one image (H, 2W + gap, 3) uint8, left view on the left (a cross-eyed viewer wants them
     swapped: pass ``{"left": right, "right": left}``).
 
     Raises:
-        ValueError: a missing view, or views of different shapes or not (H, W, 3) uint8.
+        SceneError: a missing view, or views of different shapes or not (H, W, 3) uint8.
     """
     for k in ("left", "right"):
         if k not in views:
-            raise ValueError(f"views: missing {k!r}")
+            raise SceneError(f"views: missing {k!r}")
         v = views[k]
         if v.ndim != 3 or v.shape[2] != 3 or v.dtype != np.uint8:
-            raise ValueError(f"views[{k!r}]: shape {v.shape} dtype {v.dtype}, expected (H, W, 3) uint8")
+            raise SceneError(f"views[{k!r}]: shape {v.shape} dtype {v.dtype}, expected (H, W, 3) uint8")
     if views["left"].shape != views["right"].shape:
-        raise ValueError(f"views: left {views['left'].shape} and right {views['right'].shape} differ")
+        raise SceneError(f"views: left {views['left'].shape} and right {views['right'].shape} differ")
     h = views["left"].shape[0]
     gap = np.zeros((h, gap_px, 3), np.uint8)
     return np.concatenate([views["left"], gap, views["right"]], axis=1)
@@ -82,7 +84,7 @@ class VideoWriter:
 
         Raises:
             OSError: the file could not be opened for writing.
-            ValueError: a frame of another size than the first.
+            SceneError: a frame of another size than the first.
         """
         import cv2
 
@@ -96,7 +98,7 @@ class VideoWriter:
                 raise OSError(f"{self.path}: could not open a video writer")
             self._size = (w, h)
         elif (w, h) != self._size:
-            raise ValueError(f"{self.path}: frame {w}x{h} differs from the first {self._size[0]}x{self._size[1]}")
+            raise SceneError(f"{self.path}: frame {w}x{h} differs from the first {self._size[0]}x{self._size[1]}")
         self._writer.write(np.ascontiguousarray(img[:, :, ::-1]))
         self.frames += 1
 
@@ -108,10 +110,6 @@ class VideoWriter:
 
 
 WINDOW_MODES = ("side_by_side", "two")  # one window with the pair; one window an eye
-
-
-class WindowError(RuntimeError):
-    """A window that could not be opened (no display, no GL); the message says why."""
 
 
 class WindowSink:
@@ -126,7 +124,7 @@ class WindowSink:
 
     Raises:
         WindowError: the window could not be opened (no display, no GL), with the viewer's reason.
-        ValueError: an unknown mode or a bad size.
+        SceneError: an unknown mode or a bad size.
     """
 
     def __init__(self, width: int, height: int, mode: str = "side_by_side", title: str = "ocusim microscope",
@@ -138,9 +136,9 @@ class WindowSink:
         from render import viewer
 
         if mode not in WINDOW_MODES:
-            raise ValueError(f"window mode {mode!r}: one of {', '.join(WINDOW_MODES)}")
+            raise SceneError(f"window mode {mode!r}: one of {', '.join(WINDOW_MODES)}")
         if width <= 0 or height <= 0:
-            raise ValueError(f"window size {width}x{height}: must be positive")
+            raise SceneError(f"window size {width}x{height}: must be positive")
         self.width, self.height, self.mode = int(width), int(height), mode
         self.closed = False
         self.closed_by_user = False
@@ -209,13 +207,13 @@ class WindowSink:
         ``closed_by_user`` and ``failure``).
 
         Raises:
-            ValueError: views that are not (H, W, 3) uint8 of the window's size.
+            SceneError: views that are not (H, W, 3) uint8 of the window's size.
         """
         for k in ("left", "right"):
             v = views.get(k)
             if v is None or v.shape != (self.height, self.width, 3) or v.dtype != np.uint8:
                 got = "missing" if v is None else f"shape {v.shape} dtype {v.dtype}"
-                raise ValueError(f"views[{k!r}]: {got}, the window shows ({self.height}, {self.width}, 3) uint8")
+                raise SceneError(f"views[{k!r}]: {got}, the window shows ({self.height}, {self.width}, 3) uint8")
         if self.closed or self._proc is None:
             return False
         self._drain()

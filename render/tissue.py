@@ -20,6 +20,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from render.errors import SceneError
+from render.platform import ensure_offscreen_platform
 
 __all__ = ["MembraneArrays", "MembraneLayer", "MembraneSurface", "MeshUpdate", "check_membrane",
            "membrane_disc", "surface_from_rig_tissue", "vertex_normals"]
@@ -160,6 +161,7 @@ class MembraneLayer:
     """
 
     def __init__(self):
+        ensure_offscreen_platform()  # pyrender imports OpenGL
         import pyrender
 
         self.material = pyrender.MetallicRoughnessMaterial(baseColorFactor=(1.0, 1.0, 1.0, MEMBRANE_RGBA[3]),
