@@ -24,8 +24,9 @@ __all__ = ["INSTRUMENT_KINDS", "SLOTS", "Instrument", "Instruments"]
 INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps")
 
 # The order of the trocars in the device arrays. Contact pushes a node out of the shafts one after another in this
-# order, so it is part of the result: the tool's shaft first, as the membrane has always done (bit for bit).
-SLOTS = tuple(sorted(TROCARS, key=lambda name: name != "tool"))
+# order, so it is part of the result: the tool's shaft first (TROCARS lists the light's first), as the membrane has
+# always done (bit for bit).
+SLOTS = tuple(reversed(TROCARS))
 
 
 @dataclass(frozen=True)

@@ -193,10 +193,10 @@ class Membrane:
         if self._holding:
             self._upload(c.grasp_rot, _quat_between(self._axis0, np.asarray(forceps.axis, float)).reshape(1, 4))
 
-    def grasp_nodes(self, indices: np.ndarray, tip_mm: np.ndarray, trocar: str = "tool") -> None:
-        """Hold ``indices`` as if the forceps in ``trocar`` had closed on them with the tip at ``tip_mm`` (mm, eye
-        frame; for tests and scripted scenes); they follow that forceps' tip (its jaws closed) until it opens, leaves
-        or :meth:`release`."""
+    def grasp_nodes(self, indices: np.ndarray, tip_mm: np.ndarray, trocar: str | None = None) -> None:
+        """Hold ``indices`` as if the forceps in ``trocar`` (None: the first slot's, the tool's) had closed on them
+        with the tip at ``tip_mm`` (mm, eye frame; for tests and scripted scenes); they follow that forceps' tip (its
+        jaws closed) until it opens, leaves or :meth:`release`."""
         c = self.control
         g = np.zeros(self.model.particle_count, np.int32)
         g[np.asarray(indices)] = 1
@@ -204,7 +204,7 @@ class Membrane:
         record(K.grasp_offsets, self.model.particle_count,
                [self.state.particle_q, c.grasped, wp.vec3(*np.asarray(tip_mm, float)),
                 wp.quat(0.0, 0.0, 0.0, 1.0)], [c.grasp_offset], self.model.device).launch()
-        self._upload(c.grasp_slot, [self._instruments.slot(trocar)])
+        self._upload(c.grasp_slot, [0 if trocar is None else self._instruments.slot(trocar)])
         self._holding, self._grasped_count, self._axis0 = True, int(g.sum()), np.array([0.0, 0.0, -1.0])
 
     def release(self) -> None:
