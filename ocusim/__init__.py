@@ -1,1 +1,34 @@
-"""ocusim package."""
+"""ocusim: the run of a mode over the stages, its session, its configuration and its state.
+
+The command line is ``ocusim.cli`` (with ``ocusim.commands``); the benchmarks are ``ocusim.bench``. Names are
+imported from their modules on first use (PEP 562), so that ``ocusim --help`` imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "Config": "ocusim.config", "apply": "ocusim.config", "load_config": "ocusim.config",
+    "ConfigError": "ocusim.errors", "RunError": "ocusim.errors", "StageError": "ocusim.errors",
+    "Event": "ocusim.events", "EventLog": "ocusim.events", "EVENT_SCHEMAS": "ocusim.events",
+    "Loop": "ocusim.loop", "Stage": "ocusim.loop", "Tick": "ocusim.loop",
+    "Session": "ocusim.session", "SessionResult": "ocusim.session",
+    "Controls": "ocusim.state", "ControlValues": "ocusim.state", "Exposure": "ocusim.state",
+    "InstrumentPose": "ocusim.state", "InstrumentPoses": "ocusim.state", "SimState": "ocusim.state",
+    "Truth": "ocusim.state",
+    "DemoResult": "ocusim.demo", "run_demo": "ocusim.demo",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ocusim' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

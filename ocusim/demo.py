@@ -1,27 +1,39 @@
-"""``ocusim demo``: a scripted maneuver through everything that exists, recorded as an LED stream."""
+"""A run of the vitrectomy mode with its outputs: the recording, ``poses.jsonl``, the view's video and snapshots.
+
+:func:`run_demo` is what ``ocusim demo`` and ``ocusim record`` run: the mode built over a source (the virtual rig
+running a maneuver, or a recorded stream), a :class:`ocusim.session.Session` that opens, runs and closes it, and a
+:class:`DemoResult` that says what happened. Every output is complete and readable even when the run is stopped
+early (Ctrl-C, SIGTERM, SIGHUP, the window closed): stopping is a request the session honours at a tick's end.
+"""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mechanical.maneuvers import load_maneuver
-from mechanical.rig import Rig, default_rig, load_rig
-from mechanical.twin import VirtualRig
-from mechanical.virtual_cameras import VirtualCameras
-from ocusim.config import Config
-from ocusim.loop import StageTiming
-from ocusim.render_stage import WindowClosed
-from ocusim.vitrectomy import SimState, build_loop
-from tracking.stream import StreamWriter
-from tracking.tracker import Tracker
+import numpy as np
 
+from mechanical.maneuvers import Maneuver, Tremor, load_maneuver
+from mechanical.rig import Rig, default_rig, load_rig
+from ocusim.config import Config, to_toml
+from ocusim.loop import StageTiming
+from ocusim.modes.vitrectomy import TwinSource, build
+from ocusim.recording import open_recording
+from ocusim.session import Session
+
+__all__ = ["DemoResult", "load_rig_for", "maneuver_toml", "run_demo"]
 
 @dataclass
 class DemoResult:
-    """What a demo run did: where it wrote, how far it got, and the stages' timings."""
+    """What a run did: where it wrote, how far it got, and the stages' timings.
+
+    Attributes:
+        stopped_by: what ended it early: ``interrupt`` (Ctrl-C), ``terminated``, ``hangup``, ``window closed`` (by
+            the user), ``window lost: <how>``, or the source's break; None when it ran to its end.
+        source: what the run's input was (``twin (peel)``, a stream's path).
+        events: event kind -> count.
+    """
 
     stream: Path
     maneuver: str
@@ -30,14 +42,21 @@ class DemoResult:
     timings: list[StageTiming]
     visible_counts: dict
     wall_s: float
-    interrupted: bool = False
-    # What ended the run early: "interrupt" (Ctrl-C), "window closed" (by the user) or "window lost: <how>".
     stopped_by: str | None = None
+    source: str = ""
     tracking: dict | None = None
     tissue: dict | None = None
     video: Path | None = None
     snapshots: list[Path] | None = None
     window: dict | None = None  # frames the live window was handed ("shown") and skipped while busy ("dropped")
+    poses: Path | None = None
+    events: dict | None = None
+    notes: list[str] | None = None
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether something stopped the run before its end."""
+        return self.stopped_by is not None
 
 
 def load_rig_for(config: Config) -> Rig:
@@ -45,108 +64,99 @@ def load_rig_for(config: Config) -> Rig:
     return load_rig(config.rig) if config.rig else default_rig()
 
 
+def maneuver_toml(maneuver: Maneuver, name_or_path: str, seed: int) -> str:
+    """The maneuver as a maneuver file: a file's own text, or a built-in's keyframes (with the default tremor)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path.read_text(encoding="utf-8")
+    tremor = Tremor()
+
+    def vec(v) -> str:
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+    lines = [f"# the built-in maneuver {name_or_path!r}, seed {seed}", f'name = "{maneuver.name}"',
+             f'tool = "{maneuver.tool}"', "", "[tremor]", f"tip_rms_mm = {tremor.tip_rms_mm!r}",
+             f"eye_rms_rad = {tremor.eye_rms_rad!r}", f"band_hz = {vec(tremor.band_hz)}"]
+    for k in maneuver.keyframes:
+        lines += ["", "[[keyframes]]", f"t = {k.t!r}", f"eye_deg = {vec(np.degrees(k.eye_rad))}",
+                  f"light_tip = {vec(k.light_tip_mm)}", f"tool_tip = {vec(k.tool_tip_mm)}", f"jaw = {k.jaw!r}"]
+    return "\n".join(lines) + "\n"
+
+
 def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
              progress: Callable[[float, float], None] | None = None, track: bool = True,
-             stream_name: str = "stream.mcap", membrane: bool = True) -> DemoResult:
-    """Run the demo maneuver, record ``out_dir/stream.mcap`` and (``track``) write the tracked poses
-    ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md). With ``track`` and ``membrane`` the tracked
-    instruments also drive the epiretinal membrane.
-
-    The stream is finished (summary and index written) even when the run is interrupted (KeyboardInterrupt, or the
-    live window closed): the result then has ``interrupted`` and ``stopped_by`` set, and everything simulated so far
-    is in the file. With ``config.demo.realtime`` (or a window) simulated time is held to the wall clock.
+             stream_name: str = "stream.mcap", membrane: bool = True, source: Path | None = None,
+             duration_s: float | None = None) -> DemoResult:
+    """Run the vitrectomy mode and record ``out_dir/stream.mcap``; with ``track``, the tracked poses
+    ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md), the membrane (``membrane``) driven by the
+    tracked instruments, and the view (``config.render.enabled``).
 
     Args:
-        config: the configuration (loop rates, maneuver, duration, seed, sensor).
+        config: the configuration (loop rates, maneuver, duration, seed, sensor, controls, tissue, view).
         out_dir: created if missing.
         stamp: stored in the stream's metadata (the command line, seed, version).
         progress: called with (simulated s, total s) about 50 times a simulated second.
-    """
-    import time
+        source: a recorded stream to run from instead of the virtual rig (its rig unless ``rig`` is set).
+        duration_s: simulated seconds; None: ``[demo] duration_s`` from the virtual rig, the whole stream from a
+            recording.
 
-    rig = load_rig_for(config)
-    maneuver = load_maneuver(config.demo.maneuver, rig.eye_radius_mm, seed=config.demo.seed)
-    vrig = VirtualRig(rig, maneuver)
-    vrig.validate(1.0 / config.loop.physics_hz)
-    cameras = VirtualCameras(rig, config.sensor, seed=config.demo.seed)
+    Raises:
+        OcusimError: a wrong rig, maneuver, stream or configuration value (named).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / stream_name
-    image_every = round(config.demo.images_every_s * config.loop.camera_hz) if config.demo.images_every_s > 0 else 0
-    ticks = int(round(config.demo.duration_s * config.loop.physics_hz))
-    every = max(config.loop.physics_hz // 50, 1)
-    start = time.perf_counter()
-    stopped_by = None
-    with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
-        tracker = Tracker(rig) if track else None
-        stage = _membrane_stage(rig, config) if track and membrane else None
-        view = _render_stage(rig, config, out_dir) if track and config.render.enabled else None
-        realtime = config.demo.realtime or (view is not None and view.window is not None)
-        loop, sim = build_loop(vrig, cameras, writer, config.loop.physics_hz, config.loop.camera_hz, image_every,
-                               tracker, membrane=stage, render=view, display_hz=config.render.display_hz)
+    notes = []
+    if source is not None:
+        from ocusim.stages.recorded import RecordedStream
 
-        def on_tick(k: int) -> None:
-            if (k + 1) % every:
-                return
-            simulated = (k + 1) / config.loop.physics_hz
-            if progress is not None:
-                progress(simulated, config.demo.duration_s)
-            if realtime:
-                ahead = simulated - (time.perf_counter() - run_start)
-                if ahead > 0:
-                    time.sleep(ahead)
-
-        run_start = time.perf_counter()
-        try:
-            loop.run(ticks, sim, on_tick)
-        except KeyboardInterrupt:
-            stopped_by = "interrupt"
-        except WindowClosed as e:
-            stopped_by = "window closed" if e.failure is None else f"window lost: {e.failure}"
-        finally:
-            if view is not None:
-                view.close()
-    if track:
-        with open(out_dir / "poses.jsonl", "w") as f:
-            for tracked in sim.tracked_frames:
-                f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
-    result = _result(path, maneuver.name, loop, sim, time.perf_counter() - start, stopped_by)
+        src = RecordedStream(source, config.rig or None)
+        if abs(src.camera_hz - config.loop.camera_hz) > 1e-6 * src.camera_hz:
+            notes.append(f"camera rate {src.camera_hz:g} Hz from the stream")
+        if not src.has_controls:
+            notes.append("the stream carries no /controls: the controls keep their configured values")
+        duration = src.duration_s if duration_s is None else min(duration_s, src.duration_s)
+        maneuver_text, name = None, f"stream {source.name}"
+    else:
+        rig = load_rig_for(config)
+        maneuver = load_maneuver(config.demo.maneuver, rig.eye_radius_mm, seed=config.demo.seed)
+        src = TwinSource(rig, maneuver, config)
+        duration = config.demo.duration_s if duration_s is None else duration_s
+        name = maneuver.name
+        maneuver_text = maneuver_toml(maneuver, config.demo.maneuver, config.demo.seed)
+    writer = open_recording(path, src.rig, stamp, to_toml(config), maneuver_text)
+    try:
+        run = build(config, src, writer, track=track, tissue=track and membrane,
+                    render=track and config.render.enabled, out_dir=out_dir)
+    except BaseException:
+        writer.close()
+        raise
+    view = run.stages.get("render")
+    paced = config.demo.realtime or (view is not None and bool(config.render.window))
+    sim = run.sim
+    result = Session(run.loop, sim, paced=paced, mode="vitrectomy", source=src.name).run(duration, progress)
+    stopped_by = result.stopped_by
+    truth = run.stages.get("truth")
+    membrane_stage = run.stages.get("membrane")
+    out = DemoResult(stream=path, maneuver=name, simulated_s=result.simulated_s, frames=run.stages["recorder"].frames,
+                     timings=result.timings, visible_counts={} if truth is None else
+                     {k: v.tolist() for k, v in truth.visible_counts.items()}, wall_s=result.wall_s,
+                     stopped_by=stopped_by, source=src.name,
+                     tracking=truth.error.summary() if truth is not None and truth.error.frames else None,
+                     tissue=None if membrane_stage is None else membrane_stage.summary(),
+                     poses=out_dir / "poses.jsonl" if "poses" in run.stages else None,
+                     events=_event_counts(sim), notes=notes)
+    if source is not None and getattr(src, "broken", None):
+        out.notes.append(src.broken)
     if view is not None:
-        result.video = view.video.path if view.video is not None else None
-        result.snapshots = list(view.snapshots)
+        out.video = view.video.path if view.video is not None else None
+        out.snapshots = list(view.snapshots)
         if view.window is not None:
-            result.window = {"mode": view.window.mode, "shown": view.window.shown, "dropped": view.window.dropped}
-    return result
+            out.window = {"mode": view.window.mode, "shown": view.window.shown, "dropped": view.window.dropped}
+    return out
 
 
-def _membrane_stage(rig: Rig, config: Config):
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner would land on stdout, which carries --json
-    from ocusim.membrane_stage import MembraneStage
-
-    return MembraneStage(rig, config.membrane, device=config.device)
-
-
-def _render_stage(rig: Rig, config: Config, out_dir: Path):
-    from ocusim.render_stage import RenderStage
-
-    r = config.render
-    return RenderStage(rig, out_dir, width=r.width, height=r.height, shadows=r.shadows, video=r.video,
-                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz, window=r.window or None)
-
-
-def _tissue_summary(sim: SimState) -> dict | None:
-    t = sim.tissue
-    if t is None:
-        return None
-    return {"nodes": int(len(t["vertices"])), "triangles": int(len(t["triangles"])),
-            "detached_share": float((t["detached"] > 0.5).mean()), "grasped_nodes": int(t.get("grasped_nodes", 0)),
-            "torn_springs": int(t.get("torn_springs", 0)), "contact_force_n": float(t["contact_force_n"])}
-
-
-def _result(path: Path, name: str, loop, sim: SimState, wall_s: float, stopped_by: str | None) -> DemoResult:
-    return DemoResult(stream=path, maneuver=name, simulated_s=loop.t, frames=sim.recorded_frames,
-                      timings=loop.timings(), visible_counts={k: v.tolist() for k, v in sim.visible_counts.items()},
-                      wall_s=wall_s, interrupted=stopped_by is not None, stopped_by=stopped_by,
-                      tracking=sim.truth_error.summary() if sim.truth_error.frames else None,
-                      tissue=_tissue_summary(sim))
+def _event_counts(sim) -> dict:
+    counts: dict[str, int] = {}
+    for e in sim.events.events:
+        counts[e.kind] = counts.get(e.kind, 0) + 1
+    return counts

@@ -4,7 +4,7 @@ The loop ticks at a base rate (the physics rate). Stages are registered in order
 the base rate; at every tick the stages that are due run in registration order. A stage of rate r runs at tick k when
 ``floor(k r / base)`` advances, so rates need not divide the base rate and the schedule is exact in integers. Each
 stage keeps its own timing. Nothing here reads a clock to decide what runs: given the same inputs and seed, a run
-is the same.
+is the same. A stop requested through the shared state (``sim.stopping``) ends the run at the end of the tick.
 """
 
 from __future__ import annotations
@@ -15,13 +15,24 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any, Protocol
 
+__all__ = ["Loop", "Stage", "StageTiming", "Tick"]
+
 
 class Stage(Protocol):
-    """One stage of the loop: ``run(tick, sim)`` reads and writes the shared :class:`SimState`."""
+    """One stage of the loop.
+
+    ``open(sim)`` once before the first tick (acquire what the stage needs), ``run(tick, sim)`` each time it is due
+    (read and write the shared :class:`ocusim.state.SimState`), ``close()`` once after the last tick, also when the
+    run failed or was stopped. The session opens stages in order and closes them in reverse.
+    """
 
     name: str
 
+    def open(self, sim: Any) -> None: ...
+
     def run(self, tick: Tick, sim: Any) -> None: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,7 @@ class _Entry:
     stage: Stage
     ratio: Fraction
     timing: StageTiming
+    dt: float
     calls: int = 0
 
 
@@ -67,7 +79,7 @@ class Loop:
     tick_index: int = 0
 
     def __post_init__(self):
-        if not isinstance(self.base_hz, int) or self.base_hz <= 0:
+        if isinstance(self.base_hz, bool) or not isinstance(self.base_hz, int) or self.base_hz <= 0:
             raise ValueError(f"base_hz = {self.base_hz!r}: must be a positive integer")
 
     def add(self, stage: Stage, rate_hz: float) -> None:
@@ -77,15 +89,26 @@ class Loop:
             raise ValueError(f"stage {stage.name!r}: rate {rate_hz} Hz must be in (0, {self.base_hz}] Hz")
         if any(e.stage.name == stage.name for e in self._entries):
             raise ValueError(f"stage {stage.name!r} is registered twice")
-        self._entries.append(_Entry(stage, ratio, StageTiming(stage.name, float(rate_hz))))
+        self._entries.append(_Entry(stage, ratio, StageTiming(stage.name, float(rate_hz)),
+                                    float(1 / (ratio * self.base_hz))))
+
+    @property
+    def stages(self) -> list[Stage]:
+        """The stages in registration (and run) order."""
+        return [e.stage for e in self._entries]
 
     @property
     def t(self) -> float:
         """Simulated time of the next tick, s."""
         return self.tick_index / self.base_hz
 
-    def run(self, ticks: int, sim: Any, on_tick: Callable[[int], None] | None = None) -> None:
-        """Run ``ticks`` base ticks; ``on_tick(k)`` is called after each (for progress)."""
+    def run(self, ticks: int, sim: Any, on_tick: Callable[[int], None] | None = None) -> int:
+        """Run up to ``ticks`` base ticks; ``on_tick(k)`` is called after each (for progress and pacing).
+
+        Returns:
+            The ticks run: fewer than ``ticks`` when a stage (or ``on_tick``) asked to stop (``sim.stopping``).
+        """
+        done = 0
         for _ in range(ticks):
             k = self.tick_index
             t = k / self.base_hz
@@ -94,15 +117,19 @@ class Loop:
                 if not due:
                     continue
                 start = time.perf_counter()
-                e.stage.run(Tick(index=k, t=t, call=e.calls, dt=float(1 / (e.ratio * self.base_hz))), sim)
+                e.stage.run(Tick(index=k, t=t, call=e.calls, dt=e.dt), sim)
                 spent = time.perf_counter() - start
                 e.calls += 1
                 e.timing.calls += 1
                 e.timing.total_s += spent
                 e.timing.max_s = max(e.timing.max_s, spent)
             self.tick_index += 1
+            done += 1
             if on_tick is not None:
                 on_tick(k)
+            if getattr(sim, "stopping", False):
+                break
+        return done
 
     def timings(self) -> list[StageTiming]:
         """Per-stage timings, in registration order."""

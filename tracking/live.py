@@ -13,8 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tracking.errors import TrackingError
 
-class CaptureError(RuntimeError):
+__all__ = ["CameraSources", "CaptureError", "LiveFrame", "SyncStats"]
+
+
+class CaptureError(TrackingError, RuntimeError):
     """A camera source that cannot be opened or read; the message names it."""
 
 
@@ -61,6 +65,14 @@ class CameraSources:
             self.caps.append(cap)
         self.stats = SyncStats()
 
+    @property
+    def rate_hz(self) -> float:
+        """The sources' own frame rate (``CAP_PROP_FPS`` of the first), Hz; 0 where the source does not say."""
+        import cv2
+
+        fps = float(self.caps[0].get(cv2.CAP_PROP_FPS)) if self.caps else 0.0
+        return fps if fps > 0 and fps == fps else 0.0
+
     def frames(self, limit: int | None = None) -> Iterator[LiveFrame]:
         """Synchronised exposure sets, until a source ends or ``limit`` sets were passed on."""
         import cv2
@@ -96,48 +108,3 @@ class CameraSources:
         for cap in self.caps:
             cap.release()
         self.caps = []
-
-
-# Search the whole frame this often (exposures) even when every LED is found near where it was, so that an LED that
-# comes into view far from the others is found.
-FULL_SEARCH_EVERY = 25
-
-
-def record_live(sources: CameraSources, rig, path, stamp: dict[str, str], limit: int | None = None,
-                images_every: int = 0, progress=None) -> int:
-    """Detect the spots of every synchronised exposure set and write them as an LED stream.
-
-    Args:
-        sources: the opened cameras.
-        rig: the rig (its camera models are attached to the stream).
-        path: the ``.mcap`` to write.
-        stamp: the stream's ``ocusim`` metadata.
-        limit: stop after this many exposure sets (None: until a source ends).
-        images_every: also store every this many exposures' raw frames (0: none).
-        progress: called with the number of exposures written.
-
-    Returns:
-        The number of exposures written. On KeyboardInterrupt the file is finished (complete and readable) before
-        the interrupt propagates.
-    """
-    from tracking.spots import detect_spots
-    from tracking.stream import StreamWriter
-
-    C = len(rig.cameras)
-    previous: list[np.ndarray | None] = [None] * C
-    n = 0
-    with StreamWriter(path, rig.to_toml(), rig.camera_model_texts(), stamp) as writer:
-        for frame in sources.frames(limit):
-            t = float(np.mean(frame.times_ms)) / 1000.0
-            for c, img in enumerate(frame.images):
-                prev = previous[c]
-                full = prev is None or len(prev) == 0 or frame.index % FULL_SEARCH_EVERY == 0
-                spots = detect_spots(img) if full else detect_spots(img, rois=prev[:, :2])
-                previous[c] = spots
-                writer.spots(c, frame.index, t, spots)
-                if images_every and frame.index % images_every == 0:
-                    writer.image(c, frame.index, t, img)
-            n += 1
-            if progress is not None:
-                progress(n)
-    return n

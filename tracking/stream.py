@@ -17,6 +17,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from tracking.errors import TrackingError
 from tracking.schemas import COMPRESSED_IMAGE_SCHEMA, SPOTS_SCHEMA, TRUTH_SCHEMA, schema_bytes
 
 PROFILE = "ocusim"
@@ -25,7 +26,7 @@ RIG_ATTACHMENT = "rig.toml"
 CHUNK_SIZE = 32 * 1024
 
 
-class StreamError(RuntimeError):
+class StreamError(TrackingError, RuntimeError):
     """A stream that cannot be read as an LED stream; the message names the file and, for a break, the offset."""
 
 
@@ -45,9 +46,14 @@ class StreamWriter:
         rig_toml: the rig description's text (attached as ``rig.toml``).
         camera_models: ``cameras/<i>.cameramodel`` -> model text, in camera order.
         stamp: key -> text stored as the file's ``ocusim`` metadata (the command that made it, seed, version).
+        attachments: more files to attach, name -> (media type, bytes) (a session's ``config.toml``, its maneuver).
+
+    Besides the LED stream's own channels, a writer takes channels of its own (:meth:`channel`, :meth:`message`): a
+    session's ``/controls`` and ``/events``.
     """
 
-    def __init__(self, path: str | Path, rig_toml: str, camera_models: dict[str, str], stamp: dict[str, str]):
+    def __init__(self, path: str | Path, rig_toml: str, camera_models: dict[str, str], stamp: dict[str, str],
+                 attachments: dict[str, tuple[str, bytes]] | None = None):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -58,6 +64,8 @@ class StreamWriter:
         self._w.add_attachment(0, 0, RIG_ATTACHMENT, "application/toml", rig_toml.encode())
         for name, text in camera_models.items():
             self._w.add_attachment(0, 0, name, "text/plain", text.encode())
+        for name, (media, data) in (attachments or {}).items():
+            self._w.add_attachment(0, 0, name, media, data)
         spots = self._w.register_schema("ocusim.Spots", "jsonschema", schema_bytes(SPOTS_SCHEMA))
         image = self._w.register_schema("foxglove.CompressedImage", "jsonschema", schema_bytes(COMPRESSED_IMAGE_SCHEMA))
         truth = self._w.register_schema("ocusim.TruthLeds", "jsonschema", schema_bytes(TRUTH_SCHEMA))
@@ -68,7 +76,32 @@ class StreamWriter:
                         for i in range(n)]
         self._truth = self._w.register_channel("/truth/leds", "json", truth)
         self._seq: dict[int, int] = {}
+        self._topics: dict[str, int] = {}
         self.closed = False
+
+    def channel(self, topic: str, schema_name: str, schema: dict) -> None:
+        """Register a JSON channel ``topic`` with its JSON schema (titled ``schema_name``)."""
+        sid = self._w.register_schema(schema_name, "jsonschema", schema_bytes(schema))
+        self._topics[topic] = self._w.register_channel(topic, "json", sid)
+
+    def message(self, topic: str, t: float, obj: dict) -> None:
+        """One JSON message on a channel registered with :meth:`channel`; log time ``t`` (s)."""
+        self._add(self._topics[topic], t, _json(obj))
+
+    def exposure(self, frame: int, t: float, spots: list[np.ndarray | None],
+                 images: list[np.ndarray | None] | None = None,
+                 truth: tuple[dict[str, np.ndarray], dict[str, list[int]]] | None = None) -> None:
+        """One exposure of every camera: the spots of each camera that sent any (None: nothing sent), the raw frames
+        present, and the truth ``(leds, visible)`` of a synthetic stream (see :meth:`spots`, :meth:`image`,
+        :meth:`truth`)."""
+        for camera, s in enumerate(spots):
+            if s is not None:
+                self.spots(camera, frame, t, s)
+        for camera, image in enumerate(images or ()):
+            if image is not None:
+                self.image(camera, frame, t, image)
+        if truth is not None:
+            self.truth(frame, t, *truth)
 
     def _add(self, channel: int, t: float, data: bytes) -> None:
         seq = self._seq.get(channel, 0)

@@ -1,7 +1,6 @@
 """``ocusim calibrate``: board images of the rig's cameras in, camera models in the rig frame and a report out.
 
-Wire into ``ocusim/cli.py`` with ``calibrate_cmd.add_parser(sub)`` and ``"calibrate": lambda a, p, v:
-calibrate_cmd.run(a)``. Arguments are parsed before anything heavy is imported.
+Arguments are parsed before anything heavy is imported.
 """
 
 from __future__ import annotations
@@ -101,12 +100,12 @@ def _board(args):
                  marker_mm=args.marker, dictionary=args.dictionary)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run ``ocusim calibrate``; return the exit code (0 ok, 1 error, 130 interrupted)."""
     from rich.console import Console
 
     console = Console(stderr=True)
-    command = shlex.join(["ocusim", *sys.argv[1:]]) if sys.argv and sys.argv[0] else "ocusim calibrate"
+    command = shlex.join(["ocusim", *(sys.argv[1:] if argv is None else argv)])
     try:
         return _run(args, console, command)
     except KeyboardInterrupt:
@@ -123,13 +122,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _known_errors() -> tuple[type[Exception], ...]:
-    from calibration.boards import BoardError
-    from calibration.registration import RegistrationError
-    from calibration.solve import CalibrationError, ConvergenceError
-    from mechanical.rig import RigError
-    from tracking.stream import StreamError
+    from mechanical.errors import OcusimError
 
-    return BoardError, CalibrationError, ConvergenceError, RegistrationError, RigError, StreamError
+    return (OcusimError,)
 
 
 def _progress(console, quiet: bool):
@@ -286,16 +281,3 @@ class _Null:
 
     def __exit__(self, *exc) -> None:
         return None
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (``python -m ocusim.calibrate_cmd``) until ``ocusim/cli.py`` registers the subcommand."""
-    parser = argparse.ArgumentParser(prog="ocusim")
-    sub = parser.add_subparsers(dest="command")
-    add_parser(sub)
-    args = parser.parse_args(["calibrate", *(sys.argv[1:] if argv is None else argv)])
-    return run(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,140 @@
+"""``ocusim demo``: the vitrectomy mode on a scripted maneuver (or a recorded stream), recorded, with the view."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ocusim.commands.common import add_run_options, exit_code_for, print_truth, run_config, sim_progress, stamp
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    """Register ``ocusim demo``."""
+    demo = sub.add_parser("demo", help="run a scripted maneuver (or a recording) through the simulator and record it",
+                          description="Run the vitrectomy mode - tracking, the membrane, the microscope view - on a "
+                                      "scripted maneuver of the virtual rig (default: peel), or on a recorded stream "
+                                      "(--source), and record it (OUT/stream.mcap with /controls and /events, "
+                                      "OUT/poses.jsonl, OUT/stereo.mp4, snapshots). Ctrl-C, SIGTERM or SIGHUP stop "
+                                      "early and keep complete, readable files.")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
+    demo.add_argument("--source", type=Path, metavar="STREAM.mcap",
+                      help="run from a recorded LED stream or session instead of the virtual rig (its rig, rate "
+                           "and controls; its whole length unless --duration)")
+    add_run_options(demo, "simulated seconds (default: the maneuver's 5 s, or the whole --source)")
+    demo.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
+    demo.add_argument("--no-render", action="store_true", help="skip the microscope view (no video, no PNGs)")
+    demo.add_argument("--window", nargs="?", const="side_by_side", choices=["side_by_side", "two"],
+                      help="show the microscope view live: one window, the pair side by side (default), or two "
+                           "windows, one an eye, for a stereo viewer; needs a display; runs in real time; closing "
+                           "the window ends the run")
+    demo.add_argument("--realtime", action="store_true",
+                      help="hold simulated time to the wall clock (default: as fast as the machine goes)")
+    demo.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def run(args: argparse.Namespace, argv: list[str]) -> int:
+    """Run ``ocusim demo``; the exit code (0, 1 a lost window or a broken source, 129/130/143 a signal)."""
+    from rich.console import Console
+
+    from ocusim.demo import run_demo
+
+    console = Console(stderr=True)
+    config = run_config(args)
+    if args.source is not None and args.maneuver is not None:
+        from ocusim.commands.common import EXIT_USAGE, CliError
+
+        raise CliError("--source with --maneuver: a recorded stream is its own maneuver", EXIT_USAGE)
+    st = stamp(argv) | {"seed": str(config.demo.seed)}
+    label = config.demo.maneuver if args.source is None else args.source.name
+    with sim_progress(console, args.quiet) as bar:
+        task = bar.add_task(label, total=config.demo.duration_s)
+
+        def progress(done: float, total: float) -> None:
+            bar.update(task, completed=done, total=total)
+
+        result = run_demo(config, args.out, st, progress, source=args.source, duration_s=args.duration)
+    summary = summarise(result)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print(console, summary)
+    return report_end(console, result)
+
+
+def summarise(result) -> dict:
+    """The run's summary as plain JSON (what ``--json`` prints)."""
+    return {
+        "stream": str(result.stream), "maneuver": result.maneuver, "source": result.source,
+        "simulated_s": round(result.simulated_s, 6), "frames": result.frames, "wall_s": round(result.wall_s, 3),
+        "interrupted": result.interrupted, "stopped_by": result.stopped_by,
+        "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
+                    "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
+        "visible_frames": result.visible_counts,
+        "tracking": result.tracking,
+        "tissue": result.tissue,
+        "events": result.events,
+        "poses": None if result.poses is None else str(result.poses),
+        "video": None if result.video is None else str(result.video),
+        "snapshots": [str(p) for p in result.snapshots or []],
+        "window": result.window,
+        "notes": result.notes or [],
+    }
+
+
+def report_end(console, result) -> int:
+    """Say how a run ended when it did not run to its end; the exit code."""
+    code = exit_code_for(result.stopped_by)
+    if result.stopped_by is None:
+        return code
+    kept = f"after {result.simulated_s:.3f} s simulated; {result.frames} frames kept in {result.stream}"
+    if result.stopped_by == "window closed":
+        console.print(f"window closed {kept}")
+    elif code == 1:
+        console.print(f"[red]{result.stopped_by}[/] {kept}")
+    else:
+        console.print(f"[yellow]stopped ({result.stopped_by})[/] {kept}")
+    return code
+
+
+def _print(console, s: dict) -> None:
+    from rich.table import Table
+
+    console.print(f"[bold]{s['maneuver']}[/]: {s['simulated_s']:.3f} s simulated in {s['wall_s']:.2f} s wall, "
+                  f"{s['frames']} camera frames -> {s['stream']}")
+    for note in s["notes"]:
+        console.print(f"note: {note}")
+    table = Table(title="stages", title_justify="left")
+    for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    for st in s["stages"]:
+        table.add_row(st["stage"], f"{st['rate_hz']:g}", str(st["calls"]), f"{st['mean_ms']:.3f}",
+                      f"{st['max_ms']:.2f}", f"{st['total_s']:.2f}")
+    console.print(table)
+    if s["visible_frames"]:
+        vis = Table(title="frames in which each camera saw each LED", title_justify="left")
+        vis.add_column("LED")
+        n = len(next(iter(s["visible_frames"].values()), []))
+        for i in range(n):
+            vis.add_column(f"cam {i}", justify="right")
+        for name, counts in s["visible_frames"].items():
+            vis.add_row(name, *(str(c) for c in counts))
+        console.print(vis)
+    if s.get("tracking"):
+        print_truth(console, s["tracking"])
+    if s.get("poses"):
+        console.print(f"tracked poses -> {s['poses']}")
+    if s.get("video") or s.get("snapshots"):
+        console.print(f"microscope view -> {s['video'] or '(no video)'}; snapshots: {', '.join(s['snapshots'])}")
+    if s.get("window"):
+        w = s["window"]
+        console.print(f"window ({w['mode']}): {w['shown']} frames shown, {w['dropped']} skipped while it was busy")
+    if s.get("tissue"):
+        t = s["tissue"]
+        console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "
+                      f"{100 * t['detached_share']:.1f} % peeled off, {t['grasped_nodes']} nodes in the forceps, "
+                      f"{t['torn_springs']} springs torn; tip on the retina {1000 * t['contact_force_n']:.2f} mN")
+    if s.get("events"):
+        console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))

@@ -1,0 +1,140 @@
+"""The vitrectomy mode: which stages run at which rates from which source.
+
+Stages in run order (each tick, those that are due):
+
+========================  =============  ==========================================================================
+stage                     rate           what
+========================  =============  ==========================================================================
+source (rig / source)     physics        the twin's physics and the maneuver's controls, or a recording's controls
+cameras                   camera         the exposure: the twin's cameras, a recording's, or live capture sources
+tracking                  camera         spots to LED positions and poses (``tracking.Tracker``)
+truth                     camera         the error against the truth, when the source has one
+instruments               camera         the instruments in the eye frame
+poses                     camera         ``poses.jsonl``, line by line
+membrane                  physics        the epiretinal membrane
+render                    display        the stereo microscope view
+recorder                  camera         the run's MCAP file: exposures, truth, controls, events
+========================  =============  ==========================================================================
+
+A source is one of :class:`TwinSource` (the virtual rig running a maneuver), ``stages.RecordedStream`` (a recording)
+or live cameras (``stages.LiveCameraStage``); nothing downstream knows which.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mechanical.rig import Rig
+from ocusim.config import Config
+from ocusim.loop import Loop
+from ocusim.state import Controls, SimState
+
+__all__ = ["Run", "TwinSource", "build"]
+
+
+class TwinSource:
+    """The virtual rig running a maneuver, seen by its three virtual cameras.
+
+    Args:
+        rig: the rig. maneuver: a ``mechanical.maneuvers.Maneuver``. config: for the sensor, the seed and the
+            raw-frame interval (``[demo] images_every_s``, seconds, converted to exposures at the camera rate).
+
+    Raises:
+        mechanical.MechanicalError: the maneuver leaves the eye or passes the gimbal's stops (named by time).
+    """
+
+    kind = "twin"
+
+    def __init__(self, rig: Rig, maneuver, config: Config):
+        from mechanical.twin import VirtualRig
+        from mechanical.virtual_cameras import VirtualCameras
+
+        self.rig, self.maneuver = rig, maneuver
+        self.vrig = VirtualRig(rig, maneuver)
+        self.vrig.validate(1.0 / config.loop.physics_hz)
+        self.cameras = VirtualCameras(rig, config.sensor, seed=config.demo.seed)
+        every = config.demo.images_every_s
+        self.image_every = round(every * config.loop.camera_hz) if every > 0 else 0
+        self.camera_hz = config.loop.camera_hz
+        self.has_truth = True
+        self.name = f"twin ({maneuver.name})"
+
+    def stages(self) -> list:
+        """The source's stages: physics rate first, then camera rate."""
+        from ocusim.stages.twin import RigStage, TwinCameraStage
+
+        return [RigStage(self.vrig), TwinCameraStage(self.cameras, self.image_every)]
+
+
+@dataclass
+class Run:
+    """A built vitrectomy run: the loop with its stages, the shared state, and the stages by name."""
+
+    loop: Loop
+    sim: SimState
+    stages: dict[str, object] = field(default_factory=dict)
+    source: object = None
+
+
+def build(config: Config, source, writer=None, *, track: bool = True, tissue: bool = True, render: bool = False,
+          out_dir: Path | None = None, poses: bool = True) -> Run:
+    """The vitrectomy mode over ``source``.
+
+    Args:
+        config: rates, controls, tissue, render settings.
+        source: a :class:`TwinSource`, an ``ocusim.stages.RecordedStream`` or a live camera source (any object with
+            ``stages()``, ``camera_hz``, ``rig`` and ``has_truth``).
+        writer: the run's recording (``ocusim.recording.open_recording``), or None for none.
+        track: run tracking (and everything that needs it: the instruments, tissue, view and ``poses.jsonl``).
+        tissue: run the membrane. render: draw the view (video and snapshots in ``out_dir``).
+        poses: write ``out_dir/poses.jsonl``.
+    """
+    from ocusim.stages.instruments import InstrumentStage
+    from ocusim.stages.recorder import PosesStage, RecorderStage
+    from ocusim.stages.tracking import TrackingStage
+    from ocusim.stages.truth_score import TruthScoreStage
+    from tracking.tracker import Tracker
+
+    rig = source.rig
+    physics_hz, camera_hz = config.loop.physics_hz, source.camera_hz
+    loop = Loop(physics_hz)
+    sim = SimState(controls=Controls(config.controls, "config"))
+    run = Run(loop, sim, source=source)
+
+    def add(stage, rate: float) -> None:
+        loop.add(stage, rate)
+        run.stages[stage.name] = stage
+
+    physics_stage, camera_stage = source.stages()
+    if physics_stage is not None:
+        add(physics_stage, physics_hz)
+    add(camera_stage, camera_hz)
+    if track:
+        add(TrackingStage(Tracker(rig)), camera_hz)
+        if source.has_truth:
+            add(TruthScoreStage(len(rig.cameras)), camera_hz)
+        add(InstrumentStage(rig), camera_hz)
+        if poses and out_dir is not None:
+            add(PosesStage(Path(out_dir) / "poses.jsonl"), camera_hz)
+        if tissue:
+            add(_membrane_stage(rig, config), physics_hz)
+        if render:
+            add(_render_stage(rig, config, out_dir), config.render.display_hz)
+    if writer is not None:
+        add(RecorderStage(writer), camera_hz)
+    return run
+
+
+def _membrane_stage(rig: Rig, config: Config):
+    from ocusim.stages.membrane import MembraneStage
+
+    return MembraneStage(rig, config.membrane, config.sources.get("membrane", "config"), device=config.device)
+
+
+def _render_stage(rig: Rig, config: Config, out_dir: Path | None):
+    from ocusim.stages.render import RenderStage
+
+    r = config.render
+    return RenderStage(rig, out_dir, width=r.width, height=r.height, shadows=r.shadows, video=r.video,
+                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz, window=r.window or None)

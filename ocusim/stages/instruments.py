@@ -1,0 +1,72 @@
+"""The instruments in the eye frame, built once an exposure by one stage for every tissue and view.
+
+Tracking gives the eye's rotation about its centre and each tip and axis in the rig frame; this stage brings them
+into the eye frame (the tissues are attached to the eyeball) and names the instrument in each trocar (the rig's
+mount, or the ``tool`` control). An instrument that the latest exposure did not track keeps its last good pose,
+flagged ``held``; one never tracked is absent. A pose that is not finite stops the run with an error naming the
+time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mechanical.rig import TROCARS, Rig
+from mechanical.transforms import T_about
+from ocusim.errors import StageError
+from ocusim.loop import Tick
+from ocusim.state import InstrumentPose, SimState
+
+__all__ = ["InstrumentStage"]
+
+
+class InstrumentStage:
+    """Writes ``sim.instruments`` from ``sim.tracked`` (after tracking, at the camera rate)."""
+
+    name = "instruments"
+
+    def __init__(self, rig: Rig):
+        self.rig = rig
+        self._center = np.asarray(rig.eye_center_mm, float)
+
+    def open(self, sim: SimState) -> None:
+        pass
+
+    def _instrument(self, trocar: str, sim: SimState) -> str:
+        if trocar == "tool" and sim.controls.tool:
+            return sim.controls.tool
+        return self.rig.mount[trocar]
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        tracked = sim.tracked
+        out = sim.instruments
+        where = f"instruments at t = {tick.t:.3f} s"
+        if tracked is not None and tracked.R_rig_eye is not None:
+            T = T_about(np.asarray(tracked.R_rig_eye, float), self._center)
+            if not np.all(np.isfinite(T)):
+                raise StageError(f"{where}: the eye's tracked pose is not finite")
+            out.T_rig_eye, out.eye_tracked = T, True
+        R, t = out.T_rig_eye[:3, :3], out.T_rig_eye[:3, 3]
+        out.t = tick.t
+        for trocar in TROCARS:
+            pose = None if tracked is None else tracked.tools.get(trocar)
+            name = self._instrument(trocar, sim)
+            if pose is None:
+                last = out.poses.get(trocar)
+                if last is not None and (not last.held or last.instrument != name):
+                    out.poses[trocar] = InstrumentPose(trocar, name, self.rig.instruments[name].kind, last.tip_mm,
+                                                       last.axis, last.depth_mm, last.tracked_t, held=True)
+                continue
+            tip, axis_rig = np.asarray(pose.tip_mm, float), np.asarray(pose.axis, float)
+            if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(axis_rig))):
+                raise StageError(f"{where}: the {trocar} instrument's tracked pose is not finite (tip "
+                                 f"{tip.tolist()}, axis {axis_rig.tolist()})")
+            axis = R.T @ axis_rig
+            norm = float(np.linalg.norm(axis))
+            if not norm > 1e-9:
+                raise StageError(f"{where}: the {trocar} instrument's axis {axis_rig.tolist()} has no direction")
+            out.poses[trocar] = InstrumentPose(trocar, name, self.rig.instruments[name].kind, R.T @ (tip - t),
+                                               axis / norm, float(pose.depth_mm), tick.t)
+
+    def close(self) -> None:
+        pass
