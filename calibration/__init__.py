@@ -1,1 +1,45 @@
-"""calibration package."""
+"""calibration: mrcal calibration of the three-camera rig, board detection, rig registration from an LED sweep,
+uncertainty reports, synthetic calibration sets.
+
+The public API, by name (``from calibration import calibrate, load_board``); each name is imported from its module on
+first use (PEP 562), so that ``import calibration`` stays light (no mrcal, no OpenCV until a name needs them).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# name -> the module that defines it
+_EXPORTS = {
+    "CalibrationError": "calibration.errors",
+    "BoardError": "calibration.boards", "Board": "calibration.boards", "load_board": "calibration.boards",
+    "Detection": "calibration.boards", "DetectionSet": "calibration.boards", "detect_corners": "calibration.boards",
+    "detect_views": "calibration.boards", "read_image": "calibration.boards", "images_of": "calibration.boards",
+    "frame_number": "calibration.boards", "write_corners_vnl": "calibration.boards",
+    "read_corners_vnl": "calibration.boards",
+    "ConvergenceError": "calibration.solve", "Rejected": "calibration.solve", "Calibration": "calibration.solve",
+    "calibrate": "calibration.solve", "check_inputs": "calibration.solve", "check_lensmodel": "calibration.solve",
+    "board_residuals_px": "calibration.solve",
+    "RegistrationError": "calibration.registration", "Registration": "calibration.registration",
+    "register": "calibration.registration", "read_sweep": "calibration.registration",
+    "models_in_rig_frame": "calibration.registration", "fit_sphere": "calibration.registration",
+    "CameraReport": "calibration.report", "Report": "calibration.report", "make_report": "calibration.report",
+    "write_report": "calibration.report", "triangulation_uncertainty": "calibration.report",
+    "SyntheticSet": "calibration.synthetic", "make_synthetic_set": "calibration.synthetic",
+    "sweep_maneuver": "calibration.synthetic", "record_sweep": "calibration.synthetic",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> object:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
