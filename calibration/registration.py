@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.errors import CalibrationError
-from mechanical.rig import ON_SPHERE_TOLERANCE_MM, Rig
+from mechanical.rig import EQUATOR_LEDS, ON_SPHERE_TOLERANCE_MM, Rig
 
 # A triangulated point is on the equator sphere within this distance (mm).
 SPHERE_INLIER_MM = 0.15
@@ -191,7 +191,7 @@ def register(models_ref: list, frames: list[list[np.ndarray | None]], rig: Rig, 
     a1, a2 = rest[side].mean(axis=0), rest[~side].mean(axis=0)
     if np.linalg.norm(a1 - a2) < 0.5 * radius:
         raise RegistrationError("the two equator LEDs at rest could not be told apart")
-    la, lb = (rig.leds[n] - rig.eye_center_mm for n in ("eye_a", "eye_b"))
+    la, lb = (rig.leds[n] - rig.eye_center_mm for n in EQUATOR_LEDS)
     centers_ref = np.array([mrcal.invert_rt(m.rt_cam_ref())[3:] for m in models_ref])
     best = None
     for pa, pb in ((a1, a2), (a2, a1)):
