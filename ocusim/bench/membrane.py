@@ -25,10 +25,35 @@ INTEGRATORS = ("euler", "implicit")
 RATIO_TARGET = 30.0  # Newton semi-implicit time per simulated ms over ours, on the CPU (issue 10)
 
 
+class _Sim:
+    """One membrane in a :class:`biomech.World`, stepped with the forceps in the ``tool`` trocar."""
+
+    def __init__(self, model, params, eye_radius_mm: float):
+        from biomech import Membrane, World
+
+        self.world = World(model.device, use_graph=params.use_graph)
+        self.membrane = self.world.add(Membrane(model, params, eye_radius_mm))
+        self.model = model
+
+    @property
+    def state(self):
+        """The membrane's current state (the solver swaps its two each substep)."""
+        return self.membrane.state
+
+    def step(self, dt: float, tool) -> None:
+        self.world.step(dt, {"tool": tool, "light": None})
+
+    def energy(self) -> float:
+        return self.membrane.energy()
+
+    def vertices(self) -> np.ndarray:
+        return self.membrane.view().vertices_mm
+
+
 def _sim(nodes: int, integrator: str, device: str, scale: float = 1.0, free: bool = False, substeps: int = 0,
-         tearing: bool = True):
-    from biomech.simulation import MembraneSim, SimParams
-    from biomech.tissue import MembraneParams, build_membrane, spacing_for_nodes
+         tearing: bool = True) -> _Sim:
+    from biomech import MembraneParams, MembraneSolverParams, build_membrane
+    from biomech.membrane import spacing_for_nodes
 
     base = MembraneParams()
     params = MembraneParams(spacing_mm=spacing_for_nodes(nodes, base.radius_mm), stiffness_scale=scale,
@@ -39,11 +64,11 @@ def _sim(nodes: int, integrator: str, device: str, scale: float = 1.0, free: boo
         # 1,500-node mesh, 0.3 % finer than the default, would otherwise get a sixth
         substeps = max(5, round(5 * base.spacing_mm / params.spacing_mm))
     model, _ = build_membrane(12.0, params, device)
-    return MembraneSim(model, SimParams(integrator=integrator, substeps=substeps, tearing=tearing), eye_radius_mm=12.0)
+    return _Sim(model, MembraneSolverParams(integrator=integrator, substeps=substeps, tearing=tearing), 12.0)
 
 
 def _forceps(tip):
-    from biomech.simulation import Instrument
+    from biomech import Instrument
 
     return Instrument("forceps", np.asarray(tip, float), np.array([0.0, 0.0, -1.0]), radius_mm=0.32,
                       length_mm=20.0, jaw_opening=0.0, jaw_length_mm=1.2)

@@ -89,7 +89,7 @@ class NewtonMembrane:
 
     def disturb(self, sigma_mm: float = 0.005, seed: int = 0) -> None:
         """Back to the built shape at rest, then every node moved by normal noise of ``sigma_mm`` (mm)."""
-        q = self.model.particle_q.numpy()
+        q = self.model.particle_q.numpy().copy()  # on the CPU numpy() is a view of the model's array
         q[: self.n] += np.random.default_rng(seed).normal(0.0, sigma_mm, (self.n, 3)).astype(np.float32)
         for st in (self.state_0, self.state_1):
             st.particle_q.assign(q)

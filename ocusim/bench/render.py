@@ -121,7 +121,7 @@ def stock_pyrender_ms(w: int, h: int, frames: int, membrane: bool = True) -> flo
 
     sc, disc = _peel_scene(w, h)
     if membrane:
-        sc.set_membrane(disc, None)  # the first call only builds the mesh; no renderer is involved
+        sc.set_membrane(disc)  # the first call only adds the node: no renderer is involved
     stock = pyrender.OffscreenRenderer(w, h)
     try:
         def naive():

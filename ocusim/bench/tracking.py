@@ -19,6 +19,9 @@ from ocusim.bench.report import result as _r
 from ocusim.bench.report import with_reference
 
 SEED_TRACKING = "4 LEDs at 17 Hz, 0.1 mm in-plane, 0.3 mm depth, 14 ms a spot (001_...)"
+# Tracking from images (ROI mode) over OpenCV's detection alone, exposures per second: 250 Hz where OpenCV takes
+# 24 ms an exposure of 3 x 1280x1024 (measured on a quiet 2-core AMD EPYC of this project, 24-26 ms).
+RATIO_TARGET_IMAGES = 6.0
 
 
 def _simulate(rig, frames: int, seed: int, images_every: int = 0):
@@ -183,13 +186,9 @@ def _bench_images(rig, quick: bool, device: str, log: Callable[[str], None]) -> 
             t0 = time.perf_counter()
             spots, used = [], []
             for c, f in enumerate(frames):
-                rois = None
-                if mode == "ROI" and tracker._expected is not None:
-                    e = tracker._expected[:, c]
-                    rois = e[np.all(np.isfinite(e), axis=1)]
-                spots.append(detect_spots(f.image, rois=rois) if rois is None or len(rois) else
-                             detect_spots(f.image))
-                used.append(rois if rois is not None and len(rois) else None)
+                rois = tracker.regions_of_interest(c) if mode == "ROI" else None
+                spots.append(detect_spots(f.image, rois=rois))
+                used.append(rois)
             tracked = tracker.track(k, k / 250.0, spots)
             lat.append(time.perf_counter() - t0)
             if mode == "ROI":
@@ -207,15 +206,24 @@ def _bench_images(rig, quick: bool, device: str, log: Callable[[str], None]) -> 
                           np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)), "mm", 0.02, "lower"))
         results.append(_r(f"images 3x1280x1024, {mode}", "rms_depth_mm", np.sqrt(np.mean(e[:, 2] ** 2)), "mm", 0.06,
                           "lower"))
-    results += spots_against_opencv([[f.image for f in frames] for _, frames in sim], roi_sets,
-                                    repeats=3 if quick else 5, log=log)
-    try:
-        from tracking.spots_torch import detect_spots_batch
-    except ImportError as e:  # torch is an optional extra: say so rather than fail the CPU benchmark
-        log(f"skipping batched detection: {e} (install the torch extra)")
-        return results
+    detection = spots_against_opencv([[f.image for f in frames] for _, frames in sim], roi_sets,
+                                     repeats=3 if quick else 5, log=log)
+    # The 250 Hz budget as a ratio: tracking from images (ROI mode: detection, association, triangulation, poses)
+    # against OpenCV's detection alone on the same exposures.
+    ref_ms, ref_name = detection[0]["reference"]["value"], detection[0]["reference"]["name"]
+    for i, r in enumerate(results):
+        if r["case"] == "images 3x1280x1024, ROI" and r["metric"] in ("frames_per_s", "latency_mean_ms"):
+            ref = 1000.0 / ref_ms if r["metric"] == "frames_per_s" else ref_ms
+            results[i] = with_reference(r, f"{ref_name} (detection only)", ref, RATIO_TARGET_IMAGES)
+    results += detection
+    from tracking.spots_torch import detect_spots_batch
+
     images = np.stack([f.image for _, frames in sim for f in frames])
-    detect_spots_batch(images[:3], device=device)
+    try:
+        detect_spots_batch(images[:3], device=device)
+    except ImportError as e:  # torch is in the gpu extra: the CPU benchmark says so and goes on
+        log(f"skipping batched detection: {e}")
+        return results
     t0 = time.perf_counter()
     detect_spots_batch(images, device=device)
     dt = time.perf_counter() - t0
