@@ -5,7 +5,9 @@ full-frame and region-of-interest detection).
 
 Spot detection is judged against OpenCV on the same exposures with the same threshold: ``connectedComponentsWithStats``
 (8-connectivity) on the thresholded frame, then the background-subtracted intensity centroid of each component kept
-(``cv2.moments`` of its pixels), as a user would write it with OpenCV alone.
+(``cv2.moments`` of its pixels), as a user would write it with OpenCV alone. The image budget (250 Hz in ROI mode)
+is judged as the ratio of our whole tracking from images to that reference's detection alone (``RATIO_TARGET_IMAGES``);
+detection alone, full frame and in ROIs, carries its ratio beside it.
 """
 
 from __future__ import annotations
