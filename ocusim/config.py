@@ -113,6 +113,9 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
         if section == "membrane":
             if not isinstance(values, dict):
                 raise ConfigError(f"{source}: [membrane]: expected a table, got {values!r}")
+            from biomech import membrane_settings
+
+            membrane_settings(values, source)  # every key checked where it enters (biomech.ModelError, named)
             updates["membrane"] = config.membrane | values
             sources["membrane"] = source
             continue
