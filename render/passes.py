@@ -226,9 +226,8 @@ class FastRenderer(pyrender.Renderer):
             prim._remove_from_context()
             prim._add_to_context()
             return
-        # One interleaved buffer, in the order pyrender lays it out (positions, normals, colours: what a mesh of
-        # changing shape has).
-        cols = [prim.positions, prim.normals, prim.color_0]
+        # One interleaved buffer, in the order pyrender lays it out.
+        cols = [prim.positions, prim.normals, prim.tangents, prim.texcoord_0, prim.texcoord_1, prim.color_0]
         data = np.concatenate([a for a in cols if a is not None], axis=1, dtype=np.float32)
         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, prim._buffers[0])
         GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, data.nbytes, data)
