@@ -42,7 +42,9 @@ class Range:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
         hi = "inf" if self.hi is None else f"{self.hi:g}"
-        text = f"{'(' if self.lo_open or self.lo is None else '['}{lo}, {hi}{')' if self.hi_open or self.hi is None else ']'}"
+        opening = "(" if self.lo_open or self.lo is None else "["
+        closing = ")" if self.hi_open or self.hi is None else "]"
+        text = f"{opening}{lo}, {hi}{closing}"
         return f"{text} {self.unit}".rstrip() + (" each" if self.items else "")
 
     def why_not(self, value: Any) -> str | None:

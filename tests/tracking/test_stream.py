@@ -33,7 +33,8 @@ def test_official_reader_and_schemas(demo_stream):
         summary = reader.get_summary()
         assert reader.get_header().profile == "ocusim"
         topics = {c.topic for c in summary.channels.values()}
-        assert topics == {"/truth/leds"} | {f"/cameras/{i}/{k}" for i in range(3) for k in ("spots", "image")}
+        assert topics == {"/truth/leds", "/controls", "/events"} | {f"/cameras/{i}/{k}" for i in range(3)
+                                                                     for k in ("spots", "image")}
         counts: dict[str, int] = {}
         frames: dict[str, list[int]] = {}
         for schema, channel, message in reader.iter_messages():
@@ -49,7 +50,8 @@ def test_official_reader_and_schemas(demo_stream):
                 assert message.log_time == round(t * 1e9)
             else:
                 assert message.log_time == round(msg["t"] * 1e9)  # the log time equals t
-                frames.setdefault(channel.topic, []).append(msg["frame"])
+                if "frame" in msg:
+                    frames.setdefault(channel.topic, []).append(msg["frame"])
     assert counts["/cameras/0/spots"] == 150 and counts["/truth/leds"] == 150
     assert counts["/cameras/2/image"] == 3
     for topic, f in frames.items():
@@ -61,7 +63,8 @@ def test_attachments_make_the_stream_self_contained(demo_stream, rig):
         reader = make_reader(f)
         attachments = {a.name: a.data for a in reader.iter_attachments()}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert set(attachments) == {"rig.toml", "cameras/0.cameramodel", "cameras/1.cameramodel", "cameras/2.cameramodel"}
+    assert set(attachments) == {"rig.toml", "cameras/0.cameramodel", "cameras/1.cameramodel", "cameras/2.cameramodel",
+                                "config.toml", "maneuver.toml"}
     doc = tomllib.loads(attachments["rig.toml"].decode())
     assert doc["eye"]["radius_mm"] == rig.eye_radius_mm
     assert [c["model"] for c in doc["cameras"]] == [f"cameras/{i}.cameramodel" for i in range(3)]
