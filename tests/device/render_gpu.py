@@ -2,7 +2,7 @@
 import json
 import sys
 
-from ocusim.bench_render import bench
+from ocusim.bench.render import bench
 
 results = bench(False, "cuda", lambda m: print(m, file=sys.stderr))
 print(json.dumps({"benchmark": "render", "device": "cuda", "results": results}))

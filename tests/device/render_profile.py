@@ -17,7 +17,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np  # noqa: E402
 from OpenGL import GL  # noqa: E402
 
-from ocusim.bench_render import _peel_scene  # noqa: E402
+from ocusim.bench.render import _peel_scene  # noqa: E402
 from render.stereo import RenderSettings, StereoRenderer  # noqa: E402
 
 W, H = (int(x) for x in (sys.argv[1:3] if len(sys.argv) > 2 else (1280, 1024)))
