@@ -2,7 +2,7 @@
 the stiffness range each stays stable in, and the two stability checks of issue 4 (100x stiffness with a free rim,
 an instrument that jumps 5 mm in one tick).
 
-Each timing steps the default membrane (``biomech.tissue``) in 1 ms steps with a grasped patch pulled along the
+Each timing steps the default membrane (``biomech.membrane.tissue``) in 1 ms steps with a grasped patch pulled along the
 retina, after warm-up (kernels compiled, graphs captured), and reports the median over repeats.
 
 The 1,500-node cases are judged against Newton's semi-implicit solver on the same mesh at its largest stable step
