@@ -227,8 +227,10 @@ def stream_info(path: str | Path) -> dict:
         last[topic] = t
     cameras = sorted({int(topic.split("/")[2]) for topic in result.channels.values() if topic.startswith("/cameras/")})
     spot_frames = [counts.get(f"/cameras/{i}/spots", 0) for i in cameras]
-    t0 = min(first.values(), default=None)
-    t1 = max(last.values(), default=None)
+    # the exposures' span (a session's /controls and /events may reach past its last exposure)
+    spans = [t for t in first if t.startswith("/cameras/")] or list(first)
+    t0 = min((first[t] for t in spans), default=None)
+    t1 = max((last[t] for t in spans), default=None)
     return {
         "file": str(path),
         "bytes": path.stat().st_size,

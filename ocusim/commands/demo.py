@@ -94,6 +94,8 @@ def report_end(console, result) -> int:
         console.print(f"window closed {kept}")
     elif code == 1:
         console.print(f"[red]{result.stopped_by}[/] {kept}")
+    elif result.stopped_by == "interrupt":
+        console.print(f"[yellow]interrupted[/] {kept}")
     else:
         console.print(f"[yellow]stopped ({result.stopped_by})[/] {kept}")
     return code

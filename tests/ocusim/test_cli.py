@@ -46,8 +46,10 @@ def test_demo_stream_info_and_summary(tmp_path):
              "--config", str(cfg)])
     summary = json.loads(p.stdout)  # nothing but the JSON on stdout (no library banners)
     assert summary["frames"] == 100
-    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "membrane", "render", "recorder"]
+    assert [s["stage"] for s in summary["stages"]] == ["rig", "cameras", "tracking", "truth", "instruments", "poses",
+                                                      "membrane", "render", "recorder"]
     assert {s["stage"]: s["calls"] for s in summary["stages"]} == {"rig": 400, "cameras": 100, "tracking": 100,
+                                                                   "truth": 100, "instruments": 100, "poses": 100,
                                                                    "membrane": 400, "render": 12, "recorder": 100}
     # The microscope view: a side-by-side stereo video and PNG snapshots of each eye.
     import cv2

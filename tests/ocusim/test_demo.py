@@ -10,7 +10,8 @@ def test_demo_peels_the_membrane(tmp_path):
     config = apply(load_config(None), {"demo": {"duration_s": 3.4, "images_every_s": 0.0},
                                        "render": {"enabled": False}})
     result = run_demo(config, tmp_path, {"command": "test"})
-    assert [t.name for t in result.timings] == ["rig", "cameras", "tracking", "membrane", "recorder"]
+    assert [t.name for t in result.timings] == ["rig", "cameras", "tracking", "truth", "instruments", "poses",
+                                                "membrane", "recorder"]
     assert result.tracking["all_tracked_share"] == 1.0
     tissue = result.tissue
     assert tissue is not None and tissue["nodes"] > 1000

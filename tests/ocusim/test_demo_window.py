@@ -92,7 +92,7 @@ def test_window_mode_and_render_off_are_checked(tmp_path, capsys):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[render]\nwindow = \"three\"\n")
     assert main(["demo", "--config", str(cfg), "--out", str(tmp_path)]) == 1
-    assert f"{cfg}: [render] window = 'three': one of '', 'side_by_side', 'two'" in capsys.readouterr().err
+    assert f"{cfg}: [render] window = 'three': must be one of '', 'side_by_side', 'two'" in capsys.readouterr().err
     cfg.write_text("[render]\nenabled = false\n")
     assert main(["demo", "--window", "two", "--config", str(cfg), "--out", str(tmp_path)]) == 2
     assert "a window (two) shows the render, which is off" in capsys.readouterr().err
