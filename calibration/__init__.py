@@ -7,7 +7,7 @@ first use (PEP 562), so that ``import calibration`` stays light (no mrcal, no Op
 
 from __future__ import annotations
 
-import importlib
+from mechanical.lazy import lazy_exports
 
 # name -> the module that defines it
 _EXPORTS = {
@@ -31,15 +31,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> object:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

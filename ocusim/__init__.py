@@ -6,7 +6,7 @@ imported from their modules on first use (PEP 562), so that ``ocusim --help`` im
 
 from __future__ import annotations
 
-import importlib
+from mechanical.lazy import lazy_exports
 
 _EXPORTS = {
     "Config": "ocusim.config", "apply": "ocusim.config", "load_config": "ocusim.config",
@@ -22,13 +22,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'ocusim' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
