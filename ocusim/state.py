@@ -70,7 +70,8 @@ class ControlValues:
         return self.vacuum_mmhg / VACUUM_MAX_MMHG
 
 
-CONTROL_NAMES = tuple(f.name for f in dataclasses.fields(ControlValues))
+_CONTROL_RANGES = {f.name: f.metadata.get("range") for f in dataclasses.fields(ControlValues)}
+CONTROL_NAMES = tuple(_CONTROL_RANGES)
 
 
 @dataclass(frozen=True)
@@ -105,8 +106,7 @@ class Controls:
             if name not in self.sources:
                 raise ConfigError(f"{source}: control {name!r} is unknown (known: {', '.join(CONTROL_NAMES)})")
             current = getattr(self.values, name)
-            f = next(f for f in dataclasses.fields(ControlValues) if f.name == name)
-            value = check_value(f"{source}: control", name, value, current, f.metadata.get("range"), ConfigError)
+            value = check_value(f"{source}: control", name, value, current, _CONTROL_RANGES[name], ConfigError)
             if value != current:
                 changed[name] = value
                 self.sources[name] = source
