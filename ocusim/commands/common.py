@@ -9,8 +9,8 @@ from pathlib import Path
 
 from mechanical.errors import OcusimError
 
-__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "exit_code_for",
-           "run_config", "sim_progress", "stamp"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_output",
+           "exit_code_for", "run_config", "sim_progress", "stamp"]
 
 VERSION = "0.1.0"
 EXIT_USAGE = 2
@@ -30,6 +30,47 @@ class CliError(OcusimError):
 def stamp(argv: list[str]) -> dict[str, str]:
     """The ``ocusim`` metadata of a file: the command line that made it and the version."""
     return {"command": shlex.join(["ocusim", *argv]), "version": VERSION}
+
+
+def check_output(path: Path, force: bool, option: str = "--out", folder: bool = False) -> Path:
+    """Check an output before any work: ``path`` (a file, or with ``folder`` a folder of outputs) must not exist
+    (or be an empty folder) unless ``force``, and its place must be writable. A folder is created here.
+
+    Raises:
+        CliError: the output exists (pass --force), is the wrong kind (a file where a folder goes, or the reverse),
+            or cannot be written, in one line naming ``option`` and the path.
+    """
+    import os
+
+    path = Path(path)
+    if folder:
+        if path.exists() and not path.is_dir():
+            raise CliError(f"{option} {path}: exists and is not a folder")
+        if path.is_dir() and any(path.iterdir()) and not force:
+            raise CliError(f"{option} {path}: the folder exists and is not empty; pass --force to write into it")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CliError(f"{option} {path}: cannot create the folder ({e.strerror or e})") from e
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise CliError(f"{option} {path}: the folder is not writable")
+        return path
+    if path.is_dir():
+        raise CliError(f"{option} {path}: is a folder; name a file")
+    if path.exists() and not force:
+        raise CliError(f"{option} {path}: exists; pass --force to overwrite it")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"{option} {path}: {parent} is not writable")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CliError(f"{option} {path}: cannot create {path.parent} ({e.strerror or e})") from e
+    return path
 
 
 def exit_code_for(stopped_by: str | None) -> int:
