@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import json
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,8 @@ PROFILE = "ocusim"
 RIG_ATTACHMENT = "rig.toml"
 # Small chunks: an interrupted recording loses at most one chunk, and a reader can stop at a break cleanly.
 CHUNK_SIZE = 32 * 1024
+# The chunk in progress is written out at least this often (wall clock), so a killed recorder loses at most this much.
+FLUSH_S = 1.0
 
 
 class StreamError(TrackingError, RuntimeError):
@@ -77,6 +80,7 @@ class StreamWriter:
         self._truth = self._w.register_channel("/truth/leds", "json", truth)
         self._seq: dict[int, int] = {}
         self._topics: dict[str, int] = {}
+        self._flushed = time.monotonic()
         self.closed = False
 
     def channel(self, topic: str, schema_name: str, schema: dict) -> None:
@@ -107,6 +111,14 @@ class StreamWriter:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
         self._w.add_message(channel, _ns(t), data, _ns(t), seq)
+        now = time.monotonic()
+        if now - self._flushed >= FLUSH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write out the chunk in progress and flush the file (also done at least every :data:`FLUSH_S` s)."""
+        self._w.flush()
+        self._flushed = time.monotonic()
 
     def spots(self, camera: int, frame: int, t: float, spots: np.ndarray) -> None:
         """One exposure's spots (N, 4): u, v px, flux counts, area px."""
