@@ -8,7 +8,7 @@ Acquisition (the first frame, or an LED lost everywhere) matches spots across ca
 triangulation reprojects within a pixel in both cameras is epipolar-consistent; a third camera joins if one of its
 spots lies on the projection. The 3-D candidates are then labelled by the rig's geometry: equator LEDs lie on the
 eye sphere (which of the two is ``eye_a`` is the assignment that needs the smaller eye rotation from rest), tips lie
-inside the eye; which tip is the light pipe's is the assignment with the smaller total insertion depth (each
+inside the eye or, touching the retina, on the sphere away from the equator; which tip is the light pipe's is the assignment with the smaller total insertion depth (each
 instrument reaches in from its own side) whose depths fit the shafts.
 """
 
@@ -165,11 +165,19 @@ def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dic
     if best is not None:
         _, a, b, Rot = best
         out[names[0]], out[names[1]] = a, b
-    elif len(on_sphere) == 1:
-        return out  # one equator LED alone cannot be named without a history
+        # A tip on the retina lies on the sphere too: every candidate but the equator pair may be a tip.
+        tips = [k for k in candidates if k is not a and k is not b and np.linalg.norm(k.p_mm - c) < R +
+                SPHERE_TOLERANCE_MM]
+    else:
+        # Without the pair, a candidate on the sphere is a tip only where no equator LED can be: farther from the
+        # equator's plane than the LEDs' tilt and the gimbal's stops allow.
+        reach = _equator_reach(rig)
+        tips = inside + [k for k in on_sphere if abs(_elevation(rig, k.p_mm)) > reach]
+        if len(on_sphere) == 1 and not tips:
+            return out  # one equator LED alone cannot be named without a history
     trocars = {t: c + Rot @ (rig.trocars[t] - c) for t in TROCARS}
     best_tips = None
-    for light, tool in permutations(inside, 2):
+    for light, tool in permutations(tips, 2):
         dl = np.linalg.norm(light.p_mm - trocars["light"])
         dt = np.linalg.norm(tool.p_mm - trocars["tool"])
         if dl > tools["light"] or dt > tools["tool"]:
@@ -178,12 +186,28 @@ def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dic
             best_tips = (dl + dt, light, tool)
     if best_tips is not None:
         out["light_tip"], out["tool_tip"] = best_tips[1], best_tips[2]
-    elif len(inside) == 1:
-        k = inside[0]
+    elif len(tips) == 1:
+        k = tips[0]
         d = {t: np.linalg.norm(k.p_mm - trocars[t]) for t in trocars}
         t = min(d, key=d.get)
         out[f"{t}_tip"] = k
     return out
+
+
+def _elevation(rig: Rig, p: np.ndarray) -> float:
+    """The angle (rad) of ``p`` above the plane through the eye's centre and the equator LEDs at rest."""
+    c = rig.eye_center_mm
+    a, b = (rig.leds[n] - c for n in list(rig.leds)[:2])
+    n = np.cross(a, b)
+    n /= np.linalg.norm(n)
+    d = p - c
+    return float(np.arcsin(np.clip(d @ n / np.linalg.norm(d), -1.0, 1.0)))
+
+
+def _equator_reach(rig: Rig) -> float:
+    """The largest elevation (rad) an equator LED can reach: its tilt at rest plus the gimbal's stops, plus 5°."""
+    tilt = max(abs(_elevation(rig, rig.leds[n])) for n in list(rig.leds)[:2])
+    return tilt + float(np.max(rig.gimbal.limits_rad)) + np.radians(5.0)
 
 
 def _angle(u: np.ndarray, v: np.ndarray) -> float:

@@ -13,11 +13,11 @@ from mechanical.virtual_cameras import SensorSpec, VirtualCameras
 from tracking.tracker import Tracker
 
 
-def _frames(rig, n, seed=4, sensor=None):
-    vrig = VirtualRig(rig, load_maneuver("navigate", rig.eye_radius_mm, seed=seed))
+def _frames(rig, n, seed=4, sensor=None, maneuver="navigate", every=20):
+    vrig = VirtualRig(rig, load_maneuver(maneuver, rig.eye_radius_mm, seed=seed))
     cams = VirtualCameras(rig, sensor, seed=seed)
     for k in range(n):
-        for _ in range(20):
+        for _ in range(every):
             vrig.step(1e-3)
         yield k, vrig.state, cams.observe(vrig.state, k, vrig.state.t)
 
@@ -35,6 +35,23 @@ def test_labels_from_scratch_each_frame_with_reflections(rig):
             truth = state.instruments[trocar]
             assert np.degrees(np.arccos(out.tools[trocar].axis @ truth.axis)) < 0.2
             assert abs(out.tools[trocar].depth_mm - truth.depth_mm) < 0.02
+
+
+def test_labels_from_scratch_with_a_tip_on_the_retina(rig):
+    """Peeling, the forceps' tip touches the retina: on the eye sphere like an equator LED. A fresh tracker still
+    names it a tip (it lies far from the equator), in every frame where it touches."""
+    c, R = rig.eye_center_mm, rig.eye_radius_mm
+    touching = 0
+    for k, state, frames in _frames(rig, 200, maneuver="peel", every=50):
+        tip = state.leds["tool_tip"]
+        if np.linalg.norm(tip - c) < R - 0.4:
+            continue
+        touching += 1
+        out = Tracker(rig).track(k, state.t, [f.spots for f in frames])
+        for name, p in state.leds.items():
+            assert out.leds[name] is not None, (k, name)
+            assert np.linalg.norm(out.leds[name] - p) < 0.01, (k, name)
+    assert touching >= 20, touching
 
 
 def test_bad_centroids_are_rejected_and_counted(rig):
