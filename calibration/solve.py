@@ -147,6 +147,43 @@ def check_lensmodel(lensmodel: str) -> str:
     return lensmodel
 
 
+def spline_fov_needed_deg(lensmodel: str, intrinsics_core: np.ndarray, imagersize) -> float:
+    """The ``fov_x_deg`` (degrees) a splined model needs for its spline to span the whole image of a camera whose
+    stereographic fit has ``intrinsics_core`` (fx, fy, cx, cy px) and ``imagersize`` (W, H) px.
+
+    mrcal defines the spline over stereographic coordinates u = (q - c) / f with |u_x| <= 2 tan(fov_x_deg / 4), and
+    |u_y| over the share (Ny - 1) / (Nx - 1) of that; beyond it "the projection function will use the nearest spline
+    patch ... very aphysical projection behavior" (mrcal's lens-model docs), where mrcal cannot unproject.
+    """
+    import mrcal
+
+    cfg = mrcal.lensmodel_metadata_and_config(lensmodel)
+    fx, fy, cx, cy = (float(x) for x in intrinsics_core[:4])
+    W, H = (float(x) for x in imagersize)
+    ux = max(abs(0 - cx), abs(W - 1 - cx)) / fx
+    uy = max(abs(0 - cy), abs(H - 1 - cy)) / fy * (cfg["Nx"] - 1) / (cfg["Ny"] - 1)
+    return float(np.degrees(4 * np.arctan(max(ux, uy) / 2)))
+
+
+def check_spline_covers_images(lensmodel: str, intrinsics: np.ndarray, imagersizes: np.ndarray) -> None:
+    """Refuse a splined model whose ``fov_x_deg`` leaves part of a camera's image outside the spline.
+
+    Raises:
+        CalibrationError: naming the camera, the span of its image and the ``fov_x_deg`` to use.
+    """
+    import mrcal
+
+    fov = float(mrcal.lensmodel_metadata_and_config(lensmodel)["fov_x_deg"])
+    for c, (core, size) in enumerate(zip(intrinsics, imagersizes, strict=True)):
+        need = spline_fov_needed_deg(lensmodel, core, size)
+        if need > fov:
+            use = int(np.ceil(need * 1.05 / 5) * 5)
+            raise CalibrationError(
+                f"lens model {lensmodel}: fov_x_deg={fov:g} does not cover camera {c}'s image, which spans about "
+                f"{need:.0f} degrees (its stereographic fit: focal {core[0]:.0f} px); beyond fov_x_deg mrcal "
+                f"extrapolates the spline and cannot unproject: use fov_x_deg={use} or more")
+
+
 def check_inputs(detections: DetectionSet, lensmodel: str, min_views: int = MIN_VIEWS_PER_CAMERA) -> str:
     """Refuse input a solve cannot use, before any solve; return the canonical lens model name.
 
@@ -279,6 +316,8 @@ def calibrate(detections: DetectionSet, lensmodel: str = DEFAULT_LENSMODEL, foca
     stages.append(("intrinsics core (stereographic)", _rms(mrcal.optimize(**inputs))))
 
     splined = lensmodel.startswith("LENSMODEL_SPLINED")
+    if splined:
+        check_spline_covers_images(lensmodel, inputs["intrinsics"], imagersizes)
     inputs.update(intrinsics=_expand(inputs["intrinsics"], lensmodel), lensmodel=lensmodel,
                   do_optimize_intrinsics_core=not splined, do_optimize_intrinsics_distortions=True,
                   do_apply_outlier_rejection=True, do_apply_regularization=True)

@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from ocusim.commands.common import CliError, check_output
+
 DESCRIPTION = """\
 Calibrate the rig's cameras jointly with mrcal from synchronised images of a chessboard or ChArUco board, and put
 the result in the rig frame.
@@ -19,12 +21,19 @@ Input: one SOURCE per camera, in camera order: a folder of images or a quoted gl
 capture share the digits of their file names (cam0/frame012.png and cam1/frame012.png). Views where the board is not
 found, or only partly seen, are listed and skipped.
 
-Output, in --out: cameras/<i>.cameramodel (mrcal models; extrinsics rt_cam_ref are rt_cam_rig in mm when
---register is given, else relative to camera 0), rig.toml (with --register and a rig), corners.vnl (the corners, for
-`mrcal-calibrate-cameras --corners-cache corners.vnl --corners-cache-has-weights`), report.txt and report.json
-(per-camera RMS and worst residuals, rejected views and why, intrinsics and positions with their standard deviations,
-mrcal's projection uncertainty across the image and over the tracking volume, the triangulation uncertainty in mm at
-the eye centre), and PNG plots (residuals-<i>.png, uncertainty-<i>.png).
+Output, in --out (a new or empty folder; --force to write into one that is not): cameras/<i>.cameramodel (mrcal
+models; extrinsics rt_cam_ref are rt_cam_rig in mm when --register is given, else relative to camera 0), rig.toml
+(with --register and a rig), corners.vnl (the corners, for `mrcal-calibrate-cameras --corners-cache corners.vnl
+--corners-cache-has-weights`), report.txt and report.json (per-camera RMS and worst residuals, rejected views and
+why, intrinsics and positions with their standard deviations, mrcal's projection uncertainty across the image with
+the share of it where there is none and why), and PNG plots (residuals-<i>.png; uncertainty-<i>.png, hatched where
+no board was seen or mrcal gives no uncertainty). With a rig (--rig, --register or --demo) also the rig's figures:
+the projection uncertainty over the tracking volume and the triangulation uncertainty in mm at the eye centre
+(placed by the registration, else by the rig file's pose of camera 0); without one the report says they were not
+computed.
+
+A splined lens model's fov_x_deg must cover the whole image (30 suits the rig's cameras, about 80 a 640x480
+webcam); a narrower one is refused, naming the value to use.
 
 Rig registration (--register SWEEP.mcap): an LED stream recorded while the eye is swept through its rotations,
 starting at rest; the gimbal centre is fitted to the equator LEDs (sphere fit) and the axes to the rest pose.
@@ -59,7 +68,8 @@ def add_parser(subparsers) -> None:
     solve = p.add_argument_group("solve")
     solve.add_argument("--lensmodel", default="LENSMODEL_OPENCV8",
                        help="mrcal lens model (default LENSMODEL_OPENCV8; or "
-                            "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=30)")
+                            "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=30, fov_x_deg covering "
+                            "the image)")
     solve.add_argument("--focal", type=float, metavar="PX", help="focal length seed, px (default: estimated)")
     solve.add_argument("--corners-cache", type=Path, metavar="CORNERS.vnl",
                        help="read the corners from this mrcal corners.vnl instead of detecting them")
@@ -76,13 +86,11 @@ def add_parser(subparsers) -> None:
     demo.add_argument("--demo", action="store_true", help="calibrate a synthetic set rendered from the virtual rig")
     demo.add_argument("--views", type=int, default=40, help="--demo: board views (default 40)")
     demo.add_argument("--seed", type=int, default=0, help="--demo: seed of the poses and noise (default 0)")
-    p.add_argument("--out", type=Path, default=Path("out/calibration"), help="output folder (default out/calibration)")
+    p.add_argument("--out", type=Path, default=Path("out/calibration"),
+                   help="output folder (default out/calibration); it must not exist or be empty, unless --force")
+    p.add_argument("--force", action="store_true", help="write into an --out folder that is not empty")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-class _Fail(Exception):
-    pass
 
 
 def _board(args):
@@ -91,11 +99,11 @@ def _board(args):
     if args.board_file is not None:
         return load_board(args.board_file)
     if args.board is None or args.square is None:
-        raise _Fail("the board is needed: --board WxH --square MM, or --board-file BOARD.toml")
+        raise CliError("the board is needed: --board WxH --square MM, or --board-file BOARD.toml")
     try:
         w, h = (int(x) for x in args.board.lower().split("x"))
     except ValueError as e:
-        raise _Fail(f"--board {args.board!r}: expected inner corners as WxH, e.g. 11x8") from e
+        raise CliError(f"--board {args.board!r}: expected inner corners as WxH, e.g. 11x8") from e
     return Board(width_n=w, height_n=h, spacing_mm=args.square, kind="charuco" if args.charuco else "chessboard",
                  marker_mm=args.marker, dictionary=args.dictionary)
 
@@ -104,27 +112,37 @@ def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
     """Run ``ocusim calibrate``; return the exit code (0 ok, 1 error, 130 interrupted)."""
     from rich.console import Console
 
+    from mechanical.errors import OcusimError
+
     console = Console(stderr=True)
     command = shlex.join(["ocusim", *(sys.argv[1:] if argv is None else argv)])
     try:
-        return _run(args, console, command)
+        try:
+            return _run(args, console, command)
+        except OSError as e:
+            raise _os_error(e, args.out) from None
     except KeyboardInterrupt:
         console.print("ocusim calibrate: interrupted")
         return 130
-    except _Fail as e:
+    except CliError as e:
+        print(f"ocusim calibrate: error: {e}", file=sys.stderr)  # one line, never wrapped
+        return e.code
+    except OcusimError as e:
         print(f"ocusim calibrate: error: {e}", file=sys.stderr)
         return 1
-    except Exception as e:
-        if not isinstance(e, _known_errors()):
-            raise
-        print(f"ocusim calibrate: error: {e}", file=sys.stderr)  # one line, never wrapped
-        return 1
 
 
-def _known_errors() -> tuple[type[Exception], ...]:
-    from mechanical.errors import OcusimError
-
-    return (OcusimError,)
+def _os_error(e: OSError, out: Path) -> CliError:
+    """One line for a file that could not be written (in ``--out``) or read."""
+    name = e.filename if e.filename is not None else out
+    why = e.strerror or str(e)
+    try:
+        inside = Path(name).resolve().is_relative_to(Path(out).resolve())
+    except (OSError, ValueError):
+        inside = False
+    if inside:
+        return CliError(f"--out {out}: cannot write {name}: {why}")
+    return CliError(f"{name}: {why}")
 
 
 def _progress(console, quiet: bool):
@@ -134,23 +152,35 @@ def _progress(console, quiet: bool):
                     TimeElapsedColumn(), console=console, disable=quiet, transient=True)
 
 
+def _say(console, text: str) -> None:
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
 def _run(args: argparse.Namespace, console, command: str) -> int:
-    import json
-
     from calibration.boards import detect_views, read_corners_vnl, write_corners_vnl
+    from calibration.solve import check_lensmodel
 
-    out = args.out
+    # Every check of the arguments first, then of --out: nothing is written before both pass.
+    if args.demo:
+        if args.sources or args.corners_cache:
+            raise CliError("--demo makes its own images: give no SOURCE or --corners-cache")
+    else:
+        board = _board(args)
+        sources = args.sources
+        if not sources and args.corners_cache is None:
+            raise CliError("no images: give one SOURCE per camera (a folder or a quoted glob), or --demo")
+    lensmodel = check_lensmodel(args.lensmodel)
     rig = None
     if args.rig is not None or args.demo or args.register is not None:
         from mechanical.rig import default_rig, load_rig
 
         rig = load_rig(args.rig) if args.rig is not None else default_rig()
+    out = check_output(args.out, args.force, "--out", folder=True)
+
     timings: dict[str, float] = {}
     truth = None
     sweep, rest_frames = args.register, args.rest_frames
     if args.demo:
-        if args.sources or args.corners_cache:
-            raise _Fail("--demo makes its own images: give no SOURCE or --corners-cache")
         from calibration.synthetic import make_synthetic_set, record_sweep
 
         truth = make_synthetic_set(rig, args.views, seed=args.seed)
@@ -162,18 +192,8 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
                                          progress=lambda done, total: prog.update(task, completed=done))
         timings["render_s"] = time.perf_counter() - t0
         sources = [str(f) for f in folders]
-        out.mkdir(parents=True, exist_ok=True)
         if sweep is None:
             sweep, rest_frames = record_sweep(rig, out / "sweep.mcap", seed=args.seed)
-    else:
-        board = _board(args)
-        sources = args.sources
-        if not sources and args.corners_cache is None:
-            raise _Fail("no images: give one SOURCE per camera (a folder or a quoted glob), or --demo")
-    from calibration.solve import check_lensmodel
-
-    lensmodel = check_lensmodel(args.lensmodel)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if args.corners_cache is not None:
         n = len(sources) or None
@@ -189,7 +209,7 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         write_corners_vnl(out / "corners.vnl", detections, note=f"made by: {command}\n{board.describe()}")
     timings["corners_s"] = time.perf_counter() - t0
     for d in detections.skipped():
-        console.print(f"skipped {d.path} (camera {d.camera}): {d.reason}", markup=False, highlight=False)
+        _say(console, f"skipped {d.path} (camera {d.camera}): {d.reason}")
 
     from calibration.solve import calibrate
 
@@ -206,7 +226,7 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
 
     from calibration.report import make_report, write_report
 
-    registration, models, frame, centre_ref = None, cal.models, "camera 0", None
+    registration, models, frame, centre_ref, centre_from = None, cal.models, "camera 0", None, None
     if sweep is not None:
         from calibration.registration import models_in_rig_frame, read_sweep, register
 
@@ -218,10 +238,15 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         models = models_in_rig_frame(cal.models, reg.rt_rig_ref)
         frame = "rig"
         centre_ref = mrcal.transform_point_rt(mrcal.invert_rt(reg.rt_rig_ref), rig.eye_center_mm)
+        centre_from = f"the registration of {sweep}"
+    elif rig is not None:
+        # Not registered: the rig file's own pose of camera 0 places the eye centre in camera 0's frame.
+        centre_ref = mrcal.transform_point_rt(rig.cameras[0].model.rt_cam_ref(), rig.eye_center_mm)
+        centre_from = f"{args.rig or 'the built-in rig'}: camera 0's pose in the rig (not registered)"
     t0 = time.perf_counter()
     with console.status("uncertainty", spinner="dots") if not args.quiet else _Null():
         report = make_report(cal, eye_center_ref_mm=centre_ref, out_dir=out, registration=registration,
-                             output_models=models, frame=frame, command=command)
+                             output_models=models, frame=frame, command=command, eye_center_from=centre_from)
     timings["report_s"] = time.perf_counter() - t0
     (out / "cameras").mkdir(exist_ok=True)
     for c, m in enumerate(models):
@@ -233,22 +258,22 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
 
         rig.with_cameras([CameraSpec(s.name, f"cameras/{c}.cameramodel", models[c])
                           for c, s in enumerate(rig.cameras[:len(models)])]).save(out)
-    payload = report.to_json() | {"timings": timings}
+    extra: dict = {"timings": timings}
     if truth is not None:
-        payload["truth"] = compare_with_truth(models if frame == "rig" else cal.models, truth.rig, frame)
-    write_report(report, out)
-    (out / "report.json").write_text(json.dumps(payload, indent=1) + "\n")
-    console.print(report.to_text(), markup=False, highlight=False)
-    console.print(", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timings.items()), markup=False)
+        extra["truth"] = compare_with_truth(models if frame == "rig" else cal.models, truth.rig, frame)
+    write_report(report, out, extra=extra)
+    _say(console, report.to_text())
+    _say(console, ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timings.items()))
     if truth is not None:
-        t = payload["truth"]
-        console.print(f"against the truth: focal {t['focal_error_pct_max']:.3f} % max, principal point "
+        t = extra["truth"]
+        _say(console, f"against the truth: focal {t['focal_error_pct_max']:.3f} % max, principal point "
                       f"{t['principal_point_error_px_max']:.2f} px max, camera position "
-                      f"{t['position_error_mm_max']:.4f} mm max", markup=False)
-    console.print(f"wrote {out}/cameras/*.cameramodel, report.txt, report.json, corners.vnl and plots",
-                  markup=False, highlight=False)
+                      f"{t['position_error_mm_max']:.4f} mm max")
+    _say(console, f"wrote {out}/cameras/*.cameramodel, report.txt, report.json, corners.vnl and plots")
     if args.json:
-        print(json.dumps(payload))
+        import json
+
+        print(json.dumps(report.to_json() | extra, allow_nan=False))
     return 0
 
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 CMD = [sys.executable, "-m", "ocusim", "calibrate"]
@@ -30,16 +31,27 @@ def test_errors_are_one_line(tmp_path, args, message):
 
 
 def test_corners_cache_run_writes_models_report_plots(tmp_path, synthetic):
+    """The synthetic set of the built-in rig with --rig: the rig's figures are computed (eye centre from the rig
+    file's camera 0 pose, as the set was rendered), and their eye centre is the rig's."""
+    import mrcal
+
     from calibration.boards import write_corners_vnl
+    from mechanical.rig import default_rig, default_rig_path
 
     write_corners_vnl(tmp_path / "corners.vnl", synthetic.detections(0.3, seed=2))
     out = tmp_path / "out"
     p = subprocess.run([*CMD, "cam0/*.png", "cam1/*.png", "cam2/*.png", "--corners-cache", "corners.vnl",
                         "--imagersize", "1280", "1024", "--board", "11x8", "--square", "2.5", "--out", str(out),
-                        "--json", "--quiet"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+                        "--rig", str(default_rig_path()), "--json", "--quiet"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     assert len(rep["cameras"]) == 3 and rep["frame"] == "camera 0" and "--corners-cache" in rep["command"]
+    rig = default_rig()
+    centre = mrcal.transform_point_rt(rig.cameras[0].model.rt_cam_ref(), rig.eye_center_mm)
+    assert np.linalg.norm(np.array(rep["eye_center_mm"]) - centre) < 1e-9
+    assert "camera 0's pose in the rig" in rep["eye_center_from"]
+    assert len(rep["triangulation"]) == 3 and all(c["uncertainty_volume_px"]["median"] > 0 for c in rep["cameras"])
     for c in range(3):
         assert (out / "cameras" / f"{c}.cameramodel").read_text().count("made by: ocusim") == 1
         assert (out / f"residuals-{c}.png").stat().st_size > 1000
