@@ -20,12 +20,15 @@ import numpy as np
 
 from mechanical import settings
 from mechanical.errors import MechanicalError
-from mechanical.settings import setting
+from mechanical.settings import setting, show
 
 TREMOR_TERMS = 6
 # Eye angles a keyframe may ask for, degrees: beyond a quarter turn the trocars would face the cameras; the rig's
 # gimbal stops (far smaller) are checked when the maneuver is driven.
 MAX_EYE_DEG = 90.0
+# The last keyframe's time, s: a day (no training session lasts longer, and the maneuver is checked at every physics
+# tick before a run).
+MAX_MANEUVER_S = 24 * 3600.0
 FILE_KEYS = ("name", "tool", "tremor", "keyframes")
 KEYFRAME_KEYS = ("t", "eye_deg", "light_tip", "tool_tip", "jaw")
 
@@ -82,16 +85,17 @@ class Maneuver:
         keyframes: at least one, in increasing time; the maneuver lasts until the last.
         tremor: tremor amplitudes; None for none.
         seed: seeds the tremor's frequencies and phases.
+        source: the file it was read from (named in errors), None for a built-in.
     """
 
     def __init__(self, name: str, tool: str, keyframes: list[Keyframe], tremor: Tremor | None = Tremor(),
-                 seed: int = 0):
+                 seed: int = 0, source: Path | None = None):
         if not keyframes:
-            raise ManeuverError(f"maneuver {name!r}: no keyframes")
+            raise ManeuverError(f"maneuver {show(name)}: no keyframes")
         times = [k.t for k in keyframes]
         if times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:], strict=False)):
-            raise ManeuverError(f"maneuver {name!r}: keyframe times must start at 0 and increase, got {times}")
-        self.name, self.tool, self.keyframes = name, tool, keyframes
+            raise ManeuverError(f"maneuver {show(name)}: keyframe times must start at 0 and increase, got {times}")
+        self.name, self.tool, self.keyframes, self.source = name, tool, keyframes, source
         self.duration_s = times[-1]
         self._times = np.array(times)
         rng = np.random.default_rng(seed)
@@ -104,6 +108,50 @@ class Maneuver:
         if tremor:
             amp[:6], amp[6:] = tremor.tip_rms_mm * per_term, tremor.eye_rms_rad * per_term
         self._amp = amp
+
+    @property
+    def where(self) -> str:
+        """How errors name this maneuver: its file and name, or a built-in's name."""
+        return f"{self.source}: maneuver {show(self.name)}" if self.source else f"maneuver {show(self.name)}"
+
+    def keyframes_at(self, t: float) -> str:
+        """Which keyframes make the path at ``t`` s, for messages: ``[[keyframes]] #1 to #2`` (or one at the end)."""
+        i = int(np.searchsorted(self._times, t, side="right")) - 1
+        i = min(max(i, 0), len(self.keyframes) - 1)
+        return f"[[keyframes]] #{i}" if i == len(self.keyframes) - 1 else f"[[keyframes]] #{i} to #{i + 1}"
+
+    def sample_many(self, t: np.ndarray) -> ManeuverSample:
+        """:meth:`sample` at many times at once: ``t`` (N,) s; every field of the result has a leading axis N
+        (``eye_rad`` (N, 3), ``jaw`` (N,), ...). The same arithmetic as :meth:`sample`, vectorised."""
+        t = np.asarray(t, dtype=float)
+        ks = self.keyframes
+        i = np.clip(np.searchsorted(self._times, t, side="right") - 1, 0, len(ks) - 1)
+        last = i == len(ks) - 1
+        j = np.where(last, i, i + 1)
+        span = np.where(last, 1.0, self._times[j] - self._times[i])
+        u = np.where(last, 0.0, (t - self._times[i]) / span)
+        s = np.where(last, 1.0, u**3 * (10 - 15 * u + 6 * u * u))
+        ds = np.where(last, 0.0, 30 * u * u * (1 - u) ** 2 / span)
+        arg = 2 * math.pi * self._freq[None] * t[:, None, None] + self._phase[None]
+        trem = self._amp * np.sin(arg).sum(axis=2)
+        trem_rate = self._amp * (2 * math.pi * self._freq[None] * np.cos(arg)).sum(axis=2)
+
+        def path(attr: str) -> tuple[np.ndarray, np.ndarray]:
+            values = np.array([getattr(k, attr) for k in ks], dtype=float)
+            return values[i], values[j] - values[i]
+
+        eye_a, eye_d = path("eye_rad")
+        light_a, light_d = path("light_tip_mm")
+        tool_a, tool_d = path("tool_tip_mm")
+        jaw_a, jaw_d = path("jaw")
+        return ManeuverSample(
+            t=t,
+            eye_rad=eye_a + s[:, None] * eye_d + trem[:, 6:],
+            eye_rate_rad_s=ds[:, None] * eye_d + trem_rate[:, 6:],
+            light_tip_mm=light_a + s[:, None] * light_d + trem[:, 0:3],
+            tool_tip_mm=tool_a + s[:, None] * tool_d + trem[:, 3:6],
+            jaw=jaw_a + s * jaw_d,
+        )
 
     def sample(self, t: float) -> ManeuverSample:
         """The targets at ``t`` seconds (held at the last keyframe after the end)."""
@@ -187,8 +235,9 @@ def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuve
     of the rig's ``[instruments]``), an optional ``[tremor]`` table (``tip_rms_mm``, ``eye_rms_rad``, ``band_hz``:
     see :class:`Tremor` for units and ranges) and ``[[keyframes]]`` with ``t`` (s, the first 0, increasing),
     ``eye_deg`` (3 angles, degrees, each within +-90), ``light_tip`` (3, eye frame mm), ``tool_tip`` (3, eye frame mm)
-    and ``jaw`` (0..1). No other key is accepted. Whether the tips stay inside the eye is checked when the maneuver is
-    driven (:meth:`mechanical.twin.VirtualRig.validate`), naming the time.
+    and ``jaw`` (0..1); the last keyframe at most a day (:data:`MAX_MANEUVER_S`) after the first. No other key is
+    accepted. Whether the tips stay inside the eye is checked when the maneuver is driven
+    (:meth:`mechanical.twin.VirtualRig.validate`), naming the file, the time, the keyframes and the key.
 
     Raises:
         ManeuverError: unknown name, unreadable file, or a missing, unknown, mistyped or out-of-range key; the message
@@ -198,7 +247,7 @@ def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuve
         return BUILTIN[name_or_path](radius_mm, seed)
     path = Path(name_or_path)
     if not path.exists():
-        raise ManeuverError(f"{name_or_path!r}: neither a built-in maneuver ({', '.join(BUILTIN)}) nor a file")
+        raise ManeuverError(f"{show(name_or_path)}: neither a built-in maneuver ({', '.join(BUILTIN)}) nor a file")
     if not path.is_file():
         raise ManeuverError(f"{path}: not a file (a maneuver is a TOML file)")
     try:
@@ -214,7 +263,7 @@ def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuve
 
 def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
     def fail(where: str, key: str, value, why: str) -> ManeuverError:
-        return ManeuverError(f"{path}: {where}{key} = {value!r}: {why}")
+        return ManeuverError(f"{path}: {where}{key} = {show(value)}: {why}")
 
     def vec(entry: dict, key: str, where: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
         if key not in entry:
@@ -262,7 +311,7 @@ def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
         for key in e:
             if key not in KEYFRAME_KEYS:
                 raise ManeuverError(f"{path}: {where}{key}: unknown key (known: {', '.join(KEYFRAME_KEYS)})")
-        t = num(e, "t", where, 0.0, math.inf)
+        t = num(e, "t", where, 0.0, MAX_MANEUVER_S)
         if i == 0 and t != 0.0:
             raise fail(where, "t", e["t"], "the first keyframe is at t = 0")
         if i > 0 and t <= kfs[-1].t:
@@ -273,7 +322,7 @@ def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
     if len(tremor.band_hz) != 2 or not tremor.band_hz[0] < tremor.band_hz[1]:
         raise fail("[tremor] ", "band_hz", tremor.band_hz, "expected [low, high] in Hz with low < high")
     tremor = replace(tremor, band_hz=(float(tremor.band_hz[0]), float(tremor.band_hz[1])))
-    return Maneuver(name, tool, kfs, tremor, seed)
+    return Maneuver(name, tool, kfs, tremor, seed, source=path)
 
 
 def _is_number(v) -> bool:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from mechanical.errors import MechanicalError
+from mechanical.settings import show
 
 LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
 EQUATOR_LEDS = ("eye_a", "eye_b")
@@ -28,6 +29,21 @@ SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPE
 # How far (mm) a marker or trocar may sit off the eye sphere before the rig is refused: the LEDs are glued on the
 # shell and the trocars pierce it, so anything further is a typing error, not a build tolerance.
 ON_SPHERE_TOLERANCE_MM = 0.5
+
+# The keys a rig file may hold, table by table (anything else is refused: a misspelt optional key would otherwise be
+# dropped without a word). ``instruments`` holds one table an instrument, ``cameras`` an array of tables.
+RIG_TABLES = {
+    "eye": ("radius_mm", "center_mm"),
+    "gimbal": ("stiffness_nmm_per_rad", "damping_nmms_per_rad", "inertia_kgmm2", "limits_rad"),
+    "leds": (*EQUATOR_LEDS, "emission_half_angle_rad", "tilt_rad"),
+    "trocars": TROCARS,
+    "mount": TROCARS,
+    "instruments": (),
+    "cameras": (),
+}
+INSTRUMENT_KEYS = ("kind", "length_mm", "radius_mm")
+KIND_KEYS = {"forceps": ("jaw_length_mm",), "vitrector": ("port_offset_mm",), "light_pipe": ()}
+CAMERA_KEYS = ("name", "model")
 
 
 class RigError(MechanicalError, ValueError):
@@ -190,6 +206,12 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     except tomllib.TOMLDecodeError as e:
         raise RigError(f"{source}: not valid TOML: {e}") from e
     r = _Reader(doc, source)
+    for key in doc:
+        if key not in RIG_TABLES:
+            raise RigError(f"{source}: {key}: unknown table or key (known: {', '.join(RIG_TABLES)})")
+    for table, keys in RIG_TABLES.items():
+        if keys and isinstance(doc.get(table), dict):
+            r.known(table, doc[table], keys)
 
     radius = r.positive("eye", "radius_mm")
     center = r.vec3("eye", "center_mm")
@@ -203,10 +225,11 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     for name, p in leds.items():
         _check_on_sphere(source, "leds", name, p, center, radius)
         if abs(p[2] - center[2]) > ON_SPHERE_TOLERANCE_MM:
-            raise RigError(f"{source}: [leds] {name} = {p.tolist()} is not on the equator (z must be {center[2]} mm)")
+            raise RigError(f"{source}: [leds] {name} = {p.tolist()} is not on the equator (its z must be the eye "
+                           f"centre's, [eye] center_mm = {center.tolist()}, within {ON_SPHERE_TOLERANCE_MM} mm)")
     if np.linalg.norm(np.cross(leds["eye_a"] - center, leds["eye_b"] - center)) < 1e-3 * radius**2:
-        raise RigError(f"{source}: [leds] eye_a and eye_b are collinear with the eye centre: the eye's rotation "
-                       "could not be recovered from them")
+        raise RigError(f"{source}: [leds] eye_a and eye_b are collinear with the eye centre ([eye] center_mm = "
+                       f"{center.tolist()}): the eye's rotation could not be recovered from them")
     half_angle = r.positive("leds", "emission_half_angle_rad", hi=math.pi)
     tilt = r.number("leds", "tilt_rad", lo=-math.pi / 2, hi=math.pi / 2)
     trocars = {name: r.vec3("trocars", name) for name in TROCARS}
@@ -217,27 +240,43 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     for name, spec in r.table("instruments").items():
         key = f"instruments.{name}"
         if not isinstance(spec, dict):
-            raise RigError(f"{source}: [instruments] {name} = {spec!r}: expected a table [instruments.{name}]")
+            raise RigError(f"{source}: [instruments] {name} = {show(spec)}: expected a table [instruments.{name}]")
         kind = r.string(key, "kind", spec)
         if kind not in INSTRUMENT_KINDS:
-            raise RigError(f"{source}: [{key}] kind = {kind!r}: must be one of {', '.join(INSTRUMENT_KINDS)}")
+            raise RigError(f"{source}: [{key}] kind = {show(kind)}: must be one of {', '.join(INSTRUMENT_KINDS)}")
+        for k in KIND_KEYS[kind]:
+            if k not in spec:
+                raise RigError(f"{source}: [{key}] {k}: missing key (a {kind} has one; kind = {kind!r})")
+        for k in spec:
+            if k not in INSTRUMENT_KEYS + KIND_KEYS[kind]:
+                other = [c for c, keys in KIND_KEYS.items() if k in keys]
+                why = (f"only a {other[0]} has one (kind = {kind!r})" if other else
+                       f"unknown key (known: {', '.join(INSTRUMENT_KEYS + KIND_KEYS[kind])})")
+                raise RigError(f"{source}: [{key}] {k}: {why}")
         length = r.positive(key, "length_mm", spec)
         # A shaft as thick as the eye could not pass a trocar; a jaw or port beyond the shaft's length is no tip.
         instruments[name] = InstrumentSpec(
             name=name, kind=kind, length_mm=length,
-            radius_mm=r.positive(key, "radius_mm", spec, hi=radius, hi_open=True),
-            jaw_length_mm=r.positive(key, "jaw_length_mm", spec, hi=length) if kind == "forceps" else 0.0,
-            port_offset_mm=r.positive(key, "port_offset_mm", spec, hi=length) if kind == "vitrector" else 0.0,
+            radius_mm=r.positive(key, "radius_mm", spec, hi=radius, hi_open=True, hi_name="[eye] radius_mm"),
+            jaw_length_mm=(r.positive(key, "jaw_length_mm", spec, hi=length, hi_name="length_mm")
+                           if kind == "forceps" else 0.0),
+            port_offset_mm=(r.positive(key, "port_offset_mm", spec, hi=length, hi_name="length_mm")
+                            if kind == "vitrector" else 0.0),
         )
     mount = {t: r.string("mount", t) for t in TROCARS}
     for t, name in mount.items():
         if name not in instruments:
-            raise RigError(f"{source}: [mount] {t} = {name!r}: no such instrument in [instruments]")
-    if instruments[mount["light"]].kind != "light_pipe":
-        raise RigError(f"{source}: [mount] light = {mount['light']!r}: the light trocar holds a light_pipe")
+            raise RigError(f"{source}: [mount] {t} = {show(name)}: no such instrument in [instruments] "
+                           f"({', '.join(instruments)})")
+    light = instruments[mount["light"]]
+    if light.kind != "light_pipe":
+        raise RigError(f"{source}: [mount] light = {mount['light']!r}: the light trocar holds a light_pipe, and "
+                       f"[instruments.{light.name}] kind = {light.kind!r}")
 
     cams = doc.get("cameras")
-    if not isinstance(cams, list) or not cams:
+    if cams is not None and not isinstance(cams, list):
+        raise RigError(f"{source}: cameras = {show(cams)}: expected [[cameras]] tables, each with a model path")
+    if not cams:
         raise RigError(f"{source}: [[cameras]]: missing (at least two camera entries with a model path)")
     if len(cams) < 2:
         raise RigError(f"{source}: [[cameras]]: {len(cams)} camera; triangulation needs at least two")
@@ -245,9 +284,14 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     for i, entry in enumerate(cams):
         key = f"cameras[{i}]"
         if not isinstance(entry, dict):
-            raise RigError(f"{source}: [[cameras]] #{i} = {entry!r}: expected a table with a model path")
+            raise RigError(f"{source}: [[cameras]] #{i} = {show(entry)}: expected a table with a model path")
+        r.known(key, entry, CAMERA_KEYS)
         rel = r.string(key, "model", entry)
+        if not rel:
+            raise RigError(f"{source}: [{key}] model = '': expected the path of a .cameramodel file")
         name = r.string(key, "name", entry) if "name" in entry else f"cam{i}"
+        if not name:
+            raise RigError(f"{source}: [{key}] name = '': expected a name (or no name key: cam{i})")
         cameras.append(CameraSpec(name=name, model_path=rel, model=_load_model(source, key, rel, model_texts)))
     return Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
                led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
@@ -281,7 +325,7 @@ def load_camera_model(path_or_text: str | Path, what: str = "camera model") -> A
 
 
 def _load_model(source: Path, key: str, rel: str, model_texts: dict[str, str] | None) -> Any:
-    what = f"{source}: [{key}] model = {rel!r}"
+    what = f"{source}: [{key}] model = {show(rel)}"
     if model_texts is None:
         return load_camera_model(source.parent / rel, what)
     if rel not in model_texts:
@@ -292,8 +336,9 @@ def _load_model(source: Path, key: str, rel: str, model_texts: dict[str, str] | 
 def _check_on_sphere(source: Path, table: str, key: str, p: np.ndarray, center: np.ndarray, radius: float) -> None:
     d = float(np.linalg.norm(p - center))
     if abs(d - radius) > ON_SPHERE_TOLERANCE_MM:
-        raise RigError(f"{source}: [{table}] {key} = {[float(x) for x in p]} is {d:.3f} mm from the eye centre; "
-                       f"it must lie on the eye sphere (radius {radius} mm, within {ON_SPHERE_TOLERANCE_MM} mm)")
+        raise RigError(f"{source}: [{table}] {key} = {[float(x) for x in p]} is {d:.3f} mm from the eye centre "
+                       f"([eye] center_mm = {center.tolist()}); it must lie on the eye sphere ([eye] radius_mm = "
+                       f"{radius}, within {ON_SPHERE_TOLERANCE_MM} mm)")
 
 
 class _Reader:
@@ -302,12 +347,17 @@ class _Reader:
     def __init__(self, doc: dict, source: Path):
         self.doc, self.source = doc, source
 
+    def known(self, table: str, t: dict, keys: tuple[str, ...]) -> None:
+        for key in t:
+            if key not in keys:
+                raise RigError(f"{self.source}: [{table}] {key}: unknown key (known: {', '.join(keys)})")
+
     def _get(self, table: str, key: str, within: dict | None) -> Any:
         t = within if within is not None else self.doc.get(table)
         if t is None:
             raise RigError(f"{self.source}: [{table}]: missing table")
         if not isinstance(t, dict):
-            raise RigError(f"{self.source}: {table} = {t!r}: expected a table [{table}]")
+            raise RigError(f"{self.source}: {table} = {show(t)}: expected a table [{table}]")
         if key not in t:
             raise RigError(f"{self.source}: [{table}] {key}: missing key")
         return t[key]
@@ -315,7 +365,7 @@ class _Reader:
     def table(self, table: str) -> dict:
         t = self.doc.get(table)
         if t is not None and not isinstance(t, dict):
-            raise RigError(f"{self.source}: {table} = {t!r}: expected a table [{table}]")
+            raise RigError(f"{self.source}: {table} = {show(t)}: expected a table [{table}]")
         if not t:
             raise RigError(f"{self.source}: [{table}]: missing table")
         return t
@@ -324,32 +374,33 @@ class _Reader:
                hi: float = math.inf) -> float:
         v = self._get(table, key, within)
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected a finite number")
+            raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: expected a finite number")
         if not lo <= v <= hi:
             raise RigError(f"{self.source}: [{table}] {key} = {v}: out of range: must be in [{lo:g}, {hi:g}]")
         return float(v)
 
     def positive(self, table: str, key: str, within: dict | None = None, hi: float = math.inf,
-                 hi_open: bool = False) -> float:
+                 hi_open: bool = False, hi_name: str = "") -> float:
         v = self.number(table, key, within)
         if v <= 0:
             raise RigError(f"{self.source}: [{table}] {key} = {v}: must be > 0")
         if v > hi or (hi_open and v == hi):
+            limit = f" ({hi_name})" if hi_name else ""
             raise RigError(f"{self.source}: [{table}] {key} = {v}: out of range: must be {'<' if hi_open else '<='} "
-                           f"{hi:g}")
+                           f"{hi:g}{limit}")
         return v
 
     def string(self, table: str, key: str, within: dict | None = None) -> str:
         v = self._get(table, key, within)
         if not isinstance(v, str):
-            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected a string")
+            raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: expected a string")
         return v
 
     def vec3(self, table: str, key: str, within: dict | None = None) -> np.ndarray:
         v = self._get(table, key, within)
         if (not isinstance(v, list) or len(v) != 3
                 or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
-            raise RigError(f"{self.source}: [{table}] {key} = {v!r}: expected three finite numbers")
+            raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: expected three finite numbers")
         return np.array(v, dtype=float)
 
     def positive_vec3(self, table: str, key: str, hi: float = math.inf) -> np.ndarray:

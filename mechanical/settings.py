@@ -16,11 +16,23 @@ from typing import Any
 
 from mechanical.errors import MechanicalError, OcusimError
 
-__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting"]
+__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting", "show"]
+
+# A value is quoted in a message up to this many characters: a one-line error stays one readable line even when a
+# file holds a megabyte string where a number goes.
+SHOW_CHARS = 60
 
 
 class SettingsError(MechanicalError):
     """A settings table or value that cannot be used; the message names the source and the key."""
+
+
+def show(value: Any, limit: int = SHOW_CHARS) -> str:
+    """``repr(value)`` for a message, cut to ``limit`` characters (with the full length said) when longer."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
 
 
 @dataclass(frozen=True)
@@ -112,21 +124,21 @@ def check_value(where: str, key: str, value: Any, default: Any, rng: Range | Non
     ``where`` and ``key``."""
     ok, value = _type_ok(value, default)
     if not ok:
-        raise error(f"{where} {key} = {value!r}: expected {_type_name(default)}")
+        raise error(f"{where} {key} = {show(value)}: expected {_type_name(default)}")
     if rng is None:
         return value
     if isinstance(value, list):
         if rng.items:
             for i, item in enumerate(value):
                 if isinstance(item, bool) or not isinstance(item, int | float):
-                    raise error(f"{where} {key}[{i}] = {item!r}: expected a number")
+                    raise error(f"{where} {key}[{i}] = {show(item)}: expected a number")
                 why = rng.why_not(item)
                 if why:
-                    raise error(f"{where} {key}[{i}] = {item!r}: {why}")
+                    raise error(f"{where} {key}[{i}] = {show(item)}: {why}")
         return value
     why = rng.why_not(value)
     if why:
-        raise error(f"{where} {key} = {value!r}: {why}")
+        raise error(f"{where} {key} = {show(value)}: {why}")
     return value
 
 
@@ -147,7 +159,7 @@ def load(cls: type, values: Any, source: str, section: str, base: Any = None,
     base = cls() if base is None else base
     where = f"{source}: [{section}]"
     if not isinstance(values, dict):
-        raise error(f"{where}: expected a table, got {values!r}")
+        raise error(f"{where}: expected a table, got {show(values)}")
     known = {f.name: f for f in dataclasses.fields(cls)}
     changed = {}
     for key, value in values.items():

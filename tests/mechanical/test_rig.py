@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from mechanical.default_rig import build_default_rig
-from mechanical.maneuvers import ManeuverError, load_maneuver
+from mechanical.gimbal import GimbalState
+from mechanical.instruments import PoseError
+from mechanical.maneuvers import Keyframe, Maneuver, ManeuverError, Tremor, load_maneuver
 from mechanical.rig import RigError, default_rig_path, load_rig
-from mechanical.twin import VirtualRig
+from mechanical.twin import VirtualRig, rig_state
 
 
 def test_shipped_files_match_the_generator(rig, tmp_path):
@@ -72,7 +74,10 @@ def test_missing_key_is_named(tmp_path):
 def test_led_outside_the_eye_is_named(tmp_path):
     path = _copy_rig(tmp_path)
     _edit(path, r"^eye_b = .*$", "eye_b = [-18.0, -8.5, 0.0]")
-    with pytest.raises(RigError, match=r"\[leds\] eye_b = .* mm from the eye centre; it must lie on the eye sphere"):
+    # |(-18, -8.5, 0)| = 19.906 mm; the message names both keys of the sphere the LED must lie on.
+    with pytest.raises(RigError, match=r"\[leds\] eye_b = .* is 19\.906 mm from the eye centre "
+                                       r"\(\[eye\] center_mm = \[0\.0, 0\.0, 0\.0\]\); it must lie on the eye sphere "
+                                       r"\(\[eye\] radius_mm = 12\.0"):
         load_rig(path)
 
 
@@ -131,11 +136,70 @@ jaw = 0.0
 """)
     vrig = VirtualRig(rig, load_maneuver(str(m), rig.eye_radius_mm))
     # The tip crosses r = 12 mm where the minimum-jerk path from -8 to -16 mm reaches -12: half-way, t = 1.000 s.
-    with pytest.raises(ManeuverError, match=r"maneuver 'plunge' at t = 1\.00[01] s: vitrector: tip .* outside the eye"):
+    with pytest.raises(ManeuverError, match=rf"{re.escape(str(m))}: maneuver 'plunge' at t = 1\.00[01] s "
+                                            r"\(\[\[keyframes\]\] #0 to #1, tool_tip\): vitrector: tip .* "
+                                            r"outside the eye"):
         vrig.validate()
     with pytest.raises(ManeuverError, match=r"at t = 1\.00[01] s"):
         for _ in range(2000):
             vrig.step(1e-3)
+
+
+def _first_failure_one_sample_at_a_time(vrig: VirtualRig, dt: float):
+    """The check as it ran before the screening: every sample through ``rig_state``, as a step assembles it."""
+    m, rig = vrig.maneuver, vrig.rig
+    for t in np.arange(0.0, m.duration_s + dt / 2, dt):
+        s = m.sample(float(t))
+        if np.any(np.abs(s.eye_rad) > rig.gimbal.limits_rad):
+            return f"{t:.3f}", "eye_deg"
+        try:
+            rig_state(rig, vrig.eye, float(t), GimbalState(s.eye_rad, s.eye_rate_rad_s), s, m.tool)
+        except PoseError as e:
+            return f"{t:.3f}", "light_tip" if str(e).startswith(rig.mount["light"] + ":") else "tool_tip"
+    return None
+
+
+def _random_maneuver(rng: np.random.Generator, rig, n: int) -> Maneuver:
+    """Keyframes whose tips end near the eye wall (10-12.3 mm from the centre) and whose eye angles near the stops,
+    with a strong tremor, so that paths cross the limits at odd times."""
+    def near_wall(polar_deg: float) -> np.ndarray:
+        r = rng.uniform(10.0, 12.3)
+        th, ph = np.radians(rng.uniform(0, polar_deg)), rng.uniform(0, 2 * np.pi)
+        return r * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
+
+    limit_deg = np.degrees(rig.gimbal.limits_rad)
+    kfs = [Keyframe(0.0, np.zeros(3), np.array([-3.0, 2.0, -6.0]), np.array([0.0, 0.0, -8.0]), 0.5)]
+    for k in range(1, n):
+        eye = np.radians(rng.uniform(-1.01, 1.01, 3) * limit_deg)
+        kfs.append(Keyframe(0.3 * k, eye, near_wall(40.0), near_wall(60.0), float(rng.uniform(0, 1))))
+    return Maneuver("random", "vitrector", kfs, Tremor(tip_rms_mm=0.2, eye_rms_rad=0.01), seed=int(rng.integers(99)))
+
+
+def test_screened_validation_agrees_with_the_check_of_every_sample(rig):
+    rng = np.random.default_rng(11)
+    outcomes = []
+    for _ in range(24):
+        vrig = VirtualRig(rig, _random_maneuver(rng, rig, 4))
+        expected = _first_failure_one_sample_at_a_time(vrig, 5e-3)
+        try:
+            vrig.validate(5e-3)
+            got = None
+        except ManeuverError as e:
+            got = re.search(r"at t = ([0-9.]+) s \(\[\[keyframes\]\] #\d( to #\d)?, (\w+)\)", str(e)).group(1, 3)
+        assert got == expected
+        outcomes.append(None if expected is None else expected[1])
+    # The random paths reach every kind of failure, and some pass.
+    assert {None, "eye_deg", "light_tip", "tool_tip"} <= set(outcomes), outcomes
+
+
+def test_sample_many_is_sample_at_each_time():
+    m = _random_maneuver(np.random.default_rng(3), load_rig(default_rig_path()), 5)
+    times = np.concatenate([np.linspace(0.0, m.duration_s + 0.5, 997), [0.3, 0.6, m.duration_s]])
+    many = m.sample_many(times)
+    for i, t in enumerate(times):
+        one = m.sample(float(t))
+        for field in ("eye_rad", "eye_rate_rad_s", "light_tip_mm", "tool_tip_mm", "jaw"):
+            np.testing.assert_allclose(getattr(many, field)[i], getattr(one, field), rtol=1e-12, atol=1e-12)
 
 
 def test_maneuver_file_errors(rig, tmp_path):
