@@ -6,6 +6,7 @@ A frame is ``{"left": (H, W, 3) uint8, "right": (H, W, 3) uint8}``, row 0 at the
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -63,50 +64,168 @@ def read_png(path: Path) -> np.ndarray:
     return img[:, :, ::-1].copy()
 
 
+# Matroska element IDs (the EBML header's and the segment's), as written: the ID's own length marker included.
+_EBML, _EBML_VERSION, _EBML_READ_VERSION, _MAX_ID_LENGTH, _MAX_SIZE_LENGTH = 0x1A45DFA3, 0x4286, 0x42F7, 0x42F2, 0x42F3
+_DOC_TYPE, _DOC_TYPE_VERSION, _DOC_TYPE_READ_VERSION = 0x4282, 0x4287, 0x4285
+_SEGMENT, _SEEK_HEAD, _SEEK, _SEEK_ID, _SEEK_POSITION = 0x18538067, 0x114D9B74, 0x4DBB, 0x53AB, 0x53AC
+_INFO, _TIMESTAMP_SCALE, _DURATION, _MUXING_APP, _WRITING_APP = 0x1549A966, 0x2AD7B1, 0x4489, 0x4D80, 0x5741
+_TRACKS, _TRACK_ENTRY, _TRACK_NUMBER, _TRACK_UID, _TRACK_TYPE = 0x1654AE6B, 0xAE, 0xD7, 0x73C5, 0x83
+_FLAG_LACING, _CODEC_ID, _DEFAULT_DURATION, _VIDEO, _PIXEL_WIDTH, _PIXEL_HEIGHT = 0x9C, 0x86, 0x23E383, 0xE0, 0xB0, 0xBA
+_CLUSTER, _TIMESTAMP, _SIMPLE_BLOCK, _VOID = 0x1F43B675, 0xE7, 0xA3, 0xEC
+_CUES, _CUE_POINT, _CUE_TIME, _CUE_TRACK_POSITIONS, _CUE_TRACK, _CUE_CLUSTER_POSITION = (0x1C53BB6B, 0xBB, 0xB3, 0xB7,
+                                                                                       0xF7, 0xF1)
+_UNKNOWN_SIZE = b"\x01\xff\xff\xff\xff\xff\xff\xff"  # an 8-byte size of all ones: "until the file ends"
+_SEEK_HEAD_BYTES = 96  # reserved after the segment's start for the seek head written on close (3 entries: 68 bytes)
+_DURATION_BYTES = 11  # the Duration element: 2-byte ID, 1-byte size, 8-byte float
+
+
+def _id(element: int) -> bytes:
+    return element.to_bytes((element.bit_length() + 7) // 8, "big")
+
+
+def _size(n: int, length: int | None = None) -> bytes:
+    """An EBML size: the shortest vint (or ``length`` bytes) for ``n``; all ones is reserved for "unknown"."""
+    if length is None:
+        length = 1
+        while n >= (1 << (7 * length)) - 1:
+            length += 1
+    return ((1 << (7 * length)) | n).to_bytes(length, "big")
+
+
+def _element(element: int, payload: bytes) -> bytes:
+    return _id(element) + _size(len(payload)) + payload
+
+
+def _uint(element: int, value: int, length: int | None = None) -> bytes:
+    return _element(element, int(value).to_bytes(length or max(1, (int(value).bit_length() + 7) // 8), "big"))
+
+
+def _void(nbytes: int) -> bytes:
+    """A Void element of exactly ``nbytes`` (2 to 128) bytes: room kept for what is written on close."""
+    return _id(_VOID) + _size(nbytes - 2) + bytes(nbytes - 2)
+
+
+def _write_all(fd: int, data: bytes, at: int | None = None) -> None:
+    """Write all of ``data`` to ``fd`` (at offset ``at``, or where the file is): a write may be short."""
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view) if at is None else os.pwrite(fd, view, at)
+        view = view[n:]
+        if at is not None:
+            at += n
+
+
 class VideoWriter:
-    """A stereo video file, the pair side by side per frame (OpenCV; ``.mp4`` with the ``mp4v`` codec, ``.avi``
-    with MJPG).
+    """A stereo video file, the pair side by side per frame: Matroska (``.mkv``), each frame a JPEG (``V_MJPEG``).
+
+    Every frame goes to the operating system as it is written (one cluster of one frame, one ``write``), so a
+    writer that is killed leaves a file that players and ``cv2.VideoCapture`` read up to its last frame (the one
+    being written at the kill may be cut off, and is then dropped by the reader); :meth:`close` adds the duration
+    and the index (cues) that seeking uses. The file is opened with the first frame (its size sets the video's).
 
     Args:
-        path: the file.
+        path: the file, ``.mkv``.
         fps: frames per second of the file.
+        quality: JPEG quality, 1 to 100.
+
+    Raises:
+        SceneError: a path that is not ``.mkv``, a frame rate that is not positive or a quality out of range.
     """
 
-    def __init__(self, path: Path, fps: float):
+    def __init__(self, path: Path, fps: float, quality: int = 90):
         self.path = Path(path)
+        if self.path.suffix.lower() != ".mkv":
+            raise SceneError(f"video {self.path}: the file must be .mkv (Matroska)")
+        if not fps > 0:
+            raise SceneError(f"video {self.path}: fps = {fps!r}, must be positive")
+        if not 1 <= quality <= 100:
+            raise SceneError(f"video {self.path}: quality = {quality!r}, must be 1 to 100")
         self.fps = float(fps)
-        self._writer: Any = None
+        self.quality = int(quality)
         self.frames = 0
+        self._fd: int | None = None
         self._size: tuple[int, int] | None = None
+        self._segment = 0  # where the segment's contents start (positions inside it count from there)
+        self._offsets: dict[int, int] = {}  # Info, Tracks -> position in the segment
+        self._cues: list[tuple[int, int]] = []  # (timestamp ms, cluster position in the segment) per frame
+        self._end = 0
 
     def write(self, views: dict[str, np.ndarray]) -> None:
         """Append one stereo frame.
 
         Raises:
-            OSError: the file could not be opened for writing.
-            SceneError: a frame of another size than the first.
+            OSError: the file could not be opened or written.
+            SceneError: bad views, or a frame of another size than the first.
         """
         import cv2
 
         img = side_by_side(views)
         h, w = img.shape[:2]
-        if self._writer is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            fourcc = cv2.VideoWriter_fourcc(*("MJPG" if self.path.suffix.lower() == ".avi" else "mp4v"))
-            self._writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (w, h))
-            if not self._writer.isOpened():
-                raise OSError(f"{self.path}: could not open a video writer")
-            self._size = (w, h)
+        if self._fd is None:
+            self._open(w, h)
         elif (w, h) != self._size:
             raise SceneError(f"{self.path}: frame {w}x{h} differs from the first {self._size[0]}x{self._size[1]}")
-        self._writer.write(np.ascontiguousarray(img[:, :, ::-1]))
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(img[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise OSError(f"{self.path}: could not encode frame {self.frames} as JPEG")
+        t_ms = round(self.frames * 1000.0 / self.fps)
+        block = b"\x81\x00\x00\x80" + jpeg.tobytes()  # track 1, at the cluster's timestamp, a keyframe
+        cluster = _element(_CLUSTER, _uint(_TIMESTAMP, t_ms) + _element(_SIMPLE_BLOCK, block))
+        self._cues.append((t_ms, self._end - self._segment))
+        self._write(cluster)
         self.frames += 1
 
+    def _open(self, w: int, h: int) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as e:
+            raise OSError(e.errno, f"{self.path}: could not open the video for writing ({e.strerror})") from e
+        self._size = (w, h)
+        header = _element(_EBML, _uint(_EBML_VERSION, 1) + _uint(_EBML_READ_VERSION, 1) + _uint(_MAX_ID_LENGTH, 4)
+                          + _uint(_MAX_SIZE_LENGTH, 8) + _element(_DOC_TYPE, b"matroska")
+                          + _uint(_DOC_TYPE_VERSION, 4) + _uint(_DOC_TYPE_READ_VERSION, 2))
+        head = header + _id(_SEGMENT) + _UNKNOWN_SIZE
+        self._segment = len(head)
+        info = _element(_INFO, _uint(_TIMESTAMP_SCALE, 1_000_000) + _element(_MUXING_APP, b"ocusim")
+                        + _element(_WRITING_APP, b"ocusim") + _void(_DURATION_BYTES))
+        video = _element(_VIDEO, _uint(_PIXEL_WIDTH, w) + _uint(_PIXEL_HEIGHT, h))
+        track = _element(_TRACK_ENTRY, _uint(_TRACK_NUMBER, 1) + _uint(_TRACK_UID, 1) + _uint(_TRACK_TYPE, 1)
+                         + _uint(_FLAG_LACING, 0) + _element(_CODEC_ID, b"V_MJPEG")
+                         + _uint(_DEFAULT_DURATION, round(1e9 / self.fps)) + video)
+        self._offsets[_INFO] = _SEEK_HEAD_BYTES
+        self._offsets[_TRACKS] = _SEEK_HEAD_BYTES + len(info)
+        self._write(head + _void(_SEEK_HEAD_BYTES) + info + _element(_TRACKS, track))
+
+    def _write(self, data: bytes, at: int | None = None) -> None:
+        try:
+            _write_all(self._fd, data, at)
+        except OSError as e:
+            raise OSError(e.errno, f"{self.path}: could not write the video ({e.strerror})") from e
+        if at is None:
+            self._end += len(data)
+
     def close(self) -> None:
-        """Finish the file."""
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
+        """Finish the file: the cues (an index for seeking), the duration and the segment's size."""
+        if self._fd is None:
+            return
+        try:
+            cues = b"".join(_element(_CUE_POINT, _uint(_CUE_TIME, t) + _element(
+                _CUE_TRACK_POSITIONS, _uint(_CUE_TRACK, 1) + _uint(_CUE_CLUSTER_POSITION, pos)))
+                for t, pos in self._cues)
+            cues_at = self._end - self._segment
+            self._write(_element(_CUES, cues))
+            seeks = b"".join(_element(_SEEK, _element(_SEEK_ID, _id(e)) + _uint(_SEEK_POSITION, pos, 8))
+                             for e, pos in ((_INFO, self._offsets[_INFO]), (_TRACKS, self._offsets[_TRACKS]),
+                                            (_CUES, cues_at)))
+            seek_head = _element(_SEEK_HEAD, seeks)
+            self._write(seek_head + _void(_SEEK_HEAD_BYTES - len(seek_head)), at=self._segment)
+            duration = _id(_DURATION) + _size(8) + struct.pack(">d", self.frames * 1000.0 / self.fps)
+            self._write(duration, at=self._segment + self._offsets[_TRACKS] - _DURATION_BYTES)
+            self._write(_size(self._end - self._segment, 8), at=self._segment - 8)
+        finally:
+            os.close(self._fd)
+            self._fd = None
 
 
 WINDOW_MODES = ("side_by_side", "two")  # one window with the pair; one window an eye

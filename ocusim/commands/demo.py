@@ -17,7 +17,7 @@ def add_parser(sub) -> None:
                           description="Run the vitrectomy mode - tracking, the membrane, the microscope view - on a "
                                       "scripted maneuver of the virtual rig (default: peel), or on a recorded stream "
                                       "(--source), and record it (OUT/stream.mcap with /controls and /events, "
-                                      "OUT/poses.jsonl, OUT/stereo.mp4, snapshots). Ctrl-C, SIGTERM or SIGHUP stop "
+                                      "OUT/poses.jsonl, OUT/stereo.mkv, snapshots). Ctrl-C, SIGTERM or SIGHUP stop "
                                       "early and keep complete, readable files.")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
     demo.add_argument("--source", type=Path, metavar="STREAM.mcap",

@@ -4,16 +4,18 @@ MCAP file (DESIGN.md, Session file), and the tracked poses line by line into ``p
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
-from typing import IO
 
 from ocusim.loop import Tick
 from ocusim.recording import CONTROLS_TOPIC, EVENTS_TOPIC
 from ocusim.state import SimState
 from tracking.stream import StreamWriter
 
-__all__ = ["PosesStage", "RecorderStage"]
+__all__ = ["FLUSH_S", "PosesStage", "RecorderStage"]
+
+FLUSH_S = 1.0  # poses.jsonl is written out at least this often (wall-clock seconds)
 
 
 class RecorderStage:
@@ -62,33 +64,47 @@ class RecorderStage:
 
 
 class PosesStage:
-    """Writes each tracked exposure as one line of ``poses.jsonl`` (the replay output of DESIGN.md) as it goes,
-    flushed at least once a wall-clock second, so a killed run leaves every line up to its last second."""
+    """Writes each tracked exposure as one line of ``poses.jsonl`` (the replay output of DESIGN.md) as it goes.
+
+    Lines are collected and written out at least once a wall-clock second (:data:`FLUSH_S`), whole lines in one
+    ``write`` on an unbuffered file: a killed run leaves every line up to its last second, none cut by a buffer
+    filling up. (Only a kill that lands inside that ``write`` can leave a last line without its newline; a reader
+    drops such a line.)
+    """
 
     name = "poses"
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self._file: IO[str] | None = None
+        self._fd: int | None = None
+        self._pending: list[bytes] = []
         self._flushed = 0.0
         self.lines = 0
 
     def open(self, sim: SimState) -> None:
-        self._file = open(self.path, "w")  # noqa: SIM115 - closed in close()
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._flushed = time.monotonic()
 
     def run(self, tick: Tick, sim: SimState) -> None:
         tracked = sim.tracked
-        if tracked is None or sim.exposure is None or tracked.frame != sim.exposure.frame:
-            return
-        self._file.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
-        self.lines += 1
-        now = time.monotonic()
-        if now - self._flushed >= 1.0:
-            self._file.flush()
-            self._flushed = now
+        if tracked is not None and sim.exposure is not None and tracked.frame == sim.exposure.frame:
+            self._pending.append(json.dumps(tracked.to_json(), separators=(",", ":")).encode() + b"\n")
+            self.lines += 1
+        if time.monotonic() - self._flushed >= FLUSH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write out the lines collected so far (also done at least every :data:`FLUSH_S` s and on close)."""
+        data = memoryview(b"".join(self._pending))
+        self._pending.clear()
+        while data:  # a write may be short
+            data = data[os.write(self._fd, data):]
+        self._flushed = time.monotonic()
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            try:
+                self.flush()
+            finally:
+                os.close(self._fd)
+                self._fd = None

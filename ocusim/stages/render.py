@@ -3,8 +3,9 @@
 Each call (the display rate, e.g. 30 Hz): the eye from ``sim.instruments.T_rig_eye``, each instrument from its pose
 (a held pose stays where it was; one never tracked is hidden), the tool's kind and the forceps' jaw from the
 controls, the membrane's view pulled from its layer (eye frame); writes ``sim.views`` and, with an output folder,
-appends to ``stereo.mp4`` (side by side) and writes ``snapshot_<t>s_{left,right}.png`` at the given times; with
-``window``, shows the pair live. A window the user closed, or lost otherwise, requests the run's stop
+appends to ``stereo.mkv`` (side by side; each frame written out at once, so a killed run leaves a video readable up
+to its last whole frame: :class:`render.VideoWriter`) and writes ``snapshot_<t>s_{left,right}.png`` at the given
+times; with ``window``, shows the pair live. A window the user closed, or lost otherwise, requests the run's stop
 (``window closed`` or ``window lost: <how>``).
 """
 
@@ -27,7 +28,7 @@ class RenderStage:
         out_dir: where the video and snapshots go; None for neither.
         width, height: pixels per eye.
         shadows: the light pipe's shadows.
-        video: write ``stereo.mp4`` in ``out_dir``.
+        video: write ``stereo.mkv`` in ``out_dir``.
         snapshots_at_s: simulated times (s) at which PNG snapshots are written (the first frame at or after each).
         fps: the video's frame rate (the rate the stage runs at).
         window: ``side_by_side`` or ``two`` for a live window (:class:`render.WindowSink`), None for none.
@@ -69,7 +70,7 @@ class RenderStage:
                                               rig.eye_center_mm))
         self.renderer = StereoRenderer(self.scene, RenderSettings(shadows=shadows))
         if self.out_dir is not None and video:
-            self.video = VideoWriter(self.out_dir / "stereo.mp4", fps)
+            self.video = VideoWriter(self.out_dir / "stereo.mkv", fps)
         if window:
             self.window = WindowSink(width, height, mode=window)
 
