@@ -8,8 +8,9 @@ Acquisition (the first frame, or an LED lost everywhere) matches spots across ca
 triangulation reprojects within a pixel in both cameras is epipolar-consistent; a third camera joins if one of its
 spots lies on the projection. The 3-D candidates are then labelled by the rig's geometry: equator LEDs lie on the
 eye sphere (which of the two is ``eye_a`` is the assignment that needs the smaller eye rotation from rest), tips lie
-inside the eye or, touching the retina, on the sphere away from the equator; which tip is the light pipe's is the assignment with the smaller total insertion depth (each
-instrument reaches in from its own side) whose depths fit the shafts.
+inside the eye or, touching the retina, on the sphere away from the equator; which tip is the light pipe's is the
+assignment with the smaller total insertion depth (each instrument reaches in from its own side) whose depths fit
+the shafts.
 """
 
 from __future__ import annotations
