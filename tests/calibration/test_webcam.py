@@ -222,9 +222,11 @@ def test_splined_model_too_narrow_for_the_image_is_refused_with_the_fov_to_use(c
         calibrate(left, lensmodel=SPLINED.format(fov=30))
 
 
-def test_splined_map_marks_where_mrcal_cannot_unproject_and_warns_nothing(tmp_path, corners):
-    """A splined model wide enough for the image still folds over at the edge of the data, where mrcal cannot
-    unproject: those cells are named in the report, dark-hatched in the map, and no warning escapes."""
+@pytest.mark.parametrize("lensmodel", ["LENSMODEL_OPENCV12", SPLINED.format(fov=80)])
+def test_map_marks_where_mrcal_cannot_unproject_and_warns_nothing(tmp_path, corners, lensmodel):
+    """Away from the data, a rich lean model (OPENCV12) and a splined model wide enough for the image both fold over,
+    and mrcal cannot unproject there (its uncertainty is NaN; the old report printed "median nan"): those cells are
+    named in the report, dark-hatched in the map, and no warning escapes."""
     import cv2
     import mrcal
 
@@ -234,7 +236,7 @@ def test_splined_map_marks_where_mrcal_cannot_unproject_and_warns_nothing(tmp_pa
     left = DetectionSet(BOARD, [d for d in corners[1].detections if d.camera == 0])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        cal = calibrate(left, lensmodel=SPLINED.format(fov=80))
+        cal = calibrate(left, lensmodel=lensmodel)
         report = make_report(cal, out_dir=tmp_path)
         write_report(report, tmp_path)
     u = report.cameras[0].uncertainty_image_px
