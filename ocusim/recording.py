@@ -8,15 +8,20 @@ maneuver attached, and the ``/controls`` and ``/events`` channels registered wit
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
+from typing import Any
 
 from mechanical.rig import Rig
+from mechanical.settings import check_value
+from ocusim.errors import ConfigError
 from ocusim.events import EVENT_SCHEMAS
-from ocusim.state import ControlValues
+from ocusim.state import CONTROL_NAMES, ControlValues
+from tracking.messages import Malformed, check_object
 from tracking.stream import StreamWriter
 
 __all__ = ["CONFIG_ATTACHMENT", "CONTROLS_SCHEMA", "CONTROLS_TOPIC", "EVENTS_SCHEMA", "EVENTS_TOPIC",
-           "MANEUVER_ATTACHMENT", "open_recording"]
+           "MANEUVER_ATTACHMENT", "SESSION_CHECKS", "check_controls", "check_event", "open_recording"]
 
 CONTROLS_TOPIC, EVENTS_TOPIC = "/controls", "/events"
 CONFIG_ATTACHMENT, MANEUVER_ATTACHMENT = "config.toml", "maneuver.toml"
@@ -61,6 +66,51 @@ EVENTS_SCHEMA = {
     "additionalProperties": False,
     "oneOf": [{"properties": {"kind": {"const": kind}, "data": schema}} for kind, schema in EVENT_SCHEMAS.items()],
 }
+
+
+_RANGES = {f.name: (f.default, f.metadata.get("range")) for f in dataclasses.fields(ControlValues)}
+
+
+def _time(msg: dict) -> None:
+    t = msg.get("t")
+    if not isinstance(t, int | float) or isinstance(t, bool) or not math.isfinite(t):
+        raise Malformed("no time t" if t is None else f"t = {t!r} is not a finite number")
+
+
+def check_controls(msg: Any) -> dict:
+    """A ``/controls`` message as read back: ``t``, ``source``, ``values`` of known controls within their ranges
+    (the same ranges as ``[controls]``); raises :class:`tracking.messages.Malformed` saying what is wrong."""
+    msg = check_object(msg)
+    _time(msg)
+    if not isinstance(msg.get("source", ""), str):
+        raise Malformed("source is not text")
+    values = msg.get("values")
+    if not isinstance(values, dict) or not values:
+        raise Malformed("no values")
+    for name, value in values.items():
+        if name not in _RANGES:
+            raise Malformed(f"control {name!r} is unknown (known: {', '.join(CONTROL_NAMES)})")
+        default, rng = _RANGES[name]
+        try:
+            check_value("control", name, value, default, rng, ConfigError)
+        except ConfigError as e:
+            raise Malformed(str(e)) from None
+    return msg
+
+
+def check_event(msg: Any) -> dict:
+    """An ``/events`` message as read back: ``t``, a known ``kind``, its ``data`` object."""
+    msg = check_object(msg)
+    _time(msg)
+    if msg.get("kind") not in EVENT_SCHEMAS:
+        raise Malformed(f"event kind {msg.get('kind')!r} is unknown")
+    if not isinstance(msg.get("data"), dict):
+        raise Malformed("event data is not an object")
+    return msg
+
+
+# The checks of a session's own channels, for the stream reader (tracking.stream.scan_stream's ``checks``).
+SESSION_CHECKS = {CONTROLS_TOPIC: check_controls, EVENTS_TOPIC: check_event}
 
 
 def open_recording(path: Path, rig: Rig, stamp: dict[str, str], config_toml: str | None = None,

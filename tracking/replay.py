@@ -17,8 +17,9 @@ from typing import IO
 import numpy as np
 
 from mechanical.rig import LED_NAMES, Rig, RigError, parse_rig
+from tracking.messages import Check
 from tracking.schemas import schema_bytes
-from tracking.stream import RIG_ATTACHMENT, ScanResult, StreamError, scan_stream
+from tracking.stream import RIG_ATTACHMENT, BadMessage, ScanResult, StreamError, damage_report, scan_stream
 from tracking.tracker import TrackedFrame, Tracker
 
 
@@ -42,28 +43,46 @@ def rig_from_stream(result: ScanResult, stream: Path, rig_path: Path | None) -> 
         from mechanical.rig import load_rig
 
         return load_rig(rig_path)
+    damaged = [d for d in result.damage if d.what == "attachment"]
     if RIG_ATTACHMENT not in result.attachments:
+        for d in damaged:
+            if d.name in (RIG_ATTACHMENT, None):
+                raise StreamError(f"{stream}: the rig.toml attachment is damaged ({d.describe()}); pass --rig "
+                                  "RIG.toml")
         raise StreamError(f"{stream}: the stream has no rig.toml or camera models attached; pass --rig RIG.toml")
-    texts = {k: v.decode() for k, v in result.attachments.items() if k.endswith(".cameramodel")}
+    texts = {}
+    for name, data in result.attachments.items():
+        if name == RIG_ATTACHMENT or name.endswith(".cameramodel"):
+            try:
+                text = data.decode()
+            except UnicodeDecodeError as e:
+                raise StreamError(f"{stream}: attachment {name} is not UTF-8 text (byte {e.start}); pass --rig "
+                                  "RIG.toml") from e
+            if name != RIG_ATTACHMENT:
+                texts[name] = text
     try:
         return parse_rig(result.attachments[RIG_ATTACHMENT].decode(), stream.parent / f"{stream.name}#rig.toml",
                          model_texts=texts)
     except RigError as e:
-        raise StreamError(f"{e}; pass --rig RIG.toml to use another rig") from e
+        lost = [d.name for d in damaged if d.name and d.name.endswith(".cameramodel")]
+        why = f" (damaged attachments: {', '.join(lost)})" if lost else ""
+        raise StreamError(f"{e}{why}; pass --rig RIG.toml to use another rig") from e
 
 
-def read_frames(path: Path, result: ScanResult, n_cameras: Callable[[], int]) -> Iterator[StreamFrame]:
+def read_frames(path: Path, result: ScanResult, n_cameras: Callable[[], int],
+                checks: dict[str, Check] | None = None) -> Iterator[StreamFrame]:
     """Group a stream's messages into exposures, in order; see :func:`tracking.stream.scan_stream` for ``result``.
 
     Args:
         path: the stream.
         result: filled as the file is read (attachments first, so the rig is known before the first frame).
         n_cameras: called once, at the first message, for the number of cameras.
+        checks: checks of channels beyond the LED stream's (see :func:`tracking.stream.scan_stream`).
     """
     current: StreamFrame | None = None
     C = None
-    for topic, _, msg in scan_stream(path, result):
-        if topic.endswith("/image") or not isinstance(msg, dict) or "frame" not in msg:
+    for topic, _, msg in scan_stream(path, result, checks):
+        if topic.endswith("/image") or "frame" not in msg:
             continue
         if C is None:
             C = n_cameras()
@@ -127,6 +146,15 @@ class ReplayResult:
     unmatched_spots: int = 0
     missing_camera_frames: int = 0
     untracked: dict[str, int] = field(default_factory=dict)
+    damage: list = field(default_factory=list)  # tracking.mcapscan.Damage, in file order
+    bad_messages: list[BadMessage] = field(default_factory=list)
+    finished: bool = True  # the writer finished the file (False: a recording cut off)
+    damage_report: list[dict] = field(default_factory=list)  # see tracking.stream.damage_report
+
+    @property
+    def intact(self) -> bool:
+        """No damage and no malformed message (a recording cut off at a chunk's end is intact up to there)."""
+        return not self.damage and not self.bad_messages
 
 
 # Exposures tracked per batch: the triangulation is vectorised over a block (see Tracker.track_many).
@@ -180,10 +208,14 @@ class _McapSink:
 
 def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | None = None,
            stamp: dict[str, str] | None = None, progress: Callable[[int], None] | None = None,
-           smoothing: dict[str, float] | None = None) -> ReplayResult:
+           smoothing: dict[str, float] | None = None, checks: dict[str, Check] | None = None) -> ReplayResult:
     """Replay ``stream`` through a fresh :class:`Tracker`, writing ``out`` (``.jsonl`` or ``.mcap``; None: none).
 
     ``smoothing``: One-Euro parameters for the tracker (see :class:`tracking.tracker.Tracker`), or None.
+    ``checks``: checks of channels beyond the LED stream's (a session's ``/controls``, ``/events``).
+
+    A damaged stream replays every frame of every intact chunk; the result lists the damage and the malformed
+    messages skipped.
 
     Raises:
         StreamError: not a stream at all, or no rig to track with (see :func:`rig_from_stream`).
@@ -208,6 +240,8 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     pending: list[StreamFrame] = []
     counts = {"rejected": 0, "unmatched": 0, "missing": 0}
     untracked = dict.fromkeys(LED_NAMES, 0)
+    seen_t: list[float] = []
+    seen_f: list[int] = []
 
     def flush() -> None:
         nonlocal frames, last
@@ -223,12 +257,14 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
                 truth.add(tracked, f.truth)
             frames += 1
             last = f.frame
+            seen_t.append(f.t)
+            seen_f.append(f.frame)
         pending.clear()
         if progress is not None:
             progress(frames)
 
     try:
-        for f in read_frames(stream, result, n_cameras):
+        for f in read_frames(stream, result, n_cameras, checks):
             if tracker is None:
                 tracker = Tracker(state["rig"], smoothing=smoothing)
             pending.append(f)
@@ -244,4 +280,6 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     return ReplayResult(frames=frames, truth=truth.summary() if truth.frames else None,
                         broken_at_byte=result.broken_at, error=result.error, last_frame=last,
                         rejected_spots=counts["rejected"], unmatched_spots=counts["unmatched"],
-                        missing_camera_frames=counts["missing"], untracked=untracked)
+                        missing_camera_frames=counts["missing"], untracked=untracked, damage=list(result.damage),
+                        bad_messages=list(result.bad_messages), finished=result.complete,
+                        damage_report=damage_report(result.damage, seen_t, seen_f))

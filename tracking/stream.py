@@ -19,6 +19,7 @@ from typing import IO, Any
 import numpy as np
 
 from tracking.errors import TrackingError
+from tracking.messages import Check, Malformed, check_for, frame_of
 from tracking.schemas import COMPRESSED_IMAGE_SCHEMA, SPOTS_SCHEMA, TRUTH_SCHEMA, schema_bytes
 
 PROFILE = "ocusim"
@@ -160,102 +161,300 @@ class StreamWriter:
 
 
 @dataclass
+class BadMessage:
+    """A message skipped as malformed: its channel, time, the frame it claims (if any), why, and its chunk's byte."""
+
+    topic: str
+    t: float
+    frame: int | None
+    reason: str
+    at_byte: int
+
+    def to_json(self) -> dict:
+        return {"topic": self.topic, "t": self.t, "frame": self.frame, "reason": self.reason, "at_byte": self.at_byte}
+
+
+@dataclass
 class ScanResult:
-    """What :func:`scan_stream` found: the attachments, metadata and channels, and where it broke (if it did)."""
+    """What :func:`scan_stream` found besides the messages: attachments, metadata, channels, and every damage.
+
+    Attributes:
+        attachments: name -> bytes (those whose CRC holds). metadata: name -> key/value. channels: id -> topic.
+        damage: the byte ranges that could not be read (:class:`tracking.mcapscan.Damage`), in file order.
+        bad_messages: messages skipped as malformed, repeated or out of order (:class:`BadMessage`).
+        complete: the writer finished the file (a footer); False for a recording that was cut off.
+    """
 
     attachments: dict[str, bytes] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     channels: dict[int, str] = field(default_factory=dict)
-    broken_at: int | None = None
-    error: str | None = None
+    damage: list = field(default_factory=list)
+    bad_messages: list[BadMessage] = field(default_factory=list)
+    complete: bool = False
+    records: Any = None  # the tracking.mcapscan.Walk underneath: schema and channel records, for a copier
+
+    @property
+    def broken_at(self) -> int | None:
+        """The first damaged byte, or None."""
+        return self.damage[0].start if self.damage else None
+
+    @property
+    def error(self) -> str | None:
+        """The damage in one line (the first range, and how many more), or None."""
+        if not self.damage:
+            return None
+        more = f"; and {len(self.damage) - 1} more damaged ranges" if len(self.damage) > 1 else ""
+        return self.damage[0].describe() + more
+
+    @property
+    def damaged_attachments(self) -> list[str]:
+        """The names of attachments whose CRC failed (``?`` where even the name is unreadable)."""
+        return [d.name or "?" for d in self.damage if d.what == "attachment"]
 
 
-def scan_stream(path: str | Path, result: ScanResult | None = None) -> Iterator[tuple[str, float, dict]]:
-    """Yield ``(topic, t, message)`` for every readable message of an LED stream, in file order.
+def scan_stream(path: str | Path, result: ScanResult | None = None, checks: dict[str, Check] | None = None,
+                raw: bool = False) -> Iterator[tuple[str, float, dict]]:
+    """Yield ``(topic, t, message)`` for every intact, well-formed message of an LED stream, in file order.
 
-    Attachments, metadata and channels land in ``result`` as they are met. A truncated or corrupt file does not
-    raise: the scan stops at the break and ``result.broken_at`` / ``result.error`` say where and why.
+    Damaged chunks are skipped (see :mod:`tracking.mcapscan`) and every later intact one is read. Each message is
+    checked (:func:`tracking.messages.check_for`, with ``checks`` for channels this package does not know): a
+    malformed one, or one that repeats or goes back (a sequence number or frame not after the last on its channel:
+    a chunk written twice), is skipped and noted in ``result.bad_messages``. Attachments, metadata and channels land
+    in ``result`` as they are met. With ``raw``, yields ``(topic, t, (message, RawMessage))`` for a copier.
 
     Raises:
         StreamError: the file does not exist or is not MCAP at all.
     """
-    from mcap.exceptions import McapError
-    from mcap.records import Attachment, Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
+    from tracking.mcapscan import Walk, walk
 
     path = Path(path)
     result = result if result is not None else ScanResult()
-    try:
-        f = open(path, "rb")  # noqa: SIM115 - closed below
-    except FileNotFoundError as e:
-        raise StreamError(f"{path}: no such file") from e
-    with f:
-        reader = StreamReader(f, skip_magic=False, record_size_limit=1 << 30)
-        records = reader.records
-        last_good = 0
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                break
-            except (McapError, ValueError, EOFError, OSError, Exception) as e:  # noqa: B014 - any decoder failure
-                if last_good == 0 and not result.channels:
-                    raise StreamError(f"{path}: not an MCAP file ({type(e).__name__}: {e})") from e
-                result.broken_at, result.error = last_good, f"{type(e).__name__}: {e}".rstrip(": ")
-                break
-            last_good = f.tell()
-            if isinstance(rec, Channel):
-                result.channels[rec.id] = rec.topic
-            elif isinstance(rec, Attachment):
-                result.attachments[rec.name] = rec.data
-            elif isinstance(rec, Metadata):
-                result.metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, Message):
-                topic = result.channels.get(rec.channel_id)
-                if topic is None:
-                    result.broken_at, result.error = last_good, f"message on unknown channel {rec.channel_id}"
-                    break
-                try:
-                    msg = json.loads(rec.data)
-                except ValueError as e:
-                    result.broken_at, result.error = last_good, f"{topic}: message is not JSON ({e})"
-                    break
-                yield topic, rec.log_time / 1e9, msg
+    found = result.records = Walk()
+    if not path.exists():
+        raise StreamError(f"{path}: no such file")
+    if path.is_dir():
+        raise StreamError(f"{path}: is a folder, not an MCAP file")
+    messages = walk(path, found)
+    seen_attachments = seen_metadata = 0
+    last_seq: dict[int, int] = {}
+    last_frame: dict[int, int] = {}
+    check_cache: dict[int, Check] = {}
+    while True:
+        try:
+            m = next(messages)
+        except StopIteration:
+            break
+        except ValueError as e:
+            raise StreamError(f"{path}: not an MCAP file ({e})") from e
+        except OSError as e:
+            raise StreamError(f"{path}: cannot be read ({e.strerror or e})") from e
+        finally:
+            result.damage = found.damage
+            result.complete = found.complete
+            for ch in found.channels.values():
+                result.channels.setdefault(ch.id, ch.topic)
+            for a in found.attachments[seen_attachments:]:
+                result.attachments[a.name] = a.data
+            seen_attachments = len(found.attachments)
+            for md in found.metadata[seen_metadata:]:
+                result.metadata[md.name] = dict(md.metadata)
+            seen_metadata = len(found.metadata)
+        topic = result.channels.get(m.channel_id)
+        t = m.log_time / 1e9
+        if topic is None:
+            result.bad_messages.append(BadMessage(f"channel {m.channel_id}", t, None, "on a channel never defined",
+                                                  m.chunk_offset))
+            continue
+        prev = last_seq.get(m.channel_id)
+        if prev is not None and m.sequence <= prev and (m.sequence, prev) != (0, 0):
+            result.bad_messages.append(BadMessage(topic, t, None, f"sequence {m.sequence} repeats or goes back "
+                                                                  f"(last {prev}): a repeated chunk?", m.chunk_offset))
+            continue
+        try:
+            msg = json.loads(m.data)
+        except ValueError as e:
+            result.bad_messages.append(BadMessage(topic, t, None, f"not JSON ({e})", m.chunk_offset))
+            last_seq[m.channel_id] = m.sequence
+            continue
+        check = check_cache.get(m.channel_id)
+        if check is None:
+            check = check_cache[m.channel_id] = check_for(topic, checks)
+        try:
+            msg = check(msg)
+        except Malformed as e:
+            result.bad_messages.append(BadMessage(topic, t, frame_of(msg), str(e), m.chunk_offset))
+            last_seq[m.channel_id] = m.sequence
+            continue
+        frame = msg.get("frame") if "frame" in msg and isinstance(msg.get("frame"), int) else None
+        if frame is not None:
+            pf = last_frame.get(m.channel_id)
+            if pf is not None and frame <= pf:
+                result.bad_messages.append(BadMessage(topic, t, frame, f"frame {frame} repeats or goes back (last "
+                                                                       f"{pf})", m.chunk_offset))
+                continue
+            last_frame[m.channel_id] = frame
+        last_seq[m.channel_id] = m.sequence
+        yield topic, t, ((msg, m) if raw else msg)
 
 
-def stream_info(path: str | Path) -> dict:
+def _frames_at(times: list[float], ts: np.ndarray, frames: np.ndarray) -> list[int]:
+    """Frame numbers at ``times`` (s), from the intact exposures' (t, frame): interpolated, extrapolated at the
+    rate."""
+    if len(ts) == 0:
+        return []
+    x = np.asarray(times, dtype=float)
+    if len(ts) == 1:
+        return [int(frames[0])] * len(x)
+    rate = (frames[-1] - frames[0]) / (ts[-1] - ts[0]) if ts[-1] > ts[0] else 0.0
+    f = np.interp(x, ts, frames)
+    f = np.where(x < ts[0], frames[0] + (x - ts[0]) * rate, f)
+    f = np.where(x > ts[-1], frames[-1] + (x - ts[-1]) * rate, f)
+    return sorted({int(round(v)) for v in f})
+
+
+def damage_summary(path, damage: list, bad_messages: list, kept: str) -> str:
+    """The one error line of a damaged input: how many ranges and messages, where the first is, what was kept."""
+    parts = []
+    if damage:
+        first = damage[0]
+        start = first["start_byte"] if isinstance(first, dict) else first.start
+        parts.append(f"{len(damage)} damaged byte range{'s' if len(damage) > 1 else ''} (the first at byte {start})")
+    if bad_messages:
+        parts.append(f"{len(bad_messages)} malformed message{'s' if len(bad_messages) > 1 else ''} skipped")
+    return f"{path}: {' and '.join(parts)}; {kept}"
+
+
+def damage_report(damage: list, ts, frames) -> list[dict]:
+    """The damage as plain JSON, each range with the frames it held: their numbers estimated from the lost spots
+    messages' times against the intact exposures' times ``ts`` (s) and frame numbers ``frames``."""
+    ts, frames = np.asarray(ts, dtype=float), np.asarray(frames, dtype=float)
+    return [_damage_json(d, ts, frames) for d in damage]
+
+
+def _damage_json(d, ts: np.ndarray, frames: np.ndarray) -> dict:
+    spot_times = sorted(t for topic, v in d.lost.items() if topic.endswith("/spots") for t in v)
+    lost_frames = _frames_at(spot_times, ts, frames)
+    held = _frames_at(sorted(t for topic, v in d.lost.items() if topic.startswith("/cameras/") or
+                             topic == "/truth/leds" for t in v), ts, frames)
+    all_times = [t for v in d.lost.values() for t in v]
+    return {"start_byte": d.start, "end_byte": d.end, "what": d.what, "name": d.name, "reason": d.reason,
+            "contents_known": d.known, "lost": {topic: len(v) for topic, v in sorted(d.lost.items())},
+            "t": [min(all_times), max(all_times)] if all_times else None,
+            "frames": [held[0], held[-1]] if held else None,
+            "frames_lost": len(lost_frames), "describe": d.describe()}
+
+
+def stream_info(path: str | Path, checks: dict[str, Check] | None = None) -> dict:
     """Summarise an LED stream: cameras, frames, duration, channels with counts, attachments, stamp, and damage.
 
-    Reads the summary section when the file has one; otherwise (an interrupted recording) scans every record.
+    Every record is read (a damaged file's summary cannot be trusted). ``damage`` lists each unreadable byte range
+    with the channels, times and frames it held (where an index says); ``bad_messages`` the messages skipped.
     """
     path = Path(path)
     result = ScanResult()
     counts: dict[str, int] = {}
     first: dict[str, float] = {}
     last: dict[str, float] = {}
-    for topic, t, _ in scan_stream(path, result):
+    spot_t: list[float] = []
+    spot_f: list[int] = []
+    spots_topic = None
+    for topic, t, msg in scan_stream(path, result, checks):
         counts[topic] = counts.get(topic, 0) + 1
         first.setdefault(topic, t)
         last[topic] = t
+        if topic.endswith("/spots") and spots_topic in (None, topic):
+            spots_topic = topic
+            spot_t.append(t)
+            spot_f.append(msg["frame"])
     cameras = sorted({int(topic.split("/")[2]) for topic in result.channels.values() if topic.startswith("/cameras/")})
     spot_frames = [counts.get(f"/cameras/{i}/spots", 0) for i in cameras]
     # the exposures' span (a session's /controls and /events may reach past its last exposure)
     spans = [t for t in first if t.startswith("/cameras/")] or list(first)
     t0 = min((first[t] for t in spans), default=None)
     t1 = max((last[t] for t in spans), default=None)
+    damage = damage_report(result.damage, spot_t, spot_f)
+    rate = (spot_f[-1] - spot_f[0]) / (spot_t[-1] - spot_t[0]) if len(spot_t) > 1 and spot_t[-1] > spot_t[0] else None
     return {
         "file": str(path),
         "bytes": path.stat().st_size,
         "cameras": cameras,
         "frames": max(spot_frames, default=0),
         "frames_per_camera": spot_frames,
+        "first_frame": spot_f[0] if spot_f else None,
+        "last_frame": spot_f[-1] if spot_f else None,
+        "camera_hz": rate,
         "duration_s": (t1 - t0) if t0 is not None else 0.0,
         "start_s": t0,
         "channels": {topic: {"messages": counts.get(topic, 0), "first_s": first.get(topic), "last_s": last.get(topic)}
                      for topic in sorted(set(result.channels.values()))},
         "attachments": {name: len(data) for name, data in result.attachments.items()},
         "metadata": result.metadata,
-        "complete": result.broken_at is None,
+        "finished": result.complete,
+        "complete": result.complete and not result.damage and not result.bad_messages,
+        "damage": damage,
+        "frames_lost": sum(d["frames_lost"] for d in damage),
+        "damaged_attachments": result.damaged_attachments,
+        "bad_messages": [b.to_json() for b in result.bad_messages],
         "broken_at_byte": result.broken_at,
         "error": result.error,
     }
+
+
+@dataclass
+class Recovered:
+    """What :func:`recover_stream` copied and what it left out."""
+
+    messages: int
+    attachments: int
+    metadata: int
+    damage: list
+    bad_messages: list[BadMessage]
+
+
+def recover_stream(src: str | Path, dst: str | Path, checks: dict[str, Check] | None = None) -> Recovered:
+    """Write ``dst``: a clean, finished MCAP copy of everything intact in ``src``.
+
+    Every message of every intact chunk that passes its channel's check (see :func:`scan_stream`) is copied byte for
+    byte with its times and sequence number; attachments whose CRC holds and the metadata are copied before the
+    messages (so a reader knows the rig before the first frame); damaged ranges and malformed messages are left out
+    and returned.
+
+    Raises:
+        StreamError: ``src`` is not MCAP, or ``dst`` cannot be written.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    src, dst = Path(src), Path(dst)
+    head = ScanResult()
+    for _ in scan_stream(src, head, checks):  # first pass: the attachments and metadata, wherever they lie
+        pass
+    try:
+        f = open(dst, "wb")  # noqa: SIM115 - closed below
+    except OSError as e:
+        raise StreamError(f"{dst}: cannot be written ({e.strerror or e})") from e
+    result = ScanResult()
+    n = 0
+    with f:
+        w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile=PROFILE, library="ocusim recover")
+        for name, md in head.metadata.items():
+            w.add_metadata(name, md)
+        for a in head.records.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for _topic, _t, (_msg, m) in scan_stream(src, result, checks, raw=True):
+            cid = channel_ids.get(m.channel_id)
+            if cid is None:
+                ch = result.records.channels[m.channel_id]
+                sc = result.records.schemas.get(ch.schema_id)
+                if sc is not None and ch.schema_id not in schema_ids:
+                    schema_ids[ch.schema_id] = w.register_schema(sc.name, sc.encoding, sc.data)
+                cid = channel_ids[m.channel_id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                                     schema_ids.get(ch.schema_id, 0),
+                                                                     dict(ch.metadata))
+            w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+            n += 1
+        w.finish()
+    return Recovered(messages=n, attachments=len(head.attachments), metadata=len(head.metadata),
+                     damage=result.damage, bad_messages=result.bad_messages)

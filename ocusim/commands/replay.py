@@ -18,10 +18,12 @@ def add_parser(sub) -> None:
                             description="Replay an LED stream through the tracker and write one record per "
                                         "exposure (DESIGN.md, Replay output) to OUT.jsonl, or as channels to "
                                         "OUT.mcap. With /truth/leds in the stream, print the error against it. A "
-                                        "damaged stream replays every readable frame, then names where it broke "
-                                        "and exits 1.")
+                                        "damaged stream replays every frame of every intact chunk, skips and "
+                                        "counts malformed messages, then lists each damaged byte range with the "
+                                        "frames it held and exits 1.")
     replay.add_argument("stream", type=Path, help="the .mcap LED stream")
     replay.add_argument("--out", type=Path, help="OUT.jsonl or OUT.mcap")
+    replay.add_argument("--force", action="store_true", help="overwrite an existing --out")
     replay.add_argument("--rig", type=Path, help="rig.toml with camera models (for streams without attachments)")
     replay.add_argument("--smooth", action="store_true",
                         help="smooth the LED positions with a One-Euro filter (adds latency: see README)")
@@ -36,19 +38,30 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
+    from ocusim.commands.common import CliError, check_output
+    from ocusim.commands.damage import damage_lines
+    from ocusim.recording import SESSION_CHECKS
     from tracking.replay import replay
+    from tracking.stream import damage_summary
 
+    if args.out is not None:
+        if args.out.suffix not in (".jsonl", ".mcap"):
+            raise CliError(f"--out {args.out}: the output must end in .jsonl or .mcap", 2)
+        check_output(args.out, args.force)
     console = Console(stderr=True)
     with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
                   disable=args.quiet, transient=True) as bar:
         task = bar.add_task("replay", total=None)
         smoothing = {"min_cutoff_hz": args.smooth_cutoff, "beta": args.smooth_beta} if args.smooth else None
         result = replay(args.stream, args.out, args.rig, stamp(argv),
-                        progress=lambda n: bar.update(task, completed=n), smoothing=smoothing)
+                        progress=lambda n: bar.update(task, completed=n), smoothing=smoothing,
+                        checks=SESSION_CHECKS)
     summary = {"stream": str(args.stream), "out": None if args.out is None else str(args.out),
                "frames": result.frames, "last_frame": result.last_frame, "truth": result.truth,
                "rejected_spots": result.rejected_spots, "unmatched_spots": result.unmatched_spots,
                "missing_camera_frames": result.missing_camera_frames, "untracked_frames": result.untracked,
+               "finished": result.finished, "damage": result.damage_report,
+               "bad_messages": [b.to_json() for b in result.bad_messages],
                "broken_at_byte": result.broken_at_byte, "error": result.error}
     if args.json:
         print(json.dumps(summary))
@@ -61,9 +74,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                       + ", ".join(f"{k} {v}" for k, v in result.untracked.items()))
         if result.truth:
             print_truth(console, result.truth)
-    if result.broken_at_byte is not None:
-        print(f"ocusim: error: {args.stream}: broken at byte {result.broken_at_byte} after frame "
-              f"{result.last_frame} ({result.error}); the {result.frames} frames before it were replayed",
-              file=sys.stderr)
+    if not result.intact:
+        for line in damage_lines(summary["damage"], summary["bad_messages"]):
+            console.print(line, highlight=False, markup=False)
+        print("ocusim: error: " + damage_summary(args.stream, summary["damage"], summary["bad_messages"],
+                                                 f"the {result.frames} intact frames were replayed"), file=sys.stderr)
         return 1
     return 0

@@ -1,4 +1,5 @@
-"""``ocusim stream info``: what an LED stream or session file holds."""
+"""``ocusim stream info`` (what an LED stream or session file holds, and its damage) and ``ocusim stream recover``
+(a clean copy of everything intact)."""
 
 from __future__ import annotations
 
@@ -19,25 +20,77 @@ def add_parser(sub) -> None:
                                        "message counts, attachments, and where a damaged file breaks.")
     info.add_argument("file", type=Path, help="the .mcap file")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    recover = ssub.add_parser("recover", help="write a clean copy of everything intact in a damaged stream",
+                              description="Copy every message of every intact chunk that is well formed, the "
+                                          "attachments whose CRC holds and the metadata into a new, finished MCAP "
+                                          "file; damaged byte ranges and malformed messages are left out and "
+                                          "listed. The copy replays to the same output as the intact parts of the "
+                                          "original.")
+    recover.add_argument("input", type=Path, help="the damaged .mcap file")
+    recover.add_argument("output", type=Path, help="the .mcap file to write")
+    recover.add_argument("--force", action="store_true", help="overwrite an existing output")
+    recover.add_argument("--json", action="store_true", help="print what was copied and left out as JSON")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim stream ACTION``; 1 for a damaged file."""
-    from tracking.stream import stream_info
+    from ocusim.commands.common import EXIT_USAGE, CliError
 
-    if args.stream_command != "info":
-        from ocusim.commands.common import EXIT_USAGE, CliError
+    if args.stream_command == "info":
+        return _info(args)
+    if args.stream_command == "recover":
+        return _recover(args)
+    raise CliError("ocusim stream: give an action (info, recover); see ocusim stream --help", EXIT_USAGE)
 
-        raise CliError("ocusim stream: give an action (info); see ocusim stream --help", EXIT_USAGE)
-    info = stream_info(args.file)
+
+def _info(args: argparse.Namespace) -> int:
+    from ocusim.commands.damage import damage_lines
+    from ocusim.recording import SESSION_CHECKS
+    from tracking.stream import damage_summary, stream_info
+
+    info = stream_info(args.file, SESSION_CHECKS)
     if args.json:
         print(json.dumps(info))
     else:
         _print_info(info)
-    if not info["complete"]:
-        print(f"ocusim: error: {info['file']}: damaged at byte {info['broken_at_byte']} ({info['error']}); "
-              "everything before it is listed above", file=sys.stderr)
+        for line in damage_lines(info["damage"], info["bad_messages"]):
+            print(line)
+    if info["damage"] or info["bad_messages"]:
+        print("ocusim: error: " + damage_summary(info["file"], info["damage"], info["bad_messages"],
+                                                 "everything intact is listed above; `ocusim stream recover` "
+                                                 "writes a clean copy"), file=sys.stderr)
         return 1
+    if not info["finished"]:
+        print(f"ocusim: error: {info['file']}: the file was not finished (no footer), though every record in it is "
+              "intact", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from ocusim.commands.common import CliError, check_output
+    from ocusim.commands.damage import damage_lines
+    from ocusim.recording import SESSION_CHECKS
+    from tracking.stream import recover_stream, stream_info
+
+    if args.input.resolve() == args.output.resolve():
+        raise CliError(f"{args.output}: the copy must be another file than the damaged one")
+    check_output(args.output, args.force, "output")
+    got = recover_stream(args.input, args.output, SESSION_CHECKS)
+    after = stream_info(args.output, SESSION_CHECKS)
+    payload = {"input": str(args.input), "output": str(args.output), "messages": got.messages,
+               "attachments": got.attachments, "frames": after["frames"],
+               "damage_left_out": [d.describe() for d in got.damage],
+               "bad_messages_left_out": [b.to_json() for b in got.bad_messages]}
+    if args.json:
+        print(json.dumps(payload))
+    else:
+        before = stream_info(args.input, SESSION_CHECKS)
+        for line in damage_lines(before["damage"], before["bad_messages"]):
+            print(line)
+        print(f"wrote {args.output}: {got.messages} messages ({after['frames']} frames), {got.attachments} "
+              f"attachments; left out {len(got.damage)} damaged byte ranges and {len(got.bad_messages)} malformed "
+              "messages")
     return 0
 
 

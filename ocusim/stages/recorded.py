@@ -4,8 +4,8 @@ through the mode's stages as the cameras and hands first gave them.
 :class:`RecordedStream` reads the file once, in order, a little ahead of the loop: :class:`RecordedControlsStage`
 (at the physics rate) applies each recorded control change at its time; :class:`RecordedCameraStage` (at the camera
 rate) delivers the exposure of its frame, or none where the file has no message for that frame (a camera that sent
-nothing is ``None`` in the exposure, as in replay). A damaged file plays every readable frame and then stops the
-run, saying where it broke.
+nothing is ``None`` in the exposure, as in replay). A damaged file plays every frame of every intact chunk (a lost
+chunk's exposures are frames with no exposure) and, at its end, stops the run saying what was damaged.
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ import numpy as np
 from mechanical.rig import Rig
 from ocusim.errors import StageError
 from ocusim.loop import Tick
-from ocusim.recording import CONTROLS_TOPIC
+from ocusim.recording import CONTROLS_TOPIC, SESSION_CHECKS
 from ocusim.state import Exposure, SimState, Truth
 from tracking.replay import rig_from_stream
-from tracking.stream import ScanResult, scan_stream, stream_info
+from tracking.stream import ScanResult, damage_summary, scan_stream, stream_info
 
 __all__ = ["RecordedCameraStage", "RecordedControlsStage", "RecordedStream"]
 
@@ -49,18 +49,18 @@ class RecordedStream:
 
     def __init__(self, path: str | Path, rig_path: str | Path | None = None):
         self.path = Path(path)
-        info = stream_info(self.path)
+        info = stream_info(self.path, SESSION_CHECKS)
         self.info = info
         self.frames = int(info["frames"])
-        first = info["channels"].get("/cameras/0/spots", {})
-        if self.frames < 2 or first.get("last_s") is None or first["last_s"] <= first["first_s"]:
+        if self.frames < 2 or not info["camera_hz"]:
             raise StageError(f"{self.path}: {self.frames} exposure(s): a source needs at least two to know its rate")
-        self.camera_hz = round((first["messages"] - 1) / (first["last_s"] - first["first_s"]), 6)
-        self.duration_s = self.frames / self.camera_hz
+        # the rate from the frame numbers, so that exposures lost to damage do not slow it
+        self.camera_hz = round(info["camera_hz"], 6)
+        self.duration_s = (info["last_frame"] + 1) / self.camera_hz
         self.has_controls = CONTROLS_TOPIC in info["channels"]
         self.has_truth = "/truth/leds" in info["channels"]
         self.result = ScanResult()
-        self._messages: Iterator = scan_stream(self.path, self.result)
+        self._messages: Iterator = scan_stream(self.path, self.result, SESSION_CHECKS)
         self._pending: tuple[str, float, dict] | None = self._next()
         self.rig: Rig = rig_from_stream(self.result, self.path, None if rig_path is None else Path(rig_path))
         self.n_cameras = len(self.rig.cameras)
@@ -89,10 +89,10 @@ class RecordedStream:
         if item is None:
             return False
         topic, _, msg = item
-        if topic == CONTROLS_TOPIC and isinstance(msg, dict):
+        if topic == CONTROLS_TOPIC:
             self._controls.append(msg)
-            self._last_control_t = float(msg.get("t", 0.0))
-        elif isinstance(msg, dict) and "frame" in msg and not topic.endswith("/image"):
+            self._last_control_t = float(msg["t"])
+        elif "frame" in msg and not topic.endswith("/image"):
             frame = int(msg["frame"])
             entry = self._frames.setdefault(frame, {"t": float(msg["t"]), "spots": [None] * self.n_cameras,
                                                     "truth": None})
@@ -132,9 +132,12 @@ class RecordedStream:
 
     @property
     def broken(self) -> str | None:
-        """Where and why the file broke, once reading reached the break; None for an intact file."""
+        """The damage and malformed messages met so far, in one line; None for an intact file. Every intact frame
+        is played: damage does not stop a run before the file's end."""
         r = self.result
-        return None if r.broken_at is None else f"{self.path}: broken at byte {r.broken_at} ({r.error})"
+        if not r.damage and not r.bad_messages:
+            return None
+        return damage_summary(self.path, r.damage, r.bad_messages, "every intact frame was played")
 
 
 class RecordedControlsStage:

@@ -76,14 +76,27 @@ def test_demo_stream_info_and_summary(tmp_path):
     assert "/cameras/2/spots" in table and "frames: 100" in table
 
 
-def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
+def _contents(path):
+    """Every message (topic, log time, bytes), attachment and metadata record of an MCAP file, by the official reader.
+    (The chunking is not compared: a recorder writes its chunk out at least once a wall-clock second.)"""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        msgs = [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
+        atts = [(a.name, a.data) for a in r.iter_attachments()]
+        meta = [(m.name, m.metadata) for m in r.iter_metadata()]
+    return msgs, atts, meta
+
+
+def test_same_seed_same_contents_other_seed_other_contents(tmp_path):
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
         (tmp_path / name).mkdir()
         run(["demo", "--out", "out", "--duration", "0.3", "--seed", str(seed), "--images-every", "0.1", "--quiet",
              "--no-render"], cwd=tmp_path / name)
-    a, b, c = ((tmp_path / n / "out" / "stream.mcap").read_bytes() for n in "abc")
-    assert a == b
-    assert a != c
+    a, b, c = (_contents(tmp_path / n / "out" / "stream.mcap") for n in "abc")
+    assert len(a[0]) > 300 and a == b
+    assert a[0] != c[0]
 
 
 def test_rig_export_and_check(tmp_path):
@@ -145,7 +158,7 @@ def test_stream_info_on_a_truncated_file(tmp_path):
     assert p.returncode == 1
     info = json.loads(p.stdout)
     assert not info["complete"] and info["broken_at_byte"] > 0 and 0 < info["frames"] < 100
-    assert f"damaged at byte {info['broken_at_byte']}" in p.stderr
+    assert f"1 damaged byte range (the first at byte {info['broken_at_byte']})" in p.stderr
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"this is not mcap at all" * 10)
     p = run(["stream", "info", str(garbage)], check=False)

@@ -85,7 +85,7 @@ def test_cli_replay_to_mcap_and_jsonl(tmp_path):
     _assert_same(_read(tmp_path / "o.jsonl"), _read(DATA / "peel_short.expected.jsonl"))
     p = subprocess.run([*OCUSIM, "replay", str(DATA / "peel_short.mcap"), "--out", str(tmp_path / "o.txt")],
                        capture_output=True, text=True, timeout=300)
-    assert p.returncode == 1 and "must end in .jsonl or .mcap" in p.stderr
+    assert p.returncode == 2 and "must end in .jsonl or .mcap" in p.stderr
 
 
 def test_truncated_stream_replays_every_good_frame(tmp_path):
@@ -96,8 +96,11 @@ def test_truncated_stream_replays_every_good_frame(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 1
     summary = json.loads(p.stdout)
-    assert 0 < summary["frames"] < 100 and summary["broken_at_byte"] > 0
-    assert f"broken at byte {summary['broken_at_byte']} after frame {summary['last_frame']}" in p.stderr
+    assert 0 < summary["frames"] < 100 and summary["broken_at_byte"] > 0 and not summary["finished"]
+    (d,) = summary["damage"]
+    assert d["what"] == "truncated" and d["start_byte"] == summary["broken_at_byte"] and d["end_byte"] == len(data) // 2
+    assert f"1 damaged byte range (the first at byte {d['start_byte']})" in p.stderr
+    assert f"the {summary['frames']} intact frames were replayed" in p.stderr
     got = _read(tmp_path / "o.jsonl")
     assert len(got) == summary["frames"]
     expected = _read(DATA / "peel_short.expected.jsonl")

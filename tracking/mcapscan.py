@@ -1,0 +1,445 @@
+"""A tolerant MCAP reader: every intact record of a damaged file, and where and what the damage is.
+
+An MCAP file is a sequence of records (opcode u8, length u64, body). Messages live in chunks, each compressed on its
+own with a CRC of its uncompressed records, so one damaged chunk leaves the others readable (the layout that ``mcap
+recover`` relies on). :func:`walk` reads the top-level records in order and:
+
+- checks each chunk's CRC (and attachments' own CRCs); a chunk that fails is skipped whole and reported with its
+  byte range and, from the message-index records that follow it (or the summary's chunk index), the channels and
+  log times of the messages it held;
+- where the framing itself is broken (a length that runs past the end, an unknown opcode), searches forward for the
+  next record that proves itself (a chunk whose header is consistent and whose CRC checks out, an attachment whose
+  CRC checks out, the summary named by the footer, or a record start the summary's indexes name) and reports the
+  bytes in between;
+- reads the summary section first when the footer names one and its CRC holds, so channels are known even when the
+  chunk that defined them is lost.
+
+It yields the records it could read; what it could not is in :class:`Damage` entries, never an exception (except a
+file that is not MCAP at all). Records are parsed with the ``mcap`` package's own record readers.
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    Channel,
+    ChunkIndex,
+    Footer,
+    MessageIndex,
+    Metadata,
+    Schema,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+_FOOTER_LEN = 9 + 8 + 8 + 4
+_KNOWN = {int(op) for op in Opcode}
+_COMPRESSIONS = ("", "zstd", "lz4")
+
+
+@dataclass
+class Damage:
+    """A byte range of the file that could not be read.
+
+    Attributes:
+        start, end: the bytes ``[start, end)``.
+        what: ``"chunk"``, ``"attachment"``, ``"records"`` (framing broken: the records in between are unknown),
+            ``"truncated"`` (the file ends inside a record), ``"summary"`` (the index at the end; nothing lost).
+        reason: why, in words.
+        lost: topic -> log times (s) of the messages lost there, where an index says; empty when unknown.
+        known: whether ``lost`` is known (from a message index or the summary) or the contents are unknown.
+        name: the attachment's name, for an attachment whose name could still be read.
+    """
+
+    start: int
+    end: int
+    what: str
+    reason: str
+    lost: dict[str, list[float]] = field(default_factory=dict)
+    known: bool = False
+    name: str | None = None
+
+    def describe(self) -> str:
+        """One line: the byte range, what it was and what was lost."""
+        head = f"bytes {self.start}-{self.end} ({self.what}{' ' + self.name if self.name else ''}: {self.reason})"
+        if self.what in ("summary",):
+            return head + "; the index only, no message lost"
+        if self.lost:
+            n = sum(len(v) for v in self.lost.values())
+            t0 = min(min(v) for v in self.lost.values() if v)
+            t1 = max(max(v) for v in self.lost.values() if v)
+            return head + (f"; {n} message{'s' if n != 1 else ''} lost on {len(self.lost)} "
+                           f"channel{'s' if len(self.lost) != 1 else ''}, t = {t0:.4f}-{t1:.4f} s")
+        if self.what == "chunk" and self.known:
+            return head + "; it held no messages"
+        return head + ("; contents unknown" if not self.known else "")
+
+
+@dataclass
+class RawMessage:
+    """One message of an intact chunk (or a top-level message): its channel, times, sequence, data, and where."""
+
+    channel_id: int
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
+    chunk_offset: int
+
+
+@dataclass
+class Walk:
+    """What :func:`walk` found besides the messages it yielded."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    attachments: list[Attachment] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)
+    profile: str | None = None
+    complete: bool = False  # a footer was reached (the writer finished the file)
+    size: int = 0
+
+
+def _parse(cls, body: bytes | memoryview):
+    return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+
+
+def _chunk_records(view: memoryview, pos: int, length: int) -> tuple[int, int, bytes] | None:
+    """The chunk at ``pos`` decompressed and CRC-checked: (start_time, end_time, records), or None with the reason
+    raised as ValueError."""
+    body = view[pos + 9: pos + 9 + length]
+    if length < _CHUNK_HEAD.size:
+        raise ValueError("chunk header cut short")
+    t0, t1, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    p = _CHUNK_HEAD.size
+    if clen > 8:
+        raise ValueError(f"compression name of {clen} bytes")
+    compression = bytes(body[p:p + clen]).decode("ascii", "replace")
+    p += clen
+    if compression not in _COMPRESSIONS:
+        raise ValueError(f"unknown compression {compression!r}")
+    (n,) = struct.unpack_from("<Q", body, p)
+    p += 8
+    if p + n != length:
+        raise ValueError(f"records of {n} bytes in a chunk of {length}")
+    data = body[p:p + n]
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            records = zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
+        except zstandard.ZstdError as e:
+            raise ValueError(f"zstd: {e}") from e
+    elif compression == "lz4":
+        import lz4.frame
+
+        try:
+            records = lz4.frame.decompress(bytes(data))
+        except RuntimeError as e:
+            raise ValueError(f"lz4: {e}") from e
+    else:
+        records = bytes(data)
+    if len(records) != size:
+        raise ValueError(f"{len(records)} bytes uncompressed, the header says {size}")
+    if crc != 0 and zlib.crc32(records) != crc:
+        raise ValueError("CRC mismatch")
+    return t0, t1, records
+
+
+def _attachment_ok(view: memoryview, pos: int, length: int) -> bool:
+    body = view[pos + 9: pos + 9 + length]
+    if length < 4:
+        return False
+    (crc,) = struct.unpack_from("<I", body, length - 4)
+    return crc == 0 or zlib.crc32(body[:length - 4]) == crc
+
+
+def _attachment_name(view: memoryview, pos: int, length: int) -> str | None:
+    try:
+        body = bytes(view[pos + 9: pos + 9 + min(length, 16 + 4 + 256)])
+        (n,) = struct.unpack_from("<I", body, 16)
+        name = body[20:20 + n]
+        return name.decode() if 0 < n <= 256 and len(name) == n and name.isascii() else None
+    except (struct.error, UnicodeDecodeError):
+        return None
+
+
+def walk(path: str | Path, found: Walk | None = None) -> Iterator[RawMessage]:
+    """Yield every message of every intact chunk of the MCAP file ``path``, in file order; see the module's text.
+
+    Raises:
+        ValueError: the file is not MCAP at all (no magic and no chunk that proves itself), with the reason.
+        OSError: the file cannot be opened.
+    """
+    found = found if found is not None else Walk()
+    with open(path, "rb") as f:
+        size = found.size = f.seek(0, io.SEEK_END)
+        if size == 0:
+            raise ValueError("the file is empty")
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        view = memoryview(mm)
+        try:
+            yield from _walk(view, mm, size, found)
+        finally:
+            try:
+                view.release()
+                mm.close()
+            except BufferError:  # a slice still referenced (by a traceback): the map closes when it is collected
+                pass
+
+
+def _summary(view: memoryview, size: int, found: Walk) -> tuple[int | None, list[ChunkIndex], set[int]]:
+    """Read the summary section named by the footer: (summary start, chunk indexes, record starts it names)."""
+    starts: set[int] = set()
+    if size < len(MAGIC) * 2 + _FOOTER_LEN or bytes(view[size - 8:size]) != MAGIC:
+        return None, [], starts
+    fpos = size - 8 - _FOOTER_LEN
+    op, length = _REC.unpack_from(view, fpos)
+    if op != Opcode.FOOTER or length != _FOOTER_LEN - 9:
+        return None, [], starts
+    footer = _parse(Footer, view[fpos + 9: fpos + 9 + length])
+    s = footer.summary_start
+    if s == 0:
+        return None, [], starts
+    if not 8 <= s <= fpos:
+        found.damage.append(Damage(fpos, size, "summary", f"the footer names a summary at byte {s}"))
+        return None, [], starts
+    if footer.summary_crc != 0 and zlib.crc32(view[s:fpos + 9 + 8 + 8]) != footer.summary_crc:
+        found.damage.append(Damage(s, size, "summary", "CRC mismatch"))
+        return s, [], starts
+    indexes = []
+    pos = s
+    try:
+        while pos < fpos:
+            op, length = _REC.unpack_from(view, pos)
+            body = view[pos + 9: pos + 9 + length]
+            if op == Opcode.SCHEMA:
+                sc = _parse(Schema, body)
+                found.schemas.setdefault(sc.id, sc)
+            elif op == Opcode.CHANNEL:
+                ch = _parse(Channel, body)
+                found.channels.setdefault(ch.id, ch)
+            elif op == Opcode.CHUNK_INDEX:
+                ci = _parse(ChunkIndex, body)
+                indexes.append(ci)
+                starts.add(ci.chunk_start_offset)
+            elif op in (Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX):
+                (offset,) = struct.unpack_from("<Q", body, 0)
+                starts.add(offset)
+            pos += 9 + length
+    except (struct.error, ValueError, UnicodeDecodeError) as e:
+        found.damage.append(Damage(pos, size, "summary", f"unreadable ({e})"))
+    return s, indexes, starts
+
+
+def _lost_from_indexes(view: memoryview, index: ChunkIndex, size: int, found: Walk) -> dict[str, list[float]] | None:
+    lost: dict[str, list[float]] = {}
+    for cid, off in index.message_index_offsets.items():
+        try:
+            op, length = _REC.unpack_from(view, off)
+            if op != Opcode.MESSAGE_INDEX or off + 9 + length > size:
+                return None
+            mi = _parse(MessageIndex, view[off + 9: off + 9 + length])
+        except (struct.error, ValueError):
+            return None
+        _add_lost(lost, found, cid, [t for t, _ in mi.records])
+    return lost
+
+
+def _add_lost(lost: dict[str, list[float]], found: Walk, channel_id: int, times_ns: list[int]) -> None:
+    ch = found.channels.get(channel_id)
+    topic = ch.topic if ch is not None else f"channel {channel_id}"
+    lost.setdefault(topic, []).extend(t / 1e9 for t in times_ns)
+
+
+def _proves_itself(view: memoryview, pos: int, end: int, starts: set[int]) -> bool:
+    """Whether a record that can be trusted starts at ``pos`` (used to find the way back after broken framing)."""
+    if end - pos < 9:
+        return False
+    op, length = _REC.unpack_from(view, pos)
+    if op not in _KNOWN or pos + 9 + length > end:
+        return False
+    if pos in starts:
+        return True
+    if op == Opcode.CHUNK:
+        try:
+            _chunk_records(view, pos, length)
+            return True
+        except (ValueError, struct.error):
+            return False
+    if op == Opcode.ATTACHMENT:
+        body = view[pos + 9: pos + 9 + length]
+        return length >= 4 and struct.unpack_from("<I", body, length - 4)[0] != 0 and _attachment_ok(view, pos,
+                                                                                                      length)
+    return False
+
+
+def _resync(view: memoryview, mm: mmap.mmap, pos: int, end: int, starts: set[int], summary_start: int | None) -> int:
+    """The first offset after ``pos`` where a trustworthy record starts, or ``end``."""
+    named = sorted(s for s in starts | ({summary_start} if summary_start else set()) if pos < s < end)
+    limit = named[0] if named else end
+    q = pos + 1
+    while q < limit:
+        a = mm.find(b"\x06", q, limit)
+        b = mm.find(b"\x09", q, limit)
+        hits = [h for h in (a, b) if h >= 0]
+        if not hits:
+            break
+        q = min(hits)
+        if _proves_itself(view, q, end, starts):
+            return q
+        q += 1
+    return limit
+
+
+def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[RawMessage]:
+    summary_start, indexes, starts = _summary(view, size, found)
+    by_start = {ci.chunk_start_offset: ci for ci in indexes}
+    end = summary_start if summary_start is not None else size
+    if bytes(view[:8]) == MAGIC:
+        pos = 8
+    else:
+        pos = _resync(view, mm, 0, end, starts, summary_start)
+        if pos >= end:
+            raise ValueError("no MCAP magic and no readable chunk")
+        found.damage.append(Damage(0, pos, "records", "the file does not start with the MCAP magic"))
+    last_damaged_chunk: Damage | None = None
+    while pos < end:
+        if end - pos < 9:
+            found.damage.append(Damage(pos, end, "truncated", "the file ends inside a record header"))
+            break
+        op, length = _REC.unpack_from(view, pos)
+        if op not in _KNOWN or pos + 9 + length > end:
+            if op in _KNOWN and summary_start is None and pos + 9 + length > size:
+                what = "truncated"
+                reason = f"the file ends inside a {Opcode(op).name.lower()} record ({size - pos} of {9 + length} " \
+                         "bytes)"
+            else:
+                what, reason = "records", (f"unknown record opcode 0x{op:02x}" if op not in _KNOWN else
+                                           f"a {Opcode(op).name.lower()} record of {length} bytes runs past the end")
+            q = _resync(view, mm, pos, end, starts, summary_start)
+            d = Damage(pos, q, what, reason)
+            _account(d, by_start, view, size, found)
+            found.damage.append(d)
+            pos = q
+            last_damaged_chunk = None
+            continue
+        rec_end = pos + 9 + length
+        body = view[pos + 9: rec_end]
+        try:
+            if op == Opcode.CHUNK:
+                last_damaged_chunk = None
+                try:
+                    _, _, records = _chunk_records(view, pos, length)
+                except ValueError as e:
+                    d = Damage(pos, rec_end, "chunk", str(e))
+                    found.damage.append(d)
+                    if pos in by_start:
+                        _account(d, by_start, view, size, found)
+                    else:  # the message-index records that follow it say what it held
+                        last_damaged_chunk = d
+                else:
+                    yield from _inner(records, pos, found, rec_end)
+            elif op == Opcode.MESSAGE_INDEX:
+                if last_damaged_chunk is not None:
+                    mi = _parse(MessageIndex, body)
+                    _add_lost(last_damaged_chunk.lost, found, mi.channel_id, [t for t, _ in mi.records])
+                    last_damaged_chunk.known = True
+            else:
+                last_damaged_chunk = None
+                if op == Opcode.HEADER:
+                    (n,) = struct.unpack_from("<I", body, 0)
+                    found.profile = bytes(body[4:4 + n]).decode("utf-8", "replace")
+                elif op == Opcode.ATTACHMENT:
+                    if not _attachment_ok(view, pos, length):
+                        found.damage.append(Damage(pos, rec_end, "attachment", "CRC mismatch",
+                                                   name=_attachment_name(view, pos, length), known=True))
+                    else:
+                        found.attachments.append(_parse(Attachment, body))
+                elif op == Opcode.METADATA:
+                    found.metadata.append(_parse(Metadata, body))
+                elif op == Opcode.SCHEMA:
+                    sc = _parse(Schema, body)
+                    found.schemas[sc.id] = sc
+                elif op == Opcode.CHANNEL:
+                    ch = _parse(Channel, body)
+                    found.channels[ch.id] = ch
+                elif op == Opcode.MESSAGE:
+                    cid, seq, lt, pt = _MSG.unpack_from(body, 0)
+                    yield RawMessage(cid, seq, lt, pt, bytes(body[_MSG.size:]), pos)
+                elif op == Opcode.DATA_END:
+                    if summary_start is None:
+                        end = min(end, rec_end)  # what follows is the summary (or the footer of a summary-less file)
+                elif op == Opcode.FOOTER:
+                    found.complete = True
+                    break
+        except (struct.error, ValueError, UnicodeDecodeError) as e:
+            what = "attachment" if op == Opcode.ATTACHMENT else "records"
+            found.damage.append(Damage(pos, rec_end, what, f"a {Opcode(op).name.lower()} record that does not parse "
+                                                           f"({e})"))
+        pos = rec_end
+    if summary_start is not None:
+        found.complete = True
+    elif pos >= end and end < size and not found.complete:
+        found.complete = _footer_at(view, end, size)
+
+
+def _footer_at(view: memoryview, pos: int, size: int) -> bool:
+    try:
+        op, length = _REC.unpack_from(view, pos)
+    except struct.error:
+        return False
+    return op == Opcode.FOOTER and bytes(view[size - 8:size]) == MAGIC
+
+
+def _account(d: Damage, by_start: dict[int, ChunkIndex], view: memoryview, size: int, found: Walk) -> None:
+    """What the summary says the damaged range ``d`` held (the chunks whose starts lie in it)."""
+    inside = [ci for s, ci in by_start.items() if d.start <= s < d.end]
+    if not inside:
+        return
+    d.known = True
+    for ci in inside:
+        lost = _lost_from_indexes(view, ci, size, found)
+        if lost is None:
+            d.known = False
+            continue
+        for topic, times in lost.items():
+            d.lost.setdefault(topic, []).extend(times)
+
+
+def _inner(records: bytes, chunk_pos: int, found: Walk, chunk_end: int) -> Iterator[RawMessage]:
+    """The records of an intact chunk: schemas and channels noted, messages yielded."""
+    view = memoryview(records)
+    pos, n = 0, len(records)
+    while pos < n:
+        try:
+            op, length = _REC.unpack_from(view, pos)
+            if pos + 9 + length > n:
+                raise ValueError(f"a record of {length} bytes runs past the chunk's end")
+            body = view[pos + 9: pos + 9 + length]
+            if op == Opcode.MESSAGE:
+                cid, seq, lt, pt = _MSG.unpack_from(body, 0)
+                yield RawMessage(cid, seq, lt, pt, bytes(body[_MSG.size:]), chunk_pos)
+            elif op == Opcode.CHANNEL:
+                ch = _parse(Channel, body)
+                found.channels[ch.id] = ch
+            elif op == Opcode.SCHEMA:
+                sc = _parse(Schema, body)
+                found.schemas[sc.id] = sc
+        except (struct.error, ValueError, UnicodeDecodeError) as e:
+            found.damage.append(Damage(chunk_pos, chunk_end, "chunk", f"its records do not parse at {pos} ({e})"))
+            return
+        pos += 9 + length
