@@ -32,8 +32,8 @@ the projection uncertainty over the tracking volume and the triangulation uncert
 (placed by the registration, else by the rig file's pose of camera 0); without one the report says they were not
 computed.
 
-A splined lens model's fov_x_deg must cover the whole image (30 suits the rig's cameras, about 80 a 640x480
-webcam); a narrower one is refused, naming the value to use.
+A splined lens model's fov_x_deg must cover the whole image (30 suits the rig's cameras; OpenCV's 640x480 sample
+webcam needs about 80); a narrower one is refused, naming the value to use.
 
 Rig registration (--register SWEEP.mcap): an LED stream recorded while the eye is swept through its rotations,
 starting at rest; the gimbal centre is fitted to the equator LEDs (sphere fit) and the axes to the rest pose.
