@@ -64,7 +64,7 @@ def read_png(path: Path) -> np.ndarray:
     return img[:, :, ::-1].copy()
 
 
-# Matroska element IDs (the EBML header's and the segment's), as written: the ID's own length marker included.
+# Matroska (RFC 9559, over EBML: RFC 8794) element IDs, as written: the ID's own length marker included.
 _EBML, _EBML_VERSION, _EBML_READ_VERSION, _MAX_ID_LENGTH, _MAX_SIZE_LENGTH = 0x1A45DFA3, 0x4286, 0x42F7, 0x42F2, 0x42F3
 _DOC_TYPE, _DOC_TYPE_VERSION, _DOC_TYPE_READ_VERSION = 0x4282, 0x4287, 0x4285
 _SEGMENT, _SEEK_HEAD, _SEEK, _SEEK_ID, _SEEK_POSITION = 0x18538067, 0x114D9B74, 0x4DBB, 0x53AB, 0x53AC
@@ -72,8 +72,8 @@ _INFO, _TIMESTAMP_SCALE, _DURATION, _MUXING_APP, _WRITING_APP = 0x1549A966, 0x2A
 _TRACKS, _TRACK_ENTRY, _TRACK_NUMBER, _TRACK_UID, _TRACK_TYPE = 0x1654AE6B, 0xAE, 0xD7, 0x73C5, 0x83
 _FLAG_LACING, _CODEC_ID, _DEFAULT_DURATION, _VIDEO, _PIXEL_WIDTH, _PIXEL_HEIGHT = 0x9C, 0x86, 0x23E383, 0xE0, 0xB0, 0xBA
 _CLUSTER, _TIMESTAMP, _SIMPLE_BLOCK, _VOID = 0x1F43B675, 0xE7, 0xA3, 0xEC
-_CUES, _CUE_POINT, _CUE_TIME, _CUE_TRACK_POSITIONS, _CUE_TRACK, _CUE_CLUSTER_POSITION = (0x1C53BB6B, 0xBB, 0xB3, 0xB7,
-                                                                                       0xF7, 0xF1)
+_CUES, _CUE_POINT, _CUE_TIME, _CUE_TRACK_POSITIONS = 0x1C53BB6B, 0xBB, 0xB3, 0xB7
+_CUE_TRACK, _CUE_CLUSTER_POSITION = 0xF7, 0xF1
 _UNKNOWN_SIZE = b"\x01\xff\xff\xff\xff\xff\xff\xff"  # an 8-byte size of all ones: "until the file ends"
 _SEEK_HEAD_BYTES = 96  # reserved after the segment's start for the seek head written on close (3 entries: 68 bytes)
 _DURATION_BYTES = 11  # the Duration element: 2-byte ID, 1-byte size, 8-byte float
@@ -149,6 +149,7 @@ class VideoWriter:
         self._offsets: dict[int, int] = {}  # Info, Tracks -> position in the segment
         self._cues: list[tuple[int, int]] = []  # (timestamp ms, cluster position in the segment) per frame
         self._end = 0
+        self._failed = False  # a write failed: the file is left as a kill would leave it, not finished
 
     def write(self, views: dict[str, np.ndarray]) -> None:
         """Append one stereo frame.
@@ -171,8 +172,9 @@ class VideoWriter:
         t_ms = round(self.frames * 1000.0 / self.fps)
         block = b"\x81\x00\x00\x80" + jpeg.tobytes()  # track 1, at the cluster's timestamp, a keyframe
         cluster = _element(_CLUSTER, _uint(_TIMESTAMP, t_ms) + _element(_SIMPLE_BLOCK, block))
-        self._cues.append((t_ms, self._end - self._segment))
+        at = self._end - self._segment
         self._write(cluster)
+        self._cues.append((t_ms, at))
         self.frames += 1
 
     def _open(self, w: int, h: int) -> None:
@@ -201,15 +203,19 @@ class VideoWriter:
         try:
             _write_all(self._fd, data, at)
         except OSError as e:
+            self._failed = True
             raise OSError(e.errno, f"{self.path}: could not write the video ({e.strerror})") from e
         if at is None:
             self._end += len(data)
 
     def close(self) -> None:
-        """Finish the file: the cues (an index for seeking), the duration and the segment's size."""
+        """Finish the file: the cues (an index for seeking), the duration and the segment's size. After a failed
+        write it only closes the file, which stays readable up to its last whole frame."""
         if self._fd is None:
             return
         try:
+            if self._failed:
+                return
             cues = b"".join(_element(_CUE_POINT, _uint(_CUE_TIME, t) + _element(
                 _CUE_TRACK_POSITIONS, _uint(_CUE_TRACK, 1) + _uint(_CUE_CLUSTER_POSITION, pos)))
                 for t, pos in self._cues)

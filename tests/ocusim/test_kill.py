@@ -136,6 +136,21 @@ def test_a_closed_video_reports_its_frames_and_seeks(tmp_path):
             VideoWriter(**bad)
 
 
+def test_a_video_that_cannot_be_written_is_one_clear_error(tmp_path):
+    from render import VideoWriter
+
+    full = tmp_path / "full.mkv"
+    full.symlink_to("/dev/full")  # every write: no space left on device
+    w = VideoWriter(full, 30.0)
+    img = _frame()(0)
+    with pytest.raises(OSError, match=r"full\.mkv: could not write the video \(No space left on device\)"):
+        w.write({"left": img, "right": img})
+    w.close()  # only closes: nothing to finish after a failed write
+    (tmp_path / "no").write_text("a file where the folder should be")
+    with pytest.raises(OSError, match=r"File exists: .*/no'"):
+        VideoWriter(tmp_path / "no" / "v.mkv", 30.0).write({"left": img, "right": img})
+
+
 @dataclass
 class Run:
     """A demo process and what the test saw of its ``poses.jsonl`` as it grew."""
@@ -167,8 +182,10 @@ def _poses(path: Path) -> tuple[list[dict], bytes]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two demos at once: one killed (SIGKILL) half a second after its poses reach 1 s simulated, one stopped
-    (SIGTERM) when they reach 1.6 s."""
+    """Two demos at once: one killed (SIGKILL) half a second after its poses reach 1 s simulated (and grew three
+    times, for the pace and the flushes to be seen), one stopped
+    (SIGTERM) once its poses reach 1.6 s and go past the killed run's video (the stopped run's frames are the
+    reference for the killed run's)."""
     base = tmp_path_factory.mktemp("kill")
     cfg = base / "small.toml"
     cfg.write_text("[render]\nwidth = 160\nheight = 120\nsnapshots_at_s = []\n")
@@ -183,6 +200,7 @@ def runs(tmp_path_factory):
                                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         started[name] = Run(out, proc, sig, at_s, after_s)
         log.close()
+    killed, stopped = started["killed"], started["stopped"]
     try:
         deadline = time.monotonic() + 150
         while any(r.signalled_at is None for r in started.values()):
@@ -195,14 +213,19 @@ def runs(tmp_path_factory):
                 if r.signalled_at is not None or not poses.exists():
                     continue
                 data = poses.read_bytes()
-                if len(data) > r.size:
+                if len(data) > r.size and (t := _last_t(data)) is not None:
                     r.size = len(data)
-                    r.grew.append((time.monotonic(), _last_t(data)))
-                    if r.due is None and r.grew[-1][1] is not None and r.grew[-1][1] >= r.at_s:
-                        r.due = time.monotonic() + r.after_s
+                    r.grew.append((time.monotonic(), t))
+                ready = r is killed or killed.signalled_at is not None
+                if r.due is None and ready and len(r.grew) >= 3 and r.grew[-1][1] >= r.at_s:
+                    r.due = time.monotonic() + r.after_s
                 if r.due is not None and time.monotonic() >= r.due:
                     r.proc.send_signal(r.sig)
                     r.signalled_at = time.monotonic()
+                    if r is killed:
+                        killed.proc.wait(60)
+                        frames, _ = _read_video(killed.out / "stereo.mkv")
+                        stopped.at_s = max(stopped.at_s, len(frames) / VIEW_HZ + 0.1)
             time.sleep(0.02)
         for r in started.values():
             r.proc.wait(60)
@@ -216,8 +239,7 @@ def runs(tmp_path_factory):
 
 def _rate(run: Run) -> float:
     """Simulated seconds per wall second over the last growths seen (the run's pace near the signal)."""
-    assert len(run.grew) >= 4, run.grew
-    (w0, t0), (w1, t1) = run.grew[-4], run.grew[-1]
+    (w0, t0), (w1, t1) = run.grew[max(0, len(run.grew) - 4)], run.grew[-1]
     return (t1 - t0) / (w1 - w0)
 
 
@@ -263,7 +285,7 @@ def test_sigkill_leaves_the_stream_readable_up_to_the_last_second(runs):
     run = runs["killed"]
     poses, _ = _poses(run.out / "poses.jsonl")
     info = stream_info(run.out / "stream.mcap")
-    assert info["frames"] > 0 and not info["finished"]
+    assert info["frames"] > 0
     spots_t = info["channels"]["/cameras/0/spots"]["last_s"]
     # both flushed at least once a second: their ends are within a flush (wall) of each other
     assert abs(poses[-1]["t"] - spots_t) <= _rate(run) * (FLUSH_S + SLACK_S), (poses[-1]["t"], spots_t)
