@@ -246,9 +246,13 @@ def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuve
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path](radius_mm, seed)
     path = Path(name_or_path)
-    if not path.exists():
+    try:
+        exists, is_file = path.exists(), path.is_file()
+    except OSError as e:  # a name too long, a loop of links
+        raise ManeuverError(f"{show(name_or_path)}: cannot be read: {e.strerror or e}") from e
+    if not exists:
         raise ManeuverError(f"{show(name_or_path)}: neither a built-in maneuver ({', '.join(BUILTIN)}) nor a file")
-    if not path.is_file():
+    if not is_file:
         raise ManeuverError(f"{path}: not a file (a maneuver is a TOML file)")
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))

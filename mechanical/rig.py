@@ -179,10 +179,10 @@ def load_rig(path: str | Path) -> Rig:
             parse; the message names the file and key.
     """
     path = Path(path)
-    if path.is_dir():
-        raise RigError(f"{path}: a directory, not a rig file (rig.toml)")
     try:
         text = path.read_text(encoding="utf-8")
+    except IsADirectoryError as e:
+        raise RigError(f"{path}: a directory, not a rig file (rig.toml)") from e
     except FileNotFoundError as e:
         raise RigError(f"{path}: no such rig file") from e
     except UnicodeDecodeError as e:

@@ -52,8 +52,8 @@ class Range:
         """The allowed values in words, e.g. ``(0, 1e6] Hz`` or ``one of 'cpu', 'cuda'``."""
         if self.choices is not None:
             return "one of " + ", ".join(repr(c) for c in self.choices)
-        lo = "-inf" if self.lo is None else f"{self.lo:g}"
-        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        lo = "-inf" if self.lo is None else _bound(self.lo)
+        hi = "inf" if self.hi is None else _bound(self.hi)
         opening = "(" if self.lo_open or self.lo is None else "["
         closing = ")" if self.hi_open or self.hi is None else "]"
         text = f"{opening}{lo}, {hi}{closing}"
@@ -72,6 +72,12 @@ class Range:
         if self.hi is not None and (value > self.hi or (self.hi_open and value == self.hi)):
             return f"out of range: must be in {self.describe()}"
         return None
+
+
+def _bound(v: float) -> str:
+    """A range's bound in a message: short (``1e+09``) unless that would change an integer (``4294967295``)."""
+    short = f"{v:g}"
+    return str(int(v)) if float(v).is_integer() and float(short) != v else short
 
 
 def setting(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,

@@ -20,12 +20,15 @@ from ocusim.errors import ConfigError
 from ocusim.state import ControlValues
 from render.sinks import WINDOW_MODES as SINK_WINDOW_MODES
 
-__all__ = ["Config", "ConfigError", "DEVICES", "DemoConfig", "LoopConfig", "RenderConfig", "WINDOW_MODES", "apply",
-           "load_config", "to_toml"]
+__all__ = ["Config", "ConfigError", "DEVICES", "DemoConfig", "LoopConfig", "MAX_DURATION_S", "RenderConfig",
+           "WINDOW_MODES", "apply", "check_config", "load_config", "path_kind", "source_of", "to_toml"]
 
 WINDOW_MODES = ("", *SINK_WINDOW_MODES)  # [render] window: "" for none
 DEVICES = ("cpu", "cuda")
-MAX_DURATION_S = 24 * 3600.0  # a day of simulated time: beyond it a run's files would outgrow any disk
+# The longest run, s: a day of simulated time. No training session lasts that long, and a run's recording grows with
+# it (measured: 3.3 MB a simulated second with the default raw frames every second, 0.15 MB without, plus 0.29 MB of
+# poses.jsonl: about 300 GB a day), so anything longer is a typing error, not a session.
+MAX_DURATION_S = 24 * 3600.0
 
 
 @dataclass(frozen=True)
@@ -76,7 +79,8 @@ class Config:
 
     ``membrane`` holds the ``[membrane]`` table as it stands (checked by ``biomech`` when the membrane is built, with
     ``sources["membrane"]`` naming the file it came from); ``device`` is the Warp device of the physics.
-    ``sources``: section -> the file (or ``command line``) that last set it, for messages.
+    ``sources``: section -> the file (or ``command line``) that last set any of its keys, and ``section.key`` (or a
+    top-level key) -> the one that set that key, for messages (:func:`source_of`).
     """
 
     loop: LoopConfig = field(default_factory=LoopConfig)
@@ -109,23 +113,106 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
             f = next(f for f in dataclasses.fields(Config) if f.name == section)
             updates[section] = settings.check_value(f"{source}:", section, values, getattr(config, section),
                                                     f.metadata.get("range"), ConfigError)
+            kind = path_kind(values) if section == "rig" and values else "file"
+            if kind != "file":
+                what = {"folder": "a folder, not a rig file", "missing": "no such rig file"}.get(kind, kind)
+                raise ConfigError(f"{source}: rig = {settings.show(values)}: {what}")
+            sources[section] = source
             continue
         if section == "membrane":
             if not isinstance(values, dict):
-                raise ConfigError(f"{source}: [membrane]: expected a table, got {values!r}")
+                raise ConfigError(f"{source}: [membrane]: expected a table, got {settings.show(values)}")
             from biomech import membrane_settings
 
             membrane_settings(values, source)  # every key checked where it enters (biomech.ModelError, named)
             updates["membrane"] = config.membrane | values
             sources["membrane"] = source
+            sources.update({f"membrane.{key}": source for key in values})
             continue
         cls = _SECTIONS.get(section)
         if cls is None:
             raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(_SECTIONS)}, membrane, "
                               f"{', '.join(sorted(_TOP))})")
         updates[section] = settings.load(cls, values, source, section, getattr(config, section), ConfigError)
+        if section == "demo" and "maneuver" in values:
+            _check_maneuver(updates[section].maneuver, source)
         sources[section] = source
+        sources.update({f"{section}.{key}": source for key in values})
     return replace(config, **updates, sources=sources)
+
+
+def path_kind(path: str | Path) -> str:
+    """What ``path`` names: ``file``, ``folder``, ``missing`` (an empty path too), ``other`` (a device, a socket), or
+    the system's reason it cannot be looked at (a name too long, a loop of links)."""
+    if not str(path):
+        return "missing"
+    try:
+        p = Path(path)
+        if p.is_file():
+            return "file"
+        if p.is_dir():
+            return "folder"
+        return "other" if p.exists() else "missing"
+    except OSError as e:
+        return e.strerror or str(e)
+
+
+def _check_maneuver(value: str, source: str) -> None:
+    from mechanical.maneuvers import BUILTIN
+
+    if value in BUILTIN:
+        return
+    kind = path_kind(value)
+    if kind == "file":
+        return
+    what = {"missing": f"neither a built-in maneuver ({', '.join(BUILTIN)}) nor a file",
+            "folder": "a folder, not a maneuver file", "other": "not a maneuver file"}.get(kind, kind)
+    raise ConfigError(f"{source}: [demo] maneuver = {settings.show(value)}: {what}")
+
+
+def source_of(config: Config, section: str | None, key: str) -> str:
+    """The file (or ``command line``) that set ``[section] key`` (``section`` None: a top-level key), or
+    ``defaults``."""
+    name = key if section is None else f"{section}.{key}"
+    return config.sources.get(name, "defaults")
+
+
+def check_config(config: Config, duration: bool = True) -> None:
+    """The checks between keys, on the configuration a run will use (after every file and the command line):
+    the cameras and the view at most once a physics tick, a run of at least one exposure, raw frames at most once an
+    exposure. ``duration``: check ``[demo] duration_s`` (not for a run whose length comes from elsewhere).
+
+    Raises:
+        ConfigError: naming the key at fault with the file that set it, and the key it conflicts with.
+    """
+    loop, demo, render = config.loop, config.demo, config.render
+
+    def named(section: str, name: str, value, unit: str) -> str:
+        src = source_of(config, section, name)
+        return f"[{section}] {name} = {value:g} {unit}" + (" (the default)" if src == "defaults" else f" ({src})")
+
+    def fail(section: str, name: str, value, why: str) -> ConfigError:
+        return ConfigError(f"{source_of(config, section, name)}: [{section}] {name} = {settings.show(value)}: {why}")
+
+    def at_most(section: str, name: str, value: float, why: str) -> None:
+        """``[section] name`` at most the physics rate; the one of the two a file set is named first."""
+        if value <= loop.physics_hz:
+            return
+        if source_of(config, section, name) == "defaults" != source_of(config, "loop", "physics_hz"):
+            raise fail("loop", "physics_hz", loop.physics_hz, f"below {named(section, name, value, 'Hz')}: {why}")
+        raise fail(section, name, value, f"above {named('loop', 'physics_hz', loop.physics_hz, 'Hz')}: {why}")
+
+    at_most("loop", "camera_hz", loop.camera_hz, "a camera exposes at most once a physics tick")
+    if render.enabled:
+        at_most("render", "display_hz", render.display_hz, "the view is drawn at most once a physics tick")
+    exposure = 1.0 / loop.camera_hz
+    camera = named("loop", "camera_hz", loop.camera_hz, "Hz")
+    if duration and demo.duration_s < exposure:
+        raise fail("demo", "duration_s", demo.duration_s, f"shorter than one exposure: must be at least {exposure:g} "
+                                                          f"s (one exposure at {camera})")
+    if 0 < demo.images_every_s < exposure:
+        raise fail("demo", "images_every_s", demo.images_every_s, f"shorter than one exposure: 0 (no raw frames) or "
+                                                                  f"at least {exposure:g} s (one exposure at {camera})")
 
 
 def load_config(path: str | Path | None) -> Config:
@@ -139,15 +226,15 @@ def load_config(path: str | Path | None) -> Config:
         return config
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError as e:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (FileNotFoundError, NotADirectoryError) as e:
         raise ConfigError(f"{path}: no such configuration file") from e
     except IsADirectoryError as e:
         raise ConfigError(f"{path}: is a folder, not a configuration file") from e
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not a text file ({e.reason} at byte {e.start})") from e
     except OSError as e:
-        raise ConfigError(f"{path}: cannot be read ({e.strerror})") from e
+        raise ConfigError(f"{path}: cannot be read ({e.strerror or e})") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from e
     return apply(config, doc, str(path))

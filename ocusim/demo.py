@@ -16,7 +16,8 @@ import numpy as np
 
 from mechanical.maneuvers import Maneuver, Tremor, load_maneuver
 from mechanical.rig import Rig, default_rig, load_rig
-from ocusim.config import Config, to_toml
+from ocusim.config import Config, check_config, to_toml
+from ocusim.errors import ConfigError
 from ocusim.loop import StageTiming
 from ocusim.modes.vitrectomy import TwinSource, build
 from ocusim.recording import open_recording
@@ -66,9 +67,8 @@ def load_rig_for(config: Config) -> Rig:
 
 def maneuver_toml(maneuver: Maneuver, name_or_path: str, seed: int) -> str:
     """The maneuver as a maneuver file: a file's own text, or a built-in's keyframes (with the default tremor)."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return path.read_text(encoding="utf-8")
+    if maneuver.source is not None:
+        return Path(maneuver.source).read_text(encoding="utf-8")
     tremor = Tremor()
 
     def vec(v) -> str:
@@ -86,7 +86,7 @@ def maneuver_toml(maneuver: Maneuver, name_or_path: str, seed: int) -> str:
 def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
              progress: Callable[[float, float], None] | None = None, track: bool = True,
              stream_name: str = "stream.mcap", membrane: bool = True, source: Path | None = None,
-             duration_s: float | None = None) -> DemoResult:
+             duration_s: float | None = None, check_outputs: Callable[[], None] | None = None) -> DemoResult:
     """Run the vitrectomy mode and record ``out_dir/stream.mcap``; with ``track``, the tracked poses
     ``out_dir/poses.jsonl`` (the replay-output records of DESIGN.md), the membrane (``membrane``) driven by the
     tracked instruments, and the view (``config.render.enabled``).
@@ -99,11 +99,14 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
         source: a recorded stream to run from instead of the virtual rig (its rig unless ``rig`` is set).
         duration_s: simulated seconds; None: ``[demo] duration_s`` from the virtual rig, the whole stream from a
             recording.
+        check_outputs: called once every input (configuration, rig, maneuver, stream) is read and checked, before
+            anything is written: the command's check of its outputs, so that a bad input leaves no folder behind.
 
     Raises:
-        OcusimError: a wrong rig, maneuver, stream or configuration value (named).
+        OcusimError: a wrong rig, maneuver, stream or configuration value (named); a run shorter than one exposure.
+        OSError: an output cannot be written (the commands check ``out_dir`` before, and name the file).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_config(config, duration=False)
     path = out_dir / stream_name
     notes = []
     if source is not None:
@@ -123,6 +126,13 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
         duration = config.demo.duration_s if duration_s is None else duration_s
         name = maneuver.name
         maneuver_text = maneuver_toml(maneuver, config.demo.maneuver, config.demo.seed)
+    if (source is None or duration_s is not None) and duration < 1.0 / src.camera_hz:
+        of = f" of {source.name}" if source is not None else ""
+        raise ConfigError(f"duration {duration:g} s: shorter than one exposure{of}: must be at least "
+                          f"{1.0 / src.camera_hz:g} s (one exposure at {src.camera_hz:g} Hz)")
+    if check_outputs is not None:
+        check_outputs()
+    out_dir.mkdir(parents=True, exist_ok=True)
     writer = open_recording(path, src.rig, stamp, to_toml(config), maneuver_text)
     try:
         run = build(config, src, writer, track=track, tissue=track and membrane,

@@ -1,5 +1,6 @@
-"""What the commands share: the stamp of a file, the run configuration from the arguments, progress bars, exit codes,
-and the error a command raises to leave with a code."""
+"""What the commands share: the stamp of a file, the run configuration from the arguments, the checks of what enters
+(numbers, devices, outputs) before any work, progress bars, exit codes, and the error a command raises to leave with a
+code."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ from pathlib import Path
 
 from mechanical.errors import OcusimError
 
-__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_output",
-           "exit_code_for", "run_config", "sim_progress", "stamp"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_device",
+           "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options",
+           "cuda_device_count", "exit_code_for", "output_error", "run_config", "sim_progress", "stamp"]
 
 VERSION = "0.1.0"
 EXIT_USAGE = 2
@@ -40,9 +42,15 @@ def check_output(path: Path, force: bool, option: str = "--out", folder: bool = 
         CliError: the output exists (pass --force), is the wrong kind (a file where a folder goes, or the reverse),
             or cannot be written, in one line naming ``option`` and the path.
     """
+    try:
+        return _check_output(Path(path), force, option, folder)
+    except OSError as e:  # a name too long, a loop of links: the system's reason, in one line
+        raise CliError(f"{option} {path}: {e.strerror or e}") from e
+
+
+def _check_output(path: Path, force: bool, option: str, folder: bool) -> Path:
     import os
 
-    path = Path(path)
     if folder:
         if path.exists() and not path.is_dir():
             raise CliError(f"{option} {path}: exists and is not a folder")
@@ -54,6 +62,7 @@ def check_output(path: Path, force: bool, option: str = "--out", folder: bool = 
             raise CliError(f"{option} {path}: cannot create the folder ({e.strerror or e})") from e
         if not os.access(path, os.W_OK | os.X_OK):
             raise CliError(f"{option} {path}: the folder is not writable")
+        _probe(path, option, path)
         return path
     if path.is_dir():
         raise CliError(f"{option} {path}: is a folder; name a file")
@@ -70,7 +79,139 @@ def check_output(path: Path, force: bool, option: str = "--out", folder: bool = 
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CliError(f"{option} {path}: cannot create {path.parent} ({e.strerror or e})") from e
+    _probe(path.parent, option, path)
+    if path.exists():
+        try:
+            with open(path, "r+b"):  # opened for writing, not truncated: the file stays as it is until the run
+                pass
+        except OSError as e:
+            raise CliError(f"{option} {path}: cannot be overwritten ({e.strerror or e})") from e
     return path
+
+
+def _probe(folder: Path, option: str, path: Path) -> None:
+    """Create and remove a file in ``folder``: the permission bits do not say whether a file can be written there
+    (root passes ``os.access`` everywhere; /proc and read-only mounts refuse anyway)."""
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".ocusim-probe-"):
+            pass
+    except OSError as e:
+        raise CliError(f"{option} {path}: cannot write in {folder} ({e.strerror or e})") from e
+
+
+def output_error(e: OSError, out: Path, option: str = "--out") -> CliError:
+    """An error while writing the outputs (a full disk, a folder removed during the run) as one line naming the file
+    (or ``out``, where the system does not say which)."""
+    where = e.filename if e.filename else f"{option} {out}"
+    return CliError(f"{where}: cannot be written ({e.strerror or e})")
+
+
+def _number(value) -> str:
+    return str(value) if isinstance(value, int) else f"{value:g}"
+
+
+def check_number(option: str, value, rng, note: str = "", code: int = EXIT_USAGE) -> None:
+    """Refuse a command-line number outside ``rng`` (a :class:`mechanical.settings.Range`), NaN included.
+
+    Raises:
+        CliError: ``--option value: out of range: must be in [lo, hi] unit`` (with ``note``), exit ``code``.
+    """
+    why = rng.why_not(value)
+    if why:
+        raise CliError(f"{option} {_number(value)}: {why}{f' ({note})' if note else ''}", code)
+
+
+def check_run_options(args: argparse.Namespace) -> None:
+    """Every number a run takes on the command line, in its range (those of the config's keys it sets, where it sets
+    one), before anything else: ``--duration``, ``--seed``, ``--images-every``, ``--spurious``, ``--camera-hz``,
+    ``--frames``, ``--sync-tolerance``.
+
+    Raises:
+        CliError: the first option out of its range, named with the range (exit 2).
+    """
+    from mechanical.settings import Range, range_of
+    from mechanical.virtual_cameras import SensorSpec
+    from ocusim.config import DemoConfig, LoopConfig
+
+    checks = (("--duration", "duration", range_of(DemoConfig, "duration_s"), "at most a day of simulated time"),
+              ("--seed", "seed", range_of(DemoConfig, "seed"), ""),
+              ("--images-every", "images_every", range_of(DemoConfig, "images_every_s"), "0: no raw frames"),
+              ("--spurious", "spurious", range_of(SensorSpec, "spurious_per_frame"), ""),
+              ("--camera-hz", "camera_hz", range_of(LoopConfig, "camera_hz"), ""),
+              ("--frames", "frames", Range(lo=1), ""),
+              # a spread of a second is no synchronisation at all
+              ("--sync-tolerance", "sync_tolerance", Range(lo=0.0, hi=1000.0, unit="ms"), ""))
+    for option, name, rng, note in checks:
+        value = getattr(args, name, None)
+        if value is not None:
+            check_number(option, value, rng, note)
+
+
+def check_exposures(args: argparse.Namespace, camera_hz: float, rate: str) -> None:
+    """``--duration`` covers one exposure at least, and ``--images-every`` (when not 0) is one exposure or more, at
+    ``camera_hz`` (``rate`` says where that rate comes from, for the message).
+
+    Raises:
+        CliError: naming the option and the minimum (exit 2).
+    """
+    exposure = 1.0 / camera_hz
+    at = f"one exposure at {rate} = {camera_hz:g} Hz"
+    if getattr(args, "duration", None) is not None and args.duration < exposure:
+        raise CliError(f"--duration {_number(args.duration)}: shorter than one exposure: must be at least "
+                       f"{exposure:g} s ({at})", EXIT_USAGE)
+    if getattr(args, "images_every", None) and args.images_every < exposure:
+        raise CliError(f"--images-every {_number(args.images_every)}: shorter than one exposure: 0 (no raw frames) "
+                       f"or at least {exposure:g} s ({at})", EXIT_USAGE)
+
+
+_CUDA_DEVICES: int | None = None
+
+
+def cuda_device_count() -> int:
+    """The CUDA devices Warp (the membrane's device) sees on this machine, asked once.
+
+    Warp starts here, quietly: its banner would land on stdout (which carries ``--json``) and, on a machine without a
+    CUDA driver, its C library prints a warning on stderr (which carries the one-line errors). Whatever it printed on
+    stderr is passed on where a device was found, and dropped where none was (the caller says so in one line).
+    """
+    global _CUDA_DEVICES
+    if _CUDA_DEVICES is not None:
+        return _CUDA_DEVICES
+    import os
+    import sys
+    import tempfile
+
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            count = int(wp.get_cuda_device_count())
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        held.seek(0)
+        said = held.read().decode(errors="replace")
+    if count and said:
+        sys.stderr.write(said)
+    _CUDA_DEVICES = count
+    return count
+
+
+def check_device(device: str, what: str) -> None:
+    """Refuse a CUDA device on a machine that has none (``what`` names where the device was asked for: the option or
+    the config key); a CPU device passes. Warp is started either way (quietly, see :func:`cuda_device_count`).
+
+    Raises:
+        CliError: ``what: no CUDA device on this machine`` (exit 1).
+    """
+    if cuda_device_count() == 0 and device.startswith("cuda"):
+        raise CliError(f"{what}: no CUDA device on this machine")
 
 
 def exit_code_for(stopped_by: str | None) -> int:
@@ -100,9 +241,17 @@ def run_config(args: argparse.Namespace):
         ocusim.ConfigError: a wrong key or value, named with its file (or ``command line``) and key.
         CliError: options that contradict each other (exit 2).
     """
-    from ocusim.config import apply, load_config
+    from ocusim.config import apply, check_config, load_config, source_of
 
+    check_run_options(args)
+    for option, value in (("--rig", args.rig), ("--maneuver", getattr(args, "maneuver", None))):
+        check_input_file(option, value)
     config = load_config(args.config)
+    source = getattr(args, "source", None)
+    if source is None:
+        rate_from = source_of(config, "loop", "camera_hz")
+        check_exposures(args, config.loop.camera_hz,
+                        "[loop] camera_hz" + ("" if rate_from == "defaults" else f" of {rate_from}"))
     overrides: dict = {"demo": {}}
     for key, value in (("maneuver", args.maneuver), ("duration_s", args.duration), ("seed", args.seed),
                        ("images_every_s", args.images_every)):
@@ -126,7 +275,29 @@ def run_config(args: argparse.Namespace):
     if config.render.window and not config.render.enabled:
         raise CliError(f"a window ({config.render.window}) shows the render, which is off ([render] enabled = "
                        "false)", EXIT_USAGE)
+    check_config(config, duration=source is None)
+    if getattr(args, "device", None) is not None:
+        check_device(config.device, f"--device {config.device}")
+    elif config.device != "cpu":
+        check_device(config.device, f"{source_of(config, None, 'device')}: device = {config.device!r}")
     return config
+
+
+def check_input_file(option: str, value) -> None:
+    """A file named on the command line exists and is a file (``--maneuver`` may name a built-in instead)."""
+    if value is None:
+        return
+    from mechanical.maneuvers import BUILTIN
+    from ocusim.config import path_kind
+
+    if option == "--maneuver" and value in BUILTIN:
+        return
+    kind = path_kind(value)
+    if kind == "file":
+        return
+    known = f" (nor a built-in maneuver: {', '.join(BUILTIN)})" if option == "--maneuver" else ""
+    what = {"missing": f"no such file{known}", "folder": "a folder, not a file", "other": "not a file"}.get(kind, kind)
+    raise CliError(f"{option} {value}: {what}")
 
 
 def sim_progress(console, quiet: bool):

@@ -6,7 +6,20 @@ import argparse
 import json
 from pathlib import Path
 
-from ocusim.commands.common import add_run_options, exit_code_for, print_truth, run_config, sim_progress, stamp
+from ocusim.commands.common import (
+    EXIT_USAGE,
+    CliError,
+    add_run_options,
+    check_input_file,
+    check_output,
+    cuda_device_count,
+    exit_code_for,
+    output_error,
+    print_truth,
+    run_config,
+    sim_progress,
+    stamp,
+)
 
 __all__ = ["add_parser", "run"]
 
@@ -19,7 +32,10 @@ def add_parser(sub) -> None:
                                       "(--source), and record it (OUT/stream.mcap with /controls and /events, "
                                       "OUT/poses.jsonl, OUT/stereo.mkv, snapshots). Ctrl-C, SIGTERM or SIGHUP stop "
                                       "early and keep complete, readable files.")
-    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"),
+                      help="output folder (default: out/demo); it must be empty or new unless --force")
+    demo.add_argument("--force", action="store_true", help="write into an --out folder that holds files already "
+                                                           "(the run's own files are overwritten)")
     demo.add_argument("--source", type=Path, metavar="STREAM.mcap",
                       help="run from a recorded LED stream or session instead of the virtual rig (its rig, rate "
                            "and controls; its whole length unless --duration)")
@@ -42,11 +58,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from ocusim.demo import run_demo
 
     console = Console(stderr=True)
-    config = run_config(args)
     if args.source is not None and args.maneuver is not None:
-        from ocusim.commands.common import EXIT_USAGE, CliError
-
         raise CliError("--source with --maneuver: a recorded stream is its own maneuver", EXIT_USAGE)
+    check_input_file("--source", args.source)
+    config = run_config(args)
+    cuda_device_count()  # Warp started quietly before the membrane needs it (see its docstring)
     st = stamp(argv) | {"seed": str(config.demo.seed)}
     label = config.demo.maneuver if args.source is None else args.source.name
     with sim_progress(console, args.quiet) as bar:
@@ -55,7 +71,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         def progress(done: float, total: float) -> None:
             bar.update(task, completed=done, total=total)
 
-        result = run_demo(config, args.out, st, progress, source=args.source, duration_s=args.duration)
+        try:
+            result = run_demo(config, args.out, st, progress, source=args.source, duration_s=args.duration,
+                              check_outputs=lambda: check_output(args.out, args.force, "--out", folder=True))
+        except OSError as e:
+            raise output_error(e, args.out) from e
     summary = summarise(result)
     if args.json:
         print(json.dumps(summary))

@@ -3,11 +3,31 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, add_run_options, exit_code_for, run_config, sim_progress, stamp
+from ocusim.commands.common import (
+    EXIT_USAGE,
+    CliError,
+    add_run_options,
+    check_exposures,
+    check_input_file,
+    check_number,
+    check_output,
+    check_run_options,
+    exit_code_for,
+    output_error,
+    run_config,
+    sim_progress,
+    stamp,
+)
 
 __all__ = ["add_parser", "run"]
+
+# Options of one way of recording only: given to the other, they would be ignored without a word.
+TWIN_ONLY = (("--maneuver", "maneuver"), ("--seed", "seed"), ("--spurious", "spurious"), ("--config", "config"))
+LIVE_ONLY = (("--camera-hz", "camera_hz"), ("--frames", "frames"), ("--sync-tolerance", "sync_tolerance"))
+DEFAULT_SYNC_TOLERANCE_MS = 1.0
 
 
 def add_parser(sub) -> None:
@@ -17,18 +37,20 @@ def add_parser(sub) -> None:
                                         "rig running a maneuver (spots of every exposure, raw frames every "
                                         "--images-every seconds, the ground truth, the controls and events), or "
                                         "live from OpenCV capture sources (--camera x3).")
-    record.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
+    record.add_argument("--out", type=Path, required=True, help="the .mcap file to write (new unless --force)")
+    record.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     add_run_options(record, "simulated seconds (default: the maneuver's); with --camera, seconds of capture")
     record.add_argument("--spurious", type=float, metavar="N", help="mean spurious spots (reflections) per camera "
-                                                                      "and exposure (default 0)")
+                                                                      "and exposure (default 0; not with --camera)")
     record.add_argument("--camera", action="append", metavar="SRC",
                         help="record live from OpenCV capture sources instead, one per camera in order (a device "
                              "number or a video file); needs --rig unless the built-in rig's models fit")
     record.add_argument("--camera-hz", type=float, metavar="HZ",
                         help="with --camera: the exposure rate (default: the sources' own, else 30 Hz)")
     record.add_argument("--frames", type=int, metavar="N", help="with --camera: stop after N exposures")
-    record.add_argument("--sync-tolerance", type=float, default=1.0, metavar="MS",
-                        help="with --camera: largest spread of capture times in one exposure set (default 1 ms)")
+    record.add_argument("--sync-tolerance", type=float, metavar="MS",
+                        help="with --camera: largest spread of capture times in one exposure set, 0..1000 ms "
+                             f"(default {DEFAULT_SYNC_TOLERANCE_MS:g} ms)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -38,6 +60,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     console = Console(stderr=True)
     if args.out.suffix != ".mcap":
         raise CliError(f"--out {args.out}: an LED stream is an .mcap file", EXIT_USAGE)
+    for option, name in LIVE_ONLY if not args.camera else TWIN_ONLY:
+        if getattr(args, name) is not None:
+            why = "only with --camera (live capture)" if not args.camera else "not with --camera (the virtual rig)"
+            raise CliError(f"{option}: {why}", EXIT_USAGE)
     if args.camera:
         return _live(args, argv, console)
     from ocusim.demo import run_demo
@@ -46,8 +72,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     st = stamp(argv) | {"seed": str(config.demo.seed)}
     with sim_progress(console, args.quiet) as bar:
         task = bar.add_task(f"record {config.demo.maneuver}", total=config.demo.duration_s)
-        result = run_demo(config, args.out.parent, st, lambda done, total: bar.update(task, completed=done),
-                          track=False, stream_name=args.out.name)
+        try:
+            result = run_demo(config, args.out.parent, st, lambda done, total: bar.update(task, completed=done),
+                              track=False, stream_name=args.out.name,
+                              check_outputs=lambda: check_output(args.out, args.force, "--out"))
+        except OSError as e:
+            raise output_error(e, args.out) from e
     console.print(f"{result.frames} exposures of {len(result.visible_counts.get('eye_a', []))} cameras, "
                   f"{result.simulated_s:.3f} s -> {result.stream}")
     return exit_code_for(result.stopped_by)
@@ -56,7 +86,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
-    from ocusim.config import MAX_DURATION_S
+    from mechanical.settings import range_of
+    from ocusim.config import MAX_DURATION_S, LoopConfig
+
+    check_run_options(args)
+    check_input_file("--rig", args.rig)
+    check_output(args.out, args.force, "--out")
+    tolerance = DEFAULT_SYNC_TOLERANCE_MS if args.sync_tolerance is None else args.sync_tolerance
+
+    from mechanical.rig import default_rig, load_rig
     from ocusim.loop import Loop
     from ocusim.recording import open_recording
     from ocusim.session import Session
@@ -65,20 +103,23 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     from ocusim.state import SimState
     from tracking.live import CameraSources
 
-    for name, value in (("--frames", args.frames), ("--camera-hz", args.camera_hz)):
-        if value is not None and not value > 0:
-            raise CliError(f"{name} {value}: must be > 0", EXIT_USAGE)
-    from mechanical.rig import default_rig, load_rig
-
     rig = load_rig(args.rig) if args.rig else default_rig()
-    sources = CameraSources(args.camera, [c.imagersize for c in rig.cameras], args.sync_tolerance)
+    sources = CameraSources(args.camera, [c.imagersize for c in rig.cameras], tolerance)
     try:
-        hz = args.camera_hz or sources.rate_hz or 30.0
+        if args.camera_hz is not None:
+            hz, rate = args.camera_hz, "--camera-hz"
+        else:
+            hz, rate = sources.rate_hz or 30.0, "the sources' rate" if sources.rate_hz else "the default rate"
+            check_number(f"{rate} (give --camera-hz)", hz, range_of(LoopConfig, "camera_hz"), code=1)
+        check_exposures(args, hz, rate)
         every = round(args.images_every * hz) if args.images_every else 0
-        loop = Loop(1000 if hz <= 1000 else int(hz))
+        loop = Loop(max(1000, math.ceil(hz)))
         stage = LiveCameraStage(sources, every, args.frames)
         loop.add(stage, hz)
         writer = open_recording(args.out, rig, stamp(argv))
+    except OSError as e:
+        sources.close()
+        raise output_error(e, args.out) from e
     except BaseException:
         sources.close()
         raise
@@ -89,12 +130,14 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
                   disable=args.quiet, transient=True) as bar:
         task = bar.add_task("record", total=None)
         sim = SimState()
-        result = Session(loop, sim, mode="record", source="cameras").run(
-            duration + 0.5 / hz, lambda done, total: bar.update(task, completed=sim.exposures))
+        try:
+            result = Session(loop, sim, mode="record", source="cameras").run(
+                duration + 0.5 / hz, lambda done, total: bar.update(task, completed=sim.exposures))
+        except OSError as e:
+            raise output_error(e, args.out) from e
     st = sources.stats
     console.print(f"{recorder.frames} exposures -> {args.out}; {st.read} sets read, {st.out_of_sync} dropped out of "
-                  f"sync (worst spread {st.worst_spread_ms:.2f} ms, tolerance {args.sync_tolerance} ms)")
+                  f"sync (worst spread {st.worst_spread_ms:.2f} ms, tolerance {tolerance:g} ms)")
     if st.read and st.synced == 0:
-        raise CliError(f"no exposure set was in sync within {args.sync_tolerance} ms: the cameras are not "
-                       "synchronised")
+        raise CliError(f"no exposure set was in sync within {tolerance:g} ms: the cameras are not synchronised")
     return exit_code_for(result.stopped_by)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError
+from ocusim.commands.common import EXIT_USAGE, CliError, check_output, output_error
 
 __all__ = ["add_parser", "run"]
 
@@ -17,7 +17,7 @@ def add_parser(sub) -> None:
     export = rsub.add_parser("export", help="write the built-in rig.toml and camera models",
                              description="Write the built-in rig.toml and its three mrcal camera models into DIR.")
     export.add_argument("dir", type=Path, help="output folder")
-    export.add_argument("--force", action="store_true", help="overwrite an existing rig.toml")
+    export.add_argument("--force", action="store_true", help="overwrite an existing rig.toml and camera models")
     check = rsub.add_parser("check", help="load a rig.toml and its camera models, and report",
                             description="Load and check a rig.toml and the camera models it names.")
     check.add_argument("file", type=Path, help="the rig.toml")
@@ -28,19 +28,18 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from mechanical.rig import default_rig, load_rig
 
     if args.rig_command == "export":
-        target = args.dir / "rig.toml"
-        if target.exists() and not args.force:
-            raise CliError(f"{target} exists; pass --force to overwrite it")
-        if args.dir.exists() and not args.dir.is_dir():
-            raise CliError(f"{args.dir}: exists and is not a folder")
+        rig = default_rig()
+        # The folder may hold other files (a project's own); only the files written here must be new (or --force).
+        check_output(args.dir, True, "rig export", folder=True)
+        files = [args.dir / "rig.toml", *(args.dir / rel for rel in rig.camera_model_texts())]
+        for f in files:
+            check_output(f, args.force, "rig export")
         try:
-            rig = default_rig()
-            path = rig.save(args.dir)
+            rig.save(args.dir)
         except OSError as e:
-            raise CliError(f"{args.dir}: cannot be written ({e.strerror})") from e
-        print(path)
-        for i in range(len(rig.cameras)):
-            print(args.dir / "cameras" / f"{i}.cameramodel")
+            raise output_error(e, args.dir, "rig export") from e
+        for f in files:
+            print(f)
         return 0
     if args.rig_command == "check":
         rig = load_rig(args.file)

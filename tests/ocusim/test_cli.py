@@ -42,7 +42,8 @@ def test_help_is_instant_and_imports_nothing_heavy(args):
 def test_demo_stream_info_and_summary(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[render]\nsnapshots_at_s = [0.2]\nwidth = 320\nheight = 240\n")
-    p = run(["demo", "--out", str(tmp_path), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet",
+    out = tmp_path / "out"  # a new folder: an --out holding files (c.toml) would need --force
+    p = run(["demo", "--out", str(out), "--duration", "0.4", "--images-every", "0.2", "--json", "--quiet",
              "--config", str(cfg)])
     summary = json.loads(p.stdout)  # nothing but the JSON on stdout (no library banners)
     assert summary["frames"] == 100
@@ -62,17 +63,17 @@ def test_demo_stream_info_and_summary(tmp_path):
     for snap in summary["snapshots"]:
         img = cv2.imread(snap)
         assert img.shape == (240, 320, 3) and img.std() > 10  # a picture, not a blank
-    poses = [json.loads(line) for line in (tmp_path / "poses.jsonl").read_text().splitlines()]
+    poses = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
     assert len(poses) == 100 and set(poses[0]) >= {"frame", "t", "leds", "views", "eye_rotation", "tools"}
     assert summary["tracking"]["all_tracked_share"] == 1.0
     assert max(e["rms_inplane_mm"] for e in summary["tracking"]["leds"].values()) < 0.01
-    info = run(["stream", "info", str(tmp_path / "stream.mcap"), "--json"])
+    info = run(["stream", "info", str(out / "stream.mcap"), "--json"])
     info = json.loads(info.stdout)
     assert info["cameras"] == [0, 1, 2] and info["frames"] == 100 and info["complete"]
     assert info["channels"]["/cameras/1/image"]["messages"] == 2
     assert info["duration_s"] == pytest.approx(99 / 250)
     assert "rig.toml" in info["attachments"]
-    table = run(["stream", "info", str(tmp_path / "stream.mcap")]).stdout
+    table = run(["stream", "info", str(out / "stream.mcap")]).stdout
     assert "/cameras/2/spots" in table and "frames: 100" in table
 
 
