@@ -47,6 +47,7 @@ _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, com
 _FOOTER_LEN = 9 + 8 + 8 + 4
 _KNOWN = {int(op) for op in Opcode}
 _COMPRESSIONS = ("", "zstd", "lz4")
+_DATA_END_HEAD = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")  # then its CRC (4 bytes)
 
 
 @dataclass
@@ -201,7 +202,7 @@ def walk(path: str | Path, found: Walk | None = None) -> Iterator[RawMessage]:
                 pass
 
 
-def _summary(view: memoryview, size: int, found: Walk) -> tuple[int | None, list[ChunkIndex], set[int]]:
+def _summary(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> tuple[int | None, list[ChunkIndex], set[int]]:
     """Read the summary section named by the footer: (summary start, chunk indexes, record starts it names)."""
     starts: set[int] = set()
     if size < len(MAGIC) * 2 + _FOOTER_LEN or bytes(view[size - 8:size]) != MAGIC:
@@ -214,12 +215,28 @@ def _summary(view: memoryview, size: int, found: Walk) -> tuple[int | None, list
     s = footer.summary_start
     if s == 0:
         return None, [], starts
-    if not 8 <= s <= fpos:
-        found.damage.append(Damage(fpos, size, "summary", f"the footer names a summary at byte {s}"))
-        return None, [], starts
-    if footer.summary_crc != 0 and zlib.crc32(view[s:fpos + 9 + 8 + 8]) != footer.summary_crc:
-        found.damage.append(Damage(s, size, "summary", "CRC mismatch"))
-        return s, [], starts
+
+    def crc_ok(start: int) -> bool:
+        return footer.summary_crc == 0 or zlib.crc32(view[start:fpos + 9 + 8 + 8]) == footer.summary_crc
+
+    shifted = False
+    if not (8 <= s <= fpos and crc_ok(s)):
+        # Bytes removed or added before the summary move it: it starts right after the data-end record.
+        s_named, s = s, None
+        lo = max(0, fpos - (64 << 20))
+        at = mm.rfind(_DATA_END_HEAD, lo, fpos)
+        while at >= 0:
+            if crc_ok(at + 13):
+                s, shifted = at + 13, True
+                break
+            at = mm.rfind(_DATA_END_HEAD, lo, at)
+        if s is None:
+            found.damage.append(Damage(min(s_named, fpos) if s_named >= 8 else fpos, size, "summary",
+                                       "CRC mismatch" if 8 <= s_named <= fpos else
+                                       f"the footer names a summary at byte {s_named}"))
+            return (s_named if 8 <= s_named <= fpos else None), [], starts
+        found.damage.append(Damage(s, s, "summary", f"found at byte {s}, not at byte {s_named} where the footer "
+                                                    "names it: bytes before it were lost or added"))
     indexes = []
     pos = s
     try:
@@ -232,11 +249,11 @@ def _summary(view: memoryview, size: int, found: Walk) -> tuple[int | None, list
             elif op == Opcode.CHANNEL:
                 ch = _parse(Channel, body)
                 found.channels.setdefault(ch.id, ch)
-            elif op == Opcode.CHUNK_INDEX:
+            elif op == Opcode.CHUNK_INDEX and not shifted:  # (moved: its offsets no longer hold)
                 ci = _parse(ChunkIndex, body)
                 indexes.append(ci)
                 starts.add(ci.chunk_start_offset)
-            elif op in (Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX):
+            elif op in (Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX) and not shifted:
                 (offset,) = struct.unpack_from("<Q", body, 0)
                 starts.add(offset)
             pos += 9 + length
@@ -306,7 +323,7 @@ def _resync(view: memoryview, mm: mmap.mmap, pos: int, end: int, starts: set[int
 
 
 def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[RawMessage]:
-    summary_start, indexes, starts = _summary(view, size, found)
+    summary_start, indexes, starts = _summary(view, mm, size, found)
     by_start = {ci.chunk_start_offset: ci for ci in indexes}
     end = summary_start if summary_start is not None else size
     if bytes(view[:8]) == MAGIC:
@@ -345,12 +362,15 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
                 try:
                     _, _, records = _chunk_records(view, pos, length)
                 except ValueError as e:
-                    d = Damage(pos, rec_end, "chunk", str(e))
+                    # Its length may be the damage: a record that proves itself inside it ends the damage there.
+                    q = _resync(view, mm, pos, rec_end, starts, summary_start)
+                    d = Damage(pos, q, "chunk", str(e))
                     found.damage.append(d)
-                    if pos in by_start:
+                    if pos in by_start and q == rec_end:
                         _account(d, by_start, view, size, found)
-                    else:  # the message-index records that follow it say what it held
+                    elif q == rec_end:  # the message-index records that follow it say what it held
                         last_damaged_chunk = d
+                    rec_end = q
                 else:
                     yield from _inner(records, pos, found, rec_end)
             elif op == Opcode.MESSAGE_INDEX:
@@ -365,8 +385,10 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
                     found.profile = bytes(body[4:4 + n]).decode("utf-8", "replace")
                 elif op == Opcode.ATTACHMENT:
                     if not _attachment_ok(view, pos, length):
-                        found.damage.append(Damage(pos, rec_end, "attachment", "CRC mismatch",
-                                                   name=_attachment_name(view, pos, length), known=True))
+                        q = _resync(view, mm, pos, rec_end, starts, summary_start)
+                        found.damage.append(Damage(pos, q, "attachment", "CRC mismatch",
+                                                   name=_attachment_name(view, pos, length), known=q == rec_end))
+                        rec_end = q
                     else:
                         found.attachments.append(_parse(Attachment, body))
                 elif op == Opcode.METADATA:

@@ -275,7 +275,7 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
     finally:
         if sink is not None:
             sink.close()
-    if frames == 0 and "rig" not in state and result.broken_at is None:
+    if frames == 0 and "rig" not in state:
         rig_from_stream(result, stream, Path(rig_path) if rig_path else None)  # say why nothing was replayed
     return ReplayResult(frames=frames, truth=truth.summary() if truth.frames else None,
                         broken_at_byte=result.broken_at, error=result.error, last_frame=last,

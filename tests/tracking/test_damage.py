@@ -1,0 +1,434 @@
+"""Damaged streams, as a user meets them: random bytes in an image chunk, a spots chunk or the attachments, malformed
+messages, and ``ocusim stream recover``. Every check is against the clean stream's replay and the layout of its
+chunks read independently with the official ``mcap`` package.
+
+Issue 11's table, row by row: before, an image chunk's damage went unreported (CRCs never checked), a spots chunk's
+damage dropped every later frame, attachment damage ended in a traceback, a malformed spots entry ended in a
+traceback with an empty output, and a non-JSON message dropped every frame after it.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.stream_reader import CRCValidationError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from ocusim.config import apply, load_config
+from ocusim.demo import run_demo
+from tracking.replay import replay
+from tracking.stream import recover_stream, stream_info
+
+OCUSIM = [sys.executable, "-m", "ocusim"]
+
+
+@dataclass
+class Chunk:
+    start: int
+    end: int
+    topics: set[str]
+    frames: set[int]  # the frames of its spots messages
+
+
+@dataclass
+class Clean:
+    path: Path
+    data: bytes
+    records: dict[int, dict]  # the clean replay, frame -> record
+    chunks: list[Chunk]
+    spot_chunks: dict[int, set[int]]  # frame -> the chunks (indexes) that hold its spots messages
+    attachments: dict[str, tuple[int, int]]  # name -> byte range
+
+
+def _read_jsonl(path: Path) -> dict[int, dict]:
+    out = {}
+    for line in path.read_text().splitlines():
+        rec = json.loads(line)
+        out[rec["frame"]] = rec
+    return out
+
+
+def _layout(path: Path) -> tuple[list[Chunk], dict[int, set[int]], dict[str, tuple[int, int]]]:
+    """Each chunk's byte range, topics and spots frames, by the official reader (its summary and its own chunk
+    decoder), independent of tracking.mcapscan."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Chunk as McapChunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    data = path.read_bytes()
+    topics = {c.id: c.topic for c in summary.channels.values()}
+    chunks, spot_chunks = [], {}
+    for k, ci in enumerate(sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)):
+        import io
+
+        body = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
+        chunk = McapChunk.read(ReadDataStream(io.BytesIO(body)))
+        seen, frames = set(), set()
+        for rec in breakup_chunk(chunk, validate_crc=True):
+            if isinstance(rec, Channel):
+                topics[rec.id] = rec.topic
+            if isinstance(rec, Message):
+                topic = topics[rec.channel_id]
+                seen.add(topic)
+                if topic.endswith("/spots"):
+                    f = json.loads(rec.data)["frame"]
+                    frames.add(f)
+                    spot_chunks.setdefault(f, set()).add(k)
+        chunks.append(Chunk(ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, seen, frames))
+    atts = {a.name: (a.offset, a.offset + a.length) for a in summary.attachment_indexes}
+    return chunks, spot_chunks, atts
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> Clean:
+    """A real session recording (1 s of the peel: 250 exposures of 3 cameras, raw frames every 0.25 s, truth,
+    controls, events), and its clean replay."""
+    out = tmp_path_factory.mktemp("clean")
+    config = apply(load_config(None), {"demo": {"duration_s": 1.0, "images_every_s": 0.25, "seed": 5},
+                                       "render": {"enabled": False}})
+    result = run_demo(config, out, {"command": "test"}, membrane=False)
+    r = replay(result.stream, out / "clean.jsonl")
+    assert r.frames == 250 and r.intact
+    chunks, spot_chunks, atts = _layout(result.stream)
+    return Clean(result.stream, result.stream.read_bytes(), _read_jsonl(out / "clean.jsonl"), chunks, spot_chunks,
+                 atts)
+
+
+def _noise(rng: random.Random, n: int) -> bytes:
+    return bytes(rng.randrange(256) for _ in range(n))
+
+
+def _write(tmp_path: Path, name: str, data: bytes) -> Path:
+    p = tmp_path / name
+    p.write_bytes(data)
+    return p
+
+
+def _same(a: dict, b: dict, tol: float = 1e-6) -> bool:
+    """Two replay records equal, numbers within ``tol``."""
+    if type(a) is not type(b) and not (isinstance(a, int | float) and isinstance(b, int | float)):
+        return False
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k], tol) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same(x, y, tol) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        return abs(a - b) <= tol
+    return a == b
+
+
+def _run(args: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([*OCUSIM, *args], capture_output=True, text=True, timeout=300)
+
+
+def _one_error_line(p: subprocess.CompletedProcess) -> str:
+    assert "Traceback" not in p.stderr, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("ocusim: error:")]
+    assert len(lines) == 1, p.stderr
+    return lines[0]
+
+
+def test_random_bytes_in_an_image_chunk_are_found_and_cost_no_frame(clean, tmp_path):
+    image = next(c for c in clean.chunks if c.topics and all(t.endswith("/image") for t in c.topics))
+    rng = random.Random(11)
+    mid = (image.start + image.end) // 2
+    data = bytearray(clean.data)
+    data[mid:mid + 1024] = _noise(rng, 1024)
+    bad = _write(tmp_path, "image.mcap", bytes(data))
+    with open(bad, "rb") as f, pytest.raises(CRCValidationError):  # the damage is real: the official reader refuses it
+        for _ in make_reader(f, validate_crcs=True).iter_messages():
+            pass
+    info = stream_info(bad)
+    (d,) = info["damage"]
+    assert (d["start_byte"], d["end_byte"], d["what"], d["reason"]) == (image.start, image.end, "chunk", "CRC mismatch")
+    assert set(d["lost"]) == image.topics and d["contents_known"]
+    p = _run(["stream", "info", str(bad)])
+    assert p.returncode == 1 and f"the first at byte {image.start}" in _one_error_line(p)
+    assert f"bytes {image.start}-{image.end} (chunk: CRC mismatch)" in p.stdout
+    r = replay(bad, tmp_path / "out.jsonl")
+    assert r.frames == 250 and r.damage and not r.intact
+    got = _read_jsonl(tmp_path / "out.jsonl")
+    assert all(_same(got[f], clean.records[f]) for f in clean.records) and got.keys() == clean.records.keys()
+
+
+def test_random_bytes_in_a_spots_chunk_cost_that_chunk_only(clean, tmp_path):
+    spots = [k for k, c in enumerate(clean.chunks) if c.frames and not any(t.endswith("/image") for t in c.topics)]
+    k = spots[len(spots) // 2]
+    chunk = clean.chunks[k]
+    data = bytearray(clean.data)
+    at = chunk.start + 100
+    data[at:at + 1024] = _noise(random.Random(12), 1024)
+    bad = _write(tmp_path, "spots.mcap", bytes(data))
+    p = _run(["replay", str(bad), "--out", str(tmp_path / "out.jsonl"), "--json", "--quiet"])
+    assert p.returncode == 1 and "intact frames were replayed" in _one_error_line(p)
+    summary = json.loads(p.stdout)
+    (d,) = summary["damage"]
+    assert (d["start_byte"], d["end_byte"]) == (chunk.start, chunk.end)
+    # the frames the report names are the frames the chunk held (read independently by the official reader)
+    assert d["frames"] == [min(chunk.frames), max(chunk.frames)]
+    got = _read_jsonl(tmp_path / "out.jsonl")
+    wholly_lost = {f for f, ks in clean.spot_chunks.items() if ks == {k}}
+    assert set(clean.records) - set(got) == wholly_lost and wholly_lost
+    assert max(got) == 249  # every frame after the damage too
+    for f, rec in got.items():
+        if clean.spot_chunks[f].isdisjoint({k}):
+            assert _same(rec, clean.records[f]), f
+
+
+def test_damaged_rig_attachment_names_it_and_a_rig_replays_everything(clean, tmp_path):
+    a, b = clean.attachments["rig.toml"]
+    data = bytearray(clean.data)
+    data[a + 60:a + 60 + 400] = _noise(random.Random(13), 400)
+    bad = _write(tmp_path, "att.mcap", bytes(data))
+    info = stream_info(bad)
+    assert info["damaged_attachments"] == ["rig.toml"] and info["frames"] == 250
+    p = _run(["stream", "info", str(bad)])
+    assert p.returncode == 1 and "attachment rig.toml: CRC mismatch" in p.stdout
+    _one_error_line(p)
+    p = _run(["replay", str(bad), "--quiet"])
+    assert p.returncode == 1 and "rig.toml attachment is damaged" in _one_error_line(p) and "--rig" in p.stderr
+    rig_dir = tmp_path / "rig"
+    assert _run(["rig", "export", str(rig_dir)]).returncode == 0
+    r = replay(bad, tmp_path / "out.jsonl", rig_dir / "rig.toml")
+    assert r.frames == 250
+    got = _read_jsonl(tmp_path / "out.jsonl")
+    assert all(_same(got[f], clean.records[f]) for f in clean.records)
+
+
+def _rewrite(src: Path, dst: Path, replace: dict[tuple[str, int], bytes]) -> None:
+    """Copy ``src`` with the official writer, the message (topic, frame) replaced by the given bytes."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g, compression=CompressionType.ZSTD, chunk_size=32 * 1024)
+        w.start(profile="ocusim")
+        for a in r.iter_attachments():
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        ids: dict[int, int] = {}
+        for schema, channel, m in r.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            data = m.data
+            frame = json.loads(data).get("frame")
+            data = replace.get((channel.topic, frame), data)
+            w.add_message(ids[channel.id], m.log_time, data, m.publish_time, m.sequence)
+        w.finish()
+
+
+MALFORMED = {
+    ("/cameras/0/spots", 40): b'{"frame":40,"t":0.16,"spots":[["a","b",1,2]]}',
+    ("/cameras/1/spots", 41): b'{"frame":41,"t":0.164,"spots":[[1.0,2.0]]}',
+    ("/cameras/2/spots", 42): b'{"frame":42,"t":0.168}',
+    ("/cameras/0/spots", 43): b'{"frame":-5,"t":0.172,"spots":[]}',
+    ("/cameras/1/spots", 99): b'{"frame":99, this is not JSON',
+    ("/truth/leds", 120): b'{"frame":120,"t":0.48,"leds":{"eye_a":"here"}}',
+}
+
+
+def test_malformed_messages_are_skipped_counted_and_named(clean, tmp_path):
+    bad = tmp_path / "malformed.mcap"
+    _rewrite(clean.path, bad, MALFORMED)
+    p = _run(["replay", str(bad), "--out", str(tmp_path / "out.jsonl"), "--json", "--quiet"])
+    assert p.returncode == 1 and "6 malformed messages skipped" in _one_error_line(p)
+    summary = json.loads(p.stdout)
+    assert summary["frames"] == 250 and not summary["damage"]
+    named = {(b["topic"], b["frame"]) for b in summary["bad_messages"]}
+    assert named == {("/cameras/0/spots", 40), ("/cameras/1/spots", 41), ("/cameras/2/spots", 42),
+                     ("/cameras/0/spots", -5), ("/cameras/1/spots", None), ("/truth/leds", 120)}
+    reasons = " | ".join(b["reason"] for b in summary["bad_messages"])
+    assert "spot 0 is ['a', 'b', 1, 2]" in reasons and "frame -5 is negative" in reasons and "not JSON" in reasons
+    got = _read_jsonl(tmp_path / "out.jsonl")
+    assert got.keys() == clean.records.keys()  # nothing dropped after a bad message
+    # the camera whose message was skipped is missing from that frame, and only from that frame
+    assert got[40]["missing_cameras"] == [0] and got[41]["missing_cameras"] == [1] and got[99]["missing_cameras"] == [1]
+    for f in set(clean.records) - {40, 41, 42, 43, 99}:
+        assert _same(got[f], clean.records[f]), f
+
+
+def test_recover_writes_a_file_the_official_reader_validates_and_replays_the_same(clean, tmp_path):
+    data = bytearray(clean.data)
+    rng = random.Random(14)
+    spots = [c for c in clean.chunks if c.frames and not any(t.endswith("/image") for t in c.topics)]
+    for c in (spots[1], spots[-2]):
+        at = c.start + 50
+        data[at:at + 1024] = _noise(rng, 1024)
+    images = [c for c in clean.chunks if any(t.endswith("/image") for t in c.topics)]
+    data[images[1].start + 9:images[1].start + 9 + 8] = b"\xff" * 8  # a header's time field, outside the CRC
+    data[images[2].start + 1:images[2].start + 9] = (10 ** 12).to_bytes(8, "little")  # a length that runs off
+    bad = _write(tmp_path, "bad.mcap", bytes(data))
+    out = tmp_path / "recovered.mcap"
+    p = _run(["stream", "recover", str(bad), str(out)])
+    assert p.returncode == 0, p.stderr
+    assert "left out 3 damaged byte ranges" in p.stdout
+    with open(out, "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        n = sum(1 for _ in r.iter_messages())
+        assert {a.name for a in r.iter_attachments()} == set(clean.attachments)
+    assert n > 0
+    p = _run(["stream", "info", str(out)])
+    assert p.returncode == 0, p.stderr
+    broken = replay(bad, tmp_path / "broken.jsonl")
+    fixed = replay(out, tmp_path / "fixed.jsonl")
+    assert len(broken.damage) == 3 and fixed.intact and fixed.frames == broken.frames < 250
+    assert (tmp_path / "broken.jsonl").read_text() == (tmp_path / "fixed.jsonl").read_text()
+    p = _run(["stream", "recover", str(bad), str(out)])
+    assert p.returncode == 1 and "exists; pass --force" in _one_error_line(p)
+
+
+def test_recover_refuses_to_overwrite_its_input(clean, tmp_path):
+    src = _write(tmp_path, "s.mcap", clean.data)
+    p = _run(["stream", "recover", str(src), str(src), "--force"])
+    assert p.returncode == 1 and "another file" in _one_error_line(p)
+    assert src.read_bytes() == clean.data
+
+
+def test_not_mcap_and_empty_and_a_folder(tmp_path):
+    for name, data in (("empty.mcap", b""), ("text.mcap", b"hello, this is text" * 50),
+                       ("random.mcap", _noise(random.Random(3), 5000))):
+        p = _run(["stream", "info", str(_write(tmp_path, name, data))])
+        assert p.returncode == 1 and "not an MCAP file" in _one_error_line(p), name
+    p = _run(["replay", str(tmp_path)])
+    assert p.returncode == 1 and "is a folder" in _one_error_line(p)
+
+
+def test_frames_of_the_recording_match_the_layout(clean):
+    """The fixture's own check: the layout reader and the clean replay agree (every frame in some chunk)."""
+    assert set(clean.spot_chunks) == set(clean.records) == set(range(250))
+    assert np.all(np.diff([c.start for c in clean.chunks]) > 0)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The fuzz suite: random damage of every kind, and the properties that must hold whatever the damage.
+
+import os  # noqa: E402
+import tempfile  # noqa: E402
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from tracking.stream import StreamError  # noqa: E402
+
+# OCUSIM_FUZZ_EXAMPLES=2000 for a long run (random seeds); the default run is short and reproducible.
+FUZZ_EXAMPLES = int(os.environ.get("OCUSIM_FUZZ_EXAMPLES", "0"))
+FUZZ = settings(max_examples=FUZZ_EXAMPLES or 25, deadline=None, database=None, derandomize=not FUZZ_EXAMPLES,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@st.composite
+def damage(draw, n: int, chunk_starts: list[int]):
+    """One mutation of a file of ``n`` bytes: random bytes, a hole, a repeated chunk, a truncation, a splice."""
+    kind = draw(st.sampled_from(["noise", "noise", "hole", "repeat", "truncate", "splice"]))
+    if kind == "noise":
+        return kind, draw(st.integers(0, n - 1)), draw(st.integers(1, 4096)), draw(st.integers(0, 2**32))
+    if kind == "hole":
+        return kind, draw(st.integers(0, n - 1)), draw(st.integers(1000, 40000)), 0
+    if kind == "repeat":
+        k = draw(st.integers(0, len(chunk_starts) - 1))
+        j = draw(st.integers(0, len(chunk_starts) - 1))
+        return kind, k, j, 0
+    if kind == "truncate":
+        return kind, draw(st.integers(1, n - 1)), 0, 0
+    a = draw(st.integers(0, n - 1))
+    return kind, a, draw(st.integers(a, n)), 0
+
+
+def _apply(clean: Clean, data: bytes, mutation) -> bytes:
+    kind, a, b, seed = mutation
+    if kind == "noise":
+        return data[:a] + _noise(random.Random(seed), min(b, len(data) - a)) + data[a + b:]
+    if kind == "hole":
+        return data[:a] + data[a + b:]
+    if kind == "repeat":  # chunk a's record written again before chunk b (offsets in the clean file)
+        c, at = clean.chunks[a], clean.chunks[b].start
+        if len(data) != len(clean.data):
+            return data
+        return data[:at] + clean.data[c.start:c.end] + data[at:]
+    if kind == "truncate":
+        return data[:a]
+    return data[:a] + data[b:]  # splice: the part before a joined to the part after b
+
+
+def _covered(f: int, report: list[dict], bad_frames: set[int]) -> bool:
+    if f in bad_frames:
+        return True
+    return any(d["frames"] and d["frames"][0] <= f <= d["frames"][1] for d in report) or \
+        any(not d["contents_known"] for d in report)
+
+
+def _check_damaged(clean: Clean, data: bytes, tmp: Path, recover: bool) -> None:
+    bad = _write(tmp, "fuzz.mcap", data)
+    try:
+        r = replay(bad, tmp / "out.jsonl")
+    except StreamError as e:
+        # only a file whose start (magic, header, attachments) is gone has no rig or is no MCAP at all
+        first_chunk = clean.chunks[0].start
+        assert data[:first_chunk] != clean.data[:first_chunk], str(e)
+        assert "not an MCAP file" in str(e) or "rig" in str(e), str(e)
+        return
+    got = _read_jsonl(tmp / "out.jsonl") if (tmp / "out.jsonl").exists() else {}
+    assert set(got) <= set(clean.records)  # nothing invented, no frame twice (the file is keyed by frame)
+    assert len(got) == r.frames
+    intact = [data.find(clean.data[c.start:c.end]) >= 0 for c in clean.chunks]
+    times = {f: rec["t"] for f, rec in clean.records.items()}
+    bad_frames = {b.frame for b in r.bad_messages if b.frame is not None}
+    by_t = {round(t, 6): f for f, t in times.items()}
+    bad_frames |= {by_t.get(round(b.t, 6)) for b in r.bad_messages if b.frame is None}
+    undefined = any("never defined" in b.reason for b in r.bad_messages)
+    for f, chunks in clean.spot_chunks.items():
+        whole = all(intact[k] for k in chunks)
+        if whole and not undefined:
+            # every frame of the intact chunks is replayed...
+            assert f in got, (f, r.error)
+            # ...with the clean stream's output, unless the damage took the frame before it (a fresh acquisition)
+            if f - 1 in got and _same(got[f - 1], clean.records.get(f - 1, {})):
+                assert _same(got[f], clean.records[f]), f
+        if f not in got or not _same(got[f], clean.records[f]):
+            # a frame lost or changed is one the report names
+            assert not whole or undefined or _covered(f, r.damage_report, bad_frames) or f - 1 not in got or \
+                not _same(got[f - 1], clean.records.get(f - 1, {})), (f, r.damage_report)
+    if data != clean.data and not r.intact:
+        assert r.damage_report or r.bad_messages
+    if recover:
+        out = tmp / "recovered.mcap"
+        recover_stream(bad, out)
+        with open(out, "rb") as f:
+            for _ in make_reader(f, validate_crcs=True).iter_messages():
+                pass
+        r2 = replay(out, tmp / "recovered.jsonl")
+        assert r2.intact and r2.frames == r.frames
+        assert (tmp / "recovered.jsonl").read_text() == (tmp / "out.jsonl").read_text()
+
+
+@pytest.fixture(scope="module")
+def chunk_starts(clean):
+    return [c.start for c in clean.chunks]
+
+
+def test_fuzz_damaged_streams(clean, chunk_starts):
+    """Random damage of every kind, one to three at once: never a traceback; every frame of every intact chunk
+    replayed, with the clean stream's output; every frame lost or changed named by the report; and ``recover``'s copy
+    valid for the official reader and replaying to the same output."""
+    n = len(clean.data)
+
+    @FUZZ
+    @given(st.lists(damage(n, chunk_starts), min_size=1, max_size=3), st.booleans())
+    def run(mutations, recover):
+        data = clean.data
+        for m in mutations:
+            data = _apply(clean, data, m)
+            if not data:
+                return
+        with tempfile.TemporaryDirectory() as tmp:
+            _check_damaged(clean, data, Path(tmp), recover)
+
+    run()
