@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.stream_reader import CRCValidationError
 from mcap.reader import make_reader
+from mcap.stream_reader import CRCValidationError
 from mcap.writer import CompressionType, Writer
 
 from ocusim.config import apply, load_config
@@ -36,6 +36,7 @@ class Chunk:
     end: int
     topics: set[str]
     frames: set[int]  # the frames of its spots messages
+    held: set[int]  # the frames of all its messages that carry one (spots, truth)
 
 
 @dataclass
@@ -60,7 +61,8 @@ def _layout(path: Path) -> tuple[list[Chunk], dict[int, set[int]], dict[str, tup
     """Each chunk's byte range, topics and spots frames, by the official reader (its summary and its own chunk
     decoder), independent of tracking.mcapscan."""
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Chunk as McapChunk, Message
+    from mcap.records import Channel, Message
+    from mcap.records import Chunk as McapChunk
     from mcap.stream_reader import breakup_chunk
 
     with open(path, "rb") as f:
@@ -73,18 +75,20 @@ def _layout(path: Path) -> tuple[list[Chunk], dict[int, set[int]], dict[str, tup
 
         body = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
         chunk = McapChunk.read(ReadDataStream(io.BytesIO(body)))
-        seen, frames = set(), set()
+        seen, frames, held = set(), set(), set()
         for rec in breakup_chunk(chunk, validate_crc=True):
             if isinstance(rec, Channel):
                 topics[rec.id] = rec.topic
             if isinstance(rec, Message):
                 topic = topics[rec.channel_id]
                 seen.add(topic)
+                msg = json.loads(rec.data)
                 if topic.endswith("/spots"):
-                    f = json.loads(rec.data)["frame"]
-                    frames.add(f)
-                    spot_chunks.setdefault(f, set()).add(k)
-        chunks.append(Chunk(ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, seen, frames))
+                    frames.add(msg["frame"])
+                    spot_chunks.setdefault(msg["frame"], set()).add(k)
+                if topic.endswith("/spots") or topic == "/truth/leds":
+                    held.add(msg["frame"])
+        chunks.append(Chunk(ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, seen, frames, held))
     atts = {a.name: (a.offset, a.offset + a.length) for a in summary.attachment_indexes}
     return chunks, spot_chunks, atts
 
@@ -175,7 +179,7 @@ def test_random_bytes_in_a_spots_chunk_cost_that_chunk_only(clean, tmp_path):
     (d,) = summary["damage"]
     assert (d["start_byte"], d["end_byte"]) == (chunk.start, chunk.end)
     # the frames the report names are the frames the chunk held (read independently by the official reader)
-    assert d["frames"] == [min(chunk.frames), max(chunk.frames)]
+    assert d["frames"] == [min(chunk.held), max(chunk.held)]
     got = _read_jsonl(tmp_path / "out.jsonl")
     wholly_lost = {f for f, ks in clean.spot_chunks.items() if ks == {k}}
     assert set(clean.records) - set(got) == wholly_lost and wholly_lost
