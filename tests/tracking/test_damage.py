@@ -184,9 +184,15 @@ def test_random_bytes_in_a_spots_chunk_cost_that_chunk_only(clean, tmp_path):
     wholly_lost = {f for f, ks in clean.spot_chunks.items() if ks == {k}}
     assert set(clean.records) - set(got) == wholly_lost and wholly_lost
     assert max(got) == 249  # every frame after the damage too
+    after = max(chunk.frames) + 1
     for f, rec in got.items():
-        if clean.spot_chunks[f].isdisjoint({k}):
+        if clean.spot_chunks[f].isdisjoint({k}) and f != after:
             assert _same(rec, clean.records[f]), f
+    # the first frame after the gap is acquired afresh, without a history: the same LEDs, within 0.05 mm (a camera
+    # whose spot lies off the pair's epipolar projection may not join at once), and the next frame is the same again
+    for name, p in clean.records[after]["leds"].items():
+        assert np.linalg.norm(np.subtract(got[after]["leds"][name], p)) < 0.05, name
+    assert _same(got[after + 1], clean.records[after + 1])
 
 
 def test_damaged_rig_attachment_names_it_and_a_rig_replays_everything(clean, tmp_path):
