@@ -20,6 +20,7 @@ file that is not MCAP at all). Records are parsed with the ``mcap`` package's ow
 
 from __future__ import annotations
 
+import heapq
 import io
 import mmap
 import struct
@@ -57,7 +58,8 @@ class Damage:
     Attributes:
         start, end: the bytes ``[start, end)``.
         what: ``"chunk"``, ``"attachment"``, ``"records"`` (framing broken: the records in between are unknown),
-            ``"truncated"`` (the file ends inside a record), ``"summary"`` (the index at the end; nothing lost).
+            ``"truncated"`` (the file ends inside a record), ``"summary"`` (the index at the end; nothing lost),
+            ``"repeated"`` (a chunk written twice: read once; nothing lost).
         reason: why, in words.
         lost: topic -> log times (s) of the messages lost there, where an index says; empty when unknown.
         known: whether ``lost`` is known (from a message index or the summary) or the contents are unknown.
@@ -75,8 +77,10 @@ class Damage:
     def describe(self) -> str:
         """One line: the byte range, what it was and what was lost."""
         head = f"bytes {self.start}-{self.end} ({self.what}{' ' + self.name if self.name else ''}: {self.reason})"
-        if self.what in ("summary",):
+        if self.what == "summary":
             return head + "; the index only, no message lost"
+        if self.what == "repeated":
+            return head + "; no message lost"
         if self.lost:
             n = sum(len(v) for v in self.lost.values())
             t0 = min(min(v) for v in self.lost.values() if v)
@@ -334,6 +338,8 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
             raise ValueError("no MCAP magic and no readable chunk")
         found.damage.append(Damage(0, pos, "records", "the file does not start with the MCAP magic"))
     last_damaged_chunk: Damage | None = None
+    deferred: list[tuple[int, int, int]] = []  # (start time, position, length) of chunks read later
+    state = _Chunks(view, mm, size, found, by_start, starts, summary_start)
     while pos < end:
         if end - pos < 9:
             found.damage.append(Damage(pos, end, "truncated", "the file ends inside a record header"))
@@ -359,20 +365,19 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
         try:
             if op == Opcode.CHUNK:
                 last_damaged_chunk = None
-                try:
-                    _, _, records = _chunk_records(view, pos, length)
-                except ValueError as e:
-                    # Its length may be the damage: a record that proves itself inside it ends the damage there.
-                    q = _resync(view, mm, pos, rec_end, starts, summary_start)
-                    d = Damage(pos, q, "chunk", str(e))
-                    found.damage.append(d)
-                    if pos in by_start and q == rec_end:
-                        _account(d, by_start, view, size, found)
-                    elif q == rec_end:  # the message-index records that follow it say what it held
-                        last_damaged_chunk = d
-                    rec_end = q
+                t0 = _chunk_start_time(view, pos, length)
+                while deferred and (t0 is None or deferred[0][0] <= t0):
+                    _, dpos, dlen = heapq.heappop(deferred)
+                    yield from state.chunk(dpos, dlen)
+                nxt = _next_chunk_time(view, pos + 9 + length, end)
+                if t0 is not None and nxt is not None and nxt < t0:
+                    # ahead of its time (a chunk written again out of place): read when the file's time reaches it
+                    heapq.heappush(deferred, (t0, pos, length))
                 else:
-                    yield from _inner(records, pos, found, rec_end)
+                    q = yield from state.chunk(pos, length)
+                    if q is not None:
+                        rec_end = q
+                    last_damaged_chunk = state.last_damaged
             elif op == Opcode.MESSAGE_INDEX:
                 if last_damaged_chunk is not None:
                     mi = _parse(MessageIndex, body)
@@ -413,10 +418,72 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
             found.damage.append(Damage(pos, rec_end, what, f"a {Opcode(op).name.lower()} record that does not parse "
                                                            f"({e})"))
         pos = rec_end
+    while deferred:
+        _, dpos, dlen = heapq.heappop(deferred)
+        yield from state.chunk(dpos, dlen)
     if summary_start is not None:
         found.complete = True
     elif pos >= end and end < size and not found.complete:
         found.complete = _footer_at(view, end, size)
+
+
+class _Chunks:
+    """Reads chunks for :func:`_walk`: CRC checked, a repeat of one already read skipped, damage noted."""
+
+    def __init__(self, view, mm, size, found: Walk, by_start, starts, summary_start):
+        self.view, self.mm, self.size, self.found = view, mm, size, found
+        self.by_start, self.starts, self.summary_start = by_start, starts, summary_start
+        self.seen: dict[tuple, int] = {}
+        self.last_damaged: Damage | None = None
+
+    def chunk(self, pos: int, length: int):
+        """Yield the chunk's messages; returns where its damage ends if a record inside it proves itself (its length
+        was the damage), else None."""
+        view, found = self.view, self.found
+        rec_end = pos + 9 + length
+        self.last_damaged = None
+        try:
+            t0, t1, records = _chunk_records(view, pos, length)
+        except ValueError as e:
+            # Its length may be the damage: a record that proves itself inside it ends the damage there.
+            q = _resync(view, self.mm, pos, rec_end, self.starts, self.summary_start)
+            d = Damage(pos, q, "chunk", str(e))
+            found.damage.append(d)
+            if pos in self.by_start and q == rec_end:
+                _account(d, self.by_start, view, self.size, found)
+            elif q == rec_end:  # the message-index records that follow it say what it held
+                self.last_damaged = d
+            return q if q != rec_end else None
+        key = (zlib.crc32(records), len(records), t0, t1)
+        first = self.seen.get(key)
+        if first is not None:
+            found.damage.append(Damage(pos, rec_end, "repeated", f"a copy of the chunk at byte {first}, read once",
+                                       known=True))
+            return None
+        self.seen[key] = pos
+        yield from _inner(records, pos, found, rec_end)
+        return None
+
+
+def _chunk_start_time(view: memoryview, pos: int, length: int) -> int | None:
+    if length < _CHUNK_HEAD.size:
+        return None
+    return struct.unpack_from("<Q", view, pos + 9)[0]
+
+
+def _next_chunk_time(view: memoryview, pos: int, end: int, look: int = 64) -> int | None:
+    """The start time of the next chunk after ``pos`` (past its message indexes), if the records up to it are
+    whole; None if there is none near or the way there is broken."""
+    for _ in range(look):
+        if end - pos < 9:
+            return None
+        op, length = _REC.unpack_from(view, pos)
+        if op not in _KNOWN or pos + 9 + length > end:
+            return None
+        if op == Opcode.CHUNK:
+            return _chunk_start_time(view, pos, length)
+        pos += 9 + length
+    return None
 
 
 def _footer_at(view: memoryview, pos: int, size: int) -> bool:
