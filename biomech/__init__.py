@@ -1,4 +1,4 @@
-"""biomech: the tissues (one sub-package each: :mod:`biomech.membrane` now, ``biomech.vitreous`` next), the
+"""biomech: the tissues (one sub-package each: :mod:`biomech.membrane`, :mod:`biomech.vitreous`), the
 instruments they share, and the world that steps them. Eye frame, mm, s, kg, mN throughout.
 
 A new tissue follows :class:`Tissue` (its solver :class:`Solver`) and is added to a :class:`World`; it reads the
@@ -17,8 +17,18 @@ from biomech.membrane import (
     make_membrane,
     membrane_settings,
 )
+from biomech.vitreous import (
+    VitrectorSettings,
+    Vitreous,
+    VitreousParams,
+    VitreousStatus,
+    VitreousView,
+    make_vitreous,
+    vitreous_settings,
+)
 from biomech.world import Solver, Tissue, World
 
 __all__ = ["INSTRUMENT_KINDS", "SLOTS", "BiomechError", "Instrument", "Instruments", "Membrane", "MembraneParams",
            "MembraneSolverParams", "MembraneStatus", "MembraneView", "ModelError", "Solver", "StepError", "Tissue",
-           "World", "build_membrane", "make_membrane", "membrane_settings"]
+           "VitrectorSettings", "Vitreous", "VitreousParams", "VitreousStatus", "VitreousView", "World",
+           "build_membrane", "make_membrane", "make_vitreous", "membrane_settings", "vitreous_settings"]

@@ -1,0 +1,242 @@
+"""Enhanced ChainMail on Warp: a displaced element moves its neighbours just enough to satisfy their links, then an
+elastic relaxation brings the gel back towards rest.
+
+Why the result does not depend on the order. Every link limit bounds the difference of one coordinate between two
+elements (``model.py``), so each axis is a system of difference constraints ``q_b - q_a <= w``. Given the elements
+held where they are (attachments, and the sponsors an instrument moves), the feasible values of a free element's
+coordinate form an interval ``[L, U]`` (the longest / shortest paths from the held elements), and the move that
+takes every element the least distance is ``clamp(q, L, U)`` element by element: ChainMail's "just enough". Two
+fronts compute it: the upward one starts at ``q`` and only rises (to ``max(q, L)``), the downward one only falls (to
+``min(q, U)``); each is a monotone fixed point on integers, reached by any order of updates, sequential (the
+reference, largest violation first, ``reference.py``), blockwise sweeps on the CPU, or thousands of GPU threads
+updating in place with stale reads. Where a front moved a coordinate it takes that front's value.
+
+Moves that cannot all be met (a sponsor pulled past what the attachments allow: the chain is taut) show as a fixed
+element the fronts would push; the propagation is then undone and retried with the sponsors' moves halved, up to
+:data:`RETRIES` times, and otherwise the sponsors stay. What was refused is the traction the attachments bear.
+
+Blocks (``model.BLOCK``³ elements) that no front reached are never visited; the relaxation visits only blocks that
+are displaced, a checkerboard colour at a time so that every link still holds after it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from biomech.vitreous import kernels as K
+from biomech.vitreous.model import Model, State
+
+__all__ = ["RETRIES", "ChainMail", "Propagation"]
+
+RETRIES = 3  # halvings of a refused move before the sponsors stay where they are
+GPU_SWEEPS_PER_CHECK = 8  # parallel sweeps launched between two reads of "anything changed?"
+
+
+@dataclass(frozen=True)
+class Propagation:
+    """What one propagation did.
+
+    Attributes:
+        accepted: the share of the sponsors' moves carried out (1, 1/2, 1/4 ... or 0 when refused).
+        refused_units: how far the first attempt pushed the attachments past their hold at most (0: not taut).
+        blocked_total_units: the sum of those pushes over every held element of the first attempt.
+        sweeps: the sweeps of the accepted attempt (serial: until nothing changed).
+        conflicts: element coordinates both fronts moved in the accepted attempt (always 0: a check).
+    """
+
+    accepted: float
+    refused_units: int
+    blocked_total_units: int
+    sweeps: int
+    conflicts: int
+
+
+class ChainMail:
+    """Enhanced ChainMail bound to one model: :meth:`propagate` the sponsors' moves, :meth:`relax` towards rest.
+
+    Args:
+        model: the lattice.
+        serial: one thread walks the blocks (the CPU's way) or one thread an element (a GPU's); None: by device.
+        sponsor_capacity: how many elements one propagation may move at once.
+
+    Attributes:
+        fixed: (n³,) int32, bit 1 for elements held to the retina, bit 2 for this propagation's sponsors.
+        blocked: (n³,) int32, how far the last refused pull pushed each held element past its hold, units.
+        displaced: (blocks,) int32, blocks with an element off its rest position.
+        max_disp_units: the largest displacement after the last :meth:`relax`, units.
+        sponsor_elems, sponsor_targets, sponsor_count: the sponsors (index, target in units; ``count[0]`` of them).
+    """
+
+    def __init__(self, model: Model, serial: bool | None = None, sponsor_capacity: int = 8192):
+        d = self.device = model.device
+        self.model = model
+        self.serial = d.is_cpu if serial is None else bool(serial)
+        m, nb = model.count, model.block_count
+        self.up = wp.zeros(m, dtype=wp.vec3i, device=d)
+        self.dn = wp.zeros(m, dtype=wp.vec3i, device=d)
+        self.fixed = wp.zeros(m, dtype=wp.int32, device=d)
+        self.blocked = wp.zeros(m, dtype=wp.int32, device=d)
+        self.dirty = wp.zeros((2, nb), dtype=wp.int32, device=d)
+        self.touched = wp.zeros(nb, dtype=wp.int32, device=d)
+        self.displaced = wp.zeros(nb, dtype=wp.int32, device=d)
+        self.still = wp.zeros(nb, dtype=wp.int32, device=d)
+        # counters: changed, sweeps, excess (max, count, sum), conflicts, going, last, stop, max displacement
+        self.counters = wp.zeros(12, dtype=wp.int32, device=d)
+        c = self.counters
+        self._changed, self._sweeps = _view(c, 0, 1), _view(c, 1, 1)
+        self._excess, self._conflicts = _view(c, 2, 3), _view(c, 5, 1)
+        self._going, self._last, self._stop, self._max_disp = (_view(c, i, 1) for i in (6, 7, 8, 9))
+        self.sponsor_elems = wp.zeros(sponsor_capacity, dtype=wp.int32, device=d)
+        self.sponsor_targets = wp.zeros(sponsor_capacity, dtype=wp.vec3i, device=d)
+        self.sponsor_count = wp.zeros(2, dtype=wp.int32, device=d)
+        self.max_disp_units = 0
+        self._host = None if not d.is_cpu else c.numpy()
+        self._fronts_state = None
+
+    # --- fronts ---
+
+    def _sync_fronts(self, state: State) -> None:
+        """The fronts equal the positions outside a propagation; set them once per state."""
+        if self._fronts_state is not state:
+            wp.copy(self.up, state.pos)
+            wp.copy(self.dn, state.pos)
+            self._fronts_state = state
+
+    def reset(self, state: State) -> None:
+        """Forget everything about earlier positions (call after writing ``state.pos`` from outside)."""
+        self._fronts_state = None
+        self._sync_fronts(state)
+        self.displaced.fill_(1)
+
+    def _counters(self) -> np.ndarray:
+        if self._host is not None:
+            return self._host
+        return self.counters.numpy()
+
+    # --- propagation ---
+
+    def set_sponsors(self, elems, targets_units) -> None:
+        """Make ``elems`` (indices) the sponsors of the next :meth:`propagate`, moved to ``targets_units`` ((k, 3)
+        integers, eye frame)."""
+        elems = np.asarray(elems, np.int32).reshape(-1)
+        targets = np.asarray(targets_units, np.int64).reshape(-1, 3)
+        k = len(elems)
+        if k > self.sponsor_elems.shape[0]:
+            raise ValueError(f"{k} sponsors: at most {self.sponsor_elems.shape[0]}")
+        if k:
+            self.sponsor_elems[:k].assign(elems)
+            self.sponsor_targets[:k].assign(targets.astype(np.int32))
+        self.sponsor_count.assign(np.array([k, 0], np.int32))
+
+    def propagate(self, state: State, record_blocked: bool = False) -> Propagation:
+        """Move the sponsors (:meth:`set_sponsors`, or a kernel that filled them) and propagate through ``state``,
+        halving a move the attachments refuse (see the module docstring).
+
+        Args:
+            state: positions and which elements exist; ``pos`` is updated in place.
+            record_blocked: write :attr:`blocked` from the first attempt (the traction of a refused pull).
+        """
+        self._sync_fronts(state)
+        cnt = int(self.sponsor_count.numpy()[0])
+        if cnt == 0:
+            return Propagation(1.0, 0, 0, 0, 0)
+        refused = total = 0
+        for attempt in range(RETRIES + 1):
+            den = 1 << attempt
+            sweeps, excess = self._attempt(state, 1, den, record_blocked and attempt == 0)
+            if attempt == 0:
+                refused, total = int(excess[0]), int(excess[2])
+            ok = excess[1] == 0 and sweeps < self._max_sweeps()
+            self._combine(state, commit=ok)
+            if ok:
+                self._release()
+                conflicts = int(self._counters()[5])
+                return Propagation(1.0 / den, refused, total, int(sweeps), conflicts)
+        self._release()
+        return Propagation(0.0, refused, total, 0, 0)
+
+    def _max_sweeps(self) -> int:
+        return 8 * self.model.n + 64
+
+    def _attempt(self, state: State, num: int, den: int, record: bool) -> tuple[int, np.ndarray]:
+        m, d = self.model, self.device
+        self.counters.zero_()
+        wp.launch(K.set_sponsors, 1, inputs=[self.sponsor_elems, self.sponsor_targets, self.sponsor_count, num, den,
+                                             m.n, m.blocks_per_axis, self._sweeps],
+                  outputs=[state.pos, self.up, self.dn, self.fixed, self.dirty, self.touched], device=d)
+        limits = [m.link_lo, m.link_hi, m.link_sh]
+        maxs = self._max_sweeps()
+        if self.serial:
+            wp.launch(K.propagate, 1, inputs=[self.up, self.dn, state.alive, self.fixed, *limits, m.n,
+                                              m.blocks_per_axis, 1, maxs],
+                      outputs=[self.dirty, self.touched, self._changed, self._sweeps], device=d)
+            sweeps = int(self._counters()[1])
+        else:
+            dim = m.block_count * K.BLOCK**3
+            sweeps = 0
+            self._stop.fill_(1)
+            while True:
+                for _ in range(GPU_SWEEPS_PER_CHECK):
+                    wp.launch(K.propagate, dim, inputs=[self.up, self.dn, state.alive, self.fixed, *limits, m.n,
+                                                        m.blocks_per_axis, 0, maxs],
+                              outputs=[self.dirty, self.touched, self._changed, self._sweeps], device=d)
+                    wp.launch(K.advance, m.block_count, inputs=[self._changed, m.block_count],
+                              outputs=[self.dirty, self._sweeps, self._going, self._last], device=d)
+                    wp.launch(K.flip, 1, inputs=[self._going, maxs], outputs=[self._sweeps, self._stop], device=d)
+                c = self._counters()
+                sweeps = int(c[1])
+                if c[8] == 0 or sweeps >= maxs:
+                    break
+        if sweeps >= maxs:
+            wp.launch(K.clear_rows, m.block_count, inputs=[m.block_count], outputs=[self.dirty], device=d)
+        dim = 1 if self.serial else m.block_count * K.BLOCK**3
+        wp.launch(K.fixed_excess, dim, inputs=[state.pos, self.up, self.dn, state.alive, self.fixed, *limits,
+                                               self.touched, m.n, m.blocks_per_axis, int(self.serial), int(record)],
+                  outputs=[self._excess, self.blocked], device=d)
+        c = self._counters()
+        return sweeps, np.array(c[2:5])
+
+    def _combine(self, state: State, commit: bool) -> None:
+        m, d = self.model, self.device
+        dim = 1 if self.serial else m.block_count * K.BLOCK**3
+        wp.launch(K.combine, dim, inputs=[m.n, m.blocks_per_axis, int(self.serial), int(commit), self.touched],
+                  outputs=[state.pos, self.up, self.dn, state.alive, self.fixed, self.displaced, self._conflicts],
+                  device=d)
+        if not self.serial:
+            wp.launch(K.clear_flags, m.block_count, outputs=[self.touched], device=d)
+
+    def _release(self) -> None:
+        wp.launch(K.clear_sponsors, 1, inputs=[self.sponsor_elems, self.sponsor_count], outputs=[self.fixed],
+                  device=self.device)
+
+    # --- relaxation ---
+
+    def relax(self, state: State, alpha: float, kappa: float = 0.5, port_units=None, hold_units: float = 0.0) -> int:
+        """One elastic relaxation step of the displaced blocks (see ``kernels.relax``): each free element a share
+        ``alpha`` (0..1) of the way towards rest plus ``kappa`` times its neighbours' mean displacement, within its
+        links; elements within ``hold_units`` of ``port_units`` (the suction's hold) stay. Returns the largest
+        displacement left, units."""
+        m, d = self.model, self.device
+        self._sync_fronts(state)
+        port = wp.vec3(*(np.zeros(3) if port_units is None else np.asarray(port_units, float)))
+        self._max_disp.zero_()
+        args = [m.n, m.blocks_per_axis]
+        rest = [float(alpha), float(kappa), m.origin_units, m.h_units, port, float(hold_units), self.displaced,
+                state.alive, self.fixed, m.link_lo, m.link_hi, m.link_sh]
+        outs = [state.pos, self.up, self.dn, self.still, self._max_disp]
+        if self.serial:
+            wp.launch(K.relax, 1, inputs=[*args, 1, 0, *rest], outputs=outs, device=d)
+        else:
+            dim = m.block_count * K.BLOCK**3
+            for colour in range(2):
+                wp.launch(K.relax, dim, inputs=[*args, 0, colour, *rest], outputs=outs, device=d)
+        wp.launch(K.take_still, m.block_count, inputs=[m.block_count], outputs=[self.displaced, self.still], device=d)
+        self.max_disp_units = int(self._counters()[9])
+        return self.max_disp_units
+
+
+def _view(arr: wp.array, start: int, n: int) -> wp.array:
+    return wp.array(ptr=arr.ptr + 4 * start, dtype=arr.dtype, shape=(n,), device=arr.device, copy=False)

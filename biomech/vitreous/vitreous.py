@@ -1,0 +1,412 @@
+"""The vitreous as a tissue of the world: the gel's response to the shared instruments (shafts push it aside, the
+vitrector's suction draws it into the port, each cut removes what is in the port), elastic relaxation, traction on
+the attachments and retinal breaks, and the epiretinal membrane carried by the cortical gel.
+
+Everything is in the eye frame (mm, s, mN). The gel is stepped at its own rate (``tick_hz``) inside the world's
+ticks; its whole tick is host-driven work done in :meth:`Vitreous.prepare` (the propagation's retries read the device
+back), so it launches nothing inside the world's captured graph and the membrane's graph is kept.
+
+An instrument that jumps is followed in steps of half an element along its path, so a shaft sweeps every element
+it passes and pushes it aside rather than leaving it behind inside the shaft (no tunnelling); the propagation keeps
+every link within its limits whatever the jump, so nothing is flung off.
+
+Coupling with the membrane (:meth:`Vitreous.couple`): each membrane node over cortical gel still held to the retina
+is tied to the nearest such element and moves as that element moves (what the gel's tick added is added to the
+node's position before the membrane's step, which then answers with its own springs and adhesion); a node whose
+element is cut is freed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from biomech.errors import ModelError, StepError
+from biomech.instruments import Instruments
+from biomech.vitreous import kernels as K
+from biomech.vitreous.chainmail import ChainMail
+from biomech.vitreous.model import BLOCK, REGION_CODE, REGIONS, UNIT_MM, Model, attached_regions
+from biomech.vitreous.settings import PVD_STATES, VitreousParams
+from biomech.vitreous.tissue import build_vitreous
+from biomech.vitreous.view import RetinalBreak, VitreousStatus, VitreousView
+from biomech.vitreous.vitrector import VitrectorSettings, flow_mm3_per_s, port_radius_mm, suction_force_mn
+
+__all__ = ["MAX_SHAFT_STEPS", "Vitreous", "make_vitreous"]
+
+MAX_SHAFT_STEPS = 64  # substeps a shaft's move is followed in at most (a jump of 64 half-elements)
+KAPPA = 0.5  # how much of its neighbours' displacement an element keeps while it relaxes
+
+
+class Vitreous:
+    """The vitreous gel, a tissue of :class:`biomech.world.World` (``world.add(vitreous)``).
+
+    Args:
+        model: the lattice (see :func:`biomech.vitreous.build_vitreous`).
+        params: the gel's settings (its rate, detachment state, relaxation, break threshold).
+        serial: the kernels' way (see :class:`~biomech.vitreous.chainmail.ChainMail`); None: by device.
+
+    Attributes:
+        model, params, chainmail, state. vitrector: the console's :class:`VitrectorSettings`.
+        pvd: the posterior vitreous detachment state.
+    """
+
+    name = "vitreous"
+
+    def __init__(self, model: Model, params: VitreousParams | None = None, serial: bool | None = None):
+        params = VitreousParams() if params is None else params
+        if not isinstance(params, VitreousParams):
+            raise ModelError(f"params: expected VitreousParams, got {type(params).__name__}")
+        params.check()
+        self.model, self.params = model, params
+        self.chainmail = ChainMail(model, serial)
+        self.state = model.state()
+        self.vitrector = VitrectorSettings()
+        self._period = 1.0 / params.tick_hz
+        self._pending = 0.0
+        self._phase = 0.0
+        self._ticks = 0
+        self._removed = 0
+        self._broken = np.zeros(model.count, bool)
+        self._capsules: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._membrane = None
+        self._nodes = self._node_elem = self._last = None
+        self._freed = 0
+        self._status = VitreousStatus()
+        d = model.device
+        self._best = wp.zeros(4, dtype=wp.int32, device=d)
+        self._removed_k = wp.zeros(1 + len(REGIONS) + 1, dtype=wp.int32, device=d)
+        self._sums = wp.zeros(2 * len(REGIONS), dtype=wp.float32, device=d)
+        self._attach = wp.array(model.attach_np, dtype=wp.int32, device=d)
+        self._force = wp.zeros(max(len(model.attach_np), 1), dtype=wp.vec3, device=d)
+        self._freed_k = wp.zeros(1, dtype=wp.int32, device=d)
+        self.pvd = ""
+        self.set_pvd(params.pvd)
+        self.bind(Instruments(d))
+
+    # --- the world's protocol (biomech.world.Tissue) ---
+
+    @property
+    def device(self):
+        """The Warp device it runs on."""
+        return self.model.device
+
+    @property
+    def use_graph(self) -> bool:
+        """Nothing of it is launched inside the world's graph (its tick is in :meth:`prepare`)."""
+        return True
+
+    @property
+    def jaw_clearance_mm(self) -> float:
+        """Forceps do not hold gel."""
+        return 0.0
+
+    def bind(self, instruments: Instruments) -> None:
+        """Read ``instruments`` (the world's) from now on."""
+        self._instruments = instruments
+        self._capsules.clear()
+
+    def prepare(self, dt: float) -> None:
+        """The gel's tick, when one is due (every ``1 / tick_hz`` s of simulated time, over the time since)."""
+        self._pending += dt
+        if self._pending + 1e-12 < self._period:
+            return
+        self.step(self._pending)
+        self._pending = 0.0
+
+    def graph_key(self) -> int:
+        return 0
+
+    def launch(self, dt: float):
+        return None
+
+    def finish(self, after) -> None:
+        pass
+
+    # --- settings ---
+
+    def set_vitrector(self, settings: VitrectorSettings) -> None:
+        """The vitrector console's settings from now on (gauge, cut rate, vacuum, duty cycle)."""
+        if not isinstance(settings, VitrectorSettings):
+            raise ModelError(f"vitrector: expected VitrectorSettings, got {type(settings).__name__}")
+        self.vitrector = settings
+
+    def set_pvd(self, pvd: str) -> None:
+        """Change the posterior vitreous detachment state (``attached``, ``partial``, ``complete``): which
+        attachments hold (and which membrane nodes the gel carries).
+
+        Raises:
+            ModelError: an unknown state.
+        """
+        if pvd not in PVD_STATES:
+            raise ModelError(f"[vitreous] pvd = {pvd!r}: must be one of {', '.join(map(repr, PVD_STATES))}")
+        self.pvd = pvd
+        codes = [REGION_CODE[r] for r in attached_regions(pvd)]
+        held = np.isin(self.model.region_np, codes) & self.state.alive.numpy().astype(bool) & ~self._broken
+        self.chainmail.fixed.assign(held.astype(np.int32))
+        if self._membrane is not None:
+            self.couple(self._membrane)
+
+    # --- the tick ---
+
+    def _blocks_about(self, lo_mm: np.ndarray, hi_mm: np.ndarray) -> tuple[wp.vec3i, wp.vec3i, int]:
+        """The box of blocks whose elements may lie in ``[lo_mm, hi_mm]`` now (widened by the largest displacement):
+        (first block, span, count)."""
+        m = self.model
+        margin = self.chainmail.max_disp_units * UNIT_MM + 2 * m.spacing_mm
+        size = m.spacing_mm * BLOCK
+        first = np.floor((np.asarray(lo_mm) - margin - m.origin_mm + 0.5 * m.spacing_mm) / size).astype(int)
+        last = np.floor((np.asarray(hi_mm) + margin - m.origin_mm + 0.5 * m.spacing_mm) / size).astype(int)
+        first = np.clip(first, 0, m.blocks_per_axis - 1)
+        last = np.clip(last, 0, m.blocks_per_axis - 1)
+        span = last - first + 1
+        return wp.vec3i(*first.tolist()), wp.vec3i(*span.tolist()), int(np.prod(span))
+
+    def _dim(self, blocks: int) -> int:
+        return 1 if self.chainmail.serial else blocks * BLOCK**3
+
+    def _push_shaft(self, a_mm: np.ndarray, b_mm: np.ndarray, radius_mm: float) -> int:
+        """Push every free element out of the capsule ``a``-``b`` (mm); returns the attachments it passes through."""
+        m, cm, st = self.model, self.chainmail, self.state
+        lo_b, span, count = self._blocks_about(np.minimum(a_mm, b_mm) - radius_mm, np.maximum(a_mm, b_mm) + radius_mm)
+        cm.sponsor_count.zero_()
+        a_u, ab_u = a_mm / UNIT_MM, (b_mm - a_mm) / UNIT_MM
+        wp.launch(K.shaft_push, self._dim(count),
+                  inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_b, span, wp.vec3(*a_u), wp.vec3(*ab_u),
+                          radius_mm / UNIT_MM, st.pos, st.alive, cm.fixed],
+                  outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=m.device)
+        pushed, pierced = (int(v) for v in cm.sponsor_count.numpy())
+        if pushed > cm.sponsor_elems.shape[0]:
+            cm.sponsor_count.assign(np.array([cm.sponsor_elems.shape[0], pierced], np.int32))
+        if pushed:
+            cm.propagate(st)
+        return pierced
+
+    def _shafts(self) -> int:
+        h = self.model.spacing_mm
+        pierced = 0
+        for name in self._instruments.slots:
+            ins = self._instruments.host.get(name)
+            if ins is None or ins.radius_mm <= 0:
+                self._capsules.pop(name, None)
+                continue
+            tip, axis = np.asarray(ins.tip_mm, float), np.asarray(ins.axis, float)
+            a, b = tip, tip - ins.length_mm * axis
+            a0, b0 = self._capsules.get(name, (a, b))
+            jump = max(np.linalg.norm(a - a0), np.linalg.norm(b - b0))
+            steps = int(min(MAX_SHAFT_STEPS, max(1, math.ceil(jump / (0.5 * h)))))
+            for s in range(1, steps + 1):
+                f = s / steps
+                pierced += self._push_shaft(a0 + f * (a - a0), b0 + f * (b - b0), ins.radius_mm)
+            self._capsules[name] = (a, b)
+        return pierced
+
+    def _vitrector(self):
+        for name in self._instruments.slots:
+            ins = self._instruments.host.get(name)
+            if ins is not None and ins.kind == "vitrector":
+                return ins
+        return None
+
+    def step(self, dt: float) -> VitreousStatus:
+        """One gel tick of ``dt`` seconds with the instruments where they are now (call :meth:`prepare` in a world;
+        this directly in tests).
+
+        Raises:
+            StepError: a non-positive or non-finite ``dt``.
+        """
+        if not (dt > 0 and math.isfinite(dt)):
+            raise StepError(f"vitreous: dt = {dt}: must be > 0 and finite")
+        m, cm, st = self.model, self.chainmail, self.state
+        d = m.device
+        h = m.spacing_mm
+        pierced = self._shafts()
+        vit = self._vitrector()
+        settings = self.vitrector
+        taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
+        in_port, taut = 0, False
+        cuts = cut_elements = 0
+        cut_attached: dict[str, int] = {}
+        cm.blocked.zero_()
+        port_u = None
+        capture_u = 0.0
+        if vit is not None:
+            settings = VitrectorSettings(settings.gauge, settings.cut_rate_cpm, min(max(vit.suction, 0.0), 1.0) * 650.0,
+                                         settings.duty_cycle)
+            tip, axis = np.asarray(vit.tip_mm, float), np.asarray(vit.axis, float)
+            port = tip - vit.port_offset_mm * axis
+            capture = vit.radius_mm + max(port_radius_mm(settings.gauge), 0.5 * h)
+            reach = capture + 1.5 * h
+            port_u, capture_u = port / UNIT_MM, capture / UNIT_MM
+            lo_b, span, count = self._blocks_about(port - reach, port + reach)
+            if settings.vacuum_mmhg > 0:
+                in_port, taut, taut_per_unit = self._draw(dt, settings, port, port_u, capture_u, reach, lo_b, span,
+                                                          count)
+            self._phase += settings.cut_rate_cpm / 60.0 * dt
+            cuts = int(self._phase)
+            self._phase -= cuts
+            if cuts:
+                self._removed_k.zero_()
+                wp.launch(K.cut, self._dim(count),
+                          inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_b, span, wp.vec3(*port_u), capture_u,
+                                  st.pos, m.region], outputs=[st.alive, cm.fixed, self._removed_k], device=d)
+                r = self._removed_k.numpy()
+                cut_elements = int(r[0])
+                cut_attached = {name: int(r[1 + c]) for name, c in REGION_CODE.items() if r[1 + c]}
+                self._removed += cut_elements
+        alpha = 1.0 - math.exp(-dt / self.params.relax_time_s)
+        cm.relax(st, alpha, KAPPA, port_u if (vit is not None and settings.vacuum_mmhg > 0) else None, capture_u)
+        traction, peak, breaks = self._traction(taut_per_unit)
+        if self._membrane is not None and self._nodes is not None and len(self._nodes):
+            wp.launch(K.couple, 1 if cm.serial else len(self._nodes),
+                      inputs=[self._nodes, st.pos, st.alive, UNIT_MM, len(self._nodes), int(cm.serial)],
+                      outputs=[self._node_elem, self._last, self._membrane.state.particle_q, self._freed_k], device=d)
+            self._freed = int(self._freed_k.numpy()[0])
+        self._ticks += 1
+        self._status = VitreousStatus(
+            ticks=self._ticks, elements=int(m.inside_np.sum()) - self._removed, removed_elements=self._removed,
+            removed_volume_mm3=self._removed * m.element_volume_mm3, cuts=cuts, cut_elements=cut_elements,
+            cut_attached=cut_attached, in_port=in_port, traction_mn=traction, traction_peak_mn=peak,
+            breaks=tuple(breaks), taut=taut, coupled_nodes=0 if self._nodes is None else len(self._nodes) - self._freed,
+            freed_nodes=self._freed, pierced=pierced)
+        return self._status
+
+    def _draw(self, dt, settings, port, port_u, capture_u, reach, lo_b, span, count):
+        """The suction: the nearest gel outside the port is drawn towards it at the flow's pace."""
+        m, cm, st = self.model, self.chainmail, self.state
+        d = m.device
+        self._best.assign(np.array([1 << 30, 1 << 30, 0, 0], np.int32))
+        for p in (0, 1):
+            wp.launch(K.draw_select, self._dim(count),
+                      inputs=[m.n, m.blocks_per_axis, int(cm.serial), p, lo_b, span, wp.vec3(*port_u), capture_u,
+                              reach / UNIT_MM, st.pos, st.alive, cm.fixed], outputs=[self._best], device=d)
+        best = self._best.numpy()
+        in_port = int(best[2])
+        taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
+        taut = False
+        if best[1] < (1 << 30):
+            e = int(best[1])
+            fluid = float(m.lattice.fluidity[e])
+            q = flow_mm3_per_s(settings, fluid)
+            step_u = q * dt / (m.spacing_mm**2) / UNIT_MM
+            if step_u >= 1.0:
+                wp.launch(K.draw_sponsor, 1, inputs=[self._best, wp.vec3(*port_u), step_u, st.pos],
+                          outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=d)
+                res = cm.propagate(st, record_blocked=True)
+                if res.refused_units > 0 and res.blocked_total_units > 0:
+                    taut = True
+                    pos = st.pos.numpy()[e] * UNIT_MM if res.accepted == 0 else port
+                    pull = port - pos
+                    ln = np.linalg.norm(pull)
+                    direction = pull / ln if ln > 0 else np.zeros(3)
+                    force = suction_force_mn(settings) * (1.0 - res.accepted)
+                    taut_per_unit = wp.vec3(*(direction * force / res.blocked_total_units))
+        return in_port, taut, taut_per_unit
+
+    def _traction(self, taut_per_unit):
+        m, cm, st = self.model, self.chainmail, self.state
+        na = len(m.attach_np)
+        traction = dict.fromkeys(REGIONS, 0.0)
+        peak = dict.fromkeys(REGIONS, 0.0)
+        if na == 0:
+            return traction, peak, []
+        self._sums.zero_()
+        wp.launch(K.traction, 1 if cm.serial else na,
+                  inputs=[self._attach, m.n, m.origin_units, m.h_units, UNIT_MM, st.pos, st.alive, cm.fixed,
+                          m.modulus_pa, m.region, cm.blocked, taut_per_unit, na, int(cm.serial)],
+                  outputs=[self._force, self._sums], device=m.device)
+        sums = self._sums.numpy()
+        for i, r in enumerate(REGIONS):
+            traction[r], peak[r] = float(sums[i]), float(sums[len(REGIONS) + i])
+        breaks = []
+        if peak["base"] > self.params.break_traction_mn:
+            f = np.linalg.norm(self._force.numpy(), axis=1)
+            idx = m.attach_np
+            over = (f > self.params.break_traction_mn) & (m.region_np[idx] == REGION_CODE["base"]) & \
+                ~self._broken[idx]
+            if np.any(over):
+                els = idx[over]
+                centre = m.rest_mm_np[els].mean(axis=0)
+                size = 2.0 * math.sqrt(len(els) * m.spacing_mm**2 / math.pi)
+                breaks.append(RetinalBreak(tuple(float(v) for v in centre), size, float(f[over].max()), "base"))
+                self._broken[els] = True
+                fixed = cm.fixed.numpy()
+                fixed[els] = 0
+                cm.fixed.assign(fixed)
+        return traction, peak, breaks
+
+    # --- coupling ---
+
+    def couple(self, membrane) -> int:
+        """Carry ``membrane``'s nodes that lie over cortical gel held to the retina (in this detachment state) with
+        that gel; returns how many. Call once after both are in the world (and again after :meth:`set_pvd`, which
+        does it itself).
+
+        Raises:
+            ModelError: a membrane on another device.
+        """
+        m = self.model
+        if membrane.device != m.device:
+            raise ModelError(f"membrane on {membrane.device}, vitreous on {m.device}: must be one device")
+        self._membrane = membrane
+        q = membrane.state.particle_q.numpy().astype(float)
+        alive = self.state.alive.numpy().astype(bool)
+        codes = [REGION_CODE[r] for r in attached_regions(self.pvd) if r != "base"]
+        ok = alive & m.cortex_np & np.isin(m.region_np, codes)
+        g = np.rint((q - m.origin_mm) / m.spacing_mm).astype(int)
+        best_e = np.full(len(q), -1, np.int64)
+        best_d = np.full(len(q), np.inf)
+        pos = self.state.positions_mm()
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                for dk in (-1, 0, 1):
+                    c = g + np.array([di, dj, dk])
+                    valid = np.all((c >= 0) & (c < m.n), axis=1)
+                    e = np.where(valid, (c[:, 0] * m.n + c[:, 1]) * m.n + c[:, 2], 0)
+                    dist = np.linalg.norm(pos[e] - q, axis=1)
+                    good = valid & ok[e] & (dist < 1.5 * m.spacing_mm) & (dist < best_d)
+                    best_e[good], best_d[good] = e[good], dist[good]
+        nodes = np.flatnonzero(best_e >= 0).astype(np.int32)
+        d = m.device
+        self._nodes = wp.array(nodes, dtype=wp.int32, device=d)
+        self._node_elem = wp.array(best_e[nodes].astype(np.int32), dtype=wp.int32, device=d)
+        self._last = wp.array(self.state.pos.numpy()[best_e[nodes]].reshape(-1, 3), dtype=wp.vec3i, device=d)
+        self._freed_k.zero_()
+        self._freed = 0
+        return len(nodes)
+
+    def coupled(self) -> tuple[np.ndarray, np.ndarray]:
+        """(membrane node indices, their elements; -1: freed by a cut), host copies."""
+        if self._nodes is None:
+            return np.zeros(0, np.int32), np.zeros(0, np.int32)
+        return self._nodes.numpy().copy(), self._node_elem.numpy().copy()
+
+    # --- outputs ---
+
+    def status(self) -> VitreousStatus:
+        """What the last tick did (see :class:`VitreousStatus`)."""
+        return self._status
+
+    def view(self) -> VitreousView:
+        """The elements still there now (copies from the device)."""
+        alive = self.state.alive.numpy().astype(bool)
+        m = self.model
+        pos = (self.state.pos.numpy()[alive] * UNIT_MM).astype(np.float32)
+        out = VitreousView(positions_mm=pos, rest_mm=m.rest_mm_np[alive].astype(np.float32),
+                           fluidity=np.asarray(m.lattice.fluidity, np.float32)[alive], cortex=m.cortex_np[alive],
+                           spacing_mm=m.spacing_mm)
+        for a in (out.positions_mm, out.rest_mm, out.fluidity, out.cortex):
+            a.setflags(write=False)
+        return out
+
+
+def make_vitreous(eye_radius_mm: float, params: VitreousParams | None = None, device="cpu",
+                  serial: bool | None = None) -> Vitreous:
+    """The vitreous of an eye of ``eye_radius_mm`` (mm) as a tissue to add to a world.
+
+    Raises:
+        ModelError: a setting out of range (named), a lattice beyond memory.
+    """
+    params = VitreousParams() if params is None else params
+    return Vitreous(build_vitreous(eye_radius_mm, params, device), params, serial)
