@@ -40,7 +40,7 @@ def element_of(b: int, le: int, n: int, nbpa: int):
     i = bi * B + le // (B * B)
     j = bj * B + (le // B) % B
     k = bk * B + le % B
-    e = -1
+    e = wp.int32(-1)
     if i < n and j < n and k < n:
         e = (i * n + j) * n + k
     return e, i, j, k
@@ -182,14 +182,14 @@ def propagate(up: wp.array(dtype=wp.vec3i), dn: wp.array(dtype=wp.vec3i), alive:
                           changed)
         return
     p = sweeps[0] % 2
-    again = 1
+    again = wp.int32(1)
     while again != 0 and sweeps[0] < max_sweeps:
         before = changed[0]
-        b = 0
+        b = wp.int32(0)
         while b < nblocks:
             if dirty[p, b] != 0:
                 dirty[p, b] = 0
-                le = 0
+                le = wp.int32(0)
                 while le < B3:
                     propagate_one(b, le, n, nbpa, p, up, dn, alive, fixed, link_lo, link_hi, link_sh, dirty, touched,
                                   changed)
@@ -198,7 +198,7 @@ def propagate(up: wp.array(dtype=wp.vec3i), dn: wp.array(dtype=wp.vec3i), alive:
         sweeps[0] = sweeps[0] + 1
         p = 1 - p
         if changed[0] == before:
-            again = 0
+            again = wp.int32(0)
 
 
 @wp.kernel
@@ -243,7 +243,7 @@ def excess_one(b: int, le: int, n: int, nbpa: int, x: wp.array(dtype=wp.vec3i), 
         return
     lower, upper = box_from(e, i, j, k, n, x, up, dn, 1, alive, link_lo, link_hi, link_sh)
     v = up[e]
-    ex = 0
+    ex = wp.int32(0)
     for a in range(3):
         ex = wp.max(ex, lower[a] - v[a])
         ex = wp.max(ex, v[a] - upper[a])
@@ -273,10 +273,10 @@ def fixed_excess(x: wp.array(dtype=wp.vec3i), up: wp.array(dtype=wp.vec3i), dn: 
             excess_one(b, t % B3, n, nbpa, x, up, dn, alive, fixed, link_lo, link_hi, link_sh, record, excess, blocked)
         return
     nblocks = nbpa * nbpa * nbpa
-    b = 0
+    b = wp.int32(0)
     while b < nblocks:
         if touched[b] != 0:
-            le = 0
+            le = wp.int32(0)
             while le < B3:
                 excess_one(b, le, n, nbpa, x, up, dn, alive, fixed, link_lo, link_hi, link_sh, record, excess, blocked)
                 le += 1
@@ -330,11 +330,11 @@ def combine(n: int, nbpa: int, serial: int, commit: int, touched: wp.array(dtype
             combine_one(b, t % B3, n, nbpa, commit, x, up, dn, alive, fixed, displaced, conflicts)
         return
     nblocks = nbpa * nbpa * nbpa
-    b = 0
+    b = wp.int32(0)
     while b < nblocks:
         if touched[b] != 0:
             touched[b] = 0
-            le = 0
+            le = wp.int32(0)
             while le < B3:
                 combine_one(b, le, n, nbpa, commit, x, up, dn, alive, fixed, displaced, conflicts)
                 le += 1
@@ -367,7 +367,7 @@ def set_sponsors(elems: wp.array(dtype=wp.int32), targets: wp.array(dtype=wp.vec
     """Fix the sponsors (one thread) at ``x + (target - x) * num / den`` and flag their blocks."""
     c = wp.min(count[0], elems.shape[0])
     p = sweeps[0] % 2
-    s = 0
+    s = wp.int32(0)
     while s < c:
         e = elems[s]
         xe = x[e]
@@ -392,7 +392,7 @@ def clear_sponsors(elems: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int
                    fixed: wp.array(dtype=wp.int32)):
     """Release the sponsors (one thread)."""
     c = wp.min(count[0], elems.shape[0])
-    s = 0
+    s = wp.int32(0)
     while s < c:
         e = elems[s]
         fixed[e] = fixed[e] & FIXED_ANCHOR
@@ -425,7 +425,7 @@ def relax_one(b: int, le: int, n: int, nbpa: int, colour: int, alpha: float, kap
             return
     # the mean displacement of the neighbours
     acc = wp.vec3(0.0)
-    cnt = 0.0
+    cnt = wp.float32(0.0)
     for d in range(3):
         for s in range(2):
             ni = i
@@ -497,10 +497,10 @@ def relax(n: int, nbpa: int, serial: int, colour: int, alpha: float, kappa: floa
         return
     nblocks = nbpa * nbpa * nbpa
     for c in range(2):
-        b = 0
+        b = wp.int32(0)
         while b < nblocks:
             if displaced[b] != 0:
-                le = 0
+                le = wp.int32(0)
                 while le < B3:
                     relax_one(b, le, n, nbpa, c, alpha, kappa, origin, h, port, hold_r, x, alive, fixed, link_lo,
                               link_hi, link_sh, up, dn, still, max_disp)
@@ -570,10 +570,10 @@ def draw_select(n: int, nbpa: int, serial: int, pass_: int, lo_b: wp.vec3i, span
         draw_one(range_block(t // B3, lo_b, span, nbpa), t % B3, n, nbpa, pass_, port, capture, reach, x, alive, fixed,
                  best)
         return
-    r = 0
+    r = wp.int32(0)
     while r < count:
         b = range_block(r, lo_b, span, nbpa)
-        le = 0
+        le = wp.int32(0)
         while le < B3:
             draw_one(b, le, n, nbpa, pass_, port, capture, reach, x, alive, fixed, best)
             le += 1
@@ -631,10 +631,10 @@ def cut(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, port: wp
                 removed)
         return
     count = span[0] * span[1] * span[2]
-    r = 0
+    r = wp.int32(0)
     while r < count:
         b = range_block(r, lo_b, span, nbpa)
-        le = 0
+        le = wp.int32(0)
         while le < B3:
             cut_one(b, le, n, nbpa, port, capture, x, region, alive, fixed, removed)
             le += 1
@@ -690,10 +690,10 @@ def shaft_push(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, a
                  targets, count)
         return
     total = span[0] * span[1] * span[2]
-    r = 0
+    r = wp.int32(0)
     while r < total:
         b = range_block(r, lo_b, span, nbpa)
-        le = 0
+        le = wp.int32(0)
         while le < B3:
             push_one(b, le, n, nbpa, a, ab, radius, x, alive, fixed, elems, targets, count)
             le += 1
