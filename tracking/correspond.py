@@ -49,6 +49,48 @@ def associate(expected: np.ndarray, spots: np.ndarray, gate_px: float) -> np.nda
     return np.array(a, dtype=int)
 
 
+def assign(expected: np.ndarray, gates: np.ndarray, spots: np.ndarray) -> np.ndarray:
+    """Assign spots to expected LED positions in one camera, globally: the assignment with the smallest total
+    squared distance over the gate (each LED its own gate), every pair within its gate, each spot to one LED at most.
+
+    Greedy nearest-first takes the closer pair first and can swap two LEDs whose images cross; this does not.
+
+    Args:
+        expected: (L, 2) px where each LED is expected; NaN rows for LEDs with no expectation.
+        gates: (L,) px, how far each LED's spot may lie from its expectation.
+        spots: (N, 4) the camera's spots.
+
+    Returns:
+        (L,) int: the spot index of each LED, -1 where none.
+    """
+    L = len(expected)
+    out = np.full(L, -1, dtype=int)
+    if len(spots) == 0:
+        return out
+    d2 = np.sum((expected[:, None, :] - spots[None, :, :2]) ** 2, axis=2) / (gates[:, None] ** 2)
+    ok = np.isfinite(d2) & (d2 <= 1.0)
+    if not ok.any():
+        return out
+    rows = np.nonzero(ok.any(axis=1))[0]
+    cols = np.nonzero(ok.any(axis=0))[0]
+    sub = ok[np.ix_(rows, cols)]
+    if sub.sum(axis=0).max() == 1 and sub.sum(axis=1).max() == 1:  # no LED and no spot in two gates: no choice
+        for r, c in zip(*np.nonzero(sub), strict=True):
+            out[rows[r]] = cols[c]
+        return out
+    from scipy.optimize import linear_sum_assignment
+
+    # an unmatched LED costs as much as a pair at the edge of its gate
+    cost = np.where(sub, d2[np.ix_(rows, cols)], 1e6)
+    dummy = np.full((len(rows), len(rows)), 1.0)
+    cost = np.hstack([cost, np.where(np.eye(len(rows), dtype=bool), dummy, 1e6)])
+    r, c = linear_sum_assignment(cost)
+    for a, b in zip(r, c, strict=True):
+        if b < len(cols) and sub[a, b]:
+            out[rows[a]] = cols[b]
+    return out
+
+
 def associate_lists(expected: list[list[float]], su: list[float], sv: list[float], gate2: float) -> list[int]:
     """:func:`associate` on plain lists (the replay hot path): expected [[u, v], ...] (NaN for none), spot
     coordinates ``su``, ``sv``, and the squared gate (px²)."""
@@ -137,17 +179,97 @@ def _gather(spots: list[np.ndarray], idx: np.ndarray) -> np.ndarray:
     return q
 
 
-def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dict[str, Candidate]:
-    """Name acquired candidates by the rig's geometry (see the module's docstring).
+def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float], rotation: np.ndarray | None = None,
+          predicted: dict[str, np.ndarray] | None = None) -> dict[str, Candidate]:
+    """Name acquired candidates by the rig's geometry (see the module's docstring), and by where the LEDs were
+    predicted to be.
 
     Args:
         candidates: from :func:`acquire`.
         rig: the rig (eye sphere, equator LEDs, trocars).
         tools: trocar name (``light``, ``tool``) -> the shaft length (mm) of the instrument in it.
+        rotation: the eye's last known rotation (3, 3) (where the trocars are), or None (at rest).
+        predicted: LED name -> where its motion model expects it (3,) mm: such an LED takes the geometrically
+            possible candidate nearest that place (within :data:`PREDICTED_MM`), before the geometry alone names
+            the rest.
 
     Returns:
         LED name -> candidate, for the LEDs it could name; ambiguous or implausible candidates are left out.
     """
+    out: dict[str, Candidate] = {}
+    if predicted:
+        out = _label_by_prediction(candidates, rig, tools, rotation, predicted)
+        candidates = [k for k in candidates if all(k is not v for v in out.values())]
+    for name, cand in _label_geometry(candidates, rig, tools, rotation).items():
+        out.setdefault(name, cand)
+    return out
+
+
+# An LED predicted somewhere takes a candidate at most this far from the prediction (mm); a tip, a candidate whose
+# shaft (from the tip's own trocar) turned at most MAX_AXIS_TURN_RAD from the predicted shaft.
+PREDICTED_MM = 6.0
+MAX_AXIS_TURN_RAD = np.radians(25.0)
+
+
+def trocar_positions(rig: Rig, rotation: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The trocars in the rig frame (3,) mm for the eye's rotation (None: at rest)."""
+    c = rig.eye_center_mm
+    Rot = rotation if rotation is not None else np.eye(3)
+    return {t: c + Rot @ (rig.trocars[t] - c) for t in TROCARS}
+
+
+def _plausible(name: str, p: np.ndarray, rig: Rig, tools: dict[str, float], trocars: dict[str, np.ndarray]) -> bool:
+    c, R = rig.eye_center_mm, rig.eye_radius_mm
+    r = float(np.linalg.norm(p - c))
+    if name in list(rig.leds)[:2]:
+        return abs(r - R) < SPHERE_TOLERANCE_MM * 2.5
+    trocar = name.removesuffix("_tip")
+    return r < R + SPHERE_TOLERANCE_MM and float(np.linalg.norm(p - trocars[trocar])) < tools[trocar] + \
+        SPHERE_TOLERANCE_MM
+
+
+def _cost(name: str, p: np.ndarray, predicted: np.ndarray, trocars: dict[str, np.ndarray]) -> float | None:
+    """How far a candidate is from an LED's prediction, None if too far: a tip by its shaft's turn (rad), an
+    equator LED by distance (in units of PREDICTED_MM)."""
+    if name.endswith("_tip"):
+        t = trocars[name.removesuffix("_tip")]
+        a, b = p - t, predicted - t
+        turn = _angle(a, b)
+        return turn / MAX_AXIS_TURN_RAD if turn <= MAX_AXIS_TURN_RAD else None
+    d = float(np.linalg.norm(p - predicted))
+    return d / PREDICTED_MM if d <= PREDICTED_MM else None
+
+
+def _label_by_prediction(candidates, rig, tools, rotation, predicted) -> dict[str, Candidate]:
+    """The predicted LEDs each given a candidate: the assignment of the smallest total cost (every pair
+    plausible), found by trying them all (a few LEDs and candidates)."""
+    trocars = trocar_positions(rig, rotation)
+    names = list(predicted)
+    options = {n: [(k, cst) for k, cand in enumerate(candidates)
+                   if _plausible(n, cand.p_mm, rig, tools, trocars)
+                   and (cst := _cost(n, cand.p_mm, predicted[n], trocars)) is not None] for n in names}
+    best: tuple[float, int, dict] | None = None
+
+    def search(i: int, used: frozenset, got: dict, total: float) -> None:
+        nonlocal best
+        if i == len(names):
+            key = (-len(got), total)
+            if best is None or key < (best[0], best[1]):
+                best = (key[0], key[1], dict(got))
+            return
+        search(i + 1, used, got, total + 1.0)  # this LED unnamed (costs as much as the worst pair)
+        for k, cst in options[names[i]]:
+            if k not in used:
+                got[names[i]] = k
+                search(i + 1, used | {k}, got, total + cst)
+                del got[names[i]]
+
+    search(0, frozenset(), {}, 0.0)
+    return {} if best is None else {n: candidates[k] for n, k in best[2].items()}
+
+
+def _label_geometry(candidates: list[Candidate], rig: Rig, tools: dict[str, float],
+                    rotation: np.ndarray | None) -> dict[str, Candidate]:
     c, R = rig.eye_center_mm, rig.eye_radius_mm
     on_sphere = [k for k in candidates if abs(np.linalg.norm(k.p_mm - c) - R) < SPHERE_TOLERANCE_MM]
     inside = [k for k in candidates if np.linalg.norm(k.p_mm - c) < R - SPHERE_TOLERANCE_MM]
@@ -162,7 +284,7 @@ def label(candidates: list[Candidate], rig: Rig, tools: dict[str, float]) -> dic
         turn = np.arccos(np.clip((np.trace(Rot) - 1) / 2, -1, 1))
         if best is None or turn < best[0]:
             best = (turn, a, b, Rot)
-    Rot = np.eye(3)
+    Rot = rotation if rotation is not None else np.eye(3)
     if best is not None:
         _, a, b, Rot = best
         out[names[0]], out[names[1]] = a, b

@@ -20,6 +20,18 @@ from tracking.filter import OneEuro
 from tracking.poses import ToolPose, eye_rotation, eye_rotation_batch, quaternion, tool_pose
 from tracking.triangulate import METHOD_NONE, METHOD_PAIR, METHOD_REFINED, METHOD_SPHERE, Triangulator
 
+# A prediction holds this long after an LED's last fix (s); beyond, the LED is acquired afresh.
+PREDICT_S = 0.25
+# An LED's gate grows by this share of its predicted motion in the image (px per px), up to MAX_GATE_PX.
+MOTION_GATE = 1.0
+MAX_GATE_PX = 250.0
+# A triangulated LED this far off where the rig allows it (mm) has been given a wrong spot.
+PLAUSIBLE_MM = 1.0
+# The tips' labels are exchanged where the exchange fits their predictions this many times better; within that
+# ratio either way (and with predictions off by more than SWAP_MIN_MM), they are doubtful.
+SWAP_RATIO = 1.5
+SWAP_MIN_MM = 1.0
+
 METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
 
 
@@ -39,6 +51,9 @@ class TrackedFrame:
         rejected_spots: spots refused as non-finite or outside the image.
         unmatched_spots: spots that matched no LED (reflections, noise).
         missing_cameras: cameras that sent nothing this frame.
+        doubtful: LEDs found this frame but not reported (their position is None): named by the geometry alone,
+            without a history, from two cameras, where a reflection could look the same; reported from the next
+            frame on if found again where they should be.
     """
 
     frame: int
@@ -53,6 +68,7 @@ class TrackedFrame:
     unmatched_spots: int = 0
     missing_cameras: list[int] = field(default_factory=list)
     q_wxyz: np.ndarray | None = None
+    doubtful: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
         """The replay-output record of DESIGN.md (plus ``residual_px``, ``method``, depths and spot counts)."""
@@ -73,6 +89,7 @@ class TrackedFrame:
             "rejected_spots": self.rejected_spots,
             "unmatched_spots": self.unmatched_spots,
             "missing_cameras": self.missing_cameras,
+            **({"doubtful": self.doubtful} if self.doubtful else {}),
         }
 
 
@@ -106,11 +123,20 @@ class Tracker:
 
         self._centers = [invert_T(T_from_rt(c.model.rt_cam_ref()))[:3, 3] for c in rig.cameras]
         self._last: dict[str, np.ndarray] = {}
+        # motion model: per LED its velocity (mm/s) from its last two fixes, when it was last fixed, frames missed
+        self._vel: dict[str, np.ndarray] = {}
+        self._t_fix: dict[str, float] = {}
+        self._misses: dict[str, int] = dict.fromkeys(self.names, 0)
+        self._prev_fix: dict[str, tuple[np.ndarray, float]] = {}
+        self._tentative: set[str] = set()  # LEDs acquired by the geometry alone, not yet confirmed
 
     def reset(self) -> None:
         """Forget the history (the next frame is acquired from scratch)."""
         self._expected, self._R = None, None
-        self._last = {}
+        self._last, self._vel, self._t_fix = {}, {}, {}
+        self._misses = dict.fromkeys(self.names, 0)
+        self._prev_fix = {}
+        self._tentative = set()
         for f in (self._filters or {}).values():
             f.reset()
 
@@ -159,6 +185,13 @@ class Tracker:
     def track(self, frame: int, t: float, spots: list[np.ndarray | None]) -> TrackedFrame:
         """Track one exposure.
 
+        Each LED is looked for where its motion model puts it (:meth:`_predict`), within a gate that grows with its
+        speed and with each frame it was missed; every camera's spots go to the LEDs by a global assignment (the
+        smallest total normalised distance, so two LEDs whose images cross are not swapped). An LED whose
+        triangulation breaks the rig's geometry gives its spots back; an LED tracked by some cameras is looked for
+        again in the others at its projection, in the same frame; any LED still unaccounted for is acquired from
+        every spot left, by epipolar geometry, and named by the rig's geometry and its prediction.
+
         Args:
             frame: exposure number.
             t: mid-exposure time, s.
@@ -169,24 +202,205 @@ class Tracker:
         clean, rejected, missing = self._clean(spots)
         L, C = len(self.names), len(clean)
         assigned = np.full((L, C), -1, dtype=int)
-        if self._expected is not None:
+        predicted = self._predict(t)
+        if np.isfinite(predicted).any():
+            expected, gates = self._expectations(predicted, t)
             for c in range(C):
-                assigned[:, c] = correspond.associate(self._expected[:, c], clean[c], self.gate_px)
+                assigned[:, c] = correspond.assign(expected[:, c], gates[:, c], clean[c])
         tr = self._solve(clean, assigned)
-        lost = [i for i in range(L) if not np.isfinite(tr.p_mm[i, 0])]
-        if lost:
-            free = [np.delete(clean[c], assigned[:, c][assigned[:, c] >= 0], axis=0) for c in range(C)]
-            keep = [np.setdiff1d(np.arange(len(clean[c])), assigned[:, c]) for c in range(C)]
-            named = correspond.label(correspond.acquire(self.tri, free), self.rig, self._shaft)
+        if self._release_implausible(tr, assigned, predicted):
+            tr = self._solve(clean, assigned)
+        if self._join_at_projection(tr, clean, assigned):
+            tr = self._solve(clean, assigned)
+        doubtful: set[str] = set()
+        if self._swap_tips(tr, assigned, predicted, doubtful):
+            tr = self._solve(clean, assigned)
+        need = [i for i in range(L) if not np.isfinite(tr.p_mm[i, 0]) or tr.method[i] == METHOD_SPHERE]
+        tentative: set[str] = set()
+        if need:
+            # every spot not held by an LED already tracked: the partial assignments of those in need are offered again
+            held = assigned.copy()
+            held[need] = -1
+            free = [np.delete(clean[c], held[:, c][held[:, c] >= 0], axis=0) for c in range(C)]
+            keep = [np.setdiff1d(np.arange(len(clean[c])), held[:, c]) for c in range(C)]
+            cands = correspond.acquire(self.tri, free)
+            named = correspond.label(cands, self.rig, self._shaft, rotation=self._R,
+                                     predicted={self.names[i]: predicted[i] for i in need
+                                                if np.isfinite(predicted[i, 0])})
             changed = False
             for name, cand in named.items():
                 i = self.names.index(name)
-                if i in lost:
-                    assigned[i] = [keep[c][s] if s >= 0 else -1 for c, s in enumerate(cand.spots)]
+                if i in need and not np.isfinite(predicted[i, 0]) and sum(s >= 0 for s in cand.spots) < 3:
+                    # named by the geometry alone from two cameras: a reflection on an LED's epipolar line would
+                    # look the same; held back until the next frame finds it where it should be
+                    tentative.add(name)
+                if i in need and sum(s >= 0 for s in cand.spots) >= 2:
+                    spots_i = [keep[c][s] if s >= 0 else -1 for c, s in enumerate(cand.spots)]
+                    for j in need:  # a spot it takes is no longer another needy LED's
+                        for c, s_ in enumerate(spots_i):
+                            if s_ >= 0 and assigned[j, c] == s_:
+                                assigned[j, c] = -1
+                    assigned[i] = spots_i
                     changed = True
             if changed:
                 tr = self._solve(clean, assigned)
-        return self._frame(frame, t, clean, assigned, tr, rejected, missing)
+        out = self._frame(frame, t, clean, assigned, tr, rejected, missing)
+        self._update_motion(t, out)
+        for name in self._tentative - tentative:  # last frame's tentative LEDs, found again where predicted
+            self._tentative.discard(name)
+        for name in tentative:
+            if out.leds[name] is not None:
+                self._tentative.add(name)
+        for name in self._tentative | doubtful:
+            if out.leds[name] is not None:
+                out.doubtful.append(name)
+                out.leds[name] = None
+                out.views[name] = []
+                out.residual_px[name] = None
+                out.method[name] = None
+                out.tools.pop(name.removesuffix("_tip"), None)
+        return out
+
+    def _swap_tips(self, tr, assigned: np.ndarray, predicted: np.ndarray, doubtful: set[str]) -> bool:
+        """Check the tips' labels against their predictions: tips passing close to each other, far from both
+        trocars, look alike in every camera. Where the exchanged labels fit the predictions clearly better
+        (:data:`SWAP_RATIO`), exchange the spots (or give a tip's spots to the other tip, lost, whose prediction it
+        fits); where neither fits clearly better, both are doubtful (reported as such, not guessed). True if the
+        assignment changed."""
+        a, b = self.names.index("light_tip"), self.names.index("tool_tip")
+        p, q = tr.p_mm[a], tr.p_mm[b]
+        pa, pb = predicted[a], predicted[b]
+        if not (np.isfinite(pa[0]) and np.isfinite(pb[0])):
+            return False
+        have_a, have_b = bool(np.isfinite(p[0])), bool(np.isfinite(q[0]))
+        if have_a and have_b:
+            kept = np.linalg.norm(p - pa) + np.linalg.norm(q - pb)
+            swapped = np.linalg.norm(q - pa) + np.linalg.norm(p - pb)
+        elif have_a or have_b:
+            x = p if have_a else q
+            kept = np.linalg.norm(x - (pa if have_a else pb))
+            swapped = np.linalg.norm(x - (pb if have_a else pa))
+        else:
+            return False
+        if swapped * SWAP_RATIO < kept:
+            assigned[[a, b]] = assigned[[b, a]]
+            return True
+        if kept * SWAP_RATIO >= swapped and max(kept, swapped) > SWAP_MIN_MM:
+            if have_a:
+                doubtful.add("light_tip")
+            if have_b:
+                doubtful.add("tool_tip")
+        return False
+
+    def _predict(self, t: float) -> np.ndarray:
+        """Where each LED will be at ``t`` (L, 3) mm, rig frame, by constant velocity from its last two fixes; an
+        equator LED stays on the eye sphere. NaN for an LED never fixed, or missed for longer than
+        :data:`PREDICT_S`."""
+        c, R = self.rig.eye_center_mm, self.rig.eye_radius_mm
+        out = np.full((len(self.names), 3), np.nan)
+        for i, name in enumerate(self.names):
+            p = self._last.get(name)
+            if p is None:
+                continue
+            dt = t - self._t_fix.get(name, t)
+            if dt > PREDICT_S:
+                continue
+            v = self._vel.get(name)
+            q = p + v * dt if v is not None else p.copy()
+            if name in EQUATOR_LEDS:
+                d = q - c
+                q = c + d * (R / np.linalg.norm(d))
+            out[i] = q
+        return out
+
+    def _expectations(self, predicted: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The predictions in every camera (L, C, 2) px, and each one's gate (L, C) px: :attr:`gate_px`, plus the
+        motion expected since the last fix (a constant-velocity guess errs by about as much as the move when the
+        hand changes direction), doubled for every frame missed."""
+        known = np.isfinite(predicted[:, 0])
+        expected = np.full((len(self.names), len(self.sizes), 2), np.nan)
+        gates = np.full((len(self.names), len(self.sizes)), self.gate_px)
+        if not known.any():
+            return expected, gates
+        last = np.array([self._last.get(n, np.full(3, np.nan)) for n in self.names])
+        both = self.tri.project(np.concatenate([np.where(known[:, None], predicted, 0.0),
+                                                np.where(known[:, None] & np.isfinite(last), last, 0.0)]))
+        L = len(self.names)
+        expected[known] = both[:L][known]
+        moved = np.linalg.norm(both[:L] - both[L:], axis=2)
+        moved = np.where(np.isfinite(moved), moved, 0.0)
+        misses = np.array([self._misses[n] for n in self.names], dtype=float)
+        gates = np.minimum((self.gate_px + MOTION_GATE * moved) * (2.0 ** np.minimum(misses, 4))[:, None],
+                           MAX_GATE_PX)
+        return expected, gates
+
+    def _release_implausible(self, tr, assigned: np.ndarray, predicted: np.ndarray) -> bool:
+        """Give back the spots of every LED whose triangulation the rig rules out (an equator LED off the eye
+        sphere; a tip outside the eye, beyond its shaft's reach, or whose shaft turned further from the predicted
+        one than a hand can turn it in a frame: the other tip's spots); True if any."""
+        c, R = self.rig.eye_center_mm, self.rig.eye_radius_mm
+        trocars = correspond.trocar_positions(self.rig, self._R)
+        out = False
+        for i, name in enumerate(self.names):
+            p = tr.p_mm[i]
+            if not np.isfinite(p[0]) or tr.method[i] == METHOD_SPHERE:
+                continue
+            r = float(np.linalg.norm(p - c))
+            if name in EQUATOR_LEDS:
+                bad = abs(r - R) > PLAUSIBLE_MM
+            else:
+                trocar = trocars[name.removesuffix("_tip")]
+                bad = r > R + PLAUSIBLE_MM or float(np.linalg.norm(p - trocar)) > \
+                    self._shaft[name.removesuffix("_tip")] + PLAUSIBLE_MM
+                if not bad and np.isfinite(predicted[i, 0]):
+                    bad = correspond._angle(p - trocar, predicted[i] - trocar) > correspond.MAX_AXIS_TURN_RAD
+            if bad:
+                assigned[i] = -1
+                out = True
+        return out
+
+    def _join_at_projection(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
+        """For every LED triangulated from two or more cameras, take up a free spot at its projection in each camera
+        that has none for it (an LED back from an occlusion, or one that left its gate); True if any was joined."""
+        ok = np.isfinite(tr.p_mm[:, 0]) & (tr.method != METHOD_SPHERE)
+        if not ok.any():
+            return False
+        q = self.tri.project(np.where(ok[:, None], tr.p_mm, 0.0))
+        joined = False
+        for c in range(len(clean)):
+            if len(clean[c]) == 0:
+                continue
+            taken = set(assigned[:, c][assigned[:, c] >= 0].tolist())
+            for i in np.nonzero(ok & (assigned[:, c] < 0))[0]:
+                if not np.all(np.isfinite(q[i, c])):
+                    continue
+                d = np.linalg.norm(clean[c][:, :2] - q[i, c], axis=1)
+                for j in np.argsort(d):
+                    if d[j] > correspond.JOIN_PX:
+                        break
+                    if int(j) not in taken:
+                        assigned[i, c] = int(j)
+                        taken.add(int(j))
+                        joined = True
+                        break
+        return joined
+
+    def _update_motion(self, t: float, out: TrackedFrame) -> None:
+        """The motion model after a frame: each LED's velocity from this fix and the last (within
+        :data:`PREDICT_S`), its frames missed."""
+        for name in self.names:
+            p = self._last.get(name)
+            if out.method.get(name) is None or p is None:
+                self._misses[name] += 1
+                continue
+            prev, tp = self._prev_fix.get(name, (None, None))
+            if prev is not None and 0 < t - tp <= PREDICT_S:
+                self._vel[name] = (p - prev) / (t - tp)
+            else:
+                self._vel.pop(name, None)
+            self._t_fix[name] = t
+            self._misses[name] = 0
+            self._prev_fix[name] = (p.copy(), t)
 
     def track_many(self, frames: list[tuple[int, float, list[np.ndarray | None]]],
                    block: int = 64) -> list[TrackedFrame]:
