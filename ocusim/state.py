@@ -38,7 +38,9 @@ class ControlValues:
         tool: the instrument in the tool trocar (a name of the rig's ``[instruments]``); "" for the rig's mount.
         jaw: the forceps' opening, 0 closed .. 1 open.
         vacuum_mmhg: the vitrector's vacuum, mmHg (suction = vacuum / 650 mmHg).
-        cut_rate_cpm: the vitrector's cut rate, cuts per minute.
+        cut_rate_cpm: the vitrector's cut rate, cuts per minute (0: the cutter off, suction only).
+        vitrector_gauge: the vitrector's gauge, 23, 25 or 27 (its port's size).
+        duty_cycle: the vitrector's duty cycle, ``biased_open``, ``50_50`` or ``biased_closed``.
         light: the light pipe's intensity, 0 .. 1.
         pedal: the foot pedal's travel, 0 .. 1.
         laser_power_mw, laser_duration_ms, laser_spot_um: the laser's settings, mW, ms, µm.
@@ -52,6 +54,8 @@ class ControlValues:
     jaw: float = setting(1.0, lo=0.0, hi=1.0)
     vacuum_mmhg: float = setting(0.5 * VACUUM_MAX_MMHG, lo=0.0, hi=VACUUM_MAX_MMHG, unit="mmHg")
     cut_rate_cpm: float = setting(5000.0, lo=0.0, hi=20000.0, unit="cuts/min")
+    vitrector_gauge: int = setting(25, choices=(23, 25, 27))
+    duty_cycle: str = setting("50_50", choices=("biased_open", "50_50", "biased_closed"))
     light: float = setting(1.0, lo=0.0, hi=1.0)
     pedal: float = setting(0.0, lo=0.0, hi=1.0)
     laser_power_mw: float = setting(200.0, lo=0.0, hi=3000.0, unit="mW")

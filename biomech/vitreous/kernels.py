@@ -642,7 +642,8 @@ def cut(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, port: wp
 
 
 @wp.func
-def push_one(b: int, le: int, n: int, nbpa: int, a: wp.vec3, ab: wp.vec3, radius: float, x: wp.array(dtype=wp.vec3i),
+def push_one(b: int, le: int, n: int, nbpa: int, a: wp.vec3, ab: wp.vec3, radius: float, motion: wp.vec3,
+             x: wp.array(dtype=wp.vec3i),
              alive: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32), elems: wp.array(dtype=wp.int32),
              targets: wp.array(dtype=wp.vec3i), count: wp.array(dtype=wp.int32)):
     e, i, j, k = element_of(b, le, n, nbpa)
@@ -662,7 +663,19 @@ def push_one(b: int, le: int, n: int, nbpa: int, a: wp.vec3, ab: wp.vec3, radius
         wp.atomic_add(count, 1, 1)  # an attachment the shaft passes through
         return
     nrm = wp.vec3(0.0)
-    if ln > 1.0:
+    mlen = wp.length(motion)
+    if mlen > 0.0:
+        # around the shaft: the radial direction without its part along the shaft's motion
+        mdir = motion / mlen
+        side = d - wp.dot(d, mdir) * mdir
+        if wp.length(side) > 1.0:
+            nrm = wp.normalize(side)
+        else:
+            nrm = wp.cross(mdir, ab)
+            if wp.length(nrm) < 1e-3 * wp.length(ab):
+                nrm = wp.cross(mdir, wp.vec3(0.0, 0.0, 1.0))
+            nrm = wp.normalize(nrm)
+    elif ln > 1.0:
         nrm = d / ln
     else:
         nrm = wp.cross(ab, wp.vec3(0.0, 0.0, 1.0))
@@ -678,15 +691,16 @@ def push_one(b: int, le: int, n: int, nbpa: int, a: wp.vec3, ab: wp.vec3, radius
 
 @wp.kernel
 def shaft_push(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, a: wp.vec3, ab: wp.vec3,
-               radius: float, x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
+               radius: float, motion: wp.vec3, x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
                fixed: wp.array(dtype=wp.int32),
                # outputs
                elems: wp.array(dtype=wp.int32), targets: wp.array(dtype=wp.vec3i), count: wp.array(dtype=wp.int32)):
     """Sponsors for a shaft (the capsule from ``a`` along ``ab``, ``radius``; units): every free element inside it,
-    to be moved straight out to its surface. ``count[0]``: how many; ``count[1]``: attached elements inside."""
+    to be moved straight out to its surface (``motion`` zero), or out sideways of the shaft's ``motion``, around it.
+    ``count[0]``: how many; ``count[1]``: attached elements inside."""
     t = wp.tid()
     if serial == 0:
-        push_one(range_block(t // B3, lo_b, span, nbpa), t % B3, n, nbpa, a, ab, radius, x, alive, fixed, elems,
+        push_one(range_block(t // B3, lo_b, span, nbpa), t % B3, n, nbpa, a, ab, radius, motion, x, alive, fixed, elems,
                  targets, count)
         return
     total = span[0] * span[1] * span[2]
@@ -695,7 +709,7 @@ def shaft_push(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, a
         b = range_block(r, lo_b, span, nbpa)
         le = wp.int32(0)
         while le < B3:
-            push_one(b, le, n, nbpa, a, ab, radius, x, alive, fixed, elems, targets, count)
+            push_one(b, le, n, nbpa, a, ab, radius, motion, x, alive, fixed, elems, targets, count)
             le += 1
         r += 1
 

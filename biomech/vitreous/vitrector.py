@@ -96,15 +96,12 @@ def open_share(cut_rate_cpm: float, duty_cycle: str) -> float:
 
 
 def flow_mm3_per_s(v: VitrectorSettings, fluidity: float = 0.0) -> float:
-    """The flow into the port, mm³/s, for gel of ``fluidity`` (0 formed .. 1 liquid) at the port. With the cutter off
-    formed gel does not flow (it holds to itself; Magalhaes et al. 2008: no flow at zero cut rate)."""
-    if v.cut_rate_cpm <= 0 and fluidity <= 0:
-        return 0.0
+    """The flow the port draws, mm³/s, for gel of ``fluidity`` (0 formed .. 1 liquid) at the port. Gel leaves only
+    when a cut takes it, so with the cutter off (the port open) the drawn gel plugs the port and pulls instead: no
+    gel flows out at zero cut rate (Magalhaes et al. 2008), and the traction grows."""
     ref = open_share(REFERENCE_CPM, "biased_open")
     base = FORMED_FLOW_MM3_S[v.gauge] * (v.vacuum_mmhg / VACUUM_REF_MMHG) * open_share(v.cut_rate_cpm,
                                                                                         v.duty_cycle) / ref
-    if v.cut_rate_cpm <= 0:
-        return base * (LIQUID_GAIN * fluidity)
     return base * (1.0 + (LIQUID_GAIN - 1.0) * fluidity)
 
 

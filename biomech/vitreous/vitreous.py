@@ -6,12 +6,12 @@ Everything is in the eye frame (mm, s, mN). The gel is stepped at its own rate (
 ticks; its whole tick is host-driven work done in :meth:`Vitreous.prepare` (the propagation's retries read the device
 back), so it launches nothing inside the world's captured graph and the membrane's graph is kept.
 
-An instrument that jumps is followed in steps of half an element along its path, so a shaft sweeps every element
-it passes and pushes it aside rather than leaving it behind inside the shaft (no tunnelling); the propagation keeps
-every link within its limits whatever the jump, so nothing is flung off.
+An instrument that jumps is followed along its path in steps of half its radius (or half an element, if smaller),
+so a shaft sweeps every element it passes and pushes it ahead or aside rather than leaving it behind (no
+tunnelling); the propagation keeps every link within its limits whatever the jump, so nothing is flung off.
 
-Coupling with the membrane (:meth:`Vitreous.couple`): each membrane node over cortical gel still held to the retina
-is tied to the nearest such element and moves as that element moves (what the gel's tick added is added to the
+Coupling with the membrane (:meth:`Vitreous.couple`): each membrane node under cortical gel is tied to the nearest
+cortex element and moves as that element moves (what the gel's tick added is added to the
 node's position before the membrane's step, which then answers with its own springs and adhesion); a node whose
 element is cut is freed.
 """
@@ -35,7 +35,7 @@ from biomech.vitreous.vitrector import VitrectorSettings, flow_mm3_per_s, port_r
 
 __all__ = ["MAX_SHAFT_STEPS", "Vitreous", "make_vitreous"]
 
-MAX_SHAFT_STEPS = 64  # substeps a shaft's move is followed in at most (a jump of 64 half-elements)
+MAX_SHAFT_STEPS = 128  # substeps a shaft's move is followed in at most
 KAPPA = 0.5  # how much of its neighbours' displacement an element keeps while it relaxes
 
 
@@ -166,21 +166,26 @@ class Vitreous:
     def _dim(self, blocks: int) -> int:
         return 1 if self.chainmail.serial else blocks * BLOCK**3
 
-    def _push_shaft(self, a_mm: np.ndarray, b_mm: np.ndarray, radius_mm: float) -> int:
-        """Push every free element out of the capsule ``a``-``b`` (mm); returns the attachments it passes through."""
+    def _push_shaft(self, a_mm: np.ndarray, b_mm: np.ndarray, radius_mm: float, motion_mm: np.ndarray) -> int:
+        """Push every free element out of the capsule ``a``-``b`` (mm): sideways of the shaft's ``motion``, so that the
+        gel parts around a moving shaft and closes behind it rather than being shoved ahead (or, where that is
+        refused, and for a shaft at rest, straight out). Returns the attachments it passes through."""
         m, cm, st = self.model, self.chainmail, self.state
         lo_b, span, count = self._blocks_about(np.minimum(a_mm, b_mm) - radius_mm, np.maximum(a_mm, b_mm) + radius_mm)
-        cm.sponsor_count.zero_()
         a_u, ab_u = a_mm / UNIT_MM, (b_mm - a_mm) / UNIT_MM
-        wp.launch(K.shaft_push, self._dim(count),
-                  inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_b, span, wp.vec3(*a_u), wp.vec3(*ab_u),
-                          radius_mm / UNIT_MM, st.pos, st.alive, cm.fixed],
-                  outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=m.device)
-        pushed, pierced = (int(v) for v in cm.sponsor_count.numpy())
-        if pushed > cm.sponsor_elems.shape[0]:
-            cm.sponsor_count.assign(np.array([cm.sponsor_elems.shape[0], pierced], np.int32))
-        if pushed:
-            cm.propagate(st)
+        pierced = 0
+        moves = (motion_mm / UNIT_MM, np.zeros(3)) if np.any(motion_mm) else (np.zeros(3),)
+        for motion in moves:
+            cm.sponsor_count.zero_()
+            wp.launch(K.shaft_push, self._dim(count),
+                      inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_b, span, wp.vec3(*a_u), wp.vec3(*ab_u),
+                              radius_mm / UNIT_MM, wp.vec3(*motion), st.pos, st.alive, cm.fixed],
+                      outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=m.device)
+            pushed, pierced = (int(v) for v in cm.sponsor_count.numpy())
+            if pushed > cm.sponsor_elems.shape[0]:
+                cm.sponsor_count.assign(np.array([cm.sponsor_elems.shape[0], pierced], np.int32))
+            if not pushed or cm.propagate(st).accepted == 1.0:
+                break
         return pierced
 
     def _shafts(self) -> int:
@@ -195,10 +200,11 @@ class Vitreous:
             a, b = tip, tip - ins.length_mm * axis
             a0, b0 = self._capsules.get(name, (a, b))
             jump = max(np.linalg.norm(a - a0), np.linalg.norm(b - b0))
-            steps = int(min(MAX_SHAFT_STEPS, max(1, math.ceil(jump / (0.5 * h)))))
+            # a step under the shaft's radius keeps what it pushed ahead in front of its axis at the next step
+            steps = int(min(MAX_SHAFT_STEPS, max(1, math.ceil(jump / min(0.5 * h, 0.5 * ins.radius_mm)))))
             for s in range(1, steps + 1):
                 f = s / steps
-                pierced += self._push_shaft(a0 + f * (a - a0), b0 + f * (b - b0), ins.radius_mm)
+                pierced += self._push_shaft(a0 + f * (a - a0), b0 + f * (b - b0), ins.radius_mm, (a - a0) / steps)
             self._capsules[name] = (a, b)
         return pierced
 
@@ -339,9 +345,9 @@ class Vitreous:
     # --- coupling ---
 
     def couple(self, membrane) -> int:
-        """Carry ``membrane``'s nodes that lie over cortical gel held to the retina (in this detachment state) with
-        that gel; returns how many. Call once after both are in the world (and again after :meth:`set_pvd`, which
-        does it itself).
+        """Carry ``membrane``'s nodes with the cortical gel they lie under (the nearest cortex element within 1.5
+        spacings); returns how many. Gel still held to the retina does not move, so neither do its nodes until it is
+        detached (:meth:`set_pvd`) or pulled free. Call once after both are in the world.
 
         Raises:
             ModelError: a membrane on another device.
@@ -352,8 +358,7 @@ class Vitreous:
         self._membrane = membrane
         q = membrane.state.particle_q.numpy().astype(float)
         alive = self.state.alive.numpy().astype(bool)
-        codes = [REGION_CODE[r] for r in attached_regions(self.pvd) if r != "base"]
-        ok = alive & m.cortex_np & np.isin(m.region_np, codes)
+        ok = alive & m.cortex_np
         g = np.rint((q - m.origin_mm) / m.spacing_mm).astype(int)
         best_e = np.full(len(q), -1, np.int64)
         best_d = np.full(len(q), np.inf)
