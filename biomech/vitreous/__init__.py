@@ -19,6 +19,7 @@ from biomech.vitreous.vitrector import (
     DUTY_CYCLES,
     GAUGES,
     VitrectorSettings,
+    bite_radius_mm,
     flow_mm3_per_s,
     open_share,
     port_radius_mm,
@@ -29,5 +30,6 @@ from biomech.vitreous.vitreous import Vitreous, make_vitreous
 __all__ = ["BLOCK", "DUTY_CYCLES", "GAUGES", "MAX_ELEMENTS", "PVD_STATES", "REGIONS", "RETRIES", "UNIT_MM",
            "ChainMail", "Lattice", "Model", "Propagation", "ReferenceResult", "RetinalBreak", "State",
            "VitrectorSettings", "Vitreous", "VitreousParams", "VitreousStatus", "VitreousView", "attached_regions",
-           "build_lattice", "build_vitreous", "flow_mm3_per_s", "link_limits", "link_violations", "make_vitreous",
-           "open_share", "port_radius_mm", "propagate_reference", "suction_force_mn", "vitreous_settings"]
+           "bite_radius_mm", "build_lattice", "build_vitreous", "flow_mm3_per_s", "link_limits", "link_violations",
+           "make_vitreous", "open_share", "port_radius_mm", "propagate_reference", "suction_force_mn",
+           "vitreous_settings"]

@@ -1,6 +1,7 @@
 """The vitrector's fluidics: how much gel its port takes in a second, from its gauge, vacuum, cut rate and duty
 cycle and the gel at the port. Pure functions; the tissue (``vitreous.py``) turns the flow into how fast the
-nearest gel is drawn into the port, and each cut removes what is in it.
+nearest gel is drawn into the port, and each cut removes what is in it: the gel within the port's reach, or within
+the sphere that holds one cycle's flow (:func:`bite_radius_mm`), whichever is larger.
 
 The model (volumes in mm³ = µL, flows mm³/s):
 
@@ -37,7 +38,8 @@ from dataclasses import dataclass
 
 from biomech.errors import ModelError
 
-__all__ = ["CONVERGE_CPM", "DUTY_CYCLES", "GAUGES", "VitrectorSettings", "flow_mm3_per_s", "open_share",
+__all__ = ["CONVERGE_CPM", "DUTY_CYCLES", "GAUGES", "VitrectorSettings", "bite_radius_mm", "flow_mm3_per_s",
+           "open_share",
            "port_radius_mm", "suction_force_mn"]
 
 GAUGES = (23, 25, 27)
@@ -103,6 +105,15 @@ def flow_mm3_per_s(v: VitrectorSettings, fluidity: float = 0.0) -> float:
     base = FORMED_FLOW_MM3_S[v.gauge] * (v.vacuum_mmhg / VACUUM_REF_MMHG) * open_share(v.cut_rate_cpm,
                                                                                         v.duty_cycle) / ref
     return base * (1.0 + (LIQUID_GAIN - 1.0) * fluidity)
+
+
+def bite_radius_mm(v: VitrectorSettings, fluidity: float = 0.0) -> float:
+    """The radius about the port of the gel one cut takes, mm: a sphere holding one cycle's flow
+    (``flow / cut rate``); 0 with the cutter off."""
+    if v.cut_rate_cpm <= 0:
+        return 0.0
+    bite = flow_mm3_per_s(v, fluidity) / (v.cut_rate_cpm / 60.0)
+    return (3.0 * bite / (4.0 * math.pi)) ** (1.0 / 3.0)
 
 
 def suction_force_mn(v: VitrectorSettings) -> float:

@@ -31,7 +31,13 @@ from biomech.vitreous.model import BLOCK, REGION_CODE, REGIONS, UNIT_MM, Model, 
 from biomech.vitreous.settings import PVD_STATES, VitreousParams
 from biomech.vitreous.tissue import build_vitreous
 from biomech.vitreous.view import RetinalBreak, VitreousStatus, VitreousView
-from biomech.vitreous.vitrector import VitrectorSettings, flow_mm3_per_s, port_radius_mm, suction_force_mn
+from biomech.vitreous.vitrector import (
+    VitrectorSettings,
+    bite_radius_mm,
+    flow_mm3_per_s,
+    port_radius_mm,
+    suction_force_mn,
+)
 
 __all__ = ["MAX_SHAFT_STEPS", "Vitreous", "make_vitreous"]
 
@@ -74,6 +80,7 @@ class Vitreous:
         self._nodes = self._node_elem = self._last = None
         self._freed = 0
         self._status = VitreousStatus()
+        self.last_bite_mm = 0.0  # the radius about the port of the gel the last cut took, mm
         d = model.device
         self._best = wp.zeros(4, dtype=wp.int32, device=d)
         self._removed_k = wp.zeros(1 + len(REGIONS) + 1, dtype=wp.int32, device=d)
@@ -243,20 +250,27 @@ class Vitreous:
             tip, axis = np.asarray(vit.tip_mm, float), np.asarray(vit.axis, float)
             port = tip - vit.port_offset_mm * axis
             capture = vit.radius_mm + max(port_radius_mm(settings.gauge), 0.5 * h)
-            reach = capture + 1.5 * h
+            # the suction reaches past the gel one cycle's flow holds, so that it draws the next bite in
+            reach = max(capture, vit.radius_mm + bite_radius_mm(settings, 1.0)) + 2.0 * h
             port_u, capture_u = port / UNIT_MM, capture / UNIT_MM
             lo_b, span, count = self._blocks_about(port - reach, port + reach)
+            fluid = 0.0
             if settings.vacuum_mmhg > 0:
-                in_port, taut, taut_per_unit = self._draw(dt, settings, port, port_u, capture_u, reach, lo_b, span,
-                                                          count)
+                in_port, taut, taut_per_unit, fluid = self._draw(dt, settings, port, port_u, capture_u, reach, lo_b,
+                                                                 span, count)
             self._phase += settings.cut_rate_cpm / 60.0 * dt
             cuts = int(self._phase)
             self._phase -= cuts
             if cuts:
                 self._removed_k.zero_()
-                wp.launch(K.cut, self._dim(count),
-                          inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_b, span, wp.vec3(*port_u), capture_u,
-                                  st.pos, m.region], outputs=[st.alive, cm.fixed, self._removed_k], device=d)
+                # a cut takes the gel in the port's reach, or the sphere that holds one cycle's flow if larger
+                bite = max(capture, vit.radius_mm + bite_radius_mm(settings, fluid))
+                self.last_bite_mm = bite
+                lo_c, span_c, count_c = self._blocks_about(port - bite, port + bite)
+                wp.launch(K.cut, self._dim(count_c),
+                          inputs=[m.n, m.blocks_per_axis, int(cm.serial), lo_c, span_c, wp.vec3(*port_u),
+                                  bite / UNIT_MM, st.pos, m.region],
+                          outputs=[st.alive, cm.fixed, self._removed_k], device=d)
                 r = self._removed_k.numpy()
                 cut_elements = int(r[0])
                 cut_attached = {name: int(r[1 + c]) for name, c in REGION_CODE.items() if r[1 + c]}
@@ -291,6 +305,7 @@ class Vitreous:
         in_port = int(best[2])
         taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
         taut = False
+        fluid = 0.0
         if best[1] < (1 << 30):
             e = int(best[1])
             fluid = float(m.lattice.fluidity[e])
@@ -308,7 +323,7 @@ class Vitreous:
                     direction = pull / ln if ln > 0 else np.zeros(3)
                     force = suction_force_mn(settings) * (1.0 - res.accepted)
                     taut_per_unit = wp.vec3(*(direction * force / res.blocked_total_units))
-        return in_port, taut, taut_per_unit
+        return in_port, taut, taut_per_unit, fluid
 
     def _traction(self, taut_per_unit):
         m, cm, st = self.model, self.chainmail, self.state

@@ -15,6 +15,7 @@ from biomech.vitreous import (
     VitrectorSettings,
     Vitreous,
     VitreousParams,
+    bite_radius_mm,
     link_limits,
     link_violations,
 )
@@ -39,7 +40,6 @@ def test_each_cut_removes_exactly_the_elements_in_the_port_and_volume_is_otherwi
     assert int(vit.state.alive.numpy().sum()) == total
     # then cutting, the port wandering: each cut takes exactly what lies in the port at that moment
     vit.set_vitrector(VitrectorSettings(gauge=25, cut_rate_cpm=20000.0, vacuum_mmhg=650.0))
-    capture = 0.0 + max(0.3 * 0.5144, 0.5 * lat.spacing_mm)
     removed = 0
     cut_ticks = 0
     for k in range(30):
@@ -49,8 +49,12 @@ def test_each_cut_removes_exactly_the_elements_in_the_port_and_volume_is_otherwi
         after = vit.state.alive.numpy().astype(bool)
         gone = before & ~after
         q = vit.state.pos.numpy().astype(float) * UNIT_MM
-        inside = before & (np.linalg.norm(q - port, axis=1) < capture)
+        # the port's reach (no shaft: its radius, or half an element), or the sphere of one cycle's flow
+        bite = max(0.3 * 0.5144, 0.5 * lat.spacing_mm,
+                   bite_radius_mm(VitrectorSettings(25, 20000.0, 650.0), 0.0))
+        inside = before & (np.linalg.norm(q - port, axis=1) < bite)
         if st.cuts:
+            assert vit.last_bite_mm == pytest.approx(bite)
             cut_ticks += 1
             assert np.array_equal(gone, inside)
             assert st.cut_elements == int(gone.sum())
