@@ -1,9 +1,9 @@
 """Benchmarks (``ocusim bench NAME``): each returns the JSON object of DESIGN.md, Benchmark output.
 
 One module per benchmark, each with ``bench(quick, device, log) -> list[dict]``: :mod:`ocusim.bench.tracking`,
-:mod:`ocusim.bench.membrane`, :mod:`ocusim.bench.render`. The result record, the machine's description and the
-verdict are in :mod:`ocusim.bench.report`, which they all import; this module imports a benchmark only when it runs,
-so ``import ocusim.bench`` stays light and nothing imports back into it.
+:mod:`ocusim.bench.membrane`, :mod:`ocusim.bench.render`, :mod:`ocusim.bench.vitreous`. The result record, the
+machine's description and the verdict are in :mod:`ocusim.bench.report`, which they all import; this module imports a
+benchmark only when it runs, so ``import ocusim.bench`` stays light and nothing imports back into it.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from ocusim.bench.report import machine, meets, reference_unavailable, result, w
 
 __all__ = ["BENCHMARKS", "run", "meets", "machine", "result", "with_reference", "reference_unavailable"]
 
-BENCHMARKS = ("tracking", "membrane", "render")
+BENCHMARKS = ("tracking", "membrane", "render", "vitreous")
 
 
 def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str], None] = lambda m: None) -> dict:

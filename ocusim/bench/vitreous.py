@@ -1,0 +1,137 @@
+"""``ocusim bench vitreous``: a full tick of the vitreous (shafts pushing, suction drawing gel into the port with its
+propagation, cutting, elastic relaxation, traction, the membrane's coupling) at 32³, 64³ and 128³ elements, and the
+parallel kernels against the serial ones and the sequential reference.
+
+The scene: the eye's vitreous (default settings: 30 % liquefied, posterior cortex attached), the epiretinal membrane
+coupled to it, a 25-gauge vitrector in the mid-vitreous at 325 mmHg and 5,000 cuts/min, moving 5 mm/s, the light
+pipe still. Each timing is the median wall time of a gel tick (``Vitreous.step``, 4 ms of simulated time: the gel at
+250 Hz) after warm-up (kernels compiled), synchronised with the device.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ocusim.bench.report import result as _r
+
+SEED = "Enhanced ChainMail planned for the vitreous (001_...); Gibson's 3D ChainMail: 125,000 elements interactively"
+TARGETS = {("cpu", 32): 2.5, ("cuda", 128): 2.0}  # ms a tick (DESIGN.md, Performance budgets)
+TICK_S = 1.0 / 250.0
+
+
+def _scene(n: int, device: str, serial: bool | None = None, membrane: bool = True):
+    from biomech import World, make_membrane
+    from biomech.vitreous import VitrectorSettings, VitreousParams, make_vitreous
+
+    vit = make_vitreous(12.0, VitreousParams(lattice=n, tick_hz=250.0), device, serial)
+    world = World(device)
+    mem = None
+    if membrane:
+        mem = world.add(make_membrane(12.0, device=device))
+    world.add(vit)
+    if mem is not None:
+        vit.couple(mem)
+    vit.set_vitrector(VitrectorSettings(25, 5000.0, 325.0, "50_50"))
+    return world, vit
+
+
+def _tools(k: int):
+    from biomech import Instrument
+
+    trocar = 12.0 * np.array([np.sin(np.radians(49)) * np.cos(np.radians(30)),
+                              np.sin(np.radians(49)) * np.sin(np.radians(30)), np.cos(np.radians(49))])
+    light_trocar = trocar * np.array([-1.0, 1.0, 1.0])
+
+    def along(tip, from_):
+        axis = tip - from_
+        return axis / np.linalg.norm(axis)
+
+    tip = np.array([-1.0 + 5.0 * TICK_S * k % 2.0, 0.5, -2.0])
+    light_tip = np.array([2.0, -1.0, -3.0])
+    return {"tool": Instrument("vitrector", tip, along(tip, trocar), 0.32, 32.0, port_offset_mm=0.3,
+                               suction=325.0 / 650.0),
+            "light": Instrument("light_pipe", light_tip, along(light_tip, light_trocar), 0.32, 32.0)}
+
+
+def tick_ms(n: int, device: str, ticks: int, log: Callable[[str], None]) -> tuple[float, int]:
+    """Median wall ms of a gel tick at ``n``³, and the elements that exist."""
+    import warp as wp
+
+    world, vit = _scene(n, device)
+    for k in range(10):  # compile, first contact of the shafts with the gel
+        vit._instruments.set(_tools(k))
+        vit.step(TICK_S)
+    times = []
+    for k in range(10, 10 + ticks):
+        vit._instruments.set(_tools(k))
+        wp.synchronize_device(vit.device)
+        t0 = time.perf_counter()
+        vit.step(TICK_S)
+        wp.synchronize_device(vit.device)
+        times.append(time.perf_counter() - t0)
+    st = vit.status()
+    log(f"  {n}³: {st.elements} elements, removed {st.removed_volume_mm3:.2f} mm³ in {ticks + 10} ticks")
+    return 1e3 * float(np.median(times)), st.elements
+
+
+def agreement(n: int, device: str, ticks: int) -> int:
+    """Elements whose positions differ between the parallel and the serial kernels after ``ticks`` gel ticks of the
+    same scene (0: bit for bit)."""
+    out = []
+    for serial in (True, False):
+        _, vit = _scene(n, device, serial=serial, membrane=False)
+        for k in range(ticks):
+            vit._instruments.set(_tools(k))
+            vit.step(TICK_S)
+        out.append((vit.state.pos.numpy().copy(), vit.state.alive.numpy().copy()))
+    (qa, aa), (qb, ab) = out
+    return int(np.sum(np.any(qa != qb, axis=1) | (aa != ab)))
+
+
+def reference_agreement(seed: int = 0) -> int:
+    """Elements whose positions differ between the kernels and the sequential reference on a 10³ inhomogeneous
+    lattice pulled by two sponsors (0: bit for bit)."""
+    from biomech.vitreous import UNIT_MM, ChainMail, Lattice, link_limits, propagate_reference
+
+    rng = np.random.default_rng(seed)
+    n, m = 10, 1000
+    lat = Lattice.box(n, 0.5, min_ratio=rng.uniform(0.55, 1.0, m), max_ratio=rng.uniform(1.0, 1.6, m),
+                      shear_ratio=rng.uniform(0.0, 0.35, m))
+    model = lat.finalize("cpu")
+    state = model.state()
+    cm = ChainMail(model, serial=False)
+    x0 = state.pos.numpy().astype(np.int64).copy()
+    sponsors = np.array([333, 334])
+    move = np.array([int(0.5 / UNIT_MM), int(-0.3 / UNIT_MM), int(0.2 / UNIT_MM)])
+    cm.set_sponsors(sponsors, x0[sponsors] + move)
+    cm.propagate(state)
+    lo, hi, sh = link_limits(lat, model.h_units)
+    ref = propagate_reference(n, x0, lat.inside, np.zeros(m, bool), lo, hi, sh, sponsors, x0[sponsors] + move)
+    return int(np.sum(np.any(state.pos.numpy().astype(np.int64) != ref.positions, axis=1)))
+
+
+def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None) -> list[dict]:
+    """The vitreous benchmark's results (DESIGN.md, Benchmark output)."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    results = []
+    sizes = [32] if quick else [32, 64, 128]
+    for n in sizes:
+        ticks = 30 if quick else (100 if n <= 64 else 40)
+        log(f"timing a gel tick at {n}³ on {device} ...")
+        ms, elements = tick_ms(n, device, ticks, log)
+        log(f"  {ms:.3f} ms a tick")
+        results.append(_r(f"{n}³ elements ({elements} in the cavity), full tick", "wall_ms_per_tick", ms, "ms",
+                          TARGETS.get((kind, n)), "lower", SEED))
+    log("parallel kernels against the serial ones (32³, 50 ticks) ...")
+    results.append(_r("32³, parallel vs serial kernels, 50 ticks", "elements_differing", agreement(32, device, 50),
+                      "elements", 0.0, "lower"))
+    log("kernels against the sequential reference (10³) ...")
+    results.append(_r("10³ inhomogeneous, kernels vs sequential reference", "elements_differing",
+                      reference_agreement(), "elements", 0.0, "lower"))
+    return results
