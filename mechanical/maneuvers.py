@@ -20,7 +20,7 @@ import numpy as np
 
 from mechanical import settings
 from mechanical.errors import MechanicalError
-from mechanical.settings import setting, show
+from mechanical.settings import NAME_CHARS, setting, show, show_key
 
 TREMOR_TERMS = 6
 # Eye angles a keyframe may ask for, degrees: beyond a quarter turn the trocars would face the cameras; the rig's
@@ -29,6 +29,9 @@ MAX_EYE_DEG = 90.0
 # The last keyframe's time, s: a day (no training session lasts longer, and the maneuver is checked at every physics
 # tick before a run).
 MAX_MANEUVER_S = 24 * 3600.0
+# A tip coordinate (eye frame), mm: no point of the rig is a metre from its centre (the eye is 12 mm in radius, the
+# cameras 110 mm away); whether a tip is inside the eye is checked when the maneuver is driven, with the rig's centre.
+MAX_TIP_MM = 1000.0
 FILE_KEYS = ("name", "tool", "tremor", "keyframes")
 KEYFRAME_KEYS = ("t", "eye_deg", "light_tip", "tool_tip", "jaw")
 
@@ -95,7 +98,7 @@ class Maneuver:
         times = [k.t for k in keyframes]
         if times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:], strict=False)):
             raise ManeuverError(f"maneuver {show(name)}: keyframe times must start at 0 and increase, got {times}")
-        self.name, self.tool, self.keyframes, self.source = name, tool, keyframes, source
+        self.name, self.tool, self.keyframes, self.source, self.tremor = name, tool, keyframes, source, tremor
         self.duration_s = times[-1]
         self._times = np.array(times)
         rng = np.random.default_rng(seed)
@@ -234,9 +237,9 @@ def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuve
     The file holds ``name`` (a string; default: the file's stem), ``tool`` (the instrument in the tool trocar, a key
     of the rig's ``[instruments]``), an optional ``[tremor]`` table (``tip_rms_mm``, ``eye_rms_rad``, ``band_hz``:
     see :class:`Tremor` for units and ranges) and ``[[keyframes]]`` with ``t`` (s, the first 0, increasing),
-    ``eye_deg`` (3 angles, degrees, each within +-90), ``light_tip`` (3, eye frame mm), ``tool_tip`` (3, eye frame mm)
-    and ``jaw`` (0..1); the last keyframe at most a day (:data:`MAX_MANEUVER_S`) after the first. No other key is
-    accepted. Whether the tips stay inside the eye is checked when the maneuver is driven
+    ``eye_deg`` (3 angles, degrees, each within +-90), ``light_tip`` and ``tool_tip`` (3 each, eye frame, mm, within
+    +-1000) and ``jaw`` (0..1); the last keyframe at most a day (:data:`MAX_MANEUVER_S`) after the first. No other
+    key is accepted. Whether the tips stay inside the eye is checked when the maneuver is driven
     (:meth:`mechanical.twin.VirtualRig.validate`), naming the file, the time, the keyframes and the key.
 
     Raises:
@@ -295,10 +298,10 @@ def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
 
     for key in doc:
         if key not in FILE_KEYS:
-            raise ManeuverError(f"{path}: {key}: unknown key (known: {', '.join(FILE_KEYS)})")
+            raise ManeuverError(f"{path}: {show_key(key)}: unknown key (known: {', '.join(FILE_KEYS)})")
     name = doc.get("name", path.stem)
-    if not isinstance(name, str) or not name:
-        raise fail("", "name", name, "expected a non-empty string")
+    if not isinstance(name, str) or not 0 < len(name) <= NAME_CHARS:
+        raise fail("", "name", name, f"expected a name, a string of 1 to {NAME_CHARS} characters")
     if "tool" not in doc:
         raise ManeuverError(f"{path}: tool: missing key (the instrument in the tool trocar)")
     tool = doc["tool"]
@@ -314,14 +317,16 @@ def _parse(doc: dict, path: Path, seed: int) -> Maneuver:
         where = f"[[keyframes]] #{i} "
         for key in e:
             if key not in KEYFRAME_KEYS:
-                raise ManeuverError(f"{path}: {where}{key}: unknown key (known: {', '.join(KEYFRAME_KEYS)})")
+                raise ManeuverError(f"{path}: {where}{show_key(key)}: unknown key (known: "
+                                    f"{', '.join(KEYFRAME_KEYS)})")
         t = num(e, "t", where, 0.0, MAX_MANEUVER_S)
         if i == 0 and t != 0.0:
             raise fail(where, "t", e["t"], "the first keyframe is at t = 0")
         if i > 0 and t <= kfs[-1].t:
             raise fail(where, "t", e["t"], f"keyframe times must increase (the one before is at {kfs[-1].t:g} s)")
-        kfs.append(_kf(t, tuple(vec(e, "eye_deg", where, -MAX_EYE_DEG, MAX_EYE_DEG)), vec(e, "light_tip", where),
-                       vec(e, "tool_tip", where), num(e, "jaw", where, 0.0, 1.0)))
+        kfs.append(_kf(t, tuple(vec(e, "eye_deg", where, -MAX_EYE_DEG, MAX_EYE_DEG)),
+                       vec(e, "light_tip", where, -MAX_TIP_MM, MAX_TIP_MM),
+                       vec(e, "tool_tip", where, -MAX_TIP_MM, MAX_TIP_MM), num(e, "jaw", where, 0.0, 1.0)))
     tremor = settings.load(Tremor, doc.get("tremor", {}), str(path), "tremor", error=ManeuverError)
     if len(tremor.band_hz) != 2 or not tremor.band_hz[0] < tremor.band_hz[1]:
         raise fail("[tremor] ", "band_hz", tremor.band_hz, "expected [low, high] in Hz with low < high")

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from mechanical.errors import MechanicalError
-from mechanical.settings import show
+from mechanical.settings import NAME_CHARS, show, show_key
 
 LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
 EQUATOR_LEDS = ("eye_a", "eye_b")
@@ -29,6 +29,11 @@ SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPE
 # How far (mm) a marker or trocar may sit off the eye sphere before the rig is refused: the LEDs are glued on the
 # shell and the trocars pierce it, so anything further is a typing error, not a build tolerance.
 ON_SPHERE_TOLERANCE_MM = 0.5
+# The longest instrument shaft, mm: hand-held vitreoretinal instruments are some 30 mm; a metre is a typing error (and
+# a shaft that long would reach past every camera, 110 mm from the eye, in the occlusion test).
+MAX_INSTRUMENT_MM = 1000.0
+# mrcal's reason for refusing a camera model is quoted up to this many characters (it may hold the whole path).
+REASON_CHARS = 200
 
 # The keys a rig file may hold, table by table (anything else is refused: a misspelt optional key would otherwise be
 # dropped without a word). ``instruments`` holds one table an instrument, ``cameras`` an array of tables.
@@ -208,7 +213,7 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     r = _Reader(doc, source)
     for key in doc:
         if key not in RIG_TABLES:
-            raise RigError(f"{source}: {key}: unknown table or key (known: {', '.join(RIG_TABLES)})")
+            raise RigError(f"{source}: {show_key(key)}: unknown table or key (known: {', '.join(RIG_TABLES)})")
     for table, keys in RIG_TABLES.items():
         if keys and isinstance(doc.get(table), dict):
             r.known(table, doc[table], keys)
@@ -238,9 +243,11 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
 
     instruments = {}
     for name, spec in r.table("instruments").items():
-        key = f"instruments.{name}"
+        key = f"instruments.{show_key(name)}"
+        if not 0 < len(name) <= NAME_CHARS:
+            raise RigError(f"{source}: [{key}]: an instrument's name is 1 to {NAME_CHARS} characters")
         if not isinstance(spec, dict):
-            raise RigError(f"{source}: [instruments] {name} = {show(spec)}: expected a table [instruments.{name}]")
+            raise RigError(f"{source}: [instruments] {show_key(name)} = {show(spec)}: expected a table [{key}]")
         kind = r.string(key, "kind", spec)
         if kind not in INSTRUMENT_KINDS:
             raise RigError(f"{source}: [{key}] kind = {show(kind)}: must be one of {', '.join(INSTRUMENT_KINDS)}")
@@ -252,8 +259,8 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
                 other = [c for c, keys in KIND_KEYS.items() if k in keys]
                 why = (f"only a {other[0]} has one (kind = {kind!r})" if other else
                        f"unknown key (known: {', '.join(INSTRUMENT_KEYS + KIND_KEYS[kind])})")
-                raise RigError(f"{source}: [{key}] {k}: {why}")
-        length = r.positive(key, "length_mm", spec)
+                raise RigError(f"{source}: [{key}] {show_key(k)}: {why}")
+        length = r.positive(key, "length_mm", spec, hi=MAX_INSTRUMENT_MM)
         # A shaft as thick as the eye could not pass a trocar; a jaw or port beyond the shaft's length is no tip.
         instruments[name] = InstrumentSpec(
             name=name, kind=kind, length_mm=length,
@@ -267,11 +274,11 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
     for t, name in mount.items():
         if name not in instruments:
             raise RigError(f"{source}: [mount] {t} = {show(name)}: no such instrument in [instruments] "
-                           f"({', '.join(instruments)})")
+                           f"({', '.join(show_key(n) for n in instruments)})")
     light = instruments[mount["light"]]
     if light.kind != "light_pipe":
         raise RigError(f"{source}: [mount] light = {mount['light']!r}: the light trocar holds a light_pipe, and "
-                       f"[instruments.{light.name}] kind = {light.kind!r}")
+                       f"[instruments.{show_key(light.name)}] kind = {light.kind!r}")
 
     cams = doc.get("cameras")
     if cams is not None and not isinstance(cams, list):
@@ -290,8 +297,9 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         if not rel:
             raise RigError(f"{source}: [{key}] model = '': expected the path of a .cameramodel file")
         name = r.string(key, "name", entry) if "name" in entry else f"cam{i}"
-        if not name:
-            raise RigError(f"{source}: [{key}] name = '': expected a name (or no name key: cam{i})")
+        if not 0 < len(name) <= NAME_CHARS:
+            raise RigError(f"{source}: [{key}] name = {show(name)}: expected a name of 1 to {NAME_CHARS} characters "
+                           f"(or no name key: cam{i})")
         cameras.append(CameraSpec(name=name, model_path=rel, model=_load_model(source, key, rel, model_texts)))
     return Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
                led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
@@ -314,7 +322,9 @@ def load_camera_model(path_or_text: str | Path, what: str = "camera model") -> A
     except FileNotFoundError as e:
         raise RigError(f"{what}: no such file") from e
     except Exception as e:  # mrcal raises bare Exception for every parse failure
-        first = str(e).split(". Errors for each attempt")[0]
+        first = " ".join(str(e).split(". Errors for each attempt")[0].split())
+        if len(first) > REASON_CHARS:  # mrcal's reason may quote the whole path or text it was given
+            first = first[:REASON_CHARS] + "..."
         raise RigError(f"{what}: not a valid mrcal camera model ({first})") from e
     lensmodel = model.intrinsics()[0]
     if lensmodel not in SUPPORTED_LENSMODELS and not lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC"):
@@ -350,7 +360,7 @@ class _Reader:
     def known(self, table: str, t: dict, keys: tuple[str, ...]) -> None:
         for key in t:
             if key not in keys:
-                raise RigError(f"{self.source}: [{table}] {key}: unknown key (known: {', '.join(keys)})")
+                raise RigError(f"{self.source}: [{table}] {show_key(key)}: unknown key (known: {', '.join(keys)})")
 
     def _get(self, table: str, key: str, within: dict | None) -> Any:
         t = within if within is not None else self.doc.get(table)

@@ -10,21 +10,34 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from mechanical.errors import MechanicalError, OcusimError
 
-__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting", "show"]
+__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting", "show", "show_key"]
 
 # A value is quoted in a message up to this many characters: a one-line error stays one readable line even when a
 # file holds a megabyte string where a number goes.
 SHOW_CHARS = 60
+# A name (a maneuver's, a camera's, an instrument's) is a label in summaries and recordings: at most this long.
+NAME_CHARS = 100
 
 
 class SettingsError(MechanicalError):
     """A settings table or value that cannot be used; the message names the source and the key."""
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def show_key(key: Any) -> str:
+    """A key for a message: as it is when TOML would write it bare, else quoted and cut (a quoted key may hold a
+    newline, which would break the one line)."""
+    text = str(key)
+    return text if _BARE_KEY.fullmatch(text) else show(text)
 
 
 def show(value: Any, limit: int = SHOW_CHARS) -> str:
@@ -171,7 +184,7 @@ def load(cls: type, values: Any, source: str, section: str, base: Any = None,
     for key, value in values.items():
         f = known.get(key)
         if f is None:
-            raise error(f"{where} {key}: unknown key (known: {', '.join(sorted(known))})")
+            raise error(f"{where} {show_key(key)}: unknown key (known: {', '.join(sorted(known))})")
         changed[key] = check_value(where, key, value, getattr(base, key), f.metadata.get("range"), error)
     return dataclasses.replace(base, **changed)
 

@@ -78,6 +78,7 @@ class VirtualRig:
                                 f"({', '.join(rig.instruments)})")
         self.rig, self.maneuver = rig, maneuver
         self.eye = GimbalEye(rig.gimbal, rig.eye_center_mm)
+        self._check_at(0.0)  # the start named by its keyframe and key, as validate() names the rest
         first = maneuver.sample(0.0)
         self._gimbal = GimbalState(first.eye_rad.copy(), first.eye_rate_rad_s.copy())
         self.t = 0.0
@@ -128,10 +129,15 @@ class VirtualRig:
         m, rig = self.maneuver, self.rig
         s = m.sample(t)
         where = f"{m.where} at t = {t:.3f} s ({m.keyframes_at(t)}"
+
+        def tremor(key: str, unit: str) -> str:  # the tremor moves the path too: say so where it is on
+            value = getattr(m.tremor, key, 0.0) if m.tremor is not None else 0.0
+            return f" (with its tremor, [tremor] {key} = {value:g} {unit})" if value > 0 else ""
+
         if np.any(np.abs(s.eye_rad) > rig.gimbal.limits_rad):
             raise ManeuverError(f"{where}, eye_deg): eye angles {np.round(np.degrees(s.eye_rad), 2).tolist()} deg "
                                 f"pass the gimbal stops (±{np.round(np.degrees(rig.gimbal.limits_rad), 2).tolist()} "
-                                "deg)")
+                                f"deg){tremor('eye_rms_rad', 'rad')}")
         T = self.eye.T_rig_eye(s.eye_rad)
         c, radius = rig.eye_center_mm, rig.eye_radius_mm
         for trocar, key, tip, spec, jaw in (
@@ -140,7 +146,7 @@ class VirtualRig:
             try:
                 pivot_pose(spec, apply_T(T, rig.trocars[trocar]), apply_T(T, tip), c, radius, jaw_opening=jaw)
             except PoseError as e:
-                raise ManeuverError(f"{where}, {key}): {e}") from e
+                raise ManeuverError(f"{where}, {key}): {e}{tremor('tip_rms_mm', 'mm')}") from e
 
     def step(self, dt: float) -> RigState:
         """Advance by ``dt`` seconds; the hands drive the eye towards the maneuver's angles at the step's end.

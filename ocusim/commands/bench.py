@@ -26,7 +26,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.table import Table
 
     from ocusim import bench
+    from ocusim.commands.common import check_device
 
+    if args.device != "cpu":
+        check_device(args.device, f"--device {args.device}")
     console = Console(stderr=True, width=150)
     report = bench.run(args.name, quick=args.quick, device=args.device,
                        log=lambda msg: console.print(f"[dim]{msg}[/]"))

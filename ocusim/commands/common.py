@@ -149,21 +149,22 @@ def check_run_options(args: argparse.Namespace) -> None:
             check_number(option, value, rng, note)
 
 
-def check_exposures(args: argparse.Namespace, camera_hz: float, rate: str) -> None:
+def check_exposures(args: argparse.Namespace, camera_hz: float, rate: str, code: int = EXIT_USAGE) -> None:
     """``--duration`` covers one exposure at least, and ``--images-every`` (when not 0) is one exposure or more, at
     ``camera_hz`` (``rate`` says where that rate comes from, for the message).
 
     Raises:
-        CliError: naming the option and the minimum (exit 2).
+        CliError: naming the option and the minimum (exit ``code``: 2, or 1 where a file set the rate, which is as
+            much at fault as the option).
     """
     exposure = 1.0 / camera_hz
     at = f"one exposure at {rate} = {camera_hz:g} Hz"
     if getattr(args, "duration", None) is not None and args.duration < exposure:
         raise CliError(f"--duration {_number(args.duration)}: shorter than one exposure: must be at least "
-                       f"{exposure:g} s ({at})", EXIT_USAGE)
+                       f"{exposure:g} s ({at})", code)
     if getattr(args, "images_every", None) and args.images_every < exposure:
         raise CliError(f"--images-every {_number(args.images_every)}: shorter than one exposure: 0 (no raw frames) "
-                       f"or at least {exposure:g} s ({at})", EXIT_USAGE)
+                       f"or at least {exposure:g} s ({at})", code)
 
 
 _CUDA_DEVICES: int | None = None
@@ -251,7 +252,8 @@ def run_config(args: argparse.Namespace):
     if source is None:
         rate_from = source_of(config, "loop", "camera_hz")
         check_exposures(args, config.loop.camera_hz,
-                        "[loop] camera_hz" + ("" if rate_from == "defaults" else f" of {rate_from}"))
+                        "[loop] camera_hz" + ("" if rate_from == "defaults" else f" of {rate_from}"),
+                        EXIT_USAGE if rate_from == "defaults" else 1)
     overrides: dict = {"demo": {}}
     for key, value in (("maneuver", args.maneuver), ("duration_s", args.duration), ("seed", args.seed),
                        ("images_every_s", args.images_every)):

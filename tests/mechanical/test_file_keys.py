@@ -281,3 +281,76 @@ def test_sensor_table_overlays_the_defaults():
     assert s.flux_e == SensorSpec().flux_e
     with pytest.raises(SettingsError, match=r"config.toml: \[sensor\] exposure_ms: unknown key"):
         load_sensor({"exposure_ms": 1.0}, "config.toml")
+
+
+# --- issue 11: what the loaders let through before -----------------------------------------------------------------
+
+@pytest.mark.parametrize(("edit", "names"), [
+    # an unknown key anywhere is refused, not dropped (a misspelt optional key would vanish without a word)
+    (lambda t: "colour = 3\n" + t, ["colour", "unknown table or key"]),
+    (lambda t: t.replace("[eye]\n", "[eye]\nradius_mn = 12.0\n"), ["[eye] radius_mn", "unknown key"]),
+    (lambda t: _set_key(t, "cameras", "nme", '"left"', nth=1), ["[cameras[1]] nme", "unknown key"]),
+    (lambda t: _set_key(t, "instruments.vitrector", "jaw_length_mm", "1.0"),
+     ["[instruments.vitrector] jaw_length_mm", "only a forceps has one", "kind = 'vitrector'"]),
+    (lambda t: _set_key(t, "instruments.forceps", "kind", '"vitrector"'),
+     ["[instruments.forceps] port_offset_mm", "missing key", "kind = 'vitrector'"]),
+    (lambda t: _set_key(t, "instruments.light_pipe", "colour", '"red"'), ["[instruments.light_pipe] colour"]),
+    (lambda t: _set_key(t, "cameras", "name", '""'), ["[cameras[0]] name = ''"]),
+    (lambda t: _set_key(t, "cameras", "name", '"' + "c" * 101 + '"'), ["[cameras[0]] name = 'ccc", "1 to 100"]),
+    (lambda t: _set_key(t, "cameras", "model", '""', nth=2), ["[cameras[2]] model = ''"]),
+    (lambda t: _set_key(t, "instruments.forceps", "length_mm", "1e300"),
+     ["[instruments.forceps] length_mm = 1e+300", "<= 1000"]),
+    # a cross-key check names both keys: the LED and the sphere it must lie on
+    (lambda t: _set_key(t, "eye", "radius_mm", "11.0"), ["[leds] eye_a", "[eye] radius_mm = 11.0"]),
+    (lambda t: _set_key(t, "eye", "center_mm", "[0.0, 0.0, 3.0]"),
+     ["[leds] eye_a", "[eye] center_mm = [0.0, 0.0, 3.0]"]),
+    (lambda t: _set_key(t, "instruments.light_pipe", "kind", '"forceps"').replace(
+        "[instruments.light_pipe]\n", "[instruments.light_pipe]\njaw_length_mm = 1.0\n"),
+     ["[mount] light", "[instruments.light_pipe] kind = 'forceps'"]),
+    # a quoted key may hold a newline: the message stays one line
+    (lambda t: t.replace("[eye]\n", '[eye]\n"radius\\nmm" = 1.0\n'), ["'radius\\nmm'", "unknown key"]),
+    # mrcal's own reason quotes the path it was given: cut, so the line stays readable
+    (lambda t: _set_key(t, "cameras", "model", '"' + "m" * 5000 + '"'), ["[cameras[0]] model = 'mmm", "characters"]),
+])
+def test_rig_issue_11(rig_copy, edit, names):
+    rig_copy.write_text(edit(rig_copy.read_text()))
+    with pytest.raises(RigError) as err:
+        load_rig(rig_copy)
+    _assert_names(err, rig_copy, *names)
+    assert len(str(err.value)) < 600, str(err.value)
+
+
+def test_a_long_value_is_cut_in_the_message():
+    with pytest.raises(SettingsError) as err:
+        load_sensor({"flux_e": "x" * 100_000}, "config.toml")
+    message = str(err.value)
+    assert message.startswith("config.toml: [sensor] flux_e = 'xxxxxxxx") and "(100002 characters)" in message
+    assert len(message) < 150, message
+
+
+def test_maneuver_issue_11(tmp_path, rig):
+    from mechanical.maneuvers import MAX_MANEUVER_S
+    from mechanical.twin import VirtualRig
+
+    path = tmp_path / "m.toml"
+    # the last keyframe at most a day after the first (every physics tick of it is checked before a run)
+    path.write_text(_maneuver_text("keyframes", "t", "86400.5", nth=1))
+    with pytest.raises(ManeuverError) as err:
+        load_maneuver(str(path), 12.0)
+    _assert_names(err, path, "[[keyframes]] #1", "t = 86400.5", f"[0, {MAX_MANEUVER_S:g}]")
+    # a name is a label of the summary and the recording: 1 to 100 characters (the summary of a 100,000-character one
+    # took 80 s to print: rich wraps a long word in quadratic time)
+    path.write_text(_maneuver_text("", "name", '"' + "n" * 101 + '"'))
+    with pytest.raises(ManeuverError) as err:
+        load_maneuver(str(path), 12.0)
+    _assert_names(err, path, "name = 'nnn", "1 to 100 characters")
+    # a tool the rig has not: the file and the key
+    path.write_text(MANEUVER.replace('tool = "vitrector"', 'tool = "laser"'))
+    with pytest.raises(ManeuverError) as err:
+        VirtualRig(rig, load_maneuver(str(path), 12.0))
+    _assert_names(err, path, "tool = 'laser'", "not an instrument of the rig")
+    # a tremor of 1 mm RMS takes the tip out of the eye: the message says the tremor is part of it
+    path.write_text(_maneuver_text("tremor", "tip_rms_mm", "1.0").replace("[-3.0, 2.0, -6.0]", "[-3.0, 2.0, -11.0]"))
+    with pytest.raises(ManeuverError) as err:
+        VirtualRig(rig, load_maneuver(str(path), 12.0)).validate()
+    _assert_names(err, path, "light_tip", "[[keyframes]] #0", "outside the eye", "[tremor] tip_rms_mm = 1 mm")

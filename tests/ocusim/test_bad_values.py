@@ -193,7 +193,8 @@ def test_the_shortest_run_is_one_exposure(tmp_path, capsys):
     code = main(["demo", "--out", str(tmp_path / "b"), "--no-render", "--quiet", "--config", str(cfg), "--duration",
                  "0.05"])
     line = _one_line(capsys)
-    assert code == 2 and f"must be at least 0.1 s (one exposure at [loop] camera_hz of {cfg} = 10 Hz)" in line, line
+    # the file's rate is as much at fault as the option: exit 1, as for a file
+    assert code == 1 and f"must be at least 0.1 s (one exposure at [loop] camera_hz of {cfg} = 10 Hz)" in line, line
 
 
 # --- keys that only make sense together (issue 11) ----------------------------------------------------------------
@@ -290,15 +291,18 @@ def _has_cuda_driver() -> bool:
 
 
 @pytest.mark.skipif(_has_cuda_driver(), reason="this machine has a CUDA driver")
-@pytest.mark.parametrize("how", ["option", "config"])
+@pytest.mark.parametrize("how", ["option", "config", "bench"])
 def test_cuda_on_a_machine_without_one(how, tmp_path):
     """One line on the real stderr: Warp's own warning (its C library's, on file descriptor 2) is held back."""
     cfg = tmp_path / "c.toml"
     cfg.write_text('device = "cuda"\n')
-    args = ["--device", "cuda"] if how == "option" else ["--config", str(cfg)]
-    p = subprocess.run([sys.executable, "-m", "ocusim", "demo", *args, "--out", str(tmp_path / "out"),
-                        "--no-render", "--quiet", "--duration", "0.1"], capture_output=True, text=True, timeout=300)
-    what = "--device cuda" if how == "option" else f"{cfg}: device = 'cuda'"
+    if how == "bench":
+        command = ["bench", "membrane", "--quick", "--device", "cuda"]
+    else:
+        command = ["demo", *(["--device", "cuda"] if how == "option" else ["--config", str(cfg)]), "--out",
+                   str(tmp_path / "out"), "--no-render", "--quiet", "--duration", "0.1"]
+    p = subprocess.run([sys.executable, "-m", "ocusim", *command], capture_output=True, text=True, timeout=300)
+    what = f"{cfg}: device = 'cuda'" if how == "config" else "--device cuda"
     assert p.returncode == 1 and p.stderr == f"ocusim: error: {what}: no CUDA device on this machine\n", p.stderr
     assert not (tmp_path / "out").exists()
 
@@ -319,10 +323,12 @@ def _command(kind: str, out: Path, force: bool = False) -> list[str]:
         return ["demo", "--out", str(out), "--no-render", "--quiet", "--duration", "0.02", *more]
     if kind == "record":
         return ["record", "--out", str(out), "--quiet", "--duration", "0.02", *more]
+    if kind == "record live":  # checked before the sources are opened (these do not exist)
+        return ["record", "--out", str(out), "--quiet", *LIVE, *more]
     return ["rig", "export", str(out), *more]
 
 
-@pytest.mark.parametrize("kind", ["demo", "record", "rig export"])
+@pytest.mark.parametrize("kind", ["demo", "record", "record live", "rig export"])
 @pytest.mark.parametrize("where", ["under a file", "under /proc"])
 def test_an_output_that_cannot_be_written(kind, where, tmp_path, capsys):
     """We run as root: the permission bits allow everything, so an unwritable place is one under a regular file or
@@ -332,7 +338,7 @@ def test_an_output_that_cannot_be_written(kind, where, tmp_path, capsys):
     blocker = tmp_path / "file.txt"
     blocker.write_text("keep me\n")
     base = blocker if where == "under a file" else Path("/proc")
-    out = base / ("out.mcap" if kind == "record" else "out")
+    out = base / ("out.mcap" if kind.startswith("record") else "out")
     code = main(_command(kind, out))
     line = _one_line(capsys)
     option = "rig export" if kind == "rig export" else "--out"
