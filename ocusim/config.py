@@ -3,7 +3,8 @@ its range is an error that names the file and the key (``mechanical.settings``).
 
 Sections: ``[loop]``, ``[demo]``, ``[sensor]`` (``mechanical.virtual_cameras.SensorSpec``), ``[render]``,
 ``[controls]`` (the controls' initial values, ``ocusim.state.ControlValues``), ``[membrane]`` (the tissue and its
-solver, checked by ``biomech``), and the top-level keys ``rig`` and ``device``.
+solver, checked by ``biomech``), ``[vitreous]`` (the gel, checked by ``biomech.vitreous``; off unless ``enabled``),
+and the top-level keys ``rig`` and ``device``.
 """
 
 from __future__ import annotations
@@ -78,7 +79,8 @@ class Config:
     """The whole configuration; ``rig`` is a ``rig.toml`` path, or empty for the built-in rig.
 
     ``membrane`` holds the ``[membrane]`` table as it stands (checked by ``biomech`` when the membrane is built, with
-    ``sources["membrane"]`` naming the file it came from); ``device`` is the Warp device of the physics.
+    ``sources["membrane"]`` naming the file it came from); ``vitreous`` the ``[vitreous]`` table, likewise;
+    ``device`` is the Warp device of the physics.
     ``sources``: section -> the file (or ``command line``) that last set any of its keys, and ``section.key`` (or a
     top-level key) -> the one that set that key, for messages (:func:`source_of`).
     """
@@ -89,6 +91,7 @@ class Config:
     render: RenderConfig = field(default_factory=RenderConfig)
     controls: ControlValues = field(default_factory=ControlValues)
     membrane: dict = field(default_factory=dict)
+    vitreous: dict = field(default_factory=dict)
     rig: str = ""
     device: str = settings.setting("cpu", choices=DEVICES)
     sources: dict = field(default_factory=dict)
@@ -129,10 +132,20 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
             sources["membrane"] = source
             sources.update({f"membrane.{key}": source for key in values})
             continue
+        if section == "vitreous":
+            if not isinstance(values, dict):
+                raise ConfigError(f"{source}: [vitreous]: expected a table, got {settings.show(values)}")
+            from biomech import vitreous_settings
+
+            vitreous_settings(values, source)  # every key checked where it enters (biomech.ModelError, named)
+            updates["vitreous"] = config.vitreous | values
+            sources["vitreous"] = source
+            sources.update({f"vitreous.{key}": source for key in values})
+            continue
         cls = _SECTIONS.get(section)
         if cls is None:
             raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(_SECTIONS)}, membrane, "
-                              f"{', '.join(sorted(_TOP))})")
+                              f"vitreous, {', '.join(sorted(_TOP))})")
         updates[section] = settings.load(cls, values, source, section, getattr(config, section), ConfigError)
         if section == "demo" and "maneuver" in values:
             _check_maneuver(updates[section].maneuver, source)
@@ -256,7 +269,7 @@ def to_toml(config: Config) -> str:
     """The whole configuration as TOML (every key, defaults included): what a session file attaches, and what
     :func:`load_config` reads back to the same :class:`Config`."""
     lines = [f"rig = {_toml_value(config.rig)}", f"device = {_toml_value(config.device)}"]
-    for section in (*_SECTIONS, "membrane"):
+    for section in (*_SECTIONS, "membrane", "vitreous"):
         value = getattr(config, section)
         table = value if isinstance(value, dict) else dataclasses.asdict(value)
         lines += ["", f"[{section}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items())]

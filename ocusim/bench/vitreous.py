@@ -16,10 +16,15 @@ from collections.abc import Callable
 import numpy as np
 
 from ocusim.bench.report import result as _r
+from ocusim.bench.report import with_reference
 
 SEED = "Enhanced ChainMail planned for the vitreous (001_...); Gibson's 3D ChainMail: 125,000 elements interactively"
 TARGETS = {("cpu", 32): 2.5, ("cuda", 128): 2.0}  # ms a tick (DESIGN.md, Performance budgets)
 TICK_S = 1.0 / 250.0
+# The CPU budget as a ratio (DESIGN.md): the sequential reference's time for one 0.85 mm pull through the 32³ gel over
+# ours for a whole tick. On this project's 2-core machine (AMD EPYC) the reference took 18.2 ms, so the 2.5 ms budget
+# is a ratio of 7.3.
+RATIO_TARGET = 7.3
 
 
 def _scene(n: int, device: str, serial: bool | None = None, membrane: bool = True):
@@ -91,6 +96,30 @@ def agreement(n: int, device: str, ticks: int) -> int:
     return int(np.sum(np.any(qa != qb, axis=1) | (aa != ab)))
 
 
+def reference_pull_ms(repeats: int = 3) -> float:
+    """Median wall ms of the sequential reference (``biomech.vitreous.reference``) propagating one 0.85 mm pull of a
+    free element through the 32³ gel of the benchmark's scene (after 10 ticks), the same pull the kernels take."""
+    from biomech.vitreous import UNIT_MM, link_limits, propagate_reference
+
+    _, vit = _scene(32, "cpu", membrane=False)
+    for k in range(10):
+        vit._instruments.set(_tools(k))
+        vit.step(TICK_S)
+    m = vit.model
+    lo, hi, sh = link_limits(m.lattice, m.h_units)
+    x = vit.state.pos.numpy().astype(np.int64).copy()
+    alive = vit.state.alive.numpy().astype(bool)
+    held = (vit.chainmail.fixed.numpy() & 1).astype(bool)
+    e = int(np.flatnonzero(alive & ~held)[7000])
+    move = np.array([int(0.8 / UNIT_MM), int(0.3 / UNIT_MM), 0])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        propagate_reference(m.n, x, alive, held, lo, hi, sh, [e], x[[e]] + move)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
 def reference_agreement(seed: int = 0) -> int:
     """Elements whose positions differ between the kernels and the sequential reference on a 10³ inhomogeneous
     lattice pulled by two sponsors (0: bit for bit)."""
@@ -126,8 +155,14 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
         log(f"timing a gel tick at {n}³ on {device} ...")
         ms, elements = tick_ms(n, device, ticks, log)
         log(f"  {ms:.3f} ms a tick")
-        results.append(_r(f"{n}³ elements ({elements} in the cavity), full tick", "wall_ms_per_tick", ms, "ms",
-                          TARGETS.get((kind, n)), "lower", SEED))
+        res = _r(f"{n}³ elements ({elements} in the cavity), full tick", "wall_ms_per_tick", ms, "ms",
+                 TARGETS.get((kind, n)), "lower", SEED)
+        if n == 32 and kind == "cpu":
+            ref = reference_pull_ms()
+            log(f"  reference: the sequential Enhanced ChainMail, one pull: {ref:.2f} ms")
+            res = with_reference(res, "sequential Enhanced ChainMail (Python, largest violation first), one 0.85 mm "
+                                      "pull at 32³", ref, RATIO_TARGET)
+        results.append(res)
     log("parallel kernels against the serial ones (32³, 50 ticks) ...")
     results.append(_r("32³, parallel vs serial kernels, 50 ticks", "elements_differing", agreement(32, device, 50),
                       "elements", 0.0, "lower"))

@@ -11,7 +11,8 @@ tracking                  camera         spots to LED positions and poses (``tra
 truth                     camera         the error against the truth, when the source has one
 instruments               camera         the instruments in the eye frame
 poses                     camera         ``poses.jsonl``, line by line
-membrane                  physics        the epiretinal membrane
+membrane                  physics        the epiretinal membrane (and the vitreous, in the same world)
+vitreous                  physics        the gel's events and the vitrector's console (``[vitreous] enabled``)
 render                    display        the stereo microscope view
 recorder                  camera         the run's MCAP file: exposures, truth, controls, events
 ========================  =============  ==========================================================================
@@ -87,7 +88,8 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
             ``stages()``, ``camera_hz``, ``rig`` and ``has_truth``).
         writer: the run's recording (``ocusim.recording.open_recording``), or None for none.
         track: run tracking (and everything that needs it: the instruments, tissue, view and ``poses.jsonl``).
-        tissue: run the membrane. render: draw the view (video and snapshots in ``out_dir``).
+        tissue: run the membrane (and the vitreous when ``[vitreous] enabled``).
+        render: draw the view (video and snapshots in ``out_dir``).
         poses: write ``out_dir/poses.jsonl``.
     """
     from ocusim.stages.instruments import InstrumentStage
@@ -118,7 +120,10 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
         if poses and out_dir is not None:
             add(PosesStage(Path(out_dir) / "poses.jsonl"), camera_hz)
         if tissue:
-            add(_membrane_stage(rig, config), physics_hz)
+            membrane = _membrane_stage(rig, config)
+            add(membrane, physics_hz)
+            if config.vitreous.get("enabled", False):
+                add(_vitreous_stage(rig, config, membrane), physics_hz)
         if render:
             add(_render_stage(rig, config, out_dir), config.render.display_hz)
     if writer is not None:
@@ -130,6 +135,13 @@ def _membrane_stage(rig: Rig, config: Config):
     from ocusim.stages.membrane import MembraneStage
 
     return MembraneStage(rig, config.membrane, config.sources.get("membrane", "config"), device=config.device)
+
+
+def _vitreous_stage(rig: Rig, config: Config, membrane):
+    from ocusim.stages.vitreous import VitreousStage
+
+    return VitreousStage(rig, config.vitreous, config.sources.get("vitreous", "config"), device=config.device,
+                         membrane=membrane)
 
 
 def _render_stage(rig: Rig, config: Config, out_dir: Path | None):

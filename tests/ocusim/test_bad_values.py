@@ -21,14 +21,15 @@ from pathlib import Path
 
 import pytest
 
-from biomech import MembraneParams, MembraneSolverParams
+from biomech import MembraneParams, MembraneSolverParams, VitreousParams
 from mechanical.virtual_cameras import SensorSpec
 from ocusim.cli import main
 from ocusim.config import Config, DemoConfig, LoopConfig, RenderConfig
 from ocusim.state import ControlValues
 
 SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec, "render": RenderConfig,
-            "controls": ControlValues, "membrane": MembraneParams, "membrane ": MembraneSolverParams}
+            "controls": ControlValues, "membrane": MembraneParams, "membrane ": MembraneSolverParams,
+            "vitreous": VitreousParams}
 
 
 def _toml(v) -> str:
