@@ -67,26 +67,37 @@ def assign(expected: np.ndarray, gates: np.ndarray, spots: np.ndarray) -> np.nda
     out = np.full(L, -1, dtype=int)
     if len(spots) == 0:
         return out
-    d2 = np.sum((expected[:, None, :] - spots[None, :, :2]) ** 2, axis=2) / (gates[:, None] ** 2)
-    ok = np.isfinite(d2) & (d2 <= 1.0)
-    if not ok.any():
+    # plain Python: a handful of LEDs and spots, where numpy's per-call cost dominates
+    su, sv = spots[:, 0].tolist(), spots[:, 1].tolist()
+    ex, g = expected.tolist(), gates.tolist()
+    pairs: dict[tuple[int, int], float] = {}
+    for i, (eu, ev) in enumerate(ex):
+        if eu != eu or ev != ev:
+            continue
+        g2 = g[i] * g[i]
+        for j in range(len(su)):
+            d2 = ((su[j] - eu) ** 2 + (sv[j] - ev) ** 2) / g2
+            if d2 <= 1.0:
+                pairs[i, j] = d2
+    if not pairs:
         return out
-    rows = np.nonzero(ok.any(axis=1))[0]
-    cols = np.nonzero(ok.any(axis=0))[0]
-    sub = ok[np.ix_(rows, cols)]
-    if sub.sum(axis=0).max() == 1 and sub.sum(axis=1).max() == 1:  # no LED and no spot in two gates: no choice
-        for r, c in zip(*np.nonzero(sub), strict=True):
-            out[rows[r]] = cols[c]
+    rows = sorted({i for i, _ in pairs})
+    cols = sorted({j for _, j in pairs})
+    if len(rows) == len(pairs) and len(cols) == len(pairs):  # no LED and no spot in two gates: no choice
+        for i, j in pairs:
+            out[i] = j
         return out
     from scipy.optimize import linear_sum_assignment
 
     # an unmatched LED costs as much as a pair at the edge of its gate
-    cost = np.where(sub, d2[np.ix_(rows, cols)], 1e6)
-    dummy = np.full((len(rows), len(rows)), 1.0)
-    cost = np.hstack([cost, np.where(np.eye(len(rows), dtype=bool), dummy, 1e6)])
+    ri, ci = {r: k for k, r in enumerate(rows)}, {c: k for k, c in enumerate(cols)}
+    cost = np.full((len(rows), len(cols) + len(rows)), 1e6)
+    for (i, j), d2 in pairs.items():
+        cost[ri[i], ci[j]] = d2
+    cost[np.arange(len(rows)), len(cols) + np.arange(len(rows))] = 1.0
     r, c = linear_sum_assignment(cost)
     for a, b in zip(r, c, strict=True):
-        if b < len(cols) and sub[a, b]:
+        if b < len(cols) and (rows[a], cols[b]) in pairs:
             out[rows[a]] = cols[b]
     return out
 

@@ -31,6 +31,8 @@ PLAUSIBLE_MM = 1.0
 # ratio either way (and with predictions off by more than SWAP_MIN_MM), they are doubtful.
 SWAP_RATIO = 1.5
 SWAP_MIN_MM = 1.0
+# Where the motion cannot tell the tips apart, their sides can if one labelling needs this much less insertion (mm).
+SIDE_MARGIN_MM = 2.0
 
 METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
 
@@ -129,6 +131,10 @@ class Tracker:
         self._misses: dict[str, int] = dict.fromkeys(self.names, 0)
         self._prev_fix: dict[str, tuple[np.ndarray, float]] = {}
         self._tentative: set[str] = set()  # LEDs acquired by the geometry alone, not yet confirmed
+        # for the batched path: the last frame's time, each LED's image velocity (L, C, 2) px/s, the cameras used
+        self._t_prev_frame: float | None = None
+        self._uv_vel = np.zeros((len(self.names), len(self.sizes), 2))
+        self._views_last: dict[str, list[int]] = {}
 
     def reset(self) -> None:
         """Forget the history (the next frame is acquired from scratch)."""
@@ -137,6 +143,9 @@ class Tracker:
         self._misses = dict.fromkeys(self.names, 0)
         self._prev_fix = {}
         self._tentative = set()
+        self._t_prev_frame = None
+        self._uv_vel = np.zeros((len(self.names), len(self.sizes), 2))
+        self._views_last = {}
         for f in (self._filters or {}).values():
             f.reset()
 
@@ -244,13 +253,18 @@ class Tracker:
                     changed = True
             if changed:
                 tr = self._solve(clean, assigned)
+                if self._swap_tips(tr, assigned, predicted, doubtful):
+                    tr = self._solve(clean, assigned)
+        before = {n: self._last[n] for n in doubtful if n in self._last}
         out = self._frame(frame, t, clean, assigned, tr, rejected, missing)
-        self._update_motion(t, out)
+        self._last.update(before)  # a doubtful fix does not move the motion model: it predicts on from before
+        self._update_motion(t, out, skip=doubtful)
         for name in self._tentative - tentative:  # last frame's tentative LEDs, found again where predicted
             self._tentative.discard(name)
         for name in tentative:
             if out.leds[name] is not None:
                 self._tentative.add(name)
+        self._image_motion(t, out)
         for name in self._tentative | doubtful:
             if out.leds[name] is not None:
                 out.doubtful.append(name)
@@ -259,6 +273,27 @@ class Tracker:
                 out.residual_px[name] = None
                 out.method[name] = None
                 out.tools.pop(name.removesuffix("_tip"), None)
+        return out
+
+    def _image_motion(self, t: float, out: TrackedFrame) -> None:
+        """For the batched path: each LED's velocity in every image (its 3-D velocity projected), px/s."""
+        self._t_prev_frame = t
+        self._views_last = {n: list(v) for n, v in out.views.items()}
+        self._uv_vel = None  # computed when a block needs it (the live path never does)
+
+    def _image_velocities(self) -> np.ndarray:
+        """Each LED's velocity in every image (L, C, 2) px/s, from its 3-D velocity."""
+        out = np.zeros((len(self.names), len(self.sizes), 2))
+        names = [n for n in self.names if n in self._vel and n in self._last and not self._misses[n]]
+        if not names:
+            return out
+        p = np.array([self._last[n] for n in names])
+        v = np.array([self._vel[n] for n in names])
+        h = 1e-3
+        duv = (self.tri.project(np.concatenate([p + v * h, p])) / h)
+        duv = duv[:len(names)] - duv[len(names):]
+        for k, n in enumerate(names):
+            out[self.names.index(n)] = np.where(np.isfinite(duv[k]), duv[k], 0.0)
         return out
 
     def _swap_tips(self, tr, assigned: np.ndarray, predicted: np.ndarray, doubtful: set[str]) -> bool:
@@ -286,6 +321,17 @@ class Tracker:
             assigned[[a, b]] = assigned[[b, a]]
             return True
         if kept * SWAP_RATIO >= swapped and max(kept, swapped) > SWAP_MIN_MM:
+            # the motion cannot tell: each instrument reaches in from its own side (the labelling that needs the
+            # smaller total insertion depth), if that tells clearly
+            if have_a and have_b:
+                troc = correspond.trocar_positions(self.rig, self._R)
+                depth_kept = np.linalg.norm(p - troc["light"]) + np.linalg.norm(q - troc["tool"])
+                depth_swapped = np.linalg.norm(q - troc["light"]) + np.linalg.norm(p - troc["tool"])
+                if depth_swapped + SIDE_MARGIN_MM < depth_kept:
+                    assigned[[a, b]] = assigned[[b, a]]
+                    return True
+                if depth_kept + SIDE_MARGIN_MM < depth_swapped:
+                    return False
             if have_a:
                 doubtful.add("light_tip")
             if have_b:
@@ -385,12 +431,12 @@ class Tracker:
                         break
         return joined
 
-    def _update_motion(self, t: float, out: TrackedFrame) -> None:
+    def _update_motion(self, t: float, out: TrackedFrame, skip: set[str] = frozenset()) -> None:
         """The motion model after a frame: each LED's velocity from this fix and the last (within
         :data:`PREDICT_S`), its frames missed."""
         for name in self.names:
             p = self._last.get(name)
-            if out.method.get(name) is None or p is None:
+            if out.method.get(name) is None or p is None or name in skip:
                 self._misses[name] += 1
                 continue
             prev, tp = self._prev_fix.get(name, (None, None))
@@ -432,36 +478,103 @@ class Tracker:
         return out
 
     def _track_block(self, chunk: list[tuple[int, float, list[np.ndarray | None]]]) -> list[TrackedFrame]:
+        """The steady frames at the head of ``chunk``, tracked together: each LED is looked for in each camera where
+        its image's own motion (constant velocity in pixels) puts it, within a gate grown by that motion. The block
+        ends before the first frame that needs :meth:`track`'s care: two spots in one gate or one spot in two gates
+        (a crossing, a reflection), or (at its start) any LED not fully held (missed, doubtful). An LED a camera
+        does not see is left to the others (and taken up again where it reappears within its gate)."""
         L, C = len(self.names), len(self.sizes)
-        gate2 = self.gate_px**2
+        if self._tentative or any(self._misses[n] for n in self.names) or self._t_prev_frame is None:
+            return []
         nan = float("nan")
         # Plain lists in this per-frame loop: a handful of numbers per camera, where numpy's per-call cost dominates.
         exp = self._expected.tolist()
         expected = [[exp[i][c] for i in range(L)] for c in range(C)]
+        seen = [[expected[c][i][0] == expected[c][i][0] for i in range(L)] for c in range(C)]
+        if self._uv_vel is None:
+            self._uv_vel = self._image_velocities()
+        vel = [[list(self._uv_vel[i][c]) for i in range(L)] for c in range(C)]
+        prev_seen = [[c in self._views_last.get(n, ()) for n in self.names] for c in range(C)]
+        base, grow = self.gate_px, MOTION_GATE
+        t_prev = self._t_prev_frame
         rows: list[list[list[float]]] = []
         prepared = []
-        for _, _, spots in chunk:
+        for _, t, spots in chunk:
             if len(spots) != C:
                 raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
             clean, rejected, missing = self._clean(spots)
+            dt = t - t_prev
             frame_rows = [[[nan, nan] for _ in range(C)] for _ in range(L)]
             assigned = []
+            steady = True
             for c in range(C):
                 su, sv = clean[c][:, 0].tolist(), clean[c][:, 1].tolist()
-                a = correspond.associate_lists(expected[c], su, sv, gate2)
+                a = [-1] * L
+                owner = [-1] * len(su)
+                for i in range(L):
+                    if not seen[c][i]:
+                        continue
+                    eu, ev = expected[c][i]
+                    vu, vv = vel[c][i]
+                    pu, pv = eu + vu * dt, ev + vv * dt
+                    g = base + grow * (abs(vu) + abs(vv)) * dt
+                    g2 = g * g
+                    hits = [k for k in range(len(su)) if (su[k] - pu) ** 2 + (sv[k] - pv) ** 2 <= g2]
+                    if not hits:
+                        continue  # not seen by this camera (occluded): the others triangulate it
+                    if len(hits) > 1 or owner[hits[0]] >= 0:
+                        steady = False
+                        break
+                    a[i] = hits[0]
+                    owner[hits[0]] = i
+                if not steady:
+                    break
                 for i, k in enumerate(a):
                     if k >= 0:
                         uv = [su[k], sv[k]]
                         frame_rows[i][c] = uv
+                        if dt > 0 and prev_seen[c][i]:
+                            vel[c][i] = [(uv[0] - expected[c][i][0]) / dt, (uv[1] - expected[c][i][1]) / dt]
                         expected[c][i] = uv
                 assigned.append(a)
+            if not steady:
+                break
+            prev_seen = [[a_[i] >= 0 for i in range(L)] for a_ in assigned]
+            t_prev = t
             rows.extend(frame_rows)
             prepared.append((clean, np.array(assigned, dtype=int).T, rejected, missing))
+        if not prepared:
+            return []
         q = np.array(rows, dtype=float)
         tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
-        return self._block_frames(chunk, prepared, tr)
+        done = self._block_frames(chunk[:len(prepared)], prepared, tr)
+        if done:
+            self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
+        return done
+
+    def _after_block(self, done: list[TrackedFrame], uv_vel: list) -> None:
+        """The motion model after a block: as if its frames had gone through :meth:`track` one by one."""
+        t = done[-1].t
+        for name in self.names:
+            p = done[-1].leds[name]
+            if p is None:
+                self._misses[name] += 1
+                continue
+            prev = done[-2] if len(done) > 1 else None
+            if prev is not None and prev.leds[name] is not None and t > prev.t:
+                self._vel[name] = (p - prev.leds[name]) / (t - prev.t)
+            else:
+                pf = self._prev_fix.get(name)
+                if pf is not None and 0 < t - pf[1] <= PREDICT_S:
+                    self._vel[name] = (p - pf[0]) / (t - pf[1])
+            self._prev_fix[name] = (np.asarray(p, dtype=float).copy(), t)
+            self._t_fix[name] = t
+            self._misses[name] = 0
+        self._t_prev_frame = t
+        self._uv_vel = np.array(uv_vel, dtype=float)
+        self._views_last = {n: list(v) for n, v in done[-1].views.items()}
 
     def _block_frames(self, chunk, prepared, tr) -> list[TrackedFrame]:
         """Turn a block's triangulation into frames, in order, up to the first frame with an LED lost.
