@@ -144,8 +144,8 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
             continue
         cls = _SECTIONS.get(section)
         if cls is None:
-            raise ConfigError(f"{source}: [{section}]: unknown section (known: {', '.join(_SECTIONS)}, membrane, "
-                              f"vitreous, {', '.join(sorted(_TOP))})")
+            raise ConfigError(f"{source}: [{settings.show_key(section)}]: unknown section (known: "
+                              f"{', '.join(_SECTIONS)}, membrane, vitreous, {', '.join(sorted(_TOP))})")
         updates[section] = settings.load(cls, values, source, section, getattr(config, section), ConfigError)
         if section == "demo" and "maneuver" in values:
             _check_maneuver(updates[section].maneuver, source)
