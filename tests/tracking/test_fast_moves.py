@@ -1,0 +1,146 @@
+"""Tracking at webcam rates and fast moves (issue 12): the brisk maneuver at 30, 60 and 250 Hz with occlusion episodes
+and reflections, scored against the twin's truth and a maximum-likelihood triangulation of the same observations;
+images that cross; an LED hidden from one camera for 40 exposures; the global assignment against brute force."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from mechanical.brisk import brisk
+from ocusim.bench.fast_moves import MISLABEL_MM, evaluate, simulate, speeds
+from tracking.correspond import assign
+
+
+def test_the_brisk_maneuver_is_brisk(rig):
+    """The data is hard: at 30 Hz the tips move up to 3 mm between exposures and the equator LEDs about 1 mm."""
+    ex = simulate(rig, 30, 6.0, seed=4, spurious=0.0, episodes_per_s=0.0)
+    s = speeds(ex)
+    assert min(s["light_tip"]["max_mm"], s["tool_tip"]["max_mm"]) > 2.5
+    assert max(s["eye_a"]["max_mm"], s["eye_b"]["max_mm"]) > 0.8
+    assert brisk(rig.eye_radius_mm, seed=4).duration_s >= 6.0
+
+
+def _crossings(rig, exposures, px: float = 15.0) -> list[int]:
+    """Frames where the two tips' true images lie within ``px`` of each other in some camera."""
+    from tracking.triangulate import Triangulator
+
+    tri = Triangulator([c.model for c in rig.cameras])
+    out = []
+    for e in exposures:
+        q = tri.project(np.array([e.truth["light_tip"], e.truth["tool_tip"]]))
+        if np.nanmin(np.linalg.norm(q[0] - q[1], axis=1)) < px:
+            out.append(e.frame)
+    return out
+
+
+@pytest.mark.parametrize(("hz", "seed"), [(30, 4), (30, 7), (60, 5), (60, 9)])
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_webcam_rates_hold_on(rig, hz, seed, batched):
+    """Tips up to 3 mm between exposures, per-camera occlusion episodes of up to 40 exposures, a reflection per camera
+    and exposure: no LED given a wrong spot, the error that of maximum-likelihood triangulation, and nearly every
+    observation that two cameras saw tracked (the few withheld are those the tracker calls doubtful)."""
+    ex = simulate(rig, hz, 6.0, seed=seed)
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0, r["worst_error_mm"]
+    assert r["worst_error_mm"] < MISLABEL_MM
+    assert r["ratio"] < 1.10
+    assert r["tracked_share"] >= 0.995, r["missed"]
+
+
+def test_tips_whose_images_cross_keep_their_labels(rig):
+    """Frames where the two tips' images come within 15 px in some camera (they pass each other): each tip tracked
+    there is at its own place."""
+    ex = simulate(rig, 30, 6.0, seed=4)
+    frames = _crossings(rig, ex)
+    assert len(frames) >= 3
+    for batched in (False, True):
+        tracked = evaluate(rig, ex, batched=batched)["tracked"]
+        held = 0
+        for f in frames:
+            for name in ("light_tip", "tool_tip"):
+                p = tracked[f].leds[name]
+                if p is not None:
+                    held += 1
+                    assert np.linalg.norm(p - ex[f].truth[name]) < 0.05, (f, name)
+        assert held >= len(frames)
+
+
+def test_250hz_loses_nothing(rig):
+    ex = simulate(rig, 250, 3.0, seed=4)
+    for batched in (False, True):
+        r = evaluate(rig, ex, batched=batched)
+        assert r["mislabels"] == 0 and r["tracked_share"] >= 0.999 and r["ratio"] < 1.05, (batched, r["missed"])
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_lost_in_one_camera_for_40_exposures_is_taken_up_at_once(rig, batched):
+    """An equator LED hidden from one camera for 40 exposures is used by that camera again in the first exposure
+    where it reappears."""
+    ex = simulate(rig, 60, 2.0, seed=6, spurious=0.0, episodes_per_s=0.0)
+    name, cam, start, stop = "eye_a", None, 30, 70
+    for c in range(3):
+        if all(name in e.labels[c] for e in ex[start:stop + 5]):
+            cam = c
+            break
+    assert cam is not None
+    for e in ex[start:stop]:
+        k = e.labels[cam].index(name)
+        e.spots[cam] = np.delete(e.spots[cam], k, axis=0)
+        e.labels[cam] = e.labels[cam][:k] + e.labels[cam][k + 1:]
+    r = evaluate(rig, ex, batched=batched)
+    tracked = r["tracked"]
+    assert all(cam not in tracked[f].views[name] for f in range(start, stop))
+    assert all(tracked[f].leds[name] is not None for f in range(start, stop + 5))
+    assert cam in tracked[stop].views[name]
+
+
+def _brute(expected, gates, spots):
+    """The best assignment by enumeration: most pairs within their gates, then the least total d²/gate²."""
+    L, N = len(expected), len(spots)
+    best = None
+    for perm in itertools.product([-1, *range(N)], repeat=L):
+        used = [j for j in perm if j >= 0]
+        if len(used) != len(set(used)):
+            continue
+        cost, ok = 0.0, True
+        for i, j in enumerate(perm):
+            if j < 0:
+                cost += 1.0
+                continue
+            d2 = float(np.sum((expected[i] - spots[j, :2]) ** 2)) / gates[i] ** 2
+            if not np.isfinite(d2) or d2 > 1.0:
+                ok = False
+                break
+            cost += d2
+        if ok and (best is None or cost < best[0] - 1e-12):
+            best = (cost, perm)
+    return best
+
+
+def test_global_assignment_is_the_best_one_and_greedy_is_not():
+    # Two LEDs moving right, their images crossing: nearest-first gives B the spot A reached.
+    expected = np.array([[100.0, 100.0], [105.0, 100.0]])
+    spots = np.array([[104.0, 100.0, 1, 1], [111.0, 100.0, 1, 1]])
+    gates = np.array([12.0, 12.0])
+    got = assign(expected, gates, spots)
+    assert got.tolist() == [0, 1]
+    from tracking.correspond import associate
+
+    assert associate(expected, spots, 12.0).tolist() == [1, 0]  # what the greedy association did
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        L, N = int(rng.integers(1, 5)), int(rng.integers(0, 6))
+        expected = rng.uniform(0, 60, (L, 2))
+        expected[rng.uniform(size=L) < 0.15] = np.nan
+        spots = np.column_stack([rng.uniform(0, 60, (N, 2)), np.ones((N, 2))])
+        gates = rng.uniform(5, 30, L)
+        got = assign(expected, gates, spots)
+        best = _brute(expected, gates, spots)
+        cost = sum(1.0 if j < 0 else float(np.sum((expected[i] - spots[j, :2]) ** 2)) / gates[i] ** 2
+                   for i, j in enumerate(got))
+        assert cost == pytest.approx(best[0], abs=1e-9)
+        used = [j for j in got if j >= 0]
+        assert len(used) == len(set(used))
