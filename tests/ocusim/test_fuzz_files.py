@@ -30,7 +30,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from biomech import MembraneParams, MembraneSolverParams
+from biomech import MembraneParams, MembraneSolverParams, VitreousParams
 from ocusim.cli import main
 from ocusim.config import Config, apply, to_toml
 
@@ -48,14 +48,14 @@ def fuzz(default_examples: int):
 # --- the files ----------------------------------------------------------------------------------------------------
 
 def _config_text() -> str:
-    """Every key of the configuration, the membrane's included, at valid values. Two differ from the defaults to
-    keep a run that succeeds cheap (about 0.2 s instead of 0.4 s): a coarser membrane (0.5 mm lattice, some 130
-    nodes) and a 250 Hz physics tick; no raw frames."""
+    """Every key of the configuration, the membrane's and the vitreous' included, at valid values. Two differ from
+    the defaults to keep a run that succeeds cheap (about 0.2 s instead of 0.4 s): a coarser membrane (0.5 mm
+    lattice, some 130 nodes) and a 250 Hz physics tick; no raw frames."""
     membrane = {k: v for k, v in dataclasses.asdict(MembraneParams()).items() if not k.startswith("_")}
     membrane |= dataclasses.asdict(MembraneSolverParams())
     membrane["spacing_mm"] = 0.5
-    config = apply(Config(), {"loop": {"physics_hz": 250}, "demo": {"images_every_s": 0.0}, "membrane": membrane},
-                   "fuzz")
+    config = apply(Config(), {"loop": {"physics_hz": 250}, "demo": {"images_every_s": 0.0}, "membrane": membrane,
+                              "vitreous": dataclasses.asdict(VitreousParams())}, "fuzz")
     return to_toml(config)
 
 
@@ -232,12 +232,14 @@ def test_the_unmutated_files_are_valid(place):
     for option, path in (("--config", config), ("--maneuver", maneuver)):
         code, _, err = demo(option, path, place / "out")
         assert code == 0, err
-    # every key is in the files to be mutated: each field of each section, the membrane's two, and rig and device
+    # every key is in the files to be mutated: each field of each section (the membrane's two, the vitreous), and rig
+    # and device
     from mechanical.virtual_cameras import SensorSpec
     from ocusim.config import DemoConfig, LoopConfig, RenderConfig
     from ocusim.state import ControlValues
 
-    sections = (LoopConfig, DemoConfig, SensorSpec, RenderConfig, ControlValues, MembraneParams, MembraneSolverParams)
+    sections = (LoopConfig, DemoConfig, SensorSpec, RenderConfig, ControlValues, MembraneParams, MembraneSolverParams,
+                VitreousParams)
     fields = sum(len([f for f in dataclasses.fields(c) if not f.name.startswith("_")]) for c in sections)
     assert len(key_lines(CONFIG)) == fields + 2
     assert len(key_lines(MANEUVER)) == 2 + 3 + 2 * 5
