@@ -32,6 +32,14 @@ ON_SPHERE_TOLERANCE_MM = 0.5
 # The longest instrument shaft, mm: hand-held vitreoretinal instruments are some 30 mm; a metre is a typing error (and
 # a shaft that long would reach past every camera, 110 mm from the eye, in the occlusion test).
 MAX_INSTRUMENT_MM = 1000.0
+# Every position and the eye's radius, mm, within a metre of the rig's origin: the rig sits on a table (the cameras
+# are 110 mm from the eye); further is a typing error, and at 1e300 mm the geometry's arithmetic overflows.
+MAX_RIG_MM = 1000.0
+# The gimbal's springs, dampers (per axis, N·mm/rad and N·mm·s/rad) at most, and its inertia (kg·mm²) within: the
+# built-in rig has 30, 0.48 and 3. At every corner of these ranges the gimbal's exact step stays finite from dt = 1e-5
+# to 1 s (checked: 50 steps towards the stops with numpy's warnings as errors); beyond, it overflows.
+MAX_GIMBAL = 1e6
+INERTIA_RANGE_KGMM2 = (1e-3, 1e6)
 # mrcal's reason for refusing a camera model is quoted up to this many characters (it may hold the whole path).
 REASON_CHARS = 200
 
@@ -218,15 +226,16 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         if keys and isinstance(doc.get(table), dict):
             r.known(table, doc[table], keys)
 
-    radius = r.positive("eye", "radius_mm")
-    center = r.vec3("eye", "center_mm")
+    radius = r.positive("eye", "radius_mm", hi=MAX_RIG_MM)
+    center = r.vec3("eye", "center_mm", bound=MAX_RIG_MM)
     gimbal = GimbalSpec(
-        stiffness_nmm_per_rad=r.positive_vec3("gimbal", "stiffness_nmm_per_rad"),
-        damping_nmms_per_rad=r.nonnegative_vec3("gimbal", "damping_nmms_per_rad"),
-        inertia_kgmm2=r.positive_vec3("gimbal", "inertia_kgmm2"),
+        stiffness_nmm_per_rad=r.positive_vec3("gimbal", "stiffness_nmm_per_rad", hi=MAX_GIMBAL),
+        damping_nmms_per_rad=r.nonnegative_vec3("gimbal", "damping_nmms_per_rad", hi=MAX_GIMBAL),
+        inertia_kgmm2=r.positive_vec3("gimbal", "inertia_kgmm2", lo=INERTIA_RANGE_KGMM2[0],
+                                      hi=INERTIA_RANGE_KGMM2[1]),
         limits_rad=r.positive_vec3("gimbal", "limits_rad", hi=math.pi / 2),
     )
-    leds = {name: r.vec3("leds", name) for name in EQUATOR_LEDS}
+    leds = {name: r.vec3("leds", name, bound=MAX_RIG_MM) for name in EQUATOR_LEDS}
     for name, p in leds.items():
         _check_on_sphere(source, "leds", name, p, center, radius)
         if abs(p[2] - center[2]) > ON_SPHERE_TOLERANCE_MM:
@@ -237,7 +246,7 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
                        f"{center.tolist()}): the eye's rotation could not be recovered from them")
     half_angle = r.positive("leds", "emission_half_angle_rad", hi=math.pi)
     tilt = r.number("leds", "tilt_rad", lo=-math.pi / 2, hi=math.pi / 2)
-    trocars = {name: r.vec3("trocars", name) for name in TROCARS}
+    trocars = {name: r.vec3("trocars", name, bound=MAX_RIG_MM) for name in TROCARS}
     for name, p in trocars.items():
         _check_on_sphere(source, "trocars", name, p, center, radius)
 
@@ -406,25 +415,32 @@ class _Reader:
             raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: expected a string")
         return v
 
-    def vec3(self, table: str, key: str, within: dict | None = None) -> np.ndarray:
+    def vec3(self, table: str, key: str, within: dict | None = None, bound: float = math.inf) -> np.ndarray:
         v = self._get(table, key, within)
         if (not isinstance(v, list) or len(v) != 3
                 or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
             raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: expected three finite numbers")
+        if not all(abs(x) <= bound for x in v):
+            raise RigError(f"{self.source}: [{table}] {key} = {show(v)}: out of range: each must be in "
+                           f"[{-bound:g}, {bound:g}] mm")
         return np.array(v, dtype=float)
 
-    def positive_vec3(self, table: str, key: str, hi: float = math.inf) -> np.ndarray:
+    def positive_vec3(self, table: str, key: str, hi: float = math.inf, lo: float = 0.0) -> np.ndarray:
         v = self.vec3(table, key)
         if np.any(v <= 0):
             raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: every value must be > 0")
-        if np.any(v > hi):
-            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: out of range: each must be <= {hi:g}")
+        if np.any(v < lo) or np.any(v > hi):
+            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: out of range: each must be in "
+                           f"[{lo:g}, {hi:g}]" if lo > 0 else
+                           f"{self.source}: [{table}] {key} = {v.tolist()}: out of range: each must be <= {hi:g}")
         return v
 
-    def nonnegative_vec3(self, table: str, key: str) -> np.ndarray:
+    def nonnegative_vec3(self, table: str, key: str, hi: float = math.inf) -> np.ndarray:
         v = self.vec3(table, key)
         if np.any(v < 0):
             raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: every value must be >= 0")
+        if np.any(v > hi):
+            raise RigError(f"{self.source}: [{table}] {key} = {v.tolist()}: out of range: each must be <= {hi:g}")
         return v
 
 

@@ -300,6 +300,14 @@ def test_sensor_table_overlays_the_defaults():
     (lambda t: _set_key(t, "cameras", "model", '""', nth=2), ["[cameras[2]] model = ''"]),
     (lambda t: _set_key(t, "instruments.forceps", "length_mm", "1e300"),
      ["[instruments.forceps] length_mm = 1e+300", "<= 1000"]),
+    # positions within a metre; the gimbal within the ranges where its step stays finite (test_gimbal.py)
+    (lambda t: _set_key(t, "eye", "center_mm", "[1e300, 0.0, 0.0]"), ["[eye] center_mm", "[-1000, 1000] mm"]),
+    (lambda t: _set_key(t, "trocars", "light", "[1001.0, 0.0, 0.0]"), ["[trocars] light", "[-1000, 1000] mm"]),
+    (lambda t: _set_key(t, "eye", "radius_mm", "2000.0"), ["[eye] radius_mm = 2000.0", "<= 1000"]),
+    (lambda t: _set_key(t, "gimbal", "stiffness_nmm_per_rad", "[30.0, 2e6, 20.0]"),
+     ["stiffness_nmm_per_rad", "<= 1e+06"]),
+    (lambda t: _set_key(t, "gimbal", "damping_nmms_per_rad", "[0.5, 0.5, 2e6]"), ["damping_nmms_per_rad", "<= 1e+06"]),
+    (lambda t: _set_key(t, "gimbal", "inertia_kgmm2", "[3.0, 1e-4, 2.5]"), ["inertia_kgmm2", "[0.001, 1e+06]"]),
     # a cross-key check names both keys: the LED and the sphere it must lie on
     (lambda t: _set_key(t, "eye", "radius_mm", "11.0"), ["[leds] eye_a", "[eye] radius_mm = 11.0"]),
     (lambda t: _set_key(t, "eye", "center_mm", "[0.0, 0.0, 3.0]"),

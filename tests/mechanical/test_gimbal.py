@@ -80,3 +80,24 @@ def test_rotation_is_about_the_eye_centre(rig):
     T = eye.T_rig_eye(np.array([0.2, 0.1, -0.3]))
     np.testing.assert_allclose(T[:3, :3] @ np.array([0.5, -0.2, 0.3]) + T[:3, 3], [0.5, -0.2, 0.3], atol=1e-12)
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1e-6, 1e6])
+@pytest.mark.parametrize("c", [0.0, 1e6])
+@pytest.mark.parametrize("inertia", [1e-3, 1e6])
+def test_the_step_stays_finite_at_the_corners_of_the_rig_file_ranges(k, c, inertia):
+    """mechanical.rig refuses springs and dampers above 1e6 and an inertia outside [1e-3, 1e6] kg·mm²; inside, the
+    exact step is finite, within the stops and warning-free (numpy's errors raised) from dt = 10 µs to 1 s."""
+    from mechanical.gimbal import GimbalState
+    from mechanical.rig import INERTIA_RANGE_KGMM2, MAX_GIMBAL, GimbalSpec
+
+    assert (max(k, c), inertia) <= (MAX_GIMBAL, INERTIA_RANGE_KGMM2[1]) and inertia >= INERTIA_RANGE_KGMM2[0]
+    limits = np.array([0.35, 0.35, 0.5])
+    eye = GimbalEye(GimbalSpec(np.full(3, k), np.full(3, c), np.full(3, inertia), limits), np.zeros(3))
+    with np.errstate(all="raise"):
+        for dt in (1e-5, 1e-3, 1.0):
+            s = GimbalState(np.zeros(3), np.zeros(3))
+            for _ in range(50):
+                s = eye.step(s, dt, target_rad=np.array([0.34, -0.34, 0.45]), target_rate_rad_s=np.zeros(3))
+                assert np.all(np.isfinite(s.angles_rad)) and np.all(np.isfinite(s.rates_rad_s))
+                assert np.all(np.abs(s.angles_rad) <= limits)

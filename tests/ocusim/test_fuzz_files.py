@@ -23,6 +23,7 @@ import os
 import re
 import shutil
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -191,17 +192,27 @@ def mutations(draw, text: str) -> Mutation:
 
 # --- running and judging ------------------------------------------------------------------------------------------
 
+# What Python shows on stderr by default (DeprecationWarning and its kin are hidden outside __main__).
+HIDDEN_WARNINGS = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
+
+
 def run_cli(argv: list[str]) -> tuple[int, str, str]:
-    """``ocusim ARGV`` in this process: the exit code, stdout and stderr."""
+    """``ocusim ARGV`` in this process: the exit code, stdout and stderr, with the warnings a command line would
+    print there (pytest would catch them otherwise: an overflow warning is a second line of stderr)."""
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("default")
         code = main(argv)
-    return code, out.getvalue(), err.getvalue()
+    shown = [f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}" for w in seen
+             if not issubclass(w.category, HIDDEN_WARNINGS)]
+    return code, out.getvalue(), "".join(line + "\n" for line in shown) + err.getvalue()
 
 
 def judge(code: int, err: str, path: Path, mutation: Mutation) -> None:
-    """Success, or exit 1 with one line naming the file (and the key of a mutation on a key)."""
+    """Success (with no warning on stderr), or exit 1 with one line naming the file (and the key of a mutation on a
+    key)."""
     if code == 0:
+        assert "Warning: " not in err, err
         return
     lines = [line for line in err.splitlines() if line.strip()]
     assert code == 1, (code, err)
