@@ -198,6 +198,20 @@ def test_the_shortest_run_is_one_exposure(tmp_path, capsys):
     assert code == 1 and f"must be at least 0.1 s (one exposure at [loop] camera_hz of {cfg} = 10 Hz)" in line, line
 
 
+def test_a_recording_sets_the_shortest_run(tmp_path, capsys):
+    """With --source the exposure is the stream's: its frames over its span (stream info, independent of the run)."""
+    from tracking.stream import stream_info
+
+    stream = Path(__file__).parents[1] / "data" / "peel_short.mcap"
+    info = stream_info(stream)
+    exposure = info["duration_s"] / (info["frames"] - 1)
+    code = main(["demo", "--source", str(stream), "--duration", f"{exposure / 2:g}", "--out", str(tmp_path / "out"),
+                 "--no-render", "--quiet"])
+    line = _one_line(capsys)
+    assert code == 1 and f"shorter than one exposure of {stream.name}: must be at least {exposure:g} s" in line, line
+    assert not (tmp_path / "out").exists()
+
+
 # --- keys that only make sense together (issue 11) ----------------------------------------------------------------
 
 @pytest.mark.parametrize(("text", "args", "names"), [
