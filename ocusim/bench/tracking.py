@@ -1,7 +1,8 @@
 """``ocusim bench tracking``: accuracy on the virtual rig (RMS in-plane and depth per LED, with and without one camera
 occluded for one LED, the share of frames with every LED tracked, and the ratio to a maximum-likelihood triangulation
 of the same observations), the rate and per-frame latency from centroid streams, and from images (3 x 1280x1024,
-full-frame and region-of-interest detection).
+full-frame and region-of-interest detection), and at webcam rates: the brisk maneuver at 30, 60 and 250 Hz with
+occlusion episodes and reflections (:mod:`ocusim.bench.fast_moves`).
 
 Spot detection is judged against OpenCV on the same exposures with the same threshold: ``connectedComponentsWithStats``
 (8-connectivity) on the thresholded frame, then the background-subtracted intensity centroid of each component kept
@@ -147,8 +148,44 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
     per_frame = (time.perf_counter() - t0) / reps / m
     results.append(_r("triangulation only, batched", "frames_per_s", 1.0 / per_frame, "1/s", None, "higher"))
 
+    results += _bench_fast_moves(rig, quick, log)
     results += _bench_images(rig, quick, device, log)
     return results
+
+
+def _bench_fast_moves(rig, quick: bool, log: Callable[[str], None]) -> list[dict]:
+    """The brisk maneuver at 30, 60 and 250 Hz with occlusion episodes and reflections (ocusim.bench.fast_moves):
+    the share of two-camera observations tracked, the error over maximum likelihood's, mislabels; live and batched."""
+    from ocusim.bench.fast_moves import evaluate, simulate, speeds
+
+    out = []
+    seconds = 3.0 if quick else 6.0
+    seeds = (4,) if quick else (4, 5, 6, 7, 8, 9)
+    for hz in (30, 60, 250):
+        log(f"brisk maneuver at {hz} Hz, {len(seeds)} seeds of {seconds:g} s")
+        for path in ("live", "batched"):
+            seen = tracked = mislabels = 0
+            ratios, worst = [], 0.0
+            moves = {"tip": 0.0, "equator": 0.0}
+            for seed in seeds:
+                ex = simulate(rig, hz, seconds, seed=seed)
+                r = evaluate(rig, ex, batched=path == "batched")
+                seen += r["observations_2plus"]
+                tracked += round(r["tracked_share"] * r["observations_2plus"])
+                mislabels += r["mislabels"]
+                ratios.append(r["ratio"])
+                worst = max(worst, r["worst_error_mm"])
+                sp = speeds(ex)
+                moves["tip"] = max(moves["tip"], sp["light_tip"]["max_mm"], sp["tool_tip"]["max_mm"])
+                moves["equator"] = max(moves["equator"], sp["eye_a"]["max_mm"], sp["eye_b"]["max_mm"])
+            case = f"brisk maneuver at {hz} Hz ({path})"
+            out.append(_r(case, "largest_tip_move_mm", moves["tip"], "mm", None, "higher"))
+            out.append(_r(case, "largest_equator_move_mm", moves["equator"], "mm", None, "higher"))
+            out.append(_r(case, "tracked_share", tracked / max(seen, 1), "fraction", 0.999, "higher"))
+            out.append(_r(case, "rms_over_ml", float(max(ratios)), "ratio", 1.10, "lower"))
+            out.append(_r(case, "mislabels", mislabels, "count", 0, "lower"))
+            out.append(_r(case, "worst_error_mm", worst, "mm", None, "lower"))
+    return out
 
 
 def _replay_rate(rig, sim, log: Callable[[str], None]) -> dict:
