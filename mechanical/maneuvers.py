@@ -5,8 +5,9 @@ segments, plus physiological tremor: a sum of sinusoids in the 6-12 Hz band with
 phases, so that sampling is deterministic in ``t`` for a given seed. Tip positions are in the eye frame, mm (the
 instruments sit in trocars fixed on the eye); eye angles in the file are degrees, in code radians.
 
-Built in: ``navigate`` (the vitrector's tip visits targets on the posterior pole) and ``peel`` (the forceps approach
-the macula, grasp the membrane and pull tangentially). A TOML file with the same fields defines others.
+Built in: ``navigate`` (the vitrector's tip visits targets on the posterior pole), ``peel`` (the forceps approach
+the macula, grasp the membrane and pull tangentially) and ``brisk`` (fast, jerky moves: :mod:`mechanical.brisk`).
+A TOML file with the same fields defines others.
 """
 
 from __future__ import annotations
@@ -228,7 +229,13 @@ def peel(radius_mm: float, seed: int = 0, tremor: Tremor | None = Tremor()) -> M
     return Maneuver("peel", "forceps", kfs, tremor, seed)
 
 
-BUILTIN = {"navigate": navigate, "peel": peel}
+def _brisk(radius_mm: float, seed: int = 0) -> Maneuver:
+    from mechanical.brisk import brisk  # (it builds on this module)
+
+    return brisk(radius_mm, seed)
+
+
+BUILTIN = {"navigate": navigate, "peel": peel, "brisk": _brisk}
 
 
 def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuver:
