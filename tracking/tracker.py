@@ -33,6 +33,8 @@ SWAP_RATIO = 1.5
 SWAP_MIN_MM = 1.0
 # Where the motion cannot tell the tips apart, their sides can if one labelling needs this much less insertion (mm).
 SIDE_MARGIN_MM = 2.0
+# A tip fixed this far from its prediction (mm) while the other tip is lost is doubtful (it may be the other's).
+LONE_TIP_MM = 4.0
 
 METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
 
@@ -306,6 +308,12 @@ class Tracker:
         p, q = tr.p_mm[a], tr.p_mm[b]
         pa, pb = predicted[a], predicted[b]
         if not (np.isfinite(pa[0]) and np.isfinite(pb[0])):
+            # one tip alone with a history: a fix far from its prediction while the other tip is unaccounted for
+            # may be the other tip's
+            for i, x, px, other in ((a, p, pa, q), (b, q, pb, p)):
+                if np.isfinite(x[0]) and np.isfinite(px[0]) and not np.isfinite(other[0]) and \
+                        np.linalg.norm(x - px) > LONE_TIP_MM:
+                    doubtful.add(self.names[i])
             return False
         have_a, have_b = bool(np.isfinite(p[0])), bool(np.isfinite(q[0]))
         if have_a and have_b:
@@ -494,6 +502,7 @@ class Tracker:
         if self._uv_vel is None:
             self._uv_vel = self._image_velocities()
         vel = [[list(self._uv_vel[i][c]) for i in range(L)] for c in range(C)]
+        seen = [[np.all(np.isfinite(self._expected[i, c])) for i in range(L)] for c in range(C)]
         prev_seen = [[c in self._views_last.get(n, ()) for n in self.names] for c in range(C)]
         base, grow = self.gate_px, MOTION_GATE
         t_prev = self._t_prev_frame
@@ -528,6 +537,11 @@ class Tracker:
                     a[i] = hits[0]
                     owner[hits[0]] = i
                 if not steady:
+                    break
+                if len(su) > sum(k >= 0 for k in a) and any(k < 0 and seen[c][i] for i, k in enumerate(a)):
+                    # an LED this camera lost and a spot no LED took: it may be back, outside its gate; the
+                    # per-frame path looks at its projection
+                    steady = False
                     break
                 for i, k in enumerate(a):
                     if k >= 0:
