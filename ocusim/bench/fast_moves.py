@@ -45,7 +45,7 @@ def simulate(rig, hz: float, seconds: float, seed: int = 0, spurious: float = 1.
         episodes_per_s: occlusion episodes started per camera and second, on average; each hides one random LED
             from that camera for 1 .. ``max_episode`` exposures.
     """
-    from mechanical.brisk import brisk
+    from mechanical.maneuvers import brisk
     from mechanical.twin import VirtualRig
     from mechanical.virtual_cameras import SensorSpec, VirtualCameras
 

@@ -9,7 +9,7 @@ import itertools
 import numpy as np
 import pytest
 
-from mechanical.brisk import brisk
+from mechanical.maneuvers import brisk
 from ocusim.bench.fast_moves import MISLABEL_MM, evaluate, simulate, speeds
 from tracking.correspond import assign
 
