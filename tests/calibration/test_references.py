@@ -14,7 +14,8 @@ from calibration.boards import Board, Detection, DetectionSet, detect_views, wri
 from calibration.report import make_report
 from calibration.solve import calibrate
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "opencv-stereo-chessboard"
+# OpenCV's sample stereo views, copied into tests/data (they must run in every checkout: no skip)
+DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-stereo-chessboard"
 BOARD = Board(9, 6, 25.0)
 
 
@@ -41,7 +42,6 @@ def _opencv_rms(d: DetectionSet) -> float:
     return float(cv2.calibrateCamera(obj, img, d.detections[0].imagersize, None, None)[0])
 
 
-@pytest.mark.skipif(not DATA.is_dir(), reason=f"the real stereo images are not at {DATA}")
 @pytest.mark.parametrize(("side", "published"), [("left", 0.41), ("right", 0.46)])
 def test_real_images_at_least_as_good_as_opencv_with_uncertainty(side, published):
     theirs = _opencv_corners(side)

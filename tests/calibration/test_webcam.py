@@ -21,7 +21,8 @@ import pytest
 
 from calibration.boards import Board, DetectionSet, detect_views, write_corners_vnl
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "opencv-stereo-chessboard"
+# OpenCV's sample stereo views, copied into tests/data (they must run in every checkout: no skip)
+DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-stereo-chessboard"
 BOARD = Board(9, 6, 25.0)
 CMD = [sys.executable, "-W", "error", "-W", "ignore:'pipes' is deprecated:DeprecationWarning", "-m", "ocusim",
        "calibrate"]
@@ -31,7 +32,7 @@ CMD = [sys.executable, "-W", "error", "-W", "ignore:'pipes' is deprecated:Deprec
 RMS_TOLERANCE = 0.02
 SPLINED = "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg={fov}"
 
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"the real stereo images are not at {DATA}")
+assert DATA.is_dir(), f"the real stereo images are missing from {DATA}"
 
 
 @pytest.fixture(scope="module")
