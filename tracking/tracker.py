@@ -183,8 +183,12 @@ class Tracker:
                 out.append(s)
                 continue
             w, h = self.sizes[c]
-            u, v = s[:, 0], s[:, 1]
+            lo, hi = s[:, :2].min(axis=0), s[:, :2].max(axis=0)
             # Comparisons with NaN are false, so a NaN or infinite centroid fails the bounds by itself.
+            if lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= w - 0.5 and hi[1] <= h - 0.5 and np.isfinite(s).all():
+                out.append(s)  # the common case: every spot good, three numpy calls
+                continue
+            u, v = s[:, 0], s[:, 1]
             ok = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5) & np.isfinite(s[:, 2:]).all(axis=1)
             if ok.all():
                 out.append(s)
@@ -517,39 +521,57 @@ class Tracker:
             assigned = []
             steady = True
             for c in range(C):
-                su, sv = clean[c][:, 0].tolist(), clean[c][:, 1].tolist()
+                sc = clean[c]
+                su, sv = sc[:, 0].tolist(), sc[:, 1].tolist()
+                n = len(su)
+                spots_c = list(zip(range(n), su, sv, strict=True))
                 a = [-1] * L
-                owner = [-1] * len(su)
+                owner = [-1] * n
+                taken = 0
+                lost = False
+                ex_c, vel_c, seen_c = expected[c], vel[c], seen[c]
                 for i in range(L):
-                    if not seen[c][i]:
+                    if not seen_c[i]:
                         continue
-                    eu, ev = expected[c][i]
-                    vu, vv = vel[c][i]
+                    eu, ev = ex_c[i]
+                    vu, vv = vel_c[i]
                     pu, pv = eu + vu * dt, ev + vv * dt
                     g = base + grow * (abs(vu) + abs(vv)) * dt
                     g2 = g * g
-                    hits = [k for k in range(len(su)) if (su[k] - pu) ** 2 + (sv[k] - pv) ** 2 <= g2]
-                    if not hits:
-                        continue  # not seen by this camera (occluded): the others triangulate it
-                    if len(hits) > 1 or owner[hits[0]] >= 0:
+                    hit = -1
+                    for k, x, y in spots_c:
+                        if (x - pu) * (x - pu) + (y - pv) * (y - pv) <= g2:
+                            if hit >= 0:
+                                steady = False
+                                break
+                            hit = k
+                    if not steady:
+                        break
+                    if hit < 0:
+                        lost = True  # not seen by this camera (occluded): the others triangulate it
+                        continue
+                    if owner[hit] >= 0:
                         steady = False
                         break
-                    a[i] = hits[0]
-                    owner[hits[0]] = i
+                    a[i] = hit
+                    owner[hit] = i
+                    taken += 1
                 if not steady:
                     break
-                if len(su) > sum(k >= 0 for k in a) and any(k < 0 and seen[c][i] for i, k in enumerate(a)):
+                if lost and n > taken:
                     # an LED this camera lost and a spot no LED took: it may be back, outside its gate; the
                     # per-frame path looks at its projection
                     steady = False
                     break
+                prev_c = prev_seen[c]
                 for i, k in enumerate(a):
                     if k >= 0:
                         uv = [su[k], sv[k]]
                         frame_rows[i][c] = uv
-                        if dt > 0 and prev_seen[c][i]:
-                            vel[c][i] = [(uv[0] - expected[c][i][0]) / dt, (uv[1] - expected[c][i][1]) / dt]
-                        expected[c][i] = uv
+                        if dt > 0 and prev_c[i]:
+                            old = ex_c[i]
+                            vel_c[i] = [(uv[0] - old[0]) / dt, (uv[1] - old[1]) / dt]
+                        ex_c[i] = uv
                 assigned.append(a)
             if not steady:
                 break
