@@ -85,8 +85,12 @@ def test_gl_debug_mode_names_the_call(rig, monkeypatch):
     monkeypatch.setenv("OCUSIM_GL_DEBUG", "1")
     with _renderer(rig, 64, 48) as r:
         r.render()
-        for p in r.gl.renderer.programs.programs.values():
-            p.M = 987_654
+        # the lit programs only: the shadow pass's program is drawn through pyrender's own checked calls, and its
+        # programs are shared with whatever ran before in the process (poisoning it made the test depend on order)
+        fr = r.gl.renderer
+        lit = {entry[1]._program_id for key, entry in fr.programs.primitive_programs.items() if key[-1] != "depth"}
+        for pid in lit:
+            fr.programs.programs[pid].M = 987_654
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in glUniformMatrix4fv\(987654, 1, 1, "):
             r.render()
 
