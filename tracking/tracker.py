@@ -245,9 +245,11 @@ class Tracker:
             changed = False
             for name, cand in named.items():
                 i = self.names.index(name)
-                if i in need and not np.isfinite(predicted[i, 0]) and sum(s >= 0 for s in cand.spots) < 3:
-                    # named by the geometry alone from two cameras: a reflection on an LED's epipolar line would
-                    # look the same; held back until the next frame finds it where it should be
+                if i in need and not np.isfinite(predicted[i, 0]) and sum(s >= 0 for s in cand.spots) < 3 and \
+                        name not in EQUATOR_LEDS:
+                    # a tip named by the geometry alone from two cameras: a reflection on its epipolar line, anywhere
+                    # inside the eye, would look the same; held back until the next frame finds it where it should
+                    # be (an equator LED must lie on the sphere at its partner's angle: a reflection does not)
                     tentative.add(name)
                 if i in need and sum(s >= 0 for s in cand.spots) >= 2:
                     spots_i = [keep[c][s] if s >= 0 else -1 for c, s in enumerate(cand.spots)]
