@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from mechanical.rig import Rig
-from mechanical.settings import check_value
 from ocusim.errors import ConfigError
 from ocusim.events import EVENT_SCHEMAS
-from ocusim.state import CONTROL_NAMES, ControlValues
+from ocusim.state import ControlValues, check_control
 from tracking.messages import Malformed, check_object
 from tracking.stream import StreamWriter
 
@@ -68,9 +67,6 @@ EVENTS_SCHEMA = {
 }
 
 
-_RANGES = {f.name: (f.default, f.metadata.get("range")) for f in dataclasses.fields(ControlValues)}
-
-
 def _time(msg: dict) -> None:
     t = msg.get("t")
     if not isinstance(t, int | float) or isinstance(t, bool) or not math.isfinite(t):
@@ -88,11 +84,8 @@ def check_controls(msg: Any) -> dict:
     if not isinstance(values, dict) or not values:
         raise Malformed("no values")
     for name, value in values.items():
-        if name not in _RANGES:
-            raise Malformed(f"control {name!r} is unknown (known: {', '.join(CONTROL_NAMES)})")
-        default, rng = _RANGES[name]
         try:
-            check_value("control", name, value, default, rng, ConfigError)
+            check_control("/controls", name, value)
         except ConfigError as e:
             raise Malformed(str(e)) from None
     return msg

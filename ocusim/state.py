@@ -24,7 +24,7 @@ from ocusim.errors import ConfigError
 from ocusim.events import EventLog
 
 __all__ = ["VACUUM_MAX_MMHG", "ControlChange", "ControlValues", "Controls", "Exposure", "InstrumentPose",
-           "InstrumentPoses", "SimState", "TissueLayer", "Truth"]
+           "InstrumentPoses", "SimState", "TissueLayer", "Truth", "check_control"]
 
 VACUUM_MAX_MMHG = 650.0  # the highest vacuum of today's vitrectomy consoles (e.g. 650 mmHg), the scale of suction
 
@@ -75,6 +75,7 @@ class ControlValues:
 
 
 _CONTROL_RANGES = {f.name: f.metadata.get("range") for f in dataclasses.fields(ControlValues)}
+_CONTROL_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ControlValues)}
 CONTROL_NAMES = tuple(_CONTROL_RANGES)
 
 
@@ -89,6 +90,20 @@ class ControlChange:
     def to_json(self) -> dict:
         """The ``/controls`` message."""
         return {"t": self.t, "source": self.source, "values": self.values}
+
+
+def check_control(where: str, name: str, value: Any, current: Any | None = None) -> Any:
+    """``value`` of control ``name`` checked against its type and range (``current``: the value it replaces, whose
+    type it takes; default the control's default).
+
+    Raises:
+        ConfigError: an unknown control, a wrong type or a value out of its range, named with ``where``.
+    """
+    if name not in _CONTROL_RANGES:
+        raise ConfigError(f"{where}: control {name!r} is unknown (known: {', '.join(CONTROL_NAMES)})")
+    if current is None:
+        current = _CONTROL_DEFAULTS[name]
+    return check_value(f"{where}: control", name, value, current, _CONTROL_RANGES[name], ConfigError)
 
 
 class Controls:
@@ -107,10 +122,8 @@ class Controls:
         """
         changed = {}
         for name, value in values.items():
-            if name not in self.sources:
-                raise ConfigError(f"{source}: control {name!r} is unknown (known: {', '.join(CONTROL_NAMES)})")
-            current = getattr(self.values, name)
-            value = check_value(f"{source}: control", name, value, current, _CONTROL_RANGES[name], ConfigError)
+            current = getattr(self.values, name) if name in self.sources else None
+            value = check_control(source, name, value, current)
             if value != current:
                 changed[name] = value
                 self.sources[name] = source

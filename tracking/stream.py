@@ -235,7 +235,8 @@ def scan_stream(path: str | Path, result: ScanResult | None = None, checks: dict
     if path.is_dir():
         raise StreamError(f"{path}: is a folder, not an MCAP file")
     messages = walk(path, found)
-    seen_attachments = seen_metadata = 0
+    result.damage = found.damage  # the same list: it grows as the walk meets damage
+    seen_attachments = seen_metadata = seen_channels = 0
     last_seq: dict[int, int] = {}
     last_frame: dict[int, int] = {}
     check_cache: dict[int, Check] = {}
@@ -249,16 +250,20 @@ def scan_stream(path: str | Path, result: ScanResult | None = None, checks: dict
         except OSError as e:
             raise StreamError(f"{path}: cannot be read ({e.strerror or e})") from e
         finally:
-            result.damage = found.damage
             result.complete = found.complete
-            for ch in found.channels.values():
-                result.channels.setdefault(ch.id, ch.topic)
-            for a in found.attachments[seen_attachments:]:
-                result.attachments[a.name] = a.data
-            seen_attachments = len(found.attachments)
-            for md in found.metadata[seen_metadata:]:
-                result.metadata[md.name] = dict(md.metadata)
-            seen_metadata = len(found.metadata)
+            # what the walk met since the last message (usually nothing: checked by counts, not copied)
+            if len(found.channels) != seen_channels:
+                for ch in found.channels.values():
+                    result.channels.setdefault(ch.id, ch.topic)
+                seen_channels = len(found.channels)
+            if len(found.attachments) != seen_attachments:
+                for a in found.attachments[seen_attachments:]:
+                    result.attachments[a.name] = a.data
+                seen_attachments = len(found.attachments)
+            if len(found.metadata) != seen_metadata:
+                for md in found.metadata[seen_metadata:]:
+                    result.metadata[md.name] = dict(md.metadata)
+                seen_metadata = len(found.metadata)
         topic = result.channels.get(m.channel_id)
         t = m.log_time / 1e9
         if topic is None:
@@ -285,7 +290,7 @@ def scan_stream(path: str | Path, result: ScanResult | None = None, checks: dict
             result.bad_messages.append(BadMessage(topic, t, frame_of(msg), str(e), m.chunk_offset))
             last_seq[m.channel_id] = m.sequence
             continue
-        frame = msg.get("frame") if "frame" in msg and isinstance(msg.get("frame"), int) else None
+        frame = frame_of(msg)
         if frame is not None:
             pf = last_frame.get(m.channel_id)
             if pf is not None and frame <= pf:
@@ -312,15 +317,14 @@ def _frames_at(times: list[float], ts: np.ndarray, frames: np.ndarray) -> list[i
     return sorted({int(round(v)) for v in f})
 
 
-def damage_summary(path, damage: list, bad_messages: list, kept: str) -> str:
-    """The one error line of a damaged input: how many ranges and messages, where the first is, what was kept."""
+def damage_summary(path, first_byte: int | None, ranges: int, bad: int, kept: str) -> str:
+    """The one error line of a damaged input: how many damaged ranges (the first at ``first_byte``) and malformed
+    messages, and what was kept."""
     parts = []
-    if damage:
-        first = damage[0]
-        start = first["start_byte"] if isinstance(first, dict) else first.start
-        parts.append(f"{len(damage)} damaged byte range{'s' if len(damage) > 1 else ''} (the first at byte {start})")
-    if bad_messages:
-        parts.append(f"{len(bad_messages)} malformed message{'s' if len(bad_messages) > 1 else ''} skipped")
+    if ranges:
+        parts.append(f"{ranges} damaged byte range{'s' if ranges > 1 else ''} (the first at byte {first_byte})")
+    if bad:
+        parts.append(f"{bad} malformed message{'s' if bad > 1 else ''} skipped")
     return f"{path}: {' and '.join(parts)}; {kept}"
 
 

@@ -1,11 +1,11 @@
 """The tracker: spots of three cameras in, labelled LEDs and poses of eye and instruments out, frame by frame.
 
 Each frame: clean the spots (non-finite or out-of-image centroids are rejected and counted), assign them to the LEDs
-expected in each camera (:func:`tracking.correspond.associate`), triangulate every LED from the cameras that see it
+expected in each camera (:func:`tracking.correspond.assign`), triangulate every LED from the cameras that see it
 (best pair, refined over all; a camera that lost the LED is simply absent, so the remaining pair takes over in the
 same frame; an equator LED seen by one camera only is put on the eye sphere and flagged), acquire from scratch any
-LED still missing, and compute the poses. The expectations for the next frame are the projections of this frame's
-LEDs into every camera, so an LED that reappears in a camera is picked up again at once.
+LED still missing, and compute the poses. Each LED is expected where its motion model predicts it, projected into
+every camera, so an LED that reappears in a camera is picked up again at once (see :meth:`Tracker.track`).
 """
 
 from __future__ import annotations
@@ -127,9 +127,8 @@ class Tracker:
 
         self._centers = [invert_T(T_from_rt(c.model.rt_cam_ref()))[:3, 3] for c in rig.cameras]
         self._last: dict[str, np.ndarray] = {}
-        # motion model: per LED its velocity (mm/s) from its last two fixes, when it was last fixed, frames missed
+        # motion model: per LED its velocity (mm/s) from its last two fixes, frames missed, its last fix (p, t)
         self._vel: dict[str, np.ndarray] = {}
-        self._t_fix: dict[str, float] = {}
         self._misses: dict[str, int] = dict.fromkeys(self.names, 0)
         self._prev_fix: dict[str, tuple[np.ndarray, float]] = {}
         self._tentative: set[str] = set()  # LEDs acquired by the geometry alone, not yet confirmed
@@ -141,7 +140,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the history (the next frame is acquired from scratch)."""
         self._expected, self._R = None, None
-        self._last, self._vel, self._t_fix = {}, {}, {}
+        self._last, self._vel = {}, {}
         self._misses = dict.fromkeys(self.names, 0)
         self._prev_fix = {}
         self._tentative = set()
@@ -362,7 +361,8 @@ class Tracker:
             p = self._last.get(name)
             if p is None:
                 continue
-            dt = t - self._t_fix.get(name, t)
+            fix = self._prev_fix.get(name)
+            dt = t - fix[1] if fix is not None else 0.0
             if dt > PREDICT_S:
                 continue
             v = self._vel.get(name)
@@ -458,7 +458,6 @@ class Tracker:
                 self._vel[name] = (p - prev) / (t - tp)
             else:
                 self._vel.pop(name, None)
-            self._t_fix[name] = t
             self._misses[name] = 0
             self._prev_fix[name] = (p.copy(), t)
 
@@ -608,7 +607,6 @@ class Tracker:
                 if pf is not None and 0 < t - pf[1] <= PREDICT_S:
                     self._vel[name] = (p - pf[0]) / (t - pf[1])
             self._prev_fix[name] = (np.asarray(p, dtype=float).copy(), t)
-            self._t_fix[name] = t
             self._misses[name] = 0
         self._t_prev_frame = t
         self._uv_vel = np.array(uv_vel, dtype=float)

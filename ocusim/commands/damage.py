@@ -3,20 +3,10 @@ messages skipped (the one error line a damaged input ends with is :func:`trackin
 
 from __future__ import annotations
 
-from tracking.mcapscan import Damage
-
-__all__ = ["damage_lines", "damage_to_json"]
+__all__ = ["damage_lines"]
 
 # malformed messages listed one by one in the text report (all of them are in --json)
 SHOW_BAD = 10
-
-
-def damage_to_json(damage: list[Damage], bad_messages: list) -> dict:
-    """The damage and skipped messages as plain JSON."""
-    return {"damage": [{"start_byte": d.start, "end_byte": d.end, "what": d.what, "name": d.name, "reason": d.reason,
-                        "contents_known": d.known, "lost": {k: len(v) for k, v in sorted(d.lost.items())}}
-                       for d in damage],
-            "bad_messages": [b.to_json() for b in bad_messages]}
 
 
 def damage_lines(damage: list[dict], bad_messages: list[dict]) -> list[str]:

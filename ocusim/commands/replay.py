@@ -77,7 +77,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if not result.intact:
         for line in damage_lines(summary["damage"], summary["bad_messages"]):
             console.print(line, highlight=False, markup=False)
-        print("ocusim: error: " + damage_summary(args.stream, summary["damage"], summary["bad_messages"],
+        print("ocusim: error: " + damage_summary(args.stream, result.broken_at_byte, len(result.damage),
+                                                 len(result.bad_messages),
                                                  f"the {result.frames} intact frames were replayed"), file=sys.stderr)
         return 1
     return 0

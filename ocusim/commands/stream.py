@@ -56,7 +56,8 @@ def _info(args: argparse.Namespace) -> int:
         for line in damage_lines(info["damage"], info["bad_messages"]):
             print(line)
     if info["damage"] or info["bad_messages"]:
-        print("ocusim: error: " + damage_summary(info["file"], info["damage"], info["bad_messages"],
+        print("ocusim: error: " + damage_summary(info["file"], info["broken_at_byte"], len(info["damage"]),
+                                                 len(info["bad_messages"]),
                                                  "everything intact is listed above; `ocusim stream recover` "
                                                  "writes a clean copy"), file=sys.stderr)
         return 1

@@ -137,7 +137,8 @@ class RecordedStream:
         r = self.result
         if not r.damage and not r.bad_messages:
             return None
-        return damage_summary(self.path, r.damage, r.bad_messages, "every intact frame was played")
+        return damage_summary(self.path, r.broken_at, len(r.damage), len(r.bad_messages),
+                              "every intact frame was played")
 
 
 class RecordedControlsStage:
