@@ -21,7 +21,8 @@ from mechanical.rig import TROCARS
 
 __all__ = ["INSTRUMENT_KINDS", "SLOTS", "Instrument", "Instruments"]
 
-INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps")
+# An endolaser probe is a shaft alone to the tissues: it neither grasps nor sucks (its laser: ocusim.stages.endolaser)
+INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps", "endolaser")
 
 # The order of the trocars in the device arrays. Contact pushes a node out of the shafts one after another in this
 # order, so it is part of the result: the tool's shaft first (TROCARS lists the light's first), as the membrane has
@@ -34,7 +35,7 @@ class Instrument:
     """One instrument in the eye, eye frame.
 
     Attributes:
-        kind: ``light_pipe``, ``vitrector`` or ``forceps``.
+        kind: ``light_pipe``, ``vitrector``, ``forceps`` or ``endolaser``.
         tip_mm: (3,) tip, mm. axis: (3,) unit vector from the trocar towards the tip.
         radius_mm: shaft radius, mm. length_mm: shaft length from the tip, mm.
         jaw_opening: forceps, 0 closed .. 1 open. jaw_length_mm: forceps jaw length, mm.

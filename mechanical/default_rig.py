@@ -72,6 +72,7 @@ def build_default_rig() -> Rig:
             "light_pipe": InstrumentSpec("light_pipe", "light_pipe", length_mm=32.0, radius_mm=0.32),
             "vitrector": InstrumentSpec("vitrector", "vitrector", length_mm=32.0, radius_mm=0.32, port_offset_mm=0.3),
             "forceps": InstrumentSpec("forceps", "forceps", length_mm=32.0, radius_mm=0.32, jaw_length_mm=1.2),
+            "endolaser": InstrumentSpec("endolaser", "endolaser", length_mm=32.0, radius_mm=0.32),
         },
         mount={"light": "light_pipe", "tool": "forceps"},
         cameras=cameras,

@@ -23,7 +23,7 @@ from mechanical.settings import NAME_CHARS, show, show_key
 LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
 EQUATOR_LEDS = ("eye_a", "eye_b")
 TROCARS = ("light", "tool")
-INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps")
+INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps", "endolaser")
 SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
 
 # How far (mm) a marker or trocar may sit off the eye sphere before the rig is refused: the LEDs are glued on the
@@ -55,7 +55,7 @@ RIG_TABLES = {
     "cameras": (),
 }
 INSTRUMENT_KEYS = ("kind", "length_mm", "radius_mm")
-KIND_KEYS = {"forceps": ("jaw_length_mm",), "vitrector": ("port_offset_mm",), "light_pipe": ()}
+KIND_KEYS = {"forceps": ("jaw_length_mm",), "vitrector": ("port_offset_mm",), "light_pipe": (), "endolaser": ()}
 CAMERA_KEYS = ("name", "model")
 
 
@@ -86,7 +86,8 @@ class InstrumentSpec:
 
     Attributes:
         name: key in ``[instruments]``.
-        kind: one of ``light_pipe``, ``vitrector``, ``forceps``.
+        kind: one of ``light_pipe``, ``vitrector``, ``forceps``, ``endolaser`` (a laser probe: its tip is the
+            fibre's face, its optics ``mechanical.endolaser``).
         length_mm: shaft length from the tip to the hand piece, mm.
         radius_mm: shaft radius, mm (23 G is 0.32 mm).
         jaw_length_mm: forceps jaw length, mm (0 for other kinds).
