@@ -165,6 +165,44 @@ EVENT_SCHEMAS.update({
 })
 
 
+# --- the endolaser in the vitrectomy mode (issue 14, its last part: ocusim/stages/endolaser.py) ---
+ENDOLASER_REASONS = ["missed_retina", "too_far"]
+__all__ += ["ENDOLASER_REASONS"]
+EVENT_SCHEMAS.update({
+    "endolaser_shot": _obj({
+        "shot": {"type": "integer", "minimum": 1, "description": "the endolaser's shot number since the run's start"},
+        "tip_mm": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3,
+                   "description": "the probe's tip (the fibre's face) when the pedal fired, eye frame, mm"},
+        "axis": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3,
+                 "description": "the beam's direction (the shaft's axis, trocar to tip), eye frame, unit"},
+        "aim_mm": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3,
+                   "description": "where the beam met the eye wall, eye frame, mm (the retina, or in front of "
+                                  "the ora serrata: missed_retina)"},
+        "distance_mm": {**_NUM, "description": "from the tip to aim_mm along the beam, mm"},
+        "position_mm": {**_VEC3_OR_NULL, "description": "the burn's centre on the retina, eye frame, mm; null when "
+                                                        "nothing burned (see reason)"},
+        "power_mw": {**_NUM, "description": "the laser's power setting, mW"},
+        "duration_ms": {**_NUM, "description": "the exposure, ms"},
+        "spot_um": {**_NUM, "description": "the beam's diameter where it meets the wall (the fibre grown by its "
+                                           "divergence over distance_mm), um"},
+        "beam_um": {**_NUM, "description": "the burn model's effective beam diameter, um (0 when nothing burned)"},
+        "peak_rise_k": {**_NUM, "description": "the largest temperature rise in the RPE, K"},
+        "grade": {"enum": LASER_GRADES, "description": "the burn's grade (none: fired but no visible burn)"},
+        "diameter_um": {**_NUM, "description": "the visible burn's diameter, um (0 for none)"},
+        "zone": {"enum": [*LASER_ZONES, None], "description": "the [endolaser] exercise's zone of the burn; null "
+                                                            "without one or when nothing burned"},
+        "break_distance_mm": {**_NUM_OR_NULL, "description": "from the burn's centre (or aim_mm when nothing "
+                                                            "burned) to the nearest retinal break's edge along the "
+                                                            "retina, mm (negative: inside it); null: no break"},
+        "break_size_mm": {**_NUM_OR_NULL, "description": "that break's diameter, mm; null: no break"},
+        "reason": {"enum": [*ENDOLASER_REASONS, None], "description": "null, or why nothing burned: missed_retina "
+                                                                      "(the beam met the eye wall in front of the "
+                                                                      "ora serrata), too_far (the tip further "
+                                                                      "than [endolaser] max_distance_mm)"},
+    }),
+})
+
+
 @dataclass(frozen=True)
 class Event:
     """One event: simulated time ``t`` (s), ``kind`` (a key of :data:`EVENT_SCHEMAS`), ``data`` (plain JSON)."""
