@@ -4,7 +4,8 @@ its range is an error that names the file and the key (``mechanical.settings``).
 Sections: ``[loop]``, ``[demo]``, ``[sensor]`` (``mechanical.virtual_cameras.SensorSpec``), ``[render]``,
 ``[controls]`` (the controls' initial values, ``ocusim.state.ControlValues``), ``[membrane]`` (the tissue and its
 solver, checked by ``biomech``), ``[vitreous]`` (the gel, checked by ``biomech.vitreous``; off unless ``enabled``),
-and the top-level keys ``rig`` and ``device``.
+``[endolaser]`` (the endolaser stage of the vitrectomy mode, ``mechanical.endolaser.EndolaserSettings``; off unless
+``enabled``), and the top-level keys ``rig`` and ``device``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from mechanical import settings
+from mechanical.endolaser import EndolaserSettings
 from mechanical.virtual_cameras import SensorSpec
 from ocusim.errors import ConfigError
 from ocusim.state import ControlValues
@@ -105,13 +107,14 @@ class Config:
     controls: ControlValues = field(default_factory=ControlValues)
     membrane: dict = field(default_factory=dict)
     vitreous: dict = field(default_factory=dict)
+    endolaser: EndolaserSettings = field(default_factory=EndolaserSettings)
     rig: str = ""
     device: str = settings.setting("cpu", choices=DEVICES)
     sources: dict = field(default_factory=dict)
 
 
 _SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec, "render": RenderConfig,
-             "controls": ControlValues}
+             "controls": ControlValues, "endolaser": EndolaserSettings}
 _TOP = {"rig", "device"}
 
 
@@ -162,6 +165,12 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
         updates[section] = settings.load(cls, values, source, section, getattr(config, section), ConfigError)
         if section == "demo" and "maneuver" in values:
             _check_maneuver(updates[section].maneuver, source)
+        if section == "endolaser" and updates[section].exercise:
+            kind = path_kind(updates[section].exercise)
+            if kind != "file":
+                what = {"folder": "a folder, not a laser exercise file", "missing": "no such file"}.get(kind, kind)
+                raise ConfigError(f"{source}: [endolaser] exercise = {settings.show(updates[section].exercise)}: "
+                                  f"{what}")
         sources[section] = source
         sources.update({f"{section}.{key}": source for key in values})
     return replace(config, **updates, sources=sources)

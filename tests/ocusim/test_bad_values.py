@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from biomech import MembraneParams, MembraneSolverParams, VitreousParams
+from mechanical.endolaser import EndolaserSettings
 from mechanical.virtual_cameras import SensorSpec
 from ocusim.cli import main
 from ocusim.config import Config, DemoConfig, LoopConfig, RenderConfig
@@ -29,7 +30,7 @@ from ocusim.state import ControlValues
 
 SECTIONS = {"loop": LoopConfig, "demo": DemoConfig, "sensor": SensorSpec, "render": RenderConfig,
             "controls": ControlValues, "membrane": MembraneParams, "membrane ": MembraneSolverParams,
-            "vitreous": VitreousParams}
+            "vitreous": VitreousParams, "endolaser": EndolaserSettings}
 
 
 def _toml(v) -> str:
