@@ -22,6 +22,7 @@ import numpy as np
 
 from mechanical import settings
 from mechanical.errors import MechanicalError
+from mechanical.maneuvers_retinopexy import retinopexy
 from mechanical.maneuvers_vitrectomy import core_vitrectomy
 from mechanical.settings import NAME_CHARS, setting, show, show_key
 
@@ -315,7 +316,8 @@ def peak_speeds(maneuver: Maneuver, dt: float = 1e-3) -> dict[str, float]:
 
 
 BUILTIN = {"navigate": navigate, "peel": peel, "brisk": brisk,
-           "core_vitrectomy": partial(core_vitrectomy, maneuver=Maneuver, keyframe=Keyframe, tremor=Tremor)}
+           "core_vitrectomy": partial(core_vitrectomy, maneuver=Maneuver, keyframe=Keyframe, tremor=Tremor),
+           "retinopexy": partial(retinopexy, maneuver=Maneuver, keyframe=Keyframe, tremor=Tremor)}
 
 
 def load_maneuver(name_or_path: str, radius_mm: float, seed: int = 0) -> Maneuver:
