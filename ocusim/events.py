@@ -180,7 +180,7 @@ EVENT_SCHEMAS.update({
                                   "the ora serrata: missed_retina)"},
         "distance_mm": {**_NUM, "description": "from the tip to aim_mm along the beam, mm"},
         "position_mm": {**_VEC3_OR_NULL, "description": "the burn's centre on the retina, eye frame, mm; null when "
-                                                        "nothing burned (see reason)"},
+                                                        "the beam did not reach the retina in range (see reason)"},
         "power_mw": {**_NUM, "description": "the laser's power setting, mW"},
         "duration_ms": {**_NUM, "description": "the exposure, ms"},
         "spot_um": {**_NUM, "description": "the beam's diameter where it meets the wall (the fibre grown by its "

@@ -14,6 +14,8 @@ poses                     camera         ``poses.jsonl``, line by line
 membrane                  physics        the epiretinal membrane (and the vitreous, in the same world)
 vitreous                  physics        the gel's events and the vitrector's console (``[vitreous] enabled``)
 render                    display        the stereo microscope view
+endolaser                 physics        the laser probe in the tool trocar: shots burned into the view's retina
+                                         (``[endolaser] enabled``)
 recorder                  camera         the run's MCAP file: exposures, truth, controls, events
 ========================  =============  ==========================================================================
 
@@ -79,7 +81,7 @@ class Run:
 
 
 def build(config: Config, source, writer=None, *, track: bool = True, tissue: bool = True, render: bool = False,
-          out_dir: Path | None = None, poses: bool = True) -> Run:
+          out_dir: Path | None = None, poses: bool = True, texture_px: int = 2048) -> Run:
     """The vitrectomy mode over ``source``.
 
     Args:
@@ -91,6 +93,11 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
         tissue: run the membrane (and the vitreous when ``[vitreous] enabled``).
         render: draw the view (video and snapshots in ``out_dir``).
         poses: write ``out_dir/poses.jsonl``.
+        texture_px: the retina texture's side for an endolaser without a view (the view's own when drawn: 2048).
+
+    Raises:
+        OcusimError: ``[controls]`` laser settings out of the endolaser's ranges while it is enabled (named with the
+            file and key), a bad ``[endolaser] exercise``.
     """
     from ocusim.stages.instruments import InstrumentStage
     from ocusim.stages.recorder import PosesStage, RecorderStage
@@ -126,8 +133,14 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
             vitreous = {**getattr(getattr(source, "maneuver", None), "vitreous", {}), **config.vitreous}
             if vitreous.get("enabled", False):
                 add(_vitreous_stage(rig, config, membrane, vitreous), physics_hz)
+        view = None
         if render:
-            add(_render_stage(rig, config, out_dir), config.render.display_hz)
+            view = _render_stage(rig, config, out_dir)
+            add(view, config.render.display_hz)
+        laser = endolaser_settings(config, getattr(source, "maneuver", None))
+        if laser.enabled:
+            add(_endolaser_stage(rig, config, laser, view, getattr(source, "maneuver", None), texture_px),
+                physics_hz)
     if writer is not None:
         add(RecorderStage(writer), camera_hz)
     return run
@@ -144,6 +157,40 @@ def _vitreous_stage(rig: Rig, config: Config, membrane, table: dict):
 
     return VitreousStage(rig, table, config.sources.get("vitreous", "config"), device=config.device,
                          membrane=membrane)
+
+
+def endolaser_settings(config: Config, maneuver=None):
+    """The ``[endolaser]`` settings as run: a maneuver's needs (its ``endolaser`` table, e.g. ``enabled``) under the
+    keys the configuration sets (a key the configuration sets wins)."""
+    import dataclasses
+
+    from mechanical import settings
+    from mechanical.endolaser import EndolaserSettings
+    from ocusim.errors import ConfigError
+
+    needs = dict(getattr(maneuver, "endolaser", None) or {})
+    if not needs:
+        return config.endolaser
+    own = {k: v for k, v in dataclasses.asdict(config.endolaser).items() if f"endolaser.{k}" in config.sources}
+    return settings.load(EndolaserSettings, {**needs, **own}, getattr(maneuver, "name", "maneuver"), "endolaser",
+                         error=ConfigError)
+
+
+def _endolaser_stage(rig: Rig, config: Config, laser, view, maneuver, texture_px: int):
+    from mechanical.endolaser import EndolaserError, check_laser
+    from ocusim.config import source_of
+    from ocusim.errors import ConfigError
+    from ocusim.stages.endolaser import ControlScript, EndolaserStage
+
+    c = config.controls
+    try:
+        check_laser(c.laser_power_mw, c.laser_duration_ms, "[controls]")
+    except EndolaserError as e:
+        key = "laser_power_mw" if "laser_power_mw" in str(e) else "laser_duration_ms"
+        raise ConfigError(f"{source_of(config, 'controls', key)}: {e} (with [endolaser] enabled)") from None
+    script = getattr(maneuver, "endolaser_controls", None)
+    return EndolaserStage(rig, laser, view, texture_px, None if not script else ControlScript(script, "maneuver"),
+                          config.sources.get("endolaser", "config"))
 
 
 def _render_stage(rig: Rig, config: Config, out_dir: Path | None):
