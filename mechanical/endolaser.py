@@ -87,8 +87,9 @@ class EndolaserSettings:
         return ProbeOptics(self.fibre_um, self.numerical_aperture)
 
 
-def check_laser(power_mw: float, duration_ms: float, where: str = "endolaser") -> None:
-    """Refuse a power or duration out of the console's ranges (:data:`POWER_RANGE_MW`, :data:`DURATION_RANGE_MS`).
+def check_laser(power_mw: float, duration_ms: float, where: str = "endolaser:") -> None:
+    """Refuse a power or duration out of the console's ranges (:data:`POWER_RANGE_MW`, :data:`DURATION_RANGE_MS`);
+    ``where`` starts the message (``where laser_power_mw = ...``).
 
     Raises:
         EndolaserError: naming the setting (``laser_power_mw``, ``laser_duration_ms``), its value and range.
@@ -97,7 +98,7 @@ def check_laser(power_mw: float, duration_ms: float, where: str = "endolaser") -
                                         ("laser_duration_ms", duration_ms, DURATION_RANGE_MS, "ms")):
         if not (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
                 and lo <= value <= hi):
-            raise EndolaserError(f"{where}: {name} = {value!r}: the endolaser fires {lo:g}-{hi:g} {unit}")
+            raise EndolaserError(f"{where} {name} = {value!r}: the endolaser fires {lo:g}-{hi:g} {unit}")
 
 
 @dataclass(frozen=True)

@@ -215,7 +215,8 @@ def source_of(config: Config, section: str | None, key: str) -> str:
 def check_config(config: Config, duration: bool = True) -> None:
     """The checks between keys, on the configuration a run will use (after every file and the command line):
     the cameras and the view at most once a physics tick, a run of at least one exposure, raw frames at most once an
-    exposure. ``duration``: check ``[demo] duration_s`` (not for a run whose length comes from elsewhere).
+    exposure, the laser's ``[controls]`` within the endolaser's ranges when ``[endolaser] enabled``. ``duration``:
+    check ``[demo] duration_s`` (not for a run whose length comes from elsewhere).
 
     Raises:
         ConfigError: naming the key at fault with the file that set it, and the key it conflicts with.
@@ -248,6 +249,15 @@ def check_config(config: Config, duration: bool = True) -> None:
     if 0 < demo.images_every_s < exposure:
         raise fail("demo", "images_every_s", demo.images_every_s, f"shorter than one exposure: 0 (no raw frames) or "
                                                                   f"at least {exposure:g} s (one exposure at {camera})")
+    if config.endolaser.enabled:
+        from mechanical.endolaser import DURATION_RANGE_MS, POWER_RANGE_MW
+
+        for name, (lo, hi), unit in (("laser_power_mw", POWER_RANGE_MW, "mW"),
+                                     ("laser_duration_ms", DURATION_RANGE_MS, "ms")):
+            value = getattr(config.controls, name)
+            if not lo <= value <= hi:
+                raise fail("controls", name, value, f"the endolaser fires {lo:g}-{hi:g} {unit} (with [endolaser] "
+                                                    f"enabled)")
 
 
 def load_config(path: str | Path | None) -> Config:

@@ -93,7 +93,8 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
         tissue: run the membrane (and the vitreous when ``[vitreous] enabled``).
         render: draw the view (video and snapshots in ``out_dir``).
         poses: write ``out_dir/poses.jsonl``.
-        texture_px: the retina texture's side for an endolaser without a view (the view's own when drawn: 2048).
+        texture_px: the retina texture's side, px: the view's (``render.EyeScene``), or the endolaser's without a
+            view.
 
     Raises:
         OcusimError: ``[controls]`` laser settings out of the endolaser's ranges while it is enabled (named with the
@@ -135,7 +136,7 @@ def build(config: Config, source, writer=None, *, track: bool = True, tissue: bo
                 add(_vitreous_stage(rig, config, membrane, vitreous), physics_hz)
         view = None
         if render:
-            view = _render_stage(rig, config, out_dir)
+            view = _render_stage(rig, config, out_dir, texture_px)
             add(view, config.render.display_hz)
         laser = endolaser_settings(config, getattr(source, "maneuver", None))
         if laser.enabled:
@@ -193,12 +194,13 @@ def _endolaser_stage(rig: Rig, config: Config, laser, view, maneuver, texture_px
                           config.sources.get("endolaser", "config"))
 
 
-def _render_stage(rig: Rig, config: Config, out_dir: Path | None):
+def _render_stage(rig: Rig, config: Config, out_dir: Path | None, texture_px: int = 2048):
     from ocusim.stages.render import RenderStage
 
     r = config.render
     return RenderStage(rig, out_dir, width=r.width, height=r.height, shadows=r.shadows, video=r.video,
-                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz, window=r.window or None, **look(r))
+                       snapshots_at_s=r.snapshots_at_s, fps=r.display_hz, window=r.window or None,
+                       texture_px=texture_px, **look(r))
 
 
 def look(r) -> dict:

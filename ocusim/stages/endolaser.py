@@ -96,6 +96,7 @@ class EndolaserStage:
             ``texture_px``.
         script: a maneuver's controls, or None.
         source: who set the settings (for messages: the configuration file).
+        layer: the retina layer to burn (``render.RetinaLayer``); None: the view's, else a headless one.
 
     Attributes:
         shots: every ``endolaser_shot`` event's data, in order.
@@ -106,7 +107,7 @@ class EndolaserStage:
     name = "endolaser"
 
     def __init__(self, rig: Rig, settings: EndolaserSettings, render=None, texture_px: int = TEXTURE_PX,
-                 script: ControlScript | None = None, source: str = "config"):
+                 script: ControlScript | None = None, source: str = "config", layer=None):
         self.rig, self.settings, self.render = rig, settings, render
         self.texture_px = int(texture_px)
         self.script = script
@@ -116,7 +117,7 @@ class EndolaserStage:
         self.optics = settings.optics
         self.shots: list[dict] = []
         self.breaks: list[RetinalBreak] = []
-        self.layer = self.photo = self.zones = None
+        self.layer, self.photo, self.zones = layer, None, None
         self._pending: _Pending | None = None
         self._pedal = False
         self._events_seen = 0
@@ -126,9 +127,9 @@ class EndolaserStage:
         from ocusim.stages.laser import Photocoagulator, TexelStore
         from render.retina import RetinaLayer
 
-        if self.render is not None and getattr(self.render, "scene", None) is not None:
+        if self.layer is None and self.render is not None and getattr(self.render, "scene", None) is not None:
             self.layer = self.render.scene.retina
-        else:
+        if self.layer is None:
             from render.eye import retina_texture
 
             self.layer = RetinaLayer(TexelStore(retina_texture(self.texture_px)), self.center_mm)
