@@ -195,6 +195,8 @@ EVENT_SCHEMAS.update({
                                                             "burned) to the nearest retinal break's edge along the "
                                                             "retina, mm (negative: inside it); null: no break"},
         "break_size_mm": {**_NUM_OR_NULL, "description": "that break's diameter, mm; null: no break"},
+        "break_mm": {**_VEC3_OR_NULL, "description": "that break's centre on the retina, eye frame, mm; null: no "
+                                                    "break"},
         "reason": {"enum": [*ENDOLASER_REASONS, None], "description": "null, or why nothing burned: missed_retina "
                                                                       "(the beam met the eye wall in front of the "
                                                                       "ora serrata), too_far (the tip further "
