@@ -197,9 +197,9 @@ class EndolaserStage:
             return None
         return aim(pose.tip_mm, pose.axis, self.center_mm, self.radius_mm)
 
-    def nearest_break(self, p: np.ndarray) -> tuple[float | None, float | None]:
+    def nearest_break(self, p: np.ndarray) -> tuple[float | None, RetinalBreak | None]:
         """(distance from ``p`` (3,) on the retina to the nearest known break's edge along the retina, mm, negative
-        inside it; that break's diameter, mm), or (None, None) without breaks."""
+        inside it; that break), or (None, None) without breaks."""
         if not self.breaks:
             return None, None
         q = (np.asarray(p, float) - self.center_mm) / self.radius_mm
@@ -209,8 +209,8 @@ class EndolaserStage:
             arc = self.radius_mm * math.acos(max(-1.0, min(1.0, float(q @ r) / float(np.linalg.norm(q)))))
             edge = arc - 0.5 * b.size_mm
             if best is None or edge < best[0]:
-                best = (edge, b.size_mm)
-        return float(best[0]), float(best[1])
+                best = (edge, b)
+        return float(best[0]), best[1]
 
     def shot(self, n: int, tip_mm: np.ndarray, axis: np.ndarray, power_mw: float, duration_ms: float,
              t0_s: float) -> dict:
@@ -247,7 +247,9 @@ class EndolaserStage:
                         peak_rise_k=float(b.peak_rise_k), grade=b.grade, diameter_um=float(b.diameter_um))
             if self.zones is not None:
                 data["zone"] = self.zones.zone(a.point_mm, b.diameter_um * 0.5e-3)
-        data["break_distance_mm"], data["break_size_mm"] = self.nearest_break(a.point_mm)
+        edge, near = self.nearest_break(a.point_mm)
+        data.update(break_distance_mm=edge, break_size_mm=None if near is None else float(near.size_mm),
+                    break_mm=None if near is None else [float(x) for x in near.center_mm])
         return data
 
     def close(self) -> None:

@@ -179,6 +179,7 @@ def test_retinal_breaks_are_named_by_their_distance(texture):
     p = R * (math.cos(1.5 / R) * q + math.sin(1.5 / R) * a)  # 1.5 mm from the break's centre along the retina
     data = stage.shot(1, p * (10.5 / R), p, 500.0, 200.0, 0.0)
     assert data["break_distance_mm"] == pytest.approx(1.5 - 0.4, abs=1e-9) and data["break_size_mm"] == 0.8
+    np.testing.assert_allclose(data["break_mm"], centre, atol=1e-12)
 
 
 @pytest.mark.parametrize(("control", "value", "words"), [
