@@ -26,8 +26,8 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
 
     [laser]                             # laser exercises: the wanted burn grades and spacing, and the
     wanted_grades = ["light", "moderate"]   # photocoagulation mode's exercise file (its targets and zones,
-    spacing_widths = [0.5, 1.0]             # ocusim.laser_exercise), relative to this file
-    exercise = "laser/slit_lamp_barrage.toml"
+    spacing_widths = [0.5, 1.0]             # ocusim.laser_exercise), relative to this file; in the vitrectomy
+    exercise = "laser/slit_lamp_barrage.toml"   # mode, the endolaser's ([config] endolaser.exercise, set from it)
 
     [[scoring.categories]]              # weights are relative: the categories share 100 points in proportion
     name = "target achievement"
@@ -230,8 +230,6 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
             raise _fail(source, f"requires[{i}]", f"= {show(r)}: a stage's name (a-z, 0-9, _)")
     duration = _number_in(doc, "duration_s", source, 0.0, 3600.0, lo_open=True)
     config = _want(doc, "config", dict, source, {})
-    if mode == "vitrectomy":
-        _check_config(config, source)
     order = _want(doc, "order", int, source, 0)
     end_on_targets = _want(doc, "end_when_targets_reached", bool, source, False)
 
@@ -266,6 +264,11 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
     laser_exercise = _laser_exercise(_want(laser, "exercise", str, f"{source}: [laser]", ""), source, rig)
     if mode == "photocoagulation" and not laser_exercise:
         raise _fail(source, "[laser] exercise", "missing: the photocoagulation mode's exercise file (its targets)")
+    if mode == "vitrectomy":
+        if laser_exercise and isinstance(config.get("endolaser", {}), dict):
+            # the endolaser's zones and breaks: the file as resolved here, whatever folder the run starts in
+            config = {**config, "endolaser": {**config.get("endolaser", {}), "exercise": laser_exercise}}
+        _check_config(config, source)
     grades = tuple(_want(laser, "wanted_grades", list, f"{source}: [laser]", ["light", "moderate"]))
     from ocusim.events import LASER_GRADES
 
@@ -277,7 +280,8 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
                                      for x in spacing) or not 0 <= spacing[0] <= spacing[1] <= 20):
         raise _fail(source, "[laser] spacing_widths", f"= {show(spacing)}: [low, high] with 0 <= low <= high <= 20")
     context = MetricContext(tip_radius_mm=rig.instruments[instrument].radius_mm if instrument in rig.instruments
-                            else 0.32, wanted_grades=grades, spacing_widths=(float(spacing[0]), float(spacing[1])))
+                            else 0.32, wanted_grades=grades, spacing_widths=(float(spacing[0]), float(spacing[1])),
+                            eye_center_mm=tuple(float(x) for x in rig.eye_center_mm))
 
     categories, penalties = _scoring(_want(doc, "scoring", dict, source), source)
     if targets and not any(r.metric == "targets_reached_share" for c in categories for r in c.rules):

@@ -66,12 +66,14 @@ class SessionData:
 
 @dataclass(frozen=True)
 class MetricContext:
-    """What some metrics need besides the session: the tool's tip radius (mm, for the injured area) and a laser
-    exercise's wanted burn grades and edge-to-edge spacing (in burn widths)."""
+    """What some metrics need besides the session: the tool's tip radius (mm, for the injured area), a laser
+    exercise's wanted burn grades and edge-to-edge spacing (in burn widths), and the eye's centre in the eye frame
+    (mm: the rig's, for the round of a break)."""
 
     tip_radius_mm: float = 0.32
     wanted_grades: tuple[str, ...] = ("light", "moderate")
     spacing_widths: tuple[float, float] = (0.5, 1.0)
+    eye_center_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -95,10 +97,16 @@ def task_time_s(s: SessionData, c: MetricContext) -> float:
     return max(0.0, t1 - t0)
 
 
+def _shots(s: SessionData) -> list:
+    """The laser's shots: the slit lamp's (``laser_shot``) and the endolaser's (``endolaser_shot``: the same
+    ``position_mm``, ``grade``, ``diameter_um`` and ``zone``), in time order."""
+    return [e for e in s.events if e.kind in ("laser_shot", "endolaser_shot")]
+
+
 def treatment_time_s(s: SessionData, c: MetricContext) -> float:
     """Treatment time, s: from the exercise's start (``exercise_start``, else ``laser_exercise_start``, else
     ``run_start``) to its last laser shot (0 without shots): a laser exercise runs on after the last burn."""
-    shots = s.of("laser_shot")
+    shots = _shots(s)
     if not shots:
         return 0.0
     start = s.of("exercise_start") or s.of("laser_exercise_start") or s.of("run_start")
@@ -267,13 +275,13 @@ def tracking_lost_s(s: SessionData, c: MetricContext) -> float:
 def _burns(s: SessionData, treatment: bool = True) -> list:
     """Visible burns; with ``treatment``, those outside the forbidden zones (a burn in a forbidden zone is scored by
     its penalty alone, once)."""
-    return [e for e in s.of("laser_shot") if e.data["grade"] != "none" and e.data["position_mm"] is not None
+    return [e for e in _shots(s) if e.data["grade"] != "none" and e.data["position_mm"] is not None
             and not (treatment and e.data["zone"] in FORBIDDEN_ZONES)]
 
 
 def laser_shots(s: SessionData, c: MetricContext) -> float:
-    """Laser shots fired, count (``laser_shot`` events, burned or not)."""
-    return float(len(s.of("laser_shot")))
+    """Laser shots fired, count (``laser_shot`` and ``endolaser_shot`` events, burned or not)."""
+    return float(len(_shots(s)))
 
 
 def laser_burns(s: SessionData, c: MetricContext) -> float:
@@ -334,6 +342,44 @@ def target_zone_share(s: SessionData, c: MetricContext) -> float:
     return sum(e.data["zone"] == "target" for e in b) / len(b) if b else 0.0
 
 
+SURROUND_STEP_DEG = 2.0  # the round of a break is sampled every this many degrees
+SURROUND_REACH_MM = 2.0  # burns whose centre lies within this of a break's edge surround it
+
+
+def break_surround_share(s: SessionData, c: MetricContext) -> float:
+    """Break surrounded, 0..1: the share of the way round its break (``endolaser_shot`` ``break_mm``) that the
+    treatment's burns within :data:`SURROUND_REACH_MM` of its edge cover, each over the angle its width spans seen
+    from the break's centre (sampled every :data:`SURROUND_STEP_DEG`); the mean over the breaks burned around (0
+    without any)."""
+    by_break: dict[tuple, list] = {}
+    for e in _burns(s):
+        d = e.data
+        if e.kind != "endolaser_shot" or d["break_mm"] is None or not 0.0 <= d["break_distance_mm"] \
+                <= SURROUND_REACH_MM:
+            continue
+        by_break.setdefault(tuple(d["break_mm"]), []).append(d)
+    shares = []
+    phi = np.radians(np.arange(0.0, 360.0, SURROUND_STEP_DEG))
+    for centre, burns in by_break.items():
+        q = np.asarray(centre, float)
+        n = (q - np.asarray(c.eye_center_mm, float)) / np.linalg.norm(q - np.asarray(c.eye_center_mm, float))
+        a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        covered = np.zeros(len(phi), bool)
+        for d in burns:
+            v = np.asarray(d["position_mm"], float) - q
+            r = float(np.hypot(v @ a, v @ b))
+            if r <= 0.0:
+                covered[:] = True
+                continue
+            theta = math.atan2(float(v @ b), float(v @ a))
+            half = math.asin(min(1.0, 0.5e-3 * d["diameter_um"] / r))
+            covered |= np.abs((phi - theta + math.pi) % (2 * math.pi) - math.pi) <= half
+        shares.append(float(covered.mean()))
+    return float(np.mean(shares)) if shares else 0.0
+
+
 def _metric(fn: Callable, unit: str, name: str | None = None) -> Metric:
     doc = (fn.__doc__ or "").strip().split("\n")[0]
     return Metric(name or fn.__name__, unit, doc, fn)
@@ -350,7 +396,7 @@ METRICS: dict[str, Metric] = {m.name: m for m in (
     _metric(tracking_lost_s, "s"), _metric(laser_shots, "count"), _metric(laser_burns, "count"),
     _metric(grade_on_target_share, "0..1"), _metric(intense_burn_share, "0..1"),
     _metric(spacing_error_widths, "burn widths"), _metric(forbidden_zone_hits, "count"),
-    _metric(target_zone_share, "0..1"),
+    _metric(target_zone_share, "0..1"), _metric(break_surround_share, "0..1"),
     *(_metric(_zone_hits(z), "count", f"{z}_hits") for z in FORBIDDEN_ZONES),
 )}
 """Every metric by name: its unit, what it measures, its function."""

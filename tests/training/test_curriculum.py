@@ -41,14 +41,15 @@ def test_unbuilt_exercises_are_listed_and_refused():
     for name in ("slit_lamp_barrage", "panretinal_laser"):
         assert available(c[name]) == laser_built
         assert c[name].laser_exercise.endswith(".toml")
-    with pytest.raises(UnavailableExercise, match=r"^exercise 'endolaser_retinopexy': not available yet: needs the "
-                                                  r"endolaser stage \(ocusim/stages/endolaser.py\), not built"):
-        check_available(c["endolaser_retinopexy"])
+    with pytest.raises(UnavailableExercise, match=r"^exercise 'ilm_peel': not available yet: needs the "
+                                                  r"stain stage \(ocusim/stages/stain.py\), not built"):
+        check_available(c["ilm_peel"])
     with pytest.raises(UnavailableExercise, match=r"needs the stain stage \(ocusim/stages/stain.py\)"):
         check_available(c["ilm_peel"])
     with pytest.raises(UnavailableExercise, match=r"needs the hyaloid stage"):
         check_available(c["pvd_induction"])
-    for name in ("navigation", "forceps", "erm_peel", "core_vitrectomy", "peripheral_shaving"):
+    for name in ("navigation", "forceps", "erm_peel", "core_vitrectomy", "peripheral_shaving",
+                 "endolaser_retinopexy"):
         check_available(c[name])
     from training.exercise_run import start_exercise
 
