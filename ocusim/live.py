@@ -48,6 +48,9 @@ class LiveOptions:
         faults: with ``emulate``, the emulator's faults (``mechanical.link.parse_faults``' spec), "" for none.
         pipeline_tracking: track in a process of its own, one exposure behind (``ocusim.tracking_worker``); off:
             in the loop's thread, as ``ocusim demo`` does.
+        view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
+            loop's priority). raster_threads: the software GL's threads (Mesa's ``LP_NUM_THREADS``; None: the
+            environment's, else Mesa's own choice).
     """
 
     session: Path
@@ -62,6 +65,8 @@ class LiveOptions:
     igtl_host: str = "127.0.0.1"
     faults: str = ""
     pipeline_tracking: bool = True
+    view_nice: int = 0
+    raster_threads: int | None = None
 
 
 @dataclass
@@ -211,7 +216,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             # In a thread, not a process: a spawned view (a fresh interpreter's imports) gave the first frame at
             # 24.9-25.4 s against 15.0-19.2 s in a thread and drew no faster (ocusim run --emulate, same machine,
             # minutes apart, load 8-11 on 2 cores).
-            view = LiveViewStage(inner, latency)
+            if options.raster_threads is not None:
+                os.environ["LP_NUM_THREADS"] = str(int(options.raster_threads))
+            view = LiveViewStage(inner, latency, display_hz=r.display_hz, nice=options.view_nice)
             view.start()  # the scene builds in its thread while the rest starts
         if after_view_start is not None:
             after_view_start()
@@ -269,7 +276,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     if input_stage is not None:
         loop.add(input_stage, loop.base_hz)
     if view is not None:
-        loop.add(view, config.render.display_hz)
+        # at every exposure, drawing at most at the display rate: a frame starts as soon as the thread is free
+        loop.add(view, min(float(loop.base_hz), max(float(src.camera_hz), config.render.display_hz)))
     igtl = None
     if options.igtl_port is not None:
         from ocusim.igtl import IgtlServer, IgtlStage
@@ -312,6 +320,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     for e in sim.events.events:
         counts[e.kind] = counts.get(e.kind, 0) + 1
     notes.extend(getattr(src, "notes", []) or [])
+    verdict = governor.verdict(result.simulated_s)
+    if verdict is not None:
+        notes.append(verdict)
     return LiveResult(
         session=options.session, source=src.name, simulated_s=result.simulated_s, wall_s=result.wall_s,
         stopped_by=result.stopped_by, timings=result.timings,

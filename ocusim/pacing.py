@@ -94,7 +94,7 @@ class Governor:
         if view is not None and self.view_hz / (view.stride * 2) >= MIN_VIEW_HZ:
             view.stride *= 2
             hz = self.view_hz / view.stride
-            self.sim.events.add(t, "view_degraded", view_hz=hz, dropped=view.dropped + view.skipped,
+            self.sim.events.add(t, "view_degraded", view_hz=hz, dropped=view.dropped,
                                 reason=f"{lag * 1000:.0f} ms behind real time ({slowest} the slowest stage)")
             self._tell(f"behind real time ({slowest}): view at {hz:g} Hz")
             return
@@ -106,3 +106,22 @@ class Governor:
         self.start += lag  # give the lag up: simulated time runs slower than the wall clock, and says so
         self.set_back_s += lag
         self._tell(f"SLOWER THAN REAL TIME: {self.set_back_s:.1f} s lost ({slowest})")
+
+    def lowest_steps(self) -> str:
+        """What the run was degraded to, in words (for the line that says the machine did not keep real time)."""
+        parts = []
+        if self.view is not None:
+            parts.append(f"the view at {self.view_hz / self.view.stride:g} Hz")
+        if self.tissue is not None:
+            parts.append(f"the tissue at {self.loop.base_hz / self.tissue.divisor:g} Hz")
+        return " and ".join(parts) or "nothing left to shed"
+
+    def verdict(self, simulated_s: float) -> str | None:
+        """None when the run kept real time (within :data:`BEHIND_S` at the end of every window); else the line that
+        says it did not, even at its lowest steps, and by how much."""
+        if self.set_back_s <= 0.0:
+            return None
+        wall = simulated_s + self.set_back_s
+        return (f"this machine did not keep real time even with {self.lowest_steps()}: {simulated_s:.2f} s "
+                f"simulated took at least {wall:.2f} s of wall clock ({simulated_s / wall:.2f} of real time; "
+                f"{self.set_back_s:.2f} s given up, each time a behind_real_time event)")

@@ -15,12 +15,19 @@ session. Measured:
   speed; and the view's rate;
 - the first frame's time from the start of the process that runs the bench (the run builds its scene, tissue,
   tracker and emulator afresh; the interpreter's start and imports are in it);
+- each stage's wall seconds per simulated second (its share of real time: the stages' sum must stay under 1 for
+  the loop to keep real time; a stage that waits, as pipelined tracking waits for its worker, counts its wait), and
+  the CPU seconds per simulated second of this process (the loop, the view's thread, the software GL's threads) and
+  of its children (the emulator, the tracking worker): on a machine of few cores their sum is what must fit;
+- the load average before and after, in every row's detail (the machine is shared: a figure means little without it);
 - the link's rows (``ocusim.bench.live_link``: centroid frames parsed per second in memory and over a pty, its
   latency).
 """
 
 from __future__ import annotations
 
+import os
+import resource
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -46,8 +53,12 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
 
     with tempfile.TemporaryDirectory(prefix="ocusim-bench-live-") as tmp:
         log(f"live: ocusim run --emulate, {seconds:g} s, {width}x{height} per eye, headless view")
+        load_before = os.getloadavg()
+        self0, kids0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         r = run_live(config, LiveOptions(session=Path(tmp) / "s.mcap", duration_s=seconds, source="emulate"),
                      {"command": "ocusim bench live"})
+        self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        load_after = os.getloadavg()
         log("live: the same session replayed headless, as fast as it goes (the reference)")
         replay = check_session(Path(tmp) / "s.mcap")
     case = f"emulator -> link -> tracking -> membrane 1 kHz -> stereo view {width}x{height} per eye"
@@ -75,6 +86,24 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
         rows.append(result("first frame, from the start of the process that runs the bench",
                            "first_frame_s", r.first_frame_s, "s", 5.0, "lower"))
         rows[-1]["detail"] = {k: round(v, 3) for k, v in r.start.items()}
+    sim_s = max(r.simulated_s, 1e-9)
+    for t in r.timings:
+        rows.append(result(f"{case}: stage {t.name} at {t.rate_hz:g} Hz", "wall_s_per_simulated_s",
+                           t.total_s / sim_s, "s/s", None, "lower"))
+        rows[-1]["detail"] = {"calls": t.calls, "mean_ms": round(t.mean_ms, 4), "max_ms": round(1000 * t.max_s, 3)}
+
+    def cpu(a, b) -> float:
+        return (b.ru_utime - a.ru_utime) + (b.ru_stime - a.ru_stime)
+
+    # the start (imports, scene, tissue) is in these: a run of 10 s makes it a small part
+    for who, spent in (("this process: loop, view thread, software GL threads, link reader", cpu(self0, self1)),
+                       ("child processes: the emulator, the tracking worker", cpu(kids0, kids1))):
+        rows.append(result(f"{case}: CPU of {who}, start included", "cpu_s_per_simulated_s", spent / sim_s, "s/s",
+                           None, "lower"))
+        rows[-1]["detail"] = {"cores": os.cpu_count()}
+    load = {"load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in load_after]}
+    for row in rows:
+        row["detail"] = {**row.get("detail", {}), **load}
     return rows
 
 

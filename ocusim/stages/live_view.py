@@ -1,10 +1,17 @@
-"""The view off the loop's critical path: the render stage drawn in a thread of its own, at the display rate.
+"""The view off the loop's critical path: the render stage drawn in a thread of its own, at most at the display
+rate, always from the newest state.
 
-The loop's render tick hands the thread a snapshot (the instruments' poses, the controls the view reads, the
-membrane's view pulled at that tick) and goes on; the thread poses the scene, renders (its GL context is made and
-freed in that thread), writes the video and hands the frame to the window (whose viewer is a process of its own). A
-tick that finds the thread still drawing the last frame drops its frame (counted in :attr:`LiveViewStage.dropped`);
-the view is never waited for. The tissue's state is never touched by the thread: what it draws is a copy.
+The stage is run at the camera rate (every exposure). A frame is due once ``stride / display_hz`` simulated seconds
+have passed since the last one began; the first call at or after that which finds the thread idle hands it a
+snapshot (the instruments' poses, the controls the view reads, the events since the last frame, the membrane's view
+pulled at that tick) and goes on. A due frame that finds the thread still drawing is dropped (counted once in
+:attr:`LiveViewStage.dropped`) and the next exposure's state is handed over as soon as the thread is free: frames are
+never queued, and an input waits at most one draw plus one exposure for the frame that starts showing it. The view
+is never waited for. The tissue's state is never touched by the thread: what it draws is a copy.
+
+After its first frame the thread lowers its own scheduling priority and that of the software rasteriser's threads it
+made (``nice``): on a machine of few cores the physics and the tracking take the CPU first and the view what is left,
+which shows as a lower frame rate, never as a loop that falls behind.
 
 Each frame reports, through ``ocusim.latency.LatencyTracker``, every input it is the first to show. A failure in the
 thread (the GL context, a window lost) stops the run at the next tick, saying why.
@@ -12,16 +19,21 @@ thread (the GL context, a window lost) stops the run at the next tick, saying wh
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
 import numpy as np
 
 from ocusim.errors import StageError
+from ocusim.events import EventLog
 from ocusim.loop import Tick
 from ocusim.state import Controls, InstrumentPoses, SimState
 
-__all__ = ["LiveViewStage"]
+__all__ = ["RASTER_THREAD_PREFIXES", "LiveViewStage", "lower_priority"]
+
+# the software GL's worker threads (Mesa llvmpipe, softpipe), made by the GL context in the view's thread
+RASTER_THREAD_PREFIXES = ("llvmpipe", "softpipe", "lp:")
 
 
 class _Pulled:
@@ -40,23 +52,35 @@ class LiveViewStage:
     Args:
         inner: the render stage (not opened: the thread opens it).
         latency: where frames report the inputs they show (None: not measured).
+        display_hz: the most frames a simulated second (None: a frame each call that finds the thread idle, for a
+            stage registered at the display rate itself).
+        nice: the niceness (Linux: 0..19) the view's thread and its rasteriser threads take after the first frame;
+            0 leaves them at the loop's priority.
 
     Attributes:
-        dropped: render ticks that found the thread busy (their frame not drawn). drawn: frames drawn.
-        stride: draw every ``stride``-th render tick (the governor raises it to lower the view's rate).
+        dropped: due frames that found the thread busy (not drawn at their time). drawn: frames drawn.
+        skipped: calls at which no frame was due (between two frames at the display rate).
+        stride: the display rate's divisor (the governor raises it to lower the view's rate).
         first_frame_s: ``time.perf_counter()`` when the first frame was handed over (None before).
         draw_ms: the last frames' draw times, ms.
+        reniced: the thread ids whose priority the view lowered.
     """
 
     name = "render"
 
-    def __init__(self, inner, latency=None):
-        self.inner, self.latency = inner, latency
+    def __init__(self, inner, latency=None, display_hz: float | None = None, nice: int = 0):
+        if display_hz is not None and not display_hz > 0:
+            raise ValueError(f"display_hz = {display_hz!r}: must be > 0 Hz")
+        if not 0 <= int(nice) <= 19:
+            raise ValueError(f"nice = {nice!r}: 0..19")
+        self.inner, self.latency, self.display_hz, self.nice = inner, latency, display_hz, int(nice)
         self.dropped = self.drawn = 0
         self.skipped = 0
         self.stride = 1
         self.first_frame_s: float | None = None
         self.draw_ms: list[float] = []
+        self.reniced: list[int] = []
+        self._frame_times: list[float] = []  # perf_counter of the last frames' hand-overs
         self._job = None
         self._cv = threading.Condition()
         self._busy = False
@@ -65,6 +89,9 @@ class LiveViewStage:
         self._error: BaseException | None = None
         self._stop_reason: str | None = None
         self._thread: threading.Thread | None = None
+        self._next_t: float | None = None  # simulated time the next frame is due at
+        self._late = False  # the due frame found the thread busy (counted once)
+        self._events: EventLog = EventLog()
         # a view kept open across runs (a replay that seeks back runs again from the start): close() leaves it
         # drawing until shutdown()
         self.persistent = False
@@ -76,6 +103,17 @@ class LiveViewStage:
     @overlay.setter
     def overlay(self, text: str) -> None:
         self.inner.overlay = text
+
+    @property
+    def rate_hz(self) -> float | None:
+        """The rate the view is set to draw at (the display rate over the stride), Hz; None without a rate."""
+        return None if self.display_hz is None else self.display_hz / self.stride
+
+    def frames_per_s(self, window_s: float = 1.0) -> float:
+        """Frames handed over in the last ``window_s`` wall seconds, per second."""
+        now = time.perf_counter()
+        times = self._frame_times
+        return sum(1 for t in times if now - t <= window_s) / window_s
 
     def start(self) -> None:
         """Start the thread and the scene's build in it (before the other stages are built: the scene's texture
@@ -89,6 +127,8 @@ class LiveViewStage:
         self._ready.wait()
         if self._error is not None:
             raise self._error
+        self._next_t = None
+        self._late = False
 
     def _main(self) -> None:
         try:
@@ -111,8 +151,11 @@ class LiveViewStage:
                 self.inner.run(tick, snap)
                 now = time.perf_counter()
                 self.draw_ms = (self.draw_ms + [1000.0 * (now - start)])[-30:]
+                self._frame_times = (self._frame_times + [now])[-200:]
                 if self.first_frame_s is None:
                     self.first_frame_s = now
+                    if self.nice:
+                        self.reniced = lower_priority(self.nice)
                 self.drawn += 1
                 if self.latency is not None:
                     self.latency.shown(self.drawn - 1, tick.t, arrivals, now)
@@ -136,18 +179,41 @@ class LiveViewStage:
         if self._stop_reason is not None:
             sim.request_stop(self._stop_reason)
             return
-        if tick.call % self.stride:
+        if self.display_hz is None:
+            due = tick.call % self.stride == 0
+        else:
+            due = self._next_t is None or tick.t >= self._next_t - 1e-9
+        if not due:
             self.skipped += 1
             return
         with self._cv:
             if self._busy:
-                self.dropped += 1
+                if not self._late:
+                    self.dropped += 1
+                    self._late = self.display_hz is not None  # at the display rate: wait for the thread
                 return
-            snap = _snapshot(sim)
+            snap = self._snapshot(sim)
             arrivals = self.latency.take(tick.index) if self.latency is not None else []
             self._job = (tick, snap, arrivals)
             self._busy = True
             self._cv.notify()
+        if self.display_hz is not None:
+            interval = self.stride / self.display_hz
+            on_time = self._next_t is not None and not self._late
+            self._next_t = (self._next_t if on_time else tick.t) + interval
+            self._late = False
+
+    def _snapshot(self, sim: SimState) -> SimState:
+        """What the view reads, copied: the instruments' poses, the tool and jaw, the events so far, the membrane's
+        view (pulled now)."""
+        ins = sim.instruments
+        snap = SimState(controls=Controls(sim.controls.values, "view"),
+                        instruments=InstrumentPoses(t=ins.t, T_rig_eye=np.array(ins.T_rig_eye),
+                                                    eye_tracked=ins.eye_tracked, poses=dict(ins.poses)),
+                        events=EventLog(list(sim.events.events)))
+        for name, layer in sim.tissues.items():
+            snap.tissues[name] = _Pulled(layer.view())
+        return snap
 
     def close(self) -> None:
         if self.persistent:
@@ -168,12 +234,25 @@ class LiveViewStage:
             raise StageError(f"view: {self._error}") from self._error
 
 
-def _snapshot(sim: SimState) -> SimState:
-    """What the view reads, copied: the instruments' poses, the tool and jaw, the membrane's view (pulled now)."""
-    ins = sim.instruments
-    snap = SimState(controls=Controls(sim.controls.values, "view"),
-                    instruments=InstrumentPoses(t=ins.t, T_rig_eye=np.array(ins.T_rig_eye), eye_tracked=ins.eye_tracked,
-                                                poses=dict(ins.poses)))
-    for name, layer in sim.tissues.items():
-        snap.tissues[name] = _Pulled(layer.view())
-    return snap
+def lower_priority(nice: int) -> list[int]:
+    """Give the calling thread, and the software rasteriser's threads of this process, the niceness ``nice`` (Linux:
+    a thread's priority is its own). The thread ids changed; none where the system has no per-thread priority."""
+    if not hasattr(os, "setpriority") or not os.path.isdir("/proc/self/task"):
+        return []
+    me = threading.get_native_id()
+    tids = [me]
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().strip().startswith(RASTER_THREAD_PREFIXES):
+                    tids.append(int(tid))
+        except OSError:  # a thread that ended meanwhile
+            continue
+    done = []
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, max(nice, os.getpriority(os.PRIO_PROCESS, tid)))
+            done.append(tid)
+        except OSError:
+            continue
+    return done

@@ -1,0 +1,210 @@
+"""The live view's thread: at most the display rate, always the newest state, never queued, never waited for; its
+priority lowered after the first frame; and the governor's verdict when even its lowest steps do not keep real time.
+
+Real threads, real scheduling priorities (``/proc``, ``setpriority``), the real loop and governor; the drawing is a
+stage that takes a known time.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+
+from ocusim.latency import LatencyTracker
+from ocusim.loop import Loop, Tick
+from ocusim.pacing import Governor
+from ocusim.stages.live_view import LiveViewStage, lower_priority
+from ocusim.stages.tissue_rate import TissueRateStage
+from ocusim.state import SimState
+
+DRAW_S = 0.050  # a frame's draw: longer than a frame at 30 Hz, so the view cannot keep its rate
+
+
+class _Drawing:
+    """A render stage whose frame takes ``DRAW_S`` of wall time; keeps each frame's tick and wall start/end."""
+
+    name = "render"
+    overlay = ""
+
+    def __init__(self):
+        self.frames: list[tuple[float, float, float]] = []  # (tick.t, start, end)
+
+    def open(self, sim):
+        pass
+
+    def run(self, tick, sim):
+        start = time.perf_counter()
+        time.sleep(DRAW_S)
+        self.frames.append((tick.t, start, time.perf_counter()))
+
+    def close(self):
+        pass
+
+
+def _paced_calls(view: LiveViewStage, seconds: float, hz: float, latency: LatencyTracker) -> list[float]:
+    """Call the view at ``hz`` for ``seconds``, held to the wall clock, an input at every call; the calls' walls."""
+    sim = SimState()
+    view.open(sim)
+    t0 = time.perf_counter()
+    walls = []
+    for k in range(int(seconds * hz)):
+        while time.perf_counter() - t0 < k / hz:
+            time.sleep(0.0005)
+        latency.exposure(k)
+        walls.append(time.perf_counter())
+        view.run(Tick(index=k, t=k / hz, call=k, dt=1 / hz), sim)
+    return walls
+
+
+def test_a_slow_view_draws_the_newest_state_as_soon_as_it_is_free():
+    inner, latency = _Drawing(), LatencyTracker()
+    view = LiveViewStage(inner, latency, display_hz=30.0)
+    walls = _paced_calls(view, 1.0, 250.0, latency)
+    view.shutdown()
+    frames = inner.frames
+    # slower than 30 Hz: each frame after the first starts at the first call after the last one ended (never
+    # waiting for the next 30 Hz slot), and draws the state of that call, not an older queued one
+    assert 12 <= len(frames) <= 21
+    for (_, _, end), (t, start, _) in zip(frames, frames[1:], strict=False):
+        call_wall = walls[round(t * 250)]
+        assert end <= call_wall + 1e-3 and call_wall - end <= 4e-3 + 10e-3, (end, call_wall)
+        assert start - call_wall <= 10e-3
+    assert view.dropped >= len(frames) - 2  # almost every frame was due while the thread drew the last one
+    # every input shown once, by the first frame after it: never more than two draws and a call late
+    s = latency.summary()
+    assert s["frames"] == len(frames) and s["max_ms"] <= 1000 * (2 * DRAW_S + 0.004) + 25.0
+
+
+def test_a_fast_view_keeps_the_display_rate_and_the_governor_s_stride():
+    class Quick(_Drawing):
+        def run(self, tick, sim):
+            self.frames.append((tick.t, time.perf_counter(), time.perf_counter()))
+
+    inner = Quick()
+    view = LiveViewStage(inner, None, display_hz=30.0)
+    _paced_calls(view, 1.0, 250.0, LatencyTracker())
+    ts = [t for t, _, _ in inner.frames]
+    # never faster than the display rate; on time, every 1/30 s of simulated time at the first exposure at or after
+    # it (a frame the thread was not yet free for, on a loaded machine, comes one exposure later)
+    assert 28 <= len(ts) <= 30
+    assert all(b - a > 1 / 30 - 1 / 250 - 1e-9 for a, b in zip(ts, ts[1:], strict=False))
+    if view.dropped == 0:
+        assert all(i / 30 - 1e-9 <= t < i / 30 + 1 / 250 for i, t in enumerate(ts))
+    inner.frames.clear()
+    view.stride = 4  # the governor's lowest view rate
+    view.open(SimState())
+    _paced_calls(view, 1.0, 250.0, LatencyTracker())
+    view.shutdown()
+    assert 7 <= len(inner.frames) <= 8 and view.rate_hz == 7.5
+
+
+def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_first_frame():
+    if not os.path.isdir("/proc/self/task"):
+        pytest.skip("no per-thread priorities here (Linux /proc)")
+    raster = {}
+    go = threading.Event()
+
+    def rasteriser():  # a thread named as Mesa's llvmpipe names its own, as the GL context makes them
+        raster["tid"] = threading.get_native_id()
+        with open(f"/proc/self/task/{raster['tid']}/comm", "w") as f:
+            f.write("llvmpipe-7")
+        go.wait(10)
+
+    other = threading.Thread(target=rasteriser)
+    other.start()
+    while "tid" not in raster:
+        time.sleep(0.001)
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    class Recording(_Drawing):
+        def run(self, tick, sim):
+            self.tid = threading.get_native_id()
+            self.prio = os.getpriority(os.PRIO_PROCESS, self.tid)
+
+    inner = Recording()
+    view = LiveViewStage(inner, None, display_hz=30.0, nice=min(before + 7, 19))
+    view.open(SimState())
+    view.run(Tick(0, 0.0, 0, 0.004), SimState())
+    deadline = time.monotonic() + 5
+    while not view.reniced and time.monotonic() < deadline:
+        time.sleep(0.005)
+    first = inner.prio
+    raster_prio = os.getpriority(os.PRIO_PROCESS, raster["tid"])
+    view.run(Tick(9, 0.036, 9, 0.004), SimState())  # the next frame, drawn at the lowered priority
+    deadline = time.monotonic() + 5
+    while view.drawn < 2 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    go.set()
+    other.join()
+    view.shutdown()
+    assert first == before  # the first frame at the loop's priority (the start is not slowed)
+    assert set(view.reniced) == {inner.tid, raster["tid"]}
+    assert inner.prio == raster_prio == min(before + 7, 19)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # the loop's thread untouched
+
+
+def test_lower_priority_never_raises_a_thread_s_priority():
+    out = {}
+
+    def work():
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, 15)
+        out["done"] = lower_priority(5)
+        out["prio"] = os.getpriority(os.PRIO_PROCESS, tid)
+        out["tid"] = tid
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert out["tid"] in out["done"] and out["prio"] == 15
+
+
+def test_bad_view_settings_are_refused():
+    with pytest.raises(ValueError, match="display_hz"):
+        LiveViewStage(_Drawing(), display_hz=0.0)
+    with pytest.raises(ValueError, match="nice"):
+        LiveViewStage(_Drawing(), nice=20)
+
+
+class _Hopeless:
+    """A tissue that takes 6 ms a step at any rate: not even 250 Hz keeps real time."""
+
+    name = "membrane"
+
+    def open(self, sim):
+        pass
+
+    def run(self, tick, sim):
+        time.sleep(0.006)
+
+    def close(self):
+        pass
+
+
+def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
+    loop = Loop(1000)
+    sim = SimState()
+    tissue = TissueRateStage(_Hopeless(), 1000, implicit=True)
+    loop.add(tissue, 1000)
+
+    class View:
+        stride, dropped, skipped, overlay = 1, 3, 0, ""
+
+    said: list[str] = []
+    gov = Governor(loop, sim, View(), tissue, view_hz=30.0, say=said.append)
+    gov.begin()
+    loop.run(2000, sim, gov)
+    kinds = [e.kind for e in sim.events.events]
+    # every step first, in order, then the clock given up, each an event and a line
+    assert kinds[:4] == ["view_degraded", "view_degraded", "tissue_rate", "tissue_rate"]
+    assert "behind_real_time" in kinds[4:] and len(said) == len(kinds)
+    assert sim.events.events[0].data["dropped"] == 3
+    verdict = gov.verdict(loop.t)
+    assert verdict is not None and "the view at 7.5 Hz and the tissue at 250 Hz" in verdict
+    wall = loop.t + gov.set_back_s
+    assert f"{wall:.2f} s of wall clock" in verdict and gov.set_back_s > 0.5
+    # one that kept real time gets no verdict
+    assert Governor(loop, sim, None, None).verdict(1.0) is None
