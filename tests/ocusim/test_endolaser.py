@@ -268,3 +268,32 @@ def test_the_key_off_or_no_probe_changes_nothing():
     # the retinopexy's own need is overruled by the configuration's key
     c, _ = _run(apply(base, {"endolaser": {"enabled": False}}), "retinopexy", 1.15)
     assert "endolaser" not in c.stages and c.sim.events.count("endolaser_shot") == 0
+
+
+def test_the_burn_shows_in_the_microscope_view():
+    config = apply(Config(), {"demo": {"images_every_s": 0.0},
+                              "render": {"width": 320, "height": 240, "display_hz": 50.0, "video": False}})
+    rig = default_rig()
+    src = TwinSource(rig, load_maneuver("retinopexy", rig.eye_radius_mm), config)
+    run = build(config, src, None, track=True, tissue=False, render=True, out_dir=None, texture_px=512)
+    stages = run.loop.stages
+    for st in stages:
+        st.open(run.sim)
+    try:
+        run.loop.run(int(1.2 * config.loop.physics_hz), run.sim)
+        stage, view = run.stages["endolaser"], run.stages["render"]
+        assert stage.layer is view.scene.retina  # the texture the view draws is the one burned
+        stage.photo.update(3.0)
+        burned = view.renderer.render()["left"].astype(int)
+        # the same frame with the retina as it was before the shot (the fundus and the case's break)
+        before = RetinaLayer(TexelStore(retina_texture(512)), np.zeros(3))
+        paint_break(before, stage.breaks[0].center_mm, stage.breaks[0].size_mm, R)
+        stage.layer.write((0, 0, 512, 512), before.texture.source[..., :3])
+        unburned = view.renderer.render()["left"].astype(int)
+    finally:
+        for st in reversed(stages):
+            st.close()
+    gain = (burned - unburned).sum(axis=2)
+    assert gain.max() > 60 and gain.min() >= 0  # whiter where it burned, nothing else changed
+    ys, xs = np.nonzero(gain > 0.25 * gain.max())
+    assert 3 < len(ys) < 400 and np.ptp(xs) < 25 and np.ptp(ys) < 25  # one spot, some pixels across
