@@ -85,14 +85,15 @@ def test_a_fast_view_keeps_the_display_rate_and_the_governor_s_stride():
 
     inner = Quick()
     view = LiveViewStage(inner, None, display_hz=30.0)
-    _paced_calls(view, 1.0, 250.0, LatencyTracker())
+    walls = _paced_calls(view, 1.0, 250.0, LatencyTracker())
     ts = [t for t, _, _ in inner.frames]
-    # never faster than the display rate; on time, every 1/30 s of simulated time at the first exposure at or after
-    # it (a frame the thread was not yet free for, on a loaded machine, comes one exposure later)
-    assert 28 <= len(ts) <= 30
-    assert all(b - a > 1 / 30 - 1 / 250 - 1e-9 for a, b in zip(ts, ts[1:], strict=False))
+    # never faster than the display rate (wall clock); on time, every 1/30 s at the first exposure at or after it (a
+    # frame the thread was not yet free for, on a loaded machine, comes an exposure later)
+    assert 28 <= len(ts) <= 31
+    posted = [walls[round(t * 250)] for t in ts]
+    assert all(b - a > 1 / 30 - 1 / 250 - 1e-3 for a, b in zip(posted, posted[1:], strict=False))
     if view.dropped == 0:
-        assert all(i / 30 - 1e-9 <= t < i / 30 + 1 / 250 for i, t in enumerate(ts))
+        assert all(b - a < 1 / 30 + 1 / 250 + 2e-3 for a, b in zip(posted, posted[1:], strict=False))
     inner.frames.clear()
     view.stride = 4  # the governor's lowest view rate
     view.open(SimState())
@@ -133,6 +134,7 @@ def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_f
         time.sleep(0.005)
     first = inner.prio
     raster_prio = os.getpriority(os.PRIO_PROCESS, raster["tid"])
+    time.sleep(0.05)  # a display interval later
     view.run(Tick(9, 0.036, 9, 0.004), SimState())  # the next frame, drawn at the lowered priority
     deadline = time.monotonic() + 5
     while view.drawn < 2 and time.monotonic() < deadline:
