@@ -100,3 +100,30 @@ def test_a_scripted_retinopexy_scores_from_its_events(tmp_path):
     read = read_session(run.path)
     again = score_session(plan.exercise, read.data)
     assert again.score == pytest.approx(run.result.score, abs=1e-9) and 0 < run.result.score < 100
+
+
+def test_ocusim_lists_shows_and_runs_the_exercise(user_env, cli):
+    import json
+
+    from training import read_session, score_session
+
+    assert cli("user", "add", "root", "--role", "admin", "--password-stdin", stdin="rootpass1\n")[0] == 0
+    assert cli("login", "root", "--password-stdin", stdin="rootpass1\n")[0] == 0
+    assert cli("user", "add", "sam", "--role", "student", "--password-stdin", stdin="sampass12\n")[0] == 0
+    assert cli("login", "sam", "--password-stdin", stdin="sampass12\n")[0] == 0
+    code, out, _ = cli("exercise", "list")
+    assert code == 0 and "endolaser_retinopexy\tvitrectomy\tavailable" in out
+    code, out, _ = cli("exercise", "show", "endolaser_retinopexy")
+    assert code == 0 and "break_surround_share" in out
+    session = user_env / "endo.mcap"
+    code, out, err = cli("run", "--exercise", "endolaser_retinopexy", "--maneuver", "retinopexy", "--duration", "1.2",
+                         "--no-render", "--inline-tracking", "--session", session, "--json", "--quiet")
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["events"]["endolaser_shot"] == 1 and summary["exercise"]["recorded"] is True
+    read = read_session(session)
+    shots = [e for e in read.data.events if e.kind == "endolaser_shot"]
+    assert len(shots) == 1 and shots[0].data["zone"] == "target" and shots[0].data["grade"] != "none"
+    rescored = score_session(find_exercise("endolaser_retinopexy"), read.data)
+    assert rescored.score == pytest.approx(summary["exercise"]["score"], abs=1e-9)
+    assert rescored.metrics["laser_burns"] == 1.0
