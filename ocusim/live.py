@@ -50,7 +50,7 @@ class LiveOptions:
             in the loop's thread, as ``ocusim demo`` does.
         view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
             loop's priority). raster_threads: the software GL's threads (Mesa's ``LP_NUM_THREADS``; None: the
-            environment's, else Mesa's own choice).
+            environment's, else every core but one).
     """
 
     session: Path
@@ -216,8 +216,13 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             # In a thread, not a process: a spawned view (a fresh interpreter's imports) gave the first frame at
             # 24.9-25.4 s against 15.0-19.2 s in a thread and drew no faster (ocusim run --emulate, same machine,
             # minutes apart, load 8-11 on 2 cores).
-            if options.raster_threads is not None:
-                os.environ["LP_NUM_THREADS"] = str(int(options.raster_threads))
+            raster = options.raster_threads
+            if raster is None and "LP_NUM_THREADS" not in os.environ:
+                # the software GL's threads bounded to all cores but one: however hard the view draws, the loop keeps
+                # a core (read when the view's thread makes its GL context, below)
+                raster = max(1, (os.cpu_count() or 2) - 1)
+            if raster is not None:
+                os.environ["LP_NUM_THREADS"] = str(int(raster))
             view = LiveViewStage(inner, latency, display_hz=r.display_hz, nice=options.view_nice)
             view.start()  # the scene builds in its thread while the rest starts
         if after_view_start is not None:

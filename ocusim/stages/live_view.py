@@ -1,10 +1,10 @@
 """The view off the loop's critical path: the render stage drawn in a thread of its own, at most at the display
 rate, always from the newest state.
 
-The stage is run at the camera rate (every exposure). A frame is due once ``stride / display_hz`` wall seconds have
-passed since the last one began (wall, not simulated: a loop that runs slower than real time keeps the trainee's
-frame rate and the motion-to-photon delay; the view is not part of what a replay recomputes); the first call at or
-after that which finds the thread idle hands it a
+The stage is run at the camera rate (every exposure). A frame is due once ``stride / display_hz`` simulated seconds
+have passed since the last one began (simulated, not wall: a loop that falls behind the wall clock sheds view
+frames in proportion, the view's cost falling with it, before anything of the physics is given up); the first call
+at or after that which finds the thread idle hands it a
 snapshot (the instruments' poses, the controls the view reads, the events since the last frame, the membrane's view
 pulled at that tick) and goes on. A due frame that finds the thread still drawing is dropped (counted once in
 :attr:`LiveViewStage.dropped`) and the next exposure's state is handed over as soon as the thread is free: frames are
@@ -54,8 +54,8 @@ class LiveViewStage:
     Args:
         inner: the render stage (not opened: the thread opens it).
         latency: where frames report the inputs they show (None: not measured).
-        display_hz: the most frames a wall second (None: a frame each ``stride``-th call that finds the thread idle,
-            for a stage registered at the display rate itself, as a replay's window is).
+        display_hz: the most frames a simulated second (None: a frame each ``stride``-th call that finds the thread
+            idle, for a stage registered at the display rate itself, as a replay's window is).
         nice: the niceness (Linux: 0..19) the view's thread and its rasteriser threads take after the first frame;
             0 leaves them at the loop's priority.
 
@@ -91,7 +91,7 @@ class LiveViewStage:
         self._error: BaseException | None = None
         self._stop_reason: str | None = None
         self._thread: threading.Thread | None = None
-        self._next_t: float | None = None  # the wall time (perf_counter) the next frame is due at
+        self._next_t: float | None = None  # the simulated time the next frame is due at
         self._late = False  # the due frame found the thread busy (counted once)
         self._events: EventLog = EventLog()
         # a view kept open across runs (a replay that seeks back runs again from the start): close() leaves it
@@ -181,11 +181,10 @@ class LiveViewStage:
         if self._stop_reason is not None:
             sim.request_stop(self._stop_reason)
             return
-        now = time.perf_counter()
         if self.display_hz is None:
             due = tick.call % self.stride == 0
         else:
-            due = self._next_t is None or now >= self._next_t
+            due = self._next_t is None or tick.t >= self._next_t - 1e-9
         if not due:
             self.skipped += 1
             return
@@ -202,8 +201,8 @@ class LiveViewStage:
             self._cv.notify()
         if self.display_hz is not None:
             interval = self.stride / self.display_hz
-            on_time = self._next_t is not None and not self._late and now - self._next_t < interval
-            self._next_t = (self._next_t if on_time else now) + interval
+            on_time = self._next_t is not None and not self._late and tick.t - self._next_t < interval
+            self._next_t = (self._next_t if on_time else tick.t) + interval
             self._late = False
 
     def _snapshot(self, sim: SimState) -> SimState:

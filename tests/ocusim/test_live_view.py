@@ -85,15 +85,14 @@ def test_a_fast_view_keeps_the_display_rate_and_the_governor_s_stride():
 
     inner = Quick()
     view = LiveViewStage(inner, None, display_hz=30.0)
-    walls = _paced_calls(view, 1.0, 250.0, LatencyTracker())
+    _paced_calls(view, 1.0, 250.0, LatencyTracker())
     ts = [t for t, _, _ in inner.frames]
-    # never faster than the display rate (wall clock); on time, every 1/30 s at the first exposure at or after it (a
-    # frame the thread was not yet free for, on a loaded machine, comes an exposure later)
-    assert 28 <= len(ts) <= 31
-    posted = [walls[round(t * 250)] for t in ts]
-    assert all(b - a > 1 / 30 - 1 / 250 - 1e-3 for a, b in zip(posted, posted[1:], strict=False))
+    # never faster than the display rate (simulated time); on time, every 1/30 s at the first exposure at or after
+    # it (a frame the thread was not yet free for, on a loaded machine, comes an exposure or two later)
+    assert 27 <= len(ts) <= 30
+    assert all(b - a > 1 / 30 - 1 / 250 - 1e-9 for a, b in zip(ts, ts[1:], strict=False))
     if view.dropped == 0:
-        assert all(b - a < 1 / 30 + 1 / 250 + 2e-3 for a, b in zip(posted, posted[1:], strict=False))
+        assert all(i / 30 - 1e-9 <= t < i / 30 + 1 / 250 for i, t in enumerate(ts))
     inner.frames.clear()
     view.stride = 4  # the governor's lowest view rate
     view.open(SimState())
