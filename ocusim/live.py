@@ -31,7 +31,7 @@ from ocusim.latency import LatencyTracker
 from ocusim.loop import StageTiming, Tick
 from ocusim.state import Exposure, SimState
 
-__all__ = ["LiveOptions", "LiveResult", "SourceStamp", "process_age_s", "run_live"]
+__all__ = ["HEAVY_IMPORTS", "LiveOptions", "LiveResult", "SourceStamp", "process_age_s", "run_live", "uncached_imports"]
 
 
 @dataclass
@@ -328,6 +328,11 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     verdict = governor.verdict(result.simulated_s)
     if verdict is not None:
         notes.append(verdict)
+    cold = uncached_imports()
+    if cold:
+        notes.append(f"{', '.join(cold)} imported from source, with no bytecode cache to read or write "
+                     f"(PYTHONDONTWRITEBYTECODE): seconds of every start, the first frame's largest part; "
+                     f"`uv sync --compile-bytecode` writes the caches once")
     return LiveResult(
         session=options.session, source=src.name, simulated_s=result.simulated_s, wall_s=result.wall_s,
         stopped_by=result.stopped_by, timings=result.timings,
@@ -342,6 +347,25 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         inputs=None if input_stage is None else {"devices": [type(d).__name__ for d in devices],
                                                  "moves": input_stage.moves},
     )
+
+
+HEAVY_IMPORTS = ("pyrender", "trimesh", "networkx", "scipy", "warp", "cv2")
+
+
+def uncached_imports(names: tuple[str, ...] = HEAVY_IMPORTS) -> list[str]:
+    """Those of the packages ``names`` this process imported whose bytecode cache does not exist while the interpreter
+    may not write one (``PYTHONDONTWRITEBYTECODE``, ``-B``): each start compiles them from source again."""
+    import sys
+
+    if not sys.dont_write_bytecode:
+        return []
+    out = []
+    for name in names:
+        mod = sys.modules.get(name)
+        cached = getattr(mod, "__cached__", None)
+        if cached and not os.path.exists(cached):
+            out.append(name)
+    return out
 
 
 def _source(config: Config, options: LiveOptions, rig, notes: list[str]):

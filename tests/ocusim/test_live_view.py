@@ -209,3 +209,20 @@ def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
     assert f"{wall:.2f} s of wall clock" in verdict and gov.set_back_s > 0.5
     # one that kept real time gets no verdict
     assert Governor(loop, sim, None, None).verdict(1.0) is None
+
+
+def test_imports_without_a_bytecode_cache_are_named(tmp_path):
+    """A start that compiles the heavy packages from source is said; once a cache is written, it is not."""
+    import subprocess
+    import sys
+
+    code = ("import json, ocusim.live as live; "
+            "print(','.join(live.uncached_imports(('json', 'ocusim.live') + live.HEAVY_IMPORTS)))")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX")}
+    env["PYTHONPYCACHEPREFIX"] = str(tmp_path / "pyc")  # an empty cache: nothing compiled yet
+    cold = subprocess.run([sys.executable, "-B", "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert cold.returncode == 0, cold.stderr
+    assert {"json", "ocusim.live"} <= set(cold.stdout.strip().split(","))
+    subprocess.run([sys.executable, "-c", "import json, ocusim.live"], env=env, check=True, timeout=120)  # cached
+    warm = subprocess.run([sys.executable, "-B", "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert warm.returncode == 0 and not {"json", "ocusim.live"} & set(warm.stdout.strip().split(","))
