@@ -17,6 +17,8 @@ import numpy as np
 
 from render.errors import SceneError
 
+__all__ = ["PortalCuller", "chunk_runs"]
+
 
 class PortalCuller:
     """The patches of a chunked mesh visible through a disc in the plane ``z = portal_z_mm`` of the mesh's frame.
@@ -52,6 +54,7 @@ class PortalCuller:
         width = max(len(u) for u in patches)
         ids = np.stack([np.pad(u, (0, width - len(u)), mode="edge") for u in patches])
         count = np.array([len(u) for u in patches], float)[:, None]
+        self.patch_ids = ids  # (K, V): each patch's vertex ids, padded
         self._xy = v[ids, :2]  # (K, V, 2)
         self._z = v[ids, 2]  # (K, V)
         self._weight = (np.arange(width)[None, :] < count) / count  # (K, V): a patch's mean over its own vertices
@@ -73,17 +76,12 @@ class PortalCuller:
     def face_runs(self, cam_mm: np.ndarray) -> list[tuple[int, int]]:
         """The faces to draw from ``cam_mm`` (3,), mesh frame: runs ``(first_face, n_faces)`` of adjacent visible
         patches."""
-        vis = self.visible(cam_mm)
-        runs = []
-        k = 0
-        n = len(vis)
-        while k < n:
-            if not vis[k]:
-                k += 1
-                continue
-            j = k
-            while j < n and vis[j]:
-                j += 1
-            runs.append((int(self.chunks[k]), int(self.chunks[j] - self.chunks[k])))
-            k = j
-        return runs
+        return chunk_runs(self.visible(cam_mm), self.chunks)
+
+
+def chunk_runs(patches: np.ndarray, chunks: np.ndarray) -> list[tuple[int, int]]:
+    """The faces of the patches where ``patches`` (K,) bool is set, as runs ``(first_face, n_faces)`` of adjacent
+    patches, given the patches' face offsets ``chunks`` (K + 1,)."""
+    p = np.concatenate([[False], np.asarray(patches, bool), [False]])
+    edges = np.flatnonzero(p[1:] != p[:-1])
+    return [(int(chunks[a]), int(chunks[b] - chunks[a])) for a, b in zip(edges[0::2], edges[1::2], strict=True)]

@@ -18,6 +18,11 @@ function serves any view (the slit lamp, the microscope) without touching the sh
   table (Crow 1984) a frame: four look-ups a pixel whatever the filter's size;
 - ``"box"``: the same box filters by OpenCV (``cv2.blur``, running sums);
 - ``"gaussian"``: Gaussian levels by OpenCV (``cv2.GaussianBlur``) of the same second moment as the boxes;
+- ``"half"``: the blurred levels at half resolution (a 2x2 area mean of the frame, Gaussians of each box's second
+  moment less what the halving and the bilinear doubling add, mixed there), doubled back and mixed with the sharp
+  frame at full resolution by ``clip(c / c_1, 0, 1)`` (``c_1`` the first level's circle): a pixel in focus is the
+  frame's own, a blurred one loses only detail finer than its blur. On this project's 2-core CPU at 640x480 it
+  takes a third of ``"box"``'s time (:func:`defocus_blur`'s docstring has the figures);
 - on torch tensors (CPU or CUDA), :func:`defocus_blur_torch` with kornia's box or Gaussian filters.
 
 A level stands for the circle of confusion of the same second moment: a uniform disc of diameter ``c`` has a
@@ -40,12 +45,15 @@ import numpy as np
 from render.errors import RenderError
 
 __all__ = ["DOF_METHODS", "SEED_BOXES_PX", "DepthOfField", "ThinLens", "blur_levels", "box_coc_px",
-           "circle_of_confusion_px", "defocus_blur", "defocus_blur_torch", "level_boxes", "level_coordinate",
-           "linear_depth_mm"]
+           "circle_of_confusion_px", "defocus_blur", "defocus_blur_torch", "half_level_sigma_px", "level_boxes",
+           "level_coordinate", "linear_depth_mm"]
 
-DOF_METHODS = ("sat", "box", "gaussian")
+DOF_METHODS = ("sat", "box", "gaussian", "half")
 SEED_BOXES_PX = (7, 13, 21)  # the seed's three blurred levels (section 7.1), at its 640 px across
 SEED_WIDTH_PX = 640
+# What the "half" method's 2x2 area mean (a box of 2: 1/4 px^2) and bilinear doubling (a tent of half-width 2 px:
+# 2/3 px^2) add to a level's variance along each axis, full-resolution pixels squared.
+HALF_RESAMPLING_VAR_PX2 = 0.25 + 4.0 / 6.0
 
 
 @dataclass(frozen=True)
@@ -158,7 +166,7 @@ def blur_levels(rgb: np.ndarray, boxes_px: tuple[int, ...], method: str) -> list
             ks = 2 * int(math.ceil(3.0 * sigma)) + 1
             out.append(cv2.GaussianBlur(a, (ks, ks), sigma, borderType=cv2.BORDER_REPLICATE))
         return out
-    raise RenderError(f"depth of field: method {method!r}, expected one of {', '.join(DOF_METHODS)}")
+    raise RenderError(f"depth of field: levels by method {method!r}, expected 'sat', 'box' or 'gaussian'")
 
 
 def _blend(levels: list[np.ndarray], t: np.ndarray) -> np.ndarray:
@@ -213,16 +221,66 @@ def defocus_blur(rgb: np.ndarray, coc_px: np.ndarray, boxes_px: tuple[int, ...] 
         raise RenderError("depth of field: coc_px holds NaN, infinite or negative values")
     if cmax == 0.0:
         return out
-    t = level_coordinate(ci, boxes)
     n = int(np.searchsorted([0.0] + [box_coc_px(k) for k in boxes], cmax)) + 1  # levels the roi reaches
     used = boxes[:max(1, min(len(boxes), n - 1))]
     k = max(used)
-    m = int(math.ceil(3.0 * math.sqrt((k * k - 1) / 12.0))) if method == "gaussian" else k // 2  # what they read
+    m = int(math.ceil(3.0 * math.sqrt((k * k - 1) / 12.0))) if method in ("gaussian", "half") else k // 2  # read
+    if method == "half":
+        m += 2  # the halving's and the doubling's own reach
     gx0, gy0, gx1, gy1 = max(0, x0 - m), max(0, y0 - m), min(W, x1 + m), min(H, y1 + m)
     crop = np.ascontiguousarray(a[gy0:gy1, gx0:gx1])
     inner = (slice(y0 - gy0, y1 - gy0), slice(x0 - gx0, x1 - gx0))
+    if method == "half":
+        out[y0:y1, x0:x1] = _half_resolution_blur(crop, np.asarray(c[gy0:gy1, gx0:gx1], np.float32), used)[inner]
+        return out
+    t = level_coordinate(ci, boxes)
     levels = [np.ascontiguousarray(crop[inner])] + [lv[inner] for lv in blur_levels(crop, used, method)]
     out[y0:y1, x0:x1] = _blend([np.ascontiguousarray(lv) for lv in levels], np.minimum(t, np.float32(len(used))))
+    return out
+
+
+def half_level_sigma_px(k: int) -> float:
+    """The Gaussian sigma, in half-resolution pixels, that stands for a box of ``k`` full-resolution pixels in the
+    ``"half"`` method: the box's variance less what the halving and the doubling add, over 4."""
+    return math.sqrt(max((k * k - 1) / 12.0 - HALF_RESAMPLING_VAR_PX2, 0.0) / 4.0)
+
+
+def _half_resolution_blur(rgb: np.ndarray, coc_px: np.ndarray, boxes_px: tuple[int, ...]) -> np.ndarray:
+    """The ``"half"`` method on a whole (h, w, 3) uint8 frame with its (h, w) float32 circles, levels
+    ``boxes_px`` (those the frame reaches); (h, w, 3) uint8."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    ph, pw = h % 2, w % 2
+    even = cv2.copyMakeBorder(rgb, 0, ph, 0, pw, cv2.BORDER_REPLICATE) if ph or pw else rgb
+    coc_even = cv2.copyMakeBorder(coc_px, 0, ph, 0, pw, cv2.BORDER_REPLICATE) if ph or pw else coc_px
+    hw = (even.shape[1] // 2, even.shape[0] // 2)
+    small = cv2.resize(even, hw, interpolation=cv2.INTER_AREA)
+    levels = []
+    for k in boxes_px:
+        sigma = half_level_sigma_px(k)
+        ks = 2 * int(math.ceil(3.0 * sigma)) + 1
+        g = cv2.getGaussianKernel(ks, sigma, cv2.CV_32F)
+        # sepFilter2D: half of GaussianBlur's time here (its bit-exact fixed point is not needed for a blur)
+        levels.append(cv2.sepFilter2D(small, -1, g, g, borderType=cv2.BORDER_REPLICATE))
+    if len(levels) > 1:
+        # The level coordinate at half resolution, from the first blurred level (1) up.
+        t = level_coordinate(cv2.resize(coc_even, hw, interpolation=cv2.INTER_AREA), boxes_px)
+        blurred = _blend(levels, np.clip(t - np.float32(1.0), 0.0, np.float32(len(levels) - 1)))
+    else:
+        blurred = levels[0]
+    out = np.ascontiguousarray(cv2.resize(blurred, (even.shape[1], even.shape[0]),
+                                          interpolation=cv2.INTER_LINEAR)[:h, :w])
+    a = np.minimum(coc_px * np.float32(1.0 / box_coc_px(boxes_px[0])), np.float32(1.0))
+    # Pixels in focus are the frame's, those past the first level the blurred ones; only the box around the
+    # pixels between (the partly defocused) is mixed.
+    cv2.copyTo(rgb, (a <= 0.0).view(np.uint8), out)
+    x, y, bw, bh = cv2.boundingRect(((a > 0.0) & (a < 1.0)).view(np.uint8))
+    if bw and bh:
+        r = (slice(y, y + bh), slice(x, x + bw))
+        ar = np.ascontiguousarray(a[r])
+        out[r] = cv2.blendLinear(np.ascontiguousarray(rgb[r]), np.ascontiguousarray(out[r]), np.float32(1.0) - ar,
+                                 ar)
     return out
 
 

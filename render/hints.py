@@ -26,7 +26,8 @@ class DrawHints:
             ``(first face, n faces)`` runs to draw (:class:`render.culling.PortalCuller`); the mesh's one primitive
             holds its faces in that order. Empty: draw every face.
         draw_order: node name -> rank; opaque meshes are drawn by rank (unnamed ones rank 0), then near to far, so
-            occluders go before what they hide; None: near to far alone.
+            occluders go before what they hide; None: near to far alone. Translucent ones are drawn far to near,
+            those at one distance by rank.
         light_clip_mm: spot light -> (near, far) clip planes of its shadow map, mm; others get (0.2, 50).
         shadow_only: meshes drawn into the shadow maps only (a translucent flap's caster); they must be in
             ``shadow_casters``.

@@ -59,7 +59,9 @@ import pyrender  # noqa: E402
 from OpenGL import GL  # noqa: E402
 from pyrender.constants import RenderFlags  # noqa: E402
 
+from render.culling import chunk_runs  # noqa: E402
 from render.errors import SceneError  # noqa: E402
+from render.footprint import MASK_PX, Footprint, penumbra_share_of, reach_texels  # noqa: E402
 from render.gl import RawGL, check, debug_enabled  # noqa: E402
 from render.hints import DrawHints  # noqa: E402
 from render.programs import (  # noqa: E402
@@ -139,6 +141,8 @@ class FastRenderer(pyrender.Renderer):
         shadow_taps: depth comparisons a shadowed fragment takes over the penumbra (4 or 8; each is a bilinear 2x2
             PCF).
         point_size_px: the size of point primitives (the stained vitreous' specks), pixels.
+        shadow_culling: draw the patches of a chunked receiver (the retina) that no caster's shadow can reach
+            without the shadow's comparisons (:mod:`render.footprint`: a small footprint pass a lamp a frame).
     """
 
     shadow_casters = _hint("shadow_casters")
@@ -156,6 +160,7 @@ class FastRenderer(pyrender.Renderer):
         self.hints = DrawHints()
         self.shadow_taps = 4
         self.point_size_px = 2.0
+        self.shadow_culling = False
         self.stack = 2
         self._gl = RawGL(checked=debug_enabled())
         self.programs = ProgramCache(self._gl, self._program_cache,
@@ -170,6 +175,17 @@ class FastRenderer(pyrender.Renderer):
         self._idle_refs: int | None = None
         self._max_rows: int | None = None
         self._mips: dict[int, tuple[Any, list[np.ndarray]]] = {}  # id(texture) -> (texture, its levels)
+        self._footprints: list[Footprint] = []  # each lamp's, from the last shadow pass (shadow_culling)
+        self._patch_flags: dict[int, tuple[Any, int, np.ndarray]] = {}  # id(mesh) -> (mesh, frame, lamp bits)
+        self._mask_fb = self._mask_db = None
+
+    def delete(self) -> None:
+        """Free the GL resources (the footprints' framebuffer too)."""
+        if self._mask_fb is not None:
+            GL.glDeleteFramebuffers(1, [self._mask_fb])
+            GL.glDeleteRenderbuffers(1, [self._mask_db])
+            self._mask_fb = self._mask_db = None
+        super().delete()
 
     # -- what the scene changes ---------------------------------------------------------------------------------
     def update_mesh(self, mesh, positions: np.ndarray, normals: np.ndarray | None = None,
@@ -408,6 +424,10 @@ class FastRenderer(pyrender.Renderer):
         if len(lamps) > MAX_SPOT_LIGHTS:
             raise SceneError(f"scene: {len(lamps)} spot lights on, the ocusim renderer draws {MAX_SPOT_LIGHTS}")
         shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
+        if shadow_pass:
+            # Before the shadow maps: reading a footprint back then waits for nothing else.
+            self._footprints = [self._footprint_pass(scene, ln, poses) for ln in lamps] \
+                if shadows and self.shadow_culling else []
         if shadow_pass and shadows:
             for ln in lamps:
                 self._shadow_pass(scene, ln, poses)
@@ -458,10 +478,68 @@ class FastRenderer(pyrender.Renderer):
             gl.disable(GL.GL_POLYGON_OFFSET_FILL)
         check(gl, "the shadow pass", self._frame)
 
-    def _shadow_draws(self, scene, VP: np.ndarray, poses: dict) -> None:
+    def _footprint_pass(self, scene, light_node, poses: dict) -> Footprint:
+        """The lamp's footprint (:mod:`render.footprint`): the casters drawn filled, as edges and as vertices into
+        a small depth map of the shadow map's projection, read back."""
+        gl = self._gl
+        m = MASK_PX
+        if self._mask_fb is None:
+            self._mask_db = GL.glGenRenderbuffers(1)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, self._mask_db)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT24, m, m)
+            self._mask_fb = GL.glGenFramebuffers(1)
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self._mask_fb)
+            GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER,
+                                         self._mask_db)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self._mask_fb)
+        GL.glDrawBuffer(GL.GL_NONE)
+        GL.glReadBuffer(GL.GL_NONE)
+        GL.glViewport(0, 0, m, m)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glClear(GL.GL_DEPTH_BUFFER_BIT)
+        GL.glDisable(GL.GL_CULL_FACE)
+        GL.glDisable(GL.GL_BLEND)
+        GL.glPointSize(1.0)
+        V, P = self._get_light_cam_matrices(scene, light_node, 0, poses)
+        VP = np.ascontiguousarray(P @ V, np.float32)
+        try:
+            for mode in (GL.GL_FILL, GL.GL_LINE, GL.GL_POINT):
+                GL.glPolygonMode(GL.GL_FRONT_AND_BACK, mode)
+                self._shadow_draws(scene, VP, poses, screen_door=False)
+        finally:
+            GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
+            gl.bind_vertex_array(0)
+            gl.use_program(0)
+        depth = np.empty((m, m), np.float32)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 4)
+        GL.glReadPixels(0, 0, m, m, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, depth)
+        check(gl, "the footprint pass", self._frame)
+        beam = self.hints.beams.get(light_node.light)
+        share = 0.0 if beam is None else penumbra_share_of(beam.penumbra_uniform(float(P[0, 0])))
+        return Footprint(SHADOW_BIAS_MATRIX @ P @ V, depth < 1.0,
+                         reach_texels(light_node.light.shadow_texture.width, share))
+
+    def _patch_groups(self, mesh, culler, pose: np.ndarray, visible: np.ndarray,
+                      shadowed: bool) -> list[tuple[int | None, list[tuple[int, int]]]]:
+        """A chunked mesh's visible patches as ``(shadow mask, face runs)`` groups: by the lamps whose footprints
+        may reach each patch (:mod:`render.footprint`), or one group (mask None: every lamp) without them."""
+        if not shadowed or not self._footprints:
+            return [(None, chunk_runs(visible, culler.chunks))]
+        entry = self._patch_flags.get(id(mesh))
+        if entry is None or entry[0] is not mesh or entry[1] != self._frame:
+            bits = np.zeros(len(culler.patch_ids), np.int64)
+            for i, fp in enumerate(self._footprints):
+                bits |= fp.may_shadow(pose, culler.vertices, culler.patch_ids).astype(np.int64) << i
+            entry = self._patch_flags[id(mesh)] = (mesh, self._frame, bits)
+        bits = entry[2]
+        return [(int(b), chunk_runs(visible & (bits == b), culler.chunks)) for b in np.unique(bits[visible])]
+
+    def _shadow_draws(self, scene, VP: np.ndarray, poses: dict, screen_door: bool = True) -> None:
         gl = self._gl
         casters = self.hints.shadow_casters
-        screen_door = self.hints.screen_door
+        screen_door = self.hints.screen_door if screen_door else frozenset()
         depth = self.programs.depth
         current = None
         for node in scene.mesh_nodes:
@@ -566,19 +644,21 @@ class FastRenderer(pyrender.Renderer):
         current = None
         blend = cull = None
         bound = {TEXTURE_UNIT_BASE_COLOR: None, TEXTURE_UNIT_EMISSIVE: None}
+        whole = [(None, None)]
         for node in self._view_order(scene, cam_pose[:3, 3], poses):
             mesh = node.mesh
             pose = self._pose(scene, node, poses)
-            runs = None
+            groups = whole
+            shadowed = shadows and mesh not in unshadowed
             culler = cullers.get(mesh)
             if culler is not None:
-                runs = culler.face_runs(np.linalg.solve(pose, np.append(cam_pose[:3, 3], 1.0))[:3])
-                if not runs:
+                visible = culler.visible(np.linalg.solve(pose, np.append(cam_pose[:3, 3], 1.0))[:3])
+                if not visible.any():
                     continue
+                groups = self._patch_groups(mesh, culler, pose, visible, shadowed)
             M = self._stage_model(pose)
-            for primitive in mesh.primitives:
-                p = programs.lit(primitive, len(lamps), shadows and mesh not in unshadowed, mesh in vertex_lit,
-                                 self.shadow_taps)
+            for primitive, (mask, runs) in ((pr, g) for pr in mesh.primitives for g in groups):
+                p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask)
                 if p is not current:
                     current = p
                     gl.use_program(p.pid)
@@ -642,7 +722,9 @@ class FastRenderer(pyrender.Renderer):
             return float(np.linalg.norm(self._pose(scene, n, poses)[:3, 3] - cam))
 
         solid.sort(key=lambda n: (order.get(n.name, 0), dist(n)))
-        clear.sort(key=lambda n: -dist(n))
+        # Sheets at one distance (the ILM and the membrane share the eye's pose) by rank: the scene's set of nodes
+        # has no order of its own, and blending is not commutative (the pair's look changed from process to process).
+        clear.sort(key=lambda n: (-dist(n), order.get(n.name, 0)))
         return solid + clear
 
     def _compute_max_n_lights(self, flags):

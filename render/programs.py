@@ -232,12 +232,22 @@ class ProgramCache:
             entry = self.primitive_programs[key] = (primitive, program)
         return self.program_of(entry[1])
 
-    def lit(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool, shadow_taps: int = 4) -> Program:
+    def lit(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool, shadow_taps: int = 4,
+            shadow_mask: int | None = None) -> Program:
         """The lit pass's program of ``primitive`` with ``n_lamps`` spot lights, shadowed (with ``shadow_taps``
-        depth comparisons over the penumbra) or not, lit per vertex or per fragment."""
+        depth comparisons over the penumbra) or not, lit per vertex or per fragment; ``shadow_mask``: the lamps
+        whose shadows are looked up (bit i for lamp i; None: all of them; 0 is unshadowed)."""
+        if shadows and shadow_mask is not None:
+            shadow_mask &= (1 << n_lamps) - 1
+            if shadow_mask == (1 << n_lamps) - 1:
+                shadow_mask = None
+            elif shadow_mask == 0:
+                shadows, shadow_mask = False, None
+        elif not shadows:
+            shadow_mask = None
         # The defines follow the primitive's buffers and material too (textures, gloss): both in the key.
         key = (id(primitive), id(primitive.material), int(primitive.buf_flags), n_lamps, shadows, vertex_lit,
-               shadow_taps)
+               shadow_taps, shadow_mask)
         entry = self.primitive_programs.get(key)
         if entry is not None and entry[0] is primitive:
             return self.program_of(entry[1])
@@ -257,6 +267,8 @@ class ProgramCache:
         if shadows:
             defines["SPOT_LIGHT_SHADOWS"] = 1
             defines["SHADOW_TAPS"] = int(shadow_taps)
+            if shadow_mask is not None:
+                defines["SHADOW_MASK"] = int(shadow_mask)
         if vertex_lit:
             defines["VERTEX_LIGHTING"] = 1
         if self.material(primitive.material)[1]["shininess"] >= MIN_SHININESS:

@@ -61,6 +61,10 @@ from render.vitreous import GelView, VitreousLayer
 AMBIENT = 0.035  # weak: in the operating room only the light pipe lights the fundus
 CHANDELIER_POLAR_DEG = 104.0  # where the chandelier enters, degrees from the posterior pole (the pars plana)
 CHANDELIER_AZIMUTH_DEG = 90.0  # on the side of the patient's head
+# Opaque meshes by rank, others rank 0 (see EyeScene.draw_hints); the sheets, which share a pose, the ILM under the
+# membrane that grows on it.
+DRAW_ORDER = {"eye/body": -1, "eye/retina": 2, "ilm": 0, "membrane": 1}
+INSTRUMENTS_FIRST_ORDER = {"eye/body": 1, "eye/retina": 2}  # the order before issue 16 (the benchmark's variant)
 
 
 def _mesh(name: str, vertices, normals, faces, *, rgba=(1.0, 1.0, 1.0, 1.0), colors=None, uv=None, texture=None,
@@ -158,7 +162,7 @@ class EyeScene:
         T_eye = np.eye(4)
         T_eye[:3, 3] = rig.eye_center_mm
         eye = self._add(pyrender.Node(name="eye", matrix=T_eye))
-        r = retina_mesh(self.anatomy)
+        r = retina_mesh(self.anatomy, patch_rings=2, patch_sectors=64)
         n = self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
                                                 texture=retina_texture(texture_px), roughness=0.5), eye)
         # The retina is seen only through the pupil: per view, only the patches the pupil shows are drawn.
@@ -252,9 +256,12 @@ class EyeScene:
         self.draw_hints = DrawHints(
             shadow_casters=frozenset(casters), vertex_lit=frozenset(vertex_lit), unshadowed=frozenset(unshadowed),
             cullers=cullers,
-            # Opaque meshes are drawn in this order (others first): the instruments, then the iris in front of the
-            # retina, so the depth test rejects the retina's hidden fragments before they are shaded.
-            draw_order={"eye/body": 1, "eye/retina": 2},
+            # Opaque meshes are drawn in this order: the iris and sclera first, then the instruments, then the
+            # retina, so the depth test rejects hidden fragments before they are shaded: the retina's behind the
+            # iris, and the instruments' inside the eye outside the pupil (two thirds of their fragments, lit and
+            # shadowed per fragment, where the iris's are lit per vertex; on llvmpipe 7 ms of CPU a stereo frame
+            # at 640x480 with every effect).
+            draw_order=DRAW_ORDER,
             # The lamp's shadow map spans the eye from the light pipe's tip: fixed clip planes.
             light_clip_mm={lamp: (0.2, 4.0 * rig.eye_radius_mm) for lamp in lamps},
             shadow_only=frozenset(sheet_casters), screen_door=frozenset(sheet_casters),

@@ -34,6 +34,9 @@ class RenderSettings:
             before the draw loop went through ctypes).
         shadow_taps: depth comparisons over the soft shadow's penumbra, 4 or 8; None: 4 on software GL, 8 on a
             GPU.
+        shadow_culling: draw the retina's patches that no caster's shadow can reach without the shadow's
+            comparisons (:mod:`render.footprint`); None chooses by renderer: on for software GL, off on a GPU, where
+            the footprint's read-back would stall the pipeline for fragments it does not wait on.
         depth_of_field: blur each view by its circle of confusion about the microscope's focus
             (:mod:`render.dof`, the depth buffer read back).
         dof_method: :class:`render.dof.DepthOfField`'s method; None: ``box`` (OpenCV) on software GL, ``kornia``
@@ -45,6 +48,7 @@ class RenderSettings:
     shadow_map_px: int = 1024
     pupil_culling: bool | None = None
     shadow_taps: int | None = None
+    shadow_culling: bool | None = None
     depth_of_field: bool = False
     dof_method: str | None = None
 
@@ -106,6 +110,7 @@ class StereoRenderer:
         self._settings = settings
         fr = self.gl.renderer
         fr.shadow_taps = taps
+        fr.shadow_culling = self.software if settings.shadow_culling is None else bool(settings.shadow_culling)
         culling = settings.pupil_culling
         if culling is None:
             culling = self.software

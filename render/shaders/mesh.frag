@@ -12,6 +12,25 @@
 // (spot_penumbra: (f a / 4, 1 / d_blocker); the spread in clip units is f a / 4 (w / d_blocker - 1) for a
 // receiver at depth w along the lamp's axis).
 
+// LIT_VERTEX_COLOR: a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris and sclera, the
+// vitreous' specks) has its whole linear colour worked out per vertex and interpolated: one varying instead of
+// the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and sclera's
+// fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender rewrites
+// every #ifdef of a name it was not given.
+#define LIT_VERTEX_COLOR 0
+#ifdef VERTEX_LIGHTING
+#ifndef SPOT_LIGHT_SHADOWS
+#ifndef HAS_BASE_COLOR_TEX
+#ifndef HAS_EMISSIVE_TEX
+#ifndef PREMULTIPLY
+#undef LIT_VERTEX_COLOR
+#define LIT_VERTEX_COLOR 1
+#endif
+#endif
+#endif
+#endif
+#endif
+
 uniform vec4 base_color_factor;
 uniform vec3 emissive_factor;
 uniform vec3 diffuse_factor;  // 1 - metallic
@@ -26,15 +45,17 @@ uniform sampler2D emissive_texture;
 #endif
 
 #if N_SPOT_LIGHTS > 0
-in vec4 shadow_coord[N_SPOT_LIGHTS];
 #ifdef SPOT_LIGHT_SHADOWS
+in vec4 shadow_coord[N_SPOT_LIGHTS];
 uniform sampler2DShadow spot_shadow_map[N_SPOT_LIGHTS];
 uniform vec2 spot_penumbra[N_SPOT_LIGHTS];
 #endif
 #endif
 
 #ifdef VERTEX_LIGHTING
-#if N_SPOT_LIGHTS > 0
+#if LIT_VERTEX_COLOR
+in vec4 lit_color;
+#elif N_SPOT_LIGHTS > 0
 in vec3 lamp_diffuse[N_SPOT_LIGHTS];
 in vec3 lamp_specular[N_SPOT_LIGHTS];
 #endif
@@ -105,7 +126,7 @@ float lit_fraction(sampler2DShadow shadow_map, vec4 p, vec2 penumbra)
 }
 #endif
 
-#if N_SPOT_LIGHTS > 0
+#if N_SPOT_LIGHTS > 0 && LIT_VERTEX_COLOR == 0
 // Lamp i's light reflected towards the camera, unshadowed.
 // The diffuse part is returned, the specular one added to ``spec`` (a translucent sheet's highlights are not
 // dimmed by its alpha: PREMULTIPLY).
@@ -140,6 +161,9 @@ vec3 lamp(int i, vec3 n, vec3 v, vec3 diffuse, vec3 f0, inout vec3 spec)
 
 void main()
 {
+#if LIT_VERTEX_COLOR
+    frag_color = vec4(sqrt(clamp(lit_color.rgb, 0.0, 1.0)), clamp(lit_color.a, 0.0, 1.0));
+#else
     vec4 base = base_color_factor;
 #ifdef HAS_BASE_COLOR_TEX
     vec4 texel = texture(base_color_texture, uv_0);
@@ -171,14 +195,27 @@ void main()
 // Unrolled by hand: GLSL 3.30 indexes sampler arrays with constants only.
 #define SHADOWED_BY(i) lit_fraction(spot_shadow_map[i], shadow_coord[i], spot_penumbra[i])
 #ifdef SPOT_LIGHT_SHADOWS
+// SHADOW_MASK: bit i set where lamp i's shadow is looked up; a patch no caster's shadow reaches is drawn with the
+// bit clear (render/footprint.py): lit whole, as a lit fraction of 1 would give, without the comparisons.
+#ifndef SHADOW_MASK
+#define SHADOW_MASK 3
+#endif
+#if (SHADOW_MASK & 1) != 0
     float lit0 = SHADOWED_BY(0);
     color += LAMP(0) * lit0;
     spec *= lit0;
+#else
+    color += LAMP(0);
+#endif
 #if N_SPOT_LIGHTS > 1
+#if (SHADOW_MASK & 2) != 0
     vec3 spec0 = spec;
     float lit1 = SHADOWED_BY(1);
     color += LAMP(1) * lit1;
     spec = spec0 + (spec - spec0) * lit1;
+#else
+    color += LAMP(1);
+#endif
 #endif
 #else
     color += LAMP(0);
@@ -204,5 +241,6 @@ void main()
     frag_color = vec4(a * body + (sqrt(clamp(color + spec, 0.0, 1.0)) - body), a);
 #else
     frag_color = vec4(sqrt(clamp(color + spec, 0.0, 1.0)), clamp(base.a, 0.0, 1.0));
+#endif
 #endif
 }

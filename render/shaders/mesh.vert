@@ -9,6 +9,25 @@
 // interpolate smoothly, and it takes the lighting out of the fragment shader, which on a CPU rasteriser is the
 // cost that counts (the shadow stays per fragment, so it is as sharp as the shadow map).
 
+// LIT_VERTEX_COLOR (as in mesh.frag): a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris and sclera, the
+// vitreous' specks) has its whole linear colour worked out per vertex and interpolated: one varying instead of
+// the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and sclera's
+// fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender rewrites
+// every #ifdef of a name it was not given.
+#define LIT_VERTEX_COLOR 0
+#ifdef VERTEX_LIGHTING
+#ifndef SPOT_LIGHT_SHADOWS
+#ifndef HAS_BASE_COLOR_TEX
+#ifndef HAS_EMISSIVE_TEX
+#ifndef PREMULTIPLY
+#undef LIT_VERTEX_COLOR
+#define LIT_VERTEX_COLOR 1
+#endif
+#endif
+#endif
+#endif
+#endif
+
 layout(location = 0) in vec3 position;
 #ifdef NORMAL_LOC
 layout(location = NORMAL_LOC) in vec3 normal;
@@ -25,8 +44,10 @@ uniform mat4 M;
 uniform mat4 VP;  // projection times view
 
 #if N_SPOT_LIGHTS > 0
+#ifdef SPOT_LIGHT_SHADOWS
 uniform mat4 spot_shadow_matrix[N_SPOT_LIGHTS];  // world -> shadow-map texture coordinates (bias included)
 out vec4 shadow_coord[N_SPOT_LIGHTS];
+#endif
 #endif
 
 #ifdef VERTEX_LIGHTING
@@ -38,8 +59,18 @@ uniform vec3 spot_position[N_SPOT_LIGHTS];
 uniform vec3 spot_direction[N_SPOT_LIGHTS];
 uniform vec3 spot_radiance[N_SPOT_LIGHTS];  // colour times intensity
 uniform vec2 spot_cone[N_SPOT_LIGHTS];  // the beam: exp2(x (cos(angle to axis) - 1)) (render/light.py)
+#if LIT_VERTEX_COLOR == 0
 out vec3 lamp_diffuse[N_SPOT_LIGHTS];  // irradiance times n.l
 out vec3 lamp_specular[N_SPOT_LIGHTS];  // the lobe, times f0 in the fragment shader
+#endif
+#endif
+#if LIT_VERTEX_COLOR
+uniform vec4 base_color_factor;
+uniform vec3 emissive_factor;
+uniform vec3 diffuse_factor;
+uniform vec3 f0_factor;
+uniform vec3 ambient_light;
+out vec4 lit_color;  // linear, before the display gamma
 #endif
 #else
 out vec3 frag_position;
@@ -61,9 +92,11 @@ void main()
     vec4 world = model * vec4(position, 1.0);
     gl_Position = VP * world;
 #if N_SPOT_LIGHTS > 0
+#ifdef SPOT_LIGHT_SHADOWS
     for (int i = 0; i < N_SPOT_LIGHTS; i++) {
         shadow_coord[i] = spot_shadow_matrix[i] * world;
     }
+#endif
 #endif
 #ifdef VERTEX_LIGHTING
 #ifdef NORMAL_LOC
@@ -71,6 +104,8 @@ void main()
 #else
     vec3 n = normalize(cam_pos - world.xyz);
 #endif
+    vec3 diffuse_sum = vec3(0.0);
+    vec3 specular_sum = vec3(0.0);
 #if N_SPOT_LIGHTS > 0
     vec3 v = normalize(cam_pos - world.xyz);
     for (int i = 0; i < N_SPOT_LIGHTS; i++) {
@@ -80,14 +115,29 @@ void main()
         float cos_t = dot(spot_direction[i], -l);
         float beam = cos_t > 0.0 ? exp2(spot_cone[i].x * (cos_t - 1.0)) : 0.0;
         vec3 e = spot_radiance[i] * (beam / dist2 * max(dot(n, l), 0.0));
-        lamp_diffuse[i] = e;
 #ifdef SPECULAR
         vec3 h = normalize(l + v);
-        lamp_specular[i] = e * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
+        vec3 s = e * (pow(max(dot(n, h), 0.0), shininess) * spec_norm);
 #else
-        lamp_specular[i] = vec3(0.0);
+        vec3 s = vec3(0.0);
+#endif
+#if LIT_VERTEX_COLOR
+        diffuse_sum += e;
+        specular_sum += s;
+#else
+        lamp_diffuse[i] = e;
+        lamp_specular[i] = s;
 #endif
     }
+#endif
+#if LIT_VERTEX_COLOR
+    // mesh.frag's sum: ambient, each lamp's diffuse and specular, emission.
+    vec4 base = base_color_factor;
+#ifdef COLOR_0_LOC
+    base *= color_0;
+#endif
+    vec3 c = base.rgb * ambient_light + diffuse_sum * (base.rgb * diffuse_factor) + emissive_factor;
+    lit_color = vec4(c + specular_sum * f0_factor, base.a);
 #endif
 #else
     frag_position = world.xyz;
