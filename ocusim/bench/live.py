@@ -62,7 +62,10 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
         log("live: the same session replayed headless, as fast as it goes (the reference)")
         replay = check_session(Path(tmp) / "s.mcap")
     case = f"emulator -> link -> tracking -> membrane 1 kHz -> stereo view {width}x{height} per eye"
-    degraded = "; ".join(r.degraded) or "none"
+    steps = [d for d in r.degraded if not d.startswith("SLOWER THAN REAL TIME")]
+    set_backs = len(r.degraded) - len(steps)
+    degraded = "; ".join(steps + ([f"then the clock set back {set_backs} times ({r.set_back_s:.1f} s)"]
+                                  if set_backs else [])) or "none"
     lat = r.latency
     target = 10.0 if cuda else 50.0
     rows = []
