@@ -92,7 +92,7 @@ def _good_session(ex) -> SessionData:
     items += [(0.2, "grasp", {"trocar": "tool", "nodes": 4}), (0.3, "release", {"trocar": "tool", "held_s": 0.1}),
               (0.4, "grasp", {"trocar": "tool", "nodes": 4})]
     items += [(0.5, "cut", {"elements": 100, "volume_mm3": 50.0, "total_volume_mm3": 50.0})]
-    if ex.mode == "photocoagulation":
+    if ex.laser_exercise:  # a laser exercise (the slit lamp's, or the endolaser's in the vitrectomy mode)
         k = 0
         for i in range(12):
             for j in range(12):
