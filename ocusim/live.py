@@ -8,7 +8,9 @@ wall clock (``ocusim.pacing.Governor``):
   ``ocusim.stages.link``). Whatever the source, each exposure is renumbered to the loop's camera tick and stamped
   with its arrival (``ocusim.latency``), so the session replays tick for tick.
 - the view in a thread of its own (``ocusim.stages.live_view``), started first so that the scene's build overlaps
-  the rest of the start; the first frame's time after the process started is measured.
+  the rest of the start; the first frame's time after the process started is measured. It runs at every exposure
+  and draws at most at the display rate, from the newest state as soon as its thread is free; the software GL's
+  threads are bounded to every core but one (``LP_NUM_THREADS``), so that the loop keeps a core.
 - tracking beside the physics: in a process of its own, one exposure behind (``ocusim.tracking_worker``);
 - the tissue at a rate the governor may lower (``ocusim.stages.tissue_rate``), the recorder with checksums, the
   tissue's checksum and the latency of every frame in the session file (``ocusim.sessionfile``).
@@ -80,7 +82,9 @@ class LiveResult:
             ``run_live``'s start: ``warp_s`` (Warp started), ``source_s`` (the source made), ``session_s`` (the file
             opened), ``build_s`` (the mode built), and ``open_s`` (the stages opened: the wait for the view's scene).
         latency: ``ocusim.latency.LatencyTracker.summary()``.
-        view: ``{"drawn", "dropped", "skipped", "draw_ms"}``. degraded: the governor's lines.
+        view: ``{"drawn", "dropped", "skipped", "draw_ms"}``: frames drawn, frames due while the thread drew the last
+            (drawn late, from a newer state), calls with no frame due, the median draw (ms). degraded: the
+            governor's lines.
     """
 
     session: Path
@@ -325,7 +329,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     for e in sim.events.events:
         counts[e.kind] = counts.get(e.kind, 0) + 1
     notes.extend(getattr(src, "notes", []) or [])
-    verdict = governor.verdict(result.simulated_s)
+    verdict = governor.verdict(result.simulated_s, result.wall_s)
     if verdict is not None:
         notes.append(verdict)
     cold = uncached_imports()

@@ -116,12 +116,11 @@ class Governor:
             parts.append(f"the tissue at {self.loop.base_hz / self.tissue.divisor:g} Hz")
         return " and ".join(parts) or "nothing left to shed"
 
-    def verdict(self, simulated_s: float) -> str | None:
+    def verdict(self, simulated_s: float, wall_s: float) -> str | None:
         """None when the run kept real time (within :data:`BEHIND_S` at the end of every window); else the line that
-        says it did not, even at its lowest steps, and by how much."""
+        says it did not, even at its lowest steps, and by how much (``wall_s``: the loop's wall time, s)."""
         if self.set_back_s <= 0.0:
             return None
-        wall = simulated_s + self.set_back_s
         return (f"this machine did not keep real time even with {self.lowest_steps()}: {simulated_s:.2f} s "
-                f"simulated took at least {wall:.2f} s of wall clock ({simulated_s / wall:.2f} of real time; "
+                f"simulated took {wall_s:.2f} s of wall clock ({simulated_s / wall_s:.2f} of real time; "
                 f"{self.set_back_s:.2f} s given up, each time a behind_real_time event)")

@@ -246,8 +246,8 @@ def _print(console, s: dict) -> None:
                       f"{s['start']['to_main_s']:.2f} s, build {s['start']['build_s']:.2f} s)")
     if s["view"]:
         v = s["view"]
-        console.print(f"view: {v['drawn']} frames drawn, {v['dropped']} dropped while it was busy, {v['skipped']} "
-                      f"skipped at a lowered rate; median draw {v['draw_ms'] or 0:.1f} ms")
+        console.print(f"view: {v['drawn']} frames drawn, {v['dropped']} due while it drew the last (drawn late, "
+                      f"from a newer state); median draw {v['draw_ms'] or 0:.1f} ms")
     table = Table(title="stages", title_justify="left")
     for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
         table.add_column(col, justify="left" if col == "stage" else "right")

@@ -197,18 +197,22 @@ def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
     said: list[str] = []
     gov = Governor(loop, sim, View(), tissue, view_hz=30.0, say=said.append)
     gov.begin()
+    start = time.perf_counter()
     loop.run(2000, sim, gov)
+    wall = time.perf_counter() - start
     kinds = [e.kind for e in sim.events.events]
     # every step first, in order, then the clock given up, each an event and a line
     assert kinds[:4] == ["view_degraded", "view_degraded", "tissue_rate", "tissue_rate"]
     assert "behind_real_time" in kinds[4:] and len(said) == len(kinds)
     assert sim.events.events[0].data["dropped"] == 3
-    verdict = gov.verdict(loop.t)
+    verdict = gov.verdict(loop.t, wall)
     assert verdict is not None and "the view at 7.5 Hz and the tissue at 250 Hz" in verdict
-    wall = loop.t + gov.set_back_s
-    assert f"{wall:.2f} s of wall clock" in verdict and gov.set_back_s > 0.5
+    assert f"{wall:.2f} s of wall clock ({loop.t / wall:.2f} of real time" in verdict
+    # what was given up is the lag beyond the steps: most of the wall time past the simulated (the last window's lag
+    # is not given up yet)
+    assert 0.5 < gov.set_back_s <= wall - loop.t
     # one that kept real time gets no verdict
-    assert Governor(loop, sim, None, None).verdict(1.0) is None
+    assert Governor(loop, sim, None, None).verdict(1.0, 1.0) is None
 
 
 def test_imports_without_a_bytecode_cache_are_named(tmp_path):
