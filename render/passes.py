@@ -143,6 +143,8 @@ class FastRenderer(pyrender.Renderer):
         point_size_px: the size of point primitives (the stained vitreous' specks), pixels.
         shadow_culling: draw the patches of a chunked receiver (the retina) that no caster's shadow can reach
             without the shadow's comparisons (:mod:`render.footprint`: a small footprint pass a lamp a frame).
+        lit_vertex_color: meshes lit per vertex that take no shadow, untextured and opaque, interpolate their
+            whole linear colour (one varying) rather than each lamp's terms (render/shaders/mesh.vert).
     """
 
     shadow_casters = _hint("shadow_casters")
@@ -161,6 +163,7 @@ class FastRenderer(pyrender.Renderer):
         self.shadow_taps = 4
         self.point_size_px = 2.0
         self.shadow_culling = False
+        self.lit_vertex_color = True
         self.stack = 2
         self._gl = RawGL(checked=debug_enabled())
         self.programs = ProgramCache(self._gl, self._program_cache,
@@ -658,7 +661,8 @@ class FastRenderer(pyrender.Renderer):
                 groups = self._patch_groups(mesh, culler, pose, visible, shadowed)
             M = self._stage_model(pose)
             for primitive, (mask, runs) in ((pr, g) for pr in mesh.primitives for g in groups):
-                p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask)
+                p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask,
+                                 self.lit_vertex_color)
                 if p is not current:
                     current = p
                     gl.use_program(p.pid)

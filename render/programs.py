@@ -233,10 +233,12 @@ class ProgramCache:
         return self.program_of(entry[1])
 
     def lit(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool, shadow_taps: int = 4,
-            shadow_mask: int | None = None) -> Program:
+            shadow_mask: int | None = None, lit_vertex_color: bool = True) -> Program:
         """The lit pass's program of ``primitive`` with ``n_lamps`` spot lights, shadowed (with ``shadow_taps``
         depth comparisons over the penumbra) or not, lit per vertex or per fragment; ``shadow_mask``: the lamps
-        whose shadows are looked up (bit i for lamp i; None: all of them; 0 is unshadowed)."""
+        whose shadows are looked up (bit i for lamp i; None: all of them; 0 is unshadowed); ``lit_vertex_color``:
+        an unshadowed, untextured, opaque mesh lit per vertex interpolates its whole colour (mesh.vert's
+        LIT_VERTEX_COLOR), else each lamp's terms."""
         if shadows and shadow_mask is not None:
             shadow_mask &= (1 << n_lamps) - 1
             if shadow_mask == (1 << n_lamps) - 1:
@@ -247,7 +249,7 @@ class ProgramCache:
             shadow_mask = None
         # The defines follow the primitive's buffers and material too (textures, gloss): both in the key.
         key = (id(primitive), id(primitive.material), int(primitive.buf_flags), n_lamps, shadows, vertex_lit,
-               shadow_taps, shadow_mask)
+               shadow_taps, shadow_mask, lit_vertex_color)
         entry = self.primitive_programs.get(key)
         if entry is not None and entry[0] is primitive:
             return self.program_of(entry[1])
@@ -271,6 +273,8 @@ class ProgramCache:
                 defines["SHADOW_MASK"] = int(shadow_mask)
         if vertex_lit:
             defines["VERTEX_LIGHTING"] = 1
+            if not lit_vertex_color:
+                defines["LAMPS_APART"] = 1
         if self.material(primitive.material)[1]["shininess"] >= MIN_SHININESS:
             defines["SPECULAR"] = 1
         if primitive.material.alphaMode == "BLEND":

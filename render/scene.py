@@ -64,7 +64,8 @@ CHANDELIER_AZIMUTH_DEG = 90.0  # on the side of the patient's head
 # Opaque meshes by rank, others rank 0 (see EyeScene.draw_hints); the sheets, which share a pose, the ILM under the
 # membrane that grows on it.
 DRAW_ORDER = {"eye/body": -1, "eye/retina": 2, "ilm": 0, "membrane": 1}
-INSTRUMENTS_FIRST_ORDER = {"eye/body": 1, "eye/retina": 2}  # the order before issue 16 (the benchmark's variant)
+# The order before issue 16 (the benchmark's variant): the instruments first, then the iris and sclera.
+INSTRUMENTS_FIRST_ORDER = {"eye/body": 1, "eye/retina": 2, "ilm": 0, "membrane": 1}
 
 
 def _mesh(name: str, vertices, normals, faces, *, rgba=(1.0, 1.0, 1.0, 1.0), colors=None, uv=None, texture=None,

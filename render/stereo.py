@@ -39,8 +39,8 @@ class RenderSettings:
             the footprint's read-back would stall the pipeline for fragments it does not wait on.
         depth_of_field: blur each view by its circle of confusion about the microscope's focus
             (:mod:`render.dof`, the depth buffer read back).
-        dof_method: :class:`render.dof.DepthOfField`'s method; None: ``box`` (OpenCV) on software GL, ``kornia``
-            on a GPU when torch sees CUDA (else ``box``).
+        dof_method: :class:`render.dof.DepthOfField`'s method; None: ``half`` (the levels at half resolution,
+            OpenCV) on software GL, ``kornia`` on a GPU when torch sees CUDA (else ``box``).
     """
 
     shadows: bool = True
@@ -97,7 +97,7 @@ class StereoRenderer:
             raise SceneError(f"shadow_taps = {taps}: 4 or 8")
         method = settings.dof_method
         if method is None:
-            method = "box"
+            method = "half" if self.software else "box"
             if not self.software:
                 try:
                     import torch

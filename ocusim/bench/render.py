@@ -15,6 +15,9 @@ median over every timed frame; the spread is the range of the repetitions' media
 device when taking it back is slower than ours by more than both spreads, *costs* when faster by as much, and is
 *even* otherwise: the breakdown says so for each, with the GL renderer's name.
 
+On the CPU the main table also times the every-effect frame with issue 16's speed-ups taken back
+(:func:`issue16_taken_back`), interleaved with ours: the before and after of that work in one run.
+
 The main CPU cases are judged against stock pyrender's ``OffscreenRenderer`` on the plain peel scene (membrane
 included), measured in the same run: ``ratio`` is its ms per stereo frame over ours (40x at 640x480 with shadows,
 issue 10's 15 Hz; 53x with every effect, issue 16's 20 Hz on the same machine).
@@ -109,12 +112,38 @@ def _every_effect(gpu: bool, msaa: int) -> object:  # noqa: ARG001 - the same on
     return RenderSettings(shadows=True, msaa_samples=msaa, depth_of_field=True)
 
 
-def _frames(fn: Callable[[], object], n: int) -> list[float]:
+def issue16_taken_back(r, settings) -> tuple[Callable[[], None], Callable[[], None]]:
+    """(setup, teardown) that take issue 16's speed-ups back on the renderer ``r`` (drawn with ``settings``): no
+    shadow culling, the depth of field by full-resolution box levels, each lamp's terms interpolated, the
+    instruments drawn before the iris. The finer retina patches stay (they are the mesh's)."""
+    from render.scene import INSTRUMENTS_FIRST_ORDER
+
+    fr = r.gl.renderer
+    kept = fr.draw_order
+
+    def setup():
+        r.settings = replace(settings, shadow_culling=False, dof_method="box")
+        fr.lit_vertex_color = False
+        fr.draw_order = INSTRUMENTS_FIRST_ORDER
+
+    def teardown():
+        r.settings = settings
+        fr.lit_vertex_color = True
+        fr.draw_order = kept
+
+    return setup, teardown
+
+
+def _frames(fn: Callable[[], object], n: int, cpu: list[float] | None = None) -> list[float]:
+    """Wall seconds of ``n`` calls of ``fn``; the process's CPU seconds of each (every thread: a CPU rasteriser's
+    too) appended to ``cpu``."""
     ts = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return ts
 
 
@@ -128,10 +157,13 @@ class Variant:
     teardown: Callable[[], None] = lambda: None
 
 
-def interleaved(variants: list[Variant], reps: int, frames: int, warmup: int = 2) -> dict[str, tuple[float, float]]:
+def interleaved(variants: list[Variant], reps: int, frames: int,
+                warmup: int = 2) -> dict[str, tuple[float, float, float]]:
     """Time ``variants`` in ``reps`` interleaved repetitions (see the module docstring): name -> (median ms over
-    every timed frame, the range of the repetitions' medians in ms)."""
+    every timed frame, the range of the repetitions' medians in ms, the median CPU ms of the process per frame:
+    on a machine shared with other jobs the wall time follows their load, the CPU time much less)."""
     times: dict[str, list[float]] = {v.name: [] for v in variants}
+    cpu: dict[str, list[float]] = {v.name: [] for v in variants}
     per_rep: dict[str, list[float]] = {v.name: [] for v in variants}
     n = len(variants)
     for k in range(reps):
@@ -140,13 +172,13 @@ def interleaved(variants: list[Variant], reps: int, frames: int, warmup: int = 2
             v.setup()
             try:
                 _frames(v.frame, warmup)
-                ts = _frames(v.frame, frames)
+                ts = _frames(v.frame, frames, cpu[v.name])
             finally:
                 v.teardown()
             times[v.name] += ts
             per_rep[v.name].append(statistics.median(ts))
-    return {name: (1000.0 * statistics.median(ts), 1000.0 * (max(per_rep[name]) - min(per_rep[name])))
-            for name, ts in times.items()}
+    return {name: (1000.0 * statistics.median(ts), 1000.0 * (max(per_rep[name]) - min(per_rep[name])),
+                   1000.0 * statistics.median(cpu[name])) for name, ts in times.items()}
 
 
 def verdict(ours: tuple[float, float], without: tuple[float, float]) -> str:
@@ -196,10 +228,13 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
                 Variant("no shadows", r.render, effects(False, replace(plain, shadows=False)), full),
                 Variant("every effect", r.render, full),
             ]
+            if not gpu:
+                back, restore = issue16_taken_back(r, _every_effect(gpu, msaa))
+                variants.append(Variant("every effect, issue 16's speed-ups taken back", r.render, back, restore))
             if gpu:
                 variants.append(Variant("every effect, no MSAA", r.render, effects(True, _every_effect(gpu, 0)), full))
             timed = interleaved(variants, reps, frames)
-        for name, (ms, spread) in timed.items():
+        for name, (ms, spread, cpu_ms) in timed.items():
             label = f"{w}x{h} per eye, {name}"
             target = None
             if name == "shadows" and (w, h) == (640, 480) and not gpu:
@@ -212,11 +247,12 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
                 target = 200.0
             ms_res = _r(label, "ms_per_stereo_frame", ms, "ms", None if target is None else 1000.0 / target,
                         "lower", SEED_RENDER if name == "shadows" else None)
-            ms_res["spread_ms"] = spread
+            ms_res.update(spread_ms=spread, cpu_ms=cpu_ms)
             results += [ms_res, _r(label, "stereo_frames_per_s", 1000.0 / ms, "1/s", target, "higher")]
             if (w, h) == (640, 480) and name in ("shadows", "every effect"):
                 judged[name] = len(results) - 2
-            log(f"  {label}: {ms:.1f} ms (spread {spread:.1f}), {1000.0 / ms:.1f} stereo frames/s")
+            log(f"  {label}: {ms:.1f} ms (spread {spread:.1f}; CPU {cpu_ms:.1f} ms), {1000.0 / ms:.1f} stereo "
+                "frames/s")
         if (w, h) == (640, 480):
             # after our renderers' contexts are gone: pyrender's own context must not displace them mid-run
             stock = stock_pyrender_ms(w, h, 2 if quick else 5)
@@ -267,6 +303,7 @@ def stock_pyrender_ms(w: int, h: int, frames: int, membrane: bool = True) -> flo
 def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[[str], None]) -> list[dict]:
     """Where the time goes at ``w`` x ``h`` with every effect: ours, ours less one optimisation each, and each
     effect's cost, timed interleaved; stock pyrender for scale."""
+    from render.scene import INSTRUMENTS_FIRST_ORDER
     from render.stereo import StereoRenderer
 
     out = []
@@ -313,6 +350,11 @@ def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[
             knob("ours, every mesh lit per fragment", "vertex_lit", frozenset()),
             knob("ours, every mesh shadowed", "unshadowed", frozenset()),
             setting(f"ours, {4 if gpu else 8} shadow taps", shadow_taps=4 if gpu else 8),
+            setting(f"ours, shadow culling {'on' if gpu else 'off'}", shadow_culling=gpu),
+            setting("ours, depth of field by full-resolution box levels", dof_method="box"),
+            knob("ours, each lamp's terms interpolated (no LIT_VERTEX_COLOR)", "lit_vertex_color", False),
+            knob("ours, the instruments before the iris", "draw_order", INSTRUMENTS_FIRST_ORDER),
+            Variant("ours, issue 16's speed-ups taken back", r.render, *issue16_taken_back(r, base)),
         ]
         effects = [
             setting("effect: depth of field (taken off)", depth_of_field=False),
@@ -327,18 +369,22 @@ def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[
         timed = interleaved([ours, *optimisations, *effects], reps, frames)
     base_t = timed[ours.name]
     out.append(_r(f"breakdown {w}x{h}: {ours.name}", "ms_per_stereo_frame", base_t[0], "ms", None, "lower"))
-    out[-1].update(spread_ms=base_t[1], gl_renderer=name)
-    log(f"  {ours.name}: {base_t[0]:.1f} ms (spread {base_t[1]:.1f}) on {name}")
+    out[-1].update(spread_ms=base_t[1], cpu_ms=base_t[2], gl_renderer=name)
+    log(f"  {ours.name}: {base_t[0]:.1f} ms (spread {base_t[1]:.1f}; CPU {base_t[2]:.1f} ms) on {name}")
     for v in optimisations:
         t = timed[v.name]
         res = _r(f"breakdown {w}x{h}: {v.name}", "ms_per_stereo_frame", t[0], "ms", None, "lower")
-        res.update(spread_ms=t[1], optimisation=verdict(base_t, t), gl_renderer=name)
+        res.update(spread_ms=t[1], cpu_ms=t[2], optimisation=verdict(base_t[:2], t[:2]),
+                   cpu_saved_ms=t[2] - base_t[2], gl_renderer=name)
         out.append(res)
-        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}): the optimisation {res['optimisation']} here")
+        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}; CPU {t[2]:.1f} ms, {t[2] - base_t[2]:+.1f} on ours): the "
+            f"optimisation {res['optimisation']} here")
     for v in effects:
         t = timed[v.name]
         res = _r(f"breakdown {w}x{h}: {v.name}", "ms_per_stereo_frame", t[0], "ms", None, "lower")
-        res.update(spread_ms=t[1], effect_cost_ms=base_t[0] - t[0], gl_renderer=name)
+        res.update(spread_ms=t[1], cpu_ms=t[2], effect_cost_ms=base_t[0] - t[0], effect_cpu_ms=base_t[2] - t[2],
+                   gl_renderer=name)
         out.append(res)
-        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}): the effect costs {base_t[0] - t[0]:.1f} ms")
+        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}; CPU {t[2]:.1f} ms): the effect costs "
+            f"{base_t[0] - t[0]:.1f} ms ({base_t[2] - t[2]:.1f} ms of CPU)")
     return out

@@ -13,15 +13,17 @@
 // vitreous' specks) has its whole linear colour worked out per vertex and interpolated: one varying instead of
 // the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and sclera's
 // fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender rewrites
-// every #ifdef of a name it was not given.
+// every #ifdef of a name it was not given. LAMPS_APART keeps the lamps apart (the benchmark's variant).
 #define LIT_VERTEX_COLOR 0
 #ifdef VERTEX_LIGHTING
 #ifndef SPOT_LIGHT_SHADOWS
 #ifndef HAS_BASE_COLOR_TEX
 #ifndef HAS_EMISSIVE_TEX
 #ifndef PREMULTIPLY
+#ifndef LAMPS_APART
 #undef LIT_VERTEX_COLOR
 #define LIT_VERTEX_COLOR 1
+#endif
 #endif
 #endif
 #endif

@@ -1,9 +1,16 @@
 """Device run: where a stereo frame's time goes at 1280x1024 per eye on the GPU (EGL), as JSON on stdout
-(``render_profile.py [W H] [--every-effect]``).
+(``render_profile.py [W H] [--every-effect]``); or, with ``--passes``, pass by pass on any GL, llvmpipe included
+(``render_profile.py 640 480 --passes [--threads 1,2]``).
 
 Splits the synchronous frame into the CPU's submission, the wait for the GPU (``glFinish``) and the readback, and
 times the readback variants: RGB (what the renderer does), RGBA, and a pixel-buffer object read one frame late
 (the GPU's copy overlaps the next frame's submission).
+
+``--passes``: one every-effect stereo frame (the benchmark's scene and settings) timed pass by pass, each pass
+between two ``glFinish``: the footprints, each lamp's shadow map, the clear, each eye's lit pass (with the main
+thread's CPU time in it: Python, pyrender's objects, the driver's vertex work and binning on llvmpipe), the
+readbacks, each eye's depth of field; wall and process CPU time (every thread, the rasteriser's included) per frame.
+``--threads 1,2`` runs it once per ``LP_NUM_THREADS`` value, each in a process of its own.
 """
 
 import ctypes
@@ -21,7 +28,7 @@ from OpenGL import GL  # noqa: E402
 from ocusim.bench.render import _peel_scene  # noqa: E402
 from render.stereo import RenderSettings, StereoRenderer  # noqa: E402
 
-W, H = (int(x) for x in (sys.argv[1:3] if len(sys.argv) > 2 else (1280, 1024)))
+W, H = (int(x) for x in (sys.argv[1:3] if len(sys.argv) > 2 and sys.argv[1].isdigit() else (1280, 1024)))
 EVERY_EFFECT = "--every-effect" in sys.argv  # the chandelier, the flap, the stains, the damage (not the blur)
 FRAMES = 60
 
@@ -121,7 +128,101 @@ def profile(msaa: int, out: dict) -> dict:
     return out[key]
 
 
+def passes(frames: int = 12) -> dict:
+    """The ``--passes`` profile (see the module docstring): name -> median ms per frame (wall, CPU)."""
+    from ocusim.bench.render import _every_effect
+
+    gpu = "--gpu" in sys.argv
+    sc, hand = _peel_scene(W, H, every_effect=True)
+    with StereoRenderer(sc, _every_effect(gpu, 4 if gpu else 0)) as r:
+        hand(r)
+        fr = r.gl.renderer
+        rows: dict[str, list] = {}
+        current = {"frame": 0}
+
+        def timed(obj, attr: str, name):
+            orig = getattr(obj, attr)
+
+            def call(*a, **k):
+                GL.glFinish()
+                w0, c0, t0 = time.perf_counter(), time.process_time(), time.thread_time()
+                out = orig(*a, **k)
+                t1 = time.thread_time()
+                GL.glFinish()
+                label = name(*a) if callable(name) else name
+                rows.setdefault(label, {}).setdefault(current["frame"], [0.0, 0.0, 0.0])
+                acc = rows[label][current["frame"]]
+                acc[0] += time.perf_counter() - w0
+                acc[1] += time.process_time() - c0
+                acc[2] += t1 - t0
+                return out
+
+            setattr(obj, attr, call)
+
+        eye = {0: "left", 1: "right"}
+        timed(fr, "_footprint_pass", lambda scene, ln, poses: f"footprint {ln.name}")
+        timed(fr, "_shadow_pass", lambda scene, ln, poses: f"shadow map {ln.name}")
+        timed(fr, "_clear", "clear")
+        timed(fr, "_lit_pass", lambda scene, cam, lamps, shadows, slot, poses: f"lit pass {eye.get(slot, slot)}")
+        timed(fr, "_read_rows", "colour readback")
+        timed(fr, "read_depth", "depth readback")
+        if r._dof is not None:
+            dof = r._dof
+            r._dof = lambda img, depth, lens: dof(img, depth, lens)
+            n = {"k": 0}
+
+            def which(*a):
+                n["k"] += 1
+                return f"depth of field {eye[(n['k'] - 1) % 2]}"
+
+            timed(r, "_dof", which)
+        for _ in range(3):
+            r.render()
+        rows.clear()
+        whole = []
+        for k in range(frames):
+            current["frame"] = k
+            w0, c0 = time.perf_counter(), time.process_time()
+            r.render()
+            whole.append((time.perf_counter() - w0, time.process_time() - c0))
+        # The same frames without the glFinish between passes.
+        for name in ("_footprint_pass", "_shadow_pass", "_clear", "_lit_pass", "_read_rows", "read_depth"):
+            delattr(fr, name) if name in vars(fr) else None
+        if "_dof" in vars(r):
+            r._dof = dof
+        free = []
+        for _ in range(frames):
+            w0, c0 = time.perf_counter(), time.process_time()
+            r.render()
+            free.append((time.perf_counter() - w0, time.process_time() - c0))
+        out = {"gl_renderer": r.gl.gl_renderer_name(), "size": f"{W}x{H}",
+               "lp_num_threads": os.environ.get("LP_NUM_THREADS", "(default)"), "load_1min": os.getloadavg()[0]}
+        for label, per_frame in rows.items():
+            v = list(per_frame.values())
+            out[label] = {"wall_ms": median_ms([a[0] for a in v]), "cpu_ms": median_ms([a[1] for a in v]),
+                          "main_thread_cpu_ms": median_ms([a[2] for a in v])}
+        out["frame, split by glFinish"] = {"wall_ms": median_ms([a for a, _ in whole]),
+                                           "cpu_ms": median_ms([b for _, b in whole])}
+        out["frame"] = {"wall_ms": median_ms([a for a, _ in free]), "cpu_ms": median_ms([b for _, b in free])}
+    return out
+
+
 def main() -> None:
+    if "--passes" in sys.argv:
+        if "--threads" in sys.argv:
+            import subprocess
+
+            values = sys.argv[sys.argv.index("--threads") + 1].split(",")
+            args = [a for i, a in enumerate(sys.argv) if a != "--threads" and sys.argv[i - 1] != "--threads"]
+            res = []
+            for t in values:
+                env = dict(os.environ, LP_NUM_THREADS=t)
+                run = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True, check=True)
+                res.append(json.loads(run.stdout.strip().splitlines()[-1]))
+            print(json.dumps(res))
+        else:
+            print(json.dumps(passes()))
+        return
     out: dict = {"size": f"{W}x{H}"}
     for msaa in (4, 0):
         profile(msaa, out)

@@ -76,7 +76,7 @@ def test_linear_depth_inverts_the_perspective_depth():
     assert linear_depth_mm(np.float32(1.0), n, f) == pytest.approx(f)
 
 
-@pytest.mark.parametrize("method", ["sat", "box", "gaussian"])
+@pytest.mark.parametrize("method", ["sat", "box", "gaussian", "half"])
 def test_blur_is_zero_in_focus_and_grows_with_defocus(method):
     img = np.zeros((48, 240, 3), np.uint8)
     img[:, 120:] = 200
@@ -147,6 +147,27 @@ def test_sat_opencv_and_kornia_agree_on_the_same_input():
     b = DepthOfField("box", BOXES)(img, depth, lens, roi)
     assert np.abs(a.astype(int) - b).max() <= 2
     np.testing.assert_array_equal(a[:20], img[:20])
+
+
+def test_half_resolution_levels_match_the_full_ones_where_it_counts():
+    """The "half" method against the full-resolution box levels on the same input: pixels in focus are the
+    frame's own and over a ramp of circles the two differ by little on the whole (its blur against the disc's is
+    in test_blur_is_zero_in_focus_and_grows_with_defocus)."""
+    img = _textured(120, 160, seed=4)
+    ramp = np.tile(np.linspace(0.0, 30.0, 160, dtype=np.float32), (120, 1))
+    ramp[:30] = 0.0
+    half = defocus_blur(img, ramp, BOXES, "half")
+    box = defocus_blur(img, ramp, BOXES, "box")
+    np.testing.assert_array_equal(half[ramp == 0.0], img[ramp == 0.0])
+    d = np.abs(half.astype(int) - box)
+    assert d.mean() < 1.5 and np.percentile(d, 99) <= 8, (d.mean(), np.percentile(d, 99))
+    # Odd sizes and a part of the frame (the roi's neighbourhood read as for the others).
+    odd = _textured(97, 131, seed=5)
+    coc = np.full((97, 131), 15.0, np.float32)
+    whole = defocus_blur(odd, coc, BOXES, "half")
+    part = defocus_blur(odd, coc, BOXES, "half", roi=(30, 20, 100, 80))
+    assert np.abs(part[20:80, 30:100].astype(int) - whole[20:80, 30:100]).max() <= 2
+    np.testing.assert_array_equal(part[:20], odd[:20])
 
 
 def test_roi_blurs_only_inside_and_as_the_whole_frame_does():

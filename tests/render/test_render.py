@@ -23,7 +23,7 @@ from render.microscope import Microscope, MicroscopeSettings  # noqa: E402
 from render.scene import EyeScene  # noqa: E402
 from render.sinks import read_png, write_png  # noqa: E402
 from render.stereo import RenderSettings, StereoRenderer  # noqa: E402
-from render.tissue import membrane_disc  # noqa: E402
+from render.tissue import MembraneArrays, membrane_disc  # noqa: E402
 
 REFERENCE = Path(__file__).with_name("reference")
 UPDATE = os.environ.get("OCUSIM_UPDATE_REFERENCE") == "1"
@@ -323,3 +323,87 @@ def test_pupil_culling_is_chosen_by_renderer(stereo):
     name = stereo.gl.gl_renderer_name().lower()
     assert stereo.settings.pupil_culling is None
     assert ("llvmpipe" in name) == bool(stereo.gl.renderer.cullers)
+
+
+def test_shadow_culling_draws_what_every_comparison_draws(stereo, rig):
+    """The retina's patches that no caster's shadow can reach, drawn without the shadow's comparisons
+    (render.footprint), give the image of drawing every patch with them; and some patches were drawn without."""
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    _pose_through_trocar(r, "tool", "forceps", retina_point(R, 3.0, 0.0, 1.2))
+    _pose_through_trocar(r, "light", "light_pipe", retina_point(R, 18.0, 100.0, 5.0))
+    fr = r.gl.renderer
+    masks: list = []
+    groups = fr._patch_groups
+
+    def record(*args):
+        out = groups(*args)
+        masks.extend(m for m, _ in out)
+        return out
+
+    fr._patch_groups = record
+    try:
+        r.settings = RenderSettings(shadows=True, shadow_culling=True)
+        culled = r.render()
+        assert 0 in masks and any(m != 0 for m in masks), masks  # some patches without, some with comparisons
+        assert fr._footprints and not any(fp.empty for fp in fr._footprints)
+        r.settings = RenderSettings(shadows=True, shadow_culling=False)
+        full = r.render()
+    finally:
+        fr._patch_groups = groups
+        _reset(r)
+    for eye in ("left", "right"):
+        d = np.abs(culled[eye].astype(int) - full[eye])
+        assert d.max() <= 1 and d.mean() < 0.01, (eye, d.max(), d.mean())
+
+
+def test_sheets_at_one_distance_blend_in_a_fixed_order(stereo, rig):
+    """The ILM and the membrane share the eye's pose (one distance from the camera): the ILM is drawn first, under
+    the membrane that grows on it, whatever order the scene's set of nodes comes in."""
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    disc = membrane_disc(R)
+    sheet = MembraneArrays(disc["vertices"], disc["triangles"], disc["detached"], 0)
+    r.set_membrane(sheet)
+    r.set_ilm(sheet)
+    r.scene.stain_ilm("bbg")
+    try:
+        sc = r.scene
+        nodes = {n.name: n for n in sc.scene.mesh_nodes}
+        cam = sc.scene.get_pose(sc.nodes["camera/left"])[:3, 3]
+        order = [n.name for n in r.gl.renderer._view_order(sc.scene, cam, {})]
+        assert "ilm" in nodes and "membrane" in nodes
+        assert order.index("ilm") < order.index("membrane"), order
+    finally:
+        r.scene.stain_ilm(None)
+        r.set_ilm(None)
+        _reset(r)
+
+
+def test_vertex_lit_meshes_interpolating_their_colour_look_as_with_each_lamps_terms(stereo, rig):
+    """LIT_VERTEX_COLOR (the iris and sclera's whole colour interpolated from the vertices) against the lamps'
+    terms interpolated one by one: the same image within a level but where vertex colours change inside a
+    triangle, and the flag does pick other programs."""
+    r = stereo
+    _reset(r)
+    R = rig.eye_radius_mm
+    _pose_through_trocar(r, "tool", "forceps", retina_point(R, 3.0, 0.0, 1.2))
+    _pose_through_trocar(r, "light", "light_pipe", retina_point(R, 18.0, 100.0, 5.0))
+    fr = r.gl.renderer
+    body = r.scene.nodes["eye/body"].mesh.primitives[0]
+    try:
+        fr.lit_vertex_color = True
+        one = r.render()
+        p_one = fr.programs.lit(body, 1, False, True, fr.shadow_taps, None, True)
+        fr.lit_vertex_color = False
+        apart = r.render()
+        p_apart = fr.programs.lit(body, 1, False, True, fr.shadow_taps, None, False)
+    finally:
+        fr.lit_vertex_color = True
+        _reset(r)
+    assert p_one.pid != p_apart.pid
+    for eye in ("left", "right"):
+        d = np.abs(one[eye].astype(int) - apart[eye])
+        assert d.mean() < 0.05 and (d > 2).mean() < 0.001, (eye, d.mean(), (d > 2).mean())
