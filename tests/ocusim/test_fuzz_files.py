@@ -245,12 +245,13 @@ def test_the_unmutated_files_are_valid(place):
         assert code == 0, err
     # every key is in the files to be mutated: each field of each section (the membrane's two, the vitreous), and rig
     # and device
+    from mechanical.endolaser import EndolaserSettings
     from mechanical.virtual_cameras import SensorSpec
     from ocusim.config import DemoConfig, LoopConfig, RenderConfig
     from ocusim.state import ControlValues
 
     sections = (LoopConfig, DemoConfig, SensorSpec, RenderConfig, ControlValues, MembraneParams, MembraneSolverParams,
-                VitreousParams)
+                VitreousParams, EndolaserSettings)
     fields = sum(len([f for f in dataclasses.fields(c) if not f.name.startswith("_")]) for c in sections)
     assert len(key_lines(CONFIG)) == fields + 2
     assert len(key_lines(MANEUVER)) == 2 + 3 + 2 * 5
@@ -317,6 +318,6 @@ def test_every_rig_key_one_by_one(place):
             if code == 0:
                 line = mutation.data.decode().split("\n")[i] if mutation.how == "replace" else ""
                 passed.append((mutation.how, mutation.key, line[:20]))
-    assert len(key_lines(original)) == 31
+    assert len(key_lines(original)) == 34
     names = [("replace", "name", 'name = "text"'), ("delete", "name", "")]
     assert passed == [("replace", "tilt_rad", "tilt_rad = 0"), ("replace", "tilt_rad", "tilt_rad = -1"), *names * 3]
