@@ -33,7 +33,7 @@ from ocusim.config import Config
 from ocusim.loop import Loop
 from ocusim.state import Controls, SimState
 
-__all__ = ["Run", "TwinSource", "build", "look"]
+__all__ = ["Run", "TwinSource", "build", "endolaser_settings", "look"]
 
 
 class TwinSource:
