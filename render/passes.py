@@ -145,6 +145,9 @@ class FastRenderer(pyrender.Renderer):
             without the shadow's comparisons (:mod:`render.footprint`: a small footprint pass a lamp a frame).
         lit_vertex_color: meshes lit per vertex that take no shadow, untextured and opaque, interpolate their
             whole linear colour (one varying) rather than each lamp's terms (render/shaders/mesh.vert).
+        coarse_lamps: spot light -> its shadow map's side, for lamps whose map is coarse enough that a texel spans
+            their penumbra: a pair of bilinear comparisons a fragment instead of ``shadow_taps`` (the chandelier on a
+            CPU rasteriser); others take ``shadow_map_px``.
     """
 
     shadow_casters = _hint("shadow_casters")
@@ -164,6 +167,7 @@ class FastRenderer(pyrender.Renderer):
         self.point_size_px = 2.0
         self.shadow_culling = False
         self.lit_vertex_color = True
+        self.coarse_lamps: dict = {}
         self.stack = 2
         self._gl = RawGL(checked=debug_enabled())
         self.programs = ProgramCache(self._gl, self._program_cache,
@@ -416,8 +420,13 @@ class FastRenderer(pyrender.Renderer):
             raise SceneError("scene: directional and point lights are not drawn by the ocusim renderer "
                              "(spot lights and ambient only)")
         for light in scene.lights:
-            if isinstance(light, pyrender.SpotLight) and light.shadow_texture is None:
-                light._generate_shadow_texture(size=self.shadow_map_px)
+            if isinstance(light, pyrender.SpotLight):
+                size = self.coarse_lamps.get(light, self.shadow_map_px)
+                tex = light.shadow_texture
+                if tex is None or tex.width != size:
+                    if tex is not None:
+                        self._compare_textures.discard(tex._texid)  # GL may give its name to the next one
+                    light._generate_shadow_texture(size=size)  # the old one freed by pyrender's setter
         self._update_context(scene, flags)
         for light in scene.lights:
             tex = getattr(light, "shadow_texture", None)
@@ -511,6 +520,8 @@ class FastRenderer(pyrender.Renderer):
             for mode in (GL.GL_FILL, GL.GL_LINE, GL.GL_POINT):
                 GL.glPolygonMode(GL.GL_FRONT_AND_BACK, mode)
                 self._shadow_draws(scene, VP, poses, screen_door=False)
+                # Before PyOpenGL's next call, which would raise on an error of ours without naming the pass.
+                check(gl, "the footprint pass", self._frame)
         finally:
             GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
             gl.bind_vertex_array(0)
@@ -520,7 +531,8 @@ class FastRenderer(pyrender.Renderer):
         GL.glReadPixels(0, 0, m, m, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, depth)
         check(gl, "the footprint pass", self._frame)
         beam = self.hints.beams.get(light_node.light)
-        share = 0.0 if beam is None else penumbra_share_of(beam.penumbra_uniform(float(P[0, 0])))
+        share = 0.0 if beam is None or light_node.light in self.coarse_lamps else \
+            penumbra_share_of(beam.penumbra_uniform(float(P[0, 0])))
         return Footprint(SHADOW_BIAS_MATRIX @ P @ V, depth < 1.0,
                          reach_texels(light_node.light.shadow_texture.width, share))
 
@@ -640,10 +652,13 @@ class FastRenderer(pyrender.Renderer):
                     ambient=tuple(float(x) for x in scene.ambient_light),
                     lamps=self._lamp_uniforms(scene, lamps, poses) if lamps else {},
                     shadow_units=tuple(TEXTURE_UNIT_SHADOW + i for i in range(len(lamps))))
+        one_tap = 0
         if shadows:
             for i, ln in enumerate(lamps):
                 gl.active_texture(GL.GL_TEXTURE0 + TEXTURE_UNIT_SHADOW + i)
                 gl.bind_texture(GL.GL_TEXTURE_2D, ln.light.shadow_texture._texid)
+                if ln.light in self.coarse_lamps:
+                    one_tap |= 1 << i
         current = None
         blend = cull = None
         bound = {TEXTURE_UNIT_BASE_COLOR: None, TEXTURE_UNIT_EMISSIVE: None}
@@ -662,7 +677,7 @@ class FastRenderer(pyrender.Renderer):
             M = self._stage_model(pose)
             for primitive, (mask, runs) in ((pr, g) for pr in mesh.primitives for g in groups):
                 p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask,
-                                 self.lit_vertex_color)
+                                 self.lit_vertex_color, one_tap)
                 if p is not current:
                     current = p
                     gl.use_program(p.pid)

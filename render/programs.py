@@ -233,12 +233,13 @@ class ProgramCache:
         return self.program_of(entry[1])
 
     def lit(self, primitive, n_lamps: int, shadows: bool, vertex_lit: bool, shadow_taps: int = 4,
-            shadow_mask: int | None = None, lit_vertex_color: bool = True) -> Program:
+            shadow_mask: int | None = None, lit_vertex_color: bool = True, one_tap_mask: int = 0) -> Program:
         """The lit pass's program of ``primitive`` with ``n_lamps`` spot lights, shadowed (with ``shadow_taps``
         depth comparisons over the penumbra) or not, lit per vertex or per fragment; ``shadow_mask``: the lamps
         whose shadows are looked up (bit i for lamp i; None: all of them; 0 is unshadowed); ``lit_vertex_color``:
         an unshadowed, untextured, opaque mesh lit per vertex interpolates its whole colour (mesh.vert's
-        LIT_VERTEX_COLOR), else each lamp's terms."""
+        LIT_VERTEX_COLOR), else each lamp's terms; ``one_tap_mask``: the lamps (bit i for lamp i) whose shadow is
+        one bilinear comparison (mesh.frag's ``lit_one_tap``)."""
         if shadows and shadow_mask is not None:
             shadow_mask &= (1 << n_lamps) - 1
             if shadow_mask == (1 << n_lamps) - 1:
@@ -247,9 +248,10 @@ class ProgramCache:
                 shadows, shadow_mask = False, None
         elif not shadows:
             shadow_mask = None
+        one_tap_mask = int(one_tap_mask) & ((1 << n_lamps) - 1) if shadows else 0
         # The defines follow the primitive's buffers and material too (textures, gloss): both in the key.
         key = (id(primitive), id(primitive.material), int(primitive.buf_flags), n_lamps, shadows, vertex_lit,
-               shadow_taps, shadow_mask, lit_vertex_color)
+               shadow_taps, shadow_mask, lit_vertex_color, one_tap_mask)
         entry = self.primitive_programs.get(key)
         if entry is not None and entry[0] is primitive:
             return self.program_of(entry[1])
@@ -271,6 +273,8 @@ class ProgramCache:
             defines["SHADOW_TAPS"] = int(shadow_taps)
             if shadow_mask is not None:
                 defines["SHADOW_MASK"] = int(shadow_mask)
+            if one_tap_mask:
+                defines["ONE_TAP_MASK"] = one_tap_mask
         if vertex_lit:
             defines["VERTEX_LIGHTING"] = 1
             if not lit_vertex_color:

@@ -37,6 +37,11 @@ class RenderSettings:
         shadow_culling: draw the retina's patches that no caster's shadow can reach without the shadow's
             comparisons (:mod:`render.footprint`); None chooses by renderer: on for software GL, off on a GPU, where
             the footprint's read-back would stall the pipeline for fragments it does not wait on.
+        chandelier_shadow_px: the chandelier's shadow map side (a power of two); below ``shadow_map_px`` it takes
+            a pair of bilinear comparisons a fragment (mesh.frag's ``lit_one_tap``), its soft edge a texel of the
+            coarser map (256 px: a texel about the width of its penumbra on the retina, 0.75 mm of fibre some
+            15 mm from the tool's shaft); None: 256 on software GL, ``shadow_map_px`` (and the pipe's taps) on a
+            GPU.
         depth_of_field: blur each view by its circle of confusion about the microscope's focus
             (:mod:`render.dof`, the depth buffer read back).
         dof_method: :class:`render.dof.DepthOfField`'s method; None: ``half`` (the levels at half resolution,
@@ -49,8 +54,12 @@ class RenderSettings:
     pupil_culling: bool | None = None
     shadow_taps: int | None = None
     shadow_culling: bool | None = None
+    chandelier_shadow_px: int | None = None
     depth_of_field: bool = False
     dof_method: str | None = None
+
+
+COARSE_CHANDELIER_PX = 256  # the chandelier's shadow map on software GL (RenderSettings.chandelier_shadow_px)
 
 
 def _software(name: str) -> bool:
@@ -69,7 +78,8 @@ class StereoRenderer:
         software: whether the GL is a CPU rasteriser.
 
     Raises:
-        SceneError: shadow taps other than 4 or 8, an unknown depth-of-field method.
+        SceneError: shadow taps other than 4 or 8, an unknown depth-of-field method, a chandelier shadow map that
+            is not a power of two.
     """
 
     def __init__(self, scene: EyeScene, settings: RenderSettings = RenderSettings()):
@@ -111,6 +121,13 @@ class StereoRenderer:
         fr = self.gl.renderer
         fr.shadow_taps = taps
         fr.shadow_culling = self.software if settings.shadow_culling is None else bool(settings.shadow_culling)
+        ch_px = settings.chandelier_shadow_px
+        if ch_px is None:
+            ch_px = COARSE_CHANDELIER_PX if self.software else settings.shadow_map_px
+        if ch_px <= 0 or ch_px & (ch_px - 1):
+            raise SceneError(f"chandelier_shadow_px = {ch_px}: must be a positive power of two")
+        ch = self.scene.chandelier
+        fr.coarse_lamps = {ch.light: ch_px} if ch is not None and ch_px < settings.shadow_map_px else {}
         culling = settings.pupil_culling
         if culling is None:
             culling = self.software

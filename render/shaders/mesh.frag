@@ -128,6 +128,20 @@ float lit_fraction(sampler2DShadow shadow_map, vec4 p, vec2 penumbra)
 }
 #endif
 
+#ifdef SPOT_LIGHT_SHADOWS
+// Two bilinear comparisons (2x2 PCFs) half a texel either side along x: for a lamp whose map is coarse enough that
+// a texel spans its penumbra (the chandelier on a CPU rasteriser, ONE_TAP_MASK), its soft edge in two fetches; a
+// pair a texel apart cancels a screen-door caster's checkerboard exactly, as the taps of lit_fraction do.
+float lit_one_tap(sampler2DShadow shadow_map, vec4 p)
+{
+    if (!(p.w > 0.0 && p.z < p.w)) {
+        return 1.0;
+    }
+    vec2 o = vec2(0.5 * p.w / float(textureSize(shadow_map, 0).x), 0.0);
+    return 0.5 * (textureProj(shadow_map, vec4(p.xy + o, p.zw)) + textureProj(shadow_map, vec4(p.xy - o, p.zw)));
+}
+#endif
+
 #if N_SPOT_LIGHTS > 0 && LIT_VERTEX_COLOR == 0
 // Lamp i's light reflected towards the camera, unshadowed.
 // The diffuse part is returned, the specular one added to ``spec`` (a translucent sheet's highlights are not
@@ -196,14 +210,23 @@ void main()
 #endif
 // Unrolled by hand: GLSL 3.30 indexes sampler arrays with constants only.
 #define SHADOWED_BY(i) lit_fraction(spot_shadow_map[i], shadow_coord[i], spot_penumbra[i])
+#define ONE_TAP_BY(i) lit_one_tap(spot_shadow_map[i], shadow_coord[i])
 #ifdef SPOT_LIGHT_SHADOWS
+// ONE_TAP_MASK: bit i set where lamp i takes lit_one_tap's pair of comparisons instead of SHADOW_TAPS.
+#ifndef ONE_TAP_MASK
+#define ONE_TAP_MASK 0
+#endif
 // SHADOW_MASK: bit i set where lamp i's shadow is looked up; a patch no caster's shadow reaches is drawn with the
 // bit clear (render/footprint.py): lit whole, as a lit fraction of 1 would give, without the comparisons.
 #ifndef SHADOW_MASK
 #define SHADOW_MASK 3
 #endif
 #if (SHADOW_MASK & 1) != 0
+#if (ONE_TAP_MASK & 1) != 0
+    float lit0 = ONE_TAP_BY(0);
+#else
     float lit0 = SHADOWED_BY(0);
+#endif
     color += LAMP(0) * lit0;
     spec *= lit0;
 #else
@@ -212,7 +235,11 @@ void main()
 #if N_SPOT_LIGHTS > 1
 #if (SHADOW_MASK & 2) != 0
     vec3 spec0 = spec;
+#if (ONE_TAP_MASK & 2) != 0
+    float lit1 = ONE_TAP_BY(1);
+#else
     float lit1 = SHADOWED_BY(1);
+#endif
     color += LAMP(1) * lit1;
     spec = spec0 + (spec - spec0) * lit1;
 #else

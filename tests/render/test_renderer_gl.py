@@ -76,8 +76,11 @@ def test_gl_error_in_the_draw_path_names_the_pass(rig):
             p.M = 987_654  # no such uniform location: glUniformMatrix4fv fails with GL_INVALID_OPERATION
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the lit pass of view 0 of frame 3"):
             r.render()
-        r.settings = RenderSettings(shadows=True)
+        r.settings = RenderSettings(shadows=True, shadow_culling=False)
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the shadow pass of frame 4"):
+            r.render()
+        r.settings = RenderSettings(shadows=True, shadow_culling=True)  # the footprints are drawn first
+        with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the footprint pass of frame 5"):
             r.render()
 
 
