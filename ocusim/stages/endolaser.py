@@ -39,7 +39,7 @@ from ocusim.errors import StageError
 from ocusim.loop import Tick
 from ocusim.state import SimState
 
-__all__ = ["ControlScript", "EndolaserStage", "RetinalBreak", "TEXTURE_PX"]
+__all__ = ["ControlScript", "EndolaserStage", "RetinalBreak", "ShotPainter", "TEXTURE_PX", "case_breaks"]
 
 TEXTURE_PX = 2048  # a headless run's retina texture: the render stage's own size (the same texels, the same burns)
 
@@ -75,6 +75,71 @@ class ControlScript:
             out.update(self.keyframes[self._next][1])
             self._next += 1
         return out
+
+
+def case_breaks(exercise, layer, radius_mm: float, where: str) -> list[RetinalBreak]:
+    """The breaks of a laser exercise (``ocusim.laser_exercise.Exercise``): each barrage target's centre, of
+    diameter ``2 (ring_radius_mm - band_mm)``, painted into ``layer`` (``render.RetinaLayer``).
+
+    Raises:
+        StageError: a barrage whose ring is no wider than its band (no break inside), named with ``where``.
+    """
+    from render.damage import paint_break
+
+    out = []
+    for t in exercise.targets:
+        if t.kind != "barrage":
+            continue
+        size = 2.0 * (t.ring_radius_mm - t.band_mm)
+        if not size > 0.0:
+            raise StageError(f"{where} = {exercise.source!r}: target {t.name!r}: ring_radius_mm {t.ring_radius_mm:g} "
+                             f"must exceed band_mm {t.band_mm:g} (the break inside the ring has a diameter of twice "
+                             f"their difference)")
+        out.append(RetinalBreak(np.asarray(t.center_mm, float), size))
+        paint_break(layer, t.center_mm, size, radius_mm)
+    return out
+
+
+class ShotPainter:
+    """What the endolaser did, painted into another retina layer from the run's events alone: for a view drawn in a
+    thread of its own (``ocusim.stages.live_view``), whose texture the endolaser stage does not write. At its
+    making the case's breaks (``[endolaser] exercise``); :meth:`paint` burns an ``endolaser_shot`` event's burn
+    with the same model on this layer's texels (from its position, distance and settings); :meth:`update` whitens
+    them as the stage does.
+
+    Args:
+        layer: the view's retina layer (``render.RetinaLayer``). rig: the rig. settings: the ``[endolaser]`` settings.
+    """
+
+    def __init__(self, layer, rig: Rig, settings: EndolaserSettings):
+        from ocusim.stages.laser import Photocoagulator
+
+        center, radius = np.asarray(rig.eye_center_mm, float), float(rig.eye_radius_mm)
+        self.photo = Photocoagulator(layer, radius, center)
+        self.optics = settings.optics
+        self.breaks: list[RetinalBreak] = []
+        if settings.exercise:
+            from ocusim.laser_exercise import load_exercise
+
+            self.breaks = case_breaks(load_exercise(settings.exercise, radius, center), layer, radius,
+                                      "[endolaser] exercise")
+
+    def paint(self, event) -> bool:
+        """Burn the shot of ``event`` (an ``ocusim.events.Event``; other kinds, and shots that burned nothing, are
+        left); whether it painted."""
+        from biomech.laser import Exposure, endolaser_beam
+
+        d = event.data
+        if event.kind != "endolaser_shot" or d["position_mm"] is None:
+            return False
+        beam = endolaser_beam(float(d["distance_mm"]), self.optics.fibre_um, self.optics.numerical_aperture)
+        self.photo.burn_at(np.asarray(d["position_mm"], float),
+                           lambda pig: Exposure(float(d["power_mw"]), float(d["duration_ms"]), beam, pig), event.t)
+        return True
+
+    def update(self, t: float) -> int:
+        """Whiten the young burns to ``t`` (s); the texels written."""
+        return self.photo.update(t)
 
 
 @dataclass
@@ -140,20 +205,10 @@ class EndolaserStage:
 
     def _open_exercise(self, path: str) -> None:
         from ocusim.laser_exercise import Zones, load_exercise
-        from render.damage import paint_break
 
         lx = load_exercise(path, self.radius_mm, self.center_mm)
         self.zones = Zones(lx, self.layer.texture.source[..., :3].copy(), self.radius_mm, self.center_mm)
-        for t in lx.targets:
-            if t.kind != "barrage":
-                continue
-            size = 2.0 * (t.ring_radius_mm - t.band_mm)
-            if not size > 0.0:
-                raise StageError(f"{self.source}: [endolaser] exercise = {path!r}: target {t.name!r}: ring_radius_mm "
-                                 f"{t.ring_radius_mm:g} must exceed band_mm {t.band_mm:g} (the break inside the "
-                                 f"ring has a diameter of twice their difference)")
-            self.breaks.append(RetinalBreak(np.asarray(t.center_mm, float), size))
-            paint_break(self.layer, t.center_mm, size, self.radius_mm)
+        self.breaks.extend(case_breaks(lx, self.layer, self.radius_mm, f"{self.source}: [endolaser] exercise"))
 
     def run(self, tick: Tick, sim: SimState) -> None:
         t = tick.t

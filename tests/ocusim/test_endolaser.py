@@ -20,7 +20,7 @@ from ocusim.errors import StageError
 from ocusim.modes.vitrectomy import TwinSource, build
 from ocusim.recording import EVENTS_SCHEMA
 from ocusim.session import Session
-from ocusim.stages.endolaser import EndolaserStage
+from ocusim.stages.endolaser import EndolaserStage, ShotPainter
 from ocusim.stages.laser import TexelStore
 from ocusim.state import Controls, InstrumentPose, SimState
 from render.damage import paint_break
@@ -244,6 +244,17 @@ def test_a_run_burns_where_the_twins_true_tip_points():
     stage.photo.update(3.0)  # whitened to the end
     found = _burn_centre(stage.layer, before.texture.source[..., :3])
     assert np.linalg.norm(found - expected) < 0.06  # a texel of the 512 map is about 0.06 mm
+    # a view drawn apart (the live window's) paints the same from the events alone: the case's break, the burn
+    other = RetinaLayer(TexelStore(retina_texture(512)), np.zeros(3))
+    painter = ShotPainter(other, rig, stage.settings)
+    assert [e.kind for e in run.sim.events.events if painter.paint(e)] == ["endolaser_shot"]
+    painter.update(3.0)
+    mine, theirs = stage.layer.texture.source.astype(int), other.texture.source.astype(int)
+    # the stage whitened step by step (each of some fifty steps rounded to the byte), the painter at once
+    base = before.texture.source.astype(int)
+    a, b = (np.abs(x - base).sum(axis=2) > 6 for x in (mine, theirs))  # whitened by more than rounding
+    diff = np.abs(mine - theirs)
+    assert (a & b).sum() > 0.95 * (a | b).sum() and diff.max() <= 8 and diff[a | b].mean() < 1.5
 
 
 def _outputs(run) -> tuple:
