@@ -9,8 +9,8 @@ pupil shows is far from every shadow: its patches are drawn by a program without
 same colour (a lit fraction of 1), and only the patches a shadow can reach by the shader's own taps keep them.
 
 A footprint is the casters drawn once a frame into a small depth map from the lamp (:data:`MASK_PX` square, the
-same projection as the shadow map), filled and again as their edges and vertices, so that a caster thinner than a
-texel still marks the texels it crosses. A patch can be shadowed only if the box around its vertices' shadow-map
+same projection as the shadow map), filled and again as their edges, so that a caster thinner than a texel still
+marks the texels it crosses. A patch can be shadowed only if the box around its vertices' shadow-map
 coordinates, grown by how far the shader's taps reach (:func:`reach_texels`: over the lamp's own largest penumbra)
 and a texel for the rasterisation,
 holds a marked texel; a patch with a vertex behind the lamp is kept shadowed (its projection is not bounded by its

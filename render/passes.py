@@ -33,6 +33,20 @@ share):
   flipped bottom to top by a copy: colour only here, RGB, rendered upside down so that ``glReadPixels`` returns
   the rows top first, each view a contiguous part of the one array read back, into pooled arrays.
 
+With every effect on (issue 16: the chandelier, soft shadows, the flap, the stained ILM and vitreous, the depth of
+field) a frame on llvmpipe was mostly fragments again, the retina's shadowed ones first. What this renderer does
+about it (each a flag, so ``ocusim bench render`` shows what it pays where):
+
+- the iris and sclera are drawn before the instruments (``draw_order``): two thirds of the shafts' fragments,
+  lit and shadowed per fragment, lie inside the eye outside the pupil, and the depth test now rejects them;
+- meshes lit per vertex that take no shadow interpolate their whole colour, one varying instead of the lamps'
+  sixteen numbers (``lit_vertex_color``; the iris and sclera are three quarters of a frame's fragments);
+- the retina's patches that no caster's shadow can reach are drawn without the comparisons (``shadow_culling``,
+  :mod:`render.footprint`: a small footprint of the casters a lamp a frame; exact: the same image);
+- the chandelier's shadow comes from a coarse map (``coarse_lamps``: 256 px, a texel about its penumbra) by a
+  pair of bilinear comparisons instead of the light pipe's taps;
+- the depth of field's levels at half resolution (:mod:`render.dof`, ``"half"``).
+
 On a GPU the per-draw calls were the cost that counted: on one H100 at 1280x1024 per eye with 4x MSAA a stereo frame
 took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run;
 5.7 ms in a later run).
@@ -491,8 +505,8 @@ class FastRenderer(pyrender.Renderer):
         check(gl, "the shadow pass", self._frame)
 
     def _footprint_pass(self, scene, light_node, poses: dict) -> Footprint:
-        """The lamp's footprint (:mod:`render.footprint`): the casters drawn filled, as edges and as vertices into
-        a small depth map of the shadow map's projection, read back."""
+        """The lamp's footprint (:mod:`render.footprint`): the casters drawn filled and as edges into a small depth
+        map of the shadow map's projection, read back."""
         gl = self._gl
         m = MASK_PX
         if self._mask_fb is None:
@@ -513,11 +527,12 @@ class FastRenderer(pyrender.Renderer):
         GL.glClear(GL.GL_DEPTH_BUFFER_BIT)
         GL.glDisable(GL.GL_CULL_FACE)
         GL.glDisable(GL.GL_BLEND)
-        GL.glPointSize(1.0)
         V, P = self._get_light_cam_matrices(scene, light_node, 0, poses)
         VP = np.ascontiguousarray(P @ V, np.float32)
         try:
-            for mode in (GL.GL_FILL, GL.GL_LINE, GL.GL_POINT):
+            # Filled, then as edges: a caster thinner than a texel still marks the texels its edges cross (each
+            # vertex starts one of its triangle's edges, so it is marked too).
+            for mode in (GL.GL_FILL, GL.GL_LINE):
                 GL.glPolygonMode(GL.GL_FRONT_AND_BACK, mode)
                 self._shadow_draws(scene, VP, poses, screen_door=False)
                 # Before PyOpenGL's next call, which would raise on an error of ours without naming the pass.
