@@ -41,11 +41,16 @@ SIGMA_MAX_MM = 7.7
 # kept labelling fits within SWAP_MIN_SIGMA.
 SWAP_CHI2 = 10.0
 SWAP_NU = 3.0
+# One tip fixed and the other not: the fix is one tip's or the other's, and goes to the one whose prediction it fits
+# the likelier by this much (a likelihood ratio of e).
+SWAP_ONE_CHI2 = 2.0
 SWAP_MIN_SIGMA = 3.0
 # A fix more than this far (mm) from the ray on which one camera sees the other tip is not the other tip's.
 RAY_MM = 1.0
 # Where the motion cannot tell the tips apart, their sides can if one labelling needs this much less insertion (mm).
 SIDE_MARGIN_MM = 2.0
+# Where the motion cannot tell the tips apart, the labelling whose shafts pass this much further apart (mm) is taken.
+CLEARANCE_MARGIN_MM = 0.1
 # A tip fixed this far from its prediction (mm) while the other tip is lost is doubtful (it may be the other's).
 LONE_TIP_MM = 4.0
 
@@ -108,6 +113,26 @@ class TrackedFrame:
             "missing_cameras": self.missing_cameras,
             **({"doubtful": self.doubtful} if self.doubtful else {}),
         }
+
+
+def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+    """The least distance between the segments p0-p1 and q0-q1 (mm): the closest points' parameters, each clamped
+    to its segment, the other's then recomputed for the clamped one."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    c, b = float(d1 @ r), float(d1 @ d2)
+    denom = a * e - b * b
+    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-12 * a * e and a > 0 else 0.0
+    t = (b * s + f) / e if e > 0 else 0.0
+    if t < 0.0 or t > 1.0:
+        t = min(max(t, 0.0), 1.0)
+        s = min(max((t * b - c) / a, 0.0), 1.0) if a > 0 else 0.0
+    return float(np.linalg.norm(p0 + s * d1 - (q0 + t * d2)))
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between two vectors, radians."""
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))
 
 
 def _l(v: np.ndarray) -> list[float]:
@@ -369,9 +394,21 @@ class Tracker:
                     swapped = np.inf
         else:
             return False
-        if swapped + SWAP_CHI2 < kept:
+        if swapped + (SWAP_CHI2 if have_a and have_b else SWAP_ONE_CHI2) < kept:
             assigned[[a, b]] = assigned[[b, a]]
             return True
+        if have_a and have_b and kept + SWAP_CHI2 >= swapped:
+            # the motion cannot tell: the labelling whose shafts (trocar to tip) pass further apart, if clearly.
+            # The true shafts are the sides of the quadrilateral trocar, tip, tip, trocar; the exchanged ones its
+            # diagonals, which cross (nearly: it is not quite flat): crossed instruments are the rare exception
+            troc = correspond.trocar_positions(self.rig, self._R)
+            clear_kept = _segment_distance(troc["light"], p, troc["tool"], q)
+            clear_swapped = _segment_distance(troc["light"], q, troc["tool"], p)
+            if clear_swapped > clear_kept + CLEARANCE_MARGIN_MM:
+                assigned[[a, b]] = assigned[[b, a]]
+                return True
+            if clear_kept > clear_swapped + CLEARANCE_MARGIN_MM:
+                return False
         # the kept labelling fits its predictions within SWAP_MIN_SIGMA (the t term alone, without the sigmas'):
         # tips side by side, either labelling as good, the labels are kept
         fit = kept - 6.0 * np.log(sa * sb if have_a and have_b else (sa if have_a else sb))
@@ -490,6 +527,19 @@ class Tracker:
             if bad:
                 assigned[i] = -1
                 out = True
+        # the equator LEDs lie at the rig's angle about the eye's centre: a pair of them that does not was given a
+        # wrong spot; the one seen by fewer cameras gives its spots back (both, if as many)
+        ia, ib = (self.names.index(n) for n in EQUATOR_LEDS)
+        pa, pb = tr.p_mm[ia], tr.p_mm[ib]
+        if np.isfinite(pa[0]) and np.isfinite(pb[0]) and tr.method[ia] != METHOD_SPHERE and \
+                tr.method[ib] != METHOD_SPHERE and (assigned[ia] >= 0).any() and (assigned[ib] >= 0).any():
+            want = _angle_between(self.rig.leds[EQUATOR_LEDS[0]] - c, self.rig.leds[EQUATOR_LEDS[1]] - c)
+            if abs(_angle_between(pa - c, pb - c) - want) * R > PLAUSIBLE_MM:
+                na, nb = int(tr.used[ia].sum()), int(tr.used[ib].sum())
+                for i, n_i, n_o in ((ia, na, nb), (ib, nb, na)):
+                    if n_i <= n_o:
+                        assigned[i] = -1
+                out = True
         return out
 
     def _join_at_projection(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
@@ -499,11 +549,12 @@ class Tracker:
         if not ok.any():
             return False
         q = self.tri.project(np.where(ok[:, None], tr.p_mm, 0.0))
+        views = tr.used.sum(axis=1)
         joined = False
         for c in range(len(clean)):
             if len(clean[c]) == 0:
                 continue
-            taken = set(assigned[:, c][assigned[:, c] >= 0].tolist())
+            owner = {int(j): k for k, j in enumerate(assigned[:, c].tolist()) if j >= 0}
             for i in np.nonzero(ok & (assigned[:, c] < 0))[0]:
                 if not np.all(np.isfinite(q[i, c])):
                     continue
@@ -511,11 +562,17 @@ class Tracker:
                 for j in np.argsort(d):
                     if d[j] > correspond.JOIN_PX:
                         break
-                    if int(j) not in taken:
-                        assigned[i, c] = int(j)
-                        taken.add(int(j))
-                        joined = True
-                        break
+                    k = owner.get(int(j))
+                    if k is not None and not (views[k] == 2 and tr.used[k, c]):
+                        continue
+                    # a free spot; or one that only makes another LED's pair: two cameras' spots always meet
+                    # somewhere, a third camera's spot at the projection confirms, so the pair's LED gives it up
+                    if k is not None:
+                        assigned[k, c] = -1
+                    assigned[i, c] = int(j)
+                    owner[int(j)] = int(i)
+                    joined = True
+                    break
         return joined
 
     def _update_motion(self, t: float, out: TrackedFrame, skip: set[str] = frozenset()) -> None:
@@ -769,14 +826,28 @@ class Tracker:
                 tr.used[i] = False
                 tr.residual_px[i] = np.nan
             else:
-                tr.p_mm[i] = self._sphere_root(name, int(np.nonzero(tr.used[i])[0][0]), tr.p_mm[i])
+                k = self.names.index(EQUATOR_LEDS[1] if name == EQUATOR_LEDS[0] else EQUATOR_LEDS[0])
+                partner = tr.p_mm[k] if np.isfinite(tr.p_mm[k, 0]) and tr.method[k] != METHOD_SPHERE else None
+                root = self._sphere_root(name, int(np.nonzero(tr.used[i])[0][0]), tr.p_mm[i], partner)
+                if root is None:  # the spot cannot be this LED's: it is not where the partner puts it
+                    tr.p_mm[i] = np.nan
+                    tr.method[i] = METHOD_NONE
+                    tr.used[i] = False
+                    tr.residual_px[i] = np.nan
+                else:
+                    tr.p_mm[i] = root
 
-    def _sphere_root(self, name: str, camera: int, p: np.ndarray) -> np.ndarray:
-        """Of the two places a camera ray meets the eye sphere, the one where the equator LED can be.
+    def _sphere_root(self, name: str, camera: int, p: np.ndarray,
+                     partner: np.ndarray | None = None) -> np.ndarray | None:
+        """Of the two places a camera ray meets the eye sphere, the one where the equator LED can be; None if
+        neither.
 
         The ray usually crosses the transparent lower shell before reaching an LED on the far side, so the nearer
-        intersection is not always right: take the one nearest the LED's last position, or, without a history, the
-        one nearest the equator of the last known eye rotation.
+        intersection is not always right. Where the other equator LED is triangulated in the same frame, the two
+        lie at the rig's angle about the eye's centre (the eye is rigid): the root at that angle, within
+        :data:`correspond.SPHERE_TOLERANCE_MM` on the sphere, and None if neither root is (the spot is a reflection's,
+        or another LED's). Otherwise the root nearest the LED's last position, or, without a history, the one
+        nearest the equator of the last known eye rotation.
         """
         C = self._centers[camera]
         c, R = self.rig.eye_center_mm, self.rig.eye_radius_mm
@@ -785,6 +856,12 @@ class Tracker:
         b = float(m @ u)
         disc = max(b * b - (float(m @ m) - R * R), 0.0)
         roots = [C + (-b - np.sqrt(disc)) * u, C + (-b + np.sqrt(disc)) * u]
+        if partner is not None:
+            other = EQUATOR_LEDS[1] if name == EQUATOR_LEDS[0] else EQUATOR_LEDS[0]
+            want = _angle_between(self.rig.leds[name] - c, self.rig.leds[other] - c)
+            off = [abs(_angle_between(r - c, partner - c) - want) * R for r in roots]
+            best = int(np.argmin(off))
+            return roots[best] if off[best] <= correspond.SPHERE_TOLERANCE_MM else None
         if name in self._last:
             return min(roots, key=lambda r: float(np.linalg.norm(r - self._last[name])))
         axis = (self._R if self._R is not None else np.eye(3))[:, 2]

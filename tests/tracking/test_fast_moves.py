@@ -68,6 +68,44 @@ def test_tips_whose_images_cross_keep_their_labels(rig):
         assert held >= len(frames)
 
 
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_an_equator_led_one_camera_sees_lies_at_its_partners_angle(rig, batched):
+    """A camera's ray meets the eye sphere twice; where the other equator LED is triangulated, the root taken is the
+    one at the rig's angle from it, and a spot at neither is no equator LED. Seed 15 at 60 Hz (not one the tracker
+    was tuned on) has an exposure where only one camera sees eye_b and the root nearer its last position is the
+    wrong one, 9.8 mm off: taken, it was followed for 19 exposures. Now no equator LED is ever off its truth."""
+    ex = simulate(rig, 60, 6.0, seed=15)
+    tracked = evaluate(rig, ex, batched=batched)["tracked"]
+    single = 0
+    for e, tr in zip(ex, tracked, strict=True):
+        for name in ("eye_a", "eye_b"):
+            p = tr.leds[name]
+            if p is not None:
+                assert np.linalg.norm(p - e.truth[name]) < MISLABEL_MM, (e.frame, name, tr.method[name])
+                single += tr.method[name] == "sphere"
+    assert single >= 20  # the case is there: equator LEDs placed from one camera
+
+
+def test_tips_that_meet_head_on_and_stop_keep_their_labels(rig):
+    """Seed 12 at 30 Hz (held out from the tuning): the tips rush at each other (1.0 and 0.7 mm an exposure), stop
+    1.3 mm apart and stay there for four exposures. Constant velocity carries each prediction past the other tip, so
+    the motion favours exchanged labels (which were then kept for 44 exposures); the shafts decide: the true ones,
+    trocar to tip, pass 1.3 mm apart, the exchanged ones cross within 0.6 mm."""
+    ex = simulate(rig, 30, 6.0, seed=12)
+    met = [e.frame for e in ex if np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.5]
+    assert len(met) >= 4
+    for batched in (False, True):
+        tracked = evaluate(rig, ex, batched=batched)["tracked"]
+        held = 0
+        for f in range(met[0] - 3, met[-1] + 10):
+            for name in ("light_tip", "tool_tip"):
+                p = tracked[f].leds[name]
+                if p is not None:
+                    held += 1
+                    assert np.linalg.norm(p - ex[f].truth[name]) < MISLABEL_MM, (batched, f, name)
+        assert held >= len(met) + 20
+
+
 def test_250hz_loses_nothing(rig):
     ex = simulate(rig, 250, 3.0, seed=4)
     for batched in (False, True):
