@@ -147,7 +147,7 @@ class CheckResult:
     final_tissue: dict | None = None
 
 
-def _build(sf: SessionFile, config, view=None):
+def _build(sf: SessionFile, config, view=None, extra_stages=None):
     from ocusim.modes.vitrectomy import build
     from ocusim.stages.session_checks import TissueChecksumStage
     from ocusim.stages.tissue_rate import TissueRateStage
@@ -172,6 +172,8 @@ def _build(sf: SessionFile, config, view=None):
     loop.add(checks, loop.base_hz)
     if view is not None:
         loop.add(view, config.render.display_hz)
+    for stage, hz in (extra_stages(sf, src.rig, src.camera_hz) if extra_stages is not None else []):
+        loop.add(stage, hz)  # after the mode's, as the live run adds them
     return run, checks, closers
 
 
@@ -206,11 +208,15 @@ def _norm(e: dict) -> tuple:
 
 
 def check_session(path: str | Path, progress: Callable[[float, float], None] | None = None,
-                  config: str | Path | None = None) -> CheckResult:
+                  config: str | Path | None = None,
+                  extra_stages: Callable[[SessionFile, object, float], list[tuple[object, float]]] | None = None
+                  ) -> CheckResult:
     """Replay ``path`` headless and compare (see the module docstring).
 
     ``config`` overlays a configuration file on the attached one: the same inputs through other settings (or another
-    version of the simulator), to see where the outcome first departs.
+    version of the simulator), to see where the outcome first departs. ``extra_stages(session_file, rig, camera_hz)``
+    gives the stages the live run added after the mode's (``ocusim.live.run_live``'s ``extra_stages``: an exercise's, from the
+    command line, which knows the curriculum), each with its rate; their events are compared with the rest.
 
     Raises:
         SessionError: not a session, a newer format, tampered with, or damaged (named); the records before the damage
@@ -229,7 +235,7 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
             raise ConfigError(f"{overlay}: cannot be read as TOML ({e})") from e
         config = apply(config, doc, str(overlay))
-    run, checks, closers = _build(sf, config)
+    run, checks, closers = _build(sf, config, extra_stages=extra_stages)
     duration, notes = _length(sf, run.loop.base_hz)
     start = time.perf_counter()
     try:

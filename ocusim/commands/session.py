@@ -49,7 +49,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         from ocusim.session_replay import check_session
 
         check_input_file("--config", args.config)
-        res = check_session(args.file, config=args.config)
+        exercise = _ExerciseReplay()
+        res = check_session(args.file, config=args.config, extra_stages=exercise.stages)
+        if res.equal:
+            res.difference = exercise.compare_scores()
+            res.equal = res.difference is None
         out = {"file": str(args.file), "equal": res.equal, "difference": res.difference,
                "events_compared": res.events_compared, "tissue_compared": res.tissue_compared,
                "simulated_s": round(res.simulated_s, 6), "recorded_to_s": round(res.recorded_to_s, 6),
@@ -119,3 +123,41 @@ def _info(args: argparse.Namespace, console) -> int:
     if sf.problem:
         raise CliError(sf.problem)
     return 0
+
+
+class _ExerciseReplay:
+    """A session of ``ocusim run --exercise`` (its ``exercise_start`` names the curriculum's exercise): the exercise's
+    stage runs in the replay as in the run, so its events are recomputed, and its score is compared with the
+    recorded ``/scores``."""
+
+    def __init__(self):
+        self.stage = None
+        self.recorded: dict | None = None
+
+    def stages(self, sf, rig, camera_hz: float) -> list:
+        from ocusim.sessionfile import SCORES_TOPIC
+
+        names = [e["data"].get("exercise") for e in sf.topic("/events") if e["kind"] == "exercise_start"]
+        if not names:
+            return []
+        import training
+
+        plan = training.start_exercise(names[0])
+        self.stage = plan.stage(rig.eye_radius_mm, None, write_scores=False)
+        scores = sf.topic(SCORES_TOPIC)
+        self.recorded = scores[-1] if scores else None
+        return [(self.stage, camera_hz)]
+
+    def compare_scores(self) -> str | None:
+        """None when the replayed score equals the recorded one (or there is neither), else what differs."""
+        if self.stage is None or self.recorded is None:
+            return None
+        got = json.loads(json.dumps(self.stage.result.to_json())) if self.stage.result is not None else None
+        want = {k: v for k, v in self.recorded.items() if k != "t"}
+        if got == want:
+            return None
+        if got is None:
+            return "/scores: recorded, not recomputed (the exercise did not close)"
+        diff = next((k for k in want if got.get(k) != want[k]), "score")
+        return (f"/scores: {diff} recorded {json.dumps(want.get(diff))[:120]}, "
+                f"replayed {json.dumps(got.get(diff))[:120]}")

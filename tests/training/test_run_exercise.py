@@ -42,6 +42,11 @@ def test_run_exercise_scores_and_records_the_session_under_the_user(student, cli
         assert rows[0].scores[-1].score == pytest.approx(ex["score"], abs=1e-9)
     finally:
         records.close()
+    # the replay runs the exercise's stage as the run did: the same events, and the same score as /scores
+    code, out, err = cli("session", "replay", session, "--check", "--json")
+    assert code == 0, err
+    check = json.loads(out.strip().splitlines()[-1])
+    assert check["equal"] and check["events_compared"] >= 2, check
 
 
 def test_run_exercise_refused_before_the_run(user_env, cli):
