@@ -215,8 +215,8 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
 
     ``config`` overlays a configuration file on the attached one: the same inputs through other settings (or another
     version of the simulator), to see where the outcome first departs. ``extra_stages(session_file, rig, camera_hz)``
-    gives the stages the live run added after the mode's (``ocusim.live.run_live``'s ``extra_stages``: an exercise's, from the
-    command line, which knows the curriculum), each with its rate; their events are compared with the rest.
+    gives the stages the live run added after the mode's (``ocusim.live.run_live``'s ``extra_stages``: an exercise's,
+    from the command line, which knows the curriculum), each with its rate; their events are compared with the rest.
 
     Raises:
         SessionError: not a session, a newer format, tampered with, or damaged (named); the records before the damage
