@@ -196,7 +196,8 @@ class FastRenderer(pyrender.Renderer):
         self._idle_refs: int | None = None
         self._max_rows: int | None = None
         self._mips: dict[int, tuple[Any, list[np.ndarray]]] = {}  # id(texture) -> (texture, its levels)
-        self._footprints: list[Footprint] = []  # each lamp's, from the last shadow pass (shadow_culling)
+        # Each lamp's, from the last shadow pass (shadow_culling); None: its shadow looked up everywhere.
+        self._footprints: list[Footprint | None] = []
         self._patch_flags: dict[int, tuple[Any, int, np.ndarray]] = {}  # id(mesh) -> (mesh, frame, lamp bits)
         self._mask_fb = self._mask_db = None
 
@@ -451,9 +452,11 @@ class FastRenderer(pyrender.Renderer):
             raise SceneError(f"scene: {len(lamps)} spot lights on, the ocusim renderer draws {MAX_SPOT_LIGHTS}")
         shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
         if shadow_pass:
-            # Before the shadow maps: reading a footprint back then waits for nothing else.
-            self._footprints = [self._footprint_pass(scene, ln, poses) for ln in lamps] \
-                if shadows and self.shadow_culling else []
+            # Before the shadow maps: reading a footprint back then waits for nothing else. A coarse lamp's pair of
+            # comparisons costs less than its footprint would save (on llvmpipe 2.4 ms of CPU a frame the other way):
+            # its shadow is looked up everywhere (None).
+            self._footprints = [None if ln.light in self.coarse_lamps else self._footprint_pass(scene, ln, poses)
+                                for ln in lamps] if shadows and self.shadow_culling else []
         if shadow_pass and shadows:
             for ln in lamps:
                 self._shadow_pass(scene, ln, poses)
@@ -561,7 +564,8 @@ class FastRenderer(pyrender.Renderer):
         if entry is None or entry[0] is not mesh or entry[1] != self._frame:
             bits = np.zeros(len(culler.patch_ids), np.int64)
             for i, fp in enumerate(self._footprints):
-                bits |= fp.may_shadow(pose, culler.vertices, culler.patch_ids).astype(np.int64) << i
+                reached = True if fp is None else fp.may_shadow(pose, culler.vertices, culler.patch_ids)
+                bits |= np.asarray(reached, np.int64) << i
             entry = self._patch_flags[id(mesh)] = (mesh, self._frame, bits)
         bits = entry[2]
         return [(int(b), chunk_runs(visible & (bits == b), culler.chunks)) for b in np.unique(bits[visible])]

@@ -70,6 +70,10 @@ def test_the_coarse_map_shadows_where_the_shaft_does_and_as_the_fine_one(lit, ri
     assert abs(np.median(on[lit_px] - fine[lit_px])) < 0.1 * np.median(off[lit_px])
     d = np.abs(images[256, True] - images[1024, True])
     assert d.mean() < 0.5 and (d > 20).mean() < 0.005, (d.mean(), (d > 20).mean())
+    # The coarse lamp's shadow is looked up on every patch (no footprint): the shadow culling changes nothing.
+    r.settings = RenderSettings(shadows=True, chandelier_shadow_px=256, shadow_culling=False)
+    everywhere = r.render_eye("left").astype(float).mean(axis=2)
+    assert np.abs(everywhere - images[256, True]).max() <= 1.0
 
 
 def test_a_chandelier_map_not_a_power_of_two_is_refused(lit):

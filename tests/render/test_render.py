@@ -347,7 +347,7 @@ def test_shadow_culling_draws_what_every_comparison_draws(stereo, rig):
         r.settings = RenderSettings(shadows=True, shadow_culling=True)
         culled = r.render()
         assert 0 in masks and any(m != 0 for m in masks), masks  # some patches without, some with comparisons
-        assert fr._footprints and not any(fp.empty for fp in fr._footprints)
+        assert fr._footprints and not any(fp is None or fp.empty for fp in fr._footprints)
         r.settings = RenderSettings(shadows=True, shadow_culling=False)
         full = r.render()
     finally:
