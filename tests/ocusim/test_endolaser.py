@@ -308,3 +308,20 @@ def test_the_burn_shows_in_the_microscope_view():
     assert gain.max() > 60 and gain.min() >= 0  # whiter where it burned, nothing else changed
     ys, xs = np.nonzero(gain > 0.25 * gain.max())
     assert 3 < len(ys) < 400 and np.ptp(xs) < 25 and np.ptp(ys) < 25  # one spot, some pixels across
+
+
+def test_the_demos_recording_attaches_the_configuration_as_run(tmp_path):
+    """The retinopexy maneuver turns [endolaser] on: the recording's config.toml says so (it is what ran), not the
+    default's enabled = false."""
+    import tomllib
+
+    from mcap.reader import make_reader
+
+    from ocusim.cli import main
+
+    out = tmp_path / "out"
+    assert main(["demo", "--maneuver", "retinopexy", "--no-render", "--duration", "0.05", "--out", str(out)]) == 0
+    with open(out / "stream.mcap", "rb") as f:
+        attached = {a.name: a.data for a in make_reader(f).iter_attachments()}
+    doc = tomllib.loads(attached["config.toml"].decode())
+    assert doc["endolaser"]["enabled"] is True and doc["endolaser"]["exercise"].endswith("retinopexy.toml")
