@@ -133,8 +133,8 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     if check_outputs is not None:
         check_outputs()
     out_dir.mkdir(parents=True, exist_ok=True)
-    # the configuration as run: a maneuver's needs ([vitreous], [endolaser] keys) under the configuration's own, so that the
-    # session's replay runs the same tissues
+    # the configuration as run: a maneuver's needs ([vitreous], [endolaser] keys) under the configuration's own,
+    # so that the session's replay runs the same tissues
     needs = getattr(getattr(src, "maneuver", None), "vitreous", None) or {}
     as_run = replace(config, vitreous={**needs, **config.vitreous}) if needs else config
     as_run = replace(as_run, endolaser=endolaser_settings(config, getattr(src, "maneuver", None)))

@@ -40,7 +40,8 @@ def add_parser(sub) -> None:
                                        "with pyserial (a real port, wired to the host).")
     em.add_argument("--link", required=True, metavar="URL", help="pty, pty:PATH, socket://HOST:PORT or a port")
     what = em.add_mutually_exclusive_group()
-    what.add_argument("--maneuver", help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a TOML file")
+    what.add_argument("--maneuver", help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a "
+                      "TOML file")
     what.add_argument("--stream", type=Path, metavar="S.mcap", help="a recorded LED stream or session to play")
     em.add_argument("--faults", default="", metavar="SPEC",
                     help="faults to inject, e.g. drop=0.01,dup=0.01,flip=0.001:3,truncate=0.01,garbage=0.01:64,"
