@@ -224,8 +224,8 @@ def exit_code_for(stopped_by: str | None) -> int:
 
 def add_run_options(p: argparse.ArgumentParser, seconds_help: str) -> None:
     """The options every command that runs the simulator takes."""
-    p.add_argument("--maneuver", help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a TOML "
-                   "file")
+    p.add_argument("--maneuver",
+                   help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a TOML file")
     p.add_argument("--duration", type=float, metavar="S", help=seconds_help)
     p.add_argument("--seed", type=int, help="seed of tremor and sensor noise (default 0)")
     p.add_argument("--images-every", type=float, metavar="S",
