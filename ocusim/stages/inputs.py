@@ -7,10 +7,10 @@ result and tracking, the tissue and the view follow as from the real rig. Device
 
 - ``keyboard`` and ``mouse``: the live window's keys and pointer (the viewer process sends them; :data:`KEYS_ENV`).
   Light pipe: W/S/A/D tilt, Q/E depth. Tool: the arrow keys tilt, R/F depth, space closes the jaw while held. Eye:
-  I/K/J/L. Mouse: drag with the left button to tilt the tool, the right button the light pipe; the wheel sets the
+  I/K/J/L. P is the laser's foot pedal (``laser_fire`` while held: the endolaser fires on its press). Mouse: drag with the left button to tilt the tool, the right button the light pipe; the wheel sets the
   tool's depth.
 - ``gamepad`` (pygame's joystick): the left stick tilts the tool, the right stick the light pipe, the triggers (or
-  the shoulder buttons) slide the tool, button 0 closes the jaw.
+  the shoulder buttons) slide the tool, button 0 closes the jaw, button 1 is the laser's pedal.
 - ``spacemouse`` (a 3Dconnexion 3D mouse through hidapi): its translation moves the tool's tip (x, y tilt; z
   depth), its rotation turns the eye.
 
@@ -59,6 +59,7 @@ class DeviceState:
     tilt_step: dict = field(default_factory=lambda: {"light": np.zeros(2), "tool": np.zeros(2)})
     depth_step: dict = field(default_factory=lambda: {"light": 0.0, "tool": 0.0})
     jaw_closed: bool = False
+    pedal: bool = False  # the laser's foot pedal, held
 
 
 class HandMotion:
@@ -181,7 +182,7 @@ class WindowInput:
             elif kind in ("key_press", "key_release") and args and self.keyboard:
                 key = args[0]
                 (self.held.add if kind == "key_press" else self.held.discard)(key)
-                moved = key in self.KEYS or key in self.DEPTH or key in self.EYE or key == "SPACE"
+                moved = key in self.KEYS or key in self.DEPTH or key in self.EYE or key in ("SPACE", "P")
                 if kind == "key_press" and not moved:
                     self.other_keys.append(key)
             elif kind == "drag" and len(args) == 3 and self.mouse:
@@ -210,6 +211,7 @@ class WindowInput:
                     eye[axis] += sign * EYE_RATE_RAD_S
             dev.eye_rate = eye
             dev.jaw_closed = "SPACE" in self.held
+            dev.pedal = "P" in self.held
         return first
 
     def close(self) -> None:
@@ -261,7 +263,8 @@ class Gamepad:
         pull = (lt + 1) / 2 if self.js.get_numaxes() > 5 else float(buttons[4] if len(buttons) > 4 else 0)
         dev.depth_rate["tool"] = DEPTH_RATE_MM_S * (push - pull)
         dev.jaw_closed = bool(buttons[0]) if buttons else False
-        state = (lx, ly, rx, ry, push, pull, dev.jaw_closed)
+        dev.pedal = bool(buttons[1]) if len(buttons) > 1 else False
+        state = (lx, ly, rx, ry, push, pull, dev.jaw_closed, dev.pedal)
         moved = state != self._last
         self._last = state
         return time.perf_counter() if moved else None
@@ -345,7 +348,8 @@ def open_devices(names: list[str], window: bool) -> tuple[list, list[str], Windo
 
 class InputStage:
     """Polls the devices and moves the :class:`HandMotion` every physics tick (before the rig steps); the forceps'
-    jaw follows as a control. Registers each move's arrival (wall clock) with ``latency`` (``ocusim.latency``).
+    jaw follows as a control, and the laser's pedal is the ``laser_fire`` control (set, from the source ``input``,
+    when it changes). Registers each move's arrival (wall clock) with ``latency`` (``ocusim.latency``).
     """
 
     name = "inputs"
@@ -355,6 +359,7 @@ class InputStage:
         self.state = DeviceState()
         self.notes = list(notes or [])
         self.moves = 0
+        self._pedal = False
 
     def open(self, sim: SimState) -> None:
         pass
@@ -370,6 +375,9 @@ class InputStage:
             if self.latency is not None:
                 self.latency.device_input(first)
         self.motion.move(tick.dt, self.state)
+        if self.state.pedal != self._pedal:
+            self._pedal = self.state.pedal
+            sim.controls.set(tick.t, "input", laser_fire=self._pedal)
 
     def close(self) -> None:
         for d in self.devices:
