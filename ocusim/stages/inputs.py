@@ -7,8 +7,8 @@ result and tracking, the tissue and the view follow as from the real rig. Device
 
 - ``keyboard`` and ``mouse``: the live window's keys and pointer (the viewer process sends them; :data:`KEYS_ENV`).
   Light pipe: W/S/A/D tilt, Q/E depth. Tool: the arrow keys tilt, R/F depth, space closes the jaw while held. Eye:
-  I/K/J/L. P is the laser's foot pedal (``laser_fire`` while held: the endolaser fires on its press). Mouse: drag with the left button to tilt the tool, the right button the light pipe; the wheel sets the
-  tool's depth.
+  I/K/J/L. P is the laser's foot pedal (``laser_fire`` while held: the endolaser fires on its press). Mouse: drag
+  with the left button to tilt the tool, the right button the light pipe; the wheel sets the tool's depth.
 - ``gamepad`` (pygame's joystick): the left stick tilts the tool, the right stick the light pipe, the triggers (or
   the shoulder buttons) slide the tool, button 0 closes the jaw, button 1 is the laser's pedal.
 - ``spacemouse`` (a 3Dconnexion 3D mouse through hidapi): its translation moves the tool's tip (x, y tilt; z
