@@ -15,10 +15,8 @@ After its first frame the thread lowers its own scheduling priority and that of 
 made (``nice``): on a machine of few cores the physics and the tracking take the CPU first and the view what is left,
 which shows as a lower frame rate, never as a loop that falls behind.
 
-The thread draws the scene once at rest while the run starts, so that the GL uploads and the shaders' compiles are
-paid before the loop's first tick. Each frame of the run reports, through ``ocusim.latency.LatencyTracker``, every
-input it is the first to show. A failure in the thread (the GL context, a window lost) stops the run at the next
-tick, saying why.
+Each frame reports, through ``ocusim.latency.LatencyTracker``, every input it is the first to show. A failure in the
+thread (the GL context, a window lost) stops the run at the next tick, saying why.
 """
 
 from __future__ import annotations
@@ -137,9 +135,6 @@ class LiveViewStage:
     def _main(self) -> None:
         try:
             self.inner.open(SimState())
-            # A first draw of the scene at rest, in the start: its one-time costs (the GL uploads, the shaders'
-            # compiles) are paid before the loop's first tick, not by the inputs of its first frames.
-            self.inner.run(Tick(index=0, t=0.0, call=0, dt=0.0), SimState())
         except BaseException as e:  # noqa: BLE001 - handed to the loop's thread, which raises it
             self._error = e
             self._ready.set()

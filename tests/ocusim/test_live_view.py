@@ -64,7 +64,7 @@ def test_a_slow_view_draws_the_newest_state_as_soon_as_it_is_free():
     view = LiveViewStage(inner, latency, display_hz=30.0)
     walls = _paced_calls(view, 1.0, 250.0, latency)
     view.shutdown()
-    frames = inner.frames[1:]  # after the draw at rest of the start
+    frames = inner.frames
     # slower than 30 Hz: each frame after the first starts at the first call after the last one ended (never
     # waiting for the next 30 Hz slot), and draws the state of that call, not an older queued one
     assert 12 <= len(frames) <= 21
@@ -78,25 +78,6 @@ def test_a_slow_view_draws_the_newest_state_as_soon_as_it_is_free():
     assert s["frames"] == len(frames) and s["max_ms"] <= 1000 * (2 * DRAW_S + 0.004) + 25.0
 
 
-def test_the_first_draw_is_paid_in_the_start_not_by_the_first_inputs():
-    class FirstSlow(_Drawing):
-        def run(self, tick, sim):
-            time.sleep(0.3 if not self.frames else 0.0)  # the GL uploads and shader compiles of a first draw
-            self.frames.append((tick.t, time.perf_counter(), time.perf_counter()))
-
-    inner, latency = FirstSlow(), LatencyTracker()
-    view = LiveViewStage(inner, latency, display_hz=30.0)
-    view.open(SimState())
-    opened_at = time.perf_counter()
-    assert len(inner.frames) == 1 and inner.frames[0][2] <= opened_at  # drawn once before the run's first tick
-    assert view.first_frame_s is None and view.drawn == 0  # not a frame of the run
-    _paced_calls(view, 0.2, 250.0, latency)
-    view.shutdown()
-    s = latency.summary()
-    assert view.drawn >= 5 and s["max_ms"] < 150.0  # no input waited for the 0.3 s first draw
-    assert view.first_frame_s > opened_at
-
-
 def test_a_fast_view_keeps_the_display_rate_and_the_governor_s_stride():
     class Quick(_Drawing):
         def run(self, tick, sim):
@@ -105,7 +86,7 @@ def test_a_fast_view_keeps_the_display_rate_and_the_governor_s_stride():
     inner = Quick()
     view = LiveViewStage(inner, None, display_hz=30.0)
     _paced_calls(view, 1.0, 250.0, LatencyTracker())
-    ts = [t for t, _, _ in inner.frames[1:]]  # after the draw at rest of the start
+    ts = [t for t, _, _ in inner.frames]
     # never faster than the display rate (simulated time); on time, every 1/30 s at the first exposure at or after
     # it (a frame the thread was not yet free for, on a loaded machine, comes an exposure or two later)
     assert 27 <= len(ts) <= 30
@@ -145,8 +126,7 @@ def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_f
 
     inner = Recording()
     view = LiveViewStage(inner, None, display_hz=30.0, nice=min(before + 7, 19))
-    view.open(SimState())  # its draw at rest, at the loop's priority
-    assert inner.prio == before and not view.reniced
+    view.open(SimState())
     view.run(Tick(0, 0.0, 0, 0.004), SimState())
     deadline = time.monotonic() + 5
     while not view.reniced and time.monotonic() < deadline:
