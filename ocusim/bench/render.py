@@ -13,7 +13,10 @@ round at the ``k``-th variant, so no variant always runs first or last), each re
 frames (a setting that rebuilds a framebuffer or compiles a program does so in the warm-up), and the figure is the
 median over every timed frame; the spread is the range of the repetitions' medians. An optimisation *pays* on this
 device when taking it back is slower than ours by more than both spreads, *costs* when faster by as much, and is
-*even* otherwise: the breakdown says so for each, with the GL renderer's name.
+*even* otherwise: the breakdown says so for each, with the GL renderer's name; and judged alike by the process's
+CPU time a frame (every thread's), which on a CPU rasteriser sharing its cores with other jobs is the figure to
+trust (the wall time follows their load: on this project's 2-core machine under a load of 6-8 the wall verdicts
+said "costs" of optimisations that saved 5-10 ms of CPU a frame).
 
 On the CPU the main table also times the every-effect frame with issue 16's speed-ups taken back
 (:func:`issue16_taken_back`), interleaved with ours: the before and after of that work in one run.
@@ -158,13 +161,15 @@ class Variant:
 
 
 def interleaved(variants: list[Variant], reps: int, frames: int,
-                warmup: int = 2) -> dict[str, tuple[float, float, float]]:
+                warmup: int = 2) -> dict[str, tuple[float, float, float, float]]:
     """Time ``variants`` in ``reps`` interleaved repetitions (see the module docstring): name -> (median ms over
-    every timed frame, the range of the repetitions' medians in ms, the median CPU ms of the process per frame:
-    on a machine shared with other jobs the wall time follows their load, the CPU time much less)."""
+    every timed frame, the range of the repetitions' medians in ms, the median CPU ms of the process per frame and
+    the range of the repetitions' CPU medians: on a machine shared with other jobs the wall time follows their
+    load, the CPU time much less)."""
     times: dict[str, list[float]] = {v.name: [] for v in variants}
     cpu: dict[str, list[float]] = {v.name: [] for v in variants}
     per_rep: dict[str, list[float]] = {v.name: [] for v in variants}
+    per_rep_cpu: dict[str, list[float]] = {v.name: [] for v in variants}
     n = len(variants)
     for k in range(reps):
         for i in range(n):
@@ -172,13 +177,19 @@ def interleaved(variants: list[Variant], reps: int, frames: int,
             v.setup()
             try:
                 _frames(v.frame, warmup)
+                n_cpu = len(cpu[v.name])
                 ts = _frames(v.frame, frames, cpu[v.name])
             finally:
                 v.teardown()
             times[v.name] += ts
             per_rep[v.name].append(statistics.median(ts))
-    return {name: (1000.0 * statistics.median(ts), 1000.0 * (max(per_rep[name]) - min(per_rep[name])),
-                   1000.0 * statistics.median(cpu[name])) for name, ts in times.items()}
+            per_rep_cpu[v.name].append(statistics.median(cpu[v.name][n_cpu:]))
+
+    def spread(xs: list[float]) -> float:
+        return 1000.0 * (max(xs) - min(xs))
+
+    return {name: (1000.0 * statistics.median(ts), spread(per_rep[name]), 1000.0 * statistics.median(cpu[name]),
+                   spread(per_rep_cpu[name])) for name, ts in times.items()}
 
 
 def verdict(ours: tuple[float, float], without: tuple[float, float]) -> str:
@@ -234,7 +245,7 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
             if gpu:
                 variants.append(Variant("every effect, no MSAA", r.render, effects(True, _every_effect(gpu, 0)), full))
             timed = interleaved(variants, reps, frames)
-        for name, (ms, spread, cpu_ms) in timed.items():
+        for name, (ms, spread, cpu_ms, _) in timed.items():
             label = f"{w}x{h} per eye, {name}"
             target = None
             if name == "shadows" and (w, h) == (640, 480) and not gpu:
@@ -375,10 +386,11 @@ def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[
         t = timed[v.name]
         res = _r(f"breakdown {w}x{h}: {v.name}", "ms_per_stereo_frame", t[0], "ms", None, "lower")
         res.update(spread_ms=t[1], cpu_ms=t[2], optimisation=verdict(base_t[:2], t[:2]),
-                   cpu_saved_ms=t[2] - base_t[2], gl_renderer=name)
+                   cpu_saved_ms=t[2] - base_t[2], optimisation_by_cpu=verdict(base_t[2:], t[2:]), gl_renderer=name)
         out.append(res)
-        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}; CPU {t[2]:.1f} ms, {t[2] - base_t[2]:+.1f} on ours): the "
-            f"optimisation {res['optimisation']} here")
+        log(f"  {v.name}: {t[0]:.1f} ms (spread {t[1]:.1f}; CPU {t[2]:.1f} ms, {t[2] - base_t[2]:+.1f} on ours, "
+            f"spread {t[3]:.1f}): the optimisation {res['optimisation']} here; by CPU time: "
+            f"{res['optimisation_by_cpu']}")
     for v in effects:
         t = timed[v.name]
         res = _r(f"breakdown {w}x{h}: {v.name}", "ms_per_stereo_frame", t[0], "ms", None, "lower")
