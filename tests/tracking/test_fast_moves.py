@@ -4,6 +4,7 @@ images that cross; an LED hidden from one camera for 40 exposures; the global as
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -12,6 +13,14 @@ import pytest
 from mechanical.maneuvers import brisk
 from ocusim.bench.fast_moves import MISLABEL_MM, evaluate, simulate, speeds
 from tracking.correspond import assign
+
+
+@functools.cache
+def _simulated(hz: float, seconds: float, seed: int) -> tuple:
+    """The default rig's brisk exposures, simulated once a module run (the tests only read them)."""
+    from mechanical.rig import default_rig
+
+    return tuple(simulate(default_rig(), hz, seconds, seed=seed))
 
 
 def test_the_brisk_maneuver_is_brisk(rig):
@@ -42,7 +51,7 @@ def test_webcam_rates_hold_on(rig, hz, seed, batched):
     """Tips up to 3 mm between exposures, per-camera occlusion episodes of up to 40 exposures, a reflection per camera
     and exposure: no LED given a wrong spot, the error that of maximum-likelihood triangulation, and nearly every
     observation that two cameras saw tracked (the few withheld are those the tracker calls doubtful)."""
-    ex = simulate(rig, hz, 6.0, seed=seed)
+    ex = list(_simulated(hz, 6.0, seed))
     r = evaluate(rig, ex, batched=batched)
     assert r["mislabels"] == 0, r["worst_error_mm"]
     assert r["worst_error_mm"] < MISLABEL_MM
@@ -53,7 +62,7 @@ def test_webcam_rates_hold_on(rig, hz, seed, batched):
 def test_tips_whose_images_cross_keep_their_labels(rig):
     """Frames where the two tips' images come within 15 px in some camera (they pass each other): each tip tracked
     there is at its own place."""
-    ex = simulate(rig, 30, 6.0, seed=4)
+    ex = list(_simulated(30, 6.0, 4))
     frames = _crossings(rig, ex)
     assert len(frames) >= 3
     for batched in (False, True):
@@ -74,7 +83,7 @@ def test_an_equator_led_one_camera_sees_lies_at_its_partners_angle(rig, batched)
     one at the rig's angle from it, and a spot at neither is no equator LED. Seed 15 at 60 Hz (not one the tracker
     was tuned on) has an exposure where only one camera sees eye_b and the root nearer its last position is the
     wrong one, 9.8 mm off: taken, it was followed for 19 exposures. Now no equator LED is ever off its truth."""
-    ex = simulate(rig, 60, 6.0, seed=15)
+    ex = list(_simulated(60, 6.0, 15))
     tracked = evaluate(rig, ex, batched=batched)["tracked"]
     single = 0
     for e, tr in zip(ex, tracked, strict=True):
@@ -91,7 +100,7 @@ def test_tips_that_meet_head_on_and_stop_keep_their_labels(rig):
     1.3 mm apart and stay there for four exposures. Constant velocity carries each prediction past the other tip, so
     the motion favours exchanged labels (which were then kept for 44 exposures); the shafts decide: the true ones,
     trocar to tip, pass 1.3 mm apart, the exchanged ones cross within 0.6 mm."""
-    ex = simulate(rig, 30, 6.0, seed=12)
+    ex = list(_simulated(30, 6.0, 12))
     met = [e.frame for e in ex if np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.5]
     assert len(met) >= 4
     for batched in (False, True):
