@@ -69,6 +69,9 @@ class LiveOptions:
     pipeline_tracking: bool = True
     view_nice: int = 0
     raster_threads: int | None = None
+    mode: str = "vitrectomy"
+    script: bool = False
+    exercise_file: Path | None = None
 
 
 @dataclass
@@ -163,7 +166,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
              check_outputs: Callable[[], None] | None = None,
              after_view_start: Callable[[], object] | None = None,
              extra_stages: Callable[[object, object, float], list[tuple[object, float]]] | None = None) -> LiveResult:
-    """Run the vitrectomy mode live (see the module docstring) and write ``options.session``.
+    """Run the vitrectomy mode live (see the module docstring) and write ``options.session`` (the slit-lamp mode's
+    is ``ocusim.live_photocoagulation.run_live_photocoagulation``, over the same options).
 
     ``extra_stages(rig, writer, camera_hz)`` gives stages to run after the mode's, each with its rate (Hz): an
     exercise's (the command line's ``--exercise``, from ``training``, which nothing here may import).

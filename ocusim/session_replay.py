@@ -30,7 +30,7 @@ from ocusim.sessionfile import LIVE_ONLY_EVENTS, TISSUE_TOPIC, SessionError, Ses
 from ocusim.state import Exposure, SimState
 
 __all__ = ["CheckResult", "ReplayControls", "SessionSource", "check_session", "load_session_config",
-           "replay_session"]
+           "replay_session", "session_mode"]
 
 
 def load_session_config(sf: SessionFile):
@@ -147,7 +147,19 @@ class CheckResult:
     final_tissue: dict | None = None
 
 
+def session_mode(sf: SessionFile) -> str:
+    """The mode a session ran (its stamp's ``mode``; a session without one is vitrectomy's, the first mode)."""
+    return sf.stamp.get("mode", "vitrectomy")
+
+
 def _build(sf: SessionFile, config, view=None, extra_stages=None):
+    if session_mode(sf) == "photocoagulation":
+        from ocusim.live_photocoagulation import build_replay
+
+        if view is not None:
+            raise SessionError(f"{sf.path}: a photocoagulation session replays headless only (--check)")
+        run, checks = build_replay(sf, config, extra_stages)
+        return run, checks, []
     from ocusim.modes.vitrectomy import build
     from ocusim.stages.session_checks import TissueChecksumStage
     from ocusim.stages.tissue_rate import TissueRateStage
@@ -316,6 +328,9 @@ def replay_session(path: str | Path, window: str = "side_by_side", speed: float 
 
     say = say or (lambda line: None)
     sf = _readable(path)
+    if session_mode(sf) == "photocoagulation":
+        raise SessionError(f"{sf.path}: a photocoagulation session replays headless only, for now: "
+                           f"`ocusim session replay {sf.path} --check`")
     config = load_session_config(sf)
     keys = WindowInput(keyboard=False, mouse=False)
     os.environ[KEYS_ENV] = keys.path

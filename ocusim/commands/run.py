@@ -37,7 +37,14 @@ def add_parser(sub) -> None:
                                    "the configuration, rig and exercise attached) that `ocusim session replay` "
                                    "re-runs. Prints the input-to-frame latency. Ctrl-C, SIGTERM or SIGHUP stop "
                                    "and keep a complete file; a kill keeps it up to its last second.")
-    p.add_argument("--mode", default="vitrectomy", choices=["vitrectomy"], help="the mode (default vitrectomy)")
+    p.add_argument("--mode", default="vitrectomy", choices=["vitrectomy", "photocoagulation"],
+                   help="the mode (default vitrectomy); photocoagulation: the slit-lamp laser, its view in the "
+                        "window, the slit lamp from the window's keys or a gamepad (or --script); of the sources and "
+                        "streams below it takes none: --camera, --link, --emulate, --faults, --maneuver, --igtl are "
+                        "refused")
+    p.add_argument("--script", action="store_true",
+                   help="with --mode photocoagulation: the exercise's scripted barrage drives the slit lamp instead "
+                        "of your hands")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--emulate", action="store_true",
                      help="centroid packets from the hardware emulator over a pseudo-terminal pair")
@@ -85,6 +92,23 @@ def add_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no status lines")
 
 
+def _refuse_for_photocoagulation(args: argparse.Namespace) -> None:
+    """The options that do not apply to the slit-lamp mode, refused one at a time (and --script without it)."""
+    from ocusim.live_photocoagulation import NOT_FOR_THIS_MODE
+
+    if args.mode != "photocoagulation":
+        if args.script:
+            raise CliError("--script: only with --mode photocoagulation (the vitrectomy mode's script is "
+                           "--maneuver)", EXIT_USAGE)
+        return
+    given = {"--camera": args.camera, "--link": args.link, "--emulate": args.emulate or None,
+             "--faults": args.faults, "--igtl": args.igtl, "--maneuver": args.maneuver,
+             "--inline-tracking": args.inline_tracking or None, "--images-every": args.images_every}
+    for option, value in given.items():
+        if value is not None:
+            raise CliError(f"{option} with --mode photocoagulation: {NOT_FOR_THIS_MODE[option]}", EXIT_USAGE)
+
+
 def _options(args: argparse.Namespace):
     from ocusim.live import LiveOptions
 
@@ -115,7 +139,7 @@ def _options(args: argparse.Namespace):
     return LiveOptions(session=session, duration_s=args.duration, source=source, maneuver=args.maneuver,
                        devices=devices, cameras=list(args.camera or []), link=args.link, window=window,
                        igtl_port=args.igtl, igtl_host=args.igtl_host, faults=args.faults or "",
-                       pipeline_tracking=not args.inline_tracking)
+                       pipeline_tracking=not args.inline_tracking, mode=args.mode, script=args.script)
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -125,6 +149,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from ocusim.config import apply
 
     console = Console(stderr=True)
+    _refuse_for_photocoagulation(args)
     options = _options(args)
     check_input_file("--maneuver", args.maneuver)
     # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video
@@ -142,9 +167,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         config = exercise.plan.config
         if options.duration_s is None:
             options = replace(options, duration_s=exercise.plan.duration_s)
+        if args.mode == "photocoagulation":
+            options = replace(options, exercise_file=Path(exercise.plan.exercise.laser_exercise))
 
     from ocusim.live import run_live
 
+    if args.mode == "photocoagulation":
+        from ocusim.live_photocoagulation import run_live_photocoagulation as run_live
     try:
         # Warp starts (quietly) once the view's thread is building its scene: the two overlap
         result = run_live(config, options, stamp(argv) | {"seed": str(config.demo.seed)}, say=say,
@@ -172,7 +201,8 @@ class _Exercise:
     stage: object = None
 
     def stages(self, rig, writer, camera_hz: float) -> list:
-        """``run_live``'s ``extra_stages``: the exercise's stage at the camera rate."""
+        """``run_live``'s ``extra_stages``: the exercise's stage at the camera rate (the slit-lamp mode: the
+        recorder's rate)."""
         self.stage = self.plan.stage(rig.eye_radius_mm, writer)
         return [(self.stage, camera_hz)]
 
@@ -184,9 +214,9 @@ def _exercise(args: argparse.Namespace, config) -> _Exercise:
     records, user = training.logged_in(args.db)
     records.close()
     plan = training.start_exercise(args.exercise, config)
-    if plan.exercise.mode != "vitrectomy":
-        raise CliError(f"--exercise {args.exercise}: a {plan.exercise.mode} exercise; ocusim run is the vitrectomy "
-                       f"mode (run it with ocusim demo --mode {plan.exercise.mode} or ocusim exercise)", EXIT_USAGE)
+    if plan.exercise.mode != args.mode:
+        raise CliError(f"--exercise {args.exercise}: a {plan.exercise.mode} exercise, and this run is the {args.mode} "
+                       f"mode (run it with ocusim run --mode {plan.exercise.mode})", EXIT_USAGE)
     return _Exercise(plan, user.name)
 
 

@@ -1,0 +1,274 @@
+"""``ocusim run --mode photocoagulation``: the slit-lamp laser mode live, in real time, writing a session file.
+
+:func:`run_live_photocoagulation` builds ``ocusim.modes.photocoagulation`` over live slit-lamp settings
+(``ocusim.live_slitlamp``: the window's keys and a gamepad, or the exercise's scripted barrage with ``script``),
+adds the session's channels (the settings on ``/slitlamp/settings``, the retina's checksum, the checksummed
+recorder) and runs it held to the wall clock (``ocusim.pacing.Governor``). The view is the slit-lamp view
+(``render.slitlamp``) in a window at the display rate. Of ``ocusim run``'s sources only the devices and the script
+apply: this mode has no tracking cameras, so ``--camera``, ``--link``, ``--emulate``, ``--faults``, ``--igtl`` and
+``--maneuver`` are refused by the command line (:data:`NOT_FOR_THIS_MODE`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ocusim.config import MAX_DURATION_S, Config, check_config, to_toml
+
+__all__ = ["NOT_FOR_THIS_MODE", "build_replay", "run_live_photocoagulation"]
+
+NOT_FOR_THIS_MODE = {
+    "--camera": "the slit-lamp mode tracks no instruments: it has no tracking cameras",
+    "--link": "the slit lamp's sensor channels over the serial link are not read by this mode yet",
+    "--emulate": "the hardware emulator plays the vitrectomy rig, not the slit lamp",
+    "--faults": "only with --emulate, which this mode does not have",
+    "--igtl": "the slit-lamp mode has no tracked poses to stream",
+    "--maneuver": "the slit lamp runs an exercise's scripted barrage (--script), not a maneuver",
+    "--inline-tracking": "the slit-lamp mode has no tracking",
+    "--images-every": "the slit-lamp mode has no tracking cameras",
+}
+
+
+def _exercise(config: Config, exercise_file: Path | None, rig):
+    from ocusim.laser_exercise import load_exercise
+
+    return load_exercise(exercise_file, rig.eye_radius_mm, rig.eye_center_mm)
+
+
+def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
+                              progress: Callable[[float, float], None] | None = None,
+                              say: Callable[[str], None] | None = None,
+                              check_outputs: Callable[[], None] | None = None,
+                              extra_stages: Callable[[object, object, float], list] | None = None,
+                              after_view_start: Callable[[], object] | None = None):
+    """Run the photocoagulation mode live and write ``options.session`` (see the module docstring).
+
+    Args:
+        options: ``ocusim.live.LiveOptions`` (``script``, ``exercise_file``, ``devices``, ``window``,
+            ``duration_s``, ``session``).
+        extra_stages: ``(rig, writer, rate_hz)`` -> ``[(stage, hz)]``: an exercise's stage (the command line's
+            ``--exercise``), called with the recorder's rate.
+        after_view_start: ``ocusim.live.run_live``'s hook for starting Warp beside the view's build; this mode runs
+            no Warp kernel, so it is not called.
+
+    Returns:
+        ``ocusim.live.LiveResult``.
+
+    Raises:
+        OcusimError: a bad configuration, rig or exercise (named); the window cannot open.
+        OSError: the session file cannot be written.
+    """
+    from mechanical.slitlamp import SlitLampSettings
+    from mechanical.three_mirror import EyeFront, LensGeometry
+    from ocusim.demo import load_rig_for
+    from ocusim.latency import LatencyTracker
+    from ocusim.live import LiveResult, process_age_s
+    from ocusim.live_slitlamp import LiveSlitLamp, SlitLampWindowStage
+    from ocusim.modes.photocoagulation import RECORDER_HZ, build
+    from ocusim.pacing import Governor
+    from ocusim.session import Session
+    from ocusim.sessionfile import open_session
+    from ocusim.stages.session_checks import LatencyRecorderStage, TissueChecksumStage
+
+    t_main = process_age_s()
+    t0 = time.perf_counter()
+    marks = {"to_main_s": t_main}
+    check_config(config, duration=False)
+    rig = load_rig_for(config)
+    exercise = _exercise(config, options.exercise_file, rig)
+    notes: list[str] = []
+    latency = LatencyTracker()
+    texture_px = 1024
+    c = config.controls
+    # the configured controls the slit lamp has, within its laser's ranges (the slit lamp's are narrower than the
+    # controls' own)
+    initial = SlitLampSettings(laser_spot_um=float(np.clip(c.laser_spot_um, 50.0, 1000.0)),
+                               laser_power_mw=float(np.clip(c.laser_power_mw, 50.0, 2000.0)),
+                               laser_duration_ms=float(np.clip(c.laser_duration_ms, 10.0, 3000.0)),
+                               slit_width_mm=float(c.slit_width_mm), slit_height_mm=max(float(c.slit_height_mm), 0.3),
+                               lamp=float(c.lamp))
+    devices: list = []
+    window_input = None
+    if not options.script:
+        from ocusim.stages.inputs import KEYS_ENV, WindowInput, open_devices
+
+        if options.window and "keyboard" in options.devices:
+            window_input = WindowInput(True, "mouse" in options.devices)
+            os.environ[KEYS_ENV] = window_input.path
+            devices.append(window_input)
+        elif "keyboard" in options.devices or "mouse" in options.devices:
+            notes.append("keyboard and mouse come through the live window: without --window they are off")
+        if "mouse" in options.devices:
+            notes.append("mouse: the slit lamp is driven by its keys, a gamepad or the script; the mouse moves "
+                         "nothing in this mode")
+        more, dev_notes, _ = open_devices([d for d in options.devices if d == "gamepad"], window=False)
+        devices += more
+        notes += dev_notes
+        if "spacemouse" in options.devices:
+            notes.append("spacemouse: not used by the slit-lamp mode")
+        if not devices:
+            notes.append("no input device: the slit lamp holds still")
+    marks["source_s"] = time.perf_counter() - t0
+    try:
+        if check_outputs is not None:
+            check_outputs()
+        extra = {"mode": "photocoagulation", "inputs": "script" if options.script else "devices"}
+        writer = open_session(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
+    except BaseException:
+        for d in devices:
+            d.close()
+        raise
+    marks["session_s"] = time.perf_counter() - t0
+    duration = MAX_DURATION_S if options.duration_s is None else options.duration_s
+    try:
+        script = None
+        if options.script:
+            from ocusim.laser_exercise import Zones
+            from ocusim.laser_script import scripted_barrage
+            from ocusim.stages.laser import TexelStore
+            from render.eye import retina_texture
+            from render.retina import RetinaLayer
+
+            center, radius = np.asarray(rig.eye_center_mm, float), float(rig.eye_radius_mm)
+            layer = RetinaLayer(TexelStore(retina_texture(texture_px)), center)
+            zones = Zones(exercise, layer.texture.source[..., :3].copy(), radius, center)
+            script = scripted_barrage(exercise, LensGeometry(EyeFront.for_radius(radius), center), zones)
+        lamp = LiveSlitLamp(initial, "input", script)
+        render = config.render.enabled and options.window is not None
+        run = build(config, exercise, lamp, None, rig=rig, texture_px=texture_px, end_s=duration, render=render,
+                    out_dir=None)
+        _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig)
+    except BaseException:
+        writer.close()
+        for d in devices:
+            d.close()
+        raise
+    loop, sim = run.loop, run.sim
+    window = None
+    if render:
+        r = config.render
+
+        def frame(now: float) -> None:
+            latency.shown(window.drawn - 1, sim.instruments.t, latency.take(loop.tick_index), now)
+
+        window = SlitLampWindowStage(r.width, r.height, options.window, frame)
+        loop.add(window, r.display_hz)
+    loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
+    loop.add(LatencyRecorderStage(latency, writer), min(RECORDER_HZ, loop.base_hz))
+    for stage, hz in (extra_stages(rig, writer, min(RECORDER_HZ, loop.base_hz)) if extra_stages else []):
+        loop.add(stage, hz)
+    marks["build_s"] = time.perf_counter() - t0
+    governor = Governor(loop, sim, None, None, config.render.display_hz, say)
+    source = script.name if script is not None else "slit lamp (" + ", ".join(
+        type(d).__name__ for d in devices) + ")" if devices else "slit lamp (no device)"
+    result = Session(loop, sim, paced=False, mode="photocoagulation", source=source).run(
+        duration, progress, pace=governor, on_open=governor.begin)
+    counts: dict[str, int] = {}
+    for e in sim.events.events:
+        counts[e.kind] = counts.get(e.kind, 0) + 1
+    verdict = governor.verdict(result.simulated_s, result.wall_s)
+    if verdict is not None:
+        notes.append(verdict)
+    first = None
+    if window is not None and window.first_frame_s is not None:
+        first = t_main + (window.first_frame_s - t0)
+    laser = run.stages["laser"]
+    shots = [s.data for s in laser.shots]
+    return LiveResult(
+        session=options.session, source=source, simulated_s=result.simulated_s, wall_s=result.wall_s,
+        stopped_by=result.stopped_by, timings=result.timings,
+        real_time_ratio=result.simulated_s / result.wall_s if result.wall_s > 0 else 0.0, first_frame_s=first,
+        start=marks, latency=latency.summary(),
+        view=None if window is None else {"drawn": window.drawn, "dropped": 0, "skipped": 0, "draw_ms": None},
+        degraded=governor.notes, set_back_s=governor.set_back_s, behind_s=governor.behind_s, events=counts,
+        tissue={"shots": len(shots), "burns": sum(1 for s in shots if s["grade"] != "none")}, notes=notes,
+        inputs=None if options.script else {"devices": [type(d).__name__ for d in devices],
+                                            "moves": run.stages["inputs"].moves})
+
+
+def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig) -> None:
+    """The live run's stages around the mode's: the inputs first (before the slit lamp reads them), the settings'
+    recorder after it, the retina as the session's tissue, the checksummed recorder."""
+    from ocusim.live_slitlamp import RetinaTissue, SettingsRecorderStage, SlitLampInputStage
+    from ocusim.modes.photocoagulation import RECORDER_HZ
+    from ocusim.stages.recorder import RecorderStage
+
+    loop, sim = run.loop, run.sim
+    if not options.script:
+        stage = SlitLampInputStage(lamp, devices, latency)
+        loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        run.stages[stage.name] = stage
+    rec = SettingsRecorderStage(run.stages["slitlamp"], writer)
+    loop.add(rec, loop.base_hz)
+    sim.tissues["retina"] = RetinaTissue(run.stages["laser"].photo.layer)
+    loop.add(RecorderStage(writer, checksum=True), min(RECORDER_HZ, loop.base_hz))
+
+
+class _InputsFirst:
+    """The slit-lamp stage with the devices polled just before it, in its place and at its rate (the physics')."""
+
+    name = "slitlamp"
+
+    def __init__(self, inputs, slitlamp):
+        self.inputs, self.slitlamp = inputs, slitlamp
+
+    def open(self, sim) -> None:
+        self.inputs.open(sim)
+        self.slitlamp.open(sim)
+
+    def run(self, tick, sim) -> None:
+        self.inputs.run(tick, sim)
+        self.slitlamp.run(tick, sim)
+
+    def close(self) -> None:
+        try:
+            self.slitlamp.close()
+        finally:
+            self.inputs.close()
+
+
+def build_replay(sf, config, extra_stages=None):
+    """A photocoagulation session's replay: the mode over the recorded settings (``/slitlamp/settings``), its
+    exercise from the attachment, the laser ending where the run ended; the retina's checksum every second.
+
+    Returns:
+        (run, checks): the built run and its ``TissueChecksumStage``.
+
+    Raises:
+        SessionError: no settings or no exercise recorded, or ones that do not parse (named).
+    """
+    from ocusim.errors import ConfigError
+    from ocusim.laser_exercise import parse_exercise
+    from ocusim.live_slitlamp import SETTINGS_TOPIC, RetinaTissue, recorded_script
+    from ocusim.modes.photocoagulation import RECORDER_HZ, build
+    from ocusim.recording import EVENTS_TOPIC, MANEUVER_ATTACHMENT
+    from ocusim.sessionfile import SessionError
+    from ocusim.stages.session_checks import TissueChecksumStage
+    from tracking.replay import rig_from_stream
+    from tracking.stream import ScanResult
+
+    rig = rig_from_stream(ScanResult(attachments=dict(sf.attachments)), sf.path, None)
+    text = sf.attachments.get(MANEUVER_ATTACHMENT)
+    if text is None:
+        raise SessionError(f"{sf.path}: no {MANEUVER_ATTACHMENT} attached: the laser exercise is unknown")
+    try:
+        exercise = parse_exercise(text.decode(), f"{sf.path}: {MANEUVER_ATTACHMENT}", rig.eye_radius_mm,
+                                  rig.eye_center_mm)
+        script = recorded_script(sf.topic(SETTINGS_TOPIC), str(sf.path))
+    except (ConfigError, UnicodeDecodeError) as e:
+        raise SessionError(str(e)) from e
+    ends = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "run_end"]
+    end_s = float(ends[-1]["data"]["simulated_s"]) if ends else MAX_DURATION_S
+    run = build(config, exercise, script, None, rig=rig, texture_px=1024, end_s=end_s)
+    run.sim.tissues["retina"] = RetinaTissue(run.stages["laser"].photo.layer)
+    checks = TissueChecksumStage(run.loop.base_hz)
+    run.loop.add(checks, run.loop.base_hz)
+    hz = min(RECORDER_HZ, run.loop.base_hz)
+    for stage, rate in (extra_stages(sf, rig, hz) if extra_stages is not None else []):
+        run.loop.add(stage, rate)
+    return run, checks

@@ -1,0 +1,325 @@
+"""``ocusim run --mode photocoagulation``: the slit-lamp laser mode live, its session file, and what its replay reads.
+
+The mode (``ocusim.modes.photocoagulation``) is built over a live source of slit-lamp settings instead of its
+script: :class:`LiveSlitLamp` holds the settings that the input devices (:class:`SlitLampInputStage`: the window's
+keys, a gamepad) or, with ``script``, the exercise's scripted barrage (``ocusim.laser_script``) set each physics
+tick. Whatever sets them, every change of the whole ``mechanical.slitlamp.SlitLampSettings`` (the lamp's position,
+the lens's joystick, the micromanipulator, the slit, the laser and its pedal) is written on
+:data:`SETTINGS_TOPIC` at its tick (:class:`SettingsRecorderStage`): the session's inputs, which
+``ocusim session replay`` plays back as a script (:func:`recorded_script`), so that the replay fires the same shots
+at the same ticks. The burned retina's texels are the session's tissue (:class:`RetinaTissue`): their SHA-256 every
+simulated second and at the end, on ``/session/tissue``, which ``--check`` compares bit for bit.
+
+Keys in the window (:data:`SLITLAMP_KEYS`; held keys move at a rate, the others step once a press):
+
+=================================  ==========================================================================
+keys                               what
+=================================  ==========================================================================
+A / D, W / S, Q / E                the slit lamp's base: sideways (x), forwards and back (y), focus (z)
+arrow keys, Z / X                  the contact lens's joystick: latitude (UP / DOWN), longitude (LEFT / RIGHT),
+                                   its spin about its axis
+J / L, K / I                       the laser's micromanipulator mirror (x, y)
+BRACKETLEFT / BRACKETRIGHT         the slit's width (narrower / wider)
+MINUS / EQUAL                      the slit's height
+COMMA / PERIOD                     the slit's angle
+N / M                              magnification down / up (5, 8, 12, 20, 32 x)
+Y / U                              the lamp's power down / up
+F / R                              the laser's power down / up (:data:`POWER_STEP_MW` a press)
+G / T                              the laser's duration down / up (:data:`DURATION_STEP_MS` a press)
+C / V                              the laser's spot smaller / larger (:data:`SPOT_STEP_UM` a press)
+_1 .. _5                           the pattern: 1 x 1 (single shots) .. 5 x 5 (spots 20 ms, clamped to 10-30 ms)
+H                                  the laser ready / standby (standby: the pedal fires the aiming beam only)
+P (held)                           the fire pedal
+=================================  ==========================================================================
+
+A gamepad: the left stick moves the base (x, y), the triggers its focus (z), the right stick the lens's joystick,
+button 1 is the fire pedal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from mechanical.slitlamp import MAGNIFICATIONS, PATTERN_DURATION_MS, SlitLampError, SlitLampSettings
+from ocusim.errors import ConfigError
+from ocusim.loop import Tick
+from ocusim.state import SimState
+
+__all__ = ["DURATION_STEP_MS", "POWER_STEP_MW", "SETTINGS_TOPIC", "SLITLAMP_KEYS", "SPOT_STEP_UM", "LiveSlitLamp",
+           "RetinaTissue", "RetinaView", "SettingsRecorderStage", "SlitLampInputStage", "SlitLampWindowStage",
+           "recorded_script", "settings_schema"]
+
+SETTINGS_TOPIC = "/slitlamp/settings"
+POWER_STEP_MW = 25.0
+DURATION_STEP_MS = 10.0
+SPOT_STEP_UM = 50.0
+BASE_MM_S = 4.0  # a held key (or a full stick) moves the slit lamp's base this fast
+FOCUS_MM_S = 3.0
+LENS_RAD_S = 0.4
+SPIN_RAD_S = 0.8
+AIM_RAD_S = 0.03
+SLIT_MM_S = 3.0
+ANGLE_RAD_S = 0.8
+LAMP_PER_S = 0.5
+
+# held keys: setting -> (rate a second, key down, key up)
+_HELD = {"x_mm": (BASE_MM_S, "A", "D"), "y_mm": (BASE_MM_S, "S", "W"), "z_mm": (FOCUS_MM_S, "Q", "E"),
+         "lens_latitude_rad": (LENS_RAD_S, "DOWN", "UP"), "lens_longitude_rad": (LENS_RAD_S, "LEFT", "RIGHT"),
+         "lens_spin_rad": (SPIN_RAD_S, "Z", "X"), "aim_x_rad": (AIM_RAD_S, "J", "L"),
+         "aim_y_rad": (AIM_RAD_S, "K", "I"), "slit_width_mm": (SLIT_MM_S, "BRACKETLEFT", "BRACKETRIGHT"),
+         "slit_height_mm": (SLIT_MM_S, "MINUS", "EQUAL"), "slit_angle_rad": (ANGLE_RAD_S, "COMMA", "PERIOD"),
+         "lamp": (LAMP_PER_S, "Y", "U")}
+# pressed keys: setting -> (step a press, key down, key up)
+_STEPS = {"laser_power_mw": (POWER_STEP_MW, "F", "R"), "laser_duration_ms": (DURATION_STEP_MS, "G", "T"),
+          "laser_spot_um": (SPOT_STEP_UM, "C", "V")}
+SLITLAMP_KEYS = ("base A/D W/S Q/E; lens arrows, Z/X spin; mirror J/L K/I; slit width [ ], height - =, angle , .; "
+                 "magnification N/M; lamp Y/U; laser power F/R, duration G/T, spot C/V; pattern 1..5; ready H; "
+                 "pedal P (held)")
+_RANGES = {f.name: f.metadata.get("range") for f in dataclasses.fields(SlitLampSettings)}
+
+
+def _clamp(name: str, value: float) -> float:
+    rng = _RANGES[name]
+    return float(min(max(value, rng.lo), rng.hi))
+
+
+def settings_schema() -> dict:
+    """The JSON schema of a :data:`SETTINGS_TOPIC` message: ``{"t": s, "settings": {name: value}}`` (every field
+    of ``mechanical.slitlamp.SlitLampSettings``, its unit in its name)."""
+    props = {}
+    for f in dataclasses.fields(SlitLampSettings):
+        kind = {bool: "boolean", int: "integer"}.get(type(f.default), "number")
+        props[f.name] = {"type": kind}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "ocusim.SlitLampSettings",
+            "description": "The slit lamp's and its laser's settings (mechanical.slitlamp.SlitLampSettings) from t "
+                           "(s) on: the photocoagulation session's inputs.",
+            "type": "object", "properties": {"t": {"type": "number"},
+                                             "settings": {"type": "object", "properties": props,
+                                                          "additionalProperties": False}},
+            "required": ["t", "settings"], "additionalProperties": False}
+
+
+class LiveSlitLamp:
+    """The slit lamp's settings now, as ``ocusim.stages.slitlamp.SlitLampStage`` reads a script (``at(t)``, ``name``):
+    the same object until something sets new ones (:meth:`set`), so the stage publishes only changes.
+
+    Args:
+        initial: the settings at the start. name: the source the controls carry (``input``, ``link``).
+        script: a ``SlitLampScript`` that drives the settings instead (the scripted barrage), or None.
+    """
+
+    def __init__(self, initial: SlitLampSettings, name: str = "input", script=None):
+        self.settings, self.name, self.script = initial, name, script
+        if script is not None:
+            self.settings = script.at(0.0)
+            self.name = script.name
+
+    def at(self, t: float) -> SlitLampSettings:
+        if self.script is not None:
+            self.settings = self.script.at(t)
+        return self.settings
+
+    def set(self, **changes) -> None:
+        """New settings from ``changes`` (each clamped to its range by the caller; checked here).
+
+        Raises:
+            SlitLampError: a value out of range, settings that do not fit together.
+        """
+        self.settings = self.settings.replace(**changes)
+
+    @property
+    def end_s(self) -> float:
+        return math.inf if self.script is None else self.script.end_s
+
+
+class SlitLampInputStage:
+    """Each physics tick (before the slit-lamp stage): the devices polled and the settings moved (see the module
+    docstring's key map). ``devices`` are ``ocusim.stages.inputs.WindowInput`` (its held keys) and
+    ``ocusim.stages.inputs.Gamepad`` (its sticks through a ``DeviceState``). Each move registers its arrival with
+    ``latency``."""
+
+    name = "inputs"
+
+    def __init__(self, lamp: LiveSlitLamp, devices: list, latency=None):
+        from ocusim.stages.inputs import DeviceState
+
+        self.lamp, self.devices, self.latency = lamp, devices, latency
+        self.state = DeviceState()
+        self._held: set[str] = set()
+        self.moves = 0
+
+    def open(self, sim: SimState) -> None:
+        pass
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        from ocusim.stages.inputs import WindowInput
+
+        keys: set[str] = set()
+        pedal = False
+        for d in self.devices:
+            d.poll(self.state)
+            if isinstance(d, WindowInput):
+                keys |= d.held
+                d.other_keys.clear()
+            else:
+                pedal = pedal or self.state.pedal
+        pressed = keys - self._held
+        self._held = keys
+        s = self.lamp.settings
+        ch: dict = {}
+        dt = tick.dt
+        for name, (rate, down, up) in _HELD.items():
+            v = (up in keys) - (down in keys)
+            if v:
+                ch[name] = _clamp(name, getattr(s, name) + v * rate * dt)
+        # a gamepad: left stick the base, triggers the focus, right stick the lens
+        st = self.state
+        if any(not isinstance(d, WindowInput) for d in self.devices):
+            moves = {"x_mm": BASE_MM_S * st.tilt_rate["tool"][0], "y_mm": BASE_MM_S * st.tilt_rate["tool"][1],
+                     "z_mm": FOCUS_MM_S * st.depth_rate["tool"] / 6.0,
+                     "lens_longitude_rad": LENS_RAD_S * st.tilt_rate["light"][0],
+                     "lens_latitude_rad": LENS_RAD_S * st.tilt_rate["light"][1]}
+            for name, rate in moves.items():
+                if rate:
+                    ch[name] = _clamp(name, ch.get(name, getattr(s, name)) + rate * dt / 0.6)
+        for name, (step, down, up) in _STEPS.items():
+            v = (up in pressed) - (down in pressed)
+            if v:
+                ch[name] = _clamp(name, getattr(s, name) + v * step)
+        if "M" in pressed or "N" in pressed:
+            i = MAGNIFICATIONS.index(s.magnification) + (1 if "M" in pressed else -1)
+            ch["magnification"] = MAGNIFICATIONS[min(max(i, 0), len(MAGNIFICATIONS) - 1)]
+        if "H" in pressed:
+            ch["laser_ready"] = not s.laser_ready
+        for n in range(1, 6):
+            if f"_{n}" in pressed:
+                ch["pattern_rows"] = ch["pattern_cols"] = n
+        rows = ch.get("pattern_rows", s.pattern_rows) * ch.get("pattern_cols", s.pattern_cols)
+        if rows > 1:
+            lo, hi = PATTERN_DURATION_MS
+            d = ch.get("laser_duration_ms", s.laser_duration_ms)
+            if not lo <= d <= hi:
+                ch["laser_duration_ms"] = min(max(d, lo), hi) if "pattern_rows" not in ch else 20.0
+        fire = "P" in keys or pedal
+        if fire != s.fire:
+            ch["fire"] = fire
+        ch = {k: v for k, v in ch.items() if getattr(s, k) != v}
+        if ch:
+            self.lamp.set(**ch)
+            self.moves += 1
+            if self.latency is not None:
+                self.latency.device_input(time.perf_counter())
+
+    def close(self) -> None:
+        for d in self.devices:
+            d.close()
+
+
+class SettingsRecorderStage:
+    """Writes the slit lamp's settings on :data:`SETTINGS_TOPIC` when they change (physics rate, after the slit-lamp
+    stage), and the first at its open (t = 0)."""
+
+    name = "settings_recorder"
+
+    def __init__(self, slitlamp, writer):
+        self.slitlamp, self.writer = slitlamp, writer
+        self._last = None
+        self.written = 0
+        writer.channel(SETTINGS_TOPIC, "ocusim.SlitLampSettings", settings_schema())
+
+    def _write(self, t: float) -> None:
+        s = self.slitlamp.settings
+        if s is self._last:
+            return
+        self._last = s
+        self.writer.message(SETTINGS_TOPIC, t, {"t": float(t), "settings": dataclasses.asdict(s)})
+        self.written += 1
+
+    def open(self, sim: SimState) -> None:
+        self._write(0.0)
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        self._write(tick.t)
+
+    def close(self) -> None:
+        pass
+
+
+def recorded_script(messages: list[dict], where: str):
+    """The recorded settings (:data:`SETTINGS_TOPIC` messages, in order) as a ``SlitLampScript`` (a later message at
+    the same time replaces the earlier).
+
+    Raises:
+        ConfigError: no settings recorded, or a message whose settings are not the slit lamp's (named with
+            ``where`` and the time).
+    """
+    from ocusim.stages.slitlamp import Keyframe, SlitLampScript
+
+    frames: dict[float, SlitLampSettings] = {}
+    for m in messages:
+        try:
+            frames[float(m["t"])] = SlitLampSettings.from_table(dict(m["settings"]), f"{where} at t = {m['t']}")
+        except (KeyError, TypeError, ValueError, SlitLampError) as e:
+            raise ConfigError(f"{where}: {SETTINGS_TOPIC}: {e}") from None
+    if not frames:
+        raise ConfigError(f"{where}: no {SETTINGS_TOPIC} recorded: the slit lamp's inputs are unknown")
+    return SlitLampScript([Keyframe(t, s) for t, s in sorted(frames.items())], "recording")
+
+
+@dataclass
+class RetinaView:
+    """The burned retina as the session's checksum sees it: its texels' colour (S, S, 3) uint8."""
+
+    texels: np.ndarray
+
+
+class RetinaTissue:
+    """The retina layer the laser burns, as a ``ocusim.state.TissueLayer`` (``sim.tissues["retina"]``)."""
+
+    def __init__(self, layer):
+        self.layer = layer
+
+    def view(self) -> RetinaView:
+        return RetinaView(np.ascontiguousarray(self.layer.texture.source[..., :3]))
+
+
+class SlitLampWindowStage:
+    """The slit-lamp view's frames (``sim.views``, which ``ocusim.stages.slitlamp_view.SlitLampViewStage`` draws at
+    the display rate, just before) shown in a window (``render.WindowSink``); a window closed or lost requests the
+    run's stop. ``on_frame(wall_s)`` is called as each frame is handed over (the latency's frame)."""
+
+    name = "window"
+
+    def __init__(self, width: int, height: int, mode: str, on_frame: Callable[[float], None] | None = None):
+        self.size, self.mode, self.on_frame = (width, height), mode, on_frame
+        self.window = None
+        self.first_frame_s: float | None = None
+        self.drawn = 0
+
+    def open(self, sim: SimState) -> None:
+        from render.sinks import WindowSink
+
+        self.window = WindowSink(*self.size, mode=self.mode, title="ocusim slit lamp")
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        if sim.views is None:
+            return
+        if not self.window.show(sim.views):
+            failure = self.window.failure
+            sim.request_stop("window closed" if failure is None else f"window lost: {failure}")
+        now = time.perf_counter()
+        if self.first_frame_s is None:
+            self.first_frame_s = now
+        self.drawn += 1
+        if self.on_frame is not None:
+            self.on_frame(now)
+
+    def close(self) -> None:
+        if self.window is not None:
+            self.window.close()
