@@ -1,4 +1,5 @@
-"""Instrument meshes: light pipe, vitrector (with its cutting port), forceps (with jaws that open).
+"""Instrument meshes: light pipe, vitrector (with its cutting port), forceps (with jaws that open), endolaser probe
+(a straight shaft ending in its polished fibre).
 
 Each instrument is built in its own frame, mm: the tip at the origin, ``+z`` along the instrument axis (from the
 trocar towards the tip), so the shaft runs along ``-z``; ``+x`` is the plane in which the forceps jaws open. Its
@@ -20,6 +21,9 @@ JAW_MAX_ANGLE_RAD = math.radians(18.0)  # each forceps jaw, fully open, from the
 STEEL = (0.78, 0.78, 0.80, 1.0)
 HANDPIECE = (0.16, 0.17, 0.19, 1.0)
 PORT = (0.03, 0.03, 0.03, 1.0)
+FIBRE = (0.86, 0.9, 0.94, 1.0)  # the endolaser's polished silica fibre, a pale glassy grey
+FIBRE_LENGTH_MM = 0.3  # the bare fibre standing out of the probe's shaft at its tip
+FIBRE_RADIUS = 0.7  # the fibre's radius over the shaft's (a 23/25 G probe's cladded fibre fills most of its bore)
 
 
 def tip_pose(tip_mm: np.ndarray, axis: np.ndarray) -> np.ndarray:
@@ -103,6 +107,16 @@ def light_pipe_parts(spec: InstrumentSpec) -> list[Part]:
     glow = trimesh.creation.cylinder(radius=0.8 * spec.radius_mm, height=0.02, sections=24)
     glow.apply_translation([0.0, 0.0, 0.011])
     parts.append(_from_trimesh(glow, (1.0, 1.0, 1.0, 1.0), 0.0, 1.0, emissive=(1.0, 0.97, 0.9)))
+    return parts
+
+
+def endolaser_parts(spec: InstrumentSpec) -> list[Part]:
+    """The endolaser probe: a straight shaft (no jaws, no port) ending ``FIBRE_LENGTH_MM`` short of the tip, its hand
+    piece, and the polished fibre (glassy, smooth, ``FIBRE_RADIUS`` of the shaft's radius) from there to the tip,
+    whose flat face is the tip (the beam leaves it along ``+z``)."""
+    parts = _shaft(spec, start_mm=FIBRE_LENGTH_MM)
+    fibre = _tube(-FIBRE_LENGTH_MM - 0.01, 0.0, FIBRE_RADIUS * spec.radius_mm, cap0=False)
+    parts.append(_from_trimesh(fibre, FIBRE, 0.1, 0.08))
     return parts
 
 

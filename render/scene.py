@@ -6,7 +6,8 @@
     ├── eye                     T_rig_eye (the gimbal's rotation about the eye centre)
     │   ├── eye/retina          textured inner shell
     │   ├── eye/body            sclera outside, iris front and back, trocar cannulas (vertex colours)
-    │   └── eye/lens_rim        translucent
+    │   ├── eye/lens_rim        translucent
+    │   └── eye/aim             the endolaser's aiming spot (hidden until set_aim)
     ├── light_pipe              tip pose (tip at the origin, +z along the axis)
     │   ├── light_pipe/shaft, light_pipe/hand, light_pipe/glow
     │   └── light_pipe/lamp     the spot light at the tip, along the axis
@@ -14,6 +15,7 @@
     ├── forceps                 tip pose; shaft, hand
     │   ├── forceps/jaw_upper   hinge pose (opening)
     │   └── forceps/jaw_lower
+    ├── endolaser               tip pose; shaft, hand, fibre (a probe: no jaws)
     ├── camera/left, camera/right, and any added with add_camera (a contact lens's mirrors)
     └── (nothing else: the vitreous joins as a layer of render.tissue)
 
@@ -22,8 +24,8 @@ The membrane's node hangs under ``eye`` (it is attached to the eyeball; its vert
 on the first :meth:`EyeScene.set_membrane`, refilled afterwards, never re-added. The retina's texture is a writable
 layer (``scene.retina``, :class:`render.retina.RetinaLayer`).
 
-Only one of ``vitrector`` and ``forceps`` is shown: the instrument in the tool trocar. An instrument never posed is
-hidden.
+Only one of ``vitrector``, ``forceps`` and ``endolaser`` is shown: the instrument in the tool trocar. An instrument
+never posed is hidden.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from render.hints import DrawHints
 from render.instruments import (
     Part,
     cutter_pose,
+    endolaser_parts,
     forceps_parts,
     jaw_poses,
     light_pipe_parts,
@@ -58,6 +61,12 @@ from render.retina import RetinaLayer
 from render.tissue import MembraneLayer, MembraneSurface, MeshUpdate, surface_from_rig_tissue
 from render.vitreous import GelView, VitreousLayer
 
+AIM_COLOR = (1.0, 0.03, 0.015)  # a red diode aiming beam (635 nm: almost no green), linear RGB
+AIM_ALPHA = 0.8  # the spot's opacity at its centre (falling to 0 at its rim): the fundus shows through it
+AIM_LIFT_MM = 0.05  # the spot's cap lies this far inside the retina's sphere: in front of its tessellated mesh
+# (whose flat facets sag up to 0.015 mm inside the sphere at 64 sectors), so the depth test never loses it
+AIM_RINGS, AIM_SECTORS = 6, 32
+AIM_EDGE = 0.65  # the spot's soft edge starts at this share of its radius
 AMBIENT = 0.035  # weak: in the operating room only the light pipe lights the fundus
 CHANDELIER_POLAR_DEG = 104.0  # where the chandelier enters, degrees from the posterior pole (the pars plana)
 CHANDELIER_AZIMUTH_DEG = 90.0  # on the side of the patient's head
@@ -103,6 +112,30 @@ def look_along(position: np.ndarray, direction: np.ndarray) -> np.ndarray:
     T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
     T[:3, 3] = position
     return T
+
+
+def _aim_mesh(rho_mm: float) -> Any:
+    """The aiming spot's mesh: a disc of radius 1 (in its frame's x, y) bent as the paraboloid
+    ``z = -(x^2 + y^2) / (2 rho)`` (the sphere of radius ``rho`` about the spot's axis, to 0.3 um at 1.5 mm out on
+    a 12 mm eye); :meth:`EyeScene.set_aim` scales it by ``diag(k, k, k^2)`` to a disc of radius ``k``, which is the
+    same paraboloid's. Emissive, translucent (its alpha falls smoothly to 0 from ``AIM_EDGE`` of its radius to the
+    rim)."""
+    s = np.repeat(np.arange(1, AIM_RINGS + 1) / AIM_RINGS, AIM_SECTORS)
+    psi = np.tile(np.arange(AIM_SECTORS) * 2.0 * np.pi / AIM_SECTORS, AIM_RINGS)
+    v = np.concatenate([[[0.0, 0.0, 0.0]], np.stack([s * np.cos(psi), s * np.sin(psi), -s**2 / (2.0 * rho_mm)], 1)])
+    faces = [[0, 1 + (j + 1) % AIM_SECTORS, 1 + j] for j in range(AIM_SECTORS)]
+    for i in range(AIM_RINGS - 1):
+        a, b = 1 + i * AIM_SECTORS, 1 + (i + 1) * AIM_SECTORS
+        for j in range(AIM_SECTORS):
+            j1 = (j + 1) % AIM_SECTORS
+            faces += [[a + j, a + j1, b + j1], [a + j, b + j1, b + j]]
+    r = np.concatenate([[0.0], s])
+    colors = np.ones((len(v), 4), np.float32)
+    edge = np.clip((1.0 - r) / (1.0 - AIM_EDGE), 0.0, 1.0)
+    colors[:, 3] = edge * edge * (3.0 - 2.0 * edge)  # a disc: full out to AIM_EDGE of its radius, 0 at the rim
+    normals = np.tile([0.0, 0.0, -1.0], (len(v), 1))  # towards the eye centre (unlit: the base colour is black)
+    return _mesh("aim", v, normals, np.asarray(faces), rgba=(0.0, 0.0, 0.0, AIM_ALPHA), colors=colors,
+                 emissive=AIM_COLOR, blend=True, double_sided=True)
 
 
 def _part_mesh(name: str, part: Part) -> Any:
@@ -180,6 +213,10 @@ class EyeScene:
                                                   rgba=(0.85, 0.85, 0.8, 0.3), roughness=0.2, blend=True), eye)
         vertex_lit.add(n.mesh)
         unshadowed.add(n.mesh)
+        self._aim_rho = float(rig.eye_radius_mm) - AIM_LIFT_MM
+        self.aim_node = self._add_mesh("eye/aim", _aim_mesh(self._aim_rho), eye)
+        self.aim_node.mesh.is_visible = False
+        unshadowed.add(self.aim_node.mesh)
 
         # Instruments: every kind the rig knows, the mounted ones shown.
         self.kind_of: dict[str, str] = {}
@@ -198,6 +235,9 @@ class EyeScene:
                 self._cutter_nodes[name] = self._add_mesh(f"{name}/cutter", _part_mesh("cutter",
                                                                                       vitrector_cutter(spec)), node,
                                                           cutter_pose(spec, 1.0))
+            elif spec.kind == "endolaser":
+                parts = endolaser_parts(spec)
+                labels = ("shaft", "hand", "fibre")
             else:
                 parts, jaws = forceps_parts(spec)
                 labels = ("shaft", "hand")
@@ -423,6 +463,34 @@ class EyeScene:
         node = self._cutter_nodes.get(self.tool_name)
         if node is not None:
             self.scene.set_pose(node, cutter_pose(self.rig.instruments[self.tool_name], float(open_fraction)))
+
+    def set_aim(self, point_eye_mm: np.ndarray | None, diameter_mm: float = 0.2) -> None:
+        """Show the endolaser's aiming beam as a spot of ``diameter_mm`` on the retina about ``point_eye_mm`` (3,),
+        eye frame, mm (its direction from the eye centre counts: the spot lies on the retina's sphere), glowing red
+        (:data:`AIM_COLOR`) and translucent; None hides it.
+
+        Raises:
+            SceneError: a point that is not finite or is the eye centre, a diameter not finite and > 0 or larger than
+                the eye's radius.
+        """
+        node = self.aim_node
+        if point_eye_mm is None:
+            node.mesh.is_visible = False
+            return
+        p = np.asarray(point_eye_mm, float).reshape(3) - np.asarray(self.rig.eye_center_mm, float)
+        n = float(np.linalg.norm(p))
+        d = float(diameter_mm)
+        if not (np.all(np.isfinite(p)) and n > 1e-9):
+            raise SceneError(f"aiming spot at {np.asarray(point_eye_mm).tolist()}: must be finite, off the eye centre")
+        if not (math.isfinite(d) and 0.0 < d <= self.rig.eye_radius_mm):
+            raise SceneError(f"aiming spot diameter_mm = {diameter_mm!r}: must be > 0 and at most the eye's radius "
+                             f"({self.rig.eye_radius_mm:g} mm)")
+        out = p / n
+        T = look_along(self._aim_rho * out, -out)  # its -z along -out: +z outward, the cap bending back to -z
+        k = 0.5 * d
+        T[:3, :3] = T[:3, :3] @ np.diag([k, k, k * k])
+        self.scene.set_pose(node, T)  # the eye node's children are centred on the eye centre, as p is
+        node.mesh.is_visible = True
 
     def hide(self, instrument: str) -> None:
         """Hide ``instrument`` until it is posed again."""
