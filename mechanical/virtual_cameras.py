@@ -12,13 +12,14 @@ cosine of the angle off its axis. Counts are electrons divided by the gain.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import erf
 
 from mechanical import settings
-from mechanical.occlusion import occlusion_reason
+from mechanical.occlusion import led_normal, occlusion_reasons
 from mechanical.rig import EQUATOR_LEDS, Rig
 from mechanical.settings import setting
 from mechanical.transforms import T_from_rt, invert_T
@@ -152,14 +153,17 @@ class VirtualCameras:
 
     def led_flux_e(self, camera: int, name: str, p_rig: np.ndarray, state) -> float:
         """Expected total signal (electrons) of LED ``name`` at ``p_rig`` in camera ``camera``."""
-        from mechanical.occlusion import led_normal
+        normal = led_normal(self.rig, name, state.T_rig_eye) if name in EQUATOR_LEDS else None
+        return self._flux_e(camera, p_rig, normal)
 
+    def _flux_e(self, camera: int, p_rig: np.ndarray, normal: np.ndarray | None) -> float:
+        """:meth:`led_flux_e` given the LED's emission direction (an equator LED's; None for a fibre tip)."""
         s = self.sensor
         v = self.centers_mm[camera] - p_rig
-        d = float(np.linalg.norm(v))
+        d = math.sqrt(v.dot(v))  # np.linalg.norm's own arithmetic, without its dispatch
         flux = s.flux_e * (s.reference_distance_mm / d) ** 2
-        if name in EQUATOR_LEDS:
-            flux *= max(float(led_normal(self.rig, name, state.T_rig_eye) @ v) / d, 0.0)
+        if normal is not None:
+            flux *= max(float(normal @ v) / d, 0.0)
         else:
             flux *= s.tip_flux_ratio
         return flux
@@ -175,23 +179,30 @@ class VirtualCameras:
         """
         names = list(state.leds)
         p = np.array([state.leds[n] for n in names])
+        n_cams = len(self.rig.cameras)
+        projected = [self.project(i, p) for i in range(n_cams)]
+        # Which LED each camera could see at all (in front of it, inside its image); the occlusion test, batched over
+        # every LED and camera of the exposure, decides the rest.
+        facing = np.zeros((len(names), n_cams), bool)
+        for i, (q, depth) in enumerate(projected):
+            w, h = self.sizes[i]
+            facing[:, i] = ~(depth <= 0) & (0.0 <= q[:, 0]) & (q[:, 0] <= w - 1) & (0.0 <= q[:, 1]) & (q[:, 1] <= h - 1)
+        occlusion = occlusion_reasons(self.rig, state, names, np.array(self.centers_mm), facing)
+        normals = {n: led_normal(self.rig, n, state.T_rig_eye) for n in names if n in EQUATOR_LEDS}
         out = []
-        for i in range(len(self.rig.cameras)):
+        for i in range(n_cams):
             rng = np.random.default_rng([self.seed, i, frame])
-            q, depth = self.project(i, p)
+            q, depth = projected[i]
             w, h = self.sizes[i]
             seen: list[tuple[str, np.ndarray, float]] = []
             reason = {}
             for j, name in enumerate(names):
-                if depth[j] <= 0:
-                    reason[name] = "behind camera"
+                if not facing[j, i]:
+                    reason[name] = "behind camera" if depth[j] <= 0 else "outside image"
                     continue
-                if not (0.0 <= q[j, 0] <= w - 1 and 0.0 <= q[j, 1] <= h - 1):
-                    reason[name] = "outside image"
-                    continue
-                reason[name] = occlusion_reason(self.rig, state, name, self.centers_mm[i])
+                reason[name] = occlusion[j][i]
                 if reason[name] == "visible":
-                    seen.append((name, q[j], self.led_flux_e(i, name, p[j], state)))
+                    seen.append((name, q[j], self._flux_e(i, p[j], normals.get(name))))
             if self.sensor.spurious_per_frame > 0:
                 for _ in range(rng.poisson(self.sensor.spurious_per_frame)):
                     seen.append(("spurious", rng.uniform([0.0, 0.0], [w - 1.0, h - 1.0]),
