@@ -14,6 +14,9 @@ result and tracking, the tissue and the view follow as from the real rig. Device
 - ``spacemouse`` (a 3Dconnexion 3D mouse through hidapi): its translation moves the tool's tip (x, y tilt; z
   depth), its rotation turns the eye.
 
+In the photocoagulation mode the same window's keys (and the gamepad) drive the slit lamp instead: its key map is
+``ocusim.live_slitlamp``'s (:data:`ocusim.live_slitlamp.SLITLAMP_KEYS`); P is its fire pedal there too.
+
 A device that is not there (no gamepad, no 3D mouse, no window: a CI machine) is named in :attr:`InputStage.notes`
 and the run goes on with the others (:func:`open_devices`); the instruments then hold still.
 """
@@ -215,11 +218,13 @@ class WindowInput:
         return first
 
     def close(self) -> None:
+        """Close the socket and remove its folder (again: nothing)."""
         self.sock.close()
         for p in (self.path,):
             if os.path.exists(p):
                 os.unlink(p)
-        os.rmdir(self._dir)
+        if os.path.isdir(self._dir):
+            os.rmdir(self._dir)
 
 
 class Gamepad:

@@ -1,0 +1,173 @@
+"""``ocusim run --mode photocoagulation``: the slit-lamp mode live (headless with the scripted barrage, the keys of the
+window through real datagrams), its session replayed by ``ocusim session replay --check``, and the options that do not
+apply to it refused in one line each."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+
+import pytest
+
+from mechanical.slitlamp import SlitLampSettings
+from ocusim.cli import main
+from ocusim.config import apply, load_config
+from ocusim.laser_exercise import load_exercise
+from ocusim.live_photocoagulation import NOT_FOR_THIS_MODE, _InputsFirst
+from ocusim.live_slitlamp import (
+    BASE_MM_S,
+    POWER_STEP_MW,
+    SETTINGS_TOPIC,
+    LiveSlitLamp,
+    SlitLampInputStage,
+    recorded_script,
+)
+from ocusim.modes.photocoagulation import build
+from ocusim.recording import EVENTS_TOPIC
+from ocusim.sessionfile import TISSUE_TOPIC, read_session
+from ocusim.stages.inputs import WindowInput
+
+
+def _run(capsys, *argv) -> tuple[int, str, str]:
+    capsys.readouterr()
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def scripted(tmp_path_factory):
+    """One headless scripted run of 3 s (the barrage's first shots), shared by the tests that read it."""
+    session = tmp_path_factory.mktemp("photo") / "s.mcap"
+    code = main(["run", "--mode", "photocoagulation", "--script", "--no-render", "--duration", "3", "--session",
+                 str(session), "--json", "--quiet"])
+    assert code == 0
+    return session
+
+
+def test_scripted_headless_run_writes_a_session_that_replays_equal(scripted, capsys, tmp_path):
+    sf = read_session(scripted)
+    assert sf.problem is None and sf.stamp["mode"] == "photocoagulation"
+    events = sf.topic(EVENTS_TOPIC)
+    shots = [e["data"] for e in events if e["kind"] == "laser_shot"]
+    assert len(shots) >= 2 and all(s["grade"] != "none" and s["position_mm"] is not None for s in shots)
+    assert [e["kind"] for e in events if e["kind"].startswith("laser_exercise")] == ["laser_exercise_start",
+                                                                                     "laser_exercise_end"]
+    # the inputs: the whole slit lamp's settings at each change, the pedal pressed once a shot
+    settings = sf.topic(SETTINGS_TOPIC)
+    presses = sum(1 for a, b in zip(settings, settings[1:], strict=False)
+                  if b["settings"]["fire"] and not a["settings"]["fire"])
+    assert presses == len(shots)
+    assert len(sf.topic(TISSUE_TOPIC)) == 3  # the retina's checksum every second (the last at the end)
+    code, out, err = _run(capsys, "session", "replay", scripted, "--check", "--json")
+    assert code == 0, err
+    check = json.loads(out.strip().splitlines()[-1])
+    assert check["equal"] and check["events_compared"] == len(shots) + 2 and check["tissue_compared"] == 3
+    # the same inputs through another patient (the eye's motion seeded otherwise): the shots land elsewhere, and
+    # the check says where it first departs
+    overlay = tmp_path / "seed.toml"
+    overlay.write_text("[demo]\nseed = 7\n")
+    code, _, err = _run(capsys, "session", "replay", scripted, "--check", "--config", overlay)
+    assert code == 1 and "differs" in err and "laser_shot" in err and err.count("\n") == 1, err
+
+
+def test_the_recorded_settings_are_the_run_s_script(scripted):
+    """The settings channel read back is the slit lamp the run had: each keyframe a valid setting, in time order."""
+    sf = read_session(scripted)
+    script = recorded_script(sf.topic(SETTINGS_TOPIC), "test")
+    first = sf.topic(SETTINGS_TOPIC)[0]
+    assert first["t"] == 0.0 and script.at(0.0) == SlitLampSettings(**first["settings"])
+    with pytest.raises(Exception, match="no /slitlamp/settings recorded"):
+        recorded_script([], "s.mcap")
+    with pytest.raises(Exception, match="laser_power_mw"):
+        recorded_script([{"t": 0.0, "settings": {"laser_power_mw": 9000.0}}], "s.mcap")
+
+
+def _tick(k: int):
+    from ocusim.loop import Tick
+
+    return Tick(index=k, t=k / 1000, call=k, dt=1e-3)
+
+
+def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
+    """Real datagrams into the window's socket (as the viewer sends them): held keys move at their rate and stop at
+    the setting's range, presses step, the pattern keys clamp the duration to a pattern's, P fires a shot."""
+    config = apply(load_config(None), {"render": {"enabled": False}}, "test")
+    exercise = load_exercise(None)
+    keys = WindowInput()
+    out = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        lamp = LiveSlitLamp(SlitLampSettings(), "input")
+        run = build(config, exercise, lamp, None, end_s=60.0)
+        stage = SlitLampInputStage(lamp, [keys])
+        run.loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        sim = run.sim
+        for s in run.loop.stages:
+            s.open(sim)
+        out.sendto(b"key_press D", keys.path)
+        run.loop.run(500, sim)  # held 0.5 s: x grows at the key's rate
+        assert math.isclose(lamp.settings.x_mm, 500 * 1e-3 * BASE_MM_S, rel_tol=1e-9)
+        out.sendto(b"key_release D", keys.path)
+        out.sendto(b"key_press A", keys.path)  # 30 s the other way: stops at the range's end, -50 mm
+        run.loop.run(30000, sim)
+        assert lamp.settings.x_mm == -50.0
+        out.sendto(b"key_release A", keys.path)
+        for _ in range(2):  # two presses of R: two steps of the laser's power
+            out.sendto(b"key_press R", keys.path)
+            run.loop.run(5, sim)
+            out.sendto(b"key_release R", keys.path)
+            run.loop.run(5, sim)
+        assert lamp.settings.laser_power_mw == 200.0 + 2 * POWER_STEP_MW
+        assert sim.controls.laser_power_mw == lamp.settings.laser_power_mw  # the control the session records
+        out.sendto(b"key_press M", keys.path)
+        run.loop.run(5, sim)
+        assert lamp.settings.magnification == 20.0  # 12 -> 20, the next of the lamp's five
+        out.sendto(b"key_press _3", keys.path)
+        run.loop.run(5, sim)
+        assert (lamp.settings.pattern_rows, lamp.settings.pattern_cols, lamp.settings.laser_duration_ms) == \
+               (3, 3, 20.0)
+        out.sendto(b"key_press _1", keys.path)
+        run.loop.run(5, sim)
+        # back to single shots at the lamp's axis: the pedal fires one shot through the central lens
+        lamp.set(x_mm=0.0, laser_duration_ms=150.0)
+        before = len(run.stages["laser"].shots)
+        out.sendto(b"key_press P", keys.path)
+        run.loop.run(300, sim)
+        out.sendto(b"key_release P", keys.path)
+        run.loop.run(10, sim)
+        shots = run.stages["laser"].shots[before:]
+        assert len(shots) == 1 and shots[0].data["view"] == "central" and shots[0].data["grade"] != "none"
+        assert [c.values.get("laser_fire") for c in sim.controls.changes if "laser_fire" in c.values][-2:] == \
+               [True, False]
+        for s in reversed(run.loop.stages):
+            s.close()
+    finally:
+        out.close()
+        keys.close()
+
+
+@pytest.mark.parametrize("argv,option", [
+    (["--camera", "0", "--camera", "1", "--camera", "2"], "--camera"),
+    (["--link", "loop://"], "--link"),
+    (["--emulate"], "--emulate"),
+    (["--faults", "drop=0.1"], "--faults"),
+    (["--igtl", "0"], "--igtl"),
+    (["--maneuver", "peel"], "--maneuver"),
+    (["--inline-tracking"], "--inline-tracking"),
+    (["--images-every", "1"], "--images-every"),
+])
+def test_options_of_the_vitrectomy_mode_are_refused_in_one_line(capsys, tmp_path, argv, option):
+    session = tmp_path / "s.mcap"
+    code, _, err = _run(capsys, "run", "--mode", "photocoagulation", "--no-render", "--duration", "1", "--session",
+                        session, *argv)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{option} with --mode photocoagulation" in err and NOT_FOR_THIS_MODE[option][:30] in err
+    assert not session.exists()
+
+
+def test_script_without_the_slit_lamp_mode_is_refused(capsys, tmp_path):
+    session = tmp_path / "s.mcap"
+    code, _, err = _run(capsys, "run", "--script", "--no-render", "--duration", "1", "--session", session)
+    assert code == 2 and "--script" in err and "--mode photocoagulation" in err and err.count("\n") == 1, err
+    assert not session.exists()
