@@ -60,7 +60,10 @@ def test_run_exercise_of_another_mode_or_not_built(student, cli):
     session = student / "s.mcap"
     code, _, err = cli("run", "--exercise", "slit_lamp_barrage", "--no-render", "--duration", "1",
                        "--session", session)
-    assert code == 2 and "photocoagulation" in err and "ocusim demo --mode photocoagulation" in err, err
+    assert code == 2 and "photocoagulation" in err and "ocusim run --mode photocoagulation" in err, err
+    code, _, err = cli("run", "--mode", "photocoagulation", "--exercise", "navigation", "--no-render", "--duration",
+                       "1", "--session", session)
+    assert code == 2 and "a vitrectomy exercise" in err and "--mode vitrectomy" in err, err
     code, _, err = cli("run", "--exercise", "ilm_peel", "--no-render", "--duration", "1", "--session", session)
     assert code == 1 and "ilm_peel" in err and "not" in err, err
     code, _, err = cli("run", "--exercise", "no_such_thing", "--no-render", "--duration", "1", "--session", session)
@@ -68,3 +71,36 @@ def test_run_exercise_of_another_mode_or_not_built(student, cli):
     assert not session.exists()
     code, _, err = cli("run", "--db", "sqlite:///x.db", "--no-render", "--duration", "1", "--session", session)
     assert code == 2 and "--db" in err
+
+
+def test_run_photocoagulation_exercise_scores_records_and_replays(student, cli):
+    """``ocusim run --mode photocoagulation --exercise slit_lamp_barrage``: the curriculum's laser exercise (its
+    targets) under the scripted barrage; the score of the file's own events is what the records hold, and the replay
+    recomputes the same events and the same /scores."""
+    from training import file_sha256, open_records, read_session, score_session
+    from training.curriculum import find_exercise
+
+    session = student / "barrage.mcap"
+    code, out, err = cli("run", "--mode", "photocoagulation", "--exercise", "slit_lamp_barrage", "--script",
+                         "--no-render", "--duration", "4", "--session", session, "--json", "--quiet")
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    ex = summary["exercise"]
+    assert ex["user"] == "sam" and ex["recorded"] is True
+    assert summary["events"]["laser_shot"] >= 3 and summary["events"]["exercise_end"] == 1
+    read = read_session(session)
+    assert read.exercise == "slit_lamp_barrage"
+    rescored = score_session(find_exercise("slit_lamp_barrage"), read.data).to_json()
+    assert rescored["score"] == pytest.approx(ex["score"], abs=1e-9)
+    assert rescored["metrics"]["laser_burns"] == summary["events"]["laser_shot"]
+    records = open_records(None)
+    try:
+        rows = records.sessions()
+        assert [(r.user.name, r.exercise, r.sha256) for r in rows] == [("sam", "slit_lamp_barrage",
+                                                                        file_sha256(session))]
+    finally:
+        records.close()
+    code, out, err = cli("session", "replay", session, "--check", "--json")
+    assert code == 0, err
+    check = json.loads(out.strip().splitlines()[-1])
+    assert check["equal"] and check["events_compared"] >= summary["events"]["laser_shot"] + 4, check
