@@ -171,3 +171,24 @@ def test_script_without_the_slit_lamp_mode_is_refused(capsys, tmp_path):
     code, _, err = _run(capsys, "run", "--script", "--no-render", "--duration", "1", "--session", session)
     assert code == 2 and "--script" in err and "--mode photocoagulation" in err and err.count("\n") == 1, err
     assert not session.exists()
+
+
+def test_the_slit_lamp_view_in_the_window_and_its_session_replays(xdisplay, tmp_path):
+    """Under Xvfb: the slit-lamp view shown in the window at the display rate (the latency of each frame recorded);
+    the drawn run's burned retina is the headless replay's, bit for bit."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[render]\nwidth = 160\nheight = 120\n")
+    session = tmp_path / "w.mcap"
+    p = subprocess.run([sys.executable, "-m", "ocusim", "run", "--mode", "photocoagulation", "--script", "--duration",
+                        "2", "--session", str(session), "--config", str(cfg), "--json", "--quiet"],
+                       cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, DISPLAY=xdisplay))
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["view"]["drawn"] >= 30 and s["first_frame_s"] is not None and s["events"]["laser_shot"] >= 1
+    assert main(["session", "replay", str(session), "--check"]) == 0
