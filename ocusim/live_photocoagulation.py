@@ -5,8 +5,9 @@
 adds the session's channels (the settings on ``/slitlamp/settings``, the retina's checksum, the checksummed
 recorder) and runs it held to the wall clock (``ocusim.pacing.Governor``). The view is the slit-lamp view
 (``render.slitlamp``) in a window at the display rate. Of ``ocusim run``'s sources only the devices and the script
-apply: this mode has no tracking cameras, so ``--camera``, ``--link``, ``--emulate``, ``--faults``, ``--igtl`` and
-``--maneuver`` are refused by the command line (:data:`NOT_FOR_THIS_MODE`).
+apply, and the serial link's sensor channels (``--link``: ``ocusim.live_slitlamp.LinkSlitLampStage``): this mode has
+no tracking cameras, so ``--camera``, ``--emulate``, ``--faults``, ``--igtl`` and ``--maneuver`` are refused by the
+command line (:data:`NOT_FOR_THIS_MODE`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ __all__ = ["NOT_FOR_THIS_MODE", "build_replay", "run_live_photocoagulation"]
 
 NOT_FOR_THIS_MODE = {
     "--camera": "the slit-lamp mode tracks no instruments: it has no tracking cameras",
-    "--link": "the slit lamp's sensor channels over the serial link are not read by this mode yet",
     "--emulate": "the hardware emulator plays the vitrectomy rig, not the slit lamp",
     "--faults": "only with --emulate, which this mode does not have",
     "--igtl": "the slit-lamp mode has no tracked poses to stream",
@@ -94,7 +94,10 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                                lamp=float(c.lamp))
     devices: list = []
     window_input = None
-    if not options.script:
+    if options.source == "link":
+        notes.append(f"the slit lamp from the serial link's sensor channels ({options.link}); the keys and the "
+                     "gamepad are off")
+    elif not options.script:
         from ocusim.stages.inputs import KEYS_ENV, WindowInput, open_devices
 
         if options.window and "keyboard" in options.devices:
@@ -117,7 +120,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
     try:
         if check_outputs is not None:
             check_outputs()
-        extra = {"mode": "photocoagulation", "inputs": "script" if options.script else "devices"}
+        extra = {"mode": "photocoagulation",
+                 "inputs": "script" if options.script else "link" if options.source == "link" else "devices"}
         writer = open_session(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
     except BaseException:
         for d in devices:
@@ -164,8 +168,12 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         loop.add(stage, hz)
     marks["build_s"] = time.perf_counter() - t0
     governor = Governor(loop, sim, None, None, config.render.display_hz, say)
-    source = script.name if script is not None else "slit lamp (" + ", ".join(
-        type(d).__name__ for d in devices) + ")" if devices else "slit lamp (no device)"
+    if script is not None:
+        source = script.name
+    elif options.source == "link":
+        source = f"slit lamp over the link {options.link}"
+    else:
+        source = "slit lamp (" + (", ".join(type(d).__name__ for d in devices) or "no device") + ")"
     result = Session(loop, sim, paced=False, mode="photocoagulation", source=source).run(
         duration, progress, pace=governor, on_open=governor.begin)
     counts: dict[str, int] = {}
@@ -187,7 +195,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         view=None if window is None else {"drawn": window.drawn, "dropped": 0, "skipped": 0, "draw_ms": None},
         degraded=governor.notes, set_back_s=governor.set_back_s, behind_s=governor.behind_s, events=counts,
         tissue={"shots": len(shots), "burns": sum(1 for s in shots if s["grade"] != "none")}, notes=notes,
-        inputs=None if options.script else {"devices": [type(d).__name__ for d in devices],
+        inputs=None if options.script else {"devices": [type(d).__name__ for d in devices] or
+                                            ([options.source] if options.source == "link" else []),
                                             "moves": run.stages["inputs"].moves})
 
 
@@ -199,7 +208,13 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     from ocusim.stages.recorder import RecorderStage
 
     loop, sim = run.loop, run.sim
-    if not options.script:
+    if options.source == "link":
+        from ocusim.live_slitlamp import LinkSlitLampStage
+
+        stage = LinkSlitLampStage(lamp, options.link, latency=latency)
+        loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        run.stages[stage.name] = stage
+    elif not options.script:
         stage = SlitLampInputStage(lamp, devices, latency)
         loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
         run.stages[stage.name] = stage

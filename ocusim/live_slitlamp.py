@@ -34,6 +34,14 @@ P (held)                           the fire pedal
 
 A gamepad: the left stick moves the base (x, y), the triggers its focus (z), the right stick the lens's joystick,
 button 1 is the fire pedal.
+
+Over the serial link (:class:`LinkSlitLampStage`, ``ocusim run --mode photocoagulation --link URL``) the sensor card's
+channels (``mechanical/link/data/link.toml``) set the slit lamp as the seed's potentiometers did: the base's three
+translations (about the lamp's rest position), the lens's two-axis joystick (its tilt's size is the latitude, its
+direction the longitude), the micromanipulator, the slit's width, height and angle, the spot, the magnification and
+lamp selectors (the card's five positions are the lamp's five), the power and duration interrupters (one step a
+press, as the keys) and the pedal. A value the reader holds while the device is lost is not applied (the last good
+one stays); the link's events (``input_lost``, ``input_recovered``, ``link_errors``) go into the session.
 """
 
 from __future__ import annotations
@@ -51,9 +59,9 @@ from ocusim.errors import ConfigError
 from ocusim.loop import Tick
 from ocusim.state import SimState
 
-__all__ = ["DURATION_STEP_MS", "POWER_STEP_MW", "SETTINGS_TOPIC", "SLITLAMP_KEYS", "SPOT_STEP_UM", "LiveSlitLamp",
-           "RetinaTissue", "RetinaView", "SettingsRecorderStage", "SlitLampInputStage", "SlitLampWindowStage",
-           "recorded_script", "settings_schema"]
+__all__ = ["DURATION_STEP_MS", "LINK_SENSORS", "POWER_STEP_MW", "SETTINGS_TOPIC", "SLITLAMP_KEYS", "SPOT_STEP_UM",
+           "LinkSlitLampStage", "LiveSlitLamp", "RetinaTissue", "RetinaView", "SettingsRecorderStage",
+           "SlitLampInputStage", "SlitLampWindowStage", "recorded_script", "settings_schema"]
 
 SETTINGS_TOPIC = "/slitlamp/settings"
 POWER_STEP_MW = 25.0
@@ -219,6 +227,99 @@ class SlitLampInputStage:
     def close(self) -> None:
         for d in self.devices:
             d.close()
+
+
+# sensor card channel -> the slit-lamp setting it sets (absolute channels)
+LINK_SENSORS = {"slit_lamp_x_mm": "x_mm", "slit_lamp_y_mm": "y_mm", "slit_lamp_z_mm": "z_mm",
+                "mirror_x_rad": "aim_x_rad", "mirror_y_rad": "aim_y_rad", "slit_width_mm": "slit_width_mm",
+                "slit_height_mm": "slit_height_mm", "slit_angle_rad": "slit_angle_rad",
+                "laser_spot_um": "laser_spot_um", "lamp": "lamp"}
+_LINK_STEPS = {"laser_power_up": ("laser_power_mw", POWER_STEP_MW),
+               "laser_power_down": ("laser_power_mw", -POWER_STEP_MW),
+               "laser_duration_up": ("laser_duration_ms", DURATION_STEP_MS),
+               "laser_duration_down": ("laser_duration_ms", -DURATION_STEP_MS)}
+
+
+class LinkSlitLampStage:
+    """Each physics tick (before the slit-lamp stage): the serial link's sensor channels polled
+    (``mechanical.link.LinkReader``, never blocking) and applied to the settings (see the module docstring).
+
+    Args:
+        lamp: the live settings. url: the link's pyserial URL. description: the link's description (default the
+            built-in one). latency: where each change's arrival is registered.
+
+    Raises:
+        mechanical.link.LinkError: the port cannot be opened (at :meth:`open`).
+    """
+
+    name = "inputs"
+
+    def __init__(self, lamp: LiveSlitLamp, url: str, description=None, latency=None):
+        from mechanical.link import load_link_description
+
+        self.lamp, self.url, self.latency = lamp, url, latency
+        self.description = description or load_link_description()
+        self.reader = None
+        self.moves = 0
+        self._rest = SlitLampSettings()
+        self._switch: dict[str, bool] = {}
+        self._tilt = [0.0, 0.0]
+
+    def open(self, sim: SimState) -> None:
+        from mechanical.link import LinkReader
+
+        self.reader = LinkReader(self.url, self.description, source="link")
+        self.reader.open()
+
+    def _magnification(self, value: float) -> float:
+        positions = list(self.description.sensor("magnification").positions)
+        i = min(range(len(positions)), key=lambda k: abs(positions[k] - value))
+        return MAGNIFICATIONS[min(i, len(MAGNIFICATIONS) - 1)]
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        up = self.reader.poll()
+        for e in up.events:
+            sim.events.add(tick.t, e.kind, **e.data)
+        s = self.lamp.settings
+        ch: dict = {}
+        arrival = None
+        for name, v in up.sensors.items():
+            if v.held:
+                continue
+            arrival = v.arrival_s if arrival is None else min(arrival, v.arrival_s)
+            if name in LINK_SENSORS:
+                setting = LINK_SENSORS[name]
+                base = getattr(self._rest, setting) if setting in ("x_mm", "y_mm", "z_mm") else 0.0
+                ch[setting] = _clamp(setting, base + float(v.value))
+            elif name in ("lens_tilt_x_rad", "lens_tilt_y_rad"):
+                self._tilt[0 if name.endswith("x_rad") else 1] = float(v.value)
+                ch["lens_latitude_rad"] = _clamp("lens_latitude_rad", math.hypot(*self._tilt))
+                ch["lens_longitude_rad"] = math.atan2(self._tilt[1], self._tilt[0]) if any(self._tilt) else 0.0
+            elif name == "magnification":
+                ch["magnification"] = self._magnification(float(v.value))
+            elif name == "laser_fire":
+                ch["fire"] = bool(v.value)
+            elif name in _LINK_STEPS:
+                on = bool(v.value)
+                if on and not self._switch.get(name, False):
+                    setting, step = _LINK_STEPS[name]
+                    ch[setting] = _clamp(setting, ch.get(setting, getattr(s, setting)) + step)
+                self._switch[name] = on
+        if s.pattern and "laser_duration_ms" in ch:
+            lo, hi = PATTERN_DURATION_MS
+            ch["laser_duration_ms"] = min(max(ch["laser_duration_ms"], lo), hi)
+        ch = {k: v for k, v in ch.items() if getattr(s, k) != v}
+        if ch:
+            self.lamp.set(**ch)
+            self.moves += 1
+            if self.latency is not None and arrival is not None:
+                # the reader stamps time.monotonic(); the latency's clock is perf_counter
+                self.latency.device_input(arrival - time.monotonic() + time.perf_counter())
+
+    def close(self) -> None:
+        if self.reader is not None:
+            self.reader.close()
+            self.reader = None
 
 
 class SettingsRecorderStage:

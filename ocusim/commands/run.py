@@ -101,7 +101,9 @@ def _refuse_for_photocoagulation(args: argparse.Namespace) -> None:
             raise CliError("--script: only with --mode photocoagulation (the vitrectomy mode's script is "
                            "--maneuver)", EXIT_USAGE)
         return
-    given = {"--camera": args.camera, "--link": args.link, "--emulate": args.emulate or None,
+    if args.link and args.script:
+        raise CliError("--script with --link: the slit lamp follows one source, the script or the link", EXIT_USAGE)
+    given = {"--camera": args.camera, "--emulate": args.emulate or None,
              "--faults": args.faults, "--igtl": args.igtl, "--maneuver": args.maneuver,
              "--inline-tracking": args.inline_tracking or None, "--images-every": args.images_every}
     for option, value in given.items():

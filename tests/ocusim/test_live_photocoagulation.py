@@ -149,7 +149,6 @@ def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
 
 @pytest.mark.parametrize("argv,option", [
     (["--camera", "0", "--camera", "1", "--camera", "2"], "--camera"),
-    (["--link", "loop://"], "--link"),
     (["--emulate"], "--emulate"),
     (["--faults", "drop=0.1"], "--faults"),
     (["--igtl", "0"], "--igtl"),
@@ -191,4 +190,57 @@ def test_the_slit_lamp_view_in_the_window_and_its_session_replays(xdisplay, tmp_
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["view"]["drawn"] >= 30 and s["first_frame_s"] is not None and s["events"]["laser_shot"] >= 1
+    assert main(["session", "replay", str(session), "--check"]) == 0
+
+
+def test_the_slit_lamp_from_the_serial_link_s_sensor_channels(tmp_path):
+    """A device over a real pty sends the sensor card's channels (the base 5 mm sideways, the pedal pressed for
+    0.2 s of every second, the power's interrupter once a second): the run applies them to the slit lamp, fires on
+    the pedal, and its session replays equal without the link."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from mechanical.link import DeviceSource, DeviceTick, SensorPacket, load_link_description, start_emulator
+
+    desc = load_link_description()
+
+    def ticks():
+        j = 0
+        while True:
+            t = j / desc.settings.sensor_hz
+            phase = t % 1.0
+            values = {"slit_lamp_x_mm": 5.0, "laser_fire": 0.5 <= phase < 0.7, "laser_power_up": 0.2 <= phase < 0.3}
+            raw = {s.channel: s.to_raw(values.get(s.name, s.rest)) for s in desc.sensors}
+            yield DeviceTick(int(round(t * 1e6)), [SensorPacket(int(round(t * 1e6)), raw)])
+            j += 1
+
+    handle = start_emulator(DeviceSource("test slit lamp", 3, desc.settings.camera_hz, desc.settings.sensor_hz, None,
+                                         ticks()))
+    session = tmp_path / "link.mcap"
+    try:
+        p = subprocess.run([sys.executable, "-m", "ocusim", "run", "--mode", "photocoagulation", "--link", handle.url,
+                            "--no-render", "--duration", "3", "--session", str(session), "--json", "--quiet"],
+                           cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=300,
+                           env=dict(os.environ))
+    finally:
+        handle.stop()
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["inputs"]["moves"] >= 4
+    sf = read_session(session)
+    settings = [m["settings"] for m in sf.topic(SETTINGS_TOPIC)]
+    x = desc.sensor("slit_lamp_x_mm")
+    assert settings[-1]["x_mm"] == pytest.approx(x.to_physical(x.to_raw(5.0)), abs=1e-9)
+    msgs = sf.topic(SETTINGS_TOPIC)
+    # a press fires once its exposure is over: those whose exposure ended within the run's 3 s
+    presses = [b["t"] for a, b in zip(msgs, msgs[1:], strict=False) if b["settings"]["fire"]
+               and not a["settings"]["fire"] and b["t"] + b["settings"]["laser_duration_ms"] * 1e-3 < 3.0 - 1e-3]
+    shots = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "laser_shot"]
+    assert len(presses) >= 2 and len(shots) == len(presses)
+    # each press of the power's interrupter is one step
+    powers = sorted({m["laser_power_mw"] for m in settings})
+    assert len(powers) >= 3 and all(b - a == pytest.approx(POWER_STEP_MW) for a, b in zip(powers, powers[1:],
+                                                                                          strict=False))
     assert main(["session", "replay", str(session), "--check"]) == 0
