@@ -62,7 +62,7 @@ from render.tissue import MembraneLayer, MembraneSurface, MeshUpdate, surface_fr
 from render.vitreous import GelView, VitreousLayer
 
 AIM_COLOR = (1.0, 0.03, 0.015)  # a red diode aiming beam (635 nm: almost no green), linear RGB
-AIM_ALPHA = 0.8  # the spot's opacity at its centre (falling to 0 at its rim): the fundus shows through it
+AIM_ALPHA = 0.5  # the spot's opacity at its centre (0 at its rim): the fundus, and a burn under it, show through
 AIM_LIFT_MM = 0.05  # the spot's cap lies this far inside the retina's sphere: in front of its tessellated mesh
 # (whose flat facets sag up to 0.015 mm inside the sphere at 64 sectors), so the depth test never loses it
 AIM_RINGS, AIM_SECTORS = 6, 32
@@ -135,7 +135,7 @@ def _aim_mesh(rho_mm: float) -> Any:
     colors[:, 3] = edge * edge * (3.0 - 2.0 * edge)  # a disc: full out to AIM_EDGE of its radius, 0 at the rim
     normals = np.tile([0.0, 0.0, -1.0], (len(v), 1))  # towards the eye centre (unlit: the base colour is black)
     return _mesh("aim", v, normals, np.asarray(faces), rgba=(0.0, 0.0, 0.0, AIM_ALPHA), colors=colors,
-                 emissive=AIM_COLOR, blend=True, double_sided=True)
+                 emissive=AIM_COLOR, roughness=1.0, blend=True, double_sided=True)  # matte: no highlight
 
 
 def _part_mesh(name: str, part: Part) -> Any:

@@ -157,7 +157,8 @@ class EndolaserStage:
     Args:
         rig: the rig (the eye's radius and centre).
         settings: the ``[endolaser]`` settings.
-        render: the run's render stage (its retina layer is burned), or None for a headless texture of
+        render: the run's render stage (its retina layer is burned, and it is attached at the opening:
+            ``RenderStage.attach_endolaser``, so it draws the aiming beam), or None for a headless texture of
             ``texture_px``.
         script: a maneuver's controls, or None.
         source: who set the settings (for messages: the configuration file).
@@ -202,6 +203,9 @@ class EndolaserStage:
         if self.settings.exercise:
             self._open_exercise(self.settings.exercise)
         self._events_seen = len(sim.events)
+        attach = getattr(self.render, "attach_endolaser", None)
+        if attach is not None:  # the view shows the aiming beam (and paints the shots, if its texture is not this)
+            attach(self)
 
     def _open_exercise(self, path: str) -> None:
         from ocusim.laser_exercise import Zones, load_exercise

@@ -106,6 +106,12 @@ class LiveViewStage:
     def overlay(self, text: str) -> None:
         self.inner.overlay = text
 
+    def attach_endolaser(self, stage) -> None:
+        """Show the run's endolaser ``stage`` in the view: its aiming beam and, since it burns a texture of its own,
+        its shots painted from the snapshots' events into the view's (:meth:`ocusim.stages.render.RenderStage.
+        attach_endolaser`; the painter is made in the view's thread at its next frame)."""
+        self.inner.attach_endolaser(stage)
+
     @property
     def rate_hz(self) -> float | None:
         """The rate the view is set to draw at (the display rate over the stride), Hz; None without a rate."""

@@ -7,7 +7,11 @@ zoom 1), the vitrector's port opening and closing at the cut rate and duty cycle
 interval, as a camera's exposure would: a flicker at low rates, a steady half-covered port at high ones), the
 membrane's view pulled from its layer (eye frame), the stained gel's specks from the vitreous' view (pulled only
 when staining is on), contact damage painted where a retinal contact began and where it ended (with its peak
-force), retinal breaks where the vitreous tore them; writes ``sim.views`` and, with an output folder,
+force), retinal breaks where the vitreous tore them; with the run's endolaser attached
+(:meth:`RenderStage.attach_endolaser`), the aiming beam's spot where the probe in the tool trocar points
+(``EndolaserStage.aiming``: the beam's size at that distance) and, where the endolaser burns another texture than
+this view's (a view drawn in a thread of its own), its shots painted from the ``endolaser_shot`` events into this
+one (``ShotPainter``: the same model, whitening over the first second); writes ``sim.views`` and, with an output folder,
 appends to ``stereo.mkv`` (side by side; each frame written out at once, so a killed run leaves a video readable up
 to its last whole frame: :class:`render.VideoWriter`) and writes ``snapshot_<t>s_{left,right}.png`` at the given
 times; with ``window``, shows the pair live. A window the user closed, or lost otherwise, requests the run's stop
@@ -74,6 +78,9 @@ class RenderStage:
         self.snapshots: list[Path] = []
         self.frames = 0
         self.scene = self.renderer = self.video = self.window = None
+        self.endolaser = None  # the run's endolaser stage (attach_endolaser), or None
+        self.shots = None  # a ShotPainter on this view's retina, where the endolaser burns another texture
+        self._shots_checked = False
         # A line written over both eyes' views (video and window): what a live run tells the trainee, such as a
         # stage that does not keep real time; empty for none.
         self.overlay = ""
@@ -130,7 +137,10 @@ class RenderStage:
         sc.set_port(port_opening(tick.t if self._last_t is None else self._last_t, tick.t,
                                  float(controls.cut_rate_cpm), str(controls.duty_cycle)))
         self._last_t = tick.t
+        self._laser(sim)
         self._damage(sim)
+        if self.shots is not None:
+            self.shots.update(tick.t)
         membrane = sim.tissues.get("membrane")
         if membrane is not None:
             self.renderer.set_membrane(membrane.view())
@@ -180,6 +190,37 @@ class RenderStage:
         self.look["viewing"] = viewing
         return viewing
 
+    def attach_endolaser(self, stage) -> None:
+        """Show the endolaser ``stage``'s (``ocusim.stages.endolaser.EndolaserStage``) aiming beam from the next
+        frame and, if the texture it burns is not this view's retina, paint its shots here from their events (the
+        endolaser stage calls this when it opens with this stage as its ``render``; a live view's owner calls it for
+        the view's own render stage)."""
+        self.endolaser = stage
+        self._shots_checked = False
+
+    def _laser(self, sim: SimState) -> None:
+        """The aiming spot, and the shot painter once the endolaser's texture is known (its stage open)."""
+        from mechanical.endolaser import EndolaserError
+
+        endo = self.endolaser
+        if endo is None:
+            return
+        sc = self.scene
+        if not self._shots_checked and endo.layer is not None:
+            self._shots_checked = True
+            if endo.layer is not sc.retina:  # the endolaser burns a texture of its own: paint its shots here too
+                from ocusim.stages.endolaser import ShotPainter
+
+                self.shots = ShotPainter(sc.retina, self.rig, endo.settings)
+        try:
+            a = endo.aiming(sim)
+        except EndolaserError:  # a tip not inside the eye (a pose in the trocar's mouth): no beam on the retina
+            a = None
+        if a is None:
+            sc.set_aim(None)
+        else:
+            sc.set_aim(a.point_mm, 1e-3 * endo.optics.spot_um(a.distance_mm))
+
     def _damage(self, sim: SimState) -> None:
         """Paint what the events since the last frame did to the retina: contacts at the instrument's tip (eye
         frame; only its direction from the eye centre counts), breaks where the vitreous made them."""
@@ -195,6 +236,8 @@ class RenderStage:
                 self.damage_marks += 1
             elif e.kind == "retinal_break":
                 self.scene.mark_break(np.asarray(e.data["position_mm"], float), float(e.data["size_mm"]))
+                self.damage_marks += 1
+            elif e.kind == "endolaser_shot" and self.shots is not None and self.shots.paint(e):
                 self.damage_marks += 1
 
     def close(self) -> None:
