@@ -189,13 +189,16 @@ class SlitLampInputStage:
         # a gamepad: left stick the base, triggers the focus, right stick the lens
         st = self.state
         if any(not isinstance(d, WindowInput) for d in self.devices):
-            moves = {"x_mm": BASE_MM_S * st.tilt_rate["tool"][0], "y_mm": BASE_MM_S * st.tilt_rate["tool"][1],
-                     "z_mm": FOCUS_MM_S * st.depth_rate["tool"] / 6.0,
-                     "lens_longitude_rad": LENS_RAD_S * st.tilt_rate["light"][0],
-                     "lens_latitude_rad": LENS_RAD_S * st.tilt_rate["light"][1]}
+            from ocusim.stages.inputs import DEPTH_RATE_MM_S, TILT_RATE_RAD_S
+
+            # the gamepad's deflections (-1..1), as the vitrectomy mode's rates carry them
+            left, right = st.tilt_rate["tool"] / TILT_RATE_RAD_S, st.tilt_rate["light"] / TILT_RATE_RAD_S
+            moves = {"x_mm": BASE_MM_S * left[0], "y_mm": BASE_MM_S * left[1],
+                     "z_mm": FOCUS_MM_S * st.depth_rate["tool"] / DEPTH_RATE_MM_S,
+                     "lens_longitude_rad": LENS_RAD_S * right[0], "lens_latitude_rad": LENS_RAD_S * right[1]}
             for name, rate in moves.items():
                 if rate:
-                    ch[name] = _clamp(name, ch.get(name, getattr(s, name)) + rate * dt / 0.6)
+                    ch[name] = _clamp(name, ch.get(name, getattr(s, name)) + float(rate) * dt)
         for name, (step, down, up) in _STEPS.items():
             v = (up in pressed) - (down in pressed)
             if v:
