@@ -140,6 +140,7 @@ class VirtualCameras:
         self.rig, self.sensor, self.seed = rig, sensor or SensorSpec(), seed
         self.rt_cam_rig = [np.asarray(c.model.rt_cam_ref(), dtype=float) for c in rig.cameras]
         self.centers_mm = [invert_T(T_from_rt(rt))[:3, 3] for rt in self.rt_cam_rig]
+        self._centers = np.array(self.centers_mm).reshape(-1, 3)
         self.intrinsics = [c.model.intrinsics() for c in rig.cameras]
         self.sizes = [c.imagersize for c in rig.cameras]
 
@@ -187,7 +188,7 @@ class VirtualCameras:
         for i, (q, depth) in enumerate(projected):
             w, h = self.sizes[i]
             facing[:, i] = ~(depth <= 0) & (0.0 <= q[:, 0]) & (q[:, 0] <= w - 1) & (0.0 <= q[:, 1]) & (q[:, 1] <= h - 1)
-        occlusion = occlusion_reasons(self.rig, state, names, np.array(self.centers_mm), facing)
+        occlusion = occlusion_reasons(self.rig, state, names, self._centers, facing)
         normals = {n: led_normal(self.rig, n, state.T_rig_eye) for n in names if n in EQUATOR_LEDS}
         out = []
         for i in range(n_cams):
@@ -196,8 +197,8 @@ class VirtualCameras:
             w, h = self.sizes[i]
             seen: list[tuple[str, np.ndarray, float]] = []
             reason = {}
-            for j, name in enumerate(names):
-                if not facing[j, i]:
+            for j, (name, in_view) in enumerate(zip(names, facing[:, i].tolist(), strict=True)):
+                if not in_view:
                     reason[name] = "behind camera" if depth[j] <= 0 else "outside image"
                     continue
                 reason[name] = occlusion[j][i]
@@ -217,19 +218,21 @@ class VirtualCameras:
     def _centroid_view(self, seen: list[tuple[str, np.ndarray, float]],
                        rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
         s = self.sensor
-        rows, labels = [], []
-        noise_e = s.pixel_noise_e
-        for name, q, flux in seen:
-            sigma_c = s.centroid_sigma_px(flux)
-            uv = q + rng.normal(0.0, sigma_c, size=2)
-            flux_counts = (flux + rng.normal(0.0, np.sqrt(flux))) / s.gain_e_per_count
-            peak = flux / (2 * np.pi * s.psf_sigma_px**2)
-            thr = s.detect_sigma * noise_e
-            area = 2 * np.pi * s.psf_sigma_px**2 * np.log(peak / thr) if peak > thr else 1.0
-            rows.append([uv[0], uv[1], flux_counts, max(round(area), 1)])
-            labels.append(name)
-        if not rows:
+        if not seen:
             return np.zeros((0, 4)), []
+        # Per spot the draws of rng.normal(0, sigma_c, 2) for its centre and rng.normal(0, sqrt(flux)) for its flux, in
+        # that order, drawn at once: normal(loc, scale) is loc + scale * a standard normal, the same numbers.
+        z = rng.standard_normal((len(seen), 3)).tolist()
+        thr = s.detect_sigma * s.pixel_noise_e
+        spot_area = 2 * np.pi * s.psf_sigma_px**2
+        rows, labels = [], []
+        for (name, q, flux), (z_u, z_v, z_flux) in zip(seen, z, strict=True):
+            sigma_c = s.centroid_sigma_px(flux)
+            flux_counts = (flux + (0.0 + math.sqrt(flux) * z_flux)) / s.gain_e_per_count
+            peak = flux / spot_area
+            area = spot_area * np.log(peak / thr) if peak > thr else 1.0
+            rows.append([q[0] + (0.0 + sigma_c * z_u), q[1] + (0.0 + sigma_c * z_v), flux_counts, max(round(area), 1)])
+            labels.append(name)
         arr = np.array(rows)
         order = np.lexsort((arr[:, 0], arr[:, 1]))
         return arr[order], [labels[k] for k in order]
