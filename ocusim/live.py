@@ -288,6 +288,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     loop.replace("recorder", RecorderStage(writer, checksum=True))
     if input_stage is not None:
         loop.add(input_stage, loop.base_hz)
+    # before the view, so that it closes after it: the view's last frame (drawn while its thread is joined) is
+    # written too (registered after it, a frame of a loaded machine's last tick was counted and not written)
+    loop.add(LatencyRecorderStage(latency, writer), src.camera_hz)
     if view is not None:
         # at every exposure, drawing at most at the display rate: a frame starts as soon as the thread is free
         loop.add(view, min(float(loop.base_hz), max(float(src.camera_hz), config.render.display_hz)))
@@ -303,7 +306,6 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         if say is not None:
             say(notes[-1])
     loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
-    loop.add(LatencyRecorderStage(latency, writer), src.camera_hz)
     for stage, hz in (extra_stages(rig, writer, src.camera_hz) if extra_stages is not None else []):
         loop.add(stage, hz)
     marks["build_s"] = time.perf_counter() - t0

@@ -36,7 +36,11 @@ def add_parser(sub) -> None:
                                    "window. Writes one session file (MCAP: inputs, controls, events, checksums, "
                                    "the configuration, rig and exercise attached) that `ocusim session replay` "
                                    "re-runs. Prints the input-to-frame latency. Ctrl-C, SIGTERM or SIGHUP stop "
-                                   "and keep a complete file; a kill keeps it up to its last second.")
+                                   "and keep a complete file; a kill keeps it up to its last second. --mode "
+                                   "photocoagulation runs the slit-lamp laser instead: its view in the window, the "
+                                   "slit lamp from the window's keys (base A/D W/S Q/E, lens arrows, pedal P held: "
+                                   "the README's key map), a gamepad, the serial link's sensor channels (--link) or "
+                                   "the exercise's script (--script).")
     p.add_argument("--mode", default="vitrectomy", choices=["vitrectomy", "photocoagulation"],
                    help="the mode (default vitrectomy); photocoagulation: the slit-lamp laser, its view in the "
                         "window, the slit lamp from the window's keys or a gamepad (or --script); of the sources and "
