@@ -122,7 +122,7 @@ def occlusion_reasons(rig: Rig, state, names: list[str], cameras_mm: np.ndarray,
     itself, so the reasons equal its own for every state.
 
     The arithmetic is on Python floats: at four LEDs and three cameras a numpy operation's call costs more than its
-    arithmetic (on the 2-core CPU, 320 µs an exposure with the pairs as numpy arrays against 160 µs so).
+    arithmetic (on the 2-core CPU at load 1.3: 320 µs an exposure with the pairs as numpy arrays, 160 µs so).
 
     Args:
         rig: the rig (shell, LED cones, shaft specs).
