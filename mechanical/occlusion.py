@@ -111,8 +111,8 @@ DECISION_MARGIN_MM = 1e-6
 PARALLEL_SIN2 = 1e-9
 
 
-def occlusion_reasons(rig: Rig, state, names: list[str], cameras_mm: np.ndarray,
-                      which: np.ndarray | None = None) -> list[list[str | None]]:
+def occlusion_reasons(rig: Rig, state, names: list[str], cameras_mm: np.ndarray, which: np.ndarray | None = None,
+                      normals: dict[str, np.ndarray] | None = None) -> list[list[str | None]]:
     """:func:`occlusion_reason` for every LED of ``names`` and every camera, with what the cameras share (the LED's
     emission direction, its offset from the eye's centre, the shafts as segments) computed once an exposure.
 
@@ -130,13 +130,14 @@ def occlusion_reasons(rig: Rig, state, names: list[str], cameras_mm: np.ndarray,
         names: the LEDs (L), each a key of ``state.leds``.
         cameras_mm: the cameras' optical centres (C, 3), rig frame, mm.
         which: (L, C) bool, the pairs to decide (default all); the others are None.
+        normals: the equator LEDs' :func:`led_normal` for this state, where the caller has them (default: computed).
 
     Returns:
         reasons[l][c], one of ``REASONS`` (or None where ``which`` is False).
     """
     cams = np.asarray(cameras_mm, dtype=float).reshape(-1, 3)
     asked = None if which is None else np.asarray(which, bool).tolist()
-    geometry = _ExposureGeometry(rig, state)
+    geometry = _ExposureGeometry(rig, state, normals or {})
     out: list[list[str | None]] = []
     for li, name in enumerate(names):
         led = geometry.led(name)
@@ -154,8 +155,8 @@ def occlusion_reasons(rig: Rig, state, names: list[str], cameras_mm: np.ndarray,
 class _ExposureGeometry:
     """One state's occluders as Python floats; :meth:`reason` decides a pair or answers None where it is unsure."""
 
-    def __init__(self, rig: Rig, state):
-        self.rig, self.state = rig, state
+    def __init__(self, rig: Rig, state, normals: dict[str, np.ndarray]):
+        self.rig, self.state, self.normals = rig, state, normals
         self.cos_half = float(np.cos(rig.led_emission_half_angle_rad))
         self.center = rig.eye_center_mm.tolist()
         self.r2 = rig.eye_radius_mm * rig.eye_radius_mm
@@ -172,7 +173,10 @@ class _ExposureGeometry:
         """What every camera's test of LED ``name`` shares: its position, normal, offset from the eye's centre and
         its segment to each shaft (the shaft's direction d2, the LED's offset r from the shaft's start, d2.d2, d2.r)."""
         p = self.state.leds[name].tolist()
-        normal = led_normal(self.rig, name, self.state.T_rig_eye).tolist() if name in EQUATOR_LEDS else None
+        normal = None
+        if name in EQUATOR_LEDS:
+            n = self.normals.get(name)
+            normal = (led_normal(self.rig, name, self.state.T_rig_eye) if n is None else n).tolist()
         m = [p[0] - self.center[0], p[1] - self.center[1], p[2] - self.center[2]]
         shafts = []
         for own_name, tip, own, hand, radius, why in self.shafts:

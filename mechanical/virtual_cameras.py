@@ -188,8 +188,8 @@ class VirtualCameras:
         for i, (q, depth) in enumerate(projected):
             w, h = self.sizes[i]
             facing[:, i] = ~(depth <= 0) & (0.0 <= q[:, 0]) & (q[:, 0] <= w - 1) & (0.0 <= q[:, 1]) & (q[:, 1] <= h - 1)
-        occlusion = occlusion_reasons(self.rig, state, names, self._centers, facing)
         normals = {n: led_normal(self.rig, n, state.T_rig_eye) for n in names if n in EQUATOR_LEDS}
+        occlusion = occlusion_reasons(self.rig, state, names, self._centers, facing, normals)
         out = []
         for i in range(n_cams):
             rng = np.random.default_rng([self.seed, i, frame])
