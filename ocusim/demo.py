@@ -9,7 +9,7 @@ early (Ctrl-C, SIGTERM, SIGHUP, the window closed): stopping is a request the se
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ from mechanical.rig import Rig, default_rig, load_rig
 from ocusim.config import Config, check_config, to_toml
 from ocusim.errors import ConfigError
 from ocusim.loop import StageTiming
-from ocusim.modes.vitrectomy import TwinSource, build, endolaser_settings
+from ocusim.modes.vitrectomy import TwinSource, as_run, build
 from ocusim.recording import open_recording
 from ocusim.session import Session
 
@@ -135,10 +135,8 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     out_dir.mkdir(parents=True, exist_ok=True)
     # the configuration as run: a maneuver's needs ([vitreous], [endolaser] keys) under the configuration's own,
     # so that the session's replay runs the same tissues
-    needs = getattr(getattr(src, "maneuver", None), "vitreous", None) or {}
-    as_run = replace(config, vitreous={**needs, **config.vitreous}) if needs else config
-    as_run = replace(as_run, endolaser=endolaser_settings(config, getattr(src, "maneuver", None)))
-    writer = open_recording(path, src.rig, stamp, to_toml(as_run), maneuver_text)
+    writer = open_recording(path, src.rig, stamp, to_toml(as_run(config, getattr(src, "maneuver", None))),
+                            maneuver_text)
     try:
         run = build(config, src, writer, track=track, tissue=track and membrane,
                     render=track and config.render.enabled, out_dir=out_dir)

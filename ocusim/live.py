@@ -256,7 +256,11 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             check_outputs()
         extra = {"camera_hz": repr(float(src.camera_hz)),
                  "tracking": "pipelined" if options.pipeline_tracking else "inline"}
-        writer = open_session(options.session, rig, dict(stamp) | extra, to_toml(config), exercise)
+        from ocusim.modes.vitrectomy import as_run
+
+        # the configuration as run (a maneuver's [vitreous], [endolaser] needs), so that the replay builds the same
+        writer = open_session(options.session, rig, dict(stamp) | extra,
+                              to_toml(as_run(config, getattr(src, "maneuver", None))), exercise)
         marks["session_s"] = time.perf_counter() - t0
         try:
             run = build(config, src, writer, track=True, tissue=True, render=False, out_dir=None, poses=False)
@@ -294,6 +298,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     if view is not None:
         # at every exposure, drawing at most at the display rate: a frame starts as soon as the thread is free
         loop.add(view, min(float(loop.base_hz), max(float(src.camera_hz), config.render.display_hz)))
+        if "endolaser" in run.stages:
+            view.attach_endolaser(run.stages["endolaser"])  # its aiming beam, and its shots painted into the view
     igtl = None
     if options.igtl_port is not None:
         from ocusim.igtl import IgtlServer, IgtlStage

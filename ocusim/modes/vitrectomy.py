@@ -33,7 +33,7 @@ from ocusim.config import Config
 from ocusim.loop import Loop
 from ocusim.state import Controls, SimState
 
-__all__ = ["Run", "TwinSource", "build", "endolaser_settings", "look"]
+__all__ = ["Run", "TwinSource", "as_run", "build", "endolaser_settings", "look"]
 
 
 class TwinSource:
@@ -175,6 +175,17 @@ def endolaser_settings(config: Config, maneuver=None):
     own = {k: v for k, v in dataclasses.asdict(config.endolaser).items() if f"endolaser.{k}" in config.sources}
     return settings.load(EndolaserSettings, {**needs, **own}, getattr(maneuver, "name", "maneuver"), "endolaser",
                          error=ConfigError)
+
+
+def as_run(config: Config, maneuver=None) -> Config:
+    """The configuration as a run with ``maneuver`` uses it: the maneuver's needs (its ``[vitreous]`` and
+    ``[endolaser]`` tables) under the keys the configuration sets. What a recording or session attaches, so that its
+    replay builds the same stages."""
+    from dataclasses import replace
+
+    needs = getattr(maneuver, "vitreous", None) or {}
+    out = replace(config, vitreous={**needs, **config.vitreous}) if needs else config
+    return replace(out, endolaser=endolaser_settings(config, maneuver))
 
 
 def _endolaser_stage(rig: Rig, config: Config, laser, view, maneuver, texture_px: int):

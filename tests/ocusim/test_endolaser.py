@@ -325,3 +325,23 @@ def test_the_demos_recording_attaches_the_configuration_as_run(tmp_path):
         attached = {a.name: a.data for a in make_reader(f).iter_attachments()}
     doc = tomllib.loads(attached["config.toml"].decode())
     assert doc["endolaser"]["enabled"] is True and doc["endolaser"]["exercise"].endswith("retinopexy.toml")
+
+
+def test_a_live_run_of_the_retinopexy_replays_equal(tmp_path):
+    """``ocusim run --maneuver retinopexy`` (the view headless, the endolaser attached to it): the session attaches
+    the configuration as run ([endolaser] on by the maneuver), so ``session replay --check`` rebuilds the stage and
+    recomputes the same shots (before, it replayed none: the attached configuration had the default's off)."""
+    import json
+
+    from ocusim.cli import main
+
+    session = tmp_path / "S.mcap"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[render]\nwidth = 160\nheight = 120\n")
+    assert main(["run", "--maneuver", "retinopexy", "--duration", "1.3", "--no-window", "--config", str(cfg),
+                 "--session", str(session), "--quiet"]) == 0
+    from ocusim.sessionfile import read_session
+
+    shots = [e for e in read_session(session).topic("/events") if e["kind"] == "endolaser_shot"]
+    assert len(shots) == 1 and shots[0]["data"]["reason"] is None
+    assert main(["session", "replay", str(session), "--check", "--json"]) == 0
