@@ -331,7 +331,6 @@ def test_a_live_run_of_the_retinopexy_replays_equal(tmp_path):
     """``ocusim run --maneuver retinopexy`` (the view headless, the endolaser attached to it): the session attaches
     the configuration as run ([endolaser] on by the maneuver), so ``session replay --check`` rebuilds the stage and
     recomputes the same shots (before, it replayed none: the attached configuration had the default's off)."""
-    import json
 
     from ocusim.cli import main
 
