@@ -142,7 +142,15 @@ def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_f
     other.join()
     view.shutdown()
     assert first == before  # the first frame at the loop's priority (the start is not slowed)
-    assert set(view.reniced) == {inner.tid, raster["tid"]}
+    # the view's thread and every rasteriser thread of the process: ours, and Mesa's own where an earlier test of
+    # the same process made a GL context (they are llvmpipe's, and lowered too)
+    assert {inner.tid, raster["tid"]} <= set(view.reniced)
+    for tid in set(view.reniced) - {inner.tid, raster["tid"]}:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                assert f.read().startswith("llvmpipe"), tid
+        except FileNotFoundError:  # a thread that has ended since
+            pass
     assert inner.prio == raster_prio == min(before + 7, 19)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # the loop's thread untouched
 
