@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mechanical.occlusion import segment_distance
 from mechanical.rig import EQUATOR_LEDS, LED_NAMES, TROCARS, Rig
 from tracking import correspond
 from tracking.filter import OneEuro
@@ -115,24 +116,12 @@ class TrackedFrame:
         }
 
 
-def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
-    """The least distance between the segments p0-p1 and q0-q1 (mm): the closest points' parameters, each clamped
-    to its segment, the other's then recomputed for the clamped one."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
-    c, b = float(d1 @ r), float(d1 @ d2)
-    denom = a * e - b * b
-    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-12 * a * e and a > 0 else 0.0
-    t = (b * s + f) / e if e > 0 else 0.0
-    if t < 0.0 or t > 1.0:
-        t = min(max(t, 0.0), 1.0)
-        s = min(max((t * b - c) / a, 0.0), 1.0) if a > 0 else 0.0
-    return float(np.linalg.norm(p0 + s * d1 - (q0 + t * d2)))
-
-
-def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
-    """The angle between two vectors, radians."""
-    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))
+def _unplace(tr, i: int) -> None:
+    """Take LED ``i``'s position out of a triangulation (not placed, no camera used)."""
+    tr.p_mm[i] = np.nan
+    tr.method[i] = METHOD_NONE
+    tr.used[i] = False
+    tr.residual_px[i] = np.nan
 
 
 def _l(v: np.ndarray) -> list[float]:
@@ -161,6 +150,9 @@ class Tracker:
         self._expected: np.ndarray | None = None  # (L, C, 2) px
         self._R: np.ndarray | None = None
         self._shaft = {t: rig.instruments[rig.mount[t]].length_mm for t in TROCARS}
+        # the equator LEDs' angle about the eye's centre (the eye is rigid: the same in every frame)
+        self._equator_angle = correspond._angle(rig.leds[EQUATOR_LEDS[0]] - rig.eye_center_mm,
+                                                rig.leds[EQUATOR_LEDS[1]] - rig.eye_center_mm)
         from mechanical.transforms import T_from_rt, invert_T
 
         self._centers = [invert_T(T_from_rt(c.model.rt_cam_ref()))[:3, 3] for c in rig.cameras]
@@ -402,8 +394,8 @@ class Tracker:
             # The true shafts are the sides of the quadrilateral trocar, tip, tip, trocar; the exchanged ones its
             # diagonals, which cross (nearly: it is not quite flat): crossed instruments are the rare exception
             troc = correspond.trocar_positions(self.rig, self._R)
-            clear_kept = _segment_distance(troc["light"], p, troc["tool"], q)
-            clear_swapped = _segment_distance(troc["light"], q, troc["tool"], p)
+            clear_kept = segment_distance(troc["light"], p, troc["tool"], q)
+            clear_swapped = segment_distance(troc["light"], q, troc["tool"], p)
             if clear_swapped > clear_kept + CLEARANCE_MARGIN_MM:
                 assigned[[a, b]] = assigned[[b, a]]
                 return True
@@ -533,8 +525,7 @@ class Tracker:
         pa, pb = tr.p_mm[ia], tr.p_mm[ib]
         if np.isfinite(pa[0]) and np.isfinite(pb[0]) and tr.method[ia] != METHOD_SPHERE and \
                 tr.method[ib] != METHOD_SPHERE and (assigned[ia] >= 0).any() and (assigned[ib] >= 0).any():
-            want = _angle_between(self.rig.leds[EQUATOR_LEDS[0]] - c, self.rig.leds[EQUATOR_LEDS[1]] - c)
-            if abs(_angle_between(pa - c, pb - c) - want) * R > PLAUSIBLE_MM:
+            if abs(correspond._angle(pa - c, pb - c) - self._equator_angle) * R > PLAUSIBLE_MM:
                 na, nb = int(tr.used[ia].sum()), int(tr.used[ib].sum())
                 for i, n_i, n_o in ((ia, na, nb), (ib, nb, na)):
                     if n_i <= n_o:
@@ -821,19 +812,13 @@ class Tracker:
                 C = self._centers[cam]
                 u = (tr.p_mm[i] - C) / np.linalg.norm(tr.p_mm[i] - C)
                 self._rays[name] = (C.copy(), u)
-                tr.p_mm[i] = np.nan  # a tip is inside the eye: one camera cannot place it
-                tr.method[i] = METHOD_NONE
-                tr.used[i] = False
-                tr.residual_px[i] = np.nan
+                _unplace(tr, i)  # a tip is inside the eye: one camera cannot place it
             else:
                 k = self.names.index(EQUATOR_LEDS[1] if name == EQUATOR_LEDS[0] else EQUATOR_LEDS[0])
                 partner = tr.p_mm[k] if np.isfinite(tr.p_mm[k, 0]) and tr.method[k] != METHOD_SPHERE else None
                 root = self._sphere_root(name, int(np.nonzero(tr.used[i])[0][0]), tr.p_mm[i], partner)
                 if root is None:  # the spot cannot be this LED's: it is not where the partner puts it
-                    tr.p_mm[i] = np.nan
-                    tr.method[i] = METHOD_NONE
-                    tr.used[i] = False
-                    tr.residual_px[i] = np.nan
+                    _unplace(tr, i)
                 else:
                     tr.p_mm[i] = root
 
@@ -857,9 +842,7 @@ class Tracker:
         disc = max(b * b - (float(m @ m) - R * R), 0.0)
         roots = [C + (-b - np.sqrt(disc)) * u, C + (-b + np.sqrt(disc)) * u]
         if partner is not None:
-            other = EQUATOR_LEDS[1] if name == EQUATOR_LEDS[0] else EQUATOR_LEDS[0]
-            want = _angle_between(self.rig.leds[name] - c, self.rig.leds[other] - c)
-            off = [abs(_angle_between(r - c, partner - c) - want) * R for r in roots]
+            off = [abs(correspond._angle(r - c, partner - c) - self._equator_angle) * R for r in roots]
             best = int(np.argmin(off))
             return roots[best] if off[best] <= correspond.SPHERE_TOLERANCE_MM else None
         if name in self._last:
