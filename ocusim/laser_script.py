@@ -1,6 +1,7 @@
 """The scripted barrage of a photocoagulation exercise: the slit lamp's settings that aim the laser at a retina
-point through the three-mirror lens (:func:`aim`), and the controls over time of a competent barrage
-(:func:`scripted_barrage`), which ``ocusim demo --mode photocoagulation`` runs.
+point through the three-mirror lens (:func:`aim`), the burns a barrage plans (:func:`burn_width_mm`,
+:func:`barrage_ring`), and the controls over time of a competent barrage (:func:`scripted_barrage`), which
+``ocusim demo --mode photocoagulation`` runs (``training.cohorts`` plans its laser runs' rings with the same two).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 from ocusim.errors import ConfigError
 from ocusim.laser_exercise import Exercise, Zones, sphere_point
 
-__all__ = ["aim", "scripted_barrage"]
+__all__ = ["aim", "barrage_ring", "burn_width_mm", "scripted_barrage"]
 
 
 def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
@@ -101,6 +102,38 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
     return None
 
 
+def burn_width_mm(settings) -> float:
+    """The width (mm) of one burn of ``settings`` (``mechanical.slitlamp.SlitLampSettings``: its laser power, duration
+    and spot) in the thermal model's default tissue: the whitened diameter, never less than the spot."""
+    from biomech.laser import Exposure, ThermalModel, burn, slit_lamp_beam
+
+    width = burn(ThermalModel(), Exposure(settings.laser_power_mw, settings.laser_duration_ms,
+                                          slit_lamp_beam(settings.laser_spot_um, 0.0))).diameter_um * 1e-3
+    return max(width, settings.laser_spot_um * 1e-3)
+
+
+def barrage_ring(target_mm: np.ndarray, ring_radius_mm: float, width_mm: float, center_mm: np.ndarray,
+                 radius_mm: float) -> np.ndarray:
+    """(n, 3) the burns (rig frame, mm) of a barrage ring around ``target_mm`` (3,) on the retina's sphere (centre
+    ``center_mm`` (3,), radius ``radius_mm``): ``n = max(6, int(2 pi ring_radius_mm / (1.75 width_mm)))`` points
+    on the sphere, each ``ring_radius_mm`` of arc from the target, burn ``k`` at ``2 pi k / n`` about it from the
+    direction ``target x z`` (``target x x`` for a target within 25.8 degrees of the poles): burns of ``width_mm``
+    three quarters of a width apart, edge to edge.
+    """
+    n = max(6, int(2 * math.pi * ring_radius_mm / (1.75 * width_mm)))
+    c = np.asarray(target_mm, float) - center_mm
+    nrm = c / np.linalg.norm(c)
+    a = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(nrm, a)
+    ang = ring_radius_mm / radius_mm
+    out = np.empty((n, 3))
+    for k in range(n):
+        phi = 2 * math.pi * k / n
+        out[k] = center_mm + radius_mm * (math.cos(ang) * nrm + math.sin(ang) * (math.cos(phi) * a + math.sin(phi) * b))
+    return out
+
+
 def _pattern_lands(geometry, s) -> bool:
     """Whether every spot of the pattern of settings ``s`` reaches the retina (the eye at rest)."""
     from biomech.laser import pattern_offsets_mm
@@ -135,17 +168,13 @@ def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwel
     Raises:
         ConfigError: a target no view of the lens reaches.
     """
-    from biomech.laser import Exposure, ThermalModel, burn, slit_lamp_beam
     from mechanical.slitlamp import SlitLampSettings
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
     base = SlitLampSettings(laser_spot_um=200.0, laser_power_mw=300.0, laser_duration_ms=150.0, slit_width_mm=6.0,
                             slit_height_mm=12.0, lamp=0.9, magnification=8.0) \
         if base is None else base
-    model = ThermalModel()
-    width = burn(model, Exposure(base.laser_power_mw, base.laser_duration_ms, slit_lamp_beam(base.laser_spot_um,
-                                                                                            0.0))).diameter_um * 1e-3
-    width = max(width, base.laser_spot_um * 1e-3)
+    width = burn_width_mm(base)
     frames = [Keyframe(0.0, base.replace(fire=False))]
     t = 0.3
     r = zones.radius_mm
@@ -163,20 +192,11 @@ def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwel
 
     for target in exercise.targets:
         if target.kind == "barrage":
-            n = max(6, int(2 * math.pi * target.ring_radius_mm / (1.75 * width)))
-            c = target.center_mm - zones.center_mm
-            nrm = c / np.linalg.norm(c)
-            a = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
-            a /= np.linalg.norm(a)
-            b = np.cross(nrm, a)
-            ang = target.ring_radius_mm / r
-            for k in range(n):
-                phi = 2 * math.pi * k / n
-                d = math.cos(ang) * nrm + math.sin(ang) * (math.cos(phi) * a + math.sin(phi) * b)
-                p = zones.center_mm + r * d
+            ring = barrage_ring(target.center_mm, target.ring_radius_mm, width, zones.center_mm, r)
+            for k, p in enumerate(ring):
                 if aim(geometry, base, p) is None:
                     raise ConfigError(f"{exercise.source}: target {target.name!r}: the lens reaches no point of "
-                                      f"its ring at {math.degrees(phi):.0f} degrees")
+                                      f"its ring at {math.degrees(2 * math.pi * k / len(ring)):.0f} degrees")
                 shoot(p, base)
         else:
             pattern = base.replace(pattern_rows=3, pattern_cols=3, pattern_spacing=1.0, laser_duration_ms=20.0,

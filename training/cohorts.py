@@ -207,30 +207,18 @@ def laser_script(skill: Skill):
     SlitLampScript`` (see the module's docstring)."""
 
     def script(lx, geometry, zones):
-        from biomech.laser import Exposure, ThermalModel, burn, slit_lamp_beam
         from mechanical.slitlamp import SlitLampSettings
         from ocusim.laser_exercise import sphere_point
-        from ocusim.laser_script import aim
+        from ocusim.laser_script import aim, barrage_ring, burn_width_mm
         from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
         base = SlitLampSettings(laser_spot_um=200.0, laser_power_mw=300.0, laser_duration_ms=150.0)
-        width = burn(ThermalModel(), Exposure(base.laser_power_mw, base.laser_duration_ms,
-                                              slit_lamp_beam(base.laser_spot_um, 0.0))).diameter_um * 1e-3
-        width = max(width, base.laser_spot_um * 1e-3)
+        width = burn_width_mm(base)
         r, c = zones.radius_mm, zones.center_mm
         planned = []
         for target in lx.targets:
             if target.kind == "barrage":
-                n = max(6, int(2 * math.pi * target.ring_radius_mm / (1.75 * width)))
-                nrm = (target.center_mm - c) / np.linalg.norm(target.center_mm - c)
-                a = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
-                a /= np.linalg.norm(a)
-                b = np.cross(nrm, a)
-                ang = target.ring_radius_mm / r
-                for k in range(n):
-                    phi = 2 * math.pi * k / n
-                    planned.append(c + r * (math.cos(ang) * nrm + math.sin(ang) * (math.cos(phi) * a
-                                                                                   + math.sin(phi) * b)))
+                planned.extend(barrage_ring(target.center_mm, target.ring_radius_mm, width, c, r))
             else:
                 (p0, p1), (a0, a1) = target.polar_deg, target.azimuth_deg
                 step = math.degrees(1.75 * width / r)
