@@ -78,8 +78,11 @@ class EyeFront:
         radius_mm: the retina sphere's radius (the rig's ``[eye] radius_mm``).
         cornea_radius_mm: the cornea's radius of curvature (7.8 mm in an adult eye).
         apex_z_mm: the cornea's apex above the eye centre.
-        iris_z_mm: the iris plane above the eye centre (``render.eye.EyeAnatomy.iris_z_mm``).
-        pupil_radius_mm: the dilated pupil (``render.eye.EyeAnatomy.pupil_radius_mm``).
+        iris_z_mm: the iris plane above the eye centre.
+        pupil_radius_mm: the dilated pupil.
+
+    The renderer's eye (``render.eye.EyeAnatomy``) takes its radius, pupil and iris plane, and their scaling, from
+    here.
     """
 
     radius_mm: float = 12.0
@@ -90,7 +93,7 @@ class EyeFront:
 
     @staticmethod
     def for_radius(radius_mm: float) -> EyeFront:
-        """The default front scaled to an eye of ``radius_mm`` (as ``render.eye.EyeAnatomy.for_radius`` scales)."""
+        """The default front scaled to an eye of ``radius_mm`` (every length in proportion)."""
         s = radius_mm / 12.0
         return EyeFront(radius_mm, 7.8 * s, 12.5 * s, 9.5 * s, 4.0 * s)
 

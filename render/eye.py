@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mechanical.three_mirror import EyeFront
+
 PHOTO_POLAR_DEG = 32.0  # the photograph's field radius on the shell, degrees from the posterior pole
 PHOTO_FIELD_RADIUS = 0.93  # the part of the photograph used, as a fraction of its half-width (its rim is dark)
 PHOTO_BLEND_DEG = (25.0, 31.5)  # photograph -> extended fundus, degrees from the pole
@@ -31,7 +33,9 @@ PHOTO_RHO = 0.45  # map radius at PHOTO_POLAR_DEG
 
 @dataclass(frozen=True)
 class EyeAnatomy:
-    """Dimensions of the eye model, mm (eye frame).
+    """Dimensions of the eye model, mm (eye frame). The front (radius, pupil, iris plane) is the three-mirror lens's
+    (``mechanical.three_mirror.EyeFront``, its defaults and its scaling), so that the slit-lamp view clips the
+    fundus at the pupil that the lens's trace passes through.
 
     Attributes:
         radius_mm: inner radius of the shell (the retina), mm.
@@ -41,18 +45,19 @@ class EyeAnatomy:
         lens_radius_mm, lens_rim_z_mm: the crystalline lens equator: radius and height, mm.
     """
 
-    radius_mm: float = 12.0
+    radius_mm: float = EyeFront.radius_mm
     sclera_mm: float = 0.3
-    pupil_radius_mm: float = 4.0
-    iris_z_mm: float = 9.5
+    pupil_radius_mm: float = EyeFront.pupil_radius_mm
+    iris_z_mm: float = EyeFront.iris_z_mm
     lens_radius_mm: float = 4.6
     lens_rim_z_mm: float = 7.6
 
     @staticmethod
     def for_radius(radius_mm: float) -> EyeAnatomy:
-        """The default anatomy scaled to an eye of ``radius_mm``."""
-        s = radius_mm / 12.0
-        return EyeAnatomy(radius_mm, 0.3 * s, 4.0 * s, 9.5 * s, 4.6 * s, 7.6 * s)
+        """The default anatomy scaled to an eye of ``radius_mm`` (its front: ``EyeFront.for_radius``)."""
+        s = radius_mm / EyeFront.radius_mm
+        front = EyeFront.for_radius(radius_mm)
+        return EyeAnatomy(radius_mm, 0.3 * s, front.pupil_radius_mm, front.iris_z_mm, 4.6 * s, 7.6 * s)
 
     @property
     def cut_polar_rad(self) -> float:

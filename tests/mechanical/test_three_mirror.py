@@ -228,12 +228,15 @@ def test_bad_rays_and_names():
 
 
 def test_eye_front_agrees_with_the_renderers_anatomy():
+    """The renderer's eye clips the fundus at the lens's pupil: the same numbers, bit for bit, default and scaled."""
     from render.eye import EyeAnatomy
 
-    for r in (10.0, 12.0, 13.5):
-        a, f = EyeAnatomy.for_radius(r), EyeFront.for_radius(r)
-        assert (f.radius_mm, f.iris_z_mm, f.pupil_radius_mm) == pytest.approx((a.radius_mm, a.iris_z_mm,
-                                                                              a.pupil_radius_mm))
+    pairs = [(EyeAnatomy(), EyeFront())] + [(EyeAnatomy.for_radius(r), EyeFront.for_radius(r))
+                                           for r in (10.0, 12.0, 13.5, 11.7)]
+    for a, f in pairs:
+        assert (f.radius_mm, f.iris_z_mm, f.pupil_radius_mm) == (a.radius_mm, a.iris_z_mm, a.pupil_radius_mm)
+    a = EyeAnatomy.for_radius(11.7)
+    assert (a.pupil_radius_mm, a.iris_z_mm) == (4.0 * (11.7 / 12.0), 9.5 * (11.7 / 12.0))
 
 
 def test_retina_hit_from_inside_and_outside():
