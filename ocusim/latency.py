@@ -8,6 +8,18 @@ yet carried (:meth:`LatencyTracker.device_input`) or else its own; the view take
 applied at or before the frame's tick (:meth:`take`), and reports the frame's hand-over (:meth:`shown`). An input
 whose frame was dropped waits for the next one: it counts from its arrival to the frame that first shows it.
 Thread-safe: the view may draw in a thread of its own.
+
+Where an input's time goes (:data:`PARTS`, :meth:`LatencyTracker.summary`'s ``parts``): four spans that add up to
+its input-to-frame time, each a wall-clock interval:
+
+- ``link``: from its arrival to the loop's tick that registers its exposure (the link's queue, the loop's lag, a
+  device move waiting for the next exposure);
+- ``tracking``: from there to the loop reaching the tick that applies its tracked poses (pipelined tracking's delay,
+  ``ocusim.tracking_worker``; nothing where tracking is in the loop), known where the source says which tick it is
+  at (``exposure``'s ``at_tick``);
+- ``view_wait``: from there to the start of the frame that first shows it (the view busy with an older frame, or
+  its next frame not yet due);
+- ``draw``: from the frame's start to its hand-over to the display.
 """
 
 from __future__ import annotations
@@ -19,7 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FrameLatency", "LatencyTracker"]
+__all__ = ["PARTS", "Arrivals", "FrameLatency", "LatencyTracker"]
+
+PARTS = ("link", "tracking", "view_wait", "draw")  # an input's spans, in order (see the module docstring)
 
 
 @dataclass(frozen=True)
@@ -36,15 +50,27 @@ class FrameLatency:
                 "input_to_frame_ms": [round(x, 4) for x in self.input_to_frame_ms]}
 
 
+class Arrivals(list):
+    """The arrivals (``time.perf_counter``, s) of the inputs a frame takes (:meth:`LatencyTracker.take`): a list of
+    floats, with when each was registered (``registered``) and when the loop reached its applying tick
+    (``applied``), and when the frame took them (``taken_s``), for the parts."""
+
+    registered: list[float]
+    applied: list[float]
+    taken_s: float
+
+
 class LatencyTracker:
     """Inputs waiting for a frame, and the frames' latencies (see the module docstring)."""
 
     def __init__(self):
         self._lock = threading.Lock()
         self._device: float | None = None
-        self._pending: deque[tuple[int, float]] = deque()
+        self._pending: deque[tuple[int, float, float]] = deque()  # (applying tick, arrival, registered), s
+        self._ticks: deque[tuple[int, float]] = deque()  # (a base tick the source was at, when), oldest first
         self._frames: deque[FrameLatency] = deque()
         self.all_ms: list[float] = []
+        self.parts_ms: dict[str, list[float]] = {name: [] for name in PARTS}
         self.frames = 0
 
     def device_input(self, arrival_s: float) -> None:
@@ -53,31 +79,60 @@ class LatencyTracker:
             if self._device is None:
                 self._device = arrival_s
 
-    def exposure(self, tick: int, arrival_s: float | None = None) -> None:
+    def exposure(self, tick: int, arrival_s: float | None = None, at_tick: int | None = None,
+                 now_s: float | None = None) -> None:
         """An exposure applied at base tick ``tick``, arrived at ``arrival_s`` (default now), carrying any device
-        move since the last."""
-        now = time.perf_counter() if arrival_s is None else arrival_s
+        move since the last, registered at ``now_s`` (default now); ``at_tick``: the base tick the loop is at now
+        (``tick`` less the tracking's delay), which times the ``tracking`` part of the exposures applied then (None:
+        none is timed: their ``tracking`` part is 0 and the wait counts as ``view_wait``)."""
+        registered = time.perf_counter() if now_s is None else now_s
+        arrival = registered if arrival_s is None else arrival_s
         with self._lock:
             if self._device is not None:
-                now = min(now, self._device)
+                arrival = min(arrival, self._device)
                 self._device = None
-            self._pending.append((tick, now))
+            self._pending.append((tick, arrival, registered))
+            if at_tick is not None:
+                self._ticks.append((at_tick, registered))
 
-    def take(self, tick: int) -> list[float]:
-        """The arrivals of every input applied at or before ``tick`` not yet taken (the frame about to be drawn)."""
-        out = []
+    def take(self, tick: int, now_s: float | None = None) -> Arrivals:
+        """The arrivals of every input applied at or before ``tick`` not yet taken (the frame about to be drawn, at
+        ``now_s``, default now)."""
+        out = Arrivals()
+        out.registered, out.applied = [], []
         with self._lock:
+            out.taken_s = time.perf_counter() if now_s is None else now_s
+            ticks = self._ticks
             while self._pending and self._pending[0][0] <= tick:
-                out.append(self._pending.popleft()[1])
+                applying, arrival, registered = self._pending.popleft()
+                # when the loop reached `applying`: the first tick the source was at, at or after it
+                while ticks and ticks[0][0] < applying:
+                    ticks.popleft()
+                reached = ticks[0][1] if ticks and ticks[0][1] <= out.taken_s else registered
+                out.append(arrival)
+                out.registered.append(registered)
+                out.applied.append(max(reached, registered))
+            while ticks and ticks[0][0] <= tick and len(ticks) > 1:  # what no input still waiting can ask for
+                ticks.popleft()
         return out
 
     def shown(self, view_frame: int, t: float, arrivals: list[float], at_s: float | None = None) -> FrameLatency:
-        """The frame ``view_frame`` (simulated ``t``) was handed to the display at ``at_s`` (default now)."""
+        """The frame ``view_frame`` (simulated ``t``) was handed to the display at ``at_s`` (default now); with
+        ``arrivals`` from :meth:`take`, each input's parts are counted too."""
         at = time.perf_counter() if at_s is None else at_s
         rec = FrameLatency(view_frame, t, tuple(1000.0 * (at - a) for a in arrivals))
+        parts = None
+        if isinstance(arrivals, Arrivals) and hasattr(arrivals, "taken_s"):
+            taken = arrivals.taken_s
+            parts = {"link": [r - a for a, r in zip(arrivals, arrivals.registered, strict=True)],
+                     "tracking": [p - r for r, p in zip(arrivals.registered, arrivals.applied, strict=True)],
+                     "view_wait": [taken - p for p in arrivals.applied], "draw": [at - taken] * len(arrivals)}
         with self._lock:
             self._frames.append(rec)
             self.all_ms.extend(rec.input_to_frame_ms)
+            if parts is not None:
+                for name, spans in parts.items():
+                    self.parts_ms[name].extend(1000.0 * x for x in spans)
             self.frames += 1
         return rec
 
@@ -89,11 +144,22 @@ class LatencyTracker:
         return out
 
     def summary(self) -> dict:
-        """``{"inputs", "frames", "median_ms", "p99_ms", "max_ms"}`` over every input shown so far (None without)."""
+        """``{"inputs", "frames", "median_ms", "p99_ms", "max_ms", "parts"}`` over every input shown so far (None
+        without). ``parts``: for each of :data:`PARTS`, ``{"median_ms", "p99_ms", "slowest_ms"}`` over the inputs
+        whose parts were counted (those taken through :meth:`take`), ``slowest_ms`` its mean over the slowest
+        hundredth of them by their sum (where the p99's time goes); None without any."""
         with self._lock:
             ms = np.asarray(self.all_ms, float)
             frames = self.frames
+            parts = {name: np.asarray(v, float) for name, v in self.parts_ms.items()}
         if not len(ms):
-            return {"inputs": 0, "frames": frames, "median_ms": None, "p99_ms": None, "max_ms": None}
-        return {"inputs": int(len(ms)), "frames": frames, "median_ms": float(np.median(ms)),
-                "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+            return {"inputs": 0, "frames": frames, "median_ms": None, "p99_ms": None, "max_ms": None, "parts": None}
+        out = {"inputs": int(len(ms)), "frames": frames, "median_ms": float(np.median(ms)),
+               "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "parts": None}
+        n = len(parts["draw"])
+        if n:
+            total = sum(parts.values())
+            slowest = np.argsort(total, kind="stable")[-max(1, n // 100):]
+            out["parts"] = {name: {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)),
+                                   "slowest_ms": float(v[slowest].mean())} for name, v in parts.items()}
+        return out

@@ -161,7 +161,7 @@ class SourceStamp:
         exp.frame, exp.t = tick.call, tick.t
         if self.latency is not None and getattr(self.inner, "fresh", True):
             arrival = getattr(self.inner, "arrival_s", None)
-            self.latency.exposure(tick.index + self.delay_ticks, arrival)
+            self.latency.exposure(tick.index + self.delay_ticks, arrival, at_tick=tick.index)
 
     def close(self) -> None:
         self.inner.close()

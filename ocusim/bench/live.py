@@ -7,7 +7,8 @@ session. Measured:
 
 - input to frame, median and p99: from an exposure's arrival at the reader to the hand-over of the first frame that
   shows it (``ocusim.latency``), the figure of DESIGN.md's budget (p99 <= 50 ms on the CPU at 640x480, <= 10 ms on
-  one H100 at 1280x1024);
+  one H100 at 1280x1024); and its parts (``ocusim.latency.PARTS``: the link and the loop's lag, the tracking's
+  delay, the wait for the view, the draw), each's median, p99 and mean over the slowest hundredth of the inputs;
 - the loop's speed against real time (simulated over wall seconds, after the governor's degradation, which is
   listed), judged against the same stages on the same inputs run as fast as they go: the session replayed headless
   (``ocusim.session_replay.check_session``, which also proves the run deterministic), capped at real time. The ratio
@@ -91,7 +92,12 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
         rows.append(result(case, "input_to_frame_ms_median", lat["median_ms"], "ms", None, "lower"))
         rows.append(result(case, "input_to_frame_ms_p99", lat["p99_ms"], "ms", target, "lower"))
         for row in rows:
-            row["detail"] = {"inputs": lat["inputs"], "frames": lat["frames"], "degraded": degraded}
+            row["detail"] = {"inputs": lat["inputs"], "frames": lat["frames"], "degraded": degraded,
+                             "parts": lat["parts"]}
+        for part, v in (lat["parts"] or {}).items():  # where the time goes (ocusim.latency.PARTS)
+            rows.append(result(f"{case}: input to frame, {part}", "ms_median", v["median_ms"], "ms", None, "lower"))
+            rows[-1]["detail"] = {"p99_ms": round(v["p99_ms"], 3),
+                                  "slowest_hundredth_mean_ms": round(v["slowest_ms"], 3)}
     bare = replay.simulated_s / replay.wall_s
     rows.append(with_reference(result(case, "real_time_ratio", r.real_time_ratio, "x", 1.0, "higher"),
                                "the same stages on the same inputs, unpaced, no view (session replay), at most 1",

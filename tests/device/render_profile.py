@@ -12,7 +12,8 @@ times the readback variants: RGB (what the renderer does), RGBA, and a pixel-buf
 between two ``glFinish``: the footprints, each lamp's shadow map, the clear, each eye's lit pass (with the main
 thread's CPU time in it: Python, pyrender's objects, the driver's vertex work and binning on llvmpipe), the
 readbacks, each eye's depth of field; wall and process CPU time (every thread, the rasteriser's included) per frame.
-``--threads 1,2`` runs it once per ``LP_NUM_THREADS`` value, each in a process of its own.
+``--threads 1,2`` runs it once per ``LP_NUM_THREADS`` value, each in a process of its own; ``--live`` profiles the
+look ``ocusim run`` draws by default (shadows, the stained vitreous, the membrane; :func:`live_scene`) instead.
 """
 
 import ctypes
@@ -34,6 +35,41 @@ from render.stereo import RenderSettings, StereoRenderer  # noqa: E402
 W, H = (int(x) for x in (sys.argv[1:3] if len(sys.argv) > 2 and sys.argv[1].isdigit() else (1280, 1024)))
 EVERY_EFFECT = "--every-effect" in sys.argv  # the chandelier, the flap, the stains, the damage (not the blur)
 FRAMES = 60
+LIVE = "--live" in sys.argv  # --passes of the live run's look (ocusim run's defaults) instead of every effect
+
+
+def live_scene(width: int, height: int):
+    """The look ``ocusim run`` draws by default (``ocusim.live.run_live``'s render stage: a 1024-px retina texture
+    at 800 px or less, the lamp's shadows, the stained vitreous' specks, the membrane; no chandelier, no depth of
+    field) at the peel maneuver's 2 s: (scene, what to hand the renderer)."""
+    from mechanical.maneuvers import load_maneuver
+    from mechanical.rig import default_rig
+    from mechanical.twin import VirtualRig
+    from ocusim.bench.render import _gel
+    from render.microscope import Microscope, MicroscopeSettings
+    from render.scene import EyeScene
+    from render.tissue import membrane_disc
+
+    rig = default_rig()
+    vr = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=0))
+    for _ in range(2000):
+        st = vr.step(1e-3)
+    R = rig.eye_radius_mm
+    sc = EyeScene(rig, Microscope(MicroscopeSettings(width, height), R, rig.eye_center_mm),
+                  texture_px=1024 if width <= 800 else 2048)
+    sc.stain_vitreous(True)
+    sc.set_eye(st.T_rig_eye[:3, :3])
+    for trocar in ("light", "tool"):
+        ip = st.instruments[trocar]
+        sc.set_instrument(ip.name, ip.tip_mm, ip.axis)
+    sc.set_jaw(st.instruments["tool"].jaw_opening)
+    disc, gel = membrane_disc(R), _gel(R)
+
+    def hand(r):
+        r.set_membrane(disc)
+        r.set_vitreous(gel)
+
+    return sc, hand
 
 
 def median_ms(ts):
@@ -136,9 +172,14 @@ def passes(frames: int = 12) -> dict:
     from ocusim.bench.render import _every_effect
 
     gpu = "--gpu" in sys.argv
-    sc, hand = _peel_scene(W, H, every_effect=True)
-    # The eyes' depth of field one after the other: each timed between two glFinish of this thread's context.
-    with StereoRenderer(sc, replace(_every_effect(gpu, 4 if gpu else 0), parallel_dof=False)) as r:
+    if LIVE:
+        sc, hand = live_scene(W, H)
+        settings = RenderSettings(shadows=True, msaa_samples=4 if gpu else 0)
+    else:
+        sc, hand = _peel_scene(W, H, every_effect=True)
+        # The eyes' depth of field one after the other: each timed between two glFinish of this thread's context.
+        settings = replace(_every_effect(gpu, 4 if gpu else 0), parallel_dof=False)
+    with StereoRenderer(sc, settings) as r:
         hand(r)
         fr = r.gl.renderer
         rows: dict[str, list] = {}
@@ -186,6 +227,10 @@ def passes(frames: int = 12) -> dict:
         for k in range(frames):
             current["frame"] = k
             w0, c0 = time.perf_counter(), time.process_time()
+            if LIVE:  # a live frame hands the renderer the membrane's and the gel's views anew
+                hand(r)
+                t_up = time.perf_counter() - w0, time.process_time() - c0, 0.0
+                rows.setdefault("membrane and gel uploads", {})[k] = list(t_up)
             r.render()
             whole.append((time.perf_counter() - w0, time.process_time() - c0))
         # The same frames without the glFinish between passes.
@@ -196,6 +241,8 @@ def passes(frames: int = 12) -> dict:
         free = []
         for _ in range(frames):
             w0, c0 = time.perf_counter(), time.process_time()
+            if LIVE:
+                hand(r)
             r.render()
             free.append((time.perf_counter() - w0, time.process_time() - c0))
         out = {"gl_renderer": r.gl.gl_renderer_name(), "size": f"{W}x{H}",
