@@ -277,13 +277,12 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
         from ocusim.live_slitlamp import LinkSlitLampStage
 
         stage = LinkSlitLampStage(lamp, options.link, latency=latency)
-        if emulator is not None:
-            stage = _EmulatedLink(stage, emulator)
-        loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        first = [stage] if emulator is None else [_EmulatorStage(stage, emulator), stage]
+        loop.replace("slitlamp", _Chain("slitlamp", *first, run.stages["slitlamp"]))
         run.stages[stage.name] = stage
     elif not options.script:
         stage = SlitLampInputStage(lamp, devices, latency)
-        loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        loop.replace("slitlamp", _Chain("slitlamp", stage, run.stages["slitlamp"]))
         run.stages[stage.name] = stage
     rec = SettingsRecorderStage(run.stages["slitlamp"], writer)
     loop.add(rec, loop.base_hz)
@@ -373,55 +372,51 @@ class SlitLampEmulator:
                                   + (f"; not sent: {counts(r['not_sent'])}" if r["not_sent"] else ""))
 
 
-class _EmulatedLink:
-    """The link stage reading the slit lamp's emulator: its pty opened at :meth:`open`, its device time started at
-    the first tick, the emulator ended at :meth:`close`."""
+class _EmulatorStage:
+    """The slit lamp's emulator as a stage before the link stage that reads it: the link stage's url set from the
+    emulator's pty at :meth:`open`, the emulator's device time started at the first tick, the emulator ended at
+    :meth:`close`."""
 
-    name = "inputs"
+    name = "emulator"
 
-    def __init__(self, stage, emulator: SlitLampEmulator):
-        self.stage, self.emulator = stage, emulator
-
-    @property
-    def moves(self) -> int:
-        return self.stage.moves
+    def __init__(self, link, emulator: SlitLampEmulator):
+        self.link, self.emulator = link, emulator
 
     def open(self, sim) -> None:
-        self.stage.url = self.emulator.url()
-        self.stage.open(sim)
+        self.link.url = self.emulator.url()
 
     def run(self, tick, sim) -> None:
         self.emulator.start()
-        self.stage.run(tick, sim)
 
     def close(self) -> None:
-        try:
-            self.stage.close()
-        finally:
-            self.emulator.close()
+        self.emulator.close()
 
 
-class _InputsFirst:
-    """The slit-lamp stage with the devices polled just before it, in its place and at its rate (the physics')."""
+class _Chain:
+    """Stages run as one, in the place and at the rate of the stage named ``name`` (the devices polled just before
+    the slit-lamp stage reads them): opened and run in order, closed in reverse, every close tried (the first
+    failure raised once all have been)."""
 
-    name = "slitlamp"
-
-    def __init__(self, inputs, slitlamp):
-        self.inputs, self.slitlamp = inputs, slitlamp
+    def __init__(self, name: str, *stages):
+        self.name, self.stages = name, stages
 
     def open(self, sim) -> None:
-        self.inputs.open(sim)
-        self.slitlamp.open(sim)
+        for s in self.stages:
+            s.open(sim)
 
     def run(self, tick, sim) -> None:
-        self.inputs.run(tick, sim)
-        self.slitlamp.run(tick, sim)
+        for s in self.stages:
+            s.run(tick, sim)
 
     def close(self) -> None:
-        try:
-            self.slitlamp.close()
-        finally:
-            self.inputs.close()
+        failed = None
+        for s in reversed(self.stages):
+            try:
+                s.close()
+            except BaseException as e:  # noqa: BLE001 -- the others still close; the first is raised after
+                failed = failed or e
+        if failed is not None:
+            raise failed
 
 
 class _Unscored:

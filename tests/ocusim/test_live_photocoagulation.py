@@ -14,7 +14,7 @@ from mechanical.slitlamp import SlitLampSettings
 from ocusim.cli import main
 from ocusim.config import apply, load_config
 from ocusim.laser_exercise import load_exercise
-from ocusim.live_photocoagulation import NOT_FOR_THIS_MODE, _InputsFirst
+from ocusim.live_photocoagulation import NOT_FOR_THIS_MODE, _Chain
 from ocusim.live_slitlamp import (
     BASE_MM_S,
     POWER_STEP_MW,
@@ -101,7 +101,7 @@ def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
         lamp = LiveSlitLamp(SlitLampSettings(), "input")
         run = build(config, exercise, lamp, None, end_s=60.0)
         stage = SlitLampInputStage(lamp, [keys])
-        run.loop.replace("slitlamp", _InputsFirst(stage, run.stages["slitlamp"]))
+        run.loop.replace("slitlamp", _Chain("slitlamp", stage, run.stages["slitlamp"]))
         sim = run.sim
         for s in run.loop.stages:
             s.open(sim)
@@ -305,3 +305,34 @@ def test_the_slit_lamp_from_the_serial_link_s_sensor_channels(tmp_path):
     assert len(powers) >= 3 and all(b - a == pytest.approx(POWER_STEP_MW) for a, b in zip(powers, powers[1:],
                                                                                           strict=False))
     assert main(["session", "replay", str(session), "--check"]) == 0
+
+
+def test_a_chain_of_stages_opens_and_runs_in_order_and_closes_every_one_in_reverse():
+    """The devices' stage before the slit lamp's: opened and run first, closed last; a close that fails leaves the
+    others' closes done, and its error is the one raised."""
+    calls = []
+
+    class Step:
+        def __init__(self, name, fails=False):
+            self.name, self.fails = name, fails
+
+        def open(self, sim):
+            calls.append(("open", self.name))
+
+        def run(self, tick, sim):
+            calls.append(("run", self.name, tick.index))
+
+        def close(self):
+            calls.append(("close", self.name))
+            if self.fails:
+                raise OSError(f"{self.name} would not close")
+
+    chain = _Chain("slitlamp", Step("emulator"), Step("inputs", fails=True), Step("slitlamp", fails=True))
+    chain.open(None)
+    chain.run(_tick(3), None)
+    with pytest.raises(OSError, match="slitlamp would not close"):
+        chain.close()
+    assert chain.name == "slitlamp"
+    assert calls == [("open", "emulator"), ("open", "inputs"), ("open", "slitlamp"), ("run", "emulator", 3),
+                     ("run", "inputs", 3), ("run", "slitlamp", 3), ("close", "slitlamp"), ("close", "inputs"),
+                     ("close", "emulator")]
