@@ -37,7 +37,8 @@ travel): the left stick moves the base (right +x, up +y as D and W, up to :data:
 right trigger focuses in (+z, as E) and the left one out (up to :data:`FOCUS_MM_S`), the right stick the lens's
 joystick (right +longitude, up +latitude, as the arrow keys, up to :data:`LENS_RAD_S`), button 1 (B) is the fire
 pedal. Each setting stops at its range's end. Unplugged, the pad's inputs fall to rest (the pedal let go) and the lamp
-holds still (``input_lost``); plugged in again it is taken up (``input_recovered``).
+holds still (``input_lost``); plugged in again it is taken up (``input_recovered``). A run started with none plugged
+in waits for one the same way (``input_lost`` at its first tick, ``input_recovered`` when one is plugged in).
 
 Over the serial link (:class:`LinkSlitLampStage`, ``ocusim run --mode photocoagulation --link URL``) the sensor card's
 channels (``mechanical/link/data/link.toml``) set the slit lamp as the seed's potentiometers did: the base's three
@@ -154,8 +155,9 @@ class SlitLampInputStage:
     docstring's key map). ``devices`` are ``ocusim.stages.inputs.WindowInput`` (its held keys) and
     ``ocusim.stages.inputs.Gamepad`` (its sticks, each device through a ``DeviceState`` of its own, summed: the
     keys still move the lamp beside a gamepad at rest). Each move registers its arrival with ``latency``. A gamepad
-    unplugged or plugged in again is an ``input_lost`` / ``input_recovered`` event and a line in :attr:`notes`
-    (``ocusim.stages.inputs.hotplug_events``); while it is gone its sticks are at rest."""
+    unplugged or plugged in again (or first plugged in after the start) is an ``input_lost`` / ``input_recovered``
+    event and a line in :attr:`notes` (``ocusim.stages.inputs.hotplug_events``); while it is gone its sticks are at
+    rest."""
 
     name = "inputs"
 
@@ -168,6 +170,8 @@ class SlitLampInputStage:
         self._held: set[str] = set()
         self._lost_at: dict[str, float] = {}
         self.notes: list[str] = []
+        if devices and not any(getattr(d, "connected", True) for d in devices):  # a gamepad waited for, alone
+            self.notes.append("no input device: the slit lamp holds still until a gamepad is plugged in")
         self.moves = 0
 
     def open(self, sim: SimState) -> None:

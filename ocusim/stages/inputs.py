@@ -15,7 +15,8 @@ result and tracking, the tissue and the view follow as from the real rig. Device
   :data:`TILT_RATE_RAD_S` at full deflection), the right trigger (or shoulder button) pushes the tool in and the left
   one draws it back (up to :data:`DEPTH_RATE_MM_S`), button 0 (A) closes the jaw, button 1 (B) is the laser's pedal.
   Unplugged, the pad's inputs fall to rest and the run goes on (``input_lost``); plugged in again it is taken up
-  (``input_recovered``).
+  (``input_recovered``). None plugged in at the start is the same: ``input_lost`` at the first tick, and the first
+  pad plugged in during the run is taken up (``input_recovered``).
 
 The tilts (keys, mouse, sticks) are about axes seen from above as the microscope's image's: right and up move the tip
 right and up in the view (within 7 degrees on the trocar's line, 19 within 0.2 rad of it, further out the shaft's
@@ -26,8 +27,9 @@ slant turns them more).
 In the photocoagulation mode the same window's keys (and the gamepad) drive the slit lamp instead: its key map is
 ``ocusim.live_slitlamp``'s (:data:`ocusim.live_slitlamp.SLITLAMP_KEYS`); P is its fire pedal there too.
 
-A device that is not there (no gamepad, no 3D mouse, no window: a CI machine) is named in :attr:`InputStage.notes`
-and the run goes on with the others (:func:`open_devices`); the instruments then hold still.
+A device that is not there (no 3D mouse, no window: a CI machine) is named in :attr:`InputStage.notes` and the run
+goes on with the others (:func:`open_devices`); the instruments then hold still. A gamepad is waited for instead:
+:class:`Gamepad` opens with none plugged in, and one plugged in later is taken up.
 """
 
 from __future__ import annotations
@@ -277,10 +279,13 @@ class Gamepad:
 
     The pad unplugged: its rates and buttons drop to rest at once (the instruments hold still, the pedal is let go)
     and :meth:`take_events` tells ``input_lost``; a pad plugged in (the same or another) is taken up, and tells
-    ``input_recovered``.
+    ``input_recovered``. None plugged in at the start is the same: :meth:`take_events` tells ``input_lost`` (no
+    gamepad found) at once, the inputs rest, and the first pad plugged in during the run is taken up
+    (``input_recovered``): SDL hears of it (its ``JOYDEVICEADDED``, its count of joysticks) in the event pump that
+    each :meth:`poll` runs (while none is there, a poll costs a fifth of one that reads a pad).
 
     Raises:
-        OSError: no gamepad on this machine (the message says so).
+        pygame.error: SDL's joystick subsystem cannot start; ImportError: no pygame.
     """
 
     DEAD = 0.12  # a stick's radial dead zone, of its travel
@@ -302,16 +307,25 @@ class Gamepad:
         pygame.joystick.init()
         controller.init()
         pygame.event.pump()
-        if pygame.joystick.get_count() == 0:
-            self._quit()
-            raise OSError("no gamepad found (pygame sees no joystick)")
         self.js = self.pad = None
         self.name = ""
         self._events: list[tuple[str, dict]] = []
-        self._take(0)
+        if pygame.joystick.get_count() > 0:
+            try:
+                self._take(0)
+            except pygame.error:  # gone again before it could be opened
+                self._drop()
+        if self.js is None:  # none yet: the first plugged in is taken up (``input_recovered``)
+            self._events.append(("input_lost", {"source": self.source,
+                                                "reason": "no gamepad found (pygame sees no joystick)"}))
         pygame.event.get()  # the pads' arrivals at start: no news
         self._last = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, False)  # at rest: a first poll at rest is no move
         self._dev = None
+
+    @property
+    def connected(self) -> bool:
+        """Whether a pad is plugged in and read now."""
+        return self.js is not None
 
     def _take(self, index: int) -> None:
         if self.controller.is_controller(index):
@@ -338,14 +352,38 @@ class Gamepad:
                     pass
         self.pad = self.js = None
 
+    def _present(self) -> bool:
+        """Whether the pad read now is still plugged in, asked of SDL rather than told by its events."""
+        if self.pad is not None:
+            return bool(self.pad.attached())
+        for i in range(self.pygame.joystick.get_count()):
+            try:
+                js = self.pygame.joystick.Joystick(i)  # pygame hands back its own object for the pad it holds
+            except self.pygame.error:  # another device that cannot be opened: not this one
+                continue
+            if js is self.js or js.get_instance_id() == self.instance:
+                return True
+            js.quit()
+        return False
+
     def _hotplug(self) -> None:
         """Take the device events waiting: the pad gone, a pad come."""
         pg = self.pygame
-        for e in pg.event.get():  # nothing else in this process reads pygame's queue: drained, never left to fill
-            if e.type == pg.JOYDEVICEREMOVED and self.js is not None and e.instance_id == self.instance:
-                gone = self.name
+        try:
+            events = pg.event.get()  # nothing else in this process reads pygame's queue: drained, never left to fill
+        except (SystemError, KeyError):
+            # pygame 2.6 fails on the removal of a device whose arrival it never converted (plugged in and out
+            # between two polls: a bouncing plug), and the events it had taken from SDL are lost with it
+            events = None
+        if self.js is not None:
+            if events is None:
+                gone = not self._present()
+            else:
+                gone = any(e.type == pg.JOYDEVICEREMOVED and e.instance_id == self.instance for e in events)
+            if gone:
+                name = self.name
                 self._drop()
-                self._events.append(("input_lost", {"source": self.source, "reason": f"{gone!r} unplugged"}))
+                self._events.append(("input_lost", {"source": self.source, "reason": f"{name!r} unplugged"}))
         if self.js is None and pg.joystick.get_count() > 0:
             try:
                 self._take(0)
@@ -533,6 +571,8 @@ class InputStage:
         self.state = DeviceState()  # what the devices ask for together (each polls into its own)
         self._states = [DeviceState() for _ in devices]
         self.notes = list(notes or [])
+        if devices and not any(getattr(d, "connected", True) for d in devices):  # a gamepad waited for, alone
+            self.notes.append("no input device: the instruments hold still until a gamepad is plugged in")
         self.moves = 0
         self._pedal = False
         self._lost_at: dict[str, float] = {}
