@@ -32,6 +32,7 @@ from biomech.laser.thermal import (
     ARRHENIUS_A_PER_S,
     ARRHENIUS_EA_J_PER_MOL,
     HEIGHTS_UM,
+    Arrhenius,
     Beam,
     Exposure,
     ThermalModel,
@@ -41,6 +42,6 @@ from biomech.laser.thermal import (
 
 __all__ = ["ARRHENIUS_A_PER_S", "ARRHENIUS_EA_J_PER_MOL", "CONE_HALF_ANGLE_RAD", "ENDO_FIBRE_UM", "ENDO_NA",
            "GRADES", "GRADE_HEIGHTS_UM", "HEIGHTS_UM", "LENS_SPOT_MAGNIFICATION", "PIGMENT_REFERENCE_GREEN",
-           "WHITENING_S", "WHITE_RGB", "Beam", "Burn", "BurnPatch", "Exposure", "ThermalModel", "ThermalResult",
-           "TissueOptics", "advance_whiteness", "advance_whitening", "burn", "endolaser_beam", "paint",
+           "WHITENING_S", "WHITE_RGB", "Arrhenius", "Beam", "Burn", "BurnPatch", "Exposure", "ThermalModel",
+           "ThermalResult", "TissueOptics", "advance_whiteness", "advance_whitening", "burn", "endolaser_beam", "paint",
            "pattern_offsets_mm", "pigment_from_rgb", "slit_lamp_beam", "whiteness", "whitening"]

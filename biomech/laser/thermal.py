@@ -20,8 +20,9 @@ defocus blur disc and a Gaussian edge), and ``Z`` the absorbed depth profile (no
 the 1-D kernel, exact cell by cell (erf). The cumulative integral over ``s`` is taken once on a fixed logarithmic
 grid, so each exposure costs a few small array operations (no time stepping): ``dT`` at any time is a difference of
 two interpolations. The damage is the Arrhenius integral ``Omega = integral A exp(-Ea / (R T)) dt`` with the RPE's
-parameters of Sramek et al. 2009 (Ea = 340 kJ/mol; A = 1.6e55 1/s), evaluated on a time grid that is dense near the
-end of the exposure, where nearly all of it accrues; coagulation is ``Omega >= 1``.
+parameters of Sramek et al. 2009 (Ea = 340 kJ/mol; A = 1.6e55 1/s) unless the model is given other kinetics
+(:class:`Arrhenius`), evaluated on a time grid that is dense near the end of the exposure, where nearly all of it
+accrues; coagulation is ``Omega >= 1``.
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ import numpy as np
 
 from biomech.errors import ModelError
 
-__all__ = ["ARRHENIUS_A_PER_S", "ARRHENIUS_EA_J_PER_MOL", "BODY_C", "GAS_R", "HEIGHTS_UM", "Beam", "Exposure",
-           "ThermalModel", "ThermalResult", "TissueOptics"]
+__all__ = ["ARRHENIUS_A_PER_S", "ARRHENIUS_EA_J_PER_MOL", "BODY_C", "GAS_R", "HEIGHTS_UM", "Arrhenius", "Beam",
+           "Exposure", "ThermalModel", "ThermalResult", "TissueOptics"]
 
 GAS_R = 8.314462618  # J/(mol K)
 ARRHENIUS_EA_J_PER_MOL = 340e3  # RPE damage, Sramek et al. 2009 (fitted to 1-200 ms thresholds at 532 nm)
@@ -67,6 +68,24 @@ class TissueOptics:
     rpe_mu_per_um: float = 0.12
     choroid_um: float = 250.0
     choroid_mu_per_um: float = 0.02
+
+
+@dataclass(frozen=True)
+class Arrhenius:
+    """The damage kinetics: ``Omega = integral A exp(-Ea / (R T)) dt``, coagulated where ``Omega >= 1``.
+
+    Attributes:
+        ea_j_per_mol: the activation energy, J/mol (default: the RPE's, Sramek et al. 2009).
+        a_per_s: the frequency factor, 1/s (the same fit's).
+    """
+
+    ea_j_per_mol: float = ARRHENIUS_EA_J_PER_MOL
+    a_per_s: float = ARRHENIUS_A_PER_S
+
+    def threshold_c(self, duration_s: float) -> float:
+        """The temperature (C) held for ``duration_s`` seconds that makes ``Omega = 1``:
+        ``Ea / (R ln(A duration)) - 273.15``."""
+        return self.ea_j_per_mol / (GAS_R * math.log(self.a_per_s * duration_s)) - 273.15
 
 
 @dataclass(frozen=True)
@@ -119,7 +138,8 @@ class ThermalResult:
 
 @dataclass
 class ThermalModel:
-    """The burn model's thermal part, bound to the tissue (:class:`TissueOptics`); :meth:`solve` one exposure.
+    """The burn model's thermal part, bound to the tissue (:class:`TissueOptics`) and its damage kinetics
+    (:class:`Arrhenius`, the RPE's by default); :meth:`solve` one exposure.
 
     Built once (the axial kernels on the fixed time grid are precomputed, and each duration's time weights when it
     is first fired); each :meth:`solve` takes about 0.8 ms of one CPU core (this project's shared 2-core machine).
@@ -128,10 +148,16 @@ class ThermalModel:
     optics: TissueOptics = field(default_factory=TissueOptics)
     radial_points: int = 32
     time_points: int = 60
+    kinetics: Arrhenius = field(default_factory=Arrhenius)
 
     def __post_init__(self):
         from scipy.special import erf
 
+        for name, v in (("ea_j_per_mol", self.kinetics.ea_j_per_mol), ("a_per_s", self.kinetics.a_per_s)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ModelError(f"laser damage kinetics: {name} = {v!r}: must be a finite number > 0")
+        self._ea_over_r = self.kinetics.ea_j_per_mol / GAS_R
+        self._log_a = math.log(self.kinetics.a_per_s)
         o = self.optics
         # Absorbing cells: the RPE in 1 um cells, the choroid in 5 um cells (edges, um).
         rpe = np.linspace(-o.rpe_um, 0.0, int(round(o.rpe_um)) + 1)
@@ -233,8 +259,8 @@ class ThermalModel:
         rise *= p_abs_w / RHO_C_J_PER_UM3_K
         # The Arrhenius rate A exp(-Ea / (R T)), in place, and its trapezoid over t as one weighted sum.
         rate = rise + (BODY_C + 273.15)
-        np.divide(-ARRHENIUS_EA_J_PER_MOL / GAS_R, rate, out=rate)
-        rate += math.log(ARRHENIUS_A_PER_S)
+        np.divide(-self._ea_over_r, rate, out=rate)
+        rate += self._log_a
         np.exp(rate, out=rate)
         omega = np.ascontiguousarray((k.trapezoid @ rate).T)  # (R, Z)
         peak = np.ascontiguousarray(rise.max(axis=1).T)

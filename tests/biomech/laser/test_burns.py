@@ -15,11 +15,14 @@ import pytest
 from biomech.errors import ModelError
 from biomech.laser import (
     GRADE_HEIGHTS_UM,
+    HEIGHTS_UM,
     PIGMENT_REFERENCE_GREEN,
     WHITE_RGB,
+    Arrhenius,
     Beam,
     Exposure,
     ThermalModel,
+    TissueOptics,
     advance_whitening,
     burn,
     endolaser_beam,
@@ -29,7 +32,7 @@ from biomech.laser import (
     slit_lamp_beam,
     whitening,
 )
-from biomech.laser.thermal import BODY_C
+from biomech.laser.thermal import BODY_C, GAS_R
 
 LIT = tomllib.loads((Path(__file__).parent / "data" / "literature.toml").read_text())
 # The middle of each grade's range of coagulation height (um): what "a burn of that grade" is taken to be here.
@@ -179,19 +182,9 @@ def _on_radii(radii_um: np.ndarray, res, values: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(radii_um, res.radii_um, values[:, j]) for j in range(values.shape[1])], axis=1)
 
 
-@pytest.mark.parametrize("beam", ["400", "200"])
-def test_a_20ms_burn_as_wide_as_a_moderate_one_is_less_coagulated_everywhere_than_a_100ms_moderate_one(model, beam):
-    # Why no grading by appearance can pass the xfail below. Palanker 2011 measured moderate 20-ms lesions
-    # sqrt(1000 / count) as wide as 100-ms moderate ones (0.83 with a 400-um beam, 0.72 with 200 um). The 20-ms burn
-    # that wide is less coagulated at every point of the fundus (Omega lower everywhere, by a factor e^1.5 or more),
-    # and with the 400-um beam cooler everywhere too. Whatever whiteness coagulated retina shows (the reflectance of
-    # its thickness times its scattering, seen through the inner retina against any fundus; its denatured share
-    # 1 - exp(-Omega); any increasing function of the damage at each point), that burn shows less of it at every
-    # radius than the 100-ms moderate burn, so a grading by appearance ranks it below, as grading by depth does.
-    # What it is: coagulation into the outer nuclear layer (60-95 um), a visible burn short of rupture with the
-    # 400-um beam; with 200 um its RPE reaches the vaporisation range.
-    count = LIT["palanker_2011"]["lesions_per_1000_standard"][beam]["moderate"]
-    b = Beam(float(beam))
+def palanker_width_pair(model, b: Beam, count: int):
+    """The 100-ms moderate burn of ``b`` and the 20-ms burn ``sqrt(1000 / count)`` as wide (Palanker 2011's width
+    for ``count`` 20-ms lesions a 1,000 standard burns): (power, solve, burn) of each, 20 ms first."""
     p100 = power_for(model, MID["moderate"], 100.0, b)
     ref = burn(model, Exposure(p100, 100.0, b))
     width = math.sqrt(1000.0 / count) * ref.diameter_um
@@ -204,17 +197,159 @@ def test_a_20ms_burn_as_wide_as_a_moderate_one_is_less_coagulated_everywhere_tha
             hi = mid
     short = burn(model, Exposure(hi, 20.0, b))
     assert short.diameter_um == pytest.approx(width, rel=0.01)
-    s, r = model.solve(Exposure(hi, 20.0, b)), model.solve(Exposure(p100, 100.0, b))
-    assert s.radii_um[-1] < r.radii_um[-1]  # the 100-ms grid reaches past the 20-ms one
+    return ((hi, model.solve(Exposure(hi, 20.0, b)), short), (p100, model.solve(Exposure(p100, 100.0, b)), ref))
+
+
+def less_coagulated_everywhere(s, r) -> float:
+    """The largest ``log Omega`` of the result ``s`` over that of ``r`` on ``s``'s grid, where ``s`` damaged at all
+    (``Omega > 1e-3``); negative: ``s`` is less coagulated at every such point."""
+    assert s.radii_um[-1] < r.radii_um[-1]  # r's grid reaches past s's
     log_s = np.log(np.maximum(s.omega, 1e-300))
     log_r = _on_radii(s.radii_um, r, np.log(np.maximum(r.omega, 1e-300)))
     damaged = log_s > math.log(1e-3)
-    assert damaged[0, 1] and np.max((log_s - log_r)[damaged]) < -1.0
+    assert damaged[0, 1]
+    return float(np.max((log_s - log_r)[damaged]))
+
+
+@pytest.mark.parametrize("beam", ["400", "200"])
+def test_a_20ms_burn_as_wide_as_a_moderate_one_is_less_coagulated_everywhere_than_a_100ms_moderate_one(model, beam):
+    # Why no grading by appearance can pass the xfail below. Palanker 2011 measured moderate 20-ms lesions
+    # sqrt(1000 / count) as wide as 100-ms moderate ones (0.83 with a 400-um beam, 0.72 with 200 um). The 20-ms burn
+    # that wide is less coagulated at every point of the fundus (Omega lower everywhere, by a factor e^1.5 or more),
+    # and with the 400-um beam cooler everywhere too. Whatever whiteness coagulated retina shows (the reflectance of
+    # its thickness times its scattering, seen through the inner retina against any fundus; its denatured share
+    # 1 - exp(-Omega); any increasing function of the damage at each point), that burn shows less of it at every
+    # radius than the 100-ms moderate burn, so a grading by appearance ranks it below, as grading by depth does.
+    # What it is: coagulation into the outer nuclear layer (60-95 um), a visible burn short of rupture with the
+    # 400-um beam; with 200 um its RPE reaches the vaporisation range.
+    count = LIT["palanker_2011"]["lesions_per_1000_standard"][beam]["moderate"]
+    (_, s, short), (_, r, _) = palanker_width_pair(model, Beam(float(beam)), count)
+    assert less_coagulated_everywhere(s, r) < -1.0
     if beam == "400":
         assert np.all(s.rise_k < _on_radii(s.radii_um, r, r.rise_k))
         assert BODY_C + short.peak_rise_k < min(LIT["sramek_2009"]["vaporization_c"])
     assert 0.3 * MID["moderate"] < short.height_um < 0.7 * MID["moderate"]
     assert GRADE_HEIGHTS_UM["light"] < short.height_um < GRADE_HEIGHTS_UM["moderate"]
+
+
+# Issue 14's candidates for the physics the xfail below lacks, each tried against the literature. Graded by depth, a
+# 20-ms moderate burn with a 400-um beam is 1.05 as wide as a 100-ms one (Palanker 2011: 0.83); none of these brings
+# it below 1.
+
+
+def depth_graded_ratio(model, b: Beam, depth_um: float = MID["moderate"]) -> float:
+    """The width of the 20-ms burn that coagulates ``depth_um`` into the retina over that of the 100-ms one."""
+    d = [burn(model, Exposure(power_for(model, depth_um, t, b), t, b)).diameter_um for t in (20.0, 100.0)]
+    return d[0] / d[1]
+
+
+def rpe_mean_peak_c(model, b: Beam, depth_um: float, duration_ms: float) -> float:
+    """The RPE's peak temperature (C, its middle) averaged over the beam's disc, at the power that coagulates
+    ``depth_um`` into the retina: what optoacoustics, which hears the RPE's melanin heated under the beam, reads."""
+    res = model.solve(Exposure(power_for(model, depth_um, duration_ms, b), duration_ms, b))
+    r = res.radii_um
+    inside = r <= b.diameter_um / 2
+    rise = res.rise_k[inside, 0]
+    return BODY_C + float(np.trapezoid(rise * r[inside], r[inside]) / np.trapezoid(r[inside], r[inside]))
+
+
+@pytest.mark.parametrize("beam", [133.0, 200.0])
+def test_the_visible_lesion_threshold_temperature_falls_with_duration_as_measured(model, beam):
+    # Schlott 2012 (rabbits, optoacoustic temperatures): half the burns were ophthalmoscopically visible at 63 C
+    # with 20 ms and 49 C with 400 ms. The barely-visible grade's threshold here (coagulation 20 um into the retina)
+    # falls by as much (13-16 C, against 14), 4-9 C warmer (a human fundus's model, the rabbit's optoacoustics);
+    # taken where the RPE itself coagulates (Omega = 1 at its face) it would fall half as much. The beams: 133 um
+    # (Schlott 2016's) and 200 um.
+    lit = LIT["schlott_2012"]
+    b = Beam(beam)
+    t_short, t_long = lit["ed50_durations_ms"]
+    seen = [rpe_mean_peak_c(model, b, GRADE_HEIGHTS_UM["barely_visible"], t) for t in (t_short, t_long)]
+    assert seen[0] - seen[1] == pytest.approx(lit["ed50_c"][0] - lit["ed50_c"][1], rel=0.25)
+    for got, published in zip(seen, lit["ed50_c"], strict=True):
+        assert 0.0 < got - published < 10.0
+    at_rpe = [rpe_mean_peak_c(model, b, 0.5, t) for t in (t_short, t_long)]
+    assert at_rpe[0] - at_rpe[1] < 0.6 * (lit["ed50_c"][0] - lit["ed50_c"][1])
+
+
+def test_no_damage_kinetics_makes_a_20ms_moderate_burn_narrower():
+    # Candidate (1): the retina whitens with kinetics of its own. Schlott 2012 measured the kinetics of the visible
+    # lesion itself (273 kJ/mol, 3e44 /s); the steep limit (1000 kJ/mol, its frequency factor set to give the RPE's
+    # 100-ms threshold) is a damage that is nearly a temperature threshold, whatever the retina's true Ea. Graded by
+    # depth with any of them the 20-ms moderate burn stays as wide as the 100-ms one.
+    lit = LIT["schlott_2012"]
+    rpe = Arrhenius()
+    visible = Arrhenius(lit["visible_lesion_activation_energy_kj_per_mol"] * 1e3,
+                        lit["visible_lesion_frequency_factor_per_s"])
+    steep_ea = 1000e3
+    steep = Arrhenius(steep_ea, math.exp(steep_ea / (GAS_R * (rpe.threshold_c(0.1) + 273.15))) / 0.1)
+    assert steep.threshold_c(0.1) == pytest.approx(rpe.threshold_c(0.1), abs=1e-6)
+    # the visible lesion's kinetics: thresholds within 2 C of the RPE's from 20 to 400 ms
+    for t in (0.02, 0.1, 0.4):
+        assert visible.threshold_c(t) == pytest.approx(rpe.threshold_c(t), abs=2.0)
+    for kinetics in (rpe, visible, steep):
+        assert 1.0 < depth_graded_ratio(ThermalModel(kinetics=kinetics), Beam(400.0)) < 1.1
+
+
+def test_a_soft_edged_beam_makes_a_20ms_moderate_burn_wider_not_narrower(model):
+    # Candidate (2): a beam whose hot centre alone coagulates at short durations. Palanker 2011's patients were
+    # treated with PASCAL, whose beam on the retina is a flat top (Sramek 2011); a softer edge all the same (a
+    # Gaussian edge of 40-140 um on the 400-um spot) widens the depth-graded 20-ms burn more than the 100-ms one:
+    # reaching the depth in 20 ms takes a hotter centre, and a soft edge lets that heat out further.
+    assert "flat-top" in LIT["sramek_2011"]["beam"]
+    ratios = [depth_graded_ratio(model, Beam(400.0, 0.0, edge)) for edge in (5.0, 40.0, 80.0, 140.0)]
+    assert min(ratios) > 1.0
+    assert ratios[-1] > ratios[0] + 0.03
+
+
+@pytest.mark.parametrize("where", ["half_in_the_rpe", "all_in_the_rpe", "a_paler_choroid"])
+def test_the_absorption_split_does_not_make_a_20ms_moderate_burn_narrower(where):
+    # Candidate (3): choroidal absorption and the pigment's distribution. Half the light absorbed in the RPE
+    # (Schlott 2016), all of it, or a choroid absorbing a quarter as much: graded by depth the 20-ms moderate burn
+    # stays as wide, and the 20-ms burn as narrow as Palanker's stays cooler everywhere than the 100-ms moderate one.
+    share = LIT["schlott_2016"]["rpe_absorbed_share"]
+    base = TissueOptics()
+    optics = {"half_in_the_rpe": TissueOptics(rpe_mu_per_um=-math.log(1.0 - share) / base.rpe_um),
+              "all_in_the_rpe": TissueOptics(rpe_mu_per_um=0.5, choroid_mu_per_um=1e-6),
+              "a_paler_choroid": TissueOptics(choroid_mu_per_um=base.choroid_mu_per_um / 4)}[where]
+    m = ThermalModel(optics)
+    rpe_share = m.absorption(1.0)[0][-10:].sum()  # the last ten cells are the RPE's
+    assert {"half_in_the_rpe": share, "all_in_the_rpe": 0.993, "a_paler_choroid": 0.70}[where] == pytest.approx(
+        rpe_share, abs=0.01)
+    b = Beam(400.0)
+    assert 1.0 < depth_graded_ratio(m, b) < 1.1
+    count = LIT["palanker_2011"]["lesions_per_1000_standard"]["400"]["moderate"]
+    (_, s, _), (_, r, _) = palanker_width_pair(m, b, count)
+    assert np.all(s.rise_k < _on_radii(s.radii_um, r, r.rise_k))
+    assert less_coagulated_everywhere(s, r) < -1.0
+
+
+def _widths_um(res) -> np.ndarray:
+    """The coagulated zone's diameter (um) at each of the result's heights (log Omega linear between radii)."""
+    lo = np.log(np.maximum(res.omega, 1e-300))
+    r = res.radii_um
+    out = np.zeros(lo.shape[1])
+    for j in range(lo.shape[1]):
+        c = lo[:, j]
+        if c[0] >= 0 and np.any(c < 0):
+            k = int(np.flatnonzero(c < 0)[0]) - 1
+            out[j] = 2.0 * (r[k] + (r[k + 1] - r[k]) * c[k] / (c[k] - c[k + 1]))
+    return out
+
+
+@pytest.mark.parametrize("beam", [400.0, 200.0])
+def test_measured_higher_in_the_retina_a_20ms_moderate_burn_is_wider_still(model, beam):
+    # Candidate (4): the lesion's width seen where the photoreceptors, the outer nuclear layer or the inner layers
+    # are coagulated, rather than at the outer segments (Palanker 2011 measured "the width of the coagulated zone"
+    # by OCT). The 20-ms burn's coagulated zone is a flat disc and the 100-ms one's a dome: the higher the width is
+    # taken, the wider the 20-ms burn against the 100-ms one.
+    assert "optical coherence tomography" in LIT["palanker_2011_abstract"]["methods"]
+    b = Beam(beam)
+    w = [_widths_um(model.solve(Exposure(power_for(model, MID["moderate"], t, b), t, b))) for t in (20.0, 100.0)]
+    h = HEIGHTS_UM
+    rows = (h >= 0.0) & (h <= GRADE_HEIGHTS_UM["moderate"])
+    ratio = w[0][rows] / w[1][rows]
+    assert np.all(ratio > 1.0)
+    assert ratio[-1] >= ratio[np.flatnonzero(h[rows] == 10.0)[0]]
 
 
 @pytest.mark.xfail(strict=True, reason="graded by how deep coagulation reaches, a 20-ms 'moderate' burn is as wide "

@@ -16,6 +16,7 @@ from biomech.laser.thermal import (
     ARRHENIUS_EA_J_PER_MOL,
     GAS_R,
     HEIGHTS_UM,
+    Arrhenius,
     Beam,
     Exposure,
     ThermalModel,
@@ -73,13 +74,21 @@ def test_a_blurred_beam_spreads_its_heat_as_its_second_moment_says():
     np.testing.assert_allclose(far_b, sharp.rise_k[far, 1], rtol=0.15)
 
 
+# The RPE's kinetics (Sramek 2009, the model's) and the visible lesion's (Schlott 2012, measured in rabbits: 273 kJ/mol,
+# 3e44 /s; tests/biomech/laser/data/literature.toml).
+KINETICS = {"rpe": Arrhenius(), "visible_lesion": Arrhenius(273e3, 3e44)}
+
+
+@pytest.mark.parametrize("kinetics", ["rpe", "visible_lesion"])
 @pytest.mark.parametrize("duration_ms", [10.0, 100.0, 1000.0])
-def test_damage_integral_matches_the_isothermal_threshold(duration_ms):
-    # Omega = A exp(-Ea / R T) tau = 1 at the threshold temperature of an isothermal exposure: 49-61 C for
-    # 10 ms to 1 s with these parameters. Ours, where Omega crosses 1 at the beam's centre, sees a peak rise no
+def test_damage_integral_matches_the_isothermal_threshold(duration_ms, kinetics):
+    # Omega = A exp(-Ea / R T) tau = 1 at the threshold temperature of an isothermal exposure, for
+    # 10 ms to 1 s with either kinetics (48-63 C). Ours, where Omega crosses 1 at the beam's centre, sees a peak rise no
     # lower than that (the tissue is at its peak only for part of the exposure), and not far above it.
-    t_threshold = ARRHENIUS_EA_J_PER_MOL / (GAS_R * math.log(ARRHENIUS_A_PER_S * duration_ms * 1e-3)) - 273.15
-    model = ThermalModel()
+    k = KINETICS[kinetics]
+    t_threshold = k.ea_j_per_mol / (GAS_R * math.log(k.a_per_s * duration_ms * 1e-3)) - 273.15
+    assert k.threshold_c(duration_ms * 1e-3) == pytest.approx(t_threshold, abs=1e-9)
+    model = ThermalModel(kinetics=k)
     lo, hi = 1.0, 5000.0
     for _ in range(40):
         mid = math.sqrt(lo * hi)
@@ -90,7 +99,19 @@ def test_damage_integral_matches_the_isothermal_threshold(duration_ms):
     res = model.solve(Exposure(hi, duration_ms, Beam(300.0)))
     peak_c = 37.0 + res.rise_k[0, 1]
     assert t_threshold < peak_c < t_threshold + 6.0
-    assert 45.0 < t_threshold < 62.0
+    assert 45.0 < t_threshold < 64.0
+
+
+def test_the_default_kinetics_are_the_rpes():
+    k = ThermalModel().kinetics
+    assert (k.ea_j_per_mol, k.a_per_s) == (ARRHENIUS_EA_J_PER_MOL, ARRHENIUS_A_PER_S) == (340e3, 1.6e55)
+
+
+@pytest.mark.parametrize("bad", [dict(ea_j_per_mol=0.0), dict(ea_j_per_mol=float("inf")), dict(a_per_s=-1.0),
+                                 dict(a_per_s=float("nan"))])
+def test_bad_kinetics_are_refused(bad):
+    with pytest.raises(ModelError, match=next(iter(bad))):
+        ThermalModel(kinetics=Arrhenius(**bad))
 
 
 def test_pigment_scales_the_absorption():
