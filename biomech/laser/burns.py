@@ -36,6 +36,17 @@ the denatured share 1.08, by a whitening that needs ``Omega >= 10^k`` (k = 1-5) 
 barely visible burn shows none), by the retina's coagulation with a higher activation energy (628-670 kJ/mol, as
 remembered for Welch & Polhamus 1984 and Takata et al. 1974) 0.98-1.00. The thermal field, not the grading, would
 have to change (``tests/biomech/laser/test_burns.py`` says so as tests).
+
+What else was tried, with the 400-um beam and grading by depth (ratio 1.05; the tests there try each but the Gaussian
+and the wings): the visible lesion's own kinetics as Schlott et al. 2012 measured them (273 kJ/mol, A 3e44 1/s: 1.06),
+or a damage that is nearly a temperature threshold (1000 kJ/mol: 1.04); a softer beam (a Gaussian edge of 40-140 um:
+1.05-1.11; a Gaussian: 1.18), where Palanker's patients had PASCAL's flat top (Sramek et al. 2011), or a flat top with
+wide wings (10-50 % of the power in a Gaussian halo of 300-1000 um, the model's kernels superposed: 1.05-1.09); half the
+light absorbed in the RPE (Schlott et al. 2016), all of it, or a paler choroid (1.05-1.06, the Palanker-wide 20-ms burn
+still cooler everywhere); the width taken higher in the retina (up to 1.10 at the inner nuclear layer). Reaching a depth
+in 20 ms takes a hotter source than in 100 ms, and a hotter source coagulates wider, whatever its profile, kinetics or
+depth. The barely-visible grade's threshold itself agrees with Schlott et al. 2012's measured temperatures: it falls
+13-16 C from 20 to 400 ms (measured: 63 to 49 C), 4-9 C warmer.
 """
 
 from __future__ import annotations

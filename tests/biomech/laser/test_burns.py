@@ -1,7 +1,8 @@
 """Burns against the clinical and laboratory literature (``data/literature.toml``: Jain et al. 2008, Palanker et
 al. 2011, the Novus Spectra manual): size with power, duration and spot; more power for the same grade at shorter
 durations; 20-ms lesions against 100-ms ones of the same grade; defocus; pigmentation; the texels a burn paints
-and its whitening."""
+and its whitening; the candidates tried for why 20-ms moderate burns come out too wide (issue 14), and the
+visible-lesion threshold's temperatures against Schlott et al. 2012's measurements."""
 
 from __future__ import annotations
 
@@ -356,7 +357,9 @@ def test_measured_higher_in_the_retina_a_20ms_moderate_burn_is_wider_still(model
                                        "as a 100-ms one (ratio 1.05) where Palanker 2011 found 0.83, and it "
                                        "ruptures; a 20-ms burn as narrow as Palanker's is less coagulated everywhere "
                                        "than the 100-ms one (the test above), so no grading by appearance gives it "
-                                       "either: the thermal field would have to change")
+                                       "either: the thermal field would have to change, and neither the visible "
+                                       "lesion's kinetics, a softer beam, another absorption split nor another layer "
+                                       "changes it enough (the candidate tests above)")
 def test_20ms_moderate_lesions_are_smaller_than_100ms_ones(model):
     b = Beam(400.0)
     ref = burn(model, Exposure(power_for(model, MID["moderate"], 100.0, b), 100.0, b)).diameter_um
