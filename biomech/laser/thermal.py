@@ -84,7 +84,16 @@ class Arrhenius:
 
     def threshold_c(self, duration_s: float) -> float:
         """The temperature (C) held for ``duration_s`` seconds that makes ``Omega = 1``:
-        ``Ea / (R ln(A duration)) - 273.15``."""
+        ``Ea / (R ln(A duration)) - 273.15``.
+
+        Raises:
+            ModelError: a duration that is not finite and positive, or so short that no temperature does it
+                (``A duration <= 1``).
+        """
+        if not (isinstance(duration_s, int | float) and math.isfinite(duration_s) and duration_s > 0
+                and self.a_per_s * duration_s > 1.0):
+            raise ModelError(f"laser damage kinetics: duration_s = {duration_s!r}: must be finite and > 1 / A "
+                             f"({1.0 / self.a_per_s:.3g} s)")
         return self.ea_j_per_mol / (GAS_R * math.log(self.a_per_s * duration_s)) - 273.15
 
 

@@ -114,6 +114,12 @@ def test_bad_kinetics_are_refused(bad):
         ThermalModel(kinetics=Arrhenius(**bad))
 
 
+@pytest.mark.parametrize("duration_s", [0.0, -1.0, float("nan"), 1e-60])
+def test_a_threshold_needs_a_duration_longer_than_one_over_a(duration_s):
+    with pytest.raises(ModelError, match="duration_s"):
+        Arrhenius().threshold_c(duration_s)
+
+
 def test_pigment_scales_the_absorption():
     model = ThermalModel()
     w1, a1 = model.absorption(1.0)
