@@ -141,29 +141,7 @@ def test_rig_file_that_is_no_rig(tmp_path, what):
 
 # --- maneuver files -----------------------------------------------------------------------------------------------
 
-MANEUVER = """\
-name = "probe"
-tool = "vitrector"
-
-[tremor]
-tip_rms_mm = 0.01
-eye_rms_rad = 0.0002
-band_hz = [6.0, 12.0]
-
-[[keyframes]]
-t = 0.0
-eye_deg = [0.0, 0.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 0.0, -8.0]
-jaw = 0.0
-
-[[keyframes]]
-t = 1.0
-eye_deg = [1.0, -1.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 1.0, -9.0]
-jaw = 1.0
-"""
+MANEUVER = (Path(__file__).parents[1] / "data" / "probe_maneuver.toml").read_text()
 
 # (table or "" for the top level, key, wrong type, out of range), values as TOML text. Ranges: see
 # mechanical.maneuvers.load_maneuver and Tremor (tremor >= 0 and small, a band within (0, 100] Hz with low < high,

@@ -244,23 +244,7 @@ def test_keys_checked_together(text, args, names, tmp_path, capsys):
 
 # --- the rows of issue 11, each as a new user tried it ------------------------------------------------------------
 
-MANEUVER = """name = "probe"
-tool = "vitrector"
-[tremor]
-tip_rms_mm = 0.01
-[[keyframes]]
-t = 0.0
-eye_deg = [0.0, 0.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 0.0, -8.0]
-jaw = 0.0
-[[keyframes]]
-t = 1.0
-eye_deg = [1.0, -1.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 1.0, -9.0]
-jaw = 1.0
-"""
+MANEUVER = (Path(__file__).parents[1] / "data" / "probe_maneuver.toml").read_text()
 
 
 @pytest.mark.parametrize(("option", "text", "names"), [

@@ -60,30 +60,7 @@ def _config_text() -> str:
     return to_toml(config)
 
 
-MANEUVER = """\
-# a short maneuver of the vitrector near the posterior pole
-name = "probe"
-tool = "vitrector"
-
-[tremor]
-tip_rms_mm = 0.01
-eye_rms_rad = 0.0002
-band_hz = [6.0, 12.0]
-
-[[keyframes]]
-t = 0.0
-eye_deg = [0.0, 0.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 0.0, -8.0]
-jaw = 0.0
-
-[[keyframes]]
-t = 1.0
-eye_deg = [1.0, -1.0, 0.0]
-light_tip = [-3.0, 2.0, -6.0]
-tool_tip = [0.0, 1.0, -9.0]
-jaw = 1.0
-"""
+MANEUVER = (Path(__file__).parents[1] / "data" / "probe_maneuver.toml").read_text()
 
 
 @pytest.fixture(scope="module")
@@ -273,28 +250,28 @@ def test_mutated_rig(place, data):
         assert out.startswith(f"{path}: ok"), out
 
 
-@fuzz(200)
-@given(data=st.data())
-def test_mutated_config(place, data):
-    mutation = data.draw(mutations(CONFIG))
-    path = place / "config.toml"
+def demo_mutated(place: Path, data, option: str, original: str, name: str) -> None:
+    """``ocusim demo OPTION FILE`` on a mutation of ``original`` written to ``place / name``: judged, and a run that
+    succeeds left a stream."""
+    mutation = data.draw(mutations(original))
+    path = place / name
     path.write_bytes(mutation.data)
-    code, _, err = demo("--config", path, place / "out")
+    code, _, err = demo(option, path, place / "out")
     judge(code, err, path, mutation)
     if code == 0:
         assert (place / "out" / "stream.mcap").stat().st_size > 0
+
+
+@fuzz(200)
+@given(data=st.data())
+def test_mutated_config(place, data):
+    demo_mutated(place, data, "--config", CONFIG, "config.toml")
 
 
 @fuzz(200)
 @given(data=st.data())
 def test_mutated_maneuver(place, data):
-    mutation = data.draw(mutations(MANEUVER))
-    path = place / "maneuver.toml"
-    path.write_bytes(mutation.data)
-    code, _, err = demo("--maneuver", path, place / "out")
-    judge(code, err, path, mutation)
-    if code == 0:
-        assert (place / "out" / "stream.mcap").stat().st_size > 0
+    demo_mutated(place, data, "--maneuver", MANEUVER, "maneuver.toml")
 
 
 RIG_SWEEP = ["0", "-1", "1e300", "nan", "inf", '""', _toml_string("y" * 10_000), "true", "[]", '"text"']
