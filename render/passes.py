@@ -188,6 +188,10 @@ class FastRenderer(pyrender.Renderer):
         gouraud_lamps: spot lights whose diffuse and specular terms are worked out per vertex and interpolated on
             the hints' ``dense`` meshes (mesh.vert's GOURAUD_LAMPS; their shadows stay per fragment): a wide lamp
             far from them (the chandelier on a CPU rasteriser).
+        keep_still_shadows: a lamp whose casters, pose and beam are as they were at its last shadow map keeps that
+            map and its footprint (:meth:`_depth_key`; the same depths, so the same image): a still light pipe
+            and still instruments cost no shadow pass. shadow_maps_drawn / shadow_maps_kept count the lamps' maps
+            drawn and kept.
     """
 
     shadow_casters = _hint("shadow_casters")
@@ -228,6 +232,13 @@ class FastRenderer(pyrender.Renderer):
         self._footprints: list[Footprint | None] = []
         self._patch_flags: dict[int, tuple[Any, int, np.ndarray]] = {}  # id(mesh) -> (mesh, frame, lamp bits)
         self._mask_fb = self._mask_db = None
+        # What each lamp's shadow map and footprint were drawn from (:meth:`_depth_key`): a lamp whose key is the
+        # same draws neither again. Meshes' refills counted by update_mesh (mesh -> count), the key's part of them.
+        self._shadow_keys: dict = {}
+        self._footprint_keys: dict = {}
+        self._refills: dict = {}
+        self.shadow_maps_drawn = self.shadow_maps_kept = 0
+        self.keep_still_shadows = True
 
     def delete(self) -> None:
         """Free the GL resources (the footprints' framebuffer too), in the context current now: the owner's
@@ -293,6 +304,7 @@ class FastRenderer(pyrender.Renderer):
                                  "integers")
             if t.min() < 0 or t.max() >= len(v):
                 raise SceneError(f"update_mesh: triangle indices in [{t.min()}, {t.max()}] outside [0, {len(v)})")
+        self._refills[mesh] = self._refills.get(mesh, 0) + 1
         prim.positions = v
         if normals is not None:
             prim.normals = normals
@@ -483,16 +495,53 @@ class FastRenderer(pyrender.Renderer):
         if len(lamps) > MAX_SPOT_LIGHTS:
             raise SceneError(f"scene: {len(lamps)} spot lights on, the ocusim renderer draws {MAX_SPOT_LIGHTS}")
         shadows = bool(flags & RenderFlags.SHADOWS_SPOT)
+        keys = {ln: self._depth_key(scene, ln, poses) for ln in lamps} if shadow_pass and shadows else {}
         if shadow_pass:
             # Before the shadow maps: reading a footprint back then waits for nothing else. A coarse lamp's pair of
             # comparisons costs less than its footprint would save (on llvmpipe 2.4 ms of CPU a frame the other way):
-            # its shadow is looked up everywhere (None).
-            self._footprints = [None if ln.light in self.coarse_lamps else self._footprint_pass(scene, ln, poses)
-                                for ln in lamps] if shadows and self.shadow_culling else []
-        if shadow_pass and shadows:
-            for ln in lamps:
-                self._shadow_pass(scene, ln, poses)
+            # its shadow is looked up everywhere (None). A lamp whose casters and beam are as they were keeps its
+            # footprint, and its shadow map (the same depths: the map's texels are left as they are).
+            footprints = []
+            if shadows and self.shadow_culling:
+                last = dict(zip(self._footprint_keys.get("lamps", ()), self._footprints, strict=False))
+                for ln in lamps:
+                    if ln.light in self.coarse_lamps:
+                        footprints.append(None)
+                    elif self.keep_still_shadows and self._footprint_keys.get(ln) == keys[ln] \
+                            and last.get(ln) is not None:
+                        footprints.append(last[ln])
+                    else:
+                        footprints.append(self._footprint_pass(scene, ln, poses))
+                        self._footprint_keys[ln] = keys[ln]
+            self._footprints = footprints
+            self._footprint_keys["lamps"] = tuple(lamps) if footprints else ()
+        for ln in lamps if shadow_pass and shadows else ():
+            if self.keep_still_shadows and self._shadow_keys.get(ln) == keys[ln]:
+                self.shadow_maps_kept += 1
+                continue
+            self._shadow_pass(scene, ln, poses)
+            self._shadow_keys[ln] = keys[ln]
+            self.shadow_maps_drawn += 1
         return lamps, shadows
+
+    def _depth_key(self, scene, light_node, poses: dict) -> tuple:
+        """What the lamp's shadow map and footprint are drawn from: its map (name, side), its pose, cone, clip
+        planes and beam, the casters and screen-door sets, each caster drawn (node, mesh, pose, refills) and the
+        coarse lamps. Two frames with equal keys draw the same depths (meshes change only through
+        :meth:`update_mesh`: the renderer owns what is uploaded)."""
+        light = light_node.light
+        hints = self.hints
+        casters, screen_door = hints.shadow_casters, hints.screen_door
+        tex = light.shadow_texture
+        key = [tex._texid, tex.width, float(light.outerConeAngle), hints.light_clip_mm.get(light),
+               hints.beams.get(light), light in self.coarse_lamps, casters, screen_door,
+               self._pose(scene, light_node, poses).tobytes()]
+        for node in scene.mesh_nodes:
+            mesh = node.mesh
+            if not mesh.is_visible or mesh.is_transparent or (casters is not None and mesh not in casters):
+                continue
+            key.append((node, mesh, self._pose(scene, node, poses).tobytes(), self._refills.get(mesh, 0)))
+        return tuple(key)
 
     def _setup_shadow_texture(self, tex) -> None:
         # Hardware depth comparison with bilinear filtering: a 2x2 PCF in one fetch. Outside the map the border

@@ -294,6 +294,7 @@ class MembraneLayer:
         self._wrinkle_phase: np.ndarray | None = None
         self.patches: SheetPatches | None = None
         self.version = 0
+        self._drawn: tuple | None = None  # (vertices, triangles, detached, stain) the mesh was last refilled from
 
     def set_stain(self, dye: str | None) -> None:
         """Stain the ILM with ``dye`` (``bbg``, ``icg`` or None), from the next update.
@@ -388,11 +389,14 @@ class MembraneLayer:
         self.n_vertices, self.n_triangles, self.topology = len(v), len(t), topology
         self.mesh.is_visible = len(t) > 0
         self.version += 1
+        self._drawn = (v.copy(), t.copy(), d.copy(), self.stain)
         return self.mesh
 
-    def update(self, surface: MembraneSurface) -> MeshUpdate:
+    def update(self, surface: MembraneSurface) -> MeshUpdate | None:
         """The arrays that refill the mesh from ``surface`` (the triangles only when the topology changed, or the
-        vertex count); shows or hides the mesh; the caster's in :attr:`shadow_update`.
+        vertex count); shows or hides the mesh; the caster's in :attr:`shadow_update`. None (and no caster's update)
+        when ``surface`` is the one the mesh holds already (the same vertices, triangles, detachment and stain: a
+        sheet at rest uploads nothing); the arrays returned are the renderer's to upload.
 
         Raises:
             SceneError: see :func:`check_membrane`.
@@ -400,6 +404,14 @@ class MembraneLayer:
         v, t, d, topology = check_membrane(surface)
         same_count = len(v) == self.n_vertices
         new_topology = topology != self.topology or not same_count
+        last = self._drawn
+        if (not new_topology and last is not None and last[3] == self.stain and np.array_equal(v, last[0])
+                and np.array_equal(d, last[2]) and np.array_equal(t, last[1])):
+            self.mesh.is_visible = len(t) > 0  # shown again after a hide (the scene's set_membrane(None))
+            self.shadow_mesh.is_visible = self._caster_tris is not None and len(self._caster_tris) > 0
+            self.shadow_update = None
+            return None
+        self._drawn = (v.copy(), t.copy(), d.copy(), self.stain)
         if new_topology:
             self._boundary = boundary_vertices(t, len(v))
             faces = self._patched(v, t)

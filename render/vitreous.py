@@ -95,6 +95,10 @@ class VitreousLayer:
         self.mesh.is_visible = False
         self.stained = False
         self.n_specks = 0
+        # The specks' placement of the last gel's rest positions (a gel's elements keep theirs until cut): (rest,
+        # spacing, carries, offset). And the specks last handed out (None: the mesh holds none of this gel's).
+        self._placed: tuple[np.ndarray, float, np.ndarray, np.ndarray] | None = None
+        self._handed: np.ndarray | None = None
 
     def positions(self, gel: GelView) -> np.ndarray:
         """The specks' positions (S, 3) float32, eye frame, mm, of ``gel``.
@@ -116,20 +120,31 @@ class VitreousLayer:
             raise SceneError(f"vitreous view: spacing_mm {spacing}, must be > 0")
         if not np.all(np.isfinite(p)):
             raise SceneError(f"vitreous view: {int((~np.isfinite(p)).any(axis=1).sum())} non-finite positions")
-        carries, offset = speck_offsets(rest, spacing)
+        placed = self._placed
+        if placed is not None and placed[1] == spacing and np.array_equal(placed[0], rest):
+            carries, offset = placed[2], placed[3]
+        else:  # the hashes of every element (1.5-3 ms a frame of the live run's 32-cubed gel): only when cut
+            carries, offset = speck_offsets(rest, spacing)
+            self._placed = (rest.copy(), spacing, carries, offset)
         return (p[carries] + offset[carries]).astype(np.float32)
 
     def update(self, gel: GelView | None) -> Any:
         """The :class:`render.tissue.MeshUpdate` arguments for the renderer, or None when nothing is drawn (not
-        stained, no gel, no speck left); shows or hides the mesh."""
+        stained, no gel, no speck left) or when the specks are where the mesh has them already (the last update's,
+        drawn since: a gel at rest uploads nothing); shows or hides the mesh."""
         from render.tissue import MeshUpdate
 
         if gel is None or not self.stained:
             self.mesh.is_visible = False
+            self._handed = None
             return None
         s = self.positions(gel)
         self.n_specks = len(s)
         self.mesh.is_visible = len(s) > 0
         if not len(s):
+            self._handed = None
             return None
+        if self._handed is not None and np.array_equal(s, self._handed):
+            return None
+        self._handed = s
         return MeshUpdate(self.mesh, s, None, None, None)

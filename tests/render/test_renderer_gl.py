@@ -77,6 +77,7 @@ def test_gl_error_in_the_draw_path_names_the_pass(rig):
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the lit pass of view 0 of frame 3"):
             r.render()
         r.settings = RenderSettings(shadows=True, shadow_culling=False)
+        r.gl.renderer.keep_still_shadows = False  # the shadow map drawn again though nothing moved
         with pytest.raises(RuntimeError, match=r"OpenGL error 0x0502 in the shadow pass of frame 4"):
             r.render()
         r.settings = RenderSettings(shadows=True, shadow_culling=True)  # the footprints are drawn first

@@ -63,6 +63,8 @@ def test_a_new_vertex_count_sends_the_casters_triangles_again():
     up = layer.update(MembraneArrays(small["vertices"], small["triangles"], small["detached"], 0))
     assert up.triangles is not None and layer.shadow_update.triangles is not None
     assert len(layer.shadow_update.positions) == len(small["vertices"])
-    # The same count again: nothing to send but the positions.
-    layer.update(MembraneArrays(small["vertices"], small["triangles"], small["detached"], 0))
+    # The same sheet again: nothing to send at all; moved, with the same count: nothing but the positions.
+    assert layer.update(MembraneArrays(small["vertices"], small["triangles"], small["detached"], 0)) is None
+    assert layer.shadow_update is None
+    layer.update(MembraneArrays(small["vertices"] * 1.001, small["triangles"], small["detached"], 0))
     assert layer.shadow_update.triangles is None
