@@ -154,62 +154,30 @@ def _sigint_unblocked(pid: int) -> list[str]:
     return found
 
 
-def test_ctrl_c_leaves_a_readable_stream(tmp_path):
-    # Signalled once the run really runs: poses.jsonl (written as the loop goes, at least once a second) has reached
-    # 0.3 s simulated, so the session's handlers are in place and the stream holds frames. No sleep: a loaded
-    # machine takes as long as it takes to get there.
-    proc = subprocess.Popen([*OCUSIM_TTY, "demo", "--out", str(tmp_path), "--duration", "60", "--images-every", "0.5",
-                             "--no-render"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=os.environ | {"COLUMNS": "120"})
-    try:
-        deadline = time.monotonic() + 240
-        while not (seen := _whole_poses(tmp_path / "poses.jsonl")) or seen[-1]["t"] < 0.3:
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the demo never reached 0.3 s simulated"
-            time.sleep(0.05)
-        # Every thread blocks SIGINT, the main one first, but the one that waits for it (mrcal's calls reset its
-        # disposition to the default while they run: a SIGINT taken by any other thread in one of them would kill
-        # the process, -2). The waiting thread shows SIGINT unblocked while inside sigtimedwait, and for a moment
-        # after it wakes, before it runs again on a loaded machine.
-        unblocked = _sigint_unblocked(proc.pid)
-        assert len(unblocked) <= 1 and not any(u.startswith(f"{proc.pid} ") for u in unblocked), unblocked
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 130, err
-    assert "interrupted" in err
-    info = stream_info(tmp_path / "stream.mcap")
-    assert info["complete"], info
-    poses = _whole_poses(tmp_path / "poses.jsonl")
-    assert (tmp_path / "poses.jsonl").read_bytes().endswith(b"\n")
-    # stopped at a tick's end: every exposure up to it recorded and tracked (a pose line each), the ones seen
-    # before the signal among them
-    assert len(seen) <= info["frames"] == len(poses) < 60 * 250
-    # The official reader agrees, using the summary section that the interrupted run still wrote.
+def _ctrl_c_demo(tmp_path: Path, args: list[str], ready, what: str, poll_s: float, before_signal=None,
+                 env: dict | None = None):
+    """``ocusim demo --out TMP_PATH --duration 60 ARGS`` started as from a terminal and sent one SIGINT as soon as
+    ``ready()`` returns something true (polled every ``poll_s``; 240 s at most, ``what`` naming what never came),
+    after ``before_signal(proc)``. Checks what every Ctrl-C must leave: exit 130, "interrupted" and no traceback on
+    stderr, the stream complete, its summary section readable by the official reader.
+
+    Returns:
+        (stderr, the stream's info, what ``ready`` returned, the reader's summary).
+    """
     from mcap.reader import make_reader
 
-    with open(tmp_path / "stream.mcap", "rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None and summary.statistics.message_count > 0
-
-
-def test_ctrl_c_before_the_loop_still_leaves_a_readable_stream(tmp_path):
-    # Ctrl-C the moment the stream is created, while the run is still being built (loading the physics): the
-    # command says it was interrupted, exits 130, and the stream it had begun is a finished, readable file.
-    proc = subprocess.Popen([*OCUSIM_TTY, "demo", "--out", str(tmp_path), "--duration", "60", "--no-render"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([*OCUSIM_TTY, "demo", "--out", str(tmp_path), "--duration", "60", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 240
-        while not (tmp_path / "stream.mcap").exists():
+        while not (seen := ready()):
             assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the demo never created its stream"
-            time.sleep(0.002)
+            assert time.monotonic() < deadline, f"the demo never {what}"
+            time.sleep(poll_s)
+        if before_signal is not None:
+            before_signal(proc)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -217,11 +185,47 @@ def test_ctrl_c_before_the_loop_still_leaves_a_readable_stream(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err
     info = stream_info(tmp_path / "stream.mcap")
-    assert info["complete"] and info["frames"] < 60 * 250, info
-    from mcap.reader import make_reader
-
+    assert info["complete"], info
     with open(tmp_path / "stream.mcap", "rb") as f:
-        assert make_reader(f).get_summary() is not None
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return err, info, seen, summary
+
+
+def test_ctrl_c_leaves_a_readable_stream(tmp_path):
+    # Signalled once the run really runs: poses.jsonl (written as the loop goes, at least once a second) has reached
+    # 0.3 s simulated, so the session's handlers are in place and the stream holds frames. No sleep: a loaded
+    # machine takes as long as it takes to get there.
+    def running():
+        seen = _whole_poses(tmp_path / "poses.jsonl")
+        return seen if seen and seen[-1]["t"] >= 0.3 else None
+
+    def one_thread_takes_sigint(proc):
+        # Every thread blocks SIGINT, the main one first, but the one that waits for it (mrcal's calls reset its
+        # disposition to the default while they run: a SIGINT taken by any other thread in one of them would kill
+        # the process, -2). The waiting thread shows SIGINT unblocked while inside sigtimedwait, and for a moment
+        # after it wakes, before it runs again on a loaded machine.
+        unblocked = _sigint_unblocked(proc.pid)
+        assert len(unblocked) <= 1 and not any(u.startswith(f"{proc.pid} ") for u in unblocked), unblocked
+
+    _, info, seen, summary = _ctrl_c_demo(tmp_path, ["--images-every", "0.5", "--no-render"], running,
+                                          "reached 0.3 s simulated", 0.05, one_thread_takes_sigint,
+                                          os.environ | {"COLUMNS": "120"})
+    poses = _whole_poses(tmp_path / "poses.jsonl")
+    assert (tmp_path / "poses.jsonl").read_bytes().endswith(b"\n")
+    # stopped at a tick's end: every exposure up to it recorded and tracked (a pose line each), the ones seen
+    # before the signal among them
+    assert len(seen) <= info["frames"] == len(poses) < 60 * 250
+    # The official reader agrees, using the summary section that the interrupted run still wrote.
+    assert summary.statistics.message_count > 0
+
+
+def test_ctrl_c_before_the_loop_still_leaves_a_readable_stream(tmp_path):
+    # Ctrl-C the moment the stream is created, while the run is still being built (loading the physics): the
+    # command says it was interrupted, exits 130, and the stream it had begun is a finished, readable file.
+    _, info, _, _ = _ctrl_c_demo(tmp_path, ["--no-render"], (tmp_path / "stream.mcap").exists,
+                                 "created its stream", 0.002)
+    assert info["frames"] < 60 * 250, info
 
 
 # A process busy in mrcal's numpysane-wrapped calls, as a run's tracking is: each call sets SIGINT to SIG_DFL while
