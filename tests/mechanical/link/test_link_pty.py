@@ -29,6 +29,8 @@ from mechanical.link import (
 )
 from mechanical.link.sensors import parse_link_description
 
+from .test_sequence import expected
+
 N_CAMERAS = 3
 
 
@@ -83,20 +85,34 @@ def drain(reader: LinkReader, until, timeout_s: float = 10.0):
 
 
 def expected_counts(order: list[int]) -> dict:
-    """What the reader should count for the sequence numbers delivered intact, in wire order (sets, not the code)."""
-    seen: set[int] = set()
-    ooo = rep = 0
-    top = None
-    for s in order:
-        if s in seen:
-            rep += 1
-            continue
-        if top is not None and s < top:
-            ooo += 1
-        seen.add(s)
-        top = s if top is None else max(top, s)
-    lost = sum(1 for s in range(order[0], top + 1) if s not in seen)
-    return {"frames_ok": len(seen), "lost": lost, "repeated": rep, "out_of_order": ooo}
+    """What the reader should count for the sequence numbers delivered intact, in wire order (sets, not the code):
+    ``test_sequence.expected``'s counts under the reader's names."""
+    counts = expected(order)
+    return {"frames_ok": counts.pop("ok"), **counts}
+
+
+def read_until_stopped(reader: LinkReader, handle, timeout_s: float, settle_s: float):
+    """Poll ``reader`` every 10 ms while the emulator ``handle`` runs (``timeout_s`` at most), once more
+    ``settle_s`` after; then the emulator stopped, the reader closed and the exposure it hands on at close taken.
+
+    Returns:
+        (exposures, events, the emulator's report).
+    """
+    exposures, events = [], []
+    t0 = time.monotonic()
+    while handle.running and time.monotonic() - t0 < timeout_s:
+        u = reader.poll()
+        events += u.events
+        exposures += u.exposures
+        time.sleep(0.01)
+    time.sleep(settle_s)
+    u = reader.poll()
+    events += u.events
+    exposures += u.exposures
+    report = handle.stop()
+    reader.close()
+    exposures += reader.poll().exposures
+    return exposures, events, report
 
 
 def run_through_pty(faults: str, seed: int, n_frames: int = 400, realtime: bool = True, camera_hz: float = 1000.0):
@@ -209,20 +225,7 @@ def test_a_port_that_disappears_and_comes_back(tmp_path):
     reader = LinkReader(str(link), desc, n_cameras=N_CAMERAS).open()
     src = frames_source(synthetic_frames(300, 200.0, 4), N_CAMERAS, 200.0, desc)
     handle = start_emulator(src, parse_faults("disconnect=0.5:0.4"), description=desc, port=port)
-    events, exposures = [], []
-    t0 = time.monotonic()
-    while handle.running and time.monotonic() - t0 < 6:
-        u = reader.poll()
-        events += u.events
-        exposures += u.exposures
-        time.sleep(0.01)
-    time.sleep(0.3)
-    u = reader.poll()
-    events += u.events
-    exposures += u.exposures
-    report = handle.stop()
-    reader.close()
-    exposures += reader.poll().exposures  # the last, handed on at close
+    exposures, events, report = read_until_stopped(reader, handle, 6.0, 0.3)
     ins = [e for e in events if e.kind.startswith("input_")]
     # lost when the port went, back when it came; lost again once the source ended and the device fell silent
     assert [e.kind for e in ins] == ["input_lost", "input_recovered", "input_lost"], events

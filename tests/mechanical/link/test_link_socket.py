@@ -4,11 +4,10 @@ socket URL, exposures come whole, and a connection dropped by the device is lost
 from __future__ import annotations
 
 import socket
-import time
 
 from mechanical.link import LinkReader, SocketServerPort, frames_source, parse_faults, start_emulator
 
-from .test_link_pty import N_CAMERAS, description, synthetic_frames
+from .test_link_pty import N_CAMERAS, description, read_until_stopped, synthetic_frames
 
 
 def test_the_server_listens_on_localhost_only_by_default():
@@ -40,19 +39,7 @@ def test_a_socket_link_with_a_dropped_connection():
     frames = synthetic_frames(300, 200.0, 9)
     handle = start_emulator(frames_source(frames, N_CAMERAS, 200.0, desc), parse_faults("disconnect=0.5:0.4"),
                             description=desc, port=port)
-    ex, events = [], []
-    t0 = time.monotonic()
-    while handle.running and time.monotonic() - t0 < 6:
-        u = reader.poll()
-        ex += u.exposures
-        events += u.events
-        time.sleep(0.01)
-    time.sleep(0.05)
-    u = reader.poll()
-    ex += u.exposures
-    report = handle.stop()
-    reader.close()
-    ex += reader.poll().exposures
+    ex, events, report = read_until_stopped(reader, handle, 6.0, 0.05)
     ins = [e for e in events if e.kind.startswith("input_")]
     (i,) = [k for k, e in enumerate(ins) if e.kind == "input_lost" and e.data["reason"].startswith("port failed")]
     # the connection dropped for 0.4 s: lost at once, recovered once the device took the reader back
