@@ -46,7 +46,14 @@ light absorbed in the RPE (Schlott et al. 2016), all of it, or a paler choroid (
 still cooler everywhere); the width taken higher in the retina (up to 1.10 at the inner nuclear layer). Reaching a depth
 in 20 ms takes a hotter source than in 100 ms, and a hotter source coagulates wider, whatever its profile, kinetics or
 depth. The barely-visible grade's threshold itself agrees with Schlott et al. 2012's measured temperatures: it falls
-13-16 C from 20 to 400 ms (measured: 63 to 49 C), 4-9 C warmer.
+13-16 C from 20 to 400 ms (measured: 63 to 49 C), 4-9 C warmer. Paulus et al. 2008 (one power, 5-100 ms) supports
+grading by depth: there are powers at which a 330-um beam's burns are invisible at 5 ms, barely visible at 7 ms and
+light from 10 ms, as they saw (though the 100-ms burn at that power heats the RPE past vaporisation here, a rupture,
+which their abstract neither reports nor excludes). What does give Palanker's widths is the RPE's peak temperature: a
+20-ms burn as hot as the 100-ms light or moderate one is 0.71 and 0.87 as wide as the 100-ms moderate one with 400 um
+(Palanker: 0.71, 0.83) and 0.52 and 0.72 with 200 um (0.60, 0.72), and shallower, as Jain saw; but graded by that
+temperature no 7-ms burn could be barely visible (the first visible one is hotter than a 100-ms light one), against
+Paulus.
 """
 
 from __future__ import annotations

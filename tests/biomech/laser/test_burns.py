@@ -16,6 +16,7 @@ import pytest
 from biomech.errors import ModelError
 from biomech.laser import (
     GRADE_HEIGHTS_UM,
+    GRADES,
     HEIGHTS_UM,
     PIGMENT_REFERENCE_GREEN,
     WHITE_RGB,
@@ -351,6 +352,55 @@ def test_measured_higher_in_the_retina_a_20ms_moderate_burn_is_wider_still(model
     ratio = w[0][rows] / w[1][rows]
     assert np.all(ratio > 1.0)
     assert ratio[-1] >= ratio[np.flatnonzero(h[rows] == 10.0)[0]]
+
+
+def test_grades_follow_duration_at_one_power_as_paulus_saw(model):
+    # Paulus 2008 fired one power (175 mW in rabbits, a 330-um beam) for 5 to 100 ms: invisible at 5 ms, barely
+    # visible at 7 ms, light or more from 10 ms. Graded by depth, there are powers (a rabbit's transmission is not
+    # ours, so the power is sought) at which the burns follow that order.
+    lit = LIT["paulus_2008"]
+    b = Beam(lit["beam_um"])
+    order = list(GRADES)
+    seen = []
+    for p in np.geomspace(600.0, 3000.0, 60):
+        grades = {t: burn(model, Exposure(float(p), float(t), b)).grade for t in (5, 7, 10, 20, 50, 100)}
+        ranks = [order.index(g) for g in grades.values()]
+        assert ranks == sorted(ranks)  # longer at one power: never a lighter grade
+        if (grades[5], grades[7]) == ("none", "barely_visible") and order.index(grades[10]) >= order.index("light"):
+            seen.append(float(p))
+    assert lit["grade_by_duration_ms"] == {"5": "none", "7": "barely_visible", "10": "light or more"}
+    assert seen  # (1360-1436 mW on this grid)
+
+
+@pytest.mark.parametrize("beam", ["400", "200"])
+def test_at_the_rpes_peak_temperature_of_a_100ms_grade_20ms_burns_have_palankers_widths(model, beam):
+    # What the thermal field does say about Palanker 2011's widths: a 20-ms burn that heats the RPE as hot as the
+    # 100-ms burn of a grade (light, moderate) is as wide as Palanker's 20-ms lesions of that grade (0.71 against
+    # 0.71 and 0.87 against 0.83 with 400 um; 0.52 against 0.60 and 0.72 against 0.72 with 200 um), and coagulates
+    # less deep, as Jain 2008 saw ("the width and axial extent of the retinal lesions are smaller"). A grading by
+    # the RPE's peak temperature would pass the xfail below, but it contradicts Paulus 2008: the first visible
+    # 7-ms burn is hotter than a 100-ms "light" one, so no 7-ms burn could be barely visible.
+    counts = LIT["palanker_2011"]["lesions_per_1000_standard"][beam]
+    b = Beam(float(beam))
+    ref = {g: burn(model, Exposure(power_for(model, MID[g], 100.0, b), 100.0, b)) for g in ("light", "moderate")}
+    for g, r in ref.items():
+        lo, hi = 1.0, 50000.0
+        for _ in range(40):
+            mid = math.sqrt(lo * hi)
+            if burn(model, Exposure(mid, 20.0, b)).peak_rise_k < r.peak_rise_k:
+                lo = mid
+            else:
+                hi = mid
+        short = burn(model, Exposure(hi, 20.0, b))
+        assert short.peak_rise_k == pytest.approx(r.peak_rise_k, rel=1e-6)
+        ratio = short.diameter_um / ref["moderate"].diameter_um
+        assert ratio == pytest.approx(math.sqrt(1000.0 / counts[g]), rel=0.15)
+        assert short.height_um < 0.7 * r.height_um
+    paulus = Beam(LIT["paulus_2008"]["beam_um"])
+    light_100ms = burn(model, Exposure(power_for(model, GRADE_HEIGHTS_UM["light"], 100.0, paulus), 100.0, paulus))
+    first_7ms = burn(model, Exposure(power_for(model, GRADE_HEIGHTS_UM["barely_visible"], 7.0, paulus), 7.0, paulus))
+    assert light_100ms.grade == "light" and first_7ms.grade == "barely_visible"
+    assert first_7ms.peak_rise_k > light_100ms.peak_rise_k
 
 
 @pytest.mark.xfail(strict=True, reason="graded by how deep coagulation reaches, a 20-ms 'moderate' burn is as wide "
