@@ -127,7 +127,7 @@ class StreamWriter:
 
     def spots(self, camera: int, frame: int, t: float, spots: np.ndarray) -> None:
         """One exposure's spots (N, 4): u, v px, flux counts, area px."""
-        rows = [[float(x) for x in row] for row in np.asarray(spots, dtype=float).reshape(-1, 4)]
+        rows = np.asarray(spots, dtype=float).reshape(-1, 4).tolist()  # Python floats, as json writes them
         self._add(self._spots[camera], t, _json({"frame": int(frame), "t": float(t), "spots": rows}))
 
     def image(self, camera: int, frame: int, t: float, image: np.ndarray) -> None:

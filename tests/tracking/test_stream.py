@@ -96,3 +96,30 @@ def test_spots_are_the_truth_projected(demo_stream, rig):
         d = np.linalg.norm(s[:, None, :2] - q[None], axis=2)
         assert np.all(d.min(axis=1) < 0.1)
         assert np.all(s[:, 2] > 0) and np.all(s[:, 3] >= 1)
+
+
+def test_spots_are_written_as_the_numbers_given_whatever_their_array(tmp_path):
+    """Every value in the message is the float64 of the one given, whatever the input's dtype, layout or shape: an
+    empty exposure, integers, float32, a strided view, -0.0, the smallest subnormal and the largest double, a (2, 4)
+    list; each message's bytes are json's own text of those numbers (the official reader reads them back)."""
+    from tracking.stream import StreamWriter
+
+    rng = np.random.default_rng(3)
+    cases = [np.zeros((0, 4)), [], np.array([[1, 2, 3, 4]], dtype=np.int64), np.uint16([[65535, 0, 1, 2]]),
+             np.array([[-0.0, 0.0, 5e-324, 1.7976931348623157e308]]),
+             np.array([[0.1, 0.2, 0.3, 1e-7]], dtype=np.float32), [[1.5, 2.5, 3.5, 4.5], [6, 7, 8, 9]],
+             rng.normal(size=(10, 8))[:, ::2], np.asfortranarray(rng.normal(size=(5, 4))) * 1e12]
+    path = tmp_path / "s.mcap"
+    with StreamWriter(path, "[eye]\n", {"cameras/0.cameramodel": "x"}, {"command": "test"}) as w:
+        for frame, spots in enumerate(cases):
+            w.spots(0, frame, frame / 250.0, spots)
+    with open(path, "rb") as f:
+        messages = [m for _, _, m in make_reader(f).iter_messages(topics=["/cameras/0/spots"])]
+    assert len(messages) == len(cases)
+    for frame, (spots, m) in enumerate(zip(cases, messages, strict=True)):
+        want = [[float(np.float64(x)) for x in row] for row in np.asarray(spots, dtype=np.float64).reshape(-1, 4)]
+        assert m.data == json.dumps({"frame": frame, "t": frame / 250.0, "spots": want},
+                                    separators=(",", ":")).encode()
+        got = np.array(json.loads(m.data)["spots"], dtype=np.float64).reshape(-1, 4)
+        np.testing.assert_array_equal(got, np.asarray(spots, dtype=np.float64).reshape(-1, 4))
+        assert np.array_equal(np.signbit(got), np.signbit(np.asarray(spots, dtype=np.float64).reshape(-1, 4)))
