@@ -36,6 +36,7 @@ _EXPORTS = {
     "RigState": "mechanical.twin", "rig_state": "mechanical.twin", "VirtualRig": "mechanical.twin",
     "SensorSpec": "mechanical.virtual_cameras", "load_sensor": "mechanical.virtual_cameras",
     "CameraFrame": "mechanical.virtual_cameras", "VirtualCameras": "mechanical.virtual_cameras",
+    "read_text_file": "mechanical.textfile",
 }
 
 __all__ = sorted(_EXPORTS)

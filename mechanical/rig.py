@@ -19,6 +19,7 @@ import numpy as np
 
 from mechanical.errors import MechanicalError
 from mechanical.settings import NAME_CHARS, show, show_key
+from mechanical.textfile import read_text_file
 
 LED_NAMES = ("eye_a", "eye_b", "light_tip", "tool_tip")
 EQUATOR_LEDS = ("eye_a", "eye_b")
@@ -193,17 +194,7 @@ def load_rig(path: str | Path) -> Rig:
             parse; the message names the file and key.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except IsADirectoryError as e:
-        raise RigError(f"{path}: a directory, not a rig file (rig.toml)") from e
-    except FileNotFoundError as e:
-        raise RigError(f"{path}: no such rig file") from e
-    except UnicodeDecodeError as e:
-        raise RigError(f"{path}: not a text file (a rig file is TOML): {e.reason} at byte {e.start}") from e
-    except OSError as e:
-        raise RigError(f"{path}: cannot be read: {e.strerror or e}") from e
-    return parse_rig(text, source=path)
+    return parse_rig(read_text_file(path, RigError, "rig file"), source=path)
 
 
 def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None) -> Rig:

@@ -18,6 +18,7 @@ from typing import Any
 
 from mechanical import settings
 from mechanical.endolaser import EndolaserSettings
+from mechanical.textfile import read_text_file
 from mechanical.virtual_cameras import SensorSpec
 from ocusim.errors import ConfigError
 from ocusim.state import ControlValues
@@ -270,16 +271,9 @@ def load_config(path: str | Path | None) -> Config:
     if path is None:
         return config
     path = Path(path)
+    text = read_text_file(path, ConfigError, "configuration file")
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, NotADirectoryError) as e:
-        raise ConfigError(f"{path}: no such configuration file") from e
-    except IsADirectoryError as e:
-        raise ConfigError(f"{path}: is a folder, not a configuration file") from e
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not a text file ({e.reason} at byte {e.start})") from e
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot be read ({e.strerror or e})") from e
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from e
     return apply(config, doc, str(path))

@@ -34,6 +34,7 @@ from mechanical import settings
 from mechanical.errors import MechanicalError
 from mechanical.link.protocol import RAW_MAX
 from mechanical.settings import NAME_CHARS, setting, show, show_key
+from mechanical.textfile import read_text_file
 
 __all__ = ["KINDS", "LinkDescription", "LinkDescriptionError", "LinkSettings", "SensorChannel", "SensorValue",
            "default_link_path", "load_link_description", "parse_link_description"]
@@ -189,18 +190,8 @@ def load_link_description(path: str | Path | None = None, other_tables: tuple[st
         LinkDescriptionError: the file cannot be read, or a key is wrong (named).
     """
     path = default_link_path() if path is None else Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as e:
-        raise LinkDescriptionError(f"{path}: no such link description") from e
-    except IsADirectoryError as e:
-        raise LinkDescriptionError(f"{path}: a folder, not a link description (TOML)") from e
-    except UnicodeDecodeError as e:
-        raise LinkDescriptionError(f"{path}: not a text file (a link description is TOML): {e.reason} at byte "
-                                   f"{e.start}") from e
-    except OSError as e:
-        raise LinkDescriptionError(f"{path}: cannot be read: {e.strerror or e}") from e
-    return parse_link_description(text, str(path), other_tables)
+    return parse_link_description(read_text_file(path, LinkDescriptionError, "link description"), str(path),
+                                  other_tables)
 
 
 def parse_link_description(text: str, source: str, other_tables: tuple[str, ...] = ()) -> LinkDescription:

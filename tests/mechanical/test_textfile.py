@@ -1,0 +1,53 @@
+"""A user-named text file that cannot be read: one line naming the file and why, as the caller's error class; the
+rig, the link description and the configuration all say it so."""
+
+from __future__ import annotations
+
+import pytest
+
+from mechanical.errors import MechanicalError
+from mechanical.link.sensors import LinkDescriptionError, load_link_description
+from mechanical.rig import RigError, load_rig
+from mechanical.textfile import read_text_file
+from ocusim.config import load_config
+from ocusim.errors import ConfigError
+
+
+class _Refused(MechanicalError):
+    pass
+
+
+def _cases(tmp_path):
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "latin1.toml").write_bytes(b'name = "caf\xe9"\n')
+    (tmp_path / "plain").write_text("x")
+    return [(tmp_path / "absent.toml", "no such {what}"),
+            (tmp_path / "plain" / "under_a_file.toml", "no such {what}"),
+            (tmp_path / "folder", "a folder, not a {what} (TOML)"),
+            (tmp_path / "latin1.toml", "not a text file (a {what} is TOML): invalid continuation byte at byte 11"),
+            # the kernel refuses to read it: EIO
+            ("/proc/self/mem", "cannot be read: Input/output error")]
+
+
+def test_each_refusal_is_one_line_naming_the_file_and_why(tmp_path):
+    for path, why in _cases(tmp_path):
+        with pytest.raises(_Refused) as err:
+            read_text_file(path, _Refused, "probe file")
+        assert str(err.value) == f"{path}: {why.format(what='probe file')}"
+        assert err.value.__cause__ is not None  # the system's own error kept as the cause
+
+
+def test_a_readable_file_is_its_text(tmp_path):
+    (tmp_path / "ok.toml").write_text('name = "café"\n', encoding="utf-8")
+    assert read_text_file(tmp_path / "ok.toml", _Refused, "probe file") == 'name = "café"\n'
+
+
+@pytest.mark.parametrize(("load", "error", "what"), [(load_rig, RigError, "rig file"),
+                                                     (load_link_description, LinkDescriptionError,
+                                                      "link description"),
+                                                     (load_config, ConfigError, "configuration file")])
+def test_the_loaders_refuse_as_the_reader_does(tmp_path, load, error, what):
+    for path, why in _cases(tmp_path):
+        with pytest.raises(error) as err:
+            load(path)
+        assert str(err.value) == f"{path}: {why.format(what=what)}"
