@@ -139,25 +139,16 @@ def apply(config: Config, doc: dict, source: str = "config") -> Config:
                 raise ConfigError(f"{source}: rig = {settings.show(values)}: {what}")
             sources[section] = source
             continue
-        if section == "membrane":
+        if section in ("membrane", "vitreous"):
             if not isinstance(values, dict):
-                raise ConfigError(f"{source}: [membrane]: expected a table, got {settings.show(values)}")
-            from biomech import membrane_settings
+                raise ConfigError(f"{source}: [{section}]: expected a table, got {settings.show(values)}")
+            from biomech import membrane_settings, vitreous_settings
 
-            membrane_settings(values, source)  # every key checked where it enters (biomech.ModelError, named)
-            updates["membrane"] = config.membrane | values
-            sources["membrane"] = source
-            sources.update({f"membrane.{key}": source for key in values})
-            continue
-        if section == "vitreous":
-            if not isinstance(values, dict):
-                raise ConfigError(f"{source}: [vitreous]: expected a table, got {settings.show(values)}")
-            from biomech import vitreous_settings
-
-            vitreous_settings(values, source)  # every key checked where it enters (biomech.ModelError, named)
-            updates["vitreous"] = config.vitreous | values
-            sources["vitreous"] = source
-            sources.update({f"vitreous.{key}": source for key in values})
+            check = membrane_settings if section == "membrane" else vitreous_settings
+            check(values, source)  # every key checked where it enters (biomech.ModelError, named)
+            updates[section] = getattr(config, section) | values
+            sources[section] = source
+            sources.update({f"{section}.{key}": source for key in values})
             continue
         cls = _SECTIONS.get(section)
         if cls is None:
