@@ -4,7 +4,7 @@ Tracking gives the eye's rotation about its centre and each tip and axis in the 
 into the eye frame (the tissues are attached to the eyeball) and names the instrument in each trocar (the rig's
 mount, or the ``tool`` control). An instrument that the latest exposure did not track keeps its last good pose,
 flagged ``held``; one never tracked is absent. A pose that is not finite stops the run with an error naming the
-time.
+time. :class:`TissueDrive` steps a tissue's world with them, as the membrane's and the vitreous' stages do.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ocusim.errors import StageError
 from ocusim.loop import Tick
 from ocusim.state import InstrumentPose, SimState
 
-__all__ = ["InstrumentStage"]
+__all__ = ["InstrumentStage", "TissueDrive"]
 
 
 class InstrumentStage:
@@ -72,3 +72,43 @@ class InstrumentStage:
 
     def close(self) -> None:
         pass
+
+
+class TissueDrive:
+    """A tissue's world stepped with ``sim.instruments``: each trocar's pose as the tissues take it
+    (``biomech.Instrument``, eye frame: the rig's shaft radius, length, jaw length and port offset; the forceps' jaw
+    and the vitrector's suction from the controls), None for a trocar with none.
+
+    Args:
+        rig: the rig (its instruments' dimensions). what: the tissue's name, in errors.
+    """
+
+    def __init__(self, rig: Rig, what: str):
+        from biomech import Instrument
+
+        self.rig, self.what, self._Instrument = rig, what, Instrument
+
+    def instrument(self, pose: InstrumentPose | None, sim: SimState):
+        """``pose`` as the tissues take it (a ``biomech.Instrument``), or None."""
+        if pose is None:
+            return None
+        spec = self.rig.instruments[pose.instrument]
+        forceps, vitrector = pose.kind == "forceps", pose.kind == "vitrector"
+        return self._Instrument(kind=pose.kind, tip_mm=pose.tip_mm, axis=pose.axis, radius_mm=spec.radius_mm,
+                                length_mm=spec.length_mm, jaw_opening=float(sim.controls.jaw) if forceps else 1.0,
+                                jaw_length_mm=spec.jaw_length_mm, port_offset_mm=spec.port_offset_mm,
+                                suction=sim.controls.values.suction if vitrector else 0.0)
+
+    def step(self, world, tick: Tick, sim: SimState) -> None:
+        """Advance ``world`` (a ``biomech.World``) by ``tick.dt`` with the instruments of ``sim.instruments``.
+
+        Raises:
+            StageError: an instrument the tissue refuses (non-finite, impossible); the message names the tissue and
+                the tick.
+        """
+        poses = sim.instruments.poses
+        tools = {trocar: self.instrument(poses.get(trocar), sim) for trocar in TROCARS}
+        try:
+            world.step(tick.dt, tools)
+        except ValueError as e:
+            raise StageError(f"{self.what} at tick {tick.index} (t = {tick.t:.3f} s): {e}") from e

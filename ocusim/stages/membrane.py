@@ -10,9 +10,9 @@ end, peak force).
 from __future__ import annotations
 
 from mechanical.rig import TROCARS, Rig
-from ocusim.errors import StageError
 from ocusim.loop import Tick
-from ocusim.state import InstrumentPose, SimState
+from ocusim.stages.instruments import TissueDrive
+from ocusim.state import SimState
 
 __all__ = ["MembraneStage"]
 
@@ -37,12 +37,12 @@ class MembraneStage:
         import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner would land on stdout, which carries --json
-        from biomech import Instrument, World, make_membrane, membrane_settings
+        from biomech import World, make_membrane, membrane_settings
 
         params, solver = membrane_settings(table, source)
         _check_device(device)
         self.rig = rig
-        self._Instrument = Instrument
+        self._drive = TissueDrive(rig, "membrane")
         self.world = World(device)
         self.membrane = make_membrane(rig.eye_radius_mm, params, solver, device)
         self.world.add(self.membrane)
@@ -54,28 +54,13 @@ class MembraneStage:
     def open(self, sim: SimState) -> None:
         sim.tissues["membrane"] = self.membrane
 
-    def _instrument(self, pose: InstrumentPose | None, sim: SimState):
-        if pose is None:
-            return None
-        spec = self.rig.instruments[pose.instrument]
-        forceps, vitrector = pose.kind == "forceps", pose.kind == "vitrector"
-        return self._Instrument(kind=pose.kind, tip_mm=pose.tip_mm, axis=pose.axis, radius_mm=spec.radius_mm,
-                                length_mm=spec.length_mm, jaw_opening=float(sim.controls.jaw) if forceps else 1.0,
-                                jaw_length_mm=spec.jaw_length_mm, port_offset_mm=spec.port_offset_mm,
-                                suction=sim.controls.values.suction if vitrector else 0.0)
-
     def run(self, tick: Tick, sim: SimState) -> None:
         """Advance the membrane by ``tick.dt`` with the instruments of ``sim.instruments``; append events.
 
         Raises:
             StageError: an instrument the tissue refuses (non-finite, impossible); the message names the tick.
         """
-        poses = sim.instruments.poses
-        tools = {trocar: self._instrument(poses.get(trocar), sim) for trocar in TROCARS}
-        try:
-            self.world.step(tick.dt, tools)
-        except ValueError as e:
-            raise StageError(f"membrane at tick {tick.index} (t = {tick.t:.3f} s): {e}") from e
+        self._drive.step(self.world, tick, sim)
         self._events(tick.t, sim)
 
     def _events(self, t: float, sim: SimState) -> None:

@@ -9,10 +9,10 @@ the console for the next one. Without it, this stage steps a world of its own.
 
 from __future__ import annotations
 
-from mechanical.rig import TROCARS, Rig
-from ocusim.errors import StageError
+from mechanical.rig import Rig
 from ocusim.loop import Tick
-from ocusim.state import InstrumentPose, SimState
+from ocusim.stages.instruments import TissueDrive
+from ocusim.state import SimState
 
 __all__ = ["VitreousStage"]
 
@@ -35,11 +35,12 @@ class VitreousStage:
         import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING
-        from biomech import Instrument, VitrectorSettings, World, make_vitreous, vitreous_settings
+        from biomech import VitrectorSettings, World, make_vitreous, vitreous_settings
 
         params = vitreous_settings(table, source)
         self.rig = rig
-        self._Instrument, self._Settings = Instrument, VitrectorSettings
+        self._Settings = VitrectorSettings
+        self._drive = TissueDrive(rig, "vitreous")
         self.vitreous = make_vitreous(rig.eye_radius_mm, params, device)
         self._own = membrane is None
         self.world = World(device) if self._own else membrane.world
@@ -59,16 +60,6 @@ class VitreousStage:
         self.vitreous.set_vitrector(self._Settings(int(v.vitrector_gauge), float(v.cut_rate_cpm),
                                                    float(v.vacuum_mmhg), str(v.duty_cycle)))
 
-    def _instrument(self, pose: InstrumentPose | None, sim: SimState):
-        if pose is None:
-            return None
-        spec = self.rig.instruments[pose.instrument]
-        vitrector = pose.kind == "vitrector"
-        return self._Instrument(kind=pose.kind, tip_mm=pose.tip_mm, axis=pose.axis, radius_mm=spec.radius_mm,
-                                length_mm=spec.length_mm, jaw_opening=float(sim.controls.jaw),
-                                jaw_length_mm=spec.jaw_length_mm, port_offset_mm=spec.port_offset_mm,
-                                suction=sim.controls.values.suction if vitrector else 0.0)
-
     def run(self, tick: Tick, sim: SimState) -> None:
         """Step the gel (when it has a world of its own), turn the last gel tick into events, set the console.
 
@@ -76,12 +67,7 @@ class VitreousStage:
             StageError: an instrument the tissue refuses; the message names the tick.
         """
         if self._own:
-            poses = sim.instruments.poses
-            tools = {trocar: self._instrument(poses.get(trocar), sim) for trocar in TROCARS}
-            try:
-                self.world.step(tick.dt, tools)
-            except ValueError as e:
-                raise StageError(f"vitreous at tick {tick.index} (t = {tick.t:.3f} s): {e}") from e
+            self._drive.step(self.world, tick, sim)
         self._events(tick.t, sim)
         self._console(sim)
 
