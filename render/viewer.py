@@ -132,7 +132,12 @@ class LineReader:
 
 
 def _show_frames(pyglet, windows: dict, frames: np.ndarray, mode: str, closed: list) -> None:
+    import ctypes
+
+    from pyglet import gl
+
     stdin = LineReader(sys.stdin.fileno())
+    textures: dict = {}  # a window's texture, made once (an image blitted makes a texture of its own every frame)
     while not closed:
         for w in windows.values():
             w.dispatch_events()
@@ -142,20 +147,28 @@ def _show_frames(pyglet, windows: dict, frames: np.ndarray, mode: str, closed: l
         slots_waiting = [int(line.split()[1]) for line in lines if line.startswith(b"frame ")]
         if not slots_waiting:
             continue
-        # Only the newest of the frames waiting is drawn; the older ones' slots are handed back at once.
+        # Only the newest of the frames waiting is drawn; the older ones' slots are handed back at once. Each eye
+        # copied out of its slot with its rows bottom-up, as GL's textures run: one copy, before the slot goes back.
         k = slots_waiting[-1]
-        left, right = frames[k, 0].copy(), frames[k, 1].copy()
+        left, right = (np.ascontiguousarray(frames[k, e, ::-1]) for e in (0, 1))
         for slot in slots_waiting:
             _say(f"shown {slot}")
-        image = {"both": np.concatenate([left, right], axis=1)} if mode == "side_by_side" else \
-            {"left": left, "right": right}
+        parts = {"both": ((left, 0), (right, left.shape[1]))} if mode == "side_by_side" else \
+            {"left": ((left, 0),), "right": ((right, 0),)}
         for key, w in windows.items():
-            img = image[key]
-            h, wd = img.shape[:2]
             w.switch_to()
+            tex = textures.get(key)
+            if tex is None:
+                h = parts[key][0][0].shape[0]
+                wd = sum(img.shape[1] for img, _ in parts[key])
+                tex = textures[key] = pyglet.image.Texture.create(wd, h, internalformat=gl.GL_RGB8, fmt=gl.GL_RGB)
+            gl.glBindTexture(tex.target, tex.id)
+            gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
+            for img, x in parts[key]:
+                gl.glTexSubImage2D(tex.target, 0, x, 0, img.shape[1], img.shape[0], gl.GL_RGB, gl.GL_UNSIGNED_BYTE,
+                                   img.ctypes.data_as(ctypes.POINTER(ctypes.c_ubyte)))
             w.clear()
-            # pyglet's rows run bottom-up: a negative pitch gives them top-down.
-            pyglet.image.ImageData(wd, h, "RGB", img.tobytes(), pitch=-wd * 3).blit(0, 0)
+            tex.blit(0, 0)
             w.flip()
 
 

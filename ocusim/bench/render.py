@@ -5,7 +5,9 @@ The scene: the peel maneuver at 2 s (forceps near the macula, light pipe, the me
 chandelier, the stained ILM, the stained vitreous (a 32³ lattice's specks), contact damage and a retinal break in the
 retina's texture. "Every effect" draws all of it with soft shadows (the flap's through its screen-door caster), the
 wet retina's and the membrane's specular lobes and the depth of field; the plain cases ("shadows", "no shadows")
-take the chandelier, the stains and the depth of field off.
+take the chandelier, the stains and the depth of field off. The scene is still, but every frame is timed as one whose
+instruments moved (the lamps' shadow maps drawn each time: ``FastRenderer.keep_still_shadows`` off), as in a live
+run; "every effect, nothing moved" times the frame that keeps them.
 
 How it is timed, so that a breakdown can be trusted on a GPU as on a CPU: every variant (a size, a setting, one
 optimisation taken back) is timed in several repetitions interleaved with the others (repetition ``k`` starts its
@@ -222,6 +224,9 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
         sc, hand = _peel_scene(w, h, every_effect=True)
         with StereoRenderer(sc, _every_effect(gpu, msaa)) as r:
             hand(r)
+            # Every frame timed is one whose lamps' casters moved (a live frame): the shadow maps drawn each time,
+            # though this scene is still; "nothing moved" is timed apart.
+            r.gl.renderer.keep_still_shadows = False
             log(f"render {w}x{h} on {r.gl.gl_renderer_name()}")
             plain = RenderSettings(shadows=True, msaa_samples=msaa)
 
@@ -239,6 +244,9 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
                 Variant("shadows", r.render, effects(False, plain), full),
                 Variant("no shadows", r.render, effects(False, replace(plain, shadows=False)), full),
                 Variant("every effect", r.render, full),
+                Variant("every effect, nothing moved (the shadow maps kept)", r.render,
+                        lambda r=r, full=full: (full(), setattr(r.gl.renderer, "keep_still_shadows", True))[0],
+                        lambda r=r: setattr(r.gl.renderer, "keep_still_shadows", False)),
             ]
             if not gpu:
                 back, restore = issue16_taken_back(r, _every_effect(gpu, msaa))
@@ -330,6 +338,7 @@ def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[
         hand(r)
         name = r.gl.gl_renderer_name()
         fr = r.gl.renderer
+        fr.keep_still_shadows = False  # each frame as one whose casters moved (see bench)
 
         def per_eye_shadow():
             r.render_eye("left", True)

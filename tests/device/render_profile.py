@@ -13,7 +13,8 @@ between two ``glFinish``: the footprints, each lamp's shadow map, the clear, eac
 thread's CPU time in it: Python, pyrender's objects, the driver's vertex work and binning on llvmpipe), the
 readbacks, each eye's depth of field; wall and process CPU time (every thread, the rasteriser's included) per frame.
 ``--threads 1,2`` runs it once per ``LP_NUM_THREADS`` value, each in a process of its own; ``--live`` profiles the
-look ``ocusim run`` draws by default (shadows, the stained vitreous, the membrane; :func:`live_scene`) instead.
+look ``ocusim run`` draws by default (shadows, the membrane, ``--gel`` the stained vitreous; :func:`live_scene`)
+instead.
 """
 
 import ctypes
@@ -40,8 +41,9 @@ LIVE = "--live" in sys.argv  # --passes of the live run's look (ocusim run's def
 
 def live_scene(width: int, height: int):
     """The look ``ocusim run`` draws by default (``ocusim.live.run_live``'s render stage: a 1024-px retina texture
-    at 800 px or less, the lamp's shadows, the stained vitreous' specks, the membrane; no chandelier, no depth of
-    field) at the peel maneuver's 2 s: (scene, what to hand the renderer)."""
+    at 800 px or less, the lamp's shadows, the membrane; no chandelier, no depth of field; the stained vitreous'
+    specks with ``--gel``, as a run with a vitreous stage draws them) at the peel maneuver's 2 s: (scene, what to
+    hand the renderer each frame)."""
     from mechanical.maneuvers import load_maneuver
     from mechanical.rig import default_rig
     from mechanical.twin import VirtualRig
@@ -63,11 +65,12 @@ def live_scene(width: int, height: int):
         ip = st.instruments[trocar]
         sc.set_instrument(ip.name, ip.tip_mm, ip.axis)
     sc.set_jaw(st.instruments["tool"].jaw_opening)
-    disc, gel = membrane_disc(R), _gel(R)
+    disc, gel = membrane_disc(R), _gel(R) if "--gel" in sys.argv else None
 
     def hand(r):
         r.set_membrane(disc)
-        r.set_vitreous(gel)
+        if gel is not None:
+            r.set_vitreous(gel)
 
     return sc, hand
 
@@ -82,6 +85,7 @@ def profile(msaa: int, out: dict) -> dict:
     with StereoRenderer(sc, RenderSettings(shadows=True, msaa_samples=msaa)) as r:
         hand(r)
         fr = r.gl.renderer
+        fr.keep_still_shadows = False  # the shadow maps drawn every frame, as in a frame whose casters moved
         out["gl_renderer"] = r.gl.gl_renderer_name()
         for _ in range(5):
             r.render()
@@ -182,6 +186,7 @@ def passes(frames: int = 12) -> dict:
     with StereoRenderer(sc, settings) as r:
         hand(r)
         fr = r.gl.renderer
+        fr.keep_still_shadows = False  # the shadow maps drawn every frame, as in a frame whose casters moved
         rows: dict[str, list] = {}
         current = {"frame": 0}
 
@@ -268,6 +273,7 @@ from render.stereo import StereoRenderer
 sc, hand = _peel_scene(int(sys.argv[1]), int(sys.argv[2]), every_effect=True)
 r = StereoRenderer(sc, _every_effect(False, 0))
 hand(r)
+r.gl.renderer.keep_still_shadows = False  # the shadow maps drawn every frame (an attribute unread by older trees)
 for _ in range(5):
     r.render()
 print(json.dumps(r.gl.gl_renderer_name()), flush=True)
