@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.errors import CalibrationError
+from mechanical.textfile import read_text_file
 
 BOARD_KINDS = ("chessboard", "charuco")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -104,10 +105,9 @@ def load_board(path: str | Path) -> Board:
         BoardError: a missing file, key or wrong type, naming the file and key.
     """
     path = Path(path)
+    text = read_text_file(path, BoardError, "board file")
     try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise BoardError(f"{path}: no such board file") from e
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise BoardError(f"{path}: not valid TOML: {e}") from e
     t = doc.get("board", doc)

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from mechanical.textfile import read_text_file
 from ocusim.errors import ConfigError
 
 __all__ = ["BUILTIN_EXERCISE", "SPACING_WIDTHS", "Exercise", "Target", "Zones", "load_exercise", "parse_exercise",
@@ -265,11 +266,7 @@ def load_exercise(path: Path | str | None, radius_mm: float = 12.0,
     if path is None:
         return parse_exercise(BUILTIN_EXERCISE, "built-in exercise", radius_mm, center_mm)
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: cannot read the exercise: {e}") from None
-    return parse_exercise(text, str(p), radius_mm, center_mm)
+    return parse_exercise(read_text_file(p, ConfigError, "laser exercise"), str(p), radius_mm, center_mm)
 
 
 @dataclass

@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from mechanical.settings import setting, show, show_key
+from mechanical.textfile import read_text_file
 from training.errors import CurriculumError, UnavailableExercise
 from training.metrics import METRICS, MetricContext
 
@@ -399,13 +400,7 @@ def load_exercise(path: Path | str, rig=None) -> Exercise:
         CurriculumError: the file is missing or unreadable, or any check fails (named with the file).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CurriculumError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise CurriculumError(f"{path}: cannot be read ({getattr(e, 'strerror', None) or e})") from e
-    return parse_exercise(text, str(path), rig)
+    return parse_exercise(read_text_file(path, CurriculumError, "exercise file"), str(path), rig)
 
 
 def load_curriculum(folder: Path | str = CURRICULUM_DIR, rig=None) -> dict[str, Exercise]:

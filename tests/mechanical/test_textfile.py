@@ -1,5 +1,5 @@
-"""A user-named text file that cannot be read: one line naming the file and why, as the caller's error class; the
-rig, the link description and the configuration all say it so."""
+"""A user-named text file that cannot be read: one line naming the file and why, as the caller's error class; every
+loader of a user's TOML file says it so."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ class _Refused(MechanicalError):
 
 
 def _cases(tmp_path):
+    tmp_path.mkdir(exist_ok=True)
     (tmp_path / "folder").mkdir()
     (tmp_path / "latin1.toml").write_bytes(b'name = "caf\xe9"\n')
     (tmp_path / "plain").write_text("x")
@@ -42,12 +43,23 @@ def test_a_readable_file_is_its_text(tmp_path):
     assert read_text_file(tmp_path / "ok.toml", _Refused, "probe file") == 'name = "café"\n'
 
 
-@pytest.mark.parametrize(("load", "error", "what"), [(load_rig, RigError, "rig file"),
-                                                     (load_link_description, LinkDescriptionError,
-                                                      "link description"),
-                                                     (load_config, ConfigError, "configuration file")])
-def test_the_loaders_refuse_as_the_reader_does(tmp_path, load, error, what):
-    for path, why in _cases(tmp_path):
-        with pytest.raises(error) as err:
-            load(path)
-        assert str(err.value) == f"{path}: {why.format(what=what)}"
+def _loaders():
+    from calibration.boards import BoardError, load_board
+    from ocusim.laser_exercise import load_exercise as load_laser_exercise
+    from training.curriculum import load_exercise
+    from training.errors import CurriculumError
+
+    return [(load_rig, RigError, "rig file"), (load_link_description, LinkDescriptionError, "link description"),
+            (load_config, ConfigError, "configuration file"), (load_board, BoardError, "board file"),
+            (lambda p: load_laser_exercise(p, 12.0, (0.0, 0.0, 0.0)), ConfigError, "laser exercise"),
+            (load_exercise, CurriculumError, "exercise file")]
+
+
+def test_the_loaders_refuse_as_the_reader_does(tmp_path):
+    """Every loader of a user's TOML file: the rig, the link description, the configuration, a calibration board,
+    a laser exercise, a curriculum exercise."""
+    for load, error, what in _loaders():
+        for path, why in _cases(tmp_path / what.replace(" ", "_")):
+            with pytest.raises(error) as err:
+                load(path)
+            assert str(err.value) == f"{path}: {why.format(what=what)}", what

@@ -127,7 +127,7 @@ def test_a_target_beyond_the_instrument_is_unreachable():
 
 
 def test_files_named_in_errors(tmp_path):
-    with pytest.raises(CurriculumError, match=r"nothere.toml: no such file"):
+    with pytest.raises(CurriculumError, match=r"nothere.toml: no such exercise file"):
         load_exercise(tmp_path / "nothere.toml")
     (tmp_path / "a.toml").write_text(GOOD)
     (tmp_path / "b.toml").write_text(GOOD)
