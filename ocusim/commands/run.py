@@ -84,8 +84,8 @@ def add_parser(sub) -> None:
                    help="the address the OpenIGTLink server listens on (default 127.0.0.1: this machine only; "
                         "0.0.0.0 opens it to the network, unauthenticated)")
     p.add_argument("--inline-tracking", action="store_true",
-                   help="track in the loop's thread (default: in a process of its own, one exposure behind, beside "
-                        "the physics)")
+                   help="track in the loop's thread, frame by frame (default: in a process of its own beside the "
+                        "physics, four exposures at a time and four behind)")
     p.add_argument("--seed", type=int, help="seed of the sensor noise (default 0)")
     p.add_argument("--images-every", type=float, metavar="S", help="raw camera frames into the session every S "
                                                                    "seconds (default 0: none)")
