@@ -86,9 +86,10 @@ class LiveResult:
             opened), ``build_s`` (the mode built), and ``open_s`` (the stages opened: the wait for the view's scene,
             then for the tracking worker's start).
         latency: ``ocusim.latency.LatencyTracker.summary()``.
-        view: ``{"drawn", "dropped", "skipped", "draw_ms", "viewing"}``: frames drawn, frames due while the thread
-            drew the last (drawn late, from a newer state), calls with no frame due, the median draw (ms), the viewing
-            system the render stage looked through at the end. degraded: the governor's lines.
+        view: ``{"drawn", "dropped", "skipped", "draw_ms", "viewing", "shadow_maps"}``: frames drawn, frames due
+            while the thread drew the last (drawn late, from a newer state), calls with no frame due, the median draw
+            (ms), the viewing system the render stage looked through at the end, the lamps' shadow maps drawn and
+            kept (``{"drawn", "kept"}``: a still lamp's kept). degraded: the governor's lines.
     """
 
     session: Path
@@ -379,13 +380,24 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         start=marks, latency=latency.summary(),
         view=None if view is None else {"drawn": view.drawn, "dropped": view.dropped, "skipped": view.skipped,
                                         "draw_ms": sorted(view.draw_ms)[len(view.draw_ms) // 2] if view.draw_ms
-                                        else None, "viewing": view.inner.viewing},
+                                        else None, "viewing": view.inner.viewing,
+                                        "shadow_maps": _shadow_maps(view.inner)},
         degraded=governor.notes, set_back_s=governor.set_back_s, behind_s=governor.behind_s, events=counts,
         tissue=None if membrane is None else membrane.summary(), notes=notes,
         igtl=None if igtl is None else {"host": igtl.host, "port": igtl.port, "sent": igtl.sent},
         inputs=None if input_stage is None else {"devices": [type(d).__name__ for d in devices],
                                                  "moves": input_stage.moves},
     )
+
+
+def _shadow_maps(render_stage) -> dict[str, int] | None:
+    """The lamps' shadow maps the view drew and kept (a still lamp's: ``render.passes.FastRenderer``), or None
+    where it drew none."""
+    renderer = getattr(render_stage, "renderer", None)
+    fast = None if renderer is None else renderer.gl.renderer
+    if fast is None:
+        return None
+    return {"drawn": fast.shadow_maps_drawn, "kept": fast.shadow_maps_kept}
 
 
 HEAVY_IMPORTS = ("pyrender", "trimesh", "networkx", "scipy", "warp", "cv2")

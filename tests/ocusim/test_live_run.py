@@ -269,3 +269,18 @@ def test_live_cameras_run_and_replay(tmp_path):
     for rec, leds in zip(recs, truth, strict=True):
         for name, pos in leds.items():
             assert np.linalg.norm(np.array(rec["leds"][name]) - pos) < 0.05, (rec["frame"], name)
+
+
+def test_a_run_says_how_many_shadow_maps_its_view_drew_and_kept(tmp_path):
+    """The no-rig trainee's run (the virtual rig moved by devices, none here: the hands hold still) counts its
+    lamp's shadow maps, one a frame, drawn or kept (``render.passes.FastRenderer.keep_still_shadows``). The
+    instruments' poses are tracked, and move between exposures by the cameras' noise, so every frame here draws
+    its map again: a map is kept only where the casters' poses are the same to the bit
+    (tests/render/test_still_work.py)."""
+    config = apply(load_config(None), {"render": {"width": 160, "height": 120, "video": False, "snapshots_at_s": []},
+                                       "demo": {"images_every_s": 0.0}}, "test")
+    result = run_live(config, LiveOptions(session=tmp_path / "s.mcap", duration_s=1.0, devices=[]),
+                      {"command": "test"})
+    maps = result.view["shadow_maps"]
+    assert result.view["drawn"] >= 2 and maps["drawn"] >= 1
+    assert maps["drawn"] + maps["kept"] == result.view["drawn"]
