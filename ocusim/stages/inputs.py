@@ -285,7 +285,7 @@ class Gamepad:
     each :meth:`poll` runs (while none is there, a poll costs a fifth of one that reads a pad).
 
     Raises:
-        pygame.error: SDL's joystick subsystem cannot start; ImportError: no pygame.
+        OSError: SDL cannot start its joysticks or its events (the message says why). ImportError: no pygame.
     """
 
     DEAD = 0.12  # a stick's radial dead zone, of its travel
@@ -303,9 +303,13 @@ class Gamepad:
         self.pygame, self.controller = pygame, controller
         # quit at close only what this opened (pygame quits a subsystem that another part of the process holds)
         self._started = (not pygame.joystick.get_init(), not controller.get_init())
-        pygame.display.init()
-        pygame.joystick.init()
-        controller.init()
+        try:
+            pygame.display.init()  # SDL's events (a pad's comings and goings) need its video subsystem
+            pygame.joystick.init()
+            controller.init()
+        except pygame.error as e:  # a video driver SDL does not have (SDL_VIDEODRIVER), no joystick support
+            self._quit()
+            raise OSError(f"SDL cannot start its joysticks ({e})") from e
         pygame.event.pump()
         self.js = self.pad = None
         self.name = ""
@@ -523,7 +527,9 @@ class SpaceMouse:
 
 
 def open_devices(names: list[str], window: bool) -> tuple[list, list[str], WindowInput | None]:
-    """Open the named devices (:data:`DEVICES`); those not there are named in the notes, never fatal.
+    """Open the named devices (:data:`DEVICES`); those not there are named in the notes, never fatal. A gamepad
+    opens with none plugged in (:class:`Gamepad` waits for one and tells of it at the first tick), unless SDL
+    cannot read joysticks at all.
 
     Returns:
         (devices, notes, the window's input or None).

@@ -443,6 +443,22 @@ def test_the_slit_lamp_waits_for_a_pad_plugged_in_after_the_start(hands, pads):
     assert lamp.settings.y_mm == s0.y_mm and lamp.settings.z_mm == s0.z_mm
 
 
+def test_sdl_that_cannot_start_its_joysticks_is_a_gamepad_named_and_skipped():
+    """SDL_VIDEODRIVER naming a driver SDL does not have (a user's environment): the gamepad is named in one note and
+    left out, the run goes on (in a process of its own: SDL's subsystems are the process's)."""
+    import subprocess
+    import sys
+
+    code = ("from ocusim.stages.inputs import open_devices\n"
+            "devices, notes, _ = open_devices(['gamepad', 'keyboard'], window=False)\n"
+            "print(len(devices)); print(*notes, sep='\\n')\n")
+    env = {**os.environ, "SDL_VIDEODRIVER": "nosuchdriver"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "0" and "gamepad: SDL cannot start its joysticks (nosuchdriver not available); going on " \
+                                "without it" in lines[1:]
+
 def test_the_slit_lamp_s_gamepad_moves_the_base_the_focus_and_the_lens_and_fires(hands):
     h = hands("photocoagulation")
     pad, lamp, stage, sim = h.pad, h.lamp, h.stage, h.sim
