@@ -14,8 +14,8 @@ The slit lamp's side (:func:`slitlamp_values`, :func:`script_source`, :func:`ses
 sends for a slit lamp's settings is the inverse of what the host's link stage
 (``ocusim.live_slitlamp.LinkSlitLampStage``) reads: the base's translations about the lamp's rest, the lens's tilt as
 the joystick's two axes (its size the latitude, its direction the longitude), the selectors' positions (the
-magnification's by its index among the lamp's five), the pedal as ``laser_fire``, and on the card as emulated
-(``mechanical.link.slitlamp_description``) the lens's spin, the pattern, the laser's power and duration.
+magnification's by its index among the lamp's five), the pedal as ``laser_fire``, the lens's spin, the pattern, the
+laser's power and duration (the built-in card's channels 18, 19, 23, 24: ``mechanical/link/data/link.toml``).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def script_source(script, description, duration_s: float | None = None, name: st
     barrage, or a recording's :func:`session_script`), sampled at the card's rate (``mechanical.link.slitlamp_source``).
 
     Args:
-        script: the settings over time. description: the card (``mechanical.link.slitlamp_description``).
+        script: the settings over time. description: the card (a ``mechanical.link.LinkDescription``).
         duration_s: device time to play, s (default: the script's last keyframe and one second).
         name: the device's name in its hello (default from the script's).
     """
@@ -158,11 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     description = None
     try:
-        from mechanical.link import PtyPort, parse_faults, slitlamp_description, start_emulator, twin_source
+        from mechanical.link import PtyPort, load_link_description, parse_faults, start_emulator, twin_source
 
         faults = parse_faults(args.faults) if args.faults else None
         if args.mode == "photocoagulation":
-            description = slitlamp_description()
+            description = load_link_description()
             source = _slitlamp_source(args, description)
         else:
             from mechanical.maneuvers import load_maneuver

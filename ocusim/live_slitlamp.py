@@ -42,10 +42,11 @@ in waits for one the same way (``input_lost`` at its first tick, ``input_recover
 
 Over the serial link (:class:`LinkSlitLampStage`, ``ocusim run --mode photocoagulation --link URL``) the sensor card's
 channels (``mechanical/link/data/link.toml``) set the slit lamp as the seed's potentiometers did: the base's three
-translations (about the lamp's rest position), the lens's two-axis joystick (its tilt's size is the latitude, its
-direction the longitude), the micromanipulator, the slit's width, height and angle, the spot, the magnification and
-lamp selectors (the card's five positions are the lamp's five), the power and duration interrupters (one step a
-press, as the keys) and the pedal. A value the reader holds while the device is lost is not applied (the last good
+translations (about the lamp's rest position), the lens's three-axis joystick (its tilt's size is the latitude, its
+direction the longitude, its third axis the lens's spin), the micromanipulator, the slit's width, height and angle,
+the spot, the magnification and lamp selectors (the card's five positions are the lamp's five), the pattern
+selector, the power and duration interrupters (one step a press, as the keys) and their absolute knobs, and the
+pedal. A value the reader holds while the device is lost is not applied (the last good
 one stays); the link's events (``input_lost``, ``input_recovered``, ``link_errors``) go into the session.
 """
 
@@ -254,7 +255,7 @@ _LINK_STEPS = {"laser_power_up": ("laser_power_mw", POWER_STEP_MW),
                "laser_power_down": ("laser_power_mw", -POWER_STEP_MW),
                "laser_duration_up": ("laser_duration_ms", DURATION_STEP_MS),
                "laser_duration_down": ("laser_duration_ms", -DURATION_STEP_MS)}
-# channels of the emulated card (mechanical.link.slitlamp_description) named as the settings they set
+# channels named as the settings they set (absolute)
 _LINK_ABSOLUTE = ("lens_spin_rad", "laser_power_mw", "laser_duration_ms")
 
 
@@ -262,14 +263,15 @@ class LinkSlitLampStage:
     """Each physics tick (before the slit-lamp stage): the serial link's sensor channels polled
     (``mechanical.link.LinkReader``, never blocking) and applied to the settings (see the module docstring).
 
-    A card that has them (``mechanical.link.slitlamp_description``: the emulator's) also sets the lens's spin
-    (``lens_spin_rad``), the pattern (``pattern``: n x n) and the laser's power and duration absolutely
-    (``laser_power_mw``, ``laser_duration_ms``); a pattern's duration is held within its spots' range.
+    The built-in card also sets the lens's spin (``lens_spin_rad``: the lens joystick's third axis), the pattern
+    (``pattern``: n x n) and the laser's power and duration absolutely (``laser_power_mw``, ``laser_duration_ms``),
+    beside the power and duration interrupters; a pattern's duration is held within its spots' range. A card
+    without some of these channels sends nothing for them, and those settings stay as the host has them.
 
     Args:
         lamp: the live settings. url: the link's pyserial URL (None: set :attr:`url` before :meth:`open`).
-            description: the link's description (default the built-in one with the emulated slit lamp's channels,
-            ``mechanical.link.slitlamp_description``). latency: where each change's arrival is registered.
+            description: the link's description (default the built-in ``mechanical/link/data/link.toml``).
+            latency: where each change's arrival is registered.
 
     Raises:
         mechanical.link.LinkError: the port cannot be opened (at :meth:`open`).
@@ -278,10 +280,10 @@ class LinkSlitLampStage:
     name = "inputs"
 
     def __init__(self, lamp: LiveSlitLamp, url: str | None, description=None, latency=None):
-        from mechanical.link import slitlamp_description
+        from mechanical.link import load_link_description
 
         self.lamp, self.url, self.latency = lamp, url, latency
-        self.description = description or slitlamp_description()
+        self.description = description or load_link_description()
         self.reader = None
         self.moves = 0
         self._rest = SlitLampSettings()

@@ -13,10 +13,10 @@ emulator adds the hello, the heartbeat and the faults.
 What turns a slit lamp's settings into channel values is the host's business (the slit-lamp mode's link stage and
 its inverse live in ``ocusim``): this module knows channels, not settings.
 
-:func:`slitlamp_description` is the card as the emulator plays it: the link's description (default the built-in
-``link.toml``) with the channels the scripted barrage needs and the built-in card lacks (:data:`EMULATED_CHANNELS`:
-the lens joystick's third axis, its spin; the pattern selector; the laser's power and duration as absolute
-potentiometers, one count a 0.5 mW and a 1 ms step), unless the description has them already.
+The card is the link's description: the built-in ``link.toml`` has every channel the slit-lamp mode reads, the
+lens's spin, the pattern selector and the laser's power and duration (as absolute potentiometers) among them
+(:data:`EMULATED_CHANNELS`: the channels that came last). :func:`slitlamp_description` completes a description
+made before them (one's own ``--link-config``) with the built-in card's, so that it still carries the whole slit lamp.
 """
 
 from __future__ import annotations
@@ -26,81 +26,40 @@ from collections.abc import Callable, Iterator, Mapping
 
 from mechanical.link.emulator import DeviceSource, DeviceTick
 from mechanical.link.protocol import SensorPacket
-from mechanical.link.sensors import (
-    LinkDescription,
-    LinkDescriptionError,
-    load_link_description,
-    parse_link_description,
-)
+from mechanical.link.sensors import LinkDescription, LinkDescriptionError, load_link_description
 
 __all__ = ["EMULATED_CHANNELS", "SlitLampCard", "slitlamp_card_source", "slitlamp_description"]
 
-# the channels added to the built-in card, as link.toml's [[sensors]] tables
-EMULATED_CHANNELS = f"""
-# The lens joystick's third axis (its spin about the lens's axis), a potentiometer over the whole turn.
-[[sensors]]
-name = "lens_spin_rad"
-channel = 18
-kind = "potentiometer"
-raw = [0, 4095]
-range = [{-math.pi!r}, {math.pi!r}]
-unit = "rad"
-rest = 0.0
-
-# The pattern selector: 1 x 1 (single shots) .. 5 x 5.
-[[sensors]]
-name = "pattern"
-channel = 19
-kind = "selector"
-raw = [0, 4095]
-positions = [1.0, 2.0, 3.0, 4.0, 5.0]
-rest = 1.0
-
-# The laser's power and duration as absolute potentiometers: 0.5 mW and 1 ms a count (whole milliseconds and
-# half milliwatts travel exactly).
-[[sensors]]
-name = "laser_power_mw"
-channel = 23
-kind = "potentiometer"
-raw = [0, 3900]
-range = [50.0, 2000.0]
-unit = "mW"
-rest = 200.0
-
-[[sensors]]
-name = "laser_duration_ms"
-channel = 24
-kind = "potentiometer"
-raw = [0, 2990]
-range = [10.0, 3000.0]
-unit = "ms"
-rest = 100.0
-"""
+# the built-in card's channels that came after the others (the emulator played them before link.toml had them): a
+# description written before them lacks them
+EMULATED_CHANNELS = ("lens_spin_rad", "pattern", "laser_power_mw", "laser_duration_ms")
 
 
 def slitlamp_description(base: LinkDescription | None = None) -> LinkDescription:
-    """The card as the emulator plays it (see the module's text): ``base`` (default the built-in description) with
-    each of :data:`EMULATED_CHANNELS` that ``base`` does not name.
+    """The slit lamp's card: ``base`` (default: the built-in description, which has them all) with each of
+    :data:`EMULATED_CHANNELS` it does not name, as the built-in description has it (its channel and calibration).
 
     Raises:
         LinkDescriptionError: an added channel's number is taken in ``base`` by a sensor of another name.
     """
-    base = base or load_link_description()
-    extra = parse_link_description(EMULATED_CHANNELS, "mechanical.link.slitlamp_source")
+    builtin = load_link_description()
+    base = base or builtin
     names = {s.name for s in base.sensors}
     added = []
-    for s in extra.sensors:
-        if s.name in names:
+    for name in EMULATED_CHANNELS:
+        if name in names:
             continue
+        s = builtin.sensor(name)
         other = base.by_channel.get(s.channel)
         if other is not None:
-            raise LinkDescriptionError(f"{base.source}: [[sensors]] {other.name!r} channel = {s.channel}: the emulated "
-                                       f"slit lamp's {s.name!r} needs that channel; give {other.name!r} another")
+            raise LinkDescriptionError(f"{base.source}: [[sensors]] {other.name!r} channel = {s.channel}: the slit "
+                                       f"lamp's {s.name!r} (the built-in card's) needs that channel; give "
+                                       f"{other.name!r} another")
         added.append(s)
     if not added:
         return base
     return LinkDescription(base.settings, base.sensors + tuple(added),
-                           f"{base.source} + the emulated slit lamp's {', '.join(s.name for s in added)}")
+                           f"{base.source} + the built-in card's {', '.join(s.name for s in added)}")
 
 
 class SlitLampCard:
@@ -156,15 +115,15 @@ def slitlamp_card_source(values_at: Callable[[float], Mapping[str, float | bool]
     Args:
         values_at: device time (s) -> physical value by sensor name (each a name of ``description``'s sensors;
             those it leaves out send their rest). Called once a sample, in time order.
-        description: the card (default :func:`slitlamp_description` of the built-in description); its
-            ``[link] sensor_hz`` is the sampling rate.
+        description: the card (default the built-in description); its ``[link] sensor_hz`` is the sampling
+            rate.
         duration_s: device time to sample, s, the last sample at or before it (None: until stopped).
         name: the device's name in its hello.
 
     Raises:
         LinkDescriptionError: ``[link] sensor_hz`` is 0 (the card would send nothing).
     """
-    description = description or slitlamp_description()
+    description = description or load_link_description()
     hz = float(description.settings.sensor_hz)
     if hz <= 0:
         raise LinkDescriptionError(f"{description.source}: [link] sensor_hz = {hz:g}: the slit lamp's card needs a "

@@ -230,10 +230,13 @@ def test_the_examples_of_protocol_md_are_what_the_code_sends():
     those bytes (a document that cannot rot)."""
     from pathlib import Path
 
+    from mechanical.link.sensors import load_link_description
+
     doc = (Path(P.__file__).parent / "PROTOCOL.md").read_text()
     wires = [bytes.fromhex(line.split(":", 1)[1]) for line in doc.splitlines() if line.startswith("wire:")]
+    d = load_link_description()
     expected = [  # (epoch, seq, message), in the document's order
-        (0x5A, 0, P.Hello("rig", 3, 250.0, 500.0, 20.0, 21)),
+        (0x5A, 0, P.Hello("rig", 3, 250.0, 500.0, 20.0, len(d.sensors))),  # the built-in card's channels
         (0x5A, 7, P.Heartbeat(50000, True, 7, 1, 0)),
         (0x5A, 8, P.SensorPacket(2000, {0: 2048, 22: 200})),
         (0x5A, 9, P.CentroidPacket(1, 42, 168000, 1000, np.array([[640.5, 480.25, 12000.0, 9.0]]))),
@@ -246,10 +249,14 @@ def test_the_examples_of_protocol_md_are_what_the_code_sends():
         assert (f.version, f.epoch, f.seq) == (1, epoch, seq)
         assert P.decode(f.type, f.payload) == msg
         assert encode_frame(*P.encode(msg)[:1], epoch, seq, P.encode(msg)[1]) == wire
-    from mechanical.link.sensors import load_link_description
-    d = load_link_description()
     assert d.by_channel[0].to_physical(2048) == pytest.approx(0.005, abs=1e-3)
     assert d.by_channel[22].to_physical(200) == 0.0
+    # the line speed's figures: a sample of every channel of the built-in card, its size on the wire
+    import re
+
+    n, size = map(int, re.search(r"a sample of the built-in card's (\d+) channels\s+(\d+),", doc).groups())
+    sample = P.SensorPacket(0, {s.channel: s.to_raw(s.rest) for s in d.sensors})
+    assert n == len(d.sensors) and size == len(encode_frame(*P.encode(sample)[:1], 0x5A, 0, P.encode(sample)[1]))
 
 
 def _sensor_payload(t_us: int, pairs: list[tuple[int, int]]) -> bytes:

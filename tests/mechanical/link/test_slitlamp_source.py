@@ -1,14 +1,15 @@
 """The slit lamp's sensor card as the emulator plays it (``mechanical.link.slitlamp_source``): every channel sampled at
 the card's rate, each raw value read back by the host's calibration within one 12-bit count of the value the card
-was given (the test's own functions of time, out of range and on the ends included); the card as emulated (the
-built-in card and its added channels); over a real pseudo-terminal pair with the fault injector, every value the
-reader hands on is one that was sent for that sample, and every loss is counted exactly (against the injector's
-log)."""
+was given (the test's own functions of time, out of range and on the ends included); the built-in card with the
+whole slit lamp, and a description made before its last four channels completed from it; over a real
+pseudo-terminal pair with the fault injector, every value the reader hands on is one that was sent for that sample,
+and every loss is counted exactly (against the injector's log)."""
 
 from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -34,6 +35,7 @@ from .test_link_pty import expected_counts
 
 BUILTIN = load_link_description()
 CARD = slitlamp_description()
+OLD_DESCRIPTION = Path(__file__).parent / "data" / "link_21_channels.toml"  # link.toml at commit 810e1dc
 
 
 def step(s) -> float:
@@ -61,12 +63,21 @@ def expected(s, v):
     return min(max(v, min(s.range)), max(s.range))
 
 
-def test_the_card_adds_the_barrage_s_channels_to_the_built_in_one():
-    names = [s.name for s in CARD.sensors]
-    assert names[:len(BUILTIN.sensors)] == [s.name for s in BUILTIN.sensors]
-    assert names[len(BUILTIN.sensors):] == ["lens_spin_rad", "pattern", "laser_power_mw", "laser_duration_ms"]
-    assert len({s.channel for s in CARD.sensors}) == len(CARD.sensors)
-    assert slitlamp_description(CARD) is CARD  # a card that has them already is kept as it is
+def test_the_built_in_card_carries_the_whole_slit_lamp():
+    """The lens joystick's third axis (its spin), the pattern selector and the laser's power and duration knobs are
+    the built-in card's, each spanning its setting's range (``mechanical.slitlamp.SlitLampSettings``)."""
+    import dataclasses
+
+    from mechanical.slitlamp import SlitLampSettings
+
+    assert CARD == BUILTIN  # nothing to add to the built-in card
+    assert {BUILTIN.sensor(n).channel for n in EMULATED_CHANNELS} == {18, 19, 23, 24}
+    assert len({s.channel for s in BUILTIN.sensors}) == len(BUILTIN.sensors) == 25
+    ranges = {f.name: f.metadata.get("range") for f in dataclasses.fields(SlitLampSettings)}
+    for name in ("lens_spin_rad", "laser_power_mw", "laser_duration_ms"):
+        assert BUILTIN.sensor(name).range == (ranges[name].lo, ranges[name].hi), name
+    rows = ranges["pattern_rows"]
+    assert BUILTIN.sensor("pattern").positions == tuple(float(n) for n in range(rows.lo, rows.hi + 1))
     # whole milliseconds and half milliwatts travel exactly
     dur, power = CARD.sensor("laser_duration_ms"), CARD.sensor("laser_power_mw")
     for ms in (10.0, 20.0, 150.0, 3000.0):
@@ -75,12 +86,27 @@ def test_the_card_adds_the_barrage_s_channels_to_the_built_in_one():
         assert power.to_physical(power.to_raw(mw)) == mw
 
 
+def test_a_description_made_before_the_slit_lamp_s_last_channels_is_completed_from_the_built_in_one():
+    """The built-in description as it was at commit 810e1dc (21 channels; the emulator added the four): as one's own
+    ``--link-config`` it still reads, and for the slit lamp it gains the built-in card's four channels, after its
+    own, as the built-in card has them; its 21 channels are the built-in card's, unchanged."""
+    old = load_link_description(OLD_DESCRIPTION)
+    assert len(old.sensors) == 21 and not {s.name for s in old.sensors} & set(EMULATED_CHANNELS)
+    card = slitlamp_description(old)
+    assert [s.name for s in card.sensors] == [s.name for s in old.sensors] + list(EMULATED_CHANNELS)
+    assert card.sensors[21:] == tuple(BUILTIN.sensor(n) for n in EMULATED_CHANNELS)
+    assert card.source == f"{OLD_DESCRIPTION} + the built-in card's {', '.join(EMULATED_CHANNELS)}"
+    assert card.sensors == BUILTIN.sensors and card.settings == BUILTIN.settings
+    assert slitlamp_description(card) is card  # one that has them is kept as it is
+
+
 def test_a_channel_number_taken_by_another_sensor_is_a_clear_error():
     base = parse_link_description('[[sensors]]\nname = "knob"\nchannel = 18\nkind = "potentiometer"\n'
                                   'raw = [0, 4095]\nrange = [0.0, 1.0]\n', "rig.toml")
-    with pytest.raises(LinkDescriptionError, match=r"rig.toml: .*'knob' channel = 18: .*'lens_spin_rad'"):
+    with pytest.raises(LinkDescriptionError, match=r"^rig.toml: \[\[sensors\]\] 'knob' channel = 18: the slit "
+                                                   r"lamp's 'lens_spin_rad' \(the built-in card's\) needs that "
+                                                   r"channel; give 'knob' another$"):
         slitlamp_description(base)
-    assert "lens_spin_rad" in EMULATED_CHANNELS
 
 
 def test_every_sample_reads_back_within_one_count_of_its_value():

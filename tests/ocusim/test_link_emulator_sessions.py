@@ -1,0 +1,75 @@
+"""A photocoagulation session made by the code before the slit lamp's last four channels moved into the built-in
+``link.toml`` (commit 810e1dc: ``ocusim run --mode photocoagulation --emulate --no-render --duration 10``, its
+emulator playing the built-in card and the four it added itself): the code of now still reads it whole, and plays it
+again on the built-in card (``ocusim hw emulate --mode photocoagulation --source``), every setting it recorded
+reaching the host's link stage within one count of its channel."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mechanical.link import Emulator, LinkParser, MemoryPort, SensorPacket, load_link_description
+from mechanical.slitlamp import SlitLampSettings
+from ocusim.cli import main
+from ocusim.link_emulator import not_carried, script_source, session_script
+from ocusim.live_slitlamp import SETTINGS_TOPIC, LinkSlitLampStage, LiveSlitLamp
+from ocusim.loop import Tick
+from ocusim.recording import EVENTS_TOPIC
+from ocusim.sessionfile import read_session
+from ocusim.state import SimState
+
+from .test_live_photocoagulation_emulate import _Parsed, assert_within_one_count
+
+OLD_SESSION = Path(__file__).parent / "data" / "photocoagulation_emulate_810e1dc.mcap"
+CARD = load_link_description()
+
+
+def test_a_session_made_before_reads_whole():
+    sf = read_session(OLD_SESSION)
+    assert sf.finished and sf.tampered is None and sf.damage == [] and sf.stamp["mode"] == "photocoagulation"
+    kinds = [e["kind"] for e in sf.topic(EVENTS_TOPIC)]
+    assert kinds.count("laser_shot") == 31 and kinds.count("laser_pattern") == 2
+    # its emulator played as many channels as the built-in card has now (the 21 and the four it added)
+    hello = [e["data"] for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "device_hello"]
+    assert {h["n_channels"] for h in hello} == {len(CARD.sensors)}
+    assert main(["session", "info", str(OLD_SESSION)]) == 0
+
+
+def test_a_session_made_before_plays_on_the_built_in_card_setting_for_setting():
+    """Its recorded settings, through the built-in card's bytes, the host's parser and its link stage, sample by
+    sample: the lamp holds the recorded settings at each sample's time within one count, the patterns, the laser's
+    power and duration and the lens's spin included (what only the emulator's own channels carried before)."""
+    script, end = session_script(OLD_SESSION)
+    assert end == pytest.approx(10.0)
+    assert not_carried(script, CARD) == []  # laser_ready and pattern_spacing stay as recorded: never changed here
+    recorded = read_session(OLD_SESSION).topic(SETTINGS_TOPIC)
+    changed = {k for a, b in zip(recorded, recorded[1:], strict=False) for k in b["settings"]
+               if a["settings"][k] != b["settings"][k]}
+    assert {"lens_spin_rad", "pattern_rows", "laser_power_mw", "laser_duration_ms"} <= changed
+    port = MemoryPort()
+    emu = Emulator(script_source(script, CARD, duration_s=end), port, CARD, realtime=False, keep_log=True)
+    report = emu.run()
+    hz = CARD.settings.sensor_hz
+    assert report.sent["sensors"] == int(end * hz) + 1
+    lamp = LiveSlitLamp(SlitLampSettings(laser_power_mw=100.0, laser_duration_ms=300.0), "link")
+    stage = LinkSlitLampStage(lamp, None, CARD)
+    parser = LinkParser(CARD, 0)
+    stage.reader = _Parsed(parser)
+    sim = SimState()
+    samples = 0
+    seen = set()
+    for k, body in enumerate(b for b in bytes(port.data).split(b"\x00") if b):
+        parser.feed(b"\x00" + body + b"\x00", float(k))
+        _, msg = emu.sent_log[k]
+        stage.run(Tick(k, 0.0, k, 1e-3), sim)
+        if not isinstance(msg, SensorPacket):
+            continue
+        t = round(msg.t_us * 1e-6 * hz) / hz  # the card samples at j / hz (its µs stamp rounds that)
+        want = script.at(t)
+        assert_within_one_count(lamp.settings, want, f"sample at {t:.3f} s")
+        seen.add((want.pattern_rows, want.laser_power_mw, want.laser_duration_ms))
+        samples += 1
+    assert samples == report.sent["sensors"] and len(seen) >= 3
+    assert parser.stats.unknown_channels == 0
