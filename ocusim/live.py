@@ -48,7 +48,8 @@ class LiveOptions:
         cameras: three capture sources for ``cameras``. link: the link's URL for ``link``.
         window: ``side_by_side``, ``two`` or None (headless). igtl_port / igtl_host: OpenIGTLink (None: off).
         faults: with ``emulate``, the emulator's faults (``mechanical.link.parse_faults``' spec), "" for none.
-        pipeline_tracking: track in a process of its own, one exposure behind (``ocusim.tracking_worker``); off:
+        pipeline_tracking: track in a process of its own, four exposures at a time and as far behind
+            (``ocusim.tracking_worker``); off:
             in the loop's thread, as ``ocusim demo`` does.
         view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
             loop's priority). raster_threads: the software GL's threads (Mesa's ``LP_NUM_THREADS``; None: the
