@@ -7,6 +7,7 @@ written part, if any, is uploaded; the membrane's arrays are uploaded when they 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -46,6 +47,14 @@ class RenderSettings:
             interpolated (its shadow stays per fragment): a wide lamp some 15-25 mm from a mesh whose vertices lie
             about 0.3 mm apart; None: on for software GL (where the chandelier's per-fragment lighting was a seventh
             of a frame's CPU time), off on a GPU.
+        light_pipe_per_vertex_mm: the light pipe's diffuse and specular terms on the retina (and the ILM) worked out
+            per vertex and interpolated, as the chandelier's, in the frames where its lamp lies at least this far
+            from the retina's sphere, mm (its shadow stays per fragment); ``math.inf``: never. The terms vary over
+            the lamp's distance, the mesh's vertices lie up to 0.63 mm apart (render.scene.RETINA_GRID): at 6 mm
+            no pixel of the view was off by more than 4 grey levels (5 mm: 6; 3 mm: 21), the mean by 0.04-0.13
+            (five poses of the pipe, radial and tilted up to 30 degrees, 640x480). None:
+            :data:`LIGHT_PIPE_PER_VERTEX_MM` on software GL (the retina's lighting per fragment was some 5 ms of
+            CPU of a 55 ms live stereo frame at 640x480 on llvmpipe), never on a GPU.
         depth_of_field: blur each view by its circle of confusion about the microscope's focus
             (:mod:`render.dof`, the depth buffer read back).
         dof_method: :class:`render.dof.DepthOfField`'s method; None: ``half`` (the levels at half resolution,
@@ -62,12 +71,14 @@ class RenderSettings:
     shadow_culling: bool | None = None
     chandelier_shadow_px: int | None = None
     chandelier_per_vertex: bool | None = None
+    light_pipe_per_vertex_mm: float | None = None
     depth_of_field: bool = False
     dof_method: str | None = None
     parallel_dof: bool = True
 
 
 COARSE_CHANDELIER_PX = 256  # the chandelier's shadow map on software GL (RenderSettings.chandelier_shadow_px)
+LIGHT_PIPE_PER_VERTEX_MM = 6.0  # RenderSettings.light_pipe_per_vertex_mm on software GL
 
 
 def _software(name: str) -> bool:
@@ -114,6 +125,16 @@ class StereoRenderer:
         taps = settings.shadow_taps if settings.shadow_taps is not None else (4 if self.software else 8)
         if taps not in (4, 8):
             raise SceneError(f"shadow_taps = {taps}: 4 or 8")
+        pipe_mm = settings.light_pipe_per_vertex_mm
+        if pipe_mm is None:
+            pipe_mm = LIGHT_PIPE_PER_VERTEX_MM if self.software else math.inf
+        try:
+            pipe_mm = float(pipe_mm)
+        except (TypeError, ValueError) as e:
+            raise SceneError(f"light_pipe_per_vertex_mm = {pipe_mm!r}: a distance in mm (math.inf: never)") from e
+        if not pipe_mm > 0.0:
+            raise SceneError(f"light_pipe_per_vertex_mm = {pipe_mm}: must be a positive distance in mm (math.inf: "
+                             "never)")
         method = settings.dof_method
         if method is None:
             method = "half" if self.software else "box"
@@ -140,6 +161,8 @@ class StereoRenderer:
         fr.coarse_lamps = {ch.light: ch_px} if ch is not None and ch_px < settings.shadow_map_px else {}
         per_vertex = self.software if settings.chandelier_per_vertex is None else settings.chandelier_per_vertex
         fr.gouraud_lamps = frozenset([ch.light]) if ch is not None and per_vertex else frozenset()
+        self._gouraud_fixed = fr.gouraud_lamps
+        self._pipe_vertex_mm = pipe_mm
         culling = settings.pupil_culling
         if culling is None:
             culling = self.software
@@ -161,6 +184,26 @@ class StereoRenderer:
 
         return RenderFlags.SHADOWS_SPOT if self.settings.shadows else RenderFlags.NONE
 
+    def pipe_clearance_mm(self) -> float:
+        """How far the light pipe's lamp lies inside the retina's sphere, mm (the eye's radius less the lamp's
+        distance from its centre); ``-inf`` when the pipe is not in the eye."""
+        sc = self.scene
+        node = sc.nodes.get(f"{sc.light_name}/lamp")
+        if node is None or sc.light_name not in sc.posed:
+            return -math.inf
+        p = sc.scene.get_pose(node)[:3, 3]
+        c = sc.scene.get_pose(sc.nodes["eye"])[:3, 3]
+        return float(sc.anatomy.radius_mm - np.linalg.norm(p - c))
+
+    def _choose_lighting(self) -> None:
+        """The light pipe's terms per vertex on the dense meshes this frame when it is far enough from the
+        retina (``settings.light_pipe_per_vertex_mm``)."""
+        fr = self.gl.renderer
+        lamp = getattr(self.scene, "lamp", None)
+        far = lamp is not None and math.isfinite(self._pipe_vertex_mm) and \
+            self.pipe_clearance_mm() >= self._pipe_vertex_mm
+        fr.gouraud_lamps = self._gouraud_fixed | {lamp} if far else self._gouraud_fixed
+
     def _upload_retina(self) -> None:
         retina = self.scene.retina
         if retina.dirty is None:
@@ -173,6 +216,7 @@ class StereoRenderer:
         of field when it is on."""
         self.scene.use_camera(name)
         self._upload_retina()
+        self._choose_lighting()
         image = self.gl.render(self.scene.scene, self.flags, shadow_pass=shadow_pass)
         return image if self._dof is None else self._defocus([name], [image])[0]
 
@@ -197,6 +241,7 @@ class StereoRenderer:
                 raise SceneError(f"view {name!r}: none of that name ({', '.join(self.scene.views)})")
             nodes.append(node)
         self._upload_retina()
+        self._choose_lighting()
         images = self.gl.render_views(self.scene.scene, self.flags, nodes)
         if self._dof is not None:
             images = self._defocus(names, images)
