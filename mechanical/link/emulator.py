@@ -326,12 +326,12 @@ class PtyPort:
 
     def disconnect(self) -> None:
         """The port goes away: the host's reads fail; a link path points nowhere."""
-        self._close_fds()
-        if self._link is not None:
+        if self._link is not None:  # first: a host following the link must not reach the pty's number once freed
             try:
                 self._link.unlink()
             except OSError:
                 pass
+        self._close_fds()
 
     def reconnect(self) -> None:
         """A fresh pair, at the same link path (when there is one)."""

@@ -7,13 +7,18 @@ latest value of each sensor that changed, command results and events.
 
 A device that sends nothing intact for ``[link] lost_after_s`` (or whose port fails) is lost: an ``input_lost``
 event, every sensor value held and flagged; its next intact frame is ``input_recovered`` (with how long it was
-lost). A port that vanished is opened again every ``[link] reconnect_s``. Losses are also summed into a
-``link_errors`` event at most once a second while they grow.
+lost). A port that vanished is opened again every ``[link] reconnect_s``, except a pseudo-terminal's slave opened by
+its own name (``/dev/pts/N``): a pty that closed never comes back, and the next one made at that number is another
+program's (a terminal, another emulator's link), whose bytes the reader would take from its owner; such a link stays
+lost (a stable link to the pty, :class:`mechanical.link.emulator.PtyPort`'s ``link``, is followed again). A port is
+opened with an exclusive lock (``flock``), so that two readers never share one port and split its bytes. Losses are
+also summed into a ``link_errors`` event at most once a second while they grow.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -28,6 +33,7 @@ __all__ = ["LinkError", "LinkReader"]
 
 READ_TIMEOUT_S = 0.01  # the longest a read blocks: the silence check's and the exposures' wait granularity
 ERRORS_EVERY_S = 1.0
+PTY_SLAVE_MAJORS = range(136, 144)  # Linux's UNIX98 pseudo-terminal slaves (/dev/pts/N)
 ERROR_KEYS = ("corrupt", "skipped", "repeated", "out_of_order", "stale", "malformed", "resets", "unsupported")
 
 
@@ -80,6 +86,8 @@ class LinkReader:
         self._next_id = 0
         self._epoch = os.urandom(1)[0]
         self._tx_seq = 0
+        self._pty_by_name = False  # the port is a pty's slave opened by its own name: never opened again
+        self.gone: str | None = None  # why the port is not opened again (None: it is, every reconnect_s)
         self.open_error: str | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------------------------
@@ -167,9 +175,9 @@ class LinkReader:
     def _open_port(self) -> bool:
         import serial
 
-        try:
+        try:  # exclusive: a second reader of this port (a leftover one, another process's) fails to open it
             port = serial.serial_for_url(self.url, baudrate=self.description.settings.baudrate,
-                                         timeout=0, write_timeout=0.5)
+                                         timeout=0, write_timeout=0.5, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             self.open_error = str(e).splitlines()[0] if str(e) else type(e).__name__
             return False
@@ -178,6 +186,7 @@ class LinkReader:
             self._fd = port.fileno()
         except Exception:  # noqa: BLE001 - pyserial's URL handlers raise their own or none at all
             self._fd = None
+        self._pty_by_name = self._fd is not None and _is_pty_slave(self._fd) and not os.path.islink(self.url)
         with self._lock:
             self._stats.opens += 1
         self._send(Command(0xFFFF, Opcode.IDENTIFY))  # who is there (answered by a Hello; not tracked)
@@ -210,7 +219,7 @@ class LinkReader:
         while not self._stop.is_set():
             now = time.monotonic()
             if self._port is None:
-                if not self._open_port():
+                if self.gone is not None or not self._open_port():
                     self._check(now)
                     self._stop.wait(self.reconnect_s)
                     continue
@@ -241,10 +250,13 @@ class LinkReader:
 
     def _port_failed(self, why: str) -> None:
         now = time.monotonic()
+        if self._pty_by_name:
+            self.gone = (f"{self.url} is a pseudo-terminal that closed: not opened again (a new one at that name is "
+                         "another program's)")
         with self._lock:
             self.parser.flush(now)
             if self._lost_since is None:
-                self._set_lost(now, f"port failed: {why}")
+                self._set_lost(now, f"port failed: {why}" + (f"; {self.gone}" if self.gone else ""))
         self._close_port()  # after the event: pyserial's socket close sleeps 0.3 s
 
     def _take(self, data: bytes, now: float) -> None:
@@ -305,3 +317,12 @@ class LinkReader:
 
     def _snapshot(self) -> LinkStats:
         return replace(self.parser.snapshot(), lost_now=self._lost_since is not None)
+
+
+def _is_pty_slave(fd: int) -> bool:
+    """Whether ``fd`` is a pseudo-terminal's slave (Linux's /dev/pts/N: a character device of major 136..143)."""
+    try:
+        st = os.fstat(fd)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in PTY_SLAVE_MAJORS

@@ -395,3 +395,73 @@ def test_loop_url_opens():
     drain(reader, lambda u: reader.stats.frames_ok >= 1, 2)
     reader.close()
     assert reader.stats.by_type == {"command": 1} and reader.stats.corrupt == 0
+
+
+def test_a_reader_whose_pty_closed_does_not_take_the_next_pty_made_at_its_number():
+    """A pty's number is free again once it closes, and the next pty made (by any program) gets the lowest free
+    one: a reader left reading a closed /dev/pts/N must not open the new /dev/pts/N and take its owner's bytes (a
+    reader that did flushed and split another test's link: its reader counted fewer bytes than were written)."""
+    import os
+
+    desc = description(reconnect_s=0.01, lost_after_s=5.0)
+    first = PtyPort()
+    old = LinkReader(first.url, desc, n_cameras=N_CAMERAS).open()
+    first.close()
+    events = [e for u in drain(old, lambda u: old.lost, 2) for e in u.events]
+    made = []  # ptys until one is at the old reader's number: ours, or another program's that took it first
+    while not os.path.exists(first.url) and len(made) < 64:
+        made.append(PtyPort())
+    try:
+        assert os.path.exists(first.url)
+        ours = next((p for p in made if p.url == first.url), None)
+        new = None
+        wire = b"\x00" + bytes(range(1, 256)) * 100 + b"\x00"  # 25,500 bytes: more than a tty's 4 KiB buffer
+        if ours is not None:
+            new = LinkReader(ours.url, desc, n_cameras=N_CAMERAS).open()
+            assert ours.write(wire) == len(wire)
+            drain(new, lambda u: new.stats.bytes >= len(wire), 3)
+        time.sleep(50 * desc.settings.reconnect_s)  # fifty of the old reader's chances to open it again
+        assert old.stats.opens == 1 and old.stats.bytes == 0 and old.lost
+        if new is not None:
+            new.close()
+            assert new.stats.bytes == len(wire) and new.stats.opens == 1
+    finally:
+        old.close()
+        for p in made:
+            p.close()
+    (lost,) = [e for e in events if e.kind == "input_lost"]
+    assert lost.data["reason"].startswith("port failed") and "not opened again" in lost.data["reason"]
+    assert old.gone is not None and first.url in old.gone
+
+
+def test_two_readers_never_share_a_port():
+    """A port is opened with an exclusive lock: a second reader is refused in one line while the first holds it
+    (two readers would each take a part of its bytes), or, waiting for the port, opens it once the first closed."""
+    port = PtyPort()
+    desc = description(reconnect_s=0.01, lost_after_s=5.0)
+    first = LinkReader(port.url, desc, n_cameras=N_CAMERAS).open()
+    try:
+        with pytest.raises(LinkError, match=f"^{port.url}: cannot open the link \\(.*lock") as e:
+            LinkReader(port.url, desc, n_cameras=N_CAMERAS).open()
+        assert "\n" not in str(e.value)
+        waiting = LinkReader(port.url, desc, n_cameras=N_CAMERAS, wait_for_port=True).open()
+        time.sleep(0.1)
+        assert waiting.stats.opens == 0 and "lock" in waiting.open_error
+        first.close()
+        drain(waiting, lambda u: waiting.stats.opens == 1, 2)
+        port.write(encode_sensors_frame())
+        drain(waiting, lambda u: waiting.stats.sensor_packets == 1, 2)
+        waiting.close()
+        assert waiting.stats.opens == 1 and waiting.stats.sensor_packets == 1
+    finally:
+        first.close()
+        port.close()
+
+
+def encode_sensors_frame() -> bytes:
+    """One intact sensor frame (epoch 1, sequence 0)."""
+    from mechanical.link.framing import encode_frame
+    from mechanical.link.protocol import encode
+
+    t, p = encode(SensorPacket(5, {0: 100}))
+    return encode_frame(t, 1, 0, p)
