@@ -314,6 +314,79 @@ def retina_mesh(anatomy: EyeAnatomy, n_polar: int = 72, n_phi: int = 128, patch_
     return MeshData(v, n, orient_faces(v, faces[order], n), uv=retina_uv(tp[:, 0], tp[:, 1]), chunks=chunks)
 
 
+def retina_mesh_even(anatomy: EyeAnatomy, spacing_mm: float, patch_mm: float = 1.0) -> MeshData:
+    """The inner shell from the posterior pole to the iris root (as :func:`retina_mesh`: normals inwards, retina
+    texture uv, patches in ``chunks``), its vertices about ``spacing_mm`` apart along and across the meridians.
+
+    Rings of equal polar spacing, each with as many vertices as its circumference holds at ``spacing_mm`` (a
+    multiple of 4, at least 8; the pole one vertex), neighbouring rings zipped together by their vertices' azimuths:
+    near-equilateral triangles everywhere, where :func:`retina_mesh`'s grid has slivers near the pole (its sectors
+    narrow with ``sin theta``). A triangle's points lie at most about ``spacing_mm^2 / (4 R)`` inside the sphere.
+    Patches: bands of about ``patch_mm`` of rings by sectors about ``patch_mm`` wide.
+
+    Args:
+        anatomy: the eye.
+        spacing_mm: the vertices' spacing, mm (> 0).
+        patch_mm: a patch's side, mm (>= spacing_mm).
+    """
+    R = anatomy.radius_mm
+    cut = anatomy.cut_polar_rad
+    n_rings = int(math.ceil(cut * R / spacing_mm)) + 1
+    polar = np.linspace(0.0, cut, n_rings)
+    counts = [1] + [max(8, 4 * math.ceil(2.0 * math.pi * R * math.sin(t) / spacing_mm / 4.0)) for t in polar[1:]]
+    # Each ring's vertices at fractions (k + offset) / n of the turn; odd rings shifted by half a step.
+    turns = [np.zeros(1)] + [(np.arange(n) + 0.5 * (i % 2)) / n for i, n in enumerate(counts[1:], start=1)]
+    starts = np.cumsum([0] + counts[:-1])
+    faces, ring_of_face = [], []
+    for i in range(n_rings - 1):
+        a0, na, b0, nb = int(starts[i]), counts[i], int(starts[i + 1]), counts[i + 1]
+        if na == 1:  # the pole: a fan
+            k = np.arange(nb)
+            tri = np.stack([np.full(nb, a0), b0 + k, b0 + (k + 1) % nb], axis=1)
+        else:
+            tri = np.array(_zip_rings(a0, turns[i], b0, turns[i + 1]))
+        faces.append(tri)
+        ring_of_face.append(np.full(len(tri), i))
+    f = np.concatenate(faces)
+    band = np.concatenate(ring_of_face)
+    theta = np.repeat(polar, counts)
+    phi = 2.0 * np.pi * np.concatenate(turns)
+    v = R * np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)], axis=-1)
+    n = -v / R
+    # Patches: bands of rings by sectors of about patch_mm at each band's outer ring.
+    rings_per = max(1, int(round(patch_mm / (cut * R / (n_rings - 1)))))
+    b = band // rings_per
+    outer = np.minimum((b + 1) * rings_per, n_rings - 1)
+    sectors = np.maximum(1, np.round(2.0 * np.pi * R * np.sin(polar[outer]) / patch_mm)).astype(int)
+    c = v[f].mean(axis=1)
+    az = np.mod(np.arctan2(c[:, 1], c[:, 0]), 2.0 * np.pi)
+    sector = np.minimum((az / (2.0 * np.pi) * sectors).astype(int), sectors - 1)
+    _, patch = np.unique(b * (int(sectors.max()) + 1) + sector, return_inverse=True)
+    order = np.argsort(patch, kind="stable")
+    chunks = np.searchsorted(patch[order], np.arange(int(patch.max()) + 2))
+    return MeshData(v, n, orient_faces(v, f[order], n), uv=retina_uv(theta, phi), chunks=chunks)
+
+
+def _zip_rings(a0: int, ta: np.ndarray, b0: int, tb: np.ndarray) -> list[tuple[int, int, int]]:
+    """Triangles between two rings of ``len(ta)`` and ``len(tb)`` vertices (first ids ``a0``, ``b0``) at the turn
+    fractions ``ta``, ``tb`` (sorted, in [0, 1)): walking both by azimuth, each step advances the ring whose next
+    vertex comes first; ``len(ta) + len(tb)`` triangles."""
+    na, nb = len(ta), len(tb)
+
+    def at(t, k):  # the k-th vertex's fraction, unwrapped past the turn
+        return t[k % len(t)] + k // len(t)
+
+    out, ia, ib = [], 0, 0
+    while ia < na or ib < nb:
+        if ib == nb or (ia < na and at(ta, ia + 1) < at(tb, ib + 1)):
+            out.append((a0 + ia % na, a0 + (ia + 1) % na, b0 + ib % nb))
+            ia += 1
+        else:
+            out.append((a0 + ia % na, b0 + (ib + 1) % nb, b0 + ib % nb))
+            ib += 1
+    return out
+
+
 def _annulus(r0: float, r1: float, z: float, n_r: int, n_phi: int, up: bool) -> tuple[MeshData, np.ndarray]:
     r = np.linspace(r0, r1, n_r)
     phi = np.linspace(0.0, 2.0 * np.pi, n_phi, endpoint=False)

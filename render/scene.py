@@ -41,7 +41,7 @@ from mechanical.rig import TROCARS, Rig
 from render.culling import PortalCuller
 from render.damage import paint_break, paint_contact
 from render.errors import SceneError
-from render.eye import EyeAnatomy, body_mesh, lens_rim_mesh, retina_mesh, retina_texture
+from render.eye import EyeAnatomy, body_mesh, lens_rim_mesh, retina_mesh, retina_mesh_even, retina_texture
 from render.hints import DrawHints
 from render.instruments import (
     Part,
@@ -63,16 +63,16 @@ from render.vitreous import GelView, VitreousLayer
 
 AIM_COLOR = (1.0, 0.03, 0.015)  # a red diode aiming beam (635 nm: almost no green), linear RGB
 AIM_ALPHA = 0.5  # the spot's opacity at its centre (0 at its rim): the fundus, and a burn under it, show through
-# The retina's mesh: rings from the posterior pole to the iris root by sectors about the axis. Seen from inside, the
-# mesh shows through its shading and texture only (the iris hides its outline), so it need only stay close to its
-# sphere: a quad's centre lies about R (dtheta^2 + (sin(theta) dphi)^2) / 8 inside it: 0.005 mm within 25 degrees of
-# the pole (where the ILM lies 0.02 mm above the retina and the membrane 0.04 mm; the depth buffer resolves some
-# 1e-4 mm there) and 0.011 mm at the equator, where 72 x 128 lay 0.0025 and 0.0054 mm inside. On a CPU rasteriser
-# the retina's triangles cost about as much as its pixels (llvmpipe transforms and bins them on the main thread and
-# shades every 4x4 block a triangle touches; at 640x480 the old mesh's triangles covered some 12 pixels each): the
-# live look's stereo frame drew 9848 of its faces through the pupil, 5144 of this one's, and the retina cost 26 and
-# 19.5 ms of CPU (LP_NUM_THREADS 1, load 5-6; 16 ms at 36 x 64, whose chords sag 0.01 mm under the ILM).
-RETINA_GRID = (48, 96)
+# The retina's mesh (render.eye.retina_mesh_even): vertices about this far apart along and across the meridians.
+# Seen from inside, the mesh shows through its shading and texture only (the iris hides its outline), so it need
+# only stay close to its sphere: its triangles reach at most 0.0051 mm inside it (the ILM lies 0.02 mm above the
+# retina, the membrane 0.04 mm; the depth buffer resolves some 1e-4 mm there), where the 72 x 128 grid of rings by
+# sectors it replaced reached 0.0025 mm near the pole and 0.0054 mm at the equator. On a CPU rasteriser the retina's
+# triangles cost about as much as its pixels (llvmpipe transforms and bins them on the main thread and shades every
+# 4x4 block a triangle touches; at 640x480 the old grid's triangles covered some 12 pixels each, slivers near the
+# pole): the live look's stereo frame drew 9848 of the old grid's faces through the pupil, 5144 of a 48 x 96 grid's
+# and 3864 of these.
+RETINA_SPACING_MM = 0.48
 AIM_LIFT_MM = 0.05  # the spot's cap lies this far inside the retina's sphere: in front of its tessellated mesh
 # (whose flat facets sag up to 0.015 mm inside the sphere at 64 sectors), so the depth test never loses it
 AIM_RINGS, AIM_SECTORS = 6, 32
@@ -162,8 +162,9 @@ class EyeScene:
         texture_px: side of the retina texture, pixels.
         light_pipe: the light pipe's beam: a name of :data:`render.light.LIGHT_PIPES` (``standard``, ``wide``) or
             a :class:`render.light.LightSettings`.
-        retina_grid: the retina mesh's (rings, sectors) (:data:`RETINA_GRID`; :func:`render.eye.retina_mesh`'s
-            ``n_polar``, ``n_phi``), at least (8, 16), the sectors even.
+        retina_grid: None: the retina's mesh of even triangles (:data:`RETINA_SPACING_MM`); or the (rings,
+            sectors) of a grid (:func:`render.eye.retina_mesh`'s ``n_polar``, ``n_phi``), at least (8, 16), the
+            sectors even (the mesh before issue 15's live-view work was (72, 128)).
         chandelier: add the chandelier, a fixed wide light through the pars plana (its beam
             :data:`render.light.CHANDELIER`, or the settings given).
 
@@ -179,7 +180,7 @@ class EyeScene:
 
     def __init__(self, rig: Rig, microscope: Microscope, texture_px: int = 2048,
                  light_pipe: str | LightSettings = "standard", chandelier: bool | LightSettings = False,
-                 retina_grid: tuple[int, int] = RETINA_GRID):
+                 retina_grid: tuple[int, int] | None = None):
         ensure_offscreen_platform()  # pyrender imports OpenGL
         import pyrender
 
@@ -209,14 +210,17 @@ class EyeScene:
         T_eye = np.eye(4)
         T_eye[:3, 3] = rig.eye_center_mm
         eye = self._add(pyrender.Node(name="eye", matrix=T_eye))
-        try:
-            rings, sectors = (int(k) for k in retina_grid)
-        except (TypeError, ValueError) as e:
-            raise SceneError(f"retina_grid {retina_grid!r}: expected (rings, sectors)") from e
-        if rings < 8 or sectors < 16 or sectors % 2:
-            raise SceneError(f"retina_grid {(rings, sectors)}: at least 8 rings and 16 sectors, the sectors even")
-        # Patches of 2 rings by 2 sectors (the pupil's and the shadow's culling work patch by patch).
-        r = retina_mesh(self.anatomy, rings, sectors, patch_rings=2, patch_sectors=sectors // 2)
+        if retina_grid is None:
+            r = retina_mesh_even(self.anatomy, RETINA_SPACING_MM)
+        else:
+            try:
+                rings, sectors = (int(k) for k in retina_grid)
+            except (TypeError, ValueError) as e:
+                raise SceneError(f"retina_grid {retina_grid!r}: expected (rings, sectors) or None") from e
+            if rings < 8 or sectors < 16 or sectors % 2:
+                raise SceneError(f"retina_grid {(rings, sectors)}: at least 8 rings and 16 sectors, the sectors even")
+            # Patches of 2 rings by 2 sectors (the pupil's and the shadow's culling work patch by patch).
+            r = retina_mesh(self.anatomy, rings, sectors, patch_rings=2, patch_sectors=sectors // 2)
         n = self._add_mesh("eye/retina", _mesh("retina", r.vertices, r.normals, r.faces, uv=r.uv,
                                                 texture=retina_texture(texture_px), roughness=0.5), eye)
         # The retina is seen only through the pupil: per view, only the patches the pupil shows are drawn.

@@ -1,5 +1,5 @@
-"""The retina's tessellation (render.scene.RETINA_GRID): close to its sphere, and the view through the pupil as the
-finer mesh it replaced (72 x 128) drew it."""
+"""The retina's tessellation (render.eye.retina_mesh_even at render.scene.RETINA_SPACING_MM): a valid mesh close to
+its sphere, and the view through the pupil as the finer grid it replaced (72 x 128) drew it."""
 
 from __future__ import annotations
 
@@ -11,48 +11,76 @@ import numpy as np
 import pytest
 
 from render.errors import SceneError
-from render.eye import EyeAnatomy, retina_mesh
+from render.eye import EyeAnatomy, MeshData, retina_mesh, retina_mesh_even
 
 OLD_GRID = (72, 128)  # the retina's mesh before issue 15's live-view work
 
 
-def _deepest_mm(grid: tuple[int, int], radius_mm: float, within_deg: float) -> float:
+def _deepest_mm(m: MeshData, radius_mm: float, within_deg: float) -> float:
     """How far inside its sphere the mesh's triangles reach (barycentric samples of every face, a tenth apart),
     over the faces whose centre lies within ``within_deg`` of the posterior pole; mm."""
-    an = EyeAnatomy.for_radius(radius_mm)
-    m = retina_mesh(an, *grid)
     g = np.stack(np.meshgrid(np.linspace(0, 1, 11), np.linspace(0, 1, 11)), -1).reshape(-1, 2)
     g = g[g.sum(axis=1) <= 1.0 + 1e-9]
     bary = np.c_[g, 1.0 - g.sum(axis=1)]
     v = m.vertices[m.faces]
     p = np.einsum("kj,mjd->mkd", bary, v)
-    inside = an.radius_mm - np.linalg.norm(p, axis=2).min(axis=1)
-    polar = np.degrees(np.arccos(np.clip(-v[:, :, 2].mean(axis=1) / an.radius_mm, -1, 1)))
+    inside = radius_mm - np.linalg.norm(p, axis=2).min(axis=1)
+    polar = np.degrees(np.arccos(np.clip(-v[:, :, 2].mean(axis=1) / radius_mm, -1, 1)))
     return float(inside[polar < within_deg].max())
 
 
-def test_retina_grid_stays_under_the_sheets_above_it():
-    """The coarser mesh keeps half of the ILM's gap (0.02 mm above the retina, the benchmark's sheet; the depth
-    buffer resolves some 1e-4 mm at the microscope's distance) where the sheets lie (25 degrees about the pole),
-    reaches less than a quarter of the aiming spot's lift inside its sphere anywhere, and
-    the bound in scene.py's comment holds (a quad's centre R (dtheta^2 + (sin theta dphi)^2) / 8 inside)."""
-    from render.scene import AIM_LIFT_MM, RETINA_GRID
+@pytest.mark.parametrize("radius_mm", [12.0, 10.5])
+def test_even_retina_mesh_is_the_shell(radius_mm):
+    """The even mesh covers the shell to the iris root (its area the cap's, 2 pi R^2 (1 - cos cut), less the
+    chords' deficit), every face wound towards the centre, every vertex used, its edges within a factor of two of
+    the spacing (no slivers), the patches covering the faces."""
+    from render.scene import RETINA_SPACING_MM as s
+
+    an = EyeAnatomy.for_radius(radius_mm)
+    m = retina_mesh_even(an, s)
+    v = m.vertices[m.faces]
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    cap = 2.0 * math.pi * radius_mm**2 * (1.0 - math.cos(an.cut_polar_rad))
+    assert 0.5 * np.linalg.norm(cross, axis=1).sum() == pytest.approx(cap, rel=2e-3)
+    assert (np.einsum("ij,ij->i", cross, -v.mean(axis=1)) > 0).all()  # counter-clockwise seen from inside
+    assert np.array_equal(np.unique(m.faces), np.arange(len(m.vertices)))
+    assert np.allclose(np.linalg.norm(m.vertices, axis=1), radius_mm)
+    edges = np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2)
+    assert edges.min() > 0.5 * s and edges.max() < 2.0 * s
+    assert m.chunks[0] == 0 and m.chunks[-1] == len(m.faces) and (np.diff(m.chunks) > 0).all()
+    # uv: the azimuthal map of each vertex's direction (render.eye's module docstring).
+    theta = np.arccos(np.clip(-m.vertices[:, 2] / radius_mm, -1, 1))
+    rho = np.hypot(m.uv[:, 0] - 0.5, m.uv[:, 1] - 0.5) * 2.0
+    from render.eye import map_rho
+
+    assert np.allclose(rho, map_rho(theta), atol=1e-6)
+
+
+def test_retina_mesh_stays_under_the_sheets_above_it():
+    """The scene's retina keeps half of the ILM's gap (0.02 mm above the retina, the benchmark's sheet; the depth
+    buffer resolves some 1e-4 mm at the microscope's distance) where the sheets lie (25 degrees about the pole) and
+    everywhere, and reaches less than a quarter of the aiming spot's lift inside its sphere; the bound of
+    retina_mesh_even's docstring (spacing^2 / (4 R)) holds to 10 %; it has fewer faces than the old grid where the
+    view through the pupil looks (40 degrees about the pole)."""
+    from render.scene import AIM_LIFT_MM, RETINA_SPACING_MM
 
     R = 12.0
     an = EyeAnatomy.for_radius(R)
-    pole = _deepest_mm(RETINA_GRID, R, 25.0)
-    everywhere = _deepest_mm(RETINA_GRID, R, 180.0)
-    assert pole <= 0.02 / 2
+    m = retina_mesh_even(an, RETINA_SPACING_MM)
+    assert _deepest_mm(m, R, 25.0) <= 0.02 / 2
+    everywhere = _deepest_mm(m, R, 180.0)
     assert everywhere <= AIM_LIFT_MM / 4
-    # The analytic chord bound at the equator, where it is largest.
-    d_theta = an.cut_polar_rad / (RETINA_GRID[0] - 1)
-    d_phi = 2 * math.pi / RETINA_GRID[1]
-    assert everywhere == pytest.approx(R * (d_theta**2 + d_phi**2) / 8, rel=0.05)
-    # And it is coarser than the old mesh (which this test would pass trivially).
-    assert _deepest_mm(OLD_GRID, R, 180.0) < everywhere
+    assert everywhere <= 1.1 * RETINA_SPACING_MM**2 / (4 * R)
+    old = retina_mesh(an, *OLD_GRID)
+
+    def near_pole(mesh):
+        c = mesh.vertices[mesh.faces].mean(axis=1)
+        return int((np.degrees(np.arccos(np.clip(-c[:, 2] / np.linalg.norm(c, axis=1), -1, 1))) < 40.0).sum())
+
+    assert near_pole(m) < 0.5 * near_pole(old)
 
 
-@pytest.mark.parametrize("grid", [(4, 64), (48, 8), (48, 95), ("a", 96), 48])
+@pytest.mark.parametrize("grid", [(4, 64), (48, 8), (48, 95), ("a", 96), 48, "default"])
 def test_retina_grid_bad_values(rig, grid):
     from render import EyeScene, Microscope, MicroscopeSettings
 
@@ -63,7 +91,7 @@ def test_retina_grid_bad_values(rig, grid):
 
 def _live_views(rig, grid, shadows: bool) -> dict[str, np.ndarray]:
     """The live look (ocusim run's: a 1024 px texture, the lamp's shadow, the membrane) of the peel maneuver at 2 s,
-    640 x 480 a view, with the retina of ``grid``."""
+    640 x 480 a view, with the retina of ``grid`` (EyeScene's ``retina_grid``)."""
     from mechanical.maneuvers import load_maneuver
     from mechanical.twin import VirtualRig
     from render import EyeScene, Microscope, MicroscopeSettings, RenderSettings, StereoRenderer
@@ -102,7 +130,7 @@ def _off_by(old: np.ndarray, new: np.ndarray) -> float:
 
 @pytest.mark.parametrize("shadows", [False, True])
 def test_live_view_as_the_finer_retina_drew_it(rig, shadows):
-    """The live view with RETINA_GRID against the old 72 x 128 mesh, both eyes, 640 x 480. The texture's map is
+    """The live view with the scene's retina against the old 72 x 128 mesh, both eyes, 640 x 480. The texture's map is
     interpolated over coarser triangles (its uv are linear over each one), so a vessel's edge may move by a fraction
     of a pixel, and that pixel change by the edge's contrast: each pixel of the new view lies within 6 grey levels
     (the display's square root steepens a dark edge) of the old view's values within a pixel of it, and the mean
@@ -112,10 +140,8 @@ def test_live_view_as_the_finer_retina_drew_it(rig, shadows):
     to the same bound, and the mean to a fifth of a level."""
     import cv2
 
-    from render.scene import RETINA_GRID
-
     old = _live_views(rig, OLD_GRID, shadows)
-    new = _live_views(rig, RETINA_GRID, shadows)
+    new = _live_views(rig, None, shadows)
     out = os.environ.get("OCUSIM_TEST_IMAGES")
     for eye in ("left", "right"):
         a, b = old[eye], new[eye]
