@@ -50,11 +50,12 @@ class RenderSettings:
         light_pipe_per_vertex_mm: the light pipe's diffuse and specular terms on the retina (and the ILM) worked out
             per vertex and interpolated, as the chandelier's, in the frames where its lamp lies at least this far
             from the retina's sphere, mm (its shadow stays per fragment); ``math.inf``: never. The terms vary over
-            the lamp's distance, the mesh's vertices lie up to 0.63 mm apart (render.scene.RETINA_GRID): at 6 mm
-            no pixel of the view was off by more than 4 grey levels (5 mm: 6; 3 mm: 21), the mean by 0.04-0.13
+            the lamp's distance, the mesh's vertices lie about 0.48 mm apart (render.scene.RETINA_SPACING_MM): at
+            6 mm no pixel of the view was off by more than 4 grey levels (5 mm: 7; 3 mm: 20), the mean by 0.03-0.07
             (five poses of the pipe, radial and tilted up to 30 degrees, 640x480). None:
-            :data:`LIGHT_PIPE_PER_VERTEX_MM` on software GL (the retina's lighting per fragment was some 5 ms of
-            CPU of a 55 ms live stereo frame at 640x480 on llvmpipe), never on a GPU.
+            :data:`LIGHT_PIPE_PER_VERTEX_MM` on software GL (the light pipe's lighting of the retina per fragment
+            was about 4 ms of CPU of a 50 ms live stereo frame at 640x480 on llvmpipe, LP_NUM_THREADS 1, load 4),
+            never on a GPU.
         depth_of_field: blur each view by its circle of confusion about the microscope's focus
             (:mod:`render.dof`, the depth buffer read back).
         dof_method: :class:`render.dof.DepthOfField`'s method; None: ``half`` (the levels at half resolution,

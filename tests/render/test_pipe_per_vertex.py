@@ -68,7 +68,7 @@ def test_far_pipe_per_vertex_within_grey_levels(views, rig, polar, azimuth, tilt
 
 def test_near_pipe_stays_per_fragment(views, rig):
     """Nearer than the distance the view is the per-fragment one, pixel for pixel (3 mm: per vertex it was off by
-    21 grey levels)."""
+    up to 20 grey levels)."""
     sc, r = views
     _aim(sc, rig, 10.0, 0.0, 3.0, 0.0)
     assert r.pipe_clearance_mm() < 6.0
