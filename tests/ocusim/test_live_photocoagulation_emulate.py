@@ -204,15 +204,43 @@ def test_over_a_pty_with_faults_no_corrupt_setting_reaches_the_lamp(barrage):
     assert "device_hello" in kinds
 
 
+class SchedulerProbe:
+    """How long the scheduler held a thread past its wake-up time while something ran beside it (the machine's
+    load, measured, not guessed): a thread sleeping ``period_s`` over and over, its worst lateness, s."""
+
+    def __init__(self, period_s: float = 0.002):
+        import threading
+
+        self.period_s, self.worst_s = period_s, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="scheduler probe", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t = time.monotonic()
+            time.sleep(self.period_s)
+            self.worst_s = max(self.worst_s, time.monotonic() - t - self.period_s)
+
+    def __enter__(self) -> SchedulerProbe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 @pytest.fixture(scope="module")
 def emulated(tmp_path_factory):
-    """``ocusim run --mode photocoagulation --emulate --duration 5 --no-render`` in a process of its own."""
+    """``ocusim run --mode photocoagulation --emulate --duration 5 --no-render`` in a process of its own: the
+    session, the run's summary, and the scheduler's worst hold on a thread of this process meanwhile, s."""
     session = tmp_path_factory.mktemp("emulate") / "S.mcap"
-    p = subprocess.run([sys.executable, "-m", "ocusim", "run", "--mode", "photocoagulation", "--emulate",
-                        "--duration", str(DURATION_S), "--no-render", "--session", str(session), "--json", "--quiet"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    with SchedulerProbe() as probe:
+        p = subprocess.run([sys.executable, "-m", "ocusim", "run", "--mode", "photocoagulation", "--emulate",
+                            "--duration", str(DURATION_S), "--no-render", "--session", str(session), "--json",
+                            "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    return session, json.loads(p.stdout)
+    return session, json.loads(p.stdout), probe.worst_s
 
 
 def _shots(events) -> list:
@@ -222,15 +250,17 @@ def _shots(events) -> list:
 def test_an_emulated_run_fires_the_scripted_barrage_s_shots_and_replays_equal(emulated, barrage):
     """The shots of the live run over the emulator against the mode running the same script itself (no link, not
     paced): the same count, each through the same view, at the same place on the retina within 0.05 mm (a quarter
-    of the 200 µm spot: the card's counts and the patient's eye moving during the link's delay), each at most 50 ms
-    after the script's (the pty, the reader and the loop) and no earlier than one sensor tick before it, or by as
-    much more as the loop fell behind the wall clock or gave time up (a loop behind the card's clock applies a
+    of the 200 µm spot: the card's counts and the patient's eye moving during the link's delay), each at most one
+    sensor tick and 50 ms after the script's (the pty, the reader and the loop), or by as much more as the scheduler
+    can hold the press's four hops (the run's start to the emulator, the card's paced write, the reader's thread, the
+    loop's tick) on this machine now (measured beside the run), and no earlier than one sensor tick before it, or by
+    as much more as the loop fell behind the wall clock or gave time up (a loop behind the card's clock applies a
     press at an earlier tick of its own)."""
     from ocusim.laser_exercise import load_exercise
     from ocusim.modes.photocoagulation import build
     from ocusim.session import Session
 
-    session, summary = emulated
+    session, summary, held_s = emulated
     assert summary["inputs"]["devices"] == ["emulate"] and summary["inputs"]["moves"] > 10
     assert any(n.startswith("emulator: ") for n in summary["notes"])
     sf = read_session(session)
@@ -246,8 +276,9 @@ def test_an_emulated_run_fires_the_scripted_barrage_s_shots_and_replays_equal(em
     assert len(live) == len(ref) >= 5
     tick = 1.0 / CARD.settings.sensor_hz
     early = tick + summary["worst_behind_s"] + summary["set_back_s"]
+    late = tick + 0.05 + 4 * held_s
     for a, b in zip(live, ref, strict=True):
-        assert -early - 1e-9 <= a["t"] - b["t"] <= tick + 0.05, (a["t"], b["t"], early)
+        assert -early - 1e-9 <= a["t"] - b["t"] <= late, (a["t"], b["t"], early, late)
         assert a["data"]["view"] == b["data"]["view"] and a["data"]["pattern"] == b["data"]["pattern"]
         assert a["data"]["duration_ms"] == b["data"]["duration_ms"]
         assert a["data"]["power_mw"] == b["data"]["power_mw"]
@@ -260,7 +291,7 @@ def test_hw_emulate_plays_a_recorded_session_s_settings(emulated):
     stage: the lamp ends on the session's settings at the time played (within one count)."""
     from ocusim.commands.hw import spawn_emulator
 
-    session, _ = emulated
+    session, _, _ = emulated
     script, end = session_script(session)
     assert end == pytest.approx(DURATION_S, abs=2e-3)
     proc = spawn_emulator(["--mode", "photocoagulation", "--source", str(session), "--duration", "1.5"])
