@@ -65,6 +65,18 @@ FLUX_LOG_EQUATOR = float(np.log(3.0))
 SECOND_GATE = 3.0
 # ... and keeps what it finds there only if its fix then lies within this many sigmas of its prediction.
 SECOND_SIGMAS = 3.0
+# A tip held on one camera's ray and fixed again from two cameras is confirmed in that exposure if its two rays meet
+# as closely as the tip's own fixes do: its squared reprojection residual (summed over the two cameras: one degree
+# of freedom, the distance from the epipolar line) within EPIPOLAR_CHI2 (4 sigma) of the centroid noise the tip's
+# fixes show (each fix's squared residuals summed over its n cameras, over their 2n - 3 degrees of freedom: a
+# running mean over about RESIDUAL_MEMORY fixes, once RESIDUAL_WARMUP have been seen, each sample at most
+# RESIDUAL_CLIP means). A reflection that lands in the gate lies on the epipolar line only by chance.
+EPIPOLAR_CHI2 = 16.0
+RESIDUAL_MEMORY = 64
+RESIDUAL_WARMUP = 8
+RESIDUAL_CLIP = 25.0
+
+TIPS = tuple(f"{trocar}_tip" for trocar in TROCARS)
 
 METHOD_NAMES = {METHOD_NONE: None, METHOD_PAIR: "pair", METHOD_REFINED: "refined", METHOD_SPHERE: "sphere"}
 
@@ -187,6 +199,9 @@ class Tracker:
         # each LED's flux as each camera last saw it in a fix (L, C); NaN where never
         self._flux = np.full((len(self.names), len(self.sizes)), np.nan)
         self._flux_tol = np.array([FLUX_LOG_EQUATOR if n in EQUATOR_LEDS else FLUX_LOG_TIP for n in self.names])
+        # each tip's centroid noise as its fixes show it: (fixes seen, mean squared residual per degree of freedom)
+        self._noise: dict[str, tuple[int, float]] = {}
+        self._withheld: set[str] = set()  # the LEDs found but withheld (doubtful) in the last frame
 
     def reset(self) -> None:
         """Forget the history (the next frame is acquired from scratch)."""
@@ -200,6 +215,8 @@ class Tracker:
         self._uv_vel = np.zeros((len(self.names), len(self.sizes), 2))
         self._views_last = {}
         self._flux[:] = np.nan
+        self._noise = {}
+        self._withheld = set()
         for f in (self._filters or {}).values():
             f.reset()
 
@@ -289,10 +306,11 @@ class Tracker:
         tentative: set[str] = set()
         for i, name in enumerate(self.names):
             # a tip held on one camera's ray since its last fix, fixed again from two cameras by its (wide) gate:
-            # the second spot could be a reflection on the ray's epipolar line (its depth along the ray is unknown,
-            # so the prediction cannot tell); held back until the next frame finds it again, as acquisition does
+            # the second spot could be a reflection near the ray's epipolar line (its depth along the ray is unknown,
+            # so the prediction cannot tell); unless the two rays meet as the tip's own do (_rays_meet), held back
+            # until the next frame finds it again, as acquisition does
             if name not in EQUATOR_LEDS and i not in need and name in self._ray_camera \
-                    and int(tr.used[i].sum()) == 2:
+                    and int(tr.used[i].sum()) == 2 and not self._rays_meet(name, float(tr.residual_px[i])):
                 tentative.add(name)
         if need:
             # every spot not held by an LED already tracked: the partial assignments of those in need are offered again
@@ -318,11 +336,13 @@ class Tracker:
                 i = self.names.index(name)
                 if i in need and sum(s >= 0 for s in cand.spots) < 3 and name not in EQUATOR_LEDS and \
                         (not np.isfinite(predicted[i, 0]) or (self._stale(name, t) and not any(
-                            s >= 0 and keep[c][s] == own[i, c] for c, s in enumerate(cand.spots)))):
+                            s >= 0 and keep[c][s] == own[i, c] for c, s in enumerate(cand.spots))
+                            and not self._rays_meet(name, cand.residual_px))):
                     # a tip named by the geometry alone from two cameras: a reflection on its epipolar line, anywhere
                     # inside the eye, would look the same; held back until the next frame finds it where it should
                     # be (an equator LED must lie on the sphere at its partner's angle: a reflection does not); so is
                     # one whose prediction was only held on one camera's ray for a while, unless it takes that spot
+                    # or its two rays meet as its own fixes' do (_rays_meet)
                     tentative.add(name)
                 spots_i = [keep[c][s] if s >= 0 and self._own_flux(i, c, clean[c][keep[c][s], 2]) else -1
                            for c, s in enumerate(cand.spots)]
@@ -361,7 +381,29 @@ class Tracker:
                 out.method[name] = None
                 out.tools.pop(name.removesuffix("_tip"), None)
         self._remember_flux(out, clean, assigned)
+        self._note_noise(out)
+        self._withheld = set(out.doubtful)
         return out
+
+    def _note_noise(self, out: TrackedFrame) -> None:
+        """Each tip fixed from two cameras or more adds its squared residual per degree of freedom to its noise's
+        running mean (see :data:`EPIPOLAR_CHI2`)."""
+        for name in TIPS:
+            r, n = out.residual_px.get(name), len(out.views.get(name, ()))
+            if r is None or n < 2:
+                continue
+            x = r * r * n / (2 * n - 3)
+            k, mean = self._noise.get(name, (0, 0.0))
+            if k < RESIDUAL_WARMUP:
+                self._noise[name] = (k + 1, mean + (x - mean) / (k + 1))
+            else:
+                self._noise[name] = (k + 1, mean + (min(x, RESIDUAL_CLIP * mean) - mean) / RESIDUAL_MEMORY)
+
+    def _rays_meet(self, name: str, residual_px: float) -> bool:
+        """Whether a two-camera fix of tip ``name`` with this RMS residual meets as the tip's own fixes do
+        (:data:`EPIPOLAR_CHI2`); False until its noise is known."""
+        k, mean = self._noise.get(name, (0, 0.0))
+        return k >= RESIDUAL_WARMUP and 2.0 * residual_px * residual_px <= EPIPOLAR_CHI2 * mean
 
     def _own_flux(self, i: int, c: int, flux: float) -> bool:
         """Whether a spot of ``flux`` in camera ``c`` can be LED ``i``'s by its brightness: within the LED's tolerance
@@ -498,20 +540,22 @@ class Tracker:
         elif have_a or have_b:
             x = p if have_a else q
             i = a if have_a else b
-            if int((assigned[i] >= 0).sum()) > int(tr.used[i].sum()):
-                # its spots did not all meet: the pair that did may be the other tip's, which is not fixed
-                doubtful.add(self.names[i])
-                return False
-            kept = chi2(x, pa, sa) if have_a else chi2(x, pb, sb)
-            swapped = chi2(x, pb, sb) if have_a else chi2(x, pa, sa)
-            ray = self._rays.get("tool_tip" if have_a else "light_tip")
+            other = b if have_a else a
+            off_ray = False
+            ray = self._rays.get(self.names[other])
             if ray is not None:
                 # the other tip is seen by one camera this frame: it is on that camera's ray, so the fix, if it were
                 # the other tip's, would lie on the ray too
                 centre, u, _ = ray
                 off = x - centre
-                if float(np.linalg.norm(off - (off @ u) * u)) > RAY_MM:
-                    swapped = np.inf
+                off_ray = float(np.linalg.norm(off - (off @ u) * u)) > RAY_MM
+            as_before = self._seen_as_before(i, other, np.nonzero(tr.used[i])[0].tolist())
+            if int((assigned[i] >= 0).sum()) > int(tr.used[i].sum()) and not as_before:
+                # its spots did not all meet: the pair that did may be the other tip's, which is not fixed
+                doubtful.add(self.names[i])
+                return False
+            kept = chi2(x, pa, sa) if have_a else chi2(x, pb, sb)
+            swapped = np.inf if off_ray else (chi2(x, pb, sb) if have_a else chi2(x, pa, sa))
         else:
             return False
         if swapped + (SWAP_CHI2 if have_a and have_b else SWAP_ONE_CHI2) < kept:
@@ -548,11 +592,30 @@ class Tracker:
                     return True
                 if depth_kept + SIDE_MARGIN_MM < depth_swapped:
                     return False
+            elif as_before:
+                # one tip fixed by the cameras that saw it a frame ago, which had not seen the other tip (two of
+                # them at least): for it to be the other's, the one would have vanished from every camera at the
+                # moment the other appeared in two (an occlusion lasts longer than an exposure)
+                return False
             if have_a:
                 doubtful.add("light_tip")
             if have_b:
                 doubtful.add("tool_tip")
         return False
+
+    def _seen_as_before(self, i: int, other: int, cams: list[int]) -> bool:
+        """Whether a fix of LED ``i`` from cameras ``cams`` is seen as ``i`` was a frame ago (every one of them saw
+        it then, in a fix reported as its) and not as ``other`` was: at least two of them saw ``other`` neither then
+        (reported or withheld) nor on its ray."""
+        if self.names[i] in self._withheld:  # its fix a frame ago was withheld: whose it was is not known
+            return False
+        seen = set(self._views_last.get(self.names[i], ()))
+        known = set(self._views_last.get(self.names[other], ()))
+        if self.names[other] in self._ray_camera:
+            known.add(self._ray_camera[self.names[other]])
+        if self.names[other] in self._rays:
+            known.add(self._rays[self.names[other]][2])
+        return bool(cams) and set(cams) <= seen and len(set(cams) - known) >= 2
 
     def _predict(self, t: float) -> np.ndarray:
         """Where each LED will be at ``t`` (L, 3) mm, rig frame, by constant velocity from its last two fixes; an
@@ -698,7 +761,8 @@ class Tracker:
 
     def _join_at_projection(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
         """For every LED triangulated from two or more cameras, take up a free spot at its projection in each camera
-        that has none for it (an LED back from an occlusion, or one that left its gate); True if any was joined."""
+        that has none for it (an LED back from an occlusion, or one that left its gate), or one another LED farther
+        from that camera took (two LEDs on one line of sight: the nearer hides the other); True if any was joined."""
         ok = np.isfinite(tr.p_mm[:, 0]) & (tr.method != METHOD_SPHERE)
         if not ok.any():
             return False
@@ -709,6 +773,7 @@ class Tracker:
             if len(clean[c]) == 0:
                 continue
             owner = {int(j): k for k, j in enumerate(assigned[:, c].tolist()) if j >= 0}
+            depth = np.linalg.norm(tr.p_mm - self._centers[c], axis=1)  # NaN where not fixed
             for i in np.nonzero(ok & (assigned[:, c] < 0))[0]:
                 if not np.all(np.isfinite(q[i, c])):
                     continue
@@ -717,8 +782,14 @@ class Tracker:
                     if d[j] > correspond.JOIN_PX:
                         break
                     k = owner.get(int(j))
-                    if k is not None and not (views[k] == 2 and tr.used[k, c]):
+                    # two LEDs on one line of sight: the spot is the nearer one's, which hides the other
+                    nearer = k is not None and depth[i] < depth[k]
+                    if k is not None and not (views[k] == 2 and tr.used[k, c]) and not nearer:
                         continue
+                    if k is None and any(ok[m] and m != i and assigned[m, c] < 0 and depth[m] < depth[i] and
+                                         np.linalg.norm(clean[c][j, :2] - q[m, c]) <= correspond.JOIN_PX
+                                         for m in range(len(ok))):
+                        continue  # left to the nearer LED at whose projection it lies as well
                     if not self._own_flux(i, c, clean[c][j, 2]):
                         continue
                     # a free spot; or one that only makes another LED's pair: two cameras' spots always meet
@@ -876,6 +947,9 @@ class Tracker:
         done = self._block_frames(chunk[:len(prepared)], prepared, tr)
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
+            for f in done:
+                self._note_noise(f)
+            self._withheld = set()
             # the last fix's flux of each LED in each camera, as track would leave it, from the block's end back
             # (frame by frame forward costs the batched path 3-4 %)
             left = {(i, c) for i in range(L) for c in range(C)}
