@@ -50,6 +50,16 @@ about it (each a flag, so ``ocusim bench render`` shows what it pays where):
   grey level of the per-fragment one;
 - the depth of field's levels at half resolution (:mod:`render.dof`, ``"half"``).
 
+In the live look (issue 15: the light pipe's shadow, the membrane, the stained vitreous; 640x480, LP_NUM_THREADS 1)
+the retina was 21 of 56 ms of CPU a stereo frame, its triangles as much as its pixels: llvmpipe transforms and bins
+them on the main thread and shades every 4x4 block a triangle touches, and the 72 x 128 grid's triangles were
+slivers of some 12 pixels near the pole. Its mesh is now of even triangles 0.48 mm apart
+(:func:`render.eye.retina_mesh_even`, within 0.0051 mm of its sphere): 3864 faces drawn a frame instead of 9848, the
+frame 56.7 -> 49.3 ms of CPU (medians of four alternating processes each, load 3.5-7). The light pipe's terms on the
+retina come per vertex when it is 6 mm or more from it (``RenderSettings.light_pipe_per_vertex_mm``: within 4 grey
+levels there; 4 ms of CPU a frame). What the lit passes' main thread does is llvmpipe's vertex work, not Python's:
+77 draw calls a stereo frame, the draw loop's own Python about a millisecond a view (cProfile).
+
 On a GPU the per-draw calls were the cost that counted: on one H100 at 1280x1024 per eye with 4x MSAA a stereo frame
 took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run;
 5.7 ms in a later run).

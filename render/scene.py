@@ -74,7 +74,7 @@ AIM_ALPHA = 0.5  # the spot's opacity at its centre (0 at its rim): the fundus, 
 # and 3864 of these.
 RETINA_SPACING_MM = 0.48
 AIM_LIFT_MM = 0.05  # the spot's cap lies this far inside the retina's sphere: in front of its tessellated mesh
-# (whose flat facets sag up to 0.015 mm inside the sphere at 64 sectors), so the depth test never loses it
+# (whose flat facets reach 0.0051 mm inside the sphere: RETINA_SPACING_MM), so the depth test never loses it
 AIM_RINGS, AIM_SECTORS = 6, 32
 AIM_EDGE = 0.65  # the spot's soft edge starts at this share of its radius
 AMBIENT = 0.035  # weak: in the operating room only the light pipe lights the fundus
