@@ -58,7 +58,7 @@ slivers of some 12 pixels near the pole. Its mesh is now of even triangles 0.48 
 frame 56.7 -> 49.3 ms of CPU (medians of four alternating processes each, load 3.5-7). The light pipe's terms on the
 retina come per vertex when it is 6 mm or more from it (``RenderSettings.light_pipe_per_vertex_mm``: within 4 grey
 levels there; 4 ms of CPU a frame). What the lit passes' main thread does is llvmpipe's vertex work, not Python's:
-77 draw calls a stereo frame, the draw loop's own Python about a millisecond a view (cProfile).
+77 draw calls a stereo frame, the draw loop's own Python 1-2 ms a view under cProfile (its overhead included).
 
 On a GPU the per-draw calls were the cost that counted: on one H100 at 1280x1024 per eye with 4x MSAA a stereo frame
 took 9.9 ms before the last three changes and 5.9 ms after (``ocusim bench render``, same machine, same run;
