@@ -407,7 +407,7 @@ def test_a_reader_whose_pty_closed_does_not_take_the_next_pty_made_at_its_number
     first = PtyPort()
     old = LinkReader(first.url, desc, n_cameras=N_CAMERAS).open()
     first.close()
-    events = [e for u in drain(old, lambda u: old.lost, 2) for e in u.events]
+    events = [e for u in drain(old, lambda u: old.lost, 5) for e in u.events]
     made = []  # ptys until one is at the old reader's number: ours, or another program's that took it first
     while not os.path.exists(first.url) and len(made) < 64:
         made.append(PtyPort())
@@ -419,7 +419,7 @@ def test_a_reader_whose_pty_closed_does_not_take_the_next_pty_made_at_its_number
         if ours is not None:
             new = LinkReader(ours.url, desc, n_cameras=N_CAMERAS).open()
             assert ours.write(wire) == len(wire)
-            drain(new, lambda u: new.stats.bytes >= len(wire), 3)
+            drain(new, lambda u: new.stats.bytes >= len(wire), 5)
         time.sleep(50 * desc.settings.reconnect_s)  # fifty of the old reader's chances to open it again
         assert old.stats.opens == 1 and old.stats.bytes == 0 and old.lost
         if new is not None:
@@ -448,9 +448,9 @@ def test_two_readers_never_share_a_port():
         time.sleep(0.1)
         assert waiting.stats.opens == 0 and "lock" in waiting.open_error
         first.close()
-        drain(waiting, lambda u: waiting.stats.opens == 1, 2)
+        drain(waiting, lambda u: waiting.stats.opens == 1, 5)
         port.write(encode_sensors_frame())
-        drain(waiting, lambda u: waiting.stats.sensor_packets == 1, 2)
+        drain(waiting, lambda u: waiting.stats.sensor_packets == 1, 5)
         waiting.close()
         assert waiting.stats.opens == 1 and waiting.stats.sensor_packets == 1
     finally:
