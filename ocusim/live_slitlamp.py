@@ -46,8 +46,11 @@ translations (about the lamp's rest position), the lens's three-axis joystick (i
 direction the longitude, its third axis the lens's spin), the micromanipulator, the slit's width, height and angle,
 the spot, the magnification and lamp selectors (the card's five positions are the lamp's five), the pattern
 selector, the power and duration interrupters (one step a press, as the keys) and their absolute knobs, and the
-pedal. A value the reader holds while the device is lost is not applied (the last good
-one stays); the link's events (``input_lost``, ``input_recovered``, ``link_errors``) go into the session.
+pedal. Every change of the pedal and of the interrupters is played (``mechanical.link.sensors.SwitchTimeline``:
+spaced as the card sampled them, each held a tick at least), so a press released before the next poll still fires
+its shot or takes its step, and N presses between two polls are N. A value the reader holds while the device is lost
+is not applied (the last good one stays); the link's events (``input_lost``, ``input_recovered``, ``link_errors``)
+go into the session.
 """
 
 from __future__ import annotations
@@ -281,13 +284,15 @@ class LinkSlitLampStage:
 
     def __init__(self, lamp: LiveSlitLamp, url: str | None, description=None, latency=None):
         from mechanical.link import load_link_description
+        from mechanical.link.sensors import SwitchTimeline
 
         self.lamp, self.url, self.latency = lamp, url, latency
         self.description = description or load_link_description()
         self.reader = None
         self.moves = 0
         self._rest = SlitLampSettings()
-        self._switch: dict[str, bool] = {}
+        # the pedal and the interrupters: each change of each played at the ticks (a press never lost in a poll)
+        self._switches = {name: SwitchTimeline() for name in ("laser_fire", *_LINK_STEPS)}
         self._tilt = [0.0, 0.0]
 
     def open(self, sim: SimState) -> None:
@@ -295,6 +300,11 @@ class LinkSlitLampStage:
 
         self.reader = LinkReader(self.url, self.description, source="link")
         self.reader.open()
+
+    @property
+    def pending(self) -> int:
+        """The pedal's and the interrupters' changes received and not applied yet (see the module docstring)."""
+        return sum(t.pending for t in self._switches.values())
 
     def _magnification(self, value: float) -> float:
         positions = list(self.description.sensor("magnification").positions)
@@ -322,18 +332,25 @@ class LinkSlitLampStage:
                 ch["lens_longitude_rad"] = math.atan2(self._tilt[1], self._tilt[0]) if any(self._tilt) else 0.0
             elif name == "magnification":
                 ch["magnification"] = self._magnification(float(v.value))
-            elif name == "laser_fire":
-                ch["fire"] = bool(v.value)
             elif name in _LINK_ABSOLUTE:
                 ch[name] = _clamp(name, float(v.value))
             elif name == "pattern":
                 ch["pattern_rows"] = ch["pattern_cols"] = int(round(float(v.value)))
-            elif name in _LINK_STEPS:
-                on = bool(v.value)
-                if on and not self._switch.get(name, False):
-                    setting, step = _LINK_STEPS[name]
-                    ch[setting] = _clamp(setting, ch.get(setting, getattr(s, setting)) + step)
-                self._switch[name] = on
+        now = tick.t  # the changes spaced in the run's time, which the laser's pulses keep
+        for name, timeline in self._switches.items():
+            values = up.switches.get(name)
+            if values:
+                timeline.add(values, now)
+            v = timeline.take(now)
+            if v is None:
+                continue
+            arrival = v.arrival_s if arrival is None else min(arrival, v.arrival_s)
+            on = bool(v.value)
+            if name == "laser_fire":
+                ch["fire"] = on
+            elif on:
+                setting, step = _LINK_STEPS[name]
+                ch[setting] = _clamp(setting, ch.get(setting, getattr(s, setting)) + step)
         if ch.get("pattern_rows", s.pattern_rows) * ch.get("pattern_cols", s.pattern_cols) > 1:
             lo, hi = PATTERN_DURATION_MS
             d = ch.get("laser_duration_ms", s.laser_duration_ms)

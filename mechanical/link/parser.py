@@ -107,11 +107,15 @@ class LinkStats:
 @dataclass
 class LinkUpdate:
     """What arrived since the last poll: ``exposures`` in frame order, ``sensors`` the latest value of each sensor
-    whose raw value changed (name -> value; every sensor at the first sample), ``events``, ``commands`` (results),
-    ``hello`` (the device's last :class:`Hello`, when a new one came)."""
+    whose raw value changed (name -> value; every sensor at the first sample), ``switches`` every change of each
+    ``switch`` sensor's value since the last poll (name -> its values in the device's sample order, the first sample's
+    value first: a press and its release that both came between two polls are two values here, where ``sensors``
+    holds the release only), ``events``, ``commands`` (results), ``hello`` (the device's last :class:`Hello`, when a
+    new one came)."""
 
     exposures: list[LinkExposure] = field(default_factory=list)
     sensors: dict[str, SensorValue] = field(default_factory=dict)
+    switches: dict[str, list[SensorValue]] = field(default_factory=dict)
     events: list[LinkEvent] = field(default_factory=list)
     commands: list[CommandResult] = field(default_factory=list)
     hello: Hello | None = None
@@ -147,6 +151,9 @@ class LinkParser:
         self._unknown: set[int] = set()
         self._clock: tuple[float, float] | None = None  # (device t, arrival) where the clock window began
         self._values: dict[tuple[int, int], float | bool] = {}  # (channel, raw) -> physical, computed once
+        # switch channels: the last value handed on, and each change since the last take ((raw, device t, arrival))
+        self._switch_on: dict[int, bool] = {}
+        self._edges: dict[int, list[tuple[int, float, float]]] = {}
 
     def feed(self, data: bytes, now: float) -> int:
         """Parse ``data`` that arrived at ``now`` (monotonic s); the number of intact new frames it held (the
@@ -168,11 +175,17 @@ class LinkParser:
         self._push(self.assembler.flush(now))
 
     def take(self) -> LinkUpdate:
-        """What was produced since the last take; ``sensors`` holds each sensor whose raw value changed."""
+        """What was produced since the last take; ``sensors`` holds each sensor whose raw value changed, ``switches``
+        each switch's changes of value."""
         out, self.out, self._queued = self.out, LinkUpdate(), 0
         if self._changed:
             out.sensors = {v.name: v for v in (self._value(ch) for ch in sorted(self._changed)) if v is not None}
             self._changed = set()
+        if self._edges:
+            by = self.description.by_channel
+            out.switches = {by[ch].name: [self._sample(ch, *e) for e in edges]
+                            for ch, edges in sorted(self._edges.items())}
+            self._edges = {}
         return out
 
     def latest(self) -> dict[str, SensorValue]:
@@ -180,10 +193,12 @@ class LinkParser:
         return {v.name: v for v in (self._value(ch) for ch in sorted(self._raw)) if v is not None}
 
     def _value(self, ch: int) -> SensorValue | None:
-        s = self.description.by_channel.get(ch)
-        if s is None:
+        if ch not in self.description.by_channel:
             return None
-        raw, t, at = self._raw[ch]
+        return self._sample(ch, *self._raw[ch])
+
+    def _sample(self, ch: int, raw: int, t: float, at: float) -> SensorValue:
+        s = self.description.by_channel[ch]
         key = (ch, raw)
         v = self._values.get(key)
         if v is None:
@@ -248,6 +263,11 @@ class LinkParser:
                     continue
                 store[ch] = (v, t, now)
                 changed.add(ch)
+                if known[ch].kind == "switch":
+                    on = bool(self._sample(ch, v, t, now).value)
+                    if self._switch_on.get(ch) is not on:
+                        self._switch_on[ch] = on
+                        self._edges.setdefault(ch, []).append((v, t, now))
         self._last_raw = raw
 
     def _push(self, exposures: list[LinkExposure]) -> None:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections import deque
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -37,7 +38,7 @@ from mechanical.settings import NAME_CHARS, setting, show, show_key
 from mechanical.textfile import read_text_file
 
 __all__ = ["KINDS", "LinkDescription", "LinkDescriptionError", "LinkSettings", "SensorChannel", "SensorValue",
-           "default_link_path", "load_link_description", "parse_link_description"]
+           "SwitchTimeline", "default_link_path", "load_link_description", "parse_link_description"]
 
 KINDS = ("potentiometer", "pedal", "joystick", "switch", "selector")
 SENSOR_KEYS = ("name", "channel", "kind", "raw", "range", "unit", "control", "positions", "deadband", "rest")
@@ -96,6 +97,49 @@ class SensorValue:
     t: float
     arrival_s: float
     held: bool = False
+
+
+class SwitchTimeline:
+    """A switch's changes of value (``mechanical.link.LinkUpdate.switches``) played at the host's ticks, so that a
+    press whose release came in the same poll is still seen pressed, and N presses between two polls are N.
+
+    Each change is due as late after the first change of its run as the device sampled it after that one (the run
+    keeps its spacing, shifted by the poll's lateness; a device clock that went back is due at once, one that jumped
+    ahead at most 1 s later), and a tick takes at most one change: every value is held for at least one tick, in
+    order, once. A run ends when every change of it was taken; the next change begins another.
+    """
+
+    def __init__(self) -> None:
+        self.value: bool | None = None  # the value taken last (None before the first)
+        self._due: deque[tuple[float, SensorValue]] = deque()
+        self._anchor: tuple[float, float] | None = None  # (host s, device s) of the run's first change
+
+    @property
+    def pending(self) -> int:
+        """Changes received and not taken yet."""
+        return len(self._due)
+
+    def add(self, values: list[SensorValue], now: float) -> None:
+        """Queue a poll's ``values`` of this switch (in sample order; ``SensorValue.t`` device s) received at ``now``
+        (the host's clock, s: the run's tick time, as :meth:`take` is given)."""
+        for v in values:
+            if self._anchor is None:
+                self._anchor = (now, v.t)
+            due = self._anchor[0] + (v.t - self._anchor[1])
+            self._due.append((min(max(due, now), now + 1.0), v))
+
+    def take(self, now: float) -> SensorValue | None:
+        """The next change due by ``now`` (host s), or None (none due, or one to the value the switch has)."""
+        if not self._due or self._due[0][0] > now + 1e-9:
+            return None
+        _, v = self._due.popleft()
+        if not self._due:
+            self._anchor = None
+        on = bool(v.value)
+        if on is self.value:
+            return None
+        self.value = on
+        return v
 
 
 @dataclass(frozen=True)

@@ -1,17 +1,18 @@
 """The serial link as the run's source: centroid packets from the cameras' DSPs and the sensor card's controls
 (``mechanical.link.LinkReader``), or the emulator playing the virtual rig over a pseudo-terminal pair.
 
-:class:`LinkControlsStage` (physics rate) polls the reader without blocking: each exposure that arrived is queued,
-each sensor that drives a control sets it (source ``link``), each of the link's events (``input_lost``,
-``input_recovered``, ``link_errors``) is added at the tick. :class:`LinkCameraStage` (camera rate) delivers the
-newest queued exposure as this camera tick's and drops the older ones, counted: a loop behind the device never
-works through a backlog (the device sends in real time whatever the loop does, so a queue would only grow, and an
-input would wait for every exposure before it), and an input waits at most one camera tick of the loop for the
-tick that applies it. Each episode of drops (camera ticks in a row that found more than one exposure) is one line
-of the source's notes (:data:`MAX_EPISODE_NOTES` of them, the rest counted). What the stage delivered is what the
-recorder writes and a replay applies. With none queued it delivers the last one again, flagged ``fresh = False``
-(the device is late or lost: the last good input held), so that tracking, the tissue and the view go on.
-Corrupt, lost, repeated and out-of-order frames never get this far: the reader drops and counts them.
+:class:`LinkControlsStage` (physics rate) polls the reader without blocking: each exposure that arrived is queued, each
+sensor that drives a control sets it (source ``link``; a switch, the laser's pedal, every change of it in turn,
+``mechanical.link.sensors.SwitchTimeline``: a press released before the poll still presses), each of the link's events
+(``input_lost``, ``input_recovered``, ``link_errors``) is added at the tick. :class:`LinkCameraStage` (camera rate)
+delivers the newest queued exposure as this camera tick's and drops the older ones, counted: a loop behind the device
+never works through a backlog (the device sends in real time whatever the loop does, so a queue would only grow, and an
+input would wait for every exposure before it), and an input waits at most one camera tick of the loop for the tick that
+applies it. Each episode of drops (camera ticks in a row that found more than one exposure) is one line of the source's
+notes (:data:`MAX_EPISODE_NOTES` of them, the rest counted). What the stage delivered is what the recorder writes and a
+replay applies. With none queued it delivers the last one again, flagged ``fresh = False`` (the device is late or lost:
+the last good input held), so that tracking, the tissue and the view go on. Corrupt, lost, repeated and out-of-order
+frames never get this far: the reader drops and counts them.
 
 With ``emulate``, the emulator runs in a process of its own (``python -m ocusim.link_emulator``: the virtual rig's
 physics and cameras off this process's cores), sending on a fresh pty pair whose path it says on its first line,
@@ -198,14 +199,28 @@ class LinkControlsStage:
 
     def __init__(self, src: LinkSource):
         self.src = src
+        self._switches: dict[str, object] = {}  # a switch sensor's name -> its SwitchTimeline
 
     def open(self, sim: SimState) -> None:
         self.src.connect()
 
     def run(self, tick: Tick, sim: SimState) -> None:
+        from mechanical.link.sensors import SwitchTimeline
+
         up = self.src.reader.poll()
         self.src.queue.extend(up.exposures)
-        values = {v.control: v.value for v in up.sensors.values() if v.control and not v.held}
+        # a switch (the laser's pedal) plays every change, so that a press released before this poll still counts
+        kinds = self.src.reader.description.by_channel
+        values = {v.control: v.value for v in up.sensors.values()
+                  if v.control and not v.held and kinds[v.channel].kind != "switch"}
+        now = tick.t
+        for name, changes in up.switches.items():
+            if changes[0].control:
+                self._switches.setdefault(name, SwitchTimeline()).add(changes, now)
+        for timeline in self._switches.values():
+            v = timeline.take(now)
+            if v is not None:
+                values[v.control] = bool(v.value)
         if values:
             from ocusim.state import CONTROL_NAMES
 

@@ -154,8 +154,8 @@ def test_the_card_plays_the_barrage_and_the_host_reads_it_sample_by_sample(barra
 
 def test_over_a_pty_with_faults_no_corrupt_setting_reaches_the_lamp(barrage):
     """The card over a real pty pair with every kind of frame fault, read by the link stage's own reader: after
-    every poll the lamp holds the script's settings at the time of the last sample that changed them (within one
-    count); every loss is counted exactly (against the injector's log)."""
+    every poll whose switch changes were all played the lamp holds the script's settings at the time of the last
+    sample that changed them (within one count); every loss is counted exactly (against the injector's log)."""
     port = PtyPort(write_wait_s=10.0)
     lamp = LiveSlitLamp(SlitLampSettings(), "link")
     stage = LinkSlitLampStage(lamp, port.url, CARD)
@@ -178,7 +178,7 @@ def test_over_a_pty_with_faults_no_corrupt_setting_reaches_the_lamp(barrage):
             if changed:  # the card samples at j / hz (its µs stamp rounds that)
                 hz = CARD.settings.sensor_hz
                 last_t = max([last_t or 0.0, *(round(t * hz) / hz for t in changed)])
-            if last_t is not None:
+            if last_t is not None and stage.pending == 0:  # the pedal's and interrupters' changes all played
                 assert_within_one_count(lamp.settings, barrage.at(last_t), f"poll {polls} (sample {last_t:.3f} s)")
                 polls += 1
             time.sleep(0.004)

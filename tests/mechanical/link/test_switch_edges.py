@@ -1,0 +1,92 @@
+"""A switch's every change between two takes (``LinkUpdate.switches``, ``mechanical.link.parser``) and their
+playing at the host's ticks (``mechanical.link.sensors.SwitchTimeline``), against the samples the test sent: each
+change of a switch's value once, in the card's order, with its sample's time; a raw value that moves without crossing
+the switch's middle is no change; a lost or repeated frame takes nothing it did not carry."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mechanical.link import LinkParser, SensorPacket, SensorValue, slitlamp_description
+from mechanical.link.framing import encode_frame
+from mechanical.link.protocol import encode
+from mechanical.link.sensors import SwitchTimeline
+
+CARD = slitlamp_description()
+FIRE = CARD.sensor("laser_fire")
+UP = CARD.sensor("laser_power_up")
+POT = CARD.sensor("slit_lamp_x_mm")
+
+
+def frame(j: int, raw: dict[int, int]) -> bytes:
+    typ, payload = encode(SensorPacket(1000 * (j + 1), raw))
+    return encode_frame(typ, 1, j, payload)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 4095), st.integers(0, 4095), st.integers(0, 4095)), min_size=1,
+                max_size=60),
+       st.sets(st.integers(0, 60), max_size=10), st.sets(st.integers(0, 59), max_size=6))
+def test_every_change_of_a_switch_is_handed_on_once_in_order(samples, takes, lost):
+    """Raw values anywhere on the 12-bit span (a switch reads pressed nearer ``raw[1]``), takes after random
+    samples, some frames never sent: the switches' changes over all takes are those of the samples sent, with their
+    samples' times; the potentiometer is never a switch."""
+    parser = LinkParser(CARD, 0)
+    ups = []
+    sent = []
+    for j, (fire, up, pot) in enumerate(samples):
+        if j not in lost:
+            parser.feed(frame(j, {FIRE.channel: fire, UP.channel: up, POT.channel: pot}), float(j))
+            sent.append((j, fire, up))
+        if j in takes:
+            ups.append(parser.take())
+    ups.append(parser.take())
+    for name, s, col in (("laser_fire", FIRE, 1), ("laser_power_up", UP, 2)):
+        want, last = [], None
+        for row in sent:
+            on = abs(row[col] - s.raw[1]) < abs(row[col] - s.raw[0])  # the module's rule, written out
+            if on is not last:
+                want.append((round(1e-3 * (row[0] + 1), 9), on, float(row[0])))
+                last = on
+        got = [(round(v.t, 9), v.value, v.arrival_s) for u in ups for v in u.switches.get(name, [])]
+        assert got == want
+    assert all(POT.name not in u.switches for u in ups)
+    got_seq = [row[0] for row in sent]
+    assert parser.snapshot().lost == (sum(1 for j in lost if got_seq and got_seq[0] < j < got_seq[-1]))
+
+
+def test_a_repeated_frame_is_no_second_press():
+    parser = LinkParser(CARD, 0)
+    f = frame(0, {FIRE.channel: FIRE.raw[1]})
+    parser.feed(f, 0.0)
+    parser.feed(f, 1.0)  # the same sequence number again: a repeat, dropped
+    parser.feed(frame(1, {FIRE.channel: FIRE.raw[1] - 5}), 2.0)  # noise on the pressed switch: no change
+    got = parser.take().switches["laser_fire"]
+    assert [(v.value, v.arrival_s) for v in got] == [(True, 0.0)]
+    assert parser.snapshot().repeated == 1
+    assert parser.take().switches == {}
+
+
+def _value(on: bool, t: float) -> SensorValue:
+    return SensorValue("laser_fire", 17, 4095 if on else 0, on, "", "laser_fire", t, 0.0)
+
+
+def test_the_timeline_keeps_the_card_s_spacing_and_holds_each_value_a_tick():
+    """Changes at device 10.000, 10.0035, 10.0038 and 10.030 s received together at host 2.0 s, ticks of 1 ms:
+    taken at the ticks of 2.000, 2.004, 2.005 (the two due by 2.004 a tick apart) and 2.030 s; a device clock that
+    went back is due at once."""
+    tl = SwitchTimeline()
+    tl.add([_value(True, 10.0), _value(False, 10.0035), _value(True, 10.0038), _value(False, 10.030)], 2.0)
+    taken = []
+    for k in range(40):
+        now = 2.0 + k * 1e-3
+        v = tl.take(now)
+        if v is not None:
+            taken.append((k, v.value))
+    assert taken == [(0, True), (4, False), (5, True), (30, False)]
+    assert tl.pending == 0
+    tl.add([_value(True, 1.0)], 5.0)  # the device restarted: its clock is behind the run's anchor, which is gone
+    assert tl.take(5.0).value is True
+    tl.add([_value(True, 1.5)], 6.0)  # the same value again: no change
+    assert tl.take(6.0) is None and tl.value is True
