@@ -201,7 +201,8 @@ class Tracker:
         self._flux_tol = np.array([FLUX_LOG_EQUATOR if n in EQUATOR_LEDS else FLUX_LOG_TIP for n in self.names])
         # each tip's centroid noise as its fixes show it: (fixes seen, mean squared residual per degree of freedom)
         self._noise: dict[str, tuple[int, float]] = {}
-        self._withheld: set[str] = set()  # the LEDs found but withheld (doubtful) in the last frame
+        # the cameras that saw each LED last (its last reported fix, or the one camera whose ray held it), and when
+        self._seen_by: dict[str, tuple[frozenset[int], float]] = {}
 
     def reset(self) -> None:
         """Forget the history (the next frame is acquired from scratch)."""
@@ -216,7 +217,7 @@ class Tracker:
         self._views_last = {}
         self._flux[:] = np.nan
         self._noise = {}
-        self._withheld = set()
+        self._seen_by = {}
         for f in (self._filters or {}).values():
             f.reset()
 
@@ -336,13 +337,13 @@ class Tracker:
                 i = self.names.index(name)
                 if i in need and sum(s >= 0 for s in cand.spots) < 3 and name not in EQUATOR_LEDS and \
                         (not np.isfinite(predicted[i, 0]) or (self._stale(name, t) and not any(
-                            s >= 0 and keep[c][s] == own[i, c] for c, s in enumerate(cand.spots))
-                            and not self._rays_meet(name, cand.residual_px))):
+                            s >= 0 and keep[c][s] == own[i, c] for c, s in enumerate(cand.spots)))) and \
+                        not self._rays_meet(name, cand.residual_px):
                     # a tip named by the geometry alone from two cameras: a reflection on its epipolar line, anywhere
                     # inside the eye, would look the same; held back until the next frame finds it where it should
                     # be (an equator LED must lie on the sphere at its partner's angle: a reflection does not); so is
-                    # one whose prediction was only held on one camera's ray for a while, unless it takes that spot
-                    # or its two rays meet as its own fixes' do (_rays_meet)
+                    # one whose prediction was only held on one camera's ray for a while, unless it takes that spot;
+                    # either, unless its two rays meet as its own fixes' do (_rays_meet)
                     tentative.add(name)
                 spots_i = [keep[c][s] if s >= 0 and self._own_flux(i, c, clean[c][keep[c][s], 2]) else -1
                            for c, s in enumerate(cand.spots)]
@@ -382,8 +383,13 @@ class Tracker:
                 out.tools.pop(name.removesuffix("_tip"), None)
         self._remember_flux(out, clean, assigned)
         self._note_noise(out)
-        self._withheld = set(out.doubtful)
+        self._note_seen(out)
         return out
+
+    def _note_seen(self, out: TrackedFrame) -> None:
+        for name, views in out.views.items():
+            if views and out.leds.get(name) is not None:
+                self._seen_by[name] = (frozenset(views), out.t)
 
     def _note_noise(self, out: TrackedFrame) -> None:
         """Each tip fixed from two cameras or more adds its squared residual per degree of freedom to its noise's
@@ -549,7 +555,7 @@ class Tracker:
                 centre, u, _ = ray
                 off = x - centre
                 off_ray = float(np.linalg.norm(off - (off @ u) * u)) > RAY_MM
-            as_before = self._seen_as_before(i, other, np.nonzero(tr.used[i])[0].tolist())
+            as_before = self._seen_as_before(i, other, np.nonzero(tr.used[i])[0].tolist(), t)
             if int((assigned[i] >= 0).sum()) > int(tr.used[i].sum()) and not as_before:
                 # its spots did not all meet: the pair that did may be the other tip's, which is not fixed
                 doubtful.add(self.names[i])
@@ -603,19 +609,23 @@ class Tracker:
                 doubtful.add("tool_tip")
         return False
 
-    def _seen_as_before(self, i: int, other: int, cams: list[int]) -> bool:
-        """Whether a fix of LED ``i`` from cameras ``cams`` is seen as ``i`` was a frame ago (every one of them saw
-        it then, in a fix reported as its) and not as ``other`` was: at least two of them saw ``other`` neither then
-        (reported or withheld) nor on its ray."""
-        if self.names[i] in self._withheld:  # its fix a frame ago was withheld: whose it was is not known
+    def _seen_as_before(self, i: int, other: int, cams: list[int], t: float) -> bool:
+        """Whether a fix of tip ``i`` from cameras ``cams`` is seen as ``i`` was and not as ``other`` was: labelled
+        ``i``, the tips' visibility changed in at least two (camera, tip) pairs fewer than labelled ``other`` (each
+        tip against the cameras that saw it last, in its last reported fix or on a ray, within :data:`PREDICT_S`; the
+        other tip seen now by its ray's camera only, if it has a ray). An occlusion lasts longer than an exposure: a
+        tip rarely vanishes from every camera at the moment the other appears in two."""
+        a, b = self.names[i], self.names[other]
+        if a not in self._seen_by or b not in self._seen_by:
             return False
-        seen = set(self._views_last.get(self.names[i], ()))
-        known = set(self._views_last.get(self.names[other], ()))
-        if self.names[other] in self._ray_camera:
-            known.add(self._ray_camera[self.names[other]])
-        if self.names[other] in self._rays:
-            known.add(self._rays[self.names[other]][2])
-        return bool(cams) and set(cams) <= seen and len(set(cams) - known) >= 2
+        (seen_a, ta), (seen_b, tb) = self._seen_by[a], self._seen_by[b]
+        if t - ta > PREDICT_S or t - tb > PREDICT_S:
+            return False
+        fix = frozenset(cams)
+        ray = frozenset((self._rays[b][2],)) if b in self._rays else frozenset()
+        kept = len(seen_a ^ fix) + len(seen_b ^ ray)
+        swapped = len(seen_a ^ ray) + len(seen_b ^ fix)
+        return swapped >= kept + 2
 
     def _predict(self, t: float) -> np.ndarray:
         """Where each LED will be at ``t`` (L, 3) mm, rig frame, by constant velocity from its last two fixes; an
@@ -672,6 +682,7 @@ class Tracker:
             self._last[name] = C + float((predicted[i] - C) @ u) * u
             self._anchor_t[name] = t
             self._ray_camera[name] = cam
+            self._seen_by[name] = (frozenset((cam,)), t)  # seen, by that camera alone
             self._vel.pop(name, None)  # its motion along the ray is not seen: held where it is, not run on
 
     def _sigma(self, t: float) -> np.ndarray:
@@ -949,7 +960,7 @@ class Tracker:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
             for f in done:
                 self._note_noise(f)
-            self._withheld = set()
+            self._note_seen(done[-1])
             # the last fix's flux of each LED in each camera, as track would leave it, from the block's end back
             # (frame by frame forward costs the batched path 3-4 %)
             left = {(i, c) for i in range(L) for c in range(C)}

@@ -45,7 +45,7 @@ def _crossings(rig, exposures, px: float = 15.0) -> list[int]:
     return out
 
 
-@pytest.mark.parametrize(("hz", "seed", "share"), [(30, 4, 0.985), (30, 7, 0.985), (60, 5, 0.997), (60, 9, 0.997)])
+@pytest.mark.parametrize(("hz", "seed", "share"), [(30, 4, 0.995), (30, 7, 0.995), (60, 5, 0.999), (60, 9, 0.999)])
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
 def test_webcam_rates_hold_on(rig, hz, seed, share, batched):
     """Tips up to 3 mm between exposures, per-camera occlusion episodes of up to 40 exposures, a reflection per camera
@@ -351,3 +351,66 @@ def test_an_equator_led_lost_for_long_is_found_again_through_its_partner(rig):
         lost = [f for f, n in r["missed"] if n == "eye_a"]
         assert len(lost) <= 2, lost
         assert r["mislabels"] == 0
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_ray_held_tip_whose_two_rays_meet_as_its_own_is_taken_up_at_once(rig, batched):
+    """Seed 14 at 60 Hz: the light tip is held on camera 2's ray twice. At exposure 143 the second camera's spot is the
+    reflection of the test above: its rays miss each other hundreds of times worse than the tip's own fixes' do, and it
+    stays withheld. At exposure 166 the tip comes back in camera 0 and the two rays meet within the tip's noise: it is
+    reported in that exposure (it used to be held back one exposure, as every ray-held tip fixed from two cameras)."""
+    ex = list(_simulated(60, 6.0, 14))
+    e = ex[166]
+    assert [c for c in range(3) if "light_tip" in e.labels[c]] == [0, 2]
+    assert [c for c in range(3) if "light_tip" in ex[165].labels[c]] == [2]
+    r = evaluate(rig, ex, batched=batched)
+    assert r["tracked"][143].leds["light_tip"] is None
+    p = r["tracked"][166].leds["light_tip"]
+    assert p is not None and np.linalg.norm(p - e.truth["light_tip"]) < 0.01
+    assert r["tracked"][166].views["light_tip"] == [0, 2]
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_lone_fix_seen_by_the_cameras_that_saw_its_tip_is_kept(rig, batched):
+    """Seed 22 at 30 Hz, exposure 16: the light tip jumps 3 mm (3.4 sigmas of its prediction) and out of its gates; the
+    tool tip, lost, has a prediction as wide as the eye. The light tip's fix from all three cameras fits both, and was
+    withheld for seven exposures. The three cameras that see it saw the light tip a frame ago and had not seen the tool
+    tip: labelled the tool's, the one would have vanished from every camera as the other appeared in three."""
+    ex = list(_simulated(30, 6.0, 22))
+    e = ex[16]
+    assert np.linalg.norm(e.truth["light_tip"] - ex[15].truth["light_tip"]) > 2.5
+    assert [c for c in range(3) if "tool_tip" in ex[15].labels[c]] == [0]
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    for f in range(16, 23):
+        p = r["tracked"][f].leds["light_tip"]
+        assert p is not None and np.linalg.norm(p - ex[f].truth["light_tip"]) < 0.01, f
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_two_tips_on_one_line_of_sight_give_the_spot_to_the_nearer(rig, batched):
+    """Seed 6 at 30 Hz, exposure 23: in camera 1 the tool tip is hidden behind the light tip, its projection within
+    the 2-px residual of the light tip's spot. The tool tip's gate took that spot (the light tip had turned out of its
+    own) and its fix was 0.05 mm off, 10 times the error of maximum likelihood on what the cameras saw. The spot lies on
+    both tips' lines of sight: it is the nearer one's, which hides the other."""
+    ex = list(_simulated(30, 6.0, 6))
+    e = ex[23]
+    assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
+    r = evaluate(rig, ex, batched=batched)
+    tr = r["tracked"][23]
+    assert tr.views["tool_tip"] == [0, 2] and tr.views["light_tip"] == [0, 1, 2]
+    for name in ("light_tip", "tool_tip"):
+        assert np.linalg.norm(tr.leds[name] - e.truth[name]) < 0.005
+    assert r["ratio"] < 1.01
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_withheld_fix_and_a_ray_are_what_was_seen_last(rig, batched):
+    """Seed 29 at 30 Hz, exposures 80-85: both tips seen by camera 1 alone for a while, then a fix from two cameras
+    that fits both tips' predictions. The cameras that saw a tip last are those of its last reported fix, or of the ray
+    that held it since; a withheld fix's are nobody's. Taken from a fix four exposures old, or from a withheld one, the
+    fix went to the tool tip, 1.4-1.8 mm off: it is withheld instead."""
+    ex = list(_simulated(30, 6.0, 29))
+    assert [c for c in range(3) if "tool_tip" in ex[80].labels[c]] == [1]
+    assert [c for c in range(3) if "light_tip" in ex[80].labels[c]] == [1]
+    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
