@@ -260,7 +260,8 @@ def test_the_examples_of_protocol_md_are_what_the_code_sends():
 
 
 def _sensor_payload(t_us: int, pairs: list[tuple[int, int]]) -> bytes:
-    """PROTOCOL.md's sensor payload written out: u64 time, u8 count, then (u8 channel, u16 raw) in the packet's order."""
+    """PROTOCOL.md's sensor payload written out: u64 time, u8 count, then (u8 channel, u16 raw) in the packet's
+    order."""
     return struct.pack("<QB", t_us, len(pairs)) + b"".join(struct.pack("<BH", ch, v) for ch, v in pairs)
 
 
