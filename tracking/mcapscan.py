@@ -308,8 +308,11 @@ def _proves_itself(view: memoryview, pos: int, end: int, starts: set[int]) -> bo
     return False
 
 
-def _resync(view: memoryview, mm: mmap.mmap, pos: int, end: int, starts: set[int], summary_start: int | None) -> int:
-    """The first offset after ``pos`` where a trustworthy record starts, or ``end``."""
+def _resync(view: memoryview, mm: mmap.mmap, pos: int, end: int, starts: set[int], summary_start: int | None,
+            proof_end: int | None = None) -> int:
+    """The first offset after ``pos`` and before ``end`` where a trustworthy record starts, or ``end``. The record may
+    run on to ``proof_end`` (default ``end``): inside a damaged record whose length survived but whose body lost
+    bytes, the next record starts before that length's end and runs past it."""
     named = sorted(s for s in starts | ({summary_start} if summary_start else set()) if pos < s < end)
     limit = named[0] if named else end
     q = pos + 1
@@ -320,7 +323,7 @@ def _resync(view: memoryview, mm: mmap.mmap, pos: int, end: int, starts: set[int
         if not hits:
             break
         q = min(hits)
-        if _proves_itself(view, q, end, starts):
+        if _proves_itself(view, q, end if proof_end is None else proof_end, starts):
             return q
         q += 1
     return limit
@@ -390,7 +393,7 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
                     found.profile = bytes(body[4:4 + n]).decode("utf-8", "replace")
                 elif op == Opcode.ATTACHMENT:
                     if not _attachment_ok(view, pos, length):
-                        q = _resync(view, mm, pos, rec_end, starts, summary_start)
+                        q = _resync(view, mm, pos, rec_end, starts, summary_start, proof_end=end)
                         found.damage.append(Damage(pos, q, "attachment", "CRC mismatch",
                                                    name=_attachment_name(view, pos, length), known=q == rec_end))
                         rec_end = q
@@ -446,7 +449,7 @@ class _Chunks:
             t0, t1, records = _chunk_records(view, pos, length)
         except ValueError as e:
             # Its length may be the damage: a record that proves itself inside it ends the damage there.
-            q = _resync(view, self.mm, pos, rec_end, self.starts, self.summary_start)
+            q = _resync(view, self.mm, pos, rec_end, self.starts, self.summary_start, proof_end=self.size)
             d = Damage(pos, q, "chunk", str(e))
             found.damage.append(d)
             if pos in self.by_start and q == rec_end:

@@ -165,6 +165,25 @@ def test_random_bytes_in_an_image_chunk_are_found_and_cost_no_frame(clean, tmp_p
     assert all(_same(got[f], clean.records[f]) for f in clean.records) and got.keys() == clean.records.keys()
 
 
+def test_a_hole_at_the_head_of_an_image_chunk_costs_no_frame_of_the_chunk_after_it(clean, tmp_path):
+    """1,000 bytes cut right after an image chunk's record header: its length survives, its body lost its head, so
+    the next chunk (spots) now starts inside the length it claims and runs past it. The scan found nothing there that
+    fits in the damaged chunk's claimed span, skipped to that span's end (inside the next chunk) and lost every frame
+    of the next chunk with it (the fuzz test found it: 23 frames of 250). A record that proves itself may start inside
+    the span and run past it."""
+    k = next(i for i, c in enumerate(clean.chunks[:-1]) if c.topics and all(t.endswith("/image") for t in c.topics)
+             and clean.chunks[i + 1].frames)
+    image, after = clean.chunks[k], clean.chunks[k + 1]
+    assert after.start - image.end < 1000  # the next chunk begins within what the hole takes off the claimed span
+    data = clean.data[:image.start + 9] + clean.data[image.start + 9 + 1000:]
+    bad = _write(tmp_path, "hole.mcap", data)
+    r = replay(bad, tmp_path / "out.jsonl")
+    got = _read_jsonl(tmp_path / "out.jsonl")
+    assert after.frames and after.frames <= got.keys(), sorted(after.frames - got.keys())
+    assert all(_same(got[f], clean.records[f]) for f in after.frames)
+    assert r.damage and not r.intact
+
+
 def test_random_bytes_in_a_spots_chunk_cost_that_chunk_only(clean, tmp_path):
     spots = [k for k, c in enumerate(clean.chunks) if c.frames and not any(t.endswith("/image") for t in c.topics)]
     k = spots[len(spots) // 2]
