@@ -68,27 +68,37 @@ def _gel(radius_mm: float, n: int = 32) -> _Gel:
     return _Gel((p + rng.normal(0.0, 0.05 * s, p.shape)).astype(np.float32), p.astype(np.float32), s)
 
 
-def _peel_scene(width: int, height: int, every_effect: bool = False):
-    """The peel maneuver at 2 s: (scene, what to hand the renderer: a function of the renderer)."""
-    from mechanical.maneuvers import load_maneuver, retina_point
+def peel_posed(width: int, height: int, **scene_kw):
+    """The peel maneuver's scene at 2 s, the eye and the instruments posed: an ``EyeScene`` of ``width`` x
+    ``height`` per eye (``scene_kw`` for its options)."""
+    from mechanical.maneuvers import load_maneuver
     from mechanical.rig import default_rig
     from mechanical.twin import VirtualRig
     from render.microscope import Microscope, MicroscopeSettings
     from render.scene import EyeScene
-    from render.tissue import MembraneArrays, flap_disc, membrane_disc
 
     rig = default_rig()
     vr = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=0))
     for _ in range(2000):
         st = vr.step(1e-3)
-    R = rig.eye_radius_mm
-    sc = EyeScene(rig, Microscope(MicroscopeSettings(width, height), R, rig.eye_center_mm),
-                  chandelier=every_effect)
+    sc = EyeScene(rig, Microscope(MicroscopeSettings(width, height), rig.eye_radius_mm, rig.eye_center_mm),
+                  **scene_kw)
     sc.set_eye(st.T_rig_eye[:3, :3])
     for trocar in ("light", "tool"):
         ip = st.instruments[trocar]
         sc.set_instrument(ip.name, ip.tip_mm, ip.axis)
     sc.set_jaw(st.instruments["tool"].jaw_opening)
+    return sc
+
+
+def _peel_scene(width: int, height: int, every_effect: bool = False):
+    """The peel maneuver at 2 s: (scene, what to hand the renderer: a function of the renderer)."""
+    from mechanical.maneuvers import retina_point
+    from mechanical.rig import default_rig
+    from render.tissue import MembraneArrays, flap_disc, membrane_disc
+
+    R = default_rig().eye_radius_mm
+    sc = peel_posed(width, height, chandelier=every_effect)
     if not every_effect:
         disc = membrane_disc(R)
         return sc, lambda r: r.set_membrane(disc)
@@ -109,6 +119,10 @@ def _peel_scene(width: int, height: int, every_effect: bool = False):
         r.set_vitreous(gel)
 
     return sc, hand
+
+
+def _keep_still_shadows(r, keep: bool) -> None:
+    r.gl.renderer.keep_still_shadows = keep
 
 
 def _every_effect(gpu: bool, msaa: int) -> object:  # noqa: ARG001 - the same on either device but for MSAA
@@ -245,8 +259,8 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
                 Variant("no shadows", r.render, effects(False, replace(plain, shadows=False)), full),
                 Variant("every effect", r.render, full),
                 Variant("every effect, nothing moved (the shadow maps kept)", r.render,
-                        lambda r=r, full=full: (full(), setattr(r.gl.renderer, "keep_still_shadows", True))[0],
-                        lambda r=r: setattr(r.gl.renderer, "keep_still_shadows", False)),
+                        lambda r=r, full=full: (full(), _keep_still_shadows(r, True)),
+                        lambda r=r: _keep_still_shadows(r, False)),
             ]
             if not gpu:
                 back, restore = issue16_taken_back(r, _every_effect(gpu, msaa))

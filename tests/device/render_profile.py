@@ -44,27 +44,13 @@ def live_scene(width: int, height: int):
     at 800 px or less, the lamp's shadows, the membrane; no chandelier, no depth of field; the stained vitreous'
     specks with ``--gel``, as a run with a vitreous stage draws them) at the peel maneuver's 2 s: (scene, what to
     hand the renderer each frame)."""
-    from mechanical.maneuvers import load_maneuver
     from mechanical.rig import default_rig
-    from mechanical.twin import VirtualRig
-    from ocusim.bench.render import _gel
-    from render.microscope import Microscope, MicroscopeSettings
-    from render.scene import EyeScene
+    from ocusim.bench.render import _gel, peel_posed
     from render.tissue import membrane_disc
 
-    rig = default_rig()
-    vr = VirtualRig(rig, load_maneuver("peel", rig.eye_radius_mm, seed=0))
-    for _ in range(2000):
-        st = vr.step(1e-3)
-    R = rig.eye_radius_mm
-    sc = EyeScene(rig, Microscope(MicroscopeSettings(width, height), R, rig.eye_center_mm),
-                  texture_px=1024 if width <= 800 else 2048)
+    R = default_rig().eye_radius_mm
+    sc = peel_posed(width, height, texture_px=1024 if width <= 800 else 2048)
     sc.stain_vitreous(True)
-    sc.set_eye(st.T_rig_eye[:3, :3])
-    for trocar in ("light", "tool"):
-        ip = st.instruments[trocar]
-        sc.set_instrument(ip.name, ip.tip_mm, ip.axis)
-    sc.set_jaw(st.instruments["tool"].jaw_opening)
     disc, gel = membrane_disc(R), _gel(R) if "--gel" in sys.argv else None
 
     def hand(r):
