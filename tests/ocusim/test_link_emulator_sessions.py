@@ -10,17 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from mechanical.link import Emulator, LinkParser, MemoryPort, SensorPacket, load_link_description
+from mechanical.link import Emulator, LinkParser, MemoryPort, load_link_description
 from mechanical.slitlamp import SlitLampSettings
 from ocusim.cli import main
 from ocusim.link_emulator import not_carried, script_source, session_script
-from ocusim.live_slitlamp import SETTINGS_TOPIC, LinkSlitLampStage, LiveSlitLamp
-from ocusim.loop import Tick
+from ocusim.live_slitlamp import SETTINGS_TOPIC, LiveSlitLamp
 from ocusim.recording import EVENTS_TOPIC
 from ocusim.sessionfile import read_session
-from ocusim.state import SimState
 
-from .test_live_photocoagulation_emulate import _Parsed, assert_within_one_count
+from .test_live_photocoagulation_emulate import assert_within_one_count, played_sample_by_sample
 
 OLD_SESSION = Path(__file__).parent / "data" / "photocoagulation_emulate_810e1dc.mcap"
 CARD = load_link_description()
@@ -54,19 +52,10 @@ def test_a_session_made_before_plays_on_the_built_in_card_setting_for_setting():
     hz = CARD.settings.sensor_hz
     assert report.sent["sensors"] == int(end * hz) + 1
     lamp = LiveSlitLamp(SlitLampSettings(laser_power_mw=100.0, laser_duration_ms=300.0), "link")
-    stage = LinkSlitLampStage(lamp, None, CARD)
     parser = LinkParser(CARD, 0)
-    stage.reader = _Parsed(parser)
-    sim = SimState()
     samples = 0
     seen = set()
-    for k, body in enumerate(b for b in bytes(port.data).split(b"\x00") if b):
-        parser.feed(b"\x00" + body + b"\x00", float(k))
-        _, msg = emu.sent_log[k]
-        stage.run(Tick(k, 0.0, k, 1e-3), sim)
-        if not isinstance(msg, SensorPacket):
-            continue
-        t = round(msg.t_us * 1e-6 * hz) / hz  # the card samples at j / hz (its µs stamp rounds that)
+    for t in played_sample_by_sample(emu, port, CARD, lamp, parser):
         want = script.at(t)
         assert_within_one_count(lamp.settings, want, f"sample at {t:.3f} s")
         seen.add((want.pattern_rows, want.laser_power_mw, want.laser_duration_ms))

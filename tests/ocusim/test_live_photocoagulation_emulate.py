@@ -113,6 +113,22 @@ class _Seen:
         self.reader.close()
 
 
+def played_sample_by_sample(emu, port, card, lamp, parser):
+    """The emulator's wire (``port``'s bytes, ``emu.sent_log``), frame by frame through the host's ``parser`` and a
+    link stage driving ``lamp``: after each sensor packet is applied, the time the card sampled it (j / sensor_hz:
+    its µs stamp rounds that)."""
+    stage = LinkSlitLampStage(lamp, None, card)
+    stage.reader = _Parsed(parser)
+    sim = SimState()
+    hz = card.settings.sensor_hz
+    for k, body in enumerate(b for b in bytes(port.data).split(b"\x00") if b):
+        parser.feed(b"\x00" + body + b"\x00", float(k))
+        _, msg = emu.sent_log[k]
+        stage.run(Tick(k, 0.0, k, 1e-3), sim)
+        if isinstance(msg, SensorPacket):
+            yield round(msg.t_us * 1e-6 * hz) / hz
+
+
 def test_the_card_plays_the_barrage_and_the_host_reads_it_sample_by_sample(barrage):
     """Every sample of the whole barrage, through the wire's bytes, the host's parser and its link stage: the lamp
     holds the script's settings at that sample's time within one count (the pedal's edges at the first sample at or
@@ -122,20 +138,9 @@ def test_the_card_plays_the_barrage_and_the_host_reads_it_sample_by_sample(barra
     report = emu.run()
     assert report.sent["sensors"] == int((barrage.end_s + 1.0) * CARD.settings.sensor_hz) + 1
     lamp = LiveSlitLamp(SlitLampSettings(laser_power_mw=100.0, laser_duration_ms=300.0), "link")
-    stage = LinkSlitLampStage(lamp, None, CARD)
-    parser = LinkParser(CARD, 0)
-    stage.reader = _Parsed(parser)
-    sim = SimState()
     samples = edges = 0
     fire = False
-    for k, body in enumerate(b for b in bytes(port.data).split(b"\x00") if b):
-        parser.feed(b"\x00" + body + b"\x00", float(k))
-        seq, msg = emu.sent_log[k]
-        stage.run(Tick(k, 0.0, k, 1e-3), sim)
-        if not isinstance(msg, SensorPacket):
-            continue
-        hz = CARD.settings.sensor_hz
-        t = round(msg.t_us * 1e-6 * hz) / hz  # the card samples at j / hz (its µs stamp rounds that)
+    for t in played_sample_by_sample(emu, port, CARD, lamp, LinkParser(CARD, 0)):
         assert_within_one_count(lamp.settings, barrage.at(t), f"sample at {t:.3f} s")
         if lamp.settings.fire != fire:
             fire = lamp.settings.fire
