@@ -525,6 +525,7 @@ class Tracker:
                     doubtful.add(self.names[i])
             return False
         have_a, have_b = bool(np.isfinite(p[0])), bool(np.isfinite(q[0]))
+        as_before = False  # one tip fixed: whether the cameras that saw the tips last tell it (below)
         if have_a and have_b:
             # two shafts cannot pass through each other: labels whose shafts (trocar to tip) come closer than the
             # shafts' radii together are wrong, where the exchanged ones do not
