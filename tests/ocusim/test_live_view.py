@@ -113,9 +113,10 @@ def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_f
     go = threading.Event()
 
     def rasteriser():  # a thread named as Mesa's llvmpipe names its own, as the GL context makes them
-        raster["tid"] = threading.get_native_id()
-        with open(f"/proc/self/task/{raster['tid']}/comm", "w") as f:
+        tid = threading.get_native_id()
+        with open(f"/proc/self/task/{tid}/comm", "w") as f:
             f.write("llvmpipe-7")
+        raster["tid"] = tid  # only once named: the view, started when this is set, must find it by its name
         go.wait(10)
 
     other = threading.Thread(target=rasteriser)
