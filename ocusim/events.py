@@ -205,6 +205,19 @@ EVENT_SCHEMAS.update({
 })
 
 
+# --- the serial link's switches (issue 15: mechanical.link.SwitchTimeline's cap, ocusim.stages.link) ---
+EVENT_SCHEMAS.update({
+    "switch_changes_dropped": _obj({
+        "source": {"type": "string", "description": "the link (its name in the run)"},
+        "switch": {"type": "string", "description": "the switch sensor (the link description's name)"},
+        "dropped": {"type": "integer", "minimum": 1, "description": "its oldest waiting changes dropped since the "
+                                                                   "last such event (the device sent changes "
+                                                                   "faster than the ticks took them)"},
+        "total": {"type": "integer", "minimum": 1, "description": "dropped since the run's start"},
+    }),
+})
+
+
 @dataclass(frozen=True)
 class Event:
     """One event: simulated time ``t`` (s), ``kind`` (a key of :data:`EVENT_SCHEMAS`), ``data`` (plain JSON)."""
