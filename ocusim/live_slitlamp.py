@@ -46,11 +46,13 @@ translations (about the lamp's rest position), the lens's three-axis joystick (i
 direction the longitude, its third axis the lens's spin), the micromanipulator, the slit's width, height and angle,
 the spot, the magnification and lamp selectors (the card's five positions are the lamp's five), the pattern
 selector, the power and duration interrupters (one step a press, as the keys) and their absolute knobs, and the
-pedal. Every change of the pedal and of the interrupters is played (``mechanical.link.sensors.SwitchTimeline``:
+pedal. Every change of the pedal and of the interrupters is played (``mechanical.link.SwitchTimeline``:
 spaced as the card sampled them, each held a tick at least), so a press released before the next poll still fires
-its shot or takes its step, and N presses between two polls are N. A value the reader holds while the device is lost
-is not applied (the last good one stays); the link's events (``input_lost``, ``input_recovered``, ``link_errors``)
-go into the session.
+its shot or takes its step, and N presses between two polls are N. A card that sends changes faster than the ticks
+take them (a bouncing switch, a faulty card) loses the oldest waiting ones beyond a second of its samples, never the
+last (``switch_changes_dropped`` events, :attr:`LinkSlitLampStage.dropped`). A value the reader holds while the device
+is lost is not applied (the last good one stays); the link's events (``input_lost``, ``input_recovered``,
+``link_errors``) go into the session.
 """
 
 from __future__ import annotations
@@ -283,8 +285,8 @@ class LinkSlitLampStage:
     name = "inputs"
 
     def __init__(self, lamp: LiveSlitLamp, url: str | None, description=None, latency=None):
-        from mechanical.link import load_link_description
-        from mechanical.link.sensors import SwitchTimeline
+        from mechanical.link import SwitchTimeline, load_link_description
+        from ocusim.stages.link import SwitchDropReport
 
         self.lamp, self.url, self.latency = lamp, url, latency
         self.description = description or load_link_description()
@@ -292,7 +294,9 @@ class LinkSlitLampStage:
         self.moves = 0
         self._rest = SlitLampSettings()
         # the pedal and the interrupters: each change of each played at the ticks (a press never lost in a poll)
-        self._switches = {name: SwitchTimeline() for name in ("laser_fire", *_LINK_STEPS)}
+        hz = self.description.settings.sensor_hz
+        self._switches = {name: SwitchTimeline(hz) for name in ("laser_fire", *_LINK_STEPS)}
+        self._drops = SwitchDropReport("link")
         self._tilt = [0.0, 0.0]
 
     def open(self, sim: SimState) -> None:
@@ -305,6 +309,18 @@ class LinkSlitLampStage:
     def pending(self) -> int:
         """The pedal's and the interrupters' changes received and not applied yet (see the module docstring)."""
         return sum(t.pending for t in self._switches.values())
+
+    @property
+    def switches(self) -> dict:
+        """The pedal's and the interrupters' timelines (name -> ``mechanical.link.SwitchTimeline``: what each
+        received, took and dropped)."""
+        return dict(self._switches)
+
+    @property
+    def dropped(self) -> int:
+        """The pedal's and the interrupters' changes dropped beyond their timelines' cap (a device sending changes
+        faster than the ticks take them: ``switch_changes_dropped`` events)."""
+        return sum(t.dropped for t in self._switches.values())
 
     def _magnification(self, value: float) -> float:
         positions = list(self.description.sensor("magnification").positions)
@@ -351,6 +367,7 @@ class LinkSlitLampStage:
             elif on:
                 setting, step = _LINK_STEPS[name]
                 ch[setting] = _clamp(setting, ch.get(setting, getattr(s, setting)) + step)
+        self._drops.run(now, self._switches, sim)
         if ch.get("pattern_rows", s.pattern_rows) * ch.get("pattern_cols", s.pattern_cols) > 1:
             lo, hi = PATTERN_DURATION_MS
             d = ch.get("laser_duration_ms", s.laser_duration_ms)

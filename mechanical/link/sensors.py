@@ -37,8 +37,9 @@ from mechanical.link.protocol import RAW_MAX
 from mechanical.settings import NAME_CHARS, setting, show, show_key
 from mechanical.textfile import read_text_file
 
-__all__ = ["KINDS", "LinkDescription", "LinkDescriptionError", "LinkSettings", "SensorChannel", "SensorValue",
-           "SwitchTimeline", "default_link_path", "load_link_description", "parse_link_description"]
+__all__ = ["KINDS", "SLOWEST_TICK_S", "LinkDescription", "LinkDescriptionError", "LinkSettings", "SensorChannel",
+           "SensorValue", "SwitchTimeline", "default_link_path", "load_link_description", "parse_link_description",
+           "switch_pending_cap"]
 
 KINDS = ("potentiometer", "pedal", "joystick", "switch", "selector")
 SENSOR_KEYS = ("name", "channel", "kind", "raw", "range", "unit", "control", "positions", "deadband", "rest")
@@ -99,6 +100,22 @@ class SensorValue:
     held: bool = False
 
 
+SLOWEST_TICK_S = 1.0  # the longest base tick of a run that polls the link: ``[loop] physics_hz`` >= 1 Hz
+
+
+def switch_pending_cap(sensor_hz: float, slowest_tick_s: float = SLOWEST_TICK_S) -> int:
+    """The most changes a :class:`SwitchTimeline` keeps pending: one poll's worth at the slowest tick, every
+    sample of the card a change (``ceil(sensor_hz * slowest_tick_s) + 1``, at least 2).
+
+    A switch changes at most once a sample of the card (``sensor_hz``, Hz), and a host that polls once a tick of at
+    most ``slowest_tick_s`` (s) receives at most that many changes in a poll; a backlog beyond it is a device that
+    sends faster than the loop takes (one change a tick), which no poll of a keeping-up loop would bring: a bouncing
+    switch, a faulty card, the emulator's ``--faults``. The slowest tick is also the timeline's horizon (a change is
+    never due more than 1 s after its poll). The built-in card (500 Hz) keeps 501 a switch.
+    """
+    return max(2, math.ceil(max(float(sensor_hz), 0.0) * float(slowest_tick_s)) + 1)
+
+
 class SwitchTimeline:
     """A switch's changes of value (``mechanical.link.LinkUpdate.switches``) played at the host's ticks, so that a
     press whose release came in the same poll is still seen pressed, and N presses between two polls are N.
@@ -107,10 +124,22 @@ class SwitchTimeline:
     keeps its spacing, shifted by the poll's lateness; a device clock that went back is due at once, one that jumped
     ahead at most 1 s later), and a tick takes at most one change: every value is held for at least one tick, in
     order, once. A run ends when every change of it was taken; the next change begins another.
+
+    At most :attr:`cap` changes wait (:func:`switch_pending_cap`): a device that sends changes faster than the
+    ticks take them drops the oldest waiting ones, counted in :attr:`dropped`, never the newest, so the switch ends
+    at the value the device sent last. ``added == taken + dropped + pending`` always.
+
+    Args:
+        sensor_hz: the card's sampling rate, Hz (``LinkSettings.sensor_hz``). slowest_tick_s: the host's longest
+            tick, s.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, sensor_hz: float = 500.0, slowest_tick_s: float = SLOWEST_TICK_S) -> None:
         self.value: bool | None = None  # the value taken last (None before the first)
+        self.cap = switch_pending_cap(sensor_hz, slowest_tick_s)
+        self.added = 0  # changes received
+        self.taken = 0  # changes a tick took (one to the value the switch had included)
+        self.dropped = 0  # the oldest waiting changes dropped beyond the cap
         self._due: deque[tuple[float, SensorValue]] = deque()
         self._anchor: tuple[float, float] | None = None  # (host s, device s) of the run's first change
 
@@ -121,18 +150,26 @@ class SwitchTimeline:
 
     def add(self, values: list[SensorValue], now: float) -> None:
         """Queue a poll's ``values`` of this switch (in sample order; ``SensorValue.t`` device s) received at ``now``
-        (the host's clock, s: the run's tick time, as :meth:`take` is given)."""
+        (the host's clock, s: the run's tick time, as :meth:`take` is given); beyond :attr:`cap` the oldest waiting
+        changes are dropped (the run's anchor stays: the newer ones keep their spacing)."""
         for v in values:
             if self._anchor is None:
                 self._anchor = (now, v.t)
             due = self._anchor[0] + (v.t - self._anchor[1])
             self._due.append((min(max(due, now), now + 1.0), v))
+        self.added += len(values)
+        over = len(self._due) - self.cap
+        if over > 0:
+            for _ in range(over):
+                self._due.popleft()
+            self.dropped += over
 
     def take(self, now: float) -> SensorValue | None:
         """The next change due by ``now`` (host s), or None (none due, or one to the value the switch has)."""
         if not self._due or self._due[0][0] > now + 1e-9:
             return None
         _, v = self._due.popleft()
+        self.taken += 1
         if not self._due:
             self._anchor = None
         on = bool(v.value)

@@ -3,8 +3,10 @@
 
 :class:`LinkControlsStage` (physics rate) polls the reader without blocking: each exposure that arrived is queued, each
 sensor that drives a control sets it (source ``link``; a switch, the laser's pedal, every change of it in turn,
-``mechanical.link.sensors.SwitchTimeline``: a press released before the poll still presses), each of the link's events
-(``input_lost``, ``input_recovered``, ``link_errors``) is added at the tick. :class:`LinkCameraStage` (camera rate)
+``mechanical.link.SwitchTimeline``: a press released before the poll still presses; a device that sends changes faster
+than the ticks take them loses the oldest waiting ones, never the last, each loss a ``switch_changes_dropped`` event,
+:class:`SwitchDropReport`), each of the link's events (``input_lost``, ``input_recovered``, ``link_errors``) is added
+at the tick. :class:`LinkCameraStage` (camera rate)
 delivers the newest queued exposure as this camera tick's and drops the older ones, counted: a loop behind the device
 never works through a backlog (the device sends in real time whatever the loop does, so a queue would only grow, and an
 input would wait for every exposure before it), and an input waits at most one camera tick of the loop for the tick that
@@ -21,6 +23,7 @@ from the run's first tick on (:meth:`LinkSource.start`).
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -33,10 +36,36 @@ from ocusim.errors import StageError
 from ocusim.loop import Tick
 from ocusim.state import Exposure, SimState
 
-__all__ = ["MAX_EPISODE_NOTES", "LinkCameraStage", "LinkControlsStage", "LinkSource", "emulator_url"]
+__all__ = ["MAX_EPISODE_NOTES", "SWITCH_REPORT_S", "LinkCameraStage", "LinkControlsStage", "LinkSource",
+           "SwitchDropReport", "emulator_url"]
 
 MAX_EPISODE_NOTES = 20  # episodes of stale exposures dropped noted one a line; the rest only counted
 START_TIMEOUT_S = 60.0
+SWITCH_REPORT_S = 1.0  # a switch's dropped changes are one event at most this often while its flood lasts
+
+
+class SwitchDropReport:
+    """The switches' changes dropped beyond their timelines' cap (``mechanical.link.SwitchTimeline.dropped``) as
+    ``switch_changes_dropped`` events: a switch's first drop at once, then at most one event every
+    :data:`SWITCH_REPORT_S` of the run's time while drops go on, and one as soon as its backlog is played out, so that
+    the events' ``dropped`` sum to the timeline's count once the flood ends.
+
+    Args:
+        source: the link's name in the run (the events' ``source``).
+    """
+
+    def __init__(self, source: str):
+        self.source = source
+        self._told: dict[str, tuple[int, float]] = {}  # switch -> (dropped told, run s when)
+
+    def run(self, t: float, timelines: dict, sim: SimState) -> None:
+        """Add the events due at the run's time ``t`` (s) for ``timelines`` (switch name -> its timeline)."""
+        for name, timeline in timelines.items():
+            told, at = self._told.get(name, (0, -math.inf))
+            if timeline.dropped > told and (t - at >= SWITCH_REPORT_S or timeline.pending == 0):
+                sim.events.add(t, "switch_changes_dropped", source=self.source, switch=name,
+                               dropped=timeline.dropped - told, total=timeline.dropped)
+                self._told[name] = (timeline.dropped, t)
 
 
 def emulator_url(process: subprocess.Popen, err, timeout_s: float) -> tuple[str | None, str]:
@@ -200,12 +229,13 @@ class LinkControlsStage:
     def __init__(self, src: LinkSource):
         self.src = src
         self._switches: dict[str, object] = {}  # a switch sensor's name -> its SwitchTimeline
+        self._drops = SwitchDropReport("link")
 
     def open(self, sim: SimState) -> None:
         self.src.connect()
 
     def run(self, tick: Tick, sim: SimState) -> None:
-        from mechanical.link.sensors import SwitchTimeline
+        from mechanical.link import SwitchTimeline
 
         up = self.src.reader.poll()
         self.src.queue.extend(up.exposures)
@@ -214,9 +244,10 @@ class LinkControlsStage:
         values = {v.control: v.value for v in up.sensors.values()
                   if v.control and not v.held and kinds[v.channel].kind != "switch"}
         now = tick.t
+        sensor_hz = self.src.reader.description.settings.sensor_hz
         for name, changes in up.switches.items():
             if changes[0].control:
-                self._switches.setdefault(name, SwitchTimeline()).add(changes, now)
+                self._switches.setdefault(name, SwitchTimeline(sensor_hz)).add(changes, now)
         for timeline in self._switches.values():
             v = timeline.take(now)
             if v is not None:
@@ -227,6 +258,7 @@ class LinkControlsStage:
             known = {k: v for k, v in values.items() if k in CONTROL_NAMES}
             if known:
                 sim.controls.set(tick.t, "link", **known)
+        self._drops.run(now, self._switches, sim)
         for e in up.events:
             sim.events.add(tick.t, e.kind, **e.data)
 

@@ -167,3 +167,68 @@ def test_every_press_sent_is_applied_once_in_order_whatever_the_polls(samples, c
     assert end.laser_power_mw == min(START.laser_power_mw + presses([s[1] for s in samples]) * POWER_STEP_MW, 2000.0)
     assert end.laser_duration_ms == max(START.laser_duration_ms - presses([s[2] for s in samples]) * DURATION_STEP_MS,
                                         10.0)
+
+
+def test_a_flooding_card_over_a_pty_keeps_memory_bounded_and_the_last_value():
+    """A card whose pedal changes at every sample (a bouncing switch: 10001 changes, 500 a burst written onto a real
+    pty pair) while the stage ticks 5 times a burst (one change a tick at most): the changes waiting stay within the
+    cap (a second of the card's 500 Hz: 501); from the third burst on the memory the process holds grows by less than
+    a quarter of 100 bytes for each change beyond the cap (uncapped, the timeline held some 240 bytes a change: 2.4 MB
+    more here; capped, some 95 kB more, the reader's window of sequence numbers, ``mechanical.link.sequence.WINDOW``,
+    filling); every change sent is taken or dropped, the drops are
+    ``switch_changes_dropped`` events that sum to the count, and once the flood stops the pedal ends pressed, as
+    the card sent it last."""
+    import tracemalloc
+
+    from mechanical.link import switch_pending_cap
+
+    cap = switch_pending_cap(CARD.settings.sensor_hz)
+    n_burst, bursts = 500, 20
+    samples = [(j % 2 == 0, False, False) for j in range(n_burst * bursts + 1)]  # the last pressed
+    frames = sample_frames(samples)
+    port = PtyPort()
+    stage = LinkSlitLampStage(LiveSlitLamp(START, "link"), port.url, CARD)
+    sim, k = SimState(), 0
+    stage.open(sim)
+    held: list[int] = []
+
+    def tick():
+        nonlocal k
+        stage.run(Tick(k, k * DT, k, DT), sim)
+        k += 1
+
+    tracemalloc.start()
+    try:
+        for b in range(bursts + 1):
+            chunk = frames[b * n_burst:(b + 1) * n_burst]
+            for f in chunk:
+                assert port.write(f) == len(f)
+            t0 = time.monotonic()
+            while stage.reader.stats.sensor_packets < min((b + 1) * n_burst, len(frames)) \
+                    and time.monotonic() - t0 < 10.0:
+                time.sleep(0.002)
+            assert stage.reader.stats.sensor_packets == min((b + 1) * n_burst, len(frames))
+            for _ in range(5):
+                tick()
+            assert all(t.pending <= cap for t in stage.switches.values())
+            held.append(tracemalloc.get_traced_memory()[0])
+        fire = stage.switches["laser_fire"]
+        assert fire.pending == cap and fire.dropped > 0
+        grown = held[-1] - held[2]
+        beyond = (bursts - 2) * (n_burst - 5)  # the changes the later bursts brought beyond those taken
+        assert grown < beyond * 100 // 4, (grown, held)
+        for _ in range(3 * cap + 2000):
+            if stage.pending == 0:
+                break
+            tick()
+    finally:
+        tracemalloc.stop()
+        stage.close()
+        port.close()
+    assert stage.pending == 0
+    assert stage.lamp.settings.fire is True
+    assert fire.value is True and fire.added == len(samples)
+    assert fire.taken + fire.dropped == len(samples)
+    drops = [e for e in sim.events.events if e.kind == "switch_changes_dropped"]
+    assert drops and all(e.data["switch"] == "laser_fire" and e.data["source"] == "link" for e in drops)
+    assert sum(e.data["dropped"] for e in drops) == drops[-1].data["total"] == fire.dropped == stage.dropped

@@ -90,3 +90,58 @@ def test_the_timeline_keeps_the_card_s_spacing_and_holds_each_value_a_tick():
     assert tl.take(5.0).value is True
     tl.add([_value(True, 1.5)], 6.0)  # the same value again: no change
     assert tl.take(6.0) is None and tl.value is True
+
+
+def test_the_cap_is_a_poll_s_worth_of_the_card_s_samples_at_the_slowest_tick():
+    """ceil(sensor_hz * slowest_tick_s) + 1, worked by hand: the built-in card (500 Hz, 1 s) keeps 501; a card
+    that sends nothing keeps 2 (the change taken next and the newest)."""
+    from mechanical.link import SLOWEST_TICK_S, switch_pending_cap
+
+    assert SLOWEST_TICK_S == 1.0 and CARD.settings.sensor_hz == 500.0
+    assert switch_pending_cap(500.0) == 501 and SwitchTimeline().cap == 501
+    assert switch_pending_cap(10000.0, 0.25) == 2501
+    assert switch_pending_cap(333.0, 0.01) == 5  # 3.33 up to 4, and one
+    assert switch_pending_cap(0.0) == 2
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.booleans(), min_size=1, max_size=120),
+       st.lists(st.integers(1, 8), min_size=1, max_size=40),
+       st.lists(st.integers(0, 6), min_size=1, max_size=40),
+       st.sampled_from([0.0, 3.0, 20.0, 500.0]))
+def test_any_flood_ends_at_the_last_change_and_every_change_is_taken_or_dropped(values, polls, gaps, sensor_hz):
+    """Any values (repeats and all: ``add`` is given whatever the parser handed on), sampled 2 ms apart, added in
+    polls of random sizes with random numbers of 1 ms ticks between polls, then ticks until nothing is pending: the
+    switch ends at the last value sent; ``taken + dropped`` is the number sent; each poll drops exactly what would
+    not fit under the cap, so a flood that never outgrew it loses nothing; the changes handed on are sent ones, in
+    the order sent, each to the other value."""
+    tl = SwitchTimeline(sensor_hz, 0.1)  # caps of 2, 2, 3 and 51
+    sent = [_value(on, 10.0 + 2e-3 * j) for j, on in enumerate(values)]
+    out: list[SensorValue] = []
+    now, j, k, dropped = 0.0, 0, 0, 0
+    while j < len(sent):
+        n = min(polls[k % len(polls)], len(sent) - j)
+        waiting = tl.pending
+        tl.add(sent[j:j + n], now)
+        j += n
+        dropped += max(0, waiting + n - tl.cap)
+        assert tl.dropped == dropped and tl.pending == min(tl.cap, waiting + n)
+        for _ in range(gaps[k % len(gaps)]):
+            v = tl.take(now)
+            if v is not None:
+                out.append(v)
+            now += 1e-3
+        k += 1
+    while tl.pending:
+        v = tl.take(now)
+        if v is not None:
+            out.append(v)
+        now += 1e-3
+    assert tl.value is values[-1]
+    assert tl.taken + tl.dropped == tl.added == len(sent)
+    index = [next(i for i, s in enumerate(sent) if s is v) for v in out]
+    assert index == sorted(set(index))
+    assert all(a.value is not b.value for a, b in zip(out, out[1:], strict=False))
+    if tl.dropped == 0:  # nothing lost: every change of value the samples made, each once
+        want = [s for a, s in zip([None, *sent], sent, strict=False) if a is None or s.value is not a.value]
+        assert [(v.t, v.value) for v in out] == [(s.t, s.value) for s in want]
