@@ -35,6 +35,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -129,6 +130,74 @@ def _every_effect(gpu: bool, msaa: int) -> object:  # noqa: ARG001 - the same on
     from render.stereo import RenderSettings
 
     return RenderSettings(shadows=True, msaa_samples=msaa, depth_of_field=True)
+
+
+# mesh.frag's per-fragment features, each taken out of a copy of the shaders (:func:`shader_variant`), to measure
+# what it costs on a CPU rasteriser (``tests/device/render_profile.py --features``): name -> (what the variant draws,
+# its edits as (file, text, replacement), each text found once in the file). Measured, not drawn: a variant's image
+# is wrong by design.
+_LIT_FRACTION = "float lit_fraction(sampler2DShadow shadow_map, vec4 p, vec2 penumbra)\n{\n"
+_LAMP = "vec3 lamp(int i, vec3 n, vec3 v, vec3 diffuse, vec3 f0, inout vec3 spec)\n{\n"
+SHADER_FEATURES: dict[str, tuple[str, tuple[tuple[str, str, str], ...]]] = {
+    "soft shadow taps": ("each lamp's shadow from one bilinear comparison (a 2x2 PCF) instead of SHADOW_TAPS", (
+        ("mesh.frag", _LIT_FRACTION,
+         _LIT_FRACTION + "    if (!(p.w > 0.0 && p.z < p.w)) {\n        return 1.0;\n    }\n"
+                         "    return textureProj(shadow_map, p);\n"),)),
+    "shadow lookups": ("no shadow looked up: every fragment lit by every lamp (their comparisons and penumbra gone)", (
+        ("mesh.frag", _LIT_FRACTION, _LIT_FRACTION + "    return 1.0;\n"),)),
+    "beam fall-off": ("the light pipe's cone uniform (1 in front of the tip) per fragment", (
+        ("mesh.frag", "float beam = cos_t > 0.0 ? exp2(spot_cone[i].x * (cos_t - 1.0)) : 0.0;",
+         "float beam = cos_t > 0.0 ? 1.0 : 0.0;"),)),
+    "specular": ("no Blinn-Phong lobe per fragment (the glossy materials' highlights)", (
+        ("mesh.frag", "#ifdef SPECULAR\n    vec3 h = normalize(l + v);\n    spec +=",
+         "#if 0\n    vec3 h = normalize(l + v);\n    spec +="),)),
+    "lamp terms": ("no lamp lit per fragment: its diffuse colour unlit (distance, n.l, beam and lobe gone)", (
+        ("mesh.frag", _LAMP, _LAMP + "    return diffuse;\n"),)),
+    "base texture": ("no base-colour texture fetched (the retina's, the membrane's)", (
+        ("mesh.frag", "vec4 texel = texture(base_color_texture, uv_0);", "vec4 texel = vec4(0.8, 0.4, 0.2, 1.0);"),)),
+    "display gamma": ("no square root for the display's gamma", (
+        ("mesh.frag", "frag_color = vec4(sqrt(clamp(color + spec, 0.0, 1.0)), clamp(base.a, 0.0, 1.0));",
+         "frag_color = vec4(clamp(color + spec, 0.0, 1.0), clamp(base.a, 0.0, 1.0));"),
+        ("mesh.frag", "frag_color = vec4(sqrt(clamp(lit_color.rgb, 0.0, 1.0)), clamp(lit_color.a, 0.0, 1.0));",
+         "frag_color = vec4(clamp(lit_color.rgb, 0.0, 1.0), clamp(lit_color.a, 0.0, 1.0));"))),
+    "every fragment": ("one constant colour for every fragment of the lit passes: the bound on what shading costs", (
+        ("mesh.frag", "void main()\n{\n",
+         "void main()\n{\n    frag_color = vec4(0.5, 0.3, 0.2, 1.0);\n    return;\n"),)),
+}
+
+
+def shader_variant(names: list[str] | tuple[str, ...], out_dir: str | os.PathLike) -> Path:
+    """A copy of ``render/shaders`` in ``out_dir`` (made, or emptied of shaders) with the features ``names``
+    (:data:`SHADER_FEATURES`) taken out; ``render.programs.SHADER_DIR`` pointed at it draws them so.
+
+    Returns:
+        The directory.
+
+    Raises:
+        ValueError: an unknown feature, or one whose text is not found exactly once in the shaders (they changed:
+            the variant would measure nothing).
+    """
+    from render.programs import SHADER_DIR
+
+    unknown = [n for n in names if n not in SHADER_FEATURES]
+    if unknown:
+        raise ValueError(f"shader feature {unknown[0]!r}: one of {', '.join(map(repr, SHADER_FEATURES))}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    text = {f.name: f.read_text() for f in SHADER_DIR.iterdir() if f.suffix in (".vert", ".frag")}
+    for name in names:
+        for file, old, new in SHADER_FEATURES[name][1]:
+            n = text[file].count(old)
+            if n != 1:
+                raise ValueError(f"shader feature {name!r}: {old.splitlines()[0]!r} found {n} times in {file}, "
+                                 f"not once (render/shaders changed: update SHADER_FEATURES)")
+            text[file] = text[file].replace(old, new)
+    for file, body in text.items():
+        (out / file).write_text(body)
+    for stale in out.iterdir():
+        if stale.suffix in (".vert", ".frag") and stale.name not in text:
+            stale.unlink()
+    return out
 
 
 def issue16_taken_back(r, settings) -> tuple[Callable[[], None], Callable[[], None]]:

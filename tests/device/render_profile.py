@@ -15,6 +15,11 @@ readbacks, each eye's depth of field; wall and process CPU time (every thread, t
 ``--threads 1,2`` runs it once per ``LP_NUM_THREADS`` value, each in a process of its own; ``--live`` profiles the
 look ``ocusim run`` draws by default (shadows, the membrane, ``--gel`` the stained vitreous; :func:`live_scene`)
 instead.
+
+``--features [NAME,...]`` (with ``--live [--gel]`` for the live look): what each of mesh.frag's per-fragment features
+costs on this GL, taken out one at a time (``ocusim.bench.render.SHADER_FEATURES``; all of them by default), each
+variant in a process of its own beside the unchanged shaders, interleaved, with its image's difference from ours
+(``render_profile.py 640 480 --features "soft shadow taps,specular" --live --gel``).
 """
 
 import ctypes
@@ -250,37 +255,62 @@ def passes(frames: int = 12) -> dict:
 
 # A worker of --fps/--against: the every-effect peel scene of the tree it runs in (its cwd, first on sys.path), warmed
 # up; each line "N" on stdin renders N stereo frames and answers a JSON list of [wall s, process CPU s] a frame.
+# With a third argument (--features), a directory of shaders the renderer draws with, the look of this script's flags
+# (--live, --gel: its live_scene, which a live frame hands the membrane and gel anew) and, fourth, where the last
+# warm-up frame's stereo image goes (.npy).
 WORKER = """
 import json, os, sys, time
 sys.path.insert(0, os.getcwd())
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 from ocusim.bench.render import _every_effect, _peel_scene
-from render.stereo import StereoRenderer
-sc, hand = _peel_scene(int(sys.argv[1]), int(sys.argv[2]), every_effect=True)
-r = StereoRenderer(sc, _every_effect(False, 0))
+from render.stereo import RenderSettings, StereoRenderer
+W, H = int(sys.argv[1]), int(sys.argv[2])
+feature_run = len(sys.argv) > 4
+if feature_run:
+    from pathlib import Path
+    import render.programs
+    render.programs.SHADER_DIR = Path(sys.argv[3])
+live = feature_run and "--live" in sys.argv
+if live:
+    sys.path.insert(0, os.path.join(os.getcwd(), "tests", "device"))
+    from render_profile import live_scene
+    sc, hand = live_scene(W, H)
+    settings = RenderSettings(shadows=True, msaa_samples=0)
+else:
+    sc, hand = _peel_scene(W, H, every_effect=True)
+    settings = _every_effect(False, 0)
+r = StereoRenderer(sc, settings)
 hand(r)
 r.gl.renderer.keep_still_shadows = False  # the shadow maps drawn every frame (an attribute unread by older trees)
 for _ in range(5):
-    r.render()
+    img = r.render()
+if feature_run:
+    import numpy as np
+    np.save(sys.argv[4], np.concatenate([img["left"], img["right"]], axis=1))
 print(json.dumps(r.gl.gl_renderer_name()), flush=True)
 for line in sys.stdin:
     out = []
     for _ in range(int(line)):
         w0, c0 = time.perf_counter(), time.process_time()
+        if live:
+            hand(r)
         r.render()
         out.append([time.perf_counter() - w0, time.process_time() - c0])
     print(json.dumps(out), flush=True)
 """
 
 
-def fps(trees: dict[str, str], rounds: int = 8, frames: int = 6) -> dict:
+def fps(trees: dict[str, str], rounds: int = 8, frames: int = 6, extra: dict[str, list[str]] | None = None) -> dict:
     """Stereo frames/s with every effect on, at W x H per eye, of each tree (name -> directory): one process a tree,
     each warmed up, then ``rounds`` rounds of ``frames`` frames, the trees taking turns (round k starts with the
-    k-th tree); medians over every frame of the wall and the process's CPU time (its every thread), and the load."""
+    k-th tree); medians over every frame of the wall and the process's CPU time (its every thread), and the load.
+    ``extra``: more arguments of a tree's worker (name -> list; :func:`features`)."""
     import subprocess
 
-    procs = {name: subprocess.Popen([sys.executable, "-c", WORKER, str(W), str(H)], cwd=d, stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True) for name, d in trees.items()}
+    extra = extra or {}
+    procs = {name: subprocess.Popen([sys.executable, "-c", WORKER, str(W), str(H), *extra.get(name, [])], cwd=d,
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for name, d in trees.items()}
     try:
         gl = {name: json.loads(p.stdout.readline()) for name, p in procs.items()}
         times: dict[str, list] = {name: [] for name in trees}
@@ -306,7 +336,55 @@ def fps(trees: dict[str, str], rounds: int = 8, frames: int = 6) -> dict:
     return out
 
 
+def features(names: list[str], rounds: int = 8, frames: int = 5) -> dict:
+    """The ``--features`` profile: the CPU time of a stereo frame (every effect, or ``--live [--gel]``'s look) with
+    each of mesh.frag's features taken out (``ocusim.bench.render.SHADER_FEATURES``, ``names``), one process a
+    variant beside one drawing with the shaders unchanged ("ours"), interleaved as :func:`fps` does; and each
+    variant's image against ours (grey levels: the largest difference, the mean, the share of channels off by
+    more than 2), so that what a feature costs is set beside what it draws. ``LP_NUM_THREADS`` as the caller's
+    (1 by default here: a rasteriser thread's time adds up in the process's CPU time alike under any load)."""
+    import tempfile
+
+    from ocusim.bench.render import shader_variant
+
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    flags = [f for f in ("--live", "--gel") if f in sys.argv]
+    with tempfile.TemporaryDirectory(prefix="ocusim-features-") as tmp:
+        variants = {"ours": []} | {name: [name] for name in names}
+        extra = {}
+        for k, (label, taken) in enumerate(variants.items()):
+            d = shader_variant(taken, os.path.join(tmp, f"shaders{k}"))
+            extra[label] = [str(d), os.path.join(tmp, f"image{k}.npy"), *flags]
+        res = fps({label: here for label in variants}, rounds=rounds, frames=frames, extra=extra)
+        ours = np.load(extra["ours"][1]).astype(np.int16)
+        for label in variants:
+            diff = np.abs(np.load(extra[label][1]).astype(np.int16) - ours)
+            res[label].pop("stereo_frames_per_s")
+            res[label] |= {"cpu_saved_ms": round(res["ours"]["cpu_ms"] - res[label]["cpu_ms"], 2),
+                           "image_max_diff": int(diff.max()), "image_mean_diff": round(float(diff.mean()), 3),
+                           "image_share_off_by_more_than_2": round(float((diff > 2).mean()), 4)}
+    res["look"] = "live" + (" with the gel" if "--gel" in flags else "") if "--live" in flags else "every effect"
+    res["lp_num_threads"] = os.environ["LP_NUM_THREADS"]
+    return res
+
+
 def main() -> None:
+    if "--features" in sys.argv:
+        from ocusim.bench.render import SHADER_FEATURES
+
+        i = sys.argv.index("--features")
+        arg = sys.argv[i + 1] if len(sys.argv) > i + 1 and not sys.argv[i + 1].startswith("--") else ""
+        names = [n.strip() for n in arg.split(",") if n.strip()] or list(SHADER_FEATURES)
+        res = features(names)
+        print(json.dumps(res))
+        for name in ["ours", *names]:
+            v = res[name]
+            print(f"{name}: CPU {v['cpu_ms']} ms a stereo frame ({v['cpu_saved_ms']:+} saved), image off by up to "
+                  f"{v['image_max_diff']} grey levels (mean {v['image_mean_diff']})")
+        print(f"{res['look']}, {res['size']} per eye, LP_NUM_THREADS {res['lp_num_threads']}, load "
+              f"{res['load_1min'][0]}-{res['load_1min'][1]}")
+        return
     if "--fps" in sys.argv or "--against" in sys.argv:
         here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         trees = {"this tree": here}
