@@ -363,3 +363,42 @@ def test_a_ray_traced_through_each_lens_mirror_lands_where_the_view_shows_it(cle
     assert np.linalg.norm(seen - cam.project(m.reflect(p))) < 1.5
     assert np.linalg.norm(seen - q) < 2.0  # the texel's centre is within a texel of the traced point
     np.testing.assert_allclose(m.reflection(), lens.reflection(name), atol=1e-9)
+
+
+def test_the_even_retina_draws_the_grid_s_images(lamp):
+    """The retina of even triangles (the default) against the 72 x 128 grid of rings by sectors the view drew
+    before, the same eye poses through the central lens at the pole and through a 73-degree mirror, a slit wider
+    than the frame, no blur: both meshes lie within 0.0054 mm of the retina's sphere, so
+    the texture is sampled at the same places and only the rounding of the interpolated texture coordinates
+    differs. Measured here (320 x 240, 1024 texels): a mean difference of 0.01-0.02 grey levels over the lit
+    pixels, 99.9 % within 1, the largest 4, PSNR 64.7 dB or more; the bounds are several times those. A grid of
+    16 x 32 (its triangles' centres up to 0.088 mm inside the sphere) exceeds every one of them (mean 0.21-0.33,
+    99.9 % within 5-10, the largest 9-23, PSNR 48-53 dB); one of 36 x 64 (0.020 mm) stays within them (mean
+    0.04-0.06, PSNR 60 dB)."""
+    grid = SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX, dof_method=None), retina_grid=(72, 128))
+    even = lamp
+    try:
+        even.set_depth_of_field(None)
+        m = _mirror()
+        for target, turn in ((np.zeros(3), 0.0), (np.zeros(3), 0.15), (m.outline_mm.mean(axis=0), 0.0),
+                             (m.outline_mm.mean(axis=0), -0.1)):
+            cam = lamp_camera(W, H, (target[0], target[1], CAM_Z), fov_deg=30.0)
+            R = np.array([[1, 0, 0], [0, math.cos(turn), -math.sin(turn)], [0, math.sin(turn), math.cos(turn)]])
+            imgs = []
+            for r in (grid, even):
+                r.set_eye(R)
+                imgs.append(r.render(cam, WIDE, None, [m], CENTRAL_LENS, None).image.astype(float))
+            a, b = imgs
+            lit = (a.max(-1) > 0) | (b.max(-1) > 0)
+            assert lit.sum() > 0.1 * W * H and a[lit].mean() > 40.0  # the fundus is there, lit, in both
+            d = np.abs(a - b)[lit]
+            psnr = 10 * math.log10(255 ** 2 / max(float((d ** 2).mean()), 1e-12))
+            assert d.mean() < 0.1 and np.percentile(d, 99.9) <= 3 and d.max() <= 16 and psnr > 55, \
+                (target, turn, d.mean(), np.percentile(d, 99.9), d.max(), psnr)
+    finally:
+        grid.close()
+        even.set_depth_of_field("box")
+        even.set_eye(np.eye(3))
+    for bad in ((4, 128), (72, 127), "grid"):
+        with pytest.raises(SceneError, match="retina_grid"):
+            SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX), retina_grid=bad)
