@@ -45,7 +45,7 @@ import numpy as np
 
 from render.dof import DepthOfField, ThinLens, level_boxes
 from render.errors import SceneError
-from render.eye import EyeAnatomy, retina_mesh, retina_mesh_even, retina_texture
+from render.eye import EyeAnatomy, MeshData, retina_mesh_even, retina_texture
 from render.hints import DrawHints
 from render.microscope import StereoCamera
 from render.retina import RetinaLayer
@@ -376,10 +376,10 @@ class SlitLampRenderer:
     Args:
         anatomy: the eye's dimensions (mm).
         settings: how to draw.
-        retina_grid: None: the retina's mesh of even triangles, as the microscope's
-            (:func:`render.eye.retina_mesh_even` at ``render.scene.RETINA_SPACING_MM``); or the (rings, sectors) of
-            a grid (:func:`render.eye.retina_mesh`'s ``n_polar``, ``n_phi``), at least (8, 16), the sectors even: the
-            mesh before was (72, 128), kept for comparison (``tests/render/test_slitlamp.py``).
+        retina: the retina's mesh (:class:`render.eye.MeshData` in the eye frame, with uv and patches in
+            ``chunks``); None: the mesh of even triangles, as the microscope's (:func:`render.eye.retina_mesh_even`
+            at ``render.scene.RETINA_SPACING_MM``). The mesh before was :func:`render.eye.retina_mesh`'s 72 x 128
+            grid, which ``tests/render/test_slitlamp.py`` draws for comparison.
 
     The even mesh draws the same images (over the whole frame, through the central lens and the 73-degree mirror:
     a mean difference of 0.03 grey levels, the largest 7 at a few pixels, PSNR 63 dB and more) with 14520 faces
@@ -393,7 +393,7 @@ class SlitLampRenderer:
     """
 
     def __init__(self, anatomy: EyeAnatomy | None = None, settings: SlitLampSettings | None = None,
-                 retina_grid: tuple[int, int] | None = None):
+                 retina: MeshData | None = None):
         from render.platform import ensure_offscreen_platform
 
         ensure_offscreen_platform()
@@ -414,17 +414,13 @@ class SlitLampRenderer:
         self.scene = pyrender.Scene(ambient_light=np.ones(3), bg_color=np.zeros(4))
         self.nodes: dict[str, Any] = {}
         eye = self._add(pyrender.Node(name="eye", matrix=np.eye(4)))
-        if retina_grid is None:
+        if retina is None:
             r = retina_mesh_even(anatomy, RETINA_SPACING_MM)
+        elif not isinstance(retina, MeshData) or retina.uv is None or retina.chunks is None:
+            raise SceneError(f"slit lamp: retina {type(retina).__name__}: expected a render.eye.MeshData with uv "
+                             f"and chunks, or None")
         else:
-            try:
-                rings, sectors = (int(k) for k in retina_grid)
-            except (TypeError, ValueError) as e:
-                raise SceneError(f"slit lamp: retina_grid {retina_grid!r}: expected (rings, sectors) or None") from e
-            if rings < 8 or sectors < 16 or sectors % 2:
-                raise SceneError(f"slit lamp: retina_grid {(rings, sectors)}: at least 8 rings and 16 sectors, the "
-                                 f"sectors even")
-            r = retina_mesh(anatomy, rings, sectors)
+            r = retina
         retina = self._add(pyrender.Node(name="eye/retina", matrix=np.eye(4), mesh=_mesh(
             "retina", r.vertices, r.normals, r.faces, uv=r.uv, texture=retina_texture(s.texture_px))), eye)
         self.retina = RetinaLayer(retina.mesh.primitives[0].material.baseColorTexture, np.zeros(3))

@@ -11,6 +11,7 @@ OpenCV's ``pointPolygonTest``, the uniform disc's edge width for the blur.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -22,7 +23,7 @@ ensure_offscreen_platform()
 
 from render.dof import ThinLens, box_coc_px  # noqa: E402
 from render.errors import SceneError  # noqa: E402
-from render.eye import map_polar_rad  # noqa: E402
+from render.eye import EyeAnatomy, map_polar_rad, retina_mesh  # noqa: E402
 from render.slit import SlitBeam  # noqa: E402
 from render.slitlamp import (  # noqa: E402
     AimBeam,
@@ -375,7 +376,8 @@ def test_the_even_retina_draws_the_grid_s_images(lamp):
     16 x 32 (its triangles' centres up to 0.088 mm inside the sphere) exceeds every one of them (mean 0.21-0.33,
     99.9 % within 5-10, the largest 9-23, PSNR 48-53 dB); one of 36 x 64 (0.020 mm) stays within them (mean
     0.04-0.06, PSNR 60 dB)."""
-    grid = SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX, dof_method=None), retina_grid=(72, 128))
+    grid = SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX, dof_method=None),
+                            retina=retina_mesh(EyeAnatomy()))
     even = lamp
     try:
         even.set_depth_of_field(None)
@@ -399,6 +401,7 @@ def test_the_even_retina_draws_the_grid_s_images(lamp):
         grid.close()
         even.set_depth_of_field("box")
         even.set_eye(np.eye(3))
-    for bad in ((4, 128), (72, 127), "grid"):
-        with pytest.raises(SceneError, match="retina_grid"):
-            SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX), retina_grid=bad)
+    plain = retina_mesh(EyeAnatomy())
+    for bad in ((72, 128), dataclasses.replace(plain, uv=None), dataclasses.replace(plain, chunks=None)):
+        with pytest.raises(SceneError, match="slit lamp: retina .*: expected a render.eye.MeshData with uv and chunks"):
+            SlitLampRenderer(settings=SlitLampSettings(W, H, texture_px=TEX), retina=bad)
