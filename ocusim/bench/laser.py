@@ -8,6 +8,9 @@ settings (100-500 um, 20-500 ms, 150-800 mW), each timed from the burn model's c
 at full whiteness (``Photocoagulator.burn_at`` then ``update``). The reference solves the same axisymmetric heat
 equation by explicit finite differences (5 um radial, 2.5 um axial cells, the stability limit's time step): what a
 straightforward solver costs, and an independent check of the kernels' temperatures.
+
+Then the slit-lamp view's frames/s and the depth-of-field methods (:mod:`ocusim.bench.laser_view`: 640x480 on the
+CPU, 1280x1024 with ``--device cuda``).
 """
 
 from __future__ import annotations
@@ -120,8 +123,8 @@ def reference_fd(power_mw: float, duration_ms: float, diameter_um: float) -> tup
 
 
 def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None) -> list[dict]:
-    """The laser benchmark's results (DESIGN.md, Benchmark output). ``device`` is not used: the burn model runs on
-    the CPU."""
+    """The laser benchmark's results (DESIGN.md, Benchmark output): the burn model's (on the CPU whatever
+    ``device``), then the slit-lamp view's (:func:`ocusim.bench.laser_view.bench` on ``device``)."""
     from biomech.laser import Beam, Exposure, ThermalModel
 
     results = []
@@ -159,4 +162,7 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
         results.append(with_reference(solve, "explicit finite differences (5 x 2.5 um cells)", ms_fd, None))
         results.append(_r(f"peak rise at the RPE's face against finite differences, {case}", "relative_difference",
                           abs(ours - peak_fd) / peak_fd, "1", 0.05, "lower"))
-    return results
+    from ocusim.bench.laser_view import bench as view_bench
+
+    log("the slit-lamp view ...")
+    return results + view_bench(quick, device, log)
