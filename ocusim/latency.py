@@ -95,6 +95,11 @@ class LatencyTracker:
             if at_tick is not None:
                 self._ticks.append((at_tick, registered))
 
+    def waiting(self, tick: int) -> bool:
+        """Whether an input applied at or before base tick ``tick`` waits for a frame (an eager view starts one)."""
+        with self._lock:
+            return bool(self._pending) and self._pending[0][0] <= tick
+
     def take(self, tick: int, now_s: float | None = None) -> Arrivals:
         """The arrivals of every input applied at or before ``tick`` not yet taken (the frame about to be drawn, at
         ``now_s``, default now)."""

@@ -32,6 +32,7 @@ from ocusim.errors import ConfigError
 from ocusim.latency import LatencyTracker
 from ocusim.loop import StageTiming, Tick
 from ocusim.state import Exposure, SimState
+from ocusim.tracking_worker import BLOCK
 
 __all__ = ["HEAVY_IMPORTS", "LiveOptions", "LiveResult", "SourceStamp", "process_age_s", "run_live", "uncached_imports"]
 
@@ -48,9 +49,13 @@ class LiveOptions:
         cameras: three capture sources for ``cameras``. link: the link's URL for ``link``.
         window: ``side_by_side``, ``two`` or None (headless). igtl_port / igtl_host: OpenIGTLink (None: off).
         faults: with ``emulate``, the emulator's faults (``mechanical.link.parse_faults``' spec), "" for none.
-        pipeline_tracking: track in a process of its own, four exposures at a time and as far behind
+        pipeline_tracking: track in a process of its own, ``tracking_block`` exposures at a time and as far behind
             (``ocusim.tracking_worker``); off:
             in the loop's thread, as ``ocusim demo`` does.
+        tracking_block: the pipelined tracking's block (``ocusim.tracking_worker.BLOCK``; in the session's stamp, so
+            that its replay tracks the same blocks).
+        eager_view: the view starts a frame as soon as it is idle and an input waits, before its display rate's
+            clock (``ocusim.stages.live_view``: for a view that draws faster than the display's interval).
         view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
             loop's priority). raster_threads: the software GL's threads (Mesa's ``LP_NUM_THREADS``; None: the
             environment's, else every core but one).
@@ -68,6 +73,8 @@ class LiveOptions:
     igtl_host: str = "127.0.0.1"
     faults: str = ""
     pipeline_tracking: bool = True
+    tracking_block: int = BLOCK
+    eager_view: bool = False
     view_nice: int = 0
     raster_threads: int | None = None
     mode: str = "vitrectomy"
@@ -239,7 +246,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
                 raster = max(1, (os.cpu_count() or 2) - 1)
             if raster is not None:
                 os.environ["LP_NUM_THREADS"] = str(int(raster))
-            view = LiveViewStage(inner, latency, display_hz=r.display_hz, nice=options.view_nice)
+            view = LiveViewStage(inner, latency, display_hz=r.display_hz, nice=options.view_nice,
+                                 eager=options.eager_view)
             view.start()  # the scene builds in its thread while the rest starts
         if after_view_start is not None:
             after_view_start()
@@ -248,10 +256,10 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         marks["source_s"] = time.perf_counter() - t0
         tracker = None
         if options.pipeline_tracking:
-            from ocusim.tracking_worker import BLOCK, PipelinedTracker
+            from ocusim.tracking_worker import PipelinedTracker
 
             # its worker's start (a fresh interpreter's imports) overlaps the session's and the tissue's
-            tracker = PipelinedTracker(rig, block=BLOCK)
+            tracker = PipelinedTracker(rig, block=options.tracking_block)
             closers.append(tracker)
         if options.source == "twin" and options.maneuver is None:
             from ocusim.stages.inputs import InputStage, open_devices
@@ -269,12 +277,10 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             input_stage = InputStage(src.maneuver, devices, latency, dev_notes, viewing=config.render.viewing)
         if check_outputs is not None:
             check_outputs()
-        from ocusim.tracking_worker import BLOCK
-
         extra = {"camera_hz": repr(float(src.camera_hz)),
                  "tracking": "pipelined" if options.pipeline_tracking else "inline"}
         if options.pipeline_tracking:
-            extra["tracking_block"] = str(BLOCK)  # the exposures tracked together, and the delay in exposures
+            extra["tracking_block"] = str(options.tracking_block)  # the exposures tracked together, and the delay
         from ocusim.interrupts import sigint_held
         from ocusim.modes.vitrectomy import as_run
 

@@ -11,6 +11,13 @@ pulled at that tick) and goes on. A due frame that finds the thread still drawin
 never queued, and an input waits at most one draw plus one exposure for the frame that starts showing it. The view
 is never waited for. The tissue's state is never touched by the thread: what it draws is a copy.
 
+``eager``: a call that finds the thread idle with an input waiting for a frame (``LatencyTracker.waiting``) hands it
+over at once, before the display rate's clock says a frame is due (counted in :attr:`LiveViewStage.early`; the clock
+then counts from that frame): where a frame draws in less than the display's interval (a GPU), an input waits for
+the draw and at most an exposure, not for the next slot of the display rate (up to 33 ms at 30 Hz), and the view
+draws as often as the thread is free and inputs come, at most once an exposure. Only while the view runs at its full
+rate: once the governor lowers it (:attr:`LiveViewStage.stride` above 1, the loop behind real time), the clock rules.
+
 After its first frame the thread lowers its own scheduling priority and that of the software rasteriser's threads it
 made (``nice``): on a machine of few cores the physics and the tracking take the CPU first and the view what is left,
 which shows as a lower frame rate, never as a loop that falls behind.
@@ -77,10 +84,13 @@ class LiveViewStage:
             idle, for a stage registered at the display rate itself, as a replay's window is).
         nice: the niceness (Linux: 0..19) the view's thread and its rasteriser threads take after the first frame;
             0 leaves them at the loop's priority.
+        eager: start a frame as soon as the thread is idle and an input waits (see the module docstring); needs a
+            display rate.
 
     Attributes:
         dropped: due frames that found the thread busy (not drawn at their time). drawn: frames drawn.
         skipped: calls at which no frame was due (between two frames at the display rate).
+        early: frames handed over before they were due (``eager``: an input waiting and the thread idle).
         stride: the display rate's divisor (the governor raises it to lower the view's rate: 1.5 for 20 Hz of 30; a
             whole number without a display rate, where it counts calls).
         first_frame_s: ``time.perf_counter()`` when the first frame was handed over (None before).
@@ -90,14 +100,17 @@ class LiveViewStage:
 
     name = "render"
 
-    def __init__(self, inner, latency=None, display_hz: float | None = None, nice: int = 0):
+    def __init__(self, inner, latency=None, display_hz: float | None = None, nice: int = 0, eager: bool = False):
         if display_hz is not None and not display_hz > 0:
             raise ValueError(f"display_hz = {display_hz!r}: must be > 0 Hz")
         if not 0 <= int(nice) <= 19:
             raise ValueError(f"nice = {nice!r}: 0..19")
+        if eager and display_hz is None:
+            raise ValueError("eager = True: needs a display rate (display_hz), whose clock it starts frames before")
         self.inner, self.latency, self.display_hz, self.nice = inner, latency, display_hz, int(nice)
+        self.eager = bool(eager)
         self.dropped = self.drawn = 0
-        self.skipped = 0
+        self.skipped = self.early = 0
         self.stride = 1
         self.first_frame_s: float | None = None
         self.draw_ms: list[float] = []
@@ -238,11 +251,17 @@ class LiveViewStage:
             due = tick.call % self.stride == 0
         else:
             due = self._next_t is None or tick.t >= self._next_t - 1e-9
-        if not due:
+        # (``_busy`` read unlocked: a hint, checked again under the lock)
+        early = (not due and self.eager and self.stride == 1 and not self._busy
+                 and (self.latency is None or self.latency.waiting(tick.index)))
+        if not due and not early:
             self.skipped += 1
             return
         with self._cv:
             if self._busy:
+                if early:
+                    self.skipped += 1
+                    return
                 if not self._late:
                     self.dropped += 1
                     self._late = self.display_hz is not None  # at the display rate: wait for the thread
@@ -252,7 +271,10 @@ class LiveViewStage:
             self._job = (tick, snap, arrivals, self._viewing)
             self._busy = True
             self._cv.notify()
-        if self.display_hz is not None:
+        if early:
+            self.early += 1
+            self._next_t = tick.t + self.stride / self.display_hz
+        elif self.display_hz is not None:
             interval = self.stride / self.display_hz
             on_time = self._next_t is not None and not self._late and tick.t - self._next_t < interval
             self._next_t = (self._next_t if on_time else tick.t) + interval

@@ -182,6 +182,65 @@ def test_bad_view_settings_are_refused():
         LiveViewStage(_Drawing(), display_hz=0.0)
     with pytest.raises(ValueError, match="nice"):
         LiveViewStage(_Drawing(), nice=20)
+    with pytest.raises(ValueError, match="eager = True: needs a display rate"):
+        LiveViewStage(_Drawing(), eager=True)
+
+
+class _Quick(_Drawing):
+    """A render stage whose frame takes ``QUICK_S``: far less than the display's interval (a GPU's draw)."""
+
+    def run(self, tick, sim):
+        start = time.perf_counter()
+        time.sleep(QUICK_S)
+        self.frames.append((tick.t, start, time.perf_counter()))
+
+
+QUICK_S = 0.004
+
+
+def test_an_eager_view_draws_as_soon_as_it_is_idle_and_an_input_waits():
+    # at 10 Hz on its clock, an input waits up to the interval (100 ms) for its frame; eager, for the thread
+    # and the draw only
+    results = {}
+    for eager in (False, True):
+        inner, latency = _Quick(), LatencyTracker()
+        view = LiveViewStage(inner, latency, display_hz=10.0, eager=eager)
+        walls = _paced_calls(view, 0.8, 250.0, latency)
+        view.shutdown()
+        results[eager] = (inner.frames, latency.summary(), view, walls)
+    frames, s, view, _ = results[False]
+    assert 7 <= len(frames) <= 8 and view.early == 0
+    assert s["max_ms"] > 80.0  # an input just after a frame's start waits for the next slot
+    frames, s, view, walls = results[True]
+    assert view.early == len(frames) - 1  # the first on its clock, every other before it was due
+    assert len(frames) >= 40  # at most one a call; at least one a few calls (a loaded machine's thread wake-ups)
+    for (_, _, end), (t, start, _) in zip(frames, frames[1:], strict=False):
+        k = round(t * 250)
+        assert end <= walls[k] + 1e-3  # a frame starts only once the last has ended: never queued
+        assert sum(end < w < walls[k] for w in walls[max(k - 10, 0):k]) <= 2, (end, walls[k])
+        assert start - walls[k] <= 50e-3
+    # every input shown by the first frame the thread was free for: a draw, its wait for the thread, and a call
+    assert s["frames"] == len(frames) and s["median_ms"] < 1000 * (2 * QUICK_S + 0.004) + 5.0
+    assert s["max_ms"] < 60.0
+
+
+def test_an_eager_view_keeps_its_clock_without_inputs_and_once_the_governor_lowered_it():
+    sim = SimState()
+    inner, latency = _Quick(), LatencyTracker()
+    view = LiveViewStage(inner, latency, display_hz=10.0, eager=True)
+    view.open(sim)
+    t0 = time.perf_counter()
+    for k in range(200):  # 0.8 s at 250 Hz, no input: nothing waits for a frame
+        while time.perf_counter() - t0 < k / 250:
+            time.sleep(0.0005)
+        view.run(Tick(index=k, t=k / 250, call=k, dt=1 / 250), sim)
+    assert view.early == 0 and 7 <= len(inner.frames) <= 8
+    inner.frames.clear()
+    view.stride = 2  # the governor's lower rate: 5 Hz, on the clock, though inputs wait
+    view.open(sim)
+    _paced_calls(view, 0.8, 250.0, latency)
+    view.shutdown()
+    assert view.early == 0 and 4 <= len(inner.frames) <= 5
 
 
 class _Viewing(_Drawing):
