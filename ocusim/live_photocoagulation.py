@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ocusim.config import MAX_DURATION_S, Config, check_config, to_toml
+from ocusim.stages.link import EmulatorProcess
 
 __all__ = ["NOT_FOR_THIS_MODE", "VIEW_NICE", "SlitLampEmulator", "barrage_script", "build_replay",
            "run_live_photocoagulation"]
@@ -290,86 +291,34 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     loop.add(RecorderStage(writer, checksum=True), min(RECORDER_HZ, loop.base_hz))
 
 
-class SlitLampEmulator:
+class SlitLampEmulator(EmulatorProcess):
     """The slit lamp's emulator in a process of its own (``python -m ocusim.link_emulator --mode photocoagulation``:
     the sensor card playing the exercise's scripted barrage on a fresh pty pair, with ``options.faults``), started
-    at once; :meth:`url` waits for its pty, :meth:`start` (the run's first tick) starts its device time.
+    at once; :meth:`url` waits for its pty, :meth:`start` (the run's first tick) starts its device time, :meth:`close`
+    ends it and notes what it sent in :attr:`notes` (``ocusim.stages.link.EmulatorProcess``).
 
     Raises:
         StageError: the emulator did not start (at :meth:`url`: its reason).
     """
 
     def __init__(self, config: Config, options):
-        import subprocess
-        import sys
-        import tempfile
-
-        cmd = [sys.executable, "-m", "ocusim.link_emulator", "--mode", "photocoagulation", "--seed",
-               str(config.demo.seed)]
+        args = ["--mode", "photocoagulation", "--seed", str(config.demo.seed)]
         if options.faults:
-            cmd += ["--faults", options.faults]
+            args += ["--faults", options.faults]
         if options.duration_s is not None:
-            cmd += ["--duration", repr(float(options.duration_s) + 1.0)]
+            args += ["--duration", repr(float(options.duration_s) + 1.0)]
         if config.rig:
-            cmd += ["--rig", str(config.rig)]
+            args += ["--rig", str(config.rig)]
         if options.exercise_file is not None:
-            cmd += ["--exercise", str(options.exercise_file)]
+            args += ["--exercise", str(options.exercise_file)]
         self.notes: list[str] = []
-        # its stderr into a file, never a pipe nobody reads during the run (a full pipe would stall it)
-        self._err = tempfile.TemporaryFile()
-        self.process = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err)
-        self._started = False
-
-    def url(self, timeout_s: float = 60.0) -> str:
-        """The pty's path, once the emulator has built its source and made the pty."""
-        from ocusim.errors import StageError
-        from ocusim.stages.link import emulator_url
-
-        url, why = emulator_url(self.process, self._err, timeout_s)
-        if url is not None:
-            return url
-        self.close()
-        raise StageError(f"the slit lamp's emulator did not start: {why}")
-
-    def start(self) -> None:
-        """The run's first tick: the card starts sampling (device time 0)."""
-        from ocusim.errors import StageError
-
-        if self._started:
-            return
-        self._started = True
-        try:
-            self.process.stdin.write(b"start\n")
-            self.process.stdin.flush()
-        except OSError as e:
-            raise StageError(f"the slit lamp's emulator went away before the run started ({e})") from e
+        super().__init__(args, "the slit lamp's emulator")
 
     def close(self) -> None:
         """End the emulator (its stdin closed) and note what it sent; idempotent."""
-        import json
-        import subprocess
-
-        p = self.process
-        if p is None:
-            return
-        self.process = None
-        try:
-            out = p.communicate(timeout=10.0)[0]  # its stdin closed: it stops, says what it sent, and ends
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5.0)
-            out = b""
-        self._err.close()
-        for line in out.decode(errors="replace").splitlines():
-            if line.startswith("report "):
-                r = json.loads(line[len("report "):])
-
-                def counts(d: dict) -> str:
-                    return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
-
-                self.notes.append(f"emulator: {r['frames']} frames ({counts(r['sent'])})"
-                                  + (f"; faults: {counts(r['faults'])}" if r["faults"] else "")
-                                  + (f"; not sent: {counts(r['not_sent'])}" if r["not_sent"] else ""))
+        note = super().close()
+        if note is not None:
+            self.notes.append(note)
 
 
 class _EmulatorStage:

@@ -36,8 +36,8 @@ from ocusim.errors import StageError
 from ocusim.loop import Tick
 from ocusim.state import Exposure, SimState
 
-__all__ = ["MAX_EPISODE_NOTES", "SWITCH_REPORT_S", "LinkCameraStage", "LinkControlsStage", "LinkSource",
-           "SwitchDropReport", "emulator_url"]
+__all__ = ["MAX_EPISODE_NOTES", "SWITCH_REPORT_S", "EmulatorProcess", "LinkCameraStage", "LinkControlsStage",
+           "LinkSource", "SwitchDropReport", "emulator_url"]
 
 MAX_EPISODE_NOTES = 20  # episodes of stale exposures dropped noted one a line; the rest only counted
 START_TIMEOUT_S = 60.0
@@ -95,6 +95,84 @@ def emulator_url(process: subprocess.Popen, err, timeout_s: float) -> tuple[str 
                                                              f"no answer within {timeout_s:g} s")
 
 
+class EmulatorProcess:
+    """The emulator in a process of its own (``python -m ocusim.link_emulator`` with ``args``), started at once, its
+    stderr into a file (never a pipe nobody reads during the run: a full pipe would stall it). :meth:`url` waits for
+    its pty, :meth:`start` (the run's first tick) starts its device time, :meth:`close` ends it. Both modes' live
+    runs start theirs through it (:class:`LinkSource`, ``ocusim.live_photocoagulation.SlitLampEmulator``).
+
+    Args:
+        args: its command line after the module (``--maneuver peel --seed 0`` ...).
+        what: names it in errors ("the emulator", "the slit lamp's emulator").
+    """
+
+    def __init__(self, args: list[str], what: str):
+        import tempfile
+
+        self.what = what
+        self._err = tempfile.TemporaryFile()
+        self.process: subprocess.Popen | None = subprocess.Popen(
+            [sys.executable, "-m", "ocusim.link_emulator", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=self._err)
+        self._started = False
+
+    def url(self, timeout_s: float = START_TIMEOUT_S) -> str:
+        """The pty's path, once the emulator has built its source and made the pty.
+
+        Raises:
+            StageError: it did not start (its reason, one line); it is closed.
+        """
+        url, why = emulator_url(self.process, self._err, timeout_s)
+        if url is not None:
+            return url
+        self.close()
+        raise StageError(f"{self.what} did not start: {why}")
+
+    def start(self) -> None:
+        """The run's first tick: the device's time starts (once).
+
+        Raises:
+            StageError: it went away before.
+        """
+        if self._started:
+            return
+        self._started = True
+        try:
+            self.process.stdin.write(b"start\n")
+            self.process.stdin.flush()
+        except OSError as e:
+            raise StageError(f"{self.what} went away before the run started ({e})") from e
+
+    def close(self) -> str | None:
+        """End it (its stdin closed: it stops, says what it sent, and ends; killed after 10 s) and return what it
+        sent as a line for the run's notes (None: it said nothing); idempotent."""
+        import json
+
+        p = self.process
+        if p is None:
+            return None
+        self.process = None
+        try:
+            out = p.communicate(timeout=10.0)[0]
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5.0)
+            out = b""
+        self._err.close()
+        note = None
+        for line in out.decode(errors="replace").splitlines():
+            if line.startswith("report "):
+                r = json.loads(line[len("report "):])
+
+                def counts(d: dict) -> str:
+                    return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
+
+                note = (f"emulator: {r['frames']} frames ({counts(r['sent'])})"
+                        + (f"; faults: {counts(r['faults'])}" if r["faults"] else "")
+                        + (f"; not sent: {counts(r['not_sent'])}" if r["not_sent"] else ""))
+        return note
+
+
 class LinkSource:
     """The link (or its emulator) as a mode's source: ``stages()``, ``camera_hz``, ``rig``, ``has_truth``.
 
@@ -119,7 +197,7 @@ class LinkSource:
         self.rig = rig
         self.description = load_link_description()
         self.camera_hz = float(self.description.settings.camera_hz)
-        self.emulator: subprocess.Popen | None = None
+        self.emulator: EmulatorProcess | None = None
         self.notes: list[str] = []
         maneuver = maneuver or config.demo.maneuver
         self.reader = None
@@ -149,7 +227,7 @@ class LinkSource:
         if self.reader is not None:
             return
         if self.emulator is not None:
-            self.url = self._emulator_url()
+            self.url = self.emulator.url()
         self.reader = LinkReader(self.url, self.description, n_cameras=len(self.rig.cameras), source="link")
         try:
             self.reader.open()
@@ -159,36 +237,20 @@ class LinkSource:
 
     def _spawn_emulator(self, maneuver: str, seed: int, faults: str, duration_s: float | None,
                         rig_path: str | None) -> None:
-        import tempfile
-
-        cmd = [sys.executable, "-m", "ocusim.link_emulator", "--maneuver", maneuver, "--seed", str(seed)]
+        args = ["--maneuver", maneuver, "--seed", str(seed)]
         if faults:
-            cmd += ["--faults", faults]
+            args += ["--faults", faults]
         if duration_s is not None:
-            cmd += ["--duration", repr(float(duration_s) + 1.0)]
+            args += ["--duration", repr(float(duration_s) + 1.0)]
         if rig_path:
-            cmd += ["--rig", str(rig_path)]
-        # its stderr into a file, never a pipe nobody reads during the run (a full pipe would stall it)
-        self._emulator_err = tempfile.TemporaryFile()
-        self.emulator = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=self._emulator_err)
-
-    def _emulator_url(self) -> str:
-        url, why = emulator_url(self.emulator, self._emulator_err, START_TIMEOUT_S)
-        if url is not None:
-            return url
-        self.close()
-        raise StageError(f"the emulator did not start: {why}")
+            args += ["--rig", str(rig_path)]
+        self.emulator = EmulatorProcess(args, "the emulator")
 
     def start(self) -> None:
         """The run's first tick: the emulator starts sending; what a real device sent before is dropped (counted):
         the loop was not running to show it."""
         if self.emulator is not None:
-            try:
-                self.emulator.stdin.write(b"start\n")
-                self.emulator.stdin.flush()
-            except OSError as e:
-                raise StageError(f"the emulator went away before the run started ({e})") from e
+            self.emulator.start()
         else:
             stale = self.reader.poll().exposures
             self.dropped += len(stale)
@@ -208,17 +270,8 @@ class LinkSource:
                               f"{self.held} ticks held")
             self.reader = None
         if self.emulator is not None:
-            try:
-                self.emulator.stdin.close()
-            except OSError:
-                pass
-            try:
-                self.emulator.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.emulator.kill()
-                self.emulator.wait(5.0)
+            self.emulator.close()
             self.emulator = None
-            self._emulator_err.close()
 
 
 class LinkControlsStage:
