@@ -12,7 +12,8 @@ from mechanical.errors import OcusimError
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_device",
            "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options",
-           "cuda_device_count", "exit_code_for", "output_error", "run_config", "sim_progress", "stamp"]
+           "cuda_device_count", "exit_code_for", "output_error", "print_stages", "run_config", "sim_progress",
+           "stage_rows", "stamp"]
 
 VERSION = "0.1.0"
 EXIT_USAGE = 2
@@ -310,6 +311,26 @@ def sim_progress(console, quiet: bool):
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(),
                     TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
                     console=console, disable=quiet, transient=True)
+
+
+def stage_rows(timings) -> list[dict]:
+    """The loop's stage timings (``ocusim.loop``'s, in the loop's order) as the summaries' plain JSON rows:
+    ``stage``, ``rate_hz``, ``calls``, ``mean_ms`` (0.1 µs), ``max_ms`` (1 µs), ``total_s`` (1 ms)."""
+    return [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
+             "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in timings]
+
+
+def print_stages(console, rows: list[dict]) -> None:
+    """:func:`stage_rows`' rows as the ``stages`` table."""
+    from rich.table import Table
+
+    table = Table(title="stages", title_justify="left")
+    for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    for st in rows:
+        table.add_row(st["stage"], f"{st['rate_hz']:g}", str(st["calls"]), f"{st['mean_ms']:.3f}",
+                      f"{st['max_ms']:.2f}", f"{st['total_s']:.2f}")
+    console.print(table)
 
 
 def print_truth(console, truth: dict) -> None:

@@ -15,9 +15,11 @@ from ocusim.commands.common import (
     cuda_device_count,
     exit_code_for,
     output_error,
+    print_stages,
     print_truth,
     run_config,
     sim_progress,
+    stage_rows,
     stamp,
 )
 
@@ -125,9 +127,7 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
     summary = {"stream": str(result.stream), "mode": "photocoagulation", "exercise": result.exercise,
                "simulated_s": round(result.simulated_s, 6), "wall_s": round(result.wall_s, 3),
                "interrupted": result.interrupted, "stopped_by": result.stopped_by,
-               "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
-                           "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)}
-                          for t in result.timings],
+               "stages": stage_rows(result.timings),
                "events": result.events, "score": result.score}
     if args.json:
         print(json.dumps(summary))
@@ -166,8 +166,7 @@ def summarise(result) -> dict:
         "stream": str(result.stream), "maneuver": result.maneuver, "source": result.source,
         "simulated_s": round(result.simulated_s, 6), "frames": result.frames, "wall_s": round(result.wall_s, 3),
         "interrupted": result.interrupted, "stopped_by": result.stopped_by,
-        "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
-                    "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
+        "stages": stage_rows(result.timings),
         "visible_frames": result.visible_counts,
         "tracking": result.tracking,
         "tissue": result.tissue,
@@ -204,13 +203,7 @@ def _print(console, s: dict) -> None:
                   f"{s['frames']} camera frames -> {s['stream']}")
     for note in s["notes"]:
         console.print(f"note: {note}")
-    table = Table(title="stages", title_justify="left")
-    for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
-        table.add_column(col, justify="left" if col == "stage" else "right")
-    for st in s["stages"]:
-        table.add_row(st["stage"], f"{st['rate_hz']:g}", str(st["calls"]), f"{st['mean_ms']:.3f}",
-                      f"{st['max_ms']:.2f}", f"{st['total_s']:.2f}")
-    console.print(table)
+    print_stages(console, s["stages"])
     if s["visible_frames"]:
         vis = Table(title="frames in which each camera saw each LED", title_justify="left")
         vis.add_column("LED")

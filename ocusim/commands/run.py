@@ -17,7 +17,9 @@ from ocusim.commands.common import (
     cuda_device_count,
     exit_code_for,
     output_error,
+    print_stages,
     run_config,
+    stage_rows,
     stamp,
 )
 
@@ -264,16 +266,13 @@ def summarise(result) -> dict:
         "stopped_by": result.stopped_by, "first_frame_s": result.first_frame_s, "start": result.start,
         "input_to_frame": result.latency, "view": result.view, "degraded": result.degraded,
         "set_back_s": round(result.set_back_s, 4), "worst_behind_s": round(result.behind_s, 4),
-        "stages": [{"stage": t.name, "rate_hz": t.rate_hz, "calls": t.calls, "mean_ms": round(t.mean_ms, 4),
-                    "max_ms": round(1000 * t.max_s, 3), "total_s": round(t.total_s, 3)} for t in result.timings],
+        "stages": stage_rows(result.timings),
         "events": result.events, "tissue": result.tissue, "igtl": result.igtl, "inputs": result.inputs,
         "notes": result.notes,
     }
 
 
 def _print(console, s: dict) -> None:
-    from rich.table import Table
-
     console.print(f"[bold]{s['source']}[/]: {s['simulated_s']:.3f} s simulated in {s['wall_s']:.2f} s wall "
                   f"({s['real_time_ratio']:.3f} of real time) -> {s['session']}")
     for note in s["notes"]:
@@ -291,12 +290,6 @@ def _print(console, s: dict) -> None:
         v = s["view"]
         console.print(f"view: {v['drawn']} frames drawn, {v['dropped']} due while it drew the last (drawn late, "
                       f"from a newer state); median draw {v['draw_ms'] or 0:.1f} ms")
-    table = Table(title="stages", title_justify="left")
-    for col in ("stage", "rate Hz", "calls", "mean ms", "max ms", "total s"):
-        table.add_column(col, justify="left" if col == "stage" else "right")
-    for st in s["stages"]:
-        table.add_row(st["stage"], f"{st['rate_hz']:g}", str(st["calls"]), f"{st['mean_ms']:.3f}",
-                      f"{st['max_ms']:.2f}", f"{st['total_s']:.2f}")
-    console.print(table)
+    print_stages(console, s["stages"])
     if s.get("events"):
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))
