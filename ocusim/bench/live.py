@@ -46,8 +46,9 @@ from ocusim.bench.report import result, with_reference
 __all__ = ["bench", "cpu_by_part", "emulator_rows", "live_rows"]
 
 
-def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict]:
-    """The end-to-end rows of one emulated live run."""
+def live_rows(quick: bool, device: str, log: Callable[[str], None], **options) -> list[dict]:
+    """The end-to-end rows of one emulated live run; ``options``: more of ``ocusim.live.LiveOptions`` (its
+    ``tracking_block``, ``eager_view``: the variants a latency study compares), named in the rows' detail."""
     from ocusim.config import apply, load_config
     from ocusim.live import LiveOptions, run_live
 
@@ -74,8 +75,8 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
             elif simulated - marks[-1][0] >= 0.25:
                 marks[1:] = [(simulated, cpu_by_part())]
 
-        r = run_live(config, LiveOptions(session=Path(tmp) / "s.mcap", duration_s=seconds, source="emulate"),
-                     {"command": "ocusim bench live"}, progress=progress)
+        r = run_live(config, LiveOptions(session=Path(tmp) / "s.mcap", duration_s=seconds, source="emulate",
+                                         **options), {"command": "ocusim bench live"}, progress=progress)
         self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         load_after = os.getloadavg()
         log("live: the same session replayed headless, as fast as it goes (the reference)")
@@ -137,6 +138,8 @@ def live_rows(quick: bool, device: str, log: Callable[[str], None]) -> list[dict
             rows[-1]["detail"] = {"cores": os.cpu_count(), "simulated_s": round(s1 - s0, 3),
                                   "all_parts_s_per_s": round(sum(parts.values()), 3)}
     load = {"load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in load_after]}
+    if options:
+        load["options"] = dict(options)
     for row in rows:
         row["detail"] = {**row.get("detail", {}), **load}
     return rows
