@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 from mechanical.link.assembler import ExposureAssembler, LinkExposure
 from mechanical.link.framing import VERSION, Deframer, RawFrame
 from mechanical.link.protocol import Ack, CentroidPacket, Hello, MsgType, SensorPacket, decode
-from mechanical.link.sensors import LinkDescription, SensorValue
+from mechanical.link.sensors import LinkDescription, SensorValue, switch_pending_cap
 from mechanical.link.sequence import SequenceTracker
 
 __all__ = ["CLOCK_WINDOW_S", "MAX_QUEUED", "CommandResult", "LinkEvent", "LinkParser", "LinkStats", "LinkUpdate"]
@@ -61,9 +61,11 @@ class LinkStats:
         handed on; incomplete_exposures: of which some camera's packet was missing; missing_packets,
         late_packets, duplicate_packets, camera_out_of_range: see :class:`ExposureAssembler`. sensor_packets;
         unknown_channels: channels the device sends that no sensor of the description reads. dropped_unread:
-        exposures dropped because nobody polled. clock_ratio: device seconds of exposures per second of their
-        arrival over the last :data:`CLOCK_WINDOW_S` or more (1: the device keeps its rate; 2: it sends twice as
-        fast as its clock says; None before a window passed). opens: times the port was opened; lost_times: times
+        exposures dropped because nobody polled. switch_changes_unread: a switch's oldest changes dropped because
+        nobody polled while more than ``mechanical.link.switch_pending_cap`` of them came (the newest kept).
+        clock_ratio: device seconds of exposures per second of their arrival over the last :data:`CLOCK_WINDOW_S` or
+        more (1: the device keeps its rate; 2: it sends twice as fast as its clock says; None before a window
+        passed). opens: times the port was opened; lost_times: times
         the device was lost; lost_now. commands, acks, command_timeouts, retries: commands sent, answered, never
         answered, sent again.
     """
@@ -90,6 +92,7 @@ class LinkStats:
     sensor_packets: int = 0
     unknown_channels: int = 0
     dropped_unread: int = 0
+    switch_changes_unread: int = 0
     clock_ratio: float | None = None
     opens: int = 0
     lost_times: int = 0
@@ -154,6 +157,8 @@ class LinkParser:
         # switch channels: the last value handed on, and each change since the last take ((raw, device t, arrival))
         self._switch_on: dict[int, bool] = {}
         self._edges: dict[int, list[tuple[int, float, float]]] = {}
+        # at most a timeline's worth of them a switch between takes (a loop that stopped polling: the newest kept)
+        self._edges_cap = switch_pending_cap(description.settings.sensor_hz)
 
     def feed(self, data: bytes, now: float) -> int:
         """Parse ``data`` that arrived at ``now`` (monotonic s); the number of intact new frames it held (the
@@ -267,7 +272,11 @@ class LinkParser:
                     on = bool(self._sample(ch, v, t, now).value)
                     if self._switch_on.get(ch) is not on:
                         self._switch_on[ch] = on
-                        self._edges.setdefault(ch, []).append((v, t, now))
+                        edges = self._edges.setdefault(ch, [])
+                        edges.append((v, t, now))
+                        if len(edges) > self._edges_cap:
+                            del edges[0]
+                            self.stats.switch_changes_unread += 1
         self._last_raw = raw
 
     def _push(self, exposures: list[LinkExposure]) -> None:

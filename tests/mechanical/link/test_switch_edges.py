@@ -145,3 +145,22 @@ def test_any_flood_ends_at_the_last_change_and_every_change_is_taken_or_dropped(
     if tl.dropped == 0:  # nothing lost: every change of value the samples made, each once
         want = [s for a, s in zip([None, *sent], sent, strict=False) if a is None or s.value is not a.value]
         assert [(v.t, v.value) for v in out] == [(s.t, s.value) for s in want]
+
+
+def test_a_loop_that_stops_polling_keeps_the_newest_changes_of_a_switch():
+    """1200 samples, the pedal changing at each, fed with no take between: the take hands on the newest 501 (the
+    cap of the card's 500 Hz), in order, ending at the value sent last; the 699 older ones are counted; a change
+    after the take is handed on at the next."""
+    from mechanical.link import switch_pending_cap
+
+    cap = switch_pending_cap(CARD.settings.sensor_hz)
+    parser = LinkParser(CARD, 0)
+    n = 1200
+    for j in range(n):
+        parser.feed(frame(j, {FIRE.channel: FIRE.raw[1] if j % 2 == 0 else FIRE.raw[0]}), float(j))
+    got = parser.take().switches["laser_fire"]
+    assert [(round(v.t, 9), v.value) for v in got] == [(round(1e-3 * (j + 1), 9), j % 2 == 0)
+                                                       for j in range(n - cap, n)]
+    assert parser.snapshot().switch_changes_unread == n - cap and cap == 501
+    parser.feed(frame(n, {FIRE.channel: FIRE.raw[1]}), float(n))  # the last sent (j = 1199) was a release
+    assert [v.value for v in parser.take().switches["laser_fire"]] == [True]
