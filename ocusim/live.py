@@ -32,7 +32,6 @@ from ocusim.errors import ConfigError
 from ocusim.latency import LatencyTracker
 from ocusim.loop import StageTiming, Tick
 from ocusim.state import Exposure, SimState
-from ocusim.tracking_worker import BLOCK
 
 __all__ = ["HEAVY_IMPORTS", "LiveOptions", "LiveResult", "SourceStamp", "process_age_s", "run_live", "uncached_imports"]
 
@@ -52,8 +51,8 @@ class LiveOptions:
         pipeline_tracking: track in a process of its own, ``tracking_block`` exposures at a time and as far behind
             (``ocusim.tracking_worker``); off:
             in the loop's thread, as ``ocusim demo`` does.
-        tracking_block: the pipelined tracking's block (``ocusim.tracking_worker.BLOCK``; in the session's stamp, so
-            that its replay tracks the same blocks).
+        tracking_block: the pipelined tracking's block (None: ``ocusim.tracking_worker.BLOCK``, read as the run
+            starts; in the session's stamp, so that its replay tracks the same blocks).
         eager_view: the view starts a frame as soon as it is idle and an input waits, before its display rate's
             clock (``ocusim.stages.live_view``: for a view that draws faster than the display's interval).
         view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
@@ -73,7 +72,7 @@ class LiveOptions:
     igtl_host: str = "127.0.0.1"
     faults: str = ""
     pipeline_tracking: bool = True
-    tracking_block: int = BLOCK
+    tracking_block: int | None = None
     eager_view: bool = False
     view_nice: int = 0
     raster_threads: int | None = None
@@ -255,11 +254,12 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         src, exercise = _source(config, options, rig, notes)
         marks["source_s"] = time.perf_counter() - t0
         tracker = None
-        if options.pipeline_tracking:
-            from ocusim.tracking_worker import PipelinedTracker
+        import ocusim.tracking_worker as tracking_worker
 
+        block = tracking_worker.BLOCK if options.tracking_block is None else options.tracking_block
+        if options.pipeline_tracking:
             # its worker's start (a fresh interpreter's imports) overlaps the session's and the tissue's
-            tracker = PipelinedTracker(rig, block=options.tracking_block)
+            tracker = tracking_worker.PipelinedTracker(rig, block=block)
             closers.append(tracker)
         if options.source == "twin" and options.maneuver is None:
             from ocusim.stages.inputs import InputStage, open_devices
@@ -280,7 +280,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         extra = {"camera_hz": repr(float(src.camera_hz)),
                  "tracking": "pipelined" if options.pipeline_tracking else "inline"}
         if options.pipeline_tracking:
-            extra["tracking_block"] = str(options.tracking_block)  # the exposures tracked together, and the delay
+            extra["tracking_block"] = str(block)  # the exposures tracked together, and the delay in exposures
         from ocusim.interrupts import sigint_held
         from ocusim.modes.vitrectomy import as_run
 

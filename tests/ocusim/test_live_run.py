@@ -71,6 +71,22 @@ def test_emulated_run_in_the_window_replays_bit_for_bit(xdisplay, tmp_path):
     assert main(["session", "replay", str(session), "--check"]) == 0
 
 
+def test_a_run_s_tracking_block_is_stamped_and_its_replay_tracks_the_same_blocks(tmp_path):
+    """``LiveOptions.tracking_block``: the run tracks its exposures that many at a time and as far behind, stamps it,
+    and the replay, which builds its tracker from the stamp, recomputes the same tissue (with another delay the
+    poses would reach the membrane at other ticks)."""
+    from ocusim.session_replay import check_session
+
+    config = apply(load_config(None), {"demo": {"images_every_s": 0.0}, "render": {"enabled": False}}, "test")
+    path = tmp_path / "b2.mcap"
+    r = run_live(config, LiveOptions(session=path, duration_s=1.2, maneuver="peel", tracking_block=2),
+                 {"command": "test"})
+    assert r.stopped_by is None
+    assert read_session(path).stamp["tracking_block"] == "2"
+    res = check_session(path)
+    assert res.equal, res.difference
+
+
 def test_the_window_s_viewing_key_switches_the_view_is_recorded_and_replays_equal(xdisplay, tmp_path, monkeypatch):
     """V in the live window (the viewer's datagrams, the path every window key takes) cycles pupil -> wide ->
     macular: the render stage looks through the new system, each change is in the session at the tick that read it,
