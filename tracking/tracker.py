@@ -75,6 +75,8 @@ EPIPOLAR_CHI2 = 16.0
 RESIDUAL_MEMORY = 64
 RESIDUAL_WARMUP = 8
 RESIDUAL_CLIP = 25.0
+# acquisition's rounds in a frame: a second looks again for an LED whose pair the first one's fixes broke up
+ACQUIRE_ROUNDS = 2
 
 TIPS = tuple(f"{trocar}_tip" for trocar in TROCARS)
 
@@ -313,11 +315,18 @@ class Tracker:
             if name not in EQUATOR_LEDS and i not in need and name in self._ray_camera \
                     and int(tr.used[i].sum()) == 2 and not self._rays_meet(name, float(tr.residual_px[i])):
                 tentative.add(name)
-        if need:
+        for round_ in range(ACQUIRE_ROUNDS):
+            if round_:
+                # an LED acquired or joined in the round before may have taken a spot that a needy LED's pair was
+                # made with (tips side by side pair across), leaving that LED's own spots free: looked for again
+                need = [i for i in range(L) if not np.isfinite(tr.p_mm[i, 0]) or tr.method[i] == METHOD_SPHERE]
+            if not need:
+                break
             # every spot not held by an LED already tracked: the partial assignments of those in need are offered again
             own = assigned.copy()  # each needy LED's own spots, before they are offered again
             held = assigned.copy()
             held[need] = -1
+            held[(held >= 0) & ~tr.used] = -1  # a spot an LED's fix left out (an outlier there) is not held by it
             free = [np.delete(clean[c], held[:, c][held[:, c] >= 0], axis=0) for c in range(C)]
             keep = [np.setdiff1d(np.arange(len(clean[c])), held[:, c]) for c in range(C)]
             cands = correspond.acquire(self.tri, free)
@@ -348,9 +357,9 @@ class Tracker:
                 spots_i = [keep[c][s] if s >= 0 and self._own_flux(i, c, clean[c][keep[c][s], 2]) else -1
                            for c, s in enumerate(cand.spots)]
                 if i in need and sum(s >= 0 for s in spots_i) >= 2:
-                    for j in need:  # a spot it takes is no longer another needy LED's
+                    for j in range(L):  # a spot it takes is no longer another LED's (a needy one's, or an outlier)
                         for c, s_ in enumerate(spots_i):
-                            if s_ >= 0 and assigned[j, c] == s_:
+                            if j != i and s_ >= 0 and assigned[j, c] == s_:
                                 assigned[j, c] = -1
                     assigned[i] = spots_i
                     changed = True
@@ -362,6 +371,8 @@ class Tracker:
                     tr = self._solve(clean, assigned)
                 if self._swap_tips(tr, assigned, predicted, doubtful, t):
                     tr = self._solve(clean, assigned)
+            if not changed:
+                break
         before = {n: self._last[n] for n in doubtful if n in self._last}
         out = self._frame(frame, t, clean, assigned, tr, rejected, missing)
         self._last.update(before)  # a doubtful fix does not move the motion model: it predicts on from before
@@ -421,12 +432,10 @@ class Tracker:
 
     def _drop_foreign(self, assigned: np.ndarray, clean: list[np.ndarray]) -> None:
         """Give back each spot an LED took whose flux is not the LED's (:meth:`_own_flux`): a reflection in its gate,
-        where a camera lost it (or takes it up again), is not the LED."""
-        for i, name in enumerate(self.names):
-            last = self._views_last.get(name, ())
+        where a camera lost it (hidden this exposure, or taken up again), is not the LED. Every camera's is checked,
+        those that saw the LED last too: an LED can vanish from a camera at any exposure."""
+        for i in range(len(self.names)):
             for c in np.nonzero(assigned[i] >= 0)[0].tolist():
-                if c in last:
-                    continue
                 if not self._own_flux(i, c, clean[c][assigned[i, c], 2]):
                     assigned[i, c] = -1
 
@@ -956,6 +965,14 @@ class Tracker:
         tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
+        n_own = self._own_flux_frames(prepared, tr.used.reshape(len(prepared), L, C))
+        if n_own < len(prepared):
+            # a spot in a gate whose flux is not the LED's (a reflection where the LED is hidden): the block ends
+            # before that frame, which track() takes (and gives the spot back)
+            prepared = prepared[:n_own]
+            if not prepared:
+                return []
+            tr = _Slice(tr, 0, n_own * L)
         done = self._block_frames(chunk[:len(prepared)], prepared, tr)
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
@@ -975,6 +992,24 @@ class Tracker:
                 if not left:
                     break
         return done
+
+    def _own_flux_frames(self, prepared, used: np.ndarray) -> int:
+        """How many of a block's frames, from its start, have every spot of the LEDs' own flux (:meth:`_own_flux`,
+        as :meth:`_drop_foreign` checks in track), each against the flux its camera last saw of the LED in a fix
+        (the block's fixes before it, or what the tracker had)."""
+        ref = self._flux.copy()
+        lo_tol, hi_tol = np.exp(-self._flux_tol)[:, None], np.exp(self._flux_tol)[:, None]
+        for j, (clean, assigned, _, _) in enumerate(prepared):
+            flux = np.full(assigned.shape, np.nan)
+            for c in range(assigned.shape[1]):
+                m = assigned[:, c] >= 0
+                flux[m, c] = clean[c][assigned[m, c], 2]
+            judged = np.isfinite(flux) & (ref > 0.0) & (flux > 0.0)
+            bad = judged & ((flux < ref * lo_tol) | (flux > ref * hi_tol))
+            if bad.any():
+                return j
+            ref = np.where(used[j] & np.isfinite(flux), flux, ref)
+        return len(prepared)
 
     def _after_block(self, done: list[TrackedFrame], uv_vel: list) -> None:
         """The motion model after a block: as if its frames had gone through :meth:`track` one by one."""

@@ -414,3 +414,57 @@ def test_a_withheld_fix_and_a_ray_are_what_was_seen_last(rig, batched):
     assert [c for c in range(3) if "tool_tip" in ex[80].labels[c]] == [1]
     assert [c for c in range(3) if "light_tip" in ex[80].labels[c]] == [1]
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
+
+
+def _near_truth(r, ex, f: int, name: str, mm: float = 0.01) -> bool:
+    p = r["tracked"][f].leds[name]
+    return p is not None and float(np.linalg.norm(p - ex[f].truth[name])) < mm
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_spot_another_fix_left_out_is_free_for_acquisition(rig, batched):
+    """Seed 12 at 30 Hz, exposure 177: camera 2 sees only the tool tip, and the light tip's gate there took its spot;
+    the light tip's fix (cameras 0 and 1) left it out as an outlier, but it stayed the light tip's, so acquisition
+    could not pair the tool tip's spots of cameras 0 and 2 and the tool tip, seen by two cameras, was lost."""
+    ex = list(_simulated(30, 6.0, 12))
+    e = ex[177]
+    assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
+    assert e.labels[2] == ["tool_tip"]
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    assert r["tracked"][177].views["tool_tip"] == [0, 2] and _near_truth(r, ex, 177, "tool_tip")
+    assert _near_truth(r, ex, 177, "light_tip")
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_an_led_whose_pair_an_acquired_one_took_is_acquired_again(rig, batched):
+    """Seed 21 at 60 Hz, exposure 292: the tips 0.96 mm apart, seen by all three cameras, their spots 4-30 px apart.
+    Acquisition paired each tip's spot of one camera with the other's of another (their rays meet by chance within
+    0.01 px); the light tip's pair then took its own spots at its projection, breaking the tool tip's pair, whose own
+    three spots were left free: a second round of acquisition in the same exposure finds it."""
+    ex = list(_simulated(60, 6.0, 21))
+    e = ex[292]
+    assert np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.0
+    assert all("tool_tip" in e.labels[c] and "light_tip" in e.labels[c] for c in range(3))
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    for name in ("light_tip", "tool_tip"):
+        assert r["tracked"][292].views[name] == [0, 1, 2] and _near_truth(r, ex, 292, name), name
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_reflection_in_the_gate_of_a_camera_that_saw_the_led_is_not_it(rig, batched):
+    """Seed 32 at 60 Hz, exposure 167: an occlusion episode hides the light tip from camera 1, which saw it a frame
+    ago; a reflection of a third of its flux lies in its gate there. Only cameras taking an LED up again used to check
+    a spot's flux, so the reflection went into the fix (0.06 mm off, the stream's RMS error 2.5 times maximum
+    likelihood's): every camera's spot must have the LED's flux."""
+    ex = list(_simulated(60, 6.0, 32))
+    e = ex[167]
+    assert "light_tip" in e.hidden[1] and "light_tip" in ex[166].labels[1]
+    reflections = [s[2] for lab, s in zip(e.labels[1], e.spots[1], strict=True) if lab == "spurious"]
+    assert len(reflections) == 1
+    assert reflections[0] < 0.5 * ex[166].spots[1][ex[166].labels[1].index("light_tip"), 2]
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    assert r["tracked"][167].views["light_tip"] == [0, 2] and _near_truth(r, ex, 167, "light_tip", 0.005)
+    assert r["ratio"] < 1.05
