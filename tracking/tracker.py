@@ -890,6 +890,10 @@ class Tracker:
         prev_seen = [[c in self._views_last.get(n, ()) for n in self.names] for c in range(C)]
         base, grow = self.gate_px, MOTION_GATE
         t_prev = self._t_prev_frame
+        # the flux each camera last saw of each LED (as track's _own_flux and _remember_flux keep it) and each LED's
+        # tolerance: a spot in the gate of another flux (a reflection where the LED is hidden) is track()'s to judge
+        ref = self._flux.T.tolist()
+        lo, hi = np.exp(-self._flux_tol).tolist(), np.exp(self._flux_tol).tolist()
         rows: list[list[list[float]]] = []
         prepared = []
         for _, t, spots in chunk:
@@ -902,14 +906,14 @@ class Tracker:
             steady = True
             for c in range(C):
                 sc = clean[c]
-                su, sv = sc[:, 0].tolist(), sc[:, 1].tolist()
+                su, sv, sf = sc[:, 0].tolist(), sc[:, 1].tolist(), sc[:, 2].tolist()
                 n = len(su)
                 spots_c = list(zip(range(n), su, sv, strict=True))
                 a = [-1] * L
                 owner = [-1] * n
                 taken = 0
                 lost = False
-                ex_c, vel_c, seen_c = expected[c], vel[c], seen[c]
+                ex_c, vel_c, seen_c, ref_c = expected[c], vel[c], seen[c], ref[c]
                 for i in range(L):
                     if not seen_c[i]:
                         continue
@@ -933,6 +937,10 @@ class Tracker:
                     if owner[hit] >= 0:
                         steady = False
                         break
+                    f, r = sf[hit], ref_c[i]
+                    if r > 0.0 and f > 0.0 and not (r * lo[i] <= f <= r * hi[i]):
+                        steady = False
+                        break
                     a[i] = hit
                     owner[hit] = i
                     taken += 1
@@ -952,6 +960,7 @@ class Tracker:
                             old = ex_c[i]
                             vel_c[i] = [(uv[0] - old[0]) / dt, (uv[1] - old[1]) / dt]
                         ex_c[i] = uv
+                        ref_c[i] = sf[k]
                 assigned.append(a)
             if not steady:
                 break
@@ -965,14 +974,13 @@ class Tracker:
         tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
-        n_own = self._own_flux_frames(prepared, tr.used.reshape(len(prepared), L, C))
-        if n_own < len(prepared):
-            # a spot in a gate whose flux is not the LED's (a reflection where the LED is hidden): the block ends
-            # before that frame, which track() takes (and gives the spot back)
-            prepared = prepared[:n_own]
-            if not prepared:
-                return []
-            tr = _Slice(tr, 0, n_own * L)
+        left_out = (np.isfinite(q[:, :, 0]) & ~tr.used).reshape(len(prepared), -1).any(axis=1)
+        if left_out.any():
+            # a spot a fix left out as an outlier: the fluxes checked in the block's later frames were compared with
+            # it, where track() compares with the flux of the LED's last fix: the block ends with that frame
+            n = int(np.argmax(left_out)) + 1
+            prepared = prepared[:n]
+            tr = _Slice(tr, 0, n * L)
         done = self._block_frames(chunk[:len(prepared)], prepared, tr)
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
@@ -992,24 +1000,6 @@ class Tracker:
                 if not left:
                     break
         return done
-
-    def _own_flux_frames(self, prepared, used: np.ndarray) -> int:
-        """How many of a block's frames, from its start, have every spot of the LEDs' own flux (:meth:`_own_flux`,
-        as :meth:`_drop_foreign` checks in track), each against the flux its camera last saw of the LED in a fix
-        (the block's fixes before it, or what the tracker had)."""
-        ref = self._flux.copy()
-        lo_tol, hi_tol = np.exp(-self._flux_tol)[:, None], np.exp(self._flux_tol)[:, None]
-        for j, (clean, assigned, _, _) in enumerate(prepared):
-            flux = np.full(assigned.shape, np.nan)
-            for c in range(assigned.shape[1]):
-                m = assigned[:, c] >= 0
-                flux[m, c] = clean[c][assigned[m, c], 2]
-            judged = np.isfinite(flux) & (ref > 0.0) & (flux > 0.0)
-            bad = judged & ((flux < ref * lo_tol) | (flux > ref * hi_tol))
-            if bad.any():
-                return j
-            ref = np.where(used[j] & np.isfinite(flux), flux, ref)
-        return len(prepared)
 
     def _after_block(self, done: list[TrackedFrame], uv_vel: list) -> None:
         """The motion model after a block: as if its frames had gone through :meth:`track` one by one."""
