@@ -302,6 +302,8 @@ class Tracker:
             tr = self._solve(clean, assigned)
         if self._join_at_projection(tr, clean, assigned):
             tr = self._solve(clean, assigned)
+        if self._release_unmet_pairs(tr, assigned):
+            tr = self._solve(clean, assigned)
         doubtful: set[str] = set()
         if self._swap_tips(tr, assigned, predicted, doubtful, t):
             tr = self._solve(clean, assigned)
@@ -344,6 +346,8 @@ class Tracker:
             changed = False
             for name, cand in named.items():
                 i = self.names.index(name)
+                if name in TIPS and sum(s >= 0 for s in cand.spots) == 2 and self._rays_apart(name, cand.residual_px):
+                    continue  # two rays that do not meet as the tip's own do are not one tip (see _release_unmet_pairs)
                 if i in need and sum(s >= 0 for s in cand.spots) < 3 and name not in EQUATOR_LEDS and \
                         (not np.isfinite(predicted[i, 0]) or (self._stale(name, t) and not any(
                             s >= 0 and keep[c][s] == own[i, c] for c, s in enumerate(cand.spots)))) and \
@@ -407,20 +411,33 @@ class Tracker:
         running mean (see :data:`EPIPOLAR_CHI2`)."""
         for name in TIPS:
             r, n = out.residual_px.get(name), len(out.views.get(name, ()))
-            if r is None or n < 2:
-                continue
-            x = r * r * n / (2 * n - 3)
-            k, mean = self._noise.get(name, (0, 0.0))
-            if k < RESIDUAL_WARMUP:
-                self._noise[name] = (k + 1, mean + (x - mean) / (k + 1))
-            else:
-                self._noise[name] = (k + 1, mean + (min(x, RESIDUAL_CLIP * mean) - mean) / RESIDUAL_MEMORY)
+            if r is not None and n >= 2:
+                self._noise[name] = _noise_after(self._noise.get(name, (0, 0.0)), r, n)
 
     def _rays_meet(self, name: str, residual_px: float) -> bool:
         """Whether a two-camera fix of tip ``name`` with this RMS residual meets as the tip's own fixes do
         (:data:`EPIPOLAR_CHI2`); False until its noise is known."""
         k, mean = self._noise.get(name, (0, 0.0))
         return k >= RESIDUAL_WARMUP and 2.0 * residual_px * residual_px <= EPIPOLAR_CHI2 * mean
+
+    def _rays_apart(self, name: str, residual_px: float) -> bool:
+        """Whether a two-camera fix of tip ``name`` misses as the tip's own fixes do not (:data:`EPIPOLAR_CHI2`, once
+        its noise is known): its two spots are not one LED's."""
+        k, mean = self._noise.get(name, (0, 0.0))
+        return k >= RESIDUAL_WARMUP and 2.0 * residual_px * residual_px > EPIPOLAR_CHI2 * mean
+
+    def _release_unmet_pairs(self, tr, assigned: np.ndarray) -> bool:
+        """A tip fixed from two cameras whose rays do not meet as its own fixes' do (:meth:`_rays_apart`): two
+        cameras' rays always pass within the residual limit near the epipolar line, so its gates took another LED's
+        spot or a reflection in one of them; both spots go back to acquisition (True if any)."""
+        out = False
+        for name in TIPS:
+            i = self.names.index(name)
+            if np.isfinite(tr.p_mm[i, 0]) and tr.method[i] != METHOD_SPHERE and int(tr.used[i].sum()) == 2 and \
+                    self._rays_apart(name, float(tr.residual_px[i])):
+                assigned[i, tr.used[i]] = -1
+                out = True
+        return out
 
     def _own_flux(self, i: int, c: int, flux: float) -> bool:
         """Whether a spot of ``flux`` in camera ``c`` can be LED ``i``'s by its brightness: within the LED's tolerance
@@ -981,6 +998,13 @@ class Tracker:
             n = int(np.argmax(left_out)) + 1
             prepared = prepared[:n]
             tr = _Slice(tr, 0, n * L)
+        n = self._pairs_meet_frames(tr, len(prepared))
+        if n < len(prepared):
+            # a tip's two rays that do not meet as its own do: track() gives them back (_release_unmet_pairs)
+            if n == 0:
+                return []
+            prepared = prepared[:n]
+            tr = _Slice(tr, 0, n * L)
         done = self._block_frames(chunk[:len(prepared)], prepared, tr)
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
@@ -1000,6 +1024,28 @@ class Tracker:
                 if not left:
                     break
         return done
+
+    def _pairs_meet_frames(self, tr, B: int) -> int:
+        """How many of a block's ``B`` frames, from its start, have no tip fixed from two cameras whose rays miss
+        as its own do not (:meth:`_rays_apart`), its noise kept frame by frame as :meth:`_note_noise` would."""
+        L, C = len(self.names), len(self.sizes)
+        tips = [self.names.index(n) for n in TIPS]
+        used = tr.used.reshape(B, L, C).sum(axis=2)[:, tips]
+        if not (used == 2).any():
+            return B
+        res = tr.residual_px.reshape(B, L)[:, tips].tolist()
+        used_l = used.tolist()
+        noise = {n: self._noise.get(n, (0, 0.0)) for n in TIPS}
+        for j in range(B):
+            for k, name in enumerate(TIPS):
+                r, n = res[j][k], used_l[j][k]
+                if n < 2 or r != r:
+                    continue
+                kn, mean = noise[name]
+                if n == 2 and kn >= RESIDUAL_WARMUP and 2.0 * r * r > EPIPOLAR_CHI2 * mean:
+                    return j
+                noise[name] = _noise_after(noise[name], r, n)
+        return B
 
     def _after_block(self, done: list[TrackedFrame], uv_vel: list) -> None:
         """The motion model after a block: as if its frames had gone through :meth:`track` one by one."""
@@ -1177,6 +1223,15 @@ class Tracker:
         return TrackedFrame(frame=frame, t=t, leds=leds, views=views, residual_px=res, method=meth,
                             R_rig_eye=None if self._R is None else self._R.copy(), tools=tools,
                             rejected_spots=rejected, unmatched_spots=unmatched, missing_cameras=missing)
+
+
+def _noise_after(noise: tuple[int, float], r: float, n: int) -> tuple[int, float]:
+    """A tip's noise (fixes counted, running mean) after a fix from ``n`` cameras with RMS residual ``r`` px."""
+    x = r * r * n / (2 * n - 3)
+    k, mean = noise
+    if k < RESIDUAL_WARMUP:
+        return k + 1, mean + (x - mean) / (k + 1)
+    return k + 1, mean + (min(x, RESIDUAL_CLIP * mean) - mean) / RESIDUAL_MEMORY
 
 
 class _Slice:

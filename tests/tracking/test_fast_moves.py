@@ -468,3 +468,18 @@ def test_a_reflection_in_the_gate_of_a_camera_that_saw_the_led_is_not_it(rig, ba
     assert r["mislabels"] == 0
     assert r["tracked"][167].views["light_tip"] == [0, 2] and _near_truth(r, ex, 167, "light_tip", 0.005)
     assert r["ratio"] < 1.05
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_two_rays_that_do_not_meet_as_the_tips_own_are_not_its_fix(rig, batched):
+    """Seed 40 at 30 Hz, exposures 40-58: the tool tip held on camera 2's ray; at exposure 43 its gates took the light
+    tip's spot in camera 1 and its own in camera 2, two rays that passed within the 2-px residual limit (as any two
+    cameras' rays near an epipolar line do) but missed by far more than the tool tip's own fixes ever do. That fix,
+    given to the light tip, swapped the tips' labels for 15 exposures (up to 8.9 mm off); the two spots go back to
+    acquisition instead."""
+    ex = list(_simulated(30, 6.0, 40))
+    assert [c for c in range(3) if "tool_tip" in ex[43].labels[c]] == [2]
+    assert all("light_tip" in ex[43].labels[c] for c in range(3))
+    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
+    r = evaluate(rig, ex, batched=batched)
+    assert _near_truth(r, ex, 43, "light_tip") and r["tracked"][43].views["light_tip"] == [0, 1, 2]
