@@ -41,6 +41,8 @@ NOT_FOR_THIS_MODE = {
     "--maneuver": "the slit lamp runs an exercise's scripted barrage (--script), not a maneuver",
     "--inline-tracking": "the slit-lamp mode has no tracking",
     "--images-every": "the slit-lamp mode has no tracking cameras",
+    "--tracking-block": "the slit-lamp mode has no tracking",
+    "--eager-view": "the slit-lamp view is drawn at the display rate (it follows no tracked input)",
 }
 
 

@@ -25,6 +25,9 @@ from ocusim.commands.common import (
 
 __all__ = ["add_parser", "run"]
 
+# --tracking-block: at least one exposure; at most a quarter second of a 250-Hz rig's exposures behind
+TRACKING_BLOCK_RANGE = (1, 64)
+
 DEVICE_NAMES = ("keyboard", "mouse", "gamepad", "spacemouse")
 
 
@@ -88,6 +91,12 @@ def add_parser(sub) -> None:
     p.add_argument("--inline-tracking", action="store_true",
                    help="track in the loop's thread, frame by frame (default: in a process of its own beside the "
                         "physics, four exposures at a time and four behind)")
+    p.add_argument("--tracking-block", type=int, metavar="N",
+                   help=f"exposures the tracking process tracks together, and as many behind (default 4, "
+                        f"{TRACKING_BLOCK_RANGE[0]}..{TRACKING_BLOCK_RANGE[1]}): fewer cut the delay and cost CPU")
+    p.add_argument("--eager-view", action="store_true",
+                   help="draw a view frame as soon as the view is free and an input waits, while the view runs at "
+                        "its full rate (default: at the display rate's next slot)")
     p.add_argument("--seed", type=int, help="seed of the sensor noise (default 0)")
     p.add_argument("--images-every", type=float, metavar="S", help="raw camera frames into the session every S "
                                                                    "seconds (default 0: none)")
@@ -118,7 +127,8 @@ def _refuse_for_photocoagulation(args: argparse.Namespace) -> None:
         raise CliError("--script with --emulate: the emulator plays the exercise's script over the link itself; "
                        "give one of them", EXIT_USAGE)
     given = {"--camera": args.camera, "--igtl": args.igtl, "--maneuver": args.maneuver,
-             "--inline-tracking": args.inline_tracking or None, "--images-every": args.images_every}
+             "--inline-tracking": args.inline_tracking or None, "--images-every": args.images_every,
+             "--tracking-block": args.tracking_block, "--eager-view": args.eager_view or None}
     for option, value in given.items():
         if value is not None:
             raise CliError(f"{option} with --mode photocoagulation: {NOT_FOR_THIS_MODE[option]}", EXIT_USAGE)
@@ -132,6 +142,14 @@ def _options(args: argparse.Namespace):
     if bad:
         raise CliError(f"--input {args.input}: {', '.join(bad)} unknown (known: {', '.join(DEVICE_NAMES)})",
                        EXIT_USAGE)
+    lo, hi = TRACKING_BLOCK_RANGE
+    if args.tracking_block is not None and not lo <= args.tracking_block <= hi:
+        raise CliError(f"--tracking-block {args.tracking_block}: from {lo} to {hi} exposures", EXIT_USAGE)
+    if args.tracking_block is not None and args.inline_tracking:
+        raise CliError("--tracking-block with --inline-tracking: the loop's own tracking takes one exposure at a "
+                       "time", EXIT_USAGE)
+    if args.eager_view and args.no_render:
+        raise CliError("--eager-view with --no-render: there is no view to draw", EXIT_USAGE)
     if args.camera is not None and len(args.camera) != 3:
         raise CliError(f"--camera given {len(args.camera)} times: one per camera of the rig, three", EXIT_USAGE)
     if args.faults is not None and not args.emulate:
@@ -154,7 +172,8 @@ def _options(args: argparse.Namespace):
     return LiveOptions(session=session, duration_s=args.duration, source=source, maneuver=args.maneuver,
                        devices=devices, cameras=list(args.camera or []), link=args.link, window=window,
                        igtl_port=args.igtl, igtl_host=args.igtl_host, faults=args.faults or "",
-                       pipeline_tracking=not args.inline_tracking, mode=args.mode, script=args.script)
+                       pipeline_tracking=not args.inline_tracking, mode=args.mode, script=args.script,
+                       tracking_block=args.tracking_block, eager_view=args.eager_view)
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

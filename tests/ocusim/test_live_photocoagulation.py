@@ -153,6 +153,8 @@ def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
     (["--maneuver", "peel"], "--maneuver"),
     (["--inline-tracking"], "--inline-tracking"),
     (["--images-every", "1"], "--images-every"),
+    (["--tracking-block", "2"], "--tracking-block"),
+    (["--eager-view"], "--eager-view"),
 ])
 def test_options_of_the_vitrectomy_mode_are_refused_in_one_line(capsys, tmp_path, argv, option):
     session = tmp_path / "s.mcap"
