@@ -483,3 +483,18 @@ def test_two_rays_that_do_not_meet_as_the_tips_own_are_not_its_fix(rig, batched)
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     r = evaluate(rig, ex, batched=batched)
     assert _near_truth(r, ex, 43, "light_tip") and r["tracked"][43].views["light_tip"] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_reflection_at_a_tips_projection_in_a_third_camera_is_left_out(rig, batched):
+    """Seed 19 at 30 Hz, exposure 139: camera 2 does not see the tool tip, but a reflection of about its flux lies
+    within the 2-px residual limit of its projection there. Taken into the fix, it put the tip 0.09 mm off and the
+    stream's RMS error at 5.3 times maximum likelihood's: the three cameras' residuals are far beyond the tip's own
+    noise, so the camera farthest from the fix's projection is left out."""
+    ex = list(_simulated(30, 6.0, 19))
+    e = ex[139]
+    assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 1] and "spurious" in e.labels[2]
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    assert r["tracked"][139].views["tool_tip"] == [0, 1] and _near_truth(r, ex, 139, "tool_tip", 0.005)
+    assert r["ratio"] < 1.05
