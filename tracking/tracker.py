@@ -432,8 +432,7 @@ class Tracker:
     def _rays_apart(self, name: str, residual_px: float, n: int = 2) -> bool:
         """Whether a fix of tip ``name`` from ``n`` cameras with this RMS residual misses as the tip's own fixes do
         not (:data:`APART_CHI2`, once its noise is known): its spots are not one LED's."""
-        k, mean = self._noise.get(name, (0, 0.0))
-        return k >= RESIDUAL_WARMUP and n * residual_px * residual_px > APART_CHI2 * mean
+        return _apart(self._noise.get(name, (0, 0.0)), residual_px, n)
 
     def _drop_unmet_camera(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
         """A tip fixed from three cameras or more whose rays do not meet as its own fixes' do (:meth:`_rays_apart`):
@@ -1017,18 +1016,17 @@ class Tracker:
         tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
                                   max_residual_px=self.max_residual_px)
+        # the block ends before a frame with a tip whose rays miss as its own do not (track() takes the fix apart:
+        # _release_unmet_pairs, _drop_unmet_camera), and with a frame where a fix left a spot out as an outlier (the
+        # fluxes checked in the block's later frames were compared with it, where track() compares with the flux of
+        # the LED's last fix)
+        n = self._pairs_meet_frames(tr, len(prepared))
         left_out = (np.isfinite(q[:, :, 0]) & ~tr.used).reshape(len(prepared), -1).any(axis=1)
         if left_out.any():
-            # a spot a fix left out as an outlier: the fluxes checked in the block's later frames were compared with
-            # it, where track() compares with the flux of the LED's last fix: the block ends with that frame
-            n = int(np.argmax(left_out)) + 1
-            prepared = prepared[:n]
-            tr = _Slice(tr, 0, n * L)
-        n = self._pairs_meet_frames(tr, len(prepared))
+            n = min(n, int(np.argmax(left_out)) + 1)
+        if n == 0:
+            return []
         if n < len(prepared):
-            # a tip's two rays that do not meet as its own do: track() gives them back (_release_unmet_pairs)
-            if n == 0:
-                return []
             prepared = prepared[:n]
             tr = _Slice(tr, 0, n * L)
         done = self._block_frames(chunk[:len(prepared)], prepared, tr)
@@ -1074,8 +1072,7 @@ class Tracker:
                 r, n = res[j][k], used_l[j][k]
                 if n < 2 or r != r:
                     continue
-                kn, mean = noise[name]
-                if kn >= RESIDUAL_WARMUP and n * r * r > APART_CHI2 * mean:
+                if _apart(noise[name], r, n):
                     return j
                 noise[name] = _noise_after(noise[name], r, n)
         return B
@@ -1256,6 +1253,13 @@ class Tracker:
         return TrackedFrame(frame=frame, t=t, leds=leds, views=views, residual_px=res, method=meth,
                             R_rig_eye=None if self._R is None else self._R.copy(), tools=tools,
                             rejected_spots=rejected, unmatched_spots=unmatched, missing_cameras=missing)
+
+
+def _apart(noise: tuple[int, float], r: float, n: int) -> bool:
+    """Whether a tip's fix from ``n`` cameras with RMS residual ``r`` px misses by more than :data:`APART_CHI2` times
+    its noise (fixes counted, running mean), once the noise is known."""
+    k, mean = noise
+    return k >= RESIDUAL_WARMUP and n * r * r > APART_CHI2 * mean
 
 
 def _noise_after(noise: tuple[int, float], r: float, n: int) -> tuple[int, float]:
