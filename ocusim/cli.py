@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
+    relay = None
     try:
         command = importlib.import_module(f"ocusim.commands.{args.command}")
         if args.command in NATIVE_SIGINT:
@@ -50,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
 
         # mrcal's calls set SIGINT to its default while each runs: a Ctrl-C landing in one would kill the process
         # with its files unfinished; taken by a thread of its own, it always reaches the command (ocusim.interrupts)
-        with relay_sigint():
+        relay = relay_sigint()
+        with relay:
             return command.run(args, argv)
     except CliError as e:
         print(f"ocusim: error: {e}", file=sys.stderr)
@@ -59,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ocusim: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("ocusim: interrupted", file=sys.stderr)
+        # a SIGINT sent by a process (not a terminal's Ctrl-C) is named: an interrupt nobody asked for is traced
+        sender = relay.sender if relay is not None else None
+        print("ocusim: interrupted" + (f" (SIGINT from {sender})" if sender else ""), file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

@@ -32,11 +32,12 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["relay_sigint", "sigint_held"]
+__all__ = ["describe_sender", "last_sender", "relay_sigint", "sigint_held"]
 
 # how often the relay looks whether it should end (the longest a command's end waits for it), s: a signal is taken
 # the moment it comes, this is only the stop's latency
 POLL_S = 0.05
+SI_USER = 0  # siginfo's si_code for a signal sent by kill(2) (<asm-generic/siginfo.h>)
 _active: relay_sigint | None = None
 
 
@@ -51,11 +52,14 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         unguarded: threads of the process, other than the main one, that existed on entry and so keep SIGINT
             unblocked (0 when entered first thing in a command).
         relayed: SIGINTs handed on so far.
+        sender: the process that sent the last one (:func:`describe_sender`), or None (none yet, or the kernel's:
+            a terminal's Ctrl-C).
     """
 
     def __init__(self) -> None:
         self.active = False
         self.unguarded = 0
+        self.sender: str | None = None
         self.relayed = 0
         self._old_mask: set[signal.Signals] = set()
         self._stopping = threading.Event()
@@ -90,8 +94,10 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
 
     def _relay(self) -> None:
         while not self._stopping.is_set():
-            if signal.sigtimedwait({signal.SIGINT}, POLL_S) is None:
+            info = signal.sigtimedwait({signal.SIGINT}, POLL_S)
+            if info is None:
                 continue
+            self.sender = describe_sender(info.si_pid, info.si_code)
             with self._lock:
                 if self._holds:
                     self._held += 1
@@ -109,6 +115,25 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
             signal.pthread_kill(threading.get_ident(), signal.SIGINT)
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+
+
+def describe_sender(pid: int, code: int) -> str | None:
+    """Who sent a signal, from its ``siginfo`` (pid, code): ``"process 1234 (python -m pytest)"`` for a process's
+    ``kill`` (its command line where it is still there to read), None for the kernel's (a terminal's Ctrl-C).
+    An interrupt nobody at the keyboard asked for is then traced to what sent it."""
+    if code != SI_USER or pid <= 0:
+        return None
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read().replace(b"\0", b" ").decode("utf-8", "replace").strip()
+    except OSError:
+        cmd = ""
+    return f"process {pid}" + (f" ({cmd[:160]})" if cmd else " (gone)")
+
+
+def last_sender() -> str | None:
+    """The sender of the last SIGINT the active relay took (:func:`describe_sender`), None when none is active."""
+    return None if _active is None else _active.sender
 
 
 @contextmanager

@@ -369,7 +369,10 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
             if op == Opcode.CHUNK:
                 last_damaged_chunk = None
                 t0 = _chunk_start_time(view, pos, length)
-                while deferred and (t0 is None or deferred[0][0] <= t0):
+                # a deferred chunk is read before the first chunk that starts after it: a chunk that starts at the
+                # same time comes first (a copy's original may be the one written before it, whose messages the copy's
+                # later sequence numbers would otherwise refuse)
+                while deferred and (t0 is None or deferred[0][0] < t0):
                     _, dpos, dlen = heapq.heappop(deferred)
                     yield from state.chunk(dpos, dlen)
                 nxt = _next_chunk_time(view, pos + 9 + length, end)

@@ -372,3 +372,33 @@ def test_module_entry_matches_script():
     if exe.exists():
         p = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
         assert p.stdout.strip().startswith("ocusim ")
+
+
+def test_an_interrupt_sent_by_a_process_names_it(tmp_path):
+    # A SIGINT sent with kill(2) (not a terminal's Ctrl-C) ends the command as Ctrl-C does, and the one line says
+    # which process sent it: an interrupt nobody asked for (CI met one in a benchmark) is traced to its sender.
+    proc = subprocess.Popen([*OCUSIM_TTY, "bench", "laser", "--quick"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parents[2])
+    try:
+        assert proc.stderr.readline(), proc.communicate()  # its first progress line: the command runs
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"ocusim: interrupted (SIGINT from process {os.getpid()} ({sys.executable}"), last
+
+
+def test_the_kernels_sigint_names_no_sender():
+    from ocusim.interrupts import SI_USER, describe_sender
+
+    assert describe_sender(os.getpid(), 0x80) is None  # SI_KERNEL: a terminal's Ctrl-C
+    assert describe_sender(0, SI_USER) is None
+    mine = describe_sender(os.getpid(), SI_USER)
+    assert mine.startswith(f"process {os.getpid()} (") and sys.executable.rsplit("/", 1)[-1] in mine, mine
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    assert describe_sender(gone.pid, SI_USER) == f"process {gone.pid} (gone)"

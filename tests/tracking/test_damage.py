@@ -461,3 +461,19 @@ def test_fuzz_damaged_streams(clean, chunk_starts):
             _check_damaged(clean, data, Path(tmp), recover)
 
     run()
+
+
+def test_every_chunk_repeated_at_the_start(clean, tmp_path):
+    """Each chunk written again before the first one, in turn: nothing lost, every frame as the clean replay.
+
+    The chunk layout depends on the recording's timing. CI met one where the copy of a spots chunk starts at the same
+    time as the image chunk before it, which holds the two other cameras' spots of the frame before: the copy, read
+    first, made those spots look repeated and the frame was tracked from one camera. Every chunk is tried in turn, so
+    the tie is covered wherever this run's layout puts it."""
+    with open(clean.path, "rb") as f:
+        starts = [ci.message_start_time for ci in make_reader(f).get_summary().chunk_indexes]
+    assert len(set(starts)) < len(starts), "no two chunks start at the same time: the case this test is for is gone"
+    for k in range(len(clean.chunks)):
+        out = tmp_path / f"copy_of_{k}"
+        out.mkdir()
+        _check_damaged(clean, _apply(clean, clean.data, ("repeat", k, 0, 0)), out, recover=False)
