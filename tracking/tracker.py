@@ -311,6 +311,8 @@ class Tracker:
             tr = self._solve(clean, assigned)
         if self._release_unmet_pairs(tr, assigned):
             tr = self._solve(clean, assigned)
+        if self._exchange_at_outlier(tr, clean, assigned):
+            tr = self._solve(clean, assigned)
         doubtful: set[str] = set()
         if self._swap_tips(tr, assigned, predicted, doubtful, t):
             tr = self._solve(clean, assigned)
@@ -416,9 +418,9 @@ class Tracker:
                 self._seen_by[name] = (frozenset(views), out.t)
 
     def _note_noise(self, out: TrackedFrame) -> None:
-        """Each tip fixed from two cameras or more adds its squared residual per degree of freedom to its noise's
+        """Each LED fixed from two cameras or more adds its squared residual per degree of freedom to its noise's
         running mean (see :data:`EPIPOLAR_CHI2`)."""
-        for name in TIPS:
+        for name in self.names:
             r, n = out.residual_px.get(name), len(out.views.get(name, ()))
             if r is not None and n >= 2:
                 self._noise[name] = _noise_after(self._noise.get(name, (0, 0.0)), r, n)
@@ -435,12 +437,12 @@ class Tracker:
         return _apart(self._noise.get(name, (0, 0.0)), residual_px, n)
 
     def _drop_unmet_camera(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
-        """A tip fixed from three cameras or more whose rays do not meet as its own fixes' do (:meth:`_rays_apart`):
-        one camera's spot, within the residual limit of its projection, is a reflection of the tip's flux there, or
-        another LED's; the camera farthest from the fix's projection is left out (True if any)."""
+        """An LED fixed from three cameras or more whose rays do not meet as its own fixes' do (:meth:`_rays_apart`):
+        one camera's spot, within the residual limit of its projection, is a reflection of the LED's flux there, or
+        another LED's (or, for an equator LED, a reflection where a camera does not see it at all, with no flux of
+        the LED's there to compare); the camera farthest from the fix's projection is left out (True if any)."""
         out = False
-        for name in TIPS:
-            i = self.names.index(name)
+        for i, name in enumerate(self.names):
             n = int(tr.used[i].sum())
             if n < 3 or not np.isfinite(tr.p_mm[i, 0]) or not self._rays_apart(name, float(tr.residual_px[i]), n):
                 continue
@@ -448,6 +450,39 @@ class Tracker:
             cams = np.nonzero(tr.used[i])[0]
             err = [float(np.linalg.norm(clean[c][assigned[i, c], :2] - q[c])) for c in cams]
             assigned[i, cams[int(np.argmax(err))]] = -1
+            out = True
+        return out
+
+    def _exchange_at_outlier(self, tr, clean: list[np.ndarray], assigned: np.ndarray) -> bool:
+        """A tip fixed from some cameras that left its spot in another camera out as an outlier, where the other tip,
+        unfixed, holds a spot in that camera with which the fix's rays do meet: the fix is the other tip's (the
+        tips side by side, one hidden from the fix's cameras, where its gates took the visible one's spots). The
+        camera that sees both tips apart tells them: the fix's spots go to the other tip, and the tip keeps its own
+        spot in that camera alone (True if any)."""
+        out = False
+        for name, other in (TIPS, TIPS[::-1]):
+            i, k = self.names.index(name), self.names.index(other)
+            if not np.isfinite(tr.p_mm[i, 0]) or tr.method[i] == METHOD_SPHERE or np.isfinite(tr.p_mm[k, 0]):
+                continue
+            cams = [c for c in range(assigned.shape[1]) if assigned[i, c] >= 0 and not tr.used[i, c]
+                    and assigned[k, c] >= 0]
+            if len(cams) != 1:
+                continue
+            c = cams[0]
+            mine = [int(d) for d in np.nonzero(tr.used[i])[0]]
+            q = np.full((1, assigned.shape[1], 2), np.nan)
+            for d in mine:
+                q[0, d] = clean[d][assigned[i, d], :2]
+            q[0, c] = clean[c][assigned[k, c], :2]
+            fix = self.tri.triangulate(q, refine=True, max_residual_px=self.max_residual_px)
+            n = len(mine) + 1
+            if int(fix.used[0].sum()) != n or self._rays_apart(other, float(fix.residual_px[0]), n) or \
+                    self._rays_apart(name, float(fix.residual_px[0]), n):
+                continue
+            own = assigned[i, c]
+            assigned[k, mine] = assigned[i, mine]
+            assigned[i] = -1
+            assigned[i, c] = own
             out = True
         return out
 
@@ -1050,31 +1085,33 @@ class Tracker:
         return done
 
     def _pairs_meet_frames(self, tr, B: int) -> int:
-        """How many of a block's ``B`` frames, from its start, have no tip whose fix's rays miss as its own do not
-        (:meth:`_rays_apart`), its noise kept frame by frame as :meth:`_note_noise` would."""
+        """How many of a block's ``B`` frames, from its start, have no LED whose fix's rays miss as its own do not
+        (:meth:`_rays_apart`: a tip's fix from two cameras or more, :meth:`_release_unmet_pairs` and
+        :meth:`_drop_unmet_camera`; an equator LED's from three or more, :meth:`_drop_unmet_camera`), its noise kept
+        frame by frame as :meth:`_note_noise` would."""
         L, C = len(self.names), len(self.sizes)
-        tips = [self.names.index(n) for n in TIPS]
-        used = tr.used.reshape(B, L, C).sum(axis=2)[:, tips]
-        res_a = tr.residual_px.reshape(B, L)[:, tips]
-        noise = {n: self._noise.get(n, (0, 0.0)) for n in TIPS}
+        used = tr.used.reshape(B, L, C).sum(axis=2)
+        res_a = tr.residual_px.reshape(B, L)
+        noise = [self._noise.get(n, (0, 0.0)) for n in self.names]
+        fewest = [2 if n in TIPS else 3 for n in self.names]  # the fewest cameras whose fix track() takes apart
         # at once where no frame can fail: a warm noise's running mean falls by at most 1 / RESIDUAL_MEMORY of itself
         # a fix, so each frame's bound is the block's start's, shrunk that much a frame
         shrink = (1.0 - 1.0 / RESIDUAL_MEMORY) ** np.arange(1, B + 1)
-        x = np.where(used >= 2, used * res_a * res_a, 0.0)
+        x = np.where(used >= np.array(fewest), used * res_a * res_a, 0.0)
         x = np.where(np.isfinite(x), x, 0.0)
-        if all(noise[n][0] >= RESIDUAL_WARMUP and bool(np.all(x[:, k] <= APART_CHI2 * noise[n][1] * shrink))
-               or noise[n][0] + B < RESIDUAL_WARMUP for k, n in enumerate(TIPS)):
+        if all(noise[k][0] >= RESIDUAL_WARMUP and bool(np.all(x[:, k] <= APART_CHI2 * noise[k][1] * shrink))
+               or noise[k][0] + B < RESIDUAL_WARMUP for k in range(L)):
             return B
         res = res_a.tolist()
         used_l = used.tolist()
         for j in range(B):
-            for k, name in enumerate(TIPS):
+            for k in range(L):
                 r, n = res[j][k], used_l[j][k]
                 if n < 2 or r != r:
                     continue
-                if _apart(noise[name], r, n):
+                if n >= fewest[k] and _apart(noise[k], r, n):
                     return j
-                noise[name] = _noise_after(noise[name], r, n)
+                noise[k] = _noise_after(noise[k], r, n)
         return B
 
     def _after_block(self, done: list[TrackedFrame], uv_vel: list) -> None:

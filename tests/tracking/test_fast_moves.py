@@ -331,14 +331,19 @@ def test_a_reflection_in_a_ray_held_tips_wide_gate_is_withheld(rig, batched):
 def test_tips_side_by_side_with_one_lost_are_withheld_not_guessed(rig, batched):
     """Seed 21 at 60 Hz, exposure 287: the tips 0.6 mm apart, each turning where the other's prediction goes; the light
     tip's spots went to the tool tip's gate in two cameras and nothing else fixed it. The one fix fits both
-    predictions within three sigmas: it was given to the tool tip, 0.71 mm off. It is now doubtful."""
+    predictions within three sigmas: it was given to the tool tip, 0.71 mm off; then withheld as doubtful. Now the
+    camera that sees the tips apart tells them (camera 2: the tool tip's fix from cameras 0 and 1 left its own spot
+    there out, where the light tip's meets those rays, :meth:`Tracker._exchange_at_outlier`): the tool tip is fixed
+    from its own spots, and the light tip, whose fix the motion cannot tell from the tool tip's, is doubtful."""
     ex = list(_simulated(60, 6.0, 21))
     e = ex[287]
     assert np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.0
+    assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     r = evaluate(rig, ex, batched=batched)
-    assert r["tracked"][287].leds["tool_tip"] is None and "tool_tip" in r["tracked"][287].doubtful
-    assert r["tracked_share"] >= 0.997, r["missed"]
+    assert r["tracked"][287].views["tool_tip"] == [0, 2] and _near_truth(r, ex, 287, "tool_tip")
+    assert r["tracked"][287].leds["light_tip"] is None and "light_tip" in r["tracked"][287].doubtful
+    assert r["tracked_share"] >= 0.999, r["missed"]
 
 
 def test_an_equator_led_lost_for_long_is_found_again_through_its_partner(rig):
@@ -497,4 +502,43 @@ def test_a_reflection_at_a_tips_projection_in_a_third_camera_is_left_out(rig, ba
     r = evaluate(rig, ex, batched=batched)
     assert r["mislabels"] == 0
     assert r["tracked"][139].views["tool_tip"] == [0, 1] and _near_truth(r, ex, 139, "tool_tip", 0.005)
+    assert r["ratio"] < 1.05
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_fix_whose_third_camera_sees_the_other_tip_there_is_the_other_tips(rig, batched):
+    """Seed 36 at 30 Hz, exposures 33-37: the tips side by side, the tool tip hidden from cameras 0 and 1, where its
+    gates took the light tip's spots; camera 2 sees both tips 20 px apart. The tool tip's fix from cameras 0 and 1
+    left its own spot of camera 2 out, while those rays meet the light tip's spot there: they are the light tip's.
+    Before, the light tip, seen by all three cameras, was lost for five exposures (then withheld as doubtful)."""
+    ex = list(_simulated(30, 6.0, 36))
+    for f in range(33, 38):
+        assert [c for c in range(3) if "tool_tip" in ex[f].labels[c]] == [2], f
+        assert all("light_tip" in ex[f].labels[c] for c in range(3)), f
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    for f in range(33, 38):
+        assert r["tracked"][f].views["light_tip"] == [0, 1, 2] and _near_truth(r, ex, f, "light_tip"), f
+        assert r["tracked"][f].leds["tool_tip"] is None  # one camera cannot place it
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
+def test_a_reflection_at_an_equator_leds_projection_in_a_third_camera_is_left_out(rig, batched):
+    """Seed 33 at 60 Hz, exposure 129: camera 0 has not seen eye_a for 48 exposures, and a reflection lies 2.2 px
+    from its projection there, within the residual limit, its flux within the factor 3 that an equator LED's
+    emission may turn by since camera 0 last saw it. It went into the fix, 0.035 mm off, and the stream's RMS error
+    was 1.6 times maximum likelihood's. The three cameras' residuals are far beyond the LED's own noise: as for a
+    tip, the camera farthest from the fix's projection is left out."""
+    ex = list(_simulated(60, 6.0, 33))
+    e = ex[129]
+    assert [c for c in range(3) if "eye_a" in e.labels[c]] == [1, 2]
+    last = max(f for f in range(129) if "eye_a" in ex[f].labels[0])
+    assert last == 81
+    seen = ex[last].spots[0][ex[last].labels[0].index("eye_a"), 2]
+    near = [s for lab, s in zip(e.labels[0], e.spots[0], strict=True) if lab == "spurious" and
+            np.linalg.norm(s[:2] - ex[last].spots[0][ex[last].labels[0].index("eye_a"), :2]) < 40]
+    assert len(near) == 1 and seen / 3 < near[0][2] < seen
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    assert r["tracked"][129].views["eye_a"] == [1, 2] and _near_truth(r, ex, 129, "eye_a", 0.005)
     assert r["ratio"] < 1.05
