@@ -375,8 +375,8 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
                 while deferred and (t0 is None or deferred[0][0] < t0):
                     _, dpos, dlen = heapq.heappop(deferred)
                     yield from state.chunk(dpos, dlen)
-                nxt = _next_chunk_time(view, pos + 9 + length, end)
-                if t0 is not None and nxt is not None and nxt < t0:
+                nxt = _next_chunk(view, pos + 9 + length, end, state.heads)
+                if t0 is not None and nxt is not None and _ahead(view, pos, length, t0, *nxt):
                     # ahead of its time (a chunk written again out of place): read when the file's time reaches it
                     heapq.heappush(deferred, (t0, pos, length))
                 else:
@@ -440,6 +440,7 @@ class _Chunks:
         self.view, self.mm, self.size, self.found = view, mm, size, found
         self.by_start, self.starts, self.summary_start = by_start, starts, summary_start
         self.seen: dict[tuple, int] = {}
+        self.heads: set[bytes] = set()  # the headers of the chunks read (_chunk_head)
         self.last_damaged: Damage | None = None
 
     def chunk(self, pos: int, length: int):
@@ -467,6 +468,7 @@ class _Chunks:
                                        known=True))
             return None
         self.seen[key] = pos
+        self.heads.add(_chunk_head(view, pos, length))
         yield from _inner(records, pos, found, rec_end)
         return None
 
@@ -477,19 +479,65 @@ def _chunk_start_time(view: memoryview, pos: int, length: int) -> int | None:
     return struct.unpack_from("<Q", view, pos + 9)[0]
 
 
-def _next_chunk_time(view: memoryview, pos: int, end: int, look: int = 64) -> int | None:
-    """The start time of the next chunk after ``pos`` (past its message indexes), if the records up to it are
-    whole; None if there is none near or the way there is broken."""
+def _chunk_head(view: memoryview, pos: int, length: int) -> bytes:
+    """A chunk's length and header (start and end times, uncompressed size and CRC, compressed size): the same for
+    a copy of a chunk, read without decompressing it."""
+    return bytes(view[pos + 1: pos + 9 + min(length, _CHUNK_HEAD.size)])
+
+
+def _next_chunk(view: memoryview, pos: int, end: int, read: set[bytes] = frozenset(),
+                look: int = 64) -> tuple[int, int] | None:
+    """The (position, length) of the next chunk after ``pos`` (past its message indexes), if the records up to it
+    are whole; None if there is none near or the way there is broken. A copy of a chunk already ``read`` (headers,
+    :func:`_chunk_head`) is looked past: a chunk written again after its time makes the chunk before it look ahead
+    of its own, which it is not."""
     for _ in range(look):
         if end - pos < 9:
             return None
         op, length = _REC.unpack_from(view, pos)
         if op not in _KNOWN or pos + 9 + length > end:
             return None
-        if op == Opcode.CHUNK:
-            return _chunk_start_time(view, pos, length)
+        if op == Opcode.CHUNK and length >= _CHUNK_HEAD.size and _chunk_head(view, pos, length) not in read:
+            return pos, length
         pos += 9 + length
     return None
+
+
+def _ahead(view: memoryview, pos: int, length: int, t0: int, npos: int, nlen: int) -> bool:
+    """Whether the chunk at ``pos`` (starting at ``t0``) is ahead of its place, before the chunk at ``npos``: that one
+    starts earlier; or it starts before this one ends and its messages' sequence numbers on a channel both hold are
+    not after this one's (a copy of a later chunk that starts at the same time as the one it was written before:
+    its start time alone cannot tell). A writer's chunks that overlap in time keep their sequence order."""
+    nt0, _ = struct.unpack_from("<QQ", view, npos + 9)
+    if nt0 < t0:
+        return True
+    (t1,) = struct.unpack_from("<Q", view, pos + 9 + 8)
+    if nt0 >= t1:
+        return False
+    mine, theirs = _sequences(view, pos, length), _sequences(view, npos, nlen)
+    return any(theirs[c][0] <= mine[c][1] for c in mine.keys() & theirs.keys())
+
+
+def _sequences(view: memoryview, pos: int, length: int) -> dict[int, tuple[int, int]]:
+    """Per channel, the smallest and largest sequence numbers of the messages of the chunk at ``pos`` (empty when it
+    does not read)."""
+    try:
+        _, _, records = _chunk_records(view, pos, length)
+    except ValueError:
+        return {}
+    out: dict[int, tuple[int, int]] = {}
+    rec, p, n = memoryview(records), 0, len(records)
+    try:
+        while p + 9 <= n:
+            op, ln = _REC.unpack_from(rec, p)
+            if op == Opcode.MESSAGE:
+                cid, seq = struct.unpack_from("<HI", rec, p + 9)
+                lo, hi = out.get(cid, (seq, seq))
+                out[cid] = (min(lo, seq), max(hi, seq))
+            p += 9 + ln
+    except struct.error:
+        pass
+    return out
 
 
 def _footer_at(view: memoryview, pos: int, size: int) -> bool:

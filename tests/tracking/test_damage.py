@@ -477,3 +477,59 @@ def test_every_chunk_repeated_at_the_start(clean, tmp_path):
         out = tmp_path / f"copy_of_{k}"
         out.mkdir()
         _check_damaged(clean, _apply(clean, clean.data, ("repeat", k, 0, 0)), out, recover=False)
+
+
+SPLIT_FRAMES = range(12, 250, 25)  # the exposures whose messages the re-chunked stream splits across three chunks
+
+
+@pytest.fixture(scope="module")
+def rechunked(clean, tmp_path_factory) -> Clean:
+    """The clean stream's records copied in order into chunks cut where a recording's timing may cut them, but
+    fixed: for each of SPLIT_FRAMES, one chunk ends with camera 0's spots, the next holds cameras 1 and 2's alone
+    (all at that exposure's time) and the one after starts with its truth, at the same time, and runs on over later
+    exposures (besides, a chunk ends after every 25th exposure's truth). Its replay is the clean stream's."""
+    out = tmp_path_factory.mktemp("rechunked") / "stream.mcap"
+    with open(clean.path, "rb") as src, open(out, "wb") as dst:
+        reader = make_reader(src)
+        w = Writer(dst, chunk_size=1 << 26, compression=CompressionType.ZSTD)
+        summary = reader.get_summary()
+        w.start(profile=reader.get_header().profile, library="ocusim tests")
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        for a in reader.iter_attachments():
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        schemas = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in summary.schemas.items()}
+        channels = {cid: w.register_channel(ch.topic, ch.message_encoding, schemas[ch.schema_id], ch.metadata)
+                    for cid, ch in summary.channels.items()}
+        for _, ch, m in reader.iter_messages(log_time_order=False):
+            w.add_message(channels[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+            frame = json.loads(m.data).get("frame")
+            if frame in SPLIT_FRAMES and ch.topic in ("/cameras/0/spots", "/cameras/2/spots"):
+                w.flush()
+            elif ch.topic == "/truth/leds" and frame is not None and frame % 25 == 0:
+                w.flush()
+        w.finish()
+    r = replay(out, out.with_suffix(".jsonl"))
+    assert r.frames == 250 and r.intact
+    records = _read_jsonl(out.with_suffix(".jsonl"))
+    assert all(_same(records[f], clean.records[f]) for f in clean.records)
+    chunks, spot_chunks, atts = _layout(out)
+    return Clean(out, out.read_bytes(), records, chunks, spot_chunks, atts)
+
+
+def test_copies_of_chunks_out_of_place_where_start_times_tie(rechunked, tmp_path):
+    """Where an exposure's messages are split across chunks (as a recording's flush once a second may split them),
+    two chunks start at the same time. A copy of the later one written before the earlier one is ahead of its place,
+    which its start time cannot tell: read first, its sequence numbers refused the earlier one's spots of cameras 1
+    and 2 (the exposure tracked from one camera). A copy of the first chunk written before the later one made the
+    chunk before it look ahead of its own, deferred behind the later one and refused likewise. Both seen in CI on
+    the recording's own (timing-dependent) layout: nothing lost now, every frame as the clean replay."""
+    cases = []
+    for f in SPLIT_FRAMES:
+        (mid,) = [k for k, c in enumerate(rechunked.chunks) if c.topics == {"/cameras/1/spots", "/cameras/2/spots"}
+                  and c.frames == {f}]
+        cases += [("ahead", mid + 1, mid), ("behind", 0, mid + 1)]
+    for what, k, j in cases:
+        out = tmp_path / f"{what}_{k}_{j}"
+        out.mkdir()
+        _check_damaged(rechunked, _apply(rechunked, rechunked.data, ("repeat", k, j, 0)), out, recover=False)
