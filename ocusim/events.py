@@ -212,7 +212,8 @@ EVENT_SCHEMAS.update({
         "switch": {"type": "string", "description": "the switch sensor (the link description's name)"},
         "dropped": {"type": "integer", "minimum": 1, "description": "its oldest waiting changes dropped since the "
                                                                    "last such event (the device sent changes "
-                                                                   "faster than the ticks took them)"},
+                                                                   "faster than the ticks took them, or than the "
+                                                                   "host polled the reader)"},
         "total": {"type": "integer", "minimum": 1, "description": "dropped since the run's start"},
     }),
 })

@@ -356,7 +356,7 @@ class LinkSlitLampStage:
         for name, timeline in self._switches.items():
             values = up.switches.get(name)
             if values:
-                timeline.add(values, now)
+                timeline.add(values, now, up.switches_unread.get(name, 0))
             v = timeline.take(now)
             if v is None:
                 continue

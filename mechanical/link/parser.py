@@ -113,12 +113,15 @@ class LinkUpdate:
     whose raw value changed (name -> value; every sensor at the first sample), ``switches`` every change of each
     ``switch`` sensor's value since the last poll (name -> its values in the device's sample order, the first sample's
     value first: a press and its release that both came between two polls are two values here, where ``sensors``
-    holds the release only), ``events``, ``commands`` (results), ``hello`` (the device's last :class:`Hello`, when a
-    new one came)."""
+    holds the release only), ``switches_unread`` each switch's oldest changes dropped since the last poll because
+    more than ``mechanical.link.switch_pending_cap`` came before it (name -> count; the newest kept, in
+    ``switches``), ``events``, ``commands`` (results), ``hello`` (the device's last :class:`Hello`, when a new one
+    came)."""
 
     exposures: list[LinkExposure] = field(default_factory=list)
     sensors: dict[str, SensorValue] = field(default_factory=dict)
     switches: dict[str, list[SensorValue]] = field(default_factory=dict)
+    switches_unread: dict[str, int] = field(default_factory=dict)
     events: list[LinkEvent] = field(default_factory=list)
     commands: list[CommandResult] = field(default_factory=list)
     hello: Hello | None = None
@@ -159,6 +162,7 @@ class LinkParser:
         self._edges: dict[int, list[tuple[int, float, float]]] = {}
         # at most a timeline's worth of them a switch between takes (a loop that stopped polling: the newest kept)
         self._edges_cap = switch_pending_cap(description.settings.sensor_hz)
+        self._unread: dict[int, int] = {}  # the changes dropped so, a switch channel, since the last take
 
     def feed(self, data: bytes, now: float) -> int:
         """Parse ``data`` that arrived at ``now`` (monotonic s); the number of intact new frames it held (the
@@ -191,6 +195,9 @@ class LinkParser:
             out.switches = {by[ch].name: [self._sample(ch, *e) for e in edges]
                             for ch, edges in sorted(self._edges.items())}
             self._edges = {}
+        if self._unread:
+            out.switches_unread = {self.description.by_channel[ch].name: n for ch, n in sorted(self._unread.items())}
+            self._unread = {}
         return out
 
     def latest(self) -> dict[str, SensorValue]:
@@ -277,6 +284,7 @@ class LinkParser:
                         if len(edges) > self._edges_cap:
                             del edges[0]
                             self.stats.switch_changes_unread += 1
+                            self._unread[ch] = self._unread.get(ch, 0) + 1
         self._last_raw = raw
 
     def _push(self, exposures: list[LinkExposure]) -> None:

@@ -127,7 +127,9 @@ class SwitchTimeline:
 
     At most :attr:`cap` changes wait (:func:`switch_pending_cap`): a device that sends changes faster than the
     ticks take them drops the oldest waiting ones, counted in :attr:`dropped`, never the newest, so the switch ends
-    at the value the device sent last. ``added == taken + dropped + pending`` always.
+    at the value the device sent last; so are the changes the reader dropped before they reached it (a poll that
+    came late: ``LinkUpdate.switches_unread``, given to :meth:`add`). ``added == taken + dropped + pending``
+    always.
 
     Args:
         sensor_hz: the card's sampling rate, Hz (``LinkSettings.sensor_hz``). slowest_tick_s: the host's longest
@@ -148,10 +150,16 @@ class SwitchTimeline:
         """Changes received and not taken yet."""
         return len(self._due)
 
-    def add(self, values: list[SensorValue], now: float) -> None:
+    def add(self, values: list[SensorValue], now: float, unread: int = 0) -> None:
         """Queue a poll's ``values`` of this switch (in sample order; ``SensorValue.t`` device s) received at ``now``
         (the host's clock, s: the run's tick time, as :meth:`take` is given); beyond :attr:`cap` the oldest waiting
-        changes are dropped (the run's anchor stays: the newer ones keep their spacing)."""
+        changes are dropped (the run's anchor stays: the newer ones keep their spacing). ``unread``: the changes
+        older than ``values`` that the reader dropped (``LinkUpdate.switches_unread``), counted received and
+        dropped."""
+        if unread < 0:
+            raise ValueError(f"unread: expected a count >= 0, got {unread}")
+        self.added += unread
+        self.dropped += unread
         for v in values:
             if self._anchor is None:
                 self._anchor = (now, v.t)

@@ -300,7 +300,8 @@ class LinkControlsStage:
         sensor_hz = self.src.reader.description.settings.sensor_hz
         for name, changes in up.switches.items():
             if changes[0].control:
-                self._switches.setdefault(name, SwitchTimeline(sensor_hz)).add(changes, now)
+                self._switches.setdefault(name, SwitchTimeline(sensor_hz)).add(
+                    changes, now, up.switches_unread.get(name, 0))
         for timeline in self._switches.values():
             v = timeline.take(now)
             if v is not None:

@@ -23,6 +23,12 @@ FIRE = load_link_description().sensor("laser_fire")
 def pedal_over_pty(pressed: list[bool], ticks: int = 60) -> list[bool]:
     """``laser_fire`` after each tick of the stage, the pedal's samples (2 ms apart) all sent before its first
     poll."""
+    return _pedal_run(pressed, ticks)[0]
+
+
+def _pedal_run(pressed: list[bool], ticks: int, until_played: bool = False):
+    """(``laser_fire`` after each tick, the stage, the state) for ``pressed`` sent as in :func:`pedal_over_pty`; with
+    ``until_played``, the stage goes on ticking (``ticks`` at most) until no change of the pedal waits."""
     port = PtyPort()
     config = apply(load_config(None), {"demo": {"images_every_s": 0.0}, "render": {"enabled": False}}, "test")
     src = LinkSource(default_rig(), config, url=port.url)
@@ -32,19 +38,21 @@ def pedal_over_pty(pressed: list[bool], ticks: int = 60) -> list[bool]:
     try:
         for j, on in enumerate(pressed):
             typ, payload = encode(SensorPacket(2000 * (j + 1), {FIRE.channel: FIRE.raw[1] if on else FIRE.raw[0]}))
-            port.write(encode_frame(typ, 5, j, payload))
+            assert port.write(encode_frame(typ, 5, j, payload)) > 0
         t0 = time.monotonic()
-        while src.reader.stats.sensor_packets < len(pressed) and time.monotonic() - t0 < 5.0:
+        while src.reader.stats.sensor_packets < len(pressed) and time.monotonic() - t0 < 10.0:
             time.sleep(0.002)
         assert src.reader.stats.sensor_packets == len(pressed)
         seen = []
         for k in range(ticks):
             controls.run(Tick(k, k * 1e-3, k, 1e-3), sim)
             seen.append(bool(sim.controls.laser_fire))
+            if until_played and k > 0 and all(t.pending == 0 for t in controls._switches.values()):
+                break
     finally:
         controls.close()
         port.close()
-    return seen
+    return seen, controls, sim
 
 
 def _presses(values: list[bool]) -> int:
@@ -59,3 +67,23 @@ def test_a_pedal_press_released_before_the_poll_presses_once():
 def test_three_pedal_presses_between_polls_are_three():
     seen = pedal_over_pty([False] + [True, True, False, False, False] * 3)
     assert _presses(seen) == 3 and not seen[-1]
+
+
+def test_a_flooding_pedal_drops_the_oldest_changes_and_says_so():
+    """A bouncing pedal (2,001 changes, one a sample, the last pressed) all sent before the stage's first poll: at
+    most a second of the card's samples wait (``switch_pending_cap``), the oldest beyond are dropped, never the
+    newest; every change is taken or dropped, the drops are ``switch_changes_dropped`` events (this mode's link
+    stage, as the slit lamp's) that sum to the count, and once the backlog is played the pedal is pressed, as the
+    card sent it last."""
+    from mechanical.link import switch_pending_cap
+
+    cap = switch_pending_cap(load_link_description().settings.sensor_hz)
+    pressed = [j % 2 == 0 for j in range(2001)]
+    seen, controls, sim = _pedal_run(pressed, 3 * cap, until_played=True)
+    fire = controls._switches["laser_fire"]
+    assert fire.pending == 0 and seen[-1] is True
+    assert fire.added == len(pressed) and fire.taken + fire.dropped == len(pressed)
+    assert fire.dropped >= len(pressed) - cap
+    drops = [e for e in sim.events.events if e.kind == "switch_changes_dropped"]
+    assert drops and all(e.data["switch"] == "laser_fire" and e.data["source"] == "link" for e in drops)
+    assert sum(e.data["dropped"] for e in drops) == drops[-1].data["total"] == fire.dropped

@@ -5,6 +5,7 @@ the switch's middle is no change; a lost or repeated frame takes nothing it did 
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -158,9 +159,18 @@ def test_a_loop_that_stops_polling_keeps_the_newest_changes_of_a_switch():
     n = 1200
     for j in range(n):
         parser.feed(frame(j, {FIRE.channel: FIRE.raw[1] if j % 2 == 0 else FIRE.raw[0]}), float(j))
-    got = parser.take().switches["laser_fire"]
+    up = parser.take()
+    got = up.switches["laser_fire"]
     assert [(round(v.t, 9), v.value) for v in got] == [(round(1e-3 * (j + 1), 9), j % 2 == 0)
                                                        for j in range(n - cap, n)]
     assert parser.snapshot().switch_changes_unread == n - cap and cap == 501
+    assert up.switches_unread == {"laser_fire": n - cap}  # said per switch, in the poll that follows the loss
+    # a timeline given the poll counts them received and dropped: every change the device sent accounted for
+    tl = SwitchTimeline(CARD.settings.sensor_hz)
+    tl.add(got, 0.0, up.switches_unread["laser_fire"])
+    assert tl.added == n and tl.dropped == n - cap and tl.pending == cap
+    with pytest.raises(ValueError, match="unread"):
+        tl.add([], 0.0, -1)
     parser.feed(frame(n, {FIRE.channel: FIRE.raw[1]}), float(n))  # the last sent (j = 1199) was a release
-    assert [v.value for v in parser.take().switches["laser_fire"]] == [True]
+    up = parser.take()
+    assert [v.value for v in up.switches["laser_fire"]] == [True] and up.switches_unread == {}
