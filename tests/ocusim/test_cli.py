@@ -303,12 +303,18 @@ print("survived", relay.relayed, flush=True)
 
 def _sigint_once_ready(script: str, *args: str) -> tuple[int, str, str]:
     """Run ``script`` in a child, send it one SIGINT once it prints ``ready``; its exit status, stdout, stderr."""
-    proc = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=Path(__file__).parents[2])
+    return _sigint_once([sys.executable, "-c", script, *args], lambda proc: proc.stdout.readline() == "ready\n")
+
+
+def _sigint_once(argv: list[str], ready, timeout_s: float = 30) -> tuple[int, str, str]:
+    """Run ``argv``, send it one SIGINT once ``ready(proc)`` (which reads its pipes) returns true; its exit status,
+    stdout, stderr."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).parents[2])
     try:
-        assert proc.stdout.readline() == "ready\n", proc.communicate()
+        assert ready(proc), proc.communicate()
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -374,22 +380,15 @@ def test_module_entry_matches_script():
         assert p.stdout.strip().startswith("ocusim ")
 
 
-def test_an_interrupt_sent_by_a_process_names_it(tmp_path):
+def test_an_interrupt_sent_by_a_process_names_it():
     # A SIGINT sent with kill(2) (not a terminal's Ctrl-C) ends the command as Ctrl-C does, and the one line says
     # which process sent it: an interrupt nobody asked for (CI met one in a benchmark) is traced to its sender.
-    proc = subprocess.Popen([*OCUSIM_TTY, "bench", "laser", "--quick"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parents[2])
-    try:
-        assert proc.stderr.readline(), proc.communicate()  # its first progress line: the command runs
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 130, err
+    # signalled at its first progress line: the command runs
+    code, _, err = _sigint_once([*OCUSIM_TTY, "bench", "laser", "--quick"], lambda proc: proc.stderr.readline(), 120)
+    assert code == 130, err
     last = err.strip().splitlines()[-1]
-    assert last.startswith(f"ocusim: interrupted (SIGINT from process {os.getpid()} ({sys.executable}"), last
+    me = Path("/proc/self/cmdline").read_bytes().split(b"\0")[0].decode()  # as this process was started
+    assert last.startswith(f"ocusim: interrupted (SIGINT from process {os.getpid()} ({me} "), last
 
 
 def test_the_kernels_sigint_names_no_sender():
