@@ -235,10 +235,20 @@ def _summary(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> tuple[i
                 break
             at = mm.rfind(_DATA_END_HEAD, lo, at)
         if s is None:
-            found.damage.append(Damage(min(s_named, fpos) if s_named >= 8 else fpos, size, "summary",
-                                       "CRC mismatch" if 8 <= s_named <= fpos else
+            # The summary itself is damaged. It starts right after the data-end record: where the footer names it
+            # if that record is there, else after the last one (bytes added or removed before it moved it too, and
+            # a summary start taken from the footer would cut the last chunks short); else unknown (the walk goes
+            # to the footer, reading what it can).
+            named = 8 <= s_named <= fpos
+            if named and bytes(view[s_named - 13:s_named - 4]) == _DATA_END_HEAD:
+                start = s_named
+            else:
+                at = mm.rfind(_DATA_END_HEAD, lo, fpos)
+                start = at + 13 if at >= 0 else None
+            found.damage.append(Damage(start if start is not None else (min(s_named, fpos) if named else fpos),
+                                       size, "summary", "CRC mismatch" if named else
                                        f"the footer names a summary at byte {s_named}"))
-            return (s_named if 8 <= s_named <= fpos else None), [], starts
+            return start, [], starts
         found.damage.append(Damage(s, s, "summary", f"found at byte {s}, not at byte {s_named} where the footer "
                                                     "names it: bytes before it were lost or added"))
     indexes = []

@@ -24,6 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from ocusim.config import apply, load_config
 from ocusim.demo import run_demo
+from tracking.mcapscan import _DATA_END_HEAD
 from tracking.replay import replay
 from tracking.stream import recover_stream, stream_info
 
@@ -533,3 +534,17 @@ def test_copies_of_chunks_out_of_place_where_start_times_tie(rechunked, tmp_path
         out = tmp_path / f"{what}_{k}_{j}"
         out.mkdir()
         _check_damaged(rechunked, _apply(rechunked, rechunked.data, ("repeat", k, j, 0)), out, recover=False)
+
+
+@pytest.mark.parametrize("copied", [3, "middle"])
+def test_a_damaged_summary_after_bytes_added_before_it_cuts_no_chunk_short(clean, tmp_path, copied):
+    """A chunk copied to the start (bytes added before the summary) and a hole in the summary (its CRC fails, so it
+    cannot be found where it moved): the summary's start named by the footer lies inside the last chunks, which
+    were cut short there (the last exposure lost). The summary starts after the data-end record: found so, the
+    last chunks are whole. Found by fuzzing with random examples."""
+    k = len(clean.chunks) // 2 if copied == "middle" else copied
+    data = _apply(clean, clean.data, ("repeat", k, 0, 0))
+    summary = data.rfind(_DATA_END_HEAD) + 13
+    assert summary > clean.chunks[-1].end + (len(data) - len(clean.data))
+    data = data[:summary + 200] + data[summary + 1200:]
+    _check_damaged(clean, data, tmp_path, recover=False)
