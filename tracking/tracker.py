@@ -276,6 +276,28 @@ class Tracker:
                 out.append(s[ok])
         return out, rejected, missing
 
+    def _clean_many(self, frames: list[list[np.ndarray | None]]) -> list[tuple[list[np.ndarray], int, list[int]]]:
+        """:meth:`_clean` of each frame's spots, as one check per camera where every frame's spots are (N, 4) float64
+        arrays that all lie in the image and are finite (the common case: a block of a replay); frame by frame
+        otherwise."""
+        C = len(self.sizes)
+        whole = all(len(spots) == C and all(isinstance(s, np.ndarray) and s.dtype == np.float64 and s.ndim == 2 and
+                                            s.shape[1] == 4 for s in spots) for spots in frames)
+        if whole:
+            for c in range(C):
+                s = np.concatenate([spots[c] for spots in frames])
+                if not len(s):
+                    continue
+                w, h = self.sizes[c]
+                lo, hi = s[:, :2].min(axis=0), s[:, :2].max(axis=0)
+                if not (lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= w - 0.5 and hi[1] <= h - 0.5 and
+                        np.isfinite(s).all()):
+                    whole = False
+                    break
+        if whole:
+            return [(list(spots), 0, []) for spots in frames]
+        return [self._clean(spots) for spots in frames]
+
     def track(self, frame: int, t: float, spots: list[np.ndarray | None]) -> TrackedFrame:
         """Track one exposure.
 
@@ -973,10 +995,11 @@ class Tracker:
         lo, hi = np.exp(-self._flux_tol).tolist(), np.exp(self._flux_tol).tolist()
         rows: list[list[list[float]]] = []
         prepared = []
-        for _, t, spots in chunk:
+        for _, _, spots in chunk:
             if len(spots) != C:
                 raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
-            clean, rejected, missing = self._clean(spots)
+        cleaned = self._clean_many([spots for _, _, spots in chunk])
+        for (_, t, _), (clean, rejected, missing) in zip(chunk, cleaned, strict=True):
             dt = t - t_prev
             frame_rows = [[[nan, nan] for _ in range(C)] for _ in range(L)]
             assigned = []
