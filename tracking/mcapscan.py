@@ -119,7 +119,15 @@ class Walk:
 
 
 def _parse(cls, body: bytes | memoryview):
-    return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+    """A record of the official reader's class ``cls`` from its body; ValueError where the body does not hold one (the
+    reader's own errors, a body cut short among them, are ``McapError``: the walk's damage handling takes
+    ValueError)."""
+    from mcap.exceptions import McapError
+
+    try:
+        return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+    except McapError as e:
+        raise ValueError(f"{cls.__name__.lower()} record: {type(e).__name__} {e}".strip()) from e
 
 
 def _chunk_records(view: memoryview, pos: int, length: int) -> tuple[int, int, bytes] | None:

@@ -548,3 +548,20 @@ def test_a_damaged_summary_after_bytes_added_before_it_cuts_no_chunk_short(clean
     assert summary > clean.chunks[-1].end + (len(data) - len(clean.data))
     data = data[:summary + 200] + data[summary + 1200:]
     _check_damaged(clean, data, tmp_path, recover=False)
+
+
+def test_a_hole_across_the_stamp_cuts_a_record_short_without_a_traceback(clean, tmp_path):
+    """1,000 bytes lost from inside the ``ocusim`` metadata record that follows the header: what is left there reads
+    as a record whose body is cut short, and the official reader's record parser raised its own EndOfFile through
+    the walk, a traceback. Now it is damage like any other: every frame replayed as the clean stream's. Found
+    fuzzing with 1,500 random examples."""
+    import struct
+
+    (header,) = struct.unpack_from("<Q", clean.data, 9)
+    meta = 8 + 9 + header
+    op, length = struct.unpack_from("<BQ", clean.data, meta)
+    assert op == 0x0C and length > 20  # the metadata record
+    for a in range(meta + 9, meta + 9 + 20, 2):
+        out = tmp_path / str(a)
+        out.mkdir()
+        _check_damaged(clean, _apply(clean, clean.data, ("hole", a, 1000, 0)), out, recover=False)
