@@ -32,7 +32,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["describe_sender", "last_sender", "relay_sigint", "sigint_held"]
+__all__ = ["describe_sender", "relay_sigint", "sigint_held"]
 
 # how often the relay looks whether it should end (the longest a command's end waits for it), s: a signal is taken
 # the moment it comes, this is only the stop's latency
@@ -129,11 +129,6 @@ def describe_sender(pid: int, code: int) -> str | None:
     except OSError:
         cmd = ""
     return f"process {pid}" + (f" ({cmd[:160]})" if cmd else " (gone)")
-
-
-def last_sender() -> str | None:
-    """The sender of the last SIGINT the active relay took (:func:`describe_sender`), None when none is active."""
-    return None if _active is None else _active.sender
 
 
 @contextmanager

@@ -544,17 +544,9 @@ def _sequences(view: memoryview, pos: int, length: int) -> dict[int, tuple[int, 
     except ValueError:
         return {}
     out: dict[int, tuple[int, int]] = {}
-    rec, p, n = memoryview(records), 0, len(records)
-    try:
-        while p + 9 <= n:
-            op, ln = _REC.unpack_from(rec, p)
-            if op == Opcode.MESSAGE:
-                cid, seq = struct.unpack_from("<HI", rec, p + 9)
-                lo, hi = out.get(cid, (seq, seq))
-                out[cid] = (min(lo, seq), max(hi, seq))
-            p += 9 + ln
-    except struct.error:
-        pass
+    for m in _inner(records, pos, Walk(), pos + 9 + length):  # its own Walk: the real walk reads the chunk later
+        lo, hi = out.get(m.channel_id, (m.sequence, m.sequence))
+        out[m.channel_id] = (min(lo, m.sequence), max(hi, m.sequence))
     return out
 
 

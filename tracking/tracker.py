@@ -261,12 +261,10 @@ class Tracker:
             if len(s) == 0:
                 out.append(s)
                 continue
-            w, h = self.sizes[c]
-            lo, hi = s[:, :2].min(axis=0), s[:, :2].max(axis=0)
-            # Comparisons with NaN are false, so a NaN or infinite centroid fails the bounds by itself.
-            if lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= w - 0.5 and hi[1] <= h - 0.5 and np.isfinite(s).all():
+            if self._all_good(s, c):
                 out.append(s)  # the common case: every spot good, three numpy calls
                 continue
+            w, h = self.sizes[c]
             u, v = s[:, 0], s[:, 1]
             ok = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5) & np.isfinite(s[:, 2:]).all(axis=1)
             if ok.all():
@@ -276,22 +274,24 @@ class Tracker:
                 out.append(s[ok])
         return out, rejected, missing
 
+    def _all_good(self, s: np.ndarray, c: int) -> bool:
+        """Whether every one of the (N >= 1, 4) spots ``s`` of camera ``c`` lies in its image and is finite."""
+        w, h = self.sizes[c]
+        lo, hi = s[:, :2].min(axis=0), s[:, :2].max(axis=0)
+        # Comparisons with NaN are false, so a NaN or infinite centroid fails the bounds by itself.
+        return bool(lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= w - 0.5 and hi[1] <= h - 0.5 and
+                    np.isfinite(s).all())
+
     def _clean_many(self, frames: list[list[np.ndarray | None]]) -> list[tuple[list[np.ndarray], int, list[int]]]:
-        """:meth:`_clean` of each frame's spots, as one check per camera where every frame's spots are (N, 4) float64
-        arrays that all lie in the image and are finite (the common case: a block of a replay); frame by frame
-        otherwise."""
-        C = len(self.sizes)
-        whole = all(len(spots) == C and all(isinstance(s, np.ndarray) and s.dtype == np.float64 and s.ndim == 2 and
-                                            s.shape[1] == 4 for s in spots) for spots in frames)
+        """:meth:`_clean` of each frame's spots (one array or None per camera), as one check per camera where every
+        frame's spots are (N, 4) float64 arrays that all lie in the image and are finite (the common case: a block
+        of a replay); frame by frame otherwise."""
+        whole = all(isinstance(s, np.ndarray) and s.dtype == np.float64 and s.ndim == 2 and s.shape[1] == 4
+                    for spots in frames for s in spots)
         if whole:
-            for c in range(C):
+            for c in range(len(self.sizes)):
                 s = np.concatenate([spots[c] for spots in frames])
-                if not len(s):
-                    continue
-                w, h = self.sizes[c]
-                lo, hi = s[:, :2].min(axis=0), s[:, :2].max(axis=0)
-                if not (lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= w - 0.5 and hi[1] <= h - 0.5 and
-                        np.isfinite(s).all()):
+                if len(s) and not self._all_good(s, c):
                     whole = False
                     break
         if whole:

@@ -426,6 +426,15 @@ def _near_truth(r, ex, f: int, name: str, mm: float = 0.01) -> bool:
     return p is not None and float(np.linalg.norm(p - ex[f].truth[name])) < mm
 
 
+def _left_out_cleanly(rig, ex, f: int, name: str, views: list[int], batched: bool) -> None:
+    """The stream tracked with no mislabel, LED ``name`` at exposure ``f`` fixed from ``views`` alone within 5 um,
+    and the stream's RMS error within 5 % of maximum likelihood's: a spot that is not the LED's left out."""
+    r = evaluate(rig, ex, batched=batched)
+    assert r["mislabels"] == 0
+    assert r["tracked"][f].views[name] == views and _near_truth(r, ex, f, name, 0.005)
+    assert r["ratio"] < 1.05
+
+
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
 def test_a_spot_another_fix_left_out_is_free_for_acquisition(rig, batched):
     """Seed 12 at 30 Hz, exposure 177: camera 2 sees only the tool tip, and the light tip's gate there took its spot;
@@ -469,10 +478,7 @@ def test_a_reflection_in_the_gate_of_a_camera_that_saw_the_led_is_not_it(rig, ba
     reflections = [s[2] for lab, s in zip(e.labels[1], e.spots[1], strict=True) if lab == "spurious"]
     assert len(reflections) == 1
     assert reflections[0] < 0.5 * ex[166].spots[1][ex[166].labels[1].index("light_tip"), 2]
-    r = evaluate(rig, ex, batched=batched)
-    assert r["mislabels"] == 0
-    assert r["tracked"][167].views["light_tip"] == [0, 2] and _near_truth(r, ex, 167, "light_tip", 0.005)
-    assert r["ratio"] < 1.05
+    _left_out_cleanly(rig, ex, 167, "light_tip", [0, 2], batched)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
@@ -499,10 +505,7 @@ def test_a_reflection_at_a_tips_projection_in_a_third_camera_is_left_out(rig, ba
     ex = list(_simulated(30, 6.0, 19))
     e = ex[139]
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 1] and "spurious" in e.labels[2]
-    r = evaluate(rig, ex, batched=batched)
-    assert r["mislabels"] == 0
-    assert r["tracked"][139].views["tool_tip"] == [0, 1] and _near_truth(r, ex, 139, "tool_tip", 0.005)
-    assert r["ratio"] < 1.05
+    _left_out_cleanly(rig, ex, 139, "tool_tip", [0, 1], batched)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
@@ -538,7 +541,4 @@ def test_a_reflection_at_an_equator_leds_projection_in_a_third_camera_is_left_ou
     near = [s for lab, s in zip(e.labels[0], e.spots[0], strict=True) if lab == "spurious" and
             np.linalg.norm(s[:2] - ex[last].spots[0][ex[last].labels[0].index("eye_a"), :2]) < 40]
     assert len(near) == 1 and seen / 3 < near[0][2] < seen
-    r = evaluate(rig, ex, batched=batched)
-    assert r["mislabels"] == 0
-    assert r["tracked"][129].views["eye_a"] == [1, 2] and _near_truth(r, ex, 129, "eye_a", 0.005)
-    assert r["ratio"] < 1.05
+    _left_out_cleanly(rig, ex, 129, "eye_a", [1, 2], batched)
