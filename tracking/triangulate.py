@@ -398,15 +398,18 @@ class Triangulator:
         return p, ok
 
 
-def triangulate_ml(models: Sequence[mrcal.cameramodel], q: np.ndarray) -> np.ndarray:
+def triangulate_ml(models: Sequence[mrcal.cameramodel], q: np.ndarray, analytic: bool = True) -> np.ndarray:
     """Reference maximum-likelihood triangulation, one point at a time (slow: for tests and benchmarks only).
 
     Minimises the summed squared reprojection error over all cameras that see each point with
-    ``scipy.optimize.least_squares``, from the linear least-squares closest point to all the rays.
+    ``scipy.optimize.least_squares`` (MINPACK's Levenberg-Marquardt), from the linear least-squares closest point to
+    all the rays.
 
     Args:
         models: the C camera models (extrinsics ``rt_cam_ref`` = ``rt_cam_rig``, mm).
         q: (N, C, 2) observed pixels, NaN where unseen.
+        analytic: the Jacobian from mrcal's own gradients of its transform and projection (the default: about twice
+            as fast), else scipy's finite differences; both reach the same minimum.
 
     Returns:
         (N, 3) points in the rig frame, mm; NaN where fewer than two cameras see the point.
@@ -441,7 +444,15 @@ def triangulate_ml(models: Sequence[mrcal.cameramodel], q: np.ndarray) -> np.nda
                 [mrcal.project(mrcal.transform_point_rt(rts[c], x), *lens[c]) - q[n, c] for c in cams]
             )
 
-        out[n] = least_squares(residual, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+        def jacobian(x: np.ndarray, n: int = n, cams: list[int] = cams) -> np.ndarray:
+            rows = []
+            for c in cams:
+                pc, _, dpc_dx = mrcal.transform_point_rt(rts[c], x, get_gradients=True)
+                rows.append(mrcal.project(pc, *lens[c], get_gradients=True)[1] @ dpc_dx)
+            return np.concatenate(rows)
+
+        out[n] = least_squares(residual, x0, jac=jacobian if analytic else "2-point", method="lm", xtol=1e-15,
+                               ftol=1e-15, gtol=1e-15).x
     return out
 
 

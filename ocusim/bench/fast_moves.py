@@ -77,8 +77,9 @@ def simulate(rig, hz: float, seconds: float, seed: int = 0, spurious: float = 1.
     return out
 
 
-def evaluate(rig, exposures: list[Exposure], batched: bool = False) -> dict:
-    """Track ``exposures`` with a fresh tracker and score it (see the module's text)."""
+def evaluate(rig, exposures: list[Exposure], batched: bool = False, reference: bool = True) -> dict:
+    """Track ``exposures`` with a fresh tracker and score it (see the module's text). ``reference=False`` skips the
+    maximum-likelihood triangulation (three quarters of the time): ``ml_rms_mm`` and ``ratio`` are then NaN."""
     from tracking.tracker import Tracker
     from tracking.triangulate import triangulate_ml
 
@@ -118,7 +119,10 @@ def evaluate(rig, exposures: list[Exposure], batched: bool = False) -> dict:
             ours.append(p)
             per_led.append(name)
     q = np.array(rows) if rows else np.zeros((0, C, 2))
-    ml = triangulate_ml([c.model for c in rig.cameras], q) if len(q) else np.zeros((0, 3))
+    if not reference:
+        ml = np.full((len(q), 3), np.nan)
+    else:
+        ml = triangulate_ml([c.model for c in rig.cameras], q) if len(q) else np.zeros((0, 3))
     truth_a, ours_a = np.array(truth).reshape(-1, 3), np.array(ours).reshape(-1, 3)
     good = np.linalg.norm(ours_a - truth_a, axis=1) <= MISLABEL_MM
     rms = float(np.sqrt(np.mean(np.sum((ours_a[good] - truth_a[good]) ** 2, axis=1)))) if good.any() else float("nan")

@@ -68,7 +68,7 @@ def test_tips_whose_images_cross_keep_their_labels(rig):
     frames = _crossings(rig, ex)
     assert len(frames) >= 3
     for batched in (False, True):
-        tracked = evaluate(rig, ex, batched=batched)["tracked"]
+        tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
         held = 0
         for f in frames:
             for name in ("light_tip", "tool_tip"):
@@ -86,7 +86,7 @@ def test_an_equator_led_one_camera_sees_lies_at_its_partners_angle(rig, batched)
     was tuned on) has an exposure where only one camera sees eye_b and the root nearer its last position is the
     wrong one, 9.8 mm off: taken, it was followed for 19 exposures. Now no equator LED is ever off its truth."""
     ex = list(_simulated(60, 6.0, 15))
-    tracked = evaluate(rig, ex, batched=batched)["tracked"]
+    tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
     single = 0
     for e, tr in zip(ex, tracked, strict=True):
         for name in ("eye_a", "eye_b"):
@@ -106,7 +106,7 @@ def test_tips_that_meet_head_on_and_stop_keep_their_labels(rig):
     met = [e.frame for e in ex if np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.5]
     assert len(met) >= 4
     for batched in (False, True):
-        tracked = evaluate(rig, ex, batched=batched)["tracked"]
+        tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
         held = 0
         for f in range(met[0] - 3, met[-1] + 10):
             for name in ("light_tip", "tool_tip"):
@@ -200,7 +200,7 @@ def test_a_reflection_on_a_lone_tips_epipolar_line_is_not_taken_for_it(rig, batc
                             np.linalg.norm(p - rig.eye_center_mm) < rig.eye_radius_mm:
                         cases += 1
     assert cases >= 1
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["mislabels"] == 0, r["worst_error_mm"]
     assert r["tracked_share"] >= 0.99, r["missed"]
 
@@ -227,7 +227,7 @@ def test_lost_in_one_camera_for_40_exposures_is_taken_up_at_once(rig, batched):
         k = e.labels[cam].index(name)
         e.spots[cam] = np.delete(e.spots[cam], k, axis=0)
         e.labels[cam] = e.labels[cam][:k] + e.labels[cam][k + 1:]
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     tracked = r["tracked"]
     assert all(cam not in tracked[f].views[name] for f in range(start, stop))
     assert all(tracked[f].leds[name] is not None for f in range(start, stop + 5))
@@ -285,7 +285,7 @@ def test_global_assignment_is_the_best_one_and_greedy_is_not():
 
 def _wrong(rig, ex, frames, names=("light_tip", "tool_tip"), batched=False) -> list[tuple[int, str, float]]:
     """The tips reported more than MISLABEL_MM from the truth in ``frames``."""
-    tracked = evaluate(rig, ex, batched=batched)["tracked"]
+    tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
     out = []
     for f in frames:
         for n in names:
@@ -307,7 +307,7 @@ def test_a_tip_held_on_a_ray_does_not_take_the_other_tips_spot_from_it(rig, batc
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [1]
     assert [c for c in range(3) if "light_tip" in e.labels[c]] == [1, 2]
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
-    tracked = evaluate(rig, ex, batched=batched)["tracked"]
+    tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
     assert np.linalg.norm(tracked[111].leds["light_tip"] - e.truth["light_tip"]) < 0.05
 
 
@@ -322,7 +322,7 @@ def test_a_reflection_in_a_ray_held_tips_wide_gate_is_withheld(rig, batched):
     assert [c for c in range(3) if "light_tip" in e.labels[c]] == [2]
     assert "spurious" in e.labels[0]
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["tracked"][143].leds["light_tip"] is None
     assert r["tracked_share"] >= 0.998, r["missed"]
 
@@ -340,7 +340,7 @@ def test_tips_side_by_side_with_one_lost_are_withheld_not_guessed(rig, batched):
     assert np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.0
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["tracked"][287].views["tool_tip"] == [0, 2] and _near_truth(r, ex, 287, "tool_tip")
     assert r["tracked"][287].leds["light_tip"] is None and "light_tip" in r["tracked"][287].doubtful
     assert r["tracked_share"] >= 0.999, r["missed"]
@@ -352,7 +352,7 @@ def test_an_equator_led_lost_for_long_is_found_again_through_its_partner(rig):
     the partner's prediction and the eye's last rotation put it where it is, and it is taken up again at once."""
     ex = list(_simulated(60, 6.0, 17))
     for batched in (False, True):
-        r = evaluate(rig, ex, batched=batched)
+        r = evaluate(rig, ex, batched=batched, reference=False)
         lost = [f for f, n in r["missed"] if n == "eye_a"]
         assert len(lost) <= 2, lost
         assert r["mislabels"] == 0
@@ -368,7 +368,7 @@ def test_a_ray_held_tip_whose_two_rays_meet_as_its_own_is_taken_up_at_once(rig, 
     e = ex[166]
     assert [c for c in range(3) if "light_tip" in e.labels[c]] == [0, 2]
     assert [c for c in range(3) if "light_tip" in ex[165].labels[c]] == [2]
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["tracked"][143].leds["light_tip"] is None
     p = r["tracked"][166].leds["light_tip"]
     assert p is not None and np.linalg.norm(p - e.truth["light_tip"]) < 0.01
@@ -385,7 +385,7 @@ def test_a_lone_fix_seen_by_the_cameras_that_saw_its_tip_is_kept(rig, batched):
     e = ex[16]
     assert np.linalg.norm(e.truth["light_tip"] - ex[15].truth["light_tip"]) > 2.5
     assert [c for c in range(3) if "tool_tip" in ex[15].labels[c]] == [0]
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["mislabels"] == 0
     for f in range(16, 23):
         p = r["tracked"][f].leds["light_tip"]
@@ -444,7 +444,7 @@ def test_a_spot_another_fix_left_out_is_free_for_acquisition(rig, batched):
     e = ex[177]
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
     assert e.labels[2] == ["tool_tip"]
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["mislabels"] == 0
     assert r["tracked"][177].views["tool_tip"] == [0, 2] and _near_truth(r, ex, 177, "tool_tip")
     assert _near_truth(r, ex, 177, "light_tip")
@@ -460,7 +460,7 @@ def test_an_led_whose_pair_an_acquired_one_took_is_acquired_again(rig, batched):
     e = ex[292]
     assert np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.0
     assert all("tool_tip" in e.labels[c] and "light_tip" in e.labels[c] for c in range(3))
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["mislabels"] == 0
     for name in ("light_tip", "tool_tip"):
         assert r["tracked"][292].views[name] == [0, 1, 2] and _near_truth(r, ex, 292, name), name
@@ -492,7 +492,7 @@ def test_two_rays_that_do_not_meet_as_the_tips_own_are_not_its_fix(rig, batched)
     assert [c for c in range(3) if "tool_tip" in ex[43].labels[c]] == [2]
     assert all("light_tip" in ex[43].labels[c] for c in range(3))
     assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert _near_truth(r, ex, 43, "light_tip") and r["tracked"][43].views["light_tip"] == [0, 1, 2]
 
 
@@ -518,7 +518,7 @@ def test_a_fix_whose_third_camera_sees_the_other_tip_there_is_the_other_tips(rig
     for f in range(33, 38):
         assert [c for c in range(3) if "tool_tip" in ex[f].labels[c]] == [2], f
         assert all("light_tip" in ex[f].labels[c] for c in range(3)), f
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=False)
     assert r["mislabels"] == 0
     for f in range(33, 38):
         assert r["tracked"][f].views["light_tip"] == [0, 1, 2] and _near_truth(r, ex, f, "light_tip"), f

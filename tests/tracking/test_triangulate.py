@@ -239,6 +239,20 @@ def test_refined_equals_ml_reference(models, tri):
     assert err < err_pair  # the third camera and the ML cost pay off over many points
 
 
+def test_ml_reference_with_mrcal_s_gradients_is_the_one_with_finite_differences(models):
+    """The reference's Jacobian from mrcal's gradients (its default, for speed) reaches the minimum that scipy's own
+    finite differences reach, on noisy points seen by two and by three cameras, some far off-axis."""
+    rng = np.random.default_rng(16)
+    p_true = _in_eye(rng, 60)
+    q = _observe(models, p_true, 0.5, rng)
+    q[::3, 0] = np.nan
+    q[1::3, 2] = np.nan
+    analytic, numeric = triangulate_ml(models, q), triangulate_ml(models, q, analytic=False)
+    assert np.isfinite(analytic).all()
+    assert np.abs(analytic - numeric).max() < 1e-7
+    assert np.abs(analytic - p_true).max() > 1e-3  # the noise is there: the minimum is not the truth
+
+
 # ----------------------------------------------------------------------------- (4) occlusion and camera switching
 
 

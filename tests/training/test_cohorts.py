@@ -56,7 +56,9 @@ def _penalties_move_by_their_points(ex, f, before: float):
         assert after.score == pytest.approx(max(0.0, before - p.points), abs=1e-9), p.metric
 
 
-RUNS = int(os.environ.get("OCUSIM_COHORT_RUNS", "5"))
+# Three runs a cohort in the default run (the suite's time on 2 cores); the README's separation figures are of five
+# (OCUSIM_COHORT_RUNS=5): a cohort's run i is seeded by i alone, so the default's runs are the first three of those.
+RUNS = int(os.environ.get("OCUSIM_COHORT_RUNS", "3"))
 QUICK = ("navigation", "core_vitrectomy", "slit_lamp_barrage")
 
 
@@ -90,7 +92,7 @@ def cohorts(request, tmp_path_factory):
 
 @pytest.mark.parametrize("exercise", _each(QUICK))
 def test_experts_and_novices_score_apart(exercise, cohorts):
-    """Two runs a cohort (the slow test runs five of the same cohorts, the first two these): every expert above
+    """Two runs a cohort (the slow test runs three or more of the same cohorts, the first two these): every expert above
     every novice, by more than 10 points on average; every run's score its session re-scored."""
     expert, novice = _first(cohorts(exercise, EXPERT), 2), _first(cohorts(exercise, NOVICE), 2)
     sep = separation(expert.scores, novice.scores)
@@ -123,8 +125,9 @@ def test_experts_and_novices_score_apart(exercise, cohorts):
 @pytest.mark.slow
 @pytest.mark.parametrize("exercise", _each((*SCRIPTS, *LASER_EXERCISES)))
 def test_separation_per_exercise(exercise, cohorts):
-    """Five runs a cohort (``OCUSIM_COHORT_RUNS=N`` for more) for every exercise the cohorts script, at the cohorts'
-    default rates: every expert above every novice, Cohen's d above 2; the effect size and the overlap, printed."""
+    """Three runs a cohort (``OCUSIM_COHORT_RUNS=N`` for more; the README's figures: 5) for every exercise the
+    cohorts script, at the cohorts' default rates: every expert above every novice, Cohen's d above 2; the effect
+    size and the overlap, printed."""
     from training.curriculum import available, load_curriculum
 
     if not available(load_curriculum()[exercise]):
