@@ -1,10 +1,7 @@
 # The vitreous on the device: the CUDA benchmark (ocusim.bench.vitreous) and the tick's profile
 # (vitreous_profile.py), JSON in $OUT. The device has no warp-lang and one call carries at most 64 MiB, so warp
-# travels in two parts over two calls (the machine keeps the first while warm: 30 s). Here, once:
-#   cd .venv/lib/python3.12/site-packages && tar -cf - --exclude=warp/tests --exclude=warp/examples \
-#     --exclude=__pycache__ warp warp_lang-*.dist-info | xz -T2 -6 > /tmp/warp.tar.xz     # about 100 MB
-#   cd - && mkdir -p .devA .devB && split -n 2 -d /tmp/warp.tar.xz /tmp/part && mv /tmp/part00 .devA/ \
-#     && mv /tmp/part01 .devB/ && cp -r ~/.cache/warp .devB/warpcache    # (.devA, .devB: in .git/info/exclude)
+# travels in two parts over two calls (the machine keeps the first while warm: 30 s); tests/device/carry.sh builds
+# them (.devA/part00, .devB/part01 and warp's kernel cache .devB/warpcache).
 # Call 1 (carry .devA): cp .devA/part00 /tmp/part00
 # Call 2 (carry .devB), within 30 s: bash tests/device/vitreous_cuda.sh
 # The kernel cache carried in .devB spares compiling the CPU kernels there (the agreement checks use them).
