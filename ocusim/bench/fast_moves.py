@@ -77,52 +77,74 @@ def simulate(rig, hz: float, seconds: float, seed: int = 0, spurious: float = 1.
     return out
 
 
-def evaluate(rig, exposures: list[Exposure], batched: bool = False, reference: bool = True) -> dict:
-    """Track ``exposures`` with a fresh tracker and score it (see the module's text). ``reference=False`` skips the
-    maximum-likelihood triangulation (three quarters of the time): ``ml_rms_mm`` and ``ratio`` are then NaN."""
-    from tracking.tracker import Tracker
+def _observations(exposures: list[Exposure], C: int):
+    """Each LED observation, exposure by exposure and LED by LED: (the exposure's index, name, (C, 2) truth-labelled
+    pixels, NaN where a camera did not see it, how many cameras saw it)."""
+    names = list(exposures[0].truth)
+    for i, e in enumerate(exposures):
+        for name in names:
+            q = np.full((C, 2), np.nan)
+            for c in range(C):
+                if name in e.labels[c]:
+                    q[c] = e.spots[c][e.labels[c].index(name), :2]
+            yield i, name, q, int(np.sum(np.isfinite(q[:, 0])))
+
+
+def ml_reference(rig, exposures: list[Exposure]) -> np.ndarray:
+    """The maximum-likelihood points (:func:`tracking.triangulate.triangulate_ml`) of every LED observation that two
+    or more cameras saw, in :func:`evaluate`'s order: computed once, they serve the live and the batched path alike
+    (each point is solved alone, so the figures are those ``evaluate`` computes itself)."""
     from tracking.triangulate import triangulate_ml
+
+    C = len(rig.cameras)
+    q = np.array([q for _, _, q, n in _observations(exposures, C) if n >= 2]).reshape(-1, C, 2)
+    return triangulate_ml([c.model for c in rig.cameras], q) if len(q) else np.zeros((0, 3))
+
+
+def evaluate(rig, exposures: list[Exposure], batched: bool = False, reference: bool | np.ndarray = True) -> dict:
+    """Track ``exposures`` with a fresh tracker and score it (see the module's text). ``reference``: True computes
+    the maximum-likelihood reference, an array from :func:`ml_reference` on the same exposures is used as it, and
+    False skips it (three quarters of the time): ``ml_rms_mm`` and ``ratio`` are then NaN."""
+    from tracking.tracker import Tracker
 
     tracker = Tracker(rig)
     if batched:
         tracked = tracker.track_many([(e.frame, e.t, e.spots) for e in exposures])
     else:
         tracked = [tracker.track(e.frame, e.t, e.spots) for e in exposures]
-    names = list(exposures[0].truth)
     C = len(rig.cameras)
-    rows, truth, ours, per_led = [], [], [], []
+    rows, truth, ours = [], [], []
     seen2 = tracked_n = 0
     mislabels, worst = 0, 0.0
     missed: list[tuple[int, str]] = []
-    for e, tr in zip(exposures, tracked, strict=True):
-        for name in names:
-            q = np.full((C, 2), np.nan)
-            for c in range(C):
-                if name in e.labels[c]:
-                    q[c] = e.spots[c][e.labels[c].index(name), :2]
-            n_cams = int(np.sum(np.isfinite(q[:, 0])))
-            p = tr.leds.get(name)
-            if p is not None:
-                err = float(np.linalg.norm(p - e.truth[name]))
-                worst = max(worst, err)
-                if err > MISLABEL_MM:
-                    mislabels += 1
-            if n_cams < 2:
-                continue
-            seen2 += 1
-            if p is None:
-                missed.append((e.frame, name))
-                continue
-            tracked_n += 1
-            rows.append(q)
-            truth.append(e.truth[name])
-            ours.append(p)
-            per_led.append(name)
-    q = np.array(rows) if rows else np.zeros((0, C, 2))
-    if not reference:
-        ml = np.full((len(q), 3), np.nan)
+    if len(tracked) != len(exposures):
+        raise RuntimeError(f"the tracker gave {len(tracked)} frames for {len(exposures)} exposures")
+    for i, name, _, n_cams in _observations(exposures, C):
+        e, p = exposures[i], tracked[i].leds.get(name)
+        if p is not None:
+            err = float(np.linalg.norm(p - e.truth[name]))
+            worst = max(worst, err)
+            if err > MISLABEL_MM:
+                mislabels += 1
+        if n_cams < 2:
+            continue
+        seen2 += 1
+        if p is None:
+            missed.append((e.frame, name))
+            continue
+        tracked_n += 1
+        rows.append(seen2 - 1)
+        truth.append(e.truth[name])
+        ours.append(p)
+    if isinstance(reference, np.ndarray):
+        if reference.shape != (seen2, 3):
+            raise ValueError(f"reference: {reference.shape[0]} points for {seen2} observations seen by two or more "
+                             "cameras (ml_reference of other exposures?)")
+        ml = reference[rows]
+    elif reference:
+        ml = ml_reference(rig, exposures)[rows]
     else:
-        ml = triangulate_ml([c.model for c in rig.cameras], q) if len(q) else np.zeros((0, 3))
+        ml = np.full((len(rows), 3), np.nan)
     truth_a, ours_a = np.array(truth).reshape(-1, 3), np.array(ours).reshape(-1, 3)
     good = np.linalg.norm(ours_a - truth_a, axis=1) <= MISLABEL_MM
     rms = float(np.sqrt(np.mean(np.sum((ours_a[good] - truth_a[good]) ** 2, axis=1)))) if good.any() else float("nan")

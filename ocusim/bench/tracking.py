@@ -156,7 +156,7 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
 def _bench_fast_moves(rig, quick: bool, log: Callable[[str], None]) -> list[dict]:
     """The brisk maneuver at 30, 60 and 250 Hz with occlusion episodes and reflections (ocusim.bench.fast_moves):
     the share of two-camera observations tracked, the error over maximum likelihood's, mislabels; live and batched."""
-    from ocusim.bench.fast_moves import evaluate, simulate, speeds
+    from ocusim.bench.fast_moves import evaluate, ml_reference, simulate, speeds
 
     out = []
     seconds = 3.0 if quick else 6.0
@@ -173,11 +173,12 @@ def _bench_fast_moves(rig, quick: bool, log: Callable[[str], None]) -> list[dict
                 sp = speeds(ex)
                 moves["tip"] = max(moves["tip"], sp["light_tip"]["max_mm"], sp["tool_tip"]["max_mm"])
                 moves["equator"] = max(moves["equator"], sp["eye_a"]["max_mm"], sp["eye_b"]["max_mm"])
+            refs = [ml_reference(rig, ex) for ex in runs]  # once a stream, for both paths
             for path in ("live", "batched"):
                 seen = tracked = mislabels = 0
                 ratios, worst = [], 0.0
-                for ex in runs:
-                    r = evaluate(rig, ex, batched=path == "batched")
+                for ex, ref in zip(runs, refs, strict=True):
+                    r = evaluate(rig, ex, batched=path == "batched", reference=ref)
                     seen += r["observations_2plus"]
                     tracked += round(r["tracked_share"] * r["observations_2plus"])
                     mislabels += r["mislabels"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mechanical.maneuvers import brisk
-from ocusim.bench.fast_moves import MISLABEL_MM, evaluate, simulate, speeds
+from ocusim.bench.fast_moves import MISLABEL_MM, evaluate, ml_reference, simulate, speeds
 from tracking.correspond import assign
 
 
@@ -21,6 +21,15 @@ def _simulated(hz: float, seconds: float, seed: int) -> tuple:
     from mechanical.rig import default_rig
 
     return tuple(simulate(default_rig(), hz, seconds, seed=seed))
+
+
+@functools.cache
+def _reference(hz: float, seconds: float, seed: int) -> np.ndarray:
+    """The maximum-likelihood points of :func:`_simulated`'s observations, computed once for the live and the batched
+    test of a stream."""
+    from mechanical.rig import default_rig
+
+    return ml_reference(default_rig(), list(_simulated(hz, seconds, seed)))
 
 
 def test_the_brisk_maneuver_is_brisk(rig):
@@ -54,7 +63,7 @@ def test_webcam_rates_hold_on(rig, hz, seed, share, batched):
     pass each other within a frame's move more often, and where the motion cannot tell them apart they are withheld,
     not guessed)."""
     ex = list(_simulated(hz, 6.0, seed))
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=_reference(hz, 6.0, seed))
     assert r["mislabels"] == 0, r["worst_error_mm"]
     assert r["worst_error_mm"] < MISLABEL_MM
     assert r["ratio"] < 1.10
@@ -207,9 +216,12 @@ def test_a_reflection_on_a_lone_tips_epipolar_line_is_not_taken_for_it(rig, batc
 
 def test_250hz_loses_nothing(rig):
     ex = simulate(rig, 250, 3.0, seed=4)
+    reference = ml_reference(rig, ex)
     for batched in (False, True):
-        r = evaluate(rig, ex, batched=batched)
+        r = evaluate(rig, ex, batched=batched, reference=reference)
         assert r["mislabels"] == 0 and r["tracked_share"] >= 0.999 and r["ratio"] < 1.05, (batched, r["missed"])
+    with pytest.raises(ValueError, match="ml_reference of other exposures"):  # a reference of another stream
+        evaluate(rig, ex[:-1], batched=True, reference=reference)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
@@ -401,7 +413,7 @@ def test_two_tips_on_one_line_of_sight_give_the_spot_to_the_nearer(rig, batched)
     ex = list(_simulated(30, 6.0, 6))
     e = ex[23]
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
-    r = evaluate(rig, ex, batched=batched)
+    r = evaluate(rig, ex, batched=batched, reference=_reference(30, 6.0, 6))
     tr = r["tracked"][23]
     assert tr.views["tool_tip"] == [0, 2] and tr.views["light_tip"] == [0, 1, 2]
     for name in ("light_tip", "tool_tip"):
@@ -426,10 +438,12 @@ def _near_truth(r, ex, f: int, name: str, mm: float = 0.01) -> bool:
     return p is not None and float(np.linalg.norm(p - ex[f].truth[name])) < mm
 
 
-def _left_out_cleanly(rig, ex, f: int, name: str, views: list[int], batched: bool) -> None:
-    """The stream tracked with no mislabel, LED ``name`` at exposure ``f`` fixed from ``views`` alone within 5 um,
-    and the stream's RMS error within 5 % of maximum likelihood's: a spot that is not the LED's left out."""
-    r = evaluate(rig, ex, batched=batched)
+def _left_out_cleanly(rig, stream: tuple[float, int], f: int, name: str, views: list[int], batched: bool) -> None:
+    """The stream (``_simulated(hz, 6.0, seed)``) tracked with no mislabel, LED ``name`` at exposure ``f`` fixed from
+    ``views`` alone within 5 um, and the stream's RMS error within 5 % of maximum likelihood's: a spot that is not the
+    LED's left out."""
+    ex = list(_simulated(stream[0], 6.0, stream[1]))
+    r = evaluate(rig, ex, batched=batched, reference=_reference(stream[0], 6.0, stream[1]))
     assert r["mislabels"] == 0
     assert r["tracked"][f].views[name] == views and _near_truth(r, ex, f, name, 0.005)
     assert r["ratio"] < 1.05
@@ -478,7 +492,7 @@ def test_a_reflection_in_the_gate_of_a_camera_that_saw_the_led_is_not_it(rig, ba
     reflections = [s[2] for lab, s in zip(e.labels[1], e.spots[1], strict=True) if lab == "spurious"]
     assert len(reflections) == 1
     assert reflections[0] < 0.5 * ex[166].spots[1][ex[166].labels[1].index("light_tip"), 2]
-    _left_out_cleanly(rig, ex, 167, "light_tip", [0, 2], batched)
+    _left_out_cleanly(rig, (60, 32), 167, "light_tip", [0, 2], batched)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
@@ -505,7 +519,7 @@ def test_a_reflection_at_a_tips_projection_in_a_third_camera_is_left_out(rig, ba
     ex = list(_simulated(30, 6.0, 19))
     e = ex[139]
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 1] and "spurious" in e.labels[2]
-    _left_out_cleanly(rig, ex, 139, "tool_tip", [0, 1], batched)
+    _left_out_cleanly(rig, (30, 19), 139, "tool_tip", [0, 1], batched)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["live", "batched"])
@@ -541,4 +555,4 @@ def test_a_reflection_at_an_equator_leds_projection_in_a_third_camera_is_left_ou
     near = [s for lab, s in zip(e.labels[0], e.spots[0], strict=True) if lab == "spurious" and
             np.linalg.norm(s[:2] - ex[last].spots[0][ex[last].labels[0].index("eye_a"), :2]) < 40]
     assert len(near) == 1 and seen / 3 < near[0][2] < seen
-    _left_out_cleanly(rig, ex, 129, "eye_a", [1, 2], batched)
+    _left_out_cleanly(rig, (60, 33), 129, "eye_a", [1, 2], batched)
