@@ -288,7 +288,10 @@ def test_malformed_messages_are_skipped_counted_and_named(clean, tmp_path):
 def test_recover_writes_a_file_the_official_reader_validates_and_replays_the_same(clean, tmp_path):
     data = bytearray(clean.data)
     rng = random.Random(14)
-    spots = [c for c in clean.chunks if c.frames and not any(t.endswith("/image") for t in c.topics)]
+    # spots chunks that hold the kilobyte of noise: a recording's chunks follow the wall clock, and on a loaded machine
+    # one may be shorter (966-1,231 bytes seen), so that the noise ran into the next chunk, a fourth damaged range
+    spots = [c for c in clean.chunks if c.frames and not any(t.endswith("/image") for t in c.topics)
+             and c.end - c.start > 50 + 1024 + 64]
     for c in (spots[1], spots[-2]):
         at = c.start + 50
         data[at:at + 1024] = _noise(rng, 1024)
