@@ -444,7 +444,7 @@ def triangulate_ml(models: Sequence[mrcal.cameramodel], q: np.ndarray, analytic:
                 [mrcal.project(mrcal.transform_point_rt(rts[c], x), *lens[c]) - q[n, c] for c in cams]
             )
 
-        def jacobian(x: np.ndarray, n: int = n, cams: list[int] = cams) -> np.ndarray:
+        def jacobian(x: np.ndarray, cams: list[int] = cams) -> np.ndarray:
             rows = []
             for c in cams:
                 pc, _, dpc_dx = mrcal.transform_point_rt(rts[c], x, get_gradients=True)
