@@ -295,9 +295,12 @@ def test_global_assignment_is_the_best_one_and_greedy_is_not():
         assert len(used) == len(set(used))
 
 
-def _wrong(rig, ex, frames, names=("light_tip", "tool_tip"), batched=False) -> list[tuple[int, str, float]]:
-    """The tips reported more than MISLABEL_MM from the truth in ``frames``."""
-    tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
+def _wrong(rig, ex, frames, names=("light_tip", "tool_tip"), batched=False,
+           tracked=None) -> list[tuple[int, str, float]]:
+    """The tips reported more than MISLABEL_MM from the truth in ``frames`` (``tracked``: ``ex`` as a test already
+    tracked it, else tracked here)."""
+    if tracked is None:
+        tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
     out = []
     for f in frames:
         for n in names:
@@ -318,8 +321,8 @@ def test_a_tip_held_on_a_ray_does_not_take_the_other_tips_spot_from_it(rig, batc
     e = ex[111]
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [1]
     assert [c for c in range(3) if "light_tip" in e.labels[c]] == [1, 2]
-    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     tracked = evaluate(rig, ex, batched=batched, reference=False)["tracked"]
+    assert _wrong(rig, ex, range(len(ex)), tracked=tracked) == []
     assert np.linalg.norm(tracked[111].leds["light_tip"] - e.truth["light_tip"]) < 0.05
 
 
@@ -333,8 +336,8 @@ def test_a_reflection_in_a_ray_held_tips_wide_gate_is_withheld(rig, batched):
     e = ex[143]
     assert [c for c in range(3) if "light_tip" in e.labels[c]] == [2]
     assert "spurious" in e.labels[0]
-    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     r = evaluate(rig, ex, batched=batched, reference=False)
+    assert _wrong(rig, ex, range(len(ex)), tracked=r["tracked"]) == []
     assert r["tracked"][143].leds["light_tip"] is None
     assert r["tracked_share"] >= 0.998, r["missed"]
 
@@ -351,8 +354,8 @@ def test_tips_side_by_side_with_one_lost_are_withheld_not_guessed(rig, batched):
     e = ex[287]
     assert np.linalg.norm(e.truth["light_tip"] - e.truth["tool_tip"]) < 1.0
     assert [c for c in range(3) if "tool_tip" in e.labels[c]] == [0, 2]
-    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     r = evaluate(rig, ex, batched=batched, reference=False)
+    assert _wrong(rig, ex, range(len(ex)), tracked=r["tracked"]) == []
     assert r["tracked"][287].views["tool_tip"] == [0, 2] and _near_truth(r, ex, 287, "tool_tip")
     assert r["tracked"][287].leds["light_tip"] is None and "light_tip" in r["tracked"][287].doubtful
     assert r["tracked_share"] >= 0.999, r["missed"]
@@ -505,8 +508,8 @@ def test_two_rays_that_do_not_meet_as_the_tips_own_are_not_its_fix(rig, batched)
     ex = list(_simulated(30, 6.0, 40))
     assert [c for c in range(3) if "tool_tip" in ex[43].labels[c]] == [2]
     assert all("light_tip" in ex[43].labels[c] for c in range(3))
-    assert _wrong(rig, ex, range(len(ex)), batched=batched) == []
     r = evaluate(rig, ex, batched=batched, reference=False)
+    assert _wrong(rig, ex, range(len(ex)), tracked=r["tracked"]) == []
     assert _near_truth(r, ex, 43, "light_tip") and r["tracked"][43].views["light_tip"] == [0, 1, 2]
 
 
