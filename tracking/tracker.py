@@ -999,16 +999,20 @@ class Tracker:
             if len(spots) != C:
                 raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
         cleaned = self._clean_many([spots for _, _, spots in chunk])
+        unseen = (nan, nan)
+        block_assigned: list[list[list[int]]] = []
+        n_spots: list[int] = []
         for (_, t, _), (clean, rejected, missing) in zip(chunk, cleaned, strict=True):
             dt = t - t_prev
-            frame_rows = [[[nan, nan] for _ in range(C)] for _ in range(L)]
+            frame_rows = [[unseen] * C for _ in range(L)]
             assigned = []
             steady = True
+            total = 0
             for c in range(C):
-                sc = clean[c]
-                su, sv, sf = sc[:, 0].tolist(), sc[:, 1].tolist(), sc[:, 2].tolist()
-                n = len(su)
-                spots_c = list(zip(range(n), su, sv, strict=True))
+                rows_c = clean[c].tolist()  # [u, v, flux, area] a spot
+                n = len(rows_c)
+                total += n
+                spots_c = [(k, r[0], r[1]) for k, r in enumerate(rows_c)]
                 a = [-1] * L
                 owner = [-1] * n
                 taken = 0
@@ -1037,7 +1041,7 @@ class Tracker:
                     if owner[hit] >= 0:
                         steady = False
                         break
-                    f, r = sf[hit], ref_c[i]
+                    f, r = rows_c[hit][2], ref_c[i]
                     if r > 0.0 and f > 0.0 and not (r * lo[i] <= f <= r * hi[i]):
                         steady = False
                         break
@@ -1054,22 +1058,29 @@ class Tracker:
                 prev_c = prev_seen[c]
                 for i, k in enumerate(a):
                     if k >= 0:
-                        uv = [su[k], sv[k]]
+                        u, v, f = rows_c[k][:3]
+                        uv = [u, v]
                         frame_rows[i][c] = uv
                         if dt > 0 and prev_c[i]:
                             old = ex_c[i]
-                            vel_c[i] = [(uv[0] - old[0]) / dt, (uv[1] - old[1]) / dt]
+                            vel_c[i] = [(u - old[0]) / dt, (v - old[1]) / dt]
                         ex_c[i] = uv
-                        ref_c[i] = sf[k]
+                        ref_c[i] = f
                 assigned.append(a)
             if not steady:
                 break
             prev_seen = [[a_[i] >= 0 for i in range(L)] for a_ in assigned]
             t_prev = t
             rows.extend(frame_rows)
-            prepared.append((clean, np.array(assigned, dtype=int).T, rejected, missing))
+            block_assigned.append(assigned)
+            n_spots.append(total)
+            prepared.append((clean, rejected, missing))
         if not prepared:
             return []
+        # (frames, LEDs, cameras) spot indices; each frame's (L, C) rows are views
+        assigned_all = np.array(block_assigned, dtype=int).transpose(0, 2, 1)
+        prepared = [(clean, assigned_all[j], rejected, missing, n_spots[j])
+                    for j, (clean, rejected, missing) in enumerate(prepared)]
         q = np.array(rows, dtype=float)
         tr = self.tri.triangulate(q, refine=True,
                                   sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
@@ -1087,7 +1098,7 @@ class Tracker:
         if n < len(prepared):
             prepared = prepared[:n]
             tr = _Slice(tr, 0, n * L)
-        done = self._block_frames(chunk[:len(prepared)], prepared, tr)
+        done = self._block_frames(chunk[:len(prepared)], prepared, tr, assigned_all[:len(prepared)])
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
             for f in done:
@@ -1158,7 +1169,7 @@ class Tracker:
         self._uv_vel = np.array(uv_vel, dtype=float)
         self._views_last = {n: list(v) for n, v in done[-1].views.items()}
 
-    def _block_frames(self, chunk, prepared, tr) -> list[TrackedFrame]:
+    def _block_frames(self, chunk, prepared, tr, assigned_all: np.ndarray) -> list[TrackedFrame]:
         """Turn a block's triangulation into frames, in order, up to the first frame with an LED lost.
 
         The poses of the common frames (every LED triangulated, none on the sphere, no smoothing) are computed for
@@ -1188,11 +1199,15 @@ class Tracker:
             troc = c + np.einsum("bij,j->bi", R, self.rig.trocars[trocar] - c)
             d = tip - troc
             depth = np.linalg.norm(d, axis=1)
-            tools[trocar] = (tip, troc, d / depth[:, None], depth.tolist())
+            tools[trocar] = (list(tip), list(troc), list(d / depth[:, None]), depth.tolist())
         used_l, res_l, meth_l = used.tolist(), res.tolist(), meth.tolist()
+        # the spots each frame's fixes used (views that are the LED's own assigned spots)
+        n_used_l = np.count_nonzero(used & (assigned_all >= 0), axis=(1, 2)).tolist()
+        rows_p = list(p.reshape(B * L, 3))
+        names = self.names
         out: list[TrackedFrame] = []
         for j, (frame, t, _) in enumerate(chunk):
-            clean, assigned, rejected, missing = prepared[j]
+            clean, assigned, rejected, missing, n_spots = prepared[j]
             if not fast[j]:
                 part = _Slice(tr, j * L, (j + 1) * L)
                 self._fix_sphere(part)
@@ -1200,17 +1215,17 @@ class Tracker:
                     break
                 out.append(self._frame(frame, t, clean, assigned, part, rejected, missing, project=False))
                 continue
-            leds = {n: p[j, i] for i, n in enumerate(self.names)}
-            views = {n: [k for k in range(C) if used_l[j][i][k]] for i, n in enumerate(self.names)}
-            n_used = sum(1 for i in range(L) for k in range(C) if used_l[j][i][k] and assigned[i, k] >= 0)
+            leds = dict(zip(names, rows_p[j * L:(j + 1) * L], strict=True))
+            used_j = used_l[j]
+            views = {n: [k for k in range(C) if used_j[i][k]] for i, n in enumerate(names)}
             poses = {tr_: ToolPose(tip_mm=v[0][j], axis=v[2][j], depth_mm=v[3][j], trocar_mm=v[1][j])
                      for tr_, v in tools.items()}
             out.append(TrackedFrame(
                 frame=frame, t=t, leds=leds, views=views,
-                residual_px={n: res_l[j][i] for i, n in enumerate(self.names)},
-                method={n: METHOD_NAMES[meth_l[j][i]] for i, n in enumerate(self.names)},
+                residual_px=dict(zip(names, res_l[j], strict=True)),
+                method={n: METHOD_NAMES[m] for n, m in zip(names, meth_l[j], strict=True)},
                 R_rig_eye=R[j], tools=poses, rejected_spots=rejected,
-                unmatched_spots=sum(len(s) for s in clean) - n_used, missing_cameras=missing, q_wxyz=quat[j]))
+                unmatched_spots=n_spots - n_used_l[j], missing_cameras=missing, q_wxyz=quat[j]))
             self._last.update(leds)
             self._R = R[j]
         if out:
