@@ -61,6 +61,8 @@ LONE_TIP_MM = 4.0
 # about 60 degrees), within a factor of 3. Beyond, the spot is not the LED's (|log flux ratio|).
 FLUX_LOG_TIP = float(np.log(2.0))
 FLUX_LOG_EQUATOR = float(np.log(3.0))
+# Blocks of this many frames or more are associated at once (Tracker._associate_at_once) before the loop takes over.
+VECTOR_BLOCK = 16
 # An LED fixed a frame ago that lost its spots looks again this many gates out (see Tracker._second_chance).
 SECOND_GATE = 3.0
 # ... and keeps what it finds there only if its fix then lies within this many sigmas of its prediction.
@@ -204,6 +206,7 @@ class Tracker:
         # for the batched path: the last frame's time, each LED's image velocity (L, C, 2) px/s, the cameras used
         self._t_prev_frame: float | None = None
         self._uv_vel = np.zeros((len(self.names), len(self.sizes), 2))
+        self._whole_block = False  # whether the last block was tracked to its end (see _track_block)
         self._views_last: dict[str, list[int]] = {}
         # each LED's flux as each camera last saw it in a fix (L, C); NaN where never
         self._flux = np.full((len(self.names), len(self.sizes)), np.nan)
@@ -223,6 +226,7 @@ class Tracker:
         self._rays, self._anchor_t, self._ray_camera = {}, {}, {}
         self._t_prev_frame = None
         self._uv_vel = np.zeros((len(self.names), len(self.sizes), 2))
+        self._whole_block = False  # whether the last block was tracked to its end (see _track_block)
         self._views_last = {}
         self._flux[:] = np.nan
         self._noise = {}
@@ -598,6 +602,7 @@ class Tracker:
         self._t_prev_frame = t
         self._views_last = {n: list(v) for n, v in out.views.items()}
         self._uv_vel = None  # computed when a block needs it (the live path never does)
+        self._whole_block = False
 
     def _image_velocities(self) -> np.ndarray:
         """Each LED's velocity in every image (L, C, 2) px/s, from its 3-D velocity."""
@@ -977,35 +982,116 @@ class Tracker:
         L, C = len(self.names), len(self.sizes)
         if self._tentative or any(self._misses[n] for n in self.names) or self._t_prev_frame is None:
             return []
-        nan = float("nan")
-        # Plain lists in this per-frame loop: a handful of numbers per camera, where numpy's per-call cost dominates.
         exp = self._expected.tolist()
         expected = [[exp[i][c] for i in range(L)] for c in range(C)]
-        seen = [[expected[c][i][0] == expected[c][i][0] for i in range(L)] for c in range(C)]
         if self._uv_vel is None:
             self._uv_vel = self._image_velocities()
         vel = [[list(self._uv_vel[i][c]) for i in range(L)] for c in range(C)]
-        seen = [[np.all(np.isfinite(self._expected[i, c])) for i in range(L)] for c in range(C)]
+        seen = [[bool(np.all(np.isfinite(self._expected[i, c]))) for i in range(L)] for c in range(C)]
         prev_seen = [[c in self._views_last.get(n, ()) for n in self.names] for c in range(C)]
-        base, grow = self.gate_px, MOTION_GATE
         t_prev = self._t_prev_frame
         # the flux each camera last saw of each LED (as track's _own_flux and _remember_flux keep it) and each LED's
         # tolerance: a spot in the gate of another flux (a reflection where the LED is hidden) is track()'s to judge
         ref = self._flux.T.tolist()
         lo, hi = np.exp(-self._flux_tol).tolist(), np.exp(self._flux_tol).tolist()
-        rows: list[list[list[float]]] = []
-        prepared = []
         for _, _, spots in chunk:
             if len(spots) != C:
                 raise ValueError(f"spots: expected {C} cameras, got {len(spots)}")
         cleaned = self._clean_many([spots for _, _, spots in chunk])
-        unseen = (nan, nan)
+        times, spots_c = [t for _, t, _ in chunk], [cl for cl, _, _ in cleaned]
+        state = (expected, vel, ref, prev_seen)
         block_assigned: list[list[list[int]]] = []
         n_spots: list[int] = []
-        for (_, t, _), (clean, rejected, missing) in zip(chunk, cleaned, strict=True):
+        q_parts: list[np.ndarray] = []
+        k, stopped = 0, False
+        if len(chunk) >= VECTOR_BLOCK and self._whole_block:
+            # after a block tracked to its end (steady tracking), a long block's frames at once (see
+            # _associate_at_once: a few fixed costs a block, which blocks cut short by crossings and occlusions do not
+            # repay); the loop goes on from the first frame whose assignment it did not foresee, or not at all where
+            # that frame is track()'s
+            k, stopped, a_head, q_head, n_head, after = self._associate_at_once(t_prev, times, spots_c, *state, seen,
+                                                                                lo, hi)
+            block_assigned.extend(a_head)
+            n_spots.extend(n_head)
+            q_parts.append(q_head)
+            if k:
+                state, t_prev = after, times[k - 1]
+        if not stopped:
+            k_loop, _, a_loop, q_loop, n_loop, state = self._associate_loop(t_prev, times[k:], spots_c[k:], *state,
+                                                                            seen, lo, hi)
+            block_assigned.extend(a_loop)
+            n_spots.extend(n_loop)
+            q_parts.append(q_loop)
+            k += k_loop
+        vel = state[1]
+        prepared = cleaned[:k]
+        if not prepared:
+            return []
+        # (frames, LEDs, cameras) spot indices; each frame's (L, C) rows are views
+        assigned_all = np.array(block_assigned, dtype=int).transpose(0, 2, 1)
+        prepared = [(clean, assigned_all[j], rejected, missing, n_spots[j])
+                    for j, (clean, rejected, missing) in enumerate(prepared)]
+        q = np.concatenate(q_parts) if len(q_parts) > 1 else q_parts[0]
+        tr = self.tri.triangulate(q, refine=True,
+                                  sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
+                                  max_residual_px=self.max_residual_px)
+        # the block ends before a frame with a tip whose rays miss as its own do not (track() takes the fix apart:
+        # _release_unmet_pairs, _drop_unmet_camera), and with a frame where a fix left a spot out as an outlier (the
+        # fluxes checked in the block's later frames were compared with it, where track() compares with the flux of
+        # the LED's last fix)
+        n = self._pairs_meet_frames(tr, len(prepared))
+        left_out = (np.isfinite(q[:, :, 0]) & ~tr.used).reshape(len(prepared), -1).any(axis=1)
+        if left_out.any():
+            n = min(n, int(np.argmax(left_out)) + 1)
+        if n == 0:
+            return []
+        if n < len(prepared):
+            prepared = prepared[:n]
+            tr = _Slice(tr, 0, n * L)
+        done = self._block_frames(chunk[:len(prepared)], prepared, tr, assigned_all[:len(prepared)])
+        if done:
+            self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
+            for f in done:
+                self._note_noise(f)
+            self._note_seen(done[-1])
+            # the last fix's flux of each LED in each camera, as track would leave it, from the block's end back
+            # (frame by frame forward costs the batched path 3-4 %)
+            left = {(i, c) for i in range(L) for c in range(C)}
+            self._whole_block = len(done) == len(chunk)
+            for j in range(len(done) - 1, -1, -1):
+                clean, assigned = prepared[j][0], prepared[j][1]
+                for i, name in enumerate(self.names):
+                    for c in done[j].views[name]:
+                        if (i, c) in left and assigned[i, c] >= 0:
+                            self._flux[i, c] = clean[c][assigned[i, c], 2]
+                            left.discard((i, c))
+                if not left:
+                    break
+        return done
+
+    def _associate_loop(self, t_prev, times, cleaned, expected, vel, ref, prev_seen, seen, lo, hi):
+        """:meth:`_track_block`'s association frame by frame, from the state ``expected`` (C lists of L [u, v] px),
+        ``vel`` (px/s, alike), ``ref`` (C lists of L fluxes) and ``prev_seen`` (C lists of L bools) after ``t_prev``;
+        up to the first frame that is :meth:`track`'s (see there). Plain lists: a handful of numbers per camera,
+        where numpy's per-call cost dominates.
+
+        Returns:
+            (k frames done, whether it stopped before the end, their assignments (k lists of C lists of L spot
+            indices), their pixels (k * L, C, 2), their spot counts, and the state after them as given).
+        """
+        L, C = len(self.names), len(self.sizes)
+        expected = [[list(e) for e in ex_c] for ex_c in expected]
+        vel = [[list(v) for v in vel_c] for vel_c in vel]
+        ref = [list(r) for r in ref]
+        base, grow = self.gate_px, MOTION_GATE
+        unseen = (float("nan"), float("nan"))
+        rows: list = []
+        assigned_frames, n_spots = [], []
+        for t, clean in zip(times, cleaned, strict=True):
             dt = t - t_prev
             frame_rows = [[unseen] * C for _ in range(L)]
             assigned = []
+            pending = []  # the frame's new positions, velocities and fluxes, kept once every camera has passed
             steady = True
             total = 0
             for c in range(C):
@@ -1061,62 +1147,128 @@ class Tracker:
                         u, v, f = rows_c[k][:3]
                         uv = [u, v]
                         frame_rows[i][c] = uv
-                        if dt > 0 and prev_c[i]:
-                            old = ex_c[i]
-                            vel_c[i] = [(u - old[0]) / dt, (v - old[1]) / dt]
-                        ex_c[i] = uv
-                        ref_c[i] = f
+                        old = ex_c[i]
+                        new_vel = [(u - old[0]) / dt, (v - old[1]) / dt] if dt > 0 and prev_c[i] else None
+                        pending.append((c, i, uv, new_vel, f))
                 assigned.append(a)
             if not steady:
                 break
+            for c, i, uv, new_vel, f in pending:
+                expected[c][i] = uv
+                if new_vel is not None:
+                    vel[c][i] = new_vel
+                ref[c][i] = f
             prev_seen = [[a_[i] >= 0 for i in range(L)] for a_ in assigned]
             t_prev = t
             rows.extend(frame_rows)
-            block_assigned.append(assigned)
+            assigned_frames.append(assigned)
             n_spots.append(total)
-            prepared.append((clean, rejected, missing))
-        if not prepared:
-            return []
-        # (frames, LEDs, cameras) spot indices; each frame's (L, C) rows are views
-        assigned_all = np.array(block_assigned, dtype=int).transpose(0, 2, 1)
-        prepared = [(clean, assigned_all[j], rejected, missing, n_spots[j])
-                    for j, (clean, rejected, missing) in enumerate(prepared)]
-        q = np.array(rows, dtype=float)
-        tr = self.tri.triangulate(q, refine=True,
-                                  sphere=(self.rig.eye_center_mm, self.rig.eye_radius_mm),
-                                  max_residual_px=self.max_residual_px)
-        # the block ends before a frame with a tip whose rays miss as its own do not (track() takes the fix apart:
-        # _release_unmet_pairs, _drop_unmet_camera), and with a frame where a fix left a spot out as an outlier (the
-        # fluxes checked in the block's later frames were compared with it, where track() compares with the flux of
-        # the LED's last fix)
-        n = self._pairs_meet_frames(tr, len(prepared))
-        left_out = (np.isfinite(q[:, :, 0]) & ~tr.used).reshape(len(prepared), -1).any(axis=1)
-        if left_out.any():
-            n = min(n, int(np.argmax(left_out)) + 1)
-        if n == 0:
-            return []
-        if n < len(prepared):
-            prepared = prepared[:n]
-            tr = _Slice(tr, 0, n * L)
-        done = self._block_frames(chunk[:len(prepared)], prepared, tr, assigned_all[:len(prepared)])
-        if done:
-            self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
-            for f in done:
-                self._note_noise(f)
-            self._note_seen(done[-1])
-            # the last fix's flux of each LED in each camera, as track would leave it, from the block's end back
-            # (frame by frame forward costs the batched path 3-4 %)
-            left = {(i, c) for i in range(L) for c in range(C)}
-            for j in range(len(done) - 1, -1, -1):
-                clean, assigned = prepared[j][0], prepared[j][1]
-                for i, name in enumerate(self.names):
-                    for c in done[j].views[name]:
-                        if (i, c) in left and assigned[i, c] >= 0:
-                            self._flux[i, c] = clean[c][assigned[i, c], 2]
-                            left.discard((i, c))
-                if not left:
-                    break
-        return done
+        k = len(assigned_frames)
+        q = np.array(rows, dtype=float).reshape(k * L, C, 2)
+        return k, k < len(times), assigned_frames, q, n_spots, (expected, vel, ref, prev_seen)
+
+    def _associate_at_once(self, t_prev, times, cleaned, expected, vel, ref, prev_seen, seen, lo, hi):
+        """:meth:`_track_block`'s association of a block's frames, vectorised: the same tests on the same numbers,
+        so the same outcome, for the frames up to the first one it cannot vouch for.
+
+        Each LED's spot in each camera is first guessed for the whole block (frame 0's from its gate, then each
+        frame's the spot nearest the one guessed in the frame before); from the guesses follow, frame by frame, the
+        image positions, velocities and fluxes the loop would have kept, and from those every frame's gates, tested
+        as the loop tests them. Up to the first frame where the gates do not confirm the guesses (the loop takes it
+        from there) or fail the loop's checks (the block ends there), the guesses are the loop's assignments.
+
+        Returns:
+            (k frames done, whether the block ends at frame k, their assignments (k lists of C lists of L spot
+            indices), their pixels (k * L, C, 2), their spot counts, and the loop's state after them: expected,
+            vel, ref and prev_seen as the loop keeps them).
+        """
+        L, C, B = len(self.names), len(self.sizes), len(times)
+        counts = [[len(cl[c]) for c in range(C)] for cl in cleaned]
+        n_spots = np.array(counts, dtype=np.intp).reshape(B, C)
+        S = max(1, int(n_spots.max()))
+        sp = np.full((B, C, S, 3), np.nan)
+        for c in range(C):
+            n_c = n_spots[:, c]
+            if n_c.any():
+                frame = np.repeat(np.arange(B), n_c)
+                slot = np.arange(len(frame)) - np.repeat(np.cumsum(n_c) - n_c, n_c)
+                sp[frame, c, slot] = np.concatenate([cl[c] for cl in cleaned])[:, :3]
+        X, Y, F = sp[..., 0], sp[..., 1], sp[..., 2]  # (B, C, S)
+        bi, ci = np.arange(B)[:, None, None], np.arange(C)[None, :, None]
+        t = np.array(times, dtype=float)
+        dt = np.diff(np.concatenate([[t_prev], t]))
+        ex0 = np.array(expected, dtype=float)  # (C, L, 2)
+        vel0 = np.array(vel, dtype=float)
+        ref0 = np.array(ref, dtype=float)  # (C, L)
+        seen_a = np.array(seen, dtype=bool)
+        prev0 = np.array(prev_seen, dtype=bool)
+        lo_a, hi_a = np.array(lo), np.array(hi)
+        base, grow = self.gate_px, MOTION_GATE
+
+        def gates(ex, v, d, xs, ys):
+            """Which spots lie in each LED's gate: (..., C, L, S), as the loop's test computes it."""
+            pu = ex[..., 0] + v[..., 0] * d
+            pv = ex[..., 1] + v[..., 1] * d
+            g = base + grow * (np.abs(v[..., 0]) + np.abs(v[..., 1])) * d
+            du = xs[..., None, :] - pu[..., None]
+            dv = ys[..., None, :] - pv[..., None]
+            return (du * du + dv * dv <= (g * g)[..., None]) & seen_a[..., None]
+
+        # the guesses: frame 0 from its gates (a unique spot, else none), then the nearest spot to the last guess
+        inside0 = gates(ex0, vel0, dt[0], X[0], Y[0])
+        a = np.where(inside0.sum(-1) == 1, np.argmax(inside0, -1), -1).tolist()
+        guess = [a]
+        if B > 1:
+            d2 = (X[1:, :, :, None] - X[:-1, :, None, :]) ** 2 + (Y[1:, :, :, None] - Y[:-1, :, None, :]) ** 2
+            d2 = np.where(np.isnan(d2), np.inf, d2)  # (B - 1, C, S next, S before)
+            near = np.where(np.isfinite(d2.min(axis=2)), np.argmin(d2, axis=2), -1).tolist()
+            for j in range(1, B):
+                nj = near[j - 1]
+                a = [[nj[c][k] if k >= 0 else -1 for k in a[c]] for c in range(C)]
+                guess.append(a)
+        A = np.array(guess, dtype=np.intp)  # (B, C, L)
+        valid = A >= 0
+        Ai = np.where(valid, A, 0)
+        picked = np.where(valid[..., None], sp[bi, ci, Ai], np.nan)  # (B, C, L, 3)
+        UV, Fa = picked[..., :2], picked[..., 2]
+
+        rows = np.arange(B + 1)[:, None, None]
+
+        def carried(first, values, kept):
+            """The value before each frame (B + 1 rows: before frame 0 .. after the last): ``first``, replaced by
+            ``values[j]`` after each frame j where ``kept[j]``."""
+            allv = np.concatenate([first[None], values])
+            src = np.where(np.concatenate([np.ones((1, C, L), bool), kept]), rows, 0)
+            last = np.maximum.accumulate(src, axis=0)
+            return np.take_along_axis(allv, last[..., None] if allv.ndim == 4 else last, axis=0)
+
+        ex_rows = carried(ex0, UV, valid)
+        prev = np.concatenate([prev0[None], valid[:-1]])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v_new = (UV - ex_rows[:-1]) / dt[:, None, None, None]
+        vel_rows = carried(vel0, v_new, valid & (dt > 0)[:, None, None] & prev)
+        ref_rows = carried(ref0, Fa, valid)
+
+        # every frame's gates from the state the guesses give, tested as the loop tests them
+        inside = gates(ex_rows[:-1], vel_rows[:-1], dt[:, None, None], X, Y)
+        hits = inside.sum(-1)
+        uniq = hits == 1
+        hit = np.argmax(inside, -1)
+        f = F[bi, ci, hit]
+        r = ref_rows[:-1]
+        with np.errstate(invalid="ignore"):
+            flux_bad = uniq & (r > 0.0) & (f > 0.0) & ~((r * lo_a <= f) & (f <= r * hi_a))
+        unsteady = ((hits >= 2).any(axis=(1, 2)) | ((inside & uniq[..., None]).sum(axis=2) >= 2).any(axis=(1, 2))
+                    | flux_bad.any(axis=(1, 2))
+                    | ((seen_a & (hits == 0)).any(axis=2) & (n_spots > uniq.sum(axis=2))).any(axis=1))
+        unforeseen = (np.where(uniq, hit, -1) != A).any(axis=(1, 2))
+        bad = unsteady | unforeseen
+        k = int(np.argmax(bad)) if bad.any() else B
+        stopped = k < B and bool(unsteady[k])
+        q = UV[:k].transpose(0, 2, 1, 3).reshape(k * L, C, 2)
+        after = (ex_rows[k].tolist(), vel_rows[k].tolist(), ref_rows[k].tolist(),
+                 valid[k - 1].tolist() if k else prev0.tolist())
+        return k, stopped, guess[:k], q, n_spots[:k].sum(axis=1).tolist(), after
 
     def _pairs_meet_frames(self, tr, B: int) -> int:
         """How many of a block's ``B`` frames, from its start, have no LED whose fix's rays miss as its own do not

@@ -559,3 +559,193 @@ def test_a_reflection_at_an_equator_leds_projection_in_a_third_camera_is_left_ou
             np.linalg.norm(s[:2] - ex[last].spots[0][ex[last].labels[0].index("eye_a"), :2]) < 40]
     assert len(near) == 1 and seen / 3 < near[0][2] < seen
     _left_out_cleanly(rig, (60, 33), 129, "eye_a", [1, 2], batched)
+
+
+def _same_frames(a, b) -> None:
+    """Every field of two lists of tracked frames equal (positions and poses to the bit)."""
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b, strict=True):
+        assert (fa.frame, fa.t, fa.views, fa.method) == (fb.frame, fb.t, fb.views, fb.method)
+        assert (fa.rejected_spots, fa.unmatched_spots, fa.missing_cameras) == (
+            fb.rejected_spots, fb.unmatched_spots, fb.missing_cameras)
+        for name, p in fa.leds.items():
+            assert (p is None) == (fb.leds[name] is None), (fa.frame, name)
+            if p is not None:
+                assert np.array_equal(p, fb.leds[name]), (fa.frame, name)
+        assert {n: r for n, r in fa.residual_px.items() if r is not None and r == r} == {
+            n: r for n, r in fb.residual_px.items() if r is not None and r == r}
+        assert (fa.R_rig_eye is None) == (fb.R_rig_eye is None)
+        if fa.R_rig_eye is not None:
+            assert np.array_equal(fa.R_rig_eye, fb.R_rig_eye)
+        assert fa.tools.keys() == fb.tools.keys()
+        for k, pose in fa.tools.items():
+            other = fb.tools[k]
+            assert np.array_equal(pose.tip_mm, other.tip_mm) and np.array_equal(pose.axis, other.axis)
+            assert pose.depth_mm == other.depth_mm and np.array_equal(pose.trocar_mm, other.trocar_mm)
+
+
+@pytest.mark.parametrize(("hz", "seconds", "seed"), [(250, 3.0, 42), (60, 6.0, 5)])
+def test_a_block_associated_at_once_is_the_loops_association(rig, monkeypatch, hz, seconds, seed):
+    """The batched path associates the frames of a long block at once (``Tracker._associate_at_once``) and leaves
+    the rest to its frame-by-frame loop from the first frame whose assignment it did not foresee. Forced on every
+    block of the brisk maneuver (occlusions, reflections, crossings: both ways out are taken), it gives what the
+    loop alone gives, field for field."""
+    import tracking.tracker as T
+
+    frames = [(e.frame, e.t, e.spots) for e in _simulated(hz, seconds, seed)]
+    monkeypatch.setattr(T, "VECTOR_BLOCK", 10**9)
+    loop = T.Tracker(rig).track_many(frames)
+    monkeypatch.setattr(T, "VECTOR_BLOCK", 2)
+    seen = {"frames": 0, "taken": 0, "unforeseen": 0, "stopped": 0}
+    at_once = T.Tracker._associate_at_once
+
+    def counted(self, *args):
+        k, stopped, *rest = at_once(self, *args)
+        n = len(args[1])
+        seen["frames"] += n
+        seen["taken"] += k
+        seen["stopped"] += int(stopped)
+        seen["unforeseen"] += int(k < n and not stopped)
+        return (k, stopped, *rest)
+
+    class Always(T.Tracker):
+        _whole_block = property(lambda self: True, lambda self, value: None)
+
+    monkeypatch.setattr(T.Tracker, "_associate_at_once", counted)
+    forced = Always(rig).track_many(frames)
+    _same_frames(loop, forced)
+    assert seen["taken"] > len(frames) // 10 and seen["unforeseen"] > 0 and seen["stopped"] > 0, seen
+
+
+def _same_state(a, b) -> bool:
+    """Two association results (see ``Tracker._associate_loop``) equal to the bit, NaN where NaN."""
+    (ka, sa, aa, qa, na, sta), (kb, sb, ab, qb, nb, stb) = a, b
+    return ((ka, sa, aa, na) == (kb, sb, ab, nb) and np.array_equal(qa, qb, equal_nan=True)
+            and all(np.array_equal(np.array(x, dtype=float), np.array(y, dtype=float), equal_nan=True)
+                    for x, y in zip(sta, stb, strict=True)))
+
+
+@pytest.mark.parametrize(("hz", "seconds", "seed"), [(250, 3.0, 42), (60, 6.0, 5)])
+def test_the_association_at_once_keeps_the_loops_state(rig, monkeypatch, hz, seconds, seed):
+    """Given the state a block starts from, the association at once followed by the loop from the first frame it did
+    not foresee gives the loop's assignments, pixels and spot counts, and leaves the loop's state: image positions,
+    velocities, fluxes and which cameras saw each LED (those the next frames are gated with), on every block of the
+    brisk maneuver."""
+    import copy
+
+    import tracking.tracker as T
+
+    frames = [(e.frame, e.t, e.spots) for e in _simulated(hz, seconds, seed)]
+    monkeypatch.setattr(T, "VECTOR_BLOCK", 10**9)
+    calls = []
+    loop = T.Tracker._associate_loop
+
+    def recorded(self, *args):
+        calls.append(copy.deepcopy(args))
+        return loop(self, *args)
+
+    monkeypatch.setattr(T.Tracker, "_associate_loop", recorded)
+    tracker = T.Tracker(rig)
+    tracker.track_many(frames)
+    monkeypatch.setattr(T.Tracker, "_associate_loop", loop)
+    ways = {"whole": 0, "unforeseen": 0, "stopped": 0}
+    for args in calls:
+        want = tracker._associate_loop(*copy.deepcopy(args))
+        t_prev, times, cleaned, *state, seen, lo, hi = copy.deepcopy(args)
+        k, stopped, a, q, n, after = tracker._associate_at_once(t_prev, times, cleaned, *state, seen, lo, hi)
+        if stopped:
+            ways["stopped"] += 1
+            got = (k, True, a, q, n, after)
+        elif k == len(times):
+            ways["whole"] += 1
+            got = (k, False, a, q, n, after)
+        else:
+            ways["unforeseen"] += 1
+            k2, s2, a2, q2, n2, after2 = tracker._associate_loop(times[k - 1] if k else t_prev, times[k:],
+                                                                 cleaned[k:], *after, seen, lo, hi)
+            got = (k + k2, s2, a + a2, np.concatenate([q, q2]), n + n2, after2)
+        assert _same_state(want, got), (len(times), k, stopped)
+    assert ways["unforeseen"] > 0 and ways["stopped"] > 0, ways
+
+
+def _synthetic_block(frames: int = 12, hz: float = 250.0):
+    """A steady block as ``Tracker._associate_loop`` takes it: four LEDs moving at constant image velocities in three
+    cameras, one spot each (u, v, flux, area), and the state before it."""
+    rng = np.random.default_rng(3)
+    start = rng.uniform(200.0, 900.0, (3, 4, 2))
+    start[0, 1] = start[0, 0] + [9.0, 0.0]  # two LEDs 9 px apart in camera 0, their gates overlapping ...
+    vel = rng.uniform(-400.0, 400.0, (3, 4, 2))
+    vel[0, :2] = 0.0  # ... still, so that each gate (8 px) holds its own spot alone
+    times = [(j + 1) / hz for j in range(frames)]
+    cleaned = []
+    for t in times:
+        pos = start + vel * t
+        cleaned.append([np.column_stack([pos[c], np.full(4, 1000.0), np.full(4, 9.0)]) for c in range(3)])
+    state = (start.tolist(), vel.tolist(), np.full((3, 4), 1000.0).tolist(), np.ones((3, 4), bool).tolist())
+    lo, hi = [1 / 3] * 4, [3.0] * 4
+    return 0.0, times, cleaned, state, np.ones((3, 4), bool).tolist(), lo, hi
+
+
+@pytest.mark.parametrize("case", ["steady", "two_spots_in_a_gate", "one_spot_in_two_gates", "foreign_flux",
+                                  "lost_with_a_spot_to_spare", "back_after_a_miss"])
+def test_the_association_at_once_stops_where_the_loop_does(rig, case):
+    """Hand-made blocks where frame 5 is the loop's to stop at (two spots in a gate; one spot in the gates of two
+    LEDs; a spot of another flux where an LED is hidden; an LED lost in a camera that has a spot no LED took) or to
+    go on from (an LED back in its gate after a miss): the association at once stops there too, or hands over, and
+    with the loop gives the loop's result."""
+    from tracking.tracker import Tracker
+
+    tracker = Tracker(rig)
+    t_prev, times, cleaned, state, seen, lo, hi = _synthetic_block()
+    j = 5
+    cam = [s.copy() for s in cleaned[j]]
+    if case == "two_spots_in_a_gate":
+        cam[1] = np.vstack([cam[1], cam[1][2] + [3.0, 0.0, 0.0, 0.0]])
+    elif case == "one_spot_in_two_gates":  # LED 1's spot gone, LED 0's between the two predictions
+        cam[0] = np.vstack([cam[0][[0]] + [4.5, 0.0, 0.0, 0.0], cam[0][2:]])
+    elif case == "foreign_flux":  # LED 3 hidden in camera 2, a reflection ten times as bright where it would be
+        cam[2] = cam[2].copy()
+        cam[2][3, 2] = 10000.0
+    elif case == "lost_with_a_spot_to_spare":
+        cam[2] = np.vstack([cam[2][:3], [[50.0, 50.0, 1000.0, 9.0]]])
+    elif case == "back_after_a_miss":  # LED 2 missed in camera 1 in frame 4, back in frame 5
+        cleaned[4] = [s.copy() for s in cleaned[4]]
+        cleaned[4][1] = cleaned[4][1][[0, 1, 3]]
+    cleaned[j] = cam
+    want = tracker._associate_loop(t_prev, times, cleaned, *state, seen, lo, hi)
+    k, stopped, a, q, n, after = tracker._associate_at_once(t_prev, times, cleaned, *state, seen, lo, hi)
+    if case == "steady" or case == "back_after_a_miss":
+        assert want[0] == len(times)
+    else:
+        assert want[0] == j and want[1]
+        assert (k, stopped) == (j, True)
+    got = (k, stopped, a, q, n, after)
+    if not stopped and k < len(times):
+        assert case == "back_after_a_miss" and k in (j - 1, j)  # the miss (guessed as the nearest spot) or the return
+        k2, s2, a2, q2, n2, after2 = tracker._associate_loop(times[k - 1], times[k:], cleaned[k:], *after, seen, lo,
+                                                             hi)
+        got = (k + k2, s2, a + a2, np.concatenate([q, q2]), n + n2, after2)
+    assert _same_state(want, got)
+
+
+def test_a_steady_stream_is_associated_at_once(rig, monkeypatch):
+    """A steady 250-Hz stream (the slow peel maneuver) goes through the block association at once after the first
+    block, and gives what the loop gives."""
+    import tracking.tracker as T
+    from ocusim.bench.tracking import _simulate
+
+    sim = _simulate(rig, 400, seed=21)
+    frames = [(k, k / 250.0, [f.spots for f in obs]) for k, (_, obs) in enumerate(sim)]
+    taken = []
+    at_once = T.Tracker._associate_at_once
+
+    def counted(self, *args):
+        out = at_once(self, *args)
+        taken.append(out[0])
+        return out
+
+    monkeypatch.setattr(T.Tracker, "_associate_at_once", counted)
+    ours = T.Tracker(rig).track_many(frames)
+    assert sum(taken) >= len(frames) - 2 * 64
+    monkeypatch.setattr(T, "VECTOR_BLOCK", 10**9)
+    _same_frames(ours, T.Tracker(rig).track_many(frames))
