@@ -34,6 +34,7 @@ class DemoResult:
         stopped_by: what ended it early: ``interrupt`` (Ctrl-C), ``terminated``, ``hangup``, ``window closed`` (by
             the user), ``window lost: <how>``, or the source's break; None when it ran to its end.
         source: what the run's input was (``twin (peel)``, a stream's path).
+        cameras: the cameras of the source's rig (those whose exposures the stream holds).
         events: event kind -> count.
     """
 
@@ -54,6 +55,7 @@ class DemoResult:
     poses: Path | None = None
     events: dict | None = None
     notes: list[str] | None = None
+    cameras: int = 0
 
     @property
     def interrupted(self) -> bool:
@@ -163,7 +165,7 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
                      tracking=truth.error.summary() if truth is not None and truth.error.frames else None,
                      tissue=None if membrane_stage is None else membrane_stage.summary(),
                      poses=out_dir / "poses.jsonl" if "poses" in run.stages else None,
-                     events=_event_counts(sim), notes=notes)
+                     events=_event_counts(sim), notes=notes, cameras=len(src.rig.cameras))
     if source is not None and getattr(src, "broken", None):
         out.notes.append(src.broken)
     if paced and result.behind_s > 0.05:

@@ -23,9 +23,10 @@ class OneEuro:
     """
 
     def __init__(self, min_cutoff_hz: float = 5.0, beta: float = 0.5, d_cutoff_hz: float = 5.0):
-        if min_cutoff_hz <= 0 or beta < 0 or d_cutoff_hz <= 0:
+        finite = all(math.isfinite(v) for v in (min_cutoff_hz, beta, d_cutoff_hz))  # a NaN passes every comparison
+        if not finite or min_cutoff_hz <= 0 or beta < 0 or d_cutoff_hz <= 0:
             raise ValueError(f"OneEuro: min_cutoff_hz {min_cutoff_hz} and d_cutoff_hz {d_cutoff_hz} must be > 0, "
-                             f"beta {beta} >= 0")
+                             f"beta {beta} >= 0, all finite")
         self.min_cutoff_hz, self.beta, self.d_cutoff_hz = min_cutoff_hz, beta, d_cutoff_hz
         self._x: np.ndarray | None = None
         self._dx: np.ndarray | None = None

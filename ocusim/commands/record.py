@@ -78,7 +78,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                               check_outputs=lambda: check_output(args.out, args.force, "--out"))
         except OSError as e:
             raise output_error(e, args.out) from e
-    console.print(f"{result.frames} exposures of {len(result.visible_counts.get('eye_a', []))} cameras, "
+    console.print(f"{result.frames} exposures of {result.cameras} cameras, "
                   f"{result.simulated_s:.3f} s -> {result.stream}")
     return exit_code_for(result.stopped_by)
 

@@ -11,6 +11,10 @@ from ocusim.commands.common import print_truth, stamp
 
 __all__ = ["add_parser", "run"]
 
+# The One-Euro filter's defaults (``tracking.filter.OneEuro``), used with --smooth.
+SMOOTH_CUTOFF_HZ = 5.0
+SMOOTH_BETA = 0.5
+
 
 def add_parser(sub) -> None:
     """Register ``ocusim replay``."""
@@ -27,10 +31,35 @@ def add_parser(sub) -> None:
     replay.add_argument("--rig", type=Path, help="rig.toml with camera models (for streams without attachments)")
     replay.add_argument("--smooth", action="store_true",
                         help="smooth the LED positions with a One-Euro filter (adds latency: see README)")
-    replay.add_argument("--smooth-cutoff", type=float, default=5.0, metavar="HZ", help="One-Euro min cutoff (5 Hz)")
-    replay.add_argument("--smooth-beta", type=float, default=0.5, metavar="B", help="One-Euro beta (0.5 Hz per mm/s)")
+    replay.add_argument("--smooth-cutoff", type=float, metavar="HZ",
+                        help=f"with --smooth: the One-Euro min cutoff, > 0 (default {SMOOTH_CUTOFF_HZ:g} Hz)")
+    replay.add_argument("--smooth-beta", type=float, metavar="B",
+                        help=f"with --smooth: the One-Euro beta, >= 0 (default {SMOOTH_BETA:g} Hz per mm/s)")
     replay.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _smoothing(args: argparse.Namespace) -> dict[str, float] | None:
+    """The One-Euro parameters of --smooth (None without it), each checked before anything is read or written.
+
+    Raises:
+        CliError: --smooth-cutoff or --smooth-beta without --smooth (it would be ignored without a word), or out of
+            its range (a cutoff > 0 Hz, a beta >= 0, both finite); exit 2.
+    """
+    from mechanical.settings import Range
+    from ocusim.commands.common import EXIT_USAGE, CliError, check_number
+
+    given = (("--smooth-cutoff", args.smooth_cutoff), ("--smooth-beta", args.smooth_beta))
+    if not args.smooth:
+        for option, value in given:
+            if value is not None:
+                raise CliError(f"{option}: only with --smooth", EXIT_USAGE)
+        return None
+    cutoff = SMOOTH_CUTOFF_HZ if args.smooth_cutoff is None else args.smooth_cutoff
+    beta = SMOOTH_BETA if args.smooth_beta is None else args.smooth_beta
+    check_number("--smooth-cutoff", cutoff, Range(lo=0.0, lo_open=True, unit="Hz"))
+    check_number("--smooth-beta", beta, Range(lo=0.0, unit="Hz per mm/s"))
+    return {"min_cutoff_hz": cutoff, "beta": beta}
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -44,6 +73,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from tracking.replay import replay
     from tracking.stream import damage_summary
 
+    smoothing = _smoothing(args)
     if args.out is not None:
         if args.out.suffix not in (".jsonl", ".mcap"):
             raise CliError(f"--out {args.out}: the output must end in .jsonl or .mcap", 2)
@@ -52,7 +82,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
                   disable=args.quiet, transient=True) as bar:
         task = bar.add_task("replay", total=None)
-        smoothing = {"min_cutoff_hz": args.smooth_cutoff, "beta": args.smooth_beta} if args.smooth else None
         result = replay(args.stream, args.out, args.rig, stamp(argv),
                         progress=lambda n: bar.update(task, completed=n), smoothing=smoothing,
                         checks=SESSION_CHECKS)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file
+from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, cuda_device_count
 
 __all__ = ["add_parser", "run"]
 
@@ -45,6 +45,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         return _info(args, console)
     if not 1 / 16 <= args.speed <= 16:
         raise CliError(f"--speed {args.speed:g}: out of range: must be in [1/16, 16]", EXIT_USAGE)
+    cuda_device_count()  # Warp started quietly before the replayed tissues need it (see its docstring)
     if args.check:
         from ocusim.session_replay import check_session
 
@@ -78,6 +79,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _info(args: argparse.Namespace, console) -> int:
+    from ocusim.live_slitlamp import SETTINGS_TOPIC
     from ocusim.recording import EVENTS_TOPIC
     from ocusim.sessionfile import LATENCY_TOPIC, SCORES_TOPIC, TISSUE_TOPIC, read_session
 
@@ -89,15 +91,20 @@ def _info(args: argparse.Namespace, console) -> int:
         if topic == EVENTS_TOPIC:
             events[msg["kind"]] = events.get(msg["kind"], 0) + 1
     spans = [t for topic, t, _ in sf.messages if topic.startswith("/cameras/")]
+    mode = sf.stamp.get("mode", "vitrectomy")
+    # the run's clock, from its start at t = 0 to its run_end (a file cut off: to its last record), whatever the mode
+    # recorded: a photocoagulation session has no camera exposures to measure it by
+    ends = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "run_end"]
+    duration = float(ends[-1]["data"]["simulated_s"]) if ends else max((t for _, t, _ in sf.messages), default=0.0)
     lat = [x for m in sf.topic(LATENCY_TOPIC) for x in m["input_to_frame_ms"]]
     import numpy as np
 
     out = {
-        "file": str(sf.path), "format": sf.format, "command": sf.stamp.get("command"),
+        "file": str(sf.path), "format": sf.format, "mode": mode, "command": sf.stamp.get("command"),
         "finished": sf.finished, "checkpoints_verified": sf.checkpoints, "proven_bytes": sf.proven_bytes,
         "proven_to_s": sf.proven_t, "unproven_records": sf.unproven, "tampered": sf.tampered,
         "damage": [d.describe() for d in sf.damage], "bad_messages": len(sf.bad_messages),
-        "duration_s": (max(spans) - min(spans)) if spans else 0.0,
+        "duration_s": duration,
         "exposures": len({round(t, 9) for t in spans}), "channels": counts, "events": events,
         "attachments": sorted(sf.attachments), "scores": sf.topic(SCORES_TOPIC),
         "final_tissue": (sf.topic(TISSUE_TOPIC) or [None])[-1],
@@ -108,8 +115,12 @@ def _info(args: argparse.Namespace, console) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        console.print(f"[bold]{sf.path}[/]: session format {sf.format}, {out['exposures']} exposures over "
-                      f"{out['duration_s']:.3f} s; made by {out['command']}")
+        if mode == "photocoagulation":
+            held = f"{counts.get(SETTINGS_TOPIC, 0)} slit-lamp settings, {events.get('laser_shot', 0)} laser shots"
+        else:
+            held = f"{out['exposures']} exposures"
+        console.print(f"[bold]{sf.path}[/]: session format {sf.format}, {mode}, {held} over {duration:.3f} s; made by "
+                      f"{out['command']}")
         console.print(f"checksums: {sf.checkpoints} verified, the first {sf.proven_bytes} bytes proven"
                       + ("" if sf.proven_t is None else f" (to t = {sf.proven_t:.3f} s)")
                       + (f"; {sf.unproven} records after the last checksum" if sf.unproven else ""))

@@ -11,7 +11,11 @@ __all__ = ["TrackingStage"]
 
 
 class TrackingStage:
-    """Tracks ``sim.exposure`` into ``sim.tracked`` (a ``tracking.TrackedFrame``, rig frame, mm)."""
+    """Tracks ``sim.exposure`` into ``sim.tracked`` (a ``tracking.TrackedFrame``, rig frame, mm).
+
+    A tick without an exposure (a recording's frame that holds no message: a live session's first ticks, before the
+    cameras sent anything, or a lost chunk) tracks nothing: ``sim.tracked`` is None, as a replay skips that frame.
+    """
 
     name = "tracking"
 
@@ -24,6 +28,9 @@ class TrackingStage:
 
     def run(self, tick: Tick, sim: SimState) -> None:
         exp = sim.exposure
+        if exp is None:
+            sim.tracked = None
+            return
         tracked = self.tracker.track(exp.frame, exp.t, exp.spots)
         sim.tracked = tracked
         for name, p in tracked.leds.items():

@@ -36,7 +36,8 @@ class TruthScoreStage:
             counts = self.visible_counts.setdefault(name, np.zeros(self.n_cameras, dtype=int))
             for camera in truth.visible.get(name, ()):
                 counts[camera] += 1
-        if sim.tracked is not None:
+        # a live session has the channel but no truth in it (its host never knows where the LEDs are): no error
+        if sim.tracked is not None and truth.leds:
             self.error.add(sim.tracked, truth.leds)
 
     def close(self) -> None:

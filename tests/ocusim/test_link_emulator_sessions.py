@@ -6,6 +6,7 @@ reaching the host's link stage within one count of its channel."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -33,6 +34,30 @@ def test_a_session_made_before_reads_whole():
     hello = [e["data"] for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "device_hello"]
     assert {h["n_channels"] for h in hello} == {len(CARD.sensors)}
     assert main(["session", "info", str(OLD_SESSION)]) == 0
+
+
+def test_session_info_gives_a_photocoagulation_sessions_length_and_contents(tmp_path, capsys):
+    """``session info`` measured a session by its camera exposures, which this mode has none of: it said ``0
+    exposures over 0.000 s``. Its length is its clock's (the command's --duration 10); what it holds, this mode's
+    inputs (the slit lamp's settings, counted with the mcap library itself) and its shots."""
+    from mcap.reader import make_reader
+
+    with open(OLD_SESSION, "rb") as f:
+        settings = sum(1 for _ in make_reader(f).iter_messages(topics=[SETTINGS_TOPIC]))
+    assert "--duration 10" in read_session(OLD_SESSION).stamp["command"]
+    assert main(["session", "info", str(OLD_SESSION), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["mode"] == "photocoagulation" and info["duration_s"] == pytest.approx(10.0)
+    assert info["exposures"] == 0 and info["channels"][SETTINGS_TOPIC] == settings == 47
+    assert main(["session", "info", str(OLD_SESSION)]) == 0
+    said = " ".join(capsys.readouterr().err.split())  # rich wraps the lines
+    assert f"photocoagulation, {settings} slit-lamp settings, 31 laser shots over 10.000 s" in said, said
+    # a run cut off has no run_end: its clock reached its last record
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(OLD_SESSION.read_bytes()[:OLD_SESSION.stat().st_size * 35 // 100])  # about 5 s of its records
+    assert main(["session", "info", str(cut), "--json"]) == 1
+    info = json.loads(capsys.readouterr().out)
+    assert 0.0 < info["duration_s"] < 10.0
 
 
 def test_a_session_made_before_plays_on_the_built_in_card_setting_for_setting():

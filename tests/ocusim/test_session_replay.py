@@ -98,6 +98,18 @@ def test_replay_check_equals_the_recording(session, capsys):
     assert out["final_tissue"]["tissues"] == rec["tissues"]
 
 
+def test_replay_check_is_as_quiet_as_a_run(session):
+    """On the real file descriptors (Warp's C library writes to fd 2 itself): nothing but the JSON on stdout and the
+    one result line on stderr, as ``run`` and ``demo``; it printed Warp's ``Warp CUDA warning: Could not find or load
+    the NVIDIA CUDA driver`` on a machine without one."""
+    p = subprocess.run([sys.executable, "-m", "ocusim", "session", "replay", str(session), "--check", "--quiet",
+                        "--json"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["equal"]
+    assert "Warp" not in p.stderr and "Warp" not in p.stdout, p.stderr
+    assert " ".join(p.stderr.split()).startswith(f"{session}: the replay equals the recording"), p.stderr
+
+
 def test_replay_names_the_first_difference(session, tmp_path):
     # the same inputs through a stiffer membrane: the tissue (and its events) must differ, and be named
     cfg = tmp_path / "c.toml"

@@ -31,6 +31,9 @@ def test_speed_raises_the_cutoff_and_noise_is_reduced():
 def test_bad_parameters_and_time():
     with pytest.raises(ValueError, match="must be > 0"):
         OneEuro(min_cutoff_hz=0.0)
+    for bad in ({"beta": float("nan")}, {"min_cutoff_hz": float("nan")}, {"beta": float("inf")}):
+        with pytest.raises(ValueError, match="all finite"):
+            OneEuro(**bad)
     f = OneEuro()
     f(1.0, np.zeros(3))
     with pytest.raises(ValueError, match="it must increase"):

@@ -179,3 +179,38 @@ def test_corrupt_camera_model_attachment(tmp_path):
     assert p.returncode == 1
     assert "cameras/1.cameramodel" in p.stderr and "not a valid mrcal camera model" in p.stderr
     assert "pass --rig" in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    (["--smooth", "--smooth-cutoff", "0"], "--smooth-cutoff 0: out of range: must be in (0, inf) Hz"),
+    (["--smooth", "--smooth-cutoff", "-1"], "--smooth-cutoff -1: out of range: must be in (0, inf) Hz"),
+    (["--smooth", "--smooth-cutoff", "inf"], "--smooth-cutoff inf: must be finite, in (0, inf) Hz"),
+    (["--smooth", "--smooth-beta", "nan"], "--smooth-beta nan: must be finite, in [0, inf) Hz per mm/s"),
+    (["--smooth", "--smooth-beta", "-0.5"], "--smooth-beta -0.5: out of range: must be in [0, inf) Hz per mm/s"),
+    # without --smooth they would be ignored without a word
+    (["--smooth-cutoff", "-1"], "--smooth-cutoff: only with --smooth"),
+    (["--smooth-beta", "0.2"], "--smooth-beta: only with --smooth"),
+])
+def test_cli_replay_refuses_bad_smoothing_before_writing(options, message, tmp_path, capsys):
+    """One line naming the option, exit 2 (a command-line value), and no --out file (it was left empty before, after
+    a traceback from the filter or from numpy's SVD)."""
+    from ocusim.cli import main
+
+    out = tmp_path / "o.jsonl"
+    code = main(["replay", str(DATA / "peel_short.mcap"), "--out", str(out), "--quiet", *options])
+    err = capsys.readouterr().err
+    assert code == 2 and err == f"ocusim: error: {message}\n", err
+    assert not out.exists()
+
+
+def test_cli_replay_smooth_uses_the_filters_defaults(tmp_path, capsys):
+    """``--smooth`` alone is the One-Euro filter at 5 Hz, beta 0.5 (README); a cutoff given is the one used."""
+    from ocusim.cli import main
+
+    for options, smoothing in (([], {"min_cutoff_hz": 5.0, "beta": 0.5}),
+                               (["--smooth-cutoff", "1", "--smooth-beta", "0"], {"min_cutoff_hz": 1.0, "beta": 0.0})):
+        out = tmp_path / f"cli{len(options)}.jsonl"
+        assert main(["replay", str(DATA / "peel_short.mcap"), "--out", str(out), "--quiet", "--smooth", *options]) == 0
+        replay(DATA / "peel_short.mcap", tmp_path / "lib.jsonl", smoothing=smoothing)
+        _assert_same(_read(out), _read(tmp_path / "lib.jsonl"))
+    capsys.readouterr()
