@@ -41,7 +41,9 @@ def add_parser(sub) -> None:
     demo.add_argument("--source", type=Path, metavar="STREAM.mcap",
                       help="run from a recorded LED stream or session instead of the virtual rig (its rig, rate "
                            "and controls; its whole length unless --duration)")
-    add_run_options(demo, "simulated seconds (default: the maneuver's 5 s, or the whole --source)")
+    add_run_options(demo, "simulated seconds (default: the configuration's [demo] duration_s, 5 s, whatever the "
+                          "maneuver's length: a maneuver holds its last pose after its end; the whole --source; "
+                          "with --mode photocoagulation, the exercise's length)")
     demo.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
     demo.add_argument("--no-render", action="store_true", help="skip the microscope view (no video, no PNGs)")
     demo.add_argument("--window", nargs="?", const="side_by_side", choices=["side_by_side", "two"],

@@ -17,13 +17,23 @@ def add_parser(sub) -> None:
     db = argparse.ArgumentParser(add_help=False)
     db.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
     verbs = p.add_subparsers(dest="verb", required=True, metavar="list|show|check|add")
-    verbs.add_parser("list", parents=[db], help="list the exercises")
-    show = verbs.add_parser("show", parents=[db], help="show an exercise: targets, categories, weights, penalties")
-    show.add_argument("name")
-    check = verbs.add_parser("check", parents=[db], help="check an exercise file")
-    check.add_argument("file", type=Path)
-    add = verbs.add_parser("add", parents=[db], help="check an exercise file and add it to the records (experts)")
-    add.add_argument("file", type=Path)
+    verbs.add_parser("list", parents=[db], help="list the exercises",
+                     description="List the curriculum's exercises, one a line: name, mode, whether it is available "
+                                 "yet, title.")
+    show = verbs.add_parser("show", parents=[db], help="show an exercise: targets, categories, weights, penalties",
+                            description="Show an exercise: its title, mode, whether it is available, its targets, "
+                                        "score categories with their weights and rules, penalties and pass mark.")
+    show.add_argument("name", help="the exercise's name (as `ocusim exercise list` prints it)")
+    check = verbs.add_parser("check", parents=[db], help="check an exercise file",
+                             description="Check an exercise file (every key, the targets' reach, the metrics) "
+                                         "without adding it.")
+    check.add_argument("file", type=Path, metavar="EXERCISE.toml", help="the exercise file to check")
+    add = verbs.add_parser("add", parents=[db], help="check an exercise file and add it to the records (experts)",
+                           description="Check an exercise file and add it to the records (experts), so that "
+                                       "it joins the curriculum.")
+    add.add_argument("file", type=Path, metavar="EXERCISE.toml",
+                     help="the exercise file to check and add, under the name it declares (replacing an "
+                          "exercise of that name in the records)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

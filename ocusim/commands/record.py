@@ -39,7 +39,9 @@ def add_parser(sub) -> None:
                                         "live from OpenCV capture sources (--camera x3).")
     record.add_argument("--out", type=Path, required=True, help="the .mcap file to write (new unless --force)")
     record.add_argument("--force", action="store_true", help="overwrite an existing --out file")
-    add_run_options(record, "simulated seconds (default: the maneuver's); with --camera, seconds of capture")
+    add_run_options(record, "simulated seconds (default: the configuration's [demo] duration_s, 5 s, whatever the "
+                            "maneuver's length); with --camera, seconds of capture (default: until --frames or "
+                            "Ctrl-C)")
     record.add_argument("--spurious", type=float, metavar="N", help="mean spurious spots (reflections) per camera "
                                                                       "and exposure (default 0; not with --camera)")
     record.add_argument("--camera", action="append", metavar="SRC",

@@ -24,7 +24,9 @@ def add_parser(sub) -> None:
                                         "OUT.mcap. With /truth/leds in the stream, print the error against it. A "
                                         "damaged stream replays every frame of every intact chunk, skips and "
                                         "counts malformed messages, then lists each damaged byte range with the "
-                                        "frames it held and exits 1.")
+                                        "frames it held and exits 1; a stream cut off at a chunk's end (a "
+                                        "recording that was killed: no footer) replays every frame it holds, "
+                                        "says how far it got and exits 1 too.")
     replay.add_argument("stream", type=Path, help="the .mcap LED stream")
     replay.add_argument("--out", type=Path, help="OUT.jsonl or OUT.mcap")
     replay.add_argument("--force", action="store_true", help="overwrite an existing --out")
@@ -63,7 +65,8 @@ def _smoothing(args: argparse.Namespace) -> dict[str, float] | None:
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
-    """Run ``ocusim replay``; 1 when the stream was damaged (after replaying everything before the damage)."""
+    """Run ``ocusim replay``; 1 when the stream was damaged or cut off (after replaying everything before the damage,
+    or everything it holds), as ``ocusim stream info`` says of it."""
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
@@ -109,5 +112,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print("ocusim: error: " + damage_summary(args.stream, result.broken_at_byte, len(result.damage),
                                                  len(result.bad_messages),
                                                  f"the {result.frames} intact frames were replayed"), file=sys.stderr)
+        return 1
+    if not result.finished:
+        reached = "no frame" if result.last_frame is None else f"up to frame {result.last_frame}"
+        print(f"ocusim: error: {args.stream}: cut off: the file was not finished (no footer), though every record in "
+              f"it is intact; the {result.frames} frames it holds ({reached}) were replayed", file=sys.stderr)
         return 1
     return 0

@@ -15,8 +15,11 @@ def add_parser(sub) -> None:
                                    "(plots), every session with what cost its points, the last sessions' key moments. "
                                    "Without USER: your own report, or for an expert their students'. --xapi adds "
                                    "DIR/xapi.json (xAPI 1.0.3 statements for a learning record store).")
-    p.add_argument("user", nargs="?")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("user", nargs="?", metavar="USER",
+                   help="whose report (default: your own, or for an expert their students'); another's needs the "
+                        "right to see their sessions")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="the folder to write index.html into (new or empty unless --force)")
     p.add_argument("--force", action="store_true", help="write into a non-empty --out")
     p.add_argument("--xapi", action="store_true", help="also write the results as xAPI statements")
     p.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")

@@ -21,18 +21,63 @@ def add_parser(sub) -> None:
                                    "the tissue's checksums) with what was recorded: exit 0 when equal, 1 naming "
                                    "the first difference.")
     verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
-    info = verbs.add_parser("info", help="what a session file holds, and whether it is intact")
-    info.add_argument("file", type=Path, metavar="FILE.mcap")
+    info = verbs.add_parser("info", help="what a session file holds, and whether it is intact",
+                            description="Print what a session file holds (its mode, exposures or slit-lamp settings, "
+                                        "duration, channels, events, attachments, input-to-frame latency) and how "
+                                        "much of it its checksums prove; exit 1 naming what is wrong with a file "
+                                        "cut off, damaged or tampered with (everything it could read is printed "
+                                        "first).")
+    info.add_argument("file", type=Path, metavar="FILE.mcap", help="the session file (`ocusim run --session`)")
     info.add_argument("--json", action="store_true", help="print it as JSON on stdout")
-    rep = verbs.add_parser("replay", help="re-run a session (window, or headless with --check)")
-    rep.add_argument("file", type=Path, metavar="FILE.mcap")
+    rep = verbs.add_parser("replay", help="re-run a session (window, or headless with --check)",
+                           description="Re-run a session from its file alone (its rig, camera models and "
+                                       "configuration attached). In the window like a tape (space pause/play, "
+                                       "RIGHT/LEFT seek 5 s, UP/DOWN speed, PERIOD one frame while paused, ESCAPE "
+                                       "quit), or headless with --check: every event the replay recomputes and "
+                                       "every tissue checksum compared with the recording, exit 0 when equal, 1 "
+                                       "naming the first difference. --speed and --window are the window's, "
+                                       "--config and --json only with --check; an option that does not apply is "
+                                       "refused (exit 2).")
+    rep.add_argument("file", type=Path, metavar="FILE.mcap", help="the session file (`ocusim run --session`)")
     rep.add_argument("--check", action="store_true", help="headless: compare the replay with the recording")
-    rep.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay speed in the window (default 1)")
-    rep.add_argument("--window", default="side_by_side", choices=["side_by_side", "two"], help="window layout")
+    rep.add_argument("--speed", type=float, metavar="X",
+                     help="without --check: replay speed in the window, 1/16..16 (default 1)")
+    rep.add_argument("--window", choices=["side_by_side", "two"],
+                     help="without --check: the window's layout (default side_by_side)")
     rep.add_argument("--config", type=Path, help="with --check: a configuration overlaid on the attached one (the "
                                                  "same inputs through other settings: where does it depart?)")
     rep.add_argument("--json", action="store_true", help="with --check: print the result as JSON on stdout")
     rep.add_argument("--quiet", action="store_true", help="no status lines")
+
+
+def _refuse_what_does_not_apply(args: argparse.Namespace) -> None:
+    """Refuse an option of ``session replay`` that the chosen way of replaying would ignore without a word.
+
+    Raises:
+        CliError: ``--config`` or ``--json`` without ``--check``; ``--speed`` or ``--window`` with it; exit 2.
+    """
+    if args.check:
+        for option, value in (("--speed", args.speed), ("--window", args.window)):
+            if value is not None:
+                raise CliError(f"{option}: only without --check (in the window)", EXIT_USAGE)
+        return
+    for option, value in (("--config", args.config), ("--json", args.json or None)):
+        if value is not None:
+            raise CliError(f"{option}: only with --check", EXIT_USAGE)
+
+
+def _check_session_file(path: Path) -> None:
+    """The session file named on the command line exists and is a file; named by itself, as the other commands do.
+
+    Raises:
+        CliError: no such file, a folder, or not a regular file.
+    """
+    from ocusim.config import path_kind
+
+    kind = path_kind(path)
+    if kind != "file":
+        what = {"missing": "no such file", "folder": "a folder, not a file", "other": "not a file"}.get(kind, kind)
+        raise CliError(f"{path}: {what}")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -40,11 +85,14 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.console import Console
 
     console = Console(stderr=True)
-    check_input_file("FILE", args.file)
+    if args.verb == "replay":
+        _refuse_what_does_not_apply(args)
+    _check_session_file(args.file)
     if args.verb == "info":
         return _info(args, console)
-    if not 1 / 16 <= args.speed <= 16:
-        raise CliError(f"--speed {args.speed:g}: out of range: must be in [1/16, 16]", EXIT_USAGE)
+    speed = 1.0 if args.speed is None else args.speed
+    if not 1 / 16 <= speed <= 16:
+        raise CliError(f"--speed {speed:g}: out of range: must be in [1/16, 16]", EXIT_USAGE)
     cuda_device_count()  # Warp started quietly before the replayed tissues need it (see its docstring)
     if args.check:
         from ocusim.session_replay import check_session
@@ -72,7 +120,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
     if not args.quiet:
         console.print(f"keys: {TAPE_KEYS}")
-    reached = replay_session(args.file, args.window, args.speed,
+    reached = replay_session(args.file, args.window or "side_by_side", speed,
                              say=None if args.quiet else (lambda line: console.print(line)))
     console.print(f"replayed to {reached:.3f} s")
     return 0

@@ -25,7 +25,11 @@ def add_parser(sub) -> None:
                                           "attachments whose CRC holds and the metadata into a new, finished MCAP "
                                           "file; damaged byte ranges and malformed messages are left out and "
                                           "listed. The copy replays to the same output as the intact parts of the "
-                                          "original.")
+                                          "original. A session of `ocusim run` copies to an LED stream, no longer "
+                                          "a session: its checksums prove the original's bytes, which the copy does "
+                                          "not keep; read the damaged session itself with `ocusim session info` or "
+                                          "`ocusim session replay`, which keep every record up to the damage, "
+                                          "proven.")
     recover.add_argument("input", type=Path, help="the damaged .mcap file")
     recover.add_argument("output", type=Path, help="the .mcap file to write")
     recover.add_argument("--force", action="store_true", help="overwrite an existing output")
@@ -78,21 +82,41 @@ def _recover(args: argparse.Namespace) -> int:
         raise CliError(f"{args.output}: the copy must be another file than the damaged one")
     check_output(args.output, args.force, "output")
     got = recover_stream(args.input, args.output, SESSION_CHECKS)
+    before = stream_info(args.input, SESSION_CHECKS)
     after = stream_info(args.output, SESSION_CHECKS)
+    session = _session_note(args.input, args.output, before["metadata"])
     payload = {"input": str(args.input), "output": str(args.output), "messages": got.messages,
                "attachments": got.attachments, "frames": after["frames"],
                "damage_left_out": [d.describe() for d in got.damage],
-               "bad_messages_left_out": [b.to_json() for b in got.bad_messages]}
+               "bad_messages_left_out": [b.to_json() for b in got.bad_messages],
+               "session": session is not None, "note": session}
     if args.json:
         print(json.dumps(payload))
     else:
-        before = stream_info(args.input, SESSION_CHECKS)
         for line in damage_lines(before["damage"], before["bad_messages"]):
             print(line)
         print(f"wrote {args.output}: {got.messages} messages ({after['frames']} frames), {got.attachments} "
               f"attachments; left out {len(got.damage)} damaged byte ranges and {len(got.bad_messages)} malformed "
               "messages")
+    if session is not None:
+        print(f"ocusim: note: {session}", file=sys.stderr)
     return 0
+
+
+def _session_note(src: Path, dst: Path, metadata: dict) -> str | None:
+    """What a copy of a session is (None: ``src`` is no session). A session's ``/session/checksum`` messages are the
+    SHA-256 of the original file's first bytes, and the copy lays its records out anew (attachments first, chunks of
+    its own), so no checksum can hold in it: re-computing them would certify a file as the run's without proof. The
+    copy is therefore an LED stream, and the damaged file itself is what reads as a session up to the damage."""
+    from ocusim.sessionfile import FORMAT_KEY
+
+    if FORMAT_KEY not in metadata.get("ocusim", {}):
+        return None
+    return (f"{src} is a session of `ocusim run`: {dst} is an LED stream, no longer a session (the session's "
+            f"checksums prove the original file's bytes, which a copy does not keep, so `ocusim session info` and "
+            f"`ocusim session replay` would call it tampered with); it serves `ocusim stream info` and `ocusim "
+            f"replay`. To read the session up to the damage with every proven record, read "
+            f"{src} itself: `ocusim session info {src}`, `ocusim session replay {src} --check`")
 
 
 def _print_info(info: dict) -> None:

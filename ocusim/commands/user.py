@@ -17,17 +17,30 @@ def add_parser(sub) -> None:
     db = argparse.ArgumentParser(add_help=False)
     db.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
     verbs = p.add_subparsers(dest="verb", required=True, metavar="add|list|passwd|delete")
-    add = verbs.add_parser("add", parents=[db], help="add a user (admin)")
-    add.add_argument("name")
-    add.add_argument("--role", required=True, choices=("admin", "expert", "student"))
+    add = verbs.add_parser("add", parents=[db], help="add a user (admin)",
+                           description="Add a user to the records (admins only; the first user of empty records, "
+                                       "an admin, needs no login). The password is asked at the terminal, or read "
+                                       "from stdin with --password-stdin.")
+    add.add_argument("name", help="the new user's login name")
+    add.add_argument("--role", required=True, choices=("admin", "expert", "student"),
+                     help="admin (manages users), expert (authors exercises, evaluates their students) or student "
+                          "(trains); the first user of empty records must be an admin")
     add.add_argument("--expert", help="a student's expert (their evaluator)")
-    add.add_argument("--password-stdin", action="store_true", help="read the password from stdin's first line")
-    verbs.add_parser("list", parents=[db], help="list users (admin: all; expert: their students)")
-    pw = verbs.add_parser("passwd", parents=[db], help="change a password (your own; an admin: anyone's)")
-    pw.add_argument("name", nargs="?")
-    pw.add_argument("--password-stdin", action="store_true")
-    rm = verbs.add_parser("delete", parents=[db], help="delete a user (admin)")
-    rm.add_argument("name")
+    add.add_argument("--password-stdin", action="store_true",
+                     help="read the password from stdin's first line (default: asked at the terminal, not echoed)")
+    verbs.add_parser("list", parents=[db], help="list users (admin: all; expert: their students)",
+                     description="List the users, one a line: name, role, expert (an admin sees all, an expert "
+                                 "their students).")
+    pw = verbs.add_parser("passwd", parents=[db], help="change a password (your own; an admin: anyone's)",
+                          description="Change a password: your own, or an admin anyone's. The new password is asked "
+                                      "at the terminal, or read from stdin with --password-stdin.")
+    pw.add_argument("name", nargs="?", help="whose password (default: your own; another's: admins only)")
+    pw.add_argument("--password-stdin", action="store_true",
+                    help="read the new password from stdin's first line (default: asked at the terminal, not "
+                         "echoed)")
+    rm = verbs.add_parser("delete", parents=[db], help="delete a user (admin)",
+                          description="Delete a user from the records (admins only; not yourself).")
+    rm.add_argument("name", help="the user to delete (not yourself)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

@@ -401,3 +401,72 @@ def test_the_kernels_sigint_names_no_sender():
     gone = subprocess.Popen(["true"])
     gone.wait()
     assert describe_sender(gone.pid, SI_USER) == f"process {gone.pid} (gone)"
+
+
+# The commands whose every argument and sub-command's page must explain itself (run, calibrate: see their own tests).
+DOCUMENTED = ("session", "report", "user", "exercise", "login", "stream", "replay")
+
+
+def _walk(parser, path):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                yield from _walk(child, [*path, name])
+        elif not isinstance(action, argparse._HelpAction | argparse._VersionAction):
+            yield path, parser, action
+
+
+def test_every_argument_and_sub_command_has_help(capsys):
+    """`--help` of every sub-command says what it does and what each of its arguments is; a positional argument's
+    placeholder is what its help page names (not argparse's bare ``name``/``file``)."""
+    import argparse
+    import importlib
+
+    from ocusim.cli import main
+
+    top = argparse.ArgumentParser(prog="ocusim")
+    sub = top.add_subparsers(dest="command")
+    for name in DOCUMENTED:
+        importlib.import_module(f"ocusim.commands.{name}").add_parser(sub)
+    missing, undescribed = [], set()
+    for path, parser, action in _walk(top, []):
+        if not action.help:
+            named = "/".join(action.option_strings) or action.metavar or action.dest
+            missing.append(f"ocusim {' '.join(path)} {named}")
+        if len(path) > 1 and not parser.description:
+            undescribed.add(f"ocusim {' '.join(path)}")
+    assert missing == [] and sorted(undescribed) == []
+    for verb in ("info", "replay"):
+        with pytest.raises(SystemExit) as stop:
+            main(["session", verb, "--help"])
+        page = " ".join(capsys.readouterr().out.split())
+        assert stop.value.code == 0 and "FILE.mcap the session file (`ocusim run --session`)" in page, page
+
+
+def test_the_default_duration_is_the_configurations_whatever_the_maneuvers_length(tmp_path, capsys):
+    """`record` and `demo` without --duration run `[demo] duration_s` (5 s), not the maneuver's length: navigate lasts
+    7.2 s (its keyframes) and is recorded for 5 s; their help says so."""
+    from mechanical.maneuvers import load_maneuver
+    from mechanical.rig import default_rig
+    from ocusim.cli import main
+    from ocusim.config import load_config
+
+    configured = load_config(None).demo.duration_s
+    navigate = load_maneuver("navigate", default_rig().eye_radius_mm).duration_s
+    assert configured == 5.0 and navigate > configured + 1.0
+    for command in ("record", "demo"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        page = " ".join(capsys.readouterr().out.split())
+        assert f"default: the configuration's [demo] duration_s, {configured:g} s, whatever the maneuver's length" \
+               in page, page
+    out = tmp_path / "nav.mcap"
+    assert main(["record", "--maneuver", "navigate", "--out", str(out), "--images-every", "0", "--quiet"]) == 0
+    capsys.readouterr()
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:  # the official reader: one /cameras/0/spots message an exposure
+        exposures = sum(1 for _, c, _ in make_reader(f).iter_messages(topics=["/cameras/0/spots"]))
+    assert exposures == round(configured * load_config(None).loop.camera_hz), exposures

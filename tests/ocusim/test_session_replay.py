@@ -345,3 +345,61 @@ def test_a_stamp_with_a_bad_tracking_block_is_refused(session, monkeypatch, raw)
     monkeypatch.setattr(replay, "read_session", lambda path: sf)
     with pytest.raises(SessionError, match=f"tracking_block = '{raw}' in its stamp: a whole number"):
         check_session(session)
+
+
+SHIPPED_SESSION = ROOT / "tests" / "ocusim" / "data" / "photocoagulation_emulate_810e1dc.mcap"
+
+
+def test_recovering_a_session_says_the_copy_is_no_session_and_what_to_read_instead(tmp_path, capsys):
+    """A session's checksums prove the original file's bytes: a recovered copy cannot keep them (re-computing them
+    would certify a file as the run's without proof), so ``stream recover`` says, on a session, that its output is
+    an LED stream and that the cut file itself reads as a session up to the damage; a plain stream gets no note."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(SHIPPED_SESSION.read_bytes()[:20000])  # a killed run: cut inside its data
+    copy = tmp_path / "copy.mcap"
+    assert main(["stream", "recover", str(cut), str(copy)]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{cut} is a session of `ocusim run`: {copy} is an LED stream, no longer a session" in err, err
+    assert f"`ocusim session info {cut}`" in err and f"`ocusim session replay {cut} --check`" in err
+    # what the note says holds: the copy is refused as a session, the cut file keeps its proven records
+    assert main(["session", "info", str(copy), "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["proven_bytes"] == 0
+    assert main(["session", "info", str(cut), "--json"]) == 1
+    original = read_session(SHIPPED_SESSION).topic(CHECKSUM_TOPIC)
+    got = json.loads(capsys.readouterr().out)
+    proven = [c for c in original if c["bytes"] <= 20000]
+    assert proven and got["checkpoints_verified"] == len(proven) and got["proven_bytes"] == proven[-1]["bytes"]
+    assert main(["stream", "recover", str(cut), str(tmp_path / "again.mcap"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["session"] is True and "no longer a session" in out["note"]
+    stream = ROOT / "tests" / "data" / "peel_short.mcap"
+    assert main(["stream", "recover", str(stream), str(tmp_path / "stream.mcap"), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["session"] is False and err == ""
+
+
+@pytest.mark.parametrize(("options", "named"), [
+    (["--json"], "--json: only with --check"),
+    (["--config", "nope.toml"], "--config: only with --check"),
+    (["--check", "--speed", "2"], "--speed: only without --check (in the window)"),
+    (["--check", "--window", "two"], "--window: only without --check (in the window)"),
+    (["--check", "--json", "--speed", "1"], "--speed: only without --check (in the window)"),
+])
+def test_session_replay_refuses_an_option_that_does_not_apply(options, named, capsys, monkeypatch):
+    """Without --check the window opens, so --json and --config would be ignored (a missing --config file too);
+    with it nothing is drawn, so --speed and --window would be. Each is refused in one line, exit 2, before the
+    file is read or a window opened (no display is reachable here: a window would fail otherwise)."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["session", "replay", str(SHIPPED_SESSION), *options]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.strip().splitlines() == [f"ocusim: error: {named}"]
+
+
+@pytest.mark.parametrize("verb", ["info", "replay"])
+def test_a_missing_session_file_is_named_as_the_other_commands_name_it(verb, tmp_path, capsys):
+    missing = tmp_path / "missing.mcap"
+    assert main(["session", verb, str(missing)]) == 1
+    assert main(["stream", "info", str(missing)]) == 1
+    session_err, stream_err = capsys.readouterr().err.strip().splitlines()
+    assert session_err == stream_err == f"ocusim: error: {missing}: no such file"

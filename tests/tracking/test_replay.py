@@ -214,3 +214,32 @@ def test_cli_replay_smooth_uses_the_filters_defaults(tmp_path, capsys):
         replay(DATA / "peel_short.mcap", tmp_path / "lib.jsonl", smoothing=smoothing)
         _assert_same(_read(out), _read(tmp_path / "lib.jsonl"))
     capsys.readouterr()
+
+
+def test_a_stream_cut_at_a_chunks_end_replays_everything_and_says_it_was_cut_off(tmp_path, capsys):
+    """A recording killed between two chunks: every record intact, no summary or footer. The replay replays all of
+    it, and, as ``stream info`` does, says the file was not finished and exits 1 (a damaged stream's rule)."""
+    import struct
+
+    from ocusim.cli import main
+
+    data = (DATA / "peel_short.mcap").read_bytes()
+    # the MCAP footer (opcode 0x02, length 20, summary_start, summary_offset_start, crc) before the closing magic:
+    # cut where the summary starts, so that the data section is whole
+    opcode, length, summary_start, _, _ = struct.unpack("<BQQQI", data[-8 - 29:-8])
+    assert (opcode, length) == (2, 20) and 0 < summary_start < len(data)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:summary_start])
+    expected = _read(DATA / "peel_short.expected.jsonl")
+    assert main(["stream", "info", str(cut)]) == 1
+    assert "the file was not finished (no footer)" in capsys.readouterr().err
+    assert main(["replay", str(cut), "--out", str(tmp_path / "o.jsonl"), "--quiet", "--json"]) == 1
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
+    assert summary["frames"] == len(expected) and summary["damage"] == [] and not summary["finished"]
+    assert err.strip().splitlines() == [
+        f"ocusim: error: {cut}: cut off: the file was not finished (no footer), though every record in it is intact; "
+        f"the {len(expected)} frames it holds (up to frame {expected[-1]['frame']}) were replayed"]
+    _assert_same(_read(tmp_path / "o.jsonl"), expected)
+    assert main(["replay", str(DATA / "peel_short.mcap"), "--quiet"]) == 0
+    assert "cut off" not in capsys.readouterr().err
