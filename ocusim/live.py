@@ -181,7 +181,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
              after_view_start: Callable[[], object] | None = None,
              extra_stages: Callable[[object, object, float], list[tuple[object, float]]] | None = None) -> LiveResult:
     """Run the vitrectomy mode live (see the module docstring) and write ``options.session`` (the slit-lamp mode's
-    is ``ocusim.live_photocoagulation.run_live_photocoagulation``, over the same options).
+    is ``ocusim.live_photocoagulation.run_live_photocoagulation``, over the same options). The file takes its name
+    as the clock starts (``ocusim.sessionfile.HeldSession``): a run that fails before (the window, the link, a device,
+    the tracking worker) leaves none, and a file it was to overwrite as it was.
 
     ``extra_stages(rig, writer, camera_hz)`` gives stages to run after the mode's, each with its rate (Hz): an
     exercise's (the command line's ``--exercise``, from ``training``, which nothing here may import).
@@ -197,7 +199,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
 
     from ocusim.modes.vitrectomy import build, look
     from ocusim.session import Session
-    from ocusim.sessionfile import open_session
+    from ocusim.sessionfile import HeldSession
     from ocusim.stages.recorder import RecorderStage
     from ocusim.stages.session_checks import LatencyRecorderStage, TissueChecksumStage
     from ocusim.stages.tissue_rate import TissueRateStage
@@ -217,6 +219,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     devices: list = []
     input_stage = None
     closers: list = []
+    session = None
     try:
         if config.render.enabled:
             from ocusim.stages.inputs import KEYS_ENV
@@ -284,16 +287,57 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         from ocusim.interrupts import sigint_held
         from ocusim.modes.vitrectomy import as_run
 
+        # held under a hidden name until the clock starts: a run that fails to start leaves no session file, and
         # the configuration as run (a maneuver's [vitreous], [endolaser] needs), so that the replay builds the same
         with sigint_held():  # the file is created whole (header, attachments, channels), a Ctrl-C handed on after
-            writer = open_session(options.session, rig, dict(stamp) | extra,
+            session = HeldSession(options.session, rig, dict(stamp) | extra,
                                   to_toml(as_run(config, getattr(src, "maneuver", None))), exercise)
+        writer = session.writer
         marks["session_s"] = time.perf_counter() - t0
-        try:
-            run = build(config, src, writer, track=True, tissue=True, render=False, out_dir=None, poses=False)
-        except BaseException:
-            writer.close()
-            raise
+        run = build(config, src, writer, track=True, tissue=True, render=False, out_dir=None, poses=False)
+        loop, sim = run.loop, run.sim
+        delay_ticks = 0
+        if tracker is not None:
+            run.stages["tracking"].tracker = tracker
+            delay_ticks = tracker.delay * round(loop.base_hz / src.camera_hz)
+        camera = next(s for s in loop.stages if s.name == "cameras")
+        loop.replace("cameras", SourceStamp(camera, latency, len(rig.cameras), delay_ticks))
+        membrane = run.stages.get("membrane")
+        tissue = None
+        if membrane is not None:
+            implicit = config.membrane.get("integrator", "implicit") == "implicit"
+            tissue = TissueRateStage(membrane, loop.base_hz, implicit)
+            loop.replace("membrane", tissue)
+        loop.replace("recorder", RecorderStage(writer, checksum=True))
+        if input_stage is not None:
+            loop.add(input_stage, loop.base_hz)
+            _record_viewing(input_stage, writer, view)
+        # before the view, so that it closes after it: the view's last frame (drawn while its thread is joined) is
+        # written too (registered after it, a frame of a loaded machine's last tick was counted and not written)
+        loop.add(LatencyRecorderStage(latency, writer), src.camera_hz)
+        if view is not None:
+            # at every exposure, drawing at most at the display rate: a frame starts as soon as the thread is free
+            loop.add(view, min(float(loop.base_hz), max(float(src.camera_hz), config.render.display_hz)))
+            if "endolaser" in run.stages:
+                view.attach_endolaser(run.stages["endolaser"])  # its aiming beam, and its shots painted into the view
+        igtl = None
+        if options.igtl_port is not None:
+            from ocusim.igtl import IgtlServer, IgtlStage
+
+            igtl = IgtlServer(options.igtl_port, options.igtl_host)
+            loop.add(IgtlStage(igtl), min(src.camera_hz, 60.0))
+            where = "this machine only" if igtl.local_only else "ANY machine that can reach it: OpenIGTLink " \
+                                                                "authenticates nobody"
+            notes.append(f"OpenIGTLink TRANSFORM server on {igtl.host}:{igtl.port} ({where})")
+            if say is not None:
+                say(notes[-1])
+        loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
+        for stage, hz in (extra_stages(rig, writer, src.camera_hz) if extra_stages is not None else []):
+            loop.add(stage, hz)
+        marks["build_s"] = time.perf_counter() - t0
+        from ocusim.pacing import Governor
+
+        governor = Governor(loop, sim, view, tissue, config.render.display_hz, say)
     except BaseException:
         for c in (view, *devices, *closers):
             if c is not None and hasattr(c, "close"):
@@ -301,50 +345,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
                     c.close()
                 except Exception:  # noqa: BLE001, S110 - the first failure is the one to report
                     pass
+        if session is not None:
+            session.discard()
         raise
-    loop, sim = run.loop, run.sim
-    delay_ticks = 0
-    if tracker is not None:
-        run.stages["tracking"].tracker = tracker
-        delay_ticks = tracker.delay * round(loop.base_hz / src.camera_hz)
-    camera = next(s for s in loop.stages if s.name == "cameras")
-    loop.replace("cameras", SourceStamp(camera, latency, len(rig.cameras), delay_ticks))
-    membrane = run.stages.get("membrane")
-    tissue = None
-    if membrane is not None:
-        implicit = config.membrane.get("integrator", "implicit") == "implicit"
-        tissue = TissueRateStage(membrane, loop.base_hz, implicit)
-        loop.replace("membrane", tissue)
-    loop.replace("recorder", RecorderStage(writer, checksum=True))
-    if input_stage is not None:
-        loop.add(input_stage, loop.base_hz)
-        _record_viewing(input_stage, writer, view)
-    # before the view, so that it closes after it: the view's last frame (drawn while its thread is joined) is
-    # written too (registered after it, a frame of a loaded machine's last tick was counted and not written)
-    loop.add(LatencyRecorderStage(latency, writer), src.camera_hz)
-    if view is not None:
-        # at every exposure, drawing at most at the display rate: a frame starts as soon as the thread is free
-        loop.add(view, min(float(loop.base_hz), max(float(src.camera_hz), config.render.display_hz)))
-        if "endolaser" in run.stages:
-            view.attach_endolaser(run.stages["endolaser"])  # its aiming beam, and its shots painted into the view
-    igtl = None
-    if options.igtl_port is not None:
-        from ocusim.igtl import IgtlServer, IgtlStage
-
-        igtl = IgtlServer(options.igtl_port, options.igtl_host)
-        loop.add(IgtlStage(igtl), min(src.camera_hz, 60.0))
-        where = "this machine only" if igtl.local_only else "ANY machine that can reach it: OpenIGTLink " \
-                                                            "authenticates nobody"
-        notes.append(f"OpenIGTLink TRANSFORM server on {igtl.host}:{igtl.port} ({where})")
-        if say is not None:
-            say(notes[-1])
-    loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
-    for stage, hz in (extra_stages(rig, writer, src.camera_hz) if extra_stages is not None else []):
-        loop.add(stage, hz)
-    marks["build_s"] = time.perf_counter() - t0
-    from ocusim.pacing import Governor
-
-    governor = Governor(loop, sim, view, tissue, config.render.display_hz, say)
     opened = {}
 
     def on_open() -> None:
@@ -353,12 +356,16 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         opened["t"] = time.perf_counter()
         if hasattr(src, "start"):
             src.start()
+        session.publish()  # everything opened and started: from here on the run keeps its file, whatever happens
         governor.begin()
 
     duration = MAX_DURATION_S if options.duration_s is None else options.duration_s
     try:
         result = Session(loop, sim, paced=False, mode="vitrectomy", source=src.name).run(
             duration, progress, pace=governor, on_open=on_open)
+    except BaseException:
+        session.discard()  # before the clock (the window, the link did not open): the run never started; after, kept
+        raise
     finally:
         for c in closers:
             c.close()

@@ -81,7 +81,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                               check_outputs: Callable[[], None] | None = None,
                               extra_stages: Callable[[object, object, float], list] | None = None,
                               after_view_start: Callable[[], object] | None = None):
-    """Run the photocoagulation mode live and write ``options.session`` (see the module docstring).
+    """Run the photocoagulation mode live and write ``options.session`` (see the module docstring), named as the
+    clock starts (``ocusim.sessionfile.HeldSession``): a run that fails before (the window, the link) leaves none.
 
     Args:
         options: ``ocusim.live.LiveOptions`` (``script``, ``exercise_file``, ``devices``, ``window``,
@@ -106,7 +107,7 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
     from ocusim.modes.photocoagulation import RECORDER_HZ, build
     from ocusim.pacing import Governor
     from ocusim.session import Session
-    from ocusim.sessionfile import open_session
+    from ocusim.sessionfile import HeldSession
     from ocusim.stages.session_checks import LatencyRecorderStage, TissueChecksumStage
 
     t_main = process_age_s()
@@ -166,8 +167,10 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                  else "devices"}
         from ocusim.interrupts import sigint_held
 
+        # held under a hidden name until the clock starts: a run that fails to start leaves no session file
         with sigint_held():  # the file is created whole (header, attachments, channels), a Ctrl-C handed on after
-            writer = open_session(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
+            session = HeldSession(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
+        writer = session.writer
     except BaseException:
         for d in devices:
             d.close()
@@ -189,7 +192,7 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                     out_dir=None)
         _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator)
     except BaseException:
-        writer.close()
+        session.discard()
         for d in devices:
             d.close()
         if emulator is not None:
@@ -197,27 +200,36 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         if window is not None:
             window.shutdown()
         raise
-    loop, sim = run.loop, run.sim
-    if window is not None:
-        window.bind(run.stages["slitlamp"], run.stages["laser"].photo.layer)
-        # called at 4x the display rate: a due frame starts within a quarter of a frame of the thread being free
-        loop.add(window, min(float(loop.base_hz), 4.0 * config.render.display_hz))
-    loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
-    loop.add(LatencyRecorderStage(latency, writer), min(RECORDER_HZ, loop.base_hz))
-    for stage, hz in (extra_stages(rig, writer, min(RECORDER_HZ, loop.base_hz)) if extra_stages else []):
-        loop.add(stage, hz)
-    marks["build_s"] = time.perf_counter() - t0
-    governor = Governor(loop, sim, window, None, config.render.display_hz, say)
-    if script is not None:
-        source = script.name
-    elif options.source == "link":
-        source = f"slit lamp over the link {options.link}"
-    elif options.source == "emulate":
-        source = "slit lamp from the emulator over a pty"
-    else:
-        source = "slit lamp (" + (", ".join(type(d).__name__ for d in devices) or "no device") + ")"
-    result = Session(loop, sim, paced=False, mode="photocoagulation", source=source).run(
-        duration, progress, pace=governor, on_open=governor.begin)
+    try:
+        loop, sim = run.loop, run.sim
+        if window is not None:
+            window.bind(run.stages["slitlamp"], run.stages["laser"].photo.layer)
+            # called at 4x the display rate: a due frame starts within a quarter of a frame of the thread being free
+            loop.add(window, min(float(loop.base_hz), 4.0 * config.render.display_hz))
+        loop.add(TissueChecksumStage(loop.base_hz, writer), loop.base_hz)
+        loop.add(LatencyRecorderStage(latency, writer), min(RECORDER_HZ, loop.base_hz))
+        for stage, hz in (extra_stages(rig, writer, min(RECORDER_HZ, loop.base_hz)) if extra_stages else []):
+            loop.add(stage, hz)
+        marks["build_s"] = time.perf_counter() - t0
+        governor = Governor(loop, sim, window, None, config.render.display_hz, say)
+        if script is not None:
+            source = script.name
+        elif options.source == "link":
+            source = f"slit lamp over the link {options.link}"
+        elif options.source == "emulate":
+            source = "slit lamp from the emulator over a pty"
+        else:
+            source = "slit lamp (" + (", ".join(type(d).__name__ for d in devices) or "no device") + ")"
+
+        def on_open() -> None:
+            session.publish()  # every stage open (the window, the link): from here on the run keeps its file
+            governor.begin()
+
+        result = Session(loop, sim, paced=False, mode="photocoagulation", source=source).run(
+            duration, progress, pace=governor, on_open=on_open)
+    except BaseException:
+        session.discard()  # before the clock (a stage that did not open): the run never started; after, kept
+        raise
     counts: dict[str, int] = {}
     for e in sim.events.events:
         counts[e.kind] = counts.get(e.kind, 0) + 1

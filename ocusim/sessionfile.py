@@ -47,8 +47,8 @@ from tracking.messages import Malformed, check_object
 from tracking.stream import StreamWriter
 
 __all__ = ["CHECKSUM_TOPIC", "FORMAT_KEY", "LATENCY_TOPIC", "LIVE_ONLY_EVENTS", "SCORES_TOPIC", "SESSION_FORMAT",
-           "SessionError", "SessionFile", "TISSUE_TOPIC", "Checksummer", "check_format", "open_session",
-           "read_session", "session_channels", "tissue_digest", "write_score"]
+           "HeldSession", "SessionError", "SessionFile", "TISSUE_TOPIC", "Checksummer", "check_format",
+           "open_session", "read_session", "session_channels", "tissue_digest", "write_score"]
 
 SESSION_FORMAT = 1
 FORMAT_KEY = "session_format"
@@ -123,6 +123,63 @@ def open_session(path: Path, rig: Rig, stamp: dict[str, str], config_toml: str, 
     for topic, title, schema in session_channels():
         writer.channel(topic, title, schema)
     return writer
+
+
+class HeldSession:
+    """A live run's session file while the run starts: written (:func:`open_session`) under a hidden name beside
+    its own, ``.NAME.PID.starting``, until :meth:`publish` renames it to ``path`` as the run's clock starts
+    (replacing a file there: ``--force``). A run that fails before (no display for its window, a link that does not
+    open, a tracking worker that does not start) deletes it with :meth:`discard`: it leaves no session file, and the
+    file it was to overwrite stays as it was. Once published, the writer goes on writing the same file, and a run that
+    crashes or is killed keeps it.
+
+    ``path`` through a symbolic link is published where the link points; a ``path`` that is no regular file (a
+    device, a pipe) is written directly, as there is no file to hold back.
+
+    Attributes:
+        path: the session file's name. writer: the open writer. published: the file has its name.
+
+    Raises:
+        OSError: the file cannot be created (named by ``path``).
+    """
+
+    def __init__(self, path: Path, rig: Rig, stamp: dict[str, str], config_toml: str,
+                 exercise_toml: str | None = None, attachments: dict[str, tuple[str, bytes]] | None = None):
+        self.path = Path(path)
+        target = Path(os.path.realpath(self.path))
+        special = target.exists() and not target.is_file()
+        self._target = target
+        self._held = self.path if special else target.with_name(f".{target.name}.{os.getpid()}.starting")
+        self.published = special
+        try:
+            self.writer = open_session(self._held, rig, stamp, config_toml, exercise_toml, attachments)
+        except OSError as e:
+            self._remove()
+            raise OSError(e.errno, e.strerror, str(self.path)) from e
+        except BaseException:
+            self._remove()
+            raise
+
+    def publish(self) -> None:
+        """Give the file its name (the run's clock starts); idempotent."""
+        if not self.published:
+            os.replace(self._held, self._target)
+            self.writer.path = self.path
+            self.published = True
+
+    def discard(self) -> None:
+        """Close and delete a file that was never published (a run that failed to start); a published one is
+        kept as it is."""
+        if self.published:
+            return
+        try:
+            self.writer.close()
+        finally:
+            self._remove()
+
+    def _remove(self) -> None:
+        if not self.published:
+            self._held.unlink(missing_ok=True)
 
 
 def write_score(writer: StreamWriter, t: float, exercise: str, score: float, categories: dict | None = None,

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from ocusim.commands.common import CliError, check_output
+from ocusim.commands.common import EXIT_USAGE, CliError, check_number, check_output
 
 DESCRIPTION = """\
 Calibrate the rig's cameras jointly with mrcal from synchronised images of a chessboard or ChArUco board, and put
@@ -93,19 +93,74 @@ def add_parser(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _check_options(args: argparse.Namespace) -> None:
+    """Every number of the command line in its range, and the options that need another, before any work: a bad
+    value is a usage error (exit 2), named with what is allowed (a negative ``--focal`` seed never converged; NaN
+    or a negative ``--max-rms``, ``--imagersize`` and ``--views`` ended in mrcal's or Python's traceback).
+
+    Raises:
+        CliError: the first option at fault (exit 2).
+    """
+    from calibration.solve import MIN_VIEWS_PER_CAMERA
+    from mechanical.settings import Range
+
+    positive_mm = Range(lo=0.0, lo_open=True, unit="mm")
+    positive_px = Range(lo=0.0, lo_open=True, unit="px")
+    for option, value, rng, note in (
+            ("--square", args.square, positive_mm, ""), ("--marker", args.marker, positive_mm, ""),
+            ("--focal", args.focal, positive_px, ""),
+            ("--max-rms", args.max_rms, positive_px, "the final RMS residual a solve may reach"),
+            ("--rest-frames", args.rest_frames, Range(lo=1), ""),
+            ("--views", args.views, Range(lo=MIN_VIEWS_PER_CAMERA),
+             f"a calibration needs at least {MIN_VIEWS_PER_CAMERA} views a camera"),
+            ("--seed", args.seed, Range(lo=0, hi=2**32 - 1), "")):
+        if value is not None:
+            check_number(option, value, rng, note)
+    for value in args.imagersize or ():
+        check_number("--imagersize", value, Range(lo=1, unit="px"))
+    if args.imagersize is not None and args.corners_cache is None:
+        raise CliError("--imagersize: only with --corners-cache (images at hand give their own size)", EXIT_USAGE)
+    if args.marker is not None and not args.charuco:
+        raise CliError("--marker: only with --charuco (a chessboard has no markers)", EXIT_USAGE)
+
+
 def _board(args):
-    from calibration.boards import Board, load_board
+    """The board of the command line (``--board-file``, or ``--board`` with ``--square`` and the ChArUco options).
+
+    Raises:
+        CliError: no board given, or a board option that cannot make one (exit 2; a bad ``--board-file``: 1).
+    """
+    from calibration.boards import Board, BoardError, load_board
 
     if args.board_file is not None:
         return load_board(args.board_file)
     if args.board is None or args.square is None:
-        raise CliError("the board is needed: --board WxH --square MM, or --board-file BOARD.toml")
+        raise CliError("the board is needed: --board WxH --square MM, or --board-file BOARD.toml", EXIT_USAGE)
     try:
         w, h = (int(x) for x in args.board.lower().split("x"))
     except ValueError as e:
-        raise CliError(f"--board {args.board!r}: expected inner corners as WxH, e.g. 11x8") from e
-    return Board(width_n=w, height_n=h, spacing_mm=args.square, kind="charuco" if args.charuco else "chessboard",
-                 marker_mm=args.marker, dictionary=args.dictionary)
+        raise CliError(f"--board {args.board!r}: expected inner corners as WxH, e.g. 11x8", EXIT_USAGE) from e
+    if w < 2 or h < 2:
+        raise CliError(f"--board {args.board}: at least 2x2 inner corners", EXIT_USAGE)
+    if args.charuco:
+        if args.marker is None:
+            raise CliError("--charuco needs --marker MM: the markers' side, smaller than the squares'", EXIT_USAGE)
+        if args.marker >= args.square:
+            raise CliError(f"--marker {args.marker:g}: must be smaller than --square {args.square:g} (mm)",
+                           EXIT_USAGE)
+    try:
+        board = Board(width_n=w, height_n=h, spacing_mm=args.square,
+                      kind="charuco" if args.charuco else "chessboard", marker_mm=args.marker,
+                      dictionary=args.dictionary)
+    except BoardError as e:
+        raise CliError(str(e), EXIT_USAGE) from e
+    if args.charuco:
+        try:
+            board.charuco_board()  # the dictionary known to OpenCV, before any image is read
+        except BoardError as e:
+            raise CliError(f"--dictionary {args.dictionary}: not an ArUco dictionary OpenCV knows (e.g. "
+                           "DICT_4X4_50, DICT_5X5_100, DICT_6X6_250)", EXIT_USAGE) from e
+    return board
 
 
 def run(args: argparse.Namespace, argv: list[str] | None = None) -> int:
@@ -158,9 +213,11 @@ def _say(console, text: str) -> None:
 
 def _run(args: argparse.Namespace, console, command: str) -> int:
     from calibration.boards import detect_views, read_corners_vnl, write_corners_vnl
+    from calibration.errors import CalibrationError
     from calibration.solve import check_lensmodel
 
     # Every check of the arguments first, then of --out: nothing is written before both pass.
+    _check_options(args)
     if args.demo:
         if args.sources or args.corners_cache:
             raise CliError("--demo makes its own images: give no SOURCE or --corners-cache")
@@ -169,7 +226,10 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         sources = args.sources
         if not sources and args.corners_cache is None:
             raise CliError("no images: give one SOURCE per camera (a folder or a quoted glob), or --demo")
-    lensmodel = check_lensmodel(args.lensmodel)
+    try:
+        lensmodel = check_lensmodel(args.lensmodel)
+    except CalibrationError as e:
+        raise CliError(str(e), EXIT_USAGE) from e
     rig = None
     if args.rig is not None or args.demo or args.register is not None:
         from mechanical.rig import default_rig, load_rig

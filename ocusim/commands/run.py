@@ -157,9 +157,14 @@ def _options(args: argparse.Namespace):
     if args.maneuver is not None and (args.link or args.camera):
         raise CliError("--maneuver: with the virtual rig or --emulate, not with --link or --camera", EXIT_USAGE)
     if args.faults:
-        from mechanical.link import parse_faults
+        from mechanical.link import FaultSpecError, parse_faults
 
-        parse_faults(args.faults)
+        try:
+            parse_faults(args.faults)
+        except FaultSpecError as e:
+            raise CliError(str(e), EXIT_USAGE) from e
+    if args.link is not None and not args.link.strip():
+        raise CliError("--link '': name the port or pyserial URL to read", EXIT_USAGE)
     if args.igtl is not None:
         from mechanical.settings import Range
 
@@ -247,7 +252,11 @@ def _exercise(args: argparse.Namespace, config) -> _Exercise:
 
     records, user = training.logged_in(args.db)
     records.close()
-    plan = training.start_exercise(args.exercise, config)
+    curriculum = training.load_curriculum()
+    if args.exercise not in curriculum:
+        raise CliError(f"--exercise {args.exercise}: not in the curriculum (known: {', '.join(curriculum)}; "
+                       "ocusim exercise list)", EXIT_USAGE)
+    plan = training.start_exercise(args.exercise, config, curriculum)
     if plan.exercise.mode != args.mode:
         raise CliError(f"--exercise {args.exercise}: a {plan.exercise.mode} exercise, and this run is the {args.mode} "
                        f"mode (run it with ocusim run --mode {plan.exercise.mode})", EXIT_USAGE)

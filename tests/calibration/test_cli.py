@@ -20,14 +20,14 @@ def test_help_is_instant_and_complete():
     assert time.perf_counter() - t < 5
 
 
-@pytest.mark.parametrize(("args", "message"), [
-    (["nowhere/"], "the board is needed"),
-    (["nowhere/", "--board", "9x6", "--square", "25"], "nowhere/: no images"),
-    (["--board", "9x6", "--square", "25", "x/", "--lensmodel", "LENSMODEL_NOPE"], "lens model LENSMODEL_NOPE"),
+@pytest.mark.parametrize(("args", "message", "code"), [
+    (["nowhere/"], "the board is needed", 2),  # usage: exit 2, as the epilog says
+    (["nowhere/", "--board", "9x6", "--square", "25"], "nowhere/: no images", 1),
+    (["--board", "9x6", "--square", "25", "x/", "--lensmodel", "LENSMODEL_NOPE"], "lens model LENSMODEL_NOPE", 2),
 ])
-def test_errors_are_one_line(tmp_path, args, message):
+def test_errors_are_one_line(tmp_path, args, message, code):
     p = subprocess.run([*CMD, *args, "--out", str(tmp_path), "--quiet"], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 1 and message in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    assert p.returncode == code and message in p.stderr and p.stderr.count("\n") == 1, p.stderr
 
 
 def test_corners_cache_run_writes_models_report_plots(tmp_path, synthetic):

@@ -184,6 +184,71 @@ def test_command_line_numbers(command, options, message, tmp_path, capsys):
     assert not out.exists()  # refused before any work
 
 
+# --- run's and calibrate's option values: usage errors, exit 2 (README's exit codes, calibrate's own --help) ------
+
+RUN_OPTION_CASES = [
+    (["--emulate", "--faults", "drop=2"], "--faults 'drop=2': a probability must be in [0, 1]"),
+    (["--emulate", "--faults", "drop=-0.1"], "--faults 'drop=-0.1': a probability must be in [0, 1]"),
+    (["--emulate", "--faults", "foo=0.1"], "--faults 'foo=0.1': unknown fault 'foo' (known: drop,"),
+    (["--emulate", "--faults", "drop"], "--faults 'drop': expected key=value"),
+    (["--mode", "photocoagulation", "--emulate", "--faults", "flip=2"], "--faults 'flip=2': a probability"),
+    # an empty URL would have run the virtual rig instead, without a word
+    (["--link", ""], "--link '': name the port or pyserial URL to read"),
+]
+
+
+@pytest.mark.parametrize(("options", "message"), RUN_OPTION_CASES, ids=[" ".join(o) for o, _ in RUN_OPTION_CASES])
+def test_run_option_values_are_usage_errors(options, message, tmp_path, capsys):
+    session = tmp_path / "s.mcap"
+    code = main(["run", "--session", str(session), "--no-render", "--duration", "1", "--quiet", *options])
+    line = _one_line(capsys)
+    assert code == 2, line
+    assert line.startswith("ocusim: error: " + message), line
+    assert not session.exists()
+
+
+CORNERS = ["cam0/", "cam1/"]  # never read: the options are refused first
+BOARD = ["--board", "9x6", "--square", "25"]
+CALIBRATE_OPTION_CASES = [
+    ([], "the board is needed: --board WxH --square MM, or --board-file BOARD.toml"),
+    ([*CORNERS, "--board", "9x6"], "the board is needed"),
+    ([*CORNERS, "--square", "-25"], "--square -25: out of range: must be in (0, inf) mm"),
+    ([*CORNERS, "--board", "9x6", "--square", "nan"], "--square nan: must be finite, in (0, inf) mm"),
+    ([*CORNERS, "--board", "9by6", "--square", "25"], "--board '9by6': expected inner corners as WxH, e.g. 11x8"),
+    ([*CORNERS, "--board", "1x6", "--square", "25"], "--board 1x6: at least 2x2 inner corners"),
+    ([*CORNERS, *BOARD, "--charuco"], "--charuco needs --marker MM"),
+    ([*CORNERS, *BOARD, "--charuco", "--marker", "30"], "--marker 30: must be smaller than --square 25 (mm)"),
+    ([*CORNERS, *BOARD, "--charuco", "--marker", "10", "--dictionary", "DICT_NOPE"],
+     "--dictionary DICT_NOPE: not an ArUco dictionary OpenCV knows"),
+    ([*CORNERS, *BOARD, "--marker", "10"], "--marker: only with --charuco"),
+    ([*CORNERS, *BOARD, "--lensmodel", "LENSMODEL_NOPE"], "lens model LENSMODEL_NOPE: unknown"),
+    # these ran on to a solve that never converged (--focal -5), to mrcal's or Python's traceback, or to no limit
+    ([*CORNERS, *BOARD, "--focal", "-5"], "--focal -5: out of range: must be in (0, inf) px"),
+    ([*CORNERS, *BOARD, "--focal", "nan"], "--focal nan: must be finite"),
+    ([*CORNERS, *BOARD, "--max-rms", "-1"], "--max-rms -1: out of range: must be in (0, inf) px"),
+    ([*CORNERS, *BOARD, "--max-rms", "nan"], "--max-rms nan: must be finite"),
+    ([*CORNERS, *BOARD, "--rest-frames", "0"], "--rest-frames 0: out of range: must be in [1, inf)"),
+    ([*CORNERS, *BOARD, "--corners-cache", "c.vnl", "--imagersize", "-1", "0"],
+     "--imagersize -1: out of range: must be in [1, inf) px"),
+    ([*CORNERS, *BOARD, "--imagersize", "640", "480"], "--imagersize: only with --corners-cache"),
+    (["--demo", "--views", "0"], "--views 0: out of range: must be in [6, inf) (a calibration needs at least 6"),
+    (["--demo", "--seed", "-1"], "--seed -1: out of range: must be in [0, 4294967295]"),
+]
+
+
+@pytest.mark.parametrize(("options", "message"), CALIBRATE_OPTION_CASES,
+                         ids=[" ".join(o[2:] if o[:2] == CORNERS else o) or "no board" for o, _ in
+                              CALIBRATE_OPTION_CASES])
+def test_calibrate_option_values_are_usage_errors(options, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the sources and corners named are relative: nothing there
+    out = tmp_path / "out"
+    code = main(["calibrate", *options, "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("ocusim calibrate: error: " + message), err
+    assert not out.exists()  # refused before --out is made
+
+
 def test_the_shortest_run_is_one_exposure(tmp_path, capsys):
     """The minimum the message names is honest: at it, the run holds exactly one exposure (at t = 0), and a config's
     own camera rate sets it."""

@@ -67,7 +67,7 @@ def test_run_exercise_of_another_mode_or_not_built(student, cli):
     code, _, err = cli("run", "--exercise", "ilm_peel", "--no-render", "--duration", "1", "--session", session)
     assert code == 1 and "ilm_peel" in err and "not" in err, err
     code, _, err = cli("run", "--exercise", "no_such_thing", "--no-render", "--duration", "1", "--session", session)
-    assert code == 1 and "no_such_thing" in err, err
+    assert code == 2 and "--exercise no_such_thing: not in the curriculum (known: navigation," in err, err
     assert not session.exists()
     code, _, err = cli("run", "--db", "sqlite:///x.db", "--no-render", "--duration", "1", "--session", session)
     assert code == 2 and "--db" in err

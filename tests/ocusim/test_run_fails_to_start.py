@@ -1,0 +1,68 @@
+"""A live run that fails before its clock starts (no display for its window, a link that does not open) writes no
+session file and leaves a file it was to overwrite (``--force``) as it was; a run that does start replaces it.
+
+A real display-less environment: DISPLAY is taken out of the environment, so the window's viewer process finds no X
+server, as on a machine without one. The link is a port that does not exist. The files are judged by
+``ocusim session info`` and MCAP's own reader, not by the writer that made them.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mcap.reader import make_reader
+
+from ocusim.cli import main
+
+OLD = b"an older session, to keep\n"
+
+
+@pytest.fixture
+def no_display(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+
+def _fail(capsys, *argv) -> str:
+    code = main(["run", "--duration", "2", "--quiet", *map(str, argv)])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("mode", ["vitrectomy", "photocoagulation"])
+def test_no_display_leaves_no_session_file(no_display, tmp_path, capsys, mode):
+    session = tmp_path / "w.mcap"
+    line = _fail(capsys, "--mode", mode, "--session", session)
+    assert line.startswith("ocusim: error: window: could not open") and "DISPLAY=None" in line, line
+    assert list(tmp_path.iterdir()) == []  # neither the session nor a hidden file it was written under
+
+
+@pytest.mark.parametrize("mode", ["vitrectomy", "photocoagulation"])
+def test_a_link_that_does_not_exist_leaves_no_session_file(no_display, tmp_path, capsys, mode):
+    session = tmp_path / "l.mcap"
+    line = _fail(capsys, "--mode", mode, "--no-window", "--link", tmp_path / "nonexistent", "--session", session)
+    assert f"{tmp_path / 'nonexistent'}: cannot open the link" in line, line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_start_keeps_the_file_force_would_overwrite(no_display, tmp_path, capsys):
+    """--force overwrites a session with a run's: a run that never started has none to put in its place, so the
+    older file stays. A run that starts replaces it with its own, whole."""
+    session = tmp_path / "s.mcap"
+    session.write_bytes(OLD)
+    _fail(capsys, "--session", session, "--force")
+    _fail(capsys, "--no-window", "--link", tmp_path / "nonexistent", "--session", session, "--force")
+    assert session.read_bytes() == OLD and list(tmp_path.iterdir()) == [session]
+
+    assert main(["run", "--no-render", "--maneuver", "peel", "--duration", "0.1", "--session", str(session),
+                 "--force", "--quiet"]) == 0
+    capsys.readouterr()
+    assert list(tmp_path.iterdir()) == [session]
+    assert main(["session", "info", str(session), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["finished"] and info["problem"] is None and info["exposures"] == 25, info  # 0.1 s at 250 Hz
+    with session.open("rb") as f:  # and MCAP's own reader finds the run's summary, written as it closed
+        assert make_reader(f).get_summary().statistics.message_count > 0
