@@ -11,7 +11,10 @@ def test_record_names_the_exposures_and_cameras_the_stream_holds(tmp_path, capsy
     run keeps."""
     out = tmp_path / "rec.mcap"
     assert main(["record", "--out", str(out), "--duration", "0.1", "--images-every", "0", "--quiet"]) == 0
-    said = " ".join(capsys.readouterr().err.split())  # rich wraps a long path onto a line of its own
+    # rich wraps the line to the terminal's width, within a word too ("rec.mca p" on a CI machine): compared without
+    # white space
+    said = "".join(capsys.readouterr().err.split())
     info = stream_info(out)
     assert info["complete"] and info["frames_per_camera"] == [25, 25, 25]
-    assert said == f"{info['frames']} exposures of {len(info['cameras'])} cameras, 0.100 s -> {out}", said
+    want = f"{info['frames']} exposures of {len(info['cameras'])} cameras, 0.100 s -> {out}"
+    assert said == "".join(want.split()), said
