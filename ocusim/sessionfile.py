@@ -379,6 +379,10 @@ def read_session(path: str | Path) -> SessionFile:
     raw: list[tuple[str, float, dict, int]] = []
     for topic, t, (msg, m) in scan_stream(path, result, checks, raw=True):
         raw.append((topic, t, msg, m.chunk_offset))
+    if not result.complete and "ocusim" not in result.metadata:
+        # the writer names a session in its first records: a file cut before them cannot say what it was
+        raise SessionError(f"{path}: cut off ({path.stat().st_size:,} bytes, no footer) before the metadata that "
+                           "names an ocusim session: nothing in it can be read")
     version = check_format(path, result.metadata)
     out = SessionFile(path=path, format=version, stamp=dict(result.metadata.get("ocusim", {})),
                       attachments=dict(result.attachments), messages=[], damage=list(result.damage),

@@ -66,9 +66,9 @@ def add_parser(sub) -> None:
                                                    "(a port, or any pyserial URL: socket://, loop://, a pty)")
     src.add_argument("--camera", action="append", metavar="SRC",
                      help="a live camera (device number or video file), three times, one per camera")
-    p.add_argument("--maneuver", help="the virtual rig running a scripted maneuver (peel, navigate, brisk, or a "
-                                      "FILE.toml) instead of your hands; with --emulate, what the emulated rig does "
-                                      "(default peel)")
+    p.add_argument("--maneuver", help="the virtual rig running a scripted maneuver (peel, navigate, brisk, "
+                                      "core_vitrectomy, retinopexy, or a FILE.toml) instead of your hands; with "
+                                      "--emulate, what the emulated rig does (default peel)")
     p.add_argument("--faults", metavar="SPEC", help="with --emulate: faults to inject, e.g. "
                                                     "drop=0.01,flip=0.001,garbage=0.001,dup=0.01,burst=0.001 "
                                                     "(mechanical/link/PROTOCOL.md)")

@@ -470,3 +470,16 @@ def test_the_default_duration_is_the_configurations_whatever_the_maneuvers_lengt
     with open(out, "rb") as f:  # the official reader: one /cameras/0/spots message an exposure
         exposures = sum(1 for _, c, _ in make_reader(f).iter_messages(topics=["/cameras/0/spots"]))
     assert exposures == round(configured * load_config(None).loop.camera_hz), exposures
+
+
+@pytest.mark.parametrize("command", [["run"], ["demo"], ["record"], ["hw", "emulate"]])
+def test_the_help_names_every_built_in_maneuver(command, capsys):
+    """`run --help` named three of the five built-in maneuvers (retinopexy ran all the same)."""
+    from mechanical.maneuvers import BUILTIN
+    from ocusim.cli import main
+
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    page = " ".join(capsys.readouterr().out.split())
+    start = page.rindex("--maneuver MANEUVER")  # its entry under the options, not the usage line
+    assert all(name in page[start:start + 400] for name in BUILTIN), page[start:start + 400]

@@ -403,3 +403,18 @@ def test_a_missing_session_file_is_named_as_the_other_commands_name_it(verb, tmp
     assert main(["stream", "info", str(missing)]) == 1
     session_err, stream_err = capsys.readouterr().err.strip().splitlines()
     assert session_err == stream_err == f"ocusim: error: {missing}: no such file"
+
+
+@pytest.mark.parametrize("size", [8, 30, 200])
+def test_a_session_cut_before_its_metadata_is_called_cut_off(size, tmp_path, capsys):
+    """A session cut within its first records (its header, before the metadata that names it a session) was called
+    "not an ocusim session"; it is cut off, and says so (exit 1)."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(SHIPPED_SESSION.read_bytes()[:size])
+    assert main(["session", "info", str(cut)]) == 1
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{cut}: cut off ({size:,} bytes, no footer) before the metadata that names an ocusim session" in err, err
+    # an LED stream, finished, is still no session
+    stream = ROOT / "tests" / "data" / "peel_short.mcap"
+    assert main(["session", "info", str(stream)]) == 1
+    assert "not an ocusim session" in capsys.readouterr().err
