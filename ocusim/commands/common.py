@@ -287,8 +287,9 @@ def run_config(args: argparse.Namespace):
     return config
 
 
-def check_input_file(option: str, value) -> None:
-    """A file named on the command line exists and is a file (``--maneuver`` may name a built-in instead)."""
+def check_input_file(option: str | None, value) -> None:
+    """A file named on the command line exists and is a file (``--maneuver`` may name a built-in instead); ``option``
+    None for a positional argument, named by the file alone."""
     if value is None:
         return
     from mechanical.maneuvers import BUILTIN
@@ -301,7 +302,7 @@ def check_input_file(option: str, value) -> None:
         return
     known = f" (nor a built-in maneuver: {', '.join(BUILTIN)})" if option == "--maneuver" else ""
     what = {"missing": f"no such file{known}", "folder": "a folder, not a file", "other": "not a file"}.get(kind, kind)
-    raise CliError(f"{option} {value}: {what}")
+    raise CliError(f"{value}: {what}" if option is None else f"{option} {value}: {what}")
 
 
 def sim_progress(console, quiet: bool):

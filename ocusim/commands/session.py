@@ -66,20 +66,6 @@ def _refuse_what_does_not_apply(args: argparse.Namespace) -> None:
             raise CliError(f"{option}: only with --check", EXIT_USAGE)
 
 
-def _check_session_file(path: Path) -> None:
-    """The session file named on the command line exists and is a file; named by itself, as the other commands do.
-
-    Raises:
-        CliError: no such file, a folder, or not a regular file.
-    """
-    from ocusim.config import path_kind
-
-    kind = path_kind(path)
-    if kind != "file":
-        what = {"missing": "no such file", "folder": "a folder, not a file", "other": "not a file"}.get(kind, kind)
-        raise CliError(f"{path}: {what}")
-
-
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim session``."""
     from rich.console import Console
@@ -87,7 +73,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     console = Console(stderr=True)
     if args.verb == "replay":
         _refuse_what_does_not_apply(args)
-    _check_session_file(args.file)
+    check_input_file(None, args.file)  # named by itself, as the other commands name a file
     if args.verb == "info":
         return _info(args, console)
     speed = 1.0 if args.speed is None else args.speed

@@ -82,9 +82,8 @@ def _recover(args: argparse.Namespace) -> int:
         raise CliError(f"{args.output}: the copy must be another file than the damaged one")
     check_output(args.output, args.force, "output")
     got = recover_stream(args.input, args.output, SESSION_CHECKS)
-    before = stream_info(args.input, SESSION_CHECKS)
     after = stream_info(args.output, SESSION_CHECKS)
-    session = _session_note(args.input, args.output, before["metadata"])
+    session = _session_note(args.input, args.output, after["metadata"])  # the input's metadata, copied as it is
     payload = {"input": str(args.input), "output": str(args.output), "messages": got.messages,
                "attachments": got.attachments, "frames": after["frames"],
                "damage_left_out": [d.describe() for d in got.damage],
@@ -93,6 +92,7 @@ def _recover(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(payload))
     else:
+        before = stream_info(args.input, SESSION_CHECKS)
         for line in damage_lines(before["damage"], before["bad_messages"]):
             print(line)
         print(f"wrote {args.output}: {got.messages} messages ({after['frames']} frames), {got.attachments} "
