@@ -1051,13 +1051,13 @@ class Tracker:
         done = self._block_frames(chunk[:len(prepared)], prepared, tr, assigned_all[:len(prepared)])
         if done:
             self._after_block(done, [[vel[c][i] for c in range(C)] for i in range(L)])
+            self._whole_block = len(done) == len(chunk)
             for f in done:
                 self._note_noise(f)
             self._note_seen(done[-1])
             # the last fix's flux of each LED in each camera, as track would leave it, from the block's end back
             # (frame by frame forward costs the batched path 3-4 %)
             left = {(i, c) for i in range(L) for c in range(C)}
-            self._whole_block = len(done) == len(chunk)
             for j in range(len(done) - 1, -1, -1):
                 clean, assigned = prepared[j][0], prepared[j][1]
                 for i, name in enumerate(self.names):
