@@ -29,15 +29,17 @@ import _thread
 import os
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-__all__ = ["describe_sender", "relay_sigint", "sigint_held"]
+__all__ = ["catch_signals", "describe_sender", "relay_sigint", "restore_signals", "sigint_held"]
 
 # how often the relay looks whether it should end (the longest a command's end waits for it), s: a signal is taken
 # the moment it comes, this is only the stop's latency
 POLL_S = 0.05
-SI_USER = 0  # siginfo's si_code for a signal sent by kill(2) (<asm-generic/siginfo.h>)
+# siginfo's si_code (<asm-generic/siginfo.h>): a signal sent by kill(2), by sigqueue(3), by tgkill(2) (a thread's
+# pthread_kill); each carries the sender's pid, 0 where the sender is outside this process's PID namespace
+SI_USER, SI_QUEUE, SI_TKILL = 0, -1, -6
 _active: relay_sigint | None = None
 
 
@@ -119,16 +121,37 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
 
 def describe_sender(pid: int, code: int) -> str | None:
     """Who sent a signal, from its ``siginfo`` (pid, code): ``"process 1234 (python -m pytest)"`` for a process's
-    ``kill`` (its command line where it is still there to read), None for the kernel's (a terminal's Ctrl-C).
+    ``kill`` (its command line where it is still there to read), ``"a process outside this one's PID namespace"``
+    where the kernel gave no pid (a container's host, its runtime), None for the kernel's own (a terminal's Ctrl-C).
     An interrupt nobody at the keyboard asked for is then traced to what sent it."""
-    if code != SI_USER or pid <= 0:
+    if code not in (SI_USER, SI_QUEUE, SI_TKILL):
         return None
+    if pid <= 0:
+        return "a process outside this one's PID namespace"
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
             cmd = f.read().replace(b"\0", b" ").decode("utf-8", "replace").strip()
     except OSError:
         cmd = ""
     return f"process {pid}" + (f" ({cmd[:160]})" if cmd else " (gone)")
+
+
+def catch_signals(handlers: dict[int, Callable]) -> dict[int, object]:
+    """Install ``handlers`` (signal -> handler), except for a signal that is ignored: a process started with one
+    ignored (SIGHUP under ``nohup``, SIGINT for a background job of a script) keeps ignoring it, as Unix programs
+    that catch signals do, so that a Ctrl-C meant for the foreground does not stop it. Main thread only (Python's
+    rule). Returns the previous handler of each signal installed, for :func:`restore_signals`."""
+    old = {}
+    for sig, handler in handlers.items():
+        if signal.getsignal(sig) != signal.SIG_IGN:
+            old[sig] = signal.signal(sig, handler)
+    return old
+
+
+def restore_signals(old: dict[int, object]) -> None:
+    """Put back the handlers :func:`catch_signals` replaced."""
+    for sig, handler in old.items():
+        signal.signal(sig, handler)
 
 
 @contextmanager

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ocusim.interrupts import catch_signals, restore_signals
 from ocusim.loop import Loop, StageTiming
 from ocusim.state import SimState
 
@@ -139,7 +140,8 @@ class Session:
 
 
 class _StopOnSignals:
-    """While active (main thread only), SIGINT, SIGTERM and SIGHUP request a stop instead of raising."""
+    """While active (main thread only), SIGINT, SIGTERM and SIGHUP request a stop instead of raising; one the
+    process was started ignoring stays ignored (``ocusim.interrupts.catch_signals``)."""
 
     def __init__(self, sim: SimState):
         self.sim = sim
@@ -147,10 +149,9 @@ class _StopOnSignals:
 
     def __enter__(self) -> _StopOnSignals:
         if threading.current_thread() is threading.main_thread():
-            for sig, reason in SIGNAL_REASONS.items():
-                self._old[sig] = signal.signal(sig, lambda *_, r=reason: self.sim.request_stop(r))
+            self._old = catch_signals({sig: (lambda *_, r=reason: self.sim.request_stop(r))
+                                       for sig, reason in SIGNAL_REASONS.items()})
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
+        restore_signals(self._old)

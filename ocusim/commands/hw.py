@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, check_number, stamp
+from ocusim.interrupts import catch_signals, restore_signals
 
 __all__ = ["EmulatorProcess", "add_parser", "run", "spawn_emulator"]
 
@@ -208,7 +209,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
 
     # the handlers before the line that says where the link is: a caller that signals on reading it stops the
     # emulator as a signal should (its report written), not by the signal's default
-    old = {s: signal.signal(s, on_signal) for s in STOP_CODES}
+    old = catch_signals(dict.fromkeys(STOP_CODES, on_signal))  # an ignored one stays ignored
     where = f"socket://{port.host}:{port.port}" if hasattr(port, "host") else port.url
     if hasattr(port, "host"):
         scope = "localhost only" if port.host in LOCAL_HOSTS else f"on {port.host}: reachable from the network"
@@ -223,8 +224,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
                        keep_log=args.faults_log is not None, wait_for_start=args.wait_for_start)
         report = _play(emu, args, stop, console, total)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        restore_signals(old)
         port.close()
     if args.faults_log is not None:
         _write_log(args.faults_log, emu, argv)
@@ -380,7 +380,7 @@ def _monitor(args: argparse.Namespace) -> int:
     def on_signal(signum, frame) -> None:
         stopped_by.append(STOP_CODES.get(signum, 1))
 
-    old = {s: signal.signal(s, on_signal) for s in STOP_CODES}
+    old = catch_signals(dict.fromkeys(STOP_CODES, on_signal))  # an ignored one stays ignored
     last_line = 0.0
     try:
         while time.monotonic() - t0 < args.duration and not stopped_by:
@@ -398,8 +398,7 @@ def _monitor(args: argparse.Namespace) -> int:
                      f"corrupt, {st.lost} lost, {st.repeated} repeated, {st.out_of_order} out of order")
             time.sleep(0.005)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        restore_signals(old)
         reader.close()
     u = reader.poll()
     exposures += len(u.exposures)

@@ -392,16 +392,76 @@ def test_an_interrupt_sent_by_a_process_names_it():
 
 
 def test_the_kernels_sigint_names_no_sender():
-    from ocusim.interrupts import SI_USER, describe_sender
+    from ocusim.interrupts import SI_TKILL, SI_USER, describe_sender
 
     assert describe_sender(os.getpid(), 0x80) is None  # SI_KERNEL: a terminal's Ctrl-C
-    assert describe_sender(0, SI_USER) is None
-    mine = describe_sender(os.getpid(), SI_USER)
-    assert mine.startswith(f"process {os.getpid()} (") and sys.executable.rsplit("/", 1)[-1] in mine, mine
+    # kill(2) from outside this PID namespace (the kernel gives pid 0): said so, not taken for the terminal
+    assert describe_sender(0, SI_USER) == "a process outside this one's PID namespace"
+    for code in (SI_USER, SI_TKILL):  # kill(2), tgkill(2)
+        mine = describe_sender(os.getpid(), code)
+        assert mine.startswith(f"process {os.getpid()} (") and sys.executable.rsplit("/", 1)[-1] in mine, mine
     gone = subprocess.Popen(["true"])
     gone.wait()
     assert describe_sender(gone.pid, SI_USER) == f"process {gone.pid} (gone)"
 
+
+def test_signals_that_are_ignored_stay_ignored():
+    from ocusim.interrupts import catch_signals, restore_signals
+
+    def handler(*_):
+        pass
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGUSR2)}
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+    try:
+        old = catch_signals({signal.SIGUSR1: handler, signal.SIGUSR2: handler})
+        assert signal.getsignal(signal.SIGUSR1) == signal.SIG_IGN and signal.getsignal(signal.SIGUSR2) is handler
+        assert old == {signal.SIGUSR2: before[signal.SIGUSR2]}
+        restore_signals(old)
+        assert signal.getsignal(signal.SIGUSR2) == before[signal.SIGUSR2]
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
+# ocusim started with SIGINT and SIGHUP ignored, as a script's background job (or nohup) starts it: the process is
+# exec'd with the dispositions in place, as a shell would leave them.
+IGNORING = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "signal.signal(signal.SIGHUP, signal.SIG_IGN); os.execv(sys.executable, [sys.executable, *sys.argv[1:]])")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, None])
+def test_a_run_started_ignoring_sigint_and_sighup_keeps_ignoring_them(tmp_path, sig):
+    # Ctrl-C in the terminal (SIGINT to the foreground process group) must not stop a background job, nor a hangup
+    # one started with nohup: the demo runs to its end, every exposure recorded. SIGTERM, not ignored, still stops it
+    # (the control: the signals did arrive while the run ran).
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-c", IGNORING, "-m", "ocusim", "demo", "--out", str(out),
+                             "--duration", "1.2", "--no-render", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not ((seen := _whole_poses(out / "poses.jsonl")) and seen[-1]["t"] >= 0.3):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the demo never reached 0.3 s simulated"
+            time.sleep(0.02)
+        for s in (signal.SIGINT, signal.SIGHUP, signal.SIGINT):
+            proc.send_signal(s)
+            time.sleep(0.05)
+        if sig is not None:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    frames = stream_info(out / "stream.mcap")["frames"]
+    if sig is None:
+        assert proc.returncode == 0 and "interrupted" not in err, err
+        assert frames == 300  # 1.2 s at 250 Hz
+    else:
+        assert proc.returncode == 143, err
+        assert len(seen) <= frames < 300
 
 # The commands whose every argument and sub-command's page must explain itself (run, calibrate: see their own tests).
 DOCUMENTED = ("session", "report", "user", "exercise", "login", "stream", "replay")

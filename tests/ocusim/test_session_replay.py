@@ -292,7 +292,11 @@ def test_replay_in_the_window_plays_to_the_end(xdisplay, session, tmp_path):
 
 def test_interrupted_run_leaves_a_complete_session(tmp_path):
     path = tmp_path / "stopped.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "ocusim", "run", "--emulate", "--duration", "60", "--no-render",
+    # started as from a terminal, SIGINT at Python's default: a runner with SIGINT ignored (a script's background
+    # job, CI) would pass it on ignored, and the run would rightly keep ignoring it
+    terminal = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); import runpy; "
+                "runpy.run_module('ocusim', run_name='__main__', alter_sys=True)")
+    p = subprocess.Popen([sys.executable, "-c", terminal, "run", "--emulate", "--duration", "60", "--no-render",
                           "--session", str(path), "--quiet"], cwd=ROOT, stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE)
     try:
