@@ -160,7 +160,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
 
     from rich.console import Console
 
-    from mechanical.link import Emulator, load_link_description, parse_faults
+    from mechanical.link import Emulator, FaultSpecError, load_link_description, parse_faults
     from mechanical.link.sensors import LinkDescription
 
     console = Console(stderr=True)
@@ -170,7 +170,10 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
     check_input_file("--maneuver", args.maneuver)
     if args.stream is not None:
         check_input_file("--stream", args.stream)
-    faults = parse_faults(args.faults)
+    try:
+        faults = parse_faults(args.faults)
+    except FaultSpecError as e:  # a usage error, as in ocusim run --emulate --faults
+        raise CliError(str(e), EXIT_USAGE) from e
     description: LinkDescription = load_link_description(args.link_config)
     if args.mode == "photocoagulation":
         from mechanical.link import slitlamp_description

@@ -172,9 +172,9 @@ def test_spawn_emulator_gives_a_pty_url_for_the_run():
 @pytest.mark.parametrize(("args", "code", "message"), [
     (["--link", "socket://0.0.0.0:0"], 2, "listens on localhost only"),
     (["--link", "socket://127.0.0.1"], 2, "expected socket://HOST:PORT"),
-    (["--link", "pty", "--faults", "drop=2"], 1, "--faults 'drop=2': a probability must be in [0, 1]"),
-    (["--link", "pty", "--faults", "bogus=1"], 1, "unknown fault 'bogus'"),
-    (["--link", "pty", "--faults", "silence=1"], 1, "expected silence=AT:FOR"),
+    (["--link", "pty", "--faults", "drop=2"], 2, "--faults 'drop=2': a probability must be in [0, 1]"),
+    (["--link", "pty", "--faults", "bogus=1"], 2, "unknown fault 'bogus'"),
+    (["--link", "pty", "--faults", "silence=1"], 2, "expected silence=AT:FOR"),
     (["--link", "pty", "--duration", "0"], 2, "--duration 0: out of range"),
     (["--link", "pty", "--seed", "-1"], 2, "--seed -1: out of range"),
     (["--link", "pty", "--stream", "nothere.mcap"], 1, "--stream nothere.mcap: no such file"),
