@@ -293,6 +293,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             session = HeldSession(options.session, rig, dict(stamp) | extra,
                                   to_toml(as_run(config, getattr(src, "maneuver", None))), exercise)
         writer = session.writer
+        if session.swept:
+            notes.append(f"deleted {len(session.swept)} hidden file(s) left by runs killed while starting: "
+                         + ", ".join(p.name for p in session.swept))
         marks["session_s"] = time.perf_counter() - t0
         run = build(config, src, writer, track=True, tissue=True, render=False, out_dir=None, poses=False)
         loop, sim = run.loop, run.sim

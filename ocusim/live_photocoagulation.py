@@ -171,6 +171,9 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         with sigint_held():  # the file is created whole (header, attachments, channels), a Ctrl-C handed on after
             session = HeldSession(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
         writer = session.writer
+        if session.swept:
+            notes.append(f"deleted {len(session.swept)} hidden file(s) left by runs killed while starting: "
+                         + ", ".join(p.name for p in session.swept))
     except BaseException:
         for d in devices:
             d.close()

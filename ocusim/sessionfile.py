@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,7 +49,7 @@ from tracking.stream import StreamWriter
 
 __all__ = ["CHECKSUM_TOPIC", "FORMAT_KEY", "LATENCY_TOPIC", "LIVE_ONLY_EVENTS", "SCORES_TOPIC", "SESSION_FORMAT",
            "HeldSession", "SessionError", "SessionFile", "TISSUE_TOPIC", "Checksummer", "check_format",
-           "open_session", "read_session", "session_channels", "tissue_digest", "write_score"]
+           "open_session", "read_session", "session_channels", "sweep_starting", "tissue_digest", "write_score"]
 
 SESSION_FORMAT = 1
 FORMAT_KEY = "session_format"
@@ -125,19 +126,61 @@ def open_session(path: Path, rig: Rig, stamp: dict[str, str], config_toml: str, 
     return writer
 
 
+def _starting_name(target: Path, pid: int) -> Path:
+    return target.with_name(f".{target.name}.{socket.gethostname()}.{pid}.starting")
+
+
+def sweep_starting(folder: Path) -> list[Path]:
+    """Delete the hidden files (``.NAME.HOST.PID.starting``) that runs of this host left in ``folder`` when they
+    were killed while starting (SIGKILL, a crash: no :meth:`HeldSession.discard` ran), those whose process is gone;
+    a run that is still starting, or one of another host sharing the folder, keeps its file. Such a file holds no
+    session: the run's clock never started. Returns the files deleted; one that cannot be read or deleted is left."""
+    suffix = f".{socket.gethostname()}"
+    gone = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return gone
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(".") and name.endswith(".starting")):
+            continue
+        rest, _, pid = name[1:-len(".starting")].rpartition(".")
+        if not (pid.isdigit() and rest.endswith(suffix)) or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        try:
+            os.unlink(entry.path)
+        except OSError:
+            continue
+        gone.append(Path(entry.path))
+    return gone
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 class HeldSession:
     """A live run's session file while the run starts: written (:func:`open_session`) under a hidden name beside
-    its own, ``.NAME.PID.starting``, until :meth:`publish` renames it to ``path`` as the run's clock starts
+    its own, ``.NAME.HOST.PID.starting``, until :meth:`publish` renames it to ``path`` as the run's clock starts
     (replacing a file there: ``--force``). A run that fails before (no display for its window, a link that does not
     open, a tracking worker that does not start) deletes it with :meth:`discard`: it leaves no session file, and the
     file it was to overwrite stays as it was. Once published, the writer goes on writing the same file, and a run that
-    crashes or is killed keeps it.
+    crashes or is killed keeps it. A run killed while starting cannot delete its hidden file: the next run in the
+    folder does (:func:`sweep_starting`, ``swept``).
 
     ``path`` through a symbolic link is published where the link points; a ``path`` that is no regular file (a
     device, a pipe) is written directly, as there is no file to hold back.
 
     Attributes:
         path: the session file's name. writer: the open writer. published: the file has its name.
+        swept: hidden files of runs killed while starting, deleted from the folder before this one was created.
 
     Raises:
         OSError: the file cannot be created (named by ``path``).
@@ -149,8 +192,9 @@ class HeldSession:
         target = Path(os.path.realpath(self.path))
         special = target.exists() and not target.is_file()
         self._target = target
-        self._held = self.path if special else target.with_name(f".{target.name}.{os.getpid()}.starting")
+        self._held = self.path if special else _starting_name(target, os.getpid())
         self.published = special
+        self.swept = [] if special else sweep_starting(target.parent)
         try:
             self.writer = open_session(self._held, rig, stamp, config_toml, exercise_toml, attachments)
         except OSError as e:

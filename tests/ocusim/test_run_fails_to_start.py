@@ -66,3 +66,50 @@ def test_a_failed_start_keeps_the_file_force_would_overwrite(no_display, tmp_pat
     assert info["finished"] and info["problem"] is None and info["exposures"] == 25, info  # 0.1 s at 250 Hz
     with session.open("rb") as f:  # and MCAP's own reader finds the run's summary, written as it closed
         assert make_reader(f).get_summary().statistics.message_count > 0
+
+
+def test_a_run_killed_while_starting_leaves_a_hidden_file_that_the_next_run_deletes(tmp_path, capsys):
+    """SIGKILL runs no clean-up: the hidden file a run was starting under stays. The next run in the folder deletes
+    it, and says so; a starting run's file (its process alive) and another host's stay, as does anything else."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).parents[2]
+    first = subprocess.Popen([sys.executable, "-m", "ocusim", "run", "--no-render", "--maneuver", "peel",
+                              "--duration", "30", "--session", str(tmp_path / "killed.mcap"), "--quiet"],
+                             cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not (held := list(tmp_path.glob(".killed.mcap.*.starting"))):
+            assert first.poll() is None and time.monotonic() < deadline, first.stderr.read()
+            time.sleep(0.005)
+        first.send_signal(signal.SIGKILL)
+        first.wait(30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+        first.stderr.close()
+    assert held == [tmp_path / f".killed.mcap.{socket.gethostname()}.{first.pid}.starting"]
+    assert not (tmp_path / "killed.mcap").exists() and held[0].exists()
+    alive = subprocess.Popen(["sleep", "60"])
+    try:
+        keep = [tmp_path / f".other.mcap.{socket.gethostname()}.{alive.pid}.starting",  # a run still starting
+                tmp_path / f".other.mcap.elsewhere.{first.pid}.starting",  # another host's, on a shared folder
+                tmp_path / ".notes.txt", tmp_path / f".x.{socket.gethostname()}.{first.pid}.starting.bak"]
+        for p in keep:
+            p.write_bytes(b"kept")
+        assert main(["run", "--no-render", "--maneuver", "peel", "--duration", "0.1", "--session",
+                     str(tmp_path / "next.mcap")]) == 0
+        err = capsys.readouterr().err
+    finally:
+        alive.kill()
+        alive.wait()
+    assert f"deleted 1 hidden file(s) left by runs killed while starting: {held[0].name}" in " ".join(err.split())
+    assert sorted(tmp_path.iterdir()) == sorted([*keep, tmp_path / "next.mcap"])
+    assert os.path.getsize(tmp_path / "next.mcap") > 0
