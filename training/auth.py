@@ -135,8 +135,16 @@ def logged_in(db: str | None = None):
     Raises:
         DatabaseUnavailable: the database is locked, full or gone. LoginError: no valid login.
     """
-    from training.records.db import open_records
+    from training.records.db import open_records, resolve_url, sqlite_file
 
+    # the login first, and records that exist: a command that needs a login creates no database on its way to
+    # saying there is none (an SQLite file does not hold a login before it exists)
+    doc = _read_credentials()
+    url = resolve_url(db)
+    path = sqlite_file(url)
+    if path is not None and not path.exists():
+        raise LoginError(f"the login of {doc['user']} is not known to the database {url}: it does not exist "
+                         f"(a new one has its first user added with `ocusim user add NAME --role admin --db {path}`)")
     records = open_records(db)
     try:
         return records, current_user(records)

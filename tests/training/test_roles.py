@@ -168,6 +168,25 @@ def test_logins_refused(centre, cli, tmp_path):
     assert code == 1 and "the first user must be an admin" in err
 
 
+def test_a_command_that_needs_a_login_creates_no_database(centre, cli, tmp_path):
+    # A login names its records; an SQLite file that does not exist holds none, and is not created on the way to
+    # saying so (a typo in --db made an empty database before). Nobody logged in: refused before any database too.
+    new = tmp_path / "new" / "records.db"
+    as_user(cli, "sam")
+    for argv in (["exercise", "list"], ["report", "--out", tmp_path / "r"],
+                 ["run", "--exercise", "navigation", "--maneuver", "navigate", "--no-render", "--duration", "0.1",
+                  "--session", tmp_path / "s.mcap"]):
+        code, _, err = cli(*argv, "--db", new)
+        assert code == 1 and f"the login of sam is not known to the database sqlite:///{new}: it does not exist" \
+            in err and f"ocusim user add NAME --role admin --db {new}" in err, (argv, err)
+        assert not new.parent.exists() and not (tmp_path / "s.mcap").exists()
+    assert cli("exercise", "list")[0] == 0  # the records logged into are still there
+    assert cli("login", "--logout")[0] == 0
+    code, _, err = cli("run", "--exercise", "navigation", "--maneuver", "navigate", "--no-render", "--duration", "0.1",
+                       "--db", new)
+    assert code == 1 and "not logged in" in err and not new.parent.exists()
+
+
 def test_passwords_are_argon2_hashes(centre):
     from training.auth import verify_password
 

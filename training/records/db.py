@@ -28,7 +28,7 @@ from training.errors import DatabaseUnavailable, RecordsError
 from training.records.models import ROLES, Audit, ExerciseRecord, LoginToken, Score, SessionRecord, User
 
 __all__ = ["MIGRATIONS", "Records", "data_dir", "default_url", "migrate", "open_records", "pending_dir_for",
-           "queue_pending", "resolve_url"]
+           "queue_pending", "resolve_url", "sqlite_file"]
 
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 SQLITE_TIMEOUT_S = 2.0  # how long SQLite waits for a lock before saying the database is locked
@@ -56,6 +56,14 @@ def resolve_url(option: str | None = None) -> str:
     if "://" not in url:
         url = f"sqlite:///{Path(url).resolve()}"
     return url
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of an SQLite URL (``sqlite:///PATH``), None for another database or an in-memory one."""
+    if not url.startswith("sqlite"):
+        return None
+    path = url.split(":///", 1)[1] if ":///" in url else ""
+    return Path(path) if path and path != ":memory:" else None
 
 
 def _shown(url: str) -> str:
@@ -120,12 +128,11 @@ def open_records(url: str | None = None, pending: Path | None = None) -> Records
     url = resolve_url(url)
     kwargs: dict = {}
     if url.startswith("sqlite"):
-        path = url.split(":///", 1)[1] if ":///" in url else ""
-        if path and path != ":memory:":
+        if (path := sqlite_file(url)) is not None:
             try:
-                Path(path).parent.mkdir(parents=True, exist_ok=True)
+                path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
-                raise DatabaseUnavailable(f"database {url}: cannot create {Path(path).parent} "
+                raise DatabaseUnavailable(f"database {url}: cannot create {path.parent} "
                                           f"({e.strerror or e})") from e
         kwargs["connect_args"] = {"timeout": SQLITE_TIMEOUT_S}
     else:
