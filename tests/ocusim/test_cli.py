@@ -543,3 +543,27 @@ def test_the_help_names_every_built_in_maneuver(command, capsys):
     page = " ".join(capsys.readouterr().out.split())
     start = page.rindex("--maneuver MANEUVER")  # its entry under the options, not the usage line
     assert all(name in page[start:start + 400] for name in BUILTIN), page[start:start + 400]
+
+
+def test_the_readme_row_of_every_command_names_each_of_its_options():
+    """The README's table of commands: a command's row (its first cell names ``ocusim COMMAND`` and, for a verb,
+    the verb) mentions every option the command takes, so that an option is never only in ``--help``."""
+    import re
+
+    from ocusim.cli import _parser
+
+    rows = [line.split(" | ") for line in (Path(__file__).parents[2] / "README.md").read_text().splitlines()
+            if line.startswith("| `ocusim ")]
+    options: dict[tuple[str, ...], set[str]] = {}
+    for path, _, action in _walk(_parser(), []):
+        options.setdefault(tuple(path), set()).update(o for o in action.option_strings if o.startswith("--"))
+    unrowed, unnamed = [], []
+    for path, opts in sorted(options.items()):
+        command, verb = path[0], path[1] if len(path) > 1 else None
+        mine = [" | ".join(r) for r in rows if re.search(rf"ocusim {command}(?![\w-])", r[0])
+                and (verb is None or re.search(rf"(?<![\w-]){verb}(?![\w-])", r[0]))]
+        if not mine:
+            unrowed.append(" ".join(path))
+        unnamed += [f"{' '.join(path)} {o}" for o in sorted(opts)
+                    if not any(re.search(rf"{re.escape(o)}(?![\w-])", r) for r in mine)]
+    assert unrowed == [] and unnamed == [], (unrowed, unnamed)
