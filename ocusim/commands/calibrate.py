@@ -62,11 +62,12 @@ def add_parser(subparsers) -> None:
     board.add_argument("--square", type=float, metavar="MM", help="square side, mm")
     board.add_argument("--charuco", action="store_true", help="a ChArUco board (found even when partly in view)")
     board.add_argument("--marker", type=float, metavar="MM", help="ChArUco marker side, mm")
-    board.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary (default DICT_4X4_50)")
+    board.add_argument("--dictionary", default="DICT_4X4_50", metavar="NAME",
+                       help="ChArUco ArUco dictionary (default DICT_4X4_50)")
     board.add_argument("--board-file", type=Path, metavar="BOARD.toml",
                        help="the board as TOML: [board] kind, width_n, height_n, spacing_mm, marker_mm, dictionary")
     solve = p.add_argument_group("solve")
-    solve.add_argument("--lensmodel", default="LENSMODEL_OPENCV8",
+    solve.add_argument("--lensmodel", default="LENSMODEL_OPENCV8", metavar="MODEL",
                        help="mrcal lens model (default LENSMODEL_OPENCV8; or "
                             "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=30, fov_x_deg covering "
                             "the image)")
@@ -84,9 +85,10 @@ def add_parser(subparsers) -> None:
     reg.add_argument("--rig", type=Path, metavar="RIG.toml", help="the rig description (default: the built-in rig)")
     demo = p.add_argument_group("demo")
     demo.add_argument("--demo", action="store_true", help="calibrate a synthetic set rendered from the virtual rig")
-    demo.add_argument("--views", type=int, default=40, help="--demo: board views (default 40)")
-    demo.add_argument("--seed", type=int, default=0, help="--demo: seed of the poses and noise (default 0)")
-    p.add_argument("--out", type=Path, default=Path("out/calibration"),
+    demo.add_argument("--views", type=int, default=40, metavar="N", help="--demo: board views (default 40)")
+    demo.add_argument("--seed", type=int, default=0, metavar="N",
+                      help="--demo: seed of the poses and noise (default 0)")
+    p.add_argument("--out", type=Path, default=Path("out/calibration"), metavar="DIR",
                    help="output folder (default out/calibration); it must not exist or be empty, unless --force")
     p.add_argument("--force", action="store_true", help="write into an --out folder that is not empty")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")

@@ -225,15 +225,16 @@ def exit_code_for(stopped_by: str | None) -> int:
 
 def add_run_options(p: argparse.ArgumentParser, seconds_help: str) -> None:
     """The options every command that runs the simulator takes."""
-    p.add_argument("--maneuver",
+    p.add_argument("--maneuver", metavar="NAME|FILE.toml",
                    help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a TOML file")
     p.add_argument("--duration", type=float, metavar="S", help=seconds_help)
-    p.add_argument("--seed", type=int, help="seed of tremor and sensor noise (default 0)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of tremor and sensor noise (default 0)")
     p.add_argument("--images-every", type=float, metavar="S",
                    help="write raw camera frames at frame 0 and every S seconds (0: none; default 1)")
-    p.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
-    p.add_argument("--config", type=Path, help="configuration TOML ([loop], [demo], [sensor], [render], "
-                                               "[controls], [membrane], rig, device)")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig.toml to use instead of the built-in rig")
+    p.add_argument("--config", type=Path, metavar="C.toml",
+                   help="configuration TOML ([loop], [demo], [sensor], [render], "
+                        "[controls], [membrane], rig, device)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -34,7 +34,7 @@ def add_parser(sub) -> None:
                                       "(--source), and record it (OUT/stream.mcap with /controls and /events, "
                                       "OUT/poses.jsonl, OUT/stereo.mkv, snapshots). Ctrl-C, SIGTERM or SIGHUP stop "
                                       "early and keep complete, readable files.")
-    demo.add_argument("--out", type=Path, default=Path("out/demo"),
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                       help="output folder (default: out/demo); it must be empty or new unless --force")
     demo.add_argument("--force", action="store_true", help="write into an --out folder that holds files already "
                                                            "(the run's own files are overwritten)")

@@ -15,7 +15,8 @@ def add_parser(sub) -> None:
                                    "listed as not available), show one, check an exercise file (every key, the "
                                    "targets' reach, the metrics), or add one to the records (experts).")
     db = argparse.ArgumentParser(add_help=False)
-    db.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+    db.add_argument("--db", metavar="URL",
+                    help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
     verbs = p.add_subparsers(dest="verb", required=True, metavar="list|show|check|add")
     verbs.add_parser("list", parents=[db], help="list the exercises",
                      description="List the curriculum's exercises, one a line: name, mode, whether it is available "

@@ -20,9 +20,10 @@ def add_parser(sub) -> None:
                                    "pipes and the chandelier, a peel before and after, the ILM unstained and "
                                    "stained, contact damage, the stained vitreous, the depth of field) as stereo "
                                    "pairs into DIR/index.html and one PNG a view.")
-    p.add_argument("--out", type=Path, required=True, help="output folder (new or empty unless --force)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (new or empty unless --force)")
     p.add_argument("--force", action="store_true", help="write into a folder that is not empty")
-    p.add_argument("--size", default="640x480", help="per-eye size WxH, px (16..4096 each; default 640x480)")
+    p.add_argument("--size", default="640x480", metavar="WxH",
+                   help="per-eye size WxH, px (16..4096 each; default 640x480)")
     p.add_argument("--texture-px", type=int, default=2048, choices=(512, 1024, 2048),
                    help="the retina texture's side, px (default 2048)")
 

@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
                         description="The serial hardware link (mechanical/link/PROTOCOL.md): the cameras' centroid "
                                     "packets, the sensor card's 12-bit channels, commands and acknowledgements, "
                                     "heartbeats.")
-    hw_sub = hw.add_subparsers(dest="hw_command", metavar="SUBCOMMAND", required=True)
+    hw_sub = hw.add_subparsers(dest="hw_command", metavar="emulate|monitor", required=True)
     em = hw_sub.add_parser("emulate", help="play the rig's devices over a link, as the hardware would",
                            description="Play the cameras' DSPs and the sensor card over a link at their real rate: "
                                        "the virtual rig running a maneuver (default peel), or a recorded LED stream "
@@ -56,8 +56,9 @@ def add_parser(sub) -> None:
                     help="with --mode photocoagulation --script: the laser exercise whose barrage to play (default "
                          "the built-in one)")
     what = em.add_mutually_exclusive_group()
-    what.add_argument("--maneuver", help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a "
-                      "TOML file")
+    what.add_argument("--maneuver", metavar="NAME|FILE.toml",
+                      help="built-in maneuver (peel, navigate, brisk, core_vitrectomy, retinopexy) or a "
+                           "TOML file")
     what.add_argument("--stream", type=Path, metavar="S.mcap", help="a recorded LED stream or session to play")
     em.add_argument("--faults", default="", metavar="SPEC",
                     help="faults to inject, e.g. drop=0.01,dup=0.01,flip=0.001:3,truncate=0.01,garbage=0.01:64,"
@@ -67,7 +68,8 @@ def add_parser(sub) -> None:
                     help="write every fault injected and every frame put on the line (seq, intact) as JSON lines")
     em.add_argument("--duration", type=float, metavar="S", help="device seconds to play (default: the maneuver's "
                                                                  "or the stream's length)")
-    em.add_argument("--seed", type=int, default=0, help="seed of the faults and of the cameras' noise (default 0)")
+    em.add_argument("--seed", type=int, default=0, metavar="N",
+                    help="seed of the faults and of the cameras' noise (default 0)")
     em.add_argument("--camera-hz", type=float, metavar="HZ", help="the cameras' rate with --maneuver "
                                                                   "(default [link] camera_hz)")
     em.add_argument("--prepare", action="store_true",
@@ -76,7 +78,8 @@ def add_parser(sub) -> None:
     em.add_argument("--wait-for-start", action="store_true",
                     help="power up stopped: only the hello, heartbeats and acks until the host sends START (then "
                          "the source's time starts)")
-    em.add_argument("--rig", type=Path, help="rig.toml (default: the built-in rig; a stream's own with --stream)")
+    em.add_argument("--rig", type=Path, metavar="RIG.toml",
+                    help="rig.toml (default: the built-in rig; a stream's own with --stream)")
     em.add_argument("--link-config", type=Path, metavar="LINK.toml",
                     help="the link's [link] and [[sensors]] (default: mechanical/link/data/link.toml)")
     em.add_argument("--allow-remote", action="store_true",

@@ -14,7 +14,8 @@ def add_parser(sub) -> None:
                                    "$XDG_CONFIG_HOME/ocusim/login.json (permissions 0600), valid a week; "
                                    "--logout ends it.")
     p.add_argument("name", nargs="?", metavar="NAME", help="the user to log in as (not with --logout)")
-    p.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+    p.add_argument("--db", metavar="URL",
+                   help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
     p.add_argument("--password-stdin", action="store_true", help="read the password from stdin's first line")
     p.add_argument("--logout", action="store_true", help="end the current login")
 

@@ -37,7 +37,8 @@ def add_parser(sub) -> None:
                                         "rig running a maneuver (spots of every exposure, raw frames every "
                                         "--images-every seconds, the ground truth, the controls and events), or "
                                         "live from OpenCV capture sources (--camera x3).")
-    record.add_argument("--out", type=Path, required=True, help="the .mcap file to write (new unless --force)")
+    record.add_argument("--out", type=Path, required=True, metavar="FILE.mcap",
+                        help="the .mcap file to write (new unless --force)")
     record.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     add_run_options(record, "simulated seconds (default: the configuration's [demo] duration_s, 5 s, whatever the "
                             "maneuver's length); with --camera, seconds of capture (default: until --frames or "

@@ -28,9 +28,10 @@ def add_parser(sub) -> None:
                                         "recording that was killed: no footer) replays every frame it holds, "
                                         "says how far it got and exits 1 too.")
     replay.add_argument("stream", type=Path, help="the .mcap LED stream")
-    replay.add_argument("--out", type=Path, help="OUT.jsonl or OUT.mcap")
+    replay.add_argument("--out", type=Path, metavar="OUT.jsonl|OUT.mcap", help="OUT.jsonl or OUT.mcap")
     replay.add_argument("--force", action="store_true", help="overwrite an existing --out")
-    replay.add_argument("--rig", type=Path, help="rig.toml with camera models (for streams without attachments)")
+    replay.add_argument("--rig", type=Path, metavar="RIG.toml",
+                        help="rig.toml with camera models (for streams without attachments)")
     replay.add_argument("--smooth", action="store_true",
                         help="smooth the LED positions with a One-Euro filter (adds latency: see README)")
     replay.add_argument("--smooth-cutoff", type=float, metavar="HZ",

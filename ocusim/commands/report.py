@@ -22,7 +22,8 @@ def add_parser(sub) -> None:
                    help="the folder to write index.html into (new or empty unless --force)")
     p.add_argument("--force", action="store_true", help="write into a non-empty --out")
     p.add_argument("--xapi", action="store_true", help="also write the results as xAPI statements")
-    p.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+    p.add_argument("--db", metavar="URL",
+                   help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

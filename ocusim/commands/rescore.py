@@ -15,10 +15,11 @@ def add_parser(sub) -> None:
                                    "Each file's SHA-256 is checked; a tampered one is refused and named (exit 1). "
                                    "Experts and admins.")
     p.add_argument("--scheduler", metavar="ADDR", help="a Dask scheduler (tcp://host:8786); default: a local cluster")
-    p.add_argument("--workers", type=int, default=2, help="local cluster processes (default 2)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="local cluster processes (default 2)")
     p.add_argument("--serial", action="store_true", help="score in this process, without Dask")
     p.add_argument("--json", action="store_true", help="print the new scores as JSON")
-    p.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+    p.add_argument("--db", metavar="URL",
+                   help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

@@ -13,7 +13,7 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub) -> None:
     """Register ``ocusim rig``."""
     rig = sub.add_parser("rig", help="the rig description", description="Work with rig descriptions.")
-    rsub = rig.add_subparsers(dest="rig_command", metavar="ACTION")
+    rsub = rig.add_subparsers(dest="rig_command", metavar="export|check")
     export = rsub.add_parser("export", help="write the built-in rig.toml and camera models",
                              description="Write the built-in rig.toml and its three mrcal camera models into DIR.")
     export.add_argument("dir", type=Path, help="output folder")

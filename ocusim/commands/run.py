@@ -66,9 +66,10 @@ def add_parser(sub) -> None:
                                                    "(a port, or any pyserial URL: socket://, loop://, a pty)")
     src.add_argument("--camera", action="append", metavar="SRC",
                      help="a live camera (device number or video file), three times, one per camera")
-    p.add_argument("--maneuver", help="the virtual rig running a scripted maneuver (peel, navigate, brisk, "
-                                      "core_vitrectomy, retinopexy, or a FILE.toml) instead of your hands; with "
-                                      "--emulate, what the emulated rig does (default peel)")
+    p.add_argument("--maneuver", metavar="NAME|FILE.toml",
+                   help="the virtual rig running a scripted maneuver (peel, navigate, brisk, "
+                        "core_vitrectomy, retinopexy, or a FILE.toml) instead of your hands; with "
+                        "--emulate, what the emulated rig does (default peel)")
     p.add_argument("--faults", metavar="SPEC", help="with --emulate: faults to inject, e.g. "
                                                     "drop=0.01,flip=0.001,garbage=0.001,dup=0.01,burst=0.001 "
                                                     "(mechanical/link/PROTOCOL.md)")
@@ -97,11 +98,11 @@ def add_parser(sub) -> None:
     p.add_argument("--eager-view", action="store_true",
                    help="draw a view frame as soon as the view is free and an input waits, while the view runs at "
                         "its full rate (default: at the display rate's next slot)")
-    p.add_argument("--seed", type=int, help="seed of the sensor noise (default 0)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default 0)")
     p.add_argument("--images-every", type=float, metavar="S", help="raw camera frames into the session every S "
                                                                    "seconds (default 0: none)")
-    p.add_argument("--rig", type=Path, help="rig.toml to use instead of the built-in rig")
-    p.add_argument("--config", type=Path, help="configuration TOML")
+    p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig.toml to use instead of the built-in rig")
+    p.add_argument("--config", type=Path, metavar="C.toml", help="configuration TOML")
     p.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
     p.add_argument("--exercise", metavar="NAME",
                    help="an exercise of the curriculum (ocusim exercise list): its configuration, targets and "

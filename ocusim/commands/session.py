@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                                    "ESCAPE quit) or headless with --check, comparing what it recomputes (events, "
                                    "the tissue's checksums) with what was recorded: exit 0 when equal, 1 naming "
                                    "the first difference.")
-    verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
+    verbs = p.add_subparsers(dest="verb", metavar="info|replay", required=True)
     info = verbs.add_parser("info", help="what a session file holds, and whether it is intact",
                             description="Print what a session file holds (its mode, exposures or slit-lamp settings, "
                                         "duration, channels, events, attachments, input-to-frame latency) and how "
@@ -44,8 +44,9 @@ def add_parser(sub) -> None:
                      help="without --check: replay speed in the window, 1/16..16 (default 1)")
     rep.add_argument("--window", choices=["side_by_side", "two"],
                      help="without --check: the window's layout (default side_by_side)")
-    rep.add_argument("--config", type=Path, help="with --check: a configuration overlaid on the attached one (the "
-                                                 "same inputs through other settings: where does it depart?)")
+    rep.add_argument("--config", type=Path, metavar="C.toml",
+                     help="with --check: a configuration overlaid on the attached one (the "
+                          "same inputs through other settings: where does it depart?)")
     rep.add_argument("--json", action="store_true", help="with --check: print the result as JSON on stdout")
     rep.add_argument("--quiet", action="store_true", help="no status lines")
 

@@ -14,7 +14,7 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub) -> None:
     """Register ``ocusim stream``."""
     stream = sub.add_parser("stream", help="inspect LED streams (MCAP)", description="Inspect LED streams.")
-    ssub = stream.add_subparsers(dest="stream_command", metavar="ACTION")
+    ssub = stream.add_subparsers(dest="stream_command", metavar="info|recover")
     info = ssub.add_parser("info", help="what a stream holds: cameras, frames, duration, channels",
                            description="Print what an LED stream holds: cameras, frames, duration, channels with "
                                        "message counts, attachments, and where a damaged file breaks.")

@@ -15,7 +15,8 @@ def add_parser(sub) -> None:
                                    "evaluates their students), student (trains). The first user added to empty "
                                    "records must be an admin and needs no login; after that, log in (ocusim login).")
     db = argparse.ArgumentParser(add_help=False)
-    db.add_argument("--db", help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+    db.add_argument("--db", metavar="URL",
+                    help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
     verbs = p.add_subparsers(dest="verb", required=True, metavar="add|list|passwd|delete")
     add = verbs.add_parser("add", parents=[db], help="add a user (admin)",
                            description="Add a user to the records (admins only; the first user of empty records, "
@@ -25,7 +26,7 @@ def add_parser(sub) -> None:
     add.add_argument("--role", required=True, choices=("admin", "expert", "student"),
                      help="admin (manages users), expert (authors exercises, evaluates their students) or student "
                           "(trains); the first user of empty records must be an admin")
-    add.add_argument("--expert", help="a student's expert (their evaluator)")
+    add.add_argument("--expert", metavar="NAME", help="a student's expert (their evaluator)")
     add.add_argument("--password-stdin", action="store_true",
                      help="read the password from stdin's first line (default: asked at the terminal, not echoed)")
     verbs.add_parser("list", parents=[db], help="list users (admin: all; expert: their students)",

@@ -541,7 +541,7 @@ def test_the_help_names_every_built_in_maneuver(command, capsys):
     with pytest.raises(SystemExit):
         main([*command, "--help"])
     page = " ".join(capsys.readouterr().out.split())
-    start = page.rindex("--maneuver MANEUVER")  # its entry under the options, not the usage line
+    start = page.rindex("--maneuver NAME|FILE.toml")  # its entry under the options, not the usage line
     assert all(name in page[start:start + 400] for name in BUILTIN), page[start:start + 400]
 
 
@@ -567,3 +567,22 @@ def test_the_readme_row_of_every_command_names_each_of_its_options():
         unnamed += [f"{' '.join(path)} {o}" for o in sorted(opts)
                     if not any(re.search(rf"{re.escape(o)}(?![\w-])", r) for r in mine)]
     assert unrowed == [] and unnamed == [], (unrowed, unnamed)
+
+
+def test_every_value_has_a_placeholder_that_says_what_it_is():
+    """No argparse default (the option's name in capitals: ``--seed SEED``, ``--config CONFIG``): every option that
+    takes a value shows what to give (``N``, ``C.toml``, ``URL``) or its choices, and the same option shows the same
+    placeholder in every command, unless what it takes differs (``--out``: a folder or a file; ``--exercise``: a
+    curriculum name or a file; ``--source``: a stream or a session)."""
+    from ocusim.cli import _parser
+
+    defaults, shown = [], {}
+    for path, _, action in _walk(_parser(), []):
+        if not action.option_strings or action.nargs == 0:
+            continue
+        name = action.option_strings[-1]
+        if action.metavar is None and action.choices is None:
+            defaults.append(f"ocusim {' '.join(path)} {name}")
+        shown.setdefault(name, set()).add(action.metavar if action.choices is None else "choices")
+    differ = {name for name, metavars in shown.items() if len(metavars) > 1}
+    assert defaults == [] and differ == {"--out", "--exercise", "--source"}, (defaults, differ)
