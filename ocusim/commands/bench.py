@@ -4,19 +4,43 @@ from __future__ import annotations
 
 import argparse
 import json
+import textwrap
 
 __all__ = ["add_parser", "run"]
 
 BENCHMARKS = ("tracking", "membrane", "render", "vitreous", "live", "laser")
+# what each measures (its module's docstring has the details: ocusim/bench/NAME.py)
+WHAT = {
+    "tracking": "accuracy on the virtual rig against the truth and maximum likelihood; frames/s from centroid "
+                "streams\n            (live and batched), from MCAP, from images; webcam rates (30, 60, 250 Hz) "
+                "with fast moves",
+    "membrane": "wall time per simulated ms at 1,500 / 10k / 100k nodes for each integrator; their stable "
+                "stiffness range",
+    "render": "stereo frames/s of the microscope view at 640x480, 800x600, 1280x1024 per eye, with every "
+              "effect on;\n            where the time goes (each optimisation taken back in turn)",
+    "vitreous": "a full tick of the ChainMail gel at 32³, 64³, 128³; the membrane and gel coupled;\n            "
+                "parallel against serial kernels",
+    "live": "ocusim run --emulate end to end: real-time ratio, input to frame (median, p99), first frame;\n"
+            "            the link's parsing rate",
+    "laser": "a shot's burn computed and written (ms); the thermal model against finite differences;\n"
+             "            the slit-lamp view's frames/s",
+}
 
 
 def add_parser(sub) -> None:
     """Register ``ocusim bench``."""
     bench = sub.add_parser("bench", help="benchmarks, printing JSON",
-                           description="Run a benchmark: a readable table on stderr, one JSON object as the last "
-                                       "line of stdout (DESIGN.md, Benchmark output).")
-    bench.add_argument("name", choices=BENCHMARKS, help="what to measure")
-    bench.add_argument("--quick", action="store_true", help="the smallest sizes (under a minute)")
+                           description=textwrap.fill(
+                               "Run a benchmark: a readable table on stderr (each result against its target, where it "
+                               "has one), one JSON object as the last line of stdout (DESIGN.md, Benchmark output: "
+                               "the benchmark, ocusim's version, when it started, the command, the machine, the "
+                               "device and the results).", 100),
+                           epilog="benchmarks:\n" + "\n".join(f"  {n:<9} {what}" for n, what in WHAT.items()),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench.add_argument("name", choices=BENCHMARKS, metavar="NAME", help="what to measure: " + ", ".join(BENCHMARKS)
+                       + " (below)")
+    bench.add_argument("--quick", action="store_true",
+                       help="the smallest sizes and fewest repeats, for a check rather than a figure to quote")
     bench.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device for the batch paths")
 
 
@@ -33,6 +57,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     console = Console(stderr=True, width=150)
     report = bench.run(args.name, quick=args.quick, device=args.device,
                        log=lambda msg: console.print(f"[dim]{msg}[/]"))
+    report = {"benchmark": report.pop("benchmark"), "command": " ".join(["ocusim", *argv]), **report}
     table = Table(title=f"bench {report['benchmark']} ({report['machine']}, {report['device']})",
                   title_justify="left")
     for col in ("case", "metric", "value", "unit", "target", "ratio", "ok"):

@@ -34,6 +34,15 @@ def test_quick_json_shape(quick_report):
     assert quick_report["benchmark"] == quick_report["name"]
     assert quick_report["device"] == "cpu"
     assert f"{os.cpu_count()} cores" in quick_report["machine"]
+    # what ran, with what, and when: a figure can be traced to its version and its command
+    from datetime import UTC, datetime
+
+    from ocusim.commands.common import VERSION
+
+    assert quick_report["ocusim"] == VERSION and quick_report["quick"] is True
+    assert quick_report["command"] == f"ocusim bench {quick_report['name']} --quick"
+    started = datetime.strptime(quick_report["started_utc"], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=UTC)
+    assert 0 <= (datetime.now(UTC) - started).total_seconds() < 600
     results = quick_report["results"]
     assert results
     for r in results:
@@ -140,3 +149,16 @@ def test_missing_newton_is_reported(monkeypatch):
     res = membrane._judged(report.result("1500 nodes, implicit", "wall_ms_per_sim_ms", 0.4, "ms", 0.5, "lower"),
                            (name, value, why), 30.0)
     assert res["reference"]["unavailable"] == why and res["ratio"] is None and not bench.meets(res)
+
+
+def test_the_help_says_what_each_benchmark_measures(capsys):
+    from ocusim.cli import main
+    from ocusim.commands.bench import BENCHMARKS, WHAT
+
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    page = capsys.readouterr().out
+    assert tuple(WHAT) == BENCHMARKS == bench.BENCHMARKS
+    for name in BENCHMARKS:
+        assert f"\n  {name} " in page, name
+    assert max(len(line) for line in page.splitlines()) <= 120
