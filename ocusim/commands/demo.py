@@ -112,6 +112,9 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
     for option, value in (("--source", args.source), ("--maneuver", args.maneuver), ("--window", args.window)):
         if value is not None:
             raise CliError(f"{option} with --mode photocoagulation: that mode runs an exercise's script", EXIT_USAGE)
+    if args.images_every is not None:
+        raise CliError("--images-every with --mode photocoagulation: the slit lamp has no tracking cameras to record",
+                       EXIT_USAGE)
     check_input_file("--exercise", args.exercise)
     config = run_config(args)
     st = stamp(argv) | {"seed": str(config.demo.seed)}

@@ -243,6 +243,20 @@ def test_demo_command(tmp_path):
     assert bad.returncode != 0 and "--exercise" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(("option", "why"), [
+    (["--images-every", "0.5"], "the slit lamp has no tracking cameras to record"),
+    (["--maneuver", "peel"], "that mode runs an exercise's script"),
+])
+def test_demo_options_the_mode_does_not_take_are_refused(tmp_path, capsys, option, why):
+    # an option the photocoagulation demo would ignore is refused in one line, before anything is written
+    from ocusim.cli import main
+
+    code = main(["demo", "--mode", "photocoagulation", "--out", str(tmp_path / "o"), "--duration", "0.5", *option])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == [f"ocusim: error: {option[0]} with --mode photocoagulation: {why}"], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_the_slit_lamp_view_is_drawn_and_burned(tmp_path):
     from ocusim.config import apply
     from ocusim.laser_exercise import load_exercise
