@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import math
+import posixpath
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -43,6 +44,16 @@ MAX_GIMBAL = 1e6
 INERTIA_RANGE_KGMM2 = (1e-3, 1e6)
 # mrcal's reason for refusing a camera model is quoted up to this many characters (it may hold the whole path).
 REASON_CHARS = 200
+# The names of a model's first four intrinsics, in every lens model ocusim supports (pinhole, OpenCV, splined).
+CORE_INTRINSICS = ("fx", "fy", "cx", "cy")
+# Two cameras closer than this (mm) have no baseline to triangulate from: one model file copied for two cameras.
+MIN_CAMERA_SEPARATION_MM = 1.0
+# How far (rad) the direction mrcal unprojects from a point's pixel may turn from the point's own before the pixel is
+# taken as outside the lens model's valid field: beyond it a polynomial distortion folds back, so a point far off the
+# axis can land inside the image. The built-in rig's round trip is good to 1e-9 rad.
+ROUND_TRIP_RAD = 1e-3
+# Tracking triangulates: it needs the eye in at least this many cameras.
+MIN_CAMERAS_SEEING_EYE = 2
 
 # The keys a rig file may hold, table by table (anything else is refused: a misspelt optional key would otherwise be
 # dropped without a word). ``instruments`` holds one table an instrument, ``cameras`` an array of tables.
@@ -176,6 +187,139 @@ class Rig:
         return path
 
 
+@dataclass(frozen=True)
+class PointView:
+    """Where a point of the rig at rest lands in one camera.
+
+    Attributes:
+        p_cam: the point in the camera frame (3,), mm (mrcal's: x right, y down, z forward).
+        q: its pixel (2,) in mrcal's convention (the top-left pixel's centre is (0, 0)); NaN unless in front.
+        in_front: the point is in front of the camera (z > 0).
+        in_image: in front, ``q`` within the image ([-0.5, W - 0.5] x [-0.5, H - 0.5]) and within the lens model's
+            valid field (``q`` unprojects back to the point's direction within ``ROUND_TRIP_RAD``).
+        in_cone: for an equator LED, whether the camera's centre is inside the LED's emission cone at rest; True for
+            a point that does not emit (the eye centre).
+    """
+
+    p_cam: np.ndarray
+    q: np.ndarray
+    in_front: bool
+    in_image: bool
+    in_cone: bool = True
+
+    def describe(self, imagersize: tuple[int, int]) -> str:
+        """A few words on where the point lands: its pixel and depth, or why it is not seen."""
+        z = round(float(self.p_cam[2]), 1) + 0.0  # + 0.0: no -0.0 in a message
+        if not self.in_front:
+            return f"not in front of the camera (z = {z:.1f} mm in its frame)"
+        w, h = imagersize
+        if not np.all(np.isfinite(self.q)):
+            return f"in front (z = {z:.1f} mm) but not projected by the lens model"
+        at = f"at ({self.q[0]:.1f}, {self.q[1]:.1f}) px, z = {z:.1f} mm"
+        if not self.in_image:
+            inside = -0.5 <= self.q[0] <= w - 0.5 and -0.5 <= self.q[1] <= h - 0.5
+            return f"{at}, beyond the lens model's valid field" if inside else f"{at}, outside the {w}x{h} image"
+        if not self.in_cone:
+            return f"{at}, but the camera is outside its emission cone"
+        return at
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """What one camera sees of the rig at rest (the eye frame equal to the rig frame).
+
+    Attributes:
+        name: the camera's name.
+        index: its index in ``[[cameras]]``.
+        imagersize: (width, height), px.
+        points: ``eye_center`` and each equator LED -> where it lands.
+    """
+
+    name: str
+    index: int
+    imagersize: tuple[int, int]
+    points: dict[str, PointView]
+
+    @property
+    def sees_eye(self) -> bool:
+        """The eye centre is in front of the camera and inside its image."""
+        return self.points["eye_center"].in_image
+
+
+def camera_views(rig: Rig) -> list[CameraView]:
+    """Project the eye centre and the equator LEDs, at rest, through every camera of ``rig`` with mrcal.
+
+    Returns:
+        One :class:`CameraView` a camera, in index order.
+    """
+    import mrcal
+
+    from mechanical.occlusion import led_normal_eye
+
+    names = ("eye_center", *EQUATOR_LEDS)
+    p_rig = np.array([rig.eye_center_mm, *(rig.leds[n] for n in EQUATOR_LEDS)])
+    views = []
+    for i, cam in enumerate(rig.cameras):
+        rt = np.asarray(cam.model.rt_cam_ref(), dtype=float)
+        lensmodel, intrinsics = cam.model.intrinsics()
+        w, h = cam.imagersize
+        centre = mrcal.invert_rt(rt)[3:]
+        p_cam = mrcal.transform_point_rt(rt, p_rig)
+        points = {}
+        for name, p_r, p_c in zip(names, p_rig, p_cam, strict=True):
+            in_front = bool(p_c[2] > 0)
+            q = np.full(2, np.nan)
+            in_image = False
+            if in_front:
+                q = mrcal.project(p_c, lensmodel, intrinsics)
+                if np.all(np.isfinite(q)) and -0.5 <= q[0] <= w - 0.5 and -0.5 <= q[1] <= h - 0.5:
+                    v = mrcal.unproject(q, lensmodel, intrinsics, normalize=True)
+                    cos = float(v @ p_c) / float(np.linalg.norm(p_c))
+                    in_image = bool(np.all(np.isfinite(v)) and cos >= math.cos(ROUND_TRIP_RAD))
+            in_cone = True
+            if name in EQUATOR_LEDS:
+                to_camera = centre - p_r
+                in_cone = bool(led_normal_eye(rig, name) @ to_camera
+                               >= math.cos(rig.led_emission_half_angle_rad) * np.linalg.norm(to_camera))
+            points[name] = PointView(p_cam=p_c, q=q, in_front=in_front, in_image=in_image, in_cone=in_cone)
+        views.append(CameraView(name=cam.name, index=i, imagersize=(w, h), points=points))
+    return views
+
+
+def view_problems(rig: Rig, views: list[CameraView] | None = None) -> list[str]:
+    """Why the rig cannot track, one line a camera: empty when at least two cameras see the eye centre at rest.
+
+    Each line names the rig file, the camera (its name and ``[cameras[i]]`` entry) and where the eye centre lands.
+    """
+    views = camera_views(rig) if views is None else views
+    n_seeing = sum(v.sees_eye for v in views)
+    if n_seeing >= MIN_CAMERAS_SEEING_EYE:
+        return []
+    centre = [float(x) for x in rig.eye_center_mm]
+    return [f"{rig.source}: camera {v.name} ([cameras[{v.index}]] model = {show(rig.cameras[v.index].model_path)}): "
+            f"the eye centre ([eye] center_mm = {centre}) is {v.points['eye_center'].describe(v.imagersize)}; "
+            f"{n_seeing} of {len(views)} cameras see it and tracking needs {MIN_CAMERAS_SEEING_EYE}"
+            for v in views if not v.sees_eye]
+
+
+def require_eye_in_view(rig: Rig) -> None:
+    """Refuse a rig in which fewer than two cameras see the eye centre at rest (nothing could be triangulated).
+
+    Raises:
+        RigError: one line naming the rig file and each camera that does not see the eye centre, and why.
+    """
+    views = camera_views(rig)
+    n_seeing = sum(v.sees_eye for v in views)
+    if n_seeing >= MIN_CAMERAS_SEEING_EYE:
+        return
+    blind = "; ".join(f"{v.name} [cameras[{v.index}]]: {v.points['eye_center'].describe(v.imagersize)}"
+                      for v in views if not v.sees_eye)
+    raise RigError(f"{rig.source}: {n_seeing} of {len(views)} cameras see the eye centre ([eye] center_mm = "
+                   f"{[float(x) for x in rig.eye_center_mm]}) at rest, and tracking needs {MIN_CAMERAS_SEEING_EYE}: "
+                   f"{blind}; camera extrinsics must be rt_cam_rig in mm (`ocusim calibrate --register` writes them "
+                   f"so), not relative to camera 0; `ocusim rig check` reports each camera")
+
+
 def default_rig_path() -> Path:
     """Path of the ``rig.toml`` shipped in the package."""
     return Path(str(resources.files("mechanical") / "data" / "rig.toml"))
@@ -186,18 +330,25 @@ def default_rig() -> Rig:
     return load_rig(default_rig_path())
 
 
-def load_rig(path: str | Path) -> Rig:
+def load_rig(path: str | Path, require_views: bool = True) -> Rig:
     """Read and check a ``rig.toml``; camera ``model`` paths are relative to its folder.
+
+    Args:
+        path: the ``rig.toml``.
+        require_views: refuse a rig in which fewer than two cameras see the eye centre at rest (see
+            :func:`require_eye_in_view`); ``ocusim rig check`` turns it off to report every camera itself.
 
     Raises:
         RigError: a missing or malformed key, a marker or trocar off the eye sphere, a camera model that does not
-            parse; the message names the file and key.
+            parse or whose intrinsics are unusable, a camera beyond 1000 mm, two cameras with one name or one model
+            file, fewer than two cameras seeing the eye; the message names the file and key (or camera).
     """
     path = Path(path)
-    return parse_rig(read_text_file(path, RigError, "rig file"), source=path)
+    return parse_rig(read_text_file(path, RigError, "rig file"), source=path, require_views=require_views)
 
 
-def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None) -> Rig:
+def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None,
+              require_views: bool = True) -> Rig:
     """Parse ``rig.toml`` text (see :func:`load_rig`).
 
     Args:
@@ -205,6 +356,7 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         source: names the file in errors; camera model paths are relative to its folder.
         model_texts: ``model path -> text`` to use instead of files (a stream's attachments); a path missing from
             it is an error rather than a silent read from disk.
+        require_views: as in :func:`load_rig`.
     """
     try:
         doc = tomllib.loads(text)
@@ -288,7 +440,10 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         raise RigError(f"{source}: [[cameras]]: missing (at least two camera entries with a model path)")
     if len(cams) < 2:
         raise RigError(f"{source}: [[cameras]]: {len(cams)} camera; triangulation needs at least two")
-    cameras = []
+    cameras: list[CameraSpec] = []
+    names: dict[str, int] = {}
+    files: dict[str, int] = {}
+    centres: list[np.ndarray] = []
     for i, entry in enumerate(cams):
         key = f"cameras[{i}]"
         if not isinstance(entry, dict):
@@ -301,10 +456,47 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         if not 0 < len(name) <= NAME_CHARS:
             raise RigError(f"{source}: [{key}] name = {show(name)}: expected a name of 1 to {NAME_CHARS} characters "
                            f"(or no name key: cam{i})")
-        cameras.append(CameraSpec(name=name, model_path=rel, model=_load_model(source, key, rel, model_texts)))
-    return Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
-               led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
-               instruments=instruments, mount=mount, cameras=cameras, source=source)
+        if name in names:
+            given = "" if "name" in entry else " (no name key: the default)"
+            raise RigError(f"{source}: [{key}] name = {show(name)}{given}: cameras[{names[name]}] has that name "
+                           f"already; each camera needs a name of its own")
+        names[name] = i
+        # One file is one camera's pose: two cameras reading it would sit at one place, with no baseline.
+        same = posixpath.normpath(rel) if model_texts is not None else str((source.parent / rel).resolve())
+        if same in files:
+            raise RigError(f"{source}: [{key}] model = {show(rel)}: cameras[{files[same]}] uses that model file "
+                           f"too; each camera needs its own (one model is one camera's pose: two cameras at one place "
+                           f"give no baseline to triangulate from)")
+        files[same] = i
+        model = _load_model(source, key, rel, model_texts)
+        centre = _camera_centre(source, key, rel, model)
+        for j, other in enumerate(centres):
+            if np.linalg.norm(centre - other) < MIN_CAMERA_SEPARATION_MM:
+                raise RigError(f"{source}: [{key}] model = {show(rel)}: the camera sits "
+                               f"{np.linalg.norm(centre - other):.3f} mm from cameras[{j}] (model = "
+                               f"{show(cameras[j].model_path)}), closer than {MIN_CAMERA_SEPARATION_MM} mm: two "
+                               f"cameras at one place give no baseline to triangulate from")
+        centres.append(centre)
+        cameras.append(CameraSpec(name=name, model_path=rel, model=model))
+    rig = Rig(eye_radius_mm=radius, eye_center_mm=center, gimbal=gimbal, leds=leds,
+              led_emission_half_angle_rad=half_angle, led_tilt_rad=tilt, trocars=trocars,
+              instruments=instruments, mount=mount, cameras=cameras, source=source)
+    if require_views:
+        require_eye_in_view(rig)
+    return rig
+
+
+def _camera_centre(source: Path, key: str, rel: str, model: Any) -> np.ndarray:
+    """The camera's optical centre (3,) in the rig frame, mm, refused beyond ``MAX_RIG_MM`` like every position."""
+    import mrcal
+
+    centre = mrcal.invert_rt(np.asarray(model.rt_cam_ref(), dtype=float))[3:]
+    if not np.all(np.abs(centre) <= MAX_RIG_MM):
+        at = [round(float(x), 3) + 0.0 for x in centre]  # + 0.0: no -0.0 in the message
+        raise RigError(f"{source}: [{key}] model = {show(rel)}: its rt_cam_ref puts the camera at {at} mm in the rig "
+                       f"frame, out of range: each coordinate must be in [{-MAX_RIG_MM:g}, {MAX_RIG_MM:g}] mm (the "
+                       f"cameras are some 110 mm from the eye)")
+    return centre
 
 
 def load_camera_model(path_or_text: str | Path, what: str = "camera model") -> Any:
@@ -330,9 +522,30 @@ def load_camera_model(path_or_text: str | Path, what: str = "camera model") -> A
     lensmodel = model.intrinsics()[0]
     if lensmodel not in SUPPORTED_LENSMODELS and not lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC"):
         raise RigError(f"{what}: lens model {lensmodel} is not supported")
-    if not np.all(np.isfinite(model.intrinsics()[1])) or not np.all(np.isfinite(model.rt_cam_ref())):
-        raise RigError(f"{what}: intrinsics or extrinsics are not finite")
+    _check_intrinsics(model, what)
+    rt = np.asarray(model.rt_cam_ref(), dtype=float)
+    if not np.all(np.isfinite(rt)):
+        raise RigError(f"{what}: rt_cam_ref = {[float(x) for x in rt]}: expected six finite numbers")
     return model
+
+
+def _check_intrinsics(model: Any, what: str) -> None:
+    """Refuse intrinsics nothing can be projected or unprojected with, naming the value."""
+    w, h = (int(x) for x in model.imagersize())
+    if w <= 0 or h <= 0:
+        raise RigError(f"{what}: imagersize = [{w}, {h}]: width and height must be > 0")
+    intrinsics = np.asarray(model.intrinsics()[1], dtype=float)
+    for k, v in enumerate(intrinsics):
+        if not math.isfinite(v):
+            name = CORE_INTRINSICS[k] if k < len(CORE_INTRINSICS) else f"distortion {k - len(CORE_INTRINSICS)}"
+            raise RigError(f"{what}: intrinsics[{k}] ({name}) = {v}: expected a finite number")
+    for k, name in enumerate(CORE_INTRINSICS[:2]):
+        if intrinsics[k] <= 0:
+            raise RigError(f"{what}: intrinsics[{k}] ({name}) = {intrinsics[k]:g}: a focal length must be > 0 px")
+    for k, name, size in ((2, "cx", w), (3, "cy", h)):
+        if not -0.5 <= intrinsics[k] <= size - 0.5:
+            raise RigError(f"{what}: intrinsics[{k}] ({name}) = {intrinsics[k]:g}: the principal point must lie in "
+                           f"the {w}x{h} image ([-0.5, {size - 0.5:g}] px)")
 
 
 def _load_model(source: Path, key: str, rel: str, model_texts: dict[str, str] | None) -> Any:

@@ -1,4 +1,4 @@
-"""``ocusim rig export|check``: the rig description."""
+"""``ocusim rig export|check``: the rig description, and what each of its cameras sees at rest."""
 
 from __future__ import annotations
 
@@ -19,13 +19,15 @@ def add_parser(sub) -> None:
     export.add_argument("dir", type=Path, help="output folder")
     export.add_argument("--force", action="store_true", help="overwrite an existing rig.toml and camera models")
     check = rsub.add_parser("check", help="load a rig.toml and its camera models, and report",
-                            description="Load and check a rig.toml and the camera models it names.")
+                            description="Load and check a rig.toml and the camera models it names, and say per camera "
+                                        "where the eye centre and the equator LEDs land at rest; exit 1 where fewer "
+                                        "than two cameras see the eye centre.")
     check.add_argument("file", type=Path, help="the rig.toml")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim rig ACTION``."""
-    from mechanical.rig import default_rig, load_rig
+    from mechanical.rig import default_rig
 
     if args.rig_command == "export":
         rig = default_rig()
@@ -42,10 +44,29 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             print(f)
         return 0
     if args.rig_command == "check":
-        rig = load_rig(args.file)
-        cams = ", ".join(f"{c.name} {c.imagersize[0]}x{c.imagersize[1]} {c.model.intrinsics()[0]}"
-                         for c in rig.cameras)
-        print(f"{args.file}: ok: eye radius {rig.eye_radius_mm} mm, {len(rig.cameras)} cameras ({cams}), "
-              f"instruments {', '.join(rig.instruments)}")
-        return 0
+        return _check(args.file)
     raise CliError("ocusim rig: give an action (export, check); see ocusim rig --help", EXIT_USAGE)
+
+
+def _check(path: Path) -> int:
+    """Load the rig (every key and model checked), then say per camera where the eye centre and the equator LEDs land
+    at rest; fail, one line a blind camera on stderr, where fewer than two cameras see the eye centre."""
+    import sys
+
+    from mechanical.rig import camera_views, load_rig, view_problems
+
+    rig = load_rig(path, require_views=False)
+    views = camera_views(rig)
+    problems = view_problems(rig, views)
+    cams = ", ".join(f"{c.name} {c.imagersize[0]}x{c.imagersize[1]} {c.model.intrinsics()[0]}" for c in rig.cameras)
+    seeing = sum(v.sees_eye for v in views)
+    head = "ok" if not problems else "cannot track"
+    print(f"{path}: {head}: eye radius {rig.eye_radius_mm} mm, {len(rig.cameras)} cameras ({cams}), "
+          f"instruments {', '.join(rig.instruments)}; {seeing} of {len(views)} cameras see the eye centre at rest")
+    for v in views:
+        where = "; ".join(f"{'eye centre' if name == 'eye_center' else name} {p.describe(v.imagersize)}"
+                          for name, p in v.points.items())
+        print(f"  {v.name}: {where}")
+    for line in problems:
+        print(f"ocusim: error: {line}", file=sys.stderr)
+    return 1 if problems else 0
