@@ -32,6 +32,9 @@ MIN_WEIGHT = 0.2
 # cornerSubPix moving a corner further than this (px) from the detector's estimate means it locked onto something
 # else (a neighbouring edge, a marker); the detector's estimate is kept instead.
 MAX_REFINE_SHIFT_PX = 1.0
+# The side of a square (and of a ChArUco marker) a real board can have, mm: a board printed for a microscope to one
+# on a wall. Beyond it the solve's numbers leave floating point's comfortable range (OpenCV and mrcal fail there).
+SPACING_RANGE_MM = (0.1, 1000.0)
 
 
 class BoardError(CalibrationError):
@@ -63,11 +66,12 @@ class Board:
             raise BoardError(f"board kind {self.kind!r}: must be one of {', '.join(BOARD_KINDS)}")
         if self.width_n < 2 or self.height_n < 2:
             raise BoardError(f"board {self.width_n}x{self.height_n}: needs at least 2x2 inner corners")
-        if not (np.isfinite(self.spacing_mm) and self.spacing_mm > 0):
-            raise BoardError(f"board spacing {self.spacing_mm} mm: must be a positive number")
-        if self.kind == "charuco" and not (self.marker_mm and 0 < self.marker_mm < self.spacing_mm):
-            raise BoardError(f"charuco board: marker size {self.marker_mm} mm must be between 0 and the square size "
-                             f"{self.spacing_mm} mm")
+        lo, hi = SPACING_RANGE_MM
+        if not (np.isfinite(self.spacing_mm) and lo <= self.spacing_mm <= hi):
+            raise BoardError(f"board spacing {self.spacing_mm:g} mm: must be in [{lo:g}, {hi:g}] mm")
+        if self.kind == "charuco" and not (self.marker_mm and lo <= self.marker_mm < self.spacing_mm):
+            raise BoardError(f"charuco board: marker size {self.marker_mm} mm must be at least {lo:g} mm and smaller "
+                             f"than the square size {self.spacing_mm} mm")
 
     @property
     def n_corners(self) -> int:
@@ -140,7 +144,8 @@ class Detection:
         imagersize: (width, height) px, or None when the image could not be read.
         observations: (height_n, width_n, 3) x, y px and weight (-1 where the corner was not seen), or None when the
             board was not found.
-        reason: ``ok``, or why the view is skipped (``board not found``, ``partly seen: ...``, ``unreadable``).
+        reason: ``ok``, or why the view is skipped (``board not found``, ``partly seen: ...``, ``truncated JPEG: ...``,
+            ``not a readable image``).
     """
 
     path: str
@@ -193,12 +198,15 @@ def images_of(source: str | Path) -> list[Path]:
     """The images of one camera: every image file in a folder, or the files a glob pattern matches, sorted.
 
     Raises:
-        BoardError: nothing matches.
+        BoardError: no such folder (a name without wildcards that does not exist), or no image in it or matching.
     """
     source = str(source)
     p = Path(source)
     if p.is_dir():
         files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+    elif not globlib.has_magic(source) and not p.exists():
+        raise BoardError(f"{source}: no such folder (expected a folder of images or a quoted glob such as "
+                         "'cam0/*.png')")
     else:
         files = sorted(Path(f) for f in globlib.glob(source) if Path(f).suffix.lower() in IMAGE_SUFFIXES)
     if not files:
@@ -313,17 +321,72 @@ def _contrast_weights(gray: np.ndarray, q: np.ndarray, seen: np.ndarray) -> np.n
     return np.clip(np.nan_to_num(contrast / ref, nan=MIN_WEIGHT), MIN_WEIGHT, 1.0)
 
 
-def read_image(path: Path) -> np.ndarray:
+class ImageError(BoardError):
+    """An image file that cannot be used; ``reason`` says why in a few words (``truncated JPEG: ...``)."""
+
+    def __init__(self, path: str | Path, reason: str):
+        super().__init__(f"{path}: {reason}")
+        self.reason = reason
+
+
+def jpeg_defect(data: bytes) -> str | None:
+    """Why a JPEG stream is broken, or None when its markers run to the end-of-image marker (FF D9).
+
+    OpenCV decodes a truncated JPEG into an image (libjpeg fills the missing rows with grey and only warns on stderr,
+    "Premature end of JPEG file"), so the end is checked here: the segments are walked by their lengths, and each
+    scan's entropy-coded data (where FF is always followed by 00 or a restart marker D0-D7) to the marker after it.
+    Bytes that are not a JPEG (no FF D8 start) are not judged: None.
+    """
+    if data[:2] != b"\xff\xd8":
+        return None
+    n, i = len(data), 2
+    while True:
+        while i < n and data[i] == 0xFF and i + 1 < n and data[i + 1] == 0xFF:
+            i += 1  # fill bytes before a marker
+        if i + 1 >= n:
+            return "truncated JPEG: it ends before its end-of-image marker"
+        if data[i] != 0xFF:
+            return f"corrupt JPEG: no marker at byte {i}"
+        marker = data[i + 1]
+        if marker == 0xD9:
+            return None
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            i += 2
+            continue
+        if i + 4 > n:
+            return "truncated JPEG: it ends before its end-of-image marker"
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xDA:  # a scan: its entropy-coded data runs to the next marker that is not FF 00 or a restart
+            while True:
+                i = data.find(b"\xff", i)
+                if i < 0 or i + 1 >= n:
+                    return "truncated JPEG: it ends before its end-of-image marker"
+                if data[i + 1] == 0x00 or 0xD0 <= data[i + 1] <= 0xD7:
+                    i += 2
+                    continue
+                break
+
+
+def read_image(path: str | Path) -> np.ndarray:
     """Read an image as it is stored (8 or 16 bit, gray or colour).
 
     Raises:
-        BoardError: the file is missing or not an image.
+        ImageError: the file cannot be read, is empty, is a truncated or corrupt JPEG, or is not an image.
     """
     import cv2
 
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ImageError(path, f"cannot be read ({e.strerror or e})") from e
+    if not data:
+        raise ImageError(path, "empty file")
+    why = jpeg_defect(data)
+    if why:
+        raise ImageError(path, why)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise BoardError(f"{path}: not a readable image")
+        raise ImageError(path, "not a readable image")
     return image
 
 
@@ -354,8 +417,8 @@ def detect_views(sources: list[str | Path], board: Board, progress=None) -> Dete
         for path, frame in zip(paths, frames, strict=True):
             try:
                 image = read_image(path)
-            except BoardError:
-                out.detections.append(Detection(str(path), camera, frame, None, None, "unreadable"))
+            except ImageError as e:
+                out.detections.append(Detection(str(path), camera, frame, None, None, e.reason))
             else:
                 obs, reason = detect_corners(image, board)
                 size = (int(image.shape[1]), int(image.shape[0]))
@@ -396,22 +459,31 @@ def read_corners_vnl(path: str | Path, board: Board, sources: list[str] | None =
         path: the ``corners.vnl``.
         board: the board (its corner count must match the file's rows per image).
         sources: per camera, the glob or folder its images came from; a file name is given to the first that
-            matches. None: all images are camera 0.
+            matches, and names no source matches are left out (as ``mrcal-calibrate-cameras`` does). None: one
+            camera, so no two images may share a frame number.
         imagersizes: per camera (width, height) px, when the images are not at hand; otherwise each image's header
-            is read.
+            is read (from its name, or relative to the cache's folder), and a detection whose image is not found has
+            ``imagersize`` None.
 
     Raises:
-        BoardError: a malformed row or a wrong number of corners for an image, naming the line.
+        BoardError: a malformed row, a number that is not finite, a wrong number of corners for an image (naming the
+            line); two images of one camera with one frame number (with ``sources`` None: a cache of several
+            cameras); a source that no image of the cache matches.
     """
     import fnmatch
 
     path = Path(path)
     try:
-        text = path.read_text()
-    except FileNotFoundError as e:
+        text = path.read_text(encoding="utf-8")
+    except (FileNotFoundError, NotADirectoryError) as e:
         raise BoardError(f"{path}: no such corners file") from e
+    except IsADirectoryError as e:
+        raise BoardError(f"{path}: a folder, not a corners file") from e
+    except UnicodeDecodeError as e:
+        raise BoardError(f"{path}: not a text file (a corners file is mrcal's vnl text): {e.reason} at byte "
+                         f"{e.start}") from e
     rows: dict[str, list[tuple[float, float, float]]] = {}
-    order: list[str] = []
+    first_line: dict[str, int] = {}
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -420,7 +492,7 @@ def read_corners_vnl(path: str | Path, board: Board, sources: list[str] | None =
             raise BoardError(f"{path}:{n}: expected 'filename x y weight', got {line!r}")
         if f[0] not in rows:
             rows[f[0]] = []
-            order.append(f[0])
+            first_line[f[0]] = n
         if f[1] == "-" or f[2] == "-" or (len(f) == 4 and f[3] == "-"):
             rows[f[0]].append((-1.0, -1.0, -1.0))
             continue
@@ -428,10 +500,16 @@ def read_corners_vnl(path: str | Path, board: Board, sources: list[str] | None =
             x, y, w = float(f[1]), float(f[2]), float(f[3]) if len(f) == 4 else 1.0
         except ValueError as e:
             raise BoardError(f"{path}:{n}: not numbers: {line!r}") from e
+        if not np.all(np.isfinite((x, y, w))):
+            raise BoardError(f"{path}:{n}: not finite: {line!r} (a corner not seen is written '- - -')")
         rows[f[0]].append((x, y, w if w > 0 else -1.0))
+    if not rows:
+        raise BoardError(f"{path}: no corners in it")
     out = DetectionSet(board)
-    for name in order:
-        r = np.array(rows[name])
+    seen_frames: dict[tuple[int, int], str] = {}
+    matched = set()
+    for name, r in rows.items():
+        r = np.array(r)
         camera = 0
         if sources is not None:
             matches = [c for c, s in enumerate(sources)
@@ -439,27 +517,44 @@ def read_corners_vnl(path: str | Path, board: Board, sources: list[str] | None =
             if not matches:
                 continue
             camera = matches[0]
-        frame = frame_number(name)
+            matched.add(camera)
+        try:
+            frame = frame_number(name)
+        except BoardError as e:
+            raise BoardError(f"{path}:{first_line[name]}: {e}") from e
+        other = seen_frames.setdefault((camera, frame), name)
+        if other != name:
+            if sources is None:
+                raise BoardError(f"{path}:{first_line[name]}: {other} and {name} share frame number {frame}: a "
+                                 "corners cache of several cameras needs one SOURCE per camera, in camera order (e.g. "
+                                 "'left/*.jpg' 'right/*.jpg')")
+            raise BoardError(f"{path}:{first_line[name]}: {other} and {name} share frame number {frame} in camera "
+                             f"{camera} ({sources[camera]})")
         size = imagersizes[camera] if imagersizes is not None else _image_size(path.parent, name)
         if len(r) == 1 and r[0, 2] < 0:
             out.detections.append(Detection(name, camera, frame, size, None, "board not found"))
             continue
         if len(r) != board.n_corners:
-            raise BoardError(f"{path}: {name} has {len(r)} corners, the board {board.n_corners}")
+            raise BoardError(f"{path}:{first_line[name]}: {name} has {len(r)} corners, the board {board.n_corners}")
         obs = r.reshape(board.height_n, board.width_n, 3)
         seen = int(np.sum(obs[..., 2] > 0))
         reason = "ok" if seen >= MIN_CORNER_SHARE * board.n_corners else \
             f"partly seen: {seen} of {board.n_corners} corners (fewer than {MIN_CORNER_SHARE:.0%})"
         out.detections.append(Detection(name, camera, frame, size, obs, reason))
+    for c, s in enumerate(sources or ()):
+        if c not in matched:
+            raise BoardError(f"{path}: no image in it matches SOURCE {s} (camera {c}): its names are like "
+                             f"{next(iter(rows), '(none)')}")
     return out
 
 
 def _image_size(base: Path, name: str) -> tuple[int, int] | None:
-    import cv2
-
+    """The (width, height) px of the image ``name`` (as named, or relative to ``base``); None where none is found."""
     for p in (Path(name), base / name):
-        if p.exists():
-            image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if image is not None:
-                return int(image.shape[1]), int(image.shape[0])
+        if p.is_file():
+            try:
+                image = read_image(p)
+            except ImageError:
+                continue
+            return int(image.shape[1]), int(image.shape[0])
     return None

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.errors import CalibrationError
-from calibration.solve import Calibration
+from calibration.solve import Calibration, Rejected
 from calibration.uncertainty import POINT_STATUS, WHY, image_uncertainty, point_uncertainty, summarize
 
 # The tracking volume: a cube of this side (mm) centred on the eye (DESIGN.md: the 30 mm working volume).
@@ -367,19 +367,44 @@ def triangulation_uncertainty(models: list, p_ref_mm: np.ndarray,
     return out
 
 
-def write_report(report: Report, out_dir: Path, extra: dict | None = None) -> tuple[Path, Path]:
-    """Write ``report.json`` (the report, with ``extra`` keys added) and ``report.txt`` into ``out_dir``.
+def write_report(report: Report, out_dir: Path, extra: dict | None = None, error: str | None = None) -> dict:
+    """Write ``report.json`` (the report, with ``extra`` keys added) and ``report.txt`` into ``out_dir``; return what
+    ``report.json`` holds.
+
+    ``report.json`` has ``status``: ``ok``, or ``failed`` with ``error`` (why) where ``error`` is given (a solve
+    whose residuals are above the limit asked for: its figures, to see why); ``report.txt`` then starts with the
+    reason.
 
     Raises:
         CalibrationError: a NaN or infinity in the report (named by its key).
         OSError: a file could not be written.
     """
     out_dir = Path(out_dir)
-    payload = report.to_json() | (extra or {})
+    status = {"status": "ok"} if error is None else {"status": "failed", "error": error}
+    payload = status | report.to_json() | (extra or {})
     check_finite(payload, "report.json")
-    js = out_dir / "report.json"
-    js.write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")
-    txt = out_dir / "report.txt"
+    (out_dir / "report.json").write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")
     head = f"# made by: {report.command}\n" if report.command else ""
-    txt.write_text(head + report.to_text() + "\n")
-    return js, txt
+    failed = f"calibration FAILED: {error}\n" if error is not None else ""
+    (out_dir / "report.txt").write_text(head + failed + report.to_text() + "\n")
+    return payload
+
+
+def write_failure(out_dir: Path, error: str, command: str | None, rejected: list[Rejected]) -> dict:
+    """Write the ``report.json`` and ``report.txt`` of a run that failed before a solve could be reported on: the
+    reason (``error``) and the views left out so far (``rejected``, with their reasons); return what ``report.json``
+    holds (``status`` ``failed``, ``error``, ``command``, ``rejected``).
+
+    Raises:
+        OSError: a file could not be written.
+    """
+    out_dir = Path(out_dir)
+    payload = {"status": "failed", "error": error, "command": command, "rejected": [asdict(r) for r in rejected]}
+    (out_dir / "report.json").write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")
+    lines = [f"# made by: {command}"] if command else []
+    lines.append(f"calibration FAILED: {error}")
+    if rejected:
+        lines.append(f"{len(rejected)} views left out:")
+        lines += [f"  {r.path} (camera {r.camera}): {r.reason}" for r in rejected]
+    (out_dir / "report.txt").write_text("\n".join(lines) + "\n")
+    return payload

@@ -8,7 +8,8 @@ a wrong detection) are then dropped, and a final solve adds the board's warp. Ca
 lengths are mm (the board's spacing). :mod:`calibration.registration` puts the result in the ``rig`` frame.
 
 Input errors are raised before any solve (:class:`CalibrationError`); a final solve that does not fit the
-observations raises :class:`ConvergenceError` with the residuals.
+observations raises :class:`ConvergenceError` with the residuals (:class:`ResidualLimitError`, with the calibration,
+where it converged to an RMS above the limit).
 """
 
 from __future__ import annotations
@@ -43,6 +44,25 @@ class ConvergenceError(CalibrationError, RuntimeError):
     def __init__(self, message: str, residuals: dict):
         super().__init__(message)
         self.residuals = residuals
+
+
+class ResidualLimitError(ConvergenceError):
+    """The solve converged, but a camera's RMS residual is above the limit asked for.
+
+    Attributes:
+        calibration: the solved :class:`Calibration` (for a report of the failed solve).
+        camera: the camera with the largest RMS.
+        rms_px: its RMS residual, px.
+        limit_px: the limit, px.
+    """
+
+    def __init__(self, message: str, residuals: dict, calibration: Calibration, camera: int, rms_px: float,
+                 limit_px: float):
+        super().__init__(message, residuals)
+        self.calibration = calibration
+        self.camera = camera
+        self.rms_px = rms_px
+        self.limit_px = limit_px
 
 
 @dataclass
@@ -188,7 +208,8 @@ def check_inputs(detections: DetectionSet, lensmodel: str, min_views: int = MIN_
     """Refuse input a solve cannot use, before any solve; return the canonical lens model name.
 
     Raises:
-        CalibrationError: an unknown lens model; images of one camera with different sizes; a camera with fewer than
+        CalibrationError: an unknown lens model; a view whose image size is unknown, or with a corner outside its
+            image; images of one camera with different sizes; a camera with fewer than
             ``min_views`` usable views; a camera that shares no capture with the others (its pose could not be tied
             to theirs).
     """
@@ -196,6 +217,10 @@ def check_inputs(detections: DetectionSet, lensmodel: str, min_views: int = MIN_
     C = detections.n_cameras
     if C == 0:
         raise CalibrationError("no images")
+    for d in detections.usable():
+        if d.imagersize is None:
+            raise CalibrationError(f"camera {d.camera}: the size of {d.path} is unknown (the image is not at hand); "
+                                   "give the image size")
     for c in range(C):
         mine = [d for d in detections.detections if d.camera == c and d.imagersize is not None]
         sizes = sorted({d.imagersize for d in mine})
@@ -204,6 +229,14 @@ def check_inputs(detections: DetectionSet, lensmodel: str, min_views: int = MIN_
             b = next(d for d in mine if d.imagersize == sizes[1])
             raise CalibrationError(f"camera {c}: images of different sizes: {a.path} is {sizes[0][0]}x{sizes[0][1]}, "
                                    f"{b.path} is {sizes[1][0]}x{sizes[1][1]}")
+        for d in (d for d in detections.usable() if d.camera == c):
+            q = d.observations[..., :2][d.observations[..., 2] > 0]
+            w, h = d.imagersize
+            out = (q[:, 0] < -0.5) | (q[:, 0] > w - 0.5) | (q[:, 1] < -0.5) | (q[:, 1] > h - 0.5)
+            if out.any():
+                x, y = q[np.argmax(out)]
+                raise CalibrationError(f"camera {c}: {d.path} has a corner at ({x:.1f}, {y:.1f}) px, outside its "
+                                       f"{w}x{h} image (a wrong image size?)")
         n = sum(d.usable for d in detections.detections if d.camera == c)
         if n < min_views:
             total = sum(1 for d in detections.detections if d.camera == c)
@@ -237,7 +270,8 @@ def _focal_seed(views: list[Detection], board: Board, size: tuple[int, int]) -> 
     K = cv2.initCameraMatrix2D(obj, img, size)
     f = float(0.5 * (K[0, 0] + K[1, 1]))
     if not np.isfinite(f) or f <= 0:
-        raise CalibrationError("could not estimate a focal length for the seed; pass focal_px")
+        raise CalibrationError(f"camera {views[0].camera}: OpenCV could not estimate a focal length from its corners "
+                               "to seed the solve; give a focal length seed (px; --focal on the command line)")
     return f
 
 
@@ -260,13 +294,15 @@ def calibrate(detections: DetectionSet, lensmodel: str = DEFAULT_LENSMODEL, foca
         lensmodel: mrcal lens model of every camera (``LENSMODEL_OPENCV8``; ``LENSMODEL_SPLINED_STEREOGRAPHIC_...``).
         focal_px: focal length seed, px; None: estimated per camera from the views.
         min_views: fewest usable views per camera.
-        max_rms_px: a final RMS residual above this (px) raises :class:`ConvergenceError`.
+        max_rms_px: a camera's final RMS residual (px, its inliers after mrcal's outlier rejection) above this raises
+            :class:`ResidualLimitError`, which holds the calibration.
         solve_warp: solve the board's warp (mrcal ``calobject_warp``) in the final stage.
         progress: called with a stage name as each stage starts.
 
     Raises:
         CalibrationError: input that cannot be solved (see :func:`check_inputs`).
-        ConvergenceError: the final solve does not explain the corners.
+        ConvergenceError: the final solve does not explain the corners (no finite residual).
+        ResidualLimitError: it converged, but a camera's RMS is above ``max_rms_px``.
     """
     import mrcal
 
@@ -371,11 +407,15 @@ def calibrate(detections: DetectionSet, lensmodel: str = DEFAULT_LENSMODEL, foca
     _fill_residual_stats(cal, [d.camera for d in views])
     cal.observed_pixel_uncertainty_px = float(np.std(mrcal.measurements_board(inputs, x=stats["x"]).ravel()))
     residuals = {f"camera {c}": {"rms_px": cal.rms_px[c], "worst_px": cal.worst_px[c]} for c in range(C)}
-    if not np.all(np.isfinite(cal.rms_px)) or max(cal.rms_px) > max_rms_px:
-        worst = int(np.nanargmax(cal.rms_px))
-        raise ConvergenceError(f"the solve did not converge to a fit of the corners: camera {worst} RMS "
-                               f"{cal.rms_px[worst]:.2f} px (limit {max_rms_px} px), worst view "
-                               f"{cal.worst_view[worst][0]} at {cal.worst_view[worst][1]:.2f} px", residuals)
+    if not np.all(np.isfinite(cal.rms_px)):
+        lost = int(np.flatnonzero(~np.isfinite(cal.rms_px))[0])
+        raise ConvergenceError(f"the solve did not converge to a fit of the corners: camera {lost} has no finite RMS "
+                               "residual", residuals)
+    worst = int(np.argmax(cal.rms_px))
+    if cal.rms_px[worst] > max_rms_px:
+        raise ResidualLimitError(f"camera {worst} RMS {cal.rms_px[worst]:.2f} px exceeds the limit of {max_rms_px:g} "
+                                 f"px (worst view {cal.worst_view[worst][0]} at {cal.worst_view[worst][1]:.2f} px)",
+                                 residuals, cal, worst, cal.rms_px[worst], max_rms_px)
     return cal
 
 

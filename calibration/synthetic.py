@@ -23,6 +23,10 @@ from mechanical.rig import Rig
 DEFAULT_BOARD = Board(width_n=11, height_n=8, spacing_mm=2.5)
 # Intensities (8-bit counts) of black squares, white squares and paper, and of what lies behind the board.
 BLACK, WHITE, BACKGROUND = 35.0, 215.0, 110.0
+# The most oblique view of the board the chessboard detector is sure to find in a rendered image, degrees between the
+# board's normal and the line of sight: of 360 views rendered without a limit (seeds 0-11), findChessboardCornersSB
+# missed 23, all seen at 67.8 degrees or more, and none of the 312 seen at 65 or less. (--demo's limit.)
+DETECTED_VIEW_ANGLE_DEG = 65.0
 
 
 @dataclass
@@ -158,12 +162,14 @@ def _box_interval(x: np.ndarray, a: np.ndarray, lo: float, hi: float) -> np.ndar
 
 def make_synthetic_set(rig: Rig, n_views: int = 40, board: Board = DEFAULT_BOARD, seed: int = 0,
                        max_tilt_deg: float = 45.0, max_offset_mm: tuple[float, float, float] = (5.0, 5.0, 15.0),
-                       all_cameras: bool = True) -> SyntheticSet:
+                       all_cameras: bool = True, max_view_angle_deg: float = 90.0) -> SyntheticSet:
     """Board views around the eye centre, as a person would hold the board for a calibration.
 
     Each view: the board's centre within ``max_offset_mm`` (x, y, z, mm) of the eye centre, its printed side down
     (facing the cameras), tilted by up to ``max_tilt_deg`` about a random horizontal axis and turned by up to 20
-    degrees about the vertical.
+    degrees about the vertical. A camera sees a view when every corner is in its image and the board faces it within
+    ``max_view_angle_deg`` of its line of sight (a set to render for the detector, as ``--demo``'s, takes
+    ``DETECTED_VIEW_ANGLE_DEG``: a board seen more obliquely is not always found).
 
     Args:
         rig: the rig; its camera models are the truth.
@@ -173,6 +179,9 @@ def make_synthetic_set(rig: Rig, n_views: int = 40, board: Board = DEFAULT_BOARD
         max_tilt_deg: largest tilt from horizontal, degrees.
         max_offset_mm: largest offset of the board's centre from the eye centre per rig axis, mm.
         all_cameras: keep only views that every camera sees entirely (else views that at least two cameras see).
+        max_view_angle_deg: the largest angle between the board's normal and a camera's line of sight to the board's
+            centre, degrees, for the camera to see the view (90: any view of the printed side;
+            ``DETECTED_VIEW_ANGLE_DEG``: only views the detector finds in the rendered images).
     """
     import mrcal
     from scipy.spatial.transform import Rotation
@@ -203,7 +212,8 @@ def make_synthetic_set(rig: Rig, n_views: int = 40, board: Board = DEFAULT_BOARD
             q[c] = mrcal.project(p_cam, *m.intrinsics())
             w, h = (int(x) for x in m.imagersize())
             normal_cam = mrcal.R_from_r(rt_cam_frame[:3])[:, 2]
-            facing = float(normal_cam @ (p_cam.reshape(-1, 3).mean(axis=0))) > 0
+            sight = p_cam.reshape(-1, 3).mean(axis=0)
+            facing = float(normal_cam @ sight) > np.cos(np.radians(max_view_angle_deg)) * np.linalg.norm(sight)
             ok[c] = bool(facing and np.all(p_cam[..., 2] > 0) and np.all(q[c, ..., 0] >= 10)
                          and np.all(q[c, ..., 0] <= w - 11) and np.all(q[c, ..., 1] >= 10)
                          and np.all(q[c, ..., 1] <= h - 11))

@@ -17,20 +17,31 @@ DESCRIPTION = """\
 Calibrate the rig's cameras jointly with mrcal from synchronised images of a chessboard or ChArUco board, and put
 the result in the rig frame.
 
-Input: one SOURCE per camera, in camera order: a folder of images or a quoted glob ('cam0/*.png'). Images of one
-capture share the digits of their file names (cam0/frame012.png and cam1/frame012.png). Views where the board is not
-found, or only partly seen, are listed and skipped.
+Input: one SOURCE per camera, in camera order: a folder of images or a quoted glob ('cam0/*.png'; unquoted, the
+shell makes one SOURCE of each file, which is refused). Images of one capture share the digits of their file names
+(cam0/frame012.png and cam1/frame012.png). Views where the board is not found, or only partly seen, and images that
+cannot be read (a truncated JPEG, an empty file), are listed and skipped.
 
-Output, in --out (a new or empty folder; --force to write into one that is not): cameras/<i>.cameramodel (mrcal
-models; extrinsics rt_cam_ref are rt_cam_rig in mm when --register is given, else relative to camera 0), rig.toml
-(with --register and a rig), corners.vnl (the corners, for `mrcal-calibrate-cameras --corners-cache corners.vnl
---corners-cache-has-weights`), report.txt and report.json (per-camera RMS and worst residuals, rejected views and
-why, intrinsics and positions with their standard deviations, mrcal's projection uncertainty across the image with
-the share of it where there is none and why), and PNG plots (residuals-<i>.png; uncertainty-<i>.png, hatched where
-no board was seen or mrcal gives no uncertainty). With a rig (--rig, --register or --demo) also the rig's figures:
-the projection uncertainty over the tracking volume and the triangulation uncertainty in mm at the eye centre
-(placed by the registration, else by the rig file's pose of camera 0); without one the report says they were not
-computed.
+Output, in --out: cameras/<i>.cameramodel (mrcal models; extrinsics rt_cam_ref are rt_cam_rig in mm when --register
+is given, else relative to camera 0), rig.toml (with --register or --demo), corners.vnl (the corners found, for
+`mrcal-calibrate-cameras --corners-cache corners.vnl --corners-cache-has-weights`; not written by a --corners-cache
+run), report.txt and report.json (status ok or failed and why; per-camera RMS, after mrcal's outlier rejection, and
+worst residuals, rejected views and why, intrinsics and positions with their standard deviations, mrcal's projection
+uncertainty across the image with the share of it where there is none and why), and PNG plots (residuals-<i>.png;
+uncertainty-<i>.png, hatched where no board was seen or mrcal gives no uncertainty); --demo adds images/ and
+sweep.mcap. With a rig (--rig, --register or --demo) also the rig's figures: the projection uncertainty over the
+tracking volume and the triangulation uncertainty in mm at the eye centre (placed by the registration, else by the
+rig file's pose of camera 0); without one the report says they were not computed.
+
+--out always holds the result of one run: the run writes beside it (<out>.partial-*) and replaces it whole at the
+end. It may be new, empty, or hold only a failed attempt of this command (replaced without --force); --force
+replaces an earlier calibration; a folder holding anything this command does not write is never replaced. A run
+that fails once its corners are known keeps its corners and a report marked failed: in --out where that held no
+calibration, else in <out>.failed (the error line says where); an earlier calibration is never touched.
+
+A --corners-cache of several cameras needs one SOURCE per camera (quoted globs or folders matched against the cache's
+image names, as for mrcal-calibrate-cameras); without SOURCEs it is one camera's, and two images with one frame
+number are refused. Where the cache's images are not at hand, --imagersize gives their size.
 
 A splined lens model's fov_x_deg must cover the whole image (30 suits the rig's cameras; OpenCV's 640x480 sample
 webcam needs about 80); a narrower one is refused, naming the value to use.
@@ -59,7 +70,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("sources", nargs="*", metavar="SOURCE", help="per camera, a folder of images or a quoted glob")
     board = p.add_argument_group("board")
     board.add_argument("--board", metavar="WxH", help="inner corners across x down, e.g. 11x8")
-    board.add_argument("--square", type=float, metavar="MM", help="square side, mm")
+    board.add_argument("--square", type=float, metavar="MM", help="square side, mm (0.1 to 1000)")
     board.add_argument("--charuco", action="store_true", help="a ChArUco board (found even when partly in view)")
     board.add_argument("--marker", type=float, metavar="MM", help="ChArUco marker side, mm")
     board.add_argument("--dictionary", default="DICT_4X4_50", metavar="NAME",
@@ -77,7 +88,8 @@ def add_parser(subparsers) -> None:
     solve.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
                        help="with --corners-cache and no images at hand: the image size, px")
     solve.add_argument("--max-rms", type=float, default=2.0, metavar="PX",
-                       help="a final RMS residual above this is a failed solve (default 2 px)")
+                       help="a camera's final RMS residual (after mrcal's outlier rejection) above this is a failed "
+                            "solve (default 2 px)")
     reg = p.add_argument_group("registration")
     reg.add_argument("--register", type=Path, metavar="SWEEP.mcap", help="LED stream of the eye swept from rest")
     reg.add_argument("--rest-frames", type=int, default=50, metavar="N",
@@ -89,8 +101,10 @@ def add_parser(subparsers) -> None:
     demo.add_argument("--seed", type=int, default=0, metavar="N",
                       help="--demo: seed of the poses and noise (default 0)")
     p.add_argument("--out", type=Path, default=Path("out/calibration"), metavar="DIR",
-                   help="output folder (default out/calibration); it must not exist or be empty, unless --force")
-    p.add_argument("--force", action="store_true", help="write into an --out folder that is not empty")
+                   help="output folder (default out/calibration), replaced whole at the end of the run: new, empty, "
+                        "or holding only a failed attempt, unless --force")
+    p.add_argument("--force", action="store_true",
+                   help="replace an --out folder holding an earlier calibration (never one holding other files)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -98,20 +112,26 @@ def add_parser(subparsers) -> None:
 def _check_options(args: argparse.Namespace) -> None:
     """Every number of the command line in its range, and the options that need another, before any work: a bad
     value is a usage error (exit 2), named with what is allowed (a negative ``--focal`` seed never converged; NaN
-    or a negative ``--max-rms``, ``--imagersize`` and ``--views`` ended in mrcal's or Python's traceback).
+    or a negative ``--max-rms``, ``--imagersize`` and ``--views``, and a ``--square`` of 1e-20 or 1e40 mm, ended in
+    mrcal's, OpenCV's or Python's traceback).
 
     Raises:
         CliError: the first option at fault (exit 2).
     """
+    from calibration.boards import SPACING_RANGE_MM
     from calibration.solve import MIN_VIEWS_PER_CAMERA
     from mechanical.settings import Range
 
-    positive_mm = Range(lo=0.0, lo_open=True, unit="mm")
-    positive_px = Range(lo=0.0, lo_open=True, unit="px")
+    board_mm = Range(lo=SPACING_RANGE_MM[0], hi=SPACING_RANGE_MM[1], unit="mm")
+    # what a real camera's focal length and image side can be, px (beyond them the solve's numbers overflow)
+    focal_px, side_px = Range(lo=1.0, hi=1e6, unit="px"), Range(lo=1, hi=100_000, unit="px")
+    real_board = "a real board's"
     for option, value, rng, note in (
-            ("--square", args.square, positive_mm, ""), ("--marker", args.marker, positive_mm, ""),
-            ("--focal", args.focal, positive_px, ""),
-            ("--max-rms", args.max_rms, positive_px, "the final RMS residual a solve may reach"),
+            ("--square", args.square, board_mm, f"{real_board} squares"),
+            ("--marker", args.marker, board_mm, f"{real_board} markers"),
+            ("--focal", args.focal, focal_px, "a real camera's focal length"),
+            ("--max-rms", args.max_rms, Range(lo=0.0, lo_open=True, unit="px"),
+             "the final RMS residual a solve may reach"),
             ("--rest-frames", args.rest_frames, Range(lo=1), ""),
             ("--views", args.views, Range(lo=MIN_VIEWS_PER_CAMERA),
              f"a calibration needs at least {MIN_VIEWS_PER_CAMERA} views a camera"),
@@ -119,7 +139,7 @@ def _check_options(args: argparse.Namespace) -> None:
         if value is not None:
             check_number(option, value, rng, note)
     for value in args.imagersize or ():
-        check_number("--imagersize", value, Range(lo=1, unit="px"))
+        check_number("--imagersize", value, side_px)
     if args.imagersize is not None and args.corners_cache is None:
         raise CliError("--imagersize: only with --corners-cache (images at hand give their own size)", EXIT_USAGE)
     if args.marker is not None and not args.charuco:
@@ -214,12 +234,13 @@ def _say(console, text: str) -> None:
 
 
 def _run(args: argparse.Namespace, console, command: str) -> int:
-    from calibration.boards import detect_views, read_corners_vnl, write_corners_vnl
     from calibration.errors import CalibrationError
+    from calibration.output import OutputFolder
     from calibration.solve import check_lensmodel
 
-    # Every check of the arguments first, then of --out: nothing is written before both pass.
+    # Every check of the arguments and of the inputs first, then of --out: nothing is written before they pass.
     _check_options(args)
+    board = sources = None
     if args.demo:
         if args.sources or args.corners_cache:
             raise CliError("--demo makes its own images: give no SOURCE or --corners-cache")
@@ -228,6 +249,7 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         sources = args.sources
         if not sources and args.corners_cache is None:
             raise CliError("no images: give one SOURCE per camera (a folder or a quoted glob), or --demo")
+        _check_sources(sources)
     try:
         lensmodel = check_lensmodel(args.lensmodel)
     except CalibrationError as e:
@@ -237,51 +259,165 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         from mechanical.rig import default_rig, load_rig
 
         rig = load_rig(args.rig) if args.rig is not None else default_rig()
-    out = check_output(args.out, args.force, "--out", folder=True)
+    cached = _read_cache(args, board, sources) if args.corners_cache is not None else None
+    if cached is None and not args.demo:
+        from calibration.boards import images_of
 
+        for s in sources:
+            images_of(s)  # a missing folder, or one without images, before --out is touched
+    check_output(args.out, True, "--out", folder=True)
+    inputs = [("SOURCE", s) for s in sources or ()] + [
+        (option, p) for option, p in (("--corners-cache", args.corners_cache), ("--rig", args.rig),
+                                      ("--register", args.register), ("--board-file", args.board_file))
+        if p is not None]
+    try:
+        out = OutputFolder(args.out, args.force, inputs)
+    except CalibrationError as e:
+        raise CliError(str(e)) from e
+    try:
+        return _run_into(out, args, console, command, board, sources, cached, lensmodel, rig)
+    except _Failed as e:
+        where = out.keep_failed()
+        raise CliError(f"{e}; this failed run's report is in {where / 'report.txt'}") from None
+    except OSError as e:
+        if e.filename is not None and Path(e.filename).absolute().is_relative_to(out.stage):
+            e.filename = str(out.path / Path(e.filename).absolute().relative_to(out.stage))  # named as it would be
+        raise
+    finally:
+        out.discard()  # a run that failed with nothing to keep, or was interrupted
+
+
+class _Failed(Exception):
+    """A run that failed after its corners were known; its staging folder holds the diagnosis (report marked
+    failed, and the corners found)."""
+
+
+def _check_sources(sources: list[str]) -> None:
+    """Refuse SOURCEs that are single image files: a camera is a folder or a glob, and several single files are
+    what the shell makes of an unquoted glob (``left/*.jpg`` -> left/left01.jpg left/left02.jpg ...).
+
+    Raises:
+        CliError: naming the files and the glob to quote (exit 2).
+    """
+    files = [s for s in sources if Path(s).is_file()]
+    if not files:
+        return
+    import os
+    import re
+
+    stem = re.sub(r"\d+$", "", os.path.commonprefix([Path(f).stem for f in files]))
+    hint = f"'{Path(files[0]).parent / (stem + '*' + Path(files[0]).suffix)}'"
+    if len(files) > 1:
+        raise CliError(f"{len(files)} SOURCEs are single image files ({files[0]}, {files[1]}, ...): the shell "
+                       f"expands an unquoted glob into one SOURCE per file, but each SOURCE is one camera: quote the "
+                       f"glob ({hint}) or pass the folder", EXIT_USAGE)
+    raise CliError(f"SOURCE {files[0]}: a single image file, but each SOURCE is one camera's images: a folder or a "
+                   f"quoted glob ({hint})", EXIT_USAGE)
+
+
+def _read_cache(args: argparse.Namespace, board, sources: list[str]):
+    """The detections of ``--corners-cache``, every usable view with its image size.
+
+    Raises:
+        CliError: a usable view whose image is not at hand to give its size, and no ``--imagersize``.
+    """
+    from calibration.boards import read_corners_vnl
+
+    n = len(sources) or 1
+    sizes = [tuple(args.imagersize)] * n if args.imagersize else None
+    detections = read_corners_vnl(args.corners_cache, board, sources=sources or None, imagersizes=sizes)
+    lost = next((d for d in detections.usable() if d.imagersize is None), None)
+    if lost is not None:
+        raise CliError(f"--corners-cache {args.corners_cache}: the image {lost.path} is not found (as named, nor "
+                       "beside the cache), so its size is unknown: pass --imagersize W H")
+    return detections
+
+
+def _at(path: str, stage: Path, out: Path) -> str:
+    """An image's name in ``stage`` as it will be named once ``stage`` is in ``out``'s place."""
+    p = Path(path)
+    return str(out / p.relative_to(stage)) if p.is_relative_to(stage) else path
+
+
+def _run_into(out, args: argparse.Namespace, console, command: str, board, sources, detections, lensmodel: str,
+              rig) -> int:
+    """Everything after the checks, written into ``out.stage``; commits ``out`` at the end.
+
+    Raises:
+        _Failed: the solve (or what follows it) failed; the diagnosis is in ``out.stage``.
+    """
+    from calibration.boards import detect_views, images_of, write_corners_vnl
+    from calibration.errors import CalibrationError
+    from calibration.report import write_failure
+    from calibration.solve import Rejected
+
+    stage = out.stage
     timings: dict[str, float] = {}
     truth = None
     sweep, rest_frames = args.register, args.rest_frames
+    sweep_name = sweep
     if args.demo:
-        from calibration.synthetic import make_synthetic_set, record_sweep
+        from calibration.synthetic import DETECTED_VIEW_ANGLE_DEG, make_synthetic_set, record_sweep
 
-        truth = make_synthetic_set(rig, args.views, seed=args.seed)
+        # only views the detector finds: --views is the number of usable views, every one needed at the fewest
+        truth = make_synthetic_set(rig, args.views, seed=args.seed, max_view_angle_deg=DETECTED_VIEW_ANGLE_DEG)
         board = truth.board
         t0 = time.perf_counter()
         with _progress(console, args.quiet) as prog:
             task = prog.add_task("rendering", total=truth.n_views * len(rig.cameras))
-            folders = truth.write_images(out / "images", seed=args.seed,
+            folders = truth.write_images(stage / "images", seed=args.seed,
                                          progress=lambda done, total: prog.update(task, completed=done))
         timings["render_s"] = time.perf_counter() - t0
         sources = [str(f) for f in folders]
         if sweep is None:
-            sweep, rest_frames = record_sweep(rig, out / "sweep.mcap", seed=args.seed)
+            sweep, rest_frames = record_sweep(rig, stage / "sweep.mcap", seed=args.seed)
+            sweep_name = out.path / "sweep.mcap"
     t0 = time.perf_counter()
-    if args.corners_cache is not None:
-        n = len(sources) or None
-        sizes = [tuple(args.imagersize)] * (n or 1) if args.imagersize else None
-        detections = read_corners_vnl(args.corners_cache, board, sources=sources or None, imagersizes=sizes)
-    else:
-        from calibration.boards import images_of
-
+    if detections is None:
         total = sum(len(images_of(s)) for s in sources)
         with _progress(console, args.quiet) as prog:
             task = prog.add_task("finding corners", total=total)
             detections = detect_views(sources, board, progress=lambda done, total: prog.update(task, completed=done))
-        write_corners_vnl(out / "corners.vnl", detections, note=f"made by: {command}\n{board.describe()}")
+        for d in detections.detections:
+            d.path = _at(d.path, stage, out.path)
+        write_corners_vnl(stage / "corners.vnl", detections, note=f"made by: {command}\n{board.describe()}")
     timings["corners_s"] = time.perf_counter() - t0
     for d in detections.skipped():
         _say(console, f"skipped {d.path} (camera {d.camera}): {d.reason}")
+    try:
+        return _solve_into(out, args, console, command, detections, lensmodel, rig, truth, sweep, sweep_name,
+                           rest_frames, timings)
+    except _Failed:
+        raise
+    except CalibrationError as e:
+        rejected = [Rejected(d.path, d.camera, d.frame, "detection", d.reason) for d in detections.skipped()]
+        payload = write_failure(stage, str(e), command, rejected)
+        if args.json:
+            import json
 
-    from calibration.solve import calibrate
+            print(json.dumps(payload, allow_nan=False))
+        raise _Failed(str(e)) from None
 
+
+def _solve_into(out, args: argparse.Namespace, console, command: str, detections, lensmodel: str, rig, truth, sweep,
+                sweep_name, rest_frames: int, timings: dict) -> int:
+    from calibration.solve import ResidualLimitError, calibrate
+
+    stage = out.stage
+    failed = None
     with console.status("solving", spinner="dots") if not args.quiet else _Null() as status:
-        def stage(name: str) -> None:
+        def stage_name(name: str) -> None:
             if status is not None:
                 status.update(f"solving: {name}")
 
-        cal = calibrate(detections, lensmodel=lensmodel, focal_px=args.focal, max_rms_px=args.max_rms,
-                        progress=stage)
+        try:
+            cal = calibrate(detections, lensmodel=lensmodel, focal_px=args.focal, max_rms_px=args.max_rms,
+                            progress=stage_name)
+        except ResidualLimitError as e:
+            # converged, but above the limit: its report (residuals, worst views, plots) says why
+            cal = e.calibration
+            failed = (f"camera {e.camera} RMS {e.rms_px:.2f} px exceeds --max-rms {e.limit_px:g} px (worst view "
+                      f"{cal.worst_view[e.camera][0]} at {cal.worst_view[e.camera][1]:.2f} px)")
     timings["solve_s"] = cal.solve_s
 
     import mrcal
@@ -289,7 +425,7 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
     from calibration.report import make_report, write_report
 
     registration, models, frame, centre_ref, centre_from = None, cal.models, "camera 0", None, None
-    if sweep is not None:
+    if sweep is not None and failed is None:
         from calibration.registration import models_in_rig_frame, read_sweep, register
 
         t0 = time.perf_counter()
@@ -300,43 +436,63 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         models = models_in_rig_frame(cal.models, reg.rt_rig_ref)
         frame = "rig"
         centre_ref = mrcal.transform_point_rt(mrcal.invert_rt(reg.rt_rig_ref), rig.eye_center_mm)
-        centre_from = f"the registration of {sweep}"
+        centre_from = f"the registration of {sweep_name}"
     elif rig is not None:
         # Not registered: the rig file's own pose of camera 0 places the eye centre in camera 0's frame.
         centre_ref = mrcal.transform_point_rt(rig.cameras[0].model.rt_cam_ref(), rig.eye_center_mm)
         centre_from = f"{args.rig or 'the built-in rig'}: camera 0's pose in the rig (not registered)"
     t0 = time.perf_counter()
     with console.status("uncertainty", spinner="dots") if not args.quiet else _Null():
-        report = make_report(cal, eye_center_ref_mm=centre_ref, out_dir=out, registration=registration,
+        report = make_report(cal, eye_center_ref_mm=centre_ref, out_dir=stage, registration=registration,
                              output_models=models, frame=frame, command=command, eye_center_from=centre_from)
     timings["report_s"] = time.perf_counter() - t0
-    (out / "cameras").mkdir(exist_ok=True)
-    for c, m in enumerate(models):
-        m.write(str(out / "cameras" / f"{c}.cameramodel"),
-                note=f"made by: {command}\nocusim camera {c}; extrinsics rt_cam_ref are rt_cam_{frame.replace(' ', '')}"
-                     f", mm; RMS {cal.rms_px[c]:.3f} px")
-    if rig is not None and frame == "rig":
-        from mechanical.rig import CameraSpec
-
-        rig.with_cameras([CameraSpec(s.name, f"cameras/{c}.cameramodel", models[c])
-                          for c, s in enumerate(rig.cameras[:len(models)])]).save(out)
+    final = out.path if failed is None else out.failure_place()
+    report.plots = [_at(p, stage, final) for p in report.plots]
     extra: dict = {"timings": timings}
-    if truth is not None:
-        extra["truth"] = compare_with_truth(models if frame == "rig" else cal.models, truth.rig, frame)
-    write_report(report, out, extra=extra)
+    if failed is None:
+        (stage / "cameras").mkdir()
+        for c, m in enumerate(models):
+            m.write(str(stage / "cameras" / f"{c}.cameramodel"),
+                    note=f"made by: {command}\nocusim camera {c}; extrinsics rt_cam_ref are "
+                         f"rt_cam_{frame.replace(' ', '')}, mm; RMS {cal.rms_px[c]:.3f} px")
+        if rig is not None and frame == "rig":
+            from mechanical.rig import CameraSpec
+
+            rig.with_cameras([CameraSpec(s.name, f"cameras/{c}.cameramodel", models[c])
+                              for c, s in enumerate(rig.cameras[:len(models)])]).save(stage)
+        if truth is not None:
+            extra["truth"] = compare_with_truth(models if frame == "rig" else cal.models, truth.rig, frame)
+    payload = write_report(report, stage, extra=extra, error=failed)
     _say(console, report.to_text())
     _say(console, ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timings.items()))
-    if truth is not None:
+    if "truth" in extra:
         t = extra["truth"]
         _say(console, f"against the truth: focal {t['focal_error_pct_max']:.3f} % max, principal point "
                       f"{t['principal_point_error_px_max']:.2f} px max, camera position "
                       f"{t['position_error_mm_max']:.4f} mm max")
-    _say(console, f"wrote {out}/cameras/*.cameramodel, report.txt, report.json, corners.vnl and plots")
     if args.json:
         import json
 
-        print(json.dumps(report.to_json() | extra, allow_nan=False))
+        print(json.dumps(payload, allow_nan=False))
+    if failed is not None:
+        raise _Failed(failed)
+    written = _listing(stage)
+    out.commit()
+    _say(console, f"wrote {out.path}/: {written}")
     return 0
+
+
+def _listing(folder: Path) -> str:
+    """What a run wrote, for its last line: the top of ``folder``, the models and the rendered images counted."""
+    parts = []
+    for p in sorted(folder.iterdir()):
+        if p.name == "cameras":
+            parts += [f"cameras/{m.name}" for m in sorted(p.iterdir())]
+        elif p.name == "images":
+            parts.append(f"images/ ({sum(1 for _ in p.rglob('*.png'))} images)")
+        else:
+            parts.append(p.name)
+    return ", ".join(parts)
 
 
 def compare_with_truth(models: list, truth_rig, frame: str) -> dict:

@@ -22,7 +22,7 @@ def test_help_is_instant_and_complete():
 
 @pytest.mark.parametrize(("args", "message", "code"), [
     (["nowhere/"], "the board is needed", 2),  # usage: exit 2, as the epilog says
-    (["nowhere/", "--board", "9x6", "--square", "25"], "nowhere/: no images", 1),
+    (["nowhere/", "--board", "9x6", "--square", "25"], "nowhere/: no such folder", 1),
     (["--board", "9x6", "--square", "25", "x/", "--lensmodel", "LENSMODEL_NOPE"], "lens model LENSMODEL_NOPE", 2),
 ])
 def test_errors_are_one_line(tmp_path, args, message, code):

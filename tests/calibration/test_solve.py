@@ -78,10 +78,17 @@ def test_too_few_views_mixed_sizes_unknown_lensmodel_refused_before_solve(synthe
         calibrate(mixed)
 
 
-def test_non_convergence_says_so_with_residuals(synthetic):
-    with pytest.raises(ConvergenceError, match=r"did not converge.*RMS 0\.4\d px \(limit 0.1 px\)") as e:
+def test_rms_above_the_limit_says_so_with_residuals_and_the_calibration(synthetic):
+    """A solve that converged to an RMS above the limit is not said to have failed to converge; the error holds the
+    calibration (for its report) and the residuals."""
+    from calibration.solve import ResidualLimitError
+
+    with pytest.raises(ResidualLimitError, match=r"camera \d RMS 0\.4\d px exceeds the limit of 0.1 px") as e:
         calibrate(synthetic.detections(0.3, seed=2), max_rms_px=0.1)
+    assert isinstance(e.value, ConvergenceError) and "converge" not in str(e.value)
     assert set(e.value.residuals) == {"camera 0", "camera 1", "camera 2"}
+    cal = e.value.calibration
+    assert e.value.rms_px == max(cal.rms_px) > 0.1 and e.value.camera == cal.rms_px.index(e.value.rms_px)
 
 
 def test_bad_view_is_rejected_with_its_reason(synthetic):

@@ -50,12 +50,11 @@ def _calibrate(out: Path, cache: Path, sides: list[str], *extra: str) -> subproc
 
 @pytest.fixture(scope="module")
 def single(tmp_path_factory, corners) -> Path:
-    """The left camera alone, written with --force into a folder that already holds a file (which is kept)."""
+    """The left camera alone, written into an empty folder."""
     out = tmp_path_factory.mktemp("single")
-    (out / "notes.txt").write_text("mine\n")
-    p = _calibrate(out, corners[0], ["left"], "--force")
+    p = _calibrate(out, corners[0], ["left"])
     assert p.returncode == 0, p.stderr
-    assert "Warning" not in p.stderr and (out / "notes.txt").read_text() == "mine\n"
+    assert "Warning" not in p.stderr
     return out
 
 
@@ -262,7 +261,8 @@ def test_map_marks_where_mrcal_cannot_unproject_and_warns_nothing(tmp_path, corn
 @pytest.mark.parametrize(("out", "message"), [
     ("/proc/x", "--out /proc/x: cannot create the folder"),
     ("{tmp}/somefile.txt/sub", "--out {tmp}/somefile.txt/sub: cannot create the folder (Not a directory)"),
-    ("{tmp}/full", "--out {tmp}/full: the folder exists and is not empty; pass --force"),
+    ("{tmp}/full", "--out {tmp}/full: holds keep.txt, which ocusim calibrate does not write there; give a new or "
+                   "empty folder"),
     ("{tmp}/somefile.txt", "--out {tmp}/somefile.txt: exists and is not a folder"),
 ])
 def test_bad_out_is_one_line_before_any_work(tmp_path, out, message):
@@ -276,16 +276,3 @@ def test_bad_out_is_one_line_before_any_work(tmp_path, out, message):
     assert message.format(tmp=tmp_path) in p.stderr and "Traceback" not in p.stderr
     assert (tmp_path / "full" / "keep.txt").read_text() == "keep\n" and sorted(x.name for x in (tmp_path / "full")
                                                                               .iterdir()) == ["keep.txt"]
-
-
-def test_write_failure_after_the_solve_is_one_line_naming_the_path(tmp_path, corners):
-    """--force into a folder where a file sits at cameras/: the models cannot be written; one line names the path,
-    exit code 1, no traceback (mrcal's own solver messages may precede it)."""
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "cameras").write_text("not a folder\n")
-    p = _calibrate(out, corners[0], ["left"], "--force")
-    assert p.returncode == 1, p.stderr
-    last = p.stderr.strip().splitlines()[-1]
-    assert last == f"ocusim calibrate: error: --out {out}: cannot write {out / 'cameras'}: File exists", p.stderr
-    assert "Traceback" not in p.stderr
