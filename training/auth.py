@@ -3,7 +3,8 @@
 ``ocusim login`` checks the password, makes a random token, stores its SHA-256 in the records (never the token) and
 writes the token with the user's name and the database's URL to ``$XDG_CONFIG_HOME/ocusim/login.json``
 (``~/.config/ocusim/login.json``), permissions 0600. Every later command reads it (:func:`current_user`); a file
-readable by others is refused, as is a token the records do not know or one that expired.
+readable by others is refused, as is a token the records do not know or one that expired. A command given neither
+``--db`` nor ``$OCUSIM_DB`` works on the records its login was made against (:func:`records_url`).
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ import stat
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
-from training.errors import LoginError, RecordsError
+from training.errors import LoginError
 
 __all__ = ["LOGIN_DAYS", "MIN_PASSWORD", "check_password", "credential_path", "current_user", "hash_password",
-           "logged_in", "login", "logout", "read_password", "verify_password"]
+           "logged_in", "login", "logout", "read_password", "records_url", "verify_password"]
 
 LOGIN_DAYS = 7  # a login lasts a week (a training rotation's working week), then the password is asked again
 MIN_PASSWORD = 8
@@ -63,9 +64,13 @@ def login(records, name: str, password: str) -> Path:
     """Check ``name``'s password and write the credential file; its path.
 
     Raises:
+        RecordsError: a name no user can have (:func:`~training.records.models.check_user_name`).
         LoginError: an unknown user or a wrong password (the same message for both: a login does not tell which
             names exist), logged in the audit.
     """
+    from training.records.models import check_user_name
+
+    check_user_name(name)
     user = records.find_user(name)
     if user is None or not verify_password(user.password_hash, password):
         records.audit(name, "login", False, "unknown user or wrong password")
@@ -84,12 +89,13 @@ def login(records, name: str, password: str) -> Path:
     return path
 
 
-def _read_credentials() -> dict:
+def _read_credentials(private: bool = True) -> dict:
+    """The credential file's ``user``, ``token`` and ``db``; ``private``: refuse a file readable by others."""
     path = credential_path()
     if not path.is_file():
         raise LoginError(f"not logged in ({path} does not exist): run `ocusim login NAME`")
     mode = stat.S_IMODE(path.stat().st_mode)
-    if mode & 0o077:
+    if private and mode & 0o077:
         raise LoginError(f"{path}: readable by others (mode {mode:o}); it must be 0600: log in again")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -107,7 +113,12 @@ def current_user(records):
     doc = _read_credentials()
     found = records.token_user(_sha(doc["token"]))
     if found is None or found[0].name != doc["user"]:
-        raise LoginError(f"the login of {doc['user']} is not known to the database {records.url}: log in again")
+        from training.records.db import shown_url
+
+        elsewhere = (f" (your login is for {shown_url(doc['db'])}: pass --db {shown_url(doc['db'])} or set OCUSIM_DB "
+                     "to it)" if doc["db"] and doc["db"] != records.url else "")
+        raise LoginError(f"the login of {doc['user']} is not known to the database {shown_url(records.url)}: log in "
+                         f"again{elsewhere}")
     user, expires = found
     if expires.tzinfo is None:  # SQLite gives back naive times (stored as UTC)
         expires = expires.replace(tzinfo=UTC)
@@ -116,36 +127,75 @@ def current_user(records):
     return user
 
 
-def logout(records) -> None:
-    """End the login: forget its token in the records and remove the credential file."""
+def logout(db: str | None = None) -> str | None:
+    """End the login: forget its token in the records it was made against (``db``, ``--db``, if given) and remove the
+    credential file (also when the records cannot be reached: the token then lives on only in them). The name of
+    the user logged out, None when nobody was (no credential file, or one that is not a login). Creates no database.
+
+    Raises:
+        DatabaseUnavailable: the records could not forget the token (the credential file is removed all the same).
+    """
+    from training.errors import DatabaseUnavailable
+    from training.records.db import open_records, resolve_url, sqlite_file
+
+    path = credential_path()
+    if not path.is_file():
+        return None
+    try:  # a login readable by others is ended too, and most of all (its token may have been copied)
+        doc = _read_credentials(private=False)
+    except LoginError:  # not a login file: no token to revoke
+        path.unlink(missing_ok=True)
+        return None
+    url = resolve_url(db or doc["db"] or None)
+    file = sqlite_file(url)
     try:
-        doc = _read_credentials()
-    except LoginError:
-        return
-    try:
-        records.drop_token(_sha(doc["token"]))
-    except RecordsError:
-        pass
-    credential_path().unlink(missing_ok=True)
+        if file is None or file.exists():  # records that do not exist hold no token
+            records = open_records(url, create=False)
+            try:
+                records.drop_token(_sha(doc["token"]))
+                records.audit(doc["user"], "logout", True, "")
+            finally:
+                records.close()
+    except DatabaseUnavailable as e:
+        raise DatabaseUnavailable(f"{e}: logged out here, but the token of {doc['user']} stays valid in those "
+                                  f"records until it expires ({LOGIN_DAYS} days after the login)") from e
+    finally:
+        path.unlink(missing_ok=True)
+    return doc["user"]
+
+
+def records_url(db: str | None = None) -> str:
+    """The URL of the records a command works on: ``db`` (``--db``), else ``$OCUSIM_DB``, else those the current login
+    was made against (the credential file's ``db``), else the default SQLite file
+    (``training.records.db.resolve_url``)."""
+    from training.records.db import resolve_url
+
+    if db is None and not os.environ.get("OCUSIM_DB"):
+        try:
+            db = _read_credentials(private=False)["db"] or None
+        except LoginError:
+            pass
+    return resolve_url(db)
 
 
 def logged_in(db: str | None = None):
-    """The records (``--db``, else ``$OCUSIM_DB``, else the default SQLite file) and the logged-in user in them.
+    """The records (:func:`records_url`: ``--db``, else ``$OCUSIM_DB``, else the login's, else the default SQLite
+    file) and the logged-in user in them.
 
     Raises:
         DatabaseUnavailable: the database is locked, full or gone. LoginError: no valid login.
     """
-    from training.records.db import open_records, resolve_url, sqlite_file
+    from training.records.db import open_records, sqlite_file
 
     # the login first, and records that exist: a command that needs a login creates no database on its way to
     # saying there is none (an SQLite file does not hold a login before it exists)
     doc = _read_credentials()
-    url = resolve_url(db)
+    url = records_url(db)
     path = sqlite_file(url)
     if path is not None and not path.exists():
         raise LoginError(f"the login of {doc['user']} is not known to the database {url}: it does not exist "
                          f"(a new one has its first user added with `ocusim user add NAME --role admin --db {path}`)")
-    records = open_records(db)
+    records = open_records(url, create=False)
     try:
         return records, current_user(records)
     except BaseException:
@@ -154,7 +204,12 @@ def logged_in(db: str | None = None):
 
 
 def read_password(from_stdin: bool, prompt: str = "password: ") -> str:
-    """A password from the first line of stdin (``--password-stdin``) or asked at the terminal (not echoed)."""
+    """A password from the first line of stdin (``--password-stdin``) or asked at the terminal (not echoed).
+
+    Raises:
+        LoginError: nothing on stdin; no terminal to ask at (getpass would read stdin, echoed); end of input at the
+            prompt (Ctrl-D).
+    """
     import sys
 
     if from_stdin:
@@ -163,5 +218,15 @@ def read_password(from_stdin: bool, prompt: str = "password: ") -> str:
             raise LoginError("--password-stdin: nothing on stdin")
         return line.rstrip("\r\n")
     import getpass
+    import warnings
 
-    return getpass.getpass(prompt)
+    with warnings.catch_warnings():
+        # getpass warns and reads stdin, echoed, where there is no terminal: a password is not taken that way
+        warnings.simplefilter("error", getpass.GetPassWarning)
+        try:
+            return getpass.getpass(prompt)
+        except getpass.GetPassWarning:
+            raise LoginError("no password given: no terminal to ask it at (pass it on stdin with --password-stdin)"
+                             ) from None
+        except EOFError:
+            raise LoginError("no password given (end of input at the prompt)") from None

@@ -9,7 +9,7 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     mode = "vitrectomy"                 # vitrectomy | photocoagulation: ocusim/modes/<mode>.py
     requires = ["membrane"]             # stages the exercise needs: ocusim/stages/<stage>.py
     instrument = "vitrector"            # the tool trocar's instrument (a key of the rig's [instruments])
-    duration_s = 30.0                   # the longest the exercise runs, s
+    duration_s = 30.0                   # the longest the exercise runs, s: its end
     end_when_targets_reached = true     # the exercise ends once every target is reached (default false)
 
     [config]                            # overlaid on the mode's configuration ([loop], [controls], [vitreous], ...)
@@ -39,6 +39,10 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     metric = "retinal_breaks"
     points = 25.0
     max_points = 50.0
+
+The exercise's end is every target reached (with ``end_when_targets_reached``) or its ``duration_s`` run; a
+session that did not reach it (a run stopped early or cut off) is incomplete (``training.metrics.completion``): it
+never passes (``training.scoring``).
 
 Refused, with the file and key named: an unknown key, a wrong type or range, a metric that does not exist, a metric
 both in a category and a penalty (a penalty must move the score by exactly its points), a target the instrument
@@ -157,7 +161,7 @@ class Exercise:
     def metric_names(self) -> list[str]:
         """Every metric the score reads."""
         names = [r.metric for c in self.categories for r in c.rules] + [p.metric for p in self.penalties]
-        names.append("task_time_s")
+        names += ["task_time_s", "exercise_completed"]
         return list(dict.fromkeys(names))
 
 
@@ -282,7 +286,8 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
         raise _fail(source, "[laser] spacing_widths", f"= {show(spacing)}: [low, high] with 0 <= low <= high <= 20")
     context = MetricContext(tip_radius_mm=rig.instruments[instrument].radius_mm if instrument in rig.instruments
                             else 0.32, wanted_grades=grades, spacing_widths=(float(spacing[0]), float(spacing[1])),
-                            eye_center_mm=tuple(float(x) for x in rig.eye_center_mm))
+                            eye_center_mm=tuple(float(x) for x in rig.eye_center_mm), duration_s=duration,
+                            end_when_targets_reached=end_on_targets)
 
     categories, penalties = _scoring(_want(doc, "scoring", dict, source), source)
     if targets and not any(r.metric == "targets_reached_share" for c in categories for r in c.rules):

@@ -7,7 +7,9 @@ and :meth:`ExercisePlan.stage`, a stage to add to the run's loop (after the mode
 - adds ``exercise_start`` at the first tick, ``target_reached`` when the tool tip comes within a target's radius,
   ``peel_progress`` whenever the peeled share of the membrane grows by a percentage point (checked at 10 Hz), and
   ``exercise_end`` when it closes (the recorder, closed after it, writes them);
-- writes the tracked instruments' tips on ``/exercise/poses`` (eye frame, mm) at the camera rate;
+- writes the exercise file it runs on ``/exercise/definition`` once, before the run (the shipped one, or an
+  expert's version kept in the records), and the tracked instruments' tips on ``/exercise/poses`` (eye frame, mm)
+  at the camera rate;
 - ends the run as a normal end once every target is reached (``sim.end()``) where the exercise says so
   (``end_when_targets_reached``), and at its close writes the score on
   ``/scores`` (``training.scoring``): the same numbers a re-score of the file gives.
@@ -24,10 +26,17 @@ from pathlib import Path
 
 import numpy as np
 
-from training.curriculum import Exercise, check_available, find_exercise
+from training.curriculum import Exercise, check_available, exercise_sha256, find_exercise
 from training.metrics import PoseTrack, SessionData
 from training.scoring import ScoreResult, score_session
-from training.session_data import POSES_SCHEMA, POSES_TOPIC, SCORES_SCHEMA, SCORES_TOPIC
+from training.session_data import (
+    DEFINITION_SCHEMA,
+    DEFINITION_TOPIC,
+    POSES_SCHEMA,
+    POSES_TOPIC,
+    SCORES_SCHEMA,
+    SCORES_TOPIC,
+)
 
 __all__ = ["ExercisePlan", "ExerciseRun", "ExerciseStage", "PEEL_CHECK_HZ", "run_exercise", "run_laser_exercise",
            "start_exercise"]
@@ -38,8 +47,9 @@ PEEL_STEP = 0.01  # peel_progress whenever the share grew by this much
 
 class ExerciseStage:
     """Watches the exercise each camera tick (see the module's docstring); ``writer`` (the run's recording, or None)
-    receives ``/exercise/poses`` and, unless ``write_scores`` is False, ``/scores`` (registered here unless the
-    writer has it already, as a session file does); ``eye_radius_mm`` places the targets."""
+    receives ``/exercise/definition`` (at once), ``/exercise/poses`` and, unless ``write_scores`` is False,
+    ``/scores`` (registered here unless the writer has it already, as a session file does); ``eye_radius_mm``
+    places the targets."""
 
     name = "exercise"
 
@@ -60,6 +70,9 @@ class ExerciseStage:
         self._t = 0.0
         self._frame = 0
         if writer is not None:
+            writer.channel(DEFINITION_TOPIC, "ocusim.ExerciseDefinition", DEFINITION_SCHEMA)
+            writer.message(DEFINITION_TOPIC, 0.0, {"t": 0.0, "name": exercise.name, "source": exercise.source,
+                                                   "sha256": exercise_sha256(exercise), "text": exercise.text})
             writer.channel(POSES_TOPIC, "ocusim.ExercisePoses", POSES_SCHEMA)
             if write_scores and not writer.has_channel(SCORES_TOPIC):  # a session file registers it itself
                 writer.channel(SCORES_TOPIC, "ocusim.Score", SCORES_SCHEMA)

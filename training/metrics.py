@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric", "MetricContext", "PoseTrack",
-           "SessionData", "compute_metrics"]
+__all__ = ["END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric", "MetricContext",
+           "PoseTrack", "SessionData", "completion", "compute_metrics"]
 
 # Idle motion: the tip's mean position over consecutive windows of IDLE_WINDOW_S moves less than IDLE_MOVE_MM.
 # Averaging over a window of 0.25 s spans 1.5-3 cycles of physiological tremor (6-12 Hz), so tremor does not count
@@ -29,6 +29,10 @@ IDLE_WINDOW_S = 0.25
 IDLE_MOVE_MM = 0.15
 # Zones a laser burn must never land in (the photocoagulation mode's laser_shot zones).
 FORBIDDEN_ZONES = ("fovea", "disc", "vessel")
+# An exercise ran its whole duration when its exercise_end came at most this long before duration_s: the stage's last
+# tick is one period before the run's end (4 ms at 250 Hz, 10 ms at the cohorts' 100 Hz, 20 ms at the slit lamp's
+# recorder rate of 50 Hz).
+END_TOLERANCE_S = 0.05
 
 
 @dataclass
@@ -67,26 +71,33 @@ class SessionData:
 @dataclass(frozen=True)
 class MetricContext:
     """What some metrics need besides the session: the tool's tip radius (mm, for the injured area), a laser
-    exercise's wanted burn grades and edge-to-edge spacing (in burn widths), and the eye's centre in the eye frame
-    (mm: the rig's, for the round of a break)."""
+    exercise's wanted burn grades and edge-to-edge spacing (in burn widths), the eye's centre in the eye frame
+    (mm: the rig's, for the round of a break), and where the exercise ends (its ``duration_s``, s; inf: none known,
+    and whether it ends once every target is reached: :func:`completion`)."""
 
     tip_radius_mm: float = 0.32
     wanted_grades: tuple[str, ...] = ("light", "moderate")
     spacing_widths: tuple[float, float] = (0.5, 1.0)
     eye_center_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration_s: float = math.inf
+    end_when_targets_reached: bool = False
 
 
 @dataclass(frozen=True)
 class Metric:
     """A metric: its ``name``, ``unit``, one-line ``doc`` and ``fn(session, context) -> float``; ``needs``, where
     set, the count metric that must be above zero for a score to credit it (a quality of the treatment's burns, or
-    the time the treatment took, says nothing of a treatment that burned nothing: ``training.scoring``)."""
+    the time the treatment took, says nothing of a treatment that burned nothing: ``training.scoring``);
+    ``accrues``: the metric only grows as the run goes on (time, path, idle time), so a rule that wants little of it
+    says little of a run stopped before the exercise's end (``training.scoring`` says why it still credits it: such a
+    run never passes)."""
 
     name: str
     unit: str
     doc: str
     fn: Callable[[SessionData, MetricContext], float]
     needs: str | None = None
+    accrues: bool = False
 
 
 def task_time_s(s: SessionData, c: MetricContext) -> float:
@@ -98,6 +109,38 @@ def task_time_s(s: SessionData, c: MetricContext) -> float:
     t0 = start[0].t if start else (min(times) if times else 0.0)
     t1 = end[-1].t if end else (max(times) if times else 0.0)
     return max(0.0, t1 - t0)
+
+
+def completion(s: SessionData, c: MetricContext) -> tuple[bool, str]:
+    """Whether the session reached its exercise's end, and how or why not (a phrase).
+
+    The exercise's end (``training.curriculum``): every target reached, for an exercise that ends so
+    (``end_when_targets_reached``), or its whole ``duration_s`` run: ``exercise_end`` at least ``duration_s`` less
+    :data:`END_TOLERANCE_S` after ``exercise_start``. Anything else is incomplete: a run stopped early (Ctrl-C, a
+    signal, a window closed, a ``--duration`` shorter than the exercise's, a source that ran out) or cut off before its
+    ``exercise_end`` (killed).
+    """
+    start, end = s.of("exercise_start"), s.of("exercise_end")
+    if not start or not end:
+        return False, "cut off before the exercise's end (no exercise_start and exercise_end)"
+    n = int(start[0].data["targets"])
+    reached = len({e.data["target"] for e in s.of("target_reached")})
+    if c.end_when_targets_reached and n and reached >= n:
+        return True, f"every target reached ({n})"
+    ran = end[-1].t - start[0].t
+    if ran >= c.duration_s - END_TOLERANCE_S:
+        return True, f"ran its {c.duration_s:g} s"
+    stops = [e.data["stopped_by"] for e in s.of("run_end") if e.data["stopped_by"]]
+    why = f"stopped ({stops[-1]})" if stops else "ended"
+    of = f" of its {c.duration_s:g} s" if math.isfinite(c.duration_s) else " (no exercise duration to reach)"
+    targets = f", {reached} of {n} targets reached" if n else ""
+    return False, f"{why} at {ran:.2f} s{of}{targets}"
+
+
+def exercise_completed(s: SessionData, c: MetricContext) -> float:
+    """Exercise completed, 1 or 0: 1 when the session reached the exercise's end (every target reached where the
+    exercise ends so, else its whole duration: :func:`completion`), 0 for a run stopped early or cut off."""
+    return 1.0 if completion(s, c)[0] else 0.0
 
 
 def _shots(s: SessionData) -> list:
@@ -383,15 +426,16 @@ def break_surround_share(s: SessionData, c: MetricContext) -> float:
     return float(np.mean(shares)) if shares else 0.0
 
 
-def _metric(fn: Callable, unit: str, name: str | None = None, needs: str | None = None) -> Metric:
+def _metric(fn: Callable, unit: str, name: str | None = None, needs: str | None = None,
+            accrues: bool = False) -> Metric:
     doc = (fn.__doc__ or "").strip().split("\n")[0]
-    return Metric(name or fn.__name__, unit, doc, fn, needs)
+    return Metric(name or fn.__name__, unit, doc, fn, needs, accrues)
 
 
 METRICS: dict[str, Metric] = {m.name: m for m in (
-    _metric(task_time_s, "s"), _metric(treatment_time_s, "s", needs="laser_burns"), _metric(path_length_mm, "mm"),
-    _metric(light_path_length_mm, "mm"),
-    _metric(idle_time_s, "s"), _metric(retinal_contacts, "count"), _metric(retinal_contact_time_s, "s"),
+    _metric(task_time_s, "s", accrues=True), _metric(treatment_time_s, "s", needs="laser_burns", accrues=True),
+    _metric(path_length_mm, "mm", accrues=True), _metric(light_path_length_mm, "mm", accrues=True),
+    _metric(idle_time_s, "s", accrues=True), _metric(retinal_contacts, "count"), _metric(retinal_contact_time_s, "s"),
     _metric(max_contact_force_n, "N"), _metric(injured_retina_area_mm2, "mm²"), _metric(peeled_fraction, "0..1"),
     _metric(tears, "count"), _metric(tear_length_mm, "mm"), _metric(grasps, "count"),
     _metric(vitreous_removed_mm3, "mm³"), _metric(traction_events, "count"), _metric(attached_gel_cuts, "count"),
@@ -403,6 +447,7 @@ METRICS: dict[str, Metric] = {m.name: m for m in (
     _metric(target_zone_share, "0..1", needs="laser_burns"),
     _metric(break_surround_share, "0..1", needs="laser_burns"),
     *(_metric(_zone_hits(z), "count", f"{z}_hits") for z in FORBIDDEN_ZONES),
+    _metric(exercise_completed, "0 or 1"),
 )}
 """Every metric by name: its unit, what it measures, its function."""
 

@@ -1,15 +1,18 @@
 """The HTML progress report (jinja2 + plotly): per user, the curriculum's progress, scores over time per exercise
-(plots), every session with what cost its points, and the last sessions' key moments (contacts, tears, breaks,
-burns in forbidden zones, targets reached) over the tool tip's path read back from the session file, whose SHA-256
-is checked first (a tampered file's moments are refused and said so)."""
+(plots), every session with its result (passed, failed, or incomplete: the exercise did not reach its end) and what
+cost its points, and the last sessions' key moments (contacts, tears, breaks, burns in forbidden zones, targets
+reached) over the tool tip's path read back from the session file. Every session file's SHA-256 is checked first
+against the one recorded with it: a tampered or missing file is said on its row and counted in the report's summary,
+and its moments are refused."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-__all__ = ["KEY_EVENTS", "MOMENTS", "write_report"]
+__all__ = ["KEY_EVENTS", "MOMENTS", "FileCheck", "Report", "check_file", "write_report"]
 
 MOMENTS = 3  # the last sessions whose key moments are shown
 KEY_EVENTS = {"retina_contact_start": lambda d: f"retina touched ({1e3 * d['force_n']:.1f} mN)",
@@ -20,6 +23,59 @@ KEY_EVENTS = {"retina_contact_start": lambda d: f"retina touched ({1e3 * d['forc
               "target_reached": lambda d: f"target {d['target']} reached ({d['distance_mm']:.2f} mm)",
               "grasp": lambda d: f"grasp ({d['nodes']} nodes)",
               "laser_shot": lambda d: f"laser burn in the {d['zone']}"}
+
+
+@dataclass(frozen=True)
+class FileCheck:
+    """A recorded session file checked against its record: ``state`` ``ok``, ``tampered`` (its SHA-256 differs from
+    the recorded one), ``missing`` (no file at the recorded path) or ``unreadable``; ``note`` says so in a line
+    naming the file (empty when ok)."""
+
+    state: str
+    note: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.state == "ok"
+
+
+def check_file(rec) -> FileCheck:
+    """The session file of the record ``rec`` (``training.records`` ``SessionRecord``) against its SHA-256."""
+    from training.session_data import file_sha256
+
+    path = Path(rec.path)
+    try:
+        actual = file_sha256(path)
+    except FileNotFoundError:
+        return FileCheck("missing", f"{path}: missing (no file where it was recorded)")
+    except OSError as e:
+        return FileCheck("unreadable", f"{path}: cannot be read ({e.strerror or e})")
+    if actual != rec.sha256:
+        return FileCheck("tampered", f"{path}: changed since it was recorded (SHA-256 differs): tampered, refused")
+    return FileCheck("ok")
+
+
+@dataclass
+class Report:
+    """A written report: its ``page`` (``index.html``), how many session files were checked, and the notes of those
+    that failed the check (``tampered``; ``missing``: missing or unreadable)."""
+
+    page: Path
+    checked: int = 0
+    tampered: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+
+
+def _result(score) -> tuple[str, str]:
+    """A recorded score's result and its CSS class: passed, failed, incomplete (the exercise did not reach its end),
+    or, for a score from before completion was scored, failed/passed "(completion not scored: ocusim rescore)"."""
+    done = (score.metrics or {}).get("exercise_completed")
+    if done is not None and done < 1.0:
+        return "incomplete", "fail"
+    shown = "passed" if score.passed else "failed"
+    if done is None:
+        shown += " (completion not scored: ocusim rescore)"
+    return shown, "pass" if score.passed else "fail"
 
 
 def _lost(exercise: str, score) -> list[tuple[str, float]]:
@@ -52,18 +108,18 @@ def _snapshots(rec, times: list[float], out_dir: Path) -> list[dict]:
     return out
 
 
-def _moments(rec, out_dir: Path) -> dict:
+def _moments(rec, out_dir: Path, checked: FileCheck) -> dict:
     import plotly.graph_objects as go
 
-    from training.session_data import file_sha256, read_session
+    from training.session_data import read_session
 
     out = {"id": rec.id, "exercise": rec.exercise, "score": rec.scores[-1].score if rec.scores else 0.0,
            "error": None, "events": [], "plot": "", "snapshots": []}
     path = Path(rec.path)
+    if not checked.ok:
+        out["error"] = checked.note
+        return out
     try:
-        if file_sha256(path) != rec.sha256:
-            out["error"] = f"{path}: changed since it was recorded (SHA-256 differs): tampered, refused"
-            return out
         session = read_session(path)
     except OSError as e:
         out["error"] = f"{path}: cannot be read ({e.strerror or e})"
@@ -87,9 +143,9 @@ def _moments(rec, out_dir: Path) -> dict:
     return out
 
 
-def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: bool = False) -> Path:
+def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: bool = False) -> Report:
     """Write ``out_dir/index.html`` (and ``plotly.min.js``; with ``xapi``, ``xapi.json``) for ``users`` (the records'
-    ``User`` rows the actor may see); the page's path."""
+    ``User`` rows the actor may see), each session file checked against its recorded SHA-256 first."""
     import jinja2
     import plotly.graph_objects as go
     from plotly.offline import get_plotlyjs
@@ -100,9 +156,14 @@ def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: b
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "plotly.min.js").write_text(get_plotlyjs(), encoding="utf-8")
     all_sessions = records.sessions(users)
+    report = Report(out_dir / "index.html")
     page_users = []
     for u in users:
         mine = [s for s in all_sessions if s.user_id == u.id and s.scores]
+        files = {s.id: check_file(s) for s in mine}
+        report.checked += len(files)
+        report.tampered += [f.note for f in files.values() if f.state == "tampered"]
+        report.missing += [f.note for f in files.values() if f.state in ("missing", "unreadable")]
         by_ex: dict[str, list] = {}
         for s in mine:
             by_ex.setdefault(s.exercise, []).append(s)
@@ -135,24 +196,28 @@ def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: b
                              "css": css})
         sessions = [{"id": s.id, "recorded": f"{s.recorded:%Y-%m-%d %H:%M:%S}", "exercise": s.exercise,
                      "score": s.scores[-1].score, "passed": s.scores[-1].passed,
+                     "result": _result(s.scores[-1])[0], "result_css": _result(s.scores[-1])[1],
+                     "file": files[s.id].state, "file_note": files[s.id].note,
                      "lost": _lost(s.exercise, s.scores[-1])}
                     for s in mine]
-        moments = [_moments(s, out_dir) for s in mine[-MOMENTS:]]
+        moments = [_moments(s, out_dir, files[s.id]) for s in mine[-MOMENTS:]]
+        bad = {state: sum(f.state == state for f in files.values()) for state in ("tampered", "missing",
+                                                                                   "unreadable")}
         expert = next((x.name for x in records.users() if x.id == u.expert_id), None) if u.expert_id else None
         page_users.append({"name": u.name, "role": u.role, "expert": expert, "progress": progress, "plots": plots,
-                           "sessions": sessions, "moments": moments})
+                           "sessions": sessions, "moments": moments, "files_checked": len(files), "bad_files": bad,
+                           "incomplete": sum(row["result"] == "incomplete" for row in sessions)})
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
                              autoescape=jinja2.select_autoescape(["html", "j2"]))
     title = users[0].name if len(users) == 1 else f"{actor.name}'s students"
     html = env.get_template("report.html.j2").render(
         title=title, made=f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC", actor=actor.name, db=records.url,
-        users=page_users)
-    page = out_dir / "index.html"
-    page.write_text(html, encoding="utf-8")
+        users=page_users, checked=report.checked, tampered=report.tampered, missing=report.missing)
+    report.page.write_text(html, encoding="utf-8")
     if xapi:
         from training.xapi import statements
 
         titles = {n: e.title for n, e in curriculum.items()}
         (out_dir / "xapi.json").write_text(json.dumps(statements([s for s in all_sessions if s.scores], titles),
                                                       indent=1), encoding="utf-8")
-    return page
+    return report

@@ -9,7 +9,9 @@ from dataclasses import dataclass
 
 from training.errors import TamperedSession, TrainingError
 
-__all__ = ["Rescored", "rescore", "rescore_one", "rescore_serial"]
+__all__ = ["SCHEDULER_SCHEMES", "Rescored", "check_scheduler", "rescore", "rescore_one", "rescore_serial"]
+
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")  # dask.distributed's comm protocols that reach a scheduler
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,28 @@ def rescore_one(session_id: int, path: str, sha256: str, exercise_text: str, exe
         return Rescored(session_id, None, str(e), weights)
 
 
+def check_scheduler(address: str) -> None:
+    """Refuse a centre's Dask scheduler address that is not ``PROTOCOL://HOST:PORT`` (``tcp://10.0.0.5:8786``;
+    ``HOST:PORT`` is taken as tcp), before any cluster is tried (``TrainingError`` naming ``--scheduler``)."""
+    from urllib.parse import urlsplit
+
+    form = "a Dask scheduler's address is tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786"
+    if not address.strip():
+        raise TrainingError(f"--scheduler {address!r}: empty ({form})")
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in SCHEDULER_SCHEMES:
+        raise TrainingError(f"--scheduler {address}: unknown protocol {parts.scheme!r} (one of "
+                            f"{', '.join(SCHEDULER_SCHEMES)}; {form})")
+    try:
+        port = parts.port
+    except ValueError:
+        port = -1
+    if not parts.hostname or port == -1 or parts.path not in ("", "/") or parts.query or parts.fragment:
+        raise TrainingError(f"--scheduler {address}: not HOST:PORT ({form})")
+    if port is None:
+        raise TrainingError(f"--scheduler {address}: no port ({form})")
+
+
 def rescore_serial(jobs: list[tuple]) -> list[Rescored]:
     """:func:`rescore_one` over ``jobs`` (its argument tuples) in this process, in order."""
     return [rescore_one(*job) for job in jobs]
@@ -60,7 +84,8 @@ def rescore(jobs: list[tuple], scheduler: str | None = None, workers: int = 2, p
     try to reach the scheduler.
 
     Raises:
-        TrainingError: the scheduler cannot be reached (named).
+        TrainingError: the scheduler cannot be reached, or its address is not one (named; the command line checks it
+            first with :func:`check_scheduler`).
     """
     from dask.distributed import Client, LocalCluster, as_completed
 
@@ -74,7 +99,7 @@ def rescore(jobs: list[tuple], scheduler: str | None = None, workers: int = 2, p
         else:
             try:
                 client = Client(scheduler, timeout=timeout_s)
-            except (OSError, TimeoutError) as e:
+            except (OSError, TimeoutError, ValueError) as e:
                 raise TrainingError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from e
         with client:
             futures = client.map(rescore_one, *(list(column) for column in zip(*jobs, strict=True)), pure=False)

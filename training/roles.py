@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from training.errors import AccessDenied
 
-__all__ = ["ACTIONS", "may", "require"]
+__all__ = ["ACTIONS", "may", "require", "visible_users"]
 
 ACTIONS: dict[str, tuple[str, ...]] = {
     "user.add": ("admin",),
@@ -25,7 +25,7 @@ ACTIONS: dict[str, tuple[str, ...]] = {
     "session.record": ("admin", "expert", "student"),
     "report.self": ("admin", "expert", "student"),
     "report.other": ("admin", "expert"),  # an expert: their own students only
-    "rescore": ("admin", "expert"),
+    "rescore": ("admin", "expert"),  # an expert: their own students' sessions (and their own) only
 }
 """Action -> the roles allowed to do it."""
 
@@ -37,6 +37,16 @@ def may(user, action: str, target=None) -> bool:
     if action == "report.other" and user.role == "expert":
         return target is not None and target.expert_id == user.id
     return True
+
+
+def visible_users(records, user) -> list | None:
+    """The users whose sessions ``user`` may see and act on (``report``, ``rescore``): None for everyone's (an
+    admin); an expert, their students and themself; a student, themself."""
+    if user.role == "admin":
+        return None
+    if user.role == "expert":
+        return [user, *records.students_of(user)]
+    return [user]
 
 
 def require(records, user, action: str, target=None, what: str = "") -> None:

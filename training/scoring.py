@@ -12,6 +12,12 @@ the exercise file's (``training/exercises/*.toml``, each with its ``source``); t
 - a rule whose metric ``needs`` a count (``training.metrics.Metric``) earns nothing while that count is 0: a laser
   treatment that burned nothing has no grade mix, spacing or treatment time to credit (their values, 0, would
   otherwise read as perfect), so a barrage with no burns scores none of its categories;
+- an exercise that did not reach its end (``training.metrics.completion``: every target reached where the exercise
+  ends so, else its whole ``duration_s``) is incomplete: the session never passes, and says why. Its rules are scored
+  on their values as for a complete one (a rule on what only grows as a run goes on, ``Metric.accrues``, credits a
+  short run's short time and path): voiding those was tried, and the scripted cohorts' runs, which end before their
+  exercises do, then scored alike for experts and novices (``tests/training/test_cohorts.py``) — the exercises need an
+  end of their own first (the peel done, the barrage placed);
 - a penalty takes ``min(points * count, max_points)`` off;
 - the score is ``clamp(sum(category points) - sum(penalties), 0, 100)``.
 
@@ -23,7 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from training.curriculum import Exercise
-from training.metrics import METRICS, SessionData, compute_metrics
+from training.metrics import METRICS, SessionData, completion, compute_metrics
 
 __all__ = ["ScoreResult", "score_session"]
 
@@ -33,11 +39,13 @@ class ScoreResult:
     """A session's score.
 
     Attributes:
-        exercise: its name. score: 0..100. passed: the score reached ``[pass] score`` (and the task time its
-            ``max_task_time_s``, where set). categories: name -> {"points", "max_points", "rules": [{"metric",
-            "unit", "value", "points", "max_points", "lost"}, and "void" where the rule earned nothing whatever its
-            value, saying why: ``"no laser_burns"``]}. penalties: [{"complication", "metric", "count",
-            "points"}] (only those that cost points). metrics: every metric the score read, name -> value.
+        exercise: its name. score: 0..100. passed: the exercise reached its end and the score ``[pass] score`` (and
+            the task time its ``max_task_time_s``, where set). categories: name -> {"points", "max_points", "rules":
+            [{"metric", "unit", "value", "points", "max_points", "lost"}, and "void" where the rule earned nothing
+            whatever its value, saying why: ``"no laser_burns"``]}. penalties: [{"complication",
+            "metric", "count", "points"}] (only those that cost points). metrics: every metric the score read, name
+            -> value (``exercise_completed`` among them: 1 or 0). ending: how the exercise ended or why it is
+            incomplete (``training.metrics.completion``; not in the ``/scores`` message, which holds the metric).
     """
 
     exercise: str
@@ -46,6 +54,13 @@ class ScoreResult:
     categories: dict = field(default_factory=dict)
     penalties: list = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
+    ending: str = ""
+
+    @property
+    def completed(self) -> bool | None:
+        """Whether the exercise reached its end; None for a score recorded before completion was scored."""
+        done = self.metrics.get("exercise_completed")
+        return None if done is None else done >= 1.0
 
     def to_json(self) -> dict:
         """The ``/scores`` message (DESIGN.md): ``{"exercise", "score", "categories", "penalties", "metrics",
@@ -70,6 +85,7 @@ def score_session(exercise: Exercise, session: SessionData) -> ScoreResult:
     names = exercise.metric_names()
     names += [n for n in dict.fromkeys(METRICS[m].needs for m in names) if n and n not in names]
     metrics = compute_metrics(session, exercise.context, names)
+    completed, ending = completion(session, exercise.context)
     total_weight = sum(c.weight for c in exercise.categories)
     categories = {}
     earned = 0.0
@@ -79,12 +95,12 @@ def score_session(exercise: Exercise, session: SessionData) -> ScoreResult:
         rules, points = [], 0.0
         for r in c.rules:
             needs = METRICS[r.metric].needs
-            void = needs is not None and metrics[needs] <= 0
+            void = f"no {needs}" if needs is not None and metrics[needs] <= 0 else None
             got = 0.0 if void else share * r.fraction(metrics[r.metric])
             rule = {"metric": r.metric, "unit": METRICS[r.metric].unit, "value": metrics[r.metric], "points": got,
                     "max_points": share, "lost": share - got}
             if void:  # only then: a score that credited its rules reads as it did before rules could be void
-                rule["void"] = f"no {needs}"
+                rule["void"] = void
             rules.append(rule)
             points += got
         categories[c.name] = {"points": points, "max_points": worth, "rules": rules, "source": c.source}
@@ -99,6 +115,6 @@ def score_session(exercise: Exercise, session: SessionData) -> ScoreResult:
                           "source": p.source})
         off += cost
     score = float(min(100.0, max(0.0, earned - off)))
-    passed = score >= exercise.pass_score and (exercise.max_task_time_s is None
-                                               or metrics["task_time_s"] <= exercise.max_task_time_s)
-    return ScoreResult(exercise.name, score, bool(passed), categories, penalties, metrics)
+    passed = completed and score >= exercise.pass_score and (exercise.max_task_time_s is None
+                                                             or metrics["task_time_s"] <= exercise.max_task_time_s)
+    return ScoreResult(exercise.name, score, bool(passed), categories, penalties, metrics, ending)

@@ -1,5 +1,10 @@
 """A session file (DESIGN.md, Session file) read back for scoring: its ``/events``, the instruments' poses the
-exercise stage wrote on ``/exercise/poses``, its ``/scores``, and its SHA-256.
+exercise stage wrote on ``/exercise/poses``, the exercise it ran (``/exercise/definition``), its ``/scores``, and its
+SHA-256.
+
+``/exercise/definition`` (written once by ``training.exercise_run.ExerciseStage`` before the run, t = 0): ``{"t",
+"name", "source", "sha256", "text"}``, the exercise file as the run used it (shipped, or an expert's version from the
+records: ``source`` says which) and its SHA-256 (``training.curriculum.exercise_sha256``).
 
 ``/exercise/poses`` (written by ``training.exercise_run.ExerciseStage`` at the camera rate):
 ``{"t": s, "frame": int, "tool": [x, y, z] | null, "light": [x, y, z] | null}``, the tips in the EYE frame, mm, from
@@ -18,10 +23,18 @@ import numpy as np
 from training.errors import TrainingError
 from training.metrics import PoseTrack, SessionData
 
-__all__ = ["POSES_SCHEMA", "POSES_TOPIC", "SCORES_SCHEMA", "SCORES_TOPIC", "SessionFile", "check_event_data",
-           "check_poses", "file_sha256", "read_session"]
+__all__ = ["DEFINITION_SCHEMA", "DEFINITION_TOPIC", "POSES_SCHEMA", "POSES_TOPIC", "SCORES_SCHEMA", "SCORES_TOPIC",
+           "SessionFile", "check_event_data", "check_poses", "file_sha256", "read_session"]
 
-POSES_TOPIC, SCORES_TOPIC = "/exercise/poses", "/scores"
+POSES_TOPIC, SCORES_TOPIC, DEFINITION_TOPIC = "/exercise/poses", "/scores", "/exercise/definition"
+DEFINITION_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "ocusim.ExerciseDefinition",
+    "description": "The exercise file the run used (shipped or from the records) and its SHA-256.",
+    "type": "object",
+    "properties": {"t": {"type": "number"}, "name": {"type": "string"}, "source": {"type": "string"},
+                   "sha256": {"type": "string"}, "text": {"type": "string"}},
+    "required": ["t", "name", "source", "sha256", "text"], "additionalProperties": False,
+}
 _TIP = {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 POSES_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "ocusim.ExercisePoses",
@@ -114,6 +127,17 @@ def check_event_data(msg):
     return msg
 
 
+def _check_definition(msg):
+    """An ``/exercise/definition`` message as read back (raises ``tracking.messages.Malformed``)."""
+    from tracking.messages import Malformed, check_object
+
+    msg = check_object(msg)
+    why = _why_not(DEFINITION_SCHEMA, msg, "definition")
+    if why:
+        raise Malformed(why)
+    return msg
+
+
 def file_sha256(path: Path | str) -> str:
     """The SHA-256 of a file's bytes, hex."""
     h = hashlib.sha256()
@@ -126,8 +150,9 @@ def file_sha256(path: Path | str) -> str:
 @dataclass
 class SessionFile:
     """A session file as read: ``data`` for the metrics, the ``/scores`` messages written at its end, the exercise
-    named by its ``exercise_start``, its ``sha256``, and the messages skipped as malformed, repeated or out of order
-    (``skipped``: topic -> count)."""
+    named by its ``exercise_start``, its ``sha256``, the messages skipped as malformed, repeated or out of order
+    (``skipped``: topic -> count), and the exercise file the run used (``definition``: the ``/exercise/definition``
+    message, None in a session written before it was)."""
 
     path: Path
     data: SessionData
@@ -135,6 +160,7 @@ class SessionFile:
     exercise: str | None = None
     sha256: str = ""
     skipped: dict = field(default_factory=dict)
+    definition: dict | None = None
 
 
 def read_session(path: Path | str) -> SessionFile:
@@ -149,9 +175,10 @@ def read_session(path: Path | str) -> SessionFile:
 
     path = Path(path)
     result = ScanResult()
-    events, scores, ts, tools, lights = [], [], [], [], []
+    events, scores, ts, tools, lights, definitions = [], [], [], [], [], []
     nan3 = [math.nan] * 3
-    checks = {**SESSION_CHECKS, "/events": check_event_data, POSES_TOPIC: check_poses}
+    checks = {**SESSION_CHECKS, "/events": check_event_data, POSES_TOPIC: check_poses,
+              DEFINITION_TOPIC: _check_definition}
     try:
         for topic, _t, msg in scan_stream(path, result, checks):
             if topic == "/events":
@@ -162,12 +189,15 @@ def read_session(path: Path | str) -> SessionFile:
                 lights.append(msg["light"] or nan3)
             elif topic == SCORES_TOPIC:
                 scores.append(msg)
+            elif topic == DEFINITION_TOPIC:
+                definitions.append(msg)
     except StreamError as e:
         raise TrainingError(str(e)) from e
     start = [e for e in events if e.kind == "exercise_start"]
     poses = PoseTrack(np.array(ts), np.array(tools).reshape(-1, 3), np.array(lights).reshape(-1, 3))
     return SessionFile(path, SessionData(events, poses), scores, start[0].data["exercise"] if start else None,
-                       file_sha256(path), _count(b.topic for b in result.bad_messages))
+                       file_sha256(path), _count(b.topic for b in result.bad_messages),
+                       definitions[0] if definitions else None)
 
 
 def _count(topics) -> dict:

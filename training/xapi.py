@@ -1,7 +1,8 @@
 """Results as xAPI statements (the Experience API 1.0.3, ADL) for a learning record store: one statement a scored
 session, actor by account on this simulator, verb ``passed`` or ``failed`` (ADL's vocabulary), the exercise as a
-simulation activity, the result's score scaled to 0..1 with the raw 0-100, and the categories and penalties as
-result extensions."""
+simulation activity, the result's score scaled to 0..1 with the raw 0-100, ``completion`` whether the exercise
+reached its end (its ``exercise_completed`` metric; left out for a score recorded before completion was scored), and
+the categories and penalties as result extensions. An incomplete session is ``failed``, never ``passed``."""
 
 from __future__ import annotations
 
@@ -22,22 +23,28 @@ def _duration(seconds: float) -> str:
 
 def statement(user: str, exercise: str, title: str, score: dict, recorded, session_sha256: str) -> dict:
     """The statement of one scored session (``score``: a ``/scores`` message; ``recorded``: an aware datetime)."""
-    verb, shown = VERBS[bool(score["passed"])]
+    done = score["metrics"].get("exercise_completed")
+    passed = bool(score["passed"])  # the scoring never passes an incomplete session
+    verb, shown = VERBS[passed]
     ts = recorded.isoformat() if recorded.tzinfo else recorded.isoformat() + "+00:00"
+    result = {"score": {"scaled": round(score["score"] / 100.0, 6), "raw": score["score"], "min": 0, "max": 100},
+              "success": passed}
+    if done is not None:
+        result["completion"] = done >= 1.0
+    result.update({
+        "duration": _duration(score["metrics"].get("task_time_s", 0.0)),
+        "extensions": {f"{HOMEPAGE}/xapi/categories": {k: round(v["points"], 3)
+                                                      for k, v in score["categories"].items()},
+                       f"{HOMEPAGE}/xapi/penalties": [{"complication": p["complication"], "points": p["points"]}
+                                                      for p in score["penalties"]],
+                       f"{HOMEPAGE}/xapi/session-sha256": session_sha256}})
     return {
         "id": str(uuid.uuid5(uuid.NAMESPACE_URL, f"{HOMEPAGE}/sessions/{session_sha256}")),
         "actor": {"objectType": "Agent", "account": {"homePage": HOMEPAGE, "name": user}},
         "verb": {"id": verb, "display": {"en-US": shown}},
         "object": {"objectType": "Activity", "id": f"{HOMEPAGE}/exercises/{exercise}",
                    "definition": {"name": {"en-US": title}, "type": _SIM}},
-        "result": {"score": {"scaled": round(score["score"] / 100.0, 6), "raw": score["score"], "min": 0, "max": 100},
-                   "success": bool(score["passed"]), "completion": True,
-                   "duration": _duration(score["metrics"].get("task_time_s", 0.0)),
-                   "extensions": {f"{HOMEPAGE}/xapi/categories": {k: round(v["points"], 3)
-                                                                 for k, v in score["categories"].items()},
-                                  f"{HOMEPAGE}/xapi/penalties": [{"complication": p["complication"],
-                                                                  "points": p["points"]} for p in score["penalties"]],
-                                  f"{HOMEPAGE}/xapi/session-sha256": session_sha256}},
+        "result": result,
         "timestamp": ts,
         "version": "1.0.3",
     }

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "print_lines", "run"]
 
 
 def add_parser(sub) -> None:
@@ -37,10 +38,70 @@ def add_parser(sub) -> None:
                           "exercise of that name in the records)")
 
 
+def print_lines(lines: Iterable[str]) -> int:
+    """Print a listing, a line each; 0, or 1 when its reader closed stdout before its end (``| head``), quietly:
+    Python's recipe (the ``signal`` module's note on SIGPIPE) points stdout at /dev/null, so that the interpreter's
+    last flush does not fail too."""
+    import os
+    import sys
+
+    try:
+        for line in lines:
+            print(line)
+        sys.stdout.flush()
+        return 0
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+def _exercise_text(path: Path) -> str:
+    """The UTF-8 text of the exercise file a user named; what the system refuses, in one line naming the file."""
+    from training.errors import CurriculumError
+
+    try:
+        data = path.read_bytes()
+    except (FileNotFoundError, NotADirectoryError) as e:
+        raise CurriculumError(f"{path}: no such exercise file") from e
+    except IsADirectoryError as e:
+        raise CurriculumError(f"{path}: a folder, not an exercise file (TOML)") from e
+    except OSError as e:
+        raise CurriculumError(f"{path}: cannot be read: {e.strerror or e}") from e
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CurriculumError(f"{path}: not a text file (an exercise file is TOML): {e.reason} at byte {e.start}"
+                              ) from e
+
+
+def _show(ex) -> list[str]:
+    """``exercise show``'s lines."""
+    from training.curriculum import check_available
+
+    lines = [f"{ex.name}: {ex.title} ({ex.mode}; {ex.source})", f"  {ex.description}"]
+    try:
+        check_available(ex)
+        lines.append("  available")
+    except Exception as e:  # noqa: BLE001 - shown, not raised: `show` describes, `run` refuses
+        lines.append(f"  {e}")
+    for i, t in enumerate(ex.targets):
+        lines.append(f"  target {i}: {t.polar_deg:g} deg from the pole, azimuth {t.azimuth_deg:g} deg, "
+                     f"{t.height_mm:g} mm above the retina, within {t.radius_mm:g} mm")
+    total = sum(c.weight for c in ex.categories)
+    for c in ex.categories:
+        lines.append(f"  {c.name}: {100 * c.weight / total:.1f} points ({c.source})")
+        lines += [f"    {r.metric}: all points at {r.full:g}, none at {r.zero:g}" for r in c.rules]
+    lines += [f"  penalty {p.complication}: -{p.points:g} per {p.metric}, at most -{p.max_points:g} ({p.source})"
+              for p in ex.penalties]
+    lines.append(f"  pass: {ex.pass_score:g}"
+                 + (f", task time <= {ex.max_task_time_s:g} s" if ex.max_task_time_s else ""))
+    return lines
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim exercise``."""
     from training.auth import logged_in
-    from training.curriculum import available, check_available, curriculum_with, exercise_sha256, load_exercise
+    from training.curriculum import available, curriculum_with, exercise_sha256, parse_exercise
     from training.roles import require
 
     records, actor = logged_in(args.db)
@@ -50,7 +111,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             from training.errors import CurriculumError
 
             try:
-                ex = load_exercise(args.file)
+                # read here rather than by load_exercise: mechanical.textfile says "a exercise file"
+                ex = parse_exercise(_exercise_text(args.file), str(args.file))
             except CurriculumError as e:
                 records.audit(actor.name, f"exercise.{args.verb}", False, str(e))
                 raise
@@ -64,31 +126,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             return 0
         curriculum = curriculum_with(records.exercise_texts())
         if args.verb == "list":
-            for name, ex in curriculum.items():
-                state = "available" if available(ex) else "not available yet"
-                print(f"{name}\t{ex.mode}\t{state}\t{ex.title}")
-            return 0
+            return print_lines(f"{name}\t{ex.mode}\t{'available' if available(ex) else 'not available yet'}\t"
+                               f"{ex.title}" for name, ex in curriculum.items())
         from training.curriculum import find_exercise
 
-        ex = find_exercise(args.name, curriculum)
-        print(f"{ex.name}: {ex.title} ({ex.mode}; {ex.source})")
-        print(f"  {ex.description}")
-        try:
-            check_available(ex)
-            print("  available")
-        except Exception as e:  # noqa: BLE001 - shown, not raised: `show` describes, `run` refuses
-            print(f"  {e}")
-        for i, t in enumerate(ex.targets):
-            print(f"  target {i}: {t.polar_deg:g} deg from the pole, azimuth {t.azimuth_deg:g} deg, "
-                  f"{t.height_mm:g} mm above the retina, within {t.radius_mm:g} mm")
-        total = sum(c.weight for c in ex.categories)
-        for c in ex.categories:
-            print(f"  {c.name}: {100 * c.weight / total:.1f} points ({c.source})")
-            for r in c.rules:
-                print(f"    {r.metric}: all points at {r.full:g}, none at {r.zero:g}")
-        for p in ex.penalties:
-            print(f"  penalty {p.complication}: -{p.points:g} per {p.metric}, at most -{p.max_points:g} ({p.source})")
-        print(f"  pass: {ex.pass_score:g}" + (f", task time <= {ex.max_task_time_s:g} s" if ex.max_task_time_s else ""))
-        return 0
+        return print_lines(_show(find_exercise(args.name, curriculum)))
     finally:
         records.close()

@@ -15,25 +15,36 @@ def add_parser(sub) -> None:
                                    "--logout ends it.")
     p.add_argument("name", nargs="?", metavar="NAME", help="the user to log in as (not with --logout)")
     p.add_argument("--db", metavar="URL",
-                   help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+                   help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's); it must exist")
     p.add_argument("--password-stdin", action="store_true", help="read the password from stdin's first line")
-    p.add_argument("--logout", action="store_true", help="end the current login")
+    p.add_argument("--logout", action="store_true",
+                   help="end the current login: its token is revoked in the records it was made against (or --db's)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim login``."""
-    from ocusim.commands.common import CliError
+    from ocusim.commands.common import EXIT_USAGE, CliError
     from training.auth import login, logout, read_password
+    from training.errors import RecordsError
     from training.records.db import open_records
+    from training.records.models import check_user_name
 
-    records = open_records(args.db)
+    if args.logout:
+        if args.name is not None:
+            raise CliError(f"login --logout: takes no NAME (ends the current login, whoever's); not {args.name!r}",
+                           EXIT_USAGE)
+        who = logout(args.db)
+        print("not logged in" if who is None else f"logged out {who}")
+        return 0
+    if args.name is None:
+        raise CliError("login: name a user (ocusim login NAME)", EXIT_USAGE)
     try:
-        if args.logout:
-            logout(records)
-            print("logged out")
-            return 0
-        if not args.name:
-            raise CliError("login: name a user (ocusim login NAME)", 2)
+        check_user_name(args.name)
+    except RecordsError as e:
+        raise CliError(f"login: {e}", EXIT_USAGE) from e
+    # records that do not exist hold no user: a mistyped --db is said, not made into an empty database
+    records = open_records(args.db, create=False)
+    try:
         path = login(records, args.name, read_password(args.password_stdin, f"password for {args.name}: "))
         print(f"logged in as {args.name} ({path})")
         return 0

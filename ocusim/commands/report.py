@@ -51,9 +51,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             require(records, actor, "report.other", target, what="see the sessions")
             users = [target]
         check_output(args.out, args.force, folder=True)
-        page = write_report(records, actor, users, args.out, curriculum_with(records.exercise_texts()), args.xapi)
+        report = write_report(records, actor, users, args.out, curriculum_with(records.exercise_texts()), args.xapi)
         records.audit(actor.name, "report", True, ", ".join(u.name for u in users))
-        print(f"report of {', '.join(u.name for u in users)} -> {page}")
+        bad = len(report.tampered) + len(report.missing)
+        checked = (f"{report.checked} session files checked, all intact" if not bad else
+                   f"{bad} of {report.checked} session files fail their SHA-256 check: {len(report.tampered)} "
+                   f"tampered, {len(report.missing)} missing or unreadable (named in the report)")
+        print(f"report of {', '.join(u.name for u in users)} -> {report.page} ({checked})")
         return 0
     finally:
         records.close()

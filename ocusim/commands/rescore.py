@@ -13,8 +13,9 @@ def add_parser(sub) -> None:
                        description="Score every recorded session again with its exercise's current file, on Dask: "
                                    "a local cluster of --workers processes, or a centre's cluster at --scheduler. "
                                    "Each file's SHA-256 is checked; a tampered one is refused and named (exit 1). "
-                                   "Experts and admins.")
-    p.add_argument("--scheduler", metavar="ADDR", help="a Dask scheduler (tcp://host:8786); default: a local cluster")
+                                   "Experts (their students' sessions) and admins (everyone's).")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="a Dask scheduler, tcp://HOST:PORT (tcp://host:8786); default: a local cluster")
     p.add_argument("--workers", type=int, default=2, metavar="N", help="local cluster processes (default 2)")
     p.add_argument("--serial", action="store_true", help="score in this process, without Dask")
     p.add_argument("--json", action="store_true", help="print the new scores as JSON")
@@ -27,19 +28,26 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     import json
     import sys
 
-    from ocusim.commands.common import CliError
+    from ocusim.commands.common import EXIT_USAGE, CliError
     from training.auth import logged_in
     from training.curriculum import curriculum_with
-    from training.rescore import rescore, rescore_serial
-    from training.roles import require
+    from training.errors import TrainingError
+    from training.rescore import check_scheduler, rescore, rescore_serial
+    from training.roles import require, visible_users
 
     if not 1 <= args.workers <= 256:
-        raise CliError(f"--workers {args.workers}: out of range: must be in [1, 256]", 2)
+        raise CliError(f"--workers {args.workers}: out of range: must be in [1, 256]", EXIT_USAGE)
+    if args.scheduler is not None:
+        try:
+            check_scheduler(args.scheduler)
+        except TrainingError as e:
+            raise CliError(str(e), EXIT_USAGE) from e
     records, actor = logged_in(args.db)
     try:
         require(records, actor, "rescore", what="rescore sessions")
         curriculum = curriculum_with(records.exercise_texts())
-        sessions = records.sessions()
+        users = visible_users(records, actor)  # an expert rescores (and sees) their students' sessions only
+        sessions = records.sessions(users)
         jobs, skipped = [], []
         for s in sessions:
             ex = curriculum.get(s.exercise)
@@ -54,7 +62,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 records.add_score(r.session_id, r.score, r.weights_sha256)
             else:
                 records.audit(actor.name, "rescore", False, f"session {r.session_id}: {r.error}")
-        records.audit(actor.name, "rescore", True, f"{len(results) - len(failed)} scored, {len(failed)} refused")
+        whose = "everyone's sessions" if users is None else f"the sessions of {', '.join(u.name for u in users)}"
+        records.audit(actor.name, "rescore", True,
+                      f"{len(results) - len(failed)} scored, {len(failed)} refused, of {whose}")
         if args.json:
             print(json.dumps({"scores": {r.session_id: r.score["score"] for r in results if r.score},
                               "refused": failed}))

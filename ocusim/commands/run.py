@@ -202,7 +202,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     say = (lambda line: None) if args.quiet else (lambda line: console.print(f"[yellow]{line}[/]"))
     if args.db is not None and args.exercise is None:
         raise CliError("--db: only with --exercise", EXIT_USAGE)
-    exercise = _exercise(args, config) if args.exercise is not None else None
+    exercise = _exercise(args, config, options.session) if args.exercise is not None else None
     if exercise is not None:
         config = exercise.plan.config
         if options.duration_s is None:
@@ -247,13 +247,22 @@ class _Exercise:
         return [(self.stage, camera_hz)]
 
 
-def _exercise(args: argparse.Namespace, config) -> _Exercise:
-    """The exercise's plan, after checking the login first (a run is not lost to a login that fails at its end)."""
+def _exercise(args: argparse.Namespace, config, session: Path) -> _Exercise:
+    """The exercise's plan, after checking the login first (a run is not lost to a login that fails at its end).
+
+    The curriculum is the records' (the shipped exercises and those experts added, an added one replacing a shipped
+    one of its name), as ``ocusim exercise list|show`` and ``ocusim rescore`` see it. A ``session`` file that the
+    records refer to (a recorded session, or one waiting in the pending queue) is refused: overwriting it would leave
+    its record pointing at another file's bytes.
+    """
     import training
 
     records, user = training.logged_in(args.db)
-    records.close()
-    curriculum = training.load_curriculum()
+    try:
+        curriculum = training.curriculum_with(records.exercise_texts())
+        held = _held_by_records(records, session)
+    finally:
+        records.close()
     if args.exercise not in curriculum:
         raise CliError(f"--exercise {args.exercise}: not in the curriculum (known: {', '.join(curriculum)}; "
                        "ocusim exercise list)", EXIT_USAGE)
@@ -261,7 +270,27 @@ def _exercise(args: argparse.Namespace, config) -> _Exercise:
     if plan.exercise.mode != args.mode:
         raise CliError(f"--exercise {args.exercise}: a {plan.exercise.mode} exercise, and this run is the {args.mode} "
                        f"mode (run it with ocusim run --mode {plan.exercise.mode})", EXIT_USAGE)
+    if held is not None:
+        raise CliError(f"--session {session}: the training records refer to this file ({held}); a run may not "
+                       "overwrite it: choose another --session")
     return _Exercise(plan, user.name)
+
+
+def _held_by_records(records, session: Path) -> str | None:
+    """Which of the records refers to the file ``session`` (by its resolved path, as the records keep it): "session
+    N" or "a session waiting in PENDING", or None."""
+    path = str(session.resolve())
+    for rec in records.sessions():
+        if rec.path == path:
+            return f"session {rec.id}"
+    for entry in records.pending():
+        try:
+            queued = json.loads(entry.read_text(encoding="utf-8")).get("path")
+        except (OSError, ValueError, AttributeError):
+            continue  # an entry that cannot be read names no file; flush_pending says what is wrong with it
+        if queued == path:
+            return f"a session waiting in {entry}"
+    return None
 
 
 def _record(args: argparse.Namespace, exercise: _Exercise, session: Path, console) -> dict:
@@ -272,8 +301,10 @@ def _record(args: argparse.Namespace, exercise: _Exercise, session: Path, consol
     stage, plan = exercise.stage, exercise.plan
     if stage is None or stage.result is None:
         return {"name": plan.exercise.name, "recorded": False, "why": "the run ended before the exercise started"}
-    score = stage.result.to_json()
-    out = {"name": plan.exercise.name, "user": exercise.user, "score": score["score"]}
+    result = stage.result
+    score = result.to_json()
+    out = {"name": plan.exercise.name, "user": exercise.user, "score": score["score"], "passed": result.passed,
+           "completed": result.completed, "ending": result.ending}
     try:
         out["record"] = training.record_session(args.db, exercise.user, session, plan.exercise.name, score,
                                                 exercise_sha256(plan.exercise))
@@ -282,8 +313,10 @@ def _record(args: argparse.Namespace, exercise: _Exercise, session: Path, consol
         console.print(f"[yellow]note: {e}[/]")
         out.update(recorded=False, why=str(e))
     if not args.json:
-        console.print(f"[bold]{plan.exercise.name}[/]: score {score['score']:.1f} / 100 for {exercise.user}"
-                      + ("" if out["recorded"] else " (not yet recorded: queued)"))
+        verdict = ("passed" if result.passed else f"not passed (pass mark {plan.exercise.pass_score:g})") \
+            if result.completed else f"incomplete ({result.ending}): not passed"
+        console.print(f"[bold]{plan.exercise.name}[/]: score {score['score']:.1f} / 100 for {exercise.user}, "
+                      f"{verdict}" + ("" if out["recorded"] else " (not yet recorded: queued)"))
     return out
 
 

@@ -22,11 +22,12 @@ def add_parser(sub) -> None:
                            description="Add a user to the records (admins only; the first user of empty records, "
                                        "an admin, needs no login). The password is asked at the terminal, or read "
                                        "from stdin with --password-stdin.")
-    add.add_argument("name", help="the new user's login name")
+    add.add_argument("name", help="the new user's login name: at most 64 letters, digits and . _ - @, beginning with "
+                                  "a letter or a digit")
     add.add_argument("--role", required=True, choices=("admin", "expert", "student"),
                      help="admin (manages users), expert (authors exercises, evaluates their students) or student "
                           "(trains); the first user of empty records must be an admin")
-    add.add_argument("--expert", metavar="NAME", help="a student's expert (their evaluator)")
+    add.add_argument("--expert", metavar="NAME", help="a student's expert (their evaluator); students only")
     add.add_argument("--password-stdin", action="store_true",
                      help="read the password from stdin's first line (default: asked at the terminal, not echoed)")
     verbs.add_parser("list", parents=[db], help="list users (admin: all; expert: their students)",
@@ -40,35 +41,50 @@ def add_parser(sub) -> None:
                     help="read the new password from stdin's first line (default: asked at the terminal, not "
                          "echoed)")
     rm = verbs.add_parser("delete", parents=[db], help="delete a user (admin)",
-                          description="Delete a user from the records (admins only; not yourself).")
+                          description="Delete a user from the records (admins only; not yourself). A user with "
+                                      "recorded sessions is refused unless --with-records deletes their sessions and "
+                                      "scores too.")
     rm.add_argument("name", help="the user to delete (not yourself)")
+    rm.add_argument("--with-records", action="store_true",
+                    help="also delete the user's recorded sessions and their scores (the session files stay on disk)")
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim user``."""
-    from training.auth import check_password, hash_password, logged_in, read_password
-    from training.records.db import open_records
+    from ocusim.commands.common import EXIT_USAGE, CliError
+    from ocusim.commands.exercise import print_lines
+    from training.auth import check_password, hash_password, logged_in, read_password, records_url
+    from training.errors import RecordsError
+    from training.records.db import open_records, shown_url
+    from training.records.models import check_user_name
     from training.roles import require
 
     if args.verb == "add":
-        records = open_records(args.db)
+        try:
+            check_user_name(args.name)
+        except RecordsError as e:
+            raise CliError(f"user add: {e}", EXIT_USAGE) from e
+        if args.expert is not None and args.role != "student":
+            raise CliError(f"user add {args.name}: --expert is for a student only (--role student), not "
+                           f"{'an' if args.role[0] in 'aeiou' else 'a'} {args.role}", EXIT_USAGE)
+        # the one command that may create records: their first user; the same records as a logged-in command's
+        url = records_url(args.db)
+        records = open_records(url)
         try:
             if records.user_count() == 0:  # empty records: the first user, an admin, needs no login
-                from ocusim.commands.common import CliError
-
                 if args.role != "admin":
                     raise CliError(f"user add {args.name}: the records are empty: the first user must be an admin "
                                    "(--role admin)")
                 actor = None
             else:
                 records.close()
-                records, actor = logged_in(args.db)
+                records, actor = logged_in(url)
                 require(records, actor, "user.add")
             password = read_password(args.password_stdin, f"password for {args.name}: ")
             check_password(password)
             records.add_user(args.name, args.role, hash_password(password), args.expert)
             records.audit(actor.name if actor else None, "user.add", True, f"{args.name} ({args.role})")
-            print(f"added {args.role} {args.name}")
+            print(f"added {args.role} {args.name}" + ("" if actor else f" (the first user of {shown_url(url)})"))
             return 0
         finally:
             records.close()
@@ -78,9 +94,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             require(records, actor, "user.list")
             users = records.users() if actor.role == "admin" else records.students_of(actor)
             names = {u.id: u.name for u in records.users()}
-            for u in users:
-                print(f"{u.name}\t{u.role}\t{names.get(u.expert_id, '-') if u.expert_id else '-'}")
-            return 0
+            return print_lines(f"{u.name}\t{u.role}\t{names.get(u.expert_id, '-') if u.expert_id else '-'}"
+                               for u in users)
         if args.verb == "passwd":
             name = args.name or actor.name
             require(records, actor, "user.passwd.self" if name == actor.name else "user.passwd.other",
@@ -93,12 +108,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             return 0
         require(records, actor, "user.delete", what=f"delete user {args.name}")
         if args.name == actor.name:
-            from ocusim.commands.common import CliError
-
             raise CliError(f"user delete {args.name}: you cannot delete yourself")
-        records.delete_user(args.name)
-        records.audit(actor.name, "user.delete", True, args.name)
-        print(f"deleted {args.name}")
+        try:
+            sessions, scores = records.delete_user(args.name, with_records=args.with_records)
+        except RecordsError as e:
+            records.audit(actor.name, "user.delete", False, str(e))
+            raise
+        records.audit(actor.name, "user.delete", True,
+                      f"{args.name}" + (f" with {sessions} session(s), {scores} score(s)" if sessions else ""))
+        print(f"deleted {args.name}" + (f" and their {sessions} recorded session(s) with {scores} score(s) (the "
+                                        "session files stay on disk)" if sessions else ""))
         return 0
     finally:
         records.close()

@@ -54,7 +54,9 @@ def test_schema_users_sessions(db_url, tmp_path, user_env, write_session):
     # opening again migrates nothing and keeps everything
     r = open_records(db_url)
     assert [u.name for u in r.users()] == ["eve", "sam"]
-    r.delete_user("sam")
+    with pytest.raises(RecordsError, match="sam has 1 recorded session"):
+        r.delete_user("sam")  # a training record is not lost by a delete that did not ask for it
+    assert r.delete_user("sam", with_records=True) == (1, 1)
     assert r.sessions() == []  # a user's sessions go with them (ON DELETE CASCADE)
     r.close()
 

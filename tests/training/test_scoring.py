@@ -14,6 +14,7 @@ TINY = """
 name = "tiny"
 mode = "vitrectomy"
 duration_s = 10.0
+end_when_targets_reached = true
 [[targets]]
 polar_deg = 0.0
 [[scoring.categories]]
@@ -146,7 +147,8 @@ def test_a_laser_exercise_without_burns_earns_nothing(name):
     # and a burn in a forbidden zone (scored by its penalty) are no treatment either.
     ex = load_curriculum()[name]
     start = (0.0, "exercise_start", {"exercise": ex.name, "targets": len(ex.targets)})
-    end = (30.0, "exercise_end", {"exercise": ex.name, "peeled_fraction": 0.0, "targets_reached": 0})
+    # at the exercise's end (its duration_s): one stopped early is scored apart (test_incomplete.py)
+    end = (ex.duration_s, "exercise_end", {"exercise": ex.name, "peeled_fraction": 0.0, "targets_reached": 0})
     fovea = _shot(2, [0.0, 0.0, -6.0], "fovea")
     for shots in ([], [_shot(1, [0.0, 0.0, -12.0], grade="none")], [fovea]):
         r = score_session(ex, SessionData(_events([start, *shots, end])))

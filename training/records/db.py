@@ -19,16 +19,25 @@ import uuid
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import create_engine, event, select
+from sqlalchemy import create_engine, event, func, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from training.errors import DatabaseUnavailable, RecordsError
-from training.records.models import ROLES, Audit, ExerciseRecord, LoginToken, Score, SessionRecord, User
+from training.records.models import (
+    ROLES,
+    Audit,
+    ExerciseRecord,
+    LoginToken,
+    Score,
+    SessionRecord,
+    User,
+    check_user_name,
+)
 
 __all__ = ["MIGRATIONS", "Records", "data_dir", "default_url", "migrate", "open_records", "pending_dir_for",
-           "queue_pending", "resolve_url", "sqlite_file"]
+           "queue_pending", "resolve_url", "shown_url", "sqlite_file"]
 
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 SQLITE_TIMEOUT_S = 2.0  # how long SQLite waits for a lock before saying the database is locked
@@ -66,7 +75,7 @@ def sqlite_file(url: str) -> Path | None:
     return Path(path) if path and path != ":memory:" else None
 
 
-def _shown(url: str) -> str:
+def shown_url(url: str) -> str:
     """The URL without its password, for messages."""
     from sqlalchemy.engine import make_url
 
@@ -84,7 +93,14 @@ def _why(e: BaseException) -> str:
         return f"locked ({line})"
     if "full" in low or "no space" in low:
         return f"full ({line})"
+    if "malformed" in low or "not a database" in low:  # SQLite's words for a damaged file and for another kind
+        return f"corrupt or not a database ({line})"
     return f"unreachable ({line})"
+
+
+def _a(role: str) -> str:
+    """``role`` with its article: an admin, an expert, a student."""
+    return f"{'an' if role[0] in 'aeiou' else 'a'} {role}"
 
 
 def migrate(engine: Engine, revision: str = "head") -> None:
@@ -118,17 +134,22 @@ def queue_pending(folder: Path, entry: dict) -> Path:
     return out
 
 
-def open_records(url: str | None = None, pending: Path | None = None) -> Records:
+def open_records(url: str | None = None, pending: Path | None = None, create: bool = True) -> Records:
     """The records at ``url`` (see :func:`resolve_url`), migrated to the latest schema; pending entries added.
+    ``create``: make an SQLite file (and its folder) that does not exist yet; without it, such a file is refused
+    (only ``ocusim user add`` makes new records: any other command would hold an empty database it cannot use).
 
     Raises:
         DatabaseUnavailable: the database is locked, full or cannot be reached (one line naming the URL).
-        RecordsError: the URL is not one SQLAlchemy knows.
+        RecordsError: the URL is not one SQLAlchemy knows; an SQLite file that does not exist, without ``create``.
     """
     url = resolve_url(url)
     kwargs: dict = {}
     if url.startswith("sqlite"):
-        if (path := sqlite_file(url)) is not None:
+        if (path := sqlite_file(url)) is not None and not create and not path.exists():
+            raise RecordsError(f"database {url}: does not exist (a new one has its first user added with "
+                               f"`ocusim user add NAME --role admin --db {path}`)")
+        if path is not None:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
@@ -140,7 +161,7 @@ def open_records(url: str | None = None, pending: Path | None = None) -> Records
     try:
         engine = create_engine(url, **kwargs)
     except Exception as e:  # noqa: BLE001 - ArgumentError, a missing driver: one line naming the URL
-        raise RecordsError(f"database {_shown(url)}: not a usable URL ({e})") from e
+        raise RecordsError(f"database {shown_url(url)}: not a usable URL ({e})") from e
     if url.startswith("sqlite"):
         @event.listens_for(engine, "connect")
         def _fk(dbapi_connection, _record):  # SQLite checks foreign keys only when asked, per connection
@@ -150,7 +171,7 @@ def open_records(url: str | None = None, pending: Path | None = None) -> Records
         migrate(engine)
     except (OperationalError, DBAPIError) as e:
         engine.dispose()
-        raise DatabaseUnavailable(f"database {_shown(url)}: {_why(e)}") from e
+        raise DatabaseUnavailable(f"database {shown_url(url)}: {_why(e)}") from e
     records.flush_pending()
     return records
 
@@ -177,7 +198,7 @@ class Records:
         except IntegrityError:
             raise
         except (OperationalError, DBAPIError) as e:
-            raise DatabaseUnavailable(f"database {_shown(self.url)}: {_why(e)}") from e
+            raise DatabaseUnavailable(f"database {shown_url(self.url)}: {_why(e)}") from e
 
     # -- users ---------------------------------------------------------------------------------------------------
     def user(self, name: str) -> User:
@@ -197,14 +218,24 @@ class Records:
         return len(self.users())
 
     def add_user(self, name: str, role: str, password_hash: str, expert: str | None = None) -> User:
-        """Add a user. Raises RecordsError: a role not among ROLES, a name taken, an expert that is not one."""
+        """Add a user; ``expert``: a student's expert, by name.
+
+        Raises:
+            RecordsError: a name :func:`~training.records.models.check_user_name` refuses, a role not among ROLES, a
+                name taken, an expert for a user who is not a student, an expert unknown or who is not one.
+        """
+        check_user_name(name)
         if role not in ROLES:
             raise RecordsError(f"role {role!r}: must be one of {', '.join(ROLES)}")
         expert_id = None
         if expert is not None:
-            e = self.user(expert)
+            if role != "student":
+                raise RecordsError(f"--expert {expert}: only a student has an expert, not {_a(role)}")
+            e = self.find_user(expert)
+            if e is None:
+                raise RecordsError(f"--expert {expert}: no such user")
             if e.role != "expert":
-                raise RecordsError(f"--expert {expert}: is a {e.role}, not an expert")
+                raise RecordsError(f"--expert {expert}: is {_a(e.role)}, not an expert")
             expert_id = e.id
 
         def add(s: Session) -> User:
@@ -228,14 +259,28 @@ class Records:
 
         self._run(change)
 
-    def delete_user(self, name: str) -> None:
-        def delete(s: Session) -> None:
+    def delete_user(self, name: str, with_records: bool = False) -> tuple[int, int]:
+        """Delete the user ``name``; ``with_records``: their recorded sessions and scores go too (the database
+        deletes them with the user). How many sessions and scores went, ``(sessions, scores)``.
+
+        Raises:
+            RecordsError: no such user; a user with recorded sessions, without ``with_records`` (a training record is
+                not lost by a delete that did not ask for it).
+        """
+        def delete(s: Session) -> tuple[int, int]:
             u = s.scalar(select(User).where(User.name == name))
             if u is None:
                 raise RecordsError(f"user {name!r}: no such user")
+            ids = select(SessionRecord.id).where(SessionRecord.user_id == u.id)
+            sessions = s.scalar(select(func.count()).select_from(ids.subquery()))
+            scores = s.scalar(select(func.count(Score.id)).where(Score.session_id.in_(ids)))
+            if sessions and not with_records:
+                raise RecordsError(f"user delete {name}: {name} has {sessions} recorded session(s) with {scores} "
+                                   "score(s); --with-records deletes them too")
             s.delete(u)
+            return sessions, scores
 
-        self._run(delete)
+        return self._run(delete)
 
     def students_of(self, expert: User) -> list[User]:
         return self._run(lambda s: list(s.scalars(select(User).where(User.expert_id == expert.id)

@@ -14,14 +14,40 @@
 
 from __future__ import annotations
 
+import re
+import unicodedata
 from datetime import datetime
 
 from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-__all__ = ["Audit", "Base", "ExerciseRecord", "LoginToken", "ROLES", "Score", "SessionRecord", "User"]
+from training.errors import RecordsError
+
+__all__ = ["Audit", "Base", "ExerciseRecord", "LoginToken", "NAME_MAX", "ROLES", "Score", "SessionRecord", "User",
+           "check_user_name"]
 
 ROLES = ("admin", "expert", "student")
+NAME_MAX = 64  # the users.name column's length
+NAME_CHARS = "letters, digits and . _ - @, beginning with a letter or a digit"
+_NAME = re.compile(r"[^\W_][\w.@-]*")  # \w: Unicode letters and digits (and _), so that josé and Müller log in
+
+
+def check_user_name(name: str) -> None:
+    """Refuse a user name that could not be told apart or would forge a line in a listing: empty, longer than
+    :data:`NAME_MAX`, beginning or ending with a space, holding a control character, or of other characters than
+    :data:`NAME_CHARS` (``RecordsError`` naming the rule).
+    """
+    shown = f"user name {name!r}"
+    if not name:
+        raise RecordsError(f"{shown}: empty")
+    if len(name) > NAME_MAX:
+        raise RecordsError(f"user name of {len(name)} characters: longer than {NAME_MAX}")
+    if bad := next((c for c in name if unicodedata.category(c)[0] == "C"), None):
+        raise RecordsError(f"{shown}: holds a control character (U+{ord(bad):04X})")
+    if name != name.strip():
+        raise RecordsError(f"{shown}: begins or ends with a space")
+    if not _NAME.fullmatch(name):
+        raise RecordsError(f"{shown}: only {NAME_CHARS}")
 
 
 class Base(DeclarativeBase):

@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from training.errors import DatabaseUnavailable
-from training.records.db import open_records, pending_dir_for, queue_pending, resolve_url
+from training.records.db import open_records, pending_dir_for, queue_pending
 
 __all__ = ["record_session"]
 
@@ -15,6 +15,8 @@ __all__ = ["record_session"]
 def record_session(url: str | None, user: str, path: Path, exercise: str, score: dict, weights_sha256: str,
                    records=None) -> int:
     """Record the session file ``path`` of ``user`` with its ``score`` (a ``/scores`` message); its record's id.
+    ``url`` None: the records a logged-in command works on (``training.auth.records_url``: ``$OCUSIM_DB``, else
+    those of the login, else the default), so that a run records where its login was checked.
 
     Raises:
         DatabaseUnavailable: the database did not take it; the message says where the pending entry waits (it is
@@ -26,7 +28,9 @@ def record_session(url: str | None, user: str, path: Path, exercise: str, score:
     path = Path(path)
     sha, size = file_sha256(path), path.stat().st_size
     recorded = datetime.now(UTC)
-    url = resolve_url(url) if records is None else records.url
+    from training.auth import records_url
+
+    url = records_url(url) if records is None else records.url
     try:
         own = records is None
         records = records or open_records(url)
