@@ -187,8 +187,17 @@ class _ExerciseReplay:
         if not names:
             return []
         import training
+        from training.curriculum import parse_exercise
+        from training.session_data import DEFINITION_TOPIC
 
-        plan = training.start_exercise(names[0])
+        # the exercise file the run used, as it recorded it (an expert's, from the records, replays as it ran); a
+        # session from before the definition was recorded: the curriculum's file of that name
+        definitions = sf.topic(DEFINITION_TOPIC)
+        curriculum = None
+        if definitions:
+            d = definitions[0]
+            curriculum = {names[0]: parse_exercise(d["text"], d["source"])}
+        plan = training.start_exercise(names[0], curriculum=curriculum)
         self.stage = plan.stage(rig.eye_radius_mm, None, write_scores=False)
         scores = sf.topic(SCORES_TOPIC)
         self.recorded = scores[-1] if scores else None

@@ -221,6 +221,9 @@ def test_run_uses_the_records_curriculum(records, tmp_path, cli):
         assert again.categories["efficiency"]["max_points"] == pytest.approx(100 * 5 / 75)
     finally:
         r.close()
+    # the session replays with the exercise file it recorded (nav2 is in no shipped curriculum), its score equal
+    code, _, err = cli("session", "replay", session, "--check", "--quiet")
+    assert code == 0, err
 
     class Args:
         db, exercise, mode = None, "navigation", "vitrectomy"
