@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from mechanical.rig import EQUATOR_LEDS, Rig
+from mechanical.rig import EQUATOR_LEDS, Rig, led_normal_eye
 
 # A ray leaving an LED must travel this far (mm) before a surface counts as in its way: the equator LEDs sit on the
 # shell itself, and a tip's fibre face is flush with its shaft's end.
@@ -69,13 +69,6 @@ def blocked_by_upper_shell(p: np.ndarray, camera: np.ndarray, T_rig_eye: np.ndar
 def led_normal(rig: Rig, name: str, T_rig_eye: np.ndarray) -> np.ndarray:
     """Emission direction (3,) of an equator LED in the rig frame: outward and ``tilt_rad`` below the equator."""
     return T_rig_eye[:3, :3] @ led_normal_eye(rig, name)
-
-
-def led_normal_eye(rig: Rig, name: str) -> np.ndarray:
-    """Emission direction (3,) of an equator LED in the eye frame (fixed on the eyeball: a caller may keep it)."""
-    radial = rig.leds[name] - rig.eye_center_mm
-    radial = radial / np.linalg.norm(radial)
-    return np.cos(rig.led_tilt_rad) * radial - np.sin(rig.led_tilt_rad) * np.array([0.0, 0.0, 1.0])
 
 
 def occlusion_reason(rig: Rig, state, name: str, camera_mm: np.ndarray) -> str:

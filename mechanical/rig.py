@@ -246,6 +246,13 @@ class CameraView:
         return self.points["eye_center"].in_image
 
 
+def led_normal_eye(rig: Rig, name: str) -> np.ndarray:
+    """Emission direction (3,) of an equator LED in the eye frame (fixed on the eyeball: a caller may keep it)."""
+    radial = rig.leds[name] - rig.eye_center_mm
+    radial = radial / np.linalg.norm(radial)
+    return np.cos(rig.led_tilt_rad) * radial - np.sin(rig.led_tilt_rad) * np.array([0.0, 0.0, 1.0])
+
+
 def camera_views(rig: Rig) -> list[CameraView]:
     """Project the eye centre and the equator LEDs, at rest, through every camera of ``rig`` with mrcal.
 
@@ -253,8 +260,6 @@ def camera_views(rig: Rig) -> list[CameraView]:
         One :class:`CameraView` a camera, in index order.
     """
     import mrcal
-
-    from mechanical.occlusion import led_normal_eye
 
     names = ("eye_center", *EQUATOR_LEDS)
     p_rig = np.array([rig.eye_center_mm, *(rig.leds[n] for n in EQUATOR_LEDS)])

@@ -28,20 +28,15 @@ def run(name: str, quick: bool = False, device: str = "cpu", log: Callable[[str]
         log: called with a line of progress now and then.
 
     Returns:
-        ``{"benchmark": name, "ocusim": version, "started_utc": ISO time, "machine": str, "device": device,
-        "quick": bool, "results": [result, ...]}``; each result as in :mod:`ocusim.bench.report`.
+        ``{"benchmark": name, "machine": str, "device": device, "quick": bool, "results": [result, ...]}``; each
+        result as in :mod:`ocusim.bench.report` (``ocusim bench`` adds the version, the start time and the
+        command).
 
     Raises:
         ValueError: an unknown benchmark name.
     """
     if name not in BENCHMARKS:
         raise ValueError(f"unknown benchmark {name!r} (known: {', '.join(BENCHMARKS)})")
-    import time
-
-    from ocusim.commands.common import VERSION
-
     module = importlib.import_module(f"ocusim.bench.{name}")
-    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    results = module.bench(quick, device, log)
-    return {"benchmark": name, "ocusim": VERSION, "started_utc": started, "machine": machine(), "device": device,
-            "quick": bool(quick), "results": results}
+    return {"benchmark": name, "machine": machine(), "device": device, "quick": bool(quick),
+            "results": module.bench(quick, device, log)}

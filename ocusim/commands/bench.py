@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import textwrap
+import time
 
 __all__ = ["add_parser", "run"]
 
@@ -50,14 +51,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.table import Table
 
     from ocusim import bench
-    from ocusim.commands.common import check_device
+    from ocusim.commands.common import VERSION, check_device
 
     if args.device != "cpu":
         check_device(args.device, f"--device {args.device}")
     console = Console(stderr=True, width=150)
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     report = bench.run(args.name, quick=args.quick, device=args.device,
                        log=lambda msg: console.print(f"[dim]{msg}[/]"))
-    report = {"benchmark": report.pop("benchmark"), "command": " ".join(["ocusim", *argv]), **report}
+    report = {"benchmark": report.pop("benchmark"), "ocusim": VERSION, "started_utc": started,
+              "command": " ".join(["ocusim", *argv]), **report}
     table = Table(title=f"bench {report['benchmark']} ({report['machine']}, {report['device']})",
                   title_justify="left")
     for col in ("case", "metric", "value", "unit", "target", "ratio", "ok"):
