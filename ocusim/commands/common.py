@@ -6,14 +6,15 @@ from __future__ import annotations
 
 import argparse
 import shlex
+from collections.abc import Iterable
 from pathlib import Path
 
 from mechanical.errors import OcusimError
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_device",
            "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options",
-           "cuda_device_count", "exit_code_for", "output_error", "print_stages", "run_config", "sim_progress",
-           "stage_rows", "stamp"]
+           "cuda_device_count", "exit_code_for", "output_error", "print_lines", "print_stages", "run_config",
+           "sim_progress", "stage_rows", "stamp"]
 
 VERSION = "0.1.0"
 EXIT_USAGE = 2
@@ -347,3 +348,20 @@ def print_truth(console, truth: dict) -> None:
         table.add_row(name, "-" if e["rms_inplane_mm"] is None else f"{e['rms_inplane_mm']:.4f}",
                       "-" if e["rms_depth_mm"] is None else f"{e['rms_depth_mm']:.4f}", str(e["tracked_frames"]))
     console.print(table)
+
+
+def print_lines(lines: Iterable[str]) -> int:
+    """Print a listing, a line each; 0, or 1 when its reader closed stdout before its end (``| head``), quietly:
+    Python's recipe (the ``signal`` module's note on SIGPIPE) points stdout at /dev/null, so that the interpreter's
+    last flush does not fail too."""
+    import os
+    import sys
+
+    try:
+        for line in lines:
+            print(line)
+        sys.stdout.flush()
+        return 0
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["add_parser", "print_lines", "run"]
+__all__ = ["add_parser", "run"]
 
 
 def add_parser(sub) -> None:
@@ -38,42 +37,6 @@ def add_parser(sub) -> None:
                           "exercise of that name in the records)")
 
 
-def print_lines(lines: Iterable[str]) -> int:
-    """Print a listing, a line each; 0, or 1 when its reader closed stdout before its end (``| head``), quietly:
-    Python's recipe (the ``signal`` module's note on SIGPIPE) points stdout at /dev/null, so that the interpreter's
-    last flush does not fail too."""
-    import os
-    import sys
-
-    try:
-        for line in lines:
-            print(line)
-        sys.stdout.flush()
-        return 0
-    except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
-
-
-def _exercise_text(path: Path) -> str:
-    """The UTF-8 text of the exercise file a user named; what the system refuses, in one line naming the file."""
-    from training.errors import CurriculumError
-
-    try:
-        data = path.read_bytes()
-    except (FileNotFoundError, NotADirectoryError) as e:
-        raise CurriculumError(f"{path}: no such exercise file") from e
-    except IsADirectoryError as e:
-        raise CurriculumError(f"{path}: a folder, not an exercise file (TOML)") from e
-    except OSError as e:
-        raise CurriculumError(f"{path}: cannot be read: {e.strerror or e}") from e
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise CurriculumError(f"{path}: not a text file (an exercise file is TOML): {e.reason} at byte {e.start}"
-                              ) from e
-
-
 def _show(ex) -> list[str]:
     """``exercise show``'s lines."""
     from training.curriculum import check_available
@@ -100,8 +63,9 @@ def _show(ex) -> list[str]:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim exercise``."""
+    from ocusim.commands.common import print_lines
     from training.auth import logged_in
-    from training.curriculum import available, curriculum_with, exercise_sha256, parse_exercise
+    from training.curriculum import available, curriculum_with, exercise_sha256, load_exercise
     from training.roles import require
 
     records, actor = logged_in(args.db)
@@ -111,8 +75,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             from training.errors import CurriculumError
 
             try:
-                # read here rather than by load_exercise: mechanical.textfile says "a exercise file"
-                ex = parse_exercise(_exercise_text(args.file), str(args.file))
+                ex = load_exercise(args.file)
             except CurriculumError as e:
                 records.audit(actor.name, f"exercise.{args.verb}", False, str(e))
                 raise

@@ -51,8 +51,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim user``."""
-    from ocusim.commands.common import EXIT_USAGE, CliError
-    from ocusim.commands.exercise import print_lines
+    from ocusim.commands.common import EXIT_USAGE, CliError, print_lines
     from training.auth import check_password, hash_password, logged_in, read_password, records_url
     from training.errors import RecordsError
     from training.records.db import open_records, shown_url

@@ -24,8 +24,8 @@ def _cases(tmp_path):
     (tmp_path / "plain").write_text("x")
     return [(tmp_path / "absent.toml", "no such {what}"),
             (tmp_path / "plain" / "under_a_file.toml", "no such {what}"),
-            (tmp_path / "folder", "a folder, not a {what} (TOML)"),
-            (tmp_path / "latin1.toml", "not a text file (a {what} is TOML): invalid continuation byte at byte 11"),
+            (tmp_path / "folder", "a folder, not {a} {what} (TOML)"),
+            (tmp_path / "latin1.toml", "not a text file ({a} {what} is TOML): invalid continuation byte at byte 11"),
             # the kernel refuses to read it: EIO
             ("/proc/self/mem", "cannot be read: Input/output error")]
 
@@ -34,7 +34,7 @@ def test_each_refusal_is_one_line_naming_the_file_and_why(tmp_path):
     for path, why in _cases(tmp_path):
         with pytest.raises(_Refused) as err:
             read_text_file(path, _Refused, "probe file")
-        assert str(err.value) == f"{path}: {why.format(what='probe file')}"
+        assert str(err.value) == f"{path}: {why.format(a='a', what='probe file')}"
         assert err.value.__cause__ is not None  # the system's own error kept as the cause
 
 
@@ -62,4 +62,12 @@ def test_the_loaders_refuse_as_the_reader_does(tmp_path):
         for path, why in _cases(tmp_path / what.replace(" ", "_")):
             with pytest.raises(error) as err:
                 load(path)
-            assert str(err.value) == f"{path}: {why.format(what=what)}", what
+            article = "an" if what == "exercise file" else "a"  # "an exercise file" (it said "a exercise file")
+            assert str(err.value) == f"{path}: {why.format(a=article, what=what)}", what
+
+
+def test_a_file_named_with_a_vowel_takes_an(tmp_path):
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(_Refused) as err:
+        read_text_file(tmp_path / "folder", _Refused, "exercise file")
+    assert str(err.value) == f"{tmp_path / 'folder'}: a folder, not an exercise file (TOML)"
