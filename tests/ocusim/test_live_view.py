@@ -44,25 +44,28 @@ class _Drawing:
         pass
 
 
-def _paced_calls(view: LiveViewStage, seconds: float, hz: float, latency: LatencyTracker) -> list[float]:
-    """Call the view at ``hz`` for ``seconds``, held to the wall clock, an input at every call; the calls' walls."""
+def _paced_calls(view: LiveViewStage, seconds: float, hz: float,
+                 latency: LatencyTracker) -> tuple[list[float], list[float]]:
+    """Call the view at ``hz`` for ``seconds``, held to the wall clock, an input at every call; the walls at which
+    each call began and returned (a frame handed over by a call starts between the two)."""
     sim = SimState()
     view.open(sim)
     t0 = time.perf_counter()
-    walls = []
+    walls, returned = [], []
     for k in range(int(seconds * hz)):
         while time.perf_counter() - t0 < k / hz:
             time.sleep(0.0005)
         latency.exposure(k)
         walls.append(time.perf_counter())
         view.run(Tick(index=k, t=k / hz, call=k, dt=1 / hz), sim)
-    return walls
+        returned.append(time.perf_counter())
+    return walls, returned
 
 
 def test_a_slow_view_draws_the_newest_state_as_soon_as_it_is_free():
     inner, latency = _Drawing(), LatencyTracker()
     view = LiveViewStage(inner, latency, display_hz=30.0)
-    walls = _paced_calls(view, 1.0, 250.0, latency)
+    walls, returned = _paced_calls(view, 1.0, 250.0, latency)
     view.shutdown()
     frames = inner.frames
     # slower than 30 Hz: each frame after the first starts at the first call after the last one ended (never
@@ -74,7 +77,7 @@ def test_a_slow_view_draws_the_newest_state_as_soon_as_it_is_free():
         # the call it drew came after the last frame ended, and at most two calls after the first such call (the
         # thread's hand-back and wake-up, counted in calls, not milliseconds: on a loaded machine, another test's
         # worker beside it, a thread waits its turn for a few ms)
-        assert end <= call_wall + 1e-3, (end, call_wall)
+        assert end <= returned[k], (end, returned[k])  # the last frame had ended when the call handed this one over
         assert sum(end < w < call_wall for w in walls[max(k - 10, 0):k]) <= 2, (end, call_wall)
         assert start - call_wall <= 50e-3
     assert view.dropped >= len(frames) - 2  # almost every frame was due while the thread drew the last one
@@ -205,18 +208,18 @@ def test_an_eager_view_draws_as_soon_as_it_is_idle_and_an_input_waits():
     for eager in (False, True):
         inner, latency = _Quick(), LatencyTracker()
         view = LiveViewStage(inner, latency, display_hz=10.0, eager=eager)
-        walls = _paced_calls(view, 0.8, 250.0, latency)
+        walls, returned = _paced_calls(view, 0.8, 250.0, latency)
         view.shutdown()
-        results[eager] = (inner.frames, latency.summary(), view, walls)
+        results[eager] = (inner.frames, latency.summary(), view, (walls, returned))
     frames, s, view, _ = results[False]
     assert 7 <= len(frames) <= 8 and view.early == 0
     assert s["max_ms"] > 80.0  # an input just after a frame's start waits for the next slot
-    frames, s, view, walls = results[True]
+    frames, s, view, (walls, returned) = results[True]
     assert view.early == len(frames) - 1  # the first on its clock, every other before it was due
     assert len(frames) >= 40  # at most one a call; at least one a few calls (a loaded machine's thread wake-ups)
     for (_, _, end), (t, start, _) in zip(frames, frames[1:], strict=False):
         k = round(t * 250)
-        assert end <= walls[k] + 1e-3  # a frame starts only once the last has ended: never queued
+        assert end <= returned[k], (end, returned[k])  # a frame starts only once the last has ended: never queued
         assert sum(end < w < walls[k] for w in walls[max(k - 10, 0):k]) <= 2, (end, walls[k])
         assert start - walls[k] <= 50e-3
     # every input shown by the first frame the thread was free for: a draw, its wait for the thread, and a call
