@@ -24,7 +24,7 @@ from training.errors import TrainingError
 from training.metrics import PoseTrack, SessionData
 
 __all__ = ["DEFINITION_SCHEMA", "DEFINITION_TOPIC", "POSES_SCHEMA", "POSES_TOPIC", "SCORES_SCHEMA", "SCORES_TOPIC",
-           "SessionFile", "check_event_data", "check_poses", "file_sha256", "read_session"]
+           "SessionFile", "check_event_data", "check_poses", "exercise_run_in", "file_sha256", "read_session"]
 
 POSES_TOPIC, SCORES_TOPIC, DEFINITION_TOPIC = "/exercise/poses", "/scores", "/exercise/definition"
 DEFINITION_SCHEMA = {
@@ -136,6 +136,31 @@ def _check_definition(msg):
     if why:
         raise Malformed(why)
     return msg
+
+
+def exercise_run_in(path: Path | str) -> str | None:
+    """The topic that shows ``path`` to be the session of an exercise run (:data:`DEFINITION_TOPIC` or
+    :data:`POSES_TOPIC`, which the exercise's stage declares before its run, or a score written on
+    :data:`SCORES_TOPIC`), or None: not such a
+    session, not an MCAP file, or no file. Read record by record up to the first damage, so that a file a crash cut
+    off is still recognised: the training records point at such files, and a run's ``--force`` must not overwrite
+    one (``ocusim run``)."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    topics: dict[int, str] = {}
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    if record.topic in (DEFINITION_TOPIC, POSES_TOPIC):
+                        return record.topic
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message) and topics.get(record.channel_id) == SCORES_TOPIC:
+                    return SCORES_TOPIC
+    except Exception:  # noqa: BLE001 - what could be read named no exercise; its damage is not this check's to report
+        return None
+    return None
 
 
 def file_sha256(path: Path | str) -> str:

@@ -217,7 +217,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     try:
         # Warp starts (quietly) once the view's thread is building its scene: the two overlap
         result = run_live(config, options, stamp(argv) | {"seed": str(config.demo.seed)}, say=say,
-                          check_outputs=lambda: check_output(options.session, args.force, "--session"),
+                          check_outputs=lambda: _check_session_output(options.session, args.force),
                           after_view_start=cuda_device_count,
                           extra_stages=None if exercise is None else exercise.stages)
     except OSError as e:
@@ -274,6 +274,24 @@ def _exercise(args: argparse.Namespace, config, session: Path) -> _Exercise:
         raise CliError(f"--session {session}: the training records refer to this file ({held}); a run may not "
                        "overwrite it: choose another --session")
     return _Exercise(plan, user.name)
+
+
+def _check_session_output(session: Path, force: bool) -> Path:
+    """``check_output`` for ``--session``, and with ``force`` never over an exercise run's session file: the training
+    records point at such files (recorded, or waiting in the pending queue, or to be recorded by hand), so
+    overwriting one would lose a trainee's evidence. A plain run cannot tell which records refer to it (it needs no
+    login), so it refuses every such file.
+
+    Raises:
+        CliError: as ``check_output``; or the file holds an exercise run (exit 1).
+    """
+    from training.session_data import exercise_run_in
+
+    check_output(session, force, "--session")
+    if force and session.is_file() and (topic := exercise_run_in(session)) is not None:
+        raise CliError(f"--session {session}: holds an exercise run (its {topic}), which the training records may "
+                       "refer to; --force does not overwrite it: move it away first, or choose another --session")
+    return session
 
 
 def _held_by_records(records, session: Path) -> str | None:

@@ -230,3 +230,48 @@ def test_run_uses_the_records_curriculum(records, tmp_path, cli):
 
     plan = _exercise(Args, Config(), tmp_path / "unused.mcap").plan  # the shipped name, the expert's version
     assert plan.exercise.pass_score == 95.0 and plan.exercise.source == "records: exercise navigation"
+
+
+def test_a_plain_run_does_not_overwrite_an_exercise_session_either(records, tmp_path, write_session, cli):
+    """A run without --exercise needs no login, so it cannot ask the records: --force refuses any exercise run's
+    session file (recorded here), and still replaces a plain run's."""
+    path = write_session(tmp_path / "recorded.mcap", _nav_events(0.9, 4), *_still_tip(0.9))
+    _record(path)
+    before = path.read_bytes()
+    code, _, err = cli("run", "--maneuver", "navigate", "--no-render", "--duration", "0.1", "--session", path,
+                       "--force", "--quiet")
+    assert code == 1 and err.count("\n") == 1, err
+    assert f"--session {path}: holds an exercise run (its /exercise/poses)" in err and "move it away first" in err
+    assert path.read_bytes() == before
+    plain = tmp_path / "plain.mcap"
+    for _ in range(2):  # a plain run's file, written and then replaced
+        code, _, err = cli("run", "--maneuver", "navigate", "--no-render", "--duration", "0.1", "--session", plain,
+                           "--force", "--quiet")
+        assert code == 0, err
+
+
+def test_an_exercise_session_is_known_by_its_channels_even_cut_off(tmp_path, write_session):
+    from mechanical.rig import default_rig
+    from ocusim.recording import open_recording
+    from training.session_data import SCORES_SCHEMA, SCORES_TOPIC, exercise_run_in
+
+    path = write_session(tmp_path / "ex.mcap", _nav_events(0.9, 4), *_still_tip(0.9))
+    assert exercise_run_in(path) == "/exercise/poses"
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # a crash's file: no summary, no footer, a chunk cut in two
+    assert exercise_run_in(cut) == "/exercise/poses"
+
+    def recording(name, scored):  # a session that only declares /scores (every session does), or writes one
+        w = open_recording(tmp_path / name, default_rig(), {"command": "test"}, None, None)
+        w.channel(SCORES_TOPIC, "ocusim.Score", SCORES_SCHEMA)
+        if scored:
+            w.message(SCORES_TOPIC, 0.0, {"exercise": "navigation", "score": 80.0, "categories": {}, "penalties": []})
+        w.close()
+        return tmp_path / name
+
+    assert exercise_run_in(recording("declared.mcap", False)) is None
+    assert exercise_run_in(recording("scored.mcap", True)) == "/scores"
+    (tmp_path / "text.mcap").write_text("not a recording\n")
+    assert exercise_run_in(tmp_path / "text.mcap") is None
+    assert exercise_run_in(tmp_path / "absent.mcap") is None
