@@ -185,16 +185,14 @@ def logged_in(db: str | None = None):
     Raises:
         DatabaseUnavailable: the database is locked, full or gone. LoginError: no valid login.
     """
-    from training.records.db import open_records, sqlite_file
+    from training.records.db import missing_sqlite, open_records
 
     # the login first, and records that exist: a command that needs a login creates no database on its way to
     # saying there is none (an SQLite file does not hold a login before it exists)
     doc = _read_credentials()
     url = records_url(db)
-    path = sqlite_file(url)
-    if path is not None and not path.exists():
-        raise LoginError(f"the login of {doc['user']} is not known to the database {url}: it does not exist "
-                         f"(a new one has its first user added with `ocusim user add NAME --role admin --db {path}`)")
+    if (why := missing_sqlite(url)) is not None:
+        raise LoginError(f"the login of {doc['user']} is not known to the database {url}: it {why}")
     records = open_records(url, create=False)
     try:
         return records, current_user(records)

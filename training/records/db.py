@@ -37,7 +37,7 @@ from training.records.models import (
 )
 
 __all__ = ["MIGRATIONS", "Records", "data_dir", "default_url", "migrate", "open_records", "pending_dir_for",
-           "queue_pending", "resolve_url", "shown_url", "sqlite_file"]
+           "missing_sqlite", "queue_pending", "resolve_url", "shown_url", "sqlite_file"]
 
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 SQLITE_TIMEOUT_S = 2.0  # how long SQLite waits for a lock before saying the database is locked
@@ -134,6 +134,15 @@ def queue_pending(folder: Path, entry: dict) -> Path:
     return out
 
 
+def missing_sqlite(url: str) -> str | None:
+    """Why the records at ``url`` cannot be opened without creating them: the SQLite file it names does not exist
+    (what to run to make one); None for one that exists, or a server's URL."""
+    path = sqlite_file(url)
+    if path is None or path.exists():
+        return None
+    return f"does not exist (a new one has its first user added with `ocusim user add NAME --role admin --db {path}`)"
+
+
 def open_records(url: str | None = None, pending: Path | None = None, create: bool = True) -> Records:
     """The records at ``url`` (see :func:`resolve_url`), migrated to the latest schema; pending entries added.
     ``create``: make an SQLite file (and its folder) that does not exist yet; without it, such a file is refused
@@ -146,10 +155,9 @@ def open_records(url: str | None = None, pending: Path | None = None, create: bo
     url = resolve_url(url)
     kwargs: dict = {}
     if url.startswith("sqlite"):
-        if (path := sqlite_file(url)) is not None and not create and not path.exists():
-            raise RecordsError(f"database {url}: does not exist (a new one has its first user added with "
-                               f"`ocusim user add NAME --role admin --db {path}`)")
-        if path is not None:
+        if not create and (why := missing_sqlite(url)) is not None:
+            raise RecordsError(f"database {url}: {why}")
+        if (path := sqlite_file(url)) is not None:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
