@@ -117,7 +117,7 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
                        EXIT_USAGE)
     check_input_file("--exercise", args.exercise)
     config = run_config(args)
-    st = stamp(argv) | {"seed": str(config.demo.seed)}
+    st = stamp(argv) | {"seed": str(config.demo.seed), "mode": "photocoagulation"}  # as a live run's session says
     with sim_progress(console, args.quiet) as bar:
         task = bar.add_task("photocoagulation", total=args.duration or 1.0)
 

@@ -119,4 +119,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"ocusim: error: {args.stream}: cut off: the file was not finished (no footer), though every record in "
               f"it is intact; the {result.frames} frames it holds ({reached}) were replayed", file=sys.stderr)
         return 1
+    if result.frames == 0:
+        from ocusim.commands.stream import no_exposures
+
+        print(f"ocusim: error: {args.stream}: {no_exposures(args.stream)}", file=sys.stderr)
+        return 1
     return 0

@@ -119,6 +119,19 @@ def _session_note(src: Path, dst: Path, metadata: dict) -> str | None:
             f"{src} itself: `ocusim session info {src}`, `ocusim session replay {src} --check`")
 
 
+def no_exposures(path, metadata: dict | None = None) -> str:
+    """What to say of a stream at ``path`` (its ``metadata``, read if not given) that holds no camera exposure."""
+    if metadata is None:
+        from tracking.stream import stream_info
+
+        metadata = stream_info(path)["metadata"]
+    if metadata.get("ocusim", {}).get("mode") == "photocoagulation":
+        return ("no camera exposure to track: a recording of the photocoagulation mode, whose slit lamp has no "
+                "tracking cameras (its camera channels are declared and empty); `ocusim session info` reads a "
+                "session of it, and its /events hold the shots")
+    return "no camera exposure to track: its camera channels hold no message"
+
+
 def _print_info(info: dict) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -130,6 +143,8 @@ def _print_info(info: dict) -> None:
         console.print(f"made by: {st.get('command', '?')} (ocusim {st.get('version', '?')})")
     console.print(f"cameras: {', '.join(map(str, info['cameras'])) or 'none'}; frames: {info['frames']} "
                   f"(per camera {info['frames_per_camera']}); duration: {info['duration_s']:.3f} s")
+    if info["frames"] == 0 and info["complete"]:
+        console.print(no_exposures(info["file"], info["metadata"]), highlight=False, markup=False)
     table = Table(title="channels", title_justify="left")
     for col in ("topic", "messages", "first s", "last s"):
         table.add_column(col, justify="left" if col == "topic" else "right")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -237,6 +238,18 @@ def test_demo_command(tmp_path):
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["mode"] == "photocoagulation" and summary["events"]["laser_shot"] >= 3
     assert summary["score"]["burns"] >= 3 and (out / "stream.mcap").is_file()
+    # the recording says its mode, and the LED-stream commands say why it holds no exposure instead of "0 frames"
+    info = subprocess.run([sys.executable, "-m", "ocusim", "stream", "info", str(out / "stream.mcap"), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    doc = json.loads(info.stdout)
+    assert info.returncode == 0 and doc["metadata"]["ocusim"]["mode"] == "photocoagulation" and doc["frames"] == 0
+    told = "no camera exposure to track: a recording of the photocoagulation mode"
+    shown = subprocess.run([sys.executable, "-m", "ocusim", "stream", "info", str(out / "stream.mcap")],
+                           capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "300"})
+    assert shown.returncode == 0 and told in shown.stdout, shown.stdout
+    replayed = subprocess.run([sys.executable, "-m", "ocusim", "replay", str(out / "stream.mcap"), "--quiet"],
+                              capture_output=True, text=True, timeout=120)
+    assert replayed.returncode == 1 and f"ocusim: error: {out / 'stream.mcap'}: {told}" in replayed.stderr
     bad = subprocess.run([sys.executable, "-m", "ocusim", "demo", "--mode", "photocoagulation", "--out",
                           str(tmp_path / "b"), "--exercise", str(tmp_path / "none.toml")], capture_output=True,
                          text=True, timeout=120)

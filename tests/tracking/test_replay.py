@@ -243,3 +243,23 @@ def test_a_stream_cut_at_a_chunks_end_replays_everything_and_says_it_was_cut_off
     _assert_same(_read(tmp_path / "o.jsonl"), expected)
     assert main(["replay", str(DATA / "peel_short.mcap"), "--quiet"]) == 0
     assert "cut off" not in capsys.readouterr().err
+
+
+def test_a_finished_stream_without_exposures_is_an_error_that_says_so(tmp_path, capsys):
+    """A stream whose cameras recorded nothing has nothing to track: the replay exits 1 and says so, not "replayed 0
+    frames" with exit 0; stream info says the same beside its table (an LED stream of the vitrectomy mode here; the
+    photocoagulation mode's recording is named as such: tests/ocusim/test_photocoagulation.py)."""
+    from mechanical.rig import default_rig
+    from ocusim.cli import main
+    from tracking.stream import StreamWriter
+
+    rig = default_rig()
+    empty = tmp_path / "empty.mcap"
+    StreamWriter(empty, rig.to_toml(), rig.camera_model_texts(), {"command": "test"}).close()
+    assert main(["replay", str(empty), "--quiet"]) == 1
+    _, err = capsys.readouterr()
+    assert err.strip().splitlines()[-1] == (
+        f"ocusim: error: {empty}: no camera exposure to track: its camera channels hold no message")
+    assert err.count("ocusim: error:") == 1
+    assert main(["stream", "info", str(empty)]) == 0
+    assert "no camera exposure to track: its camera channels hold no message" in capsys.readouterr().out
