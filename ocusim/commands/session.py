@@ -76,7 +76,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         _refuse_what_does_not_apply(args)
     check_input_file(None, args.file)  # named by itself, as the other commands name a file
     if args.verb == "info":
-        return _info(args, console)
+        return _info(args, Console())  # the report on stdout, as stream info's (to pipe into grep or less)
     speed = 1.0 if args.speed is None else args.speed
     if not 1 / 16 <= speed <= 16:
         raise CliError(f"--speed {speed:g}: out of range: must be in [1/16, 16]", EXIT_USAGE)

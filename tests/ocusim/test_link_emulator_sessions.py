@@ -50,7 +50,7 @@ def test_session_info_gives_a_photocoagulation_sessions_length_and_contents(tmp_
     assert info["mode"] == "photocoagulation" and info["duration_s"] == pytest.approx(10.0)
     assert info["exposures"] == 0 and info["channels"][SETTINGS_TOPIC] == settings == 47
     assert main(["session", "info", str(OLD_SESSION)]) == 0
-    said = " ".join(capsys.readouterr().err.split())  # rich wraps the lines
+    said = " ".join(capsys.readouterr().out.split())  # rich wraps the lines; the report is on stdout
     assert f"photocoagulation, {settings} slit-lamp settings, 31 laser shots over 10.000 s" in said, said
     # a run cut off has no run_end: its clock reached its last record
     cut = tmp_path / "cut.mcap"
@@ -87,3 +87,16 @@ def test_a_session_made_before_plays_on_the_built_in_card_setting_for_setting():
         samples += 1
     assert samples == report.sent["sensors"] and len(seen) >= 3
     assert parser.stats.unknown_channels == 0
+
+
+def test_session_info_reports_on_stdout_and_its_problem_on_stderr(tmp_path, capsys):
+    """The report goes to stdout, so that ``ocusim session info F | grep`` works as with ``stream info``; a problem
+    (a file cut off) is its one line on stderr."""
+    assert main(["session", "info", str(OLD_SESSION)]) == 0
+    out, err = capsys.readouterr()
+    assert "checksums:" in out and "events:" in out and err == ""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(OLD_SESSION.read_bytes()[:OLD_SESSION.stat().st_size // 2])
+    assert main(["session", "info", str(cut)]) == 1
+    out, err = capsys.readouterr()
+    assert "checksums:" in out and len(err.strip().splitlines()) == 1 and f"ocusim: error: {cut}: damaged" in err, err
