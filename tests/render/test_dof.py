@@ -76,6 +76,61 @@ def test_linear_depth_inverts_the_perspective_depth():
     assert linear_depth_mm(np.float32(1.0), n, f) == pytest.approx(f)
 
 
+# What each method's levels approximate the disc of the same second moment by, as the edge-spread function of the
+# step below (a step of 200 levels between columns 119 and 120), sampled at the pixel centres: "sat" and "box" by a
+# box of k pixels (each pixel the mean of the k around it), "gaussian" and "half" by a Gaussian of the box's variance
+# (k^2 - 1) / 12 (render/dof.py's docstring).
+_EDGE_X = np.arange(240.0)
+_STEP = (_EDGE_X >= 120).astype(float)
+
+
+def _box_edge(k: int) -> np.ndarray:
+    return np.clip((_EDGE_X - 119.5 + k / 2.0) / k, 0.0, 1.0)
+
+
+def _gaussian_edge(k: int) -> np.ndarray:
+    s = math.sqrt((k * k - 1) / 12.0)
+    j = np.arange(-int(6 * s) - 1, int(6 * s) + 2, dtype=float)
+    g = np.exp(-0.5 * (j / s) ** 2)
+    return np.interp(_EDGE_X - 120.0, j, np.cumsum(g) / g.sum(), left=0.0, right=1.0)  # sum of g(x - m), m >= 120
+
+
+def _edge_model(method: str, c: float) -> np.ndarray:
+    """The edge a circle ``c`` gets: the two levels whose circles bracket ``c`` (the image itself for 0), mixed
+    linearly in ``c`` between their circles (the module docstring's second-moment rule)."""
+    edge = _box_edge if method in ("sat", "box") else _gaussian_edge
+    circles = [0.0] + [box_coc_px(k) for k in BOXES]
+    levels = [_STEP] + [edge(k) for k in BOXES]
+    i = min(int(np.searchsorted(circles, c, side="right")) - 1, len(BOXES) - 1)
+    a = (c - circles[i]) / (circles[i + 1] - circles[i])
+    return (1.0 - a) * levels[i] + a * levels[i + 1]
+
+
+def _width_bounds(model: np.ndarray, dp: float) -> tuple[float, float]:
+    """The least and the most 10-90 % width of an edge whose samples are each within ``dp`` of ``model``'s (both
+    0..1, far ends exact): linear interpolation is monotone in the samples, so each crossing lies between those of
+    ``model + dp`` and ``model - dp``."""
+    x = np.arange(len(model), dtype=float)
+
+    def at(level: float, p: np.ndarray) -> float:
+        return float(np.interp(level, p, x))
+
+    up, down = model + dp, model - dp
+    return at(0.9, up) - at(0.1, down), at(0.9, down) - at(0.1, up)
+
+
+# Each sample of a blurred edge may be off its model by: half a level for each rounding to uint8 (the level, the
+# blend) and up to a level for OpenCV's 8-bit fixed-point kernels (GaussianBlur, sepFilter2D, resize): 2 of the
+# step's 200 levels.
+_QUANT = 2.0 / 200.0
+# On a level, against the disc itself: the 10-90 % width of a box of k is 0.8 k, of the disc of the same second
+# moment (c = sqrt(4 (k^2 - 1) / 3)) 0.687 c, so the box is within 2 % of the disc for k >= 7; a Gaussian's is
+# 2.563 sigma = 0.641 c, 6.7 % under the disc's. Add what the sampled kernels, the rounding and (for "half") the
+# doubling's interpolation may move a 5.5 px width (_width_bounds: about 0.1 px for the box, 2 %; 0.3 px for the
+# Gaussians, 5 %): the box is within 4 % of the disc, the Gaussian within 12 % ("half"'s levels are Gaussians too).
+_DISC_REL = {"sat": 0.04, "box": 0.04, "gaussian": 0.12, "half": 0.12}
+
+
 @pytest.mark.parametrize("method", ["sat", "box", "gaussian", "half"])
 def test_blur_is_zero_in_focus_and_grows_with_defocus(method):
     img = np.zeros((48, 240, 3), np.uint8)
@@ -88,8 +143,9 @@ def test_blur_is_zero_in_focus_and_grows_with_defocus(method):
 
     sharp = DepthOfField(method, BOXES)(img, np.full((48, 240), lens.focus_mm, np.float32), lens)
     np.testing.assert_array_equal(sharp, img)
-    widths = []
+    on_level = {box_coc_px(k) for k in BOXES}
     cs = [1.0, 3.0, box_coc_px(7), 11.0, box_coc_px(13), 19.0, box_coc_px(21)]
+    widths = []
     for c in cs:
         depth = np.full((48, 240), depth_for(c), np.float32)
         out = DepthOfField(method, BOXES)(img, depth, lens)
@@ -97,14 +153,29 @@ def test_blur_is_zero_in_focus_and_grows_with_defocus(method):
     assert all(b > a for a, b in zip(widths, widths[1:], strict=False)), widths
     base = _width_10_90(img[24, :, 1].astype(float))
     assert widths[0] > base
+    level_width = dict(zip([0.0] + cs, [base] + widths, strict=True))
+    circles = sorted(on_level | {0.0})
     for c, w in zip(cs, widths, strict=True):
-        disc = _disc_width_10_90(c)
-        if c in (box_coc_px(7), box_coc_px(13), box_coc_px(21)):
-            # On a level, the blur is that level's: within 10 % of the disc's for the box, 12 % for the Gaussian.
-            assert w == pytest.approx(disc, rel=0.12), (c, w, disc)
+        model = _edge_model(method, c)
+        dp = _QUANT
+        if method == "half":
+            # Its blurred levels come back from half resolution by linear interpolation between samples 2 px apart:
+            # off the smooth edge by up to h^2 / 8 max|f''| (h = 2), f'' the model's second difference.
+            blurred_share = 1.0 if c >= min(on_level) else c / min(on_level)
+            dp += blurred_share * 4.0 / 8.0 * np.abs(np.diff(model, 2))[np.abs(_EDGE_X[1:-1] - 119.5) > 1].max()
+        lo_w, hi_w = _width_bounds(model, dp)
+        # The method's own kernel, mixed between levels as the module docstring says.
+        assert lo_w <= w <= hi_w, (c, w, _width_10_90(model), lo_w, hi_w)
+        if c in on_level:
+            # On a level, the blur is that level's: near the disc's as the method's kernel is (_DISC_REL).
+            disc = _disc_width_10_90(c)
+            assert w == pytest.approx(disc, rel=_DISC_REL[method]), (c, w, disc)
         else:
-            # Between levels, two levels mixed: the seed's approximation, within 60 % of the disc.
-            assert w == pytest.approx(disc, rel=0.6), (c, w, disc)
+            # Between levels, two levels mixed: a mixture of two edges about the same point crosses each share
+            # between where they do, so its width lies between the neighbouring levels' measured widths.
+            lo = max(x for x in circles if x < c)
+            hi = min(x for x in circles if x > c)
+            assert level_width[lo] < w < level_width[hi], (c, w, level_width[lo], level_width[hi])
 
 
 def test_sat_levels_equal_opencv_box_levels():

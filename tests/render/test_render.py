@@ -128,9 +128,7 @@ def test_shadow_present_absent_and_moving(stereo, rig):
         assert len(away) >= 5
         ratio = _luma(images[other, True], away) / _luma(images[other, False], away)
         assert np.median(ratio) > 0.85, f"lamp {other}: still dark where lamp {k}'s shadow was"
-    if UPDATE or not (REFERENCE / "shadow_left.png").exists():
-        write_png(REFERENCE / "shadow_left.png", images[0, True][::2, ::2])
-    _compare_reference(images[0, True][::2, ::2], "shadow_left.png")
+    _compare_references({"shadow_left.png": images[0, True][::2, ::2]})
 
 
 def _stripe_center_u(mask: np.ndarray, rows: np.ndarray) -> float:
@@ -227,9 +225,7 @@ def test_torn_membrane_renders_with_hole(stereo, rig):
     assert diff(img_intact, none, hole) > 8.0  # the membrane is visible
     assert diff(img_torn, none, hole) < 2.0  # through the hole one sees the bare retina
     assert diff(img_torn, img_intact, ring) < 2.0  # the rest of the membrane is still there
-    if UPDATE or not (REFERENCE / "membrane_torn_left.png").exists():
-        write_png(REFERENCE / "membrane_torn_left.png", img_torn[::2, ::2])
-    _compare_reference(img_torn[::2, ::2], "membrane_torn_left.png")
+    _compare_references({"membrane_torn_left.png": img_torn[::2, ::2]})
 
 
 def test_forceps_jaws_open(stereo, rig):
@@ -260,16 +256,27 @@ def test_peel_view_matches_reference(stereo, rig):
     r.scene.set_jaw(st.instruments["tool"].jaw_opening)
     r.set_membrane(membrane_disc(rig.eye_radius_mm))
     views = r.render()
-    for eye in ("left", "right"):
-        img = views[eye][::2, ::2]
-        name = f"peel_{eye}.png"
-        if UPDATE or not (REFERENCE / name).exists():
+    _compare_references({f"peel_{eye}.png": views[eye][::2, ::2] for eye in ("left", "right")})
+
+
+def _compare_references(images: dict[str, np.ndarray]) -> None:
+    """Each image against its committed reference. With OCUSIM_UPDATE_REFERENCE=1 the references are rewritten and
+    the test is skipped (an image compared with itself proves nothing); a missing reference fails."""
+    if UPDATE:
+        for name, img in images.items():
             write_png(REFERENCE / name, img)
+        pytest.skip(f"reference updated: {', '.join(images)}")
+    for name, img in images.items():
         _compare_reference(img, name)
 
 
 def _compare_reference(img: np.ndarray, name: str) -> None:
-    ref = read_png(REFERENCE / name)
+    path = REFERENCE / name
+    if not path.exists():
+        pytest.fail(f"{name}: no reference image at {path}; regenerate it with OCUSIM_UPDATE_REFERENCE=1 "
+                    f"python -m pytest tests/render/{Path(__file__).name} and review it before committing",
+                    pytrace=False)
+    ref = read_png(path)
     assert ref.shape == img.shape, name
     d = np.abs(ref.astype(int) - img.astype(int)).max(axis=2)
     assert d.mean() <= REF_MEAN_TOL, f"{name}: mean difference {d.mean():.2f} > {REF_MEAN_TOL}"

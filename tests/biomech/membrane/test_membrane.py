@@ -45,18 +45,42 @@ def test_forceps_grasp_when_closed_and_release_when_opened():
 
 
 def test_suction_lifts_the_membrane_towards_the_port():
+    """The tip 0.4 mm off the retina: its 0.32 mm ball clears the membrane (0.02 mm up), so only the suction can move
+    it (at 0.25 mm the ball itself pushes the sheet about); the port, 0.3 mm behind the tip, is 0.68 mm above the
+    membrane, within the 0.8 mm suction radius of the nodes below it."""
     params = MembraneParams(**SMALL, adhesion_strength_kpa=0.5)
-    model, _ = build_membrane(R, params)
-    world, membrane = world_with(model, MembraneSolverParams(suction_force_mn=0.5, suction_radius_mm=0.8), R)
-    for _ in range(100):
-        world.step(1e-3, {"tool": tool("vitrector", pole(0.25), suction=1.0)})  # the port is 0.3 mm behind the tip
-    view = membrane.view()
-    q = view.vertices_mm
-    port = pole(0.25) - 0.3 * np.array([0.0, 0.0, -1.0])
+    tip = pole(0.4)
+    port = tip - 0.3 * np.array([0.0, 0.0, -1.0])
+    radius = 0.8
+    runs = {}
+    for suction in (1.0, 0.0):
+        model, _ = build_membrane(R, params)
+        world, membrane = world_with(model, MembraneSolverParams(suction_force_mn=0.5, suction_radius_mm=radius), R)
+        q0 = membrane.view().vertices_mm.astype(float)
+        for _ in range(100):
+            world.step(1e-3, {"tool": tool("vitrector", tip, suction=suction)})
+        view = membrane.view()
+        runs[suction] = q0, view.vertices_mm.astype(float), view.detached
+    q0, q, detached = runs[1.0]
     assert np.linalg.norm(q, axis=1).min() < R - 0.1  # some nodes came off towards the port
-    assert view.detached.sum() > 0
-    near = np.linalg.norm(q - port, axis=1) < 0.8
-    assert near.any()
+    assert detached.sum() > 0
+    # The nodes the pull reached at rest (within the suction radius of the port) all let go and went towards it.
+    to_port = port - q0
+    r0 = np.linalg.norm(to_port, axis=1)
+    pulled = r0 < radius
+    assert pulled.sum() >= 7  # the node below the port and its first ring at least
+    r1 = np.linalg.norm(q - port, axis=1)
+    # A node still held moves at most the adhesion's stretch at break, strength / stiffness = 0.5 / 250 = 0.002 mm;
+    # a fifth of the lattice spacing (0.03 mm, 15 times that) is a move only a node that let go can make.
+    assert np.all(r1[pulled] < r0[pulled] - 0.2 * SMALL["spacing_mm"]), (r0[pulled], r1[pulled])
+    # The pull is straight at the port; the sheet held beyond the radius drags each node back and turns its path:
+    # within 37 degrees (cosine 0.8) of the straight line.
+    d = q - q0
+    cos = np.einsum("ij,ij->i", d, to_port)[pulled] / (np.linalg.norm(d, axis=1)[pulled] * r0[pulled])
+    assert np.all(cos > 0.8), cos
+    # The control: no suction, nothing touching it, the membrane stays put (within the adhesion's stretch).
+    c0, c, c_detached = runs[0.0]
+    assert np.abs(c - c0).max() <= 0.002 and c_detached.sum() == 0
 
 
 def test_vitrector_in_either_trocar_aspirates():
