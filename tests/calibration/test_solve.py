@@ -36,12 +36,18 @@ def _errors(cal, rig):
 def test_synthetic_03px_truth_within_mrcal_uncertainty(cal_03, rig):
     """0.3 px noise, 40 views: focal within 0.1 %, and every error inside 3 sigma of the solve's own uncertainty."""
     assert abs(cal_03.observed_pixel_uncertainty_px - 0.3) < 0.02
-    for e_core, sd, f, e_pos, P in _errors(cal_03, rig):
+    errors = _errors(cal_03, rig)
+    assert len(errors) == len(rig.cameras) == 3
+    for c, (e_core, sd, f, e_pos, P) in enumerate(errors):
         assert np.all(np.abs(e_core[:2] / f) < 1e-3), e_core
         assert np.all(np.abs(e_core) < 3 * sd), (e_core, sd)
-        if P.any():
-            z2 = e_pos @ np.linalg.solve(P, e_pos)
-            assert z2 < 14.2, (e_pos, np.sqrt(np.diag(P)))  # chi-square, 3 dof, p = 0.997
+        if c == 0:
+            # the reference: its position is the frame's origin, fixed, so neither error nor uncertainty
+            assert not P.any() and np.linalg.norm(e_pos) < 1e-9, (e_pos, P)
+            continue
+        assert np.all(np.linalg.eigvalsh(P) > 0), (c, P)  # every other camera's position is uncertain
+        z2 = e_pos @ np.linalg.solve(P, e_pos)
+        assert z2 < 14.2, (c, e_pos, np.sqrt(np.diag(P)))  # chi-square, 3 dof, p = 0.997
 
 
 def test_synthetic_fine_noise_meets_every_target(cal_fine, rig):

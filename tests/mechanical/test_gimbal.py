@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tomllib
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -147,19 +148,82 @@ def _plain_step(eye: GimbalEye, state: GimbalState, dt: float, target, rate) -> 
     return GimbalState(angles, rates)
 
 
+@lru_cache(maxsize=1)
+def _driven_constants() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """SI inertia (kg·m²), driven stiffness (N·m/rad) and damping (N·m·s/rad), and the stops (rad), per axis."""
+    consts = [_axis_constants(i) for i in range(3)]
+    inertia = np.array([x[2] for x in consts]) * 1e-6
+    k_tot = 51.0 * np.array([x[0] for x in consts]) * 1e-3
+    c_tot = np.maximum(2.0 * np.sqrt(k_tot * inertia), np.array([x[1] for x in consts]) * 1e-3)
+    limits = np.array(tomllib.loads(default_rig_path().read_text())["gimbal"]["limits_rad"], dtype=float)
+    return inertia, k_tot, c_tot, limits
+
+
+def _driven_ode_step(y: np.ndarray, dt: float, target, rate) -> np.ndarray:
+    """The driven eye over ``dt`` by scipy's DOP853, from the rig file's constants and the module's text alone: each
+    axis ``I θ'' = (k + k_h)(θ_t - θ) + (c + c_h)(ω_t - θ')`` in SI units, the hands' spring ``k_h = 50 k`` and
+    their damper making the axis critically damped (``c + c_h = 2 sqrt((k + k_h) I)``, never below the return
+    damper alone), the target and its rate held over the step; then the stops (a ring past one halts there).
+    ``y``: (3, 2) angles (rad) and rates (rad/s)."""
+    from scipy.integrate import solve_ivp
+
+    inertia, k_tot, c_tot, limits = _driven_constants()
+
+    def f(_t, x):
+        th, om = x[:3], x[3:]
+        return np.concatenate([om, (k_tot * (target - th) + c_tot * (rate - om)) / inertia])
+
+    sol = solve_ivp(f, (0.0, dt), np.concatenate([y[:, 0], y[:, 1]]), method="DOP853", rtol=ODE_RTOL, atol=1e-14)
+    assert sol.success
+    out = np.column_stack([sol.y[:3, -1], sol.y[3:, -1]])
+    over = np.abs(out[:, 0]) > limits
+    out[over] = np.column_stack([np.sign(out[over, 0]) * limits[over], np.zeros(over.sum())])
+    return out
+
+
+ODE_RTOL = 1e-12
+
+
 def test_the_driven_step_is_the_plain_step_to_the_bit_at_two_dts_in_turn(rig):
     """The step's constants and discrete maps kept from call to call give the numbers the plain step computes, also
-    when dt changes and comes back, and when a target drives the eye into a stop."""
+    when dt changes and comes back, and when a target drives the eye into a stop.
+
+    Besides, both are the driven dynamics integrated by scipy (:func:`_driven_ode_step`): the step advances the
+    linear system exactly with the input held over dt, so the two differ by the integrator's error alone: under
+    ``ODE_RTOL`` of the state's scale a step, and no growth across steps (the driven axes are critically damped),
+    so at most the steps' count times that."""
     eye = GimbalEye(rig.gimbal, rig.eye_center_mm)
     rng = np.random.default_rng(5)
     state = ref = eye.rest()
-    for n in range(300):
+    ode = np.zeros((3, 2))
+    limits = rig.gimbal.limits_rad
+    n_steps, stops = 330, 0
+    scale = np.array([1.0, 1000.0])  # rad, rad/s: above every angle and rate the run reaches
+    for n in range(n_steps):
         dt = (1e-3, 4e-3, 1e-3 / 3)[n % 3] if n > 100 else 1e-3
-        target = np.clip(rng.normal(0.0, 0.2, 3), -rig.gimbal.limits_rad, rig.gimbal.limits_rad)
-        rate = rng.normal(0.0, 2.0, 3)
+        if n < 300:
+            target = np.clip(rng.normal(0.0, 0.2, 3), -limits, limits)
+            rate = rng.normal(0.0, 2.0, 3)
+        else:  # at the stops, with a feed-forward rate through them: the eye overshoots into them
+            sign = 1.0 if n < 315 else -1.0
+            target, rate = sign * limits, np.full(3, sign * 30.0)
         state, ref = eye.step(state, dt, target_rad=target, target_rate_rad_s=rate), _plain_step(eye, ref, dt,
                                                                                                     target, rate)
         assert np.array_equal(state.angles_rad, ref.angles_rad) and np.array_equal(state.rates_rad_s, ref.rates_rad_s)
-    # free (no target) after driven: the return springs' own maps, not the hands'
-    free = eye.step(GimbalState(np.full(3, 0.1), np.zeros(3)), 1e-3)
-    assert free.angles_rad[0] == pytest.approx(0.1, abs=0.01) and np.all(free.rates_rad_s < 0)
+        ode = _driven_ode_step(ode, dt, target, rate)
+        tol = (n + 1) * ODE_RTOL * scale
+        assert np.all(np.abs(state.angles_rad - ode[:, 0]) <= tol[0]), (n, state.angles_rad - ode[:, 0])
+        assert np.all(np.abs(state.rates_rad_s - ode[:, 1]) <= tol[1]), (n, state.rates_rad_s - ode[:, 1])
+        assert np.all(np.abs(state.rates_rad_s) < scale[1])
+        stops += int(np.sum(np.abs(state.angles_rad) == limits))
+    assert stops > 0  # the stops were met
+    # free (no target) after driven: the return springs' own maps, not the hands': the analytic release from rest
+    dt = 1e-3
+    free = eye.step(GimbalState(np.full(3, 0.1), np.zeros(3)), dt)
+    for i in range(3):
+        k, c, inertia = _axis_constants(i)
+        w0, zeta = np.sqrt(k * 1e-3 / (inertia * 1e-6)), c * 1e-3 / (2 * np.sqrt(k * 1e-3 * inertia * 1e-6))
+        wd = w0 * np.sqrt(1 - zeta**2)
+        assert free.angles_rad[i] == pytest.approx(_free_response(0.1, k, c, inertia, np.array([dt]))[0], rel=1e-9)
+        rate = -0.1 * w0**2 / wd * np.exp(-zeta * w0 * dt) * np.sin(wd * dt)  # the release's derivative
+        assert free.rates_rad_s[i] == pytest.approx(rate, rel=1e-9) and rate < 0

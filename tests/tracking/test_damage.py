@@ -398,11 +398,12 @@ def _covered(f: int, report: list[dict], bad_frames: set[int]) -> bool:
         any(not d["contents_known"] for d in report)
 
 
-def _check_damaged(clean: Clean, data: bytes, tmp: Path, recover: bool) -> None:
+def _check_damaged(clean: Clean, data: bytes, tmp: Path, recover: bool, rig_path: Path | None = None) -> None:
     bad = _write(tmp, "fuzz.mcap", data)
     try:
-        r = replay(bad, tmp / "out.jsonl")
+        r = replay(bad, tmp / "out.jsonl", rig_path)
     except StreamError as e:
+        assert rig_path is None, str(e)  # given a rig, only a file that is no MCAP at all may refuse, and none here is
         # only a file whose start (magic, header, attachments) is gone has no rig or is no MCAP at all
         first_chunk = clean.chunks[0].start
         assert data[:first_chunk] != clean.data[:first_chunk], str(e)
@@ -437,7 +438,7 @@ def _check_damaged(clean: Clean, data: bytes, tmp: Path, recover: bool) -> None:
         with open(out, "rb") as f:
             for _ in make_reader(f, validate_crcs=True).iter_messages():
                 pass
-        r2 = replay(out, tmp / "recovered.jsonl")
+        r2 = replay(out, tmp / "recovered.jsonl", rig_path)
         assert r2.intact and r2.frames == r.frames
         assert (tmp / "recovered.jsonl").read_text() == (tmp / "out.jsonl").read_text()
 
@@ -557,14 +558,34 @@ def test_a_hole_across_the_stamp_cuts_a_record_short_without_a_traceback(clean, 
     """1,000 bytes lost from inside the ``ocusim`` metadata record that follows the header: what is left there reads
     as a record whose body is cut short, and the official reader's record parser raised its own EndOfFile through
     the walk, a traceback. Now it is damage like any other: every frame replayed as the clean stream's. Found
-    fuzzing with 1,500 random examples."""
+    fuzzing with 1,500 random examples.
+
+    The hole also takes the ``rig.toml`` attachment (it starts right after the metadata record): without a rig the
+    replay refuses with the one error that asks for ``--rig``; with the default rig (the one the demo recorded with)
+    every frame is replayed as the clean stream's."""
     import struct
+
+    from mechanical.rig import default_rig
 
     (header,) = struct.unpack_from("<Q", clean.data, 9)
     meta = 8 + 9 + header
     op, length = struct.unpack_from("<BQ", clean.data, meta)
     assert op == 0x0C and length > 20  # the metadata record
+    rig_start, _ = clean.attachments["rig.toml"]
+    assert meta + 9 + 20 < rig_start and meta + 9 + 1000 > rig_start  # every hole below runs into the rig attachment
+    rig_toml = default_rig().save(tmp_path / "rig")
     for a in range(meta + 9, meta + 9 + 20, 2):
         out = tmp_path / str(a)
         out.mkdir()
-        _check_damaged(clean, _apply(clean, clean.data, ("hole", a, 1000, 0)), out, recover=False)
+        data = _apply(clean, clean.data, ("hole", a, 1000, 0))
+        bad = _write(out, "hole.mcap", data)
+        with pytest.raises(StreamError) as e:
+            replay(bad, out / "no_rig.jsonl")
+        assert str(e.value) == f"{bad}: the stream has no rig.toml or camera models attached; pass --rig RIG.toml"
+        if a == meta + 9:  # the command line says the same in one line, no traceback
+            p = _run(["replay", str(bad), "--quiet"])
+            assert p.returncode == 1 and "no rig.toml or camera models attached" in _one_error_line(p)
+        _check_damaged(clean, data, out, recover=False, rig_path=rig_toml)
+        got = _read_jsonl(out / "out.jsonl")
+        assert got.keys() == clean.records.keys(), sorted(clean.records.keys() - got.keys())
+        assert all(_same(got[f], clean.records[f]) for f in clean.records), a

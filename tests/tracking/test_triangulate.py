@@ -221,6 +221,41 @@ def test_ray_angle_and_project(models, tri):
 # ----------------------------------------------------------------------------- (3) maximum likelihood
 
 
+def _ml_by_scipy(models, q, p0):
+    """An ML reference written here: all points at once with ``scipy.optimize.least_squares`` (trust region, finite
+    differences over a block-diagonal sparsity), minimising each point's squared reprojection error through
+    ``mrcal.project`` in every camera that sees it, from ``p0``."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+
+    seen = np.isfinite(q[..., 0])  # (N, C)
+    rows = [(n, c) for c in range(len(models)) for n in np.flatnonzero(seen[:, c])]
+
+    def residuals(x):
+        p = x.reshape(-1, 3)
+        out = []
+        for c, m in enumerate(models):
+            k = seen[:, c]
+            qc = mrcal.project(mrcal.transform_point_rt(m.rt_cam_ref(), p[k]), *m.intrinsics())
+            out.append((qc - q[k, c]).ravel())
+        return np.concatenate(out)
+
+    sparsity = lil_matrix((2 * len(rows), 3 * len(p0)), dtype=int)
+    for i, (n, _) in enumerate(rows):
+        sparsity[2 * i:2 * i + 2, 3 * n:3 * n + 3] = 1
+    sol = least_squares(residuals, np.asarray(p0, float).ravel(), jac_sparsity=sparsity, method="trf",
+                        xtol=1e-14, ftol=1e-15, gtol=1e-14)
+    assert sol.success, sol.message
+
+    def cost(p):
+        r = residuals(np.asarray(p, float).ravel()).reshape(-1, 2)
+        per = np.zeros(len(p0))
+        np.add.at(per, [n for n, _ in rows], np.sum(r ** 2, axis=1))
+        return per
+
+    return sol.x.reshape(-1, 3), cost
+
+
 def test_refined_equals_ml_reference(models, tri):
     rng = np.random.default_rng(6)
     p_true = _in_eye(rng, 300)
@@ -232,6 +267,14 @@ def test_refined_equals_ml_reference(models, tri):
     assert (res.method == METHOD_REFINED).all()
     assert np.array_equal(res.used, ~np.isnan(q[..., 0]))
     assert np.abs(res.p_mm - p_ml).max() < 1e-4
+    # the independent reference (started from the truth, not from anything tracking computed)
+    p_ref, cost = _ml_by_scipy(models, q, p_true)
+    three = np.isfinite(q[..., 0]).all(axis=1)
+    assert three.sum() == 180 and (~three).sum() == 120
+    assert np.abs(res.p_mm - p_ref).max() < 1e-4, np.abs(res.p_mm - p_ref).max()
+    assert np.abs(p_ml - p_ref).max() < 1e-4
+    # and the refined points' reprojection cost (px^2) is the minimum's, point by point
+    np.testing.assert_allclose(cost(res.p_mm), cost(p_ref), rtol=1e-6, atol=1e-9)
     err = np.sqrt(np.mean(np.sum((res.p_mm - p_true) ** 2, axis=1)))
     err_ml = np.sqrt(np.mean(np.sum((p_ml - p_true) ** 2, axis=1)))
     assert err <= 1.1 * err_ml

@@ -94,10 +94,45 @@ def test_a_scripted_retinopexy_scores_from_its_events(tmp_path):
     m = run.result.metrics
     assert m["laser_burns"] == 8 and m["target_zone_share"] == 1.0 and m["fovea_hits"] == 0
     assert m["grade_on_target_share"] == 1.0 and m["intense_burn_share"] == 0.0
-    # 8 burns about 0.39 mm wide on a ring of 1 mm: 8 x 2 asin(0.195) of the way round, under half
-    assert 0.4 < m["break_surround_share"] < 0.6
-    assert m["spacing_error_widths"] == pytest.approx(0.0, abs=0.05)  # about 0.8 widths apart: in [0.5, 1]
     read = read_session(run.path)
+    shots = [e.data for e in read.data.events if e.kind == "endolaser_shot"]
+    assert len(shots) == 8 and len({tuple(d["break_mm"]) for d in shots}) == 1
+    # 8 burns about 0.39 mm wide on a ring of 1 mm: 8 x 2 asin(0.195) of the way round (0.4997), under half. From
+    # the recorded positions and diameters: each burn spans 2 asin(D / 2r) seen from the break's centre (r in the
+    # plane across the eye's radius there); the union of those arcs, exactly
+    ctx = plan.exercise.context
+    q = np.asarray(shots[0]["break_mm"], float)
+    n = (q - np.asarray(ctx.eye_center_mm, float)) / np.linalg.norm(q - np.asarray(ctx.eye_center_mm, float))
+    basis = np.linalg.svd(n[None, :])[2][1:]  # two unit vectors across n
+    arcs = []
+    for d in shots:
+        arc = R * math.acos(float(np.clip(np.dot(d["position_mm"], q) / (np.linalg.norm(d["position_mm"]) * R),
+                                          -1.0, 1.0)))
+        assert arc - d["break_size_mm"] / 2 == pytest.approx(d["break_distance_mm"], abs=0.02)  # within reach
+        x, y = basis @ (np.asarray(d["position_mm"], float) - q)
+        half = math.asin(min(1.0, 0.5e-3 * d["diameter_um"] / math.hypot(x, y)))
+        arcs.append((math.atan2(y, x) - half, math.atan2(y, x) + half))
+    cuts = sorted({a % (2 * math.pi) for arc in arcs for a in arc} | {0.0, 2 * math.pi})
+    covered = sum(hi - lo for lo, hi in zip(cuts, cuts[1:], strict=False)
+                  if any((0.5 * (lo + hi) - a) % (2 * math.pi) <= b - a for a, b in arcs))
+    expected = covered / (2 * math.pi)
+    assert 0.45 < expected < 0.55
+    # sampled every 2 degrees: an arc's sampled length is off by less than one sample; the arcs are disjoint or merge
+    assert m["break_surround_share"] == pytest.approx(expected, abs=len(arcs) * 2.0 / 360.0 + 1e-9)
+    # spacing: each burn's nearest burn (scipy's k-d tree) and the edge-to-edge gap over the mean diameter, scored
+    # by its distance outside the exercise's wanted range
+    from scipy.spatial import cKDTree
+
+    p = np.array([d["position_mm"] for d in shots])
+    w = np.array([d["diameter_um"] for d in shots]) * 1e-3
+    dist, idx = cKDTree(p).query(p, k=2)
+    mean_w = 0.5 * (w + w[idx[:, 1]])
+    gaps = (dist[:, 1] - mean_w) / mean_w
+    lo, hi = ctx.spacing_widths
+    assert (lo, hi) == (0.5, 1.0)
+    expected_spacing = float(np.mean(np.clip(lo - gaps, 0, None) + np.clip(gaps - hi, 0, None)))
+    assert m["spacing_error_widths"] == pytest.approx(expected_spacing, abs=1e-12)
+    assert 0.5 < np.median(gaps) < 1.0  # about 0.8 widths apart
     again = score_session(plan.exercise, read.data)
     assert again.score == pytest.approx(run.result.score, abs=1e-9) and 0 < run.result.score < 100
 

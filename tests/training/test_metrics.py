@@ -176,20 +176,29 @@ def test_metrics_from_the_session_file_equal_those_in_memory(tmp_path, write_ses
     assert mem["injured_retina_area_mm2"] == pytest.approx(math.pi * 0.32**2 + 2 * 0.32 * 2.0, rel=1e-6)
 
 
-def test_metrics_of_a_demo_recording_match_its_summary(tmp_path):
-    """The demo's own session file (no exercise): contacts, grasps and tears counted as the demo counted them."""
+def test_metrics_of_a_demo_recording_match_its_summary(tmp_path, capsys):
+    """The demo's own session file (no exercise): contacts, grasps and tears counted as the demo's ``--json`` summary
+    (written by the run, not read back from the file) counted them, and the task time its simulated time."""
+    import json
+    from collections import Counter
+
     from ocusim.cli import main
 
     out = tmp_path / "demo"
+    capsys.readouterr()
     assert main(["demo", "--duration", "3", "--no-render", "--images-every", "0", "--out", str(out), "--quiet",
                  "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    counts = summary["events"]
+    assert summary["simulated_s"] == pytest.approx(3.0) and summary["stream"] == str(out / "stream.mcap")
     f = read_session(out / "stream.mcap")
+    assert Counter(e.kind for e in f.data.events) == counts  # the file holds the events the run reported
     m = compute_metrics(f.data)
-    kinds = [e.kind for e in f.data.events]
-    assert m["retinal_contacts"] == kinds.count("retina_contact_start") >= 1
-    assert m["grasps"] == kinds.count("grasp") >= 1
-    assert m["tears"] == kinds.count("tear") >= 1
-    assert m["task_time_s"] == pytest.approx(3.0)
+    assert m["retinal_contacts"] == counts.get("retina_contact_start", 0) >= 1
+    assert m["grasps"] == counts.get("grasp", 0) >= 1
+    assert m["tears"] == counts.get("tear", 0) >= 1
+    assert m["retinal_breaks"] == counts.get("retinal_break", 0)
+    assert m["task_time_s"] == pytest.approx(summary["simulated_s"])
 
 
 def test_malformed_events_are_skipped_not_scored(tmp_path):

@@ -120,24 +120,39 @@ UNIT = {
 
 @pytest.mark.parametrize("name", sorted(load_curriculum()))
 def test_each_penalty_moves_the_score_by_its_points(name):
+    """One unit costs the penalty's points; the first count whose points pass the cap costs the cap. Where the cap is
+    below the session's score that shows in the score itself (the floor at 0 would hide it otherwise); where it is not
+    (the fovea's 100 points), the score is 0 and the penalty's recorded points are the cap, not points x count."""
+    import math
+
+    from ocusim.events import EventLog
+
     ex = load_curriculum()[name]
     base = _good_session(ex)
     before = score_session(ex, base)
     assert not before.penalties
+    assert ex.penalties, name  # every exercise of the curriculum has a penalty to check
     for p in ex.penalties:
-        for k in (1, 2, 5):
+        assert 0 < p.points < before.score, (p.metric, p.points, before.score)  # one unit shows in full
+        k_cap = math.floor(p.max_points / p.points) + 1  # the first count past the cap
+        assert p.points * k_cap > p.max_points
+        for k in (1, k_cap, k_cap + 2):
             extra = [e for i in range(k) for e in UNIT[p.metric](0.05 + 0.001 * i)]
-            from ocusim.events import EventLog
-
             log = EventLog()
             for te, kind, data in extra:
                 log.add(te, kind, **data)
             session = SessionData(base.events[:-1] + log.events + base.events[-1:], base.poses)
             after = score_session(ex, session)
-            cost = min(p.points * k, p.max_points)
+            cost = p.points if k == 1 else p.max_points
             assert after.score == pytest.approx(max(0.0, before.score - cost), abs=1e-9), (p.metric, k)
             assert after.penalties[0]["points"] == pytest.approx(cost) and after.penalties[0]["count"] == k
             assert after.categories == before.categories, p.metric
+            if k == 1:
+                assert after.score == pytest.approx(before.score - p.points, abs=1e-9) and after.score > 0
+            elif p.max_points < before.score:  # the cap shows in the score, unmasked by the floor
+                assert after.score > 0 and after.score != pytest.approx(max(0.0, before.score - p.points * k))
+            else:  # the cap is the whole score: the floor holds it at 0, and the recorded points are the cap
+                assert after.score == 0.0 and after.penalties[0]["points"] < p.points * k
 
 
 @pytest.mark.parametrize("name", sorted(n for n, e in load_curriculum().items() if e.laser_exercise))

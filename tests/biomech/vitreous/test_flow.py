@@ -21,9 +21,12 @@ from tests.biomech.vitreous.conftest import vitrector
 DATA = tomllib.loads((Path(__file__).parent / "data" / "vitrector_flow.toml").read_text())
 
 
-def removed_flow(settings: VitrectorSettings, seconds=0.3, settle=0.1, n=20, h=0.25) -> float:
-    """mm³/s the simulated cutter removes from a block of formed gel after ``settle`` s."""
+def removed_flow(settings: VitrectorSettings, seconds=0.3, settle=0.1, n=20, h=0.25, fluidity=0.0) -> float:
+    """mm³/s the simulated cutter removes from a block of gel after ``settle`` s: formed (``fluidity`` 0) or
+    liquefied (1: the lacunae of a lattice whose liquefied share is the whole block). Over ``seconds`` holding a whole
+    number of cut cycles the count of cuts in the window is exact."""
     lat = Lattice.box(n, h, min_ratio=0.75, max_ratio=1.25, shear_ratio=0.25, origin_mm=(-(n - 1) * h / 2,) * 3)
+    lat.fluidity[:] = fluidity
     vit = Vitreous(lat.finalize("cpu"), VitreousParams(tick_hz=1000.0))
     vit.set_vitrector(settings)
     tools = {"tool": vitrector([0.05, 0.03, 0.3], suction=settings.vacuum_mmhg / 650.0)}
@@ -61,15 +64,37 @@ def test_biased_closed_flow_rises_with_the_cut_rate_and_biased_open_falls():
     slow = removed_flow(VitrectorSettings(25, 1000.0, 650.0, "biased_closed"))
     fast = removed_flow(VitrectorSettings(25, 7500.0, 650.0, "biased_closed"))
     assert fast > 1.2 * slow > 0
-    # biased open: the port's open share, which the flow follows, falls with the rate
+    # biased open: the port's open share, which the drawn flow follows, falls with the rate
     shares = [open_share(f, "biased_open") for f in (500.0, 2500.0, 5000.0, 7500.0)]
     assert all(a > b for a, b in zip(shares[:-1], shares[1:], strict=True))
 
 
+@pytest.mark.xfail(strict=True, reason="issue 13's open defect: biased open, the gel the cutter removes does not fall "
+                                       "with the cut rate as published (25 G, 650 mmHg, 0.36 s: 41.6, 27.7, 29.6, "
+                                       "35.9, 27.7 mm³/s at 500, 1000, 2500, 5000, 7500 cpm, where the formula falls "
+                                       "58.3 -> 45.2 from 1000 to 7500): a cut empties the sphere one cycle's flow "
+                                       "fills, and the suction, which draws the nearest element and the chain "
+                                       "behind it, refills 0.48-0.72 of it between cuts, a share that varies with "
+                                       "the sphere's size")
+def test_biased_open_the_removed_gel_falls_with_the_cut_rate():
+    # The formula falls by 22 % from 1000 to 7500 cpm; the gel removed over the same span (0.36 s: 6 and 45 whole
+    # cycles) must fall by at least half that, beyond the sampling of whole cuts.
+    assert flow_mm3_per_s(VitrectorSettings(25, 7500.0, 650.0, "biased_open")) < 0.8 * flow_mm3_per_s(
+        VitrectorSettings(25, 1000.0, 650.0, "biased_open"))
+    slow = removed_flow(VitrectorSettings(25, 1000.0, 650.0, "biased_open"), seconds=0.36, settle=0.12)
+    fast = removed_flow(VitrectorSettings(25, 7500.0, 650.0, "biased_open"), seconds=0.36, settle=0.12)
+    assert 0 < fast < 0.9 * slow, (slow, fast)
+
+
 def test_at_low_cut_rates_biased_open_draws_most_and_biased_closed_least():
     order = DATA["abulon_2015"]["low_rate_order"]
-    flows = [flow_mm3_per_s(VitrectorSettings(25, 500.0, 450.0, mode)) for mode in order]
-    assert flows[0] > flows[1] > flows[2] > 0
+    assert sorted(order) == sorted(["biased_open", "50_50", "biased_closed"])
+    settings = [VitrectorSettings(25, 500.0, 450.0, mode) for mode in order]
+    formula = [flow_mm3_per_s(v) for v in settings]
+    assert formula[0] > formula[1] > formula[2] > 0
+    # The gel removed, over 0.36 s (3 whole cycles at 500 cpm, so each mode is measured over the same 3 cuts).
+    flows = [removed_flow(v, seconds=0.36, settle=0.12) for v in settings]
+    assert flows[0] > flows[1] > flows[2] > 0, dict(zip(order, flows, strict=True))
 
 
 def test_no_formed_gel_is_removed_with_the_cutter_off():
@@ -81,3 +106,6 @@ def test_liquefied_gel_flows_faster_than_formed():
     v = VitrectorSettings(25, 5000.0, 400.0, "50_50")
     assert flow_mm3_per_s(v, 1.0) > flow_mm3_per_s(v, 0.0) > 0
     assert np.isfinite(flow_mm3_per_s(v, 0.5))
+    # The gel removed from a liquefied block against a formed one, the same lattice otherwise (0.3 s: 25 cycles).
+    liquid, formed = removed_flow(v, fluidity=1.0), removed_flow(v, fluidity=0.0)
+    assert liquid > formed > 0, (liquid, formed)
