@@ -193,7 +193,7 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         # renderer's at each frame (the view draws off the loop: ocusim.stages.slitlamp_view.SlitLampViewThread)
         run = build(config, exercise, lamp, None, rig=rig, texture_px=texture_px, end_s=duration, render=False,
                     out_dir=None)
-        _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator)
+        link_end = _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator)
     except BaseException:
         session.discard()
         for d in devices:
@@ -225,6 +225,10 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
             source = "slit lamp (" + (", ".join(type(d).__name__ for d in devices) or "no device") + ")"
 
         def on_open() -> None:
+            # the stages' open: the view's scene, the link (the emulator's pty): the first frame's third part
+            marks["open_s"] = time.perf_counter() - t0 - marks["build_s"]
+            if link_end is not None:
+                link_end.started_s = time.monotonic()
             session.publish()  # every stage open (the window, the link): from here on the run keeps its file
             governor.begin()
 
@@ -244,6 +248,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         first = t_main + (window.first_frame_s - t0)
     laser = run.stages["laser"]
     shots = [s.data for s in laser.shots]
+    if link_end is not None:
+        notes += link_end.notes
     if emulator is not None:
         notes += emulator.notes
     inputs = run.stages.get("inputs")
@@ -260,7 +266,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         tissue={"shots": len(shots), "burns": sum(1 for s in shots if s["grade"] != "none")}, notes=notes,
         inputs=None if options.script else {"devices": [type(d).__name__ for d in devices] or
                                             ([options.source] if options.source in ("link", "emulate") else []),
-                                            "moves": run.stages["inputs"].moves})
+                                            "moves": run.stages["inputs"].moves}
+        | ({} if link_end is None or link_end.counts is None else {"link": link_end.counts}))
 
 
 def _view(config: Config, options, rig, texture_px: int, latency):
@@ -283,14 +290,16 @@ def _view(config: Config, options, rig, texture_px: int, latency):
     return view
 
 
-def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator=None) -> None:
+def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator=None):
     """The live run's stages around the mode's: the inputs first (before the slit lamp reads them), the settings'
-    recorder after it, the retina as the session's tissue, the checksummed recorder."""
+    recorder after it, the retina as the session's tissue, the checksummed recorder (with a link, the link's end
+    just before it closes: :class:`_LinkEnd`, returned; else None)."""
     from ocusim.live_slitlamp import RetinaTissue, SettingsRecorderStage, SlitLampInputStage
     from ocusim.modes.photocoagulation import RECORDER_HZ
     from ocusim.stages.recorder import RecorderStage
 
     loop, sim = run.loop, run.sim
+    link_end = None
     if options.source in ("link", "emulate"):
         from ocusim.live_slitlamp import LinkSlitLampStage
 
@@ -298,6 +307,7 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
         first = [stage] if emulator is None else [_EmulatorStage(stage, emulator), stage]
         loop.replace("slitlamp", _Chain("slitlamp", *first, run.stages["slitlamp"]))
         run.stages[stage.name] = stage
+        link_end = _LinkEnd(stage, loop, emulated=emulator is not None)
     elif not options.script:
         stage = SlitLampInputStage(lamp, devices, latency)
         loop.replace("slitlamp", _Chain("slitlamp", stage, run.stages["slitlamp"]))
@@ -305,7 +315,95 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     rec = SettingsRecorderStage(run.stages["slitlamp"], writer)
     loop.add(rec, loop.base_hz)
     sim.tissues["retina"] = RetinaTissue(run.stages["laser"].photo.layer)
-    loop.add(RecorderStage(writer, checksum=True), min(RECORDER_HZ, loop.base_hz))
+    recorder = RecorderStage(writer, checksum=True)
+    loop.add(recorder if link_end is None else _RecorderAfterLink(recorder, link_end), min(RECORDER_HZ, loop.base_hz))
+    return link_end
+
+
+class _LinkEnd:
+    """The link's end, as the session's recorder closes (the link's stage closes only after it, too late for the
+    file): the reader closed, what it still held added to the run's events, and a last ``link_errors`` with the
+    losses since the reader's last one (the reader sums them at most once a second: the run's last part would be
+    in no event), so that the run's ``link_errors`` add up to the link's own counts; all before ``run_end``. Then
+    the link's line for the run's notes (as the vitrectomy mode's), and a silent link's
+    (``ocusim.stages.link.silent_link_note``); :attr:`counts` the link's totals.
+
+    Args:
+        stage: the ``ocusim.live_slitlamp.LinkSlitLampStage`` whose reader this ends. loop: the run's loop (its
+            time). emulated: the link is the emulator's pty.
+    """
+
+    def __init__(self, stage, loop, emulated: bool = False):
+        self.stage, self.loop, self.emulated = stage, loop, emulated
+        self.started_s: float | None = None  # time.monotonic() at the run's clock start (set by the run)
+        self.notes: list[str] = []
+        self.counts: dict | None = None
+
+    def finish(self, sim) -> None:
+        """End the link (once) and add its last events to ``sim``'s, before ``run_end``."""
+        from mechanical.link.reader import ERROR_KEYS
+        from ocusim.stages.link import silent_link_note
+
+        reader = self.stage.reader
+        if reader is None:
+            return
+        self.stage.reader = None  # the stage's close has nothing left to close
+        reader.close()
+        events = sim.events.events
+        at = next((i for i in range(len(events) - 1, -1, -1) if events[i].kind == "run_end"), len(events))
+        t = events[at].t if at < len(events) else float(self.loop.t)
+        n = len(events)
+        for e in reader.poll().events:  # what came between the last tick's poll and the close
+            sim.events.add(t, e.kind, **e.data)
+        st = reader.stats
+        told = dict.fromkeys(ERROR_KEYS, 0)
+        for e in events:
+            if e.kind == "link_errors" and e.data.get("source") == reader.source:
+                for k in ERROR_KEYS:
+                    told[k] += int(e.data.get(k, 0))
+        rest = {k: max(getattr(st, k) - told[k], 0) for k in ERROR_KEYS}
+        if any(rest.values()):
+            sim.events.add(t, "link_errors", source=reader.source, **rest)
+        if len(events) > n and at < n:  # the run's last event stays run_end
+            moved = events[n:]
+            del events[n:]
+            events[at:at] = moved
+        self.counts = {"frames": st.frames_ok, "bytes": st.bytes, "lost": st.lost,
+                       **{k: getattr(st, k) for k in ERROR_KEYS}}
+        dropped = getattr(self.stage, "dropped", 0)
+        self.notes.append(f"link: {st.frames_ok} frames, {st.corrupt} corrupt, {st.lost} lost, {st.repeated} "
+                          f"repeated, {st.out_of_order} out of order; {st.sensor_packets} sensor packets"
+                          + (f", {dropped} switch changes dropped" if dropped else ""))
+        if self.started_s is not None:
+            silent = silent_link_note(reader.url, time.monotonic() - self.started_s, st,
+                                      "the slit lamp held its settings", emulated=self.emulated)
+            if silent is not None:
+                self.notes.append(silent)
+
+
+class _RecorderAfterLink:
+    """The session's recorder, the link ended (:class:`_LinkEnd`) just before it closes: the link's last events are
+    written."""
+
+    name = "recorder"
+
+    def __init__(self, recorder, link_end: _LinkEnd):
+        self.recorder, self.link_end = recorder, link_end
+        self._sim = None
+
+    def open(self, sim) -> None:
+        self._sim = sim
+        self.recorder.open(sim)
+
+    def run(self, tick, sim) -> None:
+        self.recorder.run(tick, sim)
+
+    def close(self) -> None:
+        try:
+            if self._sim is not None:
+                self.link_end.finish(self._sim)
+        finally:
+            self.recorder.close()
 
 
 class SlitLampEmulator(EmulatorProcess):

@@ -80,15 +80,18 @@ def add_parser(sub) -> None:
                    help="the session file (default sessions/<UTC time>.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --session file")
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: until stopped)")
-    p.add_argument("--window", default="side_by_side", choices=["side_by_side", "two"],
-                   help="the pair side by side (default) or one window an eye")
-    p.add_argument("--no-window", action="store_true", help="no window (the view is still drawn, headless)")
+    p.add_argument("--window", choices=["side_by_side", "two"],
+                   help="the pair side by side (default) or one window an eye; refused with --no-window or "
+                        "--no-render")
+    p.add_argument("--no-window", action="store_true",
+                   help="no window: the vitrectomy view is still drawn, headless (its cost and latency measured); "
+                        "with --mode photocoagulation, no view at all")
     p.add_argument("--no-render", action="store_true", help="no view at all")
     p.add_argument("--igtl", type=int, metavar="PORT", help="stream the tracked poses as OpenIGTLink TRANSFORM "
                                                             "messages on this TCP port (0: any free one)")
-    p.add_argument("--igtl-host", default="127.0.0.1", metavar="HOST",
-                   help="the address the OpenIGTLink server listens on (default 127.0.0.1: this machine only; "
-                        "0.0.0.0 opens it to the network, unauthenticated)")
+    p.add_argument("--igtl-host", metavar="HOST",
+                   help="with --igtl: the address the OpenIGTLink server listens on (default 127.0.0.1: this "
+                        "machine only; 0.0.0.0 opens it to the network, unauthenticated)")
     p.add_argument("--inline-tracking", action="store_true",
                    help="track in the loop's thread, frame by frame (default: in a process of its own beside the "
                         "physics, four exposures at a time and four behind)")
@@ -98,9 +101,13 @@ def add_parser(sub) -> None:
     p.add_argument("--eager-view", action="store_true",
                    help="draw a view frame as soon as the view is free and an input waits, while the view runs at "
                         "its full rate (default: at the display rate's next slot)")
-    p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default 0)")
+    p.add_argument("--seed", type=int, metavar="N",
+                   help="seed of the virtual rig's sensor noise and of the emulator (default 0); with --mode "
+                        "photocoagulation also the patient's eye movements; refused with --link or --camera in the "
+                        "vitrectomy mode, where the noise is the real sensors' own")
     p.add_argument("--images-every", type=float, metavar="S", help="raw camera frames into the session every S "
-                                                                   "seconds (default 0: none)")
+                                                                   "seconds (default 0: none); the virtual rig's "
+                                                                   "only: refused with --link, --emulate, --camera")
     p.add_argument("--rig", type=Path, metavar="RIG.toml", help="rig.toml to use instead of the built-in rig")
     p.add_argument("--config", type=Path, metavar="C.toml", help="configuration TOML")
     p.add_argument("--device", choices=["cpu", "cuda"], help="Warp device of the tissue physics (default cpu)")
@@ -152,9 +159,11 @@ def _options(args: argparse.Namespace):
     if args.eager_view and args.no_render:
         raise CliError("--eager-view with --no-render: there is no view to draw", EXIT_USAGE)
     if args.camera is not None and len(args.camera) != 3:
-        raise CliError(f"--camera given {len(args.camera)} times: one per camera of the rig, three", EXIT_USAGE)
+        given = {1: "once", 2: "twice"}.get(len(args.camera), f"{len(args.camera)} times")
+        raise CliError(f"--camera given {given}: give it three times, one per camera of the rig", EXIT_USAGE)
     if args.faults is not None and not args.emulate:
         raise CliError("--faults: only with --emulate", EXIT_USAGE)
+    _refuse_ignored(args)
     if args.maneuver is not None and (args.link or args.camera):
         raise CliError("--maneuver: with the virtual rig or --emulate, not with --link or --camera", EXIT_USAGE)
     if args.faults:
@@ -174,16 +183,35 @@ def _options(args: argparse.Namespace):
     session = args.session or Path("sessions") / time.strftime("%Y%m%dT%H%M%SZ.mcap", time.gmtime())
     if session.suffix != ".mcap":
         raise CliError(f"--session {session}: a session is an .mcap file", EXIT_USAGE)
-    window = None if args.no_window or args.no_render else args.window
+    window = None if args.no_window or args.no_render else args.window or "side_by_side"
     return LiveOptions(session=session, duration_s=args.duration, source=source, maneuver=args.maneuver,
                        devices=devices, cameras=list(args.camera or []), link=args.link, window=window,
-                       igtl_port=args.igtl, igtl_host=args.igtl_host, faults=args.faults or "",
+                       igtl_port=args.igtl, igtl_host=args.igtl_host or "127.0.0.1", faults=args.faults or "",
                        pipeline_tracking=not args.inline_tracking, mode=args.mode, script=args.script,
                        tracking_block=args.tracking_block, eager_view=args.eager_view)
 
 
+def _refuse_ignored(args: argparse.Namespace) -> None:
+    """Options that another one makes contradictory or without effect, refused one at a time (exit 2), before
+    anything is written, as ``--faults`` without ``--emulate`` is."""
+    if args.window is not None and (args.no_window or args.no_render):
+        other = "--no-window" if args.no_window else "--no-render"
+        raise CliError(f"--window {args.window} with {other}: {other} opens no window; give one of them", EXIT_USAGE)
+    if args.igtl_host is not None and args.igtl is None:
+        raise CliError(f"--igtl-host {args.igtl_host}: only with --igtl PORT (the OpenIGTLink server it places)",
+                       EXIT_USAGE)
+    real = "--link" if args.link is not None else "--camera" if args.camera is not None else None
+    if args.seed is not None and real is not None and args.mode != "photocoagulation":
+        raise CliError(f"--seed with {real}: the seed is the virtual rig's sensor noise (and the emulator's); "
+                       f"the real sensors' noise is their own", EXIT_USAGE)
+    if args.images_every is not None and (real is not None or args.emulate) and args.mode != "photocoagulation":
+        raise CliError(f"--images-every with {real or '--emulate'}: only the virtual rig's cameras keep raw frames "
+                       "(the link carries centroids, and live cameras' frames are not recorded)", EXIT_USAGE)
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> int:
-    """Run ``ocusim run``; the exit code (0; 1 a lost window or a broken source; 129/130/143 a signal)."""
+    """Run ``ocusim run``; the exit code (0; 1 a lost window, a broken source or a link that never spoke;
+    129/130/143 a signal)."""
     from rich.console import Console
 
     from ocusim.config import apply
@@ -225,11 +253,18 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     summary = summarise(result)
     if exercise is not None:
         summary["exercise"] = _record(args, exercise, options.session, console)
+    from ocusim.stages.link import silent_link
+
+    summary["silent_link"] = silent_link(summary["notes"])
     if args.json:
         print(json.dumps(summary))
+        for line in _endings(summary):  # what a person reading stderr must see, as without --json
+            console.print(line)
     else:
-        _print(console, summary)
-    return exit_code_for(result.stopped_by)
+        _print(console, summary, args.mode)
+    code = exit_code_for(result.stopped_by)
+    # the run's only input source never spoke: its session holds nothing from it (hw monitor exits 1 the same way)
+    return 1 if code == 0 and summary["silent_link"] is not None else code
 
 
 @dataclass
@@ -352,11 +387,43 @@ def summarise(result) -> dict:
     }
 
 
-def _print(console, s: dict) -> None:
+STOP_SIGNALS = {"interrupt": "SIGINT", "terminated": "SIGTERM", "hangup": "SIGHUP"}
+
+# what the stages' open waited for (the JSON's start.open_s), by mode
+OPEN_WAITS = {"vitrectomy": "the stages' open: the wait for the view's scene, then for the tracking worker",
+              "photocoagulation": "the stages' open: the wait for the view's scene, the link"}
+
+
+def _endings(s: dict) -> list[str]:
+    """How the run ended when it did not run to its end, and a link that never spoke: lines for stderr."""
+    from rich.markup import escape
+
+    lines = []
+    why = s["stopped_by"]
+    if why is not None:
+        at = f"at t = {s['simulated_s']:.3f} s: the session is complete up to there ({escape(s['session'])})"
+        if why == "interrupt":
+            lines.append(f"[yellow]interrupted[/] (SIGINT) {at}")
+        elif why in STOP_SIGNALS:
+            lines.append(f"[yellow]stopped by {STOP_SIGNALS[why]}[/] {at}")
+        elif why == "window closed":
+            lines.append(f"window closed {at}")
+        else:
+            lines.append(f"[red]stopped: {escape(why)}[/] {at}")
+    if s.get("silent_link") is not None:
+        lines.append(f"[red]{escape(s['silent_link'])}[/]")
+    return lines
+
+
+def _print(console, s: dict, mode: str = "vitrectomy") -> None:
     console.print(f"[bold]{s['source']}[/]: {s['simulated_s']:.3f} s simulated in {s['wall_s']:.2f} s wall "
                   f"({s['real_time_ratio']:.3f} of real time) -> {s['session']}")
+    endings = _endings(s)
+    if s["stopped_by"] is not None:
+        console.print(endings.pop(0))
     for note in s["notes"]:
-        console.print(f"note: {note}")
+        if note != s.get("silent_link"):
+            console.print(f"note: {note}")
     for line in s["degraded"]:
         console.print(f"[yellow]degraded: {line}[/]")
     lat = s["input_to_frame"]
@@ -364,8 +431,16 @@ def _print(console, s: dict) -> None:
         console.print(f"input to frame: median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, max "
                       f"{lat['max_ms']:.1f} ms over {lat['inputs']} inputs and {lat['frames']} frames")
     if s["first_frame_s"] is not None:
-        console.print(f"first frame {s['first_frame_s']:.2f} s after start (interpreter and imports "
-                      f"{s['start']['to_main_s']:.2f} s, build {s['start']['build_s']:.2f} s)")
+        st = s["start"]
+        parts = [f"interpreter and imports {st['to_main_s']:.2f} s", f"build {st['build_s']:.2f} s"]
+        counted = st["to_main_s"] + st["build_s"]
+        if st.get("open_s") is not None:
+            parts.append(f"open {st['open_s']:.2f} s ({OPEN_WAITS.get(mode, OPEN_WAITS['vitrectomy'])})")
+            counted += st["open_s"]
+            rest = s["first_frame_s"] - counted
+            if rest >= -0.005:
+                parts.append(f"{max(rest, 0.0):.2f} s from the clock's start to the frame")
+        console.print(f"first frame {s['first_frame_s']:.2f} s after start: " + " + ".join(parts))
     if s["view"]:
         v = s["view"]
         console.print(f"view: {v['drawn']} frames drawn, {v['dropped']} due while it drew the last (drawn late, "
@@ -373,3 +448,5 @@ def _print(console, s: dict) -> None:
     print_stages(console, s["stages"])
     if s.get("events"):
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))
+    for line in endings:  # a link that never spoke, last: what the run lacked
+        console.print(line)

@@ -36,12 +36,35 @@ from ocusim.errors import StageError
 from ocusim.loop import Tick
 from ocusim.state import Exposure, SimState
 
-__all__ = ["MAX_EPISODE_NOTES", "SWITCH_REPORT_S", "EmulatorProcess", "LinkCameraStage", "LinkControlsStage",
-           "LinkSource", "SwitchDropReport", "emulator_url"]
+__all__ = ["MAX_EPISODE_NOTES", "SILENT_LINK", "SWITCH_REPORT_S", "EmulatorProcess", "LinkCameraStage",
+           "LinkControlsStage", "LinkSource", "SwitchDropReport", "emulator_url", "silent_link", "silent_link_note"]
 
 MAX_EPISODE_NOTES = 20  # episodes of stale exposures dropped noted one a line; the rest only counted
 START_TIMEOUT_S = 60.0
 SWITCH_REPORT_S = 1.0  # a switch's dropped changes are one event at most this often while its flood lasts
+# how the note of a link that sent no intact frame in the whole run begins (silent_link_note): ocusim run exits 1
+SILENT_LINK = ("nothing came over the link ", "nothing intact came over the link ")
+
+
+def silent_link_note(url: str, seconds: float, stats, held: str, emulated: bool = False) -> str | None:
+    """The run's note for a link that sent no intact frame while the run ran (``stats``, the reader's
+    ``mechanical.link.LinkStats`` at its close, over ``seconds`` of the run's wall clock), or None when one came.
+    ``held`` says what stood still for want of it ("the instruments held still")."""
+    if stats.frames_ok:
+        return None
+    if not stats.bytes:
+        ask = ("the emulator sent nothing: see its line" if emulated else
+               "is the device connected and sending?")
+        return f"{SILENT_LINK[0]}{url} in {seconds:.1f} s: {held}; {ask}"
+    ask = ("the emulator's bytes did not parse: see its line" if emulated else
+           "is it the device's port, at the link's baud rate, speaking its protocol?")
+    return (f"{SILENT_LINK[1]}{url} in {seconds:.1f} s ({stats.bytes} bytes, no frame among them): {held}; "
+            f"{ask}")
+
+
+def silent_link(notes: list[str]) -> str | None:
+    """The note of :func:`silent_link_note` among a run's ``notes``, or None."""
+    return next((n for n in notes if n.startswith(SILENT_LINK)), None)
 
 
 class SwitchDropReport:
@@ -215,6 +238,7 @@ class LinkSource:
         self.dropped = 0
         self.held = 0
         self.episodes = 0  # episodes of stale exposures dropped (see the module docstring)
+        self._started_s: float | None = None  # time.monotonic() at the run's first tick
 
     def connect(self) -> None:
         """Open the link (the emulator's pty once it says where it is).
@@ -249,6 +273,7 @@ class LinkSource:
     def start(self) -> None:
         """The run's first tick: the emulator starts sending; what a real device sent before is dropped (counted):
         the loop was not running to show it."""
+        self._started_s = time.monotonic()
         if self.emulator is not None:
             self.emulator.start()
         else:
@@ -268,6 +293,11 @@ class LinkSource:
                               f"repeated, {st.out_of_order} out of order, {st.incomplete_exposures} exposures "
                               f"incomplete; {self.dropped} exposures dropped behind in {self.episodes} episodes, "
                               f"{self.held} ticks held")
+            if self._started_s is not None:
+                silent = silent_link_note(self.url, time.monotonic() - self._started_s, st,
+                                          "the instruments held still", emulated=self.emulator is not None)
+                if silent is not None:
+                    self.notes.append(silent)
             self.reader = None
         if self.emulator is not None:
             self.emulator.close()

@@ -212,13 +212,20 @@ class SlitLampDraw:
         self.frames += 1
         self.shown_t = tick.t
         if self.window is not None:
-            if self.overlay:
+            band = self.band(sim.settings)
+            if band:
                 from ocusim.stages.render import _with_overlay  # the vitrectomy view's band, same package
 
-                views = _with_overlay(views, self.overlay)
+                views = _with_overlay(views, band)
             if not self.window.show(views):
                 failure = self.window.failure
                 sim.request_stop("window closed" if failure is None else f"window lost: {failure}")
+
+    def band(self, settings: SlitLampSettings) -> str:
+        """The line over the window's views: the laser's standby (its pedal fires the aiming beam only) before the
+        pacing's :attr:`overlay`, so a trainee who pressed H is not left wondering why no shot burns."""
+        standby = "" if settings.laser_ready else "laser STANDBY (H: ready): the pedal fires the aiming beam only"
+        return "   ".join(x for x in (standby, self.overlay) if x)
 
     def close(self) -> None:
         try:
