@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from ocusim.commands import COMMANDS
 from ocusim.commands.common import EXIT_INTERRUPTED, EXIT_USAGE, VERSION, CliError
+from ocusim.interrupts import StopSignal, stop_line
 
 __all__ = ["main"]
 
@@ -47,13 +49,23 @@ def main(argv: list[str] | None = None) -> int:
         command = importlib.import_module(f"ocusim.commands.{args.command}")
         if args.command in NATIVE_SIGINT:
             return command.run(args, argv)
-        from ocusim.interrupts import relay_sigint
+        from ocusim.interrupts import catch_signals, raise_stop, relay_sigint, restore_signals
 
-        # mrcal's calls set SIGINT to its default while each runs: a Ctrl-C landing in one would kill the process
-        # with its files unfinished; taken by a thread of its own, it always reaches the command (ocusim.interrupts)
-        relay = relay_sigint()
-        with relay:
-            return command.run(args, argv)
+        # SIGTERM and SIGHUP stop the command from its first line as Ctrl-C does (raised as StopSignal, every
+        # clean-up run: a session file being started is deleted, the children stopped), until a run's own handlers
+        # make them a stop request at a tick's end (ocusim.session); one the command was started ignoring (nohup)
+        # stays ignored. Installed before the relay, put back after it: a signal still pending as the relay ends
+        # is delivered to them.
+        old = catch_signals(dict.fromkeys((signal.SIGTERM, signal.SIGHUP), raise_stop()))
+        try:
+            # mrcal's calls set SIGINT to its default while each runs: a Ctrl-C landing in one would kill the
+            # process with its files unfinished; taken by a thread of its own, it always reaches the command, with
+            # its sender (ocusim.interrupts)
+            relay = relay_sigint()
+            with relay:
+                return command.run(args, argv)
+        finally:
+            restore_signals(old)
     except CliError as e:
         print(f"ocusim: error: {e}", file=sys.stderr)
         return e.code
@@ -62,9 +74,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         # a SIGINT sent by a process (not a terminal's Ctrl-C) is named: an interrupt nobody asked for is traced
-        sender = relay.sender if relay is not None else None
-        print("ocusim: interrupted" + (f" (SIGINT from {sender})" if sender else ""), file=sys.stderr)
+        sender = relay.senders.get(signal.SIGINT) if relay is not None else None
+        print(stop_line(signal.SIGINT, sender), file=sys.stderr)
         return EXIT_INTERRUPTED
+    except StopSignal as e:
+        print(stop_line(e.signum, e.sender), file=sys.stderr)  # "ocusim: terminated (SIGTERM from process ...)"
+        return 128 + e.signum
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Ctrl-C that always reaches Python, even while native code has reset SIGINT's disposition.
+"""Ctrl-C, SIGTERM and SIGHUP that always reach Python, with their sender, even while native code has reset
+SIGINT's disposition.
 
 mrcal's numpysane-generated wrappers (``mrcal.project``, ``unproject``, ``transform_point_rt``, the triangulation
 routines...) set SIGINT to ``SIG_DFL`` for the length of every call, so that Ctrl-C can end a long solve, and put
@@ -7,20 +8,27 @@ makes thousands of these calls a simulated second (the tracker's projections, th
 that lands inside one kills the process outright: exit status -2, nothing printed, the recording not finished,
 where the run should have stopped at a tick's end with complete files and exit 130.
 
-:class:`relay_sigint` closes that window without touching the calls: SIGINT is blocked in the main thread, so in
-every thread started after it (a thread inherits its creator's mask), native ones included, and a thread of its
-own takes it with ``sigtimedwait``. A blocked signal is never delivered, whatever its disposition at that moment,
-so the reset does no harm; the relay hands each SIGINT to the main thread's Python handler
-(``_thread.interrupt_main``): ``KeyboardInterrupt`` by default, a run's stop request inside
-:class:`ocusim.session.Session`. A Python handler of ``SIG_IGN`` drops it; ``SIG_DFL`` (or a handler that Python did
-not install) gets the signal raised again in the relay's thread, unblocked, so it does what it would have done.
+:class:`relay_sigint` closes that window without touching the calls: SIGINT, SIGTERM and SIGHUP (:data:`RELAYED`)
+are blocked in the main thread, so in every thread started after it (a thread inherits its creator's mask), native
+ones included, and a thread of its own takes them with ``sigtimedwait``. A blocked signal is never delivered,
+whatever its disposition at that moment, so the reset does no harm; and ``sigtimedwait`` gives the signal's
+``siginfo``, so the relay knows who sent it (:func:`describe_sender`, :func:`sender_of`), which a Python handler
+never learns. The relay hands each signal to the main thread's Python handler (``_thread.interrupt_main``):
+``KeyboardInterrupt`` for SIGINT by default, :class:`StopSignal` for SIGTERM and SIGHUP under the command line
+(``ocusim.cli``), a run's stop request inside :class:`ocusim.session.Session`. A Python handler of ``SIG_IGN`` drops
+it; ``SIG_DFL`` (or a handler that Python did not install) gets the signal raised again in the relay's thread,
+unblocked, so it does what it would have done.
 
 Enter it first thing in a command, before anything heavy is imported: threads that already exist (numpy's BLAS
-workers start at ``import numpy``) keep SIGINT unblocked and could still take it during a reset (``unguarded``
-counts them). Children started inside inherit the blocked SIGINT: ocusim's own (the tracking worker, the link
-emulator, the viewer) ignore SIGINT anyway, the parent ending them. A SIGINT that comes while the main thread sits
-in a blocking call (a sleep, a wait) takes effect when the call returns, as for a signal taken by another thread.
-Linux only (``sigtimedwait``, ``/proc/self/task``).
+workers start at ``import numpy``) keep the signals unblocked and could still take one (``unguarded`` counts them).
+A thread that unblocks them itself would let them in again: multiprocessing's resource tracker, started with the
+first process of the ``spawn`` context or shared memory, unblocks SIGINT and SIGTERM in the thread that starts it
+(CPython 3.12's ``resource_tracker.ensure_running``), so while the relay is active that start keeps its caller's
+mask. Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the link emulator, the
+viewer) ignore SIGINT anyway and end when the parent ends them (their stdin or pipe closed, or killed), so a signal
+sent to the whole process group (a terminal's Ctrl-C or hang-up) reaches the parent, which stops them in order. A
+signal that comes while the main thread sits in a blocking call (a sleep, a wait) takes effect when the call
+returns, as for a signal taken by another thread. Linux only (``sigtimedwait``, ``/proc/self/task``).
 """
 
 from __future__ import annotations
@@ -28,11 +36,13 @@ from __future__ import annotations
 import _thread
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-__all__ = ["catch_signals", "describe_sender", "relay_sigint", "restore_signals", "sigint_held"]
+__all__ = ["RELAYED", "StopSignal", "catch_signals", "describe_sender", "raise_stop", "relay_sigint",
+           "restore_signals", "sender_of", "sigint_held", "stop_line"]
 
 # how often the relay looks whether it should end (the longest a command's end waits for it), s: a signal is taken
 # the moment it comes, this is only the stop's latency
@@ -40,44 +50,72 @@ POLL_S = 0.05
 # siginfo's si_code (<asm-generic/siginfo.h>): a signal sent by kill(2), by sigqueue(3), by tgkill(2) (a thread's
 # pthread_kill); each carries the sender's pid, 0 where the sender is outside this process's PID namespace
 SI_USER, SI_QUEUE, SI_TKILL = 0, -1, -6
+# the signals the relay takes: those that stop a command (exit 128 + the signal's number)
+RELAYED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# how the one line a stopped command prints says each (``ocusim: interrupted``, ...)
+STOPPED = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hung up"}
 _active: relay_sigint | None = None
 
 
+class StopSignal(BaseException):  # noqa: N818 - a stop, as KeyboardInterrupt is, not an error
+    """SIGTERM or SIGHUP before a run's own handlers take it (the command line's, :func:`raise_stop`): unwinds the
+    command as ``KeyboardInterrupt`` does for SIGINT (every ``finally`` runs, a file being started is deleted), and
+    the command exits with 128 + ``signum`` after one line (:func:`stop_line`).
+
+    Attributes:
+        signum: the signal. sender: who sent it (:func:`describe_sender`), None where unknown.
+    """
+
+    def __init__(self, signum: int, sender: str | None = None):
+        super().__init__(signum, sender)
+        self.signum, self.sender = int(signum), sender
+
+    def __str__(self) -> str:
+        return stop_line(self.signum, self.sender)
+
+
 class relay_sigint:  # noqa: N801 - used as a context manager, named like one
-    """While active, SIGINT is blocked in the main thread and in every thread started meanwhile, and a relay thread
-    hands each SIGINT to the main thread's Python handler (see the module docstring).
+    """While active, SIGINT, SIGTERM and SIGHUP (:data:`RELAYED`) are blocked in the main thread and in every thread
+    started meanwhile, and a relay thread hands each to the main thread's Python handler (see the module docstring).
 
     In a thread other than the main one, or inside another ``relay_sigint``, it does nothing (``active`` False).
 
     Attributes:
-        active: whether this one blocked SIGINT and runs the relay.
-        unguarded: threads of the process, other than the main one, that existed on entry and so keep SIGINT
+        active: whether this one blocked the signals and runs the relay.
+        unguarded: threads of the process, other than the main one, that existed on entry and so keep the signals
             unblocked (0 when entered first thing in a command).
-        relayed: SIGINTs handed on so far.
+        relayed: signals handed on so far.
         sender: the process that sent the last one (:func:`describe_sender`), or None (none yet, or the kernel's:
-            a terminal's Ctrl-C).
+            a terminal's Ctrl-C). senders: the same, by signal (:func:`sender_of`).
     """
 
     def __init__(self) -> None:
         self.active = False
         self.unguarded = 0
         self.sender: str | None = None
+        self.senders: dict[int, str | None] = {}
         self.relayed = 0
         self._old_mask: set[signal.Signals] = set()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._holds = 0
-        self._held = 0
+        self._held: list[int] = []
+        self._unguard = None
 
     def __enter__(self) -> relay_sigint:
         global _active
         if _active is not None or threading.current_thread() is not threading.main_thread():
             return self
         self.unguarded = len(os.listdir("/proc/self/task")) - 1
-        self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        self._thread = threading.Thread(target=self._relay, name="ocusim-sigint-relay", daemon=True)
-        self._thread.start()
+        self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(RELAYED))
+        try:
+            self._unguard = _keep_mask_in_resource_tracker()
+            self._thread = threading.Thread(target=self._relay, name="ocusim-signal-relay", daemon=True)
+            self._thread.start()
+        except BaseException:
+            self._restore()
+            raise
         self.active, _active = True, self
         return self
 
@@ -89,34 +127,155 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         try:
             self._thread.join()
         finally:
-            # Unblocked only once the relay is gone (or a relayed KeyboardInterrupt cut the wait short): a SIGINT
+            # Unblocked only once the relay is gone (or a relayed KeyboardInterrupt cut the wait short): a signal
             # still pending is delivered to the main thread now, as usual.
-            signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)
             self.active, _active = False, None
+            self._restore()
+
+    def _restore(self) -> None:
+        if self._unguard is not None:
+            self._unguard()
+            self._unguard = None
+        signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)
 
     def _relay(self) -> None:
         while not self._stopping.is_set():
-            info = signal.sigtimedwait({signal.SIGINT}, POLL_S)
+            info = signal.sigtimedwait(RELAYED, POLL_S)
             if info is None:
                 continue
-            self.sender = describe_sender(info.si_pid, info.si_code)
+            sig = info.si_signo
+            # before it is handed on: the handler reads it (sender_of)
+            self.sender = self.senders[sig] = describe_sender(info.si_pid, info.si_code)
             with self._lock:
                 if self._holds:
-                    self._held += 1
+                    self._held.append(sig)
                     continue
-            self._forward()
+            self._forward(sig)
 
-    def _forward(self) -> None:
+    def _forward(self, sig: int = signal.SIGINT) -> None:
         self.relayed += 1
-        handler = signal.getsignal(signal.SIGINT)
+        handler = signal.getsignal(sig)
         if callable(handler):
-            _thread.interrupt_main(signal.SIGINT)
+            _thread.interrupt_main(sig)
         elif handler != signal.SIG_IGN:
             # SIG_DFL, or a handler installed outside Python: what the signal would have done (for SIG_DFL, the end
-            # of the process by SIGINT)
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-            signal.pthread_kill(threading.get_ident(), signal.SIGINT)
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            # of the process by that signal)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {sig})
+            signal.pthread_kill(threading.get_ident(), sig)
+            signal.pthread_sigmask(signal.SIG_BLOCK, {sig})
+
+
+RESOURCE_TRACKER = "multiprocessing.resource_tracker"
+
+
+def _keep_mask_in_resource_tracker() -> Callable[[], None]:
+    """Make multiprocessing's resource tracker keep its caller's signal mask when it starts, until the returned
+    function is called.
+
+    ``ResourceTracker.ensure_running`` blocks SIGINT and SIGTERM while it spawns the tracker's process, then
+    *unblocks* them, whatever they were before: in the thread that started the first ``spawn`` process (the
+    tracking worker) or made the first shared memory (the window's frames), the relayed signals came through again,
+    delivered there with no sender known, and a SIGINT inside one of mrcal's calls killed the process. Wrapped, the
+    caller's mask is put back after it (the tracker's process blocks them as it meant to, and ignores them itself).
+    The module is wrapped as it is imported (most commands never import it: no import here for them)."""
+    module = sys.modules.get(RESOURCE_TRACKER)
+    if module is not None:
+        return _wrap_ensure_running(module)
+    hook = _WrapOnImport()
+    sys.meta_path.insert(0, hook)
+
+    def unguard() -> None:
+        if hook in sys.meta_path:
+            sys.meta_path.remove(hook)
+        hook.unwrap()
+
+    return unguard
+
+
+class _WrapOnImport:
+    """A ``sys.meta_path`` finder that finds nothing itself: as :data:`RESOURCE_TRACKER` is imported it wraps its
+    ``ensure_running`` once the module has run (:func:`_wrap_ensure_running`), then leaves the path."""
+
+    def __init__(self) -> None:
+        self.unwrap: Callable[[], None] = lambda: None
+
+    def find_spec(self, name: str, path=None, target=None):
+        if name != RESOURCE_TRACKER:
+            return None
+        if self in sys.meta_path:
+            sys.meta_path.remove(self)
+        from importlib.util import find_spec
+
+        spec = find_spec(name)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        run = loader.exec_module
+
+        def exec_module(module) -> None:
+            run(module)
+            self.unwrap = _wrap_ensure_running(module)
+
+        loader.exec_module = exec_module  # this module's own loader
+        return spec
+
+
+def _wrap_ensure_running(resource_tracker) -> Callable[[], None]:
+    """Wrap the resource tracker's ``ensure_running`` to keep the caller's signal mask; the unwrapping function."""
+    tracker = getattr(resource_tracker, "_resource_tracker", None)
+    ensure = getattr(tracker, "ensure_running", None)
+    if ensure is None or getattr(ensure, "keeps_mask", False):
+        return lambda: None
+    module_ensure = getattr(resource_tracker, "ensure_running", None)
+
+    def ensure_running() -> None:
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, ())
+        try:
+            return ensure()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+    ensure_running.keeps_mask = True
+    # the instance's: getfd() and register() call self.ensure_running(); the module's name is a bound method of it
+    tracker.ensure_running = ensure_running
+    resource_tracker.ensure_running = ensure_running
+
+    def unwrap() -> None:
+        if tracker.__dict__.get("ensure_running") is ensure_running:
+            del tracker.ensure_running
+        if getattr(resource_tracker, "ensure_running", None) is ensure_running:
+            resource_tracker.ensure_running = module_ensure
+
+    return unwrap
+
+
+def sender_of(signum: int) -> str | None:
+    """Who sent the last ``signum`` the active relay took (:func:`describe_sender`), None where no relay is active,
+    it took none, or the kernel sent it (a terminal's Ctrl-C). For a handler, which is not told."""
+    relay = _active
+    return None if relay is None else relay.senders.get(int(signum))
+
+
+def stop_line(signum: int, sender: str | None = None) -> str:
+    """The one line of a command stopped by ``signum``: ``ocusim: interrupted``, ``ocusim: terminated (SIGTERM from
+    process 1234 (kill 1234))``, ``ocusim: hung up``..."""
+    name = signal.Signals(signum).name
+    return f"ocusim: {STOPPED.get(signum, f'stopped by {name}')}" + (f" ({name} from {sender})" if sender else "")
+
+
+def raise_stop() -> Callable[[int, object], None]:
+    """A signal handler that raises :class:`StopSignal` for its signal, with its sender, once (the command line's
+    SIGTERM and SIGHUP, until a run's own handlers take over): a second signal while the first unwinds the command is
+    dropped, so that it cannot cut short the clean-up the first started (a session file being deleted, the children
+    being stopped)."""
+    raised: list[int] = []
+
+    def handler(signum: int, frame: object = None) -> None:
+        if not raised:
+            raised.append(signum)
+            raise StopSignal(signum, sender_of(signum))
+
+    return handler
 
 
 def describe_sender(pid: int, code: int) -> str | None:
@@ -156,10 +315,10 @@ def restore_signals(old: dict[int, object]) -> None:
 
 @contextmanager
 def sigint_held() -> Iterator[None]:
-    """A block that SIGINT does not cut short: one that comes meanwhile is handed on as the block ends (so a
-    ``KeyboardInterrupt`` comes after it, never from inside). For short steps that must be whole, such as creating a
-    file and writing its header. Only inside an active :class:`relay_sigint`, in the main thread; elsewhere it holds
-    nothing."""
+    """A block that SIGINT (nor SIGTERM, SIGHUP) does not cut short: one that comes meanwhile is handed on as the block
+    ends (so a ``KeyboardInterrupt`` or :class:`StopSignal` comes after it, never from inside). For short steps that
+    must be whole, such as creating a file and writing its header. Only inside an active :class:`relay_sigint`, in
+    the main thread; elsewhere it holds nothing."""
     relay = _active
     if relay is None or threading.current_thread() is not threading.main_thread():
         yield
@@ -171,6 +330,6 @@ def sigint_held() -> Iterator[None]:
     finally:
         with relay._lock:
             relay._holds -= 1
-            held, relay._held = (relay._held, 0) if relay._holds == 0 else (0, relay._held)
-        if held:
-            relay._forward()
+            held, relay._held = (relay._held, []) if relay._holds == 0 else ([], relay._held)
+        for sig in dict.fromkeys(held):  # each signal once, in the order they came
+            relay._forward(sig)

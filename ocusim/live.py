@@ -15,6 +15,13 @@ wall clock (``ocusim.pacing.Governor``):
 - the tissue at a rate the governor may lower (``ocusim.stages.tissue_rate``), the recorder with checksums, the
   tissue's checksum and the latency of every frame in the session file (``ocusim.sessionfile``).
 - with ``igtl_port``, the tracked poses over OpenIGTLink (``ocusim.igtl``).
+- with the hands (the twin moved by the devices), the controls the hands set (the forceps' jaw) are recorded on
+  ``/controls`` with the device they came from as their source (``keyboard``, ``gamepad``...: :class:`HandsRigStage`),
+  never as a maneuver's.
+
+A run stopped while it is being built (a signal, a failure) closes what it started, in order: the view, the devices,
+the tracking worker and the source (an emulator still starting is killed, there is nothing it would finish), then
+deletes its hidden session file; a signal during that clean-up does not cut it short (``ocusim.interrupts``).
 """
 
 from __future__ import annotations
@@ -93,6 +100,8 @@ class LiveResult:
             opened), ``build_s`` (the mode built), and ``open_s`` (the stages opened: the wait for the view's scene,
             then for the tracking worker's start).
         latency: ``ocusim.latency.LatencyTracker.summary()``.
+        stop_sender: the process that sent the signal that stopped the run (``ocusim.session.SessionResult``), None
+            when it was not stopped by a signal or its sender is not known (a terminal's Ctrl-C).
         view: ``{"drawn", "dropped", "skipped", "draw_ms", "viewing", "shadow_maps"}``: frames drawn, frames due
             while the thread drew the last (drawn late, from a newer state), calls with no frame due, the median draw
             (ms), the viewing system the render stage looked through at the end, the lamps' shadow maps drawn and
@@ -118,6 +127,7 @@ class LiveResult:
     notes: list[str]
     igtl: dict | None = None
     inputs: dict | None = None
+    stop_sender: str | None = None
 
 
 def process_age_s() -> float:
@@ -220,6 +230,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     input_stage = None
     closers: list = []
     session = None
+    src = None
     try:
         if config.render.enabled:
             from ocusim.stages.inputs import KEYS_ENV
@@ -315,6 +326,9 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         if input_stage is not None:
             loop.add(input_stage, loop.base_hz)
             _record_viewing(input_stage, writer, view)
+            rig_stage = next((s for s in loop.stages if s.name == "rig"), None)
+            if rig_stage is not None:  # the jaw the hands close: labelled with the device, not as a maneuver's
+                loop.replace("rig", HandsRigStage(rig_stage, input_stage))
         # before the view, so that it closes after it: the view's last frame (drawn while its thread is joined) is
         # written too (registered after it, a frame of a loaded machine's last tick was counted and not written)
         loop.add(LatencyRecorderStage(latency, writer), src.camera_hz)
@@ -342,14 +356,21 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
 
         governor = Governor(loop, sim, view, tissue, config.render.display_hz, say)
     except BaseException:
-        for c in (view, *devices, *closers):
-            if c is not None and hasattr(c, "close"):
+        try:
+            for c in (view, *devices, *closers):
+                if c is not None and hasattr(c, "close"):
+                    try:
+                        c.close()
+                    except Exception:  # noqa: BLE001, S110 - the first failure is the one to report
+                        pass
+            if src is not None:
                 try:
-                    c.close()
+                    _abandon_source(src, close=True)
                 except Exception:  # noqa: BLE001, S110 - the first failure is the one to report
                     pass
-        if session is not None:
-            session.discard()
+        finally:
+            if session is not None:
+                session.discard()  # whatever the clean-up met: the run never started, it leaves no file
         raise
     opened = {}
 
@@ -367,7 +388,19 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         result = Session(loop, sim, paced=False, mode="vitrectomy", source=src.name).run(
             duration, progress, pace=governor, on_open=on_open)
     except BaseException:
-        session.discard()  # before the clock (the window, the link did not open): the run never started; after, kept
+        try:
+            if "t" not in opened:
+                # stopped before its clock: a source still starting is not waited for, and the view is closed even
+                # where its stage never opened (the stages' close skips those)
+                for close in (lambda: _abandon_source(src, close=False), getattr(view, "close", None)):
+                    try:
+                        if close is not None:
+                            close()
+                    except Exception:  # noqa: BLE001, S110 - the first failure is the one to report
+                        pass
+        finally:
+            # before the clock (the window, the link did not open): the run never started; after, the file is kept
+            session.discard()
         raise
     finally:
         for c in closers:
@@ -404,7 +437,91 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         igtl=None if igtl is None else {"host": igtl.host, "port": igtl.port, "sent": igtl.sent},
         inputs=None if input_stage is None else {"devices": [type(d).__name__ for d in devices],
                                                  "moves": input_stage.moves},
+        stop_sender=result.stop_sender,
     )
+
+
+def _abandon_source(src, close: bool) -> None:
+    """A source of a run that never started its clock: an emulator it started, never told to start (its process
+    still importing, or waiting for the word), is killed rather than waited for (it ignores SIGINT, has the parent's
+    SIGTERM and SIGHUP blocked, and has nothing to finish); ``close``: the source is closed too (else only one with an
+    emulator, whose close is idempotent: its pipes and its stderr's file)."""
+    emulator = getattr(src, "emulator", None)
+    process = getattr(emulator, "process", None)
+    if process is not None and process.poll() is None:
+        process.kill()
+    if (close or emulator is not None) and hasattr(src, "close"):
+        src.close()
+
+
+# the source an input device's changes are recorded with on /controls (a device's own ``source`` otherwise: the
+# gamepad's): the window's input is the keyboard's and mouse's, and only the keyboard closes the jaw (space)
+DEVICE_SOURCES = {"WindowInput": "keyboard", "Gamepad": "gamepad", "SpaceMouse": "spacemouse"}
+HANDS_SOURCE = "hands"  # what the hands' rig sets that no device did (the instrument in the tool trocar)
+
+
+def device_source(device) -> str:
+    """The ``/controls`` source of a change ``device`` made (``keyboard``, ``mouse``, ``gamepad``, ``spacemouse``)."""
+    return DEVICE_SOURCES.get(type(device).__name__) or getattr(device, "source", None) or type(device).__name__.lower()
+
+
+class HandsRigStage:
+    """The twin's rig stage (``ocusim.stages.twin.RigStage``) when the devices move the hands: the same stage, but the
+    controls it sets are labelled by who set them: the jaw with the device whose button holds it closed (or, as it
+    opens, the one that held it), anything else (the tool in the trocar) ``hands``. Without it every change was the
+    maneuver's, as if a script had closed the jaw.
+
+    The label is all it changes: the values, and so a replay (which applies the recorded controls whatever their
+    source), are the same."""
+
+    def __init__(self, inner, inputs):
+        self.inner, self.inputs = inner, inputs
+        self.name = inner.name
+        self._jaw_by = HANDS_SOURCE
+
+    def __getattr__(self, name):
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def open(self, sim: SimState) -> None:
+        self.inner.open(sim)
+
+    def _jaw_source(self) -> str:
+        states = getattr(self.inputs, "_states", ())  # each device's own state, as the inputs stage last polled it
+        holding = [device_source(d) for d, st in zip(self.inputs.devices, states, strict=False) if st.jaw_closed]
+        if holding:
+            self._jaw_by = holding[0]
+        return self._jaw_by
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        controls = sim.controls
+        sim.controls = _LabelledControls(controls, self._jaw_source())
+        try:
+            self.inner.run(tick, sim)
+        finally:
+            sim.controls = controls
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _LabelledControls:
+    """``sim.controls`` as a stage sees it while :class:`HandsRigStage` relabels its changes: ``set`` records the
+    jaw as ``jaw_by``'s and every other control as the hands'; anything else is the controls' own."""
+
+    def __init__(self, controls, jaw_by: str):
+        self._controls, self._jaw_by = controls, jaw_by
+
+    def set(self, t: float, source: str, **values) -> None:
+        jaw = {k: values.pop(k) for k in ("jaw",) if k in values}
+        if values:
+            self._controls.set(t, HANDS_SOURCE, **values)
+        if jaw:
+            self._controls.set(t, self._jaw_by, **jaw)
+
+    def __getattr__(self, name):
+        return getattr(self._controls, name)
 
 
 def _shadow_maps(render_stage) -> dict[str, int] | None:

@@ -4,7 +4,10 @@ paced to the wall clock, stop on a request at a tick's end, close the stages in 
 Stopping is a request, never an exception through the loop: a stage (the window closed, an exercise's end) calls
 ``sim.request_stop(reason)``; Ctrl-C, SIGTERM and SIGHUP do the same through signal handlers installed for the run
 (in the main thread), so every stage closes normally and its files are complete. ``stopped_by`` is ``interrupt``,
-``terminated``, ``hangup`` or the stage's reason; ``None`` when the run went to its end.
+``terminated``, ``hangup`` or the stage's reason; ``None`` when the run went to its end. A signal that stopped the run
+names its sender in ``stop_sender`` where the command's signal relay learnt it (``ocusim.interrupts``: another
+process's ``kill``, not a terminal's Ctrl-C). Before the run (while its stages are built) and after it, the command's
+own handlers take the signals (``ocusim.cli``: ``KeyboardInterrupt``, ``ocusim.interrupts.StopSignal``).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ocusim.interrupts import catch_signals, restore_signals
+from ocusim.interrupts import catch_signals, restore_signals, sender_of
 from ocusim.loop import Loop, StageTiming
 from ocusim.state import SimState
 
@@ -34,6 +37,9 @@ class SessionResult:
         stopped_by: why it ended early (see the module docstring), None if it ran to its end.
         timings: each stage's wall time. behind_s: with pacing, how far simulated time fell behind the wall clock at
             worst, s (0 when it kept real time).
+        stop_sender: the process that sent the signal that stopped the run (``ocusim.interrupts.describe_sender``:
+            ``"process 1234 (kill -TERM 1234)"``), None when no signal stopped it or its sender is not known (a
+            terminal's Ctrl-C, no signal relay).
     """
 
     simulated_s: float
@@ -42,6 +48,7 @@ class SessionResult:
     stopped_by: str | None
     timings: list[StageTiming] = field(default_factory=list)
     behind_s: float = 0.0
+    stop_sender: str | None = None
 
 
 class Session:
@@ -124,7 +131,7 @@ class Session:
                     behind = max(behind, -ahead)
 
         sim = self.sim
-        with _StopOnSignals(sim):
+        with _StopOnSignals(sim) as signals:
             sim.events.add(self.loop.t, "run_start", mode=self.mode, source=self.source)
             self.open()
             try:
@@ -135,23 +142,33 @@ class Session:
                 sim.events.add(self.loop.t, "run_end", stopped_by=sim.stop_reason, simulated_s=self.loop.t)
             finally:
                 self.close()
+        sender = signals.sender if sim.stop_reason is not None and sim.stop_reason == signals.reason else None
         return SessionResult(simulated_s=self.loop.t, ticks=done, wall_s=time.perf_counter() - start,
-                             stopped_by=sim.stop_reason, timings=self.loop.timings(), behind_s=behind)
+                             stopped_by=sim.stop_reason, timings=self.loop.timings(), behind_s=behind,
+                             stop_sender=sender)
 
 
 class _StopOnSignals:
     """While active (main thread only), SIGINT, SIGTERM and SIGHUP request a stop instead of raising; one the
-    process was started ignoring stays ignored (``ocusim.interrupts.catch_signals``)."""
+    process was started ignoring stays ignored (``ocusim.interrupts.catch_signals``). The first signal's reason and
+    sender (``ocusim.interrupts.sender_of``) are kept: ``reason``, ``sender``."""
 
     def __init__(self, sim: SimState):
         self.sim = sim
         self._old: dict = {}
+        self.reason: str | None = None
+        self.sender: str | None = None
 
     def __enter__(self) -> _StopOnSignals:
         if threading.current_thread() is threading.main_thread():
-            self._old = catch_signals({sig: (lambda *_, r=reason: self.sim.request_stop(r))
-                                       for sig, reason in SIGNAL_REASONS.items()})
+            self._old = catch_signals(dict.fromkeys(SIGNAL_REASONS, self._on_signal))
         return self
+
+    def _on_signal(self, signum: int, frame: object = None) -> None:
+        reason = SIGNAL_REASONS[signum]
+        if self.reason is None:
+            self.reason, self.sender = reason, sender_of(signum)
+        self.sim.request_stop(reason)
 
     def __exit__(self, *exc: object) -> None:
         restore_signals(self._old)

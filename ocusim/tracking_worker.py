@@ -16,7 +16,10 @@ The delay is fixed in exposures, never in wall time, so a run and its replay, bo
 compute the same thing bit for bit; a worker that is slower than its blocks makes the loop wait, it never skips.
 
 The worker is a fresh interpreter (``spawn``: the parent holds Warp, GL and threads, which a fork would copy
-half-made). A worker that dies is an error naming its exit code.
+half-made). A worker that dies is an error naming its exit code. The parent decides when it ends: it ignores SIGINT
+(and inherits the parent's blocked SIGTERM and SIGHUP, ``ocusim.interrupts``), ends when told or when its pipe
+closes, and a parent gone before it (the pipe broken while it answers) ends it quietly, without a traceback. A worker
+closed before it said it was ready (a run stopped while starting) has nothing to finish and is killed at once.
 """
 
 from __future__ import annotations
@@ -39,7 +42,14 @@ def _work(rig, conn) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the run ends
     try:
-        tracker = Tracker(rig)
+        _serve(rig, conn, Tracker)
+    except OSError:  # the pipe broken (EPIPE, ECONNRESET): the parent went away or closed it; nobody to answer
+        return
+
+
+def _serve(rig, conn, tracker_class) -> None:
+    try:
+        tracker = tracker_class(rig)
     except Exception as e:  # noqa: BLE001 - handed to the parent, which raises it
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
@@ -54,6 +64,8 @@ def _work(rig, conn) -> None:
         try:
             out = [tracker.track(*jobs[0])] if len(jobs) == 1 else tracker.track_many(jobs, block=len(jobs))
             conn.send(("ok", out))
+        except OSError:
+            raise
         except Exception as e:  # noqa: BLE001 - handed to the parent, which raises it with the frame
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
@@ -111,6 +123,13 @@ class PipelinedTracker:
             raise StageError(f"tracking: the tracking process could not start: {value}")
         self._ready = True
 
+    def _said_ready(self) -> bool:
+        """Whether the worker has answered (its ready line waits in the pipe)."""
+        try:
+            return self._conn.poll(0)
+        except OSError:
+            return False
+
     def _dead(self, frame: int) -> StageError:
         self._proc.join(1.0)
         return StageError(f"tracking at frame {frame}: the tracking process ended with code {self._proc.exitcode}")
@@ -150,7 +169,10 @@ class PipelinedTracker:
         return self._results[0]
 
     def close(self) -> None:
-        """Stop the worker (after what it is tracking)."""
+        """Stop the worker (after what it is tracking); one that has not said it is ready is killed at once (a run
+        stopped while starting: its tracker, half built, has tracked nothing)."""
+        if not self._ready and self._proc.is_alive() and not self._said_ready():
+            self._proc.kill()
         try:
             self._conn.send(None)
         except OSError:
