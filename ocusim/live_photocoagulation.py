@@ -256,7 +256,7 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
     notes += list(getattr(getattr(inputs, "inputs", inputs), "notes", None) or [])  # a gamepad unplugged, back
     return LiveResult(
         session=options.session, source=source, simulated_s=result.simulated_s, wall_s=result.wall_s,
-        stopped_by=result.stopped_by, timings=result.timings,
+        stopped_by=result.stopped_by, stop_sender=result.stop_sender, timings=result.timings,
         real_time_ratio=result.simulated_s / result.wall_s if result.wall_s > 0 else 0.0, first_frame_s=first,
         start=marks, latency=latency.summary(),
         view=None if window is None else {"drawn": window.drawn, "dropped": window.dropped, "skipped": window.skipped,

@@ -378,7 +378,8 @@ def summarise(result) -> dict:
     return {
         "session": str(result.session), "source": result.source, "simulated_s": round(result.simulated_s, 6),
         "wall_s": round(result.wall_s, 3), "real_time_ratio": round(result.real_time_ratio, 4),
-        "stopped_by": result.stopped_by, "first_frame_s": result.first_frame_s, "start": result.start,
+        "stopped_by": result.stopped_by, "stop_sender": result.stop_sender, "first_frame_s": result.first_frame_s,
+        "start": result.start,
         "input_to_frame": result.latency, "view": result.view, "degraded": result.degraded,
         "set_back_s": round(result.set_back_s, 4), "worst_behind_s": round(result.behind_s, 4),
         "stages": stage_rows(result.timings),
@@ -402,10 +403,11 @@ def _endings(s: dict) -> list[str]:
     why = s["stopped_by"]
     if why is not None:
         at = f"at t = {s['simulated_s']:.3f} s: the session is complete up to there ({escape(s['session'])})"
+        sender = "" if not s.get("stop_sender") else f" from {escape(s['stop_sender'])}"
         if why == "interrupt":
-            lines.append(f"[yellow]interrupted[/] (SIGINT) {at}")
+            lines.append(f"[yellow]interrupted[/] (SIGINT{sender}) {at}")
         elif why in STOP_SIGNALS:
-            lines.append(f"[yellow]stopped by {STOP_SIGNALS[why]}[/] {at}")
+            lines.append(f"[yellow]stopped by {STOP_SIGNALS[why]}[/]{sender} {at}")
         elif why == "window closed":
             lines.append(f"window closed {at}")
         else:

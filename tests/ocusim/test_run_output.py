@@ -64,8 +64,10 @@ def test_an_interrupted_run_says_so(tmp_path):
     assert proc.returncode == 130, err
     end = [e for e in _events(session) if e["kind"] == "run_end"][-1]["data"]
     assert end["stopped_by"] == "interrupt"
-    assert (f"interrupted (SIGINT) at t = {end['simulated_s']:.3f} s: the session is complete up to there "
-            f"({session})\n") in err, err
+    # the sender named: this test's process (ocusim.interrupts.describe_sender)
+    said = re.search(rf"interrupted \(SIGINT from process {os.getpid()} \(.*\)\) at t = {end['simulated_s']:.3f} s: "
+                     rf"the session is complete up to there \({re.escape(str(session))}\)\n", err)
+    assert said, err
 
 
 def test_the_first_frame_s_parts_add_up(capsys, tmp_path):
