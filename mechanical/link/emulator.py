@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mechanical.errors import MechanicalError
-from mechanical.link.faults import FaultInjector, FaultSpec
+from mechanical.link.faults import Delivery, FaultInjector, FaultRecord, FaultSpec, Piece
 from mechanical.link.framing import Deframer, encode_frame
 from mechanical.link.protocol import (
     MAX_SPOTS,
@@ -560,11 +560,17 @@ class EmulatorReport:
     """What an emulator run did.
 
     Attributes:
-        sent: frames numbered, by message type (``centroids``, ``sensors``, ``heartbeat``, ``hello``, ``ack``).
+        sent: frames the port took whole, by message type (``centroids``, ``sensors``, ``heartbeat``, ``hello``,
+        ``ack``): a frame duplicated by a fault counts twice, one damaged or cut short by a fault counts (its bytes
+        went out).
         frames: frames numbered in all (the next sequence number). bytes: bytes written.
-        not_sent: frames numbered but not put on the line, by why (``silence``, ``disconnect``: no port or no host,
-        ``overflow``: the host's buffer full, ``stopped``: streaming stopped by a command).
-        faults: faults injected by kind. commands: commands taken, by opcode name. rx_corrupt: host chunks refused.
+        not_sent: frames numbered but not put on the line whole, by why: ``no_host`` (no host connected: the port
+        took nothing), ``overflow`` (the host's buffer full: the frame lost, or the rest of it), ``silence`` and
+        ``disconnect`` (withheld by those injected faults); and ``stopped``: frames not streamed (nor numbered)
+        while a command had stopped streaming.
+        faults: faults injected, by kind: per-frame faults a frame each (``drop``, ``dup``, ...), ``silence`` and
+        ``disconnect`` a window each (the frames they withheld are in ``not_sent``); nothing else.
+        commands: commands taken, by opcode name. rx_corrupt: host chunks refused.
         device_s: device time played, s. wall_s: wall time, s. behind_s: the most the emulator fell behind its
         schedule, s. epoch: its epoch. spots_dropped: spots beyond the 255 a packet holds (the faintest).
     """
@@ -599,6 +605,9 @@ class Emulator:
         realtime: pace to the wall clock (False: as fast as the port takes it).
         keep_log: keep the injector's full log, every message numbered (:attr:`sent_log`) and every byte written
             (:attr:`wire`), for tests.
+        on_record: called as the run goes with each fault injected (a :class:`FaultRecord`) and each frame put on
+            the line (a :class:`Delivery`: its bytes as written; not intact when a fault damaged it or the port took
+            only part of it); nothing is kept for it (a long run's log, written as it comes).
         epoch: the device's epoch byte (default: drawn from ``seed``).
         wait_for_start: power up stopped: send only the hello, heartbeats and acks until the host sends ``START``;
             the source's time starts then.
@@ -606,11 +615,14 @@ class Emulator:
 
     def __init__(self, source: DeviceSource, port: DevicePort, description: LinkDescription | None = None,
                  faults: FaultSpec | None = None, seed: int = 0, realtime: bool = True, keep_log: bool = False,
-                 epoch: int | None = None, wait_for_start: bool = False):
+                 epoch: int | None = None, wait_for_start: bool = False,
+                 on_record: Callable[[FaultRecord | Delivery], None] | None = None):
         self.source, self.port = source, port
         self.description = description or load_link_description()
         self.faults = faults or FaultSpec()
-        self.injector = FaultInjector(self.faults, seed, keep_log) if self.faults.any_frame_faults else None
+        self.on_record = on_record
+        self.injector = (FaultInjector(self.faults, seed, keep_log, on_record) if self.faults.any_frame_faults
+                         else None)
         self.realtime = realtime
         self.epoch = (seed * 2654435761 + 97) % 256 if epoch is None else epoch
         self.report = EmulatorReport(epoch=self.epoch)
@@ -625,7 +637,8 @@ class Emulator:
         self._acked: dict[int, Ack] = {}
         self._rx_ok = 0
         self._disconnected = False
-        self._batch: list[tuple[int | None, bytes]] | None = None
+        self._silence: tuple[float, float] | None = None  # the silence window last counted
+        self._batch: list[Piece] | None = None
 
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None,
             progress: Callable[[float], None] | None = None) -> EmulatorReport:
@@ -670,10 +683,10 @@ class Emulator:
         finally:
             self._batch = None
             if self.injector is not None:
-                self._write(self.injector.flush(), None)
+                self._write(self.injector.flush_pieces())
             self.report.wall_s = time.monotonic() - t0
             if self.injector is not None:
-                self.report.faults = dict(self.injector.counts)
+                self.report.faults.update(self.injector.counts)  # its kinds are not the windows' kinds
         return self.report
 
     def _as_dsp(self, p: CentroidPacket) -> CentroidPacket:
@@ -699,12 +712,13 @@ class Emulator:
             stop.wait(0.002)
 
     def _connection(self, t: float) -> None:
-        down = any(at <= t < at + d for at, d in self.faults.disconnects)
+        window = next(((at, d) for at, d in self.faults.disconnects if at <= t < at + d), None)
+        down = window is not None
         if down and not self._disconnected:
             self.port.disconnect()
             self._disconnected = True
             self._deframer.reset()
-            self._count(self.report.faults, "disconnect")
+            self._window("disconnect", window)
         elif not down and self._disconnected:
             self.port.reconnect()
             self._disconnected = False
@@ -776,6 +790,12 @@ class Emulator:
     def _heartbeat(self, t: float) -> Heartbeat:
         return Heartbeat(int(round(t * 1e6)), self.streaming, self.seq, self._rx_ok, self.report.rx_corrupt)
 
+    def _window(self, kind: str, window: tuple[float, float]) -> None:
+        """A ``silence`` or ``disconnect`` window begun: one fault injected."""
+        self._count(self.report.faults, kind)
+        if self.on_record is not None:
+            self.on_record(FaultRecord(None, kind, {"at_s": window[0], "for_s": window[1]}))
+
     def _send(self, msg: Message, streamed: bool = False) -> None:
         """Number ``msg`` and put it on the line (or log why not)."""
         if streamed and not self.streaming:
@@ -788,28 +808,32 @@ class Emulator:
         name = _TYPE_NAMES.get(msg_type)
         if name is None:
             name = _TYPE_NAMES[msg_type] = MsgType(msg_type).name.lower()
-        self._count(self.report.sent, name)
         if self.sent_log is not None:
             self.sent_log.append((seq, msg))
         wire = encode_frame(msg_type, self.epoch, seq, payload)
         t = self.report.device_s
-        if self.faults.silent_at(t):
-            self._not_sent(seq, "silence")
+        if self.faults.silences and self.faults.silent_at(t):
+            window = next((at, d) for at, d in self.faults.silences if at <= t < at + d)
+            if window != self._silence:
+                self._silence = window
+                self._window("silence", window)
+            self._not_sent("silence")
             return
         if self._disconnected:
-            self._not_sent(seq, "disconnect")
+            self._not_sent("disconnect")
             return
-        pieces = self.injector.frame(seq, wire) if self.injector is not None else [wire]
-        self._write(pieces, seq)
+        if self.injector is not None:
+            self._write(self.injector.pieces(seq, wire, name))
+        else:
+            self._write([Piece(seq, name, wire, True)])
 
-    def _write(self, pieces: list[bytes], seq: int | None) -> None:
+    def _write(self, pieces: list[Piece]) -> None:
         if not pieces:
             return
-        data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
         if self._batch is not None:
-            self._batch.append((seq, data))
+            self._batch.extend(pieces)
             return
-        self._put([(seq, data)])
+        self._put(pieces)
 
     def _flush(self) -> None:
         """Write the tick's frames at once (a device sends an exposure's packets in one burst)."""
@@ -817,28 +841,34 @@ class Emulator:
         if batch:
             self._put(batch)
 
-    def _put(self, items: list[tuple[int | None, bytes]]) -> None:
-        data = items[0][1] if len(items) == 1 else b"".join(d for _, d in items)
+    def _put(self, pieces: list[Piece]) -> None:
+        """Write ``pieces`` at once; count each frame the port took whole as sent, the others as not sent."""
+        data = pieces[0].wire if len(pieces) == 1 else b"".join(p.wire for p in pieces)
         n = self.port.write(data)
         if n is None:
-            for seq, _ in items:
-                if seq is not None:
-                    self._not_sent(seq, "disconnect")
+            for p in pieces:
+                if p.seq is not None:
+                    self._not_sent("no_host")
             return
         self.report.bytes += n
         if self.wire is not None:
             self.wire += data[:n]
-        if n < len(data):
-            end = 0
-            for seq, d in items:
-                start, end = end, end + len(d)
-                if end > n and seq is not None:
-                    self._not_sent(seq, "overflow", written=max(0, n - start), of=len(d))
+        sent, record, end = self.report.sent, self.on_record, 0
+        for p in pieces:
+            start, end = end, end + len(p.wire)
+            if p.seq is None:
+                continue
+            if end <= n:
+                sent[p.tag] = sent.get(p.tag, 0) + 1
+                if record is not None:
+                    record(Delivery(p.seq, p.intact, p.wire))
+                continue
+            self._not_sent("overflow")
+            if record is not None and start < n:  # the start of it went: a frame cut short on the line
+                record(Delivery(p.seq, False, p.wire[:n - start]))
 
-    def _not_sent(self, seq: int, why: str, **detail) -> None:
+    def _not_sent(self, why: str) -> None:
         self._count(self.report.not_sent, why)
-        if self.injector is not None:
-            self.injector.not_sent(seq, why, **detail)
 
     @staticmethod
     def _count(d: dict[str, int], key: str) -> None:

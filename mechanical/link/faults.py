@@ -16,18 +16,22 @@ A spec (``--faults``) is a comma-separated list of ``key=value``:
 
 Every decision is drawn from one seeded generator, so a spec and a seed give the same faults every time, and the
 injector logs every fault with the frame's sequence number (:class:`FaultRecord`) and what it did to every frame
-it let through (:attr:`FaultInjector.deliveries`), so that a test knows exactly what a reader should have seen.
+it let through (:attr:`FaultInjector.deliveries`), so that a test knows exactly what a reader should have seen. Its
+counts hold the faults it injected and nothing else: a frame the port did not take (no host, a full buffer) is the
+emulator's to count.
 """
 
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 from mechanical.errors import MechanicalError
 from mechanical.settings import show
 
-__all__ = ["Delivery", "FaultInjector", "FaultRecord", "FaultSpec", "FaultSpecError", "parse_faults"]
+__all__ = ["Delivery", "FaultInjector", "FaultRecord", "FaultSpec", "FaultSpecError", "Piece", "parse_faults"]
 
 PROBABILITY_KEYS = ("drop", "dup", "flip", "truncate", "garbage", "burst", "reorder")
 PARAM = {"flip": ("flip_bits", 1, 64), "garbage": ("garbage_bytes", 1, 100_000), "burst": ("burst_bytes", 1, 1_000_000),
@@ -136,9 +140,10 @@ def _number(where: str, item: str, text: str) -> float:
 
 @dataclass(frozen=True)
 class FaultRecord:
-    """One fault: ``seq`` the frame's sequence number (None: not tied to a frame), ``kind`` (``drop``, ``dup``,
-    ``flip``, ``truncate``, ``garbage``, ``burst``, ``reorder``, ``silence``, ``disconnect``, ``overflow``: the host's
-    buffer was full), ``detail`` (bits flipped, bytes kept, garbage length, frames held back...)."""
+    """One fault injected: ``seq`` the frame's sequence number (None: not tied to a frame), ``kind`` (``drop``,
+    ``dup``, ``flip``, ``truncate``, ``garbage``, ``burst``, ``reorder``; the emulator's ``silence`` and
+    ``disconnect``, one a window, seq None, detail ``at_s`` and ``for_s``), ``detail`` (bits flipped, bytes kept,
+    garbage length, frames held back...)."""
 
     seq: int | None
     kind: str
@@ -155,34 +160,56 @@ class Delivery:
     wire: bytes
 
 
+class Piece(NamedTuple):
+    """Bytes to put on the wire: ``seq`` the frame's sequence number (None: garbage between frames), ``tag`` what
+    the caller gave with the frame (its type's name, say), ``wire`` the bytes, ``intact`` whether they are the
+    frame's exactly as encoded."""
+
+    seq: int | None
+    tag: Any
+    wire: bytes
+    intact: bool
+
+
 class FaultInjector:
     """Applies a :class:`FaultSpec` to a device's frames, seeded; logs every fault and delivery.
 
     Call :meth:`frame` for each encoded frame in order; it returns the byte strings to put on the wire now (none, one
     or several: held-back frames come out later). :meth:`flush` returns what is still held at the end.
+    :meth:`pieces` and :meth:`flush_pieces` do the same and say which frame each byte string is.
 
     Args:
         spec: the faults. seed: seeds every decision.
         keep_log: keep :attr:`log` and :attr:`deliveries` (for tests; a long run keeps only :attr:`counts`).
+        on_fault: called with each :class:`FaultRecord` as it is injected (a log written as the run goes).
     """
 
-    def __init__(self, spec: FaultSpec, seed: int = 0, keep_log: bool = True):
-        self.spec, self.seed, self.keep_log = spec, seed, keep_log
+    def __init__(self, spec: FaultSpec, seed: int = 0, keep_log: bool = True,
+                 on_fault: Callable[[FaultRecord], None] | None = None):
+        self.spec, self.seed, self.keep_log, self.on_fault = spec, seed, keep_log, on_fault
         self._rng = random.Random(seed)
         self.log: list[FaultRecord] = []
         self.deliveries: list[Delivery] = []
         self.counts: dict[str, int] = {}
-        self._held: list[list] = []  # [frames still to pass, seq, wire as sent, wire as encoded]
+        self._held: list[list] = []  # [frames still to pass, seq, wire as sent, wire as encoded, tag]
         self._burst_left = 0
 
     def frame(self, seq: int, wire: bytes) -> list[bytes]:
         """The bytes to send now for the frame ``seq`` whose wire bytes are ``wire``."""
+        return [p.wire for p in self.pieces(seq, wire)]
+
+    def flush(self) -> list[bytes]:
+        """What is still held back (sent at the end)."""
+        return [p.wire for p in self.flush_pieces()]
+
+    def pieces(self, seq: int, wire: bytes, tag: Any = None) -> list[Piece]:
+        """:meth:`frame`'s bytes as :class:`Piece` s, each naming its frame (``tag`` goes with this one)."""
         s, rng = self.spec, self._rng
-        out: list[tuple[int | None, bytes, bytes]] = []
+        out: list[tuple[int | None, bytes, bytes, Any]] = []
         if s.garbage and rng.random() < s.garbage:
             junk = rng.randbytes(rng.randint(1, s.garbage_bytes))
             self._note(seq, "garbage", bytes=len(junk))
-            out.append((None, junk, junk))
+            out.append((None, junk, junk, None))
         if s.drop and rng.random() < s.drop:
             self._note(seq, "drop")
         else:
@@ -195,32 +222,31 @@ class FaultInjector:
                 if s.reorder and rng.random() < s.reorder:
                     depth = rng.randint(1, s.reorder_depth)
                     self._note(seq, "reorder", after=depth)
-                    self._held.append([depth, seq, w, wire])
+                    self._held.append([depth, seq, w, wire, tag])
                 else:
-                    out.append((seq, w, wire))
+                    out.append((seq, w, wire, tag))
         # frames held back go out once enough later frames have passed
         for h in list(self._held):
             h[0] -= 1
             if h[0] < 0:
                 self._held.remove(h)
-                out.append((h[1], h[2], h[3]))
+                out.append((h[1], h[2], h[3], h[4]))
         return self._emit(out)
 
-    def flush(self) -> list[bytes]:
-        """What is still held back (sent at the end)."""
-        out = [(h[1], h[2], h[3]) for h in self._held]
+    def flush_pieces(self) -> list[Piece]:
+        """:meth:`flush`'s bytes as :class:`Piece` s."""
+        out = [(h[1], h[2], h[3], h[4]) for h in self._held]
         self._held = []
         return self._emit(out)
 
-    def not_sent(self, seq: int, kind: str, **detail) -> None:
-        """Log a frame that never reached the line as ``kind`` (``silence``, ``disconnect``: no port,
-        ``overflow``: the host's buffer was full)."""
-        self._note(seq, kind, **detail)
-
     def _note(self, seq: int | None, kind: str, **detail) -> None:
         self.counts[kind] = self.counts.get(kind, 0) + 1
-        if self.keep_log:
-            self.log.append(FaultRecord(seq, kind, detail))
+        if self.keep_log or self.on_fault is not None:
+            record = FaultRecord(seq, kind, detail)
+            if self.keep_log:
+                self.log.append(record)
+            if self.on_fault is not None:
+                self.on_fault(record)
 
     def _damage(self, seq: int, wire: bytes) -> bytes:
         s, rng = self.spec, self._rng
@@ -237,10 +263,10 @@ class FaultInjector:
             wire = bytes(b)
         return wire
 
-    def _emit(self, out: list[tuple[int | None, bytes, bytes]]) -> list[bytes]:
+    def _emit(self, out: list[tuple[int | None, bytes, bytes, Any]]) -> list[Piece]:
         s, rng = self.spec, self._rng
         result = []
-        for seq, w, encoded in out:
+        for seq, w, encoded, tag in out:
             start = 0
             if seq is not None and not self._burst_left and s.burst and rng.random() < s.burst:
                 self._burst_left = s.burst_bytes
@@ -253,7 +279,8 @@ class FaultInjector:
                     b[i] ^= rng.randint(1, 255)  # every byte of the burst changes
                 self._burst_left -= end - start
                 w = bytes(b)
+            intact = w == encoded
             if seq is not None and self.keep_log:
-                self.deliveries.append(Delivery(seq, w == encoded, w))
-            result.append(w)
+                self.deliveries.append(Delivery(seq, intact, w))
+            result.append(Piece(seq, tag, w, intact))
         return result

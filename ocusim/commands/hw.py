@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -16,12 +17,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, check_number, stamp
+from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, check_number, output_error, stamp
 from ocusim.interrupts import catch_signals, restore_signals
 
-__all__ = ["EmulatorProcess", "add_parser", "run", "spawn_emulator"]
+__all__ = ["EmulatorProcess", "FaultsLog", "add_parser", "run", "spawn_emulator"]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+LOG_FLUSH_S = 0.5  # the faults log reaches the file this often at least: a killed emulator loses less than a second
 STOP_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
 
 
@@ -65,7 +67,9 @@ def add_parser(sub) -> None:
                          "burst=0.001:256,reorder=0.01:3,rate=2,silence=AT:FOR,disconnect=AT:FOR "
                          "(see mechanical/link/faults.py)")
     em.add_argument("--faults-log", type=Path, metavar="F.jsonl",
-                    help="write every fault injected and every frame put on the line (seq, intact) as JSON lines")
+                    help="write every fault injected and every frame put on the line (seq, intact) as JSON lines, "
+                         "as the run goes (on disk within a second); a new file unless --force")
+    em.add_argument("--force", action="store_true", help="overwrite an existing --faults-log")
     em.add_argument("--duration", type=float, metavar="S", help="device seconds to play (default: the maneuver's "
                                                                  "or the stream's length)")
     em.add_argument("--seed", type=int, default=0, metavar="N",
@@ -185,7 +189,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
     if args.faults_log is not None:
         from ocusim.commands.common import check_output
 
-        check_output(args.faults_log, True, "--faults-log")
+        check_output(args.faults_log, args.force, "--faults-log")
     _check_link(args.link, args.allow_remote)
     # a port is opened before the source is built (a wrong one is said at once), a pty or a socket after it: the
     # host that waits for them finds a device that sends at once
@@ -206,6 +210,13 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
             source.prepare(lambda t: bar.update(task, completed=t))
     if port is None:
         port = _port(args.link, args.allow_remote, description.settings.baudrate, console)
+    log = None
+    if args.faults_log is not None:  # opened once the link is there: a run that does not start leaves it as it was
+        try:
+            log = FaultsLog(args.faults_log, args.force, argv)
+        except BaseException:
+            port.close()
+            raise
     stop = threading.Event()
     stopped_by: list[int] = []
 
@@ -227,20 +238,18 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
     total = args.duration or source.duration_s
     try:
         emu = Emulator(source, port, description, faults, seed=args.seed, realtime=True,
-                       keep_log=args.faults_log is not None, wait_for_start=args.wait_for_start)
-        report = _play(emu, args, stop, console, total)
+                       wait_for_start=args.wait_for_start, on_record=None if log is None else log.record)
+        if log is not None:
+            log.begin(emu.epoch)
+        report = _play(emu, args, stop, console, total, log)
+        if log is not None:
+            log.end(report)
     finally:
         restore_signals(old)
         port.close()
-    if args.faults_log is not None:
-        _write_log(args.faults_log, emu, argv)
-    sent = sum(report.sent.values())
-    _say(f"{sent} frames sent in {report.wall_s:.2f} s ({report.device_s:.3f} s of device time): "
-         + ", ".join(f"{k} {v}" for k, v in sorted(report.sent.items()))
-         + (f"; not sent: {', '.join(f'{k} {v}' for k, v in sorted(report.not_sent.items()))}"
-            if report.not_sent else "")
-         + (f"; faults: {', '.join(f'{k} {v}' for k, v in sorted(report.faults.items()))}" if report.faults else "")
-         + (f"; fell behind by up to {report.behind_s * 1e3:.1f} ms" if report.behind_s > 0.01 else ""))
+        if log is not None:
+            log.close()
+    _say(_summary(report))
     if args.json:
         print(json.dumps({"link": where, **report.to_json()}))
     return stopped_by[0] if stopped_by else 0
@@ -251,14 +260,39 @@ def _say(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def _play(emu, args, stop, console, total):
+def _summary(report) -> str:
+    """The run's line: frames the port took; those it did not take (no host, a full output) apart from the faults
+    injected, which are only what ``--faults`` asked for."""
+    ns = report.not_sent
+    line = (f"{sum(report.sent.values())} frames sent in {report.wall_s:.2f} s ({report.device_s:.3f} s of device "
+            "time)" + (": " + ", ".join(f"{k} {v}" for k, v in sorted(report.sent.items())) if report.sent else ""))
+    if ns.get("no_host") or ns.get("overflow"):
+        line += f"; not sent (no host connected: {ns.get('no_host', 0)}; output full: {ns.get('overflow', 0)})"
+    if ns.get("stopped"):
+        line += f"; not streamed while the host had stopped it: {ns['stopped']}"
+    if report.faults:
+        line += "; faults: " + ", ".join(
+            f"{k} {v}" + (f" ({ns.get(k, 0)} frames withheld)" if k in ("silence", "disconnect") else "")
+            for k, v in sorted(report.faults.items()))
+    if report.behind_s > 0.01:
+        line += f"; fell behind by up to {report.behind_s * 1e3:.1f} ms"
+    return line
+
+
+def _play(emu, args, stop, console, total, log):
     from rich.progress import BarColumn, Progress, TextColumn
 
     with Progress(TextColumn("[bold]emulate[/]"), BarColumn(),
                   TextColumn("{task.completed:.2f}/{task.total:.2f} s device time"), console=console,
                   disable=args.quiet, transient=True) as bar:
         task = bar.add_task("emulate", total=total)
-        return emu.run(args.duration, stop, lambda t: bar.update(task, completed=t))
+
+        def progress(t: float) -> None:  # called every 0.2 s or so while the source plays
+            bar.update(task, completed=t)
+            if log is not None:
+                log.flush(due_only=True)
+
+        return emu.run(args.duration, stop, progress)
 
 
 def _check_mode(args: argparse.Namespace) -> None:
@@ -360,16 +394,79 @@ def _source(args: argparse.Namespace, description):
     return src, note
 
 
-def _write_log(path: Path, emu, argv: list[str]) -> None:
-    inj = emu.injector
-    with open(path, "w") as f:
-        f.write(json.dumps({"kind": "stamp", **stamp(argv), "epoch": emu.epoch, "frames": emu.report.frames}) + "\n")
-        if inj is None:
+class FaultsLog:
+    """``--faults-log``: JSON lines written as the run goes, whole lines at a time, on disk every
+    :data:`LOG_FLUSH_S` at least (a killed emulator leaves all but the last moments; memory stays flat).
+
+    Lines: ``stamp`` (the command, the version, the device's epoch), then in the order they happened each fault
+    injected (``kind`` the fault, ``seq``, ``detail``) and each frame put on the line (``delivery``: ``seq``,
+    ``intact``), and ``end`` (frames numbered, sent, not sent and faults, as the summary) when the run ends.
+
+    Raises:
+        CliError: the file came into being since it was checked (without ``force``), or it cannot be written (a full
+            disk: the lines before stay).
+    """
+
+    def __init__(self, path: Path, force: bool, argv: list[str]):
+        from mechanical.link import Delivery
+
+        self.path, self.argv, self._delivery = path, argv, Delivery
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if force else os.O_EXCL), 0o666)
+        except FileExistsError:
+            raise CliError(f"--faults-log {path}: exists; pass --force to overwrite it") from None
+        except OSError as e:
+            raise output_error(e, path, "--faults-log") from e
+        self._lines: list[str] = []
+        self._flushed = time.monotonic()
+
+    def begin(self, epoch: int) -> None:
+        """The stamp line, on disk at once."""
+        self._lines.append(json.dumps({"kind": "stamp", **stamp(self.argv), "epoch": epoch}) + "\n")
+        self.flush()
+
+    def record(self, r) -> None:
+        """A :class:`~mechanical.link.FaultRecord` or :class:`~mechanical.link.Delivery` from the emulator."""
+        if isinstance(r, self._delivery):
+            self._lines.append(f'{{"kind": "delivery", "seq": {r.seq}, "intact": {"true" if r.intact else "false"}}}\n')
+        else:
+            self._lines.append(json.dumps({"kind": r.kind, "seq": r.seq, "detail": r.detail}) + "\n")
+        self.flush(due_only=True)
+
+    def end(self, report) -> None:
+        """The closing line: what the run numbered, sent, did not send and injected."""
+        self._lines.append(json.dumps({"kind": "end", "frames": report.frames, "sent": report.sent,
+                                       "not_sent": report.not_sent, "faults": report.faults}) + "\n")
+        self.flush()
+
+    def flush(self, due_only: bool = False) -> None:
+        """Write the lines so far (``due_only``: only once :data:`LOG_FLUSH_S` has passed since the last time)."""
+        now = time.monotonic()
+        if due_only and now - self._flushed < LOG_FLUSH_S:
             return
-        for r in inj.log:
-            f.write(json.dumps({"kind": r.kind, "seq": r.seq, "detail": r.detail}) + "\n")
-        for d in inj.deliveries:
-            f.write(json.dumps({"kind": "delivery", "seq": d.seq, "intact": d.intact}) + "\n")
+        self._flushed = now
+        if not self._lines or self._fd < 0:
+            return
+        data = memoryview("".join(self._lines).encode())
+        self._lines = []
+        try:
+            while data:
+                data = data[os.write(self._fd, data):]
+        except OSError as e:
+            os.close(self._fd)
+            self._fd = -1  # nothing more is written: the lines of the flushes before stay whole
+            raise output_error(e, self.path, "--faults-log") from e
+
+    def close(self) -> None:
+        """Write what is left and close the file."""
+        if self._fd < 0:
+            return
+        try:
+            self.flush()
+        finally:
+            if self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
 
 
 def _monitor(args: argparse.Namespace) -> int:

@@ -190,9 +190,11 @@ class EmulatorProcess:
                 def counts(d: dict) -> str:
                     return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
 
-                note = (f"emulator: {r['frames']} frames ({counts(r['sent'])})"
+                ns = r["not_sent"]
+                note = (f"emulator: {sum(r['sent'].values())} frames sent ({counts(r['sent'])})"
                         + (f"; faults: {counts(r['faults'])}" if r["faults"] else "")
-                        + (f"; not sent: {counts(r['not_sent'])}" if r["not_sent"] else ""))
+                        + (f"; not sent (no host connected: {ns.get('no_host', 0)}; output full: "
+                           f"{ns.get('overflow', 0)})" if any(ns.values()) else ""))
         return note
 
 
