@@ -322,7 +322,13 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
             implicit = config.membrane.get("integrator", "implicit") == "implicit"
             tissue = TissueRateStage(membrane, loop.base_hz, implicit)
             loop.replace("membrane", tissue)
-        loop.replace("recorder", RecorderStage(writer, checksum=True))
+        recorder = RecorderStage(writer, checksum=True)
+        link_end = getattr(src, "end", None)  # a link's: its last events written before run_end (LinkEnd)
+        if link_end is not None:
+            from ocusim.stages.link import RecorderAfterEnds
+
+            recorder = RecorderAfterEnds(recorder, loop, link_end.finish)
+        loop.replace("recorder", recorder)
         if input_stage is not None:
             loop.add(input_stage, loop.base_hz)
             _record_viewing(input_stage, writer, view)
@@ -435,8 +441,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         degraded=governor.notes, set_back_s=governor.set_back_s, behind_s=governor.behind_s, events=counts,
         tissue=None if membrane is None else membrane.summary(), notes=notes,
         igtl=None if igtl is None else {"host": igtl.host, "port": igtl.port, "sent": igtl.sent},
-        inputs=None if input_stage is None else {"devices": [type(d).__name__ for d in devices],
-                                                 "moves": input_stage.moves},
+        inputs={"link": link_end.counts} if link_end is not None and link_end.counts is not None else
+        None if input_stage is None else {"devices": [type(d).__name__ for d in devices], "moves": input_stage.moves},
         stop_sender=result.stop_sender,
     )
 

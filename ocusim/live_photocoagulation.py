@@ -292,10 +292,12 @@ def _view(config: Config, options, rig, texture_px: int, latency):
 
 def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator=None):
     """The live run's stages around the mode's: the inputs first (before the slit lamp reads them), the settings'
-    recorder after it, the retina as the session's tissue, the checksummed recorder (with a link, the link's end
-    just before it closes: :class:`_LinkEnd`, returned; else None)."""
+    recorder after it, the retina as the session's tissue, the checksummed recorder; just before it closes
+    (``ocusim.stages.link.RecorderAfterEnds``), the link's end (``ocusim.stages.link.LinkEnd``, returned; else None)
+    and the laser's exercise end, so that the events they add are written, before ``run_end``."""
     from ocusim.live_slitlamp import RetinaTissue, SettingsRecorderStage, SlitLampInputStage
     from ocusim.modes.photocoagulation import RECORDER_HZ
+    from ocusim.stages.link import RecorderAfterEnds
     from ocusim.stages.recorder import RecorderStage
 
     loop, sim = run.loop, run.sim
@@ -307,7 +309,7 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
         first = [stage] if emulator is None else [_EmulatorStage(stage, emulator), stage]
         loop.replace("slitlamp", _Chain("slitlamp", *first, run.stages["slitlamp"]))
         run.stages[stage.name] = stage
-        link_end = _LinkEnd(stage, loop, emulated=emulator is not None)
+        link_end = _link_end(stage, emulator is not None)
     elif not options.script:
         stage = SlitLampInputStage(lamp, devices, latency)
         loop.replace("slitlamp", _Chain("slitlamp", stage, run.stages["slitlamp"]))
@@ -315,95 +317,64 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     rec = SettingsRecorderStage(run.stages["slitlamp"], writer)
     loop.add(rec, loop.base_hz)
     sim.tissues["retina"] = RetinaTissue(run.stages["laser"].photo.layer)
-    recorder = RecorderStage(writer, checksum=True)
-    loop.add(recorder if link_end is None else _RecorderAfterLink(recorder, link_end), min(RECORDER_HZ, loop.base_hz))
+    # the laser closes after the recorder: its exercise's end (a run stopped before it) is added just before
+    laser = _LaserEnd(run.stages["laser"])
+    loop.replace("laser", laser)
+    ends = [] if link_end is None else [link_end.finish]
+    ends.append(laser.finish)
+    loop.add(RecorderAfterEnds(RecorderStage(writer, checksum=True), loop, *ends), min(RECORDER_HZ, loop.base_hz))
     return link_end
 
 
-class _LinkEnd:
-    """The link's end, as the session's recorder closes (the link's stage closes only after it, too late for the
-    file): the reader closed, what it still held added to the run's events, and a last ``link_errors`` with the
-    losses since the reader's last one (the reader sums them at most once a second: the run's last part would be
-    in no event), so that the run's ``link_errors`` add up to the link's own counts; all before ``run_end``. Then
-    the link's line for the run's notes (as the vitrectomy mode's), and a silent link's
-    (``ocusim.stages.link.silent_link_note``); :attr:`counts` the link's totals.
+def _link_end(stage, emulated: bool):
+    """The slit lamp's link's end (``ocusim.stages.link.LinkEnd``: its last events, a last ``link_errors``, all
+    before ``run_end``), its line for the notes as the vitrectomy mode's."""
+    from ocusim.stages.link import LinkEnd
 
-    Args:
-        stage: the ``ocusim.live_slitlamp.LinkSlitLampStage`` whose reader this ends. loop: the run's loop (its
-            time). emulated: the link is the emulator's pty.
-    """
+    def line(st) -> str:
+        dropped = getattr(stage, "dropped", 0)
+        return (f"link: {st.frames_ok} frames, {st.corrupt} corrupt, {st.lost} lost, {st.repeated} repeated, "
+                f"{st.out_of_order} out of order; {st.sensor_packets} sensor packets"
+                + (f", {dropped} switch changes dropped" if dropped else ""))
 
-    def __init__(self, stage, loop, emulated: bool = False):
-        self.stage, self.loop, self.emulated = stage, loop, emulated
-        self.started_s: float | None = None  # time.monotonic() at the run's clock start (set by the run)
-        self.notes: list[str] = []
-        self.counts: dict | None = None
-
-    def finish(self, sim) -> None:
-        """End the link (once) and add its last events to ``sim``'s, before ``run_end``."""
-        from mechanical.link.reader import ERROR_KEYS
-        from ocusim.stages.link import silent_link_note
-
-        reader = self.stage.reader
-        if reader is None:
-            return
-        self.stage.reader = None  # the stage's close has nothing left to close
-        reader.close()
-        events = sim.events.events
-        at = next((i for i in range(len(events) - 1, -1, -1) if events[i].kind == "run_end"), len(events))
-        t = events[at].t if at < len(events) else float(self.loop.t)
-        n = len(events)
-        for e in reader.poll().events:  # what came between the last tick's poll and the close
-            sim.events.add(t, e.kind, **e.data)
-        st = reader.stats
-        told = dict.fromkeys(ERROR_KEYS, 0)
-        for e in events:
-            if e.kind == "link_errors" and e.data.get("source") == reader.source:
-                for k in ERROR_KEYS:
-                    told[k] += int(e.data.get(k, 0))
-        rest = {k: max(getattr(st, k) - told[k], 0) for k in ERROR_KEYS}
-        if any(rest.values()):
-            sim.events.add(t, "link_errors", source=reader.source, **rest)
-        if len(events) > n and at < n:  # the run's last event stays run_end
-            moved = events[n:]
-            del events[n:]
-            events[at:at] = moved
-        self.counts = {"frames": st.frames_ok, "bytes": st.bytes, "lost": st.lost,
-                       **{k: getattr(st, k) for k in ERROR_KEYS}}
-        dropped = getattr(self.stage, "dropped", 0)
-        self.notes.append(f"link: {st.frames_ok} frames, {st.corrupt} corrupt, {st.lost} lost, {st.repeated} "
-                          f"repeated, {st.out_of_order} out of order; {st.sensor_packets} sensor packets"
-                          + (f", {dropped} switch changes dropped" if dropped else ""))
-        if self.started_s is not None:
-            silent = silent_link_note(reader.url, time.monotonic() - self.started_s, st,
-                                      "the slit lamp held its settings", emulated=self.emulated)
-            if silent is not None:
-                self.notes.append(silent)
+    return LinkEnd(stage, line, "the slit lamp held its settings", emulated=emulated)
 
 
-class _RecorderAfterLink:
-    """The session's recorder, the link ended (:class:`_LinkEnd`) just before it closes: the link's last events are
-    written."""
+class _LaserEnd:
+    """The live run's laser stage, its exercise's end (``laser_exercise_end``) added as the recorder closes
+    (:meth:`finish`, ``ocusim.stages.link.RecorderAfterEnds``) when the run stopped before the exercise's end (an
+    interrupt): at the laser's last tick, as its replay, which ends there, adds it (the stage's own close would add
+    it after the recorder's, never written, and at the run's end)."""
 
-    name = "recorder"
+    name = "laser"
 
-    def __init__(self, recorder, link_end: _LinkEnd):
-        self.recorder, self.link_end = recorder, link_end
-        self._sim = None
+    def __init__(self, laser):
+        self.laser = laser
+        self._t: float | None = None  # the last tick's
+
+    def __getattr__(self, name):
+        if name == "laser":
+            raise AttributeError(name)
+        return getattr(self.laser, name)
 
     def open(self, sim) -> None:
-        self._sim = sim
-        self.recorder.open(sim)
+        self.laser.open(sim)
 
     def run(self, tick, sim) -> None:
-        self.recorder.run(tick, sim)
+        self.laser.run(tick, sim)
+        self._t = tick.t
+
+    def finish(self, sim, t: float) -> None:
+        """End the exercise (once) at the laser's last tick, as the stage does at a tick when the run stops."""
+        if self.laser._ended:
+            return
+        if self._t is None:
+            self.laser.close()  # no tick ran: at the run's last event, as its replay's close
+        else:
+            self.laser._end(self._t, sim.events)
 
     def close(self) -> None:
-        try:
-            if self._sim is not None:
-                self.link_end.finish(self._sim)
-        finally:
-            self.recorder.close()
+        self.laser.close()
 
 
 class SlitLampEmulator(EmulatorProcess):

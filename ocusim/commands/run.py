@@ -29,6 +29,9 @@ __all__ = ["add_parser", "run"]
 TRACKING_BLOCK_RANGE = (1, 64)
 
 DEVICE_NAMES = ("keyboard", "mouse", "gamepad", "spacemouse")
+# the sources that take no hands input (--input refused with them): where the run's input comes from instead
+INPUT_FROM = {"--link": "the serial link", "--emulate": "the emulator", "--camera": "the live cameras",
+              "--maneuver": "the scripted maneuver", "--script": "the exercise's script"}
 
 
 def add_parser(sub) -> None:
@@ -73,9 +76,10 @@ def add_parser(sub) -> None:
     p.add_argument("--faults", metavar="SPEC", help="with --emulate: faults to inject, e.g. "
                                                     "drop=0.01,flip=0.001,garbage=0.001,dup=0.01,burst=0.001 "
                                                     "(mechanical/link/PROTOCOL.md)")
-    p.add_argument("--input", default=",".join(DEVICE_NAMES), metavar="LIST",
-                   help="input devices moving the instruments, comma-separated, from keyboard, mouse, gamepad, "
-                        "spacemouse (default all; those absent are named and skipped)")
+    p.add_argument("--input", metavar="LIST",
+                   help="input devices moving the instruments (the slit lamp), comma-separated, from keyboard, "
+                        "mouse, gamepad, spacemouse (default all; those absent are named and skipped); refused "
+                        "with --link, --emulate, --camera, --maneuver and --script, which take no hands input")
     p.add_argument("--session", type=Path, metavar="FILE.mcap",
                    help="the session file (default sessions/<UTC time>.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --session file")
@@ -145,7 +149,7 @@ def _refuse_for_photocoagulation(args: argparse.Namespace) -> None:
 def _options(args: argparse.Namespace):
     from ocusim.live import LiveOptions
 
-    devices = [d.strip() for d in args.input.split(",") if d.strip()]
+    devices = list(DEVICE_NAMES) if args.input is None else [d.strip() for d in args.input.split(",") if d.strip()]
     bad = [d for d in devices if d not in DEVICE_NAMES]
     if bad:
         raise CliError(f"--input {args.input}: {', '.join(bad)} unknown (known: {', '.join(DEVICE_NAMES)})",
@@ -200,6 +204,14 @@ def _refuse_ignored(args: argparse.Namespace) -> None:
     if args.igtl_host is not None and args.igtl is None:
         raise CliError(f"--igtl-host {args.igtl_host}: only with --igtl PORT (the OpenIGTLink server it places)",
                        EXIT_USAGE)
+    if args.input is not None:
+        hands_off = next((o for o, given in (("--link", args.link is not None), ("--emulate", args.emulate),
+                                             ("--camera", args.camera is not None),
+                                             ("--maneuver", args.maneuver is not None), ("--script", args.script))
+                          if given), None)
+        if hands_off is not None:
+            raise CliError(f"--input {args.input} with {hands_off}: the devices move nothing when the run's input "
+                           f"comes from {INPUT_FROM[hands_off]}; give one of them", EXIT_USAGE)
     real = "--link" if args.link is not None else "--camera" if args.camera is not None else None
     if args.seed is not None and real is not None and args.mode != "photocoagulation":
         raise CliError(f"--seed with {real}: the seed is the virtual rig's sensor noise (and the emulator's); "

@@ -37,7 +37,8 @@ from ocusim.loop import Tick
 from ocusim.state import Exposure, SimState
 
 __all__ = ["MAX_EPISODE_NOTES", "SILENT_LINK", "SWITCH_REPORT_S", "EmulatorProcess", "LinkCameraStage",
-           "LinkControlsStage", "LinkSource", "SwitchDropReport", "emulator_url", "silent_link", "silent_link_note"]
+           "LinkControlsStage", "LinkEnd", "LinkSource", "RecorderAfterEnds", "SwitchDropReport", "emulator_url",
+           "silent_link", "silent_link_note"]
 
 MAX_EPISODE_NOTES = 20  # episodes of stale exposures dropped noted one a line; the rest only counted
 START_TIMEOUT_S = 60.0
@@ -89,6 +90,109 @@ class SwitchDropReport:
                 sim.events.add(t, "switch_changes_dropped", source=self.source, switch=name,
                                dropped=timeline.dropped - told, total=timeline.dropped)
                 self._told[name] = (timeline.dropped, t)
+
+
+class LinkEnd:
+    """A link's end, as the session's recorder closes (the link's stage closes only after it, too late for the file;
+    :class:`RecorderAfterEnds` calls :meth:`finish`): the reader closed, what it still held added to the run's events,
+    and a last ``link_errors`` with the losses since the reader's last one (the reader sums them at most once a
+    second: the run's last part would be in no event), so that the run's ``link_errors`` add up to the link's own
+    counts. Then ``line(stats)`` and a silent link's (:func:`silent_link_note`) into :attr:`notes`; :attr:`counts`
+    the link's totals. Both modes' live runs end their link through it (:class:`LinkSource`,
+    ``ocusim.live_photocoagulation``).
+
+    Args:
+        holder: what holds the ``mechanical.link.LinkReader`` as its ``reader`` (set to None once ended: its own
+            close has nothing left to close). line: the link's line for the notes from its ``LinkStats``.
+        held: what stood still for want of a link (the silent link's note). emulated: the link is an emulator's pty.
+        notes: the list the lines go to (default a list of its own).
+    """
+
+    def __init__(self, holder, line, held: str, emulated: bool = False, notes: list[str] | None = None):
+        self.holder, self.line, self.held, self.emulated = holder, line, held, emulated
+        self.started_s: float | None = None  # time.monotonic() at the run's clock start (set by the run)
+        self.notes: list[str] = [] if notes is None else notes
+        self.counts: dict | None = None
+
+    def finish(self, sim: SimState | None = None, t: float = 0.0) -> None:
+        """End the link (once); with ``sim``, add its last events to ``sim``'s at ``t`` (s: the run's end)."""
+        from mechanical.link.reader import ERROR_KEYS
+
+        reader = self.holder.reader
+        if reader is None:
+            return
+        self.holder.reader = None
+        reader.close()
+        st = reader.stats
+        if sim is not None:
+            for e in reader.poll().events:  # what came between the last tick's poll and the close
+                sim.events.add(t, e.kind, **e.data)
+            told = dict.fromkeys(ERROR_KEYS, 0)
+            for e in sim.events.events:
+                if e.kind == "link_errors" and e.data.get("source") == reader.source:
+                    for k in ERROR_KEYS:
+                        told[k] += int(e.data.get(k, 0))
+            rest = {k: max(getattr(st, k) - told[k], 0) for k in ERROR_KEYS}
+            if any(rest.values()):
+                sim.events.add(t, "link_errors", source=reader.source, **rest)
+        self.counts = {"frames": st.frames_ok, "bytes": st.bytes, "lost": st.lost,
+                       **{k: getattr(st, k) for k in ERROR_KEYS}}
+        self.notes.append(self.line(st))
+        if self.started_s is not None:
+            silent = silent_link_note(reader.url, time.monotonic() - self.started_s, st, self.held,
+                                      emulated=self.emulated)
+            if silent is not None:
+                self.notes.append(silent)
+
+
+class RecorderAfterEnds:
+    """The session's recorder, each of ``ends`` (``end(sim, t)``: :meth:`LinkEnd.finish`, the laser's exercise end)
+    called just before it closes, ``t`` the run's end (its ``run_end``'s time, else the loop's): the events they add
+    (stages that close after the recorder, as the source's, would add them too late for the file) are written, placed
+    before ``run_end``, which stays the run's last event.
+
+    Args:
+        recorder: the ``ocusim.stages.recorder.RecorderStage``. loop: the run's loop (its time).
+    """
+
+    name = "recorder"
+
+    def __init__(self, recorder, loop, *ends):
+        self.recorder, self.loop, self.ends = recorder, loop, list(ends)
+        self._sim: SimState | None = None
+
+    def __getattr__(self, name):  # the recorder's (frames, ...)
+        if name == "recorder":
+            raise AttributeError(name)
+        return getattr(self.recorder, name)
+
+    def open(self, sim: SimState) -> None:
+        self._sim = sim
+        self.recorder.open(sim)
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        self.recorder.run(tick, sim)
+
+    def close(self) -> None:
+        try:
+            if self._sim is not None:
+                self._end(self._sim)
+        finally:
+            self.recorder.close()
+
+    def _end(self, sim: SimState) -> None:
+        events = sim.events.events
+        at = next((i for i in range(len(events) - 1, -1, -1) if events[i].kind == "run_end"), len(events))
+        t = events[at].t if at < len(events) else float(self.loop.t)
+        n = len(events)
+        try:
+            for end in self.ends:
+                end(sim, t)
+        finally:
+            if len(events) > n and at < n:  # the run's last event stays run_end
+                moved = events[n:]
+                del events[n:]
+                events[at:at] = moved
 
 
 def emulator_url(process: subprocess.Popen, err, timeout_s: float) -> tuple[str | None, str]:
@@ -240,7 +344,9 @@ class LinkSource:
         self.dropped = 0
         self.held = 0
         self.episodes = 0  # episodes of stale exposures dropped (see the module docstring)
-        self._started_s: float | None = None  # time.monotonic() at the run's first tick
+        # the reader's end, called by the run's recorder just before it closes (RecorderAfterEnds), else at close
+        self._camera: LinkCameraStage | None = None
+        self.end = LinkEnd(self, self._line, "the instruments held still", emulated=emulate, notes=self.notes)
 
     def connect(self) -> None:
         """Open the link (the emulator's pty once it says where it is).
@@ -275,7 +381,7 @@ class LinkSource:
     def start(self) -> None:
         """The run's first tick: the emulator starts sending; what a real device sent before is dropped (counted):
         the loop was not running to show it."""
-        self._started_s = time.monotonic()
+        self.end.started_s = time.monotonic()
         if self.emulator is not None:
             self.emulator.start()
         else:
@@ -284,23 +390,19 @@ class LinkSource:
 
     def stages(self) -> tuple:
         """The controls and events at the physics rate, the exposures at the camera rate."""
-        return LinkControlsStage(self), LinkCameraStage(self)
+        self._camera = LinkCameraStage(self)
+        return LinkControlsStage(self), self._camera
+
+    def _line(self, st) -> str:
+        if self._camera is not None:
+            self._camera._end_episode()  # the loop has stopped: an episode of drops lasting to its end is counted
+        return (f"link: {st.frames_ok} frames, {st.corrupt} corrupt, {st.lost} lost, {st.repeated} repeated, "
+                f"{st.out_of_order} out of order, {st.incomplete_exposures} exposures incomplete; {self.dropped} "
+                f"exposures dropped behind in {self.episodes} episodes, {self.held} ticks held")
 
     def close(self) -> None:
-        reader = getattr(self, "reader", None)
-        if reader is not None:
-            reader.close()
-            st = reader.stats
-            self.notes.append(f"link: {st.frames_ok} frames, {st.corrupt} corrupt, {st.lost} lost, {st.repeated} "
-                              f"repeated, {st.out_of_order} out of order, {st.incomplete_exposures} exposures "
-                              f"incomplete; {self.dropped} exposures dropped behind in {self.episodes} episodes, "
-                              f"{self.held} ticks held")
-            if self._started_s is not None:
-                silent = silent_link_note(self.url, time.monotonic() - self._started_s, st,
-                                          "the instruments held still", emulated=self.emulator is not None)
-                if silent is not None:
-                    self.notes.append(silent)
-            self.reader = None
+        if getattr(self, "reader", None) is not None:
+            self.end.finish()  # not ended by the recorder (it never opened): the notes only
         if self.emulator is not None:
             self.emulator.close()
             self.emulator = None
