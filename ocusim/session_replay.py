@@ -415,40 +415,102 @@ class _TapeRender:
         self.inner.close()
 
 
+class _ShownView:
+    """The tape's view as its loop runs it: drawn while the tape plays; while a seek runs ahead only its progress
+    frames are drawn (:meth:`redraw`), and while paused or held at the end the last tick's state is drawn again now
+    and then (:meth:`redraw`: the band's line shows, and a window closed meanwhile is seen)."""
+
+    name = "render"
+
+    def __init__(self, view):
+        self.view = view
+        self.drawing = True
+        self.last: tuple | None = None
+
+    def open(self, sim: SimState) -> None:
+        self.view.open(sim)
+
+    def run(self, tick: Tick, sim: SimState) -> None:
+        self.last = (tick, sim)
+        if self.drawing:
+            self.view.run(tick, sim)
+
+    def redraw(self, k: int, base_hz: int) -> bool:
+        """A frame of the state after base tick ``k``; False when the view was still drawing one (none handed)."""
+        if self.last is None:
+            return False
+        tick, sim = self.last
+        dropped = self.view.dropped
+        self.view.run(Tick(index=k, t=k / base_hz, call=tick.call, dt=tick.dt), sim)
+        return self.view.dropped == dropped
+
+    def close(self) -> None:
+        self.view.close()
+
+
 class Tape:
     """A session replayed in the window like a tape (keys: :data:`TAPE_KEYS`); :meth:`play` runs it.
 
-    A seek forward runs ahead without drawing; a seek back replays from the start to the target, without drawing.
-    Either way the view starts the run again from an unpainted retina: the burns (the slit lamp's, the endolaser's)
-    and the contact marks shown are those of the replayed time. A vitrectomy session's view is the microscope's
-    (``ocusim.stages.render.RenderStage``; with its endolaser's aiming beam and shots when the run had one); a
-    photocoagulation session's is the slit lamp's (``ocusim.stages.slitlamp_view``: the retina's texels copied
-    from the replay's own at each frame). Both are drawn in a thread of their own (``ocusim.stages.live_view``).
+    A seek forward runs on from the current time without drawing (the replay is deterministic and sequential: the
+    state it reaches is the one a replay from the start reaches); a seek back replays from the start to the target,
+    without drawing (no snapshot of the whole state is kept to start from). Either way the view's band and
+    :attr:`say` give the seek's progress (target, time reached, share done) every :attr:`progress_every_s` wall
+    seconds, and a seek back starts the view again from an unpainted retina: the burns (the slit lamp's, the
+    endolaser's) and the contact marks shown are those of the replayed time. A single step (PERIOD, paused) says
+    the time it stepped to. With ``hold_at_end`` the end of the file holds the last frame, paused, the band saying
+    so, until the window is closed or ESCAPE (a seek back plays on from there). A vitrectomy session's view is the
+    microscope's (``ocusim.stages.render.RenderStage``; with its endolaser's aiming beam and shots when the run had
+    one); a photocoagulation session's is the slit lamp's (``ocusim.stages.slitlamp_view``: the retina's texels
+    copied from the replay's own at each frame). Both are drawn in a thread of their own
+    (``ocusim.stages.live_view``).
 
     Args:
         path: the session file. window: ``side_by_side`` or ``two``. speed: the starting speed (1/16 .. 16).
-        say: where the tape's lines go (pause, speed, seek). keys: the keys pressed, ``keys(t) -> [key, ...]``
-            (:class:`ScriptedKeys`); None: the window's. keep_digests: each frame's retina digest kept
-            (``view.inner.digests`` or ``view.inner.frames``; for tests).
+        say: where the tape's lines go (pause, speed, seek and its progress, step, the end). keys: the keys
+            pressed, ``keys(t) -> [key, ...]`` (:class:`ScriptedKeys`); None: the window's. keep_digests: each
+            frame's retina digest kept (``view.inner.digests`` or ``view.inner.frames``; for tests).
+        hold_at_end: at the end of the file, hold (see above) instead of returning.
 
     Attributes:
         view: the view stage (``LiveViewStage``), once played. reached: the simulated time reached, s.
-        seeks: the times sought to, s.
+        seeks: the times sought to, s. runs: how many times the replay started from t = 0 (1 + the seeks back).
+        bands: ``(t, line)`` each time the band's line changed ("" : none). progress_every_s: the wall seconds
+            between a seek's progress lines (and frames).
 
     Raises:
         SessionError: as :func:`check_session`. render.WindowError: no display.
     """
 
+    progress_every_s = 0.5
+    redraw_every_s = 0.5  # while paused or held: a frame of the same state (the band, a closed window seen)
+
     def __init__(self, path: str | Path, window: str = "side_by_side", speed: float = 1.0,
                  say: Callable[[str], None] | None = None, keys: Callable[[float], list[str]] | None = None,
-                 keep_digests: bool = False):
+                 keep_digests: bool = False, hold_at_end: bool = False):
         self.path, self.window, self.keep_digests = path, window, keep_digests
         self.tape = _Tape(speed=speed)
         self.say = say or (lambda line: None)
         self.keys = keys
+        self.hold_at_end = bool(hold_at_end)
         self.view = None
         self.reached = 0.0
         self.seeks: list[float] = []
+        self.runs = 0
+        self.bands: list[tuple[float, str]] = []
+
+    def _band(self, t: float, text: str) -> None:
+        if self.view is not None and (not self.bands or self.bands[-1][1] != text):
+            self.view.overlay = text
+            self.bands.append((t, text))
+
+    def _status(self, t: float) -> str:
+        """The band while playing or paused."""
+        tape = self.tape
+        speed = "" if tape.speed == 1 else f"speed x{tape.speed:g}"
+        if tape.paused:
+            return "   ".join(x for x in (f"paused at {t:.3f} s (space: play, PERIOD: one frame, LEFT/RIGHT: seek "
+                                          "5 s)", speed) if x)
+        return speed
 
     def _view(self, sf: SessionFile, config, run):
         """The persistent view, made at the first run, bound to ``run`` (each run's first frame starts afresh)."""
@@ -479,75 +541,189 @@ class Tape:
         return self.view
 
     def play(self) -> float:
-        """Replay to the end (or until ESCAPE or the window closes); the simulated time reached, s."""
-        from ocusim.session import Session
-
-        say, tape = self.say, self.tape
+        """Replay to the end (held there with ``hold_at_end``) or until ESCAPE or the window closes; the simulated
+        time reached, s."""
+        say = self.say
         sf = _readable(self.path)
         config = load_session_config(sf)
         keys = self.keys if self.keys is not None else _WindowKeys()
-        start_at = 0.0
+        live_keys = isinstance(keys, _WindowKeys)  # read during a seek too (ESCAPE); scripted keys go by time
+        start_at: float | None = 0.0
         try:
             while True:
-                run, _, closers = _build(sf, config)
-                view = self._view(sf, config, run)
-                run.loop.add(view, config.render.display_hz)
-                duration, _ = _length(sf, run.loop.base_hz)
-                base = run.loop.base_hz
-                clock = {"wall": None, "sim": 0.0}
-
-                def pace(k: int, run=run, view=view, clock=clock, base=base, start_at=start_at) -> None:
-                    t = (k + 1) / base
-                    if t < start_at:  # seeking: run ahead, draw nothing
-                        view.stride = 10**9
-                        return
-                    view.stride = 1
-                    for key in keys(t):
-                        _key(tape, key, t, say)
-                    while tape.paused and not tape.step and tape.seek_to is None and not tape.quit:
-                        time.sleep(0.02)
-                        for key in keys(t):
-                            _key(tape, key, t, say)
-                        clock["wall"] = None
-                    if tape.step and (k + 1) % max(1, round(base / config.render.display_hz)) == 0:
-                        tape.step = False
-                    if tape.quit or (tape.seek_to is not None):
-                        run.sim.request_stop("seek" if not tape.quit else "window closed")
-                        return
-                    now = time.perf_counter()
-                    if clock["wall"] is None:
-                        clock["wall"], clock["sim"] = now, t
-                    ahead = (t - clock["sim"]) / tape.speed - (now - clock["wall"])
-                    if ahead > 0.0005:
-                        time.sleep(ahead)
-
-                try:
-                    result = Session(run.loop, run.sim, mode="replay", source=str(sf.path)).run(duration, pace=pace)
-                finally:
-                    for c in closers:
-                        c.close()
-                self.reached = result.simulated_s
-                if tape.seek_to is None or tape.quit or result.stopped_by not in ("seek",):
+                start_at = self._run(sf, config, keys, live_keys, start_at)
+                if start_at is None:
                     return self.reached
-                start_at = min(max(tape.seek_to, 0.0), duration)
                 self.seeks.append(start_at)
-                say(f"seek to {start_at:.2f} s")
-                tape.seek_to = None
+                say(f"seek to {start_at:.2f} s: back, replaying from the start")
         finally:
             if self.view is not None:
                 self.view.shutdown()
             keys.close()
 
 
+    def _run(self, sf: SessionFile, config, keys, live_keys: bool, start_at: float) -> float | None:
+        """One run of the replay from t = 0 (drawing from ``start_at`` on); the time to seek back to, or None
+        at its end."""
+        from ocusim.session import Session
+
+        say, tape = self.say, self.tape
+        run, _, closers = _build(sf, config)
+        sim = run.sim
+        self.runs += 1
+        shown = _ShownView(self._view(sf, config, run))
+        run.loop.add(shown, config.render.display_hz)
+        duration, _ = _length(sf, run.loop.base_hz)
+        base = run.loop.base_hz
+        ticks = int(round(duration * base))
+        frame_ticks = max(1, round(base / config.render.display_hz))
+        st = {"wall": None, "sim": 0.0, "start_at": start_at, "from": 0.0, "seek_wall": time.perf_counter(),
+              "shown_at": -1e9, "back": None, "pending": []}
+
+        def press(key: str, t: float) -> None:
+            _key(tape, key, t, say)
+            if key == "SPACE" and not tape.paused:
+                st["wall"] = None
+
+        def wait(k: int, t: float) -> None:
+            """Paused: the band says so, frames of the same state now and then, until a key moves on."""
+            self._band(t, self._status(t))
+            owed = not shown.redraw(k, base)  # a frame of this state and band still to hand over
+            drawn = time.perf_counter()
+            while tape.paused and not tape.step and tape.seek_to is None and not tape.quit \
+                    and sim.stop_reason is None:
+                time.sleep(0.02)
+                for key in keys(t):
+                    press(key, t)
+                now = time.perf_counter()
+                if self.bands and self.bands[-1][1] != self._status(t):
+                    self._band(t, self._status(t))
+                    owed = True
+                if owed or now - drawn >= self.redraw_every_s:
+                    owed = not shown.redraw(k, base)
+                    drawn = now
+            st["wall"] = None
+
+        def seek(t: float) -> bool:
+            """A pending seek: ahead in this run, or back (this run stops, the next replays from 0)."""
+            target = min(max(tape.seek_to, 0.0), duration)
+            tape.seek_to = None
+            if target > t + 1e-9:
+                self.seeks.append(target)
+                st.update(start_at=target, **{"from": t}, seek_wall=time.perf_counter(), shown_at=-1e9)
+                say(f"seek to {target:.2f} s: ahead from {t:.2f} s")
+                return False
+            if target >= t - 1e-9:
+                say(f"at {t:.3f} s already" + (" (the end of the session)" if target >= duration else ""))
+                return False
+            st["back"] = target
+            sim.request_stop("seek")
+            return True
+
+        def hold(k: int, t: float) -> None:
+            """The end of the file: the last frame held, paused, until a seek back, ESCAPE or the window
+            closes."""
+            line = (f"end of the session at t = {t:.3f} s: seek back or close the window (LEFT: back 5 s, "
+                    "ESCAPE: quit)")
+            say(line)
+            self._band(t, line)
+            deadline = time.perf_counter() + 5.0  # the last frame shown before anything else
+            while not shown.redraw(k, base) and sim.stop_reason is None and time.perf_counter() < deadline:
+                time.sleep(0.02)
+            drawn = time.perf_counter()
+            pending, st["pending"] = st["pending"], []
+            while sim.stop_reason is None:
+                time.sleep(0.02)
+                for key in pending + keys(t):
+                    if key in ("SPACE", "PERIOD"):
+                        say(line)
+                    else:
+                        press(key, t)
+                if tape.quit:
+                    sim.request_stop("quit")
+                    return
+                if tape.seek_to is not None and seek(t):
+                    return
+                now = time.perf_counter()
+                if now - drawn >= self.redraw_every_s:
+                    self._band(t, line)
+                    shown.redraw(k, base)
+                    drawn = now
+
+        def pace(k: int) -> None:
+            t = (k + 1) / base
+            if t < st["start_at"] - 1e-9:  # seeking: run ahead, draw only the progress
+                shown.drawing = False
+                now = time.perf_counter()
+                if now - st["shown_at"] >= self.progress_every_s:
+                    st["shown_at"] = now
+                    target, origin = st["start_at"], st["from"]
+                    share = (t - origin) / (target - origin) if target > origin else 1.0
+                    line = (f"seeking to {target:.2f} s: at {t:.2f} s ({100 * share:.0f}%, "
+                            f"{now - st['seek_wall']:.1f} s)")
+                    say(line)
+                    self._band(t, line)
+                    shown.redraw(k, base)
+                    if live_keys:
+                        for key in keys(t):
+                            if key == "ESCAPE":
+                                tape.quit = True
+                            else:
+                                st["pending"].append(key)
+                    if tape.quit:
+                        sim.request_stop("quit")
+                return
+            if not shown.drawing:  # the seek is done
+                shown.drawing = True
+                st["wall"] = None
+                say(f"at {t:.3f} s (the seek took {time.perf_counter() - st['seek_wall']:.1f} s)")
+            end = k + 1 >= ticks and self.hold_at_end
+            if end:  # the keys pressed now are the held end's
+                hold(k, t)
+                return
+            for key in st["pending"] + keys(t):
+                press(key, t)
+            st["pending"] = []
+            if tape.step and (k + 1) % frame_ticks == 0:
+                tape.step = False
+                if tape.paused:
+                    say(f"step to {t:.3f} s")
+            if tape.paused and not tape.step and tape.seek_to is None and not tape.quit:
+                wait(k, t)
+            if tape.quit:
+                sim.request_stop("quit")
+                return
+            if tape.seek_to is not None and (seek(t) or t < st["start_at"] - 1e-9):
+                return
+            if sim.stop_reason is not None:
+                return
+            self._band(t, self._status(t))
+            now = time.perf_counter()
+            if st["wall"] is None:
+                st["wall"], st["sim"] = now, t
+            ahead = (t - st["sim"]) / tape.speed - (now - st["wall"])
+            if ahead > 0.0005:
+                time.sleep(ahead)
+
+        try:
+            result = Session(run.loop, run.sim, mode="replay", source=str(sf.path)).run(duration, pace=pace)
+        finally:
+            for c in closers:
+                c.close()
+        self.reached = result.simulated_s
+        return None if tape.quit or result.stopped_by != "seek" else st["back"]
+
+
 def replay_session(path: str | Path, window: str = "side_by_side", speed: float = 1.0,
-                   say: Callable[[str], None] | None = None) -> float:
+                   say: Callable[[str], None] | None = None, hold_at_end: bool = True) -> float:
     """Replay ``path`` in the window like a tape (:class:`Tape`; keys: :data:`TAPE_KEYS`); the simulated time
-    reached, s.
+    reached, s. ``hold_at_end``: hold the last frame at the end of the file until a seek back, ESCAPE or the
+    window's close (``ocusim session replay``; ``--exit-at-end``: False, for scripts).
 
     Raises:
         SessionError: as :func:`check_session`. render.WindowError: no display.
     """
-    return Tape(path, window, speed, say).play()
+    return Tape(path, window, speed, say, hold_at_end=hold_at_end).play()
 
 
 def _key(tape: _Tape, key: str, t: float, say) -> None:
@@ -565,6 +741,6 @@ def _key(tape: _Tape, key: str, t: float, say) -> None:
         tape.speed = max(tape.speed / 2, 1 / 16)
         say(f"speed x{tape.speed:g}")
     elif key == "PERIOD":
-        tape.step = True
+        tape.step = tape.paused
     elif key == "ESCAPE":
         tape.quit = True

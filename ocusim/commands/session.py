@@ -48,6 +48,9 @@ def add_parser(sub) -> None:
                      help="with --check: a configuration overlaid on the attached one (the "
                           "same inputs through other settings: where does it depart?)")
     rep.add_argument("--json", action="store_true", help="with --check: print the result as JSON on stdout")
+    rep.add_argument("--exit-at-end", action="store_true",
+                     help="without --check: end at the end of the file instead of holding its last frame, paused, "
+                          "until a seek back, ESCAPE or the window's close (for scripts)")
     rep.add_argument("--quiet", action="store_true", help="no status lines")
 
 
@@ -55,10 +58,12 @@ def _refuse_what_does_not_apply(args: argparse.Namespace) -> None:
     """Refuse an option of ``session replay`` that the chosen way of replaying would ignore without a word.
 
     Raises:
-        CliError: ``--config`` or ``--json`` without ``--check``; ``--speed`` or ``--window`` with it; exit 2.
+        CliError: ``--config`` or ``--json`` without ``--check``; ``--speed``, ``--window`` or ``--exit-at-end`` with
+            it; exit 2.
     """
     if args.check:
-        for option, value in (("--speed", args.speed), ("--window", args.window)):
+        for option, value in (("--speed", args.speed), ("--window", args.window),
+                              ("--exit-at-end", args.exit_at_end or None)):
             if value is not None:
                 raise CliError(f"{option}: only without --check (in the window)", EXIT_USAGE)
         return
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
     if not args.quiet:
         console.print(f"keys: {TAPE_KEYS}")
-    reached = replay_session(args.file, args.window or "side_by_side", speed,
+    reached = replay_session(args.file, args.window or "side_by_side", speed, hold_at_end=not args.exit_at_end,
                              say=None if args.quiet else (lambda line: console.print(line)))
     console.print(f"replayed to {reached:.3f} s")
     return 0

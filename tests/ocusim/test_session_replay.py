@@ -285,7 +285,7 @@ def test_replay_in_the_window_plays_to_the_end(xdisplay, session, tmp_path):
     cfg_text = read_session(session).attachments["config.toml"].decode()
     assert "width = 640" in cfg_text  # the recorded run's view, replayed as it was configured
     p = subprocess.run([sys.executable, "-m", "ocusim", "session", "replay", str(session), "--speed", "16",
-                        "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+                        "--exit-at-end", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stderr
     assert "replayed to 2.400 s" in p.stderr
 
@@ -388,6 +388,7 @@ def test_recovering_a_session_says_the_copy_is_no_session_and_what_to_read_inste
     (["--check", "--speed", "2"], "--speed: only without --check (in the window)"),
     (["--check", "--window", "two"], "--window: only without --check (in the window)"),
     (["--check", "--json", "--speed", "1"], "--speed: only without --check (in the window)"),
+    (["--check", "--exit-at-end"], "--exit-at-end: only without --check (in the window)"),
 ])
 def test_session_replay_refuses_an_option_that_does_not_apply(options, named, capsys, monkeypatch):
     """Without --check the window opens, so --json and --config would be ignored (a missing --config file too);

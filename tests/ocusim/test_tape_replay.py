@@ -149,3 +149,93 @@ def test_the_endolaser_s_shots_in_the_tape_up_to_the_replayed_time(xdisplay, tmp
         assert any(t > shots[0] for t, _, _ in part)
         assert all(d == first for t, _, d in part if t < shots[0])
         assert all(d != first for t, _, d in part if t > shots[0])
+
+
+def test_a_seek_ahead_runs_on_from_the_current_time_and_shows_its_progress(xdisplay, photo_session, monkeypatch):
+    """RIGHT at 0.4 s seeks to the end (3 s): the replay runs on in the same run (never again from 0), its progress
+    on the band and in the tape's lines (target, time reached, share), each progress frame the replay's state."""
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    lines: list[str] = []
+    tape = Tape(photo_session, "side_by_side", speed=1.0, say=lines.append, keys=ScriptedKeys([(0.4, "RIGHT")]),
+                keep_digests=True)
+    tape.progress_every_s = 0.0  # a line and a frame at every tick of the seek
+    assert tape.play() == pytest.approx(3.0)
+    assert tape.seeks == [3.0] and tape.runs == 1
+    assert "seek to 3.00 s: ahead from 0.40 s" in lines, lines
+    progress = [line for line in lines if line.startswith("seeking to 3.00 s: at ")]
+    assert progress and "%" in progress[-1], lines
+    assert any(text.startswith("seeking to 3.00 s: at ") for _, text in tape.bands), tape.bands
+    times = [t for t, _ in tape.view.inner.digests]
+    assert not _splits(times), times  # never from 0 again
+    assert any(0.5 < t < 2.9 for t in times), times  # frames of the seek's progress
+    sf = read_session(photo_session)
+    run, _ = build_replay(sf, load_session_config(sf))
+    base = run.loop.base_hz
+    ticks = {round(t * base) for t in times}
+    probe = _RetinaProbe(run.stages["laser"].photo.layer, ticks)
+    run.loop.add(probe, base)
+    Session(run.loop, run.sim, mode="replay", source="test").run(3.0)
+    assert all(d == probe.digests[round(t * base)] for t, d in tape.view.inner.digests)
+
+
+def test_a_single_step_says_the_time_it_stepped_to(xdisplay, photo_session, monkeypatch):
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    lines: list[str] = []
+
+    class Keys(ScriptedKeys):  # play on once the step said where it went (a scripted key would come mid-step)
+        def __call__(self, t: float) -> list[str]:
+            if not self.keys and any(line.startswith("step to ") for line in lines) and not self.pressed[2:]:
+                self.pressed.append((t, "SPACE"))
+                return ["SPACE"]
+            return super().__call__(t)
+
+    tape = Tape(photo_session, "side_by_side", speed=4.0, say=lines.append,
+                keys=Keys([(0.5, "SPACE"), (0.5, "PERIOD")]))
+    assert tape.play() == pytest.approx(3.0)
+    steps = [line for line in lines if line.startswith("step to ")]
+    assert len(steps) == 1, lines
+    stepped = float(steps[0].split()[2])
+    paused = float(next(line for line in lines if line.startswith("paused at ")).split()[2])
+    assert 0 < stepped - paused <= 1 / load_session_config(read_session(photo_session)).render.display_hz + 1e-6
+    assert any(text.startswith(f"paused at {stepped:.3f} s") for _, text in tape.bands), tape.bands
+
+
+END = "end of the session at t = 3.000 s: seek back or close the window"
+
+
+def test_the_tape_holds_its_last_frame_at_the_end_until_esc(xdisplay, photo_session, monkeypatch):
+    """With ``hold_at_end`` the end holds (the band says so, the last frame drawn again): LEFT there seeks back and
+    plays to the end again, where ESCAPE ends the tape."""
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    lines: list[str] = []
+    tape = Tape(photo_session, "side_by_side", speed=4.0, say=lines.append,
+                keys=ScriptedKeys([(3.0, "LEFT"), (3.0, "ESCAPE")]), keep_digests=True, hold_at_end=True)
+    tape.redraw_every_s = 0.05
+    assert tape.play() == pytest.approx(3.0)
+    assert tape.seeks == [0.0] and tape.runs == 2
+    assert sum(1 for line in lines if line.startswith(END)) == 2, lines
+    assert sum(1 for _, text in tape.bands if text.startswith(END)) == 2, tape.bands
+    times = [t for t, _ in tape.view.inner.digests]
+    assert len(_splits(times)) == 1 and max(times[:_splits(times)[0]]) > 2.9, times
+
+
+def test_the_held_end_ends_when_the_window_goes(xdisplay, photo_session, monkeypatch):
+    """Held at the end, the tape ends once the window is gone (its viewer process ended here)."""
+    import os
+    import signal
+
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    lines: list[str] = []
+    killed: list[int] = []
+
+    class Keys(ScriptedKeys):
+        def __call__(self, t: float) -> list[str]:
+            if not killed and any(line.startswith(END) for line in lines):
+                killed.append(tape.view.inner.window.pid)
+                os.kill(killed[0], signal.SIGKILL)
+            return []
+
+    tape = Tape(photo_session, "side_by_side", speed=8.0, say=lines.append, keys=Keys([]), hold_at_end=True)
+    tape.redraw_every_s = 0.05
+    assert tape.play() == pytest.approx(3.0)
+    assert killed and not tape.seeks
