@@ -13,14 +13,10 @@ from pathlib import Path
 import pytest
 
 from mechanical.rig import load_rig
+from tests.ocusim.procs import OCUSIM_TTY, TERMINAL_SIGINT, signal_when
 from tracking.stream import stream_info
 
 OCUSIM = [sys.executable, "-m", "ocusim"]
-# ocusim as started from a terminal, SIGINT at Python's default (KeyboardInterrupt) whatever the test runner's: a
-# runner started in the background of a script inherits SIGINT ignored, and so would every child.
-TERMINAL_SIGINT = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)"
-OCUSIM_TTY = [sys.executable, "-c", f"{TERMINAL_SIGINT}; import runpy; "
-                          "runpy.run_module('ocusim', run_name='__main__', alter_sys=True)"]
 
 
 def run(args, cwd=None, check=True, **kw):
@@ -168,20 +164,7 @@ def _ctrl_c_demo(tmp_path: Path, args: list[str], ready, what: str, poll_s: floa
 
     proc = subprocess.Popen([*OCUSIM_TTY, "demo", "--out", str(tmp_path), "--duration", "60", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        deadline = time.monotonic() + 240
-        while not (seen := ready()):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, f"the demo never {what}"
-            time.sleep(poll_s)
-        if before_signal is not None:
-            before_signal(proc)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    _, err, seen = signal_when(proc, ready, f"the demo never {what}", poll_s, before=before_signal)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err
     info = stream_info(tmp_path / "stream.mcap")

@@ -10,13 +10,13 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from ocusim.cli import main
 from ocusim.recording import EVENTS_TOPIC
 from ocusim.sessionfile import read_session
+from tests.ocusim.procs import signal_when
 
 ERROR_KEYS = ("corrupt", "skipped", "repeated", "out_of_order", "stale", "malformed", "resets", "unsupported")
 
@@ -65,19 +65,8 @@ def test_an_interrupted_scripted_barrage_writes_its_exercise_end(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ | {"COLUMNS": "1000"},
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
-        deadline = time.monotonic() + 240
-        while not session.exists():  # named as the clock starts: the run's signal handlers are in place
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the run never started its clock"
-            time.sleep(0.05)
-        time.sleep(1.5)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    # named as the clock starts: the run's signal handlers are in place
+    out, err, _ = signal_when(proc, session.exists, "the run never started its clock", settle_s=1.5)
     assert proc.returncode == 130, err
     s = json.loads(out)
     assert s["stopped_by"] == "interrupt" and s["simulated_s"] < 30, s["simulated_s"]

@@ -6,22 +6,16 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
-import sys
 import threading
-import time
 
 import pytest
 
 from ocusim.cli import main
 from ocusim.recording import EVENTS_TOPIC
 from ocusim.sessionfile import read_session
+from tests.ocusim.procs import OCUSIM_TTY, signal_when
 
-# ocusim as started from a terminal, SIGINT at Python's default whatever the test runner's (one started in the
-# background of a script inherits SIGINT ignored, and so would the run)
-OCUSIM_TTY = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                                    "import runpy; runpy.run_module('ocusim', run_name='__main__', alter_sys=True)"]
 ERROR_KEYS = ("corrupt", "skipped", "repeated", "out_of_order", "stale", "malformed", "resets", "unsupported")
 
 
@@ -48,19 +42,8 @@ def test_an_interrupted_run_says_so(tmp_path):
     proc = subprocess.Popen([*OCUSIM_TTY, "run", "--no-render", "--maneuver", "peel", "--duration", "60",
                              "--session", str(session)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ | {"COLUMNS": "1000"})
-    try:
-        deadline = time.monotonic() + 240
-        while not session.exists():  # named as the clock starts: the run's signal handlers are in place
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the run never started its clock"
-            time.sleep(0.05)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    # named as the clock starts: the run's signal handlers are in place
+    _, err, _ = signal_when(proc, session.exists, "the run never started its clock", settle_s=0.5)
     assert proc.returncode == 130, err
     end = [e for e in _events(session) if e["kind"] == "run_end"][-1]["data"]
     assert end["stopped_by"] == "interrupt"
