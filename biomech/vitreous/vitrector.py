@@ -1,9 +1,9 @@
 """The vitrector's fluidics: how much gel its port takes in a second, from its gauge, vacuum, cut rate and duty
-cycle and the gel at the port. Pure functions; the tissue (``vitreous.py``) turns the flow into how far the
-nearest gel is drawn towards the port in a tick (the tick's volume ``Q dt`` as a column of one element's
-cross-section; what is left when an element reaches the port draws the next, so the volume drawn is the flow's
-whatever the lattice's spacing), and each cut removes what is in it: the gel within the port's reach, or within the
-sphere that holds one cycle's flow (:func:`bite_radius_mm`), whichever is larger.
+cycle and the gel at the port. Pure functions; the tissue (``vitreous.py``) draws the tick's volume ``Q dt`` into
+the bite, the gel the next cut removes: the gel within the port's reach, or within the sphere about the port that
+holds one cycle's flow (:func:`bite_radius_mm`), whichever is larger. Elements are drawn in from outside it and
+counted as they enter, so the gel a cut removes is the cycle's flow wherever the gel can follow the suction, whatever
+the lattice's spacing and the bite's size (it is less where the gel is held: attached, or plugging the port).
 
 The model (volumes in mm³ = µL, flows mm³/s):
 

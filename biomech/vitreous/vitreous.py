@@ -75,6 +75,7 @@ class Vitreous:
         self._period = 1.0 / params.tick_hz
         self._pending = 0.0
         self._phase = 0.0
+        self._carry = 0.0  # elements of flow the suction has yet to draw into the bite (a fraction between ticks)
         self._ticks = 0
         self._removed = 0
         self._broken = np.zeros(model.count, bool)
@@ -269,9 +270,12 @@ class Vitreous:
             port_u, capture_u = port / UNIT_MM, capture / UNIT_MM
             lo_b, span, count = self._blocks_about(port - reach, port + reach)
             fluid = 0.0
+            hold_u = capture_u
             if settings.vacuum_mmhg > 0:
-                in_port, taut, taut_per_unit, fluid = self._draw(dt, settings, port, port_u, capture_u, reach, lo_b,
-                                                                 span, count)
+                in_port, taut, taut_per_unit, fluid, hold_u = self._draw(dt, settings, vit.radius_mm, port, port_u,
+                                                                         capture_u, reach, lo_b, span, count)
+            else:
+                self._carry = 0.0
             self._phase += settings.cut_rate_cpm / 60.0 * dt
             cuts = int(self._phase)
             self._phase -= cuts
@@ -290,7 +294,8 @@ class Vitreous:
                 cut_attached = {name: int(r[1 + c]) for name, c in REGION_CODE.items() if r[1 + c]}
                 self._removed += cut_elements
         alpha = 1.0 - math.exp(-dt / self.params.relax_time_s)
-        cm.relax(st, alpha, KAPPA, port_u if (vit is not None and settings.vacuum_mmhg > 0) else None, capture_u)
+        suction = vit is not None and settings.vacuum_mmhg > 0
+        cm.relax(st, alpha, KAPPA, port_u if suction else None, hold_u if suction else capture_u)
         traction, peak, breaks = self._traction(taut_per_unit)
         if self._membrane is not None and self._nodes is not None and len(self._nodes):
             self._launches.launch(K.couple, 1 if cm.serial else len(self._nodes),
@@ -317,32 +322,38 @@ class Vitreous:
                               reach / UNIT_MM, st.pos, st.alive, cm.fixed], outputs=[self._best], device=m.device)
         return self._best.numpy()
 
-    def _draw(self, dt, settings, port, port_u, capture_u, reach, lo_b, span, count):
-        """The suction: the gel nearest the port is drawn towards it until the tick's flow has been drawn. The flow
-        ``Q dt`` (set by the gel at the port) is a column of the element's cross-section ``h²`` and length
-        ``Q dt / h²``; an element reaches the port before it has carried all of it when that length is more than its
-        distance, and the rest draws the next nearest (the volume is conserved, so the lattice's spacing does not cap
-        the flow at an element a tick), until the flow is drawn or the gel refuses (taut)."""
+    def _draw(self, dt, settings, shaft_mm, port, port_u, capture_u, reach, lo_b, span, count):
+        """The suction: the tick's flow ``Q dt`` (set by the gel at the port) is drawn into the gel the next cut takes,
+        the bite (the port's reach, or the sphere about it that holds one cycle's flow, :func:`bite_radius_mm`): the
+        nearest free element outside the bite is drawn into it, the chain behind it follows within its links, and the
+        elements that entered the bite are counted against ``Q dt / h³``, until the flow has been drawn or the gel
+        refuses (taut). What the bite holds is what a cut removes, so the gel removed follows the flow while the gel
+        can follow the suction (what a tick leaves of an element is carried to the next). Returns the elements in the
+        port, taut, the pull a blocked link carries, the fluidity at the port and the bite's radius (units)."""
         m, cm, st = self.model, self.chainmail, self.state
         d = m.device
         best = self._select(port_u, capture_u, reach, lo_b, span, count)
         in_port = int(best[2])
         taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
-        taut = False
-        fluid = 0.0
         if best[1] >= (1 << 30):
-            return in_port, taut, taut_per_unit, fluid
+            self._carry = 0.0
+            return in_port, False, taut_per_unit, 0.0, capture_u
         fluid = float(m.lattice.fluidity[int(best[1])])
-        remaining_u = flow_mm3_per_s(settings, fluid) * dt / (m.spacing_mm**2) / UNIT_MM
+        hold_u = max(capture_u, (shaft_mm + bite_radius_mm(settings, fluid)) / UNIT_MM)
+        if hold_u > capture_u:
+            best = self._select(port_u, hold_u, reach, lo_b, span, count)
+        tick_elems = flow_mm3_per_s(settings, fluid) * dt / m.element_volume_mm3
+        self._carry += tick_elems
+        inside = int(best[2])
+        h_u = m.spacing_mm / UNIT_MM
+        taut = False
         for draw in range(MAX_DRAWS):
-            if draw:
-                best = self._select(port_u, capture_u, reach, lo_b, span, count)
-                if best[1] >= (1 << 30):
-                    break
-            if remaining_u < 1.0:
+            if self._carry < 1.0 or best[1] >= (1 << 30):
                 break
             e, dist_u = int(best[1]), float(best[0])
-            self._launches.launch(K.draw_sponsor, 1, inputs=[self._best, wp.vec3(*port_u), remaining_u, st.pos],
+            # into the bite by half an element, and at least the column of the flow left, up to the port
+            step_u = max(dist_u - hold_u + 0.5 * h_u, min(self._carry * h_u, dist_u))
+            self._launches.launch(K.draw_sponsor, 1, inputs=[self._best, wp.vec3(*port_u), step_u, st.pos],
                       outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=d)
             res = cm.propagate(st, record_blocked=True)
             if res.refused_units > 0 and res.blocked_total_units > 0:
@@ -354,8 +365,13 @@ class Vitreous:
                 force = suction_force_mn(settings) * (1.0 - res.accepted)
                 taut_per_unit = wp.vec3(*(direction * force / res.blocked_total_units))
                 break
-            remaining_u -= min(remaining_u, max(dist_u, 1.0))
-        return in_port, taut, taut_per_unit, fluid
+            best = self._select(port_u, hold_u, reach, lo_b, span, count)
+            now = int(best[2])
+            self._carry -= max(now - inside, 0)
+            inside = now
+        # a blocked suction banks no flow, nor one the draws could not keep up with
+        self._carry = min(self._carry, 1.0 if taut or best[1] >= (1 << 30) else tick_elems + 1.0)
+        return in_port, taut, taut_per_unit, fluid, hold_u
 
     def _traction(self, taut_per_unit):
         m, cm, st = self.model, self.chainmail, self.state

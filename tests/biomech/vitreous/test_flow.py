@@ -5,10 +5,14 @@ bench studies state for cut rate, duty cycle and vacuum; no formed gel removed w
 What the tests compare is the volume the lattice loses to cuts (emergent from suction drawing elements in and cuts
 removing them), not the fluidics formula alone. Where only a direction is published, the direction is tested. (The
 27 G ratio was 24 % high while the suction drew at most one element into the port a tick: at this lattice's 0.25 mm
-and 1 kHz that capped every gauge near 15.6 mm³/s, the smallest port least; the drawn volume is now conserved.)"""
+and 1 kHz that capped every gauge near 15.6 mm³/s, the smallest port least. Then, while the drawn volume was counted
+as a column that the nearest element moved towards the port, the suction refilled only 0.48-0.72 of the bite between
+cuts, a share that grew as the bite shrank, so biased open the gel removed did not fall with the cut rate: 27.7 and
+27.7 mm³/s at 1,000 and 7,500 cpm. The suction now counts the elements that enter the bite.)"""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
@@ -22,9 +26,13 @@ DATA = tomllib.loads((Path(__file__).parent / "data" / "vitrector_flow.toml").re
 
 
 def removed_flow(settings: VitrectorSettings, seconds=0.3, settle=0.1, n=20, h=0.25, fluidity=0.0) -> float:
-    """mm³/s the simulated cutter removes from a block of gel after ``settle`` s: formed (``fluidity`` 0) or
-    liquefied (1: the lacunae of a lattice whose liquefied share is the whole block). Over ``seconds`` holding a whole
-    number of cut cycles the count of cuts in the window is exact."""
+    """mm³/s the simulated cutter removes from a block of gel after about ``settle`` s: formed (``fluidity`` 0) or
+    liquefied (1: the lacunae of a lattice whose liquefied share is the whole block). The window starts half a cut
+    cycle after a cut (``settle`` is moved to it), so over ``seconds`` holding a whole number of cycles the count of
+    cuts in it is exact, never one more or less where a cut falls on its edge."""
+    if settings.cut_rate_cpm > 0:
+        period = 60.0 / settings.cut_rate_cpm
+        settle = (math.floor(settle / period) + 0.5) * period
     lat = Lattice.box(n, h, min_ratio=0.75, max_ratio=1.25, shear_ratio=0.25, origin_mm=(-(n - 1) * h / 2,) * 3)
     lat.fluidity[:] = fluidity
     vit = Vitreous(lat.finalize("cpu"), VitreousParams(tick_hz=1000.0))
@@ -69,21 +77,31 @@ def test_biased_closed_flow_rises_with_the_cut_rate_and_biased_open_falls():
     assert all(a > b for a, b in zip(shares[:-1], shares[1:], strict=True))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's open defect: biased open, the gel the cutter removes does not fall "
-                                       "with the cut rate as published (25 G, 650 mmHg, 0.36 s: 41.6, 27.7, 29.6, "
-                                       "35.9, 27.7 mm³/s at 500, 1000, 2500, 5000, 7500 cpm, where the formula falls "
-                                       "58.3 -> 45.2 from 1000 to 7500): a cut empties the sphere one cycle's flow "
-                                       "fills, and the suction, which draws the nearest element and the chain "
-                                       "behind it, refills 0.48-0.72 of it between cuts, a share that varies with "
-                                       "the sphere's size")
-def test_biased_open_the_removed_gel_falls_with_the_cut_rate():
-    # The formula falls by 22 % from 1000 to 7500 cpm; the gel removed over the same span (0.36 s: 6 and 45 whole
-    # cycles) must fall by at least half that, beyond the sampling of whole cuts.
-    assert flow_mm3_per_s(VitrectorSettings(25, 7500.0, 650.0, "biased_open")) < 0.8 * flow_mm3_per_s(
-        VitrectorSettings(25, 1000.0, 650.0, "biased_open"))
-    slow = removed_flow(VitrectorSettings(25, 1000.0, 650.0, "biased_open"), seconds=0.36, settle=0.12)
-    fast = removed_flow(VitrectorSettings(25, 7500.0, 650.0, "biased_open"), seconds=0.36, settle=0.12)
+@pytest.fixture(scope="module")
+def biased_open_flows():
+    """25 G, 650 mmHg, biased open: (the gel removed, the formula's flow) at each rate, over 0.36 s (3 to 45 whole
+    cycles)."""
+    out = {}
+    for cpm in (500.0, 1000.0, 2500.0, 7500.0):
+        v = VitrectorSettings(25, cpm, 650.0, "biased_open")
+        out[cpm] = removed_flow(v, seconds=0.36, settle=0.12), flow_mm3_per_s(v)
+    return out
+
+
+def test_biased_open_the_removed_gel_falls_with_the_cut_rate(biased_open_flows):
+    # The formula falls by 22 % from 1000 to 7500 cpm; the gel removed over the same span must fall by at least half
+    # that, beyond the sampling of whole cuts.
+    (slow, slow_formula), (fast, fast_formula) = biased_open_flows[1000.0], biased_open_flows[7500.0]
+    assert fast_formula < 0.8 * slow_formula
     assert 0 < fast < 0.9 * slow, (slow, fast)
+
+
+def test_each_cut_takes_the_cycle_s_flow_whatever_the_bite_s_size(biased_open_flows):
+    # Free formed gel follows the suction, so a cut takes what a cycle drew in: a bite of 1.45 mm (500 cpm) as a bite of
+    # 0.7 mm (7,500 cpm), counted in whole elements of 0.0156 mm³. (The suction once refilled 0.48-0.72 of the bite,
+    # the share growing as the bite shrank.)
+    for cpm, (removed, formula) in biased_open_flows.items():
+        assert removed == pytest.approx(formula, rel=0.1), (cpm, removed, formula)
 
 
 def test_at_low_cut_rates_biased_open_draws_most_and_biased_closed_least():
