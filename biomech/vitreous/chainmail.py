@@ -102,8 +102,8 @@ class ChainMail:
         self._host = None if not d.is_cpu else c.numpy()
         self._fronts_state = None
         # a parallel propagation on CUDA replays as one graph (the sweeps in a conditional loop) where the driver
-        # has conditional nodes; one graph for each state and record flag
-        self._graphs: dict[tuple[int, bool], object] = {}
+        # has conditional nodes; one graph for each state, record flag and number of retries
+        self._graphs: dict[tuple[int, bool, int], object] = {}
         self.use_graphs = d.is_cuda and wp.is_conditional_graph_supported()
         self.graph_error = ""  # why a capture failed (the propagation then runs eagerly, with the same result)
 
@@ -142,7 +142,7 @@ class ChainMail:
             self.sponsor_targets[:k].assign(targets.astype(np.int32))
         self.sponsor_count.assign(np.array([k, 0], np.int32))
 
-    def propagate(self, state: State, record_blocked: bool = False) -> Propagation:
+    def propagate(self, state: State, record_blocked: bool = False, retries: int = RETRIES) -> Propagation:
         """Move the sponsors (:meth:`set_sponsors`, or a kernel that filled them) and propagate through ``state``,
         halving a move the attachments refuse (see the module docstring). Everything runs on the device; the only
         read back is the outcome (one small copy).
@@ -150,32 +150,36 @@ class ChainMail:
         Args:
             state: positions and which elements exist; ``pos`` is updated in place.
             record_blocked: write :attr:`blocked` from the first attempt (the traction of a refused pull).
+            retries: halvings of a refused move before the sponsors stay (0 to :data:`RETRIES`).
         """
+        if not 0 <= retries <= RETRIES:
+            raise ValueError(f"retries = {retries}: must be in [0, {RETRIES}]")
         self._sync_fronts(state)
         m, d = self.model, self.device
         record = bool(record_blocked)
         if self.serial:
             self.launches.launch(K.propagate_serial, 1,
                       inputs=[self.sponsor_elems, self.sponsor_targets, self.sponsor_count, state.alive, m.link_lo,
-                              m.link_hi, m.link_sh, m.n, m.blocks_per_axis, RETRIES, int(record), self._max_sweeps()],
+                              m.link_hi, m.link_sh, m.n, m.blocks_per_axis, int(retries), int(record),
+                              self._max_sweeps()],
                       outputs=[state.pos, self.up, self.dn, self.fixed, self.dirty, self.touched, self.displaced,
                                self.blocked, self.counters, self._changed, self._sweeps, self._excess,
                                self._conflicts, self._span], device=d)
         elif self.use_graphs:
-            key = (id(state), record)
+            key = (id(state), record, retries)
             graph = self._graphs.get(key)
             if graph is None:
-                self._parallel(state, record)  # the propagation, eagerly; it loads the modules outside the capture
+                self._parallel(state, record, retries)  # eagerly; it loads the modules outside the capture
                 try:
                     with wp.ScopedCapture(device=d) as capture:
-                        self._parallel(state, record)  # recorded, not run
+                        self._parallel(state, record, retries)  # recorded, not run
                     self._graphs[key] = capture.graph
                 except RuntimeError as e:  # a driver that cannot capture it: the same launches, eagerly
                     self.use_graphs, self.graph_error = False, f"{type(e).__name__}: {e}"
             else:
                 wp.capture_launch(graph)
         else:
-            self._parallel(state, record)
+            self._parallel(state, record, retries)
         c = self._counters()
         taken = int(c[K.C_ACCEPTED])
         accepted = 0.0 if taken < 0 else 1.0 / (1 << taken)
@@ -185,9 +189,9 @@ class ChainMail:
     def _max_sweeps(self) -> int:
         return 8 * self.model.n + 64
 
-    def _parallel(self, state: State, record: bool) -> None:
+    def _parallel(self, state: State, record: bool, retries: int = RETRIES) -> None:
         """The parallel propagation's launches (one thread an element; no read back, so that it can be captured):
-        :data:`RETRIES` + 1 attempts, each skipped once one was taken."""
+        ``retries`` + 1 attempts, each skipped once one was taken."""
         m, d = self.model, self.device
         limits = [m.link_lo, m.link_hi, m.link_sh]
         dim = m.block_count * K.BLOCK**3
@@ -215,7 +219,7 @@ class ChainMail:
                       device=d)
             wp.launch(K.clear_flags, m.block_count, outputs=[self.touched], device=d)
 
-        for attempt in range(RETRIES + 1):
+        for attempt in range(retries + 1):
             # a retry runs only while no attempt was taken (begin_attempt says so in _going)
             wp.launch(K.begin_attempt, 1, inputs=[attempt], outputs=[self.counters], device=d)
             if attempt == 0:

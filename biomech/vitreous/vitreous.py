@@ -44,6 +44,7 @@ __all__ = ["MAX_DRAWS", "MAX_SHAFT_STEPS", "Vitreous", "make_vitreous"]
 
 MAX_SHAFT_STEPS = 128  # substeps a shaft's move is followed in at most
 MAX_DRAWS = 16  # elements the suction draws in one tick at most
+DRAW_RETRIES = 1  # halvings of a suction's refused pull (the shafts' pushes take chainmail.RETRIES)
 KAPPA = 0.5  # how much of its neighbours' displacement an element keeps while it relaxes
 
 
@@ -355,7 +356,9 @@ class Vitreous:
             step_u = max(dist_u - hold_u + 0.5 * h_u, min(self._carry * h_u, dist_u))
             self._launches.launch(K.draw_sponsor, 1, inputs=[self._best, wp.vec3(*port_u), step_u, st.pos],
                       outputs=[cm.sponsor_elems, cm.sponsor_targets, cm.sponsor_count], device=d)
-            res = cm.propagate(st, record_blocked=True)
+            # a pull the gel refuses is tried at half and otherwise waits for the next tick (finer halvings cost
+            # two more propagations each for a few µm; the suction pulls again every tick)
+            res = cm.propagate(st, record_blocked=True, retries=DRAW_RETRIES)
             if res.refused_units > 0 and res.blocked_total_units > 0:
                 taut = True
                 pos = st.pos.numpy()[e] * UNIT_MM if res.accepted == 0 else port

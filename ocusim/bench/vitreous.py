@@ -21,10 +21,12 @@ from ocusim.bench.report import with_reference
 SEED = "Enhanced ChainMail planned for the vitreous (001_...); Gibson's 3D ChainMail: 125,000 elements interactively"
 TARGETS = {("cpu", 32): 2.5, ("cuda", 128): 2.0}  # ms a tick (DESIGN.md, Performance budgets)
 TICK_S = 1.0 / 250.0
-# The CPU budget as a ratio (DESIGN.md): the sequential reference's time for one 0.85 mm pull through the 32³ gel over
-# ours for a whole tick. On this project's 2-core machine (AMD EPYC) the reference took 18.2 ms, so the 2.5 ms budget
-# is a ratio of 7.3.
-RATIO_TARGET = 7.3
+# The CPU budget as a ratio (DESIGN.md): the sequential reference's time for one 0.85 mm pull through a uniform 32³
+# block (``reference_pull_ms``) over ours for a whole tick. On this project's 2-core machine (AMD EPYC, a Python loop of
+# 10⁷ additions 1.13-1.17 s) the reference took 21.2-21.6 ms, so the 2.5 ms budget is a ratio of 8.5. (The reference
+# was once a pull of one element of the benchmark's own scene, whose work changed with the scene: 18.2 ms when the
+# ratio 7.3 was set, 0.6-7.7 ms since, the same code.)
+RATIO_TARGET = 8.5
 
 
 def _scene(n: int, device: str, serial: bool | None = None, membrane: bool = True):
@@ -123,25 +125,25 @@ def agreement(n: int, device: str, ticks: int) -> int:
 
 
 def reference_pull_ms(repeats: int = 3) -> float:
-    """Median wall ms of the sequential reference (``biomech.vitreous.reference``) propagating one 0.85 mm pull of a
-    free element through the 32³ gel of the benchmark's scene (after 10 ticks), the same pull the kernels take."""
-    from biomech.vitreous import UNIT_MM, link_limits, propagate_reference
+    """Median wall ms of the sequential reference (``biomech.vitreous.reference``) propagating one 0.85 mm pull of the
+    centre element through a uniform 32³ block of the benchmark lattice's spacing (``Lattice.box``'s limits: 0.8-1.2
+    and 0.2 shear), which moves 231 elements: a fixed workload, whatever the suction, the cuts or the tissue's
+    attachments do to the benchmark's scene (a pull of an element of that scene moved 0 to 82 elements in 0.6 to 7.7
+    ms as they changed)."""
+    from biomech.vitreous import UNIT_MM, Lattice, link_limits, propagate_reference
 
     _, vit = _scene(32, "cpu", membrane=False)
-    for k in range(10):
-        vit._instruments.set(_tools(k))
-        vit.step(TICK_S)
-    m = vit.model
-    lo, hi, sh = link_limits(m.lattice, m.h_units)
-    x = vit.state.pos.numpy().astype(np.int64).copy()
-    alive = vit.state.alive.numpy().astype(bool)
-    held = (vit.chainmail.fixed.numpy() & 1).astype(bool)
-    e = int(np.flatnonzero(alive & ~held)[7000])
+    n = 32
+    lat = Lattice.box(n, vit.model.spacing_mm)
+    model = lat.finalize("cpu")
+    lo, hi, sh = link_limits(lat, model.h_units)
+    x = model.state().pos.numpy().astype(np.int64).copy()
+    e = int(lat.index(n // 2, n // 2, n // 2))
     move = np.array([int(0.8 / UNIT_MM), int(0.3 / UNIT_MM), 0])
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        propagate_reference(m.n, x, alive, held, lo, hi, sh, [e], x[[e]] + move)
+        propagate_reference(n, x, lat.inside, np.zeros(n**3, bool), lo, hi, sh, [e], x[[e]] + move)
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
 

@@ -16,6 +16,7 @@ from biomech.vitreous import (
     link_violations,
     propagate_reference,
 )
+from biomech.vitreous.chainmail import RETRIES
 
 
 def inhomogeneous(n: int, seed: int, spacing: float = 0.5) -> Lattice:
@@ -28,7 +29,7 @@ def inhomogeneous(n: int, seed: int, spacing: float = 0.5) -> Lattice:
     return lat
 
 
-def run_warp(lat: Lattice, serial: bool, sponsors, moves_units, held=None):
+def run_warp(lat: Lattice, serial: bool, sponsors, moves_units, held=None, retries=RETRIES):
     model = lat.finalize("cpu")
     state = model.state()
     cm = ChainMail(model, serial=serial)
@@ -36,7 +37,7 @@ def run_warp(lat: Lattice, serial: bool, sponsors, moves_units, held=None):
         cm.fixed.assign(held.astype(np.int32))
     x0 = state.pos.numpy().astype(np.int64).copy()
     cm.set_sponsors(sponsors, x0[sponsors] + moves_units)
-    result = cm.propagate(state)
+    result = cm.propagate(state, retries=retries)
     return model, x0, state.pos.numpy().astype(np.int64).copy(), state.alive.numpy().astype(bool), result
 
 
@@ -111,6 +112,28 @@ def test_a_pull_the_attachments_cannot_allow_is_refused_and_halved():
     # the halved move is what the reference does with it, element for element
     ref = reference(lat, x0, [e], move // 2, held)
     assert not ref.refused and np.array_equal(q, ref.positions)
+
+
+@pytest.mark.parametrize("retries", [0, 1, 2, 3])
+def test_a_refused_pull_is_halved_only_as_often_as_asked(retries):
+    """The same wall three links away, a pull that fits at an eighth of it, not at a quarter: three halvings reach
+    the eighth; fewer leave every element where it was, the refusal reported either way (the suction's draws take one
+    halving, ``vitreous.DRAW_RETRIES``)."""
+    lat = Lattice.box(8, 0.5, min_ratio=0.9, max_ratio=1.1, shear_ratio=0.1)
+    held = np.zeros(lat.n**3, bool)
+    held[lat.index(0, np.arange(8)[:, None], np.arange(8)[None, :]).ravel()] = True
+    e = int(lat.index(3, 4, 4))
+    h = round(lat.spacing_mm / UNIT_MM)
+    move = np.array([[8 * 3 * round(0.1 * h) - 8, 0, 0]])  # an eighth fits within 3 links x 0.1 h; a quarter not
+    for serial in (True, False):
+        model, x0, q, alive, res = run_warp(lat, serial, [e], move, held, retries=retries)
+        assert res.refused_units > 0
+        if retries == 3:
+            assert res.accepted == 0.125 and q[e, 0] - x0[e, 0] == move[0, 0] // 8
+        else:
+            assert res.accepted == 0.0 and np.array_equal(q, x0)
+    with pytest.raises(ValueError, match="retries"):
+        ChainMail(lat.finalize("cpu"), serial=True).propagate(lat.finalize("cpu").state(), retries=RETRIES + 1)
 
 
 def test_a_rigid_inclusion_moves_as_a_whole_and_is_not_torn():
