@@ -35,6 +35,8 @@ class DemoResult:
             the user), ``window lost: <how>``, or the source's break; None when it ran to its end.
         source: what the run's input was (``twin (peel)``, a stream's path).
         cameras: the cameras of the source's rig (those whose exposures the stream holds).
+        tissue: the membrane's summary (``MembraneStage.summary()``), with the gel's
+            (``VitreousStage.summary()``) as ``vitreous`` when the vitreous is in the run; None without the membrane.
         events: event kind -> count.
     """
 
@@ -158,12 +160,15 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     stopped_by = result.stopped_by
     truth = run.stages.get("truth")
     membrane_stage = run.stages.get("membrane")
+    tissue = None if membrane_stage is None else membrane_stage.summary()
+    if tissue is not None and "vitreous" in run.stages:  # the gel steps in the membrane's world (never without it)
+        tissue["vitreous"] = run.stages["vitreous"].summary()
     out = DemoResult(stream=path, maneuver=name, simulated_s=result.simulated_s, frames=run.stages["recorder"].frames,
                      timings=result.timings, visible_counts={} if truth is None else
                      {k: v.tolist() for k, v in truth.visible_counts.items()}, wall_s=result.wall_s,
                      stopped_by=stopped_by, source=src.name,
                      tracking=truth.error.summary() if truth is not None and truth.error.frames else None,
-                     tissue=None if membrane_stage is None else membrane_stage.summary(),
+                     tissue=tissue,
                      poses=out_dir / "poses.jsonl" if "poses" in run.stages else None,
                      events=_event_counts(sim), notes=notes, cameras=len(src.rig.cameras))
     if source is not None and getattr(src, "broken", None):

@@ -1,17 +1,22 @@
 """The stained vitreous: white specks carried by the gel's elements, gone with the elements the cutter takes.
 
 The gel is clear in surgery; surgeons make it visible by injecting triamcinolone, whose white crystals stick to
-the collagen and show in the light pipe's beam. Here a share of the gel's elements carries a speck each
-(:data:`SPECK_SHARE`), placed inside its element at an offset of its own; the speck moves with its element, and when
-the vitrector aspirates and cuts the element its speck goes with it (the view no longer holds the element).
+the collagen and show in the light pipe's beam. Each element the gel's view marks ``stained`` (the seeded share
+``[vitreous] stain`` of the elements, ``biomech.VitreousView.stained``) carries a speck, placed inside its element at
+an offset of its own; the speck moves with its element, and when the vitrector aspirates and cuts the element its
+speck goes with it (the view no longer holds the element). With ``stain`` 0 no element is stained and nothing is
+drawn. A plain view that does not say which elements are stained (no ``stained`` attribute: a lattice made for a
+test, the gallery or a benchmark) has a fixed share of its elements carry one (:data:`SPECK_SHARE`).
 
-Which elements carry specks, and where inside them, is decided by each element's rest position (its place in the
-lattice), not by its index in the view: cutting elements renumbers the rest, and no speck jumps to another
-element. ``render`` never imports ``biomech``: the gel arrives as any object with the attributes of
-:class:`GelView` (the vitreous stage's view), in the eye frame, mm.
+Where inside its element a speck sits (and, for a plain view, whether it has one) is decided by the element's rest
+position (its place in the lattice), not by its index in the view: cutting elements renumbers the rest, and no
+speck jumps to another element. ``render`` never imports ``biomech``: the gel arrives as any object with the
+attributes of :class:`GelView` (the vitreous stage's view), in the eye frame, mm.
 
-The specks are drawn as points of :func:`speck_size_px` pixels, lit by the lamps like any surface facing the camera
-(bright in the beam, nearly invisible outside it), opaque, casting no shadow.
+The specks are drawn as points of :func:`speck_size_px` pixels, lit by the lamps like a surface facing the camera
+(bright in the beam), opaque, casting no shadow. Outside the beam, or lit from behind, a speck is left with the
+weak ambient light: it shows as a dark dot where the retina behind it is lit (drawing the specks as light added to
+what is behind them is the renderer's business: its blending and its points' lighting).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from render.platform import ensure_offscreen_platform
 
 __all__ = ["SPECK_SHARE", "GelView", "VitreousLayer", "speck_offsets", "speck_size_px"]
 
-SPECK_SHARE = 0.35  # elements that carry a speck
+SPECK_SHARE = 0.35  # elements that carry a speck in a view that does not say which are stained
 SPECK_RGBA = (0.92, 0.92, 0.9, 1.0)
 
 
@@ -37,6 +42,8 @@ class GelView(Protocol):
         positions_mm: (K, 3) float, the elements still there, eye frame, mm.
         rest_mm: (K, 3) float, where each of them rests, eye frame, mm (what identifies an element).
         spacing_mm: the lattice's spacing, mm.
+        stained: (K,) bool, optional: the elements that carry triamcinolone (each one speck); a view without it
+            has :data:`SPECK_SHARE` of its elements carry one, picked by their rest positions.
     """
 
     @property
@@ -62,8 +69,9 @@ def _hash01(keys: np.ndarray, salt: int) -> np.ndarray:
 
 
 def speck_offsets(rest_mm: np.ndarray, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Which elements carry a speck, from their rest positions (K, 3) mm: ``(carries (K,) bool, offset (K, 3) mm)``,
-    the offset of the speck from its element (within 0.4 spacing along each axis)."""
+    """The specks of elements at rest positions (K, 3) mm: ``(carries (K,) bool, offset (K, 3) mm)``: which of them
+    carry one in a view that does not say which are stained (:data:`SPECK_SHARE` of them), and the offset of an
+    element's speck from the element (within 0.4 spacing along each axis)."""
     keys = np.round(np.asarray(rest_mm, float) / spacing_mm).astype(np.int64) + (1 << 20)
     carries = _hash01(keys, 1) < SPECK_SHARE
     offset = np.stack([_hash01(keys, 2 + i) - 0.5 for i in range(3)], axis=1) * (0.8 * spacing_mm)
@@ -80,7 +88,7 @@ class VitreousLayer:
 
     Attributes:
         mesh: the pyrender ``Mesh`` (its one primitive is ``POINTS``), hidden until stained and given a gel.
-        stained: whether the gel is stained (triamcinolone); unstained, nothing is drawn.
+        stained: whether the stained elements' specks are drawn (``[render] stain_vitreous``); False: nothing is.
         n_specks: specks in the last update.
     """
 
@@ -101,11 +109,12 @@ class VitreousLayer:
         self._handed: np.ndarray | None = None
 
     def positions(self, gel: GelView) -> np.ndarray:
-        """The specks' positions (S, 3) float32, eye frame, mm, of ``gel``.
+        """The specks' positions (S, 3) float32, eye frame, mm, of ``gel``: one for each of its stained elements
+        (``gel.stained``; a view without it: :data:`SPECK_SHARE` of them), in the elements' order.
 
         Raises:
-            SceneError: a view without the attributes of :class:`GelView`, arrays of the wrong shape, a spacing that
-                is not positive, or non-finite positions.
+            SceneError: a view without the attributes of :class:`GelView`, arrays of the wrong shape or ``stained``
+                not boolean, a spacing that is not positive, or non-finite positions.
         """
         for name in ("positions_mm", "rest_mm", "spacing_mm"):
             if not hasattr(gel, name):
@@ -120,12 +129,20 @@ class VitreousLayer:
             raise SceneError(f"vitreous view: spacing_mm {spacing}, must be > 0")
         if not np.all(np.isfinite(p)):
             raise SceneError(f"vitreous view: {int((~np.isfinite(p)).any(axis=1).sum())} non-finite positions")
+        stained = getattr(gel, "stained", None)
+        if stained is not None:
+            stained = np.asarray(stained)
+            if stained.shape != (len(p),) or stained.dtype != np.bool_:
+                raise SceneError(f"vitreous view: stained {stained.dtype} {stained.shape}, expected bool "
+                                 f"({len(p)},) (one flag an element)")
         placed = self._placed
         if placed is not None and placed[1] == spacing and np.array_equal(placed[0], rest):
             carries, offset = placed[2], placed[3]
         else:  # the hashes of every element (1.5-3 ms a frame of the live run's 32-cubed gel): only when cut
             carries, offset = speck_offsets(rest, spacing)
             self._placed = (rest.copy(), spacing, carries, offset)
+        if stained is not None:
+            carries = stained
         return (p[carries] + offset[carries]).astype(np.float32)
 
     def update(self, gel: GelView | None) -> Any:

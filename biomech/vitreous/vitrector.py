@@ -36,7 +36,10 @@ The port's radius is taken as 0.3 of the shaft's nominal outer diameter (23, 25,
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
+
+import numpy as np
 
 from biomech.errors import ModelError
 
@@ -82,7 +85,8 @@ class VitrectorSettings:
         for name, hi, unit in (("cut_rate_cpm", MAX_CUT_RATE_CPM, "cuts/min"), ("vacuum_mmhg", MAX_VACUUM_MMHG,
                                                                                 "mmHg")):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not 0 <= v <= hi:
+            if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real) or not math.isfinite(v) or \
+                    not 0 <= v <= hi:
                 raise ModelError(f"vitrector {name} = {v!r}: must be in [0, {hi:g}] {unit}")
 
 
@@ -102,19 +106,26 @@ def open_share(cut_rate_cpm: float, duty_cycle: str) -> float:
 def flow_mm3_per_s(v: VitrectorSettings, fluidity: float = 0.0) -> float:
     """The flow the port draws, mm³/s, for gel of ``fluidity`` (0 formed .. 1 liquid) at the port. Gel leaves only
     when a cut takes it, so with the cutter off (the port open) the drawn gel plugs the port and pulls instead: no
-    gel flows out at zero cut rate (Magalhaes et al. 2008), and the traction grows."""
+    gel flows out at zero cut rate (Magalhaes et al. 2008), and the traction grows.
+
+    Raises:
+        ModelError: a fluidity outside [0, 1].
+    """
+    if not 0.0 <= fluidity <= 1.0:
+        raise ModelError(f"fluidity = {fluidity!r}: must be in [0, 1]")
     ref = open_share(REFERENCE_CPM, "biased_open")
     base = FORMED_FLOW_MM3_S[v.gauge] * (v.vacuum_mmhg / VACUUM_REF_MMHG) * open_share(v.cut_rate_cpm,
                                                                                         v.duty_cycle) / ref
     return base * (1.0 + (LIQUID_GAIN - 1.0) * fluidity)
 
 
-def bite_radius_mm(v: VitrectorSettings, fluidity: float = 0.0) -> float:
-    """The radius about the port of the gel one cut takes, mm: a sphere holding one cycle's flow
-    (``flow / cut rate``); 0 with the cutter off."""
+def bite_radius_mm(v: VitrectorSettings, fluidity: float = 0.0, interval_s: float = 0.0) -> float:
+    """The radius about the port of the gel one removal takes, mm: a sphere holding the flow of one cycle
+    (``flow / cut rate``), or of ``interval_s`` where that is longer (a tick that holds several cuts removes once,
+    so its bite holds them all); 0 with the cutter off."""
     if v.cut_rate_cpm <= 0:
         return 0.0
-    bite = flow_mm3_per_s(v, fluidity) / (v.cut_rate_cpm / 60.0)
+    bite = flow_mm3_per_s(v, fluidity) * max(60.0 / v.cut_rate_cpm, interval_s)
     return (3.0 * bite / (4.0 * math.pi)) ** (1.0 / 3.0)
 
 

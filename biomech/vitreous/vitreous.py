@@ -32,6 +32,7 @@ from biomech.vitreous.settings import PVD_STATES, VitreousParams
 from biomech.vitreous.tissue import build_vitreous
 from biomech.vitreous.view import RetinalBreak, VitreousStatus, VitreousView
 from biomech.vitreous.vitrector import (
+    MAX_VACUUM_MMHG,
     VitrectorSettings,
     bite_radius_mm,
     flow_mm3_per_s,
@@ -261,13 +262,14 @@ class Vitreous:
         port_u = None
         capture_u = 0.0
         if vit is not None:
-            settings = VitrectorSettings(settings.gauge, settings.cut_rate_cpm, min(max(vit.suction, 0.0), 1.0) * 650.0,
-                                         settings.duty_cycle)
+            # the vacuum the pedal asks (the instrument's suction, 0..1 of 650 mmHg), up to the console's setting
+            vacuum = min(settings.vacuum_mmhg, min(max(vit.suction, 0.0), 1.0) * MAX_VACUUM_MMHG)
+            settings = VitrectorSettings(settings.gauge, settings.cut_rate_cpm, vacuum, settings.duty_cycle)
             tip, axis = np.asarray(vit.tip_mm, float), np.asarray(vit.axis, float)
             port = tip - vit.port_offset_mm * axis
             capture = vit.radius_mm + max(port_radius_mm(settings.gauge), 0.5 * h)
             # the suction reaches past the gel one cycle's flow holds, so that it draws the next bite in
-            reach = max(capture, vit.radius_mm + bite_radius_mm(settings, 1.0)) + 2.0 * h
+            reach = max(capture, vit.radius_mm + bite_radius_mm(settings, 1.0, dt)) + 2.0 * h
             port_u, capture_u = port / UNIT_MM, capture / UNIT_MM
             lo_b, span, count = self._blocks_about(port - reach, port + reach)
             fluid = 0.0
@@ -280,10 +282,11 @@ class Vitreous:
             self._phase += settings.cut_rate_cpm / 60.0 * dt
             cuts = int(self._phase)
             self._phase -= cuts
-            if cuts:
+            if cuts and settings.vacuum_mmhg > 0:  # without aspiration what a cut severs stays where it is
                 self._removed_k.zero_()
-                # a cut takes the gel in the port's reach, or the sphere that holds one cycle's flow if larger
-                bite = max(capture, vit.radius_mm + bite_radius_mm(settings, fluid))
+                # a cut takes the gel in the port's reach, or the sphere that holds the flow since the last removal
+                # (a cycle's, or the tick's where a tick holds several cuts) if larger
+                bite = max(capture, vit.radius_mm + bite_radius_mm(settings, fluid, dt))
                 self.last_bite_mm = bite
                 lo_c, span_c, count_c = self._blocks_about(port - bite, port + bite)
                 self._launches.launch(K.cut, self._dim(count_c),
@@ -340,7 +343,7 @@ class Vitreous:
             self._carry = 0.0
             return in_port, False, taut_per_unit, 0.0, capture_u
         fluid = float(m.lattice.fluidity[int(best[1])])
-        hold_u = max(capture_u, (shaft_mm + bite_radius_mm(settings, fluid)) / UNIT_MM)
+        hold_u = max(capture_u, (shaft_mm + bite_radius_mm(settings, fluid, dt)) / UNIT_MM)
         if hold_u > capture_u:
             best = self._select(port_u, hold_u, reach, lo_b, span, count)
         tick_elems = flow_mm3_per_s(settings, fluid) * dt / m.element_volume_mm3
@@ -361,8 +364,7 @@ class Vitreous:
             res = cm.propagate(st, record_blocked=True, retries=DRAW_RETRIES)
             if res.refused_units > 0 and res.blocked_total_units > 0:
                 taut = True
-                pos = st.pos.numpy()[e] * UNIT_MM if res.accepted == 0 else port
-                pull = port - pos
+                pull = port - st.pos.numpy()[e] * UNIT_MM  # where the drawn element is (moved part way or not)
                 ln = np.linalg.norm(pull)
                 direction = pull / ln if ln > 0 else np.zeros(3)
                 force = suction_force_mn(settings) * (1.0 - res.accepted)
@@ -413,7 +415,10 @@ class Vitreous:
     def couple(self, membrane) -> int:
         """Carry ``membrane``'s nodes with the cortical gel they lie under (the nearest cortex element within 1.5
         spacings); returns how many. Gel still held to the retina does not move, so neither do its nodes until it is
-        detached (:meth:`set_pvd`) or pulled free. Call once after both are in the world.
+        pulled free. A complete posterior vitreous detachment has lifted the cortex off the retina and what lies on
+        it, so then no node is carried (the membrane stays on the retina, for the forceps; once a core vitrectomy in
+        such an eye peeled 83 % of the membrane). Call once after both are in the world (:meth:`set_pvd` calls it
+        again).
 
         Raises:
             ModelError: a membrane on another device.
@@ -424,7 +429,7 @@ class Vitreous:
         self._membrane = membrane
         q = membrane.state.particle_q.numpy().astype(float)
         alive = self.state.alive.numpy().astype(bool)
-        ok = alive & m.cortex_np
+        ok = alive & m.cortex_np & (self.pvd != "complete")
         g = np.rint((q - m.origin_mm) / m.spacing_mm).astype(int)
         best_e = np.full(len(q), -1, np.int64)
         best_d = np.full(len(q), np.inf)

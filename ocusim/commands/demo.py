@@ -232,5 +232,10 @@ def _print(console, s: dict) -> None:
         console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "
                       f"{100 * t['detached_share']:.1f} % peeled off, {t['grasped_nodes']} nodes in the forceps, "
                       f"{t['torn_springs']} springs torn; tip on the retina {1000 * t['contact_force_n']:.2f} mN")
+        if t.get("vitreous"):
+            g = t["vitreous"]
+            console.print(f"vitreous: {g['elements']} elements left, {g['stained_elements']} of them stained, "
+                          f"{g['removed_volume_mm3']:.2f} mm³ removed, {g['retinal_breaks']} retinal breaks, "
+                          f"{g['coupled_nodes']} membrane nodes carried")
     if s.get("events"):
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))

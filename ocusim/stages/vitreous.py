@@ -14,7 +14,9 @@ from ocusim.loop import Tick
 from ocusim.stages.instruments import TissueDrive
 from ocusim.state import SimState
 
-__all__ = ["VitreousStage"]
+__all__ = ["TRACTION_EVENT_SHARE", "VitreousStage"]
+
+TRACTION_EVENT_SHARE = 0.1  # a traction event: the peak pull on one attachment past this share of the break threshold
 
 
 class VitreousStage:
@@ -48,7 +50,7 @@ class VitreousStage:
         if not self._own:
             self.vitreous.couple(membrane.membrane)
         self._ticks = 0
-        self._taut = False
+        self._pulled: str | None = None  # the region a traction event was last given for while the gel stays taut
         self._breaks = 0
 
     def open(self, sim: SimState) -> None:
@@ -83,10 +85,14 @@ class VitreousStage:
                    total_volume_mm3=st.removed_volume_mm3)
         for region, n in st.cut_attached.items():
             ev.add(t, "cut_attached_gel", region=region, elements=n)
-        if st.taut and not self._taut:
-            region = max(st.traction_peak_mn, key=lambda r: st.traction_peak_mn[r])
+        # traction: once the taut gel pulls an attachment past a tenth of what tears the retina, and again where the
+        # pull moves to another region while it stays taut (a pull too weak to matter is no event)
+        region = max(st.traction_peak_mn, key=lambda r: st.traction_peak_mn[r]) if st.traction_peak_mn else None
+        pulled = st.taut and region is not None and \
+            st.traction_peak_mn[region] >= TRACTION_EVENT_SHARE * self.vitreous.params.break_traction_mn
+        if pulled and region != self._pulled:
             ev.add(t, "traction", region=region, force_mn=float(st.traction_peak_mn[region]))
-        self._taut = st.taut
+        self._pulled = region if pulled else None
         for b in st.breaks:
             self._breaks += 1
             ev.add(t, "retinal_break", region=b.region, position_mm=list(b.position_mm), size_mm=b.size_mm,

@@ -8,6 +8,7 @@ tips against theirs.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +83,72 @@ def test_stained_gel_specks_ride_their_elements_and_go_with_the_cut(macular, rig
         sc.stain_vitreous(True)
         r.set_vitreous(type("G", (), {"positions_mm": pos, "spacing_mm": s})())
     sc.stain_vitreous(False)
+
+
+def test_specks_are_the_gels_stained_elements(macular, rig):
+    """``[vitreous] stain`` decides the view: the gel's own view (``biomech.VitreousView``) stained 0 draws no speck
+    (the image is the one without the gel's specks), stained 1 draws many where 0 draws none, a share between draws
+    fewer, each at a stained element; a cut element's speck goes with it."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from biomech import make_vitreous, vitreous_settings
+
+    r = macular
+    sc = r.scene
+    R = rig.eye_radius_mm
+    views = {s: make_vitreous(R, vitreous_settings({"enabled": True, "stain": s, "seed": 3}, "test")).view()
+             for s in (0.0, 0.3, 1.0)}
+    assert views[0.0].stained.sum() == 0 and views[1.0].stained.all()
+    assert 0.2 < views[0.3].stained.mean() < 0.4
+
+    def lum(gel):
+        r.set_vitreous(gel)
+        return r.render_eye("left").astype(float).mean(axis=2)
+
+    sc.stain_vitreous(False)  # ``[render] stain_vitreous`` off: no specks whatever the gel
+    bare = lum(views[1.0])
+    sc.stain_vitreous(True)
+    try:
+        assert np.array_equal(lum(views[0.0]), bare)  # nothing stained: nothing drawn
+        assert sc.vitreous.n_specks == 0 and not sc.vitreous.mesh.is_visible
+        brighter = {s: lum(v) - bare > 20 for s, v in views.items()}  # a white speck where the beam lights it
+        assert brighter[1.0].sum() > 200
+        assert 20 < brighter[0.3].sum() < 0.6 * brighter[1.0].sum()
+        # The specks of the 0.3 gel are its stained elements' (plus their offsets from the rest positions alone),
+        # and every pixel they change lies on one of them.
+        v = views[0.3]
+        _, off = speck_offsets(v.rest_mm, v.spacing_mm)
+        want = (v.positions_mm + off)[v.stained]
+        np.testing.assert_array_equal(sc.vitreous.positions(v), want.astype(np.float32))
+        cam = sc.microscope.left
+
+        def near(mask, points):
+            q = cam.project(np.asarray(points, float))
+            q = np.round(q[np.isfinite(q).all(axis=1)]).astype(int)  # (those behind the camera project to NaN)
+            hit = np.zeros_like(mask)
+            H, W = mask.shape
+            for du in (-1, 0, 1):
+                for dv in (-1, 0, 1):
+                    u, w = q[:, 0] + du, q[:, 1] + dv
+                    ok = (u >= 0) & (u < W) & (w >= 0) & (w < H)
+                    hit[w[ok], u[ok]] = True
+            return mask & hit
+
+        changed = np.abs(lum(v) - bare) > 10
+        assert changed.sum() > 40 and np.array_equal(near(changed, want), changed)
+        # The cutter takes the elements with x > 0 (the view holds them no more): only the others' specks stay.
+        keep = v.rest_mm[:, 0] <= 0.0
+        cut = dataclasses.replace(v, **{k: getattr(v, k)[keep] for k in ("positions_mm", "rest_mm", "index",
+                                                                           "stained", "fluidity", "cortex")})
+        changed = np.abs(lum(cut) - bare) > 10
+        assert changed.sum() > 20 and np.array_equal(near(changed, want[keep[v.stained]]), changed)
+        assert sc.vitreous.n_specks == int((v.stained & keep).sum())
+        with pytest.raises(SceneError, match="stained"):
+            sc.vitreous.positions(dataclasses.replace(v, stained=v.stained[1:]))
+    finally:
+        sc.stain_vitreous(False)
+        r.set_vitreous(None)
 
 
 def test_vitrector_port_opens_and_closes(macular, rig):

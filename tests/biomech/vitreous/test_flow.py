@@ -19,30 +19,35 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from biomech.errors import ModelError
 from biomech.vitreous import Lattice, VitrectorSettings, Vitreous, VitreousParams, flow_mm3_per_s, open_share
 from tests.biomech.vitreous.conftest import vitrector
 
 DATA = tomllib.loads((Path(__file__).parent / "data" / "vitrector_flow.toml").read_text())
 
 
-def removed_flow(settings: VitrectorSettings, seconds=0.3, settle=0.1, n=20, h=0.25, fluidity=0.0) -> float:
+def removed_flow(settings: VitrectorSettings, seconds=0.3, settle=0.1, n=20, h=0.25, fluidity=0.0, tick_hz=1000.0,
+                 suction=None) -> float:
     """mm³/s the simulated cutter removes from a block of gel after about ``settle`` s: formed (``fluidity`` 0) or
     liquefied (1: the lacunae of a lattice whose liquefied share is the whole block). The window starts half a cut
-    cycle after a cut (``settle`` is moved to it), so over ``seconds`` holding a whole number of cycles the count of
-    cuts in it is exact, never one more or less where a cut falls on its edge."""
+    cycle after a cut (``settle`` is moved to it; where a tick holds several cycles, at a tick), so over ``seconds``
+    holding a whole number of cycles the count of cuts in it is exact, never one more or less where a cut falls on
+    its edge. ``suction``: the pedal's (None: the console's vacuum over 650 mmHg)."""
+    dt = 1.0 / tick_hz
     if settings.cut_rate_cpm > 0:
         period = 60.0 / settings.cut_rate_cpm
-        settle = (math.floor(settle / period) + 0.5) * period
+        settle = (math.floor(settle / period) + 0.5) * period if period > dt else settle
     lat = Lattice.box(n, h, min_ratio=0.75, max_ratio=1.25, shear_ratio=0.25, origin_mm=(-(n - 1) * h / 2,) * 3)
     lat.fluidity[:] = fluidity
-    vit = Vitreous(lat.finalize("cpu"), VitreousParams(tick_hz=1000.0))
+    vit = Vitreous(lat.finalize("cpu"), VitreousParams(tick_hz=tick_hz))
     vit.set_vitrector(settings)
-    tools = {"tool": vitrector([0.05, 0.03, 0.3], suction=settings.vacuum_mmhg / 650.0)}
-    at = []
-    for _ in range(int(round((seconds + settle) / 1e-3))):
+    tools = {"tool": vitrector([0.05, 0.03, 0.3],
+                               suction=settings.vacuum_mmhg / 650.0 if suction is None else suction)}
+    at = [0.0]
+    for _ in range(int(round((seconds + settle) / dt))):
         vit._instruments.set(tools)
-        at.append(vit.step(1e-3).removed_volume_mm3)
-    return (at[-1] - at[int(round(settle / 1e-3)) - 1]) / seconds
+        at.append(vit.step(dt).removed_volume_mm3)
+    return (at[-1] - at[int(round(settle / dt))]) / seconds
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +132,37 @@ def test_liquefied_gel_flows_faster_than_formed():
     # The gel removed from a liquefied block against a formed one, the same lattice otherwise (0.3 s: 25 cycles).
     liquid, formed = removed_flow(v, fluidity=1.0), removed_flow(v, fluidity=0.0)
     assert liquid > formed > 0, (liquid, formed)
+
+
+@pytest.mark.parametrize("tick_hz", [1000.0, 100.0])
+def test_a_tick_that_holds_several_cuts_removes_them_all(tick_hz):
+    # 20,000 cpm at 100 Hz: 3.3 cuts a tick, which once removed one cycle's bite a tick (40 % of the flow)
+    v = VitrectorSettings(25, 20000.0, 650.0, "50_50")
+    assert removed_flow(v, tick_hz=tick_hz, seconds=0.3, settle=0.1) == pytest.approx(flow_mm3_per_s(v), rel=0.1)
+
+
+def test_without_vacuum_a_cut_removes_nothing():
+    # the cutter running in gel with no aspiration: what it severs is not carried away (the port's reach, half an
+    # element about the shaft, once lost its gel at every cut)
+    v = VitrectorSettings(25, 5000.0, 0.0, "50_50")
+    assert removed_flow(v, seconds=0.1, settle=0.0) == 0.0
+
+
+def test_the_pedal_draws_up_to_the_console_s_vacuum():
+    # the vacuum is the pedal's (the instrument's suction, of 650 mmHg), never past the console's setting
+    console = VitrectorSettings(25, 5000.0, 325.0, "50_50")
+    at_console = removed_flow(console, suction=0.5)
+    assert removed_flow(console, suction=1.0) == pytest.approx(at_console, rel=0.1)
+    assert removed_flow(console, suction=0.0) == 0.0
+    assert removed_flow(VitrectorSettings(25, 5000.0, 0.0, "50_50"), suction=1.0) == 0.0
+    assert at_console == pytest.approx(flow_mm3_per_s(console), rel=0.1)
+
+
+def test_numpy_numbers_are_settings_and_an_impossible_fluidity_is_refused():
+    v = VitrectorSettings(np.int64(25), np.int64(5000), np.float32(325.0), "50_50")
+    assert flow_mm3_per_s(v) == pytest.approx(flow_mm3_per_s(VitrectorSettings(25, 5000.0, 325.0, "50_50")))
+    with pytest.raises(ModelError, match="cut_rate_cpm"):
+        VitrectorSettings(25, np.bool_(True), 325.0, "50_50")
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ModelError, match="fluidity"):
+            flow_mm3_per_s(v, bad)

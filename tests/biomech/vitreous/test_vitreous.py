@@ -153,14 +153,42 @@ def test_a_teleporting_shaft_never_tunnels_through_or_explodes_the_gel(substeps,
         assert tunnelled > 0  # followed in one step, the shaft would have passed through the gel
 
 
-def test_the_membrane_moves_with_the_gel_it_lies_under_and_is_freed_by_cutting_it():
+def test_a_complete_detachment_has_lifted_the_cortex_off_the_membrane():
+    """A complete PVD: the cortex is off the retina and what lies on it, so no node is carried and the membrane stays
+    where it is, however the gel moves; the state changed back, the cortex over it carries it again."""
     membrane = make_membrane(EYE_R)
     vit = eye_vitreous(pvd="complete")
     world = World("cpu")
     world.add(membrane)
     world.add(vit)
+    assert vit.couple(membrane) == 0 and len(vit.coupled()[0]) == 0
+    q0 = membrane.view().vertices_mm.astype(float)
+    nodes_mm = membrane.state.particle_q.numpy().astype(float)
+    cortex = np.flatnonzero(vit.model.cortex_np & vit.model.inside_np & ((vit.chainmail.fixed.numpy() & 1) == 0))
+    near = cortex[np.linalg.norm(vit.model.rest_mm_np[cortex][:, None] - nodes_mm[None, ::25], axis=2).min(axis=1)
+                  < 1.5 * vit.model.spacing_mm]
+    assert len(near) > 20
+    vit.chainmail.set_sponsors(near, vit.state.pos.numpy()[near].astype(np.int64) + [int(0.3 / UNIT_MM), 0, 0])
+    assert vit.chainmail.propagate(vit.state).accepted == 1.0
+    world.step(1e-3, {})
+    assert np.abs(membrane.view().vertices_mm.astype(float) - q0).max() < 1e-6
+    vit.set_pvd("partial")
+    assert len(vit.coupled()[0]) > 50
+    vit.set_pvd("complete")
+    assert len(vit.coupled()[0]) == 0
+
+
+def test_the_membrane_moves_with_the_gel_it_lies_under_and_is_freed_by_cutting_it():
+    membrane = make_membrane(EYE_R)
+    # a partial detachment, the hyaloid still on the posterior pole, with no adhesion at the disc or the macula: the
+    # cortex over the membrane is free to move
+    vit = eye_vitreous(pvd="partial", macula_radius_mm=0.0, disc_radius_mm=0.0)
+    world = World("cpu")
+    world.add(membrane)
+    world.add(vit)
     assert vit.couple(membrane) > 50
     nodes, elems = vit.coupled()
+    assert not np.any(vit.chainmail.fixed.numpy()[elems] & 1)
     q0 = membrane.view().vertices_mm.astype(float)
     # the cortical gel over the membrane moves 0.3 mm along x
     targets = vit.state.pos.numpy()[np.unique(elems)].astype(np.int64) + [int(0.3 / UNIT_MM), 0, 0]
@@ -178,7 +206,7 @@ def test_the_membrane_moves_with_the_gel_it_lies_under_and_is_freed_by_cutting_i
     vit.state.alive.assign(alive)
     world.step(1e-3, {})
     freed = np.isin(elems, cut)
-    assert vit.status().freed_nodes == int(freed.sum()) > 0
+    assert vit.status().freed_nodes == int(freed.sum()) > 0  # none of the anchored gel's nodes were cut
     keep = np.unique(elems)[1::2]
     vit.chainmail.set_sponsors(keep, vit.state.pos.numpy()[keep].astype(np.int64) + [int(0.3 / UNIT_MM), 0, 0])
     assert vit.chainmail.propagate(vit.state).accepted == 1.0
