@@ -50,6 +50,12 @@ about it (each a flag, so ``ocusim bench render`` shows what it pays where):
   grey level of the per-fragment one;
 - the depth of field's levels at half resolution (:mod:`render.dof`, ``"half"``).
 
+Light-scattering points (a material with ``additive`` set true: the stained vitreous' specks,
+:class:`render.vitreous.VitreousLayer`) are drawn after every other mesh as light added to what lies behind them
+(render/shaders/speck.vert: lit by the lamps from either side, no ambient term, blended as a screen, depth-tested
+against the scene but writing no depth, casting no shadow): a speck only ever brightens a pixel, and one outside the
+beams adds (almost) nothing. Their colour is worked out once a point.
+
 In the live look (issue 15: the light pipe's shadow, the membrane, the stained vitreous; 640x480, LP_NUM_THREADS 1)
 the retina was 21 of 56 ms of CPU a stereo frame, its triangles as much as its pixels: llvmpipe transforms and bins
 them on the main thread and shades every 4x4 block a triangle touches, and the 72 x 128 grid's triangles were
@@ -84,7 +90,7 @@ ensure_offscreen_platform()  # before pyrender imports OpenGL
 
 import pyrender  # noqa: E402
 from OpenGL import GL  # noqa: E402
-from pyrender.constants import RenderFlags  # noqa: E402
+from pyrender.constants import BufFlags, RenderFlags  # noqa: E402
 
 from render.culling import chunk_runs  # noqa: E402
 from render.errors import SceneError  # noqa: E402
@@ -121,6 +127,12 @@ SHADOW_BIAS_MATRIX = _shadow_bias_matrix(SHADOW_BIAS)
 # The lit pass renders upside down (image row 0 at GL row 0) so that glReadPixels returns the rows top first, as
 # images are stored: no flip, no copy. The mirror turns the winding, so front faces are clockwise.
 FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
+
+
+def _additive(mesh) -> bool:
+    """Whether ``mesh`` is drawn as light added to what lies behind it: a material of its with ``additive`` set true
+    (the stained vitreous' specks, :class:`render.vitreous.VitreousLayer`)."""
+    return any(getattr(p.material, "additive", False) for p in mesh.primitives)
 
 
 def _reference_counts(arrays: list[np.ndarray]) -> list[int]:
@@ -188,6 +200,8 @@ class FastRenderer(pyrender.Renderer):
         shadow_taps: depth comparisons a shadowed fragment takes over the penumbra (4 or 8; each is a bilinear 2x2
             PCF).
         point_size_px: the size of point primitives (the stained vitreous' specks), pixels.
+            A mesh whose primitives' material has ``additive`` set true (the specks) is drawn last, as light added
+            to what lies behind it (render/shaders/speck.vert; see the module docstring), and casts no shadow.
         shadow_culling: draw the patches of a chunked receiver (the retina) that no caster's shadow can reach
             without the shadow's comparisons (:mod:`render.footprint`: a small footprint pass a lamp a frame).
         lit_vertex_color: meshes lit per vertex that take no shadow, untextured and opaque, interpolate their
@@ -247,6 +261,9 @@ class FastRenderer(pyrender.Renderer):
         self._shadow_keys: dict = {}
         self._footprint_keys: dict = {}
         self._refills: dict = {}
+        # (id(primitive), buffers, lamps) -> (primitive, its additive program: speck.vert, speck.frag).
+        self._additive_programs: dict[tuple, tuple[Any, Any]] = {}
+        self._depth_writes_off = False  # an additive mesh drawn in this lit pass (depth writes to turn back on)
         self.shadow_maps_drawn = self.shadow_maps_kept = 0
         self.keep_still_shadows = True
 
@@ -548,7 +565,8 @@ class FastRenderer(pyrender.Renderer):
                self._pose(scene, light_node, poses).tobytes()]
         for node in scene.mesh_nodes:
             mesh = node.mesh
-            if not mesh.is_visible or mesh.is_transparent or (casters is not None and mesh not in casters):
+            if not mesh.is_visible or mesh.is_transparent or (casters is not None and mesh not in casters) \
+                    or _additive(mesh):
                 continue
             key.append((node, mesh, self._pose(scene, node, poses).tobytes(), self._refills.get(mesh, 0)))
         return tuple(key)
@@ -660,7 +678,7 @@ class FastRenderer(pyrender.Renderer):
         current = None
         for node in scene.mesh_nodes:
             mesh = node.mesh
-            if not mesh.is_visible or mesh.is_transparent:
+            if not mesh.is_visible or mesh.is_transparent or _additive(mesh):
                 continue
             if casters is not None and mesh not in casters:
                 continue
@@ -735,6 +753,9 @@ class FastRenderer(pyrender.Renderer):
             # Left as pyrender's passes expect it, also when a draw failed (segmentation may come next).
             gl.bind_vertex_array(0)
             gl.use_program(0)
+            if self._depth_writes_off:
+                GL.glDepthMask(GL.GL_TRUE)
+                self._depth_writes_off = False
             gl.disable(GL.GL_BLEND)
             gl.active_texture(GL.GL_TEXTURE0)
             gl.front_face(GL.GL_CCW)
@@ -780,9 +801,18 @@ class FastRenderer(pyrender.Renderer):
                     continue
                 groups = self._patch_groups(mesh, culler, pose, visible, shadowed)
             M = self._stage_model(pose)
+            additive = _additive(mesh)
+            if additive and not self._depth_writes_off:
+                # Light added to what lies behind (drawn last: _view_order): tested against the depths drawn, writing
+                # none (a speck hides neither the scene nor another speck).
+                GL.glDepthMask(GL.GL_FALSE)
+                self._depth_writes_off = True
             for primitive, (mask, runs) in ((pr, g) for pr in mesh.primitives for g in groups):
-                p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask,
-                                 self.lit_vertex_color, one_tap, gouraud if node.name in dense else 0)
+                if additive:
+                    p = self._additive_program(primitive, len(lamps))
+                else:
+                    p = programs.lit(primitive, len(lamps), shadowed, mesh in vertex_lit, self.shadow_taps, mask,
+                                     self.lit_vertex_color, one_tap, gouraud if node.name in dense else 0)
                 if p is not current:
                     current = p
                     gl.use_program(p.pid)
@@ -796,10 +826,15 @@ class FastRenderer(pyrender.Renderer):
                         bound[unit] = tex._texid
                         gl.active_texture(GL.GL_TEXTURE0 + unit)
                         gl.bind_texture(GL.GL_TEXTURE_2D, tex._texid)
-                want_blend = material.alphaMode == "BLEND"
+                want_blend = "screen" if additive else material.alphaMode == "BLEND"
                 if want_blend != blend:
                     blend = want_blend
-                    if blend:
+                    if blend == "screen":
+                        # src + dst (1 - src): light added, never darker, in any order (speck.vert says why not
+                        # ONE, ONE).
+                        gl.enable(GL.GL_BLEND)
+                        gl.blend_func(GL.GL_ONE_MINUS_DST_COLOR, GL.GL_ONE)
+                    elif blend:
                         gl.enable(GL.GL_BLEND)
                         gl.blend_func(GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA)  # premultiplied (PREMULTIPLY)
                     else:
@@ -813,6 +848,21 @@ class FastRenderer(pyrender.Renderer):
                     else:
                         gl.disable(GL.GL_CULL_FACE)
                 self._draw(primitive, runs)
+
+    def _additive_program(self, primitive, n_lamps: int):
+        """The lit pass's program of an additive ``primitive`` (render/shaders/speck.vert) with ``n_lamps`` spot
+        lights, compiled once."""
+        key = (id(primitive), int(primitive.buf_flags), n_lamps)
+        entry = self._additive_programs.get(key)
+        if entry is None or entry[0] is not primitive:
+            # The instance matrix follows the primitive's other buffers, in pyrender's order.
+            loc = 1 + sum(bool(primitive.buf_flags & f) for f in (
+                BufFlags.NORMAL, BufFlags.TANGENT, BufFlags.TEXCOORD_0, BufFlags.TEXCOORD_1, BufFlags.COLOR_0,
+                BufFlags.JOINTS_0, BufFlags.WEIGHTS_0))
+            program = self._program_cache.get_program("speck.vert", "speck.frag",
+                                                      defines={"INST_M_LOC": loc, "N_SPOT_LIGHTS": n_lamps})
+            entry = self._additive_programs[key] = (primitive, program)
+        return self.programs.program_of(entry[1])
 
     def _draw(self, primitive, runs: list[tuple[int, int]] | None = None) -> None:
         """Draw ``primitive`` (triangles, indexed, when ``runs`` of (first face, n faces) are given); leaves its
@@ -834,13 +884,17 @@ class FastRenderer(pyrender.Renderer):
     def _view_order(self, scene, cam: np.ndarray, poses: dict) -> list:
         # The visible mesh nodes in drawing order. pyrender draws opaque meshes far to near, the most overdraw
         # there is. Opaque ones go first in the given order (occluders such as the iris before the retina behind
-        # them, so early depth tests reject hidden fragments), then the translucent ones far to near.
+        # them, so early depth tests reject hidden fragments), then the translucent ones far to near, then the
+        # additive ones (light added to all that lies behind them: in any order).
         order = self.hints.draw_order or {}
         shadow_only = self.hints.shadow_only
-        solid, clear = [], []
+        solid, clear, added = [], [], []
         for node in scene.mesh_nodes:
             if node.mesh.is_visible and node.mesh not in shadow_only:
-                (clear if node.mesh.is_transparent else solid).append(node)
+                if _additive(node.mesh):
+                    added.append(node)
+                else:
+                    (clear if node.mesh.is_transparent else solid).append(node)
 
         def dist(n):
             return float(np.linalg.norm(self._pose(scene, n, poses)[:3, 3] - cam))
@@ -849,7 +903,7 @@ class FastRenderer(pyrender.Renderer):
         # Sheets at one distance (the ILM and the membrane share the eye's pose) by rank: the scene's set of nodes
         # has no order of its own, and blending is not commutative (the pair's look changed from process to process).
         clear.sort(key=lambda n: (-dist(n), order.get(n.name, 0)))
-        return solid + clear
+        return solid + clear + added
 
     def _compute_max_n_lights(self, flags):
         # pyrender sizes the light arrays by the free texture units (26 spot lights with shadows), and every

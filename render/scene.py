@@ -308,10 +308,9 @@ class EyeScene:
         casters |= sheet_casters
         self.vitreous = VitreousLayer()
         self._add(pyrender.Node(name="vitreous", mesh=self.vitreous.mesh, matrix=T_sheet), eye)
-        # Specks a pixel or two across: lit per vertex, unshadowed (a fragment's lighting would be most of their
-        # cost, for nothing one could see).
-        vertex_lit.add(self.vitreous.mesh)
-        unshadowed.add(self.vitreous.mesh)
+        # Specks a pixel or two across, drawn by the renderer as light added to what lies behind them (their
+        # material is additive: render/shaders/speck.vert lights them once a point, unshadowed; they cast nothing):
+        # neither vertex_lit nor unshadowed applies to them.
         self._rig_tissue: tuple[Any, int] | None = None  # the dict path: last triangles seen, their topology
 
         self.views: list[str] = []

@@ -13,10 +13,11 @@ position (its place in the lattice), not by its index in the view: cutting eleme
 speck jumps to another element. ``render`` never imports ``biomech``: the gel arrives as any object with the
 attributes of :class:`GelView` (the vitreous stage's view), in the eye frame, mm.
 
-The specks are drawn as points of :func:`speck_size_px` pixels, lit by the lamps like a surface facing the camera
-(bright in the beam), opaque, casting no shadow. Outside the beam, or lit from behind, a speck is left with the
-weak ambient light: it shows as a dark dot where the retina behind it is lit (drawing the specks as light added to
-what is behind them is the renderer's business: its blending and its points' lighting).
+The specks are drawn as points of :func:`speck_size_px` pixels, as light added to what lies behind them (their
+material is ``additive``: :mod:`render.passes` draws them after every other mesh, depth-tested against the scene,
+writing no depth, casting no shadow; render/shaders/speck.vert): each scatters the lamps' light that reaches it,
+from whichever side it comes, with no ambient term. A speck in the beam shows white; one outside it, or in the dark,
+adds (almost) nothing, and none darkens what is behind it, as real triamcinolone crystals do.
 """
 
 from __future__ import annotations
@@ -87,7 +88,8 @@ class VitreousLayer:
     """The specks' pyrender mesh (points), refilled from the gel's view every frame.
 
     Attributes:
-        mesh: the pyrender ``Mesh`` (its one primitive is ``POINTS``), hidden until stained and given a gel.
+        mesh: the pyrender ``Mesh`` (its one primitive is ``POINTS``, its material ``additive``: drawn as light
+            added to what lies behind it), hidden until stained and given a gel.
         stained: whether the stained elements' specks are drawn (``[render] stain_vitreous``); False: nothing is.
         n_specks: specks in the last update.
     """
@@ -98,6 +100,7 @@ class VitreousLayer:
 
         self.material = pyrender.MetallicRoughnessMaterial(baseColorFactor=SPECK_RGBA, metallicFactor=0.0,
                                                            roughnessFactor=0.9, alphaMode="OPAQUE")
+        self.material.additive = True  # light added to what lies behind (render.passes, render/shaders/speck.vert)
         self.mesh = pyrender.Mesh([pyrender.Primitive(positions=np.zeros((1, 3), np.float32), material=self.material,
                                                       mode=0)], name="vitreous_specks")
         self.mesh.is_visible = False

@@ -12,11 +12,11 @@
 // (spot_penumbra: (f a / 4, 1 / d_blocker); the spread in clip units is f a / 4 (w / d_blocker - 1) for a
 // receiver at depth w along the lamp's axis).
 
-// LIT_VERTEX_COLOR: a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris and sclera, the
-// vitreous' specks) has its whole linear colour worked out per vertex and interpolated: one varying instead of
-// the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and sclera's
-// fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender rewrites
-// every #ifdef of a name it was not given. LAMPS_APART keeps the lamps apart (the benchmark's variant).
+// LIT_VERTEX_COLOR: a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris and sclera; the
+// vitreous' specks are speck.vert's) has its whole linear colour worked out per vertex and interpolated: one varying
+// instead of the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and
+// sclera's fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender
+// rewrites every #ifdef of a name it was not given. LAMPS_APART keeps the lamps apart (the benchmark's variant).
 #define LIT_VERTEX_COLOR 0
 #ifdef VERTEX_LIGHTING
 #ifndef SPOT_LIGHT_SHADOWS

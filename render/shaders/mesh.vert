@@ -9,11 +9,12 @@
 // interpolate smoothly, and it takes the lighting out of the fragment shader, which on a CPU rasteriser is the
 // cost that counts (the shadow stays per fragment, so it is as sharp as the shadow map).
 
-// LIT_VERTEX_COLOR (as in mesh.frag): a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris and sclera, the
-// vitreous' specks) has its whole linear colour worked out per vertex and interpolated: one varying instead of
-// the lamps' sixteen numbers, and the fragment only applies the display gamma (on llvmpipe the iris's and sclera's
-// fragments, three quarters of a frame's, cost half as much). Set with #define, tested with #if: pyrender rewrites
-// every #ifdef of a name it was not given. LAMPS_APART keeps the lamps apart (the benchmark's variant).
+// LIT_VERTEX_COLOR (as in mesh.frag): a mesh lit per vertex that no shadow falls on, untextured and opaque (the iris
+// and sclera; the vitreous' specks are speck.vert's) has its whole linear colour worked out per vertex and
+// interpolated: one varying instead of the lamps' sixteen numbers, and the fragment only applies the display gamma
+// (on llvmpipe the iris's and sclera's fragments, three quarters of a frame's, cost half as much). Set with #define,
+// tested with #if: pyrender rewrites every #ifdef of a name it was not given. LAMPS_APART keeps the lamps apart (the
+// benchmark's variant).
 #define LIT_VERTEX_COLOR 0
 #ifdef VERTEX_LIGHTING
 #ifndef SPOT_LIGHT_SHADOWS

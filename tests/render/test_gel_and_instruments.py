@@ -151,6 +151,89 @@ def test_specks_are_the_gels_stained_elements(macular, rig):
         r.set_vitreous(None)
 
 
+@dataclass(frozen=True)
+class StainedGel:
+    positions_mm: np.ndarray
+    rest_mm: np.ndarray
+    spacing_mm: float
+    stained: np.ndarray
+
+
+def test_specks_add_light_and_never_darken(macular, rig):
+    """Triamcinolone's crystals scatter the light that reaches them: a speck in the light pipe's beam brightens the
+    retina behind it; one the beam does not reach (above the pipe's tip, the lamp behind it) adds nothing and hides
+    nothing, not even a lit speck behind it on the same ray; with the light off no speck shows; and the whole stained
+    gel never darkens a pixel. (Drawn as opaque points, a speck out of the beam showed as a dark dot over the lit
+    retina, in the weak ambient light.)"""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from biomech import make_vitreous, vitreous_settings
+
+    r = macular
+    sc = r.scene
+    R = rig.eye_radius_mm
+    cam = sc.microscope.left
+    tip = sc.scene.get_pose(sc.nodes["light_pipe"])[:3, 3]
+    s = 0.5
+    g = np.arange(-2.0, 2.01, s)
+    lit_rest = np.stack(np.meshgrid(g, g, [-R + 3.0]), -1).reshape(-1, 3)  # between the tip and the fovea
+    assert tip[2] > -R + 5.0
+    # Where the lit specks are drawn (their elements' rest positions plus their offsets), and as many unlit ones on
+    # the camera's rays through them, 3 mm above the tip (behind the lamp: its beam goes the other way).
+    _, off = speck_offsets(lit_rest, s)
+    lit = lit_rest + off
+    c = cam.T_rig_cam[:3, 3]
+    z = tip[2] + 3.0
+    dark = c + (z - c[2]) / (lit[:, 2] - c[2])[:, None] * (lit - c)
+    dark_rest = np.round(dark / s) * s + np.array([0.0, 0.0, 100.0 * s])  # lattice places of their own
+    _, dark_off = speck_offsets(dark_rest, s)
+    assert np.allclose(cam.project(dark), cam.project(lit), atol=1e-6)
+
+    def gel(*parts):
+        pos = np.concatenate([p for p, _ in parts])
+        return StainedGel(pos, np.concatenate([q for _, q in parts]), s, np.ones(len(pos), bool))
+
+    def image(view):
+        r.set_vitreous(view)
+        return r.render_eye("left").astype(int)
+
+    sc.stain_vitreous(False)
+    bare = image(None)
+    sc.stain_vitreous(True)
+    try:
+        with_lit = image(gel((lit_rest, lit_rest)))
+        with_dark = image(gel((dark - dark_off, dark_rest)))
+        with_both = image(gel((lit_rest, lit_rest), (dark - dark_off, dark_rest)))
+        np.testing.assert_allclose(sc.vitreous.positions(gel((dark - dark_off, dark_rest))), dark, atol=1e-5)
+        q = np.round(cam.project(lit)).astype(int)
+        H, W = bare.shape[:2]
+        q = q[(q[:, 0] >= 1) & (q[:, 0] < W - 1) & (q[:, 1] >= 1) & (q[:, 1] < H - 1)]
+        assert len(q) > 40
+        gain = [(with_lit - bare)[v - 1:v + 2, u - 1:u + 2].mean(axis=2).max() for u, v in q]
+        assert np.median(gain) > 20  # in the beam: white specks
+        for img in (with_lit, with_dark, with_both):
+            assert (img - bare).min() >= -1  # never darker (but for a grey level of rounding)
+        assert np.abs(with_dark - bare).max() <= 1  # out of the beam: nothing added
+        assert np.abs(with_both - with_lit).max() <= 1  # and the lit specks behind them not hidden
+        # In the dark (the light pipe off), no speck shows.
+        sc.set_light(0.0)
+        try:
+            assert np.abs(image(gel((lit_rest, lit_rest))) - image(None)).max() <= 1
+        finally:
+            sc.set_light(1.0)
+        # The gel's own view, every element stained (the live run's specks): brighter in places, darker nowhere.
+        view = make_vitreous(R, vitreous_settings({"enabled": True, "stain": 1.0, "seed": 3}, "test")).view()
+        sc.stain_vitreous(False)
+        bare = image(view)
+        sc.stain_vitreous(True)
+        d = image(view) - bare
+        assert (d.mean(axis=2) > 20).sum() > 200 and d.min() >= -1
+    finally:
+        sc.stain_vitreous(False)
+        r.set_vitreous(None)
+
+
 def test_vitrector_port_opens_and_closes(macular, rig):
     r = macular
     sc = r.scene
