@@ -13,7 +13,17 @@ import numpy as np
 from ocusim.errors import ConfigError
 from ocusim.laser_exercise import Exercise, Zones, sphere_point
 
-__all__ = ["aim", "barrage_ring", "burn_width_mm", "scripted_barrage"]
+__all__ = ["PATTERN_POWER_FACTOR", "SCRIPT_LASER", "aim", "barrage_ring", "burn_width_mm", "configured_laser_note",
+           "scripted_barrage"]
+
+# The competent barrage's own laser: its single burns (a light to moderate grey-white burn of the thermal model, whose
+# width spaces the barrage's ring), and its patterns' spots (PATTERN_DURATION_MS_SCRIPT at PATTERN_POWER_FACTOR times
+# the single burns' power, one width apart). The script fires these whatever [controls] says: the configured
+# settings (1000 mW, 500 ms, 500 um in a reviewer's file) would burn intense and wide, off the ring it plans, and
+# the defaults would move every scripted run's burns (the cohorts', the demo's); configured_laser_note says so.
+SCRIPT_LASER = {"laser_spot_um": 200.0, "laser_power_mw": 300.0, "laser_duration_ms": 150.0}
+PATTERN_POWER_FACTOR = 2.2
+PATTERN_DURATION_MS_SCRIPT = 20.0
 
 
 def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
@@ -134,16 +144,22 @@ def barrage_ring(target_mm: np.ndarray, ring_radius_mm: float, width_mm: float, 
     return out
 
 
-def _pattern_lands(geometry, s) -> bool:
-    """Whether every spot of the pattern of settings ``s`` reaches the retina (the eye at rest)."""
+def _pattern_lands(geometry, s, zones: Zones, margin_mm: float) -> bool:
+    """Whether every spot of the pattern of settings ``s`` lands where the pattern is aimed, the eye at rest: on the
+    retina through the view its centre's beam passes (a spot of a pattern aimed through a mirror can pass the
+    central lens instead, some 9 mm away, onto the disc), each in the target zone, ``margin_mm`` (a burn's radius and
+    the patient's motion) clear of the fovea and the disc, and on no large vessel (``Zones.zone``)."""
     from biomech.laser import pattern_offsets_mm
     from mechanical.slitlamp import laser_beam
     from mechanical.three_mirror import LensPose
 
     geometry.pose = LensPose(s.lens_latitude_rad, s.lens_longitude_rad, s.lens_spin_rad)
+    b = laser_beam(s)
+    view = geometry.trace(b.origin_mm, b.direction).view
     for off in pattern_offsets_mm(s.pattern_rows, s.pattern_cols, s.pattern_spacing, s.laser_spot_um):
         b = laser_beam(s, off)
-        if geometry.trace(b.origin_mm, b.direction).retina_mm is None:
+        tr = geometry.trace(b.origin_mm, b.direction)
+        if tr.retina_mm is None or tr.view != view or zones.zone(tr.retina_mm, margin_mm) != "target":
             return False
     return True
 
@@ -158,12 +174,39 @@ def _edge_distances(p: np.ndarray, corners: np.ndarray) -> list[float]:
     return out
 
 
+def configured_laser_note(config) -> str | None:
+    """The note a scripted run (``ocusim run --mode photocoagulation --script`` or ``--emulate``, ``ocusim demo --mode
+    photocoagulation``) gives when ``config``'s ``[controls]`` sets a laser setting (spot, power, duration) other than
+    the script's own (:data:`SCRIPT_LASER`): the script fires its own, and which configured keys it leaves unused
+    (they start the slit lamp of a run driven by hand); None when no file or option set one that differs."""
+    from ocusim.config import source_of
+
+    unused = []
+    for name, own in SCRIPT_LASER.items():
+        src = source_of(config, "controls", name)
+        value = float(getattr(config.controls, name))
+        if src != "defaults" and value != own:
+            unused.append(f"[controls] {name} = {value:g} ({src})")
+    if not unused:
+        return None
+    own = SCRIPT_LASER
+    return (f"the scripted barrage fires its own laser: single burns {own['laser_power_mw']:g} mW, "
+            f"{own['laser_duration_ms']:g} ms, {own['laser_spot_um']:g} um spots; 3x3 patterns of "
+            f"{PATTERN_DURATION_MS_SCRIPT:g} ms spots at {PATTERN_POWER_FACTOR:g} times that power (its competent "
+            f"barrage is planned on them): {', '.join(unused)} not used (they start the slit lamp of a run by hand: "
+            f"keys, a gamepad, the link)")
+
+
 def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwell_s: float = 0.45):
     """The controls of a competent barrage of ``exercise`` over time (``ocusim.stages.slitlamp.SlitLampScript``):
     for each barrage target a ring of single burns spaced three quarters of a burn width apart; for each panretinal
     target 3x3 patterns (20 ms spots, one width apart) and single burns between them, in rows across the zone,
-    avoiding the fovea, the disc and large vessels. Each shot: aim (the lamp moved and focused), then the pedal
-    pressed ``dwell_s / 2`` later for the exposure.
+    avoiding the fovea, the disc and large vessels: a pattern is fired only where each of its spots lands through the
+    view it is aimed through, in the target, a spot's width clear of the fovea and the disc (the first place along its
+    row that takes the 3x3, else one that takes a 2x2, else none in that row). Each shot: aim (the lamp moved and
+    focused), then the pedal pressed ``dwell_s / 2`` later for the exposure. The laser is the script's own
+    (:data:`SCRIPT_LASER`, unless ``base`` is given), not the configured ``[controls]``
+    (:func:`configured_laser_note`).
 
     Raises:
         ConfigError: a target no view of the lens reaches.
@@ -171,8 +214,7 @@ def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwel
     from mechanical.slitlamp import SlitLampSettings
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
-    base = SlitLampSettings(laser_spot_um=200.0, laser_power_mw=300.0, laser_duration_ms=150.0, slit_width_mm=6.0,
-                            slit_height_mm=12.0, lamp=0.9, magnification=8.0) \
+    base = SlitLampSettings(**SCRIPT_LASER, slit_width_mm=6.0, slit_height_mm=12.0, lamp=0.9, magnification=8.0) \
         if base is None else base
     width = burn_width_mm(base)
     frames = [Keyframe(0.0, base.replace(fire=False))]
@@ -199,17 +241,23 @@ def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwel
                                       f"its ring at {math.degrees(2 * math.pi * k / len(ring)):.0f} degrees")
                 shoot(p, base)
         else:
-            pattern = base.replace(pattern_rows=3, pattern_cols=3, pattern_spacing=1.0, laser_duration_ms=20.0,
-                                   laser_power_mw=min(2000.0, base.laser_power_mw * 2.2))
+            pattern = base.replace(pattern_rows=3, pattern_cols=3, pattern_spacing=1.0,
+                                   laser_duration_ms=PATTERN_DURATION_MS_SCRIPT,
+                                   laser_power_mw=min(2000.0, base.laser_power_mw * PATTERN_POWER_FACTOR))
+            # a pattern where each of its spots lands where it is aimed (its view, the target, a spot's width clear of
+            # the fovea and the disc): the first place along the row that takes the 3x3, else one that takes a 2x2
+            spot = burn_width_mm(pattern)
             p0, p1 = target.polar_deg
             a0, a1 = target.azimuth_deg
             for az in np.linspace(a0 + 0.2 * (a1 - a0), a1 - 0.2 * (a1 - a0), 2):
-                for polar in np.linspace(p0 + 0.2 * (p1 - p0), p1 - 0.2 * (p1 - p0), 5):
-                    p = sphere_point(float(polar), float(az), r, zones.center_mm)
-                    s = aim(geometry, pattern, p) if zones.zone(p, 1.5 * width) == "target" else None
-                    if s is not None and _pattern_lands(geometry, s):
-                        shoot(p, pattern)
-                        break
+                places = [sphere_point(float(polar), float(az), r, zones.center_mm)
+                          for polar in np.linspace(p0 + 0.2 * (p1 - p0), p1 - 0.2 * (p1 - p0), 5)]
+                places = [p for p in places if zones.zone(p, 1.5 * width) == "target"]
+                fits = next(((p, kind) for kind in (pattern, pattern.replace(pattern_rows=2, pattern_cols=2))
+                             for p in places if (s := aim(geometry, kind, p)) is not None
+                             and _pattern_lands(geometry, s, zones, spot)), None)
+                if fits is not None:
+                    shoot(*fits)
             step = math.degrees(2.0 * width / r)
             for polar in (p0 + 0.25 * (p1 - p0), p1 - 0.25 * (p1 - p0)):
                 for az in np.arange(a0 + step, a1 - step / 2, step * 2.5):

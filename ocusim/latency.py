@@ -7,6 +7,8 @@ move (a key, the mouse, a gamepad) that the next exposure carries. The source re
 yet carried (:meth:`LatencyTracker.device_input`) or else its own; the view takes, as it starts a frame, every input
 applied at or before the frame's tick (:meth:`take`), and reports the frame's hand-over (:meth:`shown`). An input
 whose frame was dropped waits for the next one: it counts from its arrival to the frame that first shows it.
+A mode without exposures (the slit lamp's: its settings change at the tick that reads the keys, a gamepad or the
+serial link) registers each input at the tick that applies it (:meth:`LatencyTracker.input_applied`).
 Thread-safe: the view may draw in a thread of its own.
 
 Where an input's time goes (:data:`PARTS`, :meth:`LatencyTracker.summary`'s ``parts``): four spans that add up to
@@ -72,12 +74,28 @@ class LatencyTracker:
         self.all_ms: list[float] = []
         self.parts_ms: dict[str, list[float]] = {name: [] for name in PARTS}
         self.frames = 0
+        self._applied_tick: int | None = None  # the tick of the input_applied input waiting for a frame
 
     def device_input(self, arrival_s: float) -> None:
         """A device moved at ``arrival_s`` (``time.perf_counter``); the next exposure carries it."""
         with self._lock:
             if self._device is None:
                 self._device = arrival_s
+
+    def input_applied(self, tick: int, arrival_s: float | None = None) -> None:
+        """An input applied by the loop at base tick ``tick`` itself, carried by no exposure (the slit-lamp mode: a
+        key, a gamepad's move or the link's sensor channels that changed the settings at that tick), arrived at
+        ``arrival_s`` (``time.perf_counter``; default now). While one waits for a frame, a later one is shown by that
+        same frame and counts as the one waiting, from the earliest arrival (as :meth:`device_input`'s moves until an
+        exposure carries them): a stick moved at every physics tick is not a thousand inputs a second. Its
+        ``link`` part is its wait from its arrival to the tick; its ``tracking`` part is 0."""
+        registered = time.perf_counter()
+        arrival = registered if arrival_s is None else min(arrival_s, registered)
+        with self._lock:
+            if self._applied_tick is not None:
+                return
+            self._applied_tick = tick
+            self._pending.append((tick, arrival, registered))
 
     def exposure(self, tick: int, arrival_s: float | None = None, at_tick: int | None = None,
                  now_s: float | None = None) -> None:
@@ -119,6 +137,8 @@ class LatencyTracker:
                 out.applied.append(max(reached, registered))
             while ticks and ticks[0][0] <= tick and len(ticks) > 1:  # what no input still waiting can ask for
                 ticks.popleft()
+            if self._applied_tick is not None and self._applied_tick <= tick:
+                self._applied_tick = None  # taken: the next input waits for the next frame
         return out
 
     def shown(self, view_frame: int, t: float, arrivals: list[float], at_s: float | None = None) -> FrameLatency:

@@ -17,6 +17,7 @@ tracking cameras, so ``--camera``, ``--igtl`` and ``--maneuver`` are refused by 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -80,7 +81,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                               say: Callable[[str], None] | None = None,
                               check_outputs: Callable[[], None] | None = None,
                               extra_stages: Callable[[object, object, float], list] | None = None,
-                              after_view_start: Callable[[], object] | None = None):
+                              after_view_start: Callable[[], object] | None = None,
+                              run_length: Callable[[float, float | None], float] | None = None):
     """Run the photocoagulation mode live and write ``options.session`` (see the module docstring), named as the
     clock starts (``ocusim.sessionfile.HeldSession``): a run that fails before (the window, the link) leaves none.
 
@@ -91,6 +93,9 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
             ``--exercise``), called with the recorder's rate.
         after_view_start: ``ocusim.live.run_live``'s hook for starting Warp beside the view's build; this mode runs
             no Warp kernel, so it is not called.
+        run_length: without ``options.duration_s``, ``(the laser exercise's duration_s, the script's end or None)``
+            -> the run's length, s (``--exercise``: ``training.exercise_run.ExercisePlan.laser_run_s``); None (and
+            no duration): until stopped.
 
     Returns:
         ``ocusim.live.LiveResult``.
@@ -99,7 +104,6 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         OcusimError: a bad configuration, rig or exercise (named); the window cannot open.
         OSError: the session file cannot be written.
     """
-    from mechanical.slitlamp import SlitLampSettings
     from ocusim.demo import load_rig_for
     from ocusim.latency import LatencyTracker
     from ocusim.live import LiveResult, process_age_s
@@ -114,19 +118,18 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
     t0 = time.perf_counter()
     marks = {"to_main_s": t_main}
     check_config(config, duration=False)
+    initial = initial_settings(config)
     rig = load_rig_for(config)
     exercise = _exercise(config, options.exercise_file, rig)
     notes: list[str] = []
+    if options.script or options.source == "emulate":
+        from ocusim.laser_script import configured_laser_note
+
+        note = configured_laser_note(config)
+        if note is not None:
+            notes.append(note)
     latency = LatencyTracker()
     texture_px = 1024
-    c = config.controls
-    # the configured controls the slit lamp has, within its laser's ranges (the slit lamp's are narrower than the
-    # controls' own)
-    initial = SlitLampSettings(laser_spot_um=float(np.clip(c.laser_spot_um, 50.0, 1000.0)),
-                               laser_power_mw=float(np.clip(c.laser_power_mw, 50.0, 2000.0)),
-                               laser_duration_ms=float(np.clip(c.laser_duration_ms, 10.0, 3000.0)),
-                               slit_width_mm=float(c.slit_width_mm), slit_height_mm=max(float(c.slit_height_mm), 0.3),
-                               lamp=float(c.lamp))
     devices: list = []
     window_input = None
     emulator = None
@@ -181,10 +184,21 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
             emulator.close()
         raise
     marks["session_s"] = time.perf_counter() - t0
-    duration = MAX_DURATION_S if options.duration_s is None else options.duration_s
     window = None
     try:
         script = barrage_script(rig, exercise=exercise, texture_px=texture_px) if options.script else None
+        if options.duration_s is not None:
+            duration = options.duration_s
+        elif run_length is not None:
+            duration = run_length(exercise.duration_s, None if script is None else script.end_s)
+            notes.append(f"the exercise runs {duration:.3f} s: its laser exercise's duration_s = "
+                         f"{exercise.duration_s:g} s ({exercise.source})"
+                         + ("" if script is None else f", the scripted barrage's last change at {script.end_s:.3f} s "
+                                                      "and half a second for its last burn to whiten")
+                         + ", whichever ends first, at most the curriculum exercise's own duration_s (--duration S to "
+                           "choose)")
+        else:
+            duration = MAX_DURATION_S
         lamp = LiveSlitLamp(initial, "input", script)
         render = config.render.enabled and options.window is not None
         if render:  # first: the renderer and the window build in the view's thread while the mode builds
@@ -193,7 +207,9 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
         # renderer's at each frame (the view draws off the loop: ocusim.stages.slitlamp_view.SlitLampViewThread)
         run = build(config, exercise, lamp, None, rig=rig, texture_px=texture_px, end_s=duration, render=False,
                     out_dir=None)
-        link_end = _session_stages(run, writer, options, latency, lamp, devices, extra_stages, rig, emulator)
+        # the inputs' latency is measured to the view's frames: without a view no input waits for one
+        link_end = _session_stages(run, writer, options, latency if window is not None else None, lamp, devices,
+                                   extra_stages, rig, emulator)
     except BaseException:
         session.discard()
         for d in devices:
@@ -268,6 +284,43 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
                                             ([options.source] if options.source in ("link", "emulate") else []),
                                             "moves": run.stages["inputs"].moves}
         | ({} if link_end is None or link_end.counts is None else {"link": link_end.counts}))
+
+
+# the [controls] keys that start the slit lamp's settings of the same name (the slit lamp's ranges are narrower than
+# the controls' own, which are every mode's), with what their range is said as
+CONTROLS_TO_SLITLAMP = {"laser_spot_um": ("the slit lamp's laser spots are", ""),
+                        "laser_power_mw": ("the slit lamp's laser fires", ""),
+                        "laser_duration_ms": ("the slit lamp's laser fires", ""),
+                        "slit_width_mm": ("the slit lamp's slit is", " wide"),
+                        "slit_height_mm": ("the slit lamp's slit is", " high"),
+                        "lamp": ("the slit lamp's lamp's power is", "")}
+
+
+def initial_settings(config: Config):
+    """The slit lamp's settings at the start of a run: ``[controls]``' laser (spot, power, duration), slit (width,
+    height) and lamp, the rest the slit lamp's defaults.
+
+    Raises:
+        ConfigError: a ``[controls]`` value outside the slit lamp's range (the controls' own ranges are wider: they
+            are every mode's), naming the file that set it and the key, as the endolaser's check does.
+    """
+    from mechanical.settings import show
+    from mechanical.slitlamp import SlitLampSettings
+    from ocusim.config import source_of
+    from ocusim.errors import ConfigError
+
+    c = config.controls
+    values = {}
+    ranges = {f.name: f.metadata.get("range") for f in dataclasses.fields(SlitLampSettings)}
+    for name, (what, after) in CONTROLS_TO_SLITLAMP.items():
+        value = float(getattr(c, name))
+        rng = ranges[name]
+        if not rng.lo <= value <= rng.hi:
+            unit = f" {rng.unit}" if rng.unit else ""
+            raise ConfigError(f"{source_of(config, 'controls', name)}: [controls] {name} = {show(value)}: {what} "
+                              f"{rng.lo:g}-{rng.hi:g}{unit}{after} (in the photocoagulation mode)")
+        values[name] = value
+    return SlitLampSettings(**values)
 
 
 def _view(config: Config, options, rig, texture_px: int, latency):

@@ -160,7 +160,9 @@ class SlitLampInputStage:
     """Each physics tick (before the slit-lamp stage): the devices polled and the settings moved (see the module
     docstring's key map). ``devices`` are ``ocusim.stages.inputs.WindowInput`` (its held keys) and
     ``ocusim.stages.inputs.Gamepad`` (its sticks, each device through a ``DeviceState`` of its own, summed: the
-    keys still move the lamp beside a gamepad at rest). Each move registers its arrival with ``latency``. A gamepad
+    keys still move the lamp beside a gamepad at rest). Each input that changes the settings (a key pressed or let
+    go, a stick moved) registers its arrival with ``latency`` at the tick that applies it
+    (``ocusim.latency.LatencyTracker.input_applied``: the first view frame at or after it shows it). A gamepad
     unplugged or plugged in again (or first plugged in after the start) is an ``input_lost`` / ``input_recovered``
     event and a line in :attr:`notes` (``ocusim.stages.inputs.hotplug_events``); while it is gone its sticks are at
     rest."""
@@ -188,13 +190,19 @@ class SlitLampInputStage:
 
         keys: set[str] = set()
         pads = []
+        arrival = None  # when the first device event of this poll that may have changed something came
         for d, state in zip(self.devices, self._states, strict=True):
-            d.poll(state)
+            at = d.poll(state)
             if isinstance(d, WindowInput):
                 keys |= d.held
                 d.other_keys.clear()
             else:
                 pads.append(state)
+                if at is not None:
+                    arrival = at if arrival is None else min(arrival, at)
+        if keys != self._held:  # a key pressed or let go: read at this poll
+            at = time.perf_counter()
+            arrival = at if arrival is None else min(arrival, at)
         st = combine(pads, self.state)
         hotplug_events(self.devices, tick.t, sim, self.notes, self._lost_at)
         pressed = keys - self._held
@@ -243,8 +251,10 @@ class SlitLampInputStage:
         if ch:
             self.lamp.set(**ch)
             self.moves += 1
-            if self.latency is not None:
-                self.latency.device_input(time.perf_counter())
+            if self.latency is not None and arrival is not None:
+                # an input (a key, a stick) that changed the settings at this tick: the first frame at or after it
+                # shows it (a held key's later moves are that press's)
+                self.latency.input_applied(tick.index, arrival)
 
     def close(self) -> None:
         for d in self.devices:
@@ -276,7 +286,8 @@ class LinkSlitLampStage:
     Args:
         lamp: the live settings. url: the link's pyserial URL (None: set :attr:`url` before :meth:`open`).
             description: the link's description (default the built-in ``mechanical/link/data/link.toml``).
-            latency: where each change's arrival is registered.
+            latency: where each change's arrival is registered, at the tick that applies it
+                (``ocusim.latency.LatencyTracker.input_applied``).
 
     Raises:
         mechanical.link.LinkError: the port cannot be opened (at :meth:`open`).
@@ -379,7 +390,7 @@ class LinkSlitLampStage:
             self.moves += 1
             if self.latency is not None and arrival is not None:
                 # the reader stamps time.monotonic(); the latency's clock is perf_counter
-                self.latency.device_input(arrival - time.monotonic() + time.perf_counter())
+                self.latency.input_applied(tick.index, arrival - time.monotonic() + time.perf_counter())
 
     def close(self) -> None:
         if self.reader is not None:

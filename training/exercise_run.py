@@ -38,11 +38,12 @@ from training.session_data import (
     SCORES_TOPIC,
 )
 
-__all__ = ["ExercisePlan", "ExerciseRun", "ExerciseStage", "PEEL_CHECK_HZ", "run_exercise", "run_laser_exercise",
-           "start_exercise"]
+__all__ = ["ExercisePlan", "ExerciseRun", "ExerciseStage", "PEEL_CHECK_HZ", "SCRIPT_TAIL_S", "run_exercise",
+           "run_laser_exercise", "start_exercise"]
 
 PEEL_CHECK_HZ = 10.0  # how often the membrane's peeled share is read back (a copy from the device)
 PEEL_STEP = 0.01  # peel_progress whenever the share grew by this much
+SCRIPT_TAIL_S = 0.5  # a scripted laser run goes on this long after its script's last change: the last burn whitens
 
 
 class ExerciseStage:
@@ -165,6 +166,16 @@ class ExercisePlan:
         """Score a session (events and poses) of this exercise."""
         return score_session(self.exercise, session)
 
+    def laser_run_s(self, laser_duration_s: float, script_end_s: float | None = None) -> float:
+        """How long a run of this photocoagulation exercise lasts, s: its laser exercise file's ``duration_s``
+        (``laser_duration_s``), at most this exercise's own; a scripted run (its script ending at ``script_end_s``)
+        ends :data:`SCRIPT_TAIL_S` after the script if that is sooner. ``ocusim run --mode photocoagulation
+        --exercise`` (without ``--duration``) and :func:`run_laser_exercise` (the cohorts) both run this long."""
+        length = min(float(self.duration_s), float(laser_duration_s))
+        if script_end_s is not None:
+            length = min(length, float(script_end_s) + SCRIPT_TAIL_S)
+        return length
+
 
 def start_exercise(name: str, config=None, curriculum: dict | None = None) -> ExercisePlan:
     """The plan of the curriculum's exercise ``name`` over ``config`` (default: the default configuration).
@@ -255,8 +266,8 @@ def run_laser_exercise(plan: ExercisePlan, script_for, out: Path, seed: int = 0,
     ``script_for(laser_exercise, lens_geometry, zones)`` (an ``ocusim.stages.slitlamp.SlitLampScript``), recording
     the session file ``out``; the exercise stage watches it at the recorder's rate and scores it at its end.
 
-    The run lasts the script's length and half a second (the last burn whitens), at most the laser exercise's
-    ``duration_s``.
+    The run lasts :meth:`ExercisePlan.laser_run_s`: the script's length and :data:`SCRIPT_TAIL_S` (the last burn
+    whitens), at most the laser exercise's ``duration_s`` and the exercise's own.
     """
     import time
 
@@ -278,7 +289,7 @@ def run_laser_exercise(plan: ExercisePlan, script_for, out: Path, seed: int = 0,
     layer = RetinaLayer(TexelStore(retina_texture(texture_px)), center)
     zones = Zones(lx, layer.texture.source[..., :3].copy(), radius, center)
     script = script_for(lx, LensGeometry(EyeFront.for_radius(radius), center), zones)
-    duration = min(lx.duration_s, script.end_s + 0.5)
+    duration = plan.laser_run_s(lx.duration_s, script.end_s)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = open_recording(out, rig, stamp or {"command": f"training exercise {plan.exercise.name}"},

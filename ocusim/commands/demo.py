@@ -107,6 +107,10 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
 
 def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int:
     """``ocusim demo --mode photocoagulation``: the exercise's scripted barrage, recorded."""
+    from rich.markup import escape
+
+    from ocusim.laser_script import configured_laser_note
+    from ocusim.live_photocoagulation import initial_settings
     from ocusim.modes.photocoagulation import run_demo
 
     for option, value in (("--source", args.source), ("--maneuver", args.maneuver), ("--window", args.window)):
@@ -117,6 +121,8 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
                        EXIT_USAGE)
     check_input_file("--exercise", args.exercise)
     config = run_config(args)
+    initial_settings(config)  # a [controls] laser setting the slit lamp cannot take is refused, as in a run
+    note = configured_laser_note(config)
     st = stamp(argv) | {"seed": str(config.demo.seed), "mode": "photocoagulation"}  # as a live run's session says
     with sim_progress(console, args.quiet) as bar:
         task = bar.add_task("photocoagulation", total=args.duration or 1.0)
@@ -133,7 +139,7 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
                "simulated_s": round(result.simulated_s, 6), "wall_s": round(result.wall_s, 3),
                "interrupted": result.interrupted, "stopped_by": result.stopped_by,
                "stages": stage_rows(result.timings),
-               "events": result.events, "score": result.score}
+               "events": result.events, "score": result.score, "notes": [] if note is None else [note]}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -143,6 +149,8 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
             console.print(f"  {t['stage']:<10} {t['calls']:>7} calls, mean {t['mean_ms']:.3f} ms, "
                           f"max {t['max_ms']:.2f} ms")
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in result.events.items()))
+        if note is not None:
+            console.print(f"note: {escape(note)}")
         sc = result.score
         if sc:
             console.print(f"score: {sc['shots']} shots, {sc['burns']} burns, grades "

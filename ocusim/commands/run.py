@@ -234,7 +234,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     check_input_file("--maneuver", args.maneuver)
     # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video
     args.source, args.realtime, args.window = None, False, options.window
-    config = run_config(args)
+    config = _run_config(args)
     overrides = {"render": {"video": False, "snapshots_at_s": []}}
     if args.images_every is None:
         overrides["demo"] = {"images_every_s": 0.0}
@@ -243,12 +243,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.db is not None and args.exercise is None:
         raise CliError("--db: only with --exercise", EXIT_USAGE)
     exercise = _exercise(args, config, options.session) if args.exercise is not None else None
+    more = {}
     if exercise is not None:
         config = exercise.plan.config
-        if options.duration_s is None:
-            options = replace(options, duration_s=exercise.plan.duration_s)
         if args.mode == "photocoagulation":
             options = replace(options, exercise_file=Path(exercise.plan.exercise.laser_exercise))
+            if options.duration_s is None:
+                # the laser exercise file's duration_s (at most the exercise's; a script's end and half a second,
+                # if sooner), as the cohorts run it: known once the run has read that file and built its script
+                more["run_length"] = exercise.plan.laser_run_s
+        elif options.duration_s is None:
+            options = replace(options, duration_s=exercise.plan.duration_s)
 
     from ocusim.live import run_live
 
@@ -259,7 +264,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         result = run_live(config, options, stamp(argv) | {"seed": str(config.demo.seed)}, say=say,
                           check_outputs=lambda: _check_session_output(options.session, args.force),
                           after_view_start=cuda_device_count,
-                          extra_stages=None if exercise is None else exercise.stages)
+                          extra_stages=None if exercise is None else exercise.stages, **more)
     except OSError as e:
         raise output_error(e, options.session, "--session") from e
     summary = summarise(result)
@@ -277,6 +282,34 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     code = exit_code_for(result.stopped_by)
     # the run's only input source never spoke: its session holds nothing from it (hw monitor exits 1 the same way)
     return 1 if code == 0 and summary["silent_link"] is not None else code
+
+
+def _run_config(args: argparse.Namespace):
+    """``run_config``; in the photocoagulation mode, which has no cameras, ``--duration`` is held to one physics tick
+    at least (``[loop] physics_hz``), not to one exposure of ``[loop] camera_hz``.
+
+    Raises:
+        CliError: ``--duration`` shorter than a tick (exit 2; 1 where a file set the rate, as ``check_exposures``).
+    """
+    if args.mode != "photocoagulation" or args.duration is None:
+        return run_config(args)
+    from ocusim.commands.common import check_run_options
+    from ocusim.config import apply, source_of
+
+    duration, args.duration = args.duration, None
+    try:
+        check_run_options(argparse.Namespace(**(vars(args) | {"duration": duration})))  # its range, first
+        config = run_config(args)
+    finally:
+        args.duration = duration
+    tick = 1.0 / config.loop.physics_hz
+    if duration < tick:
+        rate_from = source_of(config, "loop", "physics_hz")
+        rate = "[loop] physics_hz" + ("" if rate_from == "defaults" else f" of {rate_from}")
+        raise CliError(f"--duration {duration:g}: shorter than one physics tick: must be at least {tick:g} s (one "
+                       f"tick at {rate} = {config.loop.physics_hz:g} Hz; the slit lamp's mode has no cameras)",
+                       EXIT_USAGE if rate_from == "defaults" else 1)
+    return apply(config, {"demo": {"duration_s": duration}}, "command line")
 
 
 @dataclass
@@ -430,6 +463,8 @@ def _endings(s: dict) -> list[str]:
 
 
 def _print(console, s: dict, mode: str = "vitrectomy") -> None:
+    from rich.markup import escape
+
     console.print(f"[bold]{s['source']}[/]: {s['simulated_s']:.3f} s simulated in {s['wall_s']:.2f} s wall "
                   f"({s['real_time_ratio']:.3f} of real time) -> {s['session']}")
     endings = _endings(s)
@@ -437,7 +472,7 @@ def _print(console, s: dict, mode: str = "vitrectomy") -> None:
         console.print(endings.pop(0))
     for note in s["notes"]:
         if note != s.get("silent_link"):
-            console.print(f"note: {note}")
+            console.print(f"note: {escape(note)}")  # a note's [section] key is text, not markup
     for line in s["degraded"]:
         console.print(f"[yellow]degraded: {line}[/]")
     lat = s["input_to_frame"]

@@ -95,6 +95,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         if res.equal:
             res.difference = exercise.compare_scores()
             res.equal = res.difference is None
+        res.notes += exercise.notes
         out = {"file": str(args.file), "equal": res.equal, "difference": res.difference,
                "events_compared": res.events_compared, "tissue_compared": res.tissue_compared,
                "simulated_s": round(res.simulated_s, 6), "recorded_to_s": round(res.recorded_to_s, 6),
@@ -184,11 +185,13 @@ class _ExerciseReplay:
     def __init__(self):
         self.stage = None
         self.recorded: dict | None = None
+        self.notes: list[str] = []
 
     def stages(self, sf, rig, camera_hz: float) -> list:
         from ocusim.sessionfile import SCORES_TOPIC
 
-        names = [e["data"].get("exercise") for e in sf.topic("/events") if e["kind"] == "exercise_start"]
+        events = sf.topic("/events")
+        names = [e["data"].get("exercise") for e in events if e["kind"] == "exercise_start"]
         if not names:
             return []
         import training
@@ -204,6 +207,11 @@ class _ExerciseReplay:
             curriculum = {names[0]: parse_exercise(d["text"], d["source"])}
         plan = training.start_exercise(names[0], curriculum=curriculum)
         self.stage = plan.stage(rig.eye_radius_mm, None, write_scores=False)
+        if not any(e["kind"] == "run_end" for e in events):
+            # a run cut off (killed) never closed its exercise: no exercise_end, no score; its replay, compared up to
+            # the file's last tissue checksum (ocusim.session_replay), closes the stage without them either
+            self.notes.append(f"the exercise {names[0]} was not scored: the run was cut off before its end")
+            return [(_CutOffExercise(self.stage), camera_hz)]
         scores = sf.topic(SCORES_TOPIC)
         self.recorded = scores[-1] if scores else None
         return [(self.stage, camera_hz)]
@@ -221,3 +229,23 @@ class _ExerciseReplay:
         diff = next((k for k in want if got.get(k) != want[k]), "score")
         return (f"/scores: {diff} recorded {json.dumps(want.get(diff))[:120]}, "
                 f"replayed {json.dumps(got.get(diff))[:120]}")
+
+
+class _CutOffExercise:
+    """The exercise's stage in the replay of a cut-off session (no ``run_end``: a killed run): it runs as in the
+    run, and adds neither ``exercise_end`` nor a score when it closes, as the killed run never closed it (its events
+    up to the cut are compared with the rest, field for field)."""
+
+    name = "exercise"
+
+    def __init__(self, stage):
+        self.stage = stage
+
+    def open(self, sim) -> None:
+        self.stage.open(sim)
+
+    def run(self, tick, sim) -> None:
+        self.stage.run(tick, sim)
+
+    def close(self) -> None:
+        pass

@@ -125,10 +125,19 @@ def no_exposures(path, metadata: dict | None = None) -> str:
         from tracking.stream import stream_info
 
         metadata = stream_info(path)["metadata"]
-    if metadata.get("ocusim", {}).get("mode") == "photocoagulation":
-        return ("no camera exposure to track: a recording of the photocoagulation mode, whose slit lamp has no "
-                "tracking cameras (its camera channels are declared and empty); `ocusim session info` reads a "
-                "session of it, and its /events hold the shots")
+    from ocusim.sessionfile import FORMAT_KEY
+
+    stamp = metadata.get("ocusim", {})
+    if stamp.get("mode") == "photocoagulation":
+        said = ("no camera exposure to track: a recording of the photocoagulation mode, whose slit lamp has no "
+                "tracking cameras (its camera channels are declared and empty); ")
+        if FORMAT_KEY in stamp:  # a session of `ocusim run --mode photocoagulation`
+            return said + (f"a session: `ocusim session info {path}` says what it holds (its shots, its score) and "
+                           f"`ocusim session replay {path} --check` replays it")
+        # the demo's stream: no session (no checksums), which `ocusim session info` would refuse
+        return said + (f"its /events hold the shots and the exercise's score (laser_exercise_end), `ocusim stream info "
+                       f"{path} --json` lists its channels (it is no session: `ocusim session info` reads those "
+                       "of `ocusim run --mode photocoagulation`)")
     return "no camera exposure to track: its camera channels hold no message"
 
 
