@@ -22,7 +22,10 @@ zone
 
 The laser cohorts plan their burns as a competent barrage does (a ring of single burns three quarters of a burn
 width apart, edge to edge; a panretinal zone in rows 1.75 burn widths apart, centre to centre), then aim, dwell
-(0.45 s a shot, times the move-time factor, plus hesitations) and set the power with the skill drawn.
+(0.45 s a shot, times the move-time factor, plus hesitations) and set the power with the skill drawn. An aim that no
+view of the lens takes (``ocusim.laser_script.aim`` finds none for a point at a mirror's edge once the aim error moved
+it) is tried again with a fresh error, up to :data:`AIM_TRIES` times, rather than leaving the burn out: an expert
+leaves no opening in a barrage.
 
 Tremor: surgeons' physiological hand tremor at the tip is of the order of tens of micrometres RMS in the 6-12 Hz band
 (e.g. Riviere, Rader & Thakor, IEEE TBME 1998; Singh et al., 2002), and larger in trainees; the values above sit in
@@ -234,10 +237,15 @@ def laser_script(skill: Skill):
         for p in planned:
             if skill.range.checks_zones and zones.zone(p, width / 2) != "target":
                 continue
-            off = skill.rng.normal(0.0, skill.range.aim_sd_mm, 3)
-            q = c + r * (p + off - c) / np.linalg.norm(p + off - c)  # back onto the retina's sphere
-            s = aim(geometry, settings, q)
-            if s is None:
+            # aimed with the skill's error; where no view of the lens takes that aim (a point at a mirror's edge),
+            # aimed again, as a surgeon would, rather than leaving the planned burn out (an opening in a barrage)
+            for _ in range(AIM_TRIES):
+                off = skill.rng.normal(0.0, skill.range.aim_sd_mm, 3)
+                q = c + r * (p + off - c) / np.linalg.norm(p + off - c)  # back onto the retina's sphere
+                s = aim(geometry, settings, q)
+                if s is not None:
+                    break
+            else:
                 continue
             t += skill.hesitation_s()
             exposure = s.laser_duration_ms * 1e-3 + 0.05
@@ -248,6 +256,8 @@ def laser_script(skill: Skill):
 
     return script
 
+
+AIM_TRIES = 5  # a laser run's aims at one planned burn before it is left out (each with a fresh aim error)
 
 LASER_EXERCISES = ("slit_lamp_barrage", "panretinal_laser")
 """Exercises whose cohorts run the photocoagulation mode with :func:`laser_script`."""

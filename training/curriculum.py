@@ -34,6 +34,12 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     weight = 40.0
     rules = [{metric = "targets_reached_share", full = 1.0, zero = 0.0}]   # a linear ramp from zero to full points
 
+    [[scoring.categories]]
+    name = "efficiency"
+    weight = 20.0
+    scaled_by = "target achievement"    # optional: its points times that category's earned share (a quick run
+    rules = [{metric = "task_time_s", full = 10.0, zero = 30.0}]           # that achieved little is not efficient)
+
     [[scoring.penalties]]               # a named complication: points off per unit of its metric, up to max_points
     complication = "retinal break"
     metric = "retinal_breaks"
@@ -45,9 +51,10 @@ session that did not reach it (a run stopped early or cut off) is incomplete (``
 never passes (``training.scoring``).
 
 Refused, with the file and key named: an unknown key, a wrong type or range, a metric that does not exist, a metric
-both in a category and a penalty (a penalty must move the score by exactly its points), a target the instrument
-cannot reach from its trocar (outside the eye, beyond the instrument's length) and targets without a rule that
-scores them. An exercise whose mode or stage is not built is listed and refused by :func:`check_available`.
+both in a category and a penalty (a penalty must move the score by exactly its points), a ``scaled_by`` that names no
+other category or one that is scaled itself, a target the instrument cannot reach from its trocar (outside the eye,
+beyond the instrument's length) and targets without a rule that scores them. An exercise whose mode or stage is not
+built is listed and refused by :func:`check_available`.
 """
 
 from __future__ import annotations
@@ -66,7 +73,7 @@ import numpy as np
 from mechanical.settings import setting, show, show_key
 from mechanical.textfile import read_text_file
 from training.errors import CurriculumError, UnavailableExercise
-from training.metrics import METRICS, MetricContext
+from training.metrics import METRICS, MetricContext, Ring
 
 __all__ = ["CURRICULUM_DIR", "Category", "Exercise", "Penalty", "Rule", "Target", "available", "check_available",
            "curriculum_with",
@@ -114,13 +121,16 @@ class Rule:
 
 @dataclass(frozen=True)
 class Category:
-    """A category of the score: ``name``, relative ``weight``, its ``rules`` (equal shares of the category), and
-    ``source`` (where the category comes from)."""
+    """A category of the score: ``name``, relative ``weight``, its ``rules`` (equal shares of the category),
+    ``source`` (where the category comes from), and ``scaled_by``: the name of another category whose earned share
+    (its points over its worth) multiplies this one's points (efficiency counted as far as the target was achieved:
+    ``training.scoring``), or None."""
 
     name: str
     weight: float
     rules: tuple[Rule, ...]
     source: str = ""
+    scaled_by: str | None = None
 
 
 @dataclass(frozen=True)
@@ -266,7 +276,8 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
 
     laser = _want(doc, "laser", dict, source, {})
     _known(laser, ("wanted_grades", "spacing_widths", "exercise"), source, "[laser] ")
-    laser_exercise = _laser_exercise(_want(laser, "exercise", str, f"{source}: [laser]", ""), source, rig)
+    laser_exercise, laser_targets = _laser_exercise(_want(laser, "exercise", str, f"{source}: [laser]", ""), source,
+                                                    rig)
     if mode == "photocoagulation" and not laser_exercise:
         raise _fail(source, "[laser] exercise", "missing: the photocoagulation mode's exercise file (its targets)")
     if mode == "vitrectomy":
@@ -287,7 +298,9 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
     context = MetricContext(tip_radius_mm=rig.instruments[instrument].radius_mm if instrument in rig.instruments
                             else 0.32, wanted_grades=grades, spacing_widths=(float(spacing[0]), float(spacing[1])),
                             eye_center_mm=tuple(float(x) for x in rig.eye_center_mm), duration_s=duration,
-                            end_when_targets_reached=end_on_targets)
+                            end_when_targets_reached=end_on_targets, eye_radius_mm=float(rig.eye_radius_mm),
+                            rings=tuple(Ring(tuple(float(x) for x in t.center_mm), float(t.ring_radius_mm),
+                                             float(t.band_mm)) for t in laser_targets if t.kind == "barrage"))
 
     categories, penalties = _scoring(_want(doc, "scoring", dict, source), source)
     if targets and not any(r.metric == "targets_reached_share" for c in categories for r in c.rules):
@@ -298,11 +311,12 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
                     laser_exercise)
 
 
-def _laser_exercise(name: str, source: str, rig) -> str:
+def _laser_exercise(name: str, source: str, rig) -> tuple[str, tuple]:
     """The photocoagulation mode's exercise file named by ``[laser] exercise`` (relative to the exercise file's
-    folder, or to the shipped curriculum's for an exercise kept in the records), checked by that mode's reader."""
+    folder, or to the shipped curriculum's for an exercise kept in the records), checked by that mode's reader, and
+    its targets (``ocusim.laser_exercise.Target``: a barrage's ring is the score's, ``MetricContext.rings``)."""
     if not name:
-        return ""
+        return "", ()
     base = Path(source).parent if Path(source).is_file() else CURRICULUM_DIR
     path = (base / name).resolve()
     if not path.is_file():
@@ -311,10 +325,10 @@ def _laser_exercise(name: str, source: str, rig) -> str:
     from ocusim.laser_exercise import load_exercise as load_laser
 
     try:
-        load_laser(path, rig.eye_radius_mm, np.asarray(rig.eye_center_mm, float))
+        lx = load_laser(path, rig.eye_radius_mm, np.asarray(rig.eye_center_mm, float))
     except ConfigError as e:
         raise CurriculumError(f"{source}: [laser] exercise: {e}") from e
-    return str(path)
+    return str(path), lx.targets
 
 
 def _check_config(config: dict, source: str) -> None:
@@ -356,7 +370,7 @@ def _scoring(doc: dict, source: str) -> tuple[tuple[Category, ...], tuple[Penalt
         where = f"{source}: [[scoring.categories]] #{i}"
         if not isinstance(c, dict):
             raise CurriculumError(f"{where}: expected a table")
-        _known(c, ("name", "weight", "rules", "source"), where)
+        _known(c, ("name", "weight", "rules", "source", "scaled_by"), where)
         rules = []
         raw_rules = _want(c, "rules", list, where)
         if not raw_rules:
@@ -373,7 +387,19 @@ def _scoring(doc: dict, source: str) -> tuple[tuple[Category, ...], tuple[Penalt
             rules.append(Rule(metric, full, zero))
             in_cats.add(metric)
         cats.append(Category(_want(c, "name", str, where), _number_in(c, "weight", where, 0.0, 1000.0, lo_open=True),
-                             tuple(rules), _want(c, "source", str, where, "")))
+                             tuple(rules), _want(c, "source", str, where, ""), _want(c, "scaled_by", str, where, None)))
+    names = [c.name for c in cats]
+    for i, c in enumerate(cats):
+        if c.scaled_by is None:
+            continue
+        where = f"{source}: [[scoring.categories]] #{i}"
+        if c.scaled_by == c.name or c.scaled_by not in names:
+            raise _fail(where, "scaled_by", f"= {show(c.scaled_by)}: not another category of the exercise (known: "
+                                            f"{', '.join(n for n in names if n != c.name)})")
+        if cats[names.index(c.scaled_by)].scaled_by is not None:
+            raise _fail(where, "scaled_by", f"= {show(c.scaled_by)}: that category is scaled itself (by "
+                                            f"{show(cats[names.index(c.scaled_by)].scaled_by)}): scale by an "
+                                            "unscaled one")
     pens = []
     for i, p in enumerate(_want(doc, "penalties", list, f"{source}: [scoring]", [])):
         where = f"{source}: [[scoring.penalties]] #{i}"

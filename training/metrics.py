@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric", "MetricContext",
-           "PoseTrack", "SessionData", "completion", "compute_metrics"]
+__all__ = ["BODY_C", "END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric",
+           "MetricContext", "PoseTrack", "RPE_VAPORISATION_C", "RPE_VAPORISATION_RISE_K", "Ring", "SessionData",
+           "completion", "compute_metrics"]
 
 # Idle motion: the tip's mean position over consecutive windows of IDLE_WINDOW_S moves less than IDLE_MOVE_MM.
 # Averaging over a window of 0.25 s spans 1.5-3 cycles of physiological tremor (6-12 Hz), so tremor does not count
@@ -33,6 +34,15 @@ FORBIDDEN_ZONES = ("fovea", "disc", "vessel")
 # tick is one period before the run's end (4 ms at 250 Hz, 10 ms at the cohorts' 100 Hz, 20 ms at the slit lamp's
 # recorder rate of 50 Hz).
 END_TOLERANCE_S = 0.05
+# Where a laser shot ruptures the retina: the RPE vaporises at 180-190 C (Sramek et al. 2009, J Biomed Opt 14:034007,
+# "vaporization (rupture) takes place at 180-190 C"; the README's and biomech.laser.burns's rupture threshold). The
+# burn model (biomech.laser) names no threshold of its own, only the body temperature its rises are over
+# (biomech.laser.thermal.BODY_C, 37 C; repeated here so that the metrics need not import the tissue package, a test
+# checks they agree). The range's lower end is taken: a shot whose RPE reaches 180 C may already have ruptured Bruch's
+# membrane. Its peak_rise_k at or above RPE_VAPORISATION_RISE_K (143 K) is a rupture.
+BODY_C = 37.0
+RPE_VAPORISATION_C = 180.0
+RPE_VAPORISATION_RISE_K = RPE_VAPORISATION_C - BODY_C
 
 
 @dataclass
@@ -69,11 +79,23 @@ class SessionData:
 
 
 @dataclass(frozen=True)
+class Ring:
+    """A barrage target of a laser exercise (``ocusim.laser_exercise``, kind ``barrage``): the break's centre on the
+    retina (eye frame, mm), the ring's radius (mm of arc along the retina from that centre) and its band's width (mm:
+    burns within ``ring_radius_mm`` +- ``band_mm / 2`` of arc from the centre lie on it)."""
+
+    center_mm: tuple[float, float, float]
+    ring_radius_mm: float
+    band_mm: float
+
+
+@dataclass(frozen=True)
 class MetricContext:
     """What some metrics need besides the session: the tool's tip radius (mm, for the injured area), a laser
-    exercise's wanted burn grades and edge-to-edge spacing (in burn widths), the eye's centre in the eye frame
-    (mm: the rig's, for the round of a break), and where the exercise ends (its ``duration_s``, s; inf: none known,
-    and whether it ends once every target is reached: :func:`completion`)."""
+    exercise's wanted burn grades and edge-to-edge spacing (in burn widths) and its barrage rings (:class:`Ring`, from
+    its ``[laser] exercise`` file: ``training.curriculum``), the eye's centre in the eye frame (mm: the rig's, for the
+    round of a break) and its radius (mm), and where the exercise ends (its ``duration_s``, s; inf: none known, and
+    whether it ends once every target is reached: :func:`completion`)."""
 
     tip_radius_mm: float = 0.32
     wanted_grades: tuple[str, ...] = ("light", "moderate")
@@ -81,6 +103,8 @@ class MetricContext:
     eye_center_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     duration_s: float = math.inf
     end_when_targets_reached: bool = False
+    rings: tuple[Ring, ...] = ()
+    eye_radius_mm: float = 12.0
 
 
 @dataclass(frozen=True)
@@ -143,15 +167,22 @@ def exercise_completed(s: SessionData, c: MetricContext) -> float:
     return 1.0 if completion(s, c)[0] else 0.0
 
 
-def _shots(s: SessionData) -> list:
-    """The laser's shots: the slit lamp's (``laser_shot``) and the endolaser's (``endolaser_shot``: the same
-    ``position_mm``, ``grade``, ``diameter_um`` and ``zone``), in time order."""
+def _presses(s: SessionData) -> list:
+    """Every press of the laser's pedal: the slit lamp's (``laser_shot``) and the endolaser's (``endolaser_shot``:
+    the same ``position_mm``, ``grade``, ``diameter_um`` and ``zone``), in time order, the aiming beam's included."""
     return [e for e in s.events if e.kind in ("laser_shot", "endolaser_shot")]
+
+
+def _shots(s: SessionData) -> list:
+    """The laser's shots, in time order: the pedal's presses that fired the treatment beam (not those of a laser in
+    standby, which show the aiming beam only: reason ``aiming_only``)."""
+    return [e for e in _presses(s) if e.data.get("reason") != "aiming_only"]
 
 
 def treatment_time_s(s: SessionData, c: MetricContext) -> float:
     """Treatment time, s: from the exercise's start (``exercise_start``, else ``laser_exercise_start``, else
-    ``run_start``) to its last laser shot (0 without shots): a laser exercise runs on after the last burn."""
+    ``run_start``) to its last laser shot that fired (0 without shots; a press in standby, the aiming beam only, is
+    none): a laser exercise runs on after the last burn."""
     shots = _shots(s)
     if not shots:
         return 0.0
@@ -325,9 +356,21 @@ def _burns(s: SessionData, treatment: bool = True) -> list:
             and not (treatment and e.data["zone"] in FORBIDDEN_ZONES)]
 
 
+def _ruptures(e) -> bool:
+    """Whether the shot ``e`` heated the RPE past vaporisation (:data:`RPE_VAPORISATION_RISE_K`)."""
+    return float(e.data.get("peak_rise_k") or 0.0) >= RPE_VAPORISATION_RISE_K
+
+
 def laser_shots(s: SessionData, c: MetricContext) -> float:
-    """Laser shots fired, count (``laser_shot`` and ``endolaser_shot`` events, burned or not)."""
+    """Laser shots fired, count (``laser_shot`` and ``endolaser_shot`` events, burned or not; presses in standby,
+    the aiming beam only, are ``aiming_presses``)."""
     return float(len(_shots(s)))
+
+
+def aiming_presses(s: SessionData, c: MetricContext) -> float:
+    """Pedal presses in standby, count: ``laser_shot`` events of reason ``aiming_only`` (the aiming beam only: no
+    shot, no burn, no treatment time)."""
+    return float(len(_presses(s)) - len(_shots(s)))
 
 
 def laser_burns(s: SessionData, c: MetricContext) -> float:
@@ -335,11 +378,39 @@ def laser_burns(s: SessionData, c: MetricContext) -> float:
     return float(len(_burns(s)))
 
 
+def target_burns(s: SessionData, c: MetricContext) -> float:
+    """Burns in the target, count: the treatment's burns whose zone is the exercise's ``target`` (a barrage's band,
+    a panretinal zone), outside forbidden zones."""
+    return float(sum(e.data["zone"] == "target" for e in _burns(s)))
+
+
+def distinct_target_burns(s: SessionData, c: MetricContext) -> float:
+    """Distinct burns in the target, count: :func:`target_burns`, in time order, less those that overlap a burn
+    already counted (centres closer than their mean diameter: it treats no new retina), so that a heap of burns on
+    one spot counts once and burns spaced apart each count."""
+    counted: list[tuple[np.ndarray, float]] = []
+    for e in _burns(s):
+        if e.data["zone"] != "target":
+            continue
+        p, d = np.asarray(e.data["position_mm"], float), e.data["diameter_um"] * 1e-3
+        if all(float(np.linalg.norm(p - q)) >= 0.5 * (d + dq) for q, dq in counted):
+            counted.append((p, d))
+    return float(len(counted))
+
+
+def rupture_shots(s: SessionData, c: MetricContext) -> float:
+    """Ruptures, count: shots whose RPE rose past vaporisation (``peak_rise_k`` at or above
+    :data:`RPE_VAPORISATION_RISE_K`, 143 K over body temperature: 180 C, Sramek et al. 2009), whatever their grade
+    or zone: Bruch's membrane ruptures, the retina bleeds."""
+    return float(sum(_ruptures(e) for e in _shots(s)))
+
+
 def grade_on_target_share(s: SessionData, c: MetricContext) -> float:
     """Grade mix, 0..1: the share of the treatment's burns (outside forbidden zones) whose grade is one the exercise
-    wants (context ``wanted_grades``; 0 without burns)."""
+    wants (context ``wanted_grades``) and that did not rupture (:func:`rupture_shots`: however it looks, a burn
+    past vaporisation is never a wanted one); 0 without burns."""
     b = _burns(s)
-    return sum(e.data["grade"] in c.wanted_grades for e in b) / len(b) if b else 0.0
+    return sum(e.data["grade"] in c.wanted_grades and not _ruptures(e) for e in b) / len(b) if b else 0.0
 
 
 def intense_burn_share(s: SessionData, c: MetricContext) -> float:
@@ -348,10 +419,18 @@ def intense_burn_share(s: SessionData, c: MetricContext) -> float:
     return sum(e.data["grade"] == "intense" for e in b) / len(b) if b else 0.0
 
 
+def spaced_burns(s: SessionData, c: MetricContext) -> float:
+    """Burns whose spacing is judged, count: the treatment's burns where there are at least two (each has a nearest
+    neighbour), else 0: one burn or none is no spacing at all, not a perfect one."""
+    n = len(_burns(s))
+    return float(n) if n >= 2 else 0.0
+
+
 def spacing_error_widths(s: SessionData, c: MetricContext) -> float:
     """Spacing error, burn widths: for each of the treatment's burns (outside forbidden zones), the edge-to-edge gap
     to its nearest burn (centre distance less the two radii) over their mean diameter; the mean distance of that gap
-    outside the wanted range (context ``spacing_widths``). 0 with fewer than two burns (nothing to space)."""
+    outside the wanted range (context ``spacing_widths``). 0 with fewer than two burns, where a score credits it
+    nothing (it needs ``spaced_burns``: nothing spaced is no spacing)."""
     b = _burns(s)
     if len(b) < 2:
         return 0.0
@@ -386,6 +465,76 @@ def target_zone_share(s: SessionData, c: MetricContext) -> float:
     zone (0 without burns)."""
     b = _burns(s)
     return sum(e.data["zone"] == "target" for e in b) / len(b) if b else 0.0
+
+
+def _tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors across the unit normal ``n``: ``n x z`` (``n x x`` near the poles) and ``n x`` that, as
+    ``ocusim.laser_script.barrage_ring`` and ``ocusim.laser_exercise`` measure a ring's angles."""
+    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(n, a)
+
+
+def _arc_union(intervals: list[tuple[float, float]]) -> float:
+    """The length (rad) of the union of arcs ``(start, length)`` on the circle (start any angle, length >= 0)."""
+    two_pi = 2.0 * math.pi
+    pieces = []
+    for start, length in intervals:
+        if length >= two_pi:
+            return two_pi
+        a = start % two_pi
+        b = a + length
+        if b > two_pi:
+            pieces += [(a, two_pi), (0.0, b - two_pi)]
+        else:
+            pieces.append((a, b))
+    total, end = 0.0, -math.inf
+    for a, b in sorted(pieces):
+        if a > end:
+            total += b - a
+            end = b
+        elif b > end:
+            total += b - end
+            end = b
+    return min(total, two_pi)
+
+
+def _ring_walled(ring: Ring, burns: list, c: MetricContext) -> float:
+    """The share (0..1) of ``ring``'s circumference that ``burns`` (their data) in its band wall (see
+    :func:`ring_coverage`)."""
+    centre = np.asarray(c.eye_center_mm, float)
+    q = np.asarray(ring.center_mm, float) - centre
+    radius = float(np.linalg.norm(q))
+    n = q / radius
+    a, b = _tangent_basis(n)
+    # the ring is the circle ring_radius_mm of arc from the break: its radius off the break's axis
+    r_ring = radius * math.sin(ring.ring_radius_mm / radius)
+    reach = 0.5 * (1.0 + c.spacing_widths[1])  # a burn's reach from its centre, in its widths
+    arcs = []
+    for d in burns:
+        v = np.asarray(d["position_mm"], float) - centre
+        arc = radius * math.acos(max(-1.0, min(1.0, float(v @ n) / float(np.linalg.norm(v)))))
+        if abs(arc - ring.ring_radius_mm) > ring.band_mm / 2 or d["diameter_um"] <= 0:
+            continue
+        phi = math.atan2(float(v @ b), float(v @ a))
+        half = math.asin(min(1.0, reach * d["diameter_um"] * 1e-3 / r_ring))
+        arcs.append((phi - half, 2.0 * half))
+    return _arc_union(arcs) / (2 * math.pi)
+
+
+def ring_coverage(s: SessionData, c: MetricContext) -> float:
+    """Ring walled, 0..1: the share of each barrage ring's circumference (context ``rings``: the exercise's breaks)
+    that the treatment's burns in its band wall, the mean over the rings (0 without rings or burns). A burn whose
+    centre lies in the band (``ring_radius_mm`` +- ``band_mm / 2`` of arc from the break) walls the arc of the ring,
+    seen from the break, that it spans grown on each side by half the exercise's widest wanted gap (context
+    ``spacing_widths[1]``, in burn widths): burns spaced as the exercise asks, or closer, wall the ring between them
+    (their scars join), a wider gap leaves its excess open. A whole ring of burns spaced as wanted walls 1; a missing
+    burn opens the ring by its pitch less that widest gap; one burn, or a heap of them on one spot, walls its own
+    width and that gap."""
+    if not c.rings:
+        return 0.0
+    burns = [e.data for e in _burns(s)]
+    return float(np.mean([_ring_walled(r, burns, c) for r in c.rings]))
 
 
 SURROUND_STEP_DEG = 2.0  # the round of a break is sampled every this many degrees
@@ -440,11 +589,13 @@ METRICS: dict[str, Metric] = {m.name: m for m in (
     _metric(tears, "count"), _metric(tear_length_mm, "mm"), _metric(grasps, "count"),
     _metric(vitreous_removed_mm3, "mm³"), _metric(traction_events, "count"), _metric(attached_gel_cuts, "count"),
     _metric(retinal_breaks, "count"), _metric(retinal_break_size_mm, "mm"), _metric(targets_reached_share, "0..1"),
-    _metric(tracking_lost_s, "s"), _metric(laser_shots, "count"), _metric(laser_burns, "count"),
+    _metric(tracking_lost_s, "s"), _metric(laser_shots, "count"), _metric(aiming_presses, "count"),
+    _metric(laser_burns, "count"), _metric(target_burns, "count"), _metric(distinct_target_burns, "count"),
+    _metric(rupture_shots, "count"),
     _metric(grade_on_target_share, "0..1", needs="laser_burns"),
-    _metric(intense_burn_share, "0..1", needs="laser_burns"),
-    _metric(spacing_error_widths, "burn widths", needs="laser_burns"), _metric(forbidden_zone_hits, "count"),
-    _metric(target_zone_share, "0..1", needs="laser_burns"),
+    _metric(intense_burn_share, "0..1", needs="laser_burns"), _metric(spaced_burns, "count"),
+    _metric(spacing_error_widths, "burn widths", needs="spaced_burns"), _metric(forbidden_zone_hits, "count"),
+    _metric(target_zone_share, "0..1", needs="laser_burns"), _metric(ring_coverage, "0..1"),
     _metric(break_surround_share, "0..1", needs="laser_burns"),
     *(_metric(_zone_hits(z), "count", f"{z}_hits") for z in FORBIDDEN_ZONES),
     _metric(exercise_completed, "0 or 1"),

@@ -1,18 +1,24 @@
 """The HTML progress report (jinja2 + plotly): per user, the curriculum's progress, scores over time per exercise
 (plots), every session with its result (passed, failed, or incomplete: the exercise did not reach its end) and what
-cost its points, and the last sessions' key moments (contacts, tears, breaks, burns in forbidden zones, targets
-reached) over the tool tip's path read back from the session file. Every session file's SHA-256 is checked first
-against the one recorded with it: a tampered or missing file is said on its row and counted in the report's summary,
-and its moments are refused."""
+cost its points, and the last sessions' key moments (contacts, tears, breaks, burns in forbidden zones or past the
+RPE's vaporisation, targets reached) read back from the session file: over the tool tip's path, or, for a
+photocoagulation session (its ``laser_shot`` events; the slit lamp has no tracked tool), over a map of the fundus
+about the fovea (:func:`fundus_map`: every burn where it fell, the exercise's forbidden zones and targets). Every
+session file's SHA-256 is checked first against the one recorded with it: a tampered or missing file is said on its
+row and counted in the report's summary, and its moments are refused."""
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-__all__ = ["KEY_EVENTS", "MOMENTS", "FileCheck", "Report", "check_file", "write_report"]
+import numpy as np
+
+__all__ = ["KEY_EVENTS", "MOMENTS", "FileCheck", "Report", "check_file", "fundus_map", "fundus_xy", "write_report"]
 
 MOMENTS = 3  # the last sessions whose key moments are shown
 KEY_EVENTS = {"retina_contact_start": lambda d: f"retina touched ({1e3 * d['force_n']:.1f} mN)",
@@ -22,7 +28,25 @@ KEY_EVENTS = {"retina_contact_start": lambda d: f"retina touched ({1e3 * d['forc
               "retinal_break": lambda d: f"retinal break ({d['size_mm']:.2f} mm, {d['region']})",
               "target_reached": lambda d: f"target {d['target']} reached ({d['distance_mm']:.2f} mm)",
               "grasp": lambda d: f"grasp ({d['nodes']} nodes)",
-              "laser_shot": lambda d: f"laser burn in the {d['zone']}"}
+              "laser_shot": lambda d: " and ".join(
+                  ([f"laser burn in the {d['zone']}"] if d.get("zone") in ("fovea", "disc", "vessel") else [])
+                  + ([f"rupture (RPE +{d['peak_rise_k']:.0f} K)"] if _ruptured(d) else [])) or "laser shot"}
+FUNDUS_TEXTURE_PX = 1024  # the retina texture the photocoagulation mode finds its zones in (its runs' texture_px)
+GRADE_COLOURS = {"barely_visible": "#c9b458", "light": "#e3c46f", "moderate": "#f2efe6", "intense": "#ffffff",
+                 "none": "#888888"}
+
+
+def _ruptured(d: dict) -> bool:
+    from training.metrics import RPE_VAPORISATION_RISE_K
+
+    return float(d.get("peak_rise_k") or 0.0) >= RPE_VAPORISATION_RISE_K
+
+
+def _key(e) -> bool:
+    """Whether the event ``e`` is a key moment: a laser shot only where it burned a forbidden zone or ruptured."""
+    if e.kind not in KEY_EVENTS:
+        return False
+    return e.kind != "laser_shot" or e.data.get("zone") in ("fovea", "disc", "vessel") or _ruptured(e.data)
 
 
 @dataclass(frozen=True)
@@ -108,7 +132,160 @@ def _snapshots(rec, times: list[float], out_dir: Path) -> list[dict]:
     return out
 
 
-def _moments(rec, out_dir: Path, checked: FileCheck) -> dict:
+def fundus_xy(points_mm, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
+    """(N, 2) mm: retina points (N, 3, eye frame) on the azimuthal equidistant map about the fovea: each point at its
+    distance along the retina from the fovea (mm of arc), in its direction from there; with the fovea at the
+    posterior pole the map's x and y are the eye frame's (x towards +x, y towards +y: as the microscope sees the
+    fundus from the front)."""
+    c = np.asarray(center_mm, float)
+    f = (np.asarray(fovea_mm, float) - c) / radius_mm
+    e1 = np.array([1.0, 0.0, 0.0]) - f[0] * f
+    if np.linalg.norm(e1) < 1e-9:
+        e1 = np.array([0.0, 1.0, 0.0]) - f[1] * f
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e1, f)
+    u = np.asarray(points_mm, float).reshape(-1, 3) - c
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    cos = np.clip(u @ f, -1.0, 1.0)
+    v = u - cos[:, None] * f
+    norm = np.linalg.norm(v, axis=1)
+    scale = np.where(norm > 1e-12, radius_mm * np.arccos(cos) / np.where(norm > 1e-12, norm, 1.0), 0.0)
+    return np.column_stack([(v @ e1) * scale, (v @ e2) * scale])
+
+
+def _from_map(xy: np.ndarray, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
+    """The inverse of :func:`fundus_xy`: retina points (N, 3) of map points (N, 2)."""
+    c = np.asarray(center_mm, float)
+    f = (np.asarray(fovea_mm, float) - c) / radius_mm
+    e1 = np.array([1.0, 0.0, 0.0]) - f[0] * f
+    if np.linalg.norm(e1) < 1e-9:
+        e1 = np.array([0.0, 1.0, 0.0]) - f[1] * f
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e1, f)
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    theta = r / radius_mm
+    d = np.where(r[:, None] > 1e-12, (xy[:, :1] * e1 + xy[:, 1:] * e2) / np.where(r > 1e-12, r, 1.0)[:, None], 0.0)
+    return c + radius_mm * (np.cos(theta)[:, None] * f + np.sin(theta)[:, None] * d)
+
+
+def _circle(centre_mm, arc_mm: float, center_mm, radius_mm: float, n: int = 73) -> np.ndarray:
+    """(n, 3) retina points ``arc_mm`` of arc round ``centre_mm`` (closed: the first point again at the end)."""
+    c = np.asarray(center_mm, float)
+    q = (np.asarray(centre_mm, float) - c) / radius_mm
+    a = np.cross(q, [0.0, 0.0, 1.0] if abs(q[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(q, a)
+    g = arc_mm / radius_mm
+    phi = np.linspace(0.0, 2 * math.pi, n)
+    return c + radius_mm * (math.cos(g) * q + math.sin(g) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b))
+
+
+@functools.lru_cache(maxsize=4)
+def _zones(laser_exercise: str, radius_mm: float, center_mm: tuple):
+    """The photocoagulation exercise file's zones (``ocusim.laser_exercise.Zones``) on the retina texture its runs
+    use, or None where the file cannot be read."""
+    from ocusim.errors import ConfigError
+    from ocusim.laser_exercise import Zones, load_exercise
+    from render.eye import retina_texture
+
+    try:
+        lx = load_exercise(laser_exercise, radius_mm, np.asarray(center_mm, float))
+    except (ConfigError, OSError):
+        return None
+    return Zones(lx, np.ascontiguousarray(retina_texture(FUNDUS_TEXTURE_PX)[..., :3]), radius_mm,
+                 np.asarray(center_mm, float))
+
+
+def fundus_map(events: list, exercise=None, title: str = ""):
+    """A plotly figure of a photocoagulation session's burns on the fundus (:func:`fundus_xy`, mm about the fovea):
+    each ``laser_shot`` that reached the retina where it fell (by grade; ruptures marked), the key moments among them
+    (burns in forbidden zones, ruptures) with what happened, and, from ``exercise``'s photocoagulation file
+    (``training.curriculum.Exercise.laser_exercise``; None: none known, the map is about the posterior pole), its
+    forbidden zones (the fovea, the optic disc, the large vessels) and targets (a barrage's band, a panretinal
+    sector)."""
+    import plotly.graph_objects as go
+
+    from ocusim.laser_exercise import sphere_point
+    from training.metrics import MetricContext
+
+    ctx = exercise.context if exercise is not None else MetricContext()
+    c, R = np.asarray(ctx.eye_center_mm, float), float(ctx.eye_radius_mm)
+    zones = _zones(exercise.laser_exercise, R, tuple(c)) if exercise is not None and exercise.laser_exercise else None
+    fovea = zones.fovea_mm if zones is not None else c + np.array([0.0, 0.0, -R])
+
+    def xy(points) -> np.ndarray:
+        return fundus_xy(points, fovea, c, R)
+
+    shots = [e for e in events if e.kind == "laser_shot" and e.data.get("position_mm") is not None]
+    fig = go.Figure()
+    outlines: list[tuple[str, np.ndarray, dict]] = []
+    if zones is not None:
+        lx = zones.exercise
+        outlines.append(("fovea (forbidden)", xy(_circle(zones.fovea_mm, lx.fovea[2], c, R)),
+                         {"fill": "toself", "fillcolor": "rgba(220,40,40,0.25)", "line": {"color": "#c0392b"}}))
+        outlines.append(("optic disc (forbidden)", xy(_circle(zones.disc_mm, lx.disc_radius_mm, c, R)),
+                         {"fill": "toself", "fillcolor": "rgba(240,150,30,0.3)", "line": {"color": "#d35400"}}))
+        for t in lx.targets:
+            if t.kind == "barrage":
+                for k, edge in enumerate((t.ring_radius_mm - t.band_mm / 2, t.ring_radius_mm + t.band_mm / 2)):
+                    outlines.append((f"target band: {t.name}", xy(_circle(t.center_mm, edge, c, R)),
+                                     {"line": {"color": "#27ae60", "dash": "dash"}, "legendgroup": f"band {t.name}",
+                                      "showlegend": k == 0}))
+            else:
+                (p0, p1), (a0, a1) = t.polar_deg, t.azimuth_deg
+                side = np.linspace(0.0, 1.0, 25)
+                corners = ([(p0 + (p1 - p0) * s, a0) for s in side] + [(p1, a0 + (a1 - a0) * s) for s in side]
+                           + [(p1 - (p1 - p0) * s, a1) for s in side] + [(p0, a1 - (a1 - a0) * s) for s in side])
+                pts = np.array([sphere_point(pp, aa, R, c) for pp, aa in corners])
+                outlines.append((f"target zone: {t.name}", xy(pts), {"line": {"color": "#27ae60", "dash": "dash"}}))
+    drawn = [xy([e.data["position_mm"] for e in shots])] if shots else []
+    drawn += [o[1] for o in outlines]
+    half = max([float(np.abs(d).max()) for d in drawn if len(d)] + [2.0]) + 1.0
+    if zones is not None:  # the large vessels, forbidden: the zones' own vessel map sampled on the map's grid
+        n = 241
+        g = np.linspace(-half, half, n)
+        gx, gy = np.meshgrid(g, g)
+        pts = _from_map(np.column_stack([gx.ravel(), gy.ravel()]), fovea, c, R)
+        from render.eye import retina_uv
+
+        q = (pts - c) / R
+        uv = retina_uv(np.arccos(np.clip(-q[:, 2], -1.0, 1.0)), np.arctan2(q[:, 1], q[:, 0]))
+        size = zones.vessels.shape[0]
+        col = np.clip(np.round(uv[:, 0] * size - 0.5), 0, size - 1).astype(int)
+        row = np.clip(np.round((1 - uv[:, 1]) * size - 0.5), 0, size - 1).astype(int)
+        mask = zones.vessels[row, col].reshape(n, n)
+        fig.add_heatmap(x=g.tolist(), y=g.tolist(), z=mask.astype(np.uint8), zmin=0, zmax=1, showscale=False,
+                        colorscale=[[0, "rgba(0,0,0,0)"], [1, "rgba(123,36,28,0.55)"]], hoverinfo="skip",
+                        name="large vessels (forbidden)", showlegend=True)
+    for name, pts, style in outlines:
+        fig.add_scatter(x=pts[:, 0].tolist(), y=pts[:, 1].tolist(), mode="lines", name=name, hoverinfo="name",
+                        **style)
+    for grade in ("barely_visible", "light", "moderate", "intense", "none"):
+        mine = [e for e in shots if e.data["grade"] == grade]
+        if not mine:
+            continue
+        p = xy([e.data["position_mm"] for e in mine])
+        fig.add_scatter(x=p[:, 0].tolist(), y=p[:, 1].tolist(), mode="markers",
+                        name=f"burns: {grade.replace('_', ' ')}",
+                        marker={"size": 8, "color": GRADE_COLOURS[grade], "line": {"color": "#555", "width": 1}},
+                        text=[f"shot {e.data['shot']} at {e.t:.2f} s: {grade}, {e.data['diameter_um']:.0f} um, "
+                              f"{e.data['zone']}, RPE +{e.data['peak_rise_k']:.0f} K" for e in mine],
+                        hoverinfo="text")
+    keys = [e for e in shots if _key(e)]
+    if keys:
+        p = xy([e.data["position_mm"] for e in keys])
+        fig.add_scatter(x=p[:, 0].tolist(), y=p[:, 1].tolist(), mode="markers", name="key moments",
+                        marker={"size": 12, "symbol": "x-open", "color": "#4aa3ff", "line": {"width": 2}},
+                        text=[f"{e.t:.2f} s: {KEY_EVENTS[e.kind](e.data)}" for e in keys], hoverinfo="text")
+    axis = {"gridcolor": "rgba(255,255,255,0.12)", "zeroline": False, "range": [-half, half]}
+    fig.update_layout(title=title or "the burns on the fundus, about the fovea", height=480, width=600,
+                      xaxis={**axis, "title": "mm along the retina from the fovea (x)"},
+                      yaxis={**axis, "title": "mm along the retina from the fovea (y)", "scaleanchor": "x"},
+                      plot_bgcolor="#3b1d14", legend={"font": {"size": 11}})
+    return fig
+
+
+def _moments(rec, out_dir: Path, checked: FileCheck, exercise=None) -> dict:
     import plotly.graph_objects as go
 
     from training.session_data import read_session
@@ -124,10 +301,13 @@ def _moments(rec, out_dir: Path, checked: FileCheck) -> dict:
     except OSError as e:
         out["error"] = f"{path}: cannot be read ({e.strerror or e})"
         return out
-    events = [e for e in session.data.events if e.kind in KEY_EVENTS
-              and not (e.kind == "laser_shot" and e.data.get("zone") not in ("fovea", "disc", "vessel"))]
+    events = [e for e in session.data.events if _key(e)]
     out["events"] = [{"t": e.t, "what": KEY_EVENTS[e.kind](e.data)} for e in events]
     out["snapshots"] = _snapshots(rec, [e.t for e in events if e.kind != "target_reached"], out_dir)
+    if any(e.kind == "laser_shot" for e in session.data.events):  # the slit lamp: no tool, the burns on the fundus
+        fig = fundus_map(session.data.events, exercise, f"session {rec.id}: the burns on the fundus, about the fovea")
+        out["plot"] = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"moments-{rec.id}")
+        return out
     p = session.data.poses
     fig = go.Figure()
     fig.add_scatter(x=p.tool[:, 0], y=p.tool[:, 1], mode="lines", name="tool tip (eye frame)")
@@ -200,7 +380,7 @@ def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: b
                      "file": files[s.id].state, "file_note": files[s.id].note,
                      "lost": _lost(s.exercise, s.scores[-1])}
                     for s in mine]
-        moments = [_moments(s, out_dir, files[s.id]) for s in mine[-MOMENTS:]]
+        moments = [_moments(s, out_dir, files[s.id], curriculum.get(s.exercise)) for s in mine[-MOMENTS:]]
         bad = {state: sum(f.state == state for f in files.values()) for state in ("tampered", "missing",
                                                                                    "unreadable")}
         expert = next((x.name for x in records.users() if x.id == u.expert_id), None) if u.expert_id else None

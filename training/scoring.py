@@ -9,6 +9,10 @@ the exercise file's (``training/exercises/*.toml``, each with its ``source``); t
 
 - a rule earns ``fraction = clamp((value - zero) / (full - zero), 0, 1)`` of its share; a category's rules share it
   equally; a category is worth ``100 * weight / sum(weights)`` points;
+- a category ``scaled_by`` another earns its points times that one's earned share (its points over its worth): a
+  laser exercise's efficiency counts only as far as its target was achieved (a quick treatment that earned a tenth of
+  the target achievement's points earns a tenth of the efficiency points its time would), each of its rules scaled
+  alike (``scale`` in the rule, ``scaled_by`` and ``scale`` in the category);
 - a rule whose metric ``needs`` a count (``training.metrics.Metric``) earns nothing while that count is 0: a laser
   treatment that burned nothing has no grade mix, spacing or treatment time to credit (their values, 0, would
   otherwise read as perfect), so a barrage with no burns scores none of its categories;
@@ -75,6 +79,8 @@ class ScoreResult:
             for r in c["rules"]:
                 if r["lost"] > 0:
                     why = f"({r['void']})" if r.get("void") else f"= {r['value']:.4g} {r['unit']}"
+                    if not r.get("void") and r.get("scale", 1.0) < 1.0:
+                        why += f" (x{r['scale']:.2f}: scaled by {c.get('scaled_by')})"
                     out.append((f"{name}: {r['metric']} {why}", r["lost"]))
         out += [(f"{p['complication']} x{p['count']:g}", p["points"]) for p in self.penalties]
         return sorted(out, key=lambda x: -x[1])
@@ -88,23 +94,34 @@ def score_session(exercise: Exercise, session: SessionData) -> ScoreResult:
     completed, ending = completion(session, exercise.context)
     total_weight = sum(c.weight for c in exercise.categories)
     categories = {}
-    earned = 0.0
-    for c in exercise.categories:
+    # the unscaled categories first: a scaled one reads the share its scaling category earned
+    for c in sorted(exercise.categories, key=lambda c: c.scaled_by is not None):
         worth = 100.0 * c.weight / total_weight
         share = worth / len(c.rules)
+        scale = None
+        if c.scaled_by is not None:
+            by = categories[c.scaled_by]
+            scale = by["points"] / by["max_points"] if by["max_points"] > 0 else 0.0
         rules, points = [], 0.0
         for r in c.rules:
             needs = METRICS[r.metric].needs
             void = f"no {needs}" if needs is not None and metrics[needs] <= 0 else None
             got = 0.0 if void else share * r.fraction(metrics[r.metric])
+            if scale is not None:
+                got *= scale
             rule = {"metric": r.metric, "unit": METRICS[r.metric].unit, "value": metrics[r.metric], "points": got,
                     "max_points": share, "lost": share - got}
             if void:  # only then: a score that credited its rules reads as it did before rules could be void
                 rule["void"] = void
+            if scale is not None:  # likewise
+                rule["scale"] = scale
             rules.append(rule)
             points += got
         categories[c.name] = {"points": points, "max_points": worth, "rules": rules, "source": c.source}
-        earned += points
+        if scale is not None:
+            categories[c.name] |= {"scaled_by": c.scaled_by, "scale": scale}
+    categories = {c.name: categories[c.name] for c in exercise.categories}  # in the exercise's order
+    earned = sum(c["points"] for c in categories.values())
     penalties, off = [], 0.0
     for p in exercise.penalties:
         count = metrics[p.metric]

@@ -66,9 +66,10 @@ def test_a_scripted_run_says_it_fires_its_own_laser(capsys, tmp_path):
     assert code == 0, err
     said = " ".join(err.split())
     assert "note: the scripted barrage fires its own laser: single burns 300 mW, 150 ms, 200 um spots" in said, said
+    packed = "".join(err.split())  # the console wraps long lines anywhere, a path included
     for key in ("[controls] laser_power_mw = 1000", "[controls] laser_duration_ms = 500",
                 "[controls] laser_spot_um = 500"):
-        assert f"{key} ({cfg})" in said, said
+        assert "".join(f"{key} ({cfg})".split()) in packed, said
     shots = [e["data"] for e in read_session(session).topic(EVENTS_TOPIC) if e["kind"] == "laser_shot"]
     assert shots and all((s["power_mw"], s["duration_ms"], s["spot_um"]) ==
                          (SCRIPT_LASER["laser_power_mw"], SCRIPT_LASER["laser_duration_ms"],

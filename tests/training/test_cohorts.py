@@ -39,13 +39,16 @@ def _penalties_move_by_their_points(ex, f, before: float):
     from training.metrics import SessionData
     from training.scoring import score_session
 
-    def shot(zone):
+    def shot(zone, rise_k=30.0, grade="moderate"):
         return [Event(0.5, "laser_shot", {"shot": 999, "pattern": None, "view": "central", "position_mm": [0, 0, -12],
                                           "power_mw": 300.0, "duration_ms": 150.0, "spot_um": 200.0, "focus_mm": 0.0,
-                                          "beam_um": 200.0, "peak_rise_k": 30.0, "grade": "moderate",
-                                          "diameter_um": 300.0, "zone": zone, "reason": None})]
+                                          "beam_um": 200.0, "peak_rise_k": rise_k, "grade": grade,
+                                          "diameter_um": 300.0 if grade != "none" else 0.0, "zone": zone,
+                                          "reason": None})]
 
     units = {"fovea_hits": shot("fovea"), "disc_hits": shot("disc"), "vessel_hits": shot("vessel"),
+             # past the RPE's vaporisation; graded none so that only its penalty moves the score
+             "rupture_shots": shot("other", 400.0, "none"),
              "retinal_breaks": [Event(0.5, "retinal_break", {"region": "base", "position_mm": [0.0, 11.0, -3.0],
                                                              "size_mm": 0.3, "traction_mn": 2.2})],
              "retinal_contacts": [Event(0.5, "retina_contact_start", {"trocar": "light", "force_n": 0.0}),
@@ -120,6 +123,9 @@ def test_experts_and_novices_score_apart(exercise, cohorts):
                 assert msg["metrics"]["spacing_error_widths"] == pytest.approx(end["spacing_error_widths"], abs=1e-3)
                 compared += 1
         assert compared >= 2
+        # the experts' treatment passes the exercise's mark (their runs end after their last burn, before the
+        # exercise's duration: incomplete, so "passed" itself stays false; the score is what is checked)
+        assert min(expert.scores) >= ex.pass_score, expert.scores
 
 
 @pytest.mark.slow

@@ -76,8 +76,12 @@ def _shot(n: int, t: float) -> tuple:
 
 @pytest.mark.parametrize("name", sorted(n for n, e in load_curriculum().items() if e.mode == "photocoagulation"))
 def test_a_photocoagulation_run_stopped_early_is_incomplete(name, tmp_path, write_session):
+    from ocusim.laser_exercise import load_exercise
+
     ex = find_exercise(name)
-    assert not ex.end_when_targets_reached and ex.duration_s == 600.0  # its own definition: a 600-s treatment
+    # its own definition: the treatment its laser exercise file lays out, as long as that file runs (a run by hand
+    # runs the file's duration_s, at most the exercise's: they are one length, so such a run can be complete)
+    assert not ex.end_when_targets_reached and ex.duration_s == load_exercise(ex.laser_exercise).duration_s
 
     def session(end_t: float, file: str):
         events = [(0.0, "exercise_start", {"exercise": name, "targets": 0})]

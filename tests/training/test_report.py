@@ -135,3 +135,101 @@ def test_expert_report_covers_students_and_refuses_tampered_moments(trained, cli
     assert f"{p}: changed since it was recorded (SHA-256 differs): tampered, refused" in html
     code, _, err = cli("report", "--out", out)
     assert code == 1 and "--out" in err and "not empty; pass --force" in err
+
+
+def test_a_laser_sessions_moments_map_its_burns_on_the_fundus(user_env, tmp_path, write_session, cli):
+    """A photocoagulation session has no tool path (the slit lamp is not a tracked instrument): its key-moment plot
+    maps the burns from the shots' own positions on the fundus about the fovea (each at its distance along the retina
+    from it, in its direction: worked out here from the events), the burn in the fovea marked there, with the
+    exercise's forbidden zones and its target band."""
+    import math
+
+    import numpy as np
+
+    from ocusim.laser_exercise import load_exercise
+    from training.auth import hash_password
+    from training.curriculum import find_exercise
+    from training.records import open_records, record_session
+    from training.scoring import score_session
+    from training.session_data import read_session
+
+    ex = find_exercise("slit_lamp_barrage")
+    R = 12.0
+    lx = load_exercise(ex.laser_exercise, R, np.zeros(3))
+    [target] = lx.targets
+    assert lx.fovea == (0.0, 0.0, 0.75)  # at the posterior pole: the map's centre, its x and y the eye frame's
+    n = target.center_mm / R
+    a = np.cross(n, [0.0, 0.0, 1.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    g = target.ring_radius_mm / R
+    ring = [R * (math.cos(g) * n + math.sin(g) * (math.cos(f) * a + math.sin(f) * b))
+            for f in np.radians(np.arange(0.0, 360.0, 30.0))]
+
+    def shot(k, t, p, zone):
+        return (t, "laser_shot", {"shot": k, "pattern": None, "view": "mirror_1", "position_mm": [float(x) for x in p],
+                                  "power_mw": 300.0, "duration_ms": 150.0, "spot_um": 200.0, "focus_mm": 0.0,
+                                  "beam_um": 216.0, "peak_rise_k": 90.0, "grade": "moderate", "diameter_um": 340.0,
+                                  "zone": zone, "reason": None})
+
+    events = [(0.0, "exercise_start", {"exercise": ex.name, "targets": 0})]
+    events += [shot(k + 1, 0.5 + 0.65 * k, p, "target") for k, p in enumerate(ring)]
+    events += [shot(13, 9.0, [0.0, 0.0, -R], "fovea")]
+    events += [(12.0, "exercise_end", {"exercise": ex.name, "peeled_fraction": 0.0, "targets_reached": 0})]
+    path = write_session(tmp_path / "laser.mcap", events)  # no /exercise/poses tips: the slit lamp has none
+    r = open_records()
+    r.add_user("eve", "expert", hash_password("evepass12"))
+    r.add_user("sam", "student", "x", expert="eve")
+    r.close()
+    score = score_session(ex, read_session(path).data).to_json()
+    rec_id = record_session(None, "sam", path, ex.name, score, "w")
+    assert cli("login", "eve", "--password-stdin", stdin="evepass12\n")[0] == 0
+    out = tmp_path / "report"
+    code, _, err = cli("report", "sam", "--out", out)
+    assert code == 0, err
+
+    def on_map(p):  # the azimuthal equidistant map about the posterior pole, by hand
+        p = np.asarray(p, float)
+        theta = math.acos(-p[2] / np.linalg.norm(p))
+        az = math.atan2(p[1], p[0])
+        return R * theta * math.cos(az), R * theta * math.sin(az)
+
+    expected = [on_map(e[2]["position_mm"]) for e in events if e[1] == "laser_shot"]
+    with _browser() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page()
+        page.goto((out / "index.html").as_uri())
+        div = f"moments-{rec_id}"
+        page.wait_for_function(f"document.querySelector('#{div} .main-svg') !== null", timeout=20000)
+        traces = page.evaluate(f"document.getElementById('{div}').data.filter(t => t.type !== 'heatmap').map("
+                               f"t => ({{name: t.name, x: Array.from(t.x), "
+                               f"y: Array.from(t.y), text: t.text ? Array.from(t.text) : []}}))")
+        # the vessels' map as plotly drew it (its full data: the arrays decoded), texels marked
+        vessels = page.evaluate(f"document.getElementById('{div}')._fullData.filter(t => t.type === 'heatmap')"
+                                f".map(t => [t.name, Array.from(t.z).reduce((n, r) => n + Array.from(r)"
+                                f".filter(v => v > 0).length, 0)])")
+        html = page.content()
+        browser.close()
+    by = {t["name"]: t for t in traces}
+    burns = [xy for t in traces if t["name"].startswith("burns") for xy in zip(t["x"], t["y"], strict=True)]
+    assert len(burns) == 13
+    gap = np.linalg.norm(np.asarray(burns)[:, None] - np.asarray(expected)[None], axis=2)
+    assert np.allclose(gap.min(axis=0), 0.0, atol=1e-6) and np.allclose(gap.min(axis=1), 0.0, atol=1e-6)
+    # the key moment, the burn in the fovea, where it fell (the map's centre) and said
+    keys = by["key moments"]
+    assert np.allclose([keys["x"], keys["y"]], [[0.0], [0.0]], atol=1e-6)
+    assert len(keys["text"]) == 1 and "laser burn in the fovea" in keys["text"][0]
+    assert "t = 9.00 s: laser burn in the fovea" in html
+    # the forbidden zones: the fovea's disc 0.75 mm of retina round the map's centre, the optic disc, the vessels
+    fovea = np.hypot(by["fovea (forbidden)"]["x"], by["fovea (forbidden)"]["y"])
+    assert np.allclose(fovea, 0.75, atol=1e-6)
+    assert len(by["optic disc (forbidden)"]["x"]) > 10
+    [(name, marked)] = vessels
+    assert name == "large vessels (forbidden)" and marked > 100
+    # the barrage's band: the ring's burns lie between its two edges, along each burn's direction from the break
+    bands = [t for t in traces if t["name"] == "target band: tear"]
+    assert len(bands) == 2
+    centre = np.array(on_map(target.center_mm))
+    for t in bands:
+        d = np.hypot(np.array(t["x"]) - centre[0], np.array(t["y"]) - centre[1])
+        assert d.min() > 0.5 and d.max() < 2.5  # round the break, near the ring's 1.2 mm

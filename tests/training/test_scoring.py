@@ -76,11 +76,28 @@ def test_the_arithmetic_by_hand():
     assert set(msg) == {"exercise", "score", "categories", "penalties", "metrics", "passed"}
 
 
-def _shot(n, pos, zone="target", grade="light"):
+def _shot(n, pos, zone="target", grade="light", rise_k=25.0):
     return (1.0 + 0.01 * n, "laser_shot", {
         "shot": n, "pattern": None, "view": "central", "position_mm": pos, "power_mw": 200.0, "duration_ms": 100.0,
-        "spot_um": 200.0, "focus_mm": 0.0, "beam_um": 200.0, "peak_rise_k": 25.0, "grade": grade,
-        "diameter_um": 200.0, "zone": zone, "reason": None})
+        "spot_um": 200.0, "focus_mm": 0.0, "beam_um": 200.0, "peak_rise_k": rise_k, "grade": grade,
+        "diameter_um": 200.0 if grade != "none" else 0.0, "zone": zone, "reason": None})
+
+
+def _ring_points(ring, eye_center_mm, width_mm: float = 0.2) -> list[list[float]]:
+    """Burns round a barrage ring (``training.metrics.Ring``), three quarters of a width apart edge to edge."""
+    import math
+
+    c = np.asarray(eye_center_mm, float)
+    q = np.asarray(ring.center_mm, float) - c
+    radius = float(np.linalg.norm(q))
+    n = q / radius
+    a = np.cross(n, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    g = ring.ring_radius_mm / radius
+    k = int(2 * math.pi * radius * math.sin(g) / (1.75 * width_mm))
+    return [(c + radius * (math.cos(g) * n + math.sin(g) * (math.cos(f) * a + math.sin(f) * b))).tolist()
+            for f in np.linspace(0.0, 2 * math.pi, k, endpoint=False)]
 
 
 def _good_session(ex) -> SessionData:
@@ -99,6 +116,10 @@ def _good_session(ex) -> SessionData:
             for j in range(12):
                 k += 1
                 items.append(_shot(k, [0.35 * i, 0.35 * j, -12.0]))
+        for ring in ex.context.rings:  # and a barrage walls its break all the way round
+            for p in _ring_points(ring, ex.context.eye_center_mm):
+                k += 1
+                items.append(_shot(k, p))
     items.append((end, "exercise_end", {"exercise": ex.name, "peeled_fraction": 0.5,
                                         "targets_reached": len(ex.targets)}))
     t = np.linspace(0, end, 20)
@@ -115,6 +136,9 @@ UNIT = {
     "fovea_hits": lambda t: [_shot(900 + int(t * 10), [0.0, 0.0, -12.0 + 6.0], "fovea")],
     "disc_hits": lambda t: [_shot(900 + int(t * 10), [3.0, 0.0, -20.0], "disc")],
     "vessel_hits": lambda t: [_shot(900 + int(t * 10), [-3.0, 0.0, -20.0], "vessel")],
+    # a shot past the RPE's vaporisation (143 K over body temperature); graded none here so that it moves nothing
+    # but its penalty (a visible one would change the burns' shares and spacing too)
+    "rupture_shots": lambda t: [_shot(900 + int(t * 10), [-3.0, 0.0, -20.0], "other", "none", rise_k=400.0)],
 }
 
 
@@ -170,10 +194,23 @@ def test_a_laser_exercise_without_burns_earns_nothing(name):
         assert all(c["points"] == 0.0 for c in r.categories.values()), (shots, r.categories)
         assert r.score == 0.0 and not r.passed
         voided = [rule for c in r.categories.values() for rule in c["rules"] if "void" in rule]
-        assert voided and all(rule["void"] == "no laser_burns" for rule in voided)
+        # the spacing needs two burns (spaced_burns), the rest one
+        assert voided and all(rule["void"] == ("no spaced_burns" if rule["metric"] == "spacing_error_widths"
+                                               else "no laser_burns") for rule in voided)
         assert any("(no laser_burns)" in what for what, _ in r.lost_points())
-    # one visible burn on target is a treatment again: its quality and time are scored from their values
+    # one visible burn on target is a treatment again: its quality is scored from its values, but one burn has no
+    # spacing to judge (void), and a category scaled by the target's achievement (efficiency) earns as far as one
+    # burn achieved it
     one = score_session(ex, SessionData(_events([start, _shot(1, [0.0, 0.0, -12.0]), end])))
-    assert one.categories["tissue treatment"]["points"] > 0 and one.categories["efficiency"]["points"] > 0
-    # and its rules read as before rules could be void (a session recorded then re-scores to the same message)
-    assert not any("void" in rule for c in one.categories.values() for rule in c["rules"])
+    assert one.categories["tissue treatment"]["points"] > 0
+    for c in ex.categories:
+        got = one.categories[c.name]
+        if c.scaled_by is None:
+            continue
+        by = one.categories[c.scaled_by]
+        assert got["scale"] == pytest.approx(by["points"] / by["max_points"])
+        assert got["points"] <= got["max_points"] * got["scale"] + 1e-12
+    assert ex.name != "endolaser_retinopexy" or one.categories["efficiency"]["points"] > 0  # not scaled there
+    voided = [rule for c in one.categories.values() for rule in c["rules"] if "void" in rule]
+    assert [rule["metric"] for rule in voided] == ["spacing_error_widths"]
+    assert voided[0]["void"] == "no spaced_burns" and voided[0]["points"] == 0.0
