@@ -52,7 +52,8 @@ def _show(ex) -> list[str]:
                      f"{t.height_mm:g} mm above the retina, within {t.radius_mm:g} mm")
     total = sum(c.weight for c in ex.categories)
     for c in ex.categories:
-        lines.append(f"  {c.name}: {100 * c.weight / total:.1f} points ({c.source})")
+        scaled = f", times the share earned of {c.scaled_by}" if c.scaled_by else ""
+        lines.append(f"  {c.name}: {100 * c.weight / total:.1f} points{scaled} ({c.source})")
         lines += [f"    {r.metric}: all points at {r.full:g}, none at {r.zero:g}" for r in c.rules]
     lines += [f"  penalty {p.complication}: -{p.points:g} per {p.metric}, at most -{p.max_points:g} ({p.source})"
               for p in ex.penalties]
