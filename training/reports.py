@@ -132,18 +132,24 @@ def _snapshots(rec, times: list[float], out_dir: Path) -> list[dict]:
     return out
 
 
-def fundus_xy(points_mm, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
-    """(N, 2) mm: retina points (N, 3, eye frame) on the azimuthal equidistant map about the fovea: each point at its
-    distance along the retina from the fovea (mm of arc), in its direction from there; with the fovea at the
-    posterior pole the map's x and y are the eye frame's (x towards +x, y towards +y: as the microscope sees the
-    fundus from the front)."""
+def _map_frame(fovea_mm, center_mm, radius_mm: float):
+    """The fundus map's frame: the eye's centre, the unit vector to the fovea and the map's x and y axes (unit, at
+    right angles to it: x the eye frame's +x where the fovea allows, else +y)."""
     c = np.asarray(center_mm, float)
     f = (np.asarray(fovea_mm, float) - c) / radius_mm
     e1 = np.array([1.0, 0.0, 0.0]) - f[0] * f
     if np.linalg.norm(e1) < 1e-9:
         e1 = np.array([0.0, 1.0, 0.0]) - f[1] * f
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(e1, f)
+    return c, f, e1, np.cross(e1, f)
+
+
+def fundus_xy(points_mm, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
+    """(N, 2) mm: retina points (N, 3, eye frame) on the azimuthal equidistant map about the fovea: each point at its
+    distance along the retina from the fovea (mm of arc), in its direction from there; with the fovea at the
+    posterior pole the map's x and y are the eye frame's (x towards +x, y towards +y: as the microscope sees the
+    fundus from the front)."""
+    c, f, e1, e2 = _map_frame(fovea_mm, center_mm, radius_mm)
     u = np.asarray(points_mm, float).reshape(-1, 3) - c
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     cos = np.clip(u @ f, -1.0, 1.0)
@@ -155,13 +161,7 @@ def fundus_xy(points_mm, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
 
 def _from_map(xy: np.ndarray, fovea_mm, center_mm, radius_mm: float) -> np.ndarray:
     """The inverse of :func:`fundus_xy`: retina points (N, 3) of map points (N, 2)."""
-    c = np.asarray(center_mm, float)
-    f = (np.asarray(fovea_mm, float) - c) / radius_mm
-    e1 = np.array([1.0, 0.0, 0.0]) - f[0] * f
-    if np.linalg.norm(e1) < 1e-9:
-        e1 = np.array([0.0, 1.0, 0.0]) - f[1] * f
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(e1, f)
+    c, f, e1, e2 = _map_frame(fovea_mm, center_mm, radius_mm)
     r = np.hypot(xy[:, 0], xy[:, 1])
     theta = r / radius_mm
     d = np.where(r[:, None] > 1e-12, (xy[:, :1] * e1 + xy[:, 1:] * e2) / np.where(r > 1e-12, r, 1.0)[:, None], 0.0)
