@@ -210,7 +210,8 @@ def test_a_laser_exercise_without_burns_earns_nothing(name):
         by = one.categories[c.scaled_by]
         assert got["scale"] == pytest.approx(by["points"] / by["max_points"])
         assert got["points"] <= got["max_points"] * got["scale"] + 1e-12
-    assert ex.name != "endolaser_retinopexy" or one.categories["efficiency"]["points"] > 0  # not scaled there
+    # every laser exercise's efficiency counts as far as its target was achieved (the retinopexy's too: its ring)
+    assert {c.name: c.scaled_by for c in ex.categories}["efficiency"] == "target achievement"
     voided = [rule for c in one.categories.values() for rule in c["rules"] if "void" in rule]
     assert [rule["metric"] for rule in voided] == ["spacing_error_widths"]
     assert voided[0]["void"] == "no spaced_burns" and voided[0]["points"] == 0.0
