@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ocusim.config import MAX_DURATION_S, Config, check_config, to_toml
+from ocusim.loop import Unclosed
 from ocusim.stages.link import EmulatorProcess
 
 __all__ = ["NOT_FOR_THIS_MODE", "VIEW_NICE", "SlitLampEmulator", "barrage_script", "build_replay",
@@ -507,24 +508,6 @@ class _Chain:
             raise failed
 
 
-class _Unscored:
-    """The laser stage of a cut-off run's replay: it runs as live, and adds no score as it closes."""
-
-    name = "laser"
-
-    def __init__(self, laser):
-        self.laser = laser
-
-    def open(self, sim) -> None:
-        self.laser.open(sim)
-
-    def run(self, tick, sim) -> None:
-        self.laser.run(tick, sim)
-
-    def close(self) -> None:
-        pass
-
-
 def build_replay(sf, config, extra_stages=None):
     """A photocoagulation session's replay: the mode over the recorded settings (``/slitlamp/settings``), its
     exercise from the attachment, the laser ending where the run ended; the retina's checksum every second.
@@ -560,7 +543,7 @@ def build_replay(sf, config, extra_stages=None):
     run = build(config, exercise, script, None, rig=rig, texture_px=1024, end_s=end_s)
     if not ends:
         # a run cut off (killed) never scored its exercise: neither does its replay when it closes
-        run.loop.replace("laser", _Unscored(run.stages["laser"]))
+        run.loop.replace("laser", Unclosed(run.stages["laser"]))
     run.sim.tissues["retina"] = RetinaTissue(run.stages["laser"].photo.layer)
     checks = TissueChecksumStage(run.loop.base_hz)
     run.loop.add(checks, run.loop.base_hz)

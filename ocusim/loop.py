@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any, Protocol
 
-__all__ = ["Loop", "Stage", "StageTiming", "Tick"]
+__all__ = ["Loop", "Stage", "StageTiming", "Tick", "Unclosed"]
 
 
 class Stage(Protocol):
@@ -33,6 +33,24 @@ class Stage(Protocol):
     def run(self, tick: Tick, sim: Any) -> None: ...
 
     def close(self) -> None: ...
+
+
+class Unclosed:
+    """``stage`` run as it is, under its name, with its ``close()`` left out: the replay of a run cut off (killed)
+    before it closed the stage, so that what closing writes (a laser exercise's score, an exercise's end) is not
+    added where the recording never had it."""
+
+    def __init__(self, stage: Stage):
+        self.stage, self.name = stage, stage.name
+
+    def open(self, sim: Any) -> None:
+        self.stage.open(sim)
+
+    def run(self, tick: Tick, sim: Any) -> None:
+        self.stage.run(tick, sim)
+
+    def close(self) -> None:
+        pass
 
 
 @dataclass(frozen=True)

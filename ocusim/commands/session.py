@@ -211,7 +211,9 @@ class _ExerciseReplay:
             # a run cut off (killed) never closed its exercise: no exercise_end, no score; its replay, compared up to
             # the file's last tissue checksum (ocusim.session_replay), closes the stage without them either
             self.notes.append(f"the exercise {names[0]} was not scored: the run was cut off before its end")
-            return [(_CutOffExercise(self.stage), camera_hz)]
+            from ocusim.loop import Unclosed
+
+            return [(Unclosed(self.stage), camera_hz)]
         scores = sf.topic(SCORES_TOPIC)
         self.recorded = scores[-1] if scores else None
         return [(self.stage, camera_hz)]
@@ -229,23 +231,3 @@ class _ExerciseReplay:
         diff = next((k for k in want if got.get(k) != want[k]), "score")
         return (f"/scores: {diff} recorded {json.dumps(want.get(diff))[:120]}, "
                 f"replayed {json.dumps(got.get(diff))[:120]}")
-
-
-class _CutOffExercise:
-    """The exercise's stage in the replay of a cut-off session (no ``run_end``: a killed run): it runs as in the
-    run, and adds neither ``exercise_end`` nor a score when it closes, as the killed run never closed it (its events
-    up to the cut are compared with the rest, field for field)."""
-
-    name = "exercise"
-
-    def __init__(self, stage):
-        self.stage = stage
-
-    def open(self, sim) -> None:
-        self.stage.open(sim)
-
-    def run(self, tick, sim) -> None:
-        self.stage.run(tick, sim)
-
-    def close(self) -> None:
-        pass

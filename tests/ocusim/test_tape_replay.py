@@ -78,6 +78,20 @@ class _KeysAfterFrames(ScriptedKeys):
         return super().__call__(t)
 
 
+def _replayed_digests(path, times: list[float]) -> dict[float, str]:
+    """The retina's digest in a headless replay of the session at ``path`` (3 s), at the tick of each of ``times``
+    (s): time -> digest, every tick asked for hashed."""
+    sf = read_session(path)
+    run, _ = build_replay(sf, load_session_config(sf))
+    base = run.loop.base_hz
+    ticks = {round(t * base) for t in times}
+    probe = _RetinaProbe(run.stages["laser"].photo.layer, ticks)
+    run.loop.add(probe, base)
+    Session(run.loop, run.sim, mode="replay", source="test").run(3.0)
+    assert set(probe.digests) == ticks
+    return {t: probe.digests[round(t * base)] for t in times}
+
+
 def _splits(times: list[float]) -> list[int]:
     """Where the frames' time goes back (a new run of the replay)."""
     return [i for i in range(1, len(times)) if times[i] < times[i - 1]]
@@ -100,19 +114,13 @@ def test_a_photocoagulation_tape_shows_the_burns_of_the_replayed_time(xdisplay, 
     before, after = frames[:splits[0]], frames[splits[0]:]
     assert max(t for t, _ in before) > 1.9 and min(t for t, _ in after) < 0.5, times
     # the reference: a headless replay of the file, the retina hashed at every frame's tick
-    sf = read_session(photo_session)
-    run, _ = build_replay(sf, load_session_config(sf))
-    base = run.loop.base_hz
-    ticks = {round(t * base) for t in times}
-    probe = _RetinaProbe(run.stages["laser"].photo.layer, ticks)
-    run.loop.add(probe, base)
-    Session(run.loop, run.sim, mode="replay", source="test").run(3.0)
-    assert set(probe.digests) == ticks
-    wrong = [(t, d[:12], probe.digests[round(t * base)][:12]) for t, d in frames if d != probe.digests[round(t * base)]]
+    reference = _replayed_digests(photo_session, times)
+    wrong = [(t, d[:12], reference[t][:12]) for t, d in frames if d != reference[t]]
     assert not wrong, wrong
     # and the burns are there to be seen: the view's retina changes with the shots, and after the seek back its
     # frames before the first shot are those of an unburned retina again
-    shots = [e["t"] for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "laser_shot" and e["data"]["grade"] != "none"]
+    events = read_session(photo_session).topic(EVENTS_TOPIC)
+    shots = [e["t"] for e in events if e["kind"] == "laser_shot" and e["data"]["grade"] != "none"]
     assert shots and shots[0] < 0.8
     early = {d for t, d in after if t < shots[0]}
     late = {d for t, d in before if t > shots[1] + 0.1}
@@ -168,14 +176,8 @@ def test_a_seek_ahead_runs_on_from_the_current_time_and_shows_its_progress(xdisp
     times = [t for t, _ in tape.view.inner.digests]
     assert not _splits(times), times  # never from 0 again
     assert any(0.5 < t < 2.9 for t in times), times  # frames of the seek's progress
-    sf = read_session(photo_session)
-    run, _ = build_replay(sf, load_session_config(sf))
-    base = run.loop.base_hz
-    ticks = {round(t * base) for t in times}
-    probe = _RetinaProbe(run.stages["laser"].photo.layer, ticks)
-    run.loop.add(probe, base)
-    Session(run.loop, run.sim, mode="replay", source="test").run(3.0)
-    assert all(d == probe.digests[round(t * base)] for t, d in tape.view.inner.digests)
+    reference = _replayed_digests(photo_session, times)
+    assert all(d == reference[t] for t, d in tape.view.inner.digests)
 
 
 def test_a_single_step_says_the_time_it_stepped_to(xdisplay, photo_session, monkeypatch):
