@@ -260,7 +260,7 @@ class Vitreous:
         cut_attached: dict[str, int] = {}
         cm.blocked.zero_()
         port_u = None
-        capture_u = 0.0
+        capture_u = bite = 0.0
         if vit is not None:
             # the vacuum the pedal asks (the instrument's suction, 0..1 of 650 mmHg), up to the console's setting
             vacuum = min(settings.vacuum_mmhg, min(max(vit.suction, 0.0), 1.0) * MAX_VACUUM_MMHG)
@@ -272,11 +272,10 @@ class Vitreous:
             reach = max(capture, vit.radius_mm + bite_radius_mm(settings, 1.0, dt)) + 2.0 * h
             port_u, capture_u = port / UNIT_MM, capture / UNIT_MM
             lo_b, span, count = self._blocks_about(port - reach, port + reach)
-            fluid = 0.0
-            hold_u = capture_u
+            bite = capture
             if settings.vacuum_mmhg > 0:
-                in_port, taut, taut_per_unit, fluid, hold_u = self._draw(dt, settings, vit.radius_mm, port, port_u,
-                                                                         capture_u, reach, lo_b, span, count)
+                in_port, taut, taut_per_unit, bite = self._draw(dt, settings, vit.radius_mm, port, port_u, capture,
+                                                                reach, lo_b, span, count)
             else:
                 self._carry = 0.0
             self._phase += settings.cut_rate_cpm / 60.0 * dt
@@ -284,9 +283,7 @@ class Vitreous:
             self._phase -= cuts
             if cuts and settings.vacuum_mmhg > 0:  # without aspiration what a cut severs stays where it is
                 self._removed_k.zero_()
-                # a cut takes the gel in the port's reach, or the sphere that holds the flow since the last removal
-                # (a cycle's, or the tick's where a tick holds several cuts) if larger
-                bite = max(capture, vit.radius_mm + bite_radius_mm(settings, fluid, dt))
+                # a cut takes the bite the suction drew its flow into (see _draw)
                 self.last_bite_mm = bite
                 lo_c, span_c, count_c = self._blocks_about(port - bite, port + bite)
                 self._launches.launch(K.cut, self._dim(count_c),
@@ -299,7 +296,7 @@ class Vitreous:
                 self._removed += cut_elements
         alpha = 1.0 - math.exp(-dt / self.params.relax_time_s)
         suction = vit is not None and settings.vacuum_mmhg > 0
-        cm.relax(st, alpha, KAPPA, port_u if suction else None, hold_u if suction else capture_u)
+        cm.relax(st, alpha, KAPPA, port_u if suction else None, bite / UNIT_MM if suction else capture_u)
         traction, peak, breaks = self._traction(taut_per_unit)
         if self._membrane is not None and self._nodes is not None and len(self._nodes):
             self._launches.launch(K.couple, 1 if cm.serial else len(self._nodes),
@@ -326,24 +323,28 @@ class Vitreous:
                               reach / UNIT_MM, st.pos, st.alive, cm.fixed], outputs=[self._best], device=m.device)
         return self._best.numpy()
 
-    def _draw(self, dt, settings, shaft_mm, port, port_u, capture_u, reach, lo_b, span, count):
+    def _draw(self, dt, settings, shaft_mm, port, port_u, capture, reach, lo_b, span, count):
         """The suction: the tick's flow ``Q dt`` (set by the gel at the port) is drawn into the gel the next cut takes,
         the bite (the port's reach, or the sphere about it that holds one cycle's flow, :func:`bite_radius_mm`): the
         nearest free element outside the bite is drawn into it, the chain behind it follows within its links, and the
         elements that entered the bite are counted against ``Q dt / h³``, until the flow has been drawn or the gel
         refuses (taut). What the bite holds is what a cut removes, so the gel removed follows the flow while the gel
-        can follow the suction (what a tick leaves of an element is carried to the next). Returns the elements in the
-        port, taut, the pull a blocked link carries, the fluidity at the port and the bite's radius (units)."""
+        can follow the suction (what a tick leaves of an element is carried to the next). The bite is the port's reach
+        (``capture``, mm) or the sphere that holds the flow since the last removal (a cycle's, or the tick's where a
+        tick holds several cuts), whichever is larger. Returns the elements in the port, taut, the pull a blocked link
+        carries and the bite's radius (mm; for the gel at the port, formed where none is in reach)."""
         m, cm, st = self.model, self.chainmail, self.state
         d = m.device
+        capture_u = capture / UNIT_MM
         best = self._select(port_u, capture_u, reach, lo_b, span, count)
         in_port = int(best[2])
         taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
+        fluid = 0.0 if best[1] >= (1 << 30) else float(m.lattice.fluidity[int(best[1])])
+        bite = max(capture, shaft_mm + bite_radius_mm(settings, fluid, dt))
         if best[1] >= (1 << 30):
             self._carry = 0.0
-            return in_port, False, taut_per_unit, 0.0, capture_u
-        fluid = float(m.lattice.fluidity[int(best[1])])
-        hold_u = max(capture_u, (shaft_mm + bite_radius_mm(settings, fluid, dt)) / UNIT_MM)
+            return in_port, False, taut_per_unit, bite
+        hold_u = bite / UNIT_MM
         if hold_u > capture_u:
             best = self._select(port_u, hold_u, reach, lo_b, span, count)
         tick_elems = flow_mm3_per_s(settings, fluid) * dt / m.element_volume_mm3
@@ -351,7 +352,7 @@ class Vitreous:
         inside = int(best[2])
         h_u = m.spacing_mm / UNIT_MM
         taut = False
-        for draw in range(MAX_DRAWS):
+        for _ in range(MAX_DRAWS):
             if self._carry < 1.0 or best[1] >= (1 << 30):
                 break
             e, dist_u = int(best[1]), float(best[0])
@@ -376,7 +377,7 @@ class Vitreous:
             inside = now
         # a blocked suction banks no flow, nor one the draws could not keep up with
         self._carry = min(self._carry, 1.0 if taut or best[1] >= (1 << 30) else tick_elems + 1.0)
-        return in_port, taut, taut_per_unit, fluid, hold_u
+        return in_port, taut, taut_per_unit, bite
 
     def _traction(self, taut_per_unit):
         m, cm, st = self.model, self.chainmail, self.state
