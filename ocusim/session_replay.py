@@ -310,6 +310,10 @@ class _Tape:
     quit: bool = False
 
 
+#: the longest a seek's progress frame waits for the view to finish the frame it draws, s (a progress frame every
+#: ``Tape.progress_every_s`` is shown even when the seek outruns the view)
+PROGRESS_FRAME_WAIT_S = 1.0
+
 TAPE_KEYS = "space: pause/play; RIGHT/LEFT: seek 5 s; UP/DOWN: speed x2 / /2; PERIOD: one frame while paused; " \
             "ESCAPE: quit"
 
@@ -435,14 +439,18 @@ class _ShownView:
         if self.drawing:
             self.view.run(tick, sim)
 
-    def redraw(self, k: int, base_hz: int) -> bool:
-        """A frame of the state after base tick ``k``; False when the view was still drawing one (none handed)."""
+    def redraw(self, k: int, base_hz: int, wait_s: float = 0.0) -> bool:
+        """A frame of the state after base tick ``k``; False when the view was still drawing one (none handed).
+        ``wait_s``: wait up to this long for the view to finish the frame it draws (a seek's progress frame, which
+        would otherwise find it busy all through a seek shorter than a frame's draw)."""
         if self.last is None:
             return False
+        if wait_s > 0.0:
+            self.view.wait_idle(wait_s)
         tick, sim = self.last
-        dropped = self.view.dropped
+        handed = self.view.handed
         self.view.run(Tick(index=k, t=k / base_hz, call=tick.call, dt=tick.dt), sim)
-        return self.view.dropped == dropped
+        return self.view.handed > handed
 
     def close(self) -> None:
         self.view.close()
@@ -455,7 +463,8 @@ class Tape:
     state it reaches is the one a replay from the start reaches); a seek back replays from the start to the target,
     without drawing (no snapshot of the whole state is kept to start from). Either way the view's band and
     :attr:`say` give the seek's progress (target, time reached, share done) every :attr:`progress_every_s` wall
-    seconds, and a seek back starts the view again from an unpainted retina: the burns (the slit lamp's, the
+    seconds (its frame waits for the view to finish the one it draws, up to :data:`PROGRESS_FRAME_WAIT_S`), and a
+    seek back starts the view again from an unpainted retina: the burns (the slit lamp's, the
     endolaser's) and the contact marks shown are those of the replayed time. A single step (PERIOD, paused) says
     the time it stepped to. With ``hold_at_end`` the end of the file holds the last frame, paused, the band saying
     so, until the window is closed or ESCAPE (a seek back plays on from there). A vitrectomy session's view is the
@@ -663,7 +672,7 @@ class Tape:
                             f"{now - st['seek_wall']:.1f} s)")
                     say(line)
                     self._band(t, line)
-                    shown.redraw(k, base)
+                    shown.redraw(k, base, wait_s=PROGRESS_FRAME_WAIT_S)
                     if live_keys:
                         for key in keys(t):
                             if key == "ESCAPE":

@@ -89,6 +89,7 @@ class LiveViewStage:
 
     Attributes:
         dropped: due frames that found the thread busy (not drawn at their time). drawn: frames drawn.
+            handed: frames handed over to the thread.
         skipped: calls at which no frame was due (between two frames at the display rate).
         early: frames handed over before they were due (``eager``: an input waiting and the thread idle).
         stride: the display rate's divisor (the governor raises it to lower the view's rate: 1.5 for 20 Hz of 30; a
@@ -111,6 +112,7 @@ class LiveViewStage:
         self.eager = bool(eager)
         self.dropped = self.drawn = 0
         self.skipped = self.early = 0
+        self.handed = 0
         self.stride = 1
         self.first_frame_s: float | None = None
         self.draw_ms: list[float] = []
@@ -231,10 +233,12 @@ class LiveViewStage:
                     self._stop_reason = snap.stop_reason
                 with self._cv:
                     self._busy = False
+                    self._cv.notify_all()
         except BaseException as e:  # noqa: BLE001
             self._error = e
             with self._cv:
                 self._busy = False
+                self._cv.notify_all()
         finally:
             try:
                 self.inner.close()
@@ -270,6 +274,7 @@ class LiveViewStage:
             arrivals = self.latency.take(tick.index) if self.latency is not None else []
             self._job = (tick, snap, arrivals, self._viewing)
             self._busy = True
+            self.handed += 1
             self._cv.notify()
         if early:
             self.early += 1
@@ -279,6 +284,11 @@ class LiveViewStage:
             on_time = self._next_t is not None and not self._late and tick.t - self._next_t < interval
             self._next_t = (self._next_t if on_time else tick.t) + interval
             self._late = False
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until the thread has drawn the frame it was handed (at most ``timeout_s``); False if it still draws."""
+        with self._cv:
+            return self._cv.wait_for(lambda: not self._busy or self._error is not None, timeout=timeout_s)
 
     def _snapshot(self, sim: SimState) -> SimState:
         """What the view reads, copied: the instruments' poses, the tool and jaw, the events so far, the membrane's

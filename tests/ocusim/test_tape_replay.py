@@ -11,6 +11,7 @@ recorded ``endolaser_shot`` events up to each frame's time, on a retina unpainte
 from __future__ import annotations
 
 import hashlib
+import time
 
 import numpy as np
 import pytest
@@ -166,7 +167,7 @@ def test_a_seek_ahead_runs_on_from_the_current_time_and_shows_its_progress(xdisp
     lines: list[str] = []
     tape = Tape(photo_session, "side_by_side", speed=1.0, say=lines.append, keys=ScriptedKeys([(0.4, "RIGHT")]),
                 keep_digests=True)
-    tape.progress_every_s = 0.0  # a line and a frame at every tick of the seek
+    tape.progress_every_s = 0.05  # a line and a frame every 50 ms of the seek
     assert tape.play() == pytest.approx(3.0)
     assert tape.seeks == [3.0] and tape.runs == 1
     assert "seek to 3.00 s: ahead from 0.40 s" in lines, lines
@@ -176,6 +177,34 @@ def test_a_seek_ahead_runs_on_from_the_current_time_and_shows_its_progress(xdisp
     times = [t for t, _ in tape.view.inner.digests]
     assert not _splits(times), times  # never from 0 again
     assert any(0.5 < t < 2.9 for t in times), times  # frames of the seek's progress
+    reference = _replayed_digests(photo_session, times)
+    assert all(d == reference[t] for t, d in tape.view.inner.digests)
+
+
+def test_a_seek_that_outruns_the_view_still_shows_a_progress_frame(xdisplay, photo_session, monkeypatch):
+    """The frame at the seek's start takes 2 s to draw, longer than the whole seek (2.6 simulated s run ahead in
+    well under a second): the seek's progress frame waits for the view rather than finding it busy all through the
+    seek (which showed no frame of it), and is the replay's state at its time."""
+    from ocusim.stages.slitlamp_view import SlitLampDraw
+
+    monkeypatch.setenv("DISPLAY", xdisplay)
+    draw = SlitLampDraw.run
+    slow: list[float] = []
+
+    def run(self, tick, sim):
+        if tick.t >= 0.4 - 1e-9 and not slow:
+            slow.append(tick.t)
+            time.sleep(2.0)
+        draw(self, tick, sim)
+
+    monkeypatch.setattr(SlitLampDraw, "run", run)
+    lines: list[str] = []
+    tape = Tape(photo_session, "side_by_side", speed=1.0, say=lines.append, keys=ScriptedKeys([(0.4, "RIGHT")]),
+                keep_digests=True, hold_at_end=False)
+    tape.progress_every_s = 0.05
+    assert tape.play() == pytest.approx(3.0)
+    times = [t for t, _ in tape.view.inner.digests]
+    assert any(0.4 + 1e-6 < t < 2.9 for t in times), (times, lines)
     reference = _replayed_digests(photo_session, times)
     assert all(d == reference[t] for t, d in tape.view.inner.digests)
 
