@@ -76,6 +76,12 @@ class Triangulator:
             raise ValueError("models: extrinsics rt_cam_ref are not finite")
         self._R_cam_rig = mrcal.R_from_r(self.rt_cam_rig[:, :3])
         self._t_cam_rig = self.rt_cam_rig[:, 3:].copy()
+        # Cameras of one lens model (same name, same number of parameters) are projected in one broadcast mrcal call.
+        groups: dict[tuple[str, int], list[int]] = {}
+        for c, (lensmodel, intrinsics) in enumerate(self._lens):
+            groups.setdefault((lensmodel, len(intrinsics)), []).append(c)
+        self._groups = [(np.array(cams, dtype=np.intp), name, np.stack([self._lens[c][1] for c in cams])[:, None, :])
+                        for (name, _), cams in groups.items()]
         self.centers_mm = mrcal.invert_rt(self.rt_cam_rig)[:, 3:].copy()
         # Rig-frame optical axes: harmless stand-ins for the rays of missing observations, so that no NaN reaches mrcal.
         self._axes_rig = self._R_cam_rig[:, 2, :].copy()
@@ -337,21 +343,26 @@ class Triangulator:
         if not active.any():
             return p
         p = p.copy()
-        pa, qa, ua = p[active], q[active], used[active]
-        w = ua.astype(float)
-        qa = np.where(ua[..., None], qa, 0.0)
+        pa, ua = p[active], used[active]
+        qa = np.where(ua[..., None], q[active], 0.0)
+        # Per lens-model group of the cameras any point uses: rotations (K, 3, 3), weights (K, M), pixels (K, M, 2).
+        parts = []
+        for cams, lensmodel, intrinsics in self._groups:
+            keep = ua[:, cams].any(axis=0)
+            if keep.any():
+                k = cams[keep]
+                parts.append((self._R_cam_rig[k], self._t_cam_rig[k][:, None, :], lensmodel, intrinsics[keep],
+                              ua[:, k].T.astype(float), qa[:, k].transpose(1, 0, 2)))
         for _ in range(_MAX_ITERATIONS):
             jtj = np.zeros((3, 3, pa.shape[0]))
             jtr = np.zeros((3, pa.shape[0]))
-            for c in range(self.n_cameras):
-                if not ua[:, c].any():
-                    continue
-                pc = pa @ self._R_cam_rig[c].T + self._t_cam_rig[c]
-                q_hat, dq_dpc, _ = mrcal.project(pc, *self._lens[c], get_gradients=True)
-                jac = (dq_dpc @ self._R_cam_rig[c]).transpose(1, 2, 0) * w[:, c]
-                r = (qa[:, c] - q_hat).T * w[:, c]
-                jtj += np.sum(jac[:, :, None, :] * jac[:, None, :, :], axis=0)
-                jtr += np.sum(jac * r[:, None, :], axis=0)
+            for R, t, lensmodel, intrinsics, w, qk in parts:
+                pc = pa @ R.transpose(0, 2, 1) + t
+                q_hat, dq_dpc, _ = mrcal.project(pc, lensmodel, intrinsics, get_gradients=True)
+                jac = (dq_dpc @ R[:, None]).transpose(0, 2, 3, 1) * w[:, None, None, :]  # (K, 2, 3, M)
+                r = (qk - q_hat).transpose(0, 2, 1) * w[:, None, :]  # (K, 2, M)
+                jtj += np.sum(np.sum(jac[:, :, :, None, :] * jac[:, :, None, :, :], axis=1), axis=0)
+                jtr += np.sum(np.sum(jac * r[:, :, None, :], axis=1), axis=0)
             dp = _solve_sym3(jtj, jtr).T
             pa += dp
             # NaN steps (degenerate normal equations) end up as NaN points, which the front-of-camera test rejects.
@@ -364,13 +375,18 @@ class Triangulator:
         """Per-camera residual norms (M, C) px (NaN where unused) and whether p is in front of every used camera."""
         err = np.full(used.shape, np.nan)
         front = np.ones(used.shape[0], dtype=bool)
-        for c in range(self.n_cameras):
-            u = used[:, c]
-            if not u.any():
+        for cams, lensmodel, intrinsics in self._groups:
+            keep = used[:, cams].any(axis=0)
+            if not keep.any():
                 continue
-            pc = p[u] @ self._R_cam_rig[c].T + self._t_cam_rig[c]
-            err[u, c] = np.linalg.norm(q[u, c] - mrcal.project(pc, *self._lens[c]), axis=-1)
-            front[u] &= pc[:, 2] > 0
+            k, u = cams[keep], used[:, cams[keep]].T  # u: (K, M)
+            # every point through every camera of the group (one broadcast call), kept where used
+            pc = p @ self._R_cam_rig[k].transpose(0, 2, 1) + self._t_cam_rig[k][:, None, :]
+            with np.errstate(invalid="ignore"):
+                e = np.linalg.norm(q[:, k].transpose(1, 0, 2) - mrcal.project(pc, lensmodel, intrinsics[keep]),
+                                   axis=-1)
+            err[:, k] = np.where(u, e, np.nan).T
+            front &= np.all(~u | (pc[..., 2] > 0), axis=0)
         return err, front
 
     def _project_cam(self, p: np.ndarray, cam: np.ndarray) -> np.ndarray:

@@ -282,6 +282,28 @@ def test_refined_equals_ml_reference(models, tri):
     assert err < err_pair  # the third camera and the ML cost pay off over many points
 
 
+def test_cameras_of_different_lens_models_refine_to_the_ml_reference(models):
+    """A rig whose cameras are of two lens models (a pinhole copy of camera 1 among OPENCV8 ones: the refinement and
+    the residuals project each model's cameras in a call of their own) reaches the maximum-likelihood point, with the
+    residuals mrcal gives camera by camera."""
+    rng = np.random.default_rng(26)
+    mixed = [models[0], _pinhole(models[1]), models[2]]
+    assert len({m.intrinsics()[0] for m in mixed}) == 2
+    p_true = _in_eye(rng, 120)
+    q = _observe(mixed, p_true, 0.2, rng)
+    q[::4, 0] = np.nan
+    q[1::4, 2] = np.nan
+    res = Triangulator(mixed).triangulate(q)
+    assert (res.method == METHOD_REFINED).all()
+    assert np.abs(res.p_mm - triangulate_ml(mixed, q)).max() < 1e-4
+    seen = ~np.isnan(q[..., 0])
+    per_camera = np.stack([np.linalg.norm(
+        mrcal.project(mrcal.transform_point_rt(m.rt_cam_ref(), res.p_mm), *m.intrinsics()) - q[:, c], axis=-1)
+        for c, m in enumerate(mixed)], axis=1)
+    rms = np.sqrt(np.sum(np.where(seen, per_camera, 0.0) ** 2, axis=1) / seen.sum(axis=1))
+    np.testing.assert_allclose(res.residual_px, rms, rtol=1e-9, atol=1e-12)
+
+
 def test_ml_reference_with_mrcal_s_gradients_is_the_one_with_finite_differences(models):
     """The reference's Jacobian from mrcal's gradients (its default, for speed) reaches the minimum that scipy's own
     finite differences reach, on noisy points seen by two and by three cameras, some far off-axis."""
