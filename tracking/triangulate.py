@@ -175,12 +175,15 @@ class Triangulator:
             (N, C, 2) pixels; NaN where the point is not in front of the camera (or is NaN).
         """
         p_mm = _check_points(p_mm, "p_mm")
-        out = np.full((p_mm.shape[0], self.n_cameras, 2), np.nan)
-        for c in range(self.n_cameras):
-            pc = p_mm @ self._R_cam_rig[c].T + self._t_cam_rig[c]
-            front = pc[:, 2] > 0
-            out[front, c] = mrcal.project(pc[front], *self._lens[c])
-        return out
+        out = np.full((self.n_cameras, p_mm.shape[0], 2), np.nan)
+        for cams, lensmodel, intrinsics in self._groups:
+            pc = p_mm @ self._R_cam_rig[cams].transpose(0, 2, 1) + self._t_cam_rig[cams][:, None, :]
+            front = pc[..., 2] > 0
+            # the points behind a camera are projected too (one broadcast call), then left NaN
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q = mrcal.project(pc, lensmodel, intrinsics)
+            out[cams] = np.where(front[..., None], q, np.nan)
+        return np.ascontiguousarray(out.transpose(1, 0, 2))
 
     def ray_angle(self, i: int, j: int, p_mm: np.ndarray) -> np.ndarray:
         """Angle between the rays from cameras i and j to each point.
