@@ -437,13 +437,19 @@ def score(exercise: Exercise, zones: Zones, shots: list[dict]) -> dict:
             "targets": targets}
 
 
+def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors across the unit normal ``n`` (3,): ``a = n x z`` (``n x x`` within 25.8 degrees of the
+    poles, where ``n x z`` vanishes) and ``b = n x a``: the directions from which a ring's angles about ``n`` are
+    measured (``ocusim.laser_script.barrage_ring``, the exercise's and the training metrics' ring coverage)."""
+    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(n, a)
+
+
 def _ring_coverage(t: Target, burns: list, zones: Zones) -> float:
     """The share of a barrage ring's arc, in 2-degree steps about its centre, that its burns cover."""
     c = t.center_mm - zones.center_mm
-    n = c / np.linalg.norm(c)
-    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(n, a)
+    a, b = tangent_basis(c / np.linalg.norm(c))
     covered = np.zeros(180, bool)
     for p, d in burns:
         q = p - zones.center_mm

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from ocusim.errors import ConfigError
-from ocusim.laser_exercise import Exercise, Zones, sphere_point
+from ocusim.laser_exercise import Exercise, Zones, sphere_point, tangent_basis
 
 __all__ = ["PATTERN_POWER_FACTOR", "SCRIPT_LASER", "aim", "barrage_ring", "burn_width_mm", "configured_laser_note",
            "scripted_barrage"]
@@ -133,9 +133,7 @@ def barrage_ring(target_mm: np.ndarray, ring_radius_mm: float, width_mm: float, 
     n = max(6, int(2 * math.pi * ring_radius_mm / (1.75 * width_mm)))
     c = np.asarray(target_mm, float) - center_mm
     nrm = c / np.linalg.norm(c)
-    a = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(nrm, a)
+    a, b = tangent_basis(nrm)
     ang = ring_radius_mm / radius_mm
     out = np.empty((n, 3))
     for k in range(n):

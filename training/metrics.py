@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ocusim.laser_exercise import tangent_basis
+
 __all__ = ["BODY_C", "END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric",
            "MetricContext", "PoseTrack", "RPE_VAPORISATION_C", "RPE_VAPORISATION_RISE_K", "Ring", "SessionData",
            "completion", "compute_metrics"]
@@ -467,14 +469,6 @@ def target_zone_share(s: SessionData, c: MetricContext) -> float:
     return sum(e.data["zone"] == "target" for e in b) / len(b) if b else 0.0
 
 
-def _tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors across the unit normal ``n``: ``n x z`` (``n x x`` near the poles) and ``n x`` that, as
-    ``ocusim.laser_script.barrage_ring`` and ``ocusim.laser_exercise`` measure a ring's angles."""
-    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    return a, np.cross(n, a)
-
-
 def _arc_union(intervals: list[tuple[float, float]]) -> float:
     """The length (rad) of the union of arcs ``(start, length)`` on the circle (start any angle, length >= 0)."""
     two_pi = 2.0 * math.pi
@@ -506,7 +500,7 @@ def _ring_walled(ring: Ring, burns: list, c: MetricContext) -> float:
     q = np.asarray(ring.center_mm, float) - centre
     radius = float(np.linalg.norm(q))
     n = q / radius
-    a, b = _tangent_basis(n)
+    a, b = tangent_basis(n)
     # the ring is the circle ring_radius_mm of arc from the break: its radius off the break's axis
     r_ring = radius * math.sin(ring.ring_radius_mm / radius)
     reach = 0.5 * (1.0 + c.spacing_widths[1])  # a burn's reach from its centre, in its widths
@@ -557,10 +551,8 @@ def break_surround_share(s: SessionData, c: MetricContext) -> float:
     phi = np.radians(np.arange(0.0, 360.0, SURROUND_STEP_DEG))
     for centre, burns in by_break.items():
         q = np.asarray(centre, float)
-        n = (q - np.asarray(c.eye_center_mm, float)) / np.linalg.norm(q - np.asarray(c.eye_center_mm, float))
-        a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
-        a /= np.linalg.norm(a)
-        b = np.cross(n, a)
+        axis = q - np.asarray(c.eye_center_mm, float)
+        a, b = tangent_basis(axis / np.linalg.norm(axis))
         covered = np.zeros(len(phi), bool)
         for d in burns:
             v = np.asarray(d["position_mm"], float) - q
