@@ -142,8 +142,11 @@ def test_the_view_lowers_its_own_priority_and_its_rasteriser_threads_after_the_f
         time.sleep(0.005)
     first = inner.prio
     raster_prio = os.getpriority(os.PRIO_PROCESS, raster["tid"])
-    time.sleep(0.05)  # a display interval later
+    # the first frame done (the thread, at its lowered priority, may take its time to go idle on a loaded machine:
+    # a fixed sleep here handed the next frame to a busy thread, dropped), then a display interval later
+    assert view.wait_idle(5.0)
     view.run(Tick(9, 0.036, 9, 0.004), SimState())  # the next frame, drawn at the lowered priority
+    assert view.handed == 2 and view.dropped == 0
     deadline = time.monotonic() + 5
     while view.drawn < 2 and time.monotonic() < deadline:
         time.sleep(0.005)
