@@ -77,8 +77,10 @@ def test_a_loop_behind_the_device_takes_the_newest_exposure_and_drops_the_stale_
                 want = frames[got].spots
                 for s, w in zip(sim.exposure.spots, want, strict=True):
                     np.testing.assert_allclose(s, w, rtol=1e-6, atol=1e-3)
-                # every exposure queued at this tick came after the last poll: it waited at most one tick
-                assert last_poll - 1e-3 <= cameras.arrival_s <= poll
+                # every exposure queued at this tick came after the last poll: it waited at most one tick (its
+                # arrival is stamped as its bytes are read, and the reader may lose the GIL or the CPU before it
+                # queues them: up to a tick more)
+                assert last_poll - loop_period_s <= cameras.arrival_s <= poll
                 delivered.append(got)
                 ages.append(now - cameras.arrival_s)
             else:
