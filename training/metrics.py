@@ -22,7 +22,7 @@ from ocusim.laser_exercise import tangent_basis
 
 __all__ = ["BODY_C", "END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric",
            "MetricContext", "PoseTrack", "RPE_VAPORISATION_C", "RPE_VAPORISATION_RISE_K", "Ring", "SessionData",
-           "completion", "compute_metrics"]
+           "completion", "compute_metrics", "ruptured"]
 
 # Idle motion: the tip's mean position over consecutive windows of IDLE_WINDOW_S moves less than IDLE_MOVE_MM.
 # Averaging over a window of 0.25 s spans 1.5-3 cycles of physiological tremor (6-12 Hz), so tremor does not count
@@ -358,9 +358,10 @@ def _burns(s: SessionData, treatment: bool = True) -> list:
             and not (treatment and e.data["zone"] in FORBIDDEN_ZONES)]
 
 
-def _ruptures(e) -> bool:
-    """Whether the shot ``e`` heated the RPE past vaporisation (:data:`RPE_VAPORISATION_RISE_K`)."""
-    return float(e.data.get("peak_rise_k") or 0.0) >= RPE_VAPORISATION_RISE_K
+def ruptured(data: dict) -> bool:
+    """Whether a shot (its ``laser_shot`` or ``endolaser_shot`` event data) heated the RPE past vaporisation: its
+    ``peak_rise_k`` at or above :data:`RPE_VAPORISATION_RISE_K`."""
+    return float(data.get("peak_rise_k") or 0.0) >= RPE_VAPORISATION_RISE_K
 
 
 def laser_shots(s: SessionData, c: MetricContext) -> float:
@@ -404,7 +405,7 @@ def rupture_shots(s: SessionData, c: MetricContext) -> float:
     """Ruptures, count: shots whose RPE rose past vaporisation (``peak_rise_k`` at or above
     :data:`RPE_VAPORISATION_RISE_K`, 143 K over body temperature: 180 C, Sramek et al. 2009), whatever their grade
     or zone: Bruch's membrane ruptures, the retina bleeds."""
-    return float(sum(_ruptures(e) for e in _shots(s)))
+    return float(sum(ruptured(e.data) for e in _shots(s)))
 
 
 def grade_on_target_share(s: SessionData, c: MetricContext) -> float:
@@ -412,7 +413,7 @@ def grade_on_target_share(s: SessionData, c: MetricContext) -> float:
     wants (context ``wanted_grades``) and that did not rupture (:func:`rupture_shots`: however it looks, a burn
     past vaporisation is never a wanted one); 0 without burns."""
     b = _burns(s)
-    return sum(e.data["grade"] in c.wanted_grades and not _ruptures(e) for e in b) / len(b) if b else 0.0
+    return sum(e.data["grade"] in c.wanted_grades and not ruptured(e.data) for e in b) / len(b) if b else 0.0
 
 
 def intense_burn_share(s: SessionData, c: MetricContext) -> float:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from training.metrics import ruptured
+
 __all__ = ["KEY_EVENTS", "MOMENTS", "FileCheck", "Report", "check_file", "fundus_map", "fundus_xy", "write_report"]
 
 MOMENTS = 3  # the last sessions whose key moments are shown
@@ -30,23 +32,17 @@ KEY_EVENTS = {"retina_contact_start": lambda d: f"retina touched ({1e3 * d['forc
               "grasp": lambda d: f"grasp ({d['nodes']} nodes)",
               "laser_shot": lambda d: " and ".join(
                   ([f"laser burn in the {d['zone']}"] if d.get("zone") in ("fovea", "disc", "vessel") else [])
-                  + ([f"rupture (RPE +{d['peak_rise_k']:.0f} K)"] if _ruptured(d) else [])) or "laser shot"}
+                  + ([f"rupture (RPE +{d['peak_rise_k']:.0f} K)"] if ruptured(d) else [])) or "laser shot"}
 FUNDUS_TEXTURE_PX = 1024  # the retina texture the photocoagulation mode finds its zones in (its runs' texture_px)
 GRADE_COLOURS = {"barely_visible": "#c9b458", "light": "#e3c46f", "moderate": "#f2efe6", "intense": "#ffffff",
                  "none": "#888888"}
-
-
-def _ruptured(d: dict) -> bool:
-    from training.metrics import RPE_VAPORISATION_RISE_K
-
-    return float(d.get("peak_rise_k") or 0.0) >= RPE_VAPORISATION_RISE_K
 
 
 def _key(e) -> bool:
     """Whether the event ``e`` is a key moment: a laser shot only where it burned a forbidden zone or ruptured."""
     if e.kind not in KEY_EVENTS:
         return False
-    return e.kind != "laser_shot" or e.data.get("zone") in ("fovea", "disc", "vessel") or _ruptured(e.data)
+    return e.kind != "laser_shot" or e.data.get("zone") in ("fovea", "disc", "vessel") or ruptured(e.data)
 
 
 @dataclass(frozen=True)
