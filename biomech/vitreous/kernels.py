@@ -897,17 +897,84 @@ def shaft_push(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, a
 # --- traction and coupling ---
 
 
+@wp.func
+def _held_anchor(e: int, alive: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32)) -> bool:
+    return alive[e] != 0 and (fixed[e] & FIXED_ANCHOR) != 0
+
+
+@wp.kernel
+def taut_regions(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
+                 fixed: wp.array(dtype=wp.int32), blocked: wp.array(dtype=wp.int32), region: wp.array(dtype=wp.int32),
+                 port: wp.vec3, count: int, serial: int,
+                 # outputs
+                 taut: wp.array(dtype=wp.int32), depth: wp.array(dtype=wp.float32)):
+    """``taut[r]`` 1 for each region one of whose held attachments a taut chain pushed past its hold (``blocked``):
+    the regions that hold the refused pull; ``depth[r]`` the distance (units) from the port to the region's nearest
+    held attachment (``taut`` zeroed and ``depth`` set to a large value before)."""
+    t = wp.tid()
+    lo_i = t
+    hi_i = t + 1
+    if serial != 0:
+        lo_i = 0
+        hi_i = count
+    s = lo_i
+    while s < hi_i:
+        e = attach[s]
+        if _held_anchor(e, alive, fixed):
+            r = region[e]
+            if blocked[e] > 0:
+                taut[r] = 1
+            p = x[e]
+            wp.atomic_min(depth, r, wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port))
+        s += 1
+
+
+@wp.kernel
+def taut_share(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
+               fixed: wp.array(dtype=wp.int32), region: wp.array(dtype=wp.int32), taut: wp.array(dtype=wp.int32),
+               port: wp.vec3, depth: wp.array(dtype=wp.float32), count: int, serial: int,
+               # outputs
+               weight: wp.array(dtype=wp.float32), total: wp.array(dtype=wp.float32)):
+    """Each held attachment's share of a refused pull, as a point load at the port, d from the nearest attachment
+    of the regions that hold it (:func:`taut_regions`), spreads over them (Boussinesq's half-space: traction
+    ~ d³ / D⁵ at distance D from the load): ``weight[s]``, and ``total[0]`` their sum (zeroed before); 0 for an
+    attachment of a region that does not hold the pull."""
+    t = wp.tid()
+    lo_i = t
+    hi_i = t + 1
+    if serial != 0:
+        lo_i = 0
+        hi_i = count
+    s = lo_i
+    d = float(1e30)  # noqa: UP018 - a Warp variable assigned again below must be declared so
+    for g in range(depth.shape[0]):
+        if taut[g] != 0:
+            d = wp.min(d, depth[g])
+    d = wp.max(d, 1.0)  # a port on an attachment: its nearest bear the pull (never 0 / 0)
+    while s < hi_i:
+        e = attach[s]
+        w = float(0.0)  # noqa: UP018 - as d above
+        if _held_anchor(e, alive, fixed) and taut[region[e]] != 0:
+            p = x[e]
+            dist = wp.max(wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port), d)
+            r = d / dist
+            w = r * r * r / (dist * dist)
+            wp.atomic_add(total, 0, w)
+        weight[s] = w
+        s += 1
+
+
 @wp.kernel
 def traction(attach: wp.array(dtype=wp.int32), n: int, origin: wp.vec3i, h: int, unit_mm: float,
              x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32),
-             modulus: wp.array(dtype=wp.float32), region: wp.array(dtype=wp.int32), blocked: wp.array(dtype=wp.int32),
-             taut_per_unit: wp.vec3, count: int, serial: int,
+             modulus: wp.array(dtype=wp.float32), region: wp.array(dtype=wp.int32), weight: wp.array(dtype=wp.float32),
+             total: wp.array(dtype=wp.float32), taut_force: wp.vec3, count: int, serial: int,
              # outputs
              force: wp.array(dtype=wp.vec3), sums: wp.array(dtype=wp.float32)):
     """The pull of the gel on each attachment element (mN, eye frame): each free neighbour's displacement times its
-    link's stiffness ``G h`` (G in Pa = 1e-3 mN/mm², h in mm), plus ``taut_per_unit`` times how far a taut chain
-    pushed it past its hold (``blocked``, units). ``sums[r - 1]``: the regions' totals, ``sums[4 + r - 1]``: their
-    largest, mN."""
+    link's stiffness ``G h`` (G in Pa = 1e-3 mN/mm², h in mm), plus its share (``weight[s] / total[0]``,
+    :func:`taut_share`) of a taut pull ``taut_force``. ``sums[r - 1]``: the regions' totals, ``sums[4 + r - 1]``:
+    their largest, mN."""
     t = wp.tid()
     lo_i = t
     hi_i = t + 1
@@ -943,7 +1010,8 @@ def traction(attach: wp.array(dtype=wp.int32), n: int, origin: wp.vec3i, h: int,
                     du = x[f] - (origin + wp.vec3i(ni, nj, nk) * h)
                     g = 0.5 * (modulus[e] + modulus[f])
                     f_e += wp.vec3(float(du[0]), float(du[1]), float(du[2])) * (1e-3 * g * hmm * unit_mm)
-            f_e += taut_per_unit * float(blocked[e])
+            if total[0] > 0.0:
+                f_e += taut_force * (weight[s] / total[0])
             mag = wp.length(f_e)
             r = region[e]
             if mag > 0.0 and r > 0:

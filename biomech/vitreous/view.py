@@ -69,6 +69,9 @@ class VitreousStatus:
             attachment element, mN.
         breaks: retinal breaks made in the last tick.
         taut: the last suction pull was refused, wholly or in part, by the attachments (the gel is taut).
+        refused_pull_mn: the part of the suction's pull the gel refused in the last tick, mN (0 unless taut): the
+            attachments of the regions that hold it bear it, shared as a point load spreads over the surface it
+            pulls on (``Vitreous._traction``), beside the gel's own elastic pull.
         coupled_nodes: membrane nodes moving with the gel; freed_nodes: those freed by cutting so far.
         pierced: attachment elements an instrument shaft passed through in the last tick.
     """
@@ -85,6 +88,7 @@ class VitreousStatus:
     traction_peak_mn: Mapping[str, float] = field(default_factory=dict)
     breaks: tuple[RetinalBreak, ...] = ()
     taut: bool = False
+    refused_pull_mn: float = 0.0
     coupled_nodes: int = 0
     freed_nodes: int = 0
     pierced: int = 0

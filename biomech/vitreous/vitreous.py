@@ -94,6 +94,11 @@ class Vitreous:
         self._sums = wp.zeros(2 * len(REGIONS), dtype=wp.float32, device=d)
         self._attach = wp.array(model.attach_np, dtype=wp.int32, device=d)
         self._force = wp.zeros(max(len(model.attach_np), 1), dtype=wp.vec3, device=d)
+        # a refused pull's share per attachment (biomech.vitreous.kernels.taut_share) and what it needs
+        self._taut_regions = wp.zeros(len(REGIONS) + 1, dtype=wp.int32, device=d)
+        self._taut_depth = wp.zeros(len(REGIONS) + 1, dtype=wp.float32, device=d)
+        self._taut_weight = wp.zeros(max(len(model.attach_np), 1), dtype=wp.float32, device=d)
+        self._taut_total = wp.zeros(1, dtype=wp.float32, device=d)
         self._freed_k = wp.zeros(1, dtype=wp.int32, device=d)
         # triamcinolone: a seeded share of the elements carries crystals (independent of the lacunae's field)
         rng = np.random.default_rng([params.seed, 7919])
@@ -254,7 +259,7 @@ class Vitreous:
         pierced = self._shafts()
         vit = self._vitrector()
         settings = self.vitrector
-        taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
+        taut_force = wp.vec3(0.0, 0.0, 0.0)
         in_port, taut = 0, False
         cuts = cut_elements = 0
         cut_attached: dict[str, int] = {}
@@ -274,7 +279,7 @@ class Vitreous:
             lo_b, span, count = self._blocks_about(port - reach, port + reach)
             bite = capture
             if settings.vacuum_mmhg > 0:
-                in_port, taut, taut_per_unit, bite = self._draw(dt, settings, vit.radius_mm, port, port_u, capture,
+                in_port, taut, taut_force, bite = self._draw(dt, settings, vit.radius_mm, port, port_u, capture,
                                                                 reach, lo_b, span, count)
             else:
                 self._carry = 0.0
@@ -297,7 +302,7 @@ class Vitreous:
         alpha = 1.0 - math.exp(-dt / self.params.relax_time_s)
         suction = vit is not None and settings.vacuum_mmhg > 0
         cm.relax(st, alpha, KAPPA, port_u if suction else None, bite / UNIT_MM if suction else capture_u)
-        traction, peak, breaks = self._traction(taut_per_unit)
+        traction, peak, breaks = self._traction(taut_force, port_u)
         if self._membrane is not None and self._nodes is not None and len(self._nodes):
             self._launches.launch(K.couple, 1 if cm.serial else len(self._nodes),
                       inputs=[self._nodes, st.pos, st.alive, UNIT_MM, len(self._nodes), int(cm.serial)],
@@ -308,7 +313,8 @@ class Vitreous:
             ticks=self._ticks, elements=int(m.inside_np.sum()) - self._removed, removed_elements=self._removed,
             removed_volume_mm3=self._removed * m.element_volume_mm3, cuts=cuts, cut_elements=cut_elements,
             cut_attached=cut_attached, in_port=in_port, traction_mn=traction, traction_peak_mn=peak,
-            breaks=tuple(breaks), taut=taut, coupled_nodes=0 if self._nodes is None else len(self._nodes) - self._freed,
+            breaks=tuple(breaks), taut=taut, refused_pull_mn=float(np.linalg.norm([float(v) for v in taut_force])),
+            coupled_nodes=0 if self._nodes is None else len(self._nodes) - self._freed,
             freed_nodes=self._freed, pierced=pierced)
         return self._status
 
@@ -331,19 +337,20 @@ class Vitreous:
         refuses (taut). What the bite holds is what a cut removes, so the gel removed follows the flow while the gel
         can follow the suction (what a tick leaves of an element is carried to the next). The bite is the port's reach
         (``capture``, mm) or the sphere that holds the flow since the last removal (a cycle's, or the tick's where a
-        tick holds several cuts), whichever is larger. Returns the elements in the port, taut, the pull a blocked link
-        carries and the bite's radius (mm; for the gel at the port, formed where none is in reach)."""
+        tick holds several cuts), whichever is larger. Returns the elements in the port, taut, the pull the gel refused
+        (mN, eye frame; the attachments bear it: :meth:`_traction`) and the bite's radius (mm; for the gel at the
+        port, formed where none is in reach)."""
         m, cm, st = self.model, self.chainmail, self.state
         d = m.device
         capture_u = capture / UNIT_MM
         best = self._select(port_u, capture_u, reach, lo_b, span, count)
         in_port = int(best[2])
-        taut_per_unit = wp.vec3(0.0, 0.0, 0.0)
+        taut_force = wp.vec3(0.0, 0.0, 0.0)
         fluid = 0.0 if best[1] >= (1 << 30) else float(m.lattice.fluidity[int(best[1])])
         bite = max(capture, shaft_mm + bite_radius_mm(settings, fluid, dt))
         if best[1] >= (1 << 30):
             self._carry = 0.0
-            return in_port, False, taut_per_unit, bite
+            return in_port, False, taut_force, bite
         hold_u = bite / UNIT_MM
         if hold_u > capture_u:
             best = self._select(port_u, hold_u, reach, lo_b, span, count)
@@ -368,8 +375,8 @@ class Vitreous:
                 pull = port - st.pos.numpy()[e] * UNIT_MM  # where the drawn element is (moved part way or not)
                 ln = np.linalg.norm(pull)
                 direction = pull / ln if ln > 0 else np.zeros(3)
-                force = suction_force_mn(settings) * (1.0 - res.accepted)
-                taut_per_unit = wp.vec3(*(direction * force / res.blocked_total_units))
+                # the part of the suction's pull the gel refused, borne by the attachments that hold it
+                taut_force = wp.vec3(*(direction * suction_force_mn(settings) * (1.0 - res.accepted)))
                 break
             best = self._select(port_u, hold_u, reach, lo_b, span, count)
             now = int(best[2])
@@ -377,20 +384,44 @@ class Vitreous:
             inside = now
         # a blocked suction banks no flow, nor one the draws could not keep up with
         self._carry = min(self._carry, 1.0 if taut or best[1] >= (1 << 30) else tick_elems + 1.0)
-        return in_port, taut, taut_per_unit, bite
+        return in_port, taut, taut_force, bite
 
-    def _traction(self, taut_per_unit):
+    def _traction(self, taut_force, port_u):
+        """The gel's pull on each attachment, per region (totals and largest, mN), and the breaks it makes.
+
+        A refused pull (``taut_force``, mN: the suction's pull the gel would not follow) is borne by the held
+        attachments of the regions whose chains went taut (``ChainMail.blocked``), shared as a point load at the
+        port spreads over the surface it is anchored to: Boussinesq's solution for a point force at depth d under
+        an elastic half-space gives a traction ``3 F d³ / (2 pi D⁵)`` at distance D from the load (Johnson, Contact
+        Mechanics, 1985, §3.2), so the nearest attachments bear most of a pull close to them, and a pull far from
+        the retina spreads thin. (It was shared by the few chains that went taut first, however far: at 32³ 2 to 11
+        attachments, so a refused pull of 6.5 mN 6 mm from the base tore it.)"""
         m, cm, st = self.model, self.chainmail, self.state
         na = len(m.attach_np)
         traction = dict.fromkeys(REGIONS, 0.0)
         peak = dict.fromkeys(REGIONS, 0.0)
         if na == 0:
             return traction, peak, []
+        dim, serial, d = 1 if cm.serial else na, int(cm.serial), m.device
+        taut = port_u is not None and any(float(v) != 0.0 for v in taut_force)
+        if taut:
+            port = wp.vec3(*(float(v) for v in port_u))
+            self._taut_regions.zero_()
+            self._taut_depth.fill_(1e30)
+            self._taut_total.zero_()
+            self._launches.launch(K.taut_regions, dim, inputs=[self._attach, st.pos, st.alive, cm.fixed, cm.blocked,
+                                                             m.region, port, na, serial],
+                                  outputs=[self._taut_regions, self._taut_depth], device=d)
+            self._launches.launch(K.taut_share, dim, inputs=[self._attach, st.pos, st.alive, cm.fixed, m.region,
+                                                           self._taut_regions, port, self._taut_depth, na, serial],
+                                  outputs=[self._taut_weight, self._taut_total], device=d)
+        else:
+            taut_force = wp.vec3(0.0, 0.0, 0.0)
         self._sums.zero_()
-        self._launches.launch(K.traction, 1 if cm.serial else na,
+        self._launches.launch(K.traction, dim,
                   inputs=[self._attach, m.n, m.origin_units, m.h_units, UNIT_MM, st.pos, st.alive, cm.fixed,
-                          m.modulus_pa, m.region, cm.blocked, taut_per_unit, na, int(cm.serial)],
-                  outputs=[self._force, self._sums], device=m.device)
+                          m.modulus_pa, m.region, self._taut_weight, self._taut_total, taut_force, na, serial],
+                  outputs=[self._force, self._sums], device=d)
         sums = self._sums.numpy()
         for i, r in enumerate(REGIONS):
             traction[r], peak[r] = float(sums[i]), float(sums[len(REGIONS) + i])

@@ -85,3 +85,19 @@ def test_no_gel_no_gel_report(capsys, tmp_path):
     assert summary["tissue"]["nodes"] > 1000 and "vitreous" not in summary["tissue"]
     err = _demo(capsys, tmp_path / "t", "--maneuver", "peel", "--duration", "0.2")
     assert "membrane: " in err and "vitreous" not in err
+
+
+def test_a_core_vitrectomy_at_full_vacuum_tears_no_retina(capsys, tmp_path):
+    """The maneuver at the console's full 650 mmHg and 5,000 cuts/min: the gel it enters through refuses the pull at
+    times (3-5 mm from the vitreous base), and the base's attachments share that pull as a point load spreads; no
+    retinal break (the few chains that went taut first used to bear all of it: a break at the base at 0.31 s, 6 mm
+    from the port)."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[controls]\nvacuum_mmhg = 650.0\ncut_rate_cpm = 5000.0\n")
+    summary = json.loads(_demo(capsys, tmp_path / "d", "--maneuver", "core_vitrectomy", "--config", str(cfg),
+                               "--json"))
+    events, config = _events_and_config(tmp_path / "d" / "stream.mcap")
+    assert config["controls"]["vacuum_mmhg"] == 650.0
+    assert summary["tissue"]["vitreous"]["removed_volume_mm3"] > 0
+    assert summary["tissue"]["vitreous"]["retinal_breaks"] == 0
+    assert not [e for e in events if e["kind"] == "retinal_break"]
