@@ -903,42 +903,14 @@ def _held_anchor(e: int, alive: wp.array(dtype=wp.int32), fixed: wp.array(dtype=
 
 
 @wp.kernel
-def taut_regions(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
-                 fixed: wp.array(dtype=wp.int32), blocked: wp.array(dtype=wp.int32), region: wp.array(dtype=wp.int32),
-                 port: wp.vec3, count: int, serial: int,
-                 # outputs
-                 taut: wp.array(dtype=wp.int32), depth: wp.array(dtype=wp.float32)):
-    """``taut[r]`` 1 for each region one of whose held attachments a taut chain pushed past its hold (``blocked``):
-    the regions that hold the refused pull; ``depth[r]`` the distance (units) from the port to the region's nearest
-    held attachment (``taut`` zeroed and ``depth`` set to a large value before)."""
-    t = wp.tid()
-    lo_i = t
-    hi_i = t + 1
-    if serial != 0:
-        lo_i = 0
-        hi_i = count
-    s = lo_i
-    while s < hi_i:
-        e = attach[s]
-        if _held_anchor(e, alive, fixed):
-            r = region[e]
-            if blocked[e] > 0:
-                taut[r] = 1
-            p = x[e]
-            wp.atomic_min(depth, r, wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port))
-        s += 1
-
-
-@wp.kernel
 def taut_share(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), alive: wp.array(dtype=wp.int32),
-               fixed: wp.array(dtype=wp.int32), region: wp.array(dtype=wp.int32), taut: wp.array(dtype=wp.int32),
-               port: wp.vec3, depth: wp.array(dtype=wp.float32), count: int, serial: int,
+               fixed: wp.array(dtype=wp.int32), port: wp.vec3, near: float, count: int, serial: int,
                # outputs
-               weight: wp.array(dtype=wp.float32), total: wp.array(dtype=wp.float32)):
-    """Each held attachment's share of a refused pull, as a point load at the port, d from the nearest attachment
-    of the regions that hold it (:func:`taut_regions`), spreads over them (Boussinesq's half-space: traction
-    ~ d³ / D⁵ at distance D from the load): ``weight[s]``, and ``total[0]`` their sum (zeroed before); 0 for an
-    attachment of a region that does not hold the pull."""
+               weight: wp.array(dtype=wp.float32)):
+    """Each held attachment's share of a refused pull, before normalising: ``(near / max(D, near))⁵`` at distance D
+    (units) from the port, 0 for an element that holds nothing. Boussinesq's traction under a point load at depth z
+    over a surface, ``3 F z³ / (2 pi D⁵)``, falls as D⁻⁵; normalised over the attachments (their sum: the refused
+    pull) the depth drops out. ``near``: half an element, so that a port on an attachment spreads over its patch."""
     t = wp.tid()
     lo_i = t
     hi_i = t + 1
@@ -946,20 +918,13 @@ def taut_share(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), al
         lo_i = 0
         hi_i = count
     s = lo_i
-    d = float(1e30)  # noqa: UP018 - a Warp variable assigned again below must be declared so
-    for g in range(depth.shape[0]):
-        if taut[g] != 0:
-            d = wp.min(d, depth[g])
-    d = wp.max(d, 1.0)  # a port on an attachment: its nearest bear the pull (never 0 / 0)
     while s < hi_i:
         e = attach[s]
-        w = float(0.0)  # noqa: UP018 - as d above
-        if _held_anchor(e, alive, fixed) and taut[region[e]] != 0:
+        w = float(0.0)  # noqa: UP018 - a Warp variable assigned again below must be declared so
+        if alive[e] != 0 and (fixed[e] & FIXED_ANCHOR) != 0:
             p = x[e]
-            dist = wp.max(wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port), d)
-            r = d / dist
-            w = r * r * r / (dist * dist)
-            wp.atomic_add(total, 0, w)
+            r = near / wp.max(wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port), near)
+            w = r * r * r * r * r
         weight[s] = w
         s += 1
 
@@ -973,8 +938,8 @@ def traction(attach: wp.array(dtype=wp.int32), n: int, origin: wp.vec3i, h: int,
              force: wp.array(dtype=wp.vec3), sums: wp.array(dtype=wp.float32)):
     """The pull of the gel on each attachment element (mN, eye frame): each free neighbour's displacement times its
     link's stiffness ``G h`` (G in Pa = 1e-3 mN/mm², h in mm), plus its share (``weight[s] / total[0]``,
-    :func:`taut_share`) of a taut pull ``taut_force``. ``sums[r - 1]``: the regions' totals, ``sums[4 + r - 1]``:
-    their largest, mN."""
+    :func:`taut_share` and their sum) of a taut pull ``taut_force``. ``sums[r - 1]``: the regions' totals,
+    ``sums[4 + r - 1]``: their largest, mN."""
     t = wp.tid()
     lo_i = t
     hi_i = t + 1

@@ -94,9 +94,7 @@ class Vitreous:
         self._sums = wp.zeros(2 * len(REGIONS), dtype=wp.float32, device=d)
         self._attach = wp.array(model.attach_np, dtype=wp.int32, device=d)
         self._force = wp.zeros(max(len(model.attach_np), 1), dtype=wp.vec3, device=d)
-        # a refused pull's share per attachment (biomech.vitreous.kernels.taut_share) and what it needs
-        self._taut_regions = wp.zeros(len(REGIONS) + 1, dtype=wp.int32, device=d)
-        self._taut_depth = wp.zeros(len(REGIONS) + 1, dtype=wp.float32, device=d)
+        # a refused pull's share per attachment (biomech.vitreous.kernels.taut_share) and their sum
         self._taut_weight = wp.zeros(max(len(model.attach_np), 1), dtype=wp.float32, device=d)
         self._taut_total = wp.zeros(1, dtype=wp.float32, device=d)
         self._freed_k = wp.zeros(1, dtype=wp.int32, device=d)
@@ -390,12 +388,13 @@ class Vitreous:
         """The gel's pull on each attachment, per region (totals and largest, mN), and the breaks it makes.
 
         A refused pull (``taut_force``, mN: the suction's pull the gel would not follow) is borne by the held
-        attachments of the regions whose chains went taut (``ChainMail.blocked``), shared as a point load at the
-        port spreads over the surface it is anchored to: Boussinesq's solution for a point force at depth d under
-        an elastic half-space gives a traction ``3 F d³ / (2 pi D⁵)`` at distance D from the load (Johnson, Contact
-        Mechanics, 1985, §3.2), so the nearest attachments bear most of a pull close to them, and a pull far from
-        the retina spreads thin. (It was shared by the few chains that went taut first, however far: at 32³ 2 to 11
-        attachments, so a refused pull of 6.5 mN 6 mm from the base tore it.)"""
+        attachments, shared as a point load at the port spreads over the surface it is anchored to: Boussinesq's
+        solution for a point force at depth z under an elastic half-space gives a traction ``3 F z³ / (2 pi D⁵)``
+        at distance D from the load (Johnson, Contact Mechanics, 1985, §3.2), so the shares fall as D⁻⁵ (normalised
+        to the refused pull; :func:`kernels.taut_share`): the nearest attachments bear most of a pull close to them,
+        and a pull far from the retina spreads thin. (It was shared by the few chains that went taut first, however
+        far: at 32³ 2 to 11 attachments, so a refused pull of 6.5 mN 6 mm from the base tore it.) The sum is a
+        deterministic reduction (``wp.utils.array_sum``), so that a replay on the GPU breaks where the run did."""
         m, cm, st = self.model, self.chainmail, self.state
         na = len(m.attach_np)
         traction = dict.fromkeys(REGIONS, 0.0)
@@ -406,15 +405,10 @@ class Vitreous:
         taut = port_u is not None and any(float(v) != 0.0 for v in taut_force)
         if taut:
             port = wp.vec3(*(float(v) for v in port_u))
-            self._taut_regions.zero_()
-            self._taut_depth.fill_(1e30)
-            self._taut_total.zero_()
-            self._launches.launch(K.taut_regions, dim, inputs=[self._attach, st.pos, st.alive, cm.fixed, cm.blocked,
-                                                             m.region, port, na, serial],
-                                  outputs=[self._taut_regions, self._taut_depth], device=d)
-            self._launches.launch(K.taut_share, dim, inputs=[self._attach, st.pos, st.alive, cm.fixed, m.region,
-                                                           self._taut_regions, port, self._taut_depth, na, serial],
-                                  outputs=[self._taut_weight, self._taut_total], device=d)
+            self._launches.launch(K.taut_share, dim, inputs=[self._attach, st.pos, st.alive, cm.fixed, port,
+                                                           0.5 * m.h_units, na, serial],
+                                  outputs=[self._taut_weight], device=d)
+            wp.utils.array_sum(self._taut_weight, out=self._taut_total, value_count=na)
         else:
             taut_force = wp.vec3(0.0, 0.0, 0.0)
         self._sums.zero_()

@@ -87,11 +87,22 @@ def test_no_gel_no_gel_report(capsys, tmp_path):
     assert "membrane: " in err and "vitreous" not in err
 
 
-def test_a_core_vitrectomy_at_full_vacuum_tears_no_retina(capsys, tmp_path):
+def test_a_core_vitrectomy_at_full_vacuum_tears_no_retina(capsys, tmp_path, monkeypatch):
     """The maneuver at the console's full 650 mmHg and 5,000 cuts/min: the gel it enters through refuses the pull at
-    times (3-5 mm from the vitreous base), and the base's attachments share that pull as a point load spreads; no
-    retinal break (the few chains that went taut first used to bear all of it: a break at the base at 0.31 s, 6 mm
-    from the port)."""
+    times (3-5 mm from the vitreous base: at least half the port's 6.5 mN, several ticks), and the attachments share
+    that pull as a point load spreads; no retinal break (the few chains that went taut first used to bear all of
+    it: a break at the base at 0.31 s, 6 mm from the port)."""
+    import biomech.vitreous.vitreous as vitreous
+
+    refused: list[float] = []
+    step = vitreous.Vitreous.step
+
+    def recorded(self, dt):
+        status = step(self, dt)
+        refused.append(status.refused_pull_mn)
+        return status
+
+    monkeypatch.setattr(vitreous.Vitreous, "step", recorded)
     cfg = tmp_path / "c.toml"
     cfg.write_text("[controls]\nvacuum_mmhg = 650.0\ncut_rate_cpm = 5000.0\n")
     summary = json.loads(_demo(capsys, tmp_path / "d", "--maneuver", "core_vitrectomy", "--config", str(cfg),
@@ -101,3 +112,4 @@ def test_a_core_vitrectomy_at_full_vacuum_tears_no_retina(capsys, tmp_path):
     assert summary["tissue"]["vitreous"]["removed_volume_mm3"] > 0
     assert summary["tissue"]["vitreous"]["retinal_breaks"] == 0
     assert not [e for e in events if e["kind"] == "retinal_break"]
+    assert sum(r > 0 for r in refused) >= 5 and max(refused) > 3.0, sorted(refused)[-5:]

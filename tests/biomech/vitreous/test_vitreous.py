@@ -83,10 +83,11 @@ def test_traction_appears_only_where_attached_gel_is_pulled_and_follows_the_deta
     # no suction: nothing pulls, no traction anywhere
     vit = eye_vitreous(pvd="attached")
     assert max(_traction(vit, {"tool": vitrector(posterior, suction=0.0)}, 10).values()) == 0.0
-    # suction behind the equator with the posterior cortex attached: traction there, none at the base
+    # suction behind the equator with the posterior cortex attached: traction there; at the base, across the eye,
+    # only the share of the refused pull a point load leaves that far (D⁻⁵: under 1e-5 of the posterior's)
     vit.set_vitrector(console)
     peak = _traction(vit, {"tool": vitrector(posterior, suction=1.0)})
-    assert peak["posterior"] > 0.1 and peak["base"] == 0.0
+    assert peak["posterior"] > 0.1 and peak["base"] < 1e-5 * peak["posterior"], peak
     # the same pull after a complete detachment: the posterior gel is free, nothing pulls on the retina there
     vit = eye_vitreous(pvd="complete")
     vit.set_vitrector(console)
@@ -119,42 +120,41 @@ def test_a_strong_pull_at_the_base_tears_the_retina_once_a_weak_one_does_not():
 
 
 def test_a_refused_pull_is_shared_by_the_attachments_as_a_point_load_spreads():
-    """650 mmHg through a 25-gauge port held 1.6 elements off the vitreous base, the cutter off, the mode's 32³ gel
-    and break threshold: the gel refuses the pull; every attachment of the base that holds gel takes its share of
-    the refused pull as Boussinesq's point load at depth d spreads (3 F d³ / (2 pi D⁵) at distance D: the kernel's
-    shares against that formula over the same attachments, computed here in numpy), the shares add up to the
-    refused pull, and the attachments' pulls to at least it; held so close, the nearest tear (a break at the base
-    past the threshold)."""
+    """650 mmHg through a 25-gauge port held 1.6 elements off the vitreous base (swaying along it, 0.2 mm a tick),
+    the cutter off, the mode's 32³ gel and break threshold: the gel refuses the pull; every held attachment takes
+    its share of the refused pull as Boussinesq's point load spreads, falling as D⁻⁵ with its distance D from the
+    port (the kernel's shares against that, computed here in numpy over the attachments the model holds, at ports
+    that move), the shares add up to the refused pull, and the attachments' pulls to at least it; held so close,
+    the nearest tear (a break at the base past the threshold)."""
     from biomech.vitreous.model import REGION_CODE
 
     h = 2 * (EYE_R - 0.1) / 32
     base = on_sphere(60.0, 90.0, EYE_R - 0.1 - 1.6 * h)
     inward = -base / np.linalg.norm(base)
+    along = np.cross(inward, [0.0, 0.0, 1.0])
+    along /= np.linalg.norm(along)
     vit = eye_vitreous(lattice=32, pvd="complete")
     vit.set_vitrector(VitrectorSettings(gauge=25, cut_rate_cpm=0.0, vacuum_mmhg=650.0))
-    tool = {"tool": vitrector(base, axis=inward, suction=1.0)}
-    breaks, checked = [], 0
-    for _ in range(60):
-        st = tick(vit, tool)
+    breaks, ports = [], []
+    for k in range(60):
+        tip = base + 0.2 * (k % 3 - 1) * along
+        st = tick(vit, {"tool": vitrector(tip, axis=inward, suction=1.0)})
         breaks += st.breaks
         if not st.taut:
             continue
         assert sum(st.traction_mn.values()) >= 0.99 * st.refused_pull_mn > 0
-        if checked < 3 and not st.breaks:  # the shares, against the formula (a break frees its anchors after)
+        if len(ports) < 3 and not st.breaks:  # the shares, against the formula (a break frees its anchors after)
             m = vit.model
             attach = m.attach_np
-            alive = vit.state.alive.numpy()[attach] != 0
-            held = alive & ((vit.chainmail.fixed.numpy()[attach] & 1) != 0)
+            held = (vit.state.alive.numpy()[attach] != 0) & ((vit.chainmail.fixed.numpy()[attach] & 1) != 0)
             assert set(m.region_np[attach][held]) == {REGION_CODE["base"]}  # a complete PVD: only the base holds
-            pos = vit.state.pos.numpy()[attach].astype(float)
-            port = (base - 0.3 * inward) / UNIT_MM  # the port: the tip less its offset along the axis
-            dist = np.linalg.norm(pos - port, axis=1)
-            d = dist[held].min()
-            w = np.where(held, d**3 / np.maximum(dist, d) ** 5, 0.0)
+            port = tip - 0.3 * inward  # the tip less the port's offset along the axis
+            dist = np.linalg.norm(vit.state.pos.numpy()[attach].astype(float) * UNIT_MM - port, axis=1)
+            w = np.where(held, np.maximum(dist, 0.5 * m.spacing_mm) ** -5.0, 0.0)
             share = vit._taut_weight.numpy() / vit._taut_total.numpy()[0]
             np.testing.assert_allclose(share, w / w.sum(), rtol=2e-3, atol=1e-7)
-            checked += 1
-    assert checked == 3
+            ports.append(tuple(np.round(port, 6)))
+    assert len(set(ports)) == 3, ports  # three ports, each a launch replayed with its own
     threshold = VitreousParams().break_traction_mn
     assert breaks and breaks[0].region == "base" and breaks[0].traction_mn > threshold
 
