@@ -908,9 +908,10 @@ def taut_share(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), al
                # outputs
                weight: wp.array(dtype=wp.float32)):
     """Each held attachment's share of a refused pull, before normalising: ``(near / max(D, near))⁵`` at distance D
-    (units) from the port, 0 for an element that holds nothing. Boussinesq's traction under a point load at depth z
-    over a surface, ``3 F z³ / (2 pi D⁵)``, falls as D⁻⁵; normalised over the attachments (their sum: the refused
-    pull) the depth drops out. ``near``: half an element, so that a port on an attachment spreads over its patch."""
+    (units) from the port, 0 for an element that holds nothing. Boussinesq's stress on a plane at distance z from a
+    point load F, ``3 F z³ / (2 pi D⁵)``, falls as D⁻⁵; normalised over the attachments (their sum: the refused
+    pull) the distance z drops out. ``near``: half an element, so that a port on an attachment spreads over its
+    patch."""
     t = wp.tid()
     lo_i = t
     hi_i = t + 1

@@ -388,13 +388,14 @@ class Vitreous:
         """The gel's pull on each attachment, per region (totals and largest, mN), and the breaks it makes.
 
         A refused pull (``taut_force``, mN: the suction's pull the gel would not follow) is borne by the held
-        attachments, shared as a point load at the port spreads over the surface it is anchored to: Boussinesq's
-        solution for a point force at depth z under an elastic half-space gives a traction ``3 F z³ / (2 pi D⁵)``
-        at distance D from the load (Johnson, Contact Mechanics, 1985, §3.2), so the shares fall as D⁻⁵ (normalised
-        to the refused pull; :func:`kernels.taut_share`): the nearest attachments bear most of a pull close to them,
-        and a pull far from the retina spreads thin. (It was shared by the few chains that went taut first, however
-        far: at 32³ 2 to 11 attachments, so a refused pull of 6.5 mN 6 mm from the base tore it.) The sum is a
-        deterministic reduction (``wp.utils.array_sum``), so that a replay on the GPU breaks where the run did."""
+        attachments, shared as a point load at the port spreads over the surface it is anchored to: in Boussinesq's
+        solution for an elastic half-space a point force F spreads over a plane at distance z from it as the
+        stress ``3 F z³ / (2 pi D⁵)`` at distance D from the load (it integrates to F; Johnson, Contact Mechanics,
+        1985, ch. 3), so the shares fall as D⁻⁵ (normalised to the refused pull; :func:`kernels.taut_share`): the
+        nearest attachments bear most of a pull close to them, and a pull far from the retina spreads thin. (It was
+        shared by the few chains that went taut first, however far: at 32³ 2 to 11 attachments, so a refused pull
+        of 6.5 mN 6 mm from the base tore it.) The sum is a deterministic reduction (``wp.utils.array_sum``), so
+        that a replay on the GPU breaks where the run did."""
         m, cm, st = self.model, self.chainmail, self.state
         na = len(m.attach_np)
         traction = dict.fromkeys(REGIONS, 0.0)
