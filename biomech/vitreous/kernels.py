@@ -898,7 +898,17 @@ def shaft_push(n: int, nbpa: int, serial: int, lo_b: wp.vec3i, span: wp.vec3i, a
 
 
 @wp.func
+def slots(t: int, count: int, serial: int):
+    """The slots [lo, hi) thread ``t`` of a kernel over ``count`` slots works through: its own, or all of them with
+    ``serial`` (one thread)."""
+    if serial != 0:
+        return 0, count
+    return t, t + 1
+
+
+@wp.func
 def _held_anchor(e: int, alive: wp.array(dtype=wp.int32), fixed: wp.array(dtype=wp.int32)) -> bool:
+    """An element that exists and is held to the retina."""
     return alive[e] != 0 and (fixed[e] & FIXED_ANCHOR) != 0
 
 
@@ -912,17 +922,12 @@ def taut_share(attach: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), al
     point load F, ``3 F z³ / (2 pi D⁵)``, falls as D⁻⁵; normalised over the attachments (their sum: the refused
     pull) the distance z drops out. ``near``: half an element, so that a port on an attachment spreads over its
     patch."""
-    t = wp.tid()
-    lo_i = t
-    hi_i = t + 1
-    if serial != 0:
-        lo_i = 0
-        hi_i = count
+    lo_i, hi_i = slots(wp.tid(), count, serial)
     s = lo_i
     while s < hi_i:
         e = attach[s]
         w = float(0.0)  # noqa: UP018 - a Warp variable assigned again below must be declared so
-        if alive[e] != 0 and (fixed[e] & FIXED_ANCHOR) != 0:
+        if _held_anchor(e, alive, fixed):
             p = x[e]
             r = near / wp.max(wp.length(wp.vec3(float(p[0]), float(p[1]), float(p[2])) - port), near)
             w = r * r * r * r * r
@@ -941,17 +946,12 @@ def traction(attach: wp.array(dtype=wp.int32), n: int, origin: wp.vec3i, h: int,
     link's stiffness ``G h`` (G in Pa = 1e-3 mN/mm², h in mm), plus its share (``weight[s] / total[0]``,
     :func:`taut_share` and their sum) of a taut pull ``taut_force``. ``sums[r - 1]``: the regions' totals,
     ``sums[4 + r - 1]``: their largest, mN."""
-    t = wp.tid()
-    lo_i = t
-    hi_i = t + 1
-    if serial != 0:
-        lo_i = 0
-        hi_i = count
+    lo_i, hi_i = slots(wp.tid(), count, serial)
     s = lo_i
     while s < hi_i:
         e = attach[s]
         f_e = wp.vec3(0.0)
-        if alive[e] != 0 and (fixed[e] & FIXED_ANCHOR) != 0:
+        if _held_anchor(e, alive, fixed):
             i = e // (n * n)
             j = (e // n) % n
             k = e % n
@@ -995,12 +995,7 @@ def couple(nodes: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3i), alive: 
            freed: wp.array(dtype=wp.int32)):
     """Membrane nodes attached to gel move as their element moved since the last call (mm); a node whose element
     was cut is freed (``node_elem`` -1, ``freed[0]`` counts)."""
-    t = wp.tid()
-    lo_i = t
-    hi_i = t + 1
-    if serial != 0:
-        lo_i = 0
-        hi_i = count
+    lo_i, hi_i = slots(wp.tid(), count, serial)
     s = lo_i
     while s < hi_i:
         e = node_elem[s]
