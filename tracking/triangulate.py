@@ -177,7 +177,7 @@ class Triangulator:
         p_mm = _check_points(p_mm, "p_mm")
         out = np.full((self.n_cameras, p_mm.shape[0], 2), np.nan)
         for cams, lensmodel, intrinsics in self._groups:
-            pc = p_mm @ self._R_cam_rig[cams].transpose(0, 2, 1) + self._t_cam_rig[cams][:, None, :]
+            pc = self._in_cams(p_mm, cams)
             front = pc[..., 2] > 0
             # the points behind a camera are projected too (one broadcast call), then left NaN
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -384,7 +384,7 @@ class Triangulator:
                 continue
             k, u = cams[keep], used[:, cams[keep]].T  # u: (K, M)
             # every point through every camera of the group (one broadcast call), kept where used
-            pc = p @ self._R_cam_rig[k].transpose(0, 2, 1) + self._t_cam_rig[k][:, None, :]
+            pc = self._in_cams(p, k)
             with np.errstate(invalid="ignore"):
                 e = np.linalg.norm(q[:, k].transpose(1, 0, 2) - mrcal.project(pc, lensmodel, intrinsics[keep]),
                                    axis=-1)
@@ -397,9 +397,14 @@ class Triangulator:
         out = np.empty((p.shape[0], 2))
         for c in np.unique(cam):
             sel = cam == c
-            pc = p[sel] @ self._R_cam_rig[c].T + self._t_cam_rig[c]
-            out[sel] = mrcal.project(pc, *self._lens[c])
+            out[sel] = mrcal.project(self._in_cams(p[sel], c), *self._lens[c])
         return out
+
+    def _in_cams(self, p: np.ndarray, cams: np.ndarray | int) -> np.ndarray:
+        """Rig-frame points p (M, 3) in the frames of cameras ``cams``: (K, M, 3) for an index array of K, (M, 3) for
+        one camera's index."""
+        R, t = self._R_cam_rig[cams], self._t_cam_rig[cams]
+        return p @ R.T + t if R.ndim == 2 else p @ R.transpose(0, 2, 1) + t[:, None, :]
 
     def _on_sphere(
         self, rays: np.ndarray, cam: np.ndarray, center: np.ndarray, radius: float
