@@ -9,6 +9,7 @@ is accumulated: in-plane (rig x, y: across the cameras' common viewing direction
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -161,15 +162,33 @@ class ReplayResult:
 REPLAY_BLOCK = 256
 
 
+def _part_path(path: Path) -> Path:
+    """Where a replay writes its output until it ends: a hidden file beside it, renamed over it at the end, so that
+    a replay that fails (a stream that is not one, no rig, an interrupt, a full disk) leaves an existing output as it
+    was and no new one."""
+    return path.with_name(f".{path.name}.{os.getpid()}.part")
+
+
 class _JsonlSink:
     def __init__(self, path: Path):
-        self.f: IO[str] = open(path, "w")  # noqa: SIM115 - closed in close()
+        self.path, self.part = path, _part_path(path)
+        self.f: IO[str] = open(self.part, "w")  # noqa: SIM115 - closed in close()
 
     def write(self, tracked: TrackedFrame) -> None:
         self.f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
 
-    def close(self) -> None:
-        self.f.close()
+    def close(self, keep: bool) -> None:
+        _finish(self.f, self.part, self.path, keep)
+
+
+def _finish(f: IO, part: Path, path: Path, keep: bool) -> None:
+    """Close ``f`` and put ``part`` in ``path``'s place (``keep``), or remove it."""
+    try:
+        f.close()
+        if keep:
+            os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)  # gone once it took path's place
 
 
 TRACKING_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "ocusim.Tracked",
@@ -183,7 +202,8 @@ class _McapSink:
     def __init__(self, path: Path, stamp: dict[str, str]):
         from mcap.writer import CompressionType, Writer
 
-        self.f = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self.path, self.part = path, _part_path(path)
+        self.f = open(self.part, "wb")  # noqa: SIM115 - closed in close()
         self.w = Writer(self.f, compression=CompressionType.ZSTD)
         self.w.start(profile="ocusim", library="ocusim")
         self.w.add_metadata("ocusim", dict(stamp))
@@ -201,9 +221,14 @@ class _McapSink:
             self.w.add_message(self.ch[k], ns, json.dumps(head | body, separators=(",", ":")).encode(), ns, self.seq)
         self.seq += 1
 
-    def close(self) -> None:
-        self.w.finish()
-        self.f.close()
+    def close(self, keep: bool) -> None:
+        try:
+            if keep:
+                self.w.finish()
+        except BaseException:
+            _finish(self.f, self.part, self.path, False)  # a summary that could not be written: no output
+            raise
+        _finish(self.f, self.part, self.path, keep)
 
 
 def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | None = None,
@@ -263,6 +288,7 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
         if progress is not None:
             progress(frames)
 
+    done = False
     try:
         for f in read_frames(stream, result, n_cameras, checks):
             if tracker is None:
@@ -272,9 +298,11 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
                 flush()
         if pending:
             flush()
+        done = True
     finally:
         if sink is not None:
-            sink.close()
+            # a stream that turned out to be none (not a stream, no rig) or to hold no exposure writes nothing
+            sink.close(keep=done and frames > 0)
     if frames == 0 and "rig" not in state:
         rig_from_stream(result, stream, Path(rig_path) if rig_path else None)  # say why nothing was replayed
     return ReplayResult(frames=frames, truth=truth.summary() if truth.frames else None,

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import argparse
 import shlex
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from mechanical.errors import OcusimError
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_device",
-           "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options",
+           "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options", "input_files",
            "cuda_device_count", "exit_code_for", "output_error", "print_lines", "print_stages", "run_config",
            "sim_progress", "stage_rows", "stamp"]
 
@@ -36,18 +36,63 @@ def stamp(argv: list[str]) -> dict[str, str]:
     return {"command": shlex.join(["ocusim", *argv]), "version": VERSION}
 
 
-def check_output(path: Path, force: bool, option: str = "--out", folder: bool = False) -> Path:
+def check_output(path: Path, force: bool, option: str = "--out", folder: bool = False,
+                 inputs: Sequence[tuple[str, Path | str | None]] = (), writes: Sequence[str] = ("*",)) -> Path:
     """Check an output before any work: ``path`` (a file, or with ``folder`` a folder of outputs) must not exist
     (or be an empty folder) unless ``force``, and its place must be writable. A folder is created here.
 
+    ``inputs``: the run's input files, each as (what names it: an option, or the argument's name; its path or None).
+    An output that is one of them (the same file, through any link), or a folder of outputs that holds one under a
+    name the run writes there (``writes``: glob patterns of the names), is refused: writing it would destroy the
+    input the run reads (a file read through a memory map even crashes the run as it is cut short).
+
     Raises:
         CliError: the output exists (pass --force), is the wrong kind (a file where a folder goes, or the reverse),
-            or cannot be written, in one line naming ``option`` and the path.
+            is an input, or cannot be written, in one line naming ``option`` and the path.
     """
     try:
+        _check_not_an_input(Path(path), option, folder, inputs, writes)
         return _check_output(Path(path), force, option, folder)
     except OSError as e:  # a name too long, a loop of links: the system's reason, in one line
         raise CliError(f"{option} {path}: {e.strerror or e}") from e
+
+
+# The options that name a run's input files (``--maneuver`` and ``--camera`` may also be a name or a device: only a
+# path that exists counts).
+INPUT_OPTIONS = ("--source", "--stream", "--maneuver", "--rig", "--config", "--exercise", "--camera")
+
+
+def input_files(args: argparse.Namespace, *extra: tuple[str, Path | str | None]) -> list[tuple[str, Path]]:
+    """The input files a command's arguments name (:data:`INPUT_OPTIONS` it has, and ``extra`` (name, path) pairs:
+    a positional argument), for :func:`check_output`'s ``inputs``."""
+    out = [(name, Path(p)) for name, p in extra if p is not None and str(p)]
+    for option in INPUT_OPTIONS:
+        value = getattr(args, option[2:].replace("-", "_"), None)
+        for v in value if isinstance(value, list) else [value]:
+            if v is not None and str(v) and Path(v).exists():
+                out.append((option, Path(v)))
+    return out
+
+
+def _check_not_an_input(path: Path, option: str, folder: bool, inputs: Sequence[tuple[str, Path | str | None]],
+                        writes: Sequence[str]) -> None:
+    import os
+    from fnmatch import fnmatch
+
+    target = path.resolve()
+    for name, given in inputs:
+        if given is None or not str(given):
+            continue
+        source = Path(given)
+        if not source.exists():
+            continue  # the input's own check names it
+        if folder:
+            real = source.resolve()
+            if real.parent == target and any(fnmatch(real.name, w) for w in writes):
+                raise CliError(f"{option} {path}: holds the input {source} ({name}), which the run writes over "
+                               "there; name another folder, or move the input out of it")
+        elif (path.exists() and os.path.samefile(path, source)) or target == source.resolve():
+            raise CliError(f"{option} {path}: is the input {source} ({name}); name another file for the output")
 
 
 def _check_output(path: Path, force: bool, option: str, folder: bool) -> Path:

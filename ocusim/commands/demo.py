@@ -14,6 +14,7 @@ from ocusim.commands.common import (
     check_output,
     cuda_device_count,
     exit_code_for,
+    input_files,
     output_error,
     print_stages,
     print_truth,
@@ -24,6 +25,9 @@ from ocusim.commands.common import (
 )
 
 __all__ = ["add_parser", "run"]
+
+# What a demo writes in its --out folder (an input there under one of these names would be written over).
+DEMO_WRITES = ("stream.mcap", "poses.jsonl", "stereo.mkv", "*.png")
 
 
 def add_parser(sub) -> None:
@@ -94,7 +98,8 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
 
         try:
             result = run_demo(config, args.out, st, progress, source=args.source, duration_s=args.duration,
-                              check_outputs=lambda: check_output(args.out, args.force, "--out", folder=True))
+                              check_outputs=lambda: check_output(args.out, args.force, "--out", folder=True,
+                                                                 inputs=input_files(args), writes=DEMO_WRITES))
         except OSError as e:
             raise output_error(e, args.out) from e
     summary = summarise(result)
@@ -132,7 +137,8 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
 
         try:
             result = run_demo(config, args.out, st, args.exercise, args.duration, progress,
-                              check_outputs=lambda: check_output(args.out, args.force, "--out", folder=True))
+                              check_outputs=lambda: check_output(args.out, args.force, "--out", folder=True,
+                                                                 inputs=input_files(args), writes=DEMO_WRITES))
         except OSError as e:
             raise output_error(e, args.out) from e
     summary = {"stream": str(result.stream), "mode": "photocoagulation", "exercise": result.exercise,

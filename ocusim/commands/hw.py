@@ -187,9 +187,10 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
 
         description = slitlamp_description(description)
     if args.faults_log is not None:
-        from ocusim.commands.common import check_output
+        from ocusim.commands.common import check_output, input_files
 
-        check_output(args.faults_log, args.force, "--faults-log")
+        check_output(args.faults_log, args.force, "--faults-log",
+                     inputs=input_files(args, ("--link-config", args.link_config)))
     _check_link(args.link, args.allow_remote)
     # a port is opened before the source is built (a wrong one is said at once), a pty or a socket after it: the
     # host that waits for them finds a device that sends at once

@@ -71,24 +71,31 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
-    from ocusim.commands.common import CliError, check_output
+    from ocusim.commands.common import CliError, check_input_file, check_output, input_files, output_error
     from ocusim.commands.damage import damage_lines
     from ocusim.recording import SESSION_CHECKS
     from tracking.replay import replay
     from tracking.stream import damage_summary
 
     smoothing = _smoothing(args)
+    check_input_file(None, args.stream)
+    check_input_file("--rig", args.rig)
     if args.out is not None:
         if args.out.suffix not in (".jsonl", ".mcap"):
             raise CliError(f"--out {args.out}: the output must end in .jsonl or .mcap", 2)
-        check_output(args.out, args.force)
+        check_output(args.out, args.force, inputs=input_files(args, ("the stream", args.stream)))
     console = Console(stderr=True)
     with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
                   disable=args.quiet, transient=True) as bar:
         task = bar.add_task("replay", total=None)
-        result = replay(args.stream, args.out, args.rig, stamp(argv),
-                        progress=lambda n: bar.update(task, completed=n), smoothing=smoothing,
-                        checks=SESSION_CHECKS)
+        try:
+            result = replay(args.stream, args.out, args.rig, stamp(argv),
+                            progress=lambda n: bar.update(task, completed=n), smoothing=smoothing,
+                            checks=SESSION_CHECKS)
+        except OSError as e:  # the output's write (a full disk); the stream's read errors are its own
+            if args.out is None or (e.filename is not None and Path(e.filename) == args.stream):
+                raise
+            raise output_error(e, args.out) from e
     summary = {"stream": str(args.stream), "out": None if args.out is None else str(args.out),
                "frames": result.frames, "last_frame": result.last_frame, "truth": result.truth,
                "rejected_spots": result.rejected_spots, "unmatched_spots": result.unmatched_spots,

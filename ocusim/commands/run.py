@@ -16,6 +16,7 @@ from ocusim.commands.common import (
     check_output,
     cuda_device_count,
     exit_code_for,
+    input_files,
     output_error,
     print_stages,
     run_config,
@@ -262,7 +263,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     try:
         # Warp starts (quietly) once the view's thread is building its scene: the two overlap
         result = run_live(config, options, stamp(argv) | {"seed": str(config.demo.seed)}, say=say,
-                          check_outputs=lambda: _check_session_output(options.session, args.force),
+                          check_outputs=lambda: _check_session_output(options.session, args.force, input_files(args)),
                           after_view_start=cuda_device_count,
                           extra_stages=None if exercise is None else exercise.stages, **more)
     except OSError as e:
@@ -356,7 +357,7 @@ def _exercise(args: argparse.Namespace, config, session: Path) -> _Exercise:
     return _Exercise(plan, user.name)
 
 
-def _check_session_output(session: Path, force: bool) -> Path:
+def _check_session_output(session: Path, force: bool, inputs: list[tuple[str, Path]]) -> Path:
     """``check_output`` for ``--session``, and with ``force`` never over an exercise run's session file: the training
     records point at such files (recorded, or waiting in the pending queue, or to be recorded by hand), so
     overwriting one would lose a trainee's evidence. A plain run cannot tell which records refer to it (it needs no
@@ -367,7 +368,7 @@ def _check_session_output(session: Path, force: bool) -> Path:
     """
     from training.session_data import exercise_run_in
 
-    check_output(session, force, "--session")
+    check_output(session, force, "--session", inputs=inputs)
     if force and session.is_file() and (topic := exercise_run_in(session)) is not None:
         raise CliError(f"--session {session}: holds an exercise run (its {topic}), which the training records may "
                        "refer to; --force does not overwrite it: move it away first, or choose another --session")
