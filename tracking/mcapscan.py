@@ -369,8 +369,9 @@ def _walk(view: memoryview, mm: mmap.mmap, size: int, found: Walk) -> Iterator[R
         if op not in _KNOWN or pos + 9 + length > end:
             if op in _KNOWN and summary_start is None and pos + 9 + length > size:
                 what = "truncated"
-                reason = f"the file ends inside a {Opcode(op).name.lower()} record ({size - pos} of {9 + length} " \
-                         "bytes)"
+                kind = Opcode(op).name.lower()
+                article = "an" if kind[0] in "aeiou" else "a"
+                reason = f"the file ends inside {article} {kind} record ({size - pos} of {9 + length} bytes)"
             else:
                 what, reason = "records", (f"unknown record opcode 0x{op:02x}" if op not in _KNOWN else
                                            f"a {Opcode(op).name.lower()} record of {length} bytes runs past the end")

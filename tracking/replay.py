@@ -45,12 +45,14 @@ def rig_from_stream(result: ScanResult, stream: Path, rig_path: Path | None) -> 
 
         return load_rig(rig_path)
     damaged = [d for d in result.damage if d.what == "attachment"]
+    # a file cut short or damaged before its attachments' end lost them with it: say so, not that none was attached
+    cut = f" (the file is damaged or cut short: {result.error})" if result.damage and not damaged else ""
     if RIG_ATTACHMENT not in result.attachments:
         for d in damaged:
             if d.name in (RIG_ATTACHMENT, None):
                 raise StreamError(f"{stream}: the rig.toml attachment is damaged ({d.describe()}); pass --rig "
                                   "RIG.toml")
-        raise StreamError(f"{stream}: the stream has no rig.toml or camera models attached; pass --rig RIG.toml")
+        raise StreamError(f"{stream}: the stream has no rig.toml or camera models attached{cut}; pass --rig RIG.toml")
     texts = {}
     for name, data in result.attachments.items():
         if name == RIG_ATTACHMENT or name.endswith(".cameramodel"):
@@ -66,7 +68,7 @@ def rig_from_stream(result: ScanResult, stream: Path, rig_path: Path | None) -> 
                          model_texts=texts)
     except RigError as e:
         lost = [d.name for d in damaged if d.name and d.name.endswith(".cameramodel")]
-        why = f" (damaged attachments: {', '.join(lost)})" if lost else ""
+        why = f" (damaged attachments: {', '.join(lost)})" if lost else cut
         raise StreamError(f"{e}{why}; pass --rig RIG.toml to use another rig") from e
 
 

@@ -263,3 +263,22 @@ def test_a_finished_stream_without_exposures_is_an_error_that_says_so(tmp_path, 
     assert err.count("ocusim: error:") == 1
     assert main(["stream", "info", str(empty)]) == 0
     assert "no camera exposure to track: its camera channels hold no message" in capsys.readouterr().out
+
+
+def test_a_stream_cut_short_in_its_attachments_says_so_not_that_none_were_attached(tmp_path):
+    # A recording killed while its rig and camera models were being written (or copied short) lost them with the
+    # rest: the error says the file is cut short, where it used to say that no rig was attached, or that the rig's
+    # camera model was not among the attached ones, as if the recording had been made without them.
+    data = (DATA / "peel_short.mcap").read_bytes()
+    said = []
+    for n in range(100, 8000, 150):
+        cut = tmp_path / f"cut{n}.mcap"
+        cut.write_bytes(data[:n])
+        try:
+            replay(cut, None)
+        except StreamError as e:
+            if "camera model" in str(e) or "rig.toml" in str(e):
+                said.append(str(e))
+                assert "cut short" in str(e) and "truncated" in str(e), str(e)
+                assert "inside a attachment" not in str(e)
+    assert len(said) >= 5 and any("not among the attached" in s for s in said)
