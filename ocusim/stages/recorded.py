@@ -29,6 +29,24 @@ __all__ = ["RecordedCameraStage", "RecordedControlsStage", "RecordedStream"]
 _EPS_S = 1e-9
 
 
+def _why_no_rate(info: dict) -> str:
+    """Why a file (its ``tracking.stream.stream_info``) cannot be a source: fewer than two exposures, and what
+    explains it (damage, the photocoagulation mode's recording, no camera channels at all)."""
+    n = int(info["frames"])
+    count = f"{n} exposure{'' if n == 1 else 's'}"
+    if info["error"]:
+        return f"{count} before its damage ({info['error']}): a source needs at least two to know its rate"
+    if info["metadata"].get("ocusim", {}).get("mode") == "photocoagulation":
+        return ("a recording of the photocoagulation mode: its slit lamp has no tracking cameras, so it has no "
+                "exposure to play (`ocusim session replay` replays a session of that mode)")
+    if not info["complete"]:
+        return (f"{count} in its {info['bytes']} bytes: the file is cut off (no footer: a recording killed, or a copy "
+                "cut short) before a source's two exposures at least")
+    if not any(t.startswith("/cameras/") for t in info["channels"]):
+        return "no camera channel (/cameras/N/spots): not an LED stream, nor a session of the vitrectomy mode"
+    return f"{count}: a source needs at least two to know its rate"
+
+
 class RecordedStream:
     """An LED stream or session file opened as a source.
 
@@ -53,7 +71,7 @@ class RecordedStream:
         self.info = info
         self.frames = int(info["frames"])
         if self.frames < 2 or not info["camera_hz"]:
-            raise StageError(f"{self.path}: {self.frames} exposure(s): a source needs at least two to know its rate")
+            raise StageError(f"{self.path}: {_why_no_rate(info)}")
         # the rate from the frame numbers, so that exposures lost to damage do not slow it
         self.camera_hz = round(info["camera_hz"], 6)
         self.duration_s = (info["last_frame"] + 1) / self.camera_hz

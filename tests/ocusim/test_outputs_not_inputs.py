@@ -132,3 +132,34 @@ def test_a_replay_whose_output_cannot_be_written_says_so_in_one_line_and_keeps_t
     assert lines == [f"ocusim: error: --out {out}: cannot be written (File too large)"]
     assert out.read_bytes() == b"an earlier output\n"
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
+
+
+def _foreign_mcap(path: Path) -> None:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        channel = w.register_channel("/imu", "json", w.register_schema("imu", "jsonschema", b"{}"))
+        for i in range(5):
+            w.add_message(channel, i * 1000, b"{}", i * 1000)
+        w.finish()
+
+
+@pytest.mark.parametrize("what", ["cut after its magic", "cut in its attachments", "another program's MCAP"])
+def test_a_source_that_cannot_be_played_is_said_for_what_it_is(tmp_path, capsys, what):
+    # demo --source said "0 exposure(s): a source needs at least two to know its rate" of each of these alike
+    source = tmp_path / "source.mcap"
+    data = STREAM.read_bytes()
+    if what == "cut after its magic":
+        source.write_bytes(data[:8])
+        said = "the file is cut off (no footer"
+    elif what == "cut in its attachments":
+        source.write_bytes(data[:2000])
+        said = "0 exposures before its damage (bytes "
+    else:
+        _foreign_mcap(source)
+        said = "no camera channel (/cameras/N/spots): not an LED stream"
+    assert main(["demo", "--source", str(source), "--out", str(tmp_path / "out"), "--no-render", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert said in err and "exposure(s)" not in err
