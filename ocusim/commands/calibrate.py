@@ -263,8 +263,15 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
     if cached is None and not args.demo:
         from calibration.boards import images_of
 
-        for s in sources:
-            images_of(s)  # a missing folder, or one without images, before --out is touched
+        seen: dict[Path, int] = {}
+        for i, s in enumerate(sources):
+            # a missing folder, or one without images, before --out is touched; and no image of two cameras: one
+            # camera's images given for all would calibrate cameras that stand in one place
+            for image in images_of(s):
+                other = seen.setdefault(Path(image).resolve(), i)
+                if other != i:
+                    raise CliError(f"SOURCE {s} and SOURCE {sources[other]}: both hold {image}: each camera's images "
+                                   "are its own (one SOURCE per camera, in camera order)", EXIT_USAGE)
     check_output(args.out, True, "--out", folder=True)
     inputs = [("SOURCE", s) for s in sources or ()] + [
         (option, p) for option, p in (("--corners-cache", args.corners_cache), ("--rig", args.rig),

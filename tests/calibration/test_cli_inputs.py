@@ -180,3 +180,16 @@ def test_read_corners_vnl_splits_cameras_by_source_and_refuses_a_shared_frame(st
         read_corners_vnl(stereo_cache / "corners.vnl", BOARD, imagersizes=[(640, 480)])
     with pytest.raises(BoardError, match=r"no image in it matches SOURCE top/ \(camera 1\)"):
         read_corners_vnl(stereo_cache / "corners.vnl", BOARD, sources=["left/", "top/"], imagersizes=[(640, 480)] * 2)
+
+
+def test_one_cameras_images_given_for_two_are_refused(tmp_path):
+    """The same folder for every camera calibrated three cameras standing at one place, status ok; a link to it, or
+    a glob that matches some of another SOURCE's files, is as much the same images."""
+    (tmp_path / "cam0").mkdir()
+    for f in FRAMES:
+        shutil.copy(DATA / f"left{f}.jpg", tmp_path / "cam0")
+    (tmp_path / "again").symlink_to(tmp_path / "cam0")
+    for second in ("cam0", "again/", "cam0/left0[12].jpg"):
+        p = _run("cam0", second, "--board", "9x6", "--square", "25", "--out", str(tmp_path / "o"), cwd=tmp_path)
+        _one_line(p, 2, f"SOURCE {second} and SOURCE cam0: both hold ", "each camera's images are its own")
+        assert not (tmp_path / "o").exists()
