@@ -41,11 +41,12 @@ def show_key(key: Any) -> str:
 
 
 def show(value: Any, limit: int = SHOW_CHARS) -> str:
-    """``repr(value)`` for a message, cut to ``limit`` characters (with the full length said) when longer."""
+    """``repr(value)`` for a message, cut to ``limit`` characters (with the full length said when longer: a string's
+    own length, not its quoted form's)."""
     text = repr(value)
     if len(text) <= limit:
         return text
-    return f"{text[:limit]}... ({len(text)} characters)"
+    return f"{text[:limit]}... ({len(value) if isinstance(value, str) else len(text)} characters)"
 
 
 @dataclass(frozen=True)

@@ -73,8 +73,8 @@ def add_parser(subparsers) -> None:
     board.add_argument("--square", type=float, metavar="MM", help="square side, mm (0.1 to 1000)")
     board.add_argument("--charuco", action="store_true", help="a ChArUco board (found even when partly in view)")
     board.add_argument("--marker", type=float, metavar="MM", help="ChArUco marker side, mm")
-    board.add_argument("--dictionary", default="DICT_4X4_50", metavar="NAME",
-                       help="ChArUco ArUco dictionary (default DICT_4X4_50)")
+    board.add_argument("--dictionary", metavar="NAME",
+                       help="with --charuco: its ArUco dictionary (default DICT_4X4_50)")
     board.add_argument("--board-file", type=Path, metavar="BOARD.toml",
                        help="the board as TOML: [board] kind, width_n, height_n, spacing_mm, marker_mm, dictionary")
     solve = p.add_argument_group("solve")
@@ -144,6 +144,8 @@ def _check_options(args: argparse.Namespace) -> None:
         raise CliError("--imagersize: only with --corners-cache (images at hand give their own size)", EXIT_USAGE)
     if args.marker is not None and not args.charuco:
         raise CliError("--marker: only with --charuco (a chessboard has no markers)", EXIT_USAGE)
+    if args.dictionary is not None and not args.charuco:
+        raise CliError("--dictionary: only with --charuco (a chessboard has no markers)", EXIT_USAGE)
 
 
 def _board(args):
@@ -173,7 +175,7 @@ def _board(args):
     try:
         board = Board(width_n=w, height_n=h, spacing_mm=args.square,
                       kind="charuco" if args.charuco else "chessboard", marker_mm=args.marker,
-                      dictionary=args.dictionary)
+                      dictionary=args.dictionary or "DICT_4X4_50")
     except BoardError as e:
         raise CliError(str(e), EXIT_USAGE) from e
     if args.charuco:

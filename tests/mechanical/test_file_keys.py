@@ -310,7 +310,8 @@ def test_a_long_value_is_cut_in_the_message():
     with pytest.raises(SettingsError) as err:
         load_sensor({"flux_e": "x" * 100_000}, "config.toml")
     message = str(err.value)
-    assert message.startswith("config.toml: [sensor] flux_e = 'xxxxxxxx") and "(100002 characters)" in message
+    # the string's length, not its quoted form's
+    assert message.startswith("config.toml: [sensor] flux_e = 'xxxxxxxx") and "(100000 characters)" in message
     assert len(message) < 150, message
 
 
