@@ -138,6 +138,10 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     if check_outputs is not None:
         check_outputs()
     out_dir.mkdir(parents=True, exist_ok=True)
+    # a run into an earlier one's folder (--force) leaves none of that run's outputs: a video or snapshot this run
+    # does not make (--no-render, another duration) would be taken for its own
+    for stale in (out_dir / "poses.jsonl", out_dir / "stereo.mkv", *out_dir.glob("snapshot_*s_*.png")):
+        stale.unlink(missing_ok=True)
     # the configuration as run: a maneuver's needs ([vitreous], [endolaser] keys) under the configuration's own,
     # so that the session's replay runs the same tissues
     writer = None

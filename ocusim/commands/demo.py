@@ -237,7 +237,8 @@ def _print(console, s: dict) -> None:
     if s.get("poses"):
         console.print(f"tracked poses -> {s['poses']}")
     if s.get("video") or s.get("snapshots"):
-        console.print(f"microscope view -> {s['video'] or '(no video)'}; snapshots: {', '.join(s['snapshots'])}")
+        console.print(f"microscope view -> {s['video'] or '(no video)'}; snapshots: "
+                      f"{', '.join(s['snapshots']) or '(none: no snapshot time within the run)'}")
     if s.get("window"):
         w = s["window"]
         console.print(f"window ({w['mode']}): {w['shown']} frames shown, {w['dropped']} skipped while it was busy")

@@ -163,3 +163,18 @@ def test_a_source_that_cannot_be_played_is_said_for_what_it_is(tmp_path, capsys,
     assert main(["demo", "--source", str(source), "--out", str(tmp_path / "out"), "--no-render", "--quiet"]) == 1
     err = capsys.readouterr().err
     assert said in err and "exposure(s)" not in err
+
+
+def test_a_demo_into_an_earlier_ones_folder_leaves_none_of_its_outputs(tmp_path, capsys):
+    # With --force into the folder of an earlier demo, a --no-render run left the earlier video and snapshots beside
+    # its new stream, as if they were its own; other files in the folder are not the demo's and stay.
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = [out / "stereo.mkv", out / "snapshot_1.00s_left.png", out / "snapshot_1.00s_right.png",
+               out / "poses.jsonl"]
+    for f in earlier:
+        f.write_bytes(b"an earlier run's")
+    (out / "notes.txt").write_text("mine")
+    assert main(["demo", "--out", str(out), "--force", "--no-render", "--duration", "0.1", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "poses.jsonl", "stream.mcap"]
+    assert (out / "poses.jsonl").read_bytes() != b"an earlier run's" and (out / "notes.txt").read_text() == "mine"
