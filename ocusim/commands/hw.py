@@ -129,6 +129,8 @@ def _checks(args: argparse.Namespace) -> None:
 def _check_link(url: str, allow_remote: bool) -> None:
     """``--link`` refused before any work: a pty path that is taken, a socket address that is malformed or not
     local (without ``--allow-remote``)."""
+    if not url.strip():
+        raise CliError("--link '': name the port, pty, pty:PATH, socket://HOST:PORT or pyserial URL", EXIT_USAGE)
     if url.startswith("pty:"):
         path = Path(url[4:])
         if not url[4:]:
@@ -474,6 +476,8 @@ def _monitor(args: argparse.Namespace) -> int:
     from mechanical.link import LinkReader, load_link_description
 
     _checks(args)
+    if not args.link.strip():
+        raise CliError("--link '': name the port or pyserial URL to read", EXIT_USAGE)
     description = load_link_description(args.link_config)
     reader = LinkReader(args.link, description, n_cameras=args.cameras, source="link", wait_for_port=args.wait)
     reader.open()

@@ -178,3 +178,10 @@ def test_a_demo_into_an_earlier_ones_folder_leaves_none_of_its_outputs(tmp_path,
     assert main(["demo", "--out", str(out), "--force", "--no-render", "--duration", "0.1", "--quiet"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "poses.jsonl", "stream.mcap"]
     assert (out / "poses.jsonl").read_bytes() != b"an earlier run's" and (out / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("verb", ["emulate", "monitor"])
+def test_an_empty_link_is_a_usage_error(verb, capsys):
+    # as `ocusim run --link ''` is: it was exit 1, ": cannot open the link (...)", naming nothing
+    assert main(["hw", verb, "--link", "", "--duration", "0.1"]) == 2
+    assert "--link '': name the port" in capsys.readouterr().err
