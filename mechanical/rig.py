@@ -433,6 +433,9 @@ def parse_rig(text: str, source: Path, model_texts: dict[str, str] | None = None
         if name not in instruments:
             raise RigError(f"{source}: [mount] {t} = {show(name)}: no such instrument in [instruments] "
                            f"({', '.join(show_key(n) for n in instruments)})")
+    if mount["tool"] == mount["light"]:
+        raise RigError(f"{source}: [mount] tool = {show(mount['tool'])}: the light trocar holds that instrument "
+                       "already; one instrument cannot be in both trocars")
     light = instruments[mount["light"]]
     if light.kind != "light_pipe":
         raise RigError(f"{source}: [mount] light = {mount['light']!r}: the light trocar holds a light_pipe, and "

@@ -293,6 +293,8 @@ def test_sensor_table_overlays_the_defaults():
     (lambda t: _set_key(t, "instruments.light_pipe", "kind", '"forceps"').replace(
         "[instruments.light_pipe]\n", "[instruments.light_pipe]\njaw_length_mm = 1.0\n"),
      ["[mount] light", "[instruments.light_pipe] kind = 'forceps'"]),
+    # one instrument in both trocars (rig check passed it)
+    (lambda t: _set_key(t, "mount", "tool", '"light_pipe"'), ["[mount] tool = 'light_pipe'", "both trocars"]),
     # a quoted key may hold a newline: the message stays one line
     (lambda t: t.replace("[eye]\n", '[eye]\n"radius\\nmm" = 1.0\n'), ["'radius\\nmm'", "unknown key"]),
     # mrcal's own reason quotes the path it was given: cut, so the line stays readable
