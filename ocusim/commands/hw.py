@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, check_number, output_error, stamp
-from ocusim.interrupts import catch_signals, restore_signals
+from ocusim.interrupts import catch_signals, restore_signals, stop_phrase
 
 __all__ = ["EmulatorProcess", "FaultsLog", "add_parser", "run", "spawn_emulator"]
 
@@ -224,7 +224,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
     stopped_by: list[int] = []
 
     def on_signal(signum, frame) -> None:
-        stopped_by.append(STOP_CODES.get(signum, 1))
+        stopped_by.append(signum)
         stop.set()
 
     # the handlers before the line that says where the link is: a caller that signals on reading it stops the
@@ -253,9 +253,11 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
         if log is not None:
             log.close()
     _say(_summary(report))
+    if stopped_by:
+        _say(f"{stop_phrase(stopped_by[0])} at {report.device_s:.3f} s of device time")
     if args.json:
         print(json.dumps({"link": where, **report.to_json()}))
-    return stopped_by[0] if stopped_by else 0
+    return STOP_CODES.get(stopped_by[0], 1) if stopped_by else 0
 
 
 def _say(text: str) -> None:
@@ -486,7 +488,7 @@ def _monitor(args: argparse.Namespace) -> int:
     stopped_by: list[int] = []
 
     def on_signal(signum, frame) -> None:
-        stopped_by.append(STOP_CODES.get(signum, 1))
+        stopped_by.append(signum)
 
     old = catch_signals(dict.fromkeys(STOP_CODES, on_signal))  # an ignored one stays ignored
     last_line = 0.0
@@ -521,7 +523,8 @@ def _monitor(args: argparse.Namespace) -> int:
     _say(f"{args.link}: {exposures} exposures, {st.frames_ok} frames ok, {st.corrupt} corrupt, {st.lost} lost, "
          f"{st.repeated} repeated, {st.out_of_order} out of order, {st.bytes} bytes")
     if stopped_by:
-        return stopped_by[0]
+        _say(f"{stop_phrase(stopped_by[0])} at {time.monotonic() - t0:.3f} s")
+        return STOP_CODES.get(stopped_by[0], 1)
     if st.frames_ok == 0:
         raise CliError(f"{args.link}: nothing intact received in {args.duration:g} s")
     return 0

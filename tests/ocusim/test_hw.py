@@ -151,6 +151,8 @@ def test_the_emulator_on_a_localhost_socket_and_the_monitor_as_subprocesses():
     emu.send_signal(signal.SIGTERM)
     _, err = emu.communicate(timeout=30)
     assert emu.returncode == 143, err
+    # the summary, then the line that says it was stopped (it read as a run that ended by itself)
+    assert re.search(r"^stopped by SIGTERM at \d+\.\d{3} s of device time$", err.splitlines()[-1]), err
     out = json.loads(mon.stdout.strip().splitlines()[-1])
     assert out["exposures"] > 10 and out["stats"]["corrupt"] == 0 and out["stats"]["lost"] == 0
     assert out["hello"]["n_cameras"] == 3 and out["hello"]["name"].endswith("navigate")
