@@ -435,11 +435,14 @@ def _solve_into(out, args: argparse.Namespace, console, command: str, detections
 
     registration, models, frame, centre_ref, centre_from = None, cal.models, "camera 0", None, None
     if sweep is not None and failed is None:
-        from calibration.registration import models_in_rig_frame, read_sweep, register
+        from calibration.registration import RegistrationError, models_in_rig_frame, read_sweep, register
 
         t0 = time.perf_counter()
         with console.status("registering the rig frame", spinner="dots") if not args.quiet else _Null():
-            reg = register(cal.models, read_sweep(sweep, cal.n_cameras), rig, rest_frames=rest_frames)
+            try:
+                reg = register(cal.models, read_sweep(sweep, cal.n_cameras), rig, rest_frames=rest_frames)
+            except RegistrationError as e:  # what the sweep lacks, said of the file
+                raise RegistrationError(f"--register {sweep}: {e}") from e
         timings["registration_s"] = time.perf_counter() - t0
         registration = reg.summary()
         models = models_in_rig_frame(cal.models, reg.rt_rig_ref)

@@ -57,3 +57,21 @@ def test_corners_cache_run_writes_models_report_plots(tmp_path, synthetic):
         assert (out / f"residuals-{c}.png").stat().st_size > 1000
         assert (out / f"uncertainty-{c}.png").stat().st_size > 1000
     assert "triangulation at the eye centre" in (out / "report.txt").read_text()
+
+
+def test_a_register_stream_that_is_no_sweep_is_named_in_its_error(tmp_path, synthetic):
+    """A recorded stream of the peel maneuver (the eye barely turns) as --register: the line names the file, which
+    it did not ("only 0 LED positions lie on a sphere ...", "the two equator LEDs at rest could not be told
+    apart")."""
+    from pathlib import Path
+
+    from calibration.boards import write_corners_vnl
+
+    write_corners_vnl(tmp_path / "corners.vnl", synthetic.detections(0.3, seed=2))
+    stream = Path(__file__).resolve().parents[1] / "data" / "peel_short.mcap"
+    p = subprocess.run([*CMD, "cam0/*.png", "cam1/*.png", "cam2/*.png", "--corners-cache", "corners.vnl",
+                        "--imagersize", "1280", "1024", "--board", "11x8", "--square", "2.5", "--out",
+                        str(tmp_path / "out"), "--register", str(stream), "--quiet"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+    assert f"error: --register {stream}: " in p.stderr and "this failed run's report is in" in p.stderr
