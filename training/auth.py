@@ -206,15 +206,33 @@ def read_password(from_stdin: bool, prompt: str = "password: ") -> str:
 
     Raises:
         LoginError: nothing on stdin; no terminal to ask at (getpass would read stdin, echoed); end of input at the
-            prompt (Ctrl-D).
+            prompt (Ctrl-D); a password that is not valid UTF-8 (its hash, and a login on another machine, need
+            the same characters: bytes Python could only keep as surrogates are none).
     """
     import sys
 
     if from_stdin:
-        line = sys.stdin.readline()
+        try:
+            line = sys.stdin.readline()
+        except UnicodeDecodeError:  # a stdin decoded strictly
+            raise LoginError("password: not valid UTF-8") from None
         if not line:
             raise LoginError("--password-stdin: nothing on stdin")
-        return line.rstrip("\r\n")
+        return _utf8(line.rstrip("\r\n"))
+    return _utf8(_ask(prompt))
+
+
+def _utf8(password: str) -> str:
+    """``password``, refused where it holds bytes that were not UTF-8 (decoded as lone surrogates)."""
+    try:
+        password.encode("utf-8")
+    except UnicodeEncodeError:
+        raise LoginError("password: not valid UTF-8") from None
+    return password
+
+
+def _ask(prompt: str) -> str:
+    """A password asked at the terminal (``read_password``)."""
     import getpass
     import warnings
 
@@ -223,6 +241,8 @@ def read_password(from_stdin: bool, prompt: str = "password: ") -> str:
         warnings.simplefilter("error", getpass.GetPassWarning)
         try:
             return getpass.getpass(prompt)
+        except UnicodeDecodeError:
+            raise LoginError("password: not valid UTF-8") from None
         except getpass.GetPassWarning:
             raise LoginError("no password given: no terminal to ask it at (pass it on stdin with --password-stdin)"
                              ) from None

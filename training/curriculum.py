@@ -29,6 +29,10 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     spacing_widths = [0.5, 1.0]             # ocusim.laser_exercise), relative to this file; in the vitrectomy
     exercise = "laser/slit_lamp_barrage.toml"   # mode, the endolaser's ([config] endolaser.exercise, set from it)
 
+    [laser.file]                        # optional: that file's text held in the exercise (``ocusim exercise add``
+    source = "/path/it/was/read/from.toml"  # writes it: :func:`self_contained`), read instead of any file; a run
+    text = "name = ..."                 # gets a copy in the data folder named by its SHA-256 (a run needs a file)
+
     [[scoring.categories]]              # weights are relative: the categories share 100 points in proportion
     name = "target achievement"
     weight = 40.0
@@ -39,6 +43,8 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     weight = 20.0
     scaled_by = "target achievement"    # optional: its points times that category's earned share (a quick run
     rules = [{metric = "task_time_s", full = 10.0, zero = 30.0}]           # that achieved little is not efficient)
+    void_without = "target achievement" # optional: its rules earn nothing while that category earned nothing (no
+                                        # progress on the task: doing nothing is neither efficient nor safe)
 
     [[scoring.penalties]]               # a named complication: points off per unit of its metric, up to max_points
     complication = "retinal break"
@@ -46,13 +52,15 @@ An exercise file (``training/exercises/*.toml`` ships the curriculum)::
     points = 25.0
     max_points = 50.0
 
-The exercise's end is every target reached (with ``end_when_targets_reached``) or its ``duration_s`` run; a
+The exercise's end is every target reached (with ``end_when_targets_reached``) or its ``duration_s`` run (a
+photocoagulation exercise's: its laser exercise file's ``duration_s``, at most its own, as long as its runs last); a
 session that did not reach it (a run stopped early or cut off) is incomplete (``training.metrics.completion``): it
 never passes (``training.scoring``).
 
 Refused, with the file and key named: an unknown key, a wrong type or range, a metric that does not exist, a metric
 both in a category and a penalty (a penalty must move the score by exactly its points), a ``scaled_by`` that names no
-other category or one that is scaled itself, a target the instrument cannot reach from its trocar (outside the eye,
+other category or one that is scaled itself (``void_without`` likewise), a ``[laser.file]`` whose text is not a
+laser exercise, a target the instrument cannot reach from its trocar (outside the eye,
 beyond the instrument's length) and targets without a rule that scores them. An exercise whose mode or stage is not
 built is listed and refused by :func:`check_available`.
 """
@@ -75,9 +83,9 @@ from mechanical.textfile import read_text_file
 from training.errors import CurriculumError, UnavailableExercise
 from training.metrics import METRICS, MetricContext, Ring
 
-__all__ = ["CURRICULUM_DIR", "Category", "Exercise", "Penalty", "Rule", "Target", "available", "check_available",
-           "curriculum_with",
-           "exercise_sha256", "find_exercise", "load_curriculum", "load_exercise", "parse_exercise"]
+__all__ = ["CURRICULUM_DIR", "Category", "Curriculum", "Exercise", "Penalty", "Rule", "Target", "available",
+           "check_available", "curriculum_with", "exercise_sha256", "find_exercise", "held_laser_file",
+           "load_curriculum", "load_exercise", "parse_exercise", "self_contained"]
 
 CURRICULUM_DIR = Path(__file__).parent / "exercises"
 MODES = ("vitrectomy", "photocoagulation")
@@ -124,13 +132,15 @@ class Category:
     """A category of the score: ``name``, relative ``weight``, its ``rules`` (equal shares of the category),
     ``source`` (where the category comes from), and ``scaled_by``: the name of another category whose earned share
     (its points over its worth) multiplies this one's points (efficiency counted as far as the target was achieved:
-    ``training.scoring``), or None."""
+    ``training.scoring``), or None; ``void_without``: the name of another category while which earned nothing this
+    one's rules earn nothing (no progress on the task), or None."""
 
     name: str
     weight: float
     rules: tuple[Rule, ...]
     source: str = ""
     scaled_by: str | None = None
+    void_without: str | None = None
 
 
 @dataclass(frozen=True)
@@ -146,7 +156,9 @@ class Penalty:
 
 @dataclass(frozen=True)
 class Exercise:
-    """One exercise of the curriculum (see the module's docstring for the file)."""
+    """One exercise of the curriculum (see the module's docstring for the file): ``text`` is its file's text (hashed
+    by :func:`exercise_sha256`), ``laser_exercise`` the path of its ``[laser] exercise`` file (a copy of
+    ``[laser.file]``'s text where it holds one: :func:`held_laser_file`) and ``laser_text`` that file's text."""
 
     name: str
     title: str
@@ -167,6 +179,7 @@ class Exercise:
     text: str = ""
     end_when_targets_reached: bool = False
     laser_exercise: str = ""
+    laser_text: str = ""
 
     def metric_names(self) -> list[str]:
         """Every metric the score reads."""
@@ -275,11 +288,19 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
     max_time = _number_in(passing, "max_task_time_s", f"{source}: [pass]", 0.0, 86400.0, None, lo_open=True)
 
     laser = _want(doc, "laser", dict, source, {})
-    _known(laser, ("wanted_grades", "spacing_widths", "exercise"), source, "[laser] ")
-    laser_exercise, laser_targets = _laser_exercise(_want(laser, "exercise", str, f"{source}: [laser]", ""), source,
-                                                    rig)
+    _known(laser, ("wanted_grades", "spacing_widths", "exercise", "file"), source, "[laser] ")
+    lx = _laser_exercise(_want(laser, "exercise", str, f"{source}: [laser]", ""),
+                         _want(laser, "file", dict, f"{source}: [laser]", None), source, rig)
+    laser_exercise, laser_targets = (str(lx.path), lx.targets) if lx is not None else ("", ())
     if mode == "photocoagulation" and not laser_exercise:
         raise _fail(source, "[laser] exercise", "missing: the photocoagulation mode's exercise file (its targets)")
+    run_s = duration
+    if mode == "photocoagulation":
+        # a run lasts the laser exercise file's duration_s, at most the exercise's own (ExercisePlan.laser_run_s):
+        # completion asks for that length, so that an expert's short laser file (a 5 s drill in a 60 s exercise)
+        # is complete when run to its end; refusing the mismatch would refuse a drill a centre means to set, and
+        # asking for 60 s would make every run of it incomplete
+        run_s = min(duration, lx.duration_s)
     if mode == "vitrectomy":
         if laser_exercise and isinstance(config.get("endolaser", {}), dict):
             # the endolaser's zones and breaks: the file as resolved here, whatever folder the run starts in
@@ -297,7 +318,7 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
         raise _fail(source, "[laser] spacing_widths", f"= {show(spacing)}: [low, high] with 0 <= low <= high <= 20")
     context = MetricContext(tip_radius_mm=rig.instruments[instrument].radius_mm if instrument in rig.instruments
                             else 0.32, wanted_grades=grades, spacing_widths=(float(spacing[0]), float(spacing[1])),
-                            eye_center_mm=tuple(float(x) for x in rig.eye_center_mm), duration_s=duration,
+                            eye_center_mm=tuple(float(x) for x in rig.eye_center_mm), duration_s=run_s,
                             end_when_targets_reached=end_on_targets, eye_radius_mm=float(rig.eye_radius_mm),
                             rings=tuple(Ring(tuple(float(x) for x in t.center_mm), float(t.ring_radius_mm),
                                              float(t.band_mm)) for t in laser_targets if t.kind == "barrage"))
@@ -308,27 +329,115 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
                                                       "targets_reached_share")
     return Exercise(name, title, description, mode, tuple(requires), instrument, duration, config, tuple(targets),
                     pass_score, max_time, categories, penalties, context, order, source, text, end_on_targets,
-                    laser_exercise)
+                    laser_exercise, lx.text if lx is not None else "")
 
 
-def _laser_exercise(name: str, source: str, rig) -> tuple[str, tuple]:
-    """The photocoagulation mode's exercise file named by ``[laser] exercise`` (relative to the exercise file's
-    folder, or to the shipped curriculum's for an exercise kept in the records), checked by that mode's reader, and
-    its targets (``ocusim.laser_exercise.Target``: a barrage's ring is the score's, ``MetricContext.rings``)."""
-    if not name:
-        return "", ()
-    base = Path(source).parent if Path(source).is_file() else CURRICULUM_DIR
-    path = (base / name).resolve()
-    if not path.is_file():
-        raise _fail(source, "[laser] exercise", f"= {show(name)}: no such file ({path})")
+@dataclass(frozen=True)
+class _Laser:
+    """A ``[laser] exercise`` as read: its file's ``path``, ``text``, targets and ``duration_s``."""
+
+    path: Path
+    text: str
+    targets: tuple
+    duration_s: float
+
+
+def _laser_exercise(name: str, held: dict | None, source: str, rig) -> _Laser | None:
+    """The photocoagulation mode's exercise file named by ``[laser] exercise``, checked by that mode's reader: the
+    text ``[laser.file]`` holds (``held``), else the file (relative to the exercise file's folder, or to the shipped
+    curriculum's for an exercise text that is no file); None where the exercise names none."""
+    if not name and held is None:
+        return None
     from ocusim.errors import ConfigError
-    from ocusim.laser_exercise import load_exercise as load_laser
+    from ocusim.laser_exercise import parse_exercise as parse_laser
 
+    if held is not None:
+        where = f"{source}: [laser.file]"
+        _known(held, ("source", "text"), source, "[laser.file] ")
+        _want(held, "source", str, where, "")
+        text, label = _want(held, "text", str, where), where
+    else:
+        base = Path(source).parent if Path(source).is_file() else CURRICULUM_DIR
+        path = (base / name).resolve()
+        if not path.is_file():
+            raise _fail(source, "[laser] exercise", f"= {show(name)}: no such file ({path})")
+        text, label = read_text_file(path, CurriculumError, "laser exercise file"), str(path)
     try:
-        lx = load_laser(path, rig.eye_radius_mm, np.asarray(rig.eye_center_mm, float))
+        lx = parse_laser(text, label, rig.eye_radius_mm, np.asarray(rig.eye_center_mm, float))
     except ConfigError as e:
         raise CurriculumError(f"{source}: [laser] exercise: {e}") from e
-    return str(path), lx.targets
+    return _Laser(held_laser_file(text) if held is not None else path, text, lx.targets, float(lx.duration_s))
+
+
+def held_laser_file(text: str) -> Path:
+    """A laser exercise's ``text`` as a file, for a run that reads one (``ocusim run --mode photocoagulation``, the
+    endolaser's ``[config]``): ``$XDG_DATA_HOME/ocusim/laser-exercises/<SHA-256 of the text>.toml``, written once
+    (whole, then renamed), rewritten where its bytes differ; the same text is the same file on every machine.
+
+    Raises:
+        CurriculumError: the file cannot be written (named).
+    """
+    import hashlib
+    import os
+
+    from training.records.db import data_dir
+
+    data = text.encode()
+    path = data_dir() / "laser-exercises" / f"{hashlib.sha256(data).hexdigest()}.toml"
+    try:
+        if path.is_file() and path.read_bytes() == data:
+            return path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise CurriculumError(f"{path}: cannot write the laser exercise file ({e.strerror or e})") from e
+    return path
+
+
+def _toml_string(s: str, multiline: bool = False) -> str:
+    """``s`` as a TOML string: with ``multiline``, multi-line and literal (as read) where it can be; else basic, its
+    control characters escaped, as TOML requires."""
+    plain = all(ch in "\t\n" or 0x20 <= ord(ch) != 0x7F for ch in s)
+    if multiline and plain and "'''" not in s and not s.endswith("'"):
+        return "'''\n" + s + "'''"
+    out = []
+    for ch in s:
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ch == "\n":
+            out.append("\\n")
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def self_contained(exercise: Exercise) -> str:
+    """The exercise's text with its ``[laser] exercise`` file's text held in it (``[laser.file]``, appended), as the
+    records keep it (``ocusim exercise add``): read the same on every machine that shares the records, needing no
+    file beside it, and hashed with it (:func:`exercise_sha256`), so that an edit of the laser file is a new
+    exercise, not a silent change. An exercise without a laser file, or holding its text already: its text.
+
+    Raises:
+        CurriculumError: the text cannot take the table (a ``[laser]`` written as an inline table).
+    """
+    doc = tomllib.loads(exercise.text)
+    if not exercise.laser_text or "file" in doc.get("laser", {}):
+        return exercise.text
+    out = (exercise.text.rstrip("\n") + "\n\n[laser.file]  # [laser] exercise, as `ocusim exercise add` read it\n"
+           f"source = {_toml_string(exercise.laser_exercise)}\n"
+           f"text = {_toml_string(exercise.laser_text, multiline=True)}\n")
+    try:
+        held = tomllib.loads(out)["laser"]["file"]
+    except (tomllib.TOMLDecodeError, KeyError, TypeError) as e:
+        raise CurriculumError(f"{exercise.source}: [laser]: cannot hold the laser exercise file's text ({e}): write "
+                              "[laser] as a table, not an inline one") from e
+    if held.get("text") != exercise.laser_text:  # the escaping above is TOML's: a difference would be a bug here
+        raise CurriculumError(f"{exercise.source}: [laser.file]: the laser exercise file's text did not read back")
+    return out
 
 
 def _check_config(config: dict, source: str) -> None:
@@ -370,7 +479,7 @@ def _scoring(doc: dict, source: str) -> tuple[tuple[Category, ...], tuple[Penalt
         where = f"{source}: [[scoring.categories]] #{i}"
         if not isinstance(c, dict):
             raise CurriculumError(f"{where}: expected a table")
-        _known(c, ("name", "weight", "rules", "source", "scaled_by"), where)
+        _known(c, ("name", "weight", "rules", "source", "scaled_by", "void_without"), where)
         rules = []
         raw_rules = _want(c, "rules", list, where)
         if not raw_rules:
@@ -387,19 +496,23 @@ def _scoring(doc: dict, source: str) -> tuple[tuple[Category, ...], tuple[Penalt
             rules.append(Rule(metric, full, zero))
             in_cats.add(metric)
         cats.append(Category(_want(c, "name", str, where), _number_in(c, "weight", where, 0.0, 1000.0, lo_open=True),
-                             tuple(rules), _want(c, "source", str, where, ""), _want(c, "scaled_by", str, where, None)))
+                             tuple(rules), _want(c, "source", str, where, ""), _want(c, "scaled_by", str, where, None),
+                             _want(c, "void_without", str, where, None)))
     names = [c.name for c in cats]
     for i, c in enumerate(cats):
-        if c.scaled_by is None:
-            continue
         where = f"{source}: [[scoring.categories]] #{i}"
-        if c.scaled_by == c.name or c.scaled_by not in names:
-            raise _fail(where, "scaled_by", f"= {show(c.scaled_by)}: not another category of the exercise (known: "
-                                            f"{', '.join(n for n in names if n != c.name)})")
-        if cats[names.index(c.scaled_by)].scaled_by is not None:
-            raise _fail(where, "scaled_by", f"= {show(c.scaled_by)}: that category is scaled itself (by "
-                                            f"{show(cats[names.index(c.scaled_by)].scaled_by)}): scale by an "
-                                            "unscaled one")
+        for key, by in (("scaled_by", c.scaled_by), ("void_without", c.void_without)):
+            if by is None:
+                continue
+            if by == c.name or by not in names:
+                raise _fail(where, key, f"= {show(by)}: not another category of the exercise (known: "
+                                        f"{', '.join(n for n in names if n != c.name)})")
+            # the score reads the other category's points first: one that depends on none
+            other = cats[names.index(by)]
+            if other.scaled_by is not None or other.void_without is not None:
+                how = (f"scaled itself (by {show(other.scaled_by)})" if other.scaled_by is not None
+                       else f"void itself without {show(other.void_without)}")
+                raise _fail(where, key, f"= {show(by)}: that category is {how}: name one that depends on no other")
     pens = []
     for i, p in enumerate(_want(doc, "penalties", list, f"{source}: [scoring]", [])):
         where = f"{source}: [[scoring.penalties]] #{i}"
@@ -495,10 +608,35 @@ def exercise_sha256(exercise: Exercise) -> str:
     return hashlib.sha256(exercise.text.encode()).hexdigest()
 
 
-def curriculum_with(authored: dict[str, str], folder: Path | str = CURRICULUM_DIR) -> dict[str, Exercise]:
+class Curriculum(dict):
+    """The curriculum: name -> :class:`Exercise`, in curriculum order; ``broken``: the exercises of the records that
+    could not be loaded, name -> why (one line each, for a note): left out, the others still usable."""
+
+    def __init__(self, exercises: dict[str, Exercise], broken: dict[str, str] | None = None):
+        super().__init__(sorted(exercises.items(), key=lambda kv: (kv[1].order, kv[0])))
+        self.broken = dict(broken or {})
+
+    def notes(self) -> list[str]:
+        """A line for each exercise left out (:attr:`broken`)."""
+        return [f"{why}: exercise {name} left out of the curriculum (add it again: ocusim exercise add)"
+                for name, why in self.broken.items()]
+
+
+def curriculum_with(authored: dict[str, str], folder: Path | str = CURRICULUM_DIR) -> Curriculum:
     """The shipped curriculum with the exercises experts authored into the records (name -> TOML text; an authored
-    exercise replaces a shipped one of the same name)."""
+    exercise replaces a shipped one of the same name).
+
+    An authored exercise that cannot be loaded (one added before the records held its laser file, whose file is not
+    where it resolves now) is left out and named in :attr:`Curriculum.broken`, never taking the others down; a shipped
+    exercise of its name is left out too: its expert replaced it, and scoring by the shipped weights would be a
+    silent change.
+    """
     out = load_curriculum(folder)
+    broken: dict[str, str] = {}
     for name, text in authored.items():
-        out[name] = parse_exercise(text, f"records: exercise {name}")
-    return dict(sorted(out.items(), key=lambda kv: (kv[1].order, kv[0])))
+        try:
+            out[name] = parse_exercise(text, f"records: exercise {name}")
+        except CurriculumError as e:
+            out.pop(name, None)
+            broken[name] = str(e)
+    return Curriculum(out, broken)

@@ -96,8 +96,9 @@ class MetricContext:
     """What some metrics need besides the session: the tool's tip radius (mm, for the injured area), a laser
     exercise's wanted burn grades and edge-to-edge spacing (in burn widths) and its barrage rings (:class:`Ring`, from
     its ``[laser] exercise`` file: ``training.curriculum``), the eye's centre in the eye frame (mm: the rig's, for the
-    round of a break) and its radius (mm), and where the exercise ends (its ``duration_s``, s; inf: none known, and
-    whether it ends once every target is reached: :func:`completion`)."""
+    round of a break) and its radius (mm), and where the exercise ends (the length its runs last, s: its
+    ``duration_s``, a photocoagulation exercise's at most its laser exercise file's; inf: none known; and whether it
+    ends once every target is reached: :func:`completion`)."""
 
     tip_radius_mm: float = 0.32
     wanted_grades: tuple[str, ...] = ("light", "moderate")

@@ -1,11 +1,12 @@
 """The HTML progress report (jinja2 + plotly): per user, the curriculum's progress, scores over time per exercise
-(plots), every session with its result (passed, failed, or incomplete: the exercise did not reach its end) and what
-cost its points, and the last sessions' key moments (contacts, tears, breaks, burns in forbidden zones or past the
-RPE's vaporisation, targets reached) read back from the session file: over the tool tip's path, or, for a
-photocoagulation session (its ``laser_shot`` events; the slit lamp has no tracked tool), over a map of the fundus
-about the fovea (:func:`fundus_map`: every burn where it fell, the exercise's forbidden zones and targets). Every
-session file's SHA-256 is checked first against the one recorded with it: a tampered or missing file is said on its
-row and counted in the report's summary, and its moments are refused."""
+(plots), every session with its result (passed, failed, or incomplete: the exercise did not reach its end, and why)
+and what cost its points, and the last sessions' key moments (contacts, tears, breaks, burns in forbidden zones or
+past the RPE's vaporisation, targets reached) read back from the session file: over the tool tip's path, or, for a
+photocoagulation session (its exercise's mode, or its ``laser_shot`` events; the slit lamp has no tracked tool), with
+burns or none, over a map of the fundus about the fovea (:func:`fundus_map`: every burn where it fell, the
+exercise's forbidden zones and targets). Every session file's SHA-256 is checked first against the one recorded with
+it: a tampered or missing file is said on its row and counted in the report's summary, and its moments are
+refused."""
 
 from __future__ import annotations
 
@@ -86,16 +87,35 @@ class Report:
     missing: list[str] = field(default_factory=list)
 
 
-def _result(score) -> tuple[str, str]:
-    """A recorded score's result and its CSS class: passed, failed, incomplete (the exercise did not reach its end),
-    or, for a score from before completion was scored, failed/passed "(completion not scored: ocusim rescore)"."""
+def _result(score, why: str | None = None) -> tuple[str, str]:
+    """A recorded score's result and its CSS class: passed, failed, incomplete (the exercise did not reach its end;
+    ``why``, where known: ``training.metrics.completion``'s phrase), or, for a score from before completion was
+    scored, failed/passed "(completion not scored: ocusim rescore)"."""
     done = (score.metrics or {}).get("exercise_completed")
     if done is not None and done < 1.0:
-        return "incomplete", "fail"
+        return ("incomplete" + (f": {why}" if why else ""), "fail")
     shown = "passed" if score.passed else "failed"
     if done is None:
         shown += " (completion not scored: ocusim rescore)"
     return shown, "pass" if score.passed else "fail"
+
+
+def _why_incomplete(rec, checked: FileCheck, exercise) -> str:
+    """Why the recorded session ``rec`` is incomplete (``training.metrics.completion``'s phrase, read from its file's
+    events with ``exercise``'s context), or, where the file or exercise cannot say, why that is not known."""
+    from training.errors import TrainingError
+    from training.metrics import completion
+    from training.session_data import read_session
+
+    if not checked.ok:
+        return f"why not known: the session file is {checked.state}"
+    if exercise is None:
+        return f"why not known: the exercise {rec.exercise} is not in the curriculum"
+    try:
+        data = read_session(rec.path).data
+    except (OSError, TrainingError) as e:
+        return f"why not known: {e}"
+    return completion(data, exercise.context)[1]
 
 
 def _lost(exercise: str, score) -> list[tuple[str, float]]:
@@ -300,7 +320,9 @@ def _moments(rec, out_dir: Path, checked: FileCheck, exercise=None) -> dict:
     events = [e for e in session.data.events if _key(e)]
     out["events"] = [{"t": e.t, "what": KEY_EVENTS[e.kind](e.data)} for e in events]
     out["snapshots"] = _snapshots(rec, [e.t for e in events if e.kind != "target_reached"], out_dir)
-    if any(e.kind == "laser_shot" for e in session.data.events):  # the slit lamp: no tool, the burns on the fundus
+    # the slit lamp's session: no tool, the burns on the fundus (with the zones and targets, even before a first burn)
+    if (exercise is not None and exercise.mode == "photocoagulation"
+            or any(e.kind in ("laser_shot", "laser_exercise_start") for e in session.data.events)):
         fig = fundus_map(session.data.events, exercise, f"session {rec.id}: the burns on the fundus, about the fovea")
         out["plot"] = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"moments-{rec.id}")
         return out
@@ -370,9 +392,11 @@ def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: b
             progress.append({"name": name, "title": ex.title, "sessions": len(ss), "best": max(scores, default=None),
                              "last": scores[-1] if scores else None, "pass_score": ex.pass_score, "status": status,
                              "css": css})
+        results = {s.id: _result(s.scores[-1], _why_incomplete(s, files[s.id], curriculum.get(s.exercise))
+                                 if _result(s.scores[-1])[0] == "incomplete" else None) for s in mine}
         sessions = [{"id": s.id, "recorded": f"{s.recorded:%Y-%m-%d %H:%M:%S}", "exercise": s.exercise,
                      "score": s.scores[-1].score, "passed": s.scores[-1].passed,
-                     "result": _result(s.scores[-1])[0], "result_css": _result(s.scores[-1])[1],
+                     "result": results[s.id][0], "result_css": results[s.id][1],
                      "file": files[s.id].state, "file_note": files[s.id].note,
                      "lost": _lost(s.exercise, s.scores[-1])}
                     for s in mine]
@@ -382,7 +406,7 @@ def write_report(records, actor, users, out_dir: Path, curriculum: dict, xapi: b
         expert = next((x.name for x in records.users() if x.id == u.expert_id), None) if u.expert_id else None
         page_users.append({"name": u.name, "role": u.role, "expert": expert, "progress": progress, "plots": plots,
                            "sessions": sessions, "moments": moments, "files_checked": len(files), "bad_files": bad,
-                           "incomplete": sum(row["result"] == "incomplete" for row in sessions)})
+                           "incomplete": sum(row["result"].startswith("incomplete") for row in sessions)})
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
                              autoescape=jinja2.select_autoescape(["html", "j2"]))
     title = users[0].name if len(users) == 1 else f"{actor.name}'s students"

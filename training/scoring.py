@@ -16,6 +16,11 @@ the exercise file's (``training/exercises/*.toml``, each with its ``source``); t
 - a rule whose metric ``needs`` a count (``training.metrics.Metric``) earns nothing while that count is 0: a laser
   treatment that burned nothing has no grade mix, spacing or treatment time to credit (their values, 0, would
   otherwise read as perfect), so a barrage with no burns scores none of its categories;
+- a category ``void_without`` another (the vitrectomy exercises' efficiency and tissue treatment, without their
+  target achievement) earns nothing while that one earned nothing: a trainee who reached no target, peeled nothing
+  and removed no gel made no progress on the task, and their short path, short time and untouched retina are no
+  efficiency or care to credit (they scored 50 for doing nothing in the navigation exercise); the laser exercises'
+  rules are void the same way without a burn (``needs``);
 - an exercise that did not reach its end (``training.metrics.completion``: every target reached where the exercise
   ends so, else its whole ``duration_s``) is incomplete: the session never passes, and says why. Its rules are scored
   on their values as for a complete one (a rule on what only grows as a run goes on, ``Metric.accrues``, credits a
@@ -46,10 +51,11 @@ class ScoreResult:
         exercise: its name. score: 0..100. passed: the exercise reached its end and the score ``[pass] score`` (and
             the task time its ``max_task_time_s``, where set). categories: name -> {"points", "max_points", "rules":
             [{"metric", "unit", "value", "points", "max_points", "lost"}, and "void" where the rule earned nothing
-            whatever its value, saying why: ``"no laser_burns"``]}. penalties: [{"complication",
-            "metric", "count", "points"}] (only those that cost points). metrics: every metric the score read, name
-            -> value (``exercise_completed`` among them: 1 or 0). ending: how the exercise ended or why it is
-            incomplete (``training.metrics.completion``; not in the ``/scores`` message, which holds the metric).
+            whatever its value, saying why: ``"no laser_burns"``, ``"no target achievement"``]}. penalties:
+            [{"complication", "metric", "count", "points"}] (only those that cost points). metrics: every metric the
+            score read, name -> value (``exercise_completed`` among them: 1 or 0). ending: how the exercise ended or
+            why it is incomplete (``training.metrics.completion``; not in the ``/scores`` message, which holds the
+            metric).
     """
 
     exercise: str
@@ -94,18 +100,22 @@ def score_session(exercise: Exercise, session: SessionData) -> ScoreResult:
     completed, ending = completion(session, exercise.context)
     total_weight = sum(c.weight for c in exercise.categories)
     categories = {}
-    # the unscaled categories first: a scaled one reads the share its scaling category earned
-    for c in sorted(exercise.categories, key=lambda c: c.scaled_by is not None):
+    # the categories that depend on none first: a scaled one reads the share its scaling category earned, a void one
+    # whether the one it is void without earned anything
+    for c in sorted(exercise.categories, key=lambda c: c.scaled_by is not None or c.void_without is not None):
         worth = 100.0 * c.weight / total_weight
         share = worth / len(c.rules)
         scale = None
         if c.scaled_by is not None:
             by = categories[c.scaled_by]
             scale = by["points"] / by["max_points"] if by["max_points"] > 0 else 0.0
+        no_progress = c.void_without is not None and categories[c.void_without]["points"] <= 0
         rules, points = [], 0.0
         for r in c.rules:
             needs = METRICS[r.metric].needs
             void = f"no {needs}" if needs is not None and metrics[needs] <= 0 else None
+            if void is None and no_progress:
+                void = f"no {c.void_without}"
             got = 0.0 if void else share * r.fraction(metrics[r.metric])
             if scale is not None:
                 got *= scale

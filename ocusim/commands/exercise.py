@@ -53,6 +53,7 @@ def _show(ex) -> list[str]:
     total = sum(c.weight for c in ex.categories)
     for c in ex.categories:
         scaled = f", times the share earned of {c.scaled_by}" if c.scaled_by else ""
+        scaled += f", nothing while {c.void_without} earned nothing" if c.void_without else ""
         lines.append(f"  {c.name}: {100 * c.weight / total:.1f} points{scaled} ({c.source})")
         lines += [f"    {r.metric}: all points at {r.full:g}, none at {r.zero:g}" for r in c.rules]
     lines += [f"  penalty {p.complication}: -{p.points:g} per {p.metric}, at most -{p.max_points:g} ({p.source})"
@@ -64,24 +65,37 @@ def _show(ex) -> list[str]:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim exercise``."""
+    import sys
+
     from ocusim.commands.common import print_lines
     from training.auth import logged_in
-    from training.curriculum import available, curriculum_with, exercise_sha256, load_exercise
+    from training.curriculum import (
+        available,
+        curriculum_with,
+        exercise_sha256,
+        load_exercise,
+        parse_exercise,
+        self_contained,
+    )
+    from training.errors import CurriculumError
     from training.roles import require
 
     records, actor = logged_in(args.db)
     try:
         require(records, actor, f"exercise.{args.verb}")
         if args.verb in ("check", "add"):
-            from training.errors import CurriculumError
-
             try:
                 ex = load_exercise(args.file)
+                if args.verb == "add":
+                    # what check validated, its laser exercise file's text held in it: the records' exercise needs no
+                    # file beside it and is the same on every machine sharing them; read back as they will read it
+                    text = self_contained(ex)
+                    held = parse_exercise(text, f"records: exercise {ex.name}")
             except CurriculumError as e:
                 records.audit(actor.name, f"exercise.{args.verb}", False, str(e))
                 raise
             if args.verb == "add":
-                records.put_exercise(ex.name, ex.text, exercise_sha256(ex), actor)
+                records.put_exercise(ex.name, text, exercise_sha256(held), actor)
                 records.audit(actor.name, "exercise.add", True, ex.name)
             state = "available" if available(ex) else "not available yet"
             print(f"{args.file}: exercise {ex.name} ({ex.mode}, {len(ex.targets)} targets, "
@@ -89,6 +103,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                   + (": added to the records" if args.verb == "add" else ""))
             return 0
         curriculum = curriculum_with(records.exercise_texts())
+        if args.verb == "show" and args.name in curriculum.broken:
+            raise CurriculumError(curriculum.broken[args.name])
+        for note in curriculum.notes():  # one exercise that cannot be loaded never takes the others down
+            print(f"ocusim: note: {note}", file=sys.stderr)
         if args.verb == "list":
             return print_lines(f"{name}\t{ex.mode}\t{'available' if available(ex) else 'not available yet'}\t"
                                f"{ex.title}" for name, ex in curriculum.items())

@@ -28,6 +28,8 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim report``."""
+    import sys
+
     from ocusim.commands.common import check_output
     from training.auth import logged_in
     from training.curriculum import curriculum_with
@@ -51,7 +53,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             require(records, actor, "report.other", target, what="see the sessions")
             users = [target]
         check_output(args.out, args.force, folder=True)
-        report = write_report(records, actor, users, args.out, curriculum_with(records.exercise_texts()), args.xapi)
+        curriculum = curriculum_with(records.exercise_texts())
+        for note in curriculum.notes():  # one exercise that cannot be loaded never takes the report down
+            print(f"ocusim: note: {note}", file=sys.stderr)
+        report = write_report(records, actor, users, args.out, curriculum, args.xapi)
         records.audit(actor.name, "report", True, ", ".join(u.name for u in users))
         bad = len(report.tampered) + len(report.missing)
         checked = (f"{report.checked} session files checked, all intact" if not bad else

@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
                                    "Experts (their students' sessions) and admins (everyone's).")
     p.add_argument("--scheduler", metavar="ADDR",
                    help="a Dask scheduler, tcp://HOST:PORT (tcp://host:8786); default: a local cluster")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="local cluster processes (default 2)")
+    p.add_argument("--workers", type=int, metavar="N", help="local cluster processes (default 2)")
     p.add_argument("--serial", action="store_true", help="score in this process, without Dask")
     p.add_argument("--json", action="store_true", help="print the new scores as JSON")
     p.add_argument("--db", metavar="URL",
@@ -35,8 +35,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from training.rescore import check_scheduler, rescore, rescore_serial
     from training.roles import require, visible_users
 
-    if not 1 <= args.workers <= 256:
-        raise CliError(f"--workers {args.workers}: out of range: must be in [1, 256]", EXIT_USAGE)
+    if args.serial:  # scored in this process: an option for Dask's cluster would be ignored, so it is refused
+        for option, value in (("--workers", args.workers), ("--scheduler", args.scheduler)):
+            if value is not None:
+                raise CliError(f"{option}: not with --serial (which scores in this process, without Dask)", EXIT_USAGE)
+    if args.workers is not None and args.scheduler is not None:
+        raise CliError("--workers: not with --scheduler (the centre's cluster has its own workers)", EXIT_USAGE)
+    workers = 2 if args.workers is None else args.workers
+    if not 1 <= workers <= 256:
+        raise CliError(f"--workers {workers}: out of range: must be in [1, 256]", EXIT_USAGE)
     if args.scheduler is not None:
         try:
             check_scheduler(args.scheduler)
@@ -51,11 +58,14 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         jobs, skipped = [], []
         for s in sessions:
             ex = curriculum.get(s.exercise)
+            if s.exercise in curriculum.broken:
+                skipped.append(f"session {s.id}: {curriculum.broken[s.exercise]}")
+                continue
             if ex is None:
                 skipped.append(f"session {s.id}: exercise {s.exercise!r} is no longer in the curriculum")
                 continue
             jobs.append((s.id, s.path, s.sha256, ex.text, ex.source))
-        results = rescore_serial(jobs) if args.serial else rescore(jobs, args.scheduler, args.workers)
+        results = rescore_serial(jobs) if args.serial else rescore(jobs, args.scheduler, workers)
         failed = skipped + [r.error for r in results if r.error]
         for r in results:
             if r.score is not None:

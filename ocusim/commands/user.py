@@ -54,7 +54,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from ocusim.commands.common import EXIT_USAGE, CliError, print_lines
     from training.auth import check_password, hash_password, logged_in, read_password, records_url
     from training.errors import RecordsError
-    from training.records.db import open_records, shown_url
+    from training.records.db import missing_sqlite, open_records, shown_url
     from training.records.models import check_user_name
     from training.roles import require
 
@@ -68,19 +68,26 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                            f"{'an' if args.role[0] in 'aeiou' else 'a'} {args.role}", EXIT_USAGE)
         # the one command that may create records: their first user; the same records as a logged-in command's
         url = records_url(args.db)
+        first = (f"user add {args.name}: the records are empty: the first user must be an admin (--role admin)")
+        password = None
+        if missing_sqlite(url) is not None:  # new records: refused or asked for before the file is made, not after
+            if args.role != "admin":
+                raise CliError(first)
+            password = read_password(args.password_stdin, f"password for {args.name}: ")
+            check_password(password)
         records = open_records(url)
         try:
             if records.user_count() == 0:  # empty records: the first user, an admin, needs no login
                 if args.role != "admin":
-                    raise CliError(f"user add {args.name}: the records are empty: the first user must be an admin "
-                                   "(--role admin)")
+                    raise CliError(first)
                 actor = None
             else:
                 records.close()
                 records, actor = logged_in(url)
                 require(records, actor, "user.add")
-            password = read_password(args.password_stdin, f"password for {args.name}: ")
-            check_password(password)
+            if password is None:
+                password = read_password(args.password_stdin, f"password for {args.name}: ")
+                check_password(password)
             records.add_user(args.name, args.role, hash_password(password), args.expert)
             records.audit(actor.name if actor else None, "user.add", True, f"{args.name} ({args.role})")
             print(f"added {args.role} {args.name}" + ("" if actor else f" (the first user of {shown_url(url)})"))

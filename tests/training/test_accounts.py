@@ -268,6 +268,24 @@ def test_user_add_without_a_password(on_disk, cli):
     assert p.returncode == 1 and "no password given" in one_error(p.stderr)
 
 
+@pytest.mark.parametrize("argv", [["user", "add", "sp4", "--role", "student"], ["login", "sam"], ["user", "passwd"]])
+def test_a_password_that_is_not_utf8(on_disk, cli, argv):
+    """Bytes on --password-stdin that are not UTF-8 (Latin-1 é): one line, the commands' error exit, nothing changed."""
+    from training.records import open_records
+
+    login(cli, "root", on_disk)
+    r = open_records(on_disk)
+    before = {u.name: u.password_hash for u in r.users()}
+    r.close()
+    p = subprocess.run([sys.executable, "-m", "ocusim", *argv, "--db", on_disk, "--password-stdin"],
+                       input=b"p\xe9ssw0rd1\n", capture_output=True, timeout=120, start_new_session=True)
+    assert p.returncode == 1 and p.stdout == b""
+    assert one_error(p.stderr.decode()) == "ocusim: error: password: not valid UTF-8\n"
+    r = open_records(on_disk)
+    assert {u.name: u.password_hash for u in r.users()} == before
+    r.close()
+
+
 def _in_a_terminal(argv: list[str], keys: bytes) -> tuple[int, str]:
     """Run ocusim with a pseudo-terminal as its controlling terminal and stdio; ``keys`` typed at the password
     prompt. Its exit code and what the terminal showed."""
@@ -391,3 +409,35 @@ def test_a_listing_into_a_closed_pipe(on_disk, cli, argv):
     finally:
         os.close(write_end)
     assert p.returncode == 1 and p.stderr == ""
+
+
+def test_a_database_that_is_a_folder(on_disk, cli, tmp_path):
+    login(cli, "root", on_disk)
+    folder = tmp_path / "records.d"
+    folder.mkdir()
+    code, _, err = cli("user", "list", "--db", folder)
+    assert code == 1 and one_error(err) == (f"ocusim: error: database sqlite:///{folder}: {folder} is a folder, not "
+                                            f"an SQLite file (name a file, e.g. {folder / 'records.sqlite'})\n")
+    assert list(folder.iterdir()) == []
+
+
+@pytest.mark.parametrize("extra", [["--workers", "3"], ["--scheduler", "tcp://127.0.0.1:8786"], ["--workers", "2"]])
+def test_rescore_serial_refuses_the_cluster_s_options(on_disk, cli, extra):
+    login(cli, "root", on_disk)
+    code, out, err = cli("rescore", "--serial", *extra, "--db", on_disk)
+    assert code == 2 and out == "" and one_error(err) == (f"ocusim: error: {extra[0]}: not with --serial (which "
+                                                          "scores in this process, without Dask)\n")
+    assert cli("rescore", "--serial", "--db", on_disk)[0] == 0
+
+
+def test_a_refused_first_user_leaves_no_database(user_env, cli, tmp_path):
+    fresh = tmp_path / "new" / "fresh.db"
+    code, _, err = cli("user", "add", "s1", "--role", "student", "--password-stdin", "--db", fresh,
+                       stdin=PASSWORD + "\n")
+    assert code == 1 and "the first user must be an admin (--role admin)" in one_error(err)
+    assert not fresh.exists() and not fresh.parent.exists()
+    code, _, err = cli("user", "add", "a1", "--role", "admin", "--password-stdin", "--db", fresh, stdin="short\n")
+    assert code == 1 and "password: at least 8 characters" in one_error(err) and not fresh.parent.exists()
+    code, out, err = cli("user", "add", "a1", "--role", "admin", "--password-stdin", "--db", fresh,
+                         stdin=PASSWORD + "\n")
+    assert code == 0 and fresh.is_file(), err

@@ -12,6 +12,7 @@ from training.curriculum import (
     CURRICULUM_DIR,
     available,
     check_available,
+    exercise_sha256,
     find_exercise,
     load_curriculum,
     load_exercise,
@@ -106,6 +107,8 @@ def _bad(text, match):
     (lambda s: s + "\n[laser]\nwanted_grades = ['scorched']\n", r"\[laser\] wanted_grades\[0\]: = 'scorched'"),
     (lambda s: s.replace("duration_s = 30.0", ""), r"^ex.toml: duration_s: missing$"),
     (lambda s: s + "\n[[[", r"^ex.toml: not TOML"),
+    (lambda s: s.replace('void_without = "target achievement"', 'void_without = "luck"', 1),
+     r"#1: void_without: = 'luck': not another category of the exercise"),
 ])
 def test_bad_exercise_files(edit, match):
     _bad(edit(GOOD), match)
@@ -153,3 +156,99 @@ def test_exercise_check_command(tmp_path, user_env, cli):
     code, out, _ = cli("exercise", "list")
     lines = dict(line.split("\t")[0:3:2] for line in out.strip().splitlines())
     assert set(lines) == ISSUE_EXERCISES and lines["ilm_peel"] == "not available yet"
+
+
+def _custom_barrage(folder, laser_duration: float = 5.0):
+    """The slit-lamp barrage as an expert adds it: named ``barrage_custom``, its laser exercise file
+    ``laser/short.toml`` beside it (named relative to it) lasting ``laser_duration`` s."""
+    (folder / "laser").mkdir(parents=True)
+    laser = (CURRICULUM_DIR / "laser" / "slit_lamp_barrage.toml").read_text()
+    assert "\nduration_s = 60.0\n" in laser
+    (folder / "laser" / "short.toml").write_text(laser.replace("\nduration_s = 60.0\n",
+                                                               f"\nduration_s = {laser_duration}\n"))
+    text = (CURRICULUM_DIR / "09_slit_lamp_barrage.toml").read_text()
+    text = text.replace('name = "slit_lamp_barrage"', 'name = "barrage_custom"')
+    text = text.replace('exercise = "laser/slit_lamp_barrage.toml"', 'exercise = "laser/short.toml"')
+    (folder / "barrage_custom.toml").write_text(text)
+    return folder / "barrage_custom.toml"
+
+
+def test_an_added_exercise_holds_its_laser_file(db_url, user_env, tmp_path, cli, monkeypatch):
+    """``exercise add`` keeps what ``check`` validated, self-contained: the laser exercise file (named relative to
+    the exercise file) is held in the records' text and hashed with it, so that another machine sharing the records,
+    without the file, lists, runs and replays the exercise, and an edit of the file changes nothing."""
+    import hashlib
+    import shutil
+
+    from training.records import open_records
+
+    monkeypatch.chdir(tmp_path)
+    _custom_barrage(tmp_path / "ex")
+    short = (tmp_path / "ex" / "laser" / "short.toml").read_text()
+    db = ["--db", db_url]
+    assert cli("user", "add", "root", "--role", "admin", "--password-stdin", *db, stdin="rootpass1\n")[0] == 0
+    assert cli("login", "root", "--password-stdin", *db, stdin="rootpass1\n")[0] == 0
+    assert cli("user", "add", "eve", "--role", "expert", "--password-stdin", *db, stdin="evepass12\n")[0] == 0
+    assert cli("login", "eve", "--password-stdin", *db, stdin="evepass12\n")[0] == 0
+    code, out, err = cli("exercise", "check", "ex/barrage_custom.toml", *db)
+    assert code == 0 and ": ok, available" in out, err
+    code, out, err = cli("exercise", "add", "ex/barrage_custom.toml", *db)
+    assert code == 0 and "added to the records" in out, err
+    (tmp_path / "ex" / "laser" / "short.toml").write_text(short.replace("duration_s = 5.0", "duration_s = 50.0"))
+    r = open_records(db_url)
+    try:
+        text = r.exercise_texts()["barrage_custom"]
+    finally:
+        r.close()
+    held = parse_exercise(text, "records: exercise barrage_custom")
+    assert held.laser_text == short and held.context.duration_s == 5.0  # as added, not as edited after
+    assert exercise_sha256(held) == hashlib.sha256(text.encode()).hexdigest() and short in text
+    # another machine: the same records, no exercise folder, another data folder
+    shutil.rmtree(tmp_path / "ex")
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "elsewhere"))
+    code, out, err = cli("exercise", "list", *db)
+    assert code == 0 and "barrage_custom\tphotocoagulation\tavailable\t" in out and err == "", err
+    code, out, err = cli("exercise", "show", "barrage_custom", *db)
+    assert code == 0 and "ring_coverage" in out, err
+    session = tmp_path / "custom.mcap"
+    code, out, err = cli("run", "--mode", "photocoagulation", "--exercise", "barrage_custom", "--script",
+                         "--no-render", "--duration", "1", "--session", session, "--quiet", *db)
+    assert code == 0, err
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "third"))  # replayed where no copy of the file was made
+    code, _, err = cli("session", "replay", session, "--check", "--quiet")
+    assert code == 0, err
+
+
+def test_a_record_that_cannot_load_leaves_the_curriculum_working(user_env, tmp_path, cli):
+    """An exercise kept in the records that cannot be loaded (added before the records held its laser file: its
+    relative path no longer resolves) is left out and named in a note; the other exercises list, run, report and
+    rescore as before."""
+    from ocusim.commands.run import _exercise
+    from ocusim.config import Config
+    from training.auth import hash_password
+    from training.records import open_records
+
+    r = open_records()
+    r.add_user("root", "admin", hash_password("rootpass1"))
+    eve = r.add_user("eve", "expert", hash_password("evepass12"))
+    old = _custom_barrage(tmp_path / "ex").read_text()  # the text as `exercise add` kept it before
+    r.put_exercise("barrage_custom", old, "0" * 64, eve)
+    r.close()
+    assert cli("login", "eve", "--password-stdin", stdin="evepass12\n")[0] == 0
+    code, out, err = cli("exercise", "list")
+    assert code == 0 and "slit_lamp_barrage\tphotocoagulation\tavailable" in out and "barrage_custom" not in out
+    assert err.startswith("ocusim: note: records: exercise barrage_custom: [laser] exercise: = 'laser/short.toml': "
+                          "no such file") and "left out of the curriculum" in err and err.count("\n") == 1, err
+    code, out, err = cli("exercise", "show", "navigation")
+    assert code == 0 and "navigation" in out, err
+    code, _, err = cli("exercise", "show", "barrage_custom")
+    assert code == 1 and err.count("\n") == 1 and "'laser/short.toml': no such file" in err, err
+
+    class Args:
+        db, exercise, mode = None, "slit_lamp_barrage", "photocoagulation"
+
+    assert _exercise(Args, Config(), tmp_path / "unused.mcap").plan.exercise.name == "slit_lamp_barrage"
+    code, out, err = cli("report", "--out", tmp_path / "report")
+    assert code == 0, err
+    code, out, err = cli("rescore", "--serial")
+    assert code == 0, err

@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from training.curriculum import find_exercise, load_curriculum, parse_exercise
+from training.curriculum import CURRICULUM_DIR, find_exercise, load_curriculum, parse_exercise
 from training.metrics import METRICS
 from training.scoring import score_session
 from training.session_data import read_session
@@ -137,7 +137,9 @@ def test_report_and_xapi_say_incomplete(records, tmp_path, write_session, cli):
     assert code == 0, err
     html = (out / "index.html").read_text()
     row = html.split(f'<tr data-session="{ids[0]}"')[1].split("</tr>")[0]
-    assert '<td class="fail result">incomplete</td>' in row
+    # why, as training.metrics.completion says it
+    assert ('<td class="fail result">incomplete: stopped (SIGTERM) at 0.87 s of its 30 s, 1 of 4 targets '
+            'reached</td>') in row
     assert "1 sessions incomplete" in html
     r = open_records()
     sha = {s.id: s.sha256 for s in r.sessions()}
@@ -279,3 +281,29 @@ def test_an_exercise_session_is_known_by_its_channels_even_cut_off(tmp_path, wri
     (tmp_path / "text.mcap").write_text("not a recording\n")
     assert exercise_run_in(tmp_path / "text.mcap") is None
     assert exercise_run_in(tmp_path / "absent.mcap") is None
+
+
+def test_a_photocoagulation_exercise_with_a_shorter_laser_file_can_be_complete(tmp_path, write_session):
+    """An exercise whose laser exercise file lasts 5 s, itself 60 s: a run lasts 5 s (the file's duration_s, at most
+    the exercise's), so a run to that end is complete; one stopped at 2 s is not."""
+    from training.curriculum import load_exercise
+
+    laser = (tmp_path / "laser")
+    laser.mkdir()
+    text = (CURRICULUM_DIR / "laser" / "slit_lamp_barrage.toml").read_text()
+    (laser / "short.toml").write_text(text.replace("\nduration_s = 60.0\n", "\nduration_s = 5.0\n"))
+    ex_text = (CURRICULUM_DIR / "09_slit_lamp_barrage.toml").read_text()
+    (tmp_path / "b.toml").write_text(ex_text.replace('name = "slit_lamp_barrage"', 'name = "b"')
+                                     .replace("laser/slit_lamp_barrage.toml", "laser/short.toml"))
+    ex = load_exercise(tmp_path / "b.toml")
+    assert ex.duration_s == 60.0
+
+    def session(end_t: float, file: str):
+        events = [(0.0, "exercise_start", {"exercise": "b", "targets": 0}), *(_shot(k, 0.5 + 0.4 * k) for k in (1, 2)),
+                  (end_t, "exercise_end", {"exercise": "b", "peeled_fraction": 0.0, "targets_reached": 0})]
+        return read_session(write_session(tmp_path / file, events)).data
+
+    full = score_session(ex, session(4.98, "full.mcap"))  # the stage's last tick at 50 Hz of a 5 s run
+    assert full.completed and full.ending == "ran its 5 s", full.ending
+    short = score_session(ex, session(2.0, "short.mcap"))
+    assert not short.completed and "at 2.00 s of its 5 s" in short.ending

@@ -233,3 +233,35 @@ def test_a_laser_sessions_moments_map_its_burns_on_the_fundus(user_env, tmp_path
     for t in bands:
         d = np.hypot(np.array(t["x"]) - centre[0], np.array(t["y"]) - centre[1])
         assert d.min() > 0.5 and d.max() < 2.5  # round the break, near the ring's 1.2 mm
+
+
+def test_a_photocoagulation_session_without_burns_is_drawn_on_the_fundus(user_env, tmp_path, write_session, cli):
+    """A photocoagulation session with no burn: its key moments are the fundus map with the exercise's forbidden
+    zones and its target band (there is no tool tip to draw), not an empty plot of the tool tip."""
+    from training.auth import hash_password
+    from training.curriculum import find_exercise
+    from training.records import open_records, record_session
+    from training.scoring import score_session
+    from training.session_data import read_session
+
+    r = open_records()
+    r.add_user("sam", "student", hash_password("sampass12"))
+    r.close()
+    events = [(0.0, "run_start", {"mode": "photocoagulation", "source": "test"}),
+              (0.0, "laser_exercise_start", {"exercise": "barrage", "targets": ["tear"]}),
+              (0.0, "exercise_start", {"exercise": "slit_lamp_barrage", "targets": 0}),
+              (3.0, "run_end", {"stopped_by": None, "simulated_s": 3.0}),
+              (3.0, "exercise_end", {"exercise": "slit_lamp_barrage", "peeled_fraction": 0.0, "targets_reached": 0})]
+    path = write_session(tmp_path / "idle.mcap", events)
+    ex = find_exercise("slit_lamp_barrage")
+    sid = record_session(None, "sam", path, "slit_lamp_barrage", score_session(ex, read_session(path).data).to_json(),
+                         "w")
+    assert cli("login", "sam", "--password-stdin", stdin="sampass12\n")[0] == 0
+    code, _, err = cli("report", "--out", tmp_path / "rep")
+    assert code == 0, err
+    html = (tmp_path / "rep" / "index.html").read_text()
+    plot = html.split(f'id="moments-{sid}"')[1].split("</script>")[0]
+    assert "the tool tip seen from the microscope" not in plot
+    assert "the burns on the fundus" in plot
+    for trace in ("fovea (forbidden)", "optic disc (forbidden)", "large vessels (forbidden)", "target band: tear"):
+        assert trace in plot, trace

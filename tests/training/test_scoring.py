@@ -215,3 +215,30 @@ def test_a_laser_exercise_without_burns_earns_nothing(name):
     voided = [rule for c in one.categories.values() for rule in c["rules"] if "void" in rule]
     assert [rule["metric"] for rule in voided] == ["spacing_error_widths"]
     assert voided[0]["void"] == "no spaced_burns" and voided[0]["points"] == 0.0
+
+
+@pytest.mark.parametrize("name", sorted(n for n, e in load_curriculum().items()
+                                        if e.mode == "vitrectomy" and not e.laser_exercise))
+def test_a_vitrectomy_exercise_without_progress_earns_nothing(name):
+    # A trainee who reached no target, grasped, peeled and cut nothing did none of the task: their short path, quick
+    # time and untouched retina are no efficiency or care to credit (navigation scored 50 for it: time 10 of 10, the
+    # tracking noise's 0.7 mm of path 10 of 10, tissue treatment 30 of 30), as a barrage without burns scores 0.
+    ex = load_curriculum()[name]
+    start = (0.0, "exercise_start", {"exercise": ex.name, "targets": len(ex.targets)})
+    end = (ex.duration_s, "exercise_end", {"exercise": ex.name, "peeled_fraction": 0.0, "targets_reached": 0})
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, ex.duration_s, 200)
+    still = np.array([0.0, 0.0, -6.0]) + rng.normal(0.0, 0.002, (200, 3))  # held at the eye's centre, tracked
+    idle = score_session(ex, SessionData(_events([start, end]), PoseTrack(t, still, still)))
+    assert idle.score == 0.0 and not idle.passed, idle.categories
+    for c in ex.categories:
+        if c.name == "target achievement":
+            continue
+        assert all(rule["void"] == "no target achievement" for rule in idle.categories[c.name]["rules"]), c.name
+    assert any("(no target achievement)" in what for what, _ in idle.lost_points())
+    # progress (a target reached) earns them back, scored on their values
+    reached = (1.0, "target_reached", {"target": 0, "distance_mm": 0.1})
+    one = score_session(ex, SessionData(_events([start, reached, end]), PoseTrack(t, still, still)))
+    assert one.categories["target achievement"]["points"] > 0
+    assert not any("void" in rule for c in one.categories.values() for rule in c["rules"])
+    assert one.score > one.categories["target achievement"]["points"]

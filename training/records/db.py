@@ -150,7 +150,8 @@ def open_records(url: str | None = None, pending: Path | None = None, create: bo
 
     Raises:
         DatabaseUnavailable: the database is locked, full or cannot be reached (one line naming the URL).
-        RecordsError: the URL is not one SQLAlchemy knows; an SQLite file that does not exist, without ``create``.
+        RecordsError: the URL is not one SQLAlchemy knows; an SQLite file that does not exist, without ``create``;
+            an SQLite "file" that is a folder.
     """
     url = resolve_url(url)
     kwargs: dict = {}
@@ -158,6 +159,9 @@ def open_records(url: str | None = None, pending: Path | None = None, create: bo
         if not create and (why := missing_sqlite(url)) is not None:
             raise RecordsError(f"database {url}: {why}")
         if (path := sqlite_file(url)) is not None:
+            if path.is_dir():  # SQLite says only "unable to open database file"
+                raise RecordsError(f"database {url}: {path} is a folder, not an SQLite file (name a file, e.g. "
+                                   f"{path / 'records.sqlite'})")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
