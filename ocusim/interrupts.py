@@ -24,11 +24,15 @@ workers start at ``import numpy``) keep the signals unblocked and could still ta
 A thread that unblocks them itself would let them in again: multiprocessing's resource tracker, started with the
 first process of the ``spawn`` context or shared memory, unblocks SIGINT and SIGTERM in the thread that starts it
 (CPython 3.12's ``resource_tracker.ensure_running``), so while the relay is active that start keeps its caller's
-mask. Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the link emulator, the
-viewer) ignore SIGINT anyway and end when the parent ends them (their stdin or pipe closed, or killed), so a signal
-sent to the whole process group (a terminal's Ctrl-C or hang-up) reaches the parent, which stops them in order. A
-signal that comes while the main thread sits in a blocking call (a sleep, a wait) takes effect when the call
-returns, as for a signal taken by another thread. Linux only (``sigtimedwait``, ``/proc/self/task``).
+mask. A ``KeyboardInterrupt`` handed on while the run is built can be swallowed by a bare ``except:``, and the run
+then go on to its end: the imports known to do that (:data:`SWALLOWING_IMPORTS`) run with the signals held, and one
+swallowed anywhere else is handed to the run's own handlers as they are installed (:func:`catch_signals`), a stop at
+its first tick's end. Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the
+link emulator, the viewer) ignore SIGINT anyway and end when the parent ends them (their stdin or pipe closed, or
+killed), so a signal sent to the whole process group (a terminal's Ctrl-C or hang-up) reaches the parent, which
+stops them in order. A signal that comes while the main thread sits in a blocking call (a sleep, a wait) takes
+effect when the call returns, as for a signal taken by another thread. Linux only (``sigtimedwait``,
+``/proc/self/task``).
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-__all__ = ["RELAYED", "StopSignal", "catch_signals", "describe_sender", "raise_stop", "relay_sigint",
-           "restore_signals", "sender_of", "sigint_held", "stop_line"]
+__all__ = ["RELAYED", "SWALLOWING_IMPORTS", "StopSignal", "catch_signals", "describe_sender", "raise_stop",
+           "relay_sigint", "restore_signals", "sender_of", "sigint_held", "stop_line", "stop_phrase"]
 
 # how often the relay looks whether it should end (the longest a command's end waits for it), s: a signal is taken
 # the moment it comes, this is only the stop's latency
@@ -101,7 +105,14 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         self._lock = threading.Lock()
         self._holds = 0
         self._held: list[int] = []
+        self._raised: list[int] = []
         self._unguard = None
+
+    @property
+    def held(self) -> int:
+        """Signals taken while held (:func:`sigint_held`), to be handed on as the hold ends."""
+        with self._lock:
+            return len(self._held)
 
     def __enter__(self) -> relay_sigint:
         global _active
@@ -110,7 +121,7 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         self.unguarded = len(os.listdir("/proc/self/task")) - 1
         self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(RELAYED))
         try:
-            self._unguard = _keep_mask_in_resource_tracker()
+            self._unguard = _install_import_hooks()
             self._thread = threading.Thread(target=self._relay, name="ocusim-signal-relay", daemon=True)
             self._thread.start()
         except BaseException:
@@ -156,6 +167,8 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         self.relayed += 1
         handler = signal.getsignal(sig)
         if callable(handler):
+            if handler is signal.default_int_handler or getattr(handler, "raises", False):
+                self._raised.append(sig)  # until a run's handlers come, the sign that it was swallowed
             _thread.interrupt_main(sig)
         elif handler != signal.SIG_IGN:
             # SIG_DFL, or a handler installed outside Python: what the signal would have done (for SIG_DFL, the end
@@ -166,55 +179,83 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
 
 
 RESOURCE_TRACKER = "multiprocessing.resource_tracker"
+# Modules whose import swallows a KeyboardInterrupt: a bare ``except:`` around an import of their own (numpysane's
+# ``from distutils.version import StrictVersion``, slow where setuptools' distutils shim serves it; mrcal.utils'
+# ``import pipes``). A SIGINT relayed while one runs raised its KeyboardInterrupt inside that ``try``, and the
+# command went on to run to its end (exit 0), the Ctrl-C lost; they are imported with the signals held
+# (:func:`sigint_held`), one that came meanwhile handed on as the import ends.
+SWALLOWING_IMPORTS = ("numpysane", "mrcal.utils")
 
 
-def _keep_mask_in_resource_tracker() -> Callable[[], None]:
-    """Make multiprocessing's resource tracker keep its caller's signal mask when it starts, until the returned
-    function is called.
+def _install_import_hooks() -> Callable[[], None]:
+    """Hook the imports the relay must see to, until the returned function is called: :data:`SWALLOWING_IMPORTS`
+    run with the signals held, and multiprocessing's resource tracker keeps its caller's signal mask when it starts.
 
     ``ResourceTracker.ensure_running`` blocks SIGINT and SIGTERM while it spawns the tracker's process, then
     *unblocks* them, whatever they were before: in the thread that started the first ``spawn`` process (the
     tracking worker) or made the first shared memory (the window's frames), the relayed signals came through again,
     delivered there with no sender known, and a SIGINT inside one of mrcal's calls killed the process. Wrapped, the
     caller's mask is put back after it (the tracker's process blocks them as it meant to, and ignores them itself).
-    The module is wrapped as it is imported (most commands never import it: no import here for them)."""
+    A module already imported is wrapped at once, or needs nothing (most commands never import the tracker: no
+    import here for them)."""
+    hooks: dict[str, Callable] = {name: _held_import for name in SWALLOWING_IMPORTS if name not in sys.modules}
+    unwraps: list[Callable[[], None]] = []
     module = sys.modules.get(RESOURCE_TRACKER)
     if module is not None:
-        return _wrap_ensure_running(module)
-    hook = _WrapOnImport()
-    sys.meta_path.insert(0, hook)
+        unwraps.append(_wrap_ensure_running(module))
+    else:
+        def tracker_imported(run: Callable, module) -> None:
+            run(module)
+            unwraps.append(_wrap_ensure_running(module))
 
-    def unguard() -> None:
+        hooks[RESOURCE_TRACKER] = tracker_imported
+    hook = _OnImport(hooks)
+    if hooks:
+        sys.meta_path.insert(0, hook)
+
+    def unhook() -> None:
         if hook in sys.meta_path:
             sys.meta_path.remove(hook)
-        hook.unwrap()
+        while unwraps:
+            unwraps.pop()()
 
-    return unguard
+    return unhook
 
 
-class _WrapOnImport:
-    """A ``sys.meta_path`` finder that finds nothing itself: as :data:`RESOURCE_TRACKER` is imported it wraps its
-    ``ensure_running`` once the module has run (:func:`_wrap_ensure_running`), then leaves the path."""
+def _held_import(run: Callable, module) -> None:
+    with sigint_held():
+        run(module)
 
-    def __init__(self) -> None:
-        self.unwrap: Callable[[], None] = lambda: None
+
+class _OnImport:
+    """A ``sys.meta_path`` finder that finds nothing itself: as a module named in ``hooks`` (name -> hook) is
+    imported, its loader runs it through the hook, ``hook(run, module)`` (``run`` the loader's own
+    ``exec_module``), once; the finder leaves the path once every hook has been used."""
+
+    def __init__(self, hooks: dict[str, Callable]) -> None:
+        self.hooks = hooks
 
     def find_spec(self, name: str, path=None, target=None):
-        if name != RESOURCE_TRACKER:
+        hook = self.hooks.pop(name, None)
+        if hook is None:
             return None
-        if self in sys.meta_path:
+        if not self.hooks and self in sys.meta_path:
             sys.meta_path.remove(self)
-        from importlib.util import find_spec
-
-        spec = find_spec(name)
+        spec = None
+        for finder in list(sys.meta_path):
+            find = getattr(finder, "find_spec", None)
+            if finder is self or find is None:
+                continue
+            spec = find(name, path, target)
+            if spec is not None:
+                break
         loader = getattr(spec, "loader", None)
         if loader is None or not hasattr(loader, "exec_module"):
             return spec
         run = loader.exec_module
 
         def exec_module(module) -> None:
-            run(module)
-            self.unwrap = _wrap_ensure_running(module)
+            hook(run, module)
 
         loader.exec_module = exec_module  # this module's own loader
         return spec
@@ -263,6 +304,16 @@ def stop_line(signum: int, sender: str | None = None) -> str:
     return f"ocusim: {STOPPED.get(signum, f'stopped by {name}')}" + (f" ({name} from {sender})" if sender else "")
 
 
+def stop_phrase(signum: int, sender: str | None = None) -> str:
+    """How the line of a run that ``signum`` stopped mid-run says it, as ``ocusim run``'s does: ``interrupted
+    (SIGINT)``, ``interrupted (SIGINT from process 1234 (kill -INT 1234))``, ``stopped by SIGTERM``, ``stopped by
+    SIGHUP from process 1234 (…)``; the caller adds where (``at t = … s``)."""
+    name = signal.Signals(signum).name
+    if signum == signal.SIGINT:
+        return f"interrupted ({name}" + (f" from {sender})" if sender else ")")
+    return f"stopped by {name}" + (f" from {sender}" if sender else "")
+
+
 def raise_stop() -> Callable[[int, object], None]:
     """A signal handler that raises :class:`StopSignal` for its signal, with its sender, once (the command line's
     SIGTERM and SIGHUP, until a run's own handlers take over): a second signal while the first unwinds the command is
@@ -275,6 +326,7 @@ def raise_stop() -> Callable[[int, object], None]:
             raised.append(signum)
             raise StopSignal(signum, sender_of(signum))
 
+    handler.raises = True  # for the relay: a signal handed to it ends the command (catch_signals)
     return handler
 
 
@@ -289,7 +341,8 @@ def describe_sender(pid: int, code: int) -> str | None:
         return "a process outside this one's PID namespace"
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
-            cmd = f.read().replace(b"\0", b" ").decode("utf-8", "replace").strip()
+            # on one line: an argument's newlines (``python -c`` code) would break the command's one line
+            cmd = " ".join(f.read().replace(b"\0", b" ").decode("utf-8", "replace").split())
     except OSError:
         cmd = ""
     return f"process {pid}" + (f" ({cmd[:160]})" if cmd else " (gone)")
@@ -299,11 +352,22 @@ def catch_signals(handlers: dict[int, Callable]) -> dict[int, object]:
     """Install ``handlers`` (signal -> handler), except for a signal that is ignored: a process started with one
     ignored (SIGHUP under ``nohup``, SIGINT for a background job of a script) keeps ignoring it, as Unix programs
     that catch signals do, so that a Ctrl-C meant for the foreground does not stop it. Main thread only (Python's
-    rule). Returns the previous handler of each signal installed, for :func:`restore_signals`."""
+    rule). A signal the active relay handed on as an exception that never ended the command (swallowed by a bare
+    ``except:``) is handed to the new handlers at once. Returns the previous handler of each signal installed, for
+    :func:`restore_signals`."""
     old = {}
     for sig, handler in handlers.items():
         if signal.getsignal(sig) != signal.SIG_IGN:
             old[sig] = signal.signal(sig, handler)
+    relay = _active
+    if relay is not None and relay._raised:
+        # A signal the relay handed on as an exception (KeyboardInterrupt, StopSignal) while the run was built, and
+        # yet the run goes on to install its own handlers: a bare ``except:`` somewhere swallowed it. Handed to
+        # these handlers instead (a run's stop request at its first tick's end), it is not lost.
+        lost, relay._raised = relay._raised, []
+        for sig in dict.fromkeys(lost):
+            if sig in old:
+                _thread.interrupt_main(sig)
     return old
 
 

@@ -9,7 +9,8 @@ on the wall clock).
 
 :func:`check_session` compares what the replay recomputes with what the run recorded: every event whose kind a
 replay recomputes (all but ``ocusim.sessionfile.LIVE_ONLY_EVENTS``), in order, field for field, and each
-``/session/tissue`` checksum at its tick, bit for bit. The first difference is named.
+``/session/tissue`` checksum at its tick, bit for bit. The first difference is named. A check stopped by a signal
+(Ctrl-C, SIGTERM, SIGHUP) compares only what it replayed, up to where it stopped, and gives no verdict on the rest.
 """
 
 from __future__ import annotations
@@ -135,6 +136,10 @@ class CheckResult:
         events_compared / tissue_compared: how many events and tissue checksums were compared.
         simulated_s: how far the replay ran, s. recorded_to_s: how far the recording goes.
         notes: what the comparison could not cover (a cut-off file, no tissue checksum).
+        stopped_by: the signal's stop reason (``interrupt``, ``terminated``, ``hangup``: ``ocusim.session``) when
+            one cut the replay short at ``simulated_s``, None when it ran to ``recorded_to_s``. Then only what was
+            replayed is compared (the events and tissue checksums up to there), ``equal`` says nothing of the rest.
+        stop_sender: who sent that signal (``ocusim.interrupts.describe_sender``), None where unknown.
     """
 
     equal: bool
@@ -146,6 +151,8 @@ class CheckResult:
     wall_s: float
     notes: list[str] = field(default_factory=list)
     final_tissue: dict | None = None
+    stopped_by: str | None = None
+    stop_sender: str | None = None
 
 
 def session_mode(sf: SessionFile) -> str:
@@ -238,7 +245,7 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
         SessionError: not a session, a newer format, tampered with, or damaged (named); the records before the damage
             are what :func:`ocusim.sessionfile.read_session` keeps.
     """
-    from ocusim.session import Session
+    from ocusim.session import SIGNAL_REASONS, Session
 
     sf = _readable(path)
     overlay = config
@@ -254,16 +261,31 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
     run, checks, closers = _build(sf, config, extra_stages=extra_stages)
     duration, notes = _length(sf, run.loop.base_hz)
     start = time.perf_counter()
+    ticked = [0]  # events added by the end of the last tick run, before the stages' close adds theirs
+
+    def tick_end(k: int) -> None:
+        ticked[0] = len(run.sim.events.events)
+
     try:
-        result = Session(run.loop, run.sim, mode="replay", source=str(sf.path)).run(duration, progress)
+        result = Session(run.loop, run.sim, mode="replay", source=str(sf.path)).run(duration, progress,
+                                                                                      pace=tick_end)
     finally:
         for c in closers:
             c.close()
     wall = time.perf_counter() - start
+    # a signal cut the replay short: what it did not reach was not replayed, not a difference
+    stopped = result.stopped_by if result.stopped_by in SIGNAL_REASONS.values() else None
     recorded = [_norm(e) for e in sf.topic(EVENTS_TOPIC) if e["kind"] not in LIVE_ONLY_EVENTS
                 and e["t"] <= result.simulated_s + 1e-9]
-    replayed = [_norm(json.loads(json.dumps(e.to_json()))) for e in run.sim.events.events
-                if e.kind not in LIVE_ONLY_EVENTS]
+    events = run.sim.events.events
+    if stopped is not None:
+        # what the stages add as they close (an exercise's end, at the stop) the recording has at its own end
+        events = events[:ticked[0]]
+    replayed = [_norm(json.loads(json.dumps(e.to_json()))) for e in events if e.kind not in LIVE_ONLY_EVENTS]
+    if stopped is not None:
+        # up to the last tick run (simulated_s is the next one's time), and no further than the replay came: an event
+        # of a time before the stop may have been added after it (pipelined tracking's, its block behind)
+        recorded = [e for e in recorded if e[0] < result.simulated_s - 1e-9][:len(replayed)]
     difference = None
     for i, (a, b) in enumerate(zip(recorded, replayed, strict=False)):
         if a != b:
@@ -279,6 +301,8 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
     compared = 0
     if difference is None:
         for rec in sf.topic(TISSUE_TOPIC):
+            if stopped is not None and rec["tick"] >= result.ticks:
+                continue  # not reached
             got = mine.get(rec["tick"])
             if got is None:
                 difference = f"tissue checksum at tick {rec['tick']} (t = {rec['t']:.3f} s): recorded, not replayed"
@@ -296,7 +320,8 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
     return CheckResult(equal=difference is None, difference=difference, events_compared=min(len(recorded),
                        len(replayed)), tissue_compared=compared, simulated_s=result.simulated_s,
                        recorded_to_s=duration, wall_s=wall, notes=notes,
-                       final_tissue=checks.records[-1] if checks.records else None)
+                       final_tissue=checks.records[-1] if checks.records else None, stopped_by=stopped,
+                       stop_sender=result.stop_sender if stopped is not None else None)
 
 
 @dataclass

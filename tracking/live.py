@@ -64,6 +64,7 @@ class CameraSources:
                 raise CaptureError(f"camera source {s!r}: cannot be opened")
             self.caps.append(cap)
         self.stats = SyncStats()
+        self._first: tuple[list[np.ndarray], list[float]] | None = None
 
     @property
     def rate_hz(self) -> float:
@@ -73,26 +74,50 @@ class CameraSources:
         fps = float(self.caps[0].get(cv2.CAP_PROP_FPS)) if self.caps else 0.0
         return fps if fps > 0 and fps == fps else 0.0
 
-    def frames(self, limit: int | None = None) -> Iterator[LiveFrame]:
-        """Synchronised exposure sets, until a source ends or ``limit`` sets were passed on."""
+    def check_first(self) -> None:
+        """Read every source's first frame now and check it (decoded, of the size its camera model expects), so that
+        a source that cannot serve the rig is refused before anything is written; :meth:`frames` passes this first
+        set on as its first.
+
+        Raises:
+            CaptureError: a source that gives no frame, one that cannot be decoded or is of another size (named).
+        """
+        if self._first is not None:
+            return
+        for source, cap in zip(self.sources, self.caps, strict=True):
+            if not cap.grab():
+                raise CaptureError(f"camera source {source!r}: gives no frame")
+        self._first = self._retrieve()
+
+    def _retrieve(self) -> tuple[list[np.ndarray], list[float]]:
+        """The grabbed set decoded, grey, each frame's size checked: images (H, W) and capture times, ms."""
         import cv2
 
+        images, times = [], []
+        for c, cap in enumerate(self.caps):
+            ok, img = cap.retrieve()
+            if not ok or img is None:
+                raise CaptureError(f"camera source {self.sources[c]!r}: a grabbed frame could not be decoded")
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            if (img.shape[1], img.shape[0]) != self.sizes[c]:
+                raise CaptureError(f"camera source {self.sources[c]!r}: frame is {img.shape[1]}x{img.shape[0]}, "
+                                   f"the camera model expects {self.sizes[c][0]}x{self.sizes[c][1]}")
+            images.append(img)
+            times.append(float(cap.get(cv2.CAP_PROP_POS_MSEC)))
+        return images, times
+
+    def frames(self, limit: int | None = None) -> Iterator[LiveFrame]:
+        """Synchronised exposure sets, until a source ends or ``limit`` sets were passed on (the first the one
+        :meth:`check_first` read, where it was called)."""
         index = 0
         while limit is None or self.stats.synced < limit:
-            if not all(cap.grab() for cap in self.caps):
+            if self._first is not None:
+                (images, times), self._first = self._first, None
+            elif not all(cap.grab() for cap in self.caps):
                 return
-            images, times = [], []
-            for c, cap in enumerate(self.caps):
-                ok, img = cap.retrieve()
-                if not ok or img is None:
-                    raise CaptureError(f"camera source {self.sources[c]!r}: a grabbed frame could not be decoded")
-                if img.ndim == 3:
-                    img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-                if (img.shape[1], img.shape[0]) != self.sizes[c]:
-                    raise CaptureError(f"camera source {self.sources[c]!r}: frame is {img.shape[1]}x{img.shape[0]}, "
-                                       f"the camera model expects {self.sizes[c][0]}x{self.sizes[c][1]}")
-                images.append(img)
-                times.append(float(cap.get(cv2.CAP_PROP_POS_MSEC)))
+            else:
+                images, times = self._retrieve()
             self.stats.read += 1
             spread = max(times) - min(times)
             self.stats.worst_spread_ms = max(self.stats.worst_spread_ms, spread)
@@ -108,3 +133,4 @@ class CameraSources:
         for cap in self.caps:
             cap.release()
         self.caps = []
+        self._first = None

@@ -16,6 +16,7 @@ from ocusim.commands.common import (
     check_output,
     check_run_options,
     exit_code_for,
+    input_files,
     output_error,
     run_config,
     sim_progress,
@@ -78,23 +79,44 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         try:
             result = run_demo(config, args.out.parent, st, lambda done, total: bar.update(task, completed=done),
                               track=False, stream_name=args.out.name,
-                              check_outputs=lambda: check_output(args.out, args.force, "--out"))
+                              check_outputs=lambda: check_output(args.out, args.force, "--out",
+                                                                 inputs=input_files(args)))
         except OSError as e:
             raise output_error(e, args.out) from e
     console.print(f"{result.frames} exposures of {result.cameras} cameras, "
                   f"{result.simulated_s:.3f} s -> {result.stream}")
-    return exit_code_for(result.stopped_by)
+    return _say_stop(console, result.stopped_by, result.simulated_s, result.stream)
+
+
+def _say_stop(console, stopped_by: str | None, simulated_s: float, path: Path, sender: str | None = None) -> int:
+    """Say how a recording ended when it did not run to its end, as ``ocusim run`` words it (``interrupted
+    (SIGINT from process 1234 (…)) at t = … s: …``); the exit code. ``sender``: who sent the signal, where the run
+    knows it (else the command's relay is asked)."""
+    from rich.markup import escape
+
+    from ocusim.interrupts import sender_of, stop_phrase
+    from ocusim.session import SIGNAL_REASONS
+
+    if stopped_by is None:
+        return 0
+    at = f"at t = {simulated_s:.3f} s: the recording is complete up to there ({escape(str(path))})"
+    signum = next((sig for sig, reason in SIGNAL_REASONS.items() if reason == stopped_by), None)
+    if signum is not None:
+        console.print(f"[yellow]{escape(stop_phrase(signum, sender or sender_of(signum)))}[/] {at}", soft_wrap=True)
+    else:
+        console.print(f"[red]stopped: {escape(stopped_by)}[/] {at}", soft_wrap=True)
+    return exit_code_for(stopped_by)
 
 
 def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
     from mechanical.settings import range_of
-    from ocusim.config import MAX_DURATION_S, LoopConfig
+    from ocusim.config import MAX_DURATION_S, DemoConfig, LoopConfig
 
     check_run_options(args)
     check_input_file("--rig", args.rig)
-    check_output(args.out, args.force, "--out")
+    check_output(args.out, args.force, "--out", inputs=input_files(args))
     tolerance = DEFAULT_SYNC_TOLERANCE_MS if args.sync_tolerance is None else args.sync_tolerance
 
     from mechanical.rig import default_rig, load_rig
@@ -109,13 +131,18 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     rig = load_rig(args.rig) if args.rig else default_rig()
     sources = CameraSources(args.camera, [c.imagersize for c in rig.cameras], tolerance)
     try:
+        # the first frames read and checked (their size against the camera models) before the output is touched: a
+        # source that cannot serve leaves no file, and an existing one as it was
+        sources.check_first()
         if args.camera_hz is not None:
             hz, rate = args.camera_hz, "--camera-hz"
         else:
             hz, rate = sources.rate_hz or 30.0, "the sources' rate" if sources.rate_hz else "the default rate"
             check_number(f"{rate} (give --camera-hz)", hz, range_of(LoopConfig, "camera_hz"), code=1)
         check_exposures(args, hz, rate)
-        every = round(args.images_every * hz) if args.images_every else 0
+        # raw frames as from the twin: at frame 0 and every [demo] images_every_s (1 s) unless --images-every
+        images_every_s = DemoConfig().images_every_s if args.images_every is None else args.images_every
+        every = max(1, round(images_every_s * hz)) if images_every_s else 0
         loop = Loop(max(1000, math.ceil(hz)))
         stage = LiveCameraStage(sources, every, args.frames)
         loop.add(stage, hz)
@@ -143,4 +170,4 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
                   f"sync (worst spread {st.worst_spread_ms:.2f} ms, tolerance {tolerance:g} ms)")
     if st.read and st.synced == 0:
         raise CliError(f"no exposure set was in sync within {tolerance:g} ms: the cameras are not synchronised")
-    return exit_code_for(result.stopped_by)
+    return _say_stop(console, result.stopped_by, result.simulated_s, args.out, result.stop_sender)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, cuda_device_count
+from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, cuda_device_count, exit_code_for
 
 __all__ = ["add_parser", "run"]
 
@@ -92,16 +92,22 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         check_input_file("--config", args.config)
         exercise = _ExerciseReplay()
         res = check_session(args.file, config=args.config, extra_stages=exercise.stages)
-        if res.equal:
+        if res.equal and res.stopped_by is None:  # a score is the whole run's: none to compare when cut short
             res.difference = exercise.compare_scores()
             res.equal = res.difference is None
         res.notes += exercise.notes
-        out = {"file": str(args.file), "equal": res.equal, "difference": res.difference,
+        # cut short by a signal: no verdict, unless a difference was found before it (a verdict all the same)
+        verdict = res.equal if res.stopped_by is None or res.difference is not None else None
+        out = {"file": str(args.file), "equal": verdict,
+               "difference": res.difference,
                "events_compared": res.events_compared, "tissue_compared": res.tissue_compared,
                "simulated_s": round(res.simulated_s, 6), "recorded_to_s": round(res.recorded_to_s, 6),
-               "wall_s": round(res.wall_s, 3), "notes": res.notes, "final_tissue": res.final_tissue}
+               "wall_s": round(res.wall_s, 3), "notes": res.notes, "final_tissue": res.final_tissue,
+               "stopped_by": res.stopped_by, "stop_sender": res.stop_sender}
         if args.json:
             print(json.dumps(out))
+        if res.stopped_by is not None:
+            return _stopped(console, args.file, res)
         if res.equal:
             console.print(f"{args.file}: the replay equals the recording: {res.events_compared} events and "
                           f"{res.tissue_compared} tissue checksums over {res.simulated_s:.3f} s")
@@ -117,6 +123,27 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                              say=None if args.quiet else (lambda line: console.print(line)))
     console.print(f"replayed to {reached:.3f} s")
     return 0
+
+
+def _stopped(console, path: Path, res) -> int:
+    """Say that a signal cut the check short, where, and what it compared up to there (no verdict on the rest); the
+    exit code, 128 + the signal's number, or 1 where a difference was found before the stop (the check failed: a
+    harness must not read it as a mere interruption)."""
+    from ocusim.interrupts import stop_phrase
+    from ocusim.session import SIGNAL_REASONS
+
+    signum = next(sig for sig, reason in SIGNAL_REASONS.items() if reason == res.stopped_by)
+    at = (f"{stop_phrase(signum, res.stop_sender)} at t = {res.simulated_s:.3f} s of {res.recorded_to_s:.3f} s: "
+          f"{path}")
+    if res.difference is not None:  # found before the stop: a difference all the same
+        console.print(f"{at}: before it, the replay differs from the recording: {res.difference}", markup=False,
+                      highlight=False)
+        return 1
+    else:
+        console.print(f"{at}: the replay equals the recording up to there ({res.events_compared} events and "
+                      f"{res.tissue_compared} tissue checksums); not checked after it", markup=False,
+                      highlight=False)
+    return exit_code_for(res.stopped_by)
 
 
 def _info(args: argparse.Namespace, console) -> int:
