@@ -80,6 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     except StopSignal as e:
         print(stop_line(e.signum, e.sender), file=sys.stderr)  # "ocusim: terminated (SIGTERM from process ...)"
         return 128 + e.signum
+    except BrokenPipeError:
+        # the reader of stdout went away (`ocusim rig check ... | head -2`) in a command that does not end its
+        # output quietly itself (ocusim.commands.common.print_lines): as print_lines does, exit 1, stdout pointed at
+        # /dev/null so that the interpreter's last flush does not fail too, and no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

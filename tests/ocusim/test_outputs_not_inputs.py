@@ -185,3 +185,13 @@ def test_an_empty_link_is_a_usage_error(verb, capsys):
     # as `ocusim run --link ''` is: it was exit 1, ": cannot open the link (...)", naming nothing
     assert main(["hw", verb, "--link", "", "--duration", "0.1"]) == 2
     assert "--link '': name the port" in capsys.readouterr().err
+
+
+def test_a_reader_that_goes_away_ends_a_command_quietly(tmp_path):
+    # `ocusim rig check rig.toml | head -2` printed a BrokenPipeError traceback
+    assert main(["rig", "export", str(tmp_path / "rig")]) == 0
+    p = subprocess.Popen([sys.executable, "-m", "ocusim", "rig", "check", str(tmp_path / "rig" / "rig.toml")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # the reader is gone before the first line
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
