@@ -48,6 +48,7 @@ class DemoResult:
     visible_counts: dict
     wall_s: float
     stopped_by: str | None = None
+    stop_sender: str | None = None  # who sent the signal that stopped it, where known (ocusim.session.RunResult)
     source: str = ""
     tracking: dict | None = None
     tissue: dict | None = None
@@ -170,7 +171,7 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
     out = DemoResult(stream=path, maneuver=name, simulated_s=result.simulated_s, frames=run.stages["recorder"].frames,
                      timings=result.timings, visible_counts={} if truth is None else
                      {k: v.tolist() for k, v in truth.visible_counts.items()}, wall_s=result.wall_s,
-                     stopped_by=stopped_by, source=src.name,
+                     stopped_by=stopped_by, stop_sender=result.stop_sender, source=src.name,
                      tracking=truth.error.summary() if truth is not None and truth.error.frames else None,
                      tissue=tissue,
                      poses=out_dir / "poses.jsonl" if "poses" in run.stages else None,

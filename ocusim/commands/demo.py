@@ -203,15 +203,22 @@ def report_end(console, result) -> int:
     code = exit_code_for(result.stopped_by)
     if result.stopped_by is None:
         return code
-    kept = f"after {result.simulated_s:.3f} s simulated; {result.frames} frames kept in {result.stream}"
+    from rich.markup import escape
+
+    from ocusim.interrupts import sender_of, stop_phrase
+    from ocusim.session import SIGNAL_REASONS
+
+    kept = escape(f"after {result.simulated_s:.3f} s simulated; {result.frames} frames kept in {result.stream}")
+    signum = next((sig for sig, reason in SIGNAL_REASONS.items() if reason == result.stopped_by), None)
     if result.stopped_by == "window closed":
-        console.print(f"window closed {kept}")
+        console.print(f"window closed {kept}", soft_wrap=True)
+    elif signum is not None:  # the signal and, where known, its sender, as ocusim run and record say them
+        sender = getattr(result, "stop_sender", None) or sender_of(signum)
+        console.print(f"[yellow]{escape(stop_phrase(signum, sender))}[/] {kept}", soft_wrap=True)
     elif code == 1:
-        console.print(f"[red]{result.stopped_by}[/] {kept}")
-    elif result.stopped_by == "interrupt":
-        console.print(f"[yellow]interrupted[/] {kept}")
+        console.print(f"[red]{escape(result.stopped_by)}[/] {kept}", soft_wrap=True)
     else:
-        console.print(f"[yellow]stopped ({result.stopped_by})[/] {kept}")
+        console.print(f"[yellow]stopped ({escape(result.stopped_by)})[/] {kept}", soft_wrap=True)
     return code
 
 

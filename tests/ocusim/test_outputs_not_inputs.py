@@ -195,3 +195,17 @@ def test_a_reader_that_goes_away_ends_a_command_quietly(tmp_path):
     p.stdout.close()  # the reader is gone before the first line
     err = p.stderr.read().decode()
     assert p.wait(timeout=60) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+@pytest.mark.parametrize(("sig", "code", "said"), [(signal.SIGINT, 130, "interrupted (SIGINT from process "),
+                                                   (signal.SIGTERM, 143, "stopped by SIGTERM from process ")])
+def test_a_demo_stopped_by_a_signal_names_it_and_its_sender(tmp_path, sig, code, said):
+    # it said "interrupted after ..." or "stopped (terminated) after ...", naming neither the signal nor its sender
+    from tests.ocusim.stop_at import signal_at_tick
+
+    out = tmp_path / "out"
+    _, got, _, err = signal_at_tick("ocusim.stages.recorder", "RecorderStage", 200,
+                                    ["demo", "--out", str(out), "--no-render", "--duration", "3", "--quiet"], sig)
+    err = " ".join(err.split())
+    assert got == code, err
+    assert f"{said}{os.getpid()} " in err and " after " in err and f"frames kept in {out / 'stream.mcap'}" in err, err
