@@ -129,6 +129,10 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     from tracking.live import CameraSources
 
     rig = load_rig(args.rig) if args.rig else default_rig()
+    if len(args.camera) != len(rig.cameras):  # a usage error, as in ocusim run, before any source is opened
+        given = {1: "once", 2: "twice"}.get(len(args.camera), f"{len(args.camera)} times")
+        raise CliError(f"--camera given {given}: give it {len(rig.cameras)} times, one per camera of the rig"
+                       + (f" ({args.rig})" if args.rig else ""), EXIT_USAGE)
     sources = CameraSources(args.camera, [c.imagersize for c in rig.cameras], tolerance)
     try:
         # the first frames read and checked (their size against the camera models) before the output is touched: a

@@ -164,6 +164,8 @@ OPTION_CASES = [
     ("record", [*LIVE, "--spurious", "2"], "--spurious: not with --camera (the virtual rig)"),
     ("record", [*LIVE, "--seed", "2"], "--seed: not with --camera (the virtual rig)"),
     ("record", [*LIVE, "--maneuver", "peel"], "--maneuver: not with --camera (the virtual rig)"),
+    # one source per camera of the rig, as ocusim run asks (it was exit 1, "1 camera sources for a rig of 3 cameras")
+    ("record", LIVE[:2], "--camera given once: give it 3 times, one per camera of the rig"),
     # one exposure at the default 250 Hz lasts 1/250 = 0.004 s
     ("demo", ["--duration", "1e-6"], "--duration 1e-06: shorter than one exposure: must be at least 0.004 s (one "
                                      "exposure at [loop] camera_hz = 250 Hz)"),
