@@ -58,7 +58,17 @@ class CameraSources:
         self.sources, self.sizes, self.tolerance = sources, sizes, sync_tolerance_ms
         self.caps = []
         for s in sources:
-            cap = cv2.VideoCapture(int(s) if s.isdigit() else s)
+            if not s.strip():
+                self.close()
+                raise CaptureError(f"camera source {s!r}: empty; name a device number or a video file")
+            # OpenCV's own warnings of a source that does not open (its backends tried in turn) are not printed: the
+            # error below says which source, in one line
+            level = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+            try:
+                cap = cv2.VideoCapture(int(s) if s.isdigit() else s)
+            finally:
+                cv2.utils.logging.setLogLevel(level)
             if not cap.isOpened():
                 self.close()
                 raise CaptureError(f"camera source {s!r}: cannot be opened")

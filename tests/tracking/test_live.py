@@ -93,3 +93,14 @@ def test_bad_sources(videos, rig, tmp_path):
     p = subprocess.run([*OCUSIM, "record", "--out", str(tmp_path / "x.mcap"), "--camera", "nowhere.avi",
                         "--camera", "b", "--camera", "c"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1 and "cannot be opened" in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize(("source", "said"), [("97", "camera source '97': cannot be opened"),
+                                              ("", "camera source '': empty; name a device number or a video file")])
+def test_a_source_that_does_not_open_is_one_line_without_opencvs_own(tmp_path, source, said):
+    # OpenCV printed its backends' warnings ("[ WARN:0@0.027] global cap_v4l.cpp ...") or an assertion of its own
+    # (an empty file name) above the error line
+    p = subprocess.run([sys.executable, "-m", "ocusim", "record", "--out", str(tmp_path / "x.mcap"), "--camera",
+                        source, "--camera", "98", "--camera", "99"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and p.stderr == f"ocusim: error: {said}\n", p.stderr
+    assert not (tmp_path / "x.mcap").exists()
