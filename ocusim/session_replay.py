@@ -258,6 +258,12 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
             raise ConfigError(f"{overlay}: cannot be read as TOML ({e})") from e
         config = apply(config, doc, str(overlay))
+        hz = sf.stamp.get("camera_hz")
+        if hz and abs(config.loop.camera_hz - float(hz)) > 1e-9 * float(hz):
+            # the exposures are applied at the camera ticks that applied them: another rate would be ignored
+            raise ConfigError(f"{overlay}: [loop] camera_hz = {config.loop.camera_hz:g}: the session's exposures "
+                              f"came at {float(hz):g} Hz, and its replay applies them at the ticks they came; that "
+                              "key cannot change")
     run, checks, closers = _build(sf, config, extra_stages=extra_stages)
     duration, notes = _length(sf, run.loop.base_hz)
     start = time.perf_counter()

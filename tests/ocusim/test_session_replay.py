@@ -120,6 +120,19 @@ def test_replay_names_the_first_difference(session, tmp_path):
     assert res.difference.startswith("tissue membrane at t = 0.999 s (tick 999): recorded ")
 
 
+def test_an_overlay_of_a_camera_rate_the_replay_cannot_take_is_refused(session, tmp_path):
+    # the exposures are applied at their recorded ticks, so another [loop] camera_hz was ignored and the check said
+    # "equals"; the recorded rate itself is taken
+    from ocusim.config import ConfigError
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[loop]\ncamera_hz = 100\n")
+    with pytest.raises(ConfigError, match=r"\[loop\] camera_hz = 100: the session's exposures came at 250 Hz"):
+        check_session(session, config=cfg)
+    cfg.write_text("[loop]\ncamera_hz = 250\n")
+    assert check_session(session, config=cfg).equal
+
+
 def test_info(session, capsys):
     assert main(["session", "info", str(session), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
