@@ -74,6 +74,7 @@ class CameraSources:
                 raise CaptureError(f"camera source {s!r}: cannot be opened")
             self.caps.append(cap)
         self.stats = SyncStats()
+        self.ended: str | None = None  # which source ended the sets, where one did (frames())
         self._first: tuple[list[np.ndarray], list[float]] | None = None
 
     @property
@@ -124,7 +125,10 @@ class CameraSources:
         while limit is None or self.stats.synced < limit:
             if self._first is not None:
                 (images, times), self._first = self._first, None
-            elif not all(cap.grab() for cap in self.caps):
+            elif not all(grabbed := [cap.grab() for cap in self.caps]):
+                lost = [self.sources[c] for c, ok in enumerate(grabbed) if not ok]
+                self.ended = (f"camera source{'s' if len(lost) > 1 else ''} {', '.join(repr(s) for s in lost)} gave "
+                              f"no frame after {self.stats.read} sets (the end of a file, or a device gone)")
                 return
             else:
                 images, times = self._retrieve()

@@ -172,6 +172,8 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     st = sources.stats
     console.print(f"{recorder.frames} exposures -> {args.out}; {st.read} sets read, {st.out_of_sync} dropped out of "
                   f"sync (worst spread {st.worst_spread_ms:.2f} ms, tolerance {tolerance:g} ms)")
+    if sources.ended is not None:
+        console.print(f"ended: {sources.ended}", markup=False, highlight=False, soft_wrap=True)
     if st.read and st.synced == 0:
         raise CliError(f"no exposure set was in sync within {tolerance:g} ms: the cameras are not synchronised")
     return _say_stop(console, result.stopped_by, result.simulated_s, args.out, result.stop_sender)

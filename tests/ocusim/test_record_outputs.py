@@ -137,3 +137,17 @@ def test_a_live_recording_stopped_by_a_signal_says_so_with_its_sender(tmp_path, 
     t = (at + 1) / 1000
     assert f"interrupted (SIGINT from {_me()}" in err, err
     assert f") at t = {t:.3f} s: the recording is complete up to there ({out})" in err, err
+
+
+def test_a_source_that_ends_first_is_named(tmp_path, videos):
+    # three sources, one shorter: the recording stopped at its end without a word of which source ended it
+    short = tmp_path / "short.avi"
+    w = cv2.VideoWriter(str(short), cv2.VideoWriter_fourcc(*"FFV1"), 30, (1280, 1024), isColor=False)
+    for _ in range(5):
+        w.write(np.zeros((1024, 1280), np.uint8))
+    w.release()
+    out = tmp_path / "live.mcap"
+    p = _record("--out", out, "--quiet", "--images-every", "0", *_cameras(videos[0], short, videos[2]))
+    assert p.returncode == 0, p.stderr
+    said = " ".join(p.stderr.split())
+    assert "5 exposures -> " in said and f"ended: camera source {str(short)!r} gave no frame after 5 sets" in said, said
