@@ -140,8 +140,10 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
         check_outputs()
     out_dir.mkdir(parents=True, exist_ok=True)
     # a run into an earlier one's folder (--force) leaves none of that run's outputs: a video or snapshot this run
-    # does not make (--no-render, another duration) would be taken for its own
-    for stale in (out_dir / "poses.jsonl", out_dir / "stereo.mkv", *out_dir.glob("snapshot_*s_*.png")):
+    # does not make (--no-render, another duration) would be taken for its own; what it writes (the stream, the
+    # poses, its video) it writes over, through whatever is there
+    renders = track and config.render.enabled
+    for stale in ([] if renders else [out_dir / "stereo.mkv"]) + list(out_dir.glob("snapshot_*s_*.png")):
         stale.unlink(missing_ok=True)
     # the configuration as run: a maneuver's needs ([vitreous], [endolaser] keys) under the configuration's own,
     # so that the session's replay runs the same tissues
@@ -151,7 +153,7 @@ def run_demo(config: Config, out_dir: Path, stamp: dict[str, str],
             writer = open_recording(path, src.rig, stamp, to_toml(as_run(config, getattr(src, "maneuver", None))),
                                     maneuver_text)
         run = build(config, src, writer, track=track, tissue=track and membrane,
-                    render=track and config.render.enabled, out_dir=out_dir)
+                    render=renders, out_dir=out_dir)
         view = run.stages.get("render")
         paced = config.demo.realtime or (view is not None and bool(config.render.window))
         sim = run.sim

@@ -69,9 +69,18 @@ def input_files(args: argparse.Namespace, *extra: tuple[str, Path | str | None])
     for option in INPUT_OPTIONS:
         value = getattr(args, option[2:].replace("-", "_"), None)
         for v in value if isinstance(value, list) else [value]:
-            if v is not None and str(v) and Path(v).exists():
+            if v is not None and str(v) and _exists(Path(v)):
                 out.append((option, Path(v)))
     return out
+
+
+def _exists(path: Path) -> bool:
+    """Whether ``path`` names something; False for a name the system refuses (too long, a loop of links), whose
+    own check names it."""
+    try:
+        return path.exists()
+    except OSError:
+        return False
 
 
 def _check_not_an_input(path: Path, option: str, folder: bool, inputs: Sequence[tuple[str, Path | str | None]],
@@ -84,7 +93,7 @@ def _check_not_an_input(path: Path, option: str, folder: bool, inputs: Sequence[
         if given is None or not str(given):
             continue
         source = Path(given)
-        if not source.exists():
+        if not _exists(source):
             continue  # the input's own check names it
         if folder:
             real = source.resolve()

@@ -71,15 +71,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn
 
-    from ocusim.commands.common import CliError, check_input_file, check_output, input_files, output_error
+    from ocusim.commands.common import CliError, check_output, input_files, output_error
     from ocusim.commands.damage import damage_lines
     from ocusim.recording import SESSION_CHECKS
     from tracking.replay import replay
     from tracking.stream import damage_summary
 
     smoothing = _smoothing(args)
-    check_input_file(None, args.stream)
-    check_input_file("--rig", args.rig)
     if args.out is not None:
         if args.out.suffix not in (".jsonl", ".mcap"):
             raise CliError(f"--out {args.out}: the output must end in .jsonl or .mcap", 2)

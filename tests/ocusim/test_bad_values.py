@@ -296,7 +296,7 @@ def test_a_recording_sets_the_shortest_run(tmp_path, capsys):
     ('[demo]\nmaneuver = ""\n', [], ["[demo] maneuver = '': neither a built-in maneuver"]),
     ('[demo]\nmaneuver = "nowhere.toml"\n', [], ["[demo] maneuver = 'nowhere.toml'"]),
     ('rig = "nowhere.toml"\n', [], ["rig = 'nowhere.toml': no such rig file"]),
-    ('rig = "' + "r" * 5000 + '"\n', [], ["rig = 'rrrr", "(5002 characters): File name too long"]),
+    ('rig = "' + "r" * 5000 + '"\n', [], ["rig = 'rrrr", "(5000 characters): File name too long"]),
 ])
 def test_keys_checked_together(text, args, names, tmp_path, capsys):
     cfg = tmp_path / "c.toml"

@@ -581,7 +581,10 @@ def test_a_hole_across_the_stamp_cuts_a_record_short_without_a_traceback(clean, 
         bad = _write(out, "hole.mcap", data)
         with pytest.raises(StreamError) as e:
             replay(bad, out / "no_rig.jsonl")
-        assert str(e.value) == f"{bad}: the stream has no rig.toml or camera models attached; pass --rig RIG.toml"
+        # and says that the file is damaged, which is why (before, as if the recording had been made without one)
+        said = str(e.value)
+        assert said.startswith(f"{bad}: the stream has no rig.toml or camera models attached (the file is damaged "
+                               "or cut short: bytes ") and said.endswith("; pass --rig RIG.toml"), said
         if a == meta + 9:  # the command line says the same in one line, no traceback
             p = _run(["replay", str(bad), "--quiet"])
             assert p.returncode == 1 and "no rig.toml or camera models attached" in _one_error_line(p)
