@@ -523,18 +523,22 @@ def _next_chunk(view: memoryview, pos: int, end: int, read: set[bytes] = frozens
 
 
 def _ahead(view: memoryview, pos: int, length: int, t0: int, npos: int, nlen: int) -> bool:
-    """Whether the chunk at ``pos`` (starting at ``t0``) is ahead of its place, before the chunk at ``npos``: that one
-    starts earlier; or it starts before this one ends and its messages' sequence numbers on a channel both hold are
-    not after this one's (a copy of a later chunk that starts at the same time as the one it was written before:
-    its start time alone cannot tell). A writer's chunks that overlap in time keep their sequence order."""
+    """Whether the chunk at ``pos`` (starting at ``t0``) is ahead of its place, before the chunk at ``npos``, which
+    starts before this one ends: where they hold messages of one channel, when that one's sequence numbers there are
+    not after this one's (a copy of a later chunk written out of place; its start time alone cannot tell); where
+    they share none, when that one starts earlier. A writer's chunks that overlap in time keep their sequence order:
+    a session's next chunk may well start earlier than a short one before it (an event stamped at the exposure it
+    came from, some ticks back), and was taken for a sign that the short one was out of place, which was read after
+    it, its messages' sequences going back (``ocusim run --emulate`` under load, once)."""
     nt0, _ = struct.unpack_from("<QQ", view, npos + 9)
-    if nt0 < t0:
-        return True
     (t1,) = struct.unpack_from("<Q", view, pos + 9 + 8)
-    if nt0 >= t1:
+    if nt0 >= t1 and nt0 >= t0:
         return False
     mine, theirs = _sequences(view, pos, length), _sequences(view, npos, nlen)
-    return any(theirs[c][0] <= mine[c][1] for c in mine.keys() & theirs.keys())
+    shared = mine.keys() & theirs.keys()
+    if shared:
+        return any(theirs[c][0] <= mine[c][1] for c in shared)
+    return nt0 < t0
 
 
 def _sequences(view: memoryview, pos: int, length: int) -> dict[int, tuple[int, int]]:

@@ -592,3 +592,41 @@ def test_a_hole_across_the_stamp_cuts_a_record_short_without_a_traceback(clean, 
         got = _read_jsonl(out / "out.jsonl")
         assert got.keys() == clean.records.keys(), sorted(clean.records.keys() - got.keys())
         assert all(_same(got[f], clean.records[f]) for f in clean.records), a
+
+
+def test_a_short_chunk_before_one_that_starts_earlier_is_read_in_its_place(tmp_path):
+    """A session's chunks overlap in time: an event is stamped at the exposure it came from, some ticks back, so the
+    chunk after a short one (flushed a second after the last) may start before it. The walk took that for a chunk
+    written out of place and read the short one after the next, its spots' sequence going back ("1 malformed
+    message ... sequence 1260 repeats or goes back (last 1294): a repeated chunk?", an ``ocusim run --emulate`` under
+    load in CI). The writer's sequence numbers on the channels both chunks hold say it is in its place."""
+    from tracking.stream import ScanResult, scan_stream
+
+    path = tmp_path / "overlap.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="ocusim", library="test")
+        schema = w.register_schema("x", "jsonschema", b"{}")
+        spots = w.register_channel("/cameras/1/spots", "json", schema)
+        events = w.register_channel("/events", "json", schema)
+
+        def spot(seq: int, frame: int) -> None:
+            t = frame / 250.0
+            w.add_message(spots, int(t * 1e9), json.dumps({"frame": frame, "t": t, "spots": []}).encode(),
+                          int(t * 1e9), seq)
+
+        for k in range(1260):
+            spot(k, k)
+        w.flush()
+        spot(1260, 1261)  # the short chunk: one exposure, at 5.044 s
+        w.flush()
+        t_event = 1257 / 250.0  # an event of an exposure four ticks back, written after it
+        w.add_message(events, int(t_event * 1e9), json.dumps({"t": t_event, "kind": "grasp", "data": {}}).encode(),
+                      int(t_event * 1e9), 0)
+        for k in range(1261, 1300):
+            spot(k, k + 1)
+        w.finish()
+    result = ScanResult()
+    seqs = [m["frame"] for topic, _, m in scan_stream(path, result) if topic == "/cameras/1/spots"]
+    assert result.bad_messages == [] and result.damage == []
+    assert seqs == sorted(seqs) and len(seqs) == 1300
