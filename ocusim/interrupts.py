@@ -155,13 +155,21 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
             if info is None:
                 continue
             sig = info.si_signo
+            if sig not in RELAYED:
+                # one of the relayed signals was taken, yet its number reads out of range (seen once under load in
+                # CI: the relay's thread died of the ValueError, and every later Ctrl-C was lost with it): handed on
+                # as a Ctrl-C, which stops the run as any of them does
+                sig = signal.SIGINT
             # before it is handed on: the handler reads it (sender_of)
             self.sender = self.senders[sig] = describe_sender(info.si_pid, info.si_code)
             with self._lock:
                 if self._holds:
                     self._held.append(sig)
                     continue
-            self._forward(sig)
+            try:
+                self._forward(sig)
+            except Exception as e:  # noqa: BLE001 - the relay must outlive one signal it could not hand on
+                print(f"ocusim: the signal relay could not hand on {signal.Signals(sig).name} ({e})", file=sys.stderr)
 
     def _forward(self, sig: int = signal.SIGINT) -> None:
         self.relayed += 1

@@ -126,3 +126,34 @@ def test_a_sigint_swallowed_while_a_run_is_built_reaches_the_run_s_handlers():
                           preexec_fn=_default_sigint, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"run's handler got [{int(signal.SIGINT)}]" in proc.stdout, proc.stdout + proc.stderr[-3000:]
+
+
+def test_a_relayed_signal_whose_number_reads_out_of_range_still_stops_the_command(monkeypatch):
+    # Once under load in CI the relay's thread died ("ValueError: signal number out of range" from getsignal of the
+    # number sigtimedwait gave) and the Ctrl-C it had taken was lost with every later one: the demo ran on. The
+    # kernel's odd siginfo cannot be made on purpose, so the call that returns it is replaced, once.
+    import signal as _signal
+    import time
+    from types import SimpleNamespace
+
+    from ocusim.interrupts import relay_sigint
+
+    real = _signal.sigtimedwait
+    calls = []
+
+    def odd_once(sigset, timeout):
+        if not calls:
+            calls.append(1)
+            return SimpleNamespace(si_signo=0, si_pid=0, si_code=0)
+        return real(sigset, timeout)
+
+    monkeypatch.setattr(_signal, "sigtimedwait", odd_once)
+    old = _signal.signal(_signal.SIGINT, _signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt), relay_sigint():
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                time.sleep(0.01)
+        assert calls
+    finally:
+        _signal.signal(_signal.SIGINT, old)
