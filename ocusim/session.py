@@ -22,10 +22,15 @@ from ocusim.interrupts import catch_signals, restore_signals, sender_of
 from ocusim.loop import Loop, StageTiming
 from ocusim.state import SimState
 
-__all__ = ["SIGNAL_REASONS", "Session", "SessionResult"]
+__all__ = ["SIGNAL_REASONS", "Session", "SessionResult", "signal_of"]
 
 # signal -> the stop reason it gives (and the command's exit code: 128 + the signal's number)
 SIGNAL_REASONS = {signal.SIGINT: "interrupt", signal.SIGTERM: "terminated", signal.SIGHUP: "hangup"}
+
+
+def signal_of(stopped_by: str | None) -> int | None:
+    """The signal a run's stop reason names (:data:`SIGNAL_REASONS`), or None for one no signal gave."""
+    return next((sig for sig, reason in SIGNAL_REASONS.items() if reason == stopped_by), None)
 
 
 @dataclass

@@ -164,33 +164,38 @@ class ReplayResult:
 REPLAY_BLOCK = 256
 
 
-def _part_path(path: Path) -> Path:
-    """Where a replay writes its output until it ends: a hidden file beside it, renamed over it at the end, so that
-    a replay that fails (a stream that is not one, no rig, an interrupt, a full disk) leaves an existing output as it
-    was and no new one."""
-    return path.with_name(f".{path.name}.{os.getpid()}.part")
+class _Output:
+    """Where a replay writes its output until it ends: a hidden file beside it (beside the file a link points at),
+    put in its place by :meth:`finish`, so that a replay that fails (a stream that is not one, no rig, an interrupt,
+    a full disk) leaves an existing output as it was and no new one. An output that is no regular file (a device, a
+    pipe: nothing to hold back) is written directly, as ``ocusim.sessionfile.StartingSession`` writes a session."""
+
+    def __init__(self, path: Path, mode: str):
+        self.target = Path(os.path.realpath(path))
+        direct = self.target.exists() and not self.target.is_file()
+        self.part = self.target if direct else self.target.with_name(f".{self.target.name}.{os.getpid()}.part")
+        self.f: IO = open(self.part, mode)  # noqa: SIM115 - closed in finish()
+
+    def finish(self, keep: bool) -> None:
+        """Close the file and put it in the output's place (``keep``), or remove it."""
+        try:
+            self.f.close()
+            if keep and self.part != self.target:
+                os.replace(self.part, self.target)
+        finally:
+            if self.part != self.target:
+                self.part.unlink(missing_ok=True)  # gone once it took the output's place
 
 
 class _JsonlSink:
     def __init__(self, path: Path):
-        self.path, self.part = path, _part_path(path)
-        self.f: IO[str] = open(self.part, "w")  # noqa: SIM115 - closed in close()
+        self.out = _Output(path, "w")
 
     def write(self, tracked: TrackedFrame) -> None:
-        self.f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
+        self.out.f.write(json.dumps(tracked.to_json(), separators=(",", ":")) + "\n")
 
     def close(self, keep: bool) -> None:
-        _finish(self.f, self.part, self.path, keep)
-
-
-def _finish(f: IO, part: Path, path: Path, keep: bool) -> None:
-    """Close ``f`` and put ``part`` in ``path``'s place (``keep``), or remove it."""
-    try:
-        f.close()
-        if keep:
-            os.replace(part, path)
-    finally:
-        part.unlink(missing_ok=True)  # gone once it took path's place
+        self.out.finish(keep)
 
 
 TRACKING_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "ocusim.Tracked",
@@ -204,9 +209,8 @@ class _McapSink:
     def __init__(self, path: Path, stamp: dict[str, str]):
         from mcap.writer import CompressionType, Writer
 
-        self.path, self.part = path, _part_path(path)
-        self.f = open(self.part, "wb")  # noqa: SIM115 - closed in close()
-        self.w = Writer(self.f, compression=CompressionType.ZSTD)
+        self.out = _Output(path, "wb")
+        self.w = Writer(self.out.f, compression=CompressionType.ZSTD)
         self.w.start(profile="ocusim", library="ocusim")
         self.w.add_metadata("ocusim", dict(stamp))
         sid = self.w.register_schema("ocusim.Tracked", "jsonschema", schema_bytes(TRACKING_SCHEMA))
@@ -228,9 +232,9 @@ class _McapSink:
             if keep:
                 self.w.finish()
         except BaseException:
-            _finish(self.f, self.part, self.path, False)  # a summary that could not be written: no output
+            self.out.finish(False)  # a summary that could not be written: no output
             raise
-        _finish(self.f, self.part, self.path, keep)
+        self.out.finish(keep)
 
 
 def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | None = None,

@@ -206,10 +206,10 @@ def report_end(console, result) -> int:
     from rich.markup import escape
 
     from ocusim.interrupts import sender_of, stop_phrase
-    from ocusim.session import SIGNAL_REASONS
+    from ocusim.session import signal_of
 
     kept = escape(f"after {result.simulated_s:.3f} s simulated; {result.frames} frames kept in {result.stream}")
-    signum = next((sig for sig, reason in SIGNAL_REASONS.items() if reason == result.stopped_by), None)
+    signum = signal_of(result.stopped_by)
     if result.stopped_by == "window closed":
         console.print(f"window closed {kept}", soft_wrap=True)
     elif signum is not None:  # the signal and, where known, its sender, as ocusim run and record say them

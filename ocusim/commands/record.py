@@ -95,12 +95,12 @@ def _say_stop(console, stopped_by: str | None, simulated_s: float, path: Path, s
     from rich.markup import escape
 
     from ocusim.interrupts import sender_of, stop_phrase
-    from ocusim.session import SIGNAL_REASONS
+    from ocusim.session import signal_of
 
     if stopped_by is None:
         return 0
     at = f"at t = {simulated_s:.3f} s: the recording is complete up to there ({escape(str(path))})"
-    signum = next((sig for sig, reason in SIGNAL_REASONS.items() if reason == stopped_by), None)
+    signum = signal_of(stopped_by)
     if signum is not None:
         console.print(f"[yellow]{escape(stop_phrase(signum, sender or sender_of(signum)))}[/] {at}", soft_wrap=True)
     else:

@@ -434,8 +434,6 @@ def summarise(result) -> dict:
     }
 
 
-STOP_SIGNALS = {"interrupt": "SIGINT", "terminated": "SIGTERM", "hangup": "SIGHUP"}
-
 # what the stages' open waited for (the JSON's start.open_s), by mode
 OPEN_WAITS = {"vitrectomy": "the stages' open: the wait for the view's scene, then for the tracking worker",
               "photocoagulation": "the stages' open: the wait for the view's scene, the link"}
@@ -445,15 +443,15 @@ def _endings(s: dict) -> list[str]:
     """How the run ended when it did not run to its end, and a link that never spoke: lines for stderr."""
     from rich.markup import escape
 
+    from ocusim.interrupts import stop_phrase
+    from ocusim.session import signal_of
+
     lines = []
     why = s["stopped_by"]
     if why is not None:
         at = f"at t = {s['simulated_s']:.3f} s: the session is complete up to there ({escape(s['session'])})"
-        sender = "" if not s.get("stop_sender") else f" from {escape(s['stop_sender'])}"
-        if why == "interrupt":
-            lines.append(f"[yellow]interrupted[/] (SIGINT{sender}) {at}")
-        elif why in STOP_SIGNALS:
-            lines.append(f"[yellow]stopped by {STOP_SIGNALS[why]}[/]{sender} {at}")
+        if (signum := signal_of(why)) is not None:  # the signal and its sender, as record and demo say them
+            lines.append(f"[yellow]{escape(stop_phrase(signum, s.get('stop_sender')))}[/] {at}")
         elif why == "window closed":
             lines.append(f"window closed {at}")
         else:

@@ -130,19 +130,17 @@ def _stopped(console, path: Path, res) -> int:
     exit code, 128 + the signal's number, or 1 where a difference was found before the stop (the check failed: a
     harness must not read it as a mere interruption)."""
     from ocusim.interrupts import stop_phrase
-    from ocusim.session import SIGNAL_REASONS
+    from ocusim.session import signal_of
 
-    signum = next(sig for sig, reason in SIGNAL_REASONS.items() if reason == res.stopped_by)
+    signum = signal_of(res.stopped_by)
     at = (f"{stop_phrase(signum, res.stop_sender)} at t = {res.simulated_s:.3f} s of {res.recorded_to_s:.3f} s: "
           f"{path}")
     if res.difference is not None:  # found before the stop: a difference all the same
         console.print(f"{at}: before it, the replay differs from the recording: {res.difference}", markup=False,
                       highlight=False)
         return 1
-    else:
-        console.print(f"{at}: the replay equals the recording up to there ({res.events_compared} events and "
-                      f"{res.tissue_compared} tissue checksums); not checked after it", markup=False,
-                      highlight=False)
+    console.print(f"{at}: the replay equals the recording up to there ({res.events_compared} events and "
+                  f"{res.tissue_compared} tissue checksums); not checked after it", markup=False, highlight=False)
     return exit_code_for(res.stopped_by)
 
 

@@ -209,3 +209,22 @@ def test_a_demo_stopped_by_a_signal_names_it_and_its_sender(tmp_path, sig, code,
     err = " ".join(err.split())
     assert got == code, err
     assert f"{said}{os.getpid()} " in err and " after " in err and f"frames kept in {out / 'stream.mcap'}" in err, err
+
+
+def test_a_replay_through_a_link_writes_where_it_points_and_a_device_is_written_directly(stream, tmp_path):
+    # Written beside the output and renamed, the output through a link would have replaced the link with a file,
+    # and a device (/dev/full, a full disk's stand-in) with a file of the same name in /dev; the file a link points
+    # at gets the output, and a device is written as before (here: one line naming --out, the device left as it is)
+    real = tmp_path / "real.jsonl"
+    real.write_text("old\n")
+    link = tmp_path / "link.jsonl"
+    link.symlink_to(real)
+    assert main(["replay", str(stream), "--out", str(link), "--force", "--quiet"]) == 0
+    assert link.is_symlink() and real.read_text().count("\n") == 100  # peel_short: 100 exposures
+    full = tmp_path / "full.jsonl"
+    full.symlink_to("/dev/full")
+    r = subprocess.run([sys.executable, "-m", "ocusim", "replay", str(stream), "--out", str(full), "--force",
+                        "--quiet"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "No space left on device" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert Path("/dev/full").is_char_device() and not list(Path("/dev").glob(".full.*.part"))
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
