@@ -90,24 +90,34 @@ def _starting(folder: Path, name: str):
     return list(folder.glob(f".{name}.*.starting"))
 
 
+def _signal_while_starting(session: Path, args: list[str], sig: int, timeout_s: float, preexec=_default_sigint,
+                           seen=None):
+    """``ocusim run ARGS --session SESSION`` sent ``sig`` once its hidden starting file is there: its return code,
+    stdout and stderr (``seen(proc)`` is called just before the signal is sent)."""
+    proc = _run([*args, "--session", str(session)], preexec=preexec)
+    try:
+        _wait_for(lambda: _starting(session.parent, session.name), proc)
+        if seen is not None:
+            seen(proc)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, out, err
+
+
 @pytest.mark.parametrize(("sig", "code", "line"), [(signal.SIGTERM, 143, "ocusim: terminated (SIGTERM from "),
                                                    (signal.SIGHUP, 129, "ocusim: hung up (SIGHUP from ")])
 def test_sigterm_or_sighup_while_the_run_is_built_stops_it_cleanly(tmp_path, sig, code, line):
     """The review's case: ``ocusim run --emulate --no-render --session early6.mcap`` signalled while it starts.
     Before, SIGTERM had its default action there (exit -15, the hidden file left, the worker's BrokenPipeError
     traceback, the emulator orphaned for seconds)."""
-    session = tmp_path / "early6.mcap"
-    proc = _run(["run", "--emulate", "--no-render", "--session", str(session)])
-    try:
-        _wait_for(lambda: _starting(tmp_path, "early6.mcap"), proc)
-        children = _children(proc.pid)  # the emulator, the tracking worker (and multiprocessing's tracker)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == code, err
+    children: set[int] = set()  # the emulator, the tracking worker (and multiprocessing's tracker)
+    rc, out, err = _signal_while_starting(tmp_path / "early6.mcap", ["run", "--emulate", "--no-render"], sig, 120,
+                                          seen=lambda proc: children.update(_children(proc.pid)))
+    assert rc == code, err
     assert len(children) >= 2, children
     lines = err.strip().splitlines()
     assert lines and lines[-1].startswith(line + _me()), err
@@ -123,17 +133,9 @@ def test_a_sigterm_the_run_was_started_ignoring_stays_ignored(tmp_path):
     """``nohup``-like: started with SIGTERM ignored, the run keeps ignoring it, even while it is being built, and
     runs to its end."""
     session = tmp_path / "ign.mcap"
-    proc = _run(["run", "--emulate", "--no-render", "--duration", "0.5", "--session", str(session), "--json"],
-                preexec=_ignore_sigterm)
-    try:
-        _wait_for(lambda: _starting(tmp_path, "ign.mcap"), proc)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err
+    rc, out, err = _signal_while_starting(session, ["run", "--emulate", "--no-render", "--duration", "0.5", "--json"],
+                                          signal.SIGTERM, 300, preexec=_ignore_sigterm)
+    assert rc == 0, err
     assert session.is_file() and not _starting(tmp_path, "ign.mcap")
     assert '"stopped_by": null' in out
 
@@ -141,17 +143,9 @@ def test_a_sigterm_the_run_was_started_ignoring_stays_ignored(tmp_path):
 def test_a_sigint_sent_while_the_run_is_built_names_its_sender(tmp_path):
     """README: a SIGINT sent by a process is named. Before, the tracking worker's start (multiprocessing's resource
     tracker) had unblocked SIGINT in the main thread, which took it with no sender known: ``ocusim: interrupted``."""
-    session = tmp_path / "early.mcap"
-    proc = _run(["run", "--emulate", "--no-render", "--session", str(session)])
-    try:
-        _wait_for(lambda: _starting(tmp_path, "early.mcap"), proc)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err
+    rc, out, err = _signal_while_starting(tmp_path / "early.mcap", ["run", "--emulate", "--no-render"], signal.SIGINT,
+                                          120)
+    assert rc == 130, err
     last = err.strip().splitlines()[-1]
     assert last.startswith("ocusim: interrupted (SIGINT from " + _me()), err
     assert "Traceback" not in err, err
