@@ -239,11 +239,14 @@ class _McapSink:
 
 def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | None = None,
            stamp: dict[str, str] | None = None, progress: Callable[[int], None] | None = None,
-           smoothing: dict[str, float] | None = None, checks: dict[str, Check] | None = None) -> ReplayResult:
+           smoothing: dict[str, float] | None = None, checks: dict[str, Check] | None = None,
+           each: Callable[[dict], None] | None = None) -> ReplayResult:
     """Replay ``stream`` through a fresh :class:`Tracker`, writing ``out`` (``.jsonl`` or ``.mcap``; None: none).
 
     ``smoothing``: One-Euro parameters for the tracker (see :class:`tracking.tracker.Tracker`), or None.
     ``checks``: checks of channels beyond the LED stream's (a session's ``/controls``, ``/events``).
+    ``each``: called with each exposure's replay record (``TrackedFrame.to_json()``) in order, as it is written
+    (a :class:`tracking.expect.Comparison`'s ``add``).
 
     A damaged stream replays every frame of every intact chunk; the result lists the damage and the malformed
     messages skipped.
@@ -279,6 +282,8 @@ def replay(stream: str | Path, out: str | Path | None, rig_path: str | Path | No
         for f, tracked in zip(pending, tracker.track_many([(f.frame, f.t, f.spots) for f in pending]), strict=True):
             if sink is not None:
                 sink.write(tracked)
+            if each is not None:
+                each(tracked.to_json())
             counts["rejected"] += tracked.rejected_spots
             counts["unmatched"] += tracked.unmatched_spots
             counts["missing"] += len(tracked.missing_cameras)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from ocusim.commands.common import print_truth, stamp
+from tracking.expect import DEFAULT_TOLERANCE_DEG, DEFAULT_TOLERANCE_MM
 
 __all__ = ["add_parser", "run"]
 
@@ -26,7 +27,9 @@ def add_parser(sub) -> None:
                                         "counts malformed messages, then lists each damaged byte range with the "
                                         "frames it held and exits 1; a stream cut off at a chunk's end (a "
                                         "recording that was killed: no footer) replays every frame it holds, "
-                                        "says how far it got and exits 1 too.")
+                                        "says how far it got and exits 1 too. With --expect, compares every "
+                                        "exposure with an expected replay output (a replay test: exit 1 on a "
+                                        "difference, each named).")
     replay.add_argument("stream", type=Path, help="the .mcap LED stream")
     replay.add_argument("--out", type=Path, metavar="OUT.jsonl|OUT.mcap", help="OUT.jsonl or OUT.mcap")
     replay.add_argument("--force", action="store_true", help="overwrite an existing --out")
@@ -38,6 +41,15 @@ def add_parser(sub) -> None:
                         help=f"with --smooth: the One-Euro min cutoff, > 0 (default {SMOOTH_CUTOFF_HZ:g} Hz)")
     replay.add_argument("--smooth-beta", type=float, metavar="B",
                         help=f"with --smooth: the One-Euro beta, >= 0 (default {SMOOTH_BETA:g} Hz per mm/s)")
+    replay.add_argument("--expect", type=Path, metavar="EXPECTED.jsonl|EXPECTED.mcap",
+                        help="compare with this replay output (an earlier replay's --out, or a demo's poses.jsonl): "
+                             "every exposure's LEDs, cameras, methods, eye and instruments; exit 1 on a difference")
+    replay.add_argument("--tolerance-mm", type=float, metavar="MM",
+                        help=f"with --expect: positions and depths this close are equal, >= 0 (default "
+                             f"{DEFAULT_TOLERANCE_MM:g} mm; 0: to the bit)")
+    replay.add_argument("--tolerance-deg", type=float, metavar="DEG",
+                        help=f"with --expect: rotations and axes this close are equal, >= 0 (default "
+                             f"{DEFAULT_TOLERANCE_DEG:g}°)")
     replay.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -65,6 +77,32 @@ def _smoothing(args: argparse.Namespace) -> dict[str, float] | None:
     return {"min_cutoff_hz": cutoff, "beta": beta}
 
 
+def _comparison(args: argparse.Namespace):
+    """The --expect comparison (None without it), its expected output read and checked before the replay.
+
+    Raises:
+        CliError: a tolerance without --expect, or out of its range (>= 0, finite); exit 2.
+        ExpectError: an expected output that cannot be read or is not one (the line or message named).
+    """
+    from mechanical.settings import Range
+    from ocusim.commands.common import EXIT_USAGE, CliError, check_number
+    from tracking.expect import Comparison, read_expected
+
+    given = (("--tolerance-mm", args.tolerance_mm, "mm"), ("--tolerance-deg", args.tolerance_deg, "°"))
+    if args.expect is None:
+        for option, value, _ in given:
+            if value is not None:
+                raise CliError(f"{option}: only with --expect", EXIT_USAGE)
+        return None
+    for option, value, unit in given:
+        if value is not None:
+            check_number(option, value, Range(lo=0.0, unit=unit))
+    expected, fields = read_expected(args.expect)
+    return Comparison(expected, fields, str(args.expect),
+                      DEFAULT_TOLERANCE_MM if args.tolerance_mm is None else args.tolerance_mm,
+                      DEFAULT_TOLERANCE_DEG if args.tolerance_deg is None else args.tolerance_deg)
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """Run ``ocusim replay``; 1 when the stream was damaged or cut off (after replaying everything before the damage,
     or everything it holds), as ``ocusim stream info`` says of it."""
@@ -81,7 +119,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.out is not None:
         if args.out.suffix not in (".jsonl", ".mcap"):
             raise CliError(f"--out {args.out}: the output must end in .jsonl or .mcap", 2)
-        check_output(args.out, args.force, inputs=input_files(args, ("the stream", args.stream)))
+        check_output(args.out, args.force, inputs=input_files(args, ("the stream", args.stream),
+                                                              ("--expect", args.expect)))
+    comparison = _comparison(args)
     console = Console(stderr=True)
     with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
                   disable=args.quiet, transient=True) as bar:
@@ -89,7 +129,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         try:
             result = replay(args.stream, args.out, args.rig, stamp(argv),
                             progress=lambda n: bar.update(task, completed=n), smoothing=smoothing,
-                            checks=SESSION_CHECKS)
+                            checks=SESSION_CHECKS, each=None if comparison is None else comparison.add)
         except OSError as e:  # the output's write (a full disk); the stream's read errors are its own
             if args.out is None or (e.filename is not None and Path(e.filename) == args.stream):
                 raise
@@ -101,6 +141,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                "finished": result.finished, "damage": result.damage_report,
                "bad_messages": [b.to_json() for b in result.bad_messages],
                "broken_at_byte": result.broken_at_byte, "error": result.error}
+    compared = None if comparison is None else comparison.finish()
+    if compared is not None:
+        summary["expect"] = compared.to_json()
     if args.json:
         print(json.dumps(summary))
     else:
@@ -112,6 +155,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                       + ", ".join(f"{k} {v}" for k, v in result.untracked.items()))
         if result.truth:
             print_truth(console, result.truth)
+        if compared is not None:
+            for line in compared.lines():
+                console.print(line, highlight=False, markup=False)
     if not result.intact:
         for line in damage_lines(summary["damage"], summary["bad_messages"]):
             console.print(line, highlight=False, markup=False)
@@ -128,5 +174,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         from ocusim.commands.stream import no_exposures
 
         print(f"ocusim: error: {args.stream}: {no_exposures(args.stream)}", file=sys.stderr)
+        return 1
+    if compared is not None and not compared.equal:
+        print(f"ocusim: error: {args.stream}: the replay differs from {args.expect}"
+              + (f" from frame {compared.differing_frames[0]} on" if compared.differing_frames else ""),
+              file=sys.stderr)
         return 1
     return 0
