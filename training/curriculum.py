@@ -85,7 +85,7 @@ from training.metrics import METRICS, MetricContext, Ring
 
 __all__ = ["CURRICULUM_DIR", "Category", "Curriculum", "Exercise", "Penalty", "Rule", "Target", "available",
            "check_available", "curriculum_with", "exercise_sha256", "find_exercise", "held_laser_file",
-           "load_curriculum", "load_exercise", "parse_exercise", "self_contained"]
+           "laser_asks", "load_curriculum", "load_exercise", "parse_exercise", "self_contained"]
 
 CURRICULUM_DIR = Path(__file__).parent / "exercises"
 MODES = ("vitrectomy", "photocoagulation")
@@ -394,6 +394,39 @@ def held_laser_file(text: str) -> Path:
     except OSError as e:
         raise CurriculumError(f"{path}: cannot write the laser exercise file ({e.strerror or e})") from e
     return path
+
+
+def laser_asks(exercise: Exercise) -> tuple[list[str], str]:
+    """What the exercise's laser exercise file (``[laser] exercise``, :mod:`ocusim.laser_exercise`) asks for: a line
+    per target (a barrage's ring round its break, a panretinal sector) and one for the zones its burns must spare, as
+    ``ocusim exercise check|show`` print them; ``([], "")`` for an exercise without a laser file (its targets are its
+    ``[[targets]]``)."""
+    if not exercise.laser_text:
+        return [], ""
+    from ocusim.errors import ConfigError
+    from ocusim.laser_exercise import parse_exercise as parse_laser
+
+    c = exercise.context
+    center = np.asarray(c.eye_center_mm, float)
+    try:
+        lx = parse_laser(exercise.laser_text, exercise.laser_exercise, c.eye_radius_mm, center)
+    except ConfigError as e:  # parse_exercise read the same text on the same eye: a failure here is a bug
+        raise CurriculumError(f"{exercise.source}: [laser] exercise: {e}") from e
+    lines = []
+    for t in lx.targets:
+        if t.kind == "barrage":
+            q = (np.asarray(t.center_mm, float) - center) / c.eye_radius_mm
+            polar = math.degrees(math.acos(max(-1.0, min(1.0, -float(q[2])))))
+            azimuth = math.degrees(math.atan2(float(q[1]), float(q[0])))
+            lines.append(f"barrage {t.name}: a ring of burns of radius {t.ring_radius_mm:g} mm round the break at "
+                         f"{round(polar, 1):g} deg from the pole, azimuth {round(azimuth, 1):g} deg, in a band "
+                         f"{t.band_mm:g} mm wide")
+        else:
+            lines.append(f"panretinal {t.name}: burns spread over {t.polar_deg[0]:g}-{t.polar_deg[1]:g} deg from "
+                         f"the pole, azimuth {t.azimuth_deg[0]:g} to {t.azimuth_deg[1]:g} deg")
+    spare = (f"sparing the fovea ({lx.fovea[2]:g} mm), the optic disc ({lx.disc_radius_mm:g} mm) and vessels wider "
+             f"than {lx.vessel_min_width_um:g} µm")
+    return lines, spare
 
 
 def _toml_string(s: str, multiline: bool = False) -> str:

@@ -9,20 +9,30 @@ from dataclasses import dataclass
 
 from training.errors import TamperedSession, TrainingError
 
-__all__ = ["SCHEDULER_SCHEMES", "Rescored", "check_scheduler", "rescore", "rescore_one", "rescore_serial"]
+__all__ = ["SAME_SCORE", "SCHEDULER_SCHEMES", "Rescored", "check_scheduler", "rescore", "rescore_one", "rescore_serial"]
 
 SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")  # dask.distributed's comm protocols that reach a scheduler
+SAME_SCORE = 1e-9  # points: a new score this close to the file's is the same (the scores are floats, 0..100)
 
 
 @dataclass(frozen=True)
 class Rescored:
     """One session's new score: its record's id, the score message (``ScoreResult.to_json()``) or the reason it could
-    not be scored (``error``: a tampered or missing file), and the weights' SHA-256."""
+    not be scored (``error``: a tampered or missing file), the weights' SHA-256, and the score the session file
+    recorded at its end (``file_score``: its last ``/scores`` message's, None where it holds none)."""
 
     session_id: int
     score: dict | None
     error: str | None
     weights_sha256: str
+    file_score: float | None = None
+
+    @property
+    def differs(self) -> bool:
+        """Whether the new score differs from the one the session file recorded (expected after a change of the
+        exercise's rules: information, not an error)."""
+        return (self.score is not None and self.file_score is not None
+                and abs(float(self.score["score"]) - self.file_score) > SAME_SCORE)
 
 
 def rescore_one(session_id: int, path: str, sha256: str, exercise_text: str, exercise_source: str) -> Rescored:
@@ -45,7 +55,11 @@ def rescore_one(session_id: int, path: str, sha256: str, exercise_text: str, exe
                         weights)
     try:
         exercise = parse_exercise(exercise_text, exercise_source)
-        return Rescored(session_id, score_session(exercise, read_session(path).data).to_json(), None, weights)
+        session = read_session(path)
+        last = session.scores[-1] if session.scores else None
+        recorded = last.get("score") if isinstance(last, dict) else None
+        recorded = float(recorded) if isinstance(recorded, int | float) and not isinstance(recorded, bool) else None
+        return Rescored(session_id, score_session(exercise, session.data).to_json(), None, weights, recorded)
     except TrainingError as e:
         return Rescored(session_id, None, str(e), weights)
 

@@ -18,6 +18,7 @@ ACTIONS: dict[str, tuple[str, ...]] = {
     "user.passwd.other": ("admin",),
     "user.passwd.self": ("admin", "expert", "student"),
     "user.delete": ("admin",),
+    "user.expert": ("admin",),  # give a student another expert (or none)
     "exercise.list": ("admin", "expert", "student"),
     "exercise.show": ("admin", "expert", "student"),
     "exercise.check": ("admin", "expert"),

@@ -37,9 +37,22 @@ def add_parser(sub) -> None:
                           "exercise of that name in the records)")
 
 
+def _asks(ex) -> str:
+    """What the exercise asks for, for ``check``'s line: its point targets, or its laser exercise file's targets
+    (a laser exercise has no point targets: its laser file's barrage ring or panretinal sector)."""
+    from training.curriculum import laser_asks
+
+    targets, spare = laser_asks(ex)
+    if not targets:
+        return f"{len(ex.targets)} targets"
+    point = f"{len(ex.targets)} targets, " if ex.targets else ""
+    return (f"{point}{len(targets)} laser target{'s' if len(targets) != 1 else ''} ({'; '.join(targets)}), {spare}, "
+            f"{ex.context.duration_s:g} s a run")
+
+
 def _show(ex) -> list[str]:
     """``exercise show``'s lines."""
-    from training.curriculum import check_available
+    from training.curriculum import check_available, laser_asks
 
     lines = [f"{ex.name}: {ex.title} ({ex.mode}; {ex.source})", f"  {ex.description}"]
     try:
@@ -50,6 +63,9 @@ def _show(ex) -> list[str]:
     for i, t in enumerate(ex.targets):
         lines.append(f"  target {i}: {t.polar_deg:g} deg from the pole, azimuth {t.azimuth_deg:g} deg, "
                      f"{t.height_mm:g} mm above the retina, within {t.radius_mm:g} mm")
+    laser, spare = laser_asks(ex)
+    lines += [f"  laser target {t}" for t in laser]
+    lines += [f"  laser: {spare}, {ex.context.duration_s:g} s a run"] if spare else []
     total = sum(c.weight for c in ex.categories)
     for c in ex.categories:
         scaled = f", times the share earned of {c.scaled_by}" if c.scaled_by else ""
@@ -98,7 +114,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 records.put_exercise(ex.name, text, exercise_sha256(held), actor)
                 records.audit(actor.name, "exercise.add", True, ex.name)
             state = "available" if available(ex) else "not available yet"
-            print(f"{args.file}: exercise {ex.name} ({ex.mode}, {len(ex.targets)} targets, "
+            print(f"{args.file}: exercise {ex.name} ({ex.mode}, {_asks(ex)}, "
                   f"{len(ex.categories)} categories, {len(ex.penalties)} penalties): ok, {state}"
                   + (": added to the records" if args.verb == "add" else ""))
             return 0

@@ -13,14 +13,24 @@ def add_parser(sub) -> None:
                        description="Score every recorded session again with its exercise's current file, on Dask: "
                                    "a local cluster of --workers processes, or a centre's cluster at --scheduler. "
                                    "Each file's SHA-256 is checked; a tampered one is refused and named (exit 1). "
-                                   "Experts (their students' sessions) and admins (everyone's).")
+                                   "A new score unlike the one its session file recorded (/scores) is named in a "
+                                   "note with both. Experts (their students' sessions) and admins (everyone's).")
     p.add_argument("--scheduler", metavar="ADDR",
                    help="a Dask scheduler, tcp://HOST:PORT (tcp://host:8786); default: a local cluster")
     p.add_argument("--workers", type=int, metavar="N", help="local cluster processes (default 2)")
     p.add_argument("--serial", action="store_true", help="score in this process, without Dask")
-    p.add_argument("--json", action="store_true", help="print the new scores as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the new scores as JSON (with differ_from_file: session id -> the file's and the new)")
     p.add_argument("--db", metavar="URL",
                    help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
+
+
+def _figures(a: float, b: float) -> tuple[str, str]:
+    """``a`` and ``b`` with one decimal, or as many more (up to 9) as it takes to tell them apart."""
+    for digits in range(1, 10):
+        if f"{a:.{digits}f}" != f"{b:.{digits}f}":
+            break
+    return f"{a:.{digits}f}", f"{b:.{digits}f}"
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -75,11 +85,21 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         whose = "everyone's sessions" if users is None else f"the sessions of {', '.join(u.name for u in users)}"
         records.audit(actor.name, "rescore", True,
                       f"{len(results) - len(failed)} scored, {len(failed)} refused, of {whose}")
+        # a new score unlike the one the session file recorded at its end: expected under new rules, so a note
+        paths = {s.id: s.path for s in sessions}
+        differ = [r for r in results if r.differs]
+        for r in differ:
+            old, new = _figures(r.file_score, r.score["score"])
+            print(f"ocusim: note: session {r.session_id} ({paths[r.session_id]}): rescored {new}, its file's /scores "
+                  f"says {old}", file=sys.stderr)
         if args.json:
             print(json.dumps({"scores": {r.session_id: r.score["score"] for r in results if r.score},
+                              "differ_from_file": {r.session_id: {"file": r.file_score, "rescored": r.score["score"]}
+                                                   for r in differ},
                               "refused": failed}))
         else:
-            print(f"rescored {sum(r.score is not None for r in results)} of {len(sessions)} sessions")
+            print(f"rescored {sum(r.score is not None for r in results)} of {len(sessions)} sessions"
+                  + (f" ({len(differ)} unlike the score in their session file: named above)" if differ else ""))
         for line in failed:
             print(f"ocusim: error: {line}", file=sys.stderr)
         return 1 if failed else 0

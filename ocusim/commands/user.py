@@ -1,4 +1,4 @@
-"""``ocusim user add|list|passwd|delete``: the records' users (admins manage them; anyone changes their own
+"""``ocusim user add|list|passwd|expert|delete``: the records' users (admins manage them; anyone changes their own
 password)."""
 
 from __future__ import annotations
@@ -10,14 +10,14 @@ __all__ = ["add_parser", "run"]
 
 def add_parser(sub) -> None:
     """Register ``ocusim user``."""
-    p = sub.add_parser("user", help="users of the training records (add, list, passwd, delete)",
+    p = sub.add_parser("user", help="users of the training records (add, list, passwd, expert, delete)",
                        description="Users of the training records: admin (manages users), expert (authors exercises, "
                                    "evaluates their students), student (trains). The first user added to empty "
                                    "records must be an admin and needs no login; after that, log in (ocusim login).")
     db = argparse.ArgumentParser(add_help=False)
     db.add_argument("--db", metavar="URL",
                     help="database URL or SQLite file (default: $OCUSIM_DB, else the data folder's)")
-    verbs = p.add_subparsers(dest="verb", required=True, metavar="add|list|passwd|delete")
+    verbs = p.add_subparsers(dest="verb", required=True, metavar="add|list|passwd|expert|delete")
     add = verbs.add_parser("add", parents=[db], help="add a user (admin)",
                            description="Add a user to the records (admins only; the first user of empty records, "
                                        "an admin, needs no login). The password is asked at the terminal, or read "
@@ -40,10 +40,19 @@ def add_parser(sub) -> None:
     pw.add_argument("--password-stdin", action="store_true",
                     help="read the new password from stdin's first line (default: asked at the terminal, not "
                          "echoed)")
+    ex = verbs.add_parser("expert", parents=[db], help="give a student another expert, or none (admin)",
+                          description="Make EXPERT the expert (evaluator) of the student STUDENT, or nobody with "
+                                      "--none (admins only): user add --expert's counterpart for an existing "
+                                      "student, and how an expert's students are moved before the expert is "
+                                      "deleted.")
+    ex.add_argument("student", metavar="STUDENT", help="the student")
+    ex.add_argument("expert", metavar="EXPERT", nargs="?", help="their new expert (an expert); not with --none")
+    ex.add_argument("--none", action="store_true", help="leave the student with no expert")
     rm = verbs.add_parser("delete", parents=[db], help="delete a user (admin)",
-                          description="Delete a user from the records (admins only; not yourself). A user with "
-                                      "recorded sessions is refused unless --with-records deletes their sessions and "
-                                      "scores too.")
+                          description="Delete a user from the records (admins only; not yourself). An expert who "
+                                      "still has students is refused, naming them (ocusim user expert moves them "
+                                      "first). A user with recorded sessions is refused unless --with-records "
+                                      "deletes their sessions and scores too.")
     rm.add_argument("name", help="the user to delete (not yourself)")
     rm.add_argument("--with-records", action="store_true",
                     help="also delete the user's recorded sessions and their scores (the session files stay on disk)")
@@ -58,6 +67,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from training.records.models import check_user_name
     from training.roles import require
 
+    if args.verb == "expert" and (args.expert is None) == (not args.none):
+        raise CliError(f"user expert {args.student}: name the new expert (ocusim user expert STUDENT EXPERT) or "
+                       f"--none, not {'both' if args.none else 'neither'}", EXIT_USAGE)
     if args.verb == "add":
         try:
             check_user_name(args.name)
@@ -85,6 +97,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 records.close()
                 records, actor = logged_in(url)
                 require(records, actor, "user.add")
+                try:  # taken, or like another's: said before the password is asked for
+                    records.check_new_name(args.name)
+                except RecordsError as e:
+                    records.audit(actor.name, "user.add", False, str(e))
+                    raise
             if password is None:
                 password = read_password(args.password_stdin, f"password for {args.name}: ")
                 check_password(password)
@@ -111,6 +128,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             records.set_password(name, hash_password(password))
             records.audit(actor.name, "user.passwd", True, name)
             print(f"password of {name} changed")
+            return 0
+        if args.verb == "expert":
+            require(records, actor, "user.expert", what=f"change the expert of {args.student}")
+            try:
+                before = records.set_expert(args.student, args.expert)
+            except RecordsError as e:
+                records.audit(actor.name, "user.expert", False, str(e))
+                raise
+            change = f"{args.student}: expert {before or '-'} -> {args.expert or '-'}"
+            records.audit(actor.name, "user.expert", True, change)
+            print(f"expert of {args.student}: {args.expert or 'none'} (was {before or 'none'})")
             return 0
         require(records, actor, "user.delete", what=f"delete user {args.name}")
         if args.name == actor.name:

@@ -93,7 +93,75 @@ def test_delete_refuses_a_user_with_records(db_url, centre, cli):
     deletes = [(a.user, a.allowed, a.detail) for a in r.audit_log() if a.action == "user.delete"]
     assert deletes[0][:2] == ("root", False) and "1 recorded session(s)" in deletes[0][2]
     assert deletes[1] == ("root", True, "sam with 1 session(s), 1 score(s)")
+    assert cli("user", "expert", "ann", "eve", "--db", url)[0] == 0  # tom's student moves first (test below)
     assert cli("user", "delete", "tom", "--db", url)[0] == 0  # no sessions of their own: no option needed
+    r.close()
+
+
+# -- an expert's students are never left without one, unsaid ---------------------------------------------------------
+def test_delete_refuses_an_expert_who_has_students(db_url, centre, cli):
+    """Deleting an expert who still has students is refused in one line naming them and how to move them (``user
+    expert``); once moved (to another expert, or to none), the delete goes through and the students keep the expert
+    they were given."""
+    from training.records import open_records
+
+    url = centre(db_url)
+    login(cli, "root", url)
+    assert cli("user", "add", "kim", "--role", "student", "--expert", "eve", "--db", url, "--password-stdin",
+               stdin=PASSWORD + "\n")[0] == 0
+
+    def experts() -> dict[str, str]:
+        code, out, err = cli("user", "list", "--db", url)
+        assert code == 0, err
+        return {name: expert for name, _, expert in (line.split("\t") for line in out.splitlines())}
+
+    assert {k for k, v in experts().items() if v == "eve"} == {"kim", "sam"}
+    code, out, err = cli("user", "delete", "eve", "--db", url)
+    assert code == 1 and out == "" and one_error(err) == (
+        "ocusim: error: user delete eve: eve is the expert of 2 student(s) (kim, sam); give each another expert "
+        "first: ocusim user expert STUDENT EXPERT (or --none)\n")
+    assert experts() == {"root": "-", "eve": "-", "tom": "-", "sam": "eve", "ann": "tom", "kim": "eve"}  # unchanged
+    r = open_records(url)
+    refused = [a for a in r.audit_log() if a.action == "user.delete"][-1]
+    assert (refused.user, refused.allowed) == ("root", False) and "(kim, sam)" in refused.detail
+    code, out, err = cli("user", "expert", "sam", "tom", "--db", url)
+    assert (code, out) == (0, "expert of sam: tom (was eve)\n"), err
+    code, out, err = cli("user", "expert", "kim", "--none", "--db", url)
+    assert (code, out) == (0, "expert of kim: none (was eve)\n"), err
+    assert cli("user", "delete", "eve", "--db", url)[0] == 0
+    assert experts() == {"root": "-", "tom": "-", "sam": "tom", "ann": "tom", "kim": "-"}
+    assert r.user("sam").expert_id == r.user("tom").id and r.user("kim").expert_id is None
+    assert [a.detail for a in r.audit_log() if a.action == "user.expert"] == ["sam: expert eve -> tom",
+                                                                              "kim: expert eve -> -"]
+    r.close()
+    login(cli, "tom", url)  # tom's students now: ann and sam
+    assert cli("user", "list", "--db", url)[1] == "ann\tstudent\ttom\nsam\tstudent\ttom\n"
+
+
+def test_user_expert_is_refused_in_one_line(db_url, centre, cli):
+    from training.errors import RecordsError
+    from training.records import open_records
+
+    url = centre(db_url)
+    login(cli, "root", url)
+    for argv, code, why in ((["sam"], 2, "user expert sam: name the new expert (ocusim user expert STUDENT EXPERT) "
+                                         "or --none, not neither"),
+                            (["sam", "tom", "--none"], 2, "or --none, not both"),
+                            (["root", "tom"], 1, "user expert root: only a student has an expert, not an admin"),
+                            (["sam", "root"], 1, "user expert sam root: root is an admin, not an expert"),
+                            (["sam", "ann"], 1, "user expert sam ann: ann is a student, not an expert"),
+                            (["sam", "nobody"], 1, "user expert sam nobody: nobody: no such user"),
+                            (["nobody", "tom"], 1, "user 'nobody': no such user")):
+        got, out, err = cli("user", "expert", *argv, "--db", url)
+        assert got == code and out == "" and why in one_error(err), (argv, err)
+    login(cli, "eve", url)
+    got, _, err = cli("user", "expert", "sam", "tom", "--db", url)
+    assert got == 1 and "user eve (expert): may not change the expert of sam (allowed: admin)" in one_error(err)
+    r = open_records(url)
+    assert r.user("sam").expert_id == r.user("eve").id  # nothing changed
+    with pytest.raises(RecordsError, match=r"eve is the expert of 1 student\(s\) \(sam\)"):
+        r.delete_user("eve", with_records=True)
+    assert r.set_expert("sam", None) == "eve" and r.delete_user("eve") == (0, 0)
     r.close()
 
 
@@ -206,6 +274,80 @@ def test_user_names_are_checked(tmp_path, centre, cli, name, rule):
     r = open_records(url)
     with pytest.raises(RecordsError, match="user name"):
         r.add_user(name, "student", "h")
+    r.close()
+
+
+@pytest.mark.parametrize(("existing", "new"), [
+    ("alice", "Alice"), ("alice", "ALICE"), ("Alice", "alice"),
+    ("alice", "\uff41lice"),  # a fullwidth a: NFKC's a
+    ("alice", "\uff21\uff2c\uff29\uff23\uff25"),  # ALICE in fullwidth
+    ("fiona", "\ufb01ona"),  # the fi ligature
+    ("ward2", "Ward\uff12"),  # a fullwidth 2
+])
+def test_a_name_like_an_existing_user_s_is_refused(db_url, centre, cli, existing, new):
+    """A new name that differs from an existing one only by case or Unicode compatibility form (NFKC) is refused in
+    one line naming the user it looks like; nothing is added."""
+    import unicodedata
+
+    from training.errors import RecordsError
+    from training.records import open_records
+
+    assert new != existing and unicodedata.normalize("NFKC", new).casefold() == existing.casefold()
+    url = centre(db_url)
+    login(cli, "root", url)
+    assert cli("user", "add", existing, "--role", "student", "--db", url, "--password-stdin",
+               stdin=PASSWORD + "\n")[0] == 0
+    code, out, err = cli("user", "add", new, "--role", "expert", "--db", url, "--password-stdin",
+                         stdin=PASSWORD + "\n")
+    assert code == 1 and out == "" and one_error(err) == (
+        f"ocusim: error: user {new!r}: looks like the existing user {existing!r} (the names differ only by case, "
+        "Unicode form (NFKC) or spaces); choose a name of its own\n")
+    code, out, _ = cli("user", "list", "--db", url)
+    assert [line.split("\t")[0] for line in out.splitlines()] == sorted(["ann", "eve", "root", "sam", "tom", existing])
+    r = open_records(url)
+    with pytest.raises(RecordsError, match=f"looks like the existing user {existing!r}"):
+        r.add_user(new, "student", "h")
+    assert r.find_user(new) is None
+    assert [(a.user, a.allowed) for a in r.audit_log() if a.action == "user.add"][-1] == ("root", False)
+    r.close()
+
+
+@pytest.mark.parametrize("name", ["alice ", " alice", "al ice", "alice\u3000"])
+def test_a_name_like_another_but_for_spaces_is_refused(tmp_path, centre, cli, name):
+    url = centre(f"sqlite:///{tmp_path / 'r.sqlite'}")
+    login(cli, "root", url)
+    assert cli("user", "add", "alice", "--role", "student", "--db", url, "--password-stdin",
+               stdin=PASSWORD + "\n")[0] == 0
+    code, _, err = cli("user", "add", name, "--role", "student", "--db", url, "--password-stdin",
+                       stdin=PASSWORD + "\n")
+    assert code == 2 and one_error(err).startswith(f"ocusim: error: user add: user name {name!r}: ")
+
+
+def test_no_login_through_a_lookalike_name(db_url, centre, cli, password_hash):
+    """A login is by the exact name: a lookalike of a user's name (case, NFKC) with that user's password logs no one
+    in, also in records that hold two lookalike users from before they were refused (each logs in as themself
+    only)."""
+    from sqlalchemy.orm import Session
+
+    from training.auth import hash_password
+    from training.records import open_records
+    from training.records.models import User
+
+    url = centre(db_url)
+    r = open_records(url)
+    with Session(r.engine) as s, s.begin():  # records from before: two users told apart by case only
+        s.add(User(name="Alice", role="student", password_hash=hash_password("alicepass1"),
+                   created=r.user("root").created))
+    r.add_user("bob", "student", password_hash)
+    for name, password in (("ALICE", "alicepass1"), ("\uff21lice", "alicepass1"), ("BOB", PASSWORD),
+                           ("\uff42ob", PASSWORD), ("Alice", PASSWORD)):
+        credential_path().unlink(missing_ok=True)
+        code, out, err = cli("login", name, "--db", url, "--password-stdin", stdin=password + "\n")
+        assert code == 1 and out == "" and one_error(err) == (f"ocusim: error: login {name}: unknown user or wrong "
+                                                              "password\n"), (name, err)
+        assert not credential_path().exists()
+    code, out, err = cli("login", "Alice", "--db", url, "--password-stdin", stdin="alicepass1\n")
+    assert code == 0 and json.loads(credential_path().read_text())["user"] == "Alice", err
     r.close()
 
 

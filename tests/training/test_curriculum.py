@@ -252,3 +252,58 @@ def test_a_record_that_cannot_load_leaves_the_curriculum_working(user_env, tmp_p
     assert code == 0, err
     code, out, err = cli("rescore", "--serial")
     assert code == 0, err
+
+
+def test_run_of_a_broken_record_says_why(user_env, tmp_path, cli):
+    """``ocusim run --exercise NAME`` of an exercise the records hold but the curriculum leaves out (its laser file no
+    longer resolves) says that its record is broken and the curriculum's reason, not "not in the curriculum"."""
+    from training.auth import hash_password
+    from training.curriculum import curriculum_with
+    from training.records import open_records
+
+    r = open_records()
+    r.add_user("root", "admin", hash_password("rootpass1"))
+    eve = r.add_user("eve", "expert", hash_password("evepass12"))
+    r.put_exercise("barrage_custom", _custom_barrage(tmp_path / "ex").read_text(), "0" * 64, eve)
+    why = curriculum_with(r.exercise_texts()).broken["barrage_custom"]  # the curriculum's own note
+    r.close()
+    assert "laser/short.toml" in why
+    assert cli("login", "eve", "--password-stdin", stdin="evepass12\n")[0] == 0
+    session = tmp_path / "s.mcap"
+    code, out, err = cli("run", "--mode", "photocoagulation", "--exercise", "barrage_custom", "--script",
+                         "--no-render", "--duration", "1", "--session", session, "--quiet")
+    assert code == 1 and err.count("\n") == 1 and "not in the curriculum" not in err, err
+    assert err.startswith("ocusim: error: --exercise barrage_custom: its record in the training records is broken")
+    assert why in err and "ocusim exercise add" in err and not session.exists()
+
+
+@pytest.mark.parametrize("name", ["09_slit_lamp_barrage", "10_panretinal_laser"])
+def test_exercise_check_of_a_laser_exercise_says_what_its_laser_file_asks(tmp_path, user_env, cli, name):
+    """A photocoagulation exercise has no point targets: ``exercise check`` prints its laser exercise file's targets
+    (a barrage's ring, a panretinal sector) and the zones to spare, as that file writes them, not "0 targets"; and
+    ``show`` lists them."""
+    import tomllib
+
+    path = CURRICULUM_DIR / f"{name}.toml"
+    laser = tomllib.loads((path.parent / tomllib.loads(path.read_text())["laser"]["exercise"]).read_text())
+    assert cli("user", "add", "root", "--role", "admin", "--password-stdin", stdin="rootpass1\n")[0] == 0
+    assert cli("login", "root", "--password-stdin", stdin="rootpass1\n")[0] == 0
+    code, out, err = cli("exercise", "check", path)
+    assert code == 0 and out.count("\n") == 1 and ": ok, available" in out, err
+    assert "0 targets" not in out and f"{len(laser['targets'])} laser target" in out, out
+    for t in laser["targets"]:
+        if t["kind"] == "barrage":
+            want = (f"barrage {t['name']}: a ring of burns of radius {t['ring_radius_mm']:g} mm round the break at "
+                    f"{t['polar_deg']:g} deg from the pole, azimuth {t['azimuth_deg']:g} deg, in a band "
+                    f"{t['band_mm']:g} mm wide")
+        else:
+            (p0, p1), (a0, a1) = t["polar_deg"], t["azimuth_deg"]
+            want = (f"panretinal {t['name']}: burns spread over {p0:g}-{p1:g} deg from the pole, azimuth {a0:g} to "
+                    f"{a1:g}")
+        assert want in out, out
+    fovea, disc, vessels = laser["fovea"]["radius_mm"], laser["disc"]["radius_mm"], laser["vessels"]["min_width_um"]
+    assert (f"sparing the fovea ({fovea:g} mm), the optic disc ({disc:g} mm) and vessels wider than {vessels:g} µm, "
+            f"{laser['duration_s']:g} s a run") in out
+    code, shown, err = cli("exercise", "show", tomllib.loads(path.read_text())["name"])
+    assert code == 0, err
+    assert sum(line.startswith("  laser target ") for line in shown.splitlines()) == len(laser["targets"]), shown

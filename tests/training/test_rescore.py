@@ -85,3 +85,41 @@ def test_rescore_api_on_a_cluster_by_address():
         assert out[0].score is None and "/nonexistent.mcap: cannot be read" in out[0].error
     with pytest.raises(TrainingError, match=r"--scheduler tcp://127.0.0.1:9: cannot reach the Dask scheduler"):
         rescore([(1, "p", "s", "t", "x")], "tcp://127.0.0.1:9", timeout_s=1.0)
+
+
+def test_rescore_names_a_score_unlike_its_file_s(user_env, tmp_path, write_session, cli):
+    """A session whose new score differs from the one its file's ``/scores`` recorded (as after a change of the
+    rules) is named with both figures, as a note (exit 0) and in ``--json``; one whose file agrees, or holds no
+    ``/scores``, is not."""
+    from training.auth import hash_password
+    from training.curriculum import find_exercise
+    from training.records import open_records
+    from training.scoring import score_session
+    from training.session_data import file_sha256, read_session
+
+    ex = find_exercise("navigation")
+    events = [(0.0, "exercise_start", {"exercise": "navigation", "targets": 4}),
+              (1.0, "target_reached", {"target": 0, "distance_mm": 0.1}),
+              (5.0, "exercise_end", {"exercise": "navigation", "peeled_fraction": 0.0, "targets_reached": 1})]
+    t, tool = [0.0, 1.0], [[0, 0, -11], [1, 0, -11]]
+    plain = write_session(tmp_path / "plain.mcap", events, t, tool)  # no /scores: nothing to compare
+    true = score_session(ex, read_session(plain).data).to_json()  # what these events score to now
+    stale = {**true, "score": true["score"] + (12.5 if true["score"] < 50 else -12.5)}  # a file of older rules
+    files = {"plain": plain, "agrees": write_session(tmp_path / "agrees.mcap", events, t, tool, scores=[true]),
+             "stale": write_session(tmp_path / "stale.mcap", events, t, tool, scores=[stale])}
+    r = open_records()
+    r.add_user("root", "admin", hash_password("rootpass1"))
+    sam = r.add_user("sam", "student", "x")
+    ids = {k: r.add_session(sam, p, file_sha256(p), p.stat().st_size, "navigation", true, "w").id
+           for k, p in files.items()}
+    r.close()
+    assert cli("login", "root", "--password-stdin", stdin="rootpass1\n")[0] == 0
+    code, out, err = cli("rescore", "--serial")
+    assert code == 0 and out == "rescored 3 of 3 sessions (1 unlike the score in their session file: named above)\n"
+    assert err == (f"ocusim: note: session {ids['stale']} ({files['stale'].resolve()}): rescored {true['score']:.1f}, "
+                   f"its file's /scores says {stale['score']:.1f}\n"), err
+    code, out, err = cli("rescore", "--serial", "--json")
+    assert code == 0 and err.count("\n") == 1 and f"session {ids['stale']} " in err, err
+    doc = json.loads(out)
+    assert doc["differ_from_file"] == {str(ids["stale"]): {"file": stale["score"], "rescored": true["score"]}}
+    assert doc["scores"] == {str(i): true["score"] for i in ids.values()} and doc["refused"] == []

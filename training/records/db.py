@@ -34,6 +34,7 @@ from training.records.models import (
     SessionRecord,
     User,
     check_user_name,
+    name_key,
 )
 
 __all__ = ["MIGRATIONS", "Records", "data_dir", "default_url", "migrate", "open_records", "pending_dir_for",
@@ -188,6 +189,17 @@ def open_records(url: str | None = None, pending: Path | None = None, create: bo
     return records
 
 
+def _check_new_name(s: Session, name: str) -> None:
+    """``Records.check_new_name`` in the session ``s``: the name taken, or like an existing user's."""
+    key = name_key(name)
+    for other in s.scalars(select(User.name).order_by(User.name)):
+        if other == name:
+            raise RecordsError(f"user {name!r}: the name is taken")
+        if name_key(other) == key:
+            raise RecordsError(f"user {name!r}: looks like the existing user {other!r} (the names differ only by "
+                               "case, Unicode form (NFKC) or spaces); choose a name of its own")
+
+
 class Records:
     """The records: users, tokens, exercises, sessions, scores, audit (each method one transaction).
 
@@ -229,12 +241,20 @@ class Records:
     def user_count(self) -> int:
         return len(self.users())
 
+    def check_new_name(self, name: str) -> None:
+        """Refuse ``name`` for a new user: one :func:`~training.records.models.check_user_name` refuses, one taken,
+        or one that looks like an existing user's (the same :func:`~training.records.models.name_key`: differing
+        only by case, Unicode compatibility form or whitespace), naming that user (``RecordsError``)."""
+        check_user_name(name)
+        self._run(lambda s: _check_new_name(s, name))
+
     def add_user(self, name: str, role: str, password_hash: str, expert: str | None = None) -> User:
         """Add a user; ``expert``: a student's expert, by name.
 
         Raises:
             RecordsError: a name :func:`~training.records.models.check_user_name` refuses, a role not among ROLES, a
-                name taken, an expert for a user who is not a student, an expert unknown or who is not one.
+                name taken or one like an existing user's (:meth:`check_new_name`), an expert for a user who is not
+                a student, an expert unknown or who is not one.
         """
         check_user_name(name)
         if role not in ROLES:
@@ -251,6 +271,7 @@ class Records:
             expert_id = e.id
 
         def add(s: Session) -> User:
+            _check_new_name(s, name)  # in the transaction that adds it
             u = User(name=name, role=role, password_hash=password_hash, expert_id=expert_id, created=now())
             s.add(u)
             s.flush()
@@ -276,13 +297,19 @@ class Records:
         deletes them with the user). How many sessions and scores went, ``(sessions, scores)``.
 
         Raises:
-            RecordsError: no such user; a user with recorded sessions, without ``with_records`` (a training record is
-                not lost by a delete that did not ask for it).
+            RecordsError: no such user; an expert who still has students (named: :meth:`set_expert` gives them
+                another first); a user with recorded sessions, without ``with_records`` (a training record is not lost
+                by a delete that did not ask for it).
         """
         def delete(s: Session) -> tuple[int, int]:
             u = s.scalar(select(User).where(User.name == name))
             if u is None:
                 raise RecordsError(f"user {name!r}: no such user")
+            students = list(s.scalars(select(User.name).where(User.expert_id == u.id).order_by(User.name)))
+            if students:  # they would be left with no expert, and no one told
+                shown = ", ".join(students[:10]) + (f" and {len(students) - 10} more" if len(students) > 10 else "")
+                raise RecordsError(f"user delete {name}: {name} is the expert of {len(students)} student(s) ({shown}); "
+                                   "give each another expert first: ocusim user expert STUDENT EXPERT (or --none)")
             ids = select(SessionRecord.id).where(SessionRecord.user_id == u.id)
             sessions = s.scalar(select(func.count()).select_from(ids.subquery()))
             scores = s.scalar(select(func.count(Score.id)).where(Score.session_id.in_(ids)))
@@ -293,6 +320,32 @@ class Records:
             return sessions, scores
 
         return self._run(delete)
+
+    def set_expert(self, student: str, expert: str | None) -> str | None:
+        """Make ``expert`` (None: nobody) the expert of the student ``student``; the name of their expert before
+        (None: they had none).
+
+        Raises:
+            RecordsError: no such user, or one who is not a student; an expert unknown or who is not one.
+        """
+        def change(s: Session) -> str | None:
+            u = s.scalar(select(User).where(User.name == student))
+            if u is None:
+                raise RecordsError(f"user {student!r}: no such user")
+            if u.role != "student":
+                raise RecordsError(f"user expert {student}: only a student has an expert, not {_a(u.role)}")
+            e = None
+            if expert is not None:
+                e = s.scalar(select(User).where(User.name == expert))
+                if e is None:
+                    raise RecordsError(f"user expert {student} {expert}: {expert}: no such user")
+                if e.role != "expert":
+                    raise RecordsError(f"user expert {student} {expert}: {expert} is {_a(e.role)}, not an expert")
+            before = None if u.expert_id is None else s.scalar(select(User.name).where(User.id == u.expert_id))
+            u.expert_id = None if e is None else e.id
+            return before
+
+        return self._run(change)
 
     def students_of(self, expert: User) -> list[User]:
         return self._run(lambda s: list(s.scalars(select(User).where(User.expert_id == expert.id)

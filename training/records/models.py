@@ -24,7 +24,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from training.errors import RecordsError
 
 __all__ = ["Audit", "Base", "ExerciseRecord", "LoginToken", "NAME_MAX", "ROLES", "Score", "SessionRecord", "User",
-           "check_user_name"]
+           "check_user_name", "name_key"]
 
 ROLES = ("admin", "expert", "student")
 NAME_MAX = 64  # the users.name column's length
@@ -48,6 +48,14 @@ def check_user_name(name: str) -> None:
         raise RecordsError(f"{shown}: begins or ends with a space")
     if not _NAME.fullmatch(name):
         raise RecordsError(f"{shown}: only {NAME_CHARS}")
+
+
+def name_key(name: str) -> str:
+    """What a user name looks like to a person: NFKC-normalised (``ａlice`` is ``alice``, ``ﬁ`` is ``fi``), case
+    folded (``Alice``, ``ALICE``) and without whitespace. Two users whose names share it could be taken for each
+    other in a listing, a report or an audit line, so the records refuse the second (``Records.add_user``)."""
+    folded = unicodedata.normalize("NFKC", unicodedata.normalize("NFKC", name).casefold())
+    return "".join(folded.split())
 
 
 class Base(DeclarativeBase):
