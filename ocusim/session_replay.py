@@ -31,8 +31,8 @@ from ocusim.recording import CONFIG_ATTACHMENT, CONTROLS_TOPIC, EVENTS_TOPIC
 from ocusim.sessionfile import LIVE_ONLY_EVENTS, TISSUE_TOPIC, SessionError, SessionFile, read_session
 from ocusim.state import Exposure, SimState
 
-__all__ = ["TAPE_KEYS", "CheckResult", "ReplayControls", "ScriptedKeys", "SessionSource", "Tape", "check_session",
-           "load_session_config", "replay_session", "session_mode"]
+__all__ = ["TAPE_KEYS", "CheckResult", "ReplayControls", "ScriptedKeys", "SessionSource", "Tape", "Uncompared",
+           "check_session", "load_session_config", "replay_session", "session_mode"]
 
 
 def load_session_config(sf: SessionFile):
@@ -140,6 +140,8 @@ class CheckResult:
             one cut the replay short at ``simulated_s``, None when it ran to ``recorded_to_s``. Then only what was
             replayed is compared (the events and tissue checksums up to there), ``equal`` says nothing of the rest.
         stop_sender: who sent that signal (``ocusim.interrupts.describe_sender``), None where unknown.
+        uncompared: a cut-off file's (a killed run's): up to where its checksums prove it and it was compared, and
+            the records after that, left out (:class:`Uncompared`); None for a finished file.
     """
 
     equal: bool
@@ -153,6 +155,7 @@ class CheckResult:
     final_tissue: dict | None = None
     stopped_by: str | None = None
     stop_sender: str | None = None
+    uncompared: Uncompared | None = None
 
 
 def session_mode(sf: SessionFile) -> str:
@@ -211,19 +214,95 @@ def _readable(path) -> SessionFile:
     return sf
 
 
-def _length(sf: SessionFile, base_hz: int) -> tuple[float, list[str]]:
-    """How long to replay, s: the recorded run's length (its ``run_end``), or, for a cut-off file, up to its last
-    tissue checksum."""
+@dataclass
+class Uncompared:
+    """What a check of a cut-off session (a killed run) left out: the records after the point up to which its
+    checksums prove the file and a tissue checksum closes the comparison.
+
+    Attributes:
+        proven_to_s: the time of the file's last checkpoint that verified (``/session/checksum``: the records before
+            it are proven), None where none did. compared_to_s: the time of the last tissue checksum compared (every
+            record up to it is proven). records: the records after it, left out (checksums not counted), from
+            ``from_s`` to ``to_s``. unproven: how many of them lie after the last checkpoint, which no checksum
+            proves (the rest are proven, but after the last tissue checksum: nothing closes their comparison).
+    """
+
+    proven_to_s: float | None
+    compared_to_s: float
+    records: int
+    unproven: int
+    from_s: float | None
+    to_s: float | None
+
+    def to_json(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+    def describe(self) -> str:
+        """What was left out, in words (for the check's line)."""
+        if not self.records:
+            return "nothing recorded after it"
+        proven = self.records - self.unproven
+        why = []
+        if self.unproven:
+            why.append(f"{self.unproven} after its last checkpoint, which no checksum proves")
+        if proven:
+            why.append(f"{proven} proven but after its last proven tissue checksum")
+        return (f"not comparable: the {self.records} records from t = {self.from_s:.3f} to {self.to_s:.3f} s "
+                f"({'; '.join(why)})")
+
+
+def _proven(sf: SessionFile) -> tuple[SessionFile, list[tuple[str, float, dict]]]:
+    """A session's records that its checkpoints prove (a cut-off file keeps the intact records after its last
+    checkpoint too: ``SessionFile.unproven`` of them, at its end, checksum records not counted), as a session of its
+    own, and the others."""
+    import dataclasses
+
+    from ocusim.sessionfile import CHECKSUM_TOPIC
+
+    if not sf.unproven:
+        return sf, []
+    i, seen = len(sf.messages), 0
+    while seen < sf.unproven and i > 0:
+        i -= 1
+        if sf.messages[i][0] != CHECKSUM_TOPIC:
+            seen += 1
+    return dataclasses.replace(sf, messages=sf.messages[:i], unproven=0), sf.messages[i:]
+
+
+def _length(sf: SessionFile, base_hz: int, unproven: list[tuple[str, float, dict]] | None = None
+            ) -> tuple[float, list[str], Uncompared | None]:
+    """How long to replay, s: the recorded run's length (its ``run_end``), or, for a cut-off file (``sf`` its proven
+    records, ``unproven`` the intact ones after its last checkpoint), up to its last tissue checksum before every
+    record that no checksum proves; and what that leaves out."""
+    from ocusim.sessionfile import CHECKSUM_TOPIC
+
     notes = []
     ends = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "run_end"]
     if ends:
-        return float(ends[-1]["data"]["simulated_s"]), notes
-    tissue = sf.topic(TISSUE_TOPIC)
-    if tissue:
-        notes.append(f"the file was cut off (no run_end): compared up to its last tissue checksum, t = "
-                     f"{tissue[-1]['t']:.3f} s")
-        return (tissue[-1]["tick"] + 1) / base_hz, notes
-    raise SessionError(f"{sf.path}: cut off before its first tissue checksum: nothing to compare")
+        return float(ends[-1]["data"]["simulated_s"]), notes, None
+    unproven = [r for r in unproven or [] if r[0] != CHECKSUM_TOPIC]
+    # an event is written a few ticks after its time at most (pipelined tracking's, its block behind): a tissue
+    # checksum closes a comparison only where no record of a time up to it lies in the unproven part
+    limit = min((t for _, t, _ in unproven), default=np.inf)
+    tissue = [m for m in sf.topic(TISSUE_TOPIC) if m["t"] < limit - 1e-9]
+    records = [(topic, t) for topic, t, _ in sf.messages if topic != CHECKSUM_TOPIC] + \
+              [(topic, t) for topic, t, _ in unproven]
+    last_t = max((t for _, t in records), default=None)
+    if not tissue:
+        if not sf.topic(TISSUE_TOPIC) and not any(topic == TISSUE_TOPIC for topic, _ in records):
+            raise SessionError(f"{sf.path}: cut off before its first tissue checksum: nothing to compare")
+        proven = "no checkpoint verified" if sf.proven_t is None else f"its checksums prove it to t = " \
+                                                                       f"{sf.proven_t:.3f} s"
+        raise SessionError(f"{sf.path}: cut off before its first tissue checksum that its checksums prove "
+                           f"({proven}; records to t = {0.0 if last_t is None else last_t:.3f} s): nothing to "
+                           "compare")
+    end = tissue[-1]
+    after = [t for _, t in records if t > end["t"] + 1e-9]
+    left = Uncompared(proven_to_s=sf.proven_t, compared_to_s=float(end["t"]), records=len(after),
+                      unproven=len(unproven), from_s=min(after, default=None), to_s=max(after, default=None))
+    return (end["tick"] + 1) / base_hz, notes, left
 
 
 def _norm(e: dict) -> tuple:
@@ -247,7 +326,7 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
     """
     from ocusim.session import SIGNAL_REASONS, Session
 
-    sf = _readable(path)
+    sf, unproven = _proven(_readable(path))  # a cut-off file is compared on the records its checksums prove
     overlay = config
     config = load_session_config(sf)
     if overlay is not None:
@@ -265,7 +344,7 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
                               f"came at {float(hz):g} Hz, and its replay applies them at the ticks they came; that "
                               "key cannot change")
     run, checks, closers = _build(sf, config, extra_stages=extra_stages)
-    duration, notes = _length(sf, run.loop.base_hz)
+    duration, notes, left = _length(sf, run.loop.base_hz, unproven)
     start = time.perf_counter()
     ticked = [0]  # events added by the end of the last tick run, before the stages' close adds theirs
 
@@ -327,7 +406,7 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
                        len(replayed)), tissue_compared=compared, simulated_s=result.simulated_s,
                        recorded_to_s=duration, wall_s=wall, notes=notes,
                        final_tissue=checks.records[-1] if checks.records else None, stopped_by=stopped,
-                       stop_sender=result.stop_sender if stopped is not None else None)
+                       stop_sender=result.stop_sender if stopped is not None else None, uncompared=left)
 
 
 @dataclass
@@ -613,7 +692,7 @@ class Tape:
         self.runs += 1
         shown = _ShownView(self._view(sf, config, run))
         run.loop.add(shown, config.render.display_hz)
-        duration, _ = _length(sf, run.loop.base_hz)
+        duration, _, _ = _length(sf, run.loop.base_hz)
         base = run.loop.base_hz
         ticks = int(round(duration * base))
         frame_ticks = max(1, round(base / config.render.display_hz))

@@ -32,6 +32,9 @@ MCAP_CHANNELS = ("/tracking/leds", "/tracking/eye", "/tracking/tools")
 # The fields the MCAP form holds; the JSONL form holds every field of the record.
 MCAP_FIELDS = frozenset({"frame", "t", "leds", "views", "residual_px", "method", "eye_rotation", "tools"})
 COUNTS = ("rejected_spots", "unmatched_spots", "missing_cameras")
+# The fields every replay record holds, in either form (``residual_px`` too, but it is not compared).
+REQUIRED = ("leds", "views", "method", "eye_rotation", "tools")
+UNIT_TOLERANCE = 1e-6  # how far from 1 the length of a rotation (a quaternion) or an axis may be
 
 
 class ExpectError(TrackingError):
@@ -41,7 +44,8 @@ class ExpectError(TrackingError):
 @dataclass(frozen=True)
 class Difference:
     """One difference: the exposure's ``frame``, the field (``leds.tool_tip``, ``method.eye_a``, ``eye_rotation``,
-    ``tools.light.tip``, ``t``, ``not replayed``, ``not expected`` ...) and what differs, in words."""
+    ``tools.light.tip``, ``t`` ...) and what differs, in words. Exposures expected and not replayed, or replayed and
+    not expected, are no :class:`Difference`: :class:`ComparisonResult` lists their frames."""
 
     frame: int
     what: str
@@ -56,7 +60,11 @@ class Difference:
 
 @dataclass
 class ComparisonResult:
-    """What a comparison found. ``equal``: every expected exposure replayed and no difference."""
+    """What a comparison found. ``equal``: every expected exposure replayed and no difference.
+
+    ``differing_frames``: the compared exposures with a difference (each once, however many it has); ``by_field``
+    and ``first`` count and keep their differences; ``not_replayed`` and ``not_expected``: the frames of the
+    exposures that only one side holds (not among the differing ones)."""
 
     expected_file: str
     compared: int
@@ -91,29 +99,32 @@ class ComparisonResult:
             return [f"equal to {self.expected_file}: {self.compared} exposures, {tol} ({worst})"]
         parts = []
         if self.differing_frames:
-            kinds = ", ".join(f"{k} {n}" for k, n in sorted(self.by_field.items(), key=lambda kv: (-kv[1], kv[0]))
-                              if k not in ("not replayed", "not expected"))
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(self.by_field.items(), key=lambda kv: (-kv[1], kv[0])))
             parts.append(f"{len(self.differing_frames)} of {self.compared} exposures differ (first at frame "
                          f"{self.differing_frames[0]}; {kinds})")
+            if self.by_field.get("t", 0) == self.compared:
+                parts.append("the time differs at every exposure compared: the expected output of another stream?")
         if self.not_replayed:
             parts.append(f"{len(self.not_replayed)} expected exposures not replayed (frames "
                          f"{frame_ranges(self.not_replayed)})")
         if self.not_expected:
             parts.append(f"{len(self.not_expected)} replayed exposures not expected (frames "
                          f"{frame_ranges(self.not_expected)})")
+        if self.compared == 0:
+            parts.append("no exposure in common: the expected output of another stream?")
         out = [f"differs from {self.expected_file} ({tol}; {worst}): " + "; ".join(parts)]
-        shown = [d for d in self.first if d.what not in ("not replayed", "not expected")][:most]
+        shown = self.first[:most]
         out += [f"  {d}" for d in shown]
-        total = sum(n for k, n in self.by_field.items() if k not in ("not replayed", "not expected"))
+        total = sum(self.by_field.values())
         if total > len(shown):
             out.append(f"  ... {total - len(shown)} more (--json lists the first {KEPT})")
         return out
 
 
 def frame_ranges(frames: list[int]) -> str:
-    """``[1, 2, 3, 7]`` -> ``"1-3, 7"``."""
+    """``[1, 2, 3, 7]`` -> ``"1-3, 7"`` (a frame listed twice once)."""
     out: list[str] = []
-    frames = sorted(frames)
+    frames = sorted(set(frames))
     i = 0
     while i < len(frames):
         j = i
@@ -132,6 +143,16 @@ def _vector(x, n: int) -> bool:
     return isinstance(x, list) and len(x) == n and all(_finite(v) for v in x)
 
 
+def _unit(x, n: int) -> bool:
+    """``x`` a list of ``n`` finite numbers of length 1 (as a replay writes its rotations and axes: a zero or a
+    subnormal one would compare equal to any, its angle being atan2(0, 0))."""
+    return _vector(x, n) and abs(math.sqrt(math.fsum(v * v for v in x)) - 1.0) <= UNIT_TOLERANCE
+
+
+def _whole(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
 def _check(rec, where: str) -> dict:
     """``rec`` as a replay record, or an :class:`ExpectError` naming ``where`` and the field."""
     if not isinstance(rec, dict):
@@ -141,32 +162,55 @@ def _check(rec, where: str) -> dict:
         raise ExpectError(f"{where}: frame {frame!r}: must be a whole number >= 0")
     if not _finite(rec.get("t")):
         raise ExpectError(f"{where}: frame {frame}: t {rec.get('t')!r}: must be a finite number of seconds")
-    if not isinstance(rec.get("leds"), dict):
-        raise ExpectError(f"{where}: frame {frame}: no leds object (not a replay record?)")
+    for key in REQUIRED:
+        if key not in rec:
+            raise ExpectError(f"{where}: frame {frame}: no {key} (not a replay record?)")
+    if not isinstance(rec["leds"], dict):
+        raise ExpectError(f"{where}: frame {frame}: leds {rec['leds']!r}: must be an object")
     for name, p in rec["leds"].items():
         if p is not None and not _vector(p, 3):
             raise ExpectError(f"{where}: frame {frame}: leds.{name} {p!r}: must be null or [x, y, z] mm")
     q = rec.get("eye_rotation")
-    if q is not None and not _vector(q, 4):
-        raise ExpectError(f"{where}: frame {frame}: eye_rotation {q!r}: must be null or [w, x, y, z]")
-    tools = rec.get("tools", {})
+    if q is not None and not _unit(q, 4):
+        raise ExpectError(f"{where}: frame {frame}: eye_rotation {q!r}: must be null or a unit quaternion "
+                          "[w, x, y, z]")
+    tools = rec["tools"]
     if not isinstance(tools, dict):
         raise ExpectError(f"{where}: frame {frame}: tools {tools!r}: must be an object")
     for name, pose in tools.items():
         if pose is None:
             continue
-        if not (isinstance(pose, dict) and _vector(pose.get("tip"), 3) and _vector(pose.get("axis"), 3)
-                and (pose.get("depth_mm") is None or _finite(pose.get("depth_mm")))):
+        if not (isinstance(pose, dict) and {"tip", "axis", "depth_mm"} <= set(pose)):
             raise ExpectError(f"{where}: frame {frame}: tools.{name}: must be null or "
                               "{\"tip\": [x, y, z], \"axis\": [x, y, z], \"depth_mm\": number | null}")
-    for key in ("views", "method"):
-        if key in rec and not isinstance(rec[key], dict):
+        for key, ok, what in (("tip", _vector(pose["tip"], 3), "[x, y, z] mm"),
+                              ("axis", _unit(pose["axis"], 3), "a unit vector [x, y, z]"),
+                              ("depth_mm", pose["depth_mm"] is None or _finite(pose["depth_mm"]), "null or a number")):
+            if not ok:
+                raise ExpectError(f"{where}: frame {frame}: tools.{name}.{key} {pose[key]!r}: must be {what}")
+    for key, ok, what in (("views", lambda v: isinstance(v, list) and all(_whole(c) for c in v),
+                           "a list of camera numbers"),
+                          ("method", lambda v: v is None or isinstance(v, str), "a string or null")):
+        if not isinstance(rec[key], dict):
             raise ExpectError(f"{where}: frame {frame}: {key} {rec[key]!r}: must be an object")
+        for name, v in rec[key].items():
+            if not ok(v):
+                raise ExpectError(f"{where}: frame {frame}: {key}.{name} {v!r}: must be {what}")
+    for key, ok, what in (("rejected_spots", _whole, "a whole number >= 0"),
+                          ("unmatched_spots", _whole, "a whole number >= 0"),
+                          ("missing_cameras", lambda v: isinstance(v, list) and all(_whole(c) for c in v),
+                           "a list of camera numbers"),
+                          ("doubtful", lambda v: isinstance(v, list) and all(isinstance(n, str) for n in v),
+                           "a list of LED names")):
+        if key in rec and not ok(rec[key]):
+            raise ExpectError(f"{where}: frame {frame}: {key} {rec[key]!r}: must be {what}")
     return rec
 
 
-def read_expected(path: str | Path) -> tuple[dict[int, dict], frozenset[str] | None]:
-    """The expected records of ``path`` by frame, and the fields its form holds (None: every field, JSONL).
+def read_expected(path: str | Path) -> tuple[dict[int, bytes], frozenset[str] | None]:
+    """The expected records of ``path`` by frame, each checked and kept as its JSON text (bytes: a tenth of the
+    memory of the parsed record, which :class:`Comparison` parses again as it compares; 150,000 records, 10 minutes
+    at 250 Hz, take about 200 MB so, 800 MB parsed), and the fields its form holds (None: every field, JSONL).
 
     Raises:
         ExpectError: a file that cannot be read, is not JSONL or MCAP replay output, holds a record that is not one
@@ -180,12 +224,14 @@ def read_expected(path: str | Path) -> tuple[dict[int, dict], frozenset[str] | N
     except OSError as e:
         raise ExpectError(f"--expect {path}: cannot be read: {e.strerror or e}") from e
     if not out:
-        raise ExpectError(f"--expect {path}: holds no replay record")
+        raise ExpectError(f"--expect {path}: holds no replay record" + (
+            f" (no message on {', '.join(MCAP_CHANNELS)}: a recorded stream, not a replay's --out?)"
+            if path.suffix == ".mcap" else ""))
     return out, (MCAP_FIELDS if path.suffix == ".mcap" else None)
 
 
-def _read_jsonl(path: Path) -> dict[int, dict]:
-    out: dict[int, dict] = {}
+def _read_jsonl(path: Path) -> dict[int, bytes]:
+    out: dict[int, bytes] = {}
     first: dict[int, int] = {}
     with path.open("rb") as f:
         for n, raw in enumerate(f, 1):
@@ -193,36 +239,49 @@ def _read_jsonl(path: Path) -> dict[int, dict]:
             try:
                 text = raw.decode("utf-8")
             except UnicodeDecodeError as e:
-                raise ExpectError(f"{where}: not UTF-8 text (byte {e.start})") from e
+                raise ExpectError(f"{where}: not UTF-8 text (byte {e.start} of the line)") from e
             if not text.strip():
                 continue
             try:
                 rec = json.loads(text)
             except json.JSONDecodeError as e:
-                raise ExpectError(f"{where}: not JSON ({e.msg} at column {e.colno})") from e
+                cut = ("; the file ends in the middle of this line, without its newline: cut off (a demo or a "
+                       "replay interrupted, or still writing?)" if not raw.endswith(b"\n") else "")
+                raise ExpectError(f"{where}: not JSON ({e.msg} at column {e.colno}){cut}") from e
             rec = _check(rec, where)
             if rec["frame"] in out:
                 raise ExpectError(f"{where}: frame {rec['frame']} again (first on line {first[rec['frame']]})")
-            out[rec["frame"]] = rec
+            out[rec["frame"]] = raw.strip()
             first[rec["frame"]] = n
     return out
 
 
-def _read_mcap(path: Path) -> dict[int, dict]:
+def _read_mcap(path: Path) -> dict[int, bytes]:
     """The MCAP form through the stream reader (:func:`tracking.stream.scan_stream`), which reads every intact chunk
     of a damaged file: an expected output with any damage is refused, as a comparison needs all of it."""
     from tracking.stream import ScanResult, StreamError, scan_stream
 
-    parts: dict[int, dict] = {}
+    parts: dict[int, dict] = {}  # frames with some of their three messages
+    out: dict[int, bytes] = {}
     scan = ScanResult()
+    keys = dict(zip(MCAP_CHANNELS, ("leds", "eye_rotation", "tools"), strict=True))
     try:
         for topic, _, body in scan_stream(path, scan):
             if topic not in MCAP_CHANNELS:
                 continue
-            rec = parts.setdefault(body["frame"], {})
+            frame = body.get("frame") if isinstance(body, dict) else None
+            if not isinstance(frame, int) or isinstance(frame, bool) or frame < 0:
+                raise ExpectError(f"--expect {path}: {topic}: a message with frame {frame!r}: must be a whole "
+                                  "number >= 0 (not a replay output?)")
+            if frame in out:
+                raise ExpectError(f"--expect {path}: {topic}: frame {frame} again")
+            rec = parts.setdefault(frame, {})
             if any(k in rec for k in body if k not in ("frame", "t")):
-                raise ExpectError(f"--expect {path}: {topic}: frame {body['frame']} again")
+                raise ExpectError(f"--expect {path}: {topic}: frame {frame} again")
             rec.update(body)
+            if all(k in rec for k in keys.values()):
+                out[frame] = json.dumps(_check(parts.pop(frame), f"--expect {path}"),
+                                        separators=(",", ":")).encode()
     except StreamError as e:
         raise ExpectError(f"--expect {e}") from e
     if scan.damage or scan.bad_messages or not scan.complete:
@@ -231,11 +290,9 @@ def _read_mcap(path: Path) -> dict[int, dict]:
         raise ExpectError(f"--expect {path}: {what}: a comparison needs the whole expected output "
                           "(ocusim stream recover can save what is intact)")
     for frame, rec in parts.items():
-        missing = [c for c, k in zip(MCAP_CHANNELS, ("leds", "eye_rotation", "tools"), strict=True) if k not in rec]
-        if missing:
-            raise ExpectError(f"--expect {path}: frame {frame}: no message on {', '.join(missing)}")
-        _check(rec, f"--expect {path}")
-    return parts
+        missing = [c for c, k in keys.items() if k not in rec]
+        raise ExpectError(f"--expect {path}: frame {frame}: no message on {', '.join(missing)}")
+    return out
 
 
 def _angle_deg(a, b) -> float:
@@ -247,7 +304,8 @@ def _angle_deg(a, b) -> float:
 
 def _rotation_deg(q, r) -> float:
     """The angle of the rotation between two unit quaternions (q and -q are one rotation), degrees (0 for equal
-    ones): twice their angle apart in 4D, which is twice atan2(|q - r|, |q + r|)."""
+    ones): twice their angle apart in 4D, which is four times atan2(|q - r|, |q + r|) (|q - r| = 2 sin(a/2) and
+    |q + r| = 2 cos(a/2) for an angle a apart)."""
     q, r = np.asarray(q, float), np.asarray(r, float)
     q, r = q / np.linalg.norm(q), r / np.linalg.norm(r)
     if np.dot(q, r) < 0:
@@ -267,14 +325,14 @@ class Comparison:
     """Replayed records compared, as they come, with the expected ones (:func:`read_expected`).
 
     Args:
-        expected: frame -> expected record.
+        expected: frame -> expected record (a checked one, or its JSON text as :func:`read_expected` keeps it).
         fields: the fields the expected form holds (None: all).
         expected_file: its name, for the result.
         tolerance_mm: the largest distance between positions (LEDs, tips) and depths taken as equal (>= 0).
         tolerance_deg: the largest angle between rotations (the eye) and directions (instrument axes), degrees.
     """
 
-    def __init__(self, expected: dict[int, dict], fields: frozenset[str] | None, expected_file: str,
+    def __init__(self, expected: dict[int, dict | bytes], fields: frozenset[str] | None, expected_file: str,
                  tolerance_mm: float = DEFAULT_TOLERANCE_MM, tolerance_deg: float = DEFAULT_TOLERANCE_DEG):
         if not (tolerance_mm >= 0 and math.isfinite(tolerance_mm)):
             raise ValueError(f"tolerance_mm {tolerance_mm}: must be >= 0 and finite")
@@ -293,8 +351,7 @@ class Comparison:
         key = what.split(".", 1)[0] if what.startswith(("leds.", "method.", "views.")) else what
         r.by_field[key] = r.by_field.get(key, 0) + 1
         if not r.differing_frames or r.differing_frames[-1] != frame:
-            if what not in ("not replayed", "not expected"):
-                r.differing_frames.append(frame)
+            r.differing_frames.append(frame)
         if len(r.first) < KEPT:
             r.first.append(Difference(frame, what, detail))
 
@@ -306,14 +363,22 @@ class Comparison:
                          f"placed at {_mm(got)} mm, expected not placed")
             return
         d = float(np.linalg.norm(np.asarray(got, float) - np.asarray(exp, float)))
-        self.result.worst_mm = max(self.result.worst_mm, d)
-        if d > self.result.tolerance_mm:
+        if not d <= self.result.tolerance_mm:  # NaN differs
             self._differ(frame, what, f"{d:.4g} mm from the expected {_mm(exp)}")
+        self.result.worst_mm = _worst(self.result.worst_mm, d)
 
     def _angle(self, frame: int, what: str, deg: float) -> None:
-        self.result.worst_deg = max(self.result.worst_deg, deg)
-        if deg > self.result.tolerance_deg:
+        self.result.worst_deg = _worst(self.result.worst_deg, deg)
+        if not deg <= self.result.tolerance_deg:  # NaN differs
             self._differ(frame, what, f"{deg:.4g}° from the expected")
+
+    def _names(self, frame: int, what: str, got: dict, exp: dict) -> list[str]:
+        """The names both records hold; one that only one names (another rig, a record edited) is a difference."""
+        for name in sorted(set(exp) - set(got)):
+            self._differ(frame, f"{what}.{name}", "in the expected output, not in the replay's (another rig?)")
+        for name in sorted(set(got) - set(exp)):
+            self._differ(frame, f"{what}.{name}", "in the replay's output, not in the expected (another rig?)")
+        return sorted(set(exp) & set(got))
 
     def add(self, got: dict) -> None:
         """Compare one replayed record (``TrackedFrame.to_json()``)."""
@@ -321,14 +386,15 @@ class Comparison:
         exp = self.expected.get(frame)
         if exp is None:
             self.result.not_expected.append(frame)
-            self._differ(frame, "not expected", "replayed, not in the expected output")
             return
+        if isinstance(exp, bytes | str):
+            exp = json.loads(exp)
         self.seen.add(frame)
         self.result.compared += 1
-        if abs(got["t"] - exp["t"]) > T_TOLERANCE_S:
+        if not abs(got["t"] - exp["t"]) <= T_TOLERANCE_S:
             self._differ(frame, "t", f"{got['t']!r} s, expected {exp['t']!r} s (another stream?)")
-        for name in sorted(set(exp["leds"]) | set(got["leds"])):
-            self._distance(frame, f"leds.{name}", got["leds"].get(name), exp["leds"].get(name))
+        for name in self._names(frame, "leds", got["leds"], exp["leds"]):
+            self._distance(frame, f"leds.{name}", got["leds"][name], exp["leds"][name])
         for key in ("method", "views"):
             if self._has(key, exp):
                 e, g = exp.get(key, {}), got.get(key, {})
@@ -344,8 +410,8 @@ class Comparison:
                 self._angle(frame, "eye_rotation", _rotation_deg(q, e))
         if self._has("tools", exp):
             e_tools, g_tools = exp.get("tools", {}), got.get("tools", {})
-            for name in sorted(set(e_tools) | set(g_tools)):
-                g, e = g_tools.get(name), e_tools.get(name)
+            for name in self._names(frame, "tools", g_tools, e_tools):
+                g, e = g_tools[name], e_tools[name]
                 if (g is None) != (e is None):
                     self._differ(frame, f"tools.{name}", "not placed, expected placed" if g is None else
                                  "placed, expected not placed")
@@ -355,12 +421,13 @@ class Comparison:
                 self._distance(frame, f"tools.{name}.tip", g["tip"], e["tip"])
                 self._angle(frame, f"tools.{name}.axis", _angle_deg(g["axis"], e["axis"]))
                 gd, ed = g.get("depth_mm"), e.get("depth_mm")
-                if gd is not None and ed is not None:
-                    self.result.worst_mm = max(self.result.worst_mm, abs(gd - ed))
-                if (gd is None) != (ed is None) or (gd is not None and abs(gd - ed) > self.result.tolerance_mm):
+                apart = None if gd is None or ed is None else abs(gd - ed)
+                if apart is not None:
+                    self.result.worst_mm = _worst(self.result.worst_mm, apart)
+                if (gd is None) != (ed is None) or (apart is not None and not apart <= self.result.tolerance_mm):
                     self._differ(frame, f"tools.{name}.depth_mm",
                                  f"{_depth(gd)}, expected {_depth(ed)}"
-                                 + (f" ({abs(gd - ed):.4g} mm apart)" if gd is not None and ed is not None else ""))
+                                 + (f" ({apart:.4g} mm apart)" if apart is not None else ""))
         for key in COUNTS:
             if self._has(key, exp) and got.get(key) != exp.get(key):
                 self._differ(frame, key, f"{got.get(key)!r}, expected {exp.get(key)!r}")
@@ -369,8 +436,10 @@ class Comparison:
 
     def finish(self) -> ComparisonResult:
         """The result, with the expected exposures that were not replayed."""
-        missing = sorted(set(self.expected) - self.seen)
-        self.result.not_replayed = missing
-        for frame in missing:
-            self._differ(frame, "not replayed", "expected, not replayed")
+        self.result.not_replayed = sorted(set(self.expected) - self.seen)
         return self.result
+
+
+def _worst(worst: float, x: float) -> float:
+    """The larger (a NaN, a replayed figure that is no number, is a difference but no figure: JSON has none)."""
+    return worst if math.isnan(x) else max(worst, float(x))

@@ -41,6 +41,65 @@ class SyncStats:
     worst_spread_ms: float = 0.0
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+def _why_not_opened(source: str) -> str:
+    """Why OpenCV could not open a source, where the file system tells (a missing file, a folder), as the rest of
+    the one-line error (empty where it does not: a device, a file OpenCV cannot decode)."""
+    import re
+    from pathlib import Path
+
+    if source.isdigit() or "://" in source:
+        return ""
+    path = Path(source)
+    if path.is_dir():
+        images = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            return (f": a folder with no images ({', '.join(IMAGE_SUFFIXES)}); name a device number, a video file or "
+                    "a numbered image sequence (DIR/%06d.png)")
+        m = re.fullmatch(r"(.*?)(\d+)(\.[^.]+)", images[0])
+        pattern = (str(path / f"{m.group(1).replace('%', '%%')}%0{len(m.group(2))}d{m.group(3)}") if m
+                   else str(path / "%06d.png"))
+        return (f": a folder ({len(images)} images); OpenCV reads numbered images as a sequence named by a pattern, "
+                f"e.g. {pattern!r}")
+    if "%" in source:
+        return ": no image of that numbered sequence (OpenCV looks for the first among numbers 0 to 4)"
+    if not path.exists():
+        return ": no such file (a device number, a video file or a numbered image sequence such as DIR/%06d.png)"
+    return ": OpenCV cannot read it as a video"
+
+
+class _stderr_held:
+    """File descriptor 2 pointed at a temporary file while the block runs (the C libraries' own lines: FFmpeg's
+    ``av_log`` ignores OpenCV's log level); what they wrote is passed on at the end where ``keep`` was set (a source
+    that opened), dropped where not (the caller says what went wrong, in one line)."""
+
+    def __enter__(self):
+        import os
+        import sys
+        import tempfile
+
+        self.keep = False
+        sys.stderr.flush()
+        self._saved = os.dup(2)
+        self._held = tempfile.TemporaryFile()
+        os.dup2(self._held.fileno(), 2)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import os
+        import sys
+
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        self._held.seek(0)
+        said = self._held.read().decode(errors="replace")
+        self._held.close()
+        if self.keep and said:
+            sys.stderr.write(said)
+
+
 class CameraSources:
     """The cameras as OpenCV capture sources (device numbers or video files/URLs), in camera order.
 
@@ -66,12 +125,14 @@ class CameraSources:
             level = cv2.utils.logging.getLogLevel()
             cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
             try:
-                cap = cv2.VideoCapture(int(s) if s.isdigit() else s)
+                with _stderr_held() as said:  # FFmpeg's own log (an image sequence not found) too
+                    cap = cv2.VideoCapture(int(s) if s.isdigit() else s)
+                    said.keep = cap.isOpened()
             finally:
                 cv2.utils.logging.setLogLevel(level)
             if not cap.isOpened():
                 self.close()
-                raise CaptureError(f"camera source {s!r}: cannot be opened")
+                raise CaptureError(f"camera source {s!r}: cannot be opened{_why_not_opened(s)}")
             self.caps.append(cap)
         self.stats = SyncStats()
         self.ended: str | None = None  # which source ended the sets, where one did (frames())

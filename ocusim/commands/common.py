@@ -12,9 +12,9 @@ from pathlib import Path
 from mechanical.errors import OcusimError
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "CliError", "VERSION", "add_run_options", "check_device",
-           "check_exposures", "check_input_file", "check_number", "check_output", "check_run_options", "input_files",
-           "cuda_device_count", "exit_code_for", "output_error", "print_lines", "print_stages", "run_config",
-           "sim_progress", "stage_rows", "stamp"]
+           "check_exposures", "check_input_file", "check_link_named", "check_number", "check_output",
+           "check_run_options", "input_files", "cuda_device_count", "exit_code_for", "output_error", "print_lines",
+           "print_stages", "run_config", "sim_progress", "stage_rows", "stamp"]
 
 VERSION = "0.1.0"
 EXIT_USAGE = 2
@@ -177,6 +177,18 @@ def check_number(option: str, value, rng, note: str = "", code: int = EXIT_USAGE
     why = rng.why_not(value)
     if why:
         raise CliError(f"{option} {_number(value)}: {why}{f' ({note})' if note else ''}", code)
+
+
+def check_link_named(url: str | None, expected: str = "the port or pyserial URL to read") -> None:
+    """``--link`` names something: an empty (or blank) URL is refused before any work, as a usage error, by
+    ``ocusim run`` and ``ocusim hw monitor``/``emulate`` alike (``expected``: what to name instead, as the command
+    takes it). None (no ``--link``) passes.
+
+    Raises:
+        CliError: ``--link '': name <expected>`` (exit 2).
+    """
+    if url is not None and not url.strip():
+        raise CliError(f"--link {shlex.quote(url)}: name {expected}", EXIT_USAGE)
 
 
 def check_run_options(args: argparse.Namespace) -> None:

@@ -10,6 +10,7 @@ from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
     add_run_options,
+    check_exposures,
     check_input_file,
     check_output,
     cuda_device_count,
@@ -87,6 +88,8 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
         raise CliError("--source with --maneuver: a recorded stream is its own maneuver", EXIT_USAGE)
     check_input_file("--source", args.source)
     config = run_config(args)
+    if args.source is not None and args.duration is not None:
+        _check_source_duration(args)
     cuda_device_count()  # Warp started quietly before the membrane needs it (see its docstring)
     st = stamp(argv) | {"seed": str(config.demo.seed)}
     label = config.demo.maneuver if args.source is None else args.source.name
@@ -108,6 +111,50 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
     else:
         _print(console, summary)
     return report_end(console, result)
+
+
+def _check_source_duration(args: argparse.Namespace) -> None:
+    """``--duration`` with ``--source`` covers one of the stream's exposures at least (at the stream's own rate,
+    which the run takes whatever ``[loop] camera_hz`` says), refused before any work as ``--duration`` is against the
+    configured rate without ``--source``. A stream whose rate cannot be read here passes: the run names what is wrong
+    with it."""
+    hz = _source_rate(args.source, args.duration)
+    if hz is not None:
+        check_exposures(args, hz, f"the rate of --source {args.source}")
+
+
+def _source_rate(path: Path, duration_s: float) -> float | None:
+    """The exposure rate of a recorded stream, Hz, as the run reads it (``ocusim.stages.recorded.RecordedStream``:
+    frames over time, first to last exposure), or None where it cannot be read (fewer than two exposures, not a
+    stream). Only the first two exposures are read unless ``duration_s`` comes near one exposure at their rate."""
+    from ocusim.recording import SESSION_CHECKS
+    from tracking.stream import ScanResult, StreamError, scan_stream, stream_info
+
+    first: tuple[str, int, float] | None = None
+    rough = None
+    messages = scan_stream(path, ScanResult(), SESSION_CHECKS)
+    try:
+        for topic, t, msg in messages:
+            if not (topic.startswith("/cameras/") and topic.endswith("/spots")):
+                continue
+            if first is None:
+                first = (topic, int(msg["frame"]), float(t))
+            elif topic == first[0] and float(t) > first[2]:
+                rough = (int(msg["frame"]) - first[1]) / (float(t) - first[2])
+                break
+    except (StreamError, OSError, ValueError):
+        return None
+    finally:
+        messages.close()
+    if rough is None or rough <= 0:
+        return None
+    if duration_s >= 4.0 / rough:  # clear of one exposure whatever the capture times' jitter: no need to read more
+        return rough
+    try:  # near the limit: the rate exactly as the run will take it
+        hz = stream_info(path, SESSION_CHECKS)["camera_hz"]
+    except (StreamError, OSError, ValueError):
+        return None
+    return None if not hz else round(hz, 6)
 
 
 def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int:

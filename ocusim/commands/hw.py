@@ -17,7 +17,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, check_number, output_error, stamp
+from ocusim.commands.common import (
+    EXIT_USAGE,
+    CliError,
+    check_input_file,
+    check_link_named,
+    check_number,
+    output_error,
+    stamp,
+)
 from ocusim.interrupts import catch_signals, restore_signals, stop_phrase
 
 __all__ = ["EmulatorProcess", "FaultsLog", "add_parser", "run", "spawn_emulator"]
@@ -129,8 +137,7 @@ def _checks(args: argparse.Namespace) -> None:
 def _check_link(url: str, allow_remote: bool) -> None:
     """``--link`` refused before any work: a pty path that is taken, a socket address that is malformed or not
     local (without ``--allow-remote``)."""
-    if not url.strip():
-        raise CliError("--link '': name the port, pty, pty:PATH, socket://HOST:PORT or pyserial URL", EXIT_USAGE)
+    check_link_named(url, "the port, pty, pty:PATH, socket://HOST:PORT or pyserial URL")
     if url.startswith("pty:"):
         path = Path(url[4:])
         if not url[4:]:
@@ -244,7 +251,11 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
                        wait_for_start=args.wait_for_start, on_record=None if log is None else log.record)
         if log is not None:
             log.begin(emu.epoch)
+        began = time.monotonic()
         report = _play(emu, args, stop, console, total, log)
+        # the report's wall time starts with the stream (after the wait for START): the wait is the rest of it
+        wait = (None if not args.wait_for_start else
+                Waited(max(0.0, time.monotonic() - began - report.wall_s), started=emu.streaming))
         if log is not None:
             log.end(report)
     finally:
@@ -252,11 +263,14 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
         port.close()
         if log is not None:
             log.close()
-    _say(_summary(report))
+    _say(_summary(report, wait))
     if stopped_by:
-        _say(f"{stop_phrase(stopped_by[0])} at {report.device_s:.3f} s of device time")
+        _say(f"{stop_phrase(stopped_by[0])} at {report.device_s:.3f} s of device time"
+             + ("" if wait is None or wait.started else f", {wait.s:.2f} s into the wait for the host's START"))
     if args.json:
-        print(json.dumps({"link": where, **report.to_json()}))
+        print(json.dumps({"link": where, **report.to_json(),
+                          **({} if wait is None else {"waited_for_start_s": round(wait.s, 3),
+                                                      "started": wait.started})}))
     return STOP_CODES.get(stopped_by[0], 1) if stopped_by else 0
 
 
@@ -265,12 +279,30 @@ def _say(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def _summary(report) -> str:
-    """The run's line: frames the port took; those it did not take (no host, a full output) apart from the faults
-    injected, which are only what ``--faults`` asked for."""
+@dataclass
+class Waited:
+    """``--wait-for-start``: how long the emulator waited, powered up stopped, for the host's START (s), and whether
+    it came (False: the run ended, by a signal, while it waited)."""
+
+    s: float
+    started: bool
+
+
+def _summary(report, wait: Waited | None = None) -> str:
+    """The run's line: frames the port took, in the run's whole wall time (with ``wait``, the wait for the host's
+    START and what came of it, then the stream's own time); those it did not take (no host, a full output) apart
+    from the faults injected, which are only what ``--faults`` asked for."""
     ns = report.not_sent
-    line = (f"{sum(report.sent.values())} frames sent in {report.wall_s:.2f} s ({report.device_s:.3f} s of device "
-            "time)" + (": " + ", ".join(f"{k} {v}" for k, v in sorted(report.sent.items())) if report.sent else ""))
+    if wait is None:
+        took = f"{report.wall_s:.2f} s ({report.device_s:.3f} s of device time)"
+    elif wait.started:
+        took = (f"{wait.s + report.wall_s:.2f} s (waited {wait.s:.2f} s for the host's START, then streamed "
+                f"{report.device_s:.3f} s of device time in {report.wall_s:.2f} s)")
+    else:
+        took = (f"{wait.s + report.wall_s:.2f} s (waited {wait.s:.2f} s for the host's START, which never came: "
+                "nothing streamed, 0 s of device time)")
+    line = (f"{sum(report.sent.values())} frames sent in {took}"
+            + (": " + ", ".join(f"{k} {v}" for k, v in sorted(report.sent.items())) if report.sent else ""))
     if ns.get("no_host") or ns.get("overflow"):
         line += f"; not sent (no host connected: {ns.get('no_host', 0)}; output full: {ns.get('overflow', 0)})"
     if ns.get("stopped"):
@@ -478,8 +510,7 @@ def _monitor(args: argparse.Namespace) -> int:
     from mechanical.link import LinkReader, load_link_description
 
     _checks(args)
-    if not args.link.strip():
-        raise CliError("--link '': name the port or pyserial URL to read", EXIT_USAGE)
+    check_link_named(args.link)
     description = load_link_description(args.link_config)
     reader = LinkReader(args.link, description, n_cameras=args.cameras, source="link", wait_for_port=args.wait)
     reader.open()

@@ -8,13 +8,16 @@ import sys
 from pathlib import Path
 
 from ocusim.commands.common import print_truth, stamp
-from tracking.expect import DEFAULT_TOLERANCE_DEG, DEFAULT_TOLERANCE_MM
 
 __all__ = ["add_parser", "run"]
 
 # The One-Euro filter's defaults (``tracking.filter.OneEuro``), used with --smooth.
 SMOOTH_CUTOFF_HZ = 5.0
 SMOOTH_BETA = 0.5
+# --expect's defaults (``tracking.expect``'s, which a test holds them to): not imported from there, as its numpy
+# would start its threads before the signal relay blocks signals in every thread (and slow every --help).
+DEFAULT_TOLERANCE_MM = 1e-3
+DEFAULT_TOLERANCE_DEG = 1e-3
 
 
 def add_parser(sub) -> None:
@@ -81,7 +84,8 @@ def _comparison(args: argparse.Namespace):
     """The --expect comparison (None without it), its expected output read and checked before the replay.
 
     Raises:
-        CliError: a tolerance without --expect, or out of its range (>= 0, finite); exit 2.
+        CliError: a tolerance without --expect, or out of its range (>= 0, finite), or an --expect that does not end
+            in .jsonl or .mcap (as --out); exit 2.
         ExpectError: an expected output that cannot be read or is not one (the line or message named).
     """
     from mechanical.settings import Range
@@ -97,6 +101,8 @@ def _comparison(args: argparse.Namespace):
     for option, value, unit in given:
         if value is not None:
             check_number(option, value, Range(lo=0.0, unit=unit))
+    if args.expect.suffix not in (".jsonl", ".mcap"):
+        raise CliError(f"--expect {args.expect}: must be replay output, .jsonl or .mcap", EXIT_USAGE)
     expected, fields = read_expected(args.expect)
     return Comparison(expected, fields, str(args.expect),
                       DEFAULT_TOLERANCE_MM if args.tolerance_mm is None else args.tolerance_mm,
@@ -156,8 +162,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         if result.truth:
             print_truth(console, result.truth)
         if compared is not None:
-            for line in compared.lines():
-                console.print(line, highlight=False, markup=False)
+            for line in compared.lines():  # each a line, however wide (no wrapping at the console's width)
+                console.print(line, highlight=False, markup=False, soft_wrap=True)
     if not result.intact:
         for line in damage_lines(summary["damage"], summary["bad_messages"]):
             console.print(line, highlight=False, markup=False)
@@ -176,8 +182,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"ocusim: error: {args.stream}: {no_exposures(args.stream)}", file=sys.stderr)
         return 1
     if compared is not None and not compared.equal:
-        print(f"ocusim: error: {args.stream}: the replay differs from {args.expect}"
-              + (f" from frame {compared.differing_frames[0]} on" if compared.differing_frames else ""),
+        how = ([f"{len(compared.differing_frames)} of {compared.compared} exposures differ, the first at frame "
+                f"{compared.differing_frames[0]}"] if compared.differing_frames else [])
+        how += [f"{len(compared.not_replayed)} expected not replayed"] if compared.not_replayed else []
+        how += [f"{len(compared.not_expected)} replayed not expected"] if compared.not_expected else []
+        print(f"ocusim: error: {args.stream}: the replay differs from {args.expect}: " + "; ".join(how),
               file=sys.stderr)
         return 1
     return 0

@@ -12,6 +12,7 @@ from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
     check_input_file,
+    check_link_named,
     check_number,
     check_output,
     cuda_device_count,
@@ -178,8 +179,7 @@ def _options(args: argparse.Namespace):
             parse_faults(args.faults)
         except FaultSpecError as e:
             raise CliError(str(e), EXIT_USAGE) from e
-    if args.link is not None and not args.link.strip():
-        raise CliError("--link '': name the port or pyserial URL to read", EXIT_USAGE)
+    check_link_named(args.link)
     if args.igtl is not None:
         from mechanical.settings import Range
 
@@ -344,6 +344,10 @@ def _exercise(args: argparse.Namespace, config, session: Path) -> _Exercise:
         held = _held_by_records(records, session)
     finally:
         records.close()
+    if args.exercise in curriculum.broken:  # in the records, but left out of the curriculum: say why, not "unknown"
+        raise CliError(f"--exercise {args.exercise}: its record in the training records is broken, so the "
+                       f"curriculum leaves it out ({curriculum.broken[args.exercise]}); an expert adds it again: "
+                       "ocusim exercise add FILE")
     if args.exercise not in curriculum:
         raise CliError(f"--exercise {args.exercise}: not in the curriculum (known: {', '.join(curriculum)}; "
                        "ocusim exercise list)", EXIT_USAGE)

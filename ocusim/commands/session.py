@@ -91,7 +91,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
         check_input_file("--config", args.config)
         exercise = _ExerciseReplay()
-        res = check_session(args.file, config=args.config, extra_stages=exercise.stages)
+        from ocusim.commands.common import sim_progress
+
+        with sim_progress(console, args.quiet) as bar:  # a long session's check takes a while: its progress
+            task = bar.add_task(f"check {args.file.name}", total=1.0)  # the length, from the first call
+            res = check_session(args.file, config=args.config, extra_stages=exercise.stages,
+                                progress=lambda done, total: bar.update(task, completed=done, total=total))
         if res.equal and res.stopped_by is None:  # a score is the whole run's: none to compare when cut short
             res.difference = exercise.compare_scores()
             res.equal = res.difference is None
@@ -103,14 +108,25 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                "events_compared": res.events_compared, "tissue_compared": res.tissue_compared,
                "simulated_s": round(res.simulated_s, 6), "recorded_to_s": round(res.recorded_to_s, 6),
                "wall_s": round(res.wall_s, 3), "notes": res.notes, "final_tissue": res.final_tissue,
-               "stopped_by": res.stopped_by, "stop_sender": res.stop_sender}
+               "stopped_by": res.stopped_by, "stop_sender": res.stop_sender,
+               # a cut-off file (a killed run): proven and compared up to where, and what was left out after it
+               "cut_off": None if res.uncompared is None else res.uncompared.to_json()}
         if args.json:
             print(json.dumps(out))
         if res.stopped_by is not None:
             return _stopped(console, args.file, res)
         if res.equal:
-            console.print(f"{args.file}: the replay equals the recording: {res.events_compared} events and "
-                          f"{res.tissue_compared} tissue checksums over {res.simulated_s:.3f} s")
+            left = res.uncompared
+            if left is None:
+                console.print(f"{args.file}: the replay equals the recording: {res.events_compared} events and "
+                              f"{res.tissue_compared} tissue checksums over {res.simulated_s:.3f} s")
+            else:  # cut off: only what the checksums prove is compared
+                proven = ("" if left.proven_to_s is None else
+                          f" (its checksums prove the file to t = {left.proven_to_s:.3f} s)")
+                console.print(f"{args.file}: cut off: the replay equals the recording up to t = "
+                              f"{left.compared_to_s:.3f} s, its last tissue checksum that its checksums prove"
+                              f"{proven}: {res.events_compared} events and {res.tissue_compared} tissue checksums; "
+                              f"{left.describe()}", markup=False, highlight=False, soft_wrap=True)
             for note in res.notes:
                 console.print(f"note: {note}")
             return 0

@@ -232,9 +232,31 @@ def test_truncated_file_keeps_records_up_to_the_cut(session, tmp_path, capsys):
     assert 0 < len(sf.messages) < len(whole.messages)
     assert sf.messages == whole.messages[:len(sf.messages)]
     assert sf.topic(TISSUE_TOPIC)
+    # what survived replays up to its last tissue checksum that its checksums prove; a cut before the first such is
+    # refused, naming it; the cuts go on to one where checkpoints prove tissue checksums
+    for share in (0.7, 0.8, 0.9, 0.95, 0.99):
+        cut.write_bytes(data[: int(len(data) * share)])
+        sf = read_session(cut)
+        if _proven_tissue(sf):
+            break
+        with pytest.raises(SessionError, match="cut off before its first tissue checksum that its checksums prove"):
+            check_session(cut)
+    assert _proven_tissue(sf) >= 1
     res = check_session(cut)
-    assert res.equal and res.tissue_compared == len(sf.topic(TISSUE_TOPIC)) >= 1
-    assert any("cut off" in n for n in res.notes)
+    assert res.equal and res.tissue_compared == _proven_tissue(sf)
+    assert res.uncompared is not None and res.uncompared.unproven == sf.unproven  # said as cut off, with what is left
+    assert any("truncated" in n for n in res.notes)  # the file's problem, as session info names it
+
+
+def _proven_tissue(sf) -> int:
+    """The tissue checksums of a cut-off file that come before every record its checkpoints do not prove (the
+    ``sf.unproven`` records at its end, checksums not counted)."""
+    i, seen = len(sf.messages), 0
+    while seen < sf.unproven:
+        i -= 1
+        seen += sf.messages[i][0] != CHECKSUM_TOPIC
+    limit = min((t for topic, t, _ in sf.messages[i:] if topic != CHECKSUM_TOPIC), default=float("inf"))
+    return sum(1 for topic, t, _ in sf.messages[:i] if topic == TISSUE_TOPIC and t < limit)
 
 
 def test_killed_run_reads_back_to_its_last_flush_and_replays(tmp_path):
@@ -249,8 +271,8 @@ def test_killed_run_reads_back_to_its_last_flush_and_replays(tmp_path):
         while time.monotonic() < deadline:
             time.sleep(0.5)
             if path.exists() and path.stat().st_size > 0:
-                try:
-                    if read_session(path).topic(TISSUE_TOPIC):
+                try:  # a tissue checksum that a checkpoint proves: what the check of a cut-off file compares
+                    if _proven_tissue(read_session(path)):
                         break
                 except SessionError:
                     pass

@@ -126,7 +126,8 @@ def test_the_cli_exits_0_when_equal_and_1_naming_the_first_difference(tmp_path):
     assert summary["expect"]["first_differing_frame"] == 12
     assert summary["expect"]["by_field"] == {"tools.tool.tip": 1}
     assert bad.stderr.strip().splitlines()[-1] == (f"ocusim: error: {PEEL}: the replay differs from "
-                                                   f"{tmp_path / 'e.jsonl'} from frame 12 on")
+                                                   f"{tmp_path / 'e.jsonl'}: 1 of 100 exposures differ, the first "
+                                                   "at frame 12")
 
 
 def test_the_mcap_form_of_the_output_is_an_expected_output_too(tmp_path):
@@ -150,18 +151,52 @@ def test_a_demo_tracked_live_replays_equal_to_its_poses_on_fast_moves(tmp_path):
     assert got["equal"] and got["compared"] == 375, got
 
 
+def _rec(frame: int = 3, **fields) -> str:
+    """A replay record's line: every field a replay writes (no LED, no instrument), some replaced by ``fields``."""
+    rec = {"frame": frame, "t": 0.1, "leds": {}, "views": {}, "method": {}, "eye_rotation": None, "tools": {}}
+    return json.dumps(rec | fields) + "\n"
+
+
+def _without(key: str) -> str:
+    rec = json.loads(_rec())
+    del rec[key]
+    return json.dumps(rec) + "\n"
+
+
 @pytest.mark.parametrize(("text", "match"), [
-    ('{"frame": 0, "t": 0.0, "leds": {}}\nnot json\n', r"e\.jsonl, line 2: not JSON"),
-    ('{"frame": 0, "t": 0.0, "leds": {}}\n{"frame": 0, "t": 0.0, "leds": {}}\n',
-     r"line 2: frame 0 again \(first on line 1\)"),
-    ('{"frame": 0, "t": 0.0}\n', r"line 1: frame 0: no leds object"),
-    ('{"frame": -1, "t": 0.0, "leds": {}}\n', r"line 1: frame -1: must be a whole number"),
-    ('{"frame": 3, "t": NaN, "leds": {}}\n', r"line 1: frame 3: t nan: must be a finite number"),
-    ('{"frame": 3, "t": 0.1, "leds": {"tool_tip": [1, 2]}}\n', r"leds\.tool_tip \[1, 2\]: must be null or"),
-    ('{"frame": 3, "t": 0.1, "leds": {}, "tools": {"tool": {"tip": [0, 0, 0]}}}\n', r"tools\.tool: must be null"),
+    (_rec(0) + "not json\n", r"e\.jsonl, line 2: not JSON"),
+    (_rec(0) + _rec(0), r"line 2: frame 0 again \(first on line 1\)"),
+    ('{"frame": 0, "t": 0.0}\n', r"line 1: frame 0: no leds \(not a replay record\?\)"),
+    (_rec(-1), r"line 1: frame -1: must be a whole number"),
+    (_rec(t=math.nan), r"line 1: frame 3: t nan: must be a finite number"),
+    (_rec(leds={"tool_tip": [1, 2]}), r"leds\.tool_tip \[1, 2\]: must be null or"),
+    (_rec(tools={"tool": {"tip": [0, 0, 0]}}), r"tools\.tool: must be null"),
     ("\n\n", r"holds no replay record"),
     (b"\xff\xfe{}\n", r"line 1: not UTF-8 text"),
+    # a rotation or an axis of no length would be equal to any (atan2(0, 0) = 0): refused, as one not of length 1
+    (_rec(eye_rotation=[0, 0, 0, 0]), r"frame 3: eye_rotation \[0, 0, 0, 0\]: must be null or a unit quaternion"),
+    (_rec(eye_rotation=[2, 0, 0, 0]), r"eye_rotation \[2, 0, 0, 0\]: must be null or a unit quaternion"),
+    (_rec(tools={"light": {"tip": [0, 0, 0], "axis": [0, 0, 0], "depth_mm": 1.0}}),
+     r"frame 3: tools\.light\.axis \[0, 0, 0\]: must be a unit vector"),
+    (_rec(tools={"light": {"tip": [0, 0, 0], "axis": [1e-320, 0, 0], "depth_mm": None}}),
+     r"tools\.light\.axis \[1e-320, 0, 0\]: must be a unit vector"),
+    # booleans are numbers to Python (True == 1): refused where a count or a camera goes, as other non-counts
+    (_rec(rejected_spots=True), r"frame 3: rejected_spots True: must be a whole number >= 0"),
+    (_rec(views={"eye_a": [0, True]}), r"frame 3: views\.eye_a \[0, True\]: must be a list of camera numbers"),
+    (_rec(missing_cameras=[1.5]), r"missing_cameras \[1\.5\]: must be a list of camera numbers"),
+    (_rec(doubtful=["tool_tip", None]), r"doubtful \['tool_tip', None\]: must be a list of LED names"),
+    (_rec(method={"eye_a": 3}), r"method\.eye_a 3: must be a string or null"),
+    # a record without a field every replay record holds would leave that field uncompared without a word
+    (_without("tools"), r"line 1: frame 3: no tools \(not a replay record\?\)"),
+    (_without("eye_rotation"), r"frame 3: no eye_rotation"),
+    (_without("views"), r"frame 3: no views"),
+    (_without("method"), r"frame 3: no method"),
+    # a demo or a replay interrupted mid-line: the last line says so
+    (_rec(3) + '{"frame": 4, "t": 0.2, "le',
+     r"line 2: not JSON \(.*\); the file ends in the middle of this line, without its newline: cut off"),
 ])
+
+
 def test_an_expected_output_that_is_not_one_is_named_with_its_line(tmp_path, text, match):
     path = tmp_path / "e.jsonl"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
@@ -185,3 +220,147 @@ def test_bad_options_and_files_are_refused_before_the_replay(tmp_path):
     onto = _ocusim("replay", str(PEEL), "--expect", str(copy), "--out", str(copy), "--force")
     assert onto.returncode != 0 and "--expect" in onto.stderr
     assert copy.read_bytes() == before, "the expected output was kept"
+
+
+def test_leds_and_instruments_named_in_one_output_only_differ_saying_so(tmp_path):
+    """An LED the expected output names and the replay does not (another rig), even an unplaced one, differs; one
+    the expected output lacks is not reported as 'expected not placed'."""
+    records = _records(PEEL_EXPECTED)
+    records[3]["leds"]["extra"] = None
+    del records[4]["leds"]["eye_a"]
+    del records[5]["tools"]["light"]
+    got = _compare(PEEL, _write(tmp_path / "e.jsonl", records))
+    assert got["by_field"] == {"leds": 2, "tools.light": 1}, got
+    assert [(d["frame"], d["what"], d["detail"]) for d in got["first"]] == [
+        (3, "leds.extra", "in the expected output, not in the replay's (another rig?)"),
+        (4, "leds.eye_a", "in the replay's output, not in the expected (another rig?)"),
+        (5, "tools.light", "in the replay's output, not in the expected (another rig?)")]
+
+
+def test_exposures_only_one_side_holds_are_ranges_and_crowd_out_no_difference(tmp_path):
+    """60 exposures not expected come before the one that differs: that one is still among the first kept, and the
+    ranges are not counted as differences by field."""
+    records = _records(PEEL_EXPECTED)[60:]
+    records[10]["leds"]["tool_tip"][1] += 0.5  # frame 70
+    got = _compare(PEEL, _write(tmp_path / "e.jsonl", records))
+    assert got["not_expected"] == "0-59" and got["compared"] == 40 and got["differing_frames"] == 1
+    assert got["by_field"] == {"leds": 1}, got
+    assert [(d["frame"], d["what"]) for d in got["first"]] == [(70, "leds.tool_tip")]
+
+
+def test_a_replayed_figure_that_is_not_a_number_differs_and_the_result_is_strict_json():
+    rec = json.loads(_rec(0, leds={"tool_tip": [1.0, 2.0, 3.0]}, eye_rotation=[1.0, 0.0, 0.0, 0.0],
+                          tools={"tool": {"tip": [1.0, 2.0, 3.0], "axis": [0.0, 0.0, 1.0], "depth_mm": 4.0}}))
+    for change in ({"leds": {"tool_tip": [math.nan, 2.0, 3.0]}}, {"eye_rotation": [math.nan, 0.0, 0.0, 0.0]},
+                   {"tools": {"tool": {"tip": [1.0, 2.0, 3.0], "axis": [0.0, math.nan, 1.0], "depth_mm": 4.0}}},
+                   {"tools": {"tool": {"tip": [1.0, 2.0, 3.0], "axis": [0.0, 0.0, 1.0], "depth_mm": math.nan}}}):
+        cmp = Comparison({0: rec}, None, "e.jsonl")
+        cmp.add(rec | change)
+        got = cmp.finish()
+        assert not got.equal and got.differing_frames == [0], change
+        json.dumps(got.to_json(), allow_nan=False)  # no NaN in the worst figures
+
+
+def test_an_expected_output_is_kept_compactly(tmp_path):
+    """A 10-minute stream at 250 Hz has 150,000 exposures: the expected output is kept as its records' text, not as
+    parsed records (about 5 kB each: 800 MB for those)."""
+    import tracemalloc
+
+    lines = PEEL_EXPECTED.read_text().splitlines()
+    n = 5000
+    path = tmp_path / "big.jsonl"
+    path.write_text("".join(json.dumps(json.loads(lines[i % 100]) | {"frame": i, "t": i * 0.004},
+                                       separators=(",", ":")) + "\n" for i in range(n)))
+    tracemalloc.start()
+    try:
+        expected, _ = read_expected(path)
+        held, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(expected) == n
+    assert held / n < 1.5 * path.stat().st_size / n, f"{held / n:.0f} bytes a record"
+    cmp = Comparison(expected, None, str(path))
+    cmp.add(json.loads(lines[0]))
+    assert cmp.result.compared == 1 and not cmp.result.differing_frames
+
+
+def test_an_expected_mcap_that_is_no_replay_output_is_named_in_a_line(tmp_path):
+    from mcap.writer import Writer
+
+    stream = _ocusim("replay", str(PEEL), "--expect", str(PEEL), "--quiet")
+    assert stream.returncode == 1 and "Traceback" not in stream.stderr
+    assert (f"--expect {PEEL}: holds no replay record (no message on /tracking/leds, /tracking/eye, "
+            "/tracking/tools: a recorded stream, not a replay's --out?)") in stream.stderr
+    path = tmp_path / "e.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ocusim", library="test")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        ch = w.register_channel("/tracking/leds", "json", sid)
+        w.add_message(ch, 0, json.dumps({"t": 0.0, "leds": {}}).encode(), 0, 0)
+        w.finish()
+    with pytest.raises(ExpectError, match=r"e\.mcap: /tracking/leds: a message with frame None: must be a whole"):
+        read_expected(path)
+
+
+def test_frame_ranges_lists_a_frame_once():
+    from tracking.expect import frame_ranges
+
+    assert frame_ranges([3, 1, 1, 2, 7, 7]) == "1-3, 7"
+
+
+def test_rotations_of_known_angles_the_shorter_way():
+    from tracking.expect import _rotation_deg
+
+    q = [1.0, 0.0, 0.0, 0.0]
+    for deg, want in ((0.0, 0.0), (1e-6, 1e-6), (120.0, 120.0), (180.0, 180.0), (200.0, 160.0), (360.0, 0.0)):
+        assert _rotation_deg(_rotate_z(q, deg), q) == pytest.approx(want, abs=1e-9), deg
+        assert _rotation_deg([-v for v in _rotate_z(q, deg)], q) == pytest.approx(want, abs=1e-9), deg
+
+
+def test_the_cli_prints_each_difference_on_one_line_and_names_another_stream(tmp_path):
+    """Another stream's output (its times 1 s later): one verdict line that says so, each difference a line however
+    narrow the console, and the last line with the counts; an --expect that is no replay output by its name is a
+    usage error (2), as --out's."""
+    records = [r | {"t": r["t"] + 1.0} for r in _records(PEEL_EXPECTED)]
+    records[7]["leds"]["eye_a"][0] += 0.25
+    expected = _write(tmp_path / "expected-output-of-another-recording.jsonl", records)
+    run = subprocess.run([sys.executable, "-m", "ocusim", "replay", str(PEEL), "--expect", str(expected), "--quiet"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
+                                                                                      "COLUMNS": "40"})
+    assert run.returncode == 1, run.stderr
+    lines = run.stderr.splitlines()
+    (i,) = [k for k, line in enumerate(lines) if line.startswith("differs from ")]
+    assert "the time differs at every exposure compared: the expected output of another stream?" in lines[i]
+    shown = lines[i + 1: i + 11]
+    assert all(line.startswith("  frame ") for line in shown), shown
+    assert shown[0].startswith("  frame 0: t: 0.0 s, expected 1.0 s (another stream?)")
+    assert lines[i + 11] == "  ... 91 more (--json lists the first 50)"
+    assert lines[-1] == (f"ocusim: error: {PEEL}: the replay differs from {expected}: 100 of 100 exposures differ, "
+                         "the first at frame 0")
+    null = _ocusim("replay", str(PEEL), "--expect", "/dev/null")
+    assert null.returncode == 2 and null.stderr.strip() == ("ocusim: error: --expect /dev/null: must be replay "
+                                                            "output, .jsonl or .mcap")
+
+
+def test_an_expected_output_with_no_exposure_in_common_says_so(tmp_path):
+    records = [r | {"frame": r["frame"] + 1000} for r in _records(PEEL_EXPECTED)]
+    cmp = Comparison(*read_expected(_write(tmp_path / "e.jsonl", records)), "e.jsonl")
+    replay(PEEL, None, each=cmp.add)
+    (line,) = cmp.finish().lines()
+    assert line.endswith("100 expected exposures not replayed (frames 1000-1099); 100 replayed exposures not "
+                         "expected (frames 0-99); no exposure in common: the expected output of another stream?")
+
+
+def test_the_command_s_defaults_are_the_library_s_and_its_parser_imports_no_numpy():
+    """ocusim/commands/replay.py keeps its own copy of the defaults so that building the parser imports no numpy (its
+    threads, started before the signal relay blocks signals, took a Ctrl-C without its sender: CI's
+    test_session_check_interrupted): the copy must be the library's, and the parser must stay light."""
+    import tracking.expect as lib
+    from ocusim.commands import replay as cmd
+
+    assert (cmd.DEFAULT_TOLERANCE_MM, cmd.DEFAULT_TOLERANCE_DEG) == (lib.DEFAULT_TOLERANCE_MM, lib.DEFAULT_TOLERANCE_DEG)
+    code = ("import sys, argparse; from ocusim.commands import replay; "
+            "replay.add_parser(argparse.ArgumentParser().add_subparsers()); print('numpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr

@@ -29,7 +29,7 @@ def test_schema_users_sessions(db_url, tmp_path, user_env, write_session):
 
     r = open_records(db_url)
     with r.engine.connect() as c:
-        assert MigrationContext.configure(c).get_current_revision() == "0001"
+        assert MigrationContext.configure(c).get_current_revision() == "0002"
     assert set(inspect(r.engine).get_table_names()) >= {"users", "login_tokens", "exercises", "sessions", "scores",
                                                         "audit", "alembic_version"}
     r.add_user("eve", "expert", "h1")

@@ -105,15 +105,27 @@ def _a(role: str) -> str:
 
 
 def migrate(engine: Engine, revision: str = "head") -> None:
-    """Bring the schema to ``revision`` with the Alembic migrations of ``training/migrations``."""
+    """Bring the schema to ``revision`` with the Alembic migrations of ``training/migrations``, in one transaction: a
+    migration that fails leaves the records as they were, also on SQLite (whose Python driver begins a transaction
+    only before a row is written, so that a schema change before it was committed at once and the next opening would
+    find the records half-way between two revisions). The notes a migration leaves (``notes`` in the Alembic
+    config's attributes: what it did to records from before) are printed on stderr once it is committed."""
+    import sys
+
     from alembic import command
     from alembic.config import Config
 
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
+    notes: list[str] = []
+    cfg.attributes["notes"] = notes
     with engine.begin() as connection:
+        if connection.dialect.name == "sqlite" and not connection.connection.dbapi_connection.in_transaction:
+            connection.exec_driver_sql("BEGIN")  # the schema changes too, not only the rows (see above)
         cfg.attributes["connection"] = connection
         command.upgrade(cfg, revision)
+    for note in notes:
+        print(f"ocusim: note: {note}", file=sys.stderr)
 
 
 def pending_dir_for(url: str) -> Path:
@@ -254,7 +266,9 @@ class Records:
         Raises:
             RecordsError: a name :func:`~training.records.models.check_user_name` refuses, a role not among ROLES, a
                 name taken or one like an existing user's (:meth:`check_new_name`), an expert for a user who is not
-                a student, an expert unknown or who is not one.
+                a student, an expert unknown or who is not one. A name taken, or one like it, by another process
+                between the check and the commit (the database's unique ``users.name_key`` refuses it) is refused
+                in the same words, naming that user.
         """
         check_user_name(name)
         if role not in ROLES:
@@ -279,8 +293,12 @@ class Records:
 
         try:
             return self._run(add)
-        except IntegrityError:
-            raise RecordsError(f"user {name!r}: the name is taken") from None
+        except IntegrityError as e:  # added since the check, by another process: users.name (taken), users.name_key
+            why = (str(e.orig).strip().splitlines() or [type(e.orig).__name__])[0]
+        self._run(lambda s: _check_new_name(s, name))  # the user it is like, named as the check names them
+        if expert is not None and self.find_user(expert) is None:
+            raise RecordsError(f"--expert {expert}: no such user")
+        raise RecordsError(f"user {name!r}: not added: the records refused it ({why})")
 
     def set_password(self, name: str, password_hash: str) -> None:
         def change(s: Session) -> None:

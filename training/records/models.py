@@ -2,7 +2,8 @@
 ``training/migrations`` (``training.records.db.migrate``), never by ``create_all``.
 
 - ``users``: name, role (admin, expert, student), the argon2 hash of the password, the expert a student trains
-  with (``expert_id``), when made.
+  with (``expert_id``), when made, and the name's :func:`name_key` (``name_key``, unique: the database itself refuses
+  a second user whose name looks like another's, also one added at the same moment by another process).
 - ``login_tokens``: the SHA-256 of each login token (the token itself lives only in the user's credential file),
   its user and expiry.
 - ``exercises``: exercises authored into the records (name, the TOML text, its SHA-256, the author).
@@ -19,15 +20,18 @@ import unicodedata
 from datetime import datetime
 
 from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
 
 from training.errors import RecordsError
 
-__all__ = ["Audit", "Base", "ExerciseRecord", "LoginToken", "NAME_MAX", "ROLES", "Score", "SessionRecord", "User",
-           "check_user_name", "name_key"]
+__all__ = ["Audit", "Base", "ExerciseRecord", "KEY_MAX", "LoginToken", "NAME_MAX", "ROLES", "Score", "SessionRecord",
+           "User", "check_user_name", "name_key"]
 
 ROLES = ("admin", "expert", "student")
 NAME_MAX = 64  # the users.name column's length
+# the users.name_key column's length: NFKC and case folding make at most 15 characters of one (U+FDFA), so a key of
+# NAME_MAX characters fits with room for the suffix that tells apart lookalikes from before the column (0002)
+KEY_MAX = 1024
 NAME_CHARS = "letters, digits and . _ - @, beginning with a letter or a digit"
 _NAME = re.compile(r"[^\W_][\w.@-]*")  # \w: Unicode letters and digits (and _), so that josé and Müller log in
 
@@ -66,11 +70,20 @@ class User(Base):
     __tablename__ = "users"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(64), unique=True)
+    # name_key(name), set with the name (below) or by an insert that names none; unique (ix_users_name_key)
+    name_key: Mapped[str] = mapped_column(
+        String(KEY_MAX), unique=True, index=True, default=lambda ctx: name_key(ctx.get_current_parameters()["name"]))
     role: Mapped[str] = mapped_column(String(16))
     password_hash: Mapped[str] = mapped_column(String(255))
     expert_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"), nullable=True)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True))
     expert: Mapped[User | None] = relationship(remote_side=[id])
+
+    @validates("name")
+    def _keep_key(self, _key: str, name: str) -> str:
+        """A name given (a new user, or a renamed one) sets its :func:`name_key` with it, so the two never differ."""
+        self.name_key = name_key(name)
+        return name
 
 
 class LoginToken(Base):
