@@ -388,6 +388,8 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
         for rec in sf.topic(TISSUE_TOPIC):
             if stopped is not None and rec["tick"] >= result.ticks:
                 continue  # not reached
+            if left is not None and rec["t"] > left.compared_to_s + 1e-9:
+                continue  # a cut-off file's, after the checksum its comparison ends at (_length): not replayed
             got = mine.get(rec["tick"])
             if got is None:
                 difference = f"tissue checksum at tick {rec['tick']} (t = {rec['t']:.3f} s): recorded, not replayed"

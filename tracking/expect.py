@@ -278,6 +278,9 @@ def _read_mcap(path: Path) -> dict[int, bytes]:
             rec = parts.setdefault(frame, {})
             if any(k in rec for k in body if k not in ("frame", "t")):
                 raise ExpectError(f"--expect {path}: {topic}: frame {frame} again")
+            if "t" in rec and rec["t"] != body.get("t"):  # one exposure's three messages share its time
+                raise ExpectError(f"--expect {path}: {topic}: frame {frame} at t = {body.get('t')!r} s, its other "
+                                  f"channels' at {rec['t']!r} s")
             rec.update(body)
             if all(k in rec for k in keys.values()):
                 out[frame] = json.dumps(_check(parts.pop(frame), f"--expect {path}"),
@@ -398,7 +401,8 @@ class Comparison:
         for key in ("method", "views"):
             if self._has(key, exp):
                 e, g = exp.get(key, {}), got.get(key, {})
-                for name in sorted(set(e) | set(g)):
+                # an LED only one side names is a difference of leds already (_names): not counted again here
+                for name in sorted((set(e) | set(g)) & set(exp["leds"]) & set(got["leds"])):
                     if e.get(name) != g.get(name):
                         self._differ(frame, f"{key}.{name}", f"{g.get(name)!r}, expected {e.get(name)!r}")
         if self._has("eye_rotation", exp):

@@ -54,7 +54,10 @@ def _why_not_opened(source: str) -> str:
         return ""
     path = Path(source)
     if path.is_dir():
-        images = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        try:
+            images = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        except OSError as e:
+            return f": a folder that cannot be read ({e.strerror or e})"
         if not images:
             return (f": a folder with no images ({', '.join(IMAGE_SUFFIXES)}); name a device number, a video file or "
                     "a numbered image sequence (DIR/%06d.png)")
@@ -63,17 +66,19 @@ def _why_not_opened(source: str) -> str:
                    else str(path / "%06d.png"))
         return (f": a folder ({len(images)} images); OpenCV reads numbered images as a sequence named by a pattern, "
                 f"e.g. {pattern!r}")
+    if path.exists():  # a file (its name may hold a % too)
+        return ": OpenCV cannot read it as a video"
     if "%" in source:
         return ": no image of that numbered sequence (OpenCV looks for the first among numbers 0 to 4)"
-    if not path.exists():
-        return ": no such file (a device number, a video file or a numbered image sequence such as DIR/%06d.png)"
-    return ": OpenCV cannot read it as a video"
+    return ": no such file (a device number, a video file or a numbered image sequence such as DIR/%06d.png)"
 
 
 class _stderr_held:
     """File descriptor 2 pointed at a temporary file while the block runs (the C libraries' own lines: FFmpeg's
     ``av_log`` ignores OpenCV's log level); what they wrote is passed on at the end where ``keep`` was set (a source
-    that opened), dropped where not (the caller says what went wrong, in one line)."""
+    that opened), dropped where not (the caller says what went wrong, in one line). It is the process's descriptor:
+    another thread's lines while the block runs are held (and passed on or dropped) with them, so sources are opened
+    before a run's threads start. Where no temporary file can be made, nothing is held."""
 
     def __enter__(self):
         import os
@@ -81,9 +86,13 @@ class _stderr_held:
         import tempfile
 
         self.keep = False
+        self._saved = self._held = None
+        try:
+            self._held = tempfile.TemporaryFile()
+        except OSError:
+            return self  # nothing held: the libraries' lines go where they would
         sys.stderr.flush()
         self._saved = os.dup(2)
-        self._held = tempfile.TemporaryFile()
         os.dup2(self._held.fileno(), 2)
         return self
 
@@ -91,6 +100,8 @@ class _stderr_held:
         import os
         import sys
 
+        if self._held is None:
+            return
         os.dup2(self._saved, 2)
         os.close(self._saved)
         self._held.seek(0)

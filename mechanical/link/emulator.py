@@ -628,6 +628,10 @@ class Emulator:
         self.report = EmulatorReport(epoch=self.epoch)
         self.seq = 0
         self.streaming = not wait_for_start
+        # with wait_for_start: the wall time it waited, powered up stopped, s, and whether the host's START came
+        # then (a later STOP sets ``streaming`` back: it says nothing of the wait)
+        self.waited_s = 0.0
+        self.start_came: bool | None = None
         self.exposure_us = self.description.settings.exposure_us
         self.outputs: dict[int, int] = {}
         self.wire: bytearray | None = bytearray() if keep_log else None  # every byte written, for tests
@@ -703,13 +707,15 @@ class Emulator:
 
     def _armed(self, stop: threading.Event, hb_hz: float) -> None:
         """Stopped at power-up: heartbeats (device time 0) and commands only, until a ``START`` (or ``stop``)."""
-        t0 = time.monotonic()
+        t0 = began = time.monotonic()
         while not self.streaming and not stop.is_set():
             self._commands()
             if time.monotonic() - t0 >= 1.0 / hb_hz:
                 t0 = time.monotonic()
                 self._send(self._heartbeat(0.0))
             stop.wait(0.002)
+        self.waited_s = time.monotonic() - began
+        self.start_came = self.streaming
 
     def _connection(self, t: float) -> None:
         window = next(((at, d) for at, d in self.faults.disconnects if at <= t < at + d), None)

@@ -115,12 +115,12 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
 
 def _check_source_duration(args: argparse.Namespace) -> None:
     """``--duration`` with ``--source`` covers one of the stream's exposures at least (at the stream's own rate,
-    which the run takes whatever ``[loop] camera_hz`` says), refused before any work as ``--duration`` is against the
-    configured rate without ``--source``. A stream whose rate cannot be read here passes: the run names what is wrong
-    with it."""
+    which the run takes whatever ``[loop] camera_hz`` says), refused before any work (exit 1) as ``--duration`` is
+    against the configured rate without ``--source``. A stream whose rate cannot be read here passes: the run names
+    what is wrong with it."""
     hz = _source_rate(args.source, args.duration)
-    if hz is not None:
-        check_exposures(args, hz, f"the rate of --source {args.source}")
+    if hz is not None:  # exit 1, as where a file sets the rate (check_exposures): the recording is in it as well
+        check_exposures(args, hz, f"the rate of --source {args.source}", code=1)
 
 
 def _source_rate(path: Path, duration_s: float) -> float | None:

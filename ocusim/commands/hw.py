@@ -251,11 +251,9 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
                        wait_for_start=args.wait_for_start, on_record=None if log is None else log.record)
         if log is not None:
             log.begin(emu.epoch)
-        began = time.monotonic()
         report = _play(emu, args, stop, console, total, log)
-        # the report's wall time starts with the stream (after the wait for START): the wait is the rest of it
-        wait = (None if not args.wait_for_start else
-                Waited(max(0.0, time.monotonic() - began - report.wall_s), started=emu.streaming))
+        # the report's wall time starts with the stream, after the wait for START, which the emulator timed
+        wait = None if not args.wait_for_start else Waited(emu.waited_s, started=bool(emu.start_came))
         if log is not None:
             log.end(report)
     finally:

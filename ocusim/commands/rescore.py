@@ -26,11 +26,12 @@ def add_parser(sub) -> None:
 
 
 def _figures(a: float, b: float) -> tuple[str, str]:
-    """``a`` and ``b`` with one decimal, or as many more (up to 9) as it takes to tell them apart."""
-    for digits in range(1, 10):
+    """``a`` and ``b`` with one decimal, or as many more as it takes to tell them apart (their shortest round-trip
+    forms where even 15 do not: two scores said to differ never print the same)."""
+    for digits in range(1, 16):
         if f"{a:.{digits}f}" != f"{b:.{digits}f}":
-            break
-    return f"{a:.{digits}f}", f"{b:.{digits}f}"
+            return f"{a:.{digits}f}", f"{b:.{digits}f}"
+    return repr(a), repr(b)
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:

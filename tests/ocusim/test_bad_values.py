@@ -276,7 +276,8 @@ def test_a_recording_sets_the_shortest_run(tmp_path, capsys):
     code = main(["demo", "--source", str(stream), "--duration", f"{exposure / 2:g}", "--out", str(tmp_path / "out"),
                  "--no-render", "--quiet"])
     line = _one_line(capsys)
-    assert code == 1 and f"shorter than one exposure of {stream.name}: must be at least {exposure:g} s" in line, line
+    assert code == 1 and f"shorter than one exposure: must be at least {exposure:g} s" in line, line
+    assert f"--source {stream}" in line, line
     assert not (tmp_path / "out").exists()
 
 

@@ -1,5 +1,6 @@
 """``ocusim demo --source STREAM --duration D`` with D shorter than one of the stream's exposures is a usage error
-named up front (exit 2, before any output), as ``--duration`` is against the configured rate without ``--source``:
+named up front (exit 1, as where a file sets the rate; before any output), as ``--duration`` is against the
+configured rate without ``--source``:
 the line names ``--duration``, the stream and its rate, and the shortest duration that works. The stream is a real
 recording at a rate other than the default (200 Hz: one exposure is 5 ms), and the run takes the stream's rate
 whatever the configuration's ``[loop] camera_hz`` says."""
@@ -44,7 +45,7 @@ def test_a_duration_shorter_than_one_exposure_of_the_source_is_refused_up_front(
     code = main(["demo", "--source", str(stream), "--duration", "0.004", "--out", str(out), "--no-render", "--quiet",
                  *extra])
     line = _one_line(capsys)
-    assert code == 2, line
+    assert code == 1, line
     assert line.startswith("ocusim: error: --duration 0.004: shorter than one exposure"), line
     assert f"at least {1 / HZ:g} s" in line and f"{HZ:g} Hz" in line and str(stream) in line, line
     assert not out.exists()  # refused before anything is written

@@ -90,3 +90,30 @@ def test_a_start_that_never_comes_is_said_so_with_the_wait(tmp_path):
     assert int(m.group(1)) == sum(report["sent"].values()) and float(m.group(3)) >= held - 0.05
     assert re.search(r"^stopped by SIGTERM at 0\.000 s of device time, \d+\.\d\d s into the wait for the host's "
                      r"START$", lines[-1]), err
+
+
+def test_a_start_then_a_stop_is_still_a_start_that_came(tmp_path):
+    """The review's case: a host that sends START, takes frames, then STOP before the stream's end. The emulator's
+    streaming state at the end is False again; its line and JSON had said START "never came", with frames sent."""
+    link = tmp_path / "tty"
+    reader = LinkReader(str(link), load_link_description(), n_cameras=3, wait_for_port=True).open()
+    emu = _emulator(link)
+    try:
+        _hello(reader)
+        time.sleep(0.3)
+        reader.command(Opcode.START)
+        deadline = time.monotonic() + 30
+        while not reader.poll().exposures:  # frames came: it streams
+            assert time.monotonic() < deadline, "no centroid packet after START"
+            time.sleep(0.002)
+        reader.command(Opcode.STOP)
+        out, err = emu.communicate(timeout=60)
+    finally:
+        if emu.poll() is None:
+            emu.kill()
+        reader.close()
+    assert emu.returncode == 0, err
+    report = json.loads(out.strip().splitlines()[-1])
+    assert report["started"] is True and report["sent"].get("centroids", 0) > 0, report
+    assert report["not_sent"].get("stopped", 0) > 0, report  # the STOP took: frames were held back after it
+    assert "then streamed" in err and "never came" not in err, err

@@ -60,3 +60,13 @@ def test_a_missing_file_and_an_empty_sequence_are_one_line_each(tmp_path):
                                               "of that numbered sequence (OpenCV looks for the first among numbers "
                                               "0 to 4)\n"), p.stderr
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_a_file_that_is_no_video_is_named_so_even_with_a_percent_in_its_name(tmp_path):
+    """The review's case: a file named like ``clip%20.mp4`` that OpenCV cannot decode was said to be a numbered
+    sequence with no first image."""
+    bad = tmp_path / "clip%20.mp4"
+    bad.write_bytes(b"not a video at all\n" * 64)
+    p = _record(tmp_path, str(bad), "98", "99")
+    assert p.returncode == 1 and p.stderr == (f"ocusim: error: camera source {str(bad)!r}: cannot be opened: OpenCV "
+                                              "cannot read it as a video\n"), p.stderr

@@ -156,3 +156,30 @@ def test_a_check_shows_its_progress_on_a_terminal_and_none_with_quiet(killed):
     assert "the replay equals the recording" in shown, shown
     quiet = on_a_terminal("--quiet")
     assert "s simulated" not in quiet and "the replay equals the recording" in quiet, quiet
+
+
+def test_a_proven_tissue_checksum_after_an_unproven_earlier_record_is_not_a_difference(killed, monkeypatch, capsys):
+    """The review's case: a record of a time before the last proven tissue checksum written after the last checkpoint
+    (pipelined tracking's events come a block late). The comparison then ends at the checksum before that record, and
+    the proven checksum after it, never replayed, was reported as "recorded, not replayed" (exit 1). The layout is
+    made from the killed session: its proven records up to a tissue checksum, then one of its own records of a time
+    before that checksum as the one unproven record."""
+    import dataclasses
+
+    import ocusim.session_replay as sr
+
+    real = sr._readable(killed)
+    proven = real.messages[:len(real.messages) - real.unproven] if real.unproven else list(real.messages)
+    at = [i for i, (topic, _, _) in enumerate(proven) if topic == TISSUE]
+    assert len(at) >= 2
+    last, before = proven[at[-1]], proven[at[-2]]
+    late = next(m for m in proven[at[-2] + 1:at[-1]] if m[0] not in (TISSUE, CHECKSUM) and before[1] < m[1] < last[1])
+    layout = dataclasses.replace(real, messages=proven[:at[-1] + 1] + [late], unproven=1)
+    monkeypatch.setattr(sr, "_readable", lambda path: layout)
+    capsys.readouterr()
+    code = main(["session", "replay", "--check", str(killed), "--json"])
+    cap = capsys.readouterr()
+    got = json.loads(cap.out)
+    assert code == 0 and got["equal"] is True, cap.err
+    assert got["cut_off"]["compared_to_s"] == pytest.approx(before[1], abs=1e-9)
+    assert got["tissue_compared"] == len(at) - 1

@@ -364,3 +364,32 @@ def test_the_command_s_defaults_are_the_library_s_and_its_parser_imports_no_nump
             "replay.add_parser(argparse.ArgumentParser().add_subparsers()); print('numpy' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+
+
+def test_an_expected_mcap_whose_channels_disagree_on_an_exposure_s_time_is_refused(tmp_path):
+    """The review's case: the MCAP form's three messages of a frame at different times were merged, the last one's
+    time kept. Made from a real replay's --out with one /tracking/eye message's time moved."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    out = tmp_path / "o.mcap"
+    assert replay(PEEL, out).frames == 100
+    moved = tmp_path / "moved.mcap"
+    with out.open("rb") as f, moved.open("wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start(profile="ocusim", library="test")
+        ids: dict[int, int] = {}
+        for schema, channel, message in r.iter_messages():
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            body = json.loads(message.data)
+            if channel.topic == "/tracking/eye" and body["frame"] == 42:
+                body["t"] += 0.5
+            w.add_message(ids[channel.id], message.log_time, json.dumps(body).encode(), message.publish_time,
+                          message.sequence)
+        w.finish()
+    with pytest.raises(ExpectError, match=r"moved\.mcap: /tracking/(eye|tools): frame 42 at t = .* its other "
+                                          r"channels' at"):
+        read_expected(moved)

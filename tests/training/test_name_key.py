@@ -243,16 +243,16 @@ def test_upgrading_with_no_lookalikes_says_nothing(db_url, user_env, capsys):
 def test_a_failed_upgrade_leaves_the_records_as_they_were(db_url, user_env, monkeypatch):
     """The upgrade is one transaction, also on SQLite: failing after the column was added, it leaves schema 0001
     and the next opening upgrades."""
-    from training.records import models
+    import unicodedata
 
     _old_records(db_url)
     engine = create_engine(db_url)
     before = _counts(engine)
 
-    def fails(name):
+    def fails(form, text):
         raise RuntimeError("the key of a name failed")
 
-    monkeypatch.setattr(models, "name_key", fails)
+    monkeypatch.setattr(unicodedata, "normalize", fails)  # the migration's own name_key (frozen in it) calls it
     with pytest.raises(RuntimeError, match="the key of a name failed"):
         open_records(db_url)
     monkeypatch.undo()
@@ -262,3 +262,17 @@ def test_a_failed_upgrade_leaves_the_records_as_they_were(db_url, user_env, monk
     assert _revision(r.engine) == "0002" and _keys(r.engine)["Alice"] == "alice#5"
     r.close()
     engine.dispose()
+
+
+def test_the_migration_s_frozen_key_is_the_model_s():
+    """0002 holds its own copy of ``name_key`` (a migration's result must not change with later code): while the
+    model's is unchanged, the two agree, lookalikes and all."""
+    import importlib.util
+
+    path = db.MIGRATIONS / "versions" / "0002_user_name_key.py"
+    spec = importlib.util.spec_from_file_location("migration_0002", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for name in ("alice", "Alice", "ＡＬＩＣＥ", "ﬁona", "Straße", "STRASSE", "josé", "jose\u0301", "Müller", "ǅemal",
+                 "a.b-c@d", "İstanbul", "ΣΊΣΥΦΟΣ"):
+        assert mod.name_key(name) == name_key(name), name

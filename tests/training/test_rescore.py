@@ -123,3 +123,15 @@ def test_rescore_names_a_score_unlike_its_file_s(user_env, tmp_path, write_sessi
     doc = json.loads(out)
     assert doc["differ_from_file"] == {str(ids["stale"]): {"file": stale["score"], "rescored": true["score"]}}
     assert doc["scores"] == {str(i): true["score"] for i in ids.values()} and doc["refused"] == []
+
+
+def test_two_scores_said_to_differ_never_print_the_same():
+    """The review's case: ``differs`` counts 1e-9 points apart, and the note's figures stopped at 9 decimals, so two
+    scores 1.5e-9 apart could print as one number."""
+    from ocusim.commands.rescore import _figures
+    from training.rescore import SAME_SCORE
+
+    for a in (50.0, 87.123456789, 99.9999999994, 0.0):
+        for gap in (1.5 * SAME_SCORE, 3e-12, 1e-3, 0.25):
+            old, new = _figures(a, a + gap)
+            assert old != new and float(old) <= float(new), (a, gap, old, new)

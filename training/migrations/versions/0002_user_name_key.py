@@ -17,12 +17,11 @@ Revises: 0001
 Create Date: 2026-12-18
 """
 
+import unicodedata
 from datetime import UTC, datetime
 
 import sqlalchemy as sa
 from alembic import context, op
-
-from training.records import models
 
 revision = "0002"
 down_revision = "0001"
@@ -30,6 +29,14 @@ branch_labels = None
 depends_on = None
 
 KEY_MAX = 1024  # training.records.models.KEY_MAX when this was written
+
+
+def name_key(name: str) -> str:
+    """``training.records.models.name_key`` as it was when this was written (a test holds the two equal while the
+    model's stays so): a migration's result must not change with later code, or records upgraded at different times
+    would disagree."""
+    folded = unicodedata.normalize("NFKC", unicodedata.normalize("NFKC", name).casefold())
+    return "".join(folded.split())
 
 
 def upgrade() -> None:
@@ -41,7 +48,7 @@ def upgrade() -> None:
                      sa.column("name_key", sa.String()))
     groups: dict[str, list[tuple[int, str]]] = {}
     for uid, name in bind.execute(sa.select(users.c.id, users.c.name).order_by(users.c.id)):
-        groups.setdefault(models.name_key(name), []).append((uid, name))
+        groups.setdefault(name_key(name), []).append((uid, name))
     used = set(groups)
     keys = []
     for key, members in groups.items():
