@@ -594,6 +594,7 @@ def _source(config: Config, options: LiveOptions, rig, notes: list[str]):
 
         sources = CameraSources(options.cameras, [c.imagersize for c in rig.cameras], 1.0)
         hz = sources.rate_hz or config.loop.camera_hz
+        sources.set_rate(hz)  # an image sequence's frames stamped at it
         return _CameraSource(rig, sources, hz), "# live cameras: " + " ".join(options.cameras) + "\n"
     if options.source in ("link", "emulate"):
         from ocusim.stages.link import LinkSource

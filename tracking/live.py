@@ -73,6 +73,14 @@ def _why_not_opened(source: str) -> str:
     return ": no such file (a device number, a video file or a numbered image sequence such as DIR/%06d.png)"
 
 
+def _is_sequence(source: str) -> bool:
+    """Whether OpenCV opens ``source`` as a numbered image sequence (a ``%`` pattern that is not a file itself, nor
+    a device number or URL)."""
+    from pathlib import Path
+
+    return "%" in source and not source.isdigit() and "://" not in source and not Path(source).exists()
+
+
 class _stderr_held:
     """File descriptor 2 pointed at a temporary file while the block runs (the C libraries' own lines: FFmpeg's
     ``av_log`` ignores OpenCV's log level); what they wrote is passed on at the end where ``keep`` was set (a source
@@ -148,14 +156,34 @@ class CameraSources:
         self.stats = SyncStats()
         self.ended: str | None = None  # which source ended the sets, where one did (frames())
         self._first: tuple[list[np.ndarray], list[float]] | None = None
+        # a numbered image sequence has no time of its own (FFmpeg gives it 25 fps): its frames are stamped at the
+        # run's rate (set_rate), the n-th at n / rate
+        self.timeless = [_is_sequence(s) for s in sources]
+        self._hz: float | None = None
+        self._grabbed = [0] * len(sources)
 
     @property
     def rate_hz(self) -> float:
-        """The sources' own frame rate (``CAP_PROP_FPS`` of the first), Hz; 0 where the source does not say."""
+        """The sources' own frame rate (``CAP_PROP_FPS`` of the first), Hz; 0 where the source does not say, or is
+        a numbered image sequence (whose 25 fps is FFmpeg's default, not a rate of the images)."""
         import cv2
 
-        fps = float(self.caps[0].get(cv2.CAP_PROP_FPS)) if self.caps else 0.0
+        if not self.caps or self.timeless[0]:
+            return 0.0
+        fps = float(self.caps[0].get(cv2.CAP_PROP_FPS))
         return fps if fps > 0 and fps == fps else 0.0
+
+    def set_rate(self, hz: float) -> None:
+        """The rate the run reads the sources at, Hz: an image sequence's n-th frame (from 0) is stamped at
+        ``n / hz`` (other sources keep their own capture times)."""
+        if not (hz > 0 and hz == hz and hz != float("inf")):
+            raise ValueError(f"hz = {hz}: must be > 0 and finite")
+        self._hz = float(hz)
+
+    def _grab(self) -> list[bool]:
+        grabbed = [cap.grab() for cap in self.caps]
+        self._grabbed = [n + ok for n, ok in zip(self._grabbed, grabbed, strict=True)]
+        return grabbed
 
     def check_first(self) -> None:
         """Read every source's first frame now and check it (decoded, of the size its camera model expects), so that
@@ -167,9 +195,10 @@ class CameraSources:
         """
         if self._first is not None:
             return
-        for source, cap in zip(self.sources, self.caps, strict=True):
+        for c, (source, cap) in enumerate(zip(self.sources, self.caps, strict=True)):
             if not cap.grab():
                 raise CaptureError(f"camera source {source!r}: gives no frame")
+            self._grabbed[c] += 1
         self._first = self._retrieve()
 
     def _retrieve(self) -> tuple[list[np.ndarray], list[float]]:
@@ -187,7 +216,10 @@ class CameraSources:
                 raise CaptureError(f"camera source {self.sources[c]!r}: frame is {img.shape[1]}x{img.shape[0]}, "
                                    f"the camera model expects {self.sizes[c][0]}x{self.sizes[c][1]}")
             images.append(img)
-            times.append(float(cap.get(cv2.CAP_PROP_POS_MSEC)))
+            if self.timeless[c] and self._hz is not None:
+                times.append((self._grabbed[c] - 1) * 1000.0 / self._hz)
+            else:
+                times.append(float(cap.get(cv2.CAP_PROP_POS_MSEC)))
         return images, times
 
     def frames(self, limit: int | None = None) -> Iterator[LiveFrame]:
@@ -197,7 +229,9 @@ class CameraSources:
         while limit is None or self.stats.synced < limit:
             if self._first is not None:
                 (images, times), self._first = self._first, None
-            elif not all(grabbed := [cap.grab() for cap in self.caps]):
+                # read before the rate was set: an image sequence's first frame is at 0
+                times = [0.0 if self.timeless[c] and self._hz is not None else t for c, t in enumerate(times)]
+            elif not all(grabbed := self._grab()):
                 lost = [self.sources[c] for c, ok in enumerate(grabbed) if not ok]
                 self.ended = (f"camera source{'s' if len(lost) > 1 else ''} {', '.join(repr(s) for s in lost)} gave "
                               f"no frame after {self.stats.read} sets (the end of a file, or a device gone)")

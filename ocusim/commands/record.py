@@ -144,6 +144,7 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
             hz, rate = sources.rate_hz or 30.0, "the sources' rate" if sources.rate_hz else "the default rate"
             check_number(f"{rate} (give --camera-hz)", hz, range_of(LoopConfig, "camera_hz"), code=1)
         check_exposures(args, hz, rate)
+        sources.set_rate(hz)  # an image sequence's frames stamped at it
         # raw frames as from the twin: at frame 0 and every [demo] images_every_s (1 s) unless --images-every
         images_every_s = DemoConfig().images_every_s if args.images_every is None else args.images_every
         every = max(1, round(images_every_s * hz)) if images_every_s else 0

@@ -39,6 +39,15 @@ def videos(tmp_path_factory, rig):
         truth.append(vrig.state.leds)
     for w in [*writers, odd]:
         w.release()
+    for i in range(3):  # the same frames as numbered image sequences (no time of their own)
+        seq = d / f"seq{i}"
+        seq.mkdir()
+        cap = cv2.VideoCapture(str(d / f"cam{i}.avi"))
+        for k in range(FRAMES):
+            ok, img = cap.read()
+            assert ok
+            cv2.imwrite(str(seq / f"{k:06d}.png"), img[:, :, 0] if img.ndim == 3 else img)
+        cap.release()
     return d, truth
 
 
@@ -104,3 +113,31 @@ def test_a_source_that_does_not_open_is_one_line_without_opencvs_own(tmp_path, s
                         source, "--camera", "98", "--camera", "99"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1 and p.stderr == f"ocusim: error: {said}\n", p.stderr
     assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(("hz", "given"), [(250.0, True), (30.0, False)], ids=["--camera-hz 250", "default rate"])
+def test_image_sequences_are_stamped_at_the_run_s_rate(videos, tmp_path, hz, given):
+    """A numbered image sequence has no time of its own: FFmpeg gives it 25 fps, and the recording's exposures came
+    40 ms apart whatever --camera-hz said. They are at the rate the run reads them at (--camera-hz, else the default
+    30 Hz), in sync, and track as the videos do."""
+    from tracking.stream import scan_stream, stream_info
+
+    d, truth = videos
+    out = tmp_path / "seq.mcap"
+    p = subprocess.run([*OCUSIM, "record", "--out", str(out), "--quiet", "--images-every", "0",
+                        *(["--camera-hz", f"{hz:g}"] if given else []),
+                        *sum((["--camera", str(d / f"seq{i}" / "%06d.png")] for i in range(3)), [])],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert f"{FRAMES} exposures" in p.stderr and "0 dropped out of sync" in p.stderr, p.stderr
+    info = stream_info(out)
+    assert info["camera_hz"] == pytest.approx(hz, rel=1e-9), info
+    times = sorted({t for topic, t, _ in scan_stream(out) if topic == "/cameras/0/spots"})
+    assert times == pytest.approx([k / hz for k in range(FRAMES)], abs=1e-6)
+    p = subprocess.run([*OCUSIM, "replay", str(out), "--out", str(tmp_path / "o.jsonl"), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    recs = [json.loads(line) for line in (tmp_path / "o.jsonl").read_text().splitlines()]
+    for rec, leds in zip(recs, truth, strict=True):
+        for name, pos in leds.items():
+            assert np.linalg.norm(np.array(rec["leds"][name]) - pos) < 0.05, (rec["frame"], name)
