@@ -25,6 +25,7 @@ import numpy as np
 from calibration.errors import CalibrationError
 from calibration.solve import Calibration, Rejected
 from calibration.uncertainty import POINT_STATUS, WHY, image_uncertainty, point_uncertainty, summarize
+from mechanical.settings import plural
 
 # The tracking volume: a cube of this side (mm) centred on the eye (DESIGN.md: the 30 mm working volume).
 VOLUME_SIDE_MM = 30.0
@@ -100,14 +101,15 @@ class Report:
         return asdict(self)
 
     def to_text(self) -> str:
-        lines = [f"calibration: {len(self.cameras)} cameras, {self.lensmodel}, board {self.board}",
+        lines = [f"calibration: {plural(len(self.cameras), 'camera')}, {self.lensmodel}, board {self.board}",
                  f"corner noise implied by the residuals: {self.observed_pixel_uncertainty_px:.3f} px; "
-                 f"{self.n_outliers} outlier corners; solve {self.solve_s:.1f} s; extrinsics in the {self.frame} frame"]
+                 f"{plural(self.n_outliers, 'outlier corner')}; solve {self.solve_s:.1f} s; extrinsics in the "
+                 f"{self.frame} frame"]
         if self.eye_center_mm is not None:
             lines.append("eye centre " + ", ".join(f"{x:.2f}" for x in self.eye_center_mm)
                          + f" mm (camera 0's frame; from {self.eye_center_from})")
         for i, c in enumerate(self.cameras):
-            lines.append(f"camera {i}: {c.views} views, RMS {c.rms_px:.3f} px, worst {c.worst_px:.2f} px "
+            lines.append(f"camera {i}: {plural(c.views, 'view')}, RMS {c.rms_px:.3f} px, worst {c.worst_px:.2f} px "
                          f"(worst view {c.worst_view[0]}: {c.worst_view[1]:.2f} px)")
             lines.append(f"  fx {c.fx:.2f} ± {_f(c.fx_stdev, 2)}, fy {c.fy:.2f} ± {_f(c.fy_stdev, 2)}, "
                          f"cx {c.cx:.2f} ± {_f(c.cx_stdev, 2)}, cy {c.cy:.2f} ± {_f(c.cy_stdev, 2)} px")
@@ -127,11 +129,11 @@ class Report:
                          f"mm, depth {_f(t['observation_depth_mm'], 4)} mm{why}")
         if self.registration:
             r = self.registration
-            lines.append(f"registration: gimbal centre fitted from {r['frames']} frames, sphere residual "
+            lines.append(f"registration: gimbal centre fitted from {plural(r['frames'], 'frame')}, sphere residual "
                          f"{r['rms_mm']:.4f} mm RMS, LED radii {', '.join(f'{x:.3f}' for x in r['radii_mm'])} mm")
         lines += [f"not computed: {x}" for x in self.not_computed]
         if self.rejected:
-            lines.append(f"{len(self.rejected)} views or corners left out:")
+            lines.append(f"{plural(len(self.rejected), 'view or corner', 'views or corners')} left out:")
             lines += [f"  {r['path']} (camera {r['camera']}): {r['reason']}" for r in self.rejected]
         return "\n".join(lines)
 
@@ -404,7 +406,7 @@ def write_failure(out_dir: Path, error: str, command: str | None, rejected: list
     lines = [f"# made by: {command}"] if command else []
     lines.append(f"calibration FAILED: {error}")
     if rejected:
-        lines.append(f"{len(rejected)} views left out:")
+        lines.append(f"{plural(len(rejected), 'view')} left out:")
         lines += [f"  {r.path} (camera {r.camera}): {r.reason}" for r in rejected]
     (out_dir / "report.txt").write_text("\n".join(lines) + "\n")
     return payload

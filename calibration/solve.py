@@ -22,6 +22,7 @@ import numpy as np
 
 from calibration.boards import Board, Detection, DetectionSet
 from calibration.errors import CalibrationError
+from mechanical.settings import plural
 
 DEFAULT_LENSMODEL = "LENSMODEL_OPENCV8"
 LENSMODEL_FAMILIES = ("LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8",
@@ -240,7 +241,8 @@ def check_inputs(detections: DetectionSet, lensmodel: str, min_views: int = MIN_
         n = sum(d.usable for d in detections.detections if d.camera == c)
         if n < min_views:
             total = sum(1 for d in detections.detections if d.camera == c)
-            raise CalibrationError(f"camera {c}: {n} usable views of {total} images; a calibration needs at least "
+            raise CalibrationError(f"camera {c}: {plural(n, 'usable view')} of {plural(total, 'image')}; a "
+                                   "calibration needs at least "
                                    f"{min_views} (the board was not found or only partly seen in the others)")
     if C > 1:
         frames = [{d.frame for d in detections.usable() if d.camera == c} for c in range(C)]
@@ -367,7 +369,8 @@ def calibrate(detections: DetectionSet, lensmodel: str = DEFAULT_LENSMODEL, foca
         for c in range(C):
             n = sum(d.camera == c for d in keep)
             if n < min_views:
-                raise CalibrationError(f"camera {c}: only {n} views left after dropping those the solve could not "
+                raise CalibrationError(f"camera {c}: only {plural(n, 'view')} left after dropping those the solve "
+                                       "could not "
                                        f"explain (need {min_views}); see the rejected views")
         views = keep
         obs, ifc = problem(views)

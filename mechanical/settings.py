@@ -17,7 +17,7 @@ from typing import Any
 
 from mechanical.errors import MechanicalError, OcusimError
 
-__all__ = ["Range", "SettingsError", "check", "load", "range_of", "setting", "show", "show_key"]
+__all__ = ["Range", "SettingsError", "check", "load", "plural", "range_of", "setting", "show", "show_key"]
 
 # A value is quoted in a message up to this many characters: a one-line error stays one readable line even when a
 # file holds a megabyte string where a number goes.
@@ -47,6 +47,12 @@ def show(value: Any, limit: int = SHOW_CHARS) -> str:
     if len(text) <= limit:
         return text
     return f"{text[:limit]}... ({len(value) if isinstance(value, str) else len(text)} characters)"
+
+
+def plural(n: int, noun: str, nouns: str | None = None) -> str:
+    """``n`` and the noun for a message: ``1 frame``, ``0 frames``, ``2 frames`` (``nouns``: the plural where it is
+    not the noun and an s, ``1 match``, ``3 matches``)."""
+    return f"{n} {noun if n == 1 else nouns or noun + 's'}"
 
 
 @dataclass(frozen=True)

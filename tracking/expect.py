@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mechanical.settings import plural
 from tracking.errors import TrackingError
 
 __all__ = ["DEFAULT_TOLERANCE_DEG", "DEFAULT_TOLERANCE_MM", "Comparison", "ComparisonResult", "Difference",
@@ -96,11 +97,11 @@ class ComparisonResult:
         tol = f"positions within {self.tolerance_mm:g} mm, angles within {self.tolerance_deg:g}°"
         worst = f"worst {self.worst_mm:.3g} mm, {self.worst_deg:.3g}°"
         if self.equal:
-            return [f"equal to {self.expected_file}: {self.compared} exposures, {tol} ({worst})"]
+            return [f"equal to {self.expected_file}: {plural(self.compared, 'exposure')}, {tol} ({worst})"]
         parts = []
         if self.differing_frames:
             kinds = ", ".join(f"{k} {n}" for k, n in sorted(self.by_field.items(), key=lambda kv: (-kv[1], kv[0])))
-            parts.append(f"{len(self.differing_frames)} of {self.compared} exposures differ (first at frame "
+            parts.append(f"{len(self.differing_frames)} of {plural(self.compared, 'exposure')} differ (first at frame "
                          f"{self.differing_frames[0]}; {kinds})")
             if self.by_field.get("t", 0) == self.compared:
                 parts.append("the time differs at every exposure compared: the expected output of another stream?")

@@ -64,8 +64,10 @@ def _why_not_opened(source: str) -> str:
         m = re.fullmatch(r"(.*?)(\d+)(\.[^.]+)", images[0])
         pattern = (str(path / f"{m.group(1).replace('%', '%%')}%0{len(m.group(2))}d{m.group(3)}") if m
                    else str(path / "%06d.png"))
-        return (f": a folder ({len(images)} images); OpenCV reads numbered images as a sequence named by a pattern, "
-                f"e.g. {pattern!r}")
+        from mechanical.settings import plural
+
+        return (f": a folder ({plural(len(images), 'image')}); OpenCV reads numbered images as a sequence named by "
+                f"a pattern, e.g. {pattern!r}")
     if path.exists():  # a file (its name may hold a % too)
         return ": OpenCV cannot read it as a video"
     if "%" in source:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mechanical.settings import plural
 from ocusim.laser_exercise import tangent_basis
 
 __all__ = ["BODY_C", "END_TOLERANCE_S", "FORBIDDEN_ZONES", "IDLE_MOVE_MM", "IDLE_WINDOW_S", "METRICS", "Metric",
@@ -160,7 +161,7 @@ def completion(s: SessionData, c: MetricContext) -> tuple[bool, str]:
     stops = [e.data["stopped_by"] for e in s.of("run_end") if e.data["stopped_by"]]
     why = f"stopped ({stops[-1]})" if stops else "ended"
     of = f" of its {c.duration_s:g} s" if math.isfinite(c.duration_s) else " (no exercise duration to reach)"
-    targets = f", {reached} of {n} targets reached" if n else ""
+    targets = f", {reached} of {plural(n, 'target')} reached" if n else ""
     return False, f"{why} at {ran:.2f} s{of}{targets}"
 
 

@@ -37,9 +37,13 @@ def stamp(argv: list[str]) -> dict[str, str]:
 
 
 def check_output(path: Path, force: bool, option: str = "--out", folder: bool = False,
-                 inputs: Sequence[tuple[str, Path | str | None]] = (), writes: Sequence[str] = ("*",)) -> Path:
+                 inputs: Sequence[tuple[str, Path | str | None]] = (), writes: Sequence[str] = ("*",),
+                 parents: bool = False) -> Path:
     """Check an output before any work: ``path`` (a file, or with ``folder`` a folder of outputs) must not exist
-    (or be an empty folder) unless ``force``, and its place must be writable. A folder is created here.
+    (or be an empty folder) unless ``force``, and its place must be writable. A folder of outputs is created here,
+    with its missing parents; a file's folder must exist (a missing one is most likely a mistyped path, refused,
+    naming it, and nothing is created), unless ``parents`` (a place the command itself chose: ``ocusim run``'s
+    default ``sessions/``, the ``cameras/`` of ``rig export``'s folder), which is then created here.
 
     ``inputs``: the run's input files, each as (what names it: an option, or the argument's name; its path or None).
     An output that is one of them (the same file, through any link), or a folder of outputs that holds one under a
@@ -52,7 +56,7 @@ def check_output(path: Path, force: bool, option: str = "--out", folder: bool = 
     """
     try:
         _check_not_an_input(Path(path), option, folder, inputs, writes)
-        return _check_output(Path(path), force, option, folder)
+        return _check_output(Path(path), force, option, folder, parents)
     except OSError as e:  # a name too long, a loop of links: the system's reason, in one line
         raise CliError(f"{option} {path}: {e.strerror or e}") from e
 
@@ -104,7 +108,7 @@ def _check_not_an_input(path: Path, option: str, folder: bool, inputs: Sequence[
             raise CliError(f"{option} {path}: is the input {source} ({name}); name another file for the output")
 
 
-def _check_output(path: Path, force: bool, option: str, folder: bool) -> Path:
+def _check_output(path: Path, force: bool, option: str, folder: bool, parents: bool = False) -> Path:
     import os
 
     if folder:
@@ -129,6 +133,8 @@ def _check_output(path: Path, force: bool, option: str, folder: bool) -> Path:
         parent = parent.parent
     if not parent.is_dir():
         raise CliError(f"{option} {path}: {parent} is not a folder")
+    if not parents and parent != path.parent:
+        raise CliError(f"{option} {path}: the folder {path.parent} does not exist; create it first")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise CliError(f"{option} {path}: {parent} is not writable")
     try:
@@ -406,7 +412,9 @@ def print_truth(console, truth: dict) -> None:
     """The error against the truth as a table."""
     from rich.table import Table
 
-    table = Table(title=f"error against the truth ({truth['frames']} frames, every LED tracked in "
+    from mechanical.settings import plural
+
+    table = Table(title=f"error against the truth ({plural(truth['frames'], 'frame')}, every LED tracked in "
                         f"{100 * truth['all_tracked_share']:.2f} %)", title_justify="left")
     for col in ("LED", "RMS in-plane mm", "RMS depth mm", "tracked frames"):
         table.add_column(col, justify="left" if col == "LED" else "right")

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
@@ -13,6 +14,7 @@ from ocusim.commands.common import (
     check_exposures,
     check_input_file,
     check_output,
+    check_run_options,
     cuda_device_count,
     exit_code_for,
     input_files,
@@ -87,9 +89,10 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.source is not None and args.maneuver is not None:
         raise CliError("--source with --maneuver: a recorded stream is its own maneuver", EXIT_USAGE)
     check_input_file("--source", args.source)
+    if args.source is not None and (args.duration is not None or args.images_every):
+        check_run_options(args)  # the options' ranges first (exit 2), as run_config checks them
+        _check_source_exposures(args)
     config = run_config(args)
-    if args.source is not None and args.duration is not None:
-        _check_source_duration(args)
     cuda_device_count()  # Warp started quietly before the membrane needs it (see its docstring)
     st = stamp(argv) | {"seed": str(config.demo.seed)}
     label = config.demo.maneuver if args.source is None else args.source.name
@@ -113,20 +116,21 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
     return report_end(console, result)
 
 
-def _check_source_duration(args: argparse.Namespace) -> None:
-    """``--duration`` with ``--source`` covers one of the stream's exposures at least (at the stream's own rate,
-    which the run takes whatever ``[loop] camera_hz`` says), refused before any work (exit 1) as ``--duration`` is
-    against the configured rate without ``--source``. A stream whose rate cannot be read here passes: the run names
-    what is wrong with it."""
-    hz = _source_rate(args.source, args.duration)
+def _check_source_exposures(args: argparse.Namespace) -> None:
+    """``--duration`` with ``--source`` covers one of the stream's exposures at least, and ``--images-every`` (when
+    not 0) is one of them or more (at the stream's own rate, which the run takes whatever ``[loop] camera_hz``
+    says), refused before any work (exit 1) as they are against the configured rate without ``--source``. A stream
+    whose rate cannot be read here passes: the run names what is wrong with it."""
+    hz = _source_rate(args.source, min(v for v in (args.duration, args.images_every) if v))
     if hz is not None:  # exit 1, as where a file sets the rate (check_exposures): the recording is in it as well
         check_exposures(args, hz, f"the rate of --source {args.source}", code=1)
 
 
-def _source_rate(path: Path, duration_s: float) -> float | None:
+def _source_rate(path: Path, shortest_s: float) -> float | None:
     """The exposure rate of a recorded stream, Hz, as the run reads it (``ocusim.stages.recorded.RecordedStream``:
     frames over time, first to last exposure), or None where it cannot be read (fewer than two exposures, not a
-    stream). Only the first two exposures are read unless ``duration_s`` comes near one exposure at their rate."""
+    stream). Only the first two exposures are read unless ``shortest_s`` (the shortest of the times to check against
+    one exposure) comes near one exposure at their rate."""
     from ocusim.recording import SESSION_CHECKS
     from tracking.stream import ScanResult, StreamError, scan_stream, stream_info
 
@@ -148,7 +152,7 @@ def _source_rate(path: Path, duration_s: float) -> float | None:
         messages.close()
     if rough is None or rough <= 0:
         return None
-    if duration_s >= 4.0 / rough:  # clear of one exposure whatever the capture times' jitter: no need to read more
+    if shortest_s >= 4.0 / rough:  # clear of one exposure whatever the capture times' jitter: no need to read more
         return rough
     try:  # near the limit: the rate exactly as the run will take it
         hz = stream_info(path, SESSION_CHECKS)["camera_hz"]
@@ -206,14 +210,14 @@ def _photocoagulation(args: argparse.Namespace, argv: list[str], console) -> int
             console.print(f"note: {escape(note)}")
         sc = result.score
         if sc:
-            console.print(f"score: {sc['shots']} shots, {sc['burns']} burns, grades "
+            console.print(f"score: {plural(sc['shots'], 'shot')}, {plural(sc['burns'], 'burn')}, grades "
                           + ", ".join(f"{k} {v}" for k, v in sc["grades"].items())
                           + "; forbidden " + ", ".join(f"{k} {v}" for k, v in sc["forbidden"].items())
                           + "; no burn " + ", ".join(f"{k} {v}" for k, v in sc["no_burn"].items()))
             for tg in sc["targets"]:
                 ring = "" if tg["ring_distance_mm_mean"] is None else \
                     f", {tg['ring_distance_mm_mean']:.3f} mm from the ring"
-                console.print(f"  {tg['name']} ({tg['kind']}): {tg['burns']} burns, coverage "
+                console.print(f"  {tg['name']} ({tg['kind']}): {plural(tg['burns'], 'burn')}, coverage "
                               f"{100 * tg['coverage']:.1f} %{ring}")
     return report_end(console, _Ended(result))
 
@@ -255,7 +259,8 @@ def report_end(console, result) -> int:
     from ocusim.interrupts import sender_of, stop_phrase
     from ocusim.session import signal_of
 
-    kept = escape(f"after {result.simulated_s:.3f} s simulated; {result.frames} frames kept in {result.stream}")
+    kept = escape(f"after {result.simulated_s:.3f} s simulated; {plural(result.frames, 'frame')} kept in "
+                  f"{result.stream}")
     signum = signal_of(result.stopped_by)
     if result.stopped_by == "window closed":
         console.print(f"window closed {kept}", soft_wrap=True)
@@ -295,16 +300,19 @@ def _print(console, s: dict) -> None:
                       f"{', '.join(s['snapshots']) or '(none: no snapshot time within the run)'}")
     if s.get("window"):
         w = s["window"]
-        console.print(f"window ({w['mode']}): {w['shown']} frames shown, {w['dropped']} skipped while it was busy")
+        console.print(f"window ({w['mode']}): {plural(w['shown'], 'frame')} shown, {w['dropped']} skipped while it "
+                      "was busy")
     if s.get("tissue"):
         t = s["tissue"]
-        console.print(f"membrane: {t['nodes']} nodes, {t['triangles']} intact triangles, "
-                      f"{100 * t['detached_share']:.1f} % peeled off, {t['grasped_nodes']} nodes in the forceps, "
-                      f"{t['torn_springs']} springs torn; tip on the retina {1000 * t['contact_force_n']:.2f} mN")
+        console.print(f"membrane: {plural(t['nodes'], 'node')}, {plural(t['triangles'], 'intact triangle')}, "
+                      f"{100 * t['detached_share']:.1f} % peeled off, {plural(t['grasped_nodes'], 'node')} in the "
+                      f"forceps, {plural(t['torn_springs'], 'spring')} torn; tip on the retina "
+                      f"{1000 * t['contact_force_n']:.2f} mN")
         if t.get("vitreous"):
             g = t["vitreous"]
-            console.print(f"vitreous: {g['elements']} elements left, {g['stained_elements']} of them stained, "
-                          f"{g['removed_volume_mm3']:.2f} mm³ removed, {g['retinal_breaks']} retinal breaks, "
-                          f"{g['coupled_nodes']} membrane nodes carried")
+            console.print(f"vitreous: {plural(g['elements'], 'element')} left, {g['stained_elements']} of them "
+                          f"stained, {g['removed_volume_mm3']:.2f} mm³ removed, "
+                          f"{plural(g['retinal_breaks'], 'retinal break')}, "
+                          f"{plural(g['coupled_nodes'], 'membrane node')} carried")
     if s.get("events"):
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))

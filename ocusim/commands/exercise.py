@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mechanical.settings import plural
+
 __all__ = ["add_parser", "run"]
 
 
@@ -44,9 +46,9 @@ def _asks(ex) -> str:
 
     targets, spare = laser_asks(ex)
     if not targets:
-        return f"{len(ex.targets)} targets"
-    point = f"{len(ex.targets)} targets, " if ex.targets else ""
-    return (f"{point}{len(targets)} laser target{'s' if len(targets) != 1 else ''} ({'; '.join(targets)}), {spare}, "
+        return plural(len(ex.targets), "target")
+    point = f"{plural(len(ex.targets), 'target')}, " if ex.targets else ""
+    return (f"{point}{plural(len(targets), 'laser target')} ({'; '.join(targets)}), {spare}, "
             f"{ex.context.duration_s:g} s a run")
 
 
@@ -115,7 +117,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 records.audit(actor.name, "exercise.add", True, ex.name)
             state = "available" if available(ex) else "not available yet"
             print(f"{args.file}: exercise {ex.name} ({ex.mode}, {_asks(ex)}, "
-                  f"{len(ex.categories)} categories, {len(ex.penalties)} penalties): ok, {state}"
+                  f"{plural(len(ex.categories), 'category', 'categories')}, "
+                  f"{plural(len(ex.penalties), 'penalty', 'penalties')}): ok, {state}"
                   + (": added to the records" if args.verb == "add" else ""))
             return 0
         curriculum = curriculum_with(records.exercise_texts())

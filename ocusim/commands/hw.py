@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
@@ -299,7 +300,7 @@ def _summary(report, wait: Waited | None = None) -> str:
     else:
         took = (f"{wait.s + report.wall_s:.2f} s (waited {wait.s:.2f} s for the host's START, which never came: "
                 "nothing streamed, 0 s of device time)")
-    line = (f"{sum(report.sent.values())} frames sent in {took}"
+    line = (f"{plural(sum(report.sent.values()), 'frame')} sent in {took}"
             + (": " + ", ".join(f"{k} {v}" for k, v in sorted(report.sent.items())) if report.sent else ""))
     if ns.get("no_host") or ns.get("overflow"):
         line += f"; not sent (no host connected: {ns.get('no_host', 0)}; output full: {ns.get('overflow', 0)})"
@@ -307,7 +308,7 @@ def _summary(report, wait: Waited | None = None) -> str:
         line += f"; not streamed while the host had stopped it: {ns['stopped']}"
     if report.faults:
         line += "; faults: " + ", ".join(
-            f"{k} {v}" + (f" ({ns.get(k, 0)} frames withheld)" if k in ("silence", "disconnect") else "")
+            f"{k} {v}" + (f" ({plural(ns.get(k, 0), 'frame')} withheld)" if k in ("silence", "disconnect") else "")
             for k, v in sorted(report.faults.items()))
     if report.behind_s > 0.01:
         line += f"; fell behind by up to {report.behind_s * 1e3:.1f} ms"
@@ -363,7 +364,7 @@ def _slitlamp_source(args: argparse.Namespace, description):
             script, end = session_script(args.source)
         except ConfigError as e:
             raise CliError(str(e)) from e
-        what = f"{args.source}: {len(script.keyframes)} settings recorded over {end:.3f} s"
+        what = f"{args.source}: {plural(len(script.keyframes), 'setting')} recorded over {end:.3f} s"
     else:
         from mechanical.rig import default_rig, load_rig
         from ocusim.live_photocoagulation import barrage_script
@@ -371,7 +372,7 @@ def _slitlamp_source(args: argparse.Namespace, description):
         rig = load_rig(args.rig) if args.rig else default_rig()
         script = barrage_script(rig, args.exercise)
         end = script.end_s + 1.0
-        what = f"{script.name}: {len(script.keyframes)} keyframes over {script.end_s:.3f} s"
+        what = f"{script.name}: {plural(len(script.keyframes), 'keyframe')} over {script.end_s:.3f} s"
     src = script_source(script, description, args.duration or end, f"ocusim emulator: slit lamp, {script.name}"[:60])
     note = (f"the slit lamp's sensor card ({len(description.sensors)} channels at "
             f"{description.settings.sensor_hz:g} Hz) playing {what}")
@@ -423,9 +424,9 @@ def _source(args: argparse.Namespace, description):
     src = frames_source(all_frames(), n, float(info["camera_hz"]), description, controls=controls,
                         duration_s=args.duration, name=f"ocusim emulator: {args.stream.name}")
     src.duration_s = args.duration or (int(info["last_frame"]) + 1) / float(info["camera_hz"])
-    note = f"{args.stream}: {info['frames']} exposures of {n} cameras at {info['camera_hz']:g} Hz"
+    note = f"{args.stream}: {plural(info['frames'], 'exposure')} of {plural(n, 'camera')} at {info['camera_hz']:g} Hz"
     if controls:
-        note += f", {len(controls)} control changes on the sensor card"
+        note += f", {plural(len(controls), 'control change')} on the sensor card"
     return src, note
 
 
@@ -533,7 +534,8 @@ def _monitor(args: argparse.Namespace) -> int:
             if not args.quiet and time.monotonic() - last_line > 1.0:
                 last_line = time.monotonic()
                 st = reader.stats
-                _say(f"{last_line - t0:8.3f} s  {exposures} exposures, {st.frames_ok} frames ok, {st.corrupt} "
+                _say(f"{last_line - t0:8.3f} s  {plural(exposures, 'exposure')}, {plural(st.frames_ok, 'frame')} ok, "
+                     f"{st.corrupt} "
                      f"corrupt, {st.lost} lost, {st.repeated} repeated, {st.out_of_order} out of order")
             time.sleep(0.005)
     finally:
@@ -549,7 +551,8 @@ def _monitor(args: argparse.Namespace) -> int:
                           "stats": st.to_json(), "hello": None if reader.hello is None else reader.hello.__dict__,
                           "sensors": {k: v.value for k, v in reader.sensors().items()},
                           "events": [{"t": e.arrival_s - t0, "kind": e.kind, "data": e.data} for e in events]}))
-    _say(f"{args.link}: {exposures} exposures, {st.frames_ok} frames ok, {st.corrupt} corrupt, {st.lost} lost, "
+    _say(f"{args.link}: {plural(exposures, 'exposure')}, {plural(st.frames_ok, 'frame')} ok, {st.corrupt} corrupt, "
+         f"{st.lost} lost, "
          f"{st.repeated} repeated, {st.out_of_order} out of order, {st.bytes} bytes")
     if stopped_by:
         _say(f"{stop_phrase(stopped_by[0])} at {time.monotonic() - t0:.3f} s")

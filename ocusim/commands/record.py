@@ -6,6 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                                                                  inputs=input_files(args)))
         except OSError as e:
             raise output_error(e, args.out) from e
-    console.print(f"{result.frames} exposures of {result.cameras} cameras, "
+    console.print(f"{plural(result.frames, 'exposure')} of {plural(result.cameras, 'camera')}, "
                   f"{result.simulated_s:.3f} s -> {result.stream}")
     return _say_stop(console, result.stopped_by, result.simulated_s, result.stream)
 
@@ -171,7 +172,8 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
         except OSError as e:
             raise output_error(e, args.out) from e
     st = sources.stats
-    console.print(f"{recorder.frames} exposures -> {args.out}; {st.read} sets read, {st.out_of_sync} dropped out of "
+    console.print(f"{plural(recorder.frames, 'exposure')} -> {args.out}; {plural(st.read, 'set')} read, "
+                  f"{st.out_of_sync} dropped out of "
                   f"sync (worst spread {st.worst_spread_ms:.2f} ms, tolerance {tolerance:g} ms)")
     if sources.ended is not None:
         console.print(f"ended: {sources.ended}", markup=False, highlight=False, soft_wrap=True)

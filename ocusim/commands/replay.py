@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import print_truth, stamp
 
 __all__ = ["add_parser", "run"]
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        console.print(f"replayed {result.frames} frames of {args.stream}"
+        console.print(f"replayed {plural(result.frames, 'frame')} of {args.stream}"
                       + (f" -> {args.out}" if args.out else ""))
         console.print(f"spots rejected (non-finite or outside the image): {result.rejected_spots}; unmatched "
                       f"(reflections, noise): {result.unmatched_spots}; camera messages missing: "
@@ -169,12 +170,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             console.print(line, highlight=False, markup=False)
         print("ocusim: error: " + damage_summary(args.stream, result.broken_at_byte, len(result.damage),
                                                  len(result.bad_messages),
-                                                 f"the {result.frames} intact frames were replayed"), file=sys.stderr)
+                                                 f"the {plural(result.frames, 'intact frame')} "
+                                                 f"{'was' if result.frames == 1 else 'were'} replayed"),
+              file=sys.stderr)
         return 1
     if not result.finished:
         reached = "no frame" if result.last_frame is None else f"up to frame {result.last_frame}"
         print(f"ocusim: error: {args.stream}: cut off: the file was not finished (no footer), though every record in "
-              f"it is intact; the {result.frames} frames it holds ({reached}) were replayed", file=sys.stderr)
+              f"it is intact; the {plural(result.frames, 'frame')} it holds ({reached}) "
+              f"{'was' if result.frames == 1 else 'were'} replayed", file=sys.stderr)
         return 1
     if result.frames == 0:
         from ocusim.commands.stream import no_exposures
@@ -182,8 +186,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"ocusim: error: {args.stream}: {no_exposures(args.stream)}", file=sys.stderr)
         return 1
     if compared is not None and not compared.equal:
-        how = ([f"{len(compared.differing_frames)} of {compared.compared} exposures differ, the first at frame "
-                f"{compared.differing_frames[0]}"] if compared.differing_frames else [])
+        how = ([f"{len(compared.differing_frames)} of {plural(compared.compared, 'exposure')} differ, the first at "
+                f"frame {compared.differing_frames[0]}"] if compared.differing_frames else [])
         how += [f"{len(compared.not_replayed)} expected not replayed"] if compared.not_replayed else []
         how += [f"{len(compared.not_expected)} replayed not expected"] if compared.not_expected else []
         print(f"ocusim: error: {args.stream}: the replay differs from {args.expect}: " + "; ".join(how),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from mechanical.settings import plural
+
 __all__ = ["add_parser", "run"]
 
 
@@ -99,7 +101,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                                                    for r in differ},
                               "refused": failed}))
         else:
-            print(f"rescored {sum(r.score is not None for r in results)} of {len(sessions)} sessions"
+            print(f"rescored {sum(r.score is not None for r in results)} of {plural(len(sessions), 'session')}"
                   + (f" ({len(differ)} unlike the score in their session file: named above)" if differ else ""))
         for line in failed:
             print(f"ocusim: error: {line}", file=sys.stderr)

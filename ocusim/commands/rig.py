@@ -35,7 +35,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         check_output(args.dir, True, "rig export", folder=True)
         files = [args.dir / "rig.toml", *(args.dir / rel for rel in rig.camera_model_texts())]
         for f in files:
-            check_output(f, args.force, "rig export")
+            check_output(f, args.force, "rig export", parents=True)  # cameras/ is the export's own
         try:
             rig.save(args.dir)
         except OSError as e:

@@ -8,6 +8,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
@@ -179,7 +180,6 @@ def _options(args: argparse.Namespace):
             parse_faults(args.faults)
         except FaultSpecError as e:
             raise CliError(str(e), EXIT_USAGE) from e
-    check_link_named(args.link)
     if args.igtl is not None:
         from mechanical.settings import Range
 
@@ -230,6 +230,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from ocusim.config import apply
 
     console = Console(stderr=True)
+    # an empty --link first: a link that names nothing is the more basic mistake than what it conflicts with
+    check_link_named(args.link)
     _refuse_for_photocoagulation(args)
     options = _options(args)
     check_input_file("--maneuver", args.maneuver)
@@ -263,7 +265,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     try:
         # Warp starts (quietly) once the view's thread is building its scene: the two overlap
         result = run_live(config, options, stamp(argv) | {"seed": str(config.demo.seed)}, say=say,
-                          check_outputs=lambda: _check_session_output(options.session, args.force, input_files(args)),
+                          check_outputs=lambda: _check_session_output(options.session, args.force, input_files(args),
+                                                                      parents=args.session is None),
                           after_view_start=cuda_device_count,
                           extra_stages=None if exercise is None else exercise.stages, **more)
     except OSError as e:
@@ -361,18 +364,19 @@ def _exercise(args: argparse.Namespace, config, session: Path) -> _Exercise:
     return _Exercise(plan, user.name)
 
 
-def _check_session_output(session: Path, force: bool, inputs: list[tuple[str, Path]]) -> Path:
+def _check_session_output(session: Path, force: bool, inputs: list[tuple[str, Path]], parents: bool = False) -> Path:
     """``check_output`` for ``--session``, and with ``force`` never over an exercise run's session file: the training
     records point at such files (recorded, or waiting in the pending queue, or to be recorded by hand), so
     overwriting one would lose a trainee's evidence. A plain run cannot tell which records refer to it (it needs no
-    login), so it refuses every such file.
+    login), so it refuses every such file. ``parents``: the default session's folder (``sessions/``) is created; a
+    ``--session`` whose folder does not exist is refused, as every output file's is.
 
     Raises:
         CliError: as ``check_output``; or the file holds an exercise run (exit 1).
     """
     from training.session_data import exercise_run_in
 
-    check_output(session, force, "--session", inputs=inputs)
+    check_output(session, force, "--session", inputs=inputs, parents=parents)
     if force and session.is_file() and (topic := exercise_run_in(session)) is not None:
         raise CliError(f"--session {session}: holds an exercise run (its {topic}), which the training records may "
                        "refer to; --force does not overwrite it: move it away first, or choose another --session")
@@ -481,7 +485,8 @@ def _print(console, s: dict, mode: str = "vitrectomy") -> None:
     lat = s["input_to_frame"]
     if lat["inputs"]:
         console.print(f"input to frame: median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, max "
-                      f"{lat['max_ms']:.1f} ms over {lat['inputs']} inputs and {lat['frames']} frames")
+                      f"{lat['max_ms']:.1f} ms over {plural(lat['inputs'], 'input')} and "
+                      f"{plural(lat['frames'], 'frame')}")
     if s["first_frame_s"] is not None:
         st = s["start"]
         parts = [f"interpreter and imports {st['to_main_s']:.2f} s", f"build {st['build_s']:.2f} s"]
@@ -495,8 +500,8 @@ def _print(console, s: dict, mode: str = "vitrectomy") -> None:
         console.print(f"first frame {s['first_frame_s']:.2f} s after start: " + " + ".join(parts))
     if s["view"]:
         v = s["view"]
-        console.print(f"view: {v['drawn']} frames drawn, {v['dropped']} due while it drew the last (drawn late, "
-                      f"from a newer state); median draw {v['draw_ms'] or 0:.1f} ms")
+        console.print(f"view: {plural(v['drawn'], 'frame')} drawn, {v['dropped']} due while it drew the last "
+                      f"(drawn late, from a newer state); median draw {v['draw_ms'] or 0:.1f} ms")
     print_stages(console, s["stages"])
     if s.get("events"):
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in s["events"].items()))

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from mechanical.settings import plural
 from ocusim.commands.common import EXIT_USAGE, CliError, check_input_file, cuda_device_count, exit_code_for
 
 __all__ = ["add_parser", "run"]
@@ -120,14 +121,14 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         if res.equal:
             left = res.uncompared
             if left is None:
-                console.print(f"{args.file}: the replay equals the recording: {res.events_compared} events and "
-                              f"{res.tissue_compared} tissue checksums over {res.simulated_s:.3f} s")
+                console.print(f"{args.file}: the replay equals the recording: {_compared(res)} over "
+                              f"{res.simulated_s:.3f} s")
             else:  # cut off: only what the checksums prove is compared
                 proven = ("" if left.proven_to_s is None else
                           f" (its checksums prove the file to t = {left.proven_to_s:.3f} s)")
                 console.print(f"{args.file}: cut off: the replay equals the recording up to t = "
                               f"{left.compared_to_s:.3f} s, its last tissue checksum that its checksums prove"
-                              f"{proven}: {res.events_compared} events and {res.tissue_compared} tissue checksums; "
+                              f"{proven}: {_compared(res)}; "
                               f"{left.describe()}", markup=False, highlight=False, soft_wrap=True)
             for note in res.notes:
                 console.print(f"note: {note}")
@@ -141,6 +142,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                              say=None if args.quiet else (lambda line: console.print(line)))
     console.print(f"replayed to {reached:.3f} s")
     return 0
+
+
+def _compared(res) -> str:
+    """What a check compared: ``N events and M tissue checksums``, each in its number."""
+    from mechanical.settings import plural
+
+    return f"{plural(res.events_compared, 'event')} and {plural(res.tissue_compared, 'tissue checksum')}"
 
 
 def _stopped(console, path: Path, res) -> int:
@@ -157,8 +165,8 @@ def _stopped(console, path: Path, res) -> int:
         console.print(f"{at}: before it, the replay differs from the recording: {res.difference}", markup=False,
                       highlight=False)
         return 1
-    console.print(f"{at}: the replay equals the recording up to there ({res.events_compared} events and "
-                  f"{res.tissue_compared} tissue checksums); not checked after it", markup=False, highlight=False)
+    console.print(f"{at}: the replay equals the recording up to there ({_compared(res)}); not checked after it",
+                  markup=False, highlight=False)
     return exit_code_for(res.stopped_by)
 
 
@@ -200,14 +208,15 @@ def _info(args: argparse.Namespace, console) -> int:
         print(json.dumps(out))
     else:
         if mode == "photocoagulation":
-            held = f"{counts.get(SETTINGS_TOPIC, 0)} slit-lamp settings, {events.get('laser_shot', 0)} laser shots"
+            held = (f"{plural(counts.get(SETTINGS_TOPIC, 0), 'slit-lamp setting')}, "
+                    f"{plural(events.get('laser_shot', 0), 'laser shot')}")
         else:
-            held = f"{out['exposures']} exposures"
+            held = plural(out["exposures"], "exposure")
         console.print(f"[bold]{sf.path}[/]: session format {sf.format}, {mode}, {held} over {duration:.3f} s; made by "
                       f"{out['command']}")
         console.print(f"checksums: {sf.checkpoints} verified, the first {sf.proven_bytes} bytes proven"
                       + ("" if sf.proven_t is None else f" (to t = {sf.proven_t:.3f} s)")
-                      + (f"; {sf.unproven} records after the last checksum" if sf.unproven else ""))
+                      + (f"; {plural(sf.unproven, 'record')} after the last checksum" if sf.unproven else ""))
         console.print("channels: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(events.items())))
         console.print("attachments: " + ", ".join(out["attachments"]))

@@ -73,15 +73,30 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
+    from mechanical.settings import plural
     from ocusim.commands.common import CliError, check_output
     from ocusim.commands.damage import damage_lines
     from ocusim.recording import SESSION_CHECKS
-    from tracking.stream import recover_stream, stream_info
+    from tracking.stream import stream_info
 
     if args.input.resolve() == args.output.resolve():
         raise CliError(f"{args.output}: the copy must be another file than the damaged one")
     check_output(args.output, args.force, "output")
-    got = recover_stream(args.input, args.output, SESSION_CHECKS)
+    got = _recover_into(args.input, args.output)
+    if got.messages == 0:  # a copy with no message saves nothing: none is left, and an existing output stays
+        left = (f"{plural(len(got.damage), 'damaged byte range')} and "
+                f"{plural(len(got.bad_messages), 'malformed message')} left out")
+        if args.json:
+            print(json.dumps({"input": str(args.input), "output": None, "messages": 0,
+                              "attachments": got.attachments, "frames": 0,
+                              "damage_left_out": [d.describe() for d in got.damage],
+                              "bad_messages_left_out": [b.to_json() for b in got.bad_messages],
+                              "session": False, "note": None}))
+        else:
+            before = stream_info(args.input, SESSION_CHECKS)
+            for line in damage_lines(before["damage"], before["bad_messages"]):
+                print(line)
+        raise CliError(f"{args.input}: no intact message to copy ({left}); nothing saved to {args.output}")
     after = stream_info(args.output, SESSION_CHECKS)
     session = _session_note(args.input, args.output, after["metadata"])  # the input's metadata, copied as it is
     payload = {"input": str(args.input), "output": str(args.output), "messages": got.messages,
@@ -95,12 +110,35 @@ def _recover(args: argparse.Namespace) -> int:
         before = stream_info(args.input, SESSION_CHECKS)
         for line in damage_lines(before["damage"], before["bad_messages"]):
             print(line)
-        print(f"wrote {args.output}: {got.messages} messages ({after['frames']} frames), {got.attachments} "
-              f"attachments; left out {len(got.damage)} damaged byte ranges and {len(got.bad_messages)} malformed "
-              "messages")
+        print(f"wrote {args.output}: {plural(got.messages, 'message')} ({plural(after['frames'], 'frame')}), "
+              f"{plural(got.attachments, 'attachment')}; left out {plural(len(got.damage), 'damaged byte range')} "
+              f"and {plural(len(got.bad_messages), 'malformed message')}")
     if session is not None:
         print(f"ocusim: note: {session}", file=sys.stderr)
     return 0
+
+
+def _recover_into(src: Path, dst: Path):
+    """``recover_stream`` into a hidden file beside ``dst`` (beside the file a link points at), put in its place
+    only where at least one message was copied: a recovery that fails (an input that is not MCAP, an interrupt) or
+    saves no message leaves an existing output as it was and no new one. An output that is no regular file (a
+    device) is written directly."""
+    import os
+
+    from ocusim.recording import SESSION_CHECKS
+    from tracking.stream import recover_stream
+
+    target = Path(os.path.realpath(dst))
+    if target.exists() and not target.is_file():
+        return recover_stream(src, target, SESSION_CHECKS)
+    part = target.with_name(f".{target.name}.{os.getpid()}.part")
+    try:
+        got = recover_stream(src, part, SESSION_CHECKS)
+        if got.messages:
+            os.replace(part, target)
+        return got
+    finally:
+        part.unlink(missing_ok=True)
 
 
 def _session_note(src: Path, dst: Path, metadata: dict) -> str | None:

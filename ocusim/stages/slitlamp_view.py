@@ -26,7 +26,7 @@ from ocusim.stages.live_view import LiveViewStage
 from ocusim.state import Controls, InstrumentPoses, SimState
 
 __all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "SlitLampDraw", "SlitLampSnapshot", "SlitLampViewStage",
-           "SlitLampViewThread", "draw_views"]
+           "SlitLampViewThread", "draw_views", "laser_status", "view_label", "with_status"]
 
 STEREO_BASE_MM = 22.0  # the binocular's objectives: a 13-degree convergence at a 100 mm working distance
 FOV_DEG = 22.0  # the field at magnification 5 (the lowest)
@@ -88,7 +88,7 @@ class SlitLampViewStage:
 
 
 def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
-               T_rig_eye: np.ndarray) -> dict[str, np.ndarray]:
+               T_rig_eye: np.ndarray, info: dict | None = None) -> dict[str, np.ndarray]:
     """The slit lamp's two views (see the module docstring): ``{"left", "right"}`` (H, W, 3) uint8.
 
     Args:
@@ -96,6 +96,8 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
             (``mechanical.three_mirror.LensGeometry``; its pose is set here from the settings' joystick).
         center_mm: (3,) the eye centre, rig frame, mm. s: the slit lamp's settings.
         T_rig_eye: (4, 4) the patient's eye pose (its rotation about ``center_mm``).
+        info: a dict to fill, or None: ``aim_view`` the view the aiming beam reaches the retina through
+            (``central``, ``mirror_1`` ..), or None where it reaches none (off the lens, the iris).
     """
     from mechanical.slitlamp import laser_beam
     from mechanical.three_mirror import LensPose
@@ -121,6 +123,8 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
     aim = None
     if tr.retina_mm is not None:
         aim = AimBeam(tr.retina_mm - c, tr.view, max(s.laser_spot_um * 1e-3, 0.05), 0.8)
+    if info is not None:
+        info["aim_view"] = tr.view if tr.retina_mm is not None else None
     out = {}
     for side, dx in (("left", -STEREO_BASE_MM / 2), ("right", STEREO_BASE_MM / 2)):
         pos = (s.x_mm - c[0] + dx, s.y_mm - c[1], s.z_mm - c[2] + WORKING_DISTANCE_MM)
@@ -134,6 +138,58 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
                         edge_px=max(2.0, 0.15 * s.slit_width_mm * px_per_mm))
         lens = ThinLens(APERTURE_MM, WORKING_DISTANCE_MM, cam.fx)
         out[side] = r.render(cam, slit, lens, mirrors, central, front, aim).image
+    return out
+
+
+def view_label(view: str | None) -> str:
+    """The view the aiming beam goes through as the trainee names it: ``central lens``, ``73 deg mirror`` (the
+    mirror's inclination, as the lens is engraved), ``off the lens`` for none."""
+    from mechanical.three_mirror import CENTRAL, MIRRORS
+
+    if view == CENTRAL:
+        return "central lens"
+    for m in MIRRORS:
+        if m.name == view:
+            return f"{m.inclination_deg:g} deg mirror"
+    return "off the lens"
+
+
+def laser_status(s: SlitLampSettings, aim_view: str | None) -> str:
+    """The laser console's line under the slit-lamp view: READY or STANDBY, FIRE while the pedal is down, the
+    power, the exposure, the spot, the pattern (n x m, when not single shots), the view the aiming beam lands
+    through (:func:`view_label`) and the magnification; ASCII only (the window's Hershey font has no µ or °)."""
+    state = "READY" if s.laser_ready else "STANDBY"
+    if s.fire:
+        state += " FIRE" if s.laser_ready else " aim only"
+    parts = [state, f"{s.laser_power_mw:.0f} mW", f"{s.laser_duration_ms:.0f} ms", f"{s.laser_spot_um:.0f} um"]
+    if s.pattern_rows * s.pattern_cols > 1:
+        parts.append(f"{s.pattern_rows}x{s.pattern_cols}")
+    parts += [f"aim: {view_label(aim_view)}", f"x{s.magnification:g}"]
+    return "  ".join(parts)
+
+
+READY_RGB = (120, 255, 120)  # the console's ready lamp: green
+STANDBY_RGB = (255, 220, 80)  # standby: the amber of the band over the view
+
+
+def with_status(views: dict, text: str, ready: bool) -> dict:
+    """Copies of the views with ``text`` on a dark band along the bottom of each (the laser console's line: below
+    the slit, where the lens body is black), in green while the laser is ready, amber in standby; the text is
+    shrunk to fit the view's width rather than cut."""
+    import cv2
+
+    out = {}
+    for name, img in views.items():
+        img = img.copy()
+        h, w = img.shape[:2]
+        scale = max(0.35, w / 1400.0)
+        while scale > 0.3 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > w - 8:
+            scale = max(0.3, 0.95 * scale)  # the font's width is not proportional to its scale: step down
+        band = min(h, int(24 * max(0.35, w / 1400.0) / 0.45))
+        img[h - band:] //= 3
+        cv2.putText(img, text, (4, h - int(7 * scale / 0.45)), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    READY_RGB if ready else STANDBY_RGB, 1, cv2.LINE_AA)
+        out[name] = img
     return out
 
 
@@ -168,6 +224,9 @@ class SlitLampDraw:
     Attributes:
         frames: frames drawn. shown_t: the simulated time of the last frame, s (None before).
         digests: ``(t, hex digest)`` per frame, with ``keep_digests``. overlay: a line written over both views.
+        status: the laser console's line of the last frame (:func:`laser_status`), written along the bottom of
+            both views in the window (:func:`with_status`): the trainee sees the power, exposure, spot, pattern,
+            READY/STANDBY and which view of the lens the aiming beam goes through.
     """
 
     name = "render"
@@ -182,6 +241,7 @@ class SlitLampDraw:
         self.shown_t: float | None = None
         self.digests: list[tuple[float, str]] = []
         self.overlay = ""
+        self.status = ""
 
     def open(self, sim: SimState) -> None:
         from mechanical.three_mirror import EyeFront, LensGeometry
@@ -207,16 +267,20 @@ class SlitLampDraw:
         if self.keep_digests:
             self.digests.append((tick.t, hashlib.sha256(np.ascontiguousarray(retina.texture.source[..., :3]))
                                  .hexdigest()))
-        views = draw_views(self.renderer, self.geometry, self.center_mm, sim.settings, sim.instruments.T_rig_eye)
+        info: dict = {}
+        views = draw_views(self.renderer, self.geometry, self.center_mm, sim.settings, sim.instruments.T_rig_eye,
+                           info)
         sim.views = views
         self.frames += 1
         self.shown_t = tick.t
+        self.status = laser_status(sim.settings, info.get("aim_view"))
         if self.window is not None:
             band = self.band(sim.settings)
             if band:
                 from ocusim.stages.render import _with_overlay  # the vitrectomy view's band, same package
 
                 views = _with_overlay(views, band)
+            views = with_status(views, self.status, sim.settings.laser_ready)
             if not self.window.show(views):
                 failure = self.window.failure
                 sim.request_stop("window closed" if failure is None else f"window lost: {failure}")

@@ -59,3 +59,29 @@ def test_one_exposure_of_the_source_runs(stream, tmp_path, capsys):
 
     summary = json.loads(capsys.readouterr().out)
     assert summary["frames"] == 1 and (out / "stream.mcap").exists()
+
+
+@pytest.mark.parametrize("duration", [None, "0.05"], ids=["no --duration", "with --duration"])
+def test_raw_frames_more_often_than_one_exposure_of_the_source_are_refused_up_front(stream, duration, tmp_path,
+                                                                                      capsys):
+    """``--images-every`` 4 ms is one exposure at the default 250 Hz, so the configured rate lets it pass; the
+    stream's exposure is 5 ms: refused up front (exit 1, before any output), whether or not --duration is given.
+    Before, without --duration it was not checked at all, and the run went ahead."""
+    out = tmp_path / "out"
+    extra = [] if duration is None else ["--duration", duration]
+    capsys.readouterr()
+    code = main(["demo", "--source", str(stream), "--images-every", "0.004", "--out", str(out), "--no-render",
+                 "--quiet", *extra])
+    line = _one_line(capsys)
+    assert code == 1, line
+    assert line.startswith("ocusim: error: --images-every 0.004: shorter than one exposure"), line
+    assert f"at least {1 / HZ:g} s" in line and f"{HZ:g} Hz" in line and str(stream) in line, line
+    assert not out.exists()
+
+
+def test_raw_frames_every_exposure_of_the_source_run(stream, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["demo", "--source", str(stream), "--images-every", f"{1 / HZ:g}", "--out", str(out), "--no-render",
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert (out / "stream.mcap").exists()

@@ -70,8 +70,9 @@ def test_the_text_says_the_gel_after_the_membrane(capsys, tmp_path):
     err = _demo(capsys, tmp_path / "d", "--maneuver", "core_vitrectomy")
     lines = err.splitlines()
     at = next(i for i, line in enumerate(lines) if line.startswith("membrane: "))
-    m = re.fullmatch(r"vitreous: (\d+) elements left, (\d+) of them stained, ([\d.]+) mm³ removed, (\d+) retinal "
-                     r"breaks, (\d+) membrane nodes carried", lines[at + 1].strip())
+    # each count with its noun in its number (1 retinal break, 2 retinal breaks)
+    m = re.fullmatch(r"vitreous: (\d+) elements? left, (\d+) of them stained, ([\d.]+) mm³ removed, (\d+) retinal "
+                     r"breaks?, (\d+) membrane nodes? carried", lines[at + 1].strip())
     assert m, lines[at + 1]
     events, _ = _events_and_config(tmp_path / "d" / "stream.mcap")
     cuts = [e["data"] for e in events if e["kind"] == "cut"]

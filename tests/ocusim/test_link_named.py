@@ -52,3 +52,18 @@ def test_the_check_is_written_once():
     """The message's words live in common.py alone: run.py and hw.py call the one check."""
     holders = sorted(p.name for p in COMMANDS.glob("*.py") if "pyserial URL to read" in p.read_text())
     assert holders == ["common.py"], holders
+
+
+@pytest.mark.parametrize("url", ["", "  "])
+@pytest.mark.parametrize("more", [["--seed", "3"], ["--images-every", "1"], ["--input", "keyboard"]],
+                         ids=["--seed", "--images-every", "--input"])
+def test_an_empty_link_is_named_before_what_it_conflicts_with(url, more, tmp_path, capsys, monkeypatch):
+    """``ocusim run --link '' --seed 3``: the link that names nothing is the more basic mistake, said first (it said
+    ``--seed with --link`` before)."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(CliError) as e:
+        check_link_named(url)
+    code = main(["run", "--no-render", "--duration", "1", "--quiet", "--link", url, *more])
+    line = _one_line(capsys)
+    assert code == 2 and line == f"ocusim: error: {e.value}", line
+    assert not (tmp_path / "sessions").exists()

@@ -40,6 +40,10 @@ def session(tmp_path_factory) -> Path:
     return path
 
 
+# how the line counts them (one in the singular)
+WORDS = {0: "0 tissue checksums", 1: "1 tissue checksum"}
+
+
 @pytest.mark.parametrize(("sig", "tick", "code", "said", "checksums"), [
     (signal.SIGINT, 300, 130, "interrupted (SIGINT from ", 0),
     (signal.SIGTERM, 1200, 143, "stopped by SIGTERM from ", 1),  # after the first checksum (tick 999): compared
@@ -53,7 +57,7 @@ def test_a_signal_stops_the_check_with_no_verdict_of_difference(session, sig, ti
     assert code_got == code, err
     t = (tick + 1) / 1000  # stopped at the end of the tick it came in (the session's physics at 1 kHz)
     assert f"{said}{_me()}" in err and f") at t = {t:.3f} s of 2.000 s: {session}: the replay equals the " \
-        f"recording up to there (0 events and {checksums} tissue checksums); not checked after it" in err, err
+        f"recording up to there (0 events and {WORDS[checksums]}); not checked after it" in err, err
     assert "differs" not in err and "Traceback" not in err, err
     res = json.loads(out.strip().splitlines()[-1])
     assert res["equal"] is None and res["difference"] is None, res

@@ -318,6 +318,83 @@ def test_recover_writes_a_file_the_official_reader_validates_and_replays_the_sam
     assert p.returncode == 1 and "exists; pass --force" in _one_error_line(p)
 
 
+def _chunk_reads(path: Path, chunks: list[Chunk]) -> list[bool]:
+    """Whether each of ``chunks`` (the clean layout's) still decodes, CRC checked, by the official reader's decoder."""
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk as McapChunk
+    from mcap.stream_reader import breakup_chunk
+
+    data = path.read_bytes()
+    ok = []
+    for c in chunks:
+        try:
+            chunk = McapChunk.read(ReadDataStream(io.BytesIO(data[c.start + 9:c.end])))
+            list(breakup_chunk(chunk, validate_crc=True))
+            ok.append(True)
+        except Exception:  # noqa: BLE001 - any failure to decode is a chunk lost
+            ok.append(False)
+    return ok
+
+
+def test_a_recovery_that_saves_no_message_says_so_leaves_no_file_and_keeps_an_old_one(clean, tmp_path):
+    """Every chunk's records overwritten (each chunk's CRC fails by the official reader): nothing can be copied, so
+    the recovery says so, exits 1 and leaves no output (nor a part file); an existing output (--force) stays as it
+    was. Before, it wrote an empty copy and exited 0."""
+    data = bytearray(clean.data)
+    rng = random.Random(21)
+    for c in clean.chunks:
+        data[c.start + 50:c.end] = _noise(rng, c.end - c.start - 50)
+    bad = _write(tmp_path, "bad.mcap", bytes(data))
+    assert not any(_chunk_reads(bad, clean.chunks))  # the official reader decodes none of them
+    folder = tmp_path / "out"
+    folder.mkdir()
+    out = folder / "recovered.mcap"
+    p = _run(["stream", "recover", str(bad), str(out)])
+    line = _one_error_line(p)
+    assert p.returncode == 1, p.stderr
+    assert line.startswith(f"ocusim: error: {bad}: no intact message to copy (") and str(out) in line, line
+    assert list(folder.iterdir()) == []
+    out.write_bytes(b"an earlier copy")
+    p = _run(["stream", "recover", str(bad), str(out), "--force", "--json"])
+    assert p.returncode == 1 and "no intact message to copy" in _one_error_line(p)
+    assert json.loads(p.stdout)["messages"] == 0 and json.loads(p.stdout)["output"] is None
+    assert out.read_bytes() == b"an earlier copy" and [q.name for q in folder.iterdir()] == ["recovered.mcap"]
+
+
+def test_a_stream_without_messages_recovers_to_nothing(tmp_path):
+    """An intact MCAP file of the official writer with a channel and no message: nothing to save, exit 1, no file."""
+    src = tmp_path / "empty.mcap"
+    with open(src, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        w.register_channel("/cameras/0/spots", "json", 0)
+        w.finish()
+    with open(src, "rb") as f:
+        assert sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages()) == 0
+    out = tmp_path / "copy.mcap"
+    p = _run(["stream", "recover", str(src), str(out)])
+    assert p.returncode == 1 and f"{src}: no intact message to copy" in _one_error_line(p)
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["empty.mcap"]
+
+
+def test_one_damaged_range_is_said_in_the_singular(clean, tmp_path):
+    """One spots chunk with noise in it (the official reader fails that chunk alone): the recovery's line says
+    ``1 damaged byte range``, not ``1 damaged byte ranges``."""
+    data = bytearray(clean.data)
+    spots = [c for c in clean.chunks if c.frames and not any(t.endswith("/image") for t in c.topics)
+             and c.end - c.start > 50 + 256 + 64]
+    target = spots[len(spots) // 2]
+    data[target.start + 50:target.start + 50 + 256] = _noise(random.Random(8), 256)
+    bad = _write(tmp_path, "bad.mcap", bytes(data))
+    reads = _chunk_reads(bad, clean.chunks)
+    assert reads.count(False) == 1 and not reads[clean.chunks.index(target)]
+    p = _run(["stream", "recover", str(bad), str(tmp_path / "copy.mcap")])
+    assert p.returncode == 0, p.stderr
+    assert "left out 1 damaged byte range and 0 malformed messages" in p.stdout, p.stdout
+
+
 def test_recover_refuses_to_overwrite_its_input(clean, tmp_path):
     src = _write(tmp_path, "s.mcap", clean.data)
     p = _run(["stream", "recover", str(src), str(src), "--force"])

@@ -229,7 +229,7 @@ def test_an_expert_rescores_their_students_only(db_url, centre, cli):
     assert list(json.loads(out)["scores"]) == [str(ids["sam"])]
     assert {s.user.name: len(s.scores) for s in r.sessions()} == {"sam": 2, "ann": 1}
     code, out, _ = cli("rescore", "--serial", "--db", url)
-    assert out == "rescored 1 of 1 sessions\n"
+    assert out == "rescored 1 of 1 session\n"
     login(cli, "root", url)
     code, out, _ = cli("rescore", "--serial", "--json", "--db", url)
     assert code == 0 and sorted(json.loads(out)["scores"]) == sorted(str(i) for i in ids.values())
