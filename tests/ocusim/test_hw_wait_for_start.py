@@ -34,22 +34,33 @@ def _emulator(link: Path) -> subprocess.Popen:
                              "--json", "--wait-for-start"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_the_wait_for_start_is_said_as_long_as_the_host_held_it(tmp_path):
+def _host(tmp_path: Path, act) -> tuple[int, str, str, float]:
+    """An emulator waiting for START over a real pty pair, and a host that does ``act(reader, emu)`` once the
+    emulator's hello came: the emulator's return code, stdout, stderr, and how long the host saw it wait (s, from
+    the hello to the end of ``act``)."""
     link = tmp_path / "tty"
     reader = LinkReader(str(link), load_link_description(), n_cameras=3, wait_for_port=True).open()
     emu = _emulator(link)
     try:
         _hello(reader)
         seen = time.monotonic()  # the emulator is waiting from before its hello
-        time.sleep(WAIT_S)
-        reader.command(Opcode.START)
+        act(reader, emu)
         held = time.monotonic() - seen
         out, err = emu.communicate(timeout=60)
     finally:
         if emu.poll() is None:
             emu.kill()
         reader.close()
-    assert emu.returncode == 0, err
+    return emu.returncode, out, err, held
+
+
+def test_the_wait_for_start_is_said_as_long_as_the_host_held_it(tmp_path):
+    def start_later(reader, emu) -> None:
+        time.sleep(WAIT_S)
+        reader.command(Opcode.START)
+
+    code, out, err, held = _host(tmp_path, start_later)
+    assert code == 0, err
     report = json.loads(out.strip().splitlines()[-1])
     assert report["started"] is True and report["device_s"] > 0.3
     # at least as long as the host saw it wait; not more than the start-up before its hello besides
@@ -65,21 +76,12 @@ def test_the_wait_for_start_is_said_as_long_as_the_host_held_it(tmp_path):
 
 
 def test_a_start_that_never_comes_is_said_so_with_the_wait(tmp_path):
-    link = tmp_path / "tty"
-    reader = LinkReader(str(link), load_link_description(), n_cameras=3, wait_for_port=True).open()
-    emu = _emulator(link)
-    try:
-        _hello(reader)
-        seen = time.monotonic()
+    def never(reader, emu) -> None:
         time.sleep(WAIT_S)
         emu.send_signal(signal.SIGTERM)
-        held = time.monotonic() - seen
-        out, err = emu.communicate(timeout=60)
-    finally:
-        if emu.poll() is None:
-            emu.kill()
-        reader.close()
-    assert emu.returncode == 143, err
+
+    code, out, err, held = _host(tmp_path, never)
+    assert code == 143, err
     report = json.loads(out.strip().splitlines()[-1])
     assert report["started"] is False and report["device_s"] == 0.0 and "centroids" not in report["sent"]
     assert held - 0.05 <= report["waited_for_start_s"] <= held + 5.0, (held, report)
@@ -95,11 +97,7 @@ def test_a_start_that_never_comes_is_said_so_with_the_wait(tmp_path):
 def test_a_start_then_a_stop_is_still_a_start_that_came(tmp_path):
     """The review's case: a host that sends START, takes frames, then STOP before the stream's end. The emulator's
     streaming state at the end is False again; its line and JSON had said START "never came", with frames sent."""
-    link = tmp_path / "tty"
-    reader = LinkReader(str(link), load_link_description(), n_cameras=3, wait_for_port=True).open()
-    emu = _emulator(link)
-    try:
-        _hello(reader)
+    def start_then_stop(reader, emu) -> None:
         time.sleep(0.3)
         reader.command(Opcode.START)
         deadline = time.monotonic() + 30
@@ -107,12 +105,9 @@ def test_a_start_then_a_stop_is_still_a_start_that_came(tmp_path):
             assert time.monotonic() < deadline, "no centroid packet after START"
             time.sleep(0.002)
         reader.command(Opcode.STOP)
-        out, err = emu.communicate(timeout=60)
-    finally:
-        if emu.poll() is None:
-            emu.kill()
-        reader.close()
-    assert emu.returncode == 0, err
+
+    code, out, err, _ = _host(tmp_path, start_then_stop)
+    assert code == 0, err
     report = json.loads(out.strip().splitlines()[-1])
     assert report["started"] is True and report["sent"].get("centroids", 0) > 0, report
     assert report["not_sent"].get("stopped", 0) > 0, report  # the STOP took: frames were held back after it
