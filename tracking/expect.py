@@ -17,8 +17,6 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from mechanical.settings import plural
 from tracking.errors import TrackingError
 
@@ -301,20 +299,22 @@ def _read_mcap(path: Path) -> dict[int, bytes]:
 
 def _angle_deg(a, b) -> float:
     """The angle between two directions, degrees (0 for equal ones: atan2 of the cross and dot products, exact
-    where acos of a cosine near 1 is not)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
+    where acos of a cosine near 1 is not). Plain floats: numpy's calls cost more than the arithmetic of three."""
+    (a0, a1, a2), (b0, b1, b2) = a, b
+    cross = math.hypot(a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+    return math.degrees(math.atan2(cross, a0 * b0 + a1 * b1 + a2 * b2))
 
 
 def _rotation_deg(q, r) -> float:
     """The angle of the rotation between two unit quaternions (q and -q are one rotation), degrees (0 for equal
     ones): twice their angle apart in 4D, which is four times atan2(|q - r|, |q + r|) (|q - r| = 2 sin(a/2) and
     |q + r| = 2 cos(a/2) for an angle a apart)."""
-    q, r = np.asarray(q, float), np.asarray(r, float)
-    q, r = q / np.linalg.norm(q), r / np.linalg.norm(r)
-    if np.dot(q, r) < 0:
-        r = -r
-    return math.degrees(4.0 * math.atan2(float(np.linalg.norm(q - r)), float(np.linalg.norm(q + r))))
+    nq, nr = math.hypot(*q), math.hypot(*r)
+    q = [v / nq for v in q]
+    r = [v / nr for v in r]
+    if sum(x * y for x, y in zip(q, r, strict=True)) < 0:
+        r = [-v for v in r]
+    return math.degrees(4.0 * math.atan2(math.dist(q, r), math.hypot(*(x + y for x, y in zip(q, r, strict=True)))))
 
 
 def _depth(d) -> str:
@@ -366,7 +366,7 @@ class Comparison:
             self._differ(frame, what, f"expected at {_mm(exp)} mm, not placed" if got is None else
                          f"placed at {_mm(got)} mm, expected not placed")
             return
-        d = float(np.linalg.norm(np.asarray(got, float) - np.asarray(exp, float)))
+        d = math.dist(got, exp)
         if not d <= self.result.tolerance_mm:  # NaN differs
             self._differ(frame, what, f"{d:.4g} mm from the expected {_mm(exp)}")
         self.result.worst_mm = _worst(self.result.worst_mm, d)
