@@ -27,7 +27,9 @@ first process of the ``spawn`` context or shared memory, unblocks SIGINT and SIG
 mask. A ``KeyboardInterrupt`` handed on while the run is built can be swallowed by a bare ``except:``, and the run
 then go on to its end: the imports known to do that (:data:`SWALLOWING_IMPORTS`) run with the signals held, and one
 swallowed anywhere else is handed to the run's own handlers as they are installed (:func:`catch_signals`), a stop at
-its first tick's end. Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the
+its first tick's end. One raised inside a callback Python runs between two steps of the program (importlib's
+module-lock clean-up, a weakref's), where no exception can propagate, is handed on again once the callback is over
+(``relay_sigint._unraisable``), not printed as "Exception ignored". Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the
 link emulator, the viewer) ignore SIGINT anyway and end when the parent ends them (their stdin or pipe closed, or
 killed), so a signal sent to the whole process group (a terminal's Ctrl-C or hang-up) reaches the parent, which
 stops them in order. A signal that comes while the main thread sits in a blocking call (a sleep, a wait) takes
@@ -42,6 +44,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -107,6 +110,8 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         self._held: list[int] = []
         self._raised: list[int] = []
         self._unguard = None
+        self._old_unraisable = None
+        self._reraised = 0
 
     @property
     def held(self) -> int:
@@ -122,6 +127,7 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(RELAYED))
         try:
             self._unguard = _install_import_hooks()
+            self._old_unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable
             self._thread = threading.Thread(target=self._relay, name="ocusim-signal-relay", daemon=True)
             self._thread.start()
         except BaseException:
@@ -147,6 +153,10 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
         if self._unguard is not None:
             self._unguard()
             self._unguard = None
+        if self._old_unraisable is not None:
+            if sys.unraisablehook == self._unraisable:  # not one installed since (a test runner's) taken away
+                sys.unraisablehook = self._old_unraisable
+            self._old_unraisable = None
         signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)
 
     def _relay(self) -> None:
@@ -170,6 +180,31 @@ class relay_sigint:  # noqa: N801 - used as a context manager, named like one
                 self._forward(sig)
             except Exception as e:  # noqa: BLE001 - the relay must outlive one signal it could not hand on
                 print(f"ocusim: the signal relay could not hand on {signal.Signals(sig).name} ({e})", file=sys.stderr)
+
+    def _unraisable(self, u) -> None:
+        """``sys.unraisablehook`` while active. A stop the relay handed on (``KeyboardInterrupt``, :class:`StopSignal`)
+        that Python could not raise where the main thread was (a callback it runs between two of the program's steps:
+        importlib's module-lock clean-up, a weakref's or a finalizer's) was printed as "Exception ignored in ..." with
+        its traceback, and lost: the command went on being built and started the run. It is handed on again, from
+        another thread a moment later (from this one it would be raised inside this hook, as unraisable again), to
+        be raised at the main thread's next step once the callback is over (a few times at most); anything else goes
+        to the hook before."""
+        exc = u.exc_value
+        sig = exc.signum if isinstance(exc, StopSignal) else signal.SIGINT if isinstance(exc, KeyboardInterrupt) \
+            else None
+        if sig is None or sig not in self._raised or self._reraised >= 3:
+            (self._old_unraisable or sys.__unraisablehook__)(u)
+            return
+        self._reraised += 1
+        rearm = getattr(signal.getsignal(sig), "rearm", None)
+        if rearm is not None:
+            rearm()  # raise_stop's handler raises once: this once did not take
+
+        def again() -> None:
+            time.sleep(0.005)
+            _thread.interrupt_main(sig)
+
+        threading.Thread(target=again, name="ocusim-signal-again", daemon=True).start()
 
     def _forward(self, sig: int = signal.SIGINT) -> None:
         self.relayed += 1
@@ -335,6 +370,7 @@ def raise_stop() -> Callable[[int, object], None]:
             raise StopSignal(signum, sender_of(signum))
 
     handler.raises = True  # for the relay: a signal handed to it ends the command (catch_signals)
+    handler.rearm = raised.clear  # for the relay: its stop was raised where Python could not raise it (see there)
     return handler
 
 

@@ -157,3 +157,47 @@ def test_a_relayed_signal_whose_number_reads_out_of_range_still_stops_the_comman
         assert calls
     finally:
         _signal.signal(_signal.SIGINT, old)
+
+
+# A stop handed on while the main thread runs a callback of Python's (here a weakref's, as importlib's module-lock
+# clean-up is): the handler's StopSignal raised inside it cannot propagate, and Python printed "Exception ignored in"
+# with its traceback and dropped it (CI, once: a SIGHUP while a run was built, the run then started and recorded a
+# session). The callback signals this process and waits, inside it, until the relay has handed the signal on.
+STOP_IN_A_CALLBACK = """
+import os, signal, sys, time, weakref
+from ocusim import interrupts
+
+with interrupts.relay_sigint() as relay:
+    interrupts.catch_signals({signal.SIGTERM: interrupts.raise_stop()})
+
+    class Obj:
+        pass
+
+    def cb(_):
+        os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not relay.relayed:
+            time.sleep(0.001)
+        end = time.monotonic() + 0.5  # handed on: its StopSignal is raised within this wait, inside the callback
+        while time.monotonic() < end:
+            time.sleep(0.001)
+
+    o = Obj()
+    r = weakref.ref(o, cb)
+    try:
+        del o  # the callback runs here
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            time.sleep(0.01)
+        print("not stopped")
+    except interrupts.StopSignal as e:
+        print("stopped by", e.signum)
+"""
+
+
+def test_a_stop_raised_inside_a_callback_python_runs_is_raised_again_after_it():
+    proc = subprocess.run([sys.executable, "-c", STOP_IN_A_CALLBACK], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip() == f"stopped by {int(signal.SIGTERM)}", proc.stdout + proc.stderr[-3000:]
+    assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
