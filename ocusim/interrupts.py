@@ -19,22 +19,22 @@ never learns. The relay hands each signal to the main thread's Python handler (`
 it; ``SIG_DFL`` (or a handler that Python did not install) gets the signal raised again in the relay's thread,
 unblocked, so it does what it would have done.
 
-Enter it first thing in a command, before anything heavy is imported: threads that already exist (numpy's BLAS
-workers start at ``import numpy``) keep the signals unblocked and could still take one (``unguarded`` counts them).
-A thread that unblocks them itself would let them in again: multiprocessing's resource tracker, started with the
-first process of the ``spawn`` context or shared memory, unblocks SIGINT and SIGTERM in the thread that starts it
-(CPython 3.12's ``resource_tracker.ensure_running``), so while the relay is active that start keeps its caller's
-mask. A ``KeyboardInterrupt`` handed on while the run is built can be swallowed by a bare ``except:``, and the run
-then go on to its end: the imports known to do that (:data:`SWALLOWING_IMPORTS`) run with the signals held, and one
-swallowed anywhere else is handed to the run's own handlers as they are installed (:func:`catch_signals`), a stop at
-its first tick's end. One raised inside a callback Python runs between two steps of the program (importlib's
-module-lock clean-up, a weakref's), where no exception can propagate, is handed on again once the callback is over
-(``relay_sigint._unraisable``), not printed as "Exception ignored". Children started inside inherit the blocked signals: ocusim's own (the tracking worker, the
-link emulator, the viewer) ignore SIGINT anyway and end when the parent ends them (their stdin or pipe closed, or
-killed), so a signal sent to the whole process group (a terminal's Ctrl-C or hang-up) reaches the parent, which
-stops them in order. A signal that comes while the main thread sits in a blocking call (a sleep, a wait) takes
-effect when the call returns, as for a signal taken by another thread. Linux only (``sigtimedwait``,
-``/proc/self/task``).
+Enter it first thing in a command, before anything heavy is imported: threads that already exist (numpy's BLAS workers
+start at ``import numpy``) keep the signals unblocked and could still take one (``unguarded`` counts them). A thread
+that unblocks them itself would let them in again: multiprocessing's resource tracker, started with the first process of
+the ``spawn`` context or shared memory, unblocks SIGINT and SIGTERM in the thread that starts it (CPython 3.12's
+``resource_tracker.ensure_running``), so while the relay is active that start keeps its caller's mask. A
+``KeyboardInterrupt`` handed on while the run is built can be swallowed by a bare ``except:``, and the run then go on to
+its end: the imports known to do that (:data:`SWALLOWING_IMPORTS`) run with the signals held, and one swallowed anywhere
+else is handed to the run's own handlers as they are installed (:func:`catch_signals`), a stop at its first tick's end.
+One raised inside a callback Python runs between two steps of the program (importlib's module-lock clean-up, a
+weakref's), where no exception can propagate, is handed on again once the callback is over
+(``relay_sigint._unraisable``), not printed as "Exception ignored". Children started inside inherit the blocked signals:
+ocusim's own (the tracking worker, the link emulator, the viewer) ignore SIGINT anyway and end when the parent ends them
+(their stdin or pipe closed, or killed), so a signal sent to the whole process group (a terminal's Ctrl-C or hang-up)
+reaches the parent, which stops them in order. A signal that comes while the main thread sits in a blocking call (a
+sleep, a wait) takes effect when the call returns, as for a signal taken by another thread. Linux only
+(``sigtimedwait``, ``/proc/self/task``).
 """
 
 from __future__ import annotations

@@ -68,10 +68,10 @@ def _why_not_opened(source: str) -> str:
 
         return (f": a folder ({plural(len(images), 'image')}); OpenCV reads numbered images as a sequence named by "
                 f"a pattern, e.g. {pattern!r}")
+    if _is_sequence(source):
+        return ": no image of that numbered sequence (OpenCV looks for the first among numbers 0 to 4)"
     if path.exists():  # a file (its name may hold a % too)
         return ": OpenCV cannot read it as a video"
-    if "%" in source:
-        return ": no image of that numbered sequence (OpenCV looks for the first among numbers 0 to 4)"
     return ": no such file (a device number, a video file or a numbered image sequence such as DIR/%06d.png)"
 
 

@@ -13,13 +13,13 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from ocusim.cli import main
 from ocusim.sessionfile import SessionError, read_session
+from tests.ocusim.procs import signal_when
 from tracking.stream import ScanResult, scan_stream
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -69,19 +69,9 @@ def killed(tmp_path_factory) -> Path:
     p = subprocess.Popen([sys.executable, "-m", "ocusim", "run", "--maneuver", "peel", "--duration", "60",
                           "--no-render", "--session", str(path), "--config", str(cfg), "--quiet"],
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 180
-        # killed while its last tissue checksum is not yet proven (its checkpoint not yet written out)
-        while not (path.exists() and _unproven_tissue(path)):
-            assert p.poll() is None, p.stderr.read().decode()
-            assert time.monotonic() < deadline, "no session with an unproven tissue checksum in 180 s"
-            time.sleep(0.05)
-        p.send_signal(signal.SIGKILL)
-        p.wait(10)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
+    # killed while its last tissue checksum is not yet proven (its checkpoint not yet written out)
+    signal_when(p, lambda: path.exists() and _unproven_tissue(path),
+                "no session with an unproven tissue checksum in 180 s", signum=signal.SIGKILL, wait_s=180, end_s=10)
     assert p.returncode == -signal.SIGKILL
     return path
 

@@ -30,6 +30,7 @@ from ocusim.sessionfile import (
     SessionError,
     read_session,
 )
+from tests.ocusim.procs import signal_when
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -266,23 +267,18 @@ def test_killed_run_reads_back_to_its_last_flush_and_replays(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "ocusim", "run", "--maneuver", "peel", "--duration", "60",
                           "--no-render", "--session", str(path), "--config", str(cfg), "--quiet"],
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            time.sleep(0.5)
-            if path.exists() and path.stat().st_size > 0:
-                try:  # a tissue checksum that a checkpoint proves: what the check of a cut-off file compares
-                    if _proven_tissue(read_session(path)):
-                        break
-                except SessionError:
-                    pass
-            assert p.poll() is None, p.stderr.read().decode()
-        time.sleep(0.3)
-        p.send_signal(signal.SIGKILL)
-        p.wait(10)
-    finally:
-        if p.poll() is None:
-            p.kill()
+
+    def proven_tissue() -> bool:
+        """A tissue checksum that a checkpoint proves: what the check of a cut-off file compares."""
+        if not (path.exists() and path.stat().st_size > 0):
+            return False
+        try:
+            return bool(_proven_tissue(read_session(path)))
+        except SessionError:
+            return False
+
+    signal_when(p, proven_tissue, "no proven tissue checksum in 120 s", poll_s=0.5, settle_s=0.3,
+                signum=signal.SIGKILL, wait_s=120, end_s=10)
     sf = read_session(path)
     assert not sf.finished and sf.tampered is None and sf.checkpoints >= 1
     assert sf.topic(TISSUE_TOPIC) and sf.topic("/cameras/0/spots")

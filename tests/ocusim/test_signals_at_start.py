@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.ocusim.procs import signal_when
+
 ROOT = Path(__file__).resolve().parents[2]
 START_TIMEOUT_S = 240.0  # a loaded 2-core machine builds a run in 5-30 s
 SMALL = "[render]\nwidth = 160\nheight = 120\n"
@@ -95,16 +97,8 @@ def _signal_while_starting(session: Path, args: list[str], sig: int, timeout_s: 
     """``ocusim run ARGS --session SESSION`` sent ``sig`` once its hidden starting file is there: its return code,
     stdout and stderr (``seen(proc)`` is called just before the signal is sent)."""
     proc = _run([*args, "--session", str(session)], preexec=preexec)
-    try:
-        _wait_for(lambda: _starting(session.parent, session.name), proc)
-        if seen is not None:
-            seen(proc)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    out, err, _ = signal_when(proc, lambda: _starting(session.parent, session.name), "the run was not seen starting",
+                              poll_s=0.005, before=seen, signum=sig, wait_s=START_TIMEOUT_S, end_s=timeout_s)
     return proc.returncode, out, err
 
 
@@ -172,15 +166,9 @@ sys.exit(main(sys.argv[1:]))
 def test_a_sigterm_mid_run_is_a_stop_that_knows_its_sender(tmp_path):
     session = tmp_path / "mid.mcap"
     proc = _run(["run", "--emulate", "--no-render", "--session", str(session), "--json"], code=SAY_STOP_SENDER)
-    try:
-        _wait_for(session.is_file, proc)  # named as the clock starts
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    # the session is named as the clock starts; a second of the run later, SIGTERM
+    out, err, _ = signal_when(proc, session.is_file, "the run's clock was not seen starting", poll_s=0.005,
+                              settle_s=1.0, signum=signal.SIGTERM, wait_s=START_TIMEOUT_S, end_s=120)
     assert proc.returncode == 143, err
     assert '"stopped_by": "terminated"' in out
     said = [ln for ln in err.splitlines() if ln.startswith("stop_sender ")]

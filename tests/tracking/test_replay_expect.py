@@ -359,7 +359,8 @@ def test_the_command_s_defaults_are_the_library_s_and_its_parser_imports_no_nump
     import tracking.expect as lib
     from ocusim.commands import replay as cmd
 
-    assert (cmd.DEFAULT_TOLERANCE_MM, cmd.DEFAULT_TOLERANCE_DEG) == (lib.DEFAULT_TOLERANCE_MM, lib.DEFAULT_TOLERANCE_DEG)
+    assert (cmd.DEFAULT_TOLERANCE_MM, cmd.DEFAULT_TOLERANCE_DEG) == (lib.DEFAULT_TOLERANCE_MM,
+                                                                    lib.DEFAULT_TOLERANCE_DEG)
     code = ("import sys, argparse; from ocusim.commands import replay; "
             "replay.add_parser(argparse.ArgumentParser().add_subparsers()); print('numpy' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
