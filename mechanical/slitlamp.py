@@ -35,12 +35,19 @@ from mechanical.errors import MechanicalError
 from mechanical.settings import check_value, setting
 from mechanical.three_mirror import LATITUDE_STOP_RAD
 
-__all__ = ["MAGNIFICATIONS", "PATTERN_DURATION_MS", "WORKING_DISTANCE_MM", "Beam", "PatientEye", "SlitLampError",
+__all__ = ["MAGNIFICATIONS", "PATTERN_DURATION_MS", "STEREO_ANGLE_DEG", "STEREO_REDUCED_DEG", "WORKING_DISTANCE_MM",
+           "Beam", "PatientEye", "SlitLampError",
            "SlitLampSettings", "laser_beam"]
 
 WORKING_DISTANCE_MM = 100.0  # the objective above the focal plane: the micromanipulator's pivot
 MAGNIFICATIONS = (5.0, 8.0, 12.0, 20.0, 32.0)
 PATTERN_DURATION_MS = (10.0, 30.0)  # a pattern's spots: short exposures, as pattern lasers fire them
+# The binocular's convergence at the focal plane, and with its stereo variator: 13 and 4.5 degrees are Haag-Streit's
+# figures for the BQ 900's (as remembered from its brochure, not checked against a datasheet). Through a mirror of
+# the contact lens the fundus lies some 40 mm behind the mirror's edge: at 13 degrees the two eyes' lines of sight
+# are 8 mm apart there, more than a mirror is wide, so each eye sees a different part of the fundus through it.
+STEREO_ANGLE_DEG = 13.0
+STEREO_REDUCED_DEG = 4.5
 
 
 class SlitLampError(MechanicalError, ValueError):
@@ -62,6 +69,10 @@ class SlitLampSettings:
             in spot widths.
         laser_ready: the laser is ready (False: standby, the pedal fires the aiming beam only).
         fire: the fire pedal.
+        stereo_reduced: the microscope's stereo variator (a lever on the binocular, on no sensor card): the
+            objectives' convergence angle reduced from :data:`STEREO_ANGLE_DEG` to :data:`STEREO_REDUCED_DEG`,
+            so that both eyes' lines of sight fit through a mirror of the contact lens or a small pupil. The view
+            alone reads it.
     """
 
     x_mm: float = setting(0.0, lo=-50.0, hi=50.0, unit="mm")
@@ -85,6 +96,7 @@ class SlitLampSettings:
     pattern_spacing: float = setting(1.0, lo=0.0, hi=3.0, unit="spot widths")
     laser_ready: bool = True
     fire: bool = False
+    stereo_reduced: bool = False
 
     def __post_init__(self):
         for f in dataclasses.fields(self):

@@ -14,7 +14,7 @@ from ocusim.errors import ConfigError
 from ocusim.laser_exercise import Exercise, Zones, sphere_point, tangent_basis
 
 __all__ = ["PATTERN_POWER_FACTOR", "SCRIPT_LASER", "aim", "barrage_ring", "burn_width_mm", "configured_laser_note",
-           "scripted_barrage"]
+           "script_settings", "scripted_barrage"]
 
 # The competent barrage's own laser: its single burns (a light to moderate grey-white burn of the thermal model, whose
 # width spaces the barrage's ring), and its patterns' spots (PATTERN_DURATION_MS_SCRIPT at PATTERN_POWER_FACTOR times
@@ -31,7 +31,9 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
     through the lens ``geometry`` (``mechanical.three_mirror.LensGeometry``) with the eye at rest, in focus: the
     central lens near the posterior pole, else the mirror opposite the target, the lens tilted on the cornea as
     needed. The beam stays along the slit lamp's axis (no micromanipulator tilt); the slit lamp's x, y are solved
-    (Gauss-Newton) and its height set so that the unfolded path's focus lies on the retina.
+    (Gauss-Newton) and its height set so that the unfolded path's focus lies on the retina; through a mirror the
+    microscope's stereo variator is on (``stereo_reduced``), as a clinician sets it to see through a mirror with both
+    eyes.
 
     Returns:
         The settings, or None when no view reaches the target.
@@ -104,7 +106,8 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
         else:
             corners = geometry.outline(view)
             margin = min(_edge_distances(tr.mirror_point_mm, corners))
-        found.append((margin, s.replace(z_mm=float(z))))
+        # Through a mirror the stereo variator is on, as a clinician sets it: both eyes see the fundus through it.
+        found.append((margin, s.replace(z_mm=float(z), stereo_reduced=view != "central")))
         if len(found) >= 12 or margin > 0.8:
             break
     if found:
@@ -195,6 +198,14 @@ def configured_laser_note(config) -> str | None:
             f"keys, a gamepad, the link)")
 
 
+def script_settings():
+    """The scripted barrage's slit lamp before its first aim (``mechanical.slitlamp.SlitLampSettings``): its own
+    laser (:data:`SCRIPT_LASER`), a slit 6 mm wide and 12 mm high, the lamp at 0.9, magnification 8."""
+    from mechanical.slitlamp import SlitLampSettings
+
+    return SlitLampSettings(**SCRIPT_LASER, slit_width_mm=6.0, slit_height_mm=12.0, lamp=0.9, magnification=8.0)
+
+
 def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwell_s: float = 0.45):
     """The controls of a competent barrage of ``exercise`` over time (``ocusim.stages.slitlamp.SlitLampScript``):
     for each barrage target a ring of single burns spaced three quarters of a burn width apart; for each panretinal
@@ -209,11 +220,9 @@ def scripted_barrage(exercise: Exercise, geometry, zones: Zones, base=None, dwel
     Raises:
         ConfigError: a target no view of the lens reaches.
     """
-    from mechanical.slitlamp import SlitLampSettings
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
-    base = SlitLampSettings(**SCRIPT_LASER, slit_width_mm=6.0, slit_height_mm=12.0, lamp=0.9, magnification=8.0) \
-        if base is None else base
+    base = script_settings() if base is None else base
     width = burn_width_mm(base)
     frames = [Keyframe(0.0, base.replace(fire=False))]
     t = 0.3

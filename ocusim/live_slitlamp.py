@@ -29,6 +29,7 @@ G / T                              the laser's duration down / up (:data:`DURATI
 C / V                              the laser's spot smaller / larger (:data:`SPOT_STEP_UM` a press)
 _1 .. _5                           the pattern: 1 x 1 (single shots) .. 5 x 5 (spots 20 ms, clamped to 10-30 ms)
 H                                  the laser ready / standby (standby: the pedal fires the aiming beam only)
+B                                  the microscope's stereo variator: 13 / 4.5 degrees (both eyes through a mirror)
 P (held)                           the fire pedal
 =================================  ==========================================================================
 
@@ -98,7 +99,7 @@ _STEPS = {"laser_power_mw": (POWER_STEP_MW, "F", "R"), "laser_duration_ms": (DUR
           "laser_spot_um": (SPOT_STEP_UM, "C", "V")}
 SLITLAMP_KEYS = ("base A/D W/S Q/E; lens arrows, Z/X spin; mirror J/L K/I; slit width [ ], height - =, angle , .; "
                  "magnification N/M; lamp Y/U; laser power F/R, duration G/T, spot C/V; pattern 1..5; ready H; "
-                 "pedal P (held)")
+                 "stereo variator B; pedal P (held)")
 _RANGES = {f.name: f.metadata.get("range") for f in dataclasses.fields(SlitLampSettings)}
 
 
@@ -235,6 +236,8 @@ class SlitLampInputStage:
             ch["magnification"] = MAGNIFICATIONS[min(max(i, 0), len(MAGNIFICATIONS) - 1)]
         if "H" in pressed:
             ch["laser_ready"] = not s.laser_ready
+        if "B" in pressed:
+            ch["stereo_reduced"] = not s.stereo_reduced
         for n in range(1, 6):
             if f"_{n}" in pressed:
                 ch["pattern_rows"] = ch["pattern_cols"] = n

@@ -52,11 +52,14 @@ from render.retina import RetinaLayer
 from render.slit import SlitBeam, SlitLight
 
 __all__ = ["AimBeam", "Mirror", "SlitLampFrame", "SlitLampRenderer", "SlitLampSettings", "circle_outline",
-           "clip_near", "clip_polygon", "iris_texture", "lamp_camera", "lens_views", "project_outline"]
+           "clip_near", "clip_polygon", "edge_blur_px", "iris_texture", "lamp_camera", "lens_views", "project_outline",
+           "view_mask"]
 
 CENTRAL = "central"
 FLIP_X = np.diag([-1.0, 1.0, 1.0, 1.0])
 GL_FROM_MRCAL = np.diag([1.0, -1.0, -1.0, 1.0])
+MASK_FULL_SIGMA_PX = 6.0  # a view's outline blurred by more than this is blurred at a lower resolution
+EDGE_REACH_SIGMAS = 2.5  # how far beyond its outline a view's out-of-focus edge is drawn, in its blur's sigma
 AIM_DEPTH_TOLERANCE_MM = 0.5  # the aiming spot is seen where the depth buffer is within this of its own depth
 
 
@@ -171,6 +174,8 @@ class SlitLampFrame:
         mask_roi: view name -> (y1 - y0, x1 - x0) float32 0..1, where the view shows over ``roi``.
         timings_ms: where the frame's time went, ms: ``views`` (drawing and reading back the views' colour),
             ``depth`` (their depth), ``composite``, ``slit``, ``aim``, ``dof``.
+        aim_px: (x, y) the pixel the aiming spot was drawn at, or None where it was not seen (no beam, outside the
+            lit part, outside its view, behind the iris).
 
     The full-frame arrays (:attr:`depth_mm`, :attr:`views`, :attr:`masks`) are made when asked for: a frame at
     1280x1024 works on its lit part only.
@@ -183,6 +188,7 @@ class SlitLampFrame:
     windows: dict[str, tuple[np.ndarray, int, int]] = field(default_factory=dict)
     mask_roi: dict[str, np.ndarray] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    aim_px: tuple[int, int] | None = None
 
     @property
     def depth_mm(self) -> np.ndarray:
@@ -294,6 +300,57 @@ def project_outline(camera: StereoCamera, outline_mm: np.ndarray, znear_mm: floa
     if len(pc) < 3:
         return np.zeros((0, 2))
     return np.stack([camera.fx * pc[:, 0] / pc[:, 2] + camera.cx, camera.fy * pc[:, 1] / pc[:, 2] + camera.cy], 1)
+
+
+def edge_blur_px(camera: StereoCamera, outline_mm: np.ndarray, lens: ThinLens | None, znear_mm: float) -> float:
+    """How blurred a view's outline is in ``camera``'s image, px: the standard deviation ``c / 4`` of the thin
+    lens's circle of confusion ``c`` (a uniform disc of diameter ``c`` has that second moment along each axis)
+    at the outline's depth, its mean over the outline's points in front of the near plane (world mm, (N, 3)).
+    The outline is an edge of the lens body, seen where it is (not along the folded path of the fundus behind
+    it): a mirror's edge or the central lens's rim some 30-40 mm in front of the fundus it frames is far out of
+    focus when the fundus is in focus. 0 without ``lens``."""
+    if lens is None:
+        return 0.0
+    z = camera.depth_mm(np.asarray(outline_mm, float))
+    z = z[z > znear_mm]
+    if len(z) == 0:
+        return 0.0
+    return float(np.mean(lens.coc_px(z))) / 4.0
+
+
+def view_mask(poly_px: np.ndarray, roi: tuple[int, int, int, int], sigma_px: float = 0.0) -> np.ndarray:
+    """Where a view shows over ``roi`` (x0, y0, x1, y1): its outline ``poly_px`` (K, 2) rasterised with
+    antialiased edges, float32 0..1 of shape (y1 - y0, x1 - x0); with ``sigma_px`` > 0.5 blurred by a Gaussian of
+    that standard deviation, as an out-of-focus edge is (:func:`edge_blur_px`), the outline rasterised over the
+    blur's reach beyond ``roi`` so that an edge just outside it blurs in. Past :data:`MASK_FULL_SIGMA_PX` the blur
+    is made at a lower resolution (``f`` = sigma / 3 px a pixel, at most 4): the mask's ``f x f`` area means, a
+    Gaussian there of what is left of sigma^2 once the area mean (``(f^2 - 1) / 12``) and the bilinear enlargement
+    back (``f^2 / 6``) are taken out, so that the cost stays that of a small kernel."""
+    import cv2
+
+    x0, y0, x1, y1 = roi
+    blur = sigma_px > 0.5
+    f = 1 if sigma_px <= MASK_FULL_SIGMA_PX else min(4, int(sigma_px // 3))
+    pad = int(math.ceil(3.0 * sigma_px)) if blur else 0
+    # the rasterised part's size a multiple of f
+    h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
+    h, w = -(-h // f) * f, -(-w // f) * f
+    mask8 = np.zeros((h, w), np.uint8)
+    pts = np.round((np.asarray(poly_px, float) - [x0 - pad, y0 - pad]) * 16.0).astype(np.int32)
+    cv2.fillPoly(mask8, [pts], 255, cv2.LINE_AA, shift=4)
+    alpha = mask8.astype(np.float32) * np.float32(1.0 / 255.0)
+    if not blur:
+        return alpha
+    if f == 1:
+        k = 2 * pad + 1
+        alpha = cv2.GaussianBlur(alpha, (k, k), sigma_px, borderType=cv2.BORDER_REPLICATE)
+    else:
+        small = cv2.resize(alpha, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        s = math.sqrt(sigma_px * sigma_px - (f * f - 1) / 12.0 - f * f / 6.0) / f
+        k = 2 * int(math.ceil(3.0 * s)) + 1
+        small = cv2.GaussianBlur(small, (k, k), s, borderType=cv2.BORDER_REPLICATE)
+        alpha = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(alpha[pad:pad + y1 - y0, pad:pad + x1 - x0])
 
 
 def lens_views(lens: Any, T_world_eye: np.ndarray | None = None, segments: int = 64
@@ -571,13 +628,19 @@ class SlitLampRenderer:
         front = None if front_outline_mm is None else project_outline(camera, front_outline_mm, s.znear_mm)
         # The views that show in the lit part: (name, polygon px, mirror or None).
         views = []
+        outlines = []
         if central_outline_mm is not None:
             views.append((CENTRAL, project_outline(camera, central_outline_mm, s.znear_mm), None))
+            outlines.append(central_outline_mm)
         for m in mirrors:
             poly = project_outline(camera, m.outline_mm, s.znear_mm)
             if front is not None and len(poly) >= 3 and len(front) >= 3:
                 poly = clip_polygon(poly, front)
             views.append((m.name, poly, m))
+            outlines.append(m.outline_mm)
+        blur = self._dof is not None and lens is not None
+        edge_sigma = {name: edge_blur_px(camera, o, lens, s.znear_mm) if blur else 0.0
+                      for (name, _, _), o in zip(views, outlines, strict=True)}
         shown = []
         for name, poly, m in views:
             if len(poly) < 3 or x1 <= x0 or y1 <= y0:
@@ -588,11 +651,13 @@ class SlitLampRenderer:
         if shown:
             # Outside every view the frame is the lens body's black: the lit part shrinks to the views' bounds
             # (grown by the blur's reach).
+            # (grown by the blur's reach and by that of the views' out-of-focus edges).
             pts = np.concatenate([poly for _, poly, _ in shown])
-            x0, y0 = max(x0, int(math.floor(pts[:, 0].min())) - margin - 1), max(y0, int(math.floor(
-                pts[:, 1].min())) - margin - 1)
-            x1, y1 = min(x1, int(math.ceil(pts[:, 0].max())) + margin + 2), min(y1, int(math.ceil(
-                pts[:, 1].max())) + margin + 2)
+            grow = margin + int(math.ceil(EDGE_REACH_SIGMAS * max(edge_sigma[name] for name, _, _ in shown)))
+            x0, y0 = max(x0, int(math.floor(pts[:, 0].min())) - grow - 1), max(y0, int(math.floor(
+                pts[:, 1].min())) - grow - 1)
+            x1, y1 = min(x1, int(math.ceil(pts[:, 0].max())) + grow + 2), min(y1, int(math.ceil(
+                pts[:, 1].max())) + grow + 2)
             roi = (x0, y0, x1, y1)
         h, w = y1 - y0, x1 - x0
         frame = SlitLampFrame(np.zeros((H, W, 3), np.uint8), roi, s.zfar_mm,
@@ -628,10 +693,7 @@ class SlitLampRenderer:
             if m is not None:
                 img, d = img[:, ::-1], d[:, ::-1]
             frame.windows[name] = (img, xw, yw)
-            mask8 = np.zeros((h, w), np.uint8)
-            pts = np.round((poly - [x0, y0]) * 16.0).astype(np.int32)
-            cv2.fillPoly(mask8, [pts], 255, cv2.LINE_AA, shift=4)
-            alpha = mask8.astype(np.float32) * np.float32(1.0 / 255.0)
+            alpha = view_mask(poly, (x0, y0, x1, y1), edge_sigma[name])
             frame.mask_roi[name] = alpha
             lit = cv2.blendLinear(lit, np.ascontiguousarray(img[inner]), 1.0 - alpha, alpha)
             np.copyto(depth, d[inner], where=alpha >= 0.5)
@@ -682,6 +744,7 @@ class SlitLampRenderer:
         g = np.exp(-0.5 * ((xx - q[0]) ** 2 + (yy - q[1]) ** 2) / sigma ** 2) * aim.power
         add = g[..., None] * 255.0 * np.asarray(aim.color)
         lit[va:vb, ua:ub] = np.clip(lit[va:vb, ua:ub] + add, 0, 255).astype(np.uint8)
+        frame.aim_px = (u + x0, v + y0)
 
     def close(self) -> None:
         """Free the GL context."""

@@ -14,21 +14,26 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mechanical.slitlamp import WORKING_DISTANCE_MM, SlitLampSettings
+from mechanical.slitlamp import STEREO_ANGLE_DEG, STEREO_REDUCED_DEG, WORKING_DISTANCE_MM, SlitLampSettings
 from ocusim.events import EventLog
 from ocusim.loop import Tick
 from ocusim.stages.live_view import LiveViewStage
 from ocusim.state import Controls, InstrumentPoses, SimState
 
-__all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "SlitLampDraw", "SlitLampSnapshot", "SlitLampViewStage",
+__all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "STEREO_REDUCED_BASE_MM",
+           "SlitLampDraw", "SlitLampSnapshot", "SlitLampViewStage",
            "SlitLampViewThread", "draw_views", "laser_status", "view_label", "with_status"]
 
 STEREO_BASE_MM = 22.0  # the binocular's objectives: a 13-degree convergence at a 100 mm working distance
+# with the stereo variator (SlitLampSettings.stereo_reduced): its reduced angle at the same distance
+STEREO_REDUCED_BASE_MM = STEREO_BASE_MM * math.tan(math.radians(STEREO_REDUCED_DEG) / 2) \
+    / math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
 FOV_DEG = 22.0  # the field at magnification 5 (the lowest)
 APERTURE_MM = 4.0  # the microscope's entrance pupil, for the depth of field
 
@@ -97,7 +102,8 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
         center_mm: (3,) the eye centre, rig frame, mm. s: the slit lamp's settings.
         T_rig_eye: (4, 4) the patient's eye pose (its rotation about ``center_mm``).
         info: a dict to fill, or None: ``aim_view`` the view the aiming beam reaches the retina through
-            (``central``, ``mirror_1`` ..), or None where it reaches none (off the lens, the iris).
+            (``central``, ``mirror_1`` ..), or None where it reaches none (off the lens, the iris); ``aim_seen``
+            side -> whether that eye sees the aiming spot (:attr:`render.slitlamp.SlitLampFrame.aim_px`).
     """
     from mechanical.slitlamp import laser_beam
     from mechanical.three_mirror import LensPose
@@ -126,7 +132,8 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
     if info is not None:
         info["aim_view"] = tr.view if tr.retina_mm is not None else None
     out = {}
-    for side, dx in (("left", -STEREO_BASE_MM / 2), ("right", STEREO_BASE_MM / 2)):
+    base = STEREO_REDUCED_BASE_MM if s.stereo_reduced else STEREO_BASE_MM
+    for side, dx in (("left", -base / 2), ("right", base / 2)):
         pos = (s.x_mm - c[0] + dx, s.y_mm - c[1], s.z_mm - c[2] + WORKING_DISTANCE_MM)
         cam = lamp_camera(w, h, pos, FOV_DEG, s.magnification / 5.0)
         px_per_mm = cam.fx / WORKING_DISTANCE_MM
@@ -137,7 +144,10 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
                         s.slit_angle_rad, ((w - 1) / 2, (h - 1) / 2), s.lamp,
                         edge_px=max(2.0, 0.15 * s.slit_width_mm * px_per_mm))
         lens = ThinLens(APERTURE_MM, WORKING_DISTANCE_MM, cam.fx)
-        out[side] = r.render(cam, slit, lens, mirrors, central, front, aim).image
+        frame = r.render(cam, slit, lens, mirrors, central, front, aim)
+        out[side] = frame.image
+        if info is not None:
+            info.setdefault("aim_seen", {})[side] = frame.aim_px is not None
     return out
 
 

@@ -92,7 +92,8 @@ def _tick(k: int):
 
 def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
     """Real datagrams into the window's socket (as the viewer sends them): held keys move at their rate and stop at
-    the setting's range, presses step, the pattern keys clamp the duration to a pattern's, P fires a shot."""
+    the setting's range, presses step, the pattern keys clamp the duration to a pattern's, B turns the stereo
+    variator on and off, P fires a shot."""
     config = apply(load_config(None), {"render": {"enabled": False}}, "test")
     exercise = load_exercise(None)
     keys = WindowInput()
@@ -129,6 +130,14 @@ def test_window_keys_move_the_slit_lamp_and_the_pedal_fires():
                (3, 3, 20.0)
         out.sendto(b"key_press _1", keys.path)
         run.loop.run(5, sim)
+        stereo = []  # B: the stereo variator, one change a press
+        for _ in range(2):
+            out.sendto(b"key_press B", keys.path)
+            run.loop.run(5, sim)
+            out.sendto(b"key_release B", keys.path)
+            run.loop.run(5, sim)
+            stereo.append(lamp.settings.stereo_reduced)
+        assert stereo == [True, False]
         # back to single shots at the lamp's axis: the pedal fires one shot through the central lens
         lamp.set(x_mm=0.0, laser_duration_ms=150.0)
         before = len(run.stages["laser"].shots)

@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import ncx2
 
 from render import ensure_offscreen_platform
 
@@ -319,6 +320,40 @@ def test_depth_of_field_blurs_the_rendered_slit_by_its_circle(clean):
     disc = float(np.interp(0.9, F, xs) - np.interp(0.1, F, xs))
     assert width(sharp) < 2.5
     assert width(blurred) == pytest.approx(disc, rel=0.15)
+
+
+def test_an_out_of_focus_outline_is_blurred_by_its_own_circle(lamp):
+    """The central lens's rim, 57.5 mm from the lamp, with the focus 30 mm beyond it (where the fundus is): its edge
+    in the view's mask is the thin lens's circle at the rim's own depth (worked out here: ``A f (s - z) / (z s)``),
+    a Gaussian of that second moment (sigma ``c / 4``; the rim's profile then that of a disc blurred by a
+    Gaussian, from the non-central chi-squared distribution), about the same edge as the sharp one's; focused on
+    the rim it stays sharp, and so it does without depth of field."""
+    cam = _camera()
+    z_rim, A = CAM_Z - 12.5, 4.0
+    radius_px = cam.fx * 5.0 / z_rim
+    x = np.arange(W, dtype=float) - cam.cx
+
+    def edge(lens):
+        p = lamp.render(cam, WIDE, lens, (), CENTRAL_LENS).masks["central"][H // 2].astype(float)
+        right = x >= 0  # from the centre out across the rim: 1 .. 0
+        xs, ps = x[right][::-1], p[right][::-1]
+        return float(np.interp(0.25, ps, xs) - np.interp(0.75, ps, xs)), float(np.interp(0.5, ps, xs))
+
+    sharp, rim = edge(ThinLens(A, z_rim, cam.fx))
+    assert sharp < 1.2 and edge(None)[0] < 1.2
+    assert rim == pytest.approx(radius_px, abs=1.0)  # (OpenCV's antialiased fill: within a pixel)
+    r = np.linspace(0.0, 2.0 * radius_px, 20001)
+    for focus in (z_rim + 120.0, z_rim + 30.0, z_rim + 12.0):  # (the first at a lower resolution)
+        c = A * cam.fx * (focus - z_rim) / (z_rim * focus)
+        sigma = c / 4.0
+        # a disc of radius R blurred by a Gaussian: at r, the share of a Gaussian about r that falls in the disc
+        p = ncx2.cdf((rim / sigma) ** 2, 2, (r / sigma) ** 2)
+        want = float(np.interp(0.25, p[::-1], r[::-1]) - np.interp(0.75, p[::-1], r[::-1]))
+        width, middle = edge(ThinLens(A, focus, cam.fx))
+        assert c > 5.0 and want > 1.349 * sigma  # (the rim's curvature widens it a little)
+        assert width == pytest.approx(want, rel=0.1), focus
+        # blurred about the same edge (a curved one's half-way point a little inside: sigma^2 / 2R)
+        assert middle == pytest.approx(float(np.interp(0.5, p[::-1], r[::-1])), abs=0.3)
 
 
 def test_bad_input_is_named(lamp):

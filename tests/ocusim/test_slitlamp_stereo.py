@@ -1,0 +1,116 @@
+"""The slit lamp's stereo variator (SlitLampSettings.stereo_reduced): through a mirror of the contact lens the fundus
+lies some 40 mm behind the mirror's edge, so at the binocular's full convergence the two eyes' lines of sight to one
+point of the fundus are further apart there than the mirror is wide; with the variator both pass through it. Each
+eye sees the aiming spot exactly where its own line of sight to the spot's mirror image crosses the mirror inside
+its outline and, reflected, passes the pupil: worked out here with plane geometry, against what the renderer draws
+(``render.slitlamp.SlitLampFrame.aim_px``), for the shots through a mirror of the scripted barrage's ring: with the
+variator on (as the script aims) both eyes see most of them, with it off few."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from render import ensure_offscreen_platform
+
+ensure_offscreen_platform()
+
+from mechanical.default_rig import build_default_rig  # noqa: E402
+from mechanical.slitlamp import WORKING_DISTANCE_MM, laser_beam  # noqa: E402
+from mechanical.three_mirror import EyeFront, LensGeometry, LensPose  # noqa: E402
+from ocusim.laser_exercise import load_exercise  # noqa: E402
+from ocusim.laser_script import aim, barrage_ring, burn_width_mm, script_settings  # noqa: E402
+from ocusim.stages.slitlamp_view import STEREO_BASE_MM, STEREO_REDUCED_BASE_MM, draw_views  # noqa: E402
+from render.slitlamp import SlitLampRenderer, SlitLampSettings, lens_views  # noqa: E402
+
+MARGIN_MM = 0.3  # a line of sight this near an edge (the mirror's, the pupil's) is not predicted either way
+
+
+def _inside(q: np.ndarray, poly: np.ndarray, normal: np.ndarray) -> float:
+    """The signed distance (mm, > 0 inside) of ``q`` in the plane of the convex polygon ``poly`` (N, 3) from its
+    nearest edge."""
+    c = poly.mean(axis=0)
+    best = np.inf
+    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+        e = (b - a) / np.linalg.norm(b - a)
+        inward = np.cross(normal, e)
+        if inward @ (c - a) < 0:
+            inward = -inward
+        best = min(best, float((q - a) @ inward))
+    return best
+
+
+def _predicted(eye_mm, point_mm, mirror, anatomy) -> bool | None:
+    """Whether an eye at ``eye_mm`` sees ``point_mm`` (world) through ``mirror``: None when too near an edge."""
+    image = mirror.reflect(point_mm)
+    d = image - eye_mm
+    t = ((mirror.point_mm - eye_mm) @ mirror.normal) / (d @ mirror.normal)
+    q = eye_mm + t * d
+    in_mirror = _inside(q, mirror.outline_mm, mirror.normal)
+    # reflected at q towards the point: where it crosses the iris plane
+    u = point_mm - q
+    k = (anatomy.iris_z_mm - q[2]) / u[2]
+    r = float(np.hypot(*(q + k * u)[:2]))
+    in_pupil = anatomy.pupil_radius_mm - r
+    if min(abs(in_mirror), abs(in_pupil)) < MARGIN_MM:
+        return None
+    return in_mirror > 0 and in_pupil > 0
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The built-in exercise's barrage ring, each burn aimed as the scripted barrage aims it
+    (``ocusim.laser_script.aim``: through the mirror opposite, the variator on)."""
+    rig = build_default_rig()
+    c = np.asarray(rig.eye_center_mm, float)
+    radius = float(rig.eye_radius_mm)
+    geometry = LensGeometry(EyeFront.for_radius(radius), c)
+    exercise = load_exercise(None, radius, c)
+    base = script_settings()
+    target = next(t for t in exercise.targets if t.kind == "barrage")
+    ring = barrage_ring(target.center_mm, target.ring_radius_mm, burn_width_mm(base), c, radius)
+    shots = [s for s in (aim(geometry, base, p) for p in ring[:8]) if s is not None]
+    with SlitLampRenderer(settings=SlitLampSettings(320, 240, 1024)) as r:
+        yield r, geometry, c, shots
+
+
+def _front_distance(eye_mm, image_mm, front):
+    n = np.cross(front[1] - front[0], front[2] - front[0])
+    n /= np.linalg.norm(n)
+    d = image_mm - eye_mm
+    t = ((front[0] - eye_mm) @ n) / (d @ n)
+    return _inside(eye_mm + t * d, front, n)
+
+
+def test_both_eyes_see_the_aiming_spot_through_a_mirror_with_the_stereo_variator_only(scene):
+    r, geometry, c, shots = scene
+    assert len(shots) >= 6 and all(s.stereo_reduced for s in shots)  # aimed through a mirror, the variator on
+    seen = {True: [], False: []}
+    checked = 0
+    for s in shots:
+        geometry.pose = LensPose(s.lens_latitude_rad, s.lens_longitude_rad, s.lens_spin_rad)
+        beam = laser_beam(s, None)
+        tr = geometry.trace(beam.origin_mm, beam.direction)
+        assert tr.retina_mm is not None and tr.view != "central"
+        T = np.eye(4)
+        T[:3, 3] = -c
+        mirrors, _, front = lens_views(geometry, T)
+        mirror = next(m for m in mirrors if m.name == tr.view)
+        point = tr.retina_mm - c
+        for reduced in (True, False):
+            info = {}
+            draw_views(r, geometry, c, s.replace(stereo_reduced=reduced), np.eye(4), info)
+            base = STEREO_REDUCED_BASE_MM if reduced else STEREO_BASE_MM
+            both = []
+            for side, dx in (("left", -base / 2), ("right", base / 2)):
+                eye = np.array([s.x_mm - c[0] + dx, s.y_mm - c[1], s.z_mm - c[2] + WORKING_DISTANCE_MM])
+                want = _predicted(eye, point, mirror, r.anatomy)
+                if want is not None and abs(_front_distance(eye, mirror.reflect(point), front)) >= MARGIN_MM:
+                    want = want and _front_distance(eye, mirror.reflect(point), front) > 0
+                    assert info["aim_seen"][side] == want, (s, reduced, side)
+                    checked += 1
+                both.append(info["aim_seen"][side])
+            seen[reduced].append(all(both))
+    assert checked >= 16
+    assert sum(seen[True]) >= len(seen[True]) * 3 // 4  # (the script's aim keeps 0.8 mm inside the mirror, not more)
+    assert sum(seen[False]) <= len(seen[False]) // 4
