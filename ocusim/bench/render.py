@@ -366,7 +366,8 @@ def bench(quick: bool, device: str, log: Callable[[str], None] = lambda m: None)
                 rt = None if gpu else ratio_target
                 results[i] = with_reference(results[i], REFERENCE, stock, rt)
                 results[i + 1] = with_reference(results[i + 1], REFERENCE, 1000.0 / stock, rt)
-    results += _breakdown(800, 600, gpu, 3 if quick else 8, 2 if quick else 4, log)
+    # (--quick: at 400x300, a check that each variant runs, not a figure)
+    results += _breakdown(*((400, 300) if quick else (800, 600)), gpu, 3 if quick else 8, 2 if quick else 4, log)
     # Other jobs on the machine slow a CPU rasteriser in proportion: the load says how quiet it was.
     results.append(_r("machine load during the render benchmark", "load_average_1min",
                       max(load, os.getloadavg()[0]), "", None, "lower"))
