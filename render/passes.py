@@ -836,7 +836,9 @@ class FastRenderer(pyrender.Renderer):
                         gl.blend_func(GL.GL_ONE_MINUS_DST_COLOR, GL.GL_ONE)
                     elif blend:
                         gl.enable(GL.GL_BLEND)
-                        gl.blend_func(GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA)  # premultiplied (PREMULTIPLY)
+                        # premultiplied (PREMULTIPLY), what lies behind passed per channel (mesh.frag's
+                        # frag_transmit: 1 - alpha for an undyed sheet, as ONE_MINUS_SRC_ALPHA)
+                        gl.blend_func(GL.GL_ONE, GL.GL_SRC1_COLOR)
                     else:
                         gl.disable(GL.GL_BLEND)
                 want_cull = not material.doubleSided

@@ -52,7 +52,16 @@ def material_constants(material: Any) -> dict[str, Any]:
         "metallic": metallic,
         "shininess": shininess,
         "spec_norm": (shininess + 8.0) / 25.13,
+        # a translucent sheet's dye (PREMULTIPLY): what it lets through of what lies behind, per channel, where it is
+        # opaque (0: nothing, the plain alpha blend); mesh.frag's frag_transmit
+        "sheet_transmittance": np.asarray(sheet_transmittance(material), np.float32),
     }
+
+
+def sheet_transmittance(material: Any) -> tuple[float, float, float]:
+    """A translucent material's dye: its ``transmittance`` (RGB 0..1, display values) if set, else black."""
+    t = getattr(material, "transmittance", None)
+    return (0.0, 0.0, 0.0) if t is None else tuple(float(x) for x in t)
 
 
 def pack_uniforms(constants: dict[str, Any]) -> list[tuple[str, int, int, Any]]:
@@ -93,6 +102,7 @@ class Program:
         self.view = None  # the view key its camera uniforms were set for
         self.frame = None  # the frame key of its lamp uniforms
         self.material = None  # the material whose constants it holds
+        self.packed = None  # and the packed constants it set (a new list when the material changed)
         self.constants: dict[str, Any] = {}  # name -> value last set (samplers, ambient)
         self.M = self.loc("M")
 
@@ -150,9 +160,9 @@ class Program:
 
     def set_material(self, material, packed: list[tuple[str, int, int, Any]]) -> None:
         """The material's constants, ``packed`` by :func:`pack_uniforms`, unless this program holds them already."""
-        if self.material is material:
+        if self.material is material and self.packed is packed:
             return
-        self.material = material
+        self.material, self.packed = material, packed
         for name, n, count, value in packed:
             loc = self.loc(name)
             if loc < 0:
@@ -200,11 +210,12 @@ class ProgramCache:
     def material(self, material) -> tuple[Any, dict[str, Any], list]:
         """``(material, its constants (material_constants, float32), packed (pack_uniforms))``."""
         entry = self._materials.get(id(material))
-        if entry is None or entry[0] is not material:
+        dye = sheet_transmittance(material)  # (a membrane's stain changes it on the same material)
+        if entry is None or entry[0] is not material or entry[3] != dye:
             constants = {k: v if isinstance(v, float) else np.ascontiguousarray(v, np.float32)
                          for k, v in material_constants(material).items()}
-            entry = self._materials[id(material)] = (material, constants, pack_uniforms(constants))
-        return entry
+            entry = self._materials[id(material)] = (material, constants, pack_uniforms(constants), dye)
+        return entry[:3]
 
     def program_of(self, program) -> Program:
         """The :class:`Program` of a pyrender program (linked on first use)."""

@@ -14,8 +14,10 @@ How the sheets look (what a surgeon judges a peel by):
   dimmed by the sheet's translucency (premultiplied blending: :mod:`render.programs`), broken up by wrinkles where
   the membrane contracts (radial folds about its centre, as in a macular pucker: the vertex normals tilted by a
   pattern fixed to the membrane's material, so the wrinkles move with it);
-- the internal limiting membrane (ILM, ``kind="ilm"``) is clear until stained: Brilliant Blue G tints it blue, ICG
-  green (:data:`ILM_STAINS`); where it has been peeled off, the unstained retina shows;
+- the internal limiting membrane (ILM, ``kind="ilm"``) is clear until stained: a dye absorbs, so the stained sheet
+  darkens and tints the retina under it per channel (:data:`ILM_DYE_TRANSMITTANCE`, through mesh.frag's dual-source
+  blend), Brilliant Blue G to a blue-grey, ICG to a green, and adds a little light of its own (:data:`ILM_STAINS`);
+  where it has been peeled off, the unstained retina shows;
 - a lifted flap scatters more light: whiter (or more deeply stained), more opaque; its free edge, rolled, is the
   brightest line of it; it casts the light pipe's shadow onto the retina under it (a shadow-only mesh of the
   detached triangles, drawn into the shadow map through a screen door so that the sheet shadows by about half);
@@ -37,18 +39,23 @@ import numpy as np
 from render.errors import SceneError
 from render.platform import ensure_offscreen_platform
 
-__all__ = ["ILM_STAINS", "MEMBRANE_KINDS", "PATCH_GRID", "MembraneArrays", "MembraneLayer", "MembraneSurface",
-           "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane",
+__all__ = ["ILM_DYE_TRANSMITTANCE", "ILM_STAINS", "MEMBRANE_KINDS", "PATCH_GRID", "MembraneArrays", "MembraneLayer",
+           "MembraneSurface", "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane",
            "flap_disc", "membrane_disc", "surface_from_rig_tissue", "vertex_normals"]
 
 MEMBRANE_RGBA = (0.93, 0.94, 0.97, 0.22)  # a thin whitish sheet: the vessels show through
 DETACHED_RGBA = (1.0, 1.0, 1.0, 0.6)  # a peeled flap scatters more light: whiter, less transparent
 EDGE_RGBA = (1.0, 1.0, 1.0, 0.85)  # a flap's rolled free edge
-ILM_STAINS = {  # attached, detached (the flap: a doubled, rolled layer looks deeper)
+ILM_STAINS = {  # attached, detached (the flap: a doubled, rolled layer looks deeper): the light the sheet scatters and
+    # its density (alpha)
     None: ((1.0, 1.0, 1.0, 0.0), (1.0, 1.0, 1.0, 0.08)),
-    "bbg": ((0.12, 0.30, 0.85, 0.45), (0.08, 0.22, 0.75, 0.7)),
-    "icg": ((0.16, 0.62, 0.26, 0.45), (0.10, 0.52, 0.20, 0.7)),
+    "bbg": ((0.012, 0.02, 0.06, 0.75), (0.02, 0.03, 0.08, 0.9)),
+    "icg": ((0.012, 0.04, 0.015, 0.75), (0.02, 0.05, 0.02, 0.9)),
 }
+# What each dye lets through where the sheet is dense (display values, per channel; mesh.frag's frag_transmit): a dye
+# absorbs. Brilliant Blue G absorbs most near 590 nm (yellow to red): the retina's orange under it turns a darker
+# blue-grey; indocyanine green absorbs the red end and some blue, passing green. None: the plain alpha blend.
+ILM_DYE_TRANSMITTANCE = {None: None, "bbg": (0.10, 0.35, 0.95), "icg": (0.25, 0.80, 0.45)}
 MEMBRANE_KINDS = ("erm", "ilm")
 WRINKLES = 11  # radial folds about the membrane's centre
 WRINKLE_TILT = 0.45  # their normals' largest tilt (tan of the angle)
@@ -305,6 +312,8 @@ class MembraneLayer:
         if dye not in ILM_STAINS:
             raise SceneError(f"ILM stain {dye!r}: one of {', '.join(str(k) for k in ILM_STAINS)}")
         self.stain = dye
+        if self.kind == "ilm":
+            self.material.transmittance = ILM_DYE_TRANSMITTANCE[dye]  # (render.programs.sheet_transmittance)
 
     def _colors(self, detached: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         if self.kind == "erm":

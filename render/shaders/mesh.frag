@@ -96,7 +96,16 @@ in vec2 uv_0;
 in vec4 color_multiplier;
 #endif
 
+#ifdef PREMULTIPLY
+// Dual-source blending (ONE, SRC1_COLOR: render/passes.py): what the sheet adds, and what it lets through of what lies
+// behind it, per channel: 1 - a (1 - T) for a sheet of alpha a whose dye passes T (sheet_transmittance; 0, the plain
+// alpha blend's 1 - a, for an undyed one). A dye absorbs: a stained membrane darkens and tints what is behind it.
+layout(location = 0, index = 0) out vec4 frag_color;
+layout(location = 0, index = 1) out vec4 frag_transmit;
+uniform vec3 sheet_transmittance;
+#else
 out vec4 frag_color;
+#endif
 
 #ifdef SPOT_LIGHT_SHADOWS
 // The taps: the corners of one square (SHADOW_TAPS 4) or of two (8). The smallest square's corners lie 1.5 texels
@@ -297,6 +306,7 @@ void main()
     spec *= min(8.0 * a, 1.0);
     vec3 body = sqrt(clamp(color, 0.0, 1.0));
     frag_color = vec4(a * body + (sqrt(clamp(color + spec, 0.0, 1.0)) - body), a);
+    frag_transmit = vec4(1.0 - a * (1.0 - sheet_transmittance), 1.0 - a);
 #else
     frag_color = vec4(sqrt(clamp(color + spec, 0.0, 1.0)), clamp(base.a, 0.0, 1.0));
 #endif

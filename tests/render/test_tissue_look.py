@@ -133,12 +133,24 @@ def test_ilm_is_clear_until_stained_and_the_peeled_area_shows_the_retina(macular
     def blueness(img, m):
         return float((img[..., 2] - img[..., 0])[m].mean())
 
+    def share(img, m, c):
+        return float((img[..., c] / np.maximum(img.sum(axis=2), 1.0))[m].mean())
+
+    def light(img, m):
+        return float(img[m].mean())
+
     assert blueness(blue, kept) > blueness(bare, kept) + 40.0  # stained: blue where the ILM is
     assert np.abs(blue - bare)[hole].max() <= 2.0  # the peeled area: the unstained retina
     r.scene.stain_ilm("icg")
     r.set_ilm(surface)
     green = r.render_eye("left").astype(float)
-    assert float((green[..., 1] - bare[..., 1])[kept].mean()) > 20.0
+    assert share(green, kept, 1) > share(bare, kept, 1) + 0.08  # ICG: green
+    # A dye absorbs: the stained sheet darkens the retina under it (it was once a bright lilac or cream disc), and
+    # takes most of the red, which Brilliant Blue G absorbs most of all
+    for img in (blue, green):
+        assert light(img, kept) < 0.85 * light(bare, kept)
+        assert float(img[..., 0][kept].mean()) < 0.8 * float(bare[..., 0][kept].mean())
+    assert float(blue[..., 0][kept].mean()) < float(green[..., 0][kept].mean())
     with pytest.raises(SceneError, match="ILM stain 'trypan'"):
         r.scene.stain_ilm("trypan")
     r.set_ilm(None)
