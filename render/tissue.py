@@ -30,6 +30,7 @@ Burns, contact damage and breaks are written into the retina's texture (:class:`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
@@ -40,7 +41,7 @@ from render.errors import SceneError
 from render.platform import ensure_offscreen_platform
 
 __all__ = ["ILM_DYE_TRANSMITTANCE", "ILM_STAINS", "MEMBRANE_KINDS", "PATCH_GRID", "MembraneArrays", "MembraneLayer",
-           "MembraneSurface", "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane",
+           "MembraneSurface", "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane", "rim_coverage",
            "flap_disc", "membrane_disc", "surface_from_rig_tissue", "vertex_normals"]
 
 MEMBRANE_RGBA = (0.93, 0.94, 0.97, 0.22)  # a thin whitish sheet: the vessels show through
@@ -57,6 +58,7 @@ ILM_STAINS = {  # attached, detached (the flap: a doubled, rolled layer looks de
 # blue-grey; indocyanine green absorbs the red end and some blue, passing green. None: the plain alpha blend.
 ILM_DYE_TRANSMITTANCE = {None: None, "bbg": (0.10, 0.35, 0.95), "icg": (0.25, 0.80, 0.45)}
 MEMBRANE_KINDS = ("erm", "ilm")
+RIM_COVERAGE_FADE = (0.5, 0.95)  # an attached sheet fades in from 0 to full as its rim_coverage grows over this
 WRINKLES = 11  # radial folds about the membrane's centre
 WRINKLE_TILT = 0.45  # their normals' largest tilt (tan of the angle)
 PATCH_GRID = 12  # the ILM's triangles are grouped into patches by a PATCH_GRID x PATCH_GRID grid over the sheet
@@ -243,6 +245,37 @@ def boundary_vertices(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
     return out
 
 
+def rim_coverage(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(N,) how much of each vertex's surroundings the sheet covers: its triangles' areas, at their centroids, weighed
+    by a Gaussian of the rim edges' mean length ``L`` about the vertex (normalised: about 1 inside the sheet, about
+    one half on a straight rim, 0 far outside it). A sheet cut along a lattice's triangles has a rim of teeth one
+    edge long; this coverage is that rim smoothed over about ``L``, so a fade by it (:data:`RIM_COVERAGE_FADE`) runs
+    along a smooth curve where a fade from the rim's vertices to their neighbours follows every tooth. All ones
+    without a rim."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, float)
+    out = np.ones(len(v))
+    if len(triangles) == 0:
+        return out
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    e.sort(axis=1)
+    edges, counts = np.unique(e, axis=0, return_counts=True)
+    rim = edges[counts == 1]
+    if len(rim) == 0:
+        return out
+    sigma = float(np.linalg.norm(v[rim[:, 0]] - v[rim[:, 1]], axis=1).mean())
+    a, b, c = v[triangles[:, 0]], v[triangles[:, 1]], v[triangles[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    # Only the vertices within the kernel's reach of the rim see it (the rest are covered whole: ones).
+    d, _ = cKDTree(v[np.unique(rim)]).query(v, distance_upper_bound=3.0 * sigma)
+    near = np.flatnonzero(np.isfinite(d))
+    pairs = cKDTree(v[near]).sparse_distance_matrix(cKDTree((a + b + c) / 3.0), 3.0 * sigma, output_type="ndarray")
+    w = area[pairs["j"]] * np.exp(-0.5 * (pairs["v"] / sigma) ** 2)
+    out[near] = np.bincount(pairs["i"], weights=w, minlength=len(near)) / (2.0 * math.pi * sigma * sigma)
+    return out
+
+
 def _neighbours_of(mask: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(N,) bool: vertices sharing a triangle with a vertex of ``mask``, ``mask`` itself left out."""
     hit = mask[triangles].any(axis=1)
@@ -297,6 +330,7 @@ class MembraneLayer:
         self.n_triangles = -1
         self.topology: int | None = None
         self._boundary: np.ndarray | None = None
+        self._cover = np.zeros(0)  # rim_coverage of the last topology's vertices
         self._caster_tris: np.ndarray | None = None
         self._wrinkle_phase: np.ndarray | None = None
         self.patches: SheetPatches | None = None
@@ -331,6 +365,14 @@ class MembraneLayer:
             else:
                 c[rolled, 3] = np.minimum(1.0, c[rolled, 3] * 1.25)
             c[edge, 3] = 0.0
+            # Where it lies on the retina the sheet fades in with its rim_coverage: a rim cut along the lattice's
+            # triangles shows as a smooth edge, not as the triangles' teeth.
+            cover = self._cover
+            if len(cover) == len(c):
+                lo, hi = RIM_COVERAGE_FADE
+                x = np.clip((cover - lo) / (hi - lo), 0.0, 1.0)
+                attached = detached <= 0.5
+                c[attached, 3] *= (x * x * (3.0 - 2.0 * x)).astype(np.float32)[attached]
         return c
 
     def _wrinkled(self, v: np.ndarray, n: np.ndarray, detached: np.ndarray) -> np.ndarray:
@@ -386,6 +428,7 @@ class MembraneLayer:
 
         v, t, d, topology = check_membrane(surface)
         self._boundary = boundary_vertices(t, len(v))
+        self._cover = rim_coverage(v, t)
         self._set_wrinkles(v.astype(np.float64))
         n = self._wrinkled(v, vertex_normals(v, t), d).astype(np.float32)
         prim = pyrender.Primitive(positions=v, normals=n, color_0=self._colors(d, t), indices=self._patched(v, t),
@@ -423,6 +466,7 @@ class MembraneLayer:
         self._drawn = (v.copy(), t.copy(), d.copy(), self.stain)
         if new_topology:
             self._boundary = boundary_vertices(t, len(v))
+            self._cover = rim_coverage(v, t)
             faces = self._patched(v, t)
         elif self.patches is not None:
             self.patches.vertices = v

@@ -93,14 +93,72 @@ def test_membrane_rim_and_tear_edges_are_antialiased(macular, rig):
     kept = boundary_vertices
     import render.tissue as tissue
 
+    coverage = tissue.rim_coverage
     try:
         tissue.boundary_vertices = lambda t, n: np.zeros(n, bool)
+        tissue.rim_coverage = lambda v, t: np.ones(len(v))
         step, _ = _rim_steps(r, _surface(intact, 5), bare)
     finally:
-        tissue.boundary_vertices = kept
+        tissue.boundary_vertices, tissue.rim_coverage = kept, coverage
         layer.topology = None
     assert step > 0.8, step
     r.set_membrane(None)
+
+
+def _iso_line(alpha: np.ndarray, uv: np.ndarray, tri: np.ndarray, level: float) -> np.ndarray:
+    """The points where the per-vertex ``alpha``, linear over each triangle (as the rasteriser interpolates it),
+    crosses ``level``: (K, 2) in ``uv``."""
+    pts = []
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        i, j = tri[:, a], tri[:, b]
+        fa, fb = alpha[i], alpha[j]
+        m = (fa - level) * (fb - level) < 0
+        t = (level - fa[m]) / (fb[m] - fa[m])
+        pts.append(uv[i[m]] + t[:, None] * (uv[j[m]] - uv[i[m]]))
+    return np.concatenate(pts)
+
+
+def _teeth(p: np.ndarray, window: float) -> float:
+    """How jagged a closed curve about the origin is: the standard deviation of its radius less the radius's mean
+    over ``window`` of arc about each point (what is left of steps shorter than the window)."""
+    r = np.hypot(p[:, 0], p[:, 1])
+    order = np.argsort(np.arctan2(p[:, 1], p[:, 0]))
+    r = r[order]
+    arc = np.arctan2(p[order, 1], p[order, 0]) * r.mean()
+    loop = 2 * math.pi * r.mean()
+    ext, rr = np.r_[arc - loop, arc, arc + loop], np.r_[r, r, r]
+    smooth = np.array([rr[np.abs(ext - a) < window].mean() for a in arc])
+    return float((r - smooth).std())
+
+
+@pytest.mark.parametrize("spacing", [0.2, 0.1])
+def test_a_rim_cut_along_the_lattice_fades_along_a_smooth_curve(spacing):
+    """The simulated membrane is a disc cut from a lattice of triangles (``biomech.membrane.mesh.lattice_disc``): its
+    rim is a row of teeth one edge long. The sheet's half-opacity line (its alpha, linear over each triangle as the
+    rasteriser draws it) runs along a curve whose teeth are less than half as deep as those of a fade from the rim's
+    vertices to their neighbours (the fade of before, which followed every tooth: the stair-stepped rim of the peel
+    demo); inside, the sheet is as opaque as ever."""
+    import render.tissue as tissue
+    from biomech.membrane.mesh import lattice_disc
+    from render.tissue import MEMBRANE_RGBA, MembraneLayer
+
+    uv, tri = lattice_disc(1.5, spacing)
+    surface = MembraneArrays(np.c_[uv, np.zeros(len(uv))].astype(np.float32), tri.astype(np.int32),
+                             np.zeros(len(uv), np.float32), 0)
+    alphas = {}
+    kept = tissue.rim_coverage
+    for name in ("smooth", "teeth"):
+        if name == "teeth":
+            tissue.rim_coverage = lambda v, t: np.ones(len(v))
+        try:
+            alphas[name] = np.asarray(MembraneLayer("erm").build(surface).primitives[0].color_0, float)[:, 3]
+        finally:
+            tissue.rim_coverage = kept
+    depth = {k: _teeth(_iso_line(a, uv, tri, 0.5 * MEMBRANE_RGBA[3]), 1.5 * spacing) for k, a in alphas.items()}
+    assert depth["smooth"] < 0.5 * depth["teeth"], depth
+    assert depth["smooth"] < 0.12 * spacing, depth
+    inner = np.hypot(uv[:, 0], uv[:, 1]) < 1.5 - 3 * spacing
+    np.testing.assert_allclose(alphas["smooth"][inner], MEMBRANE_RGBA[3], rtol=1e-6)
 
 
 def test_ilm_is_clear_until_stained_and_the_peeled_area_shows_the_retina(macular, rig):
