@@ -40,21 +40,28 @@ def _inside(q: np.ndarray, poly: np.ndarray, normal: np.ndarray) -> float:
     return best
 
 
-def _predicted(eye_mm, point_mm, mirror, anatomy) -> bool | None:
-    """Whether an eye at ``eye_mm`` sees ``point_mm`` (world) through ``mirror``: None when too near an edge."""
+def _predicted(eye_mm, point_mm, mirror, front_mm, anatomy) -> bool | None:
+    """Whether an eye at ``eye_mm`` sees ``point_mm`` (world) through ``mirror``: its line of sight to the point's
+    mirror image crosses the lens's front face (``front_mm``, its outline) and the mirror inside their outlines and,
+    reflected, passes the pupil. None when it passes within :data:`MARGIN_MM` of an edge."""
     image = mirror.reflect(point_mm)
     d = image - eye_mm
-    t = ((mirror.point_mm - eye_mm) @ mirror.normal) / (d @ mirror.normal)
-    q = eye_mm + t * d
+
+    def crossing(point, normal):
+        return eye_mm + ((point - eye_mm) @ normal) / (d @ normal) * d
+
+    q = crossing(mirror.point_mm, mirror.normal)
     in_mirror = _inside(q, mirror.outline_mm, mirror.normal)
+    n = np.cross(front_mm[1] - front_mm[0], front_mm[2] - front_mm[0])
+    n /= np.linalg.norm(n)
+    in_front = _inside(crossing(front_mm[0], n), front_mm, n)
     # reflected at q towards the point: where it crosses the iris plane
     u = point_mm - q
     k = (anatomy.iris_z_mm - q[2]) / u[2]
-    r = float(np.hypot(*(q + k * u)[:2]))
-    in_pupil = anatomy.pupil_radius_mm - r
-    if min(abs(in_mirror), abs(in_pupil)) < MARGIN_MM:
+    in_pupil = anatomy.pupil_radius_mm - float(np.hypot(*(q + k * u)[:2]))
+    if min(abs(in_mirror), abs(in_front), abs(in_pupil)) < MARGIN_MM:
         return None
-    return in_mirror > 0 and in_pupil > 0
+    return in_mirror > 0 and in_front > 0 and in_pupil > 0
 
 
 @pytest.fixture(scope="module")
@@ -72,14 +79,6 @@ def scene():
     shots = [s for s in (aim(geometry, base, p) for p in ring[:8]) if s is not None]
     with SlitLampRenderer(settings=SlitLampSettings(320, 240, 1024)) as r:
         yield r, geometry, c, shots
-
-
-def _front_distance(eye_mm, image_mm, front):
-    n = np.cross(front[1] - front[0], front[2] - front[0])
-    n /= np.linalg.norm(n)
-    d = image_mm - eye_mm
-    t = ((front[0] - eye_mm) @ n) / (d @ n)
-    return _inside(eye_mm + t * d, front, n)
 
 
 def test_both_eyes_see_the_aiming_spot_through_a_mirror_with_the_stereo_variator_only(scene):
@@ -104,9 +103,8 @@ def test_both_eyes_see_the_aiming_spot_through_a_mirror_with_the_stereo_variator
             both = []
             for side, dx in (("left", -base / 2), ("right", base / 2)):
                 eye = np.array([s.x_mm - c[0] + dx, s.y_mm - c[1], s.z_mm - c[2] + WORKING_DISTANCE_MM])
-                want = _predicted(eye, point, mirror, r.anatomy)
-                if want is not None and abs(_front_distance(eye, mirror.reflect(point), front)) >= MARGIN_MM:
-                    want = want and _front_distance(eye, mirror.reflect(point), front) > 0
+                want = _predicted(eye, point, mirror, front, r.anatomy)
+                if want is not None:
                     assert info["aim_seen"][side] == want, (s, reduced, side)
                     checked += 1
                 both.append(info["aim_seen"][side])
