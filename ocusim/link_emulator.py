@@ -72,7 +72,7 @@ def _carriers() -> dict[str, tuple[str, ...]]:
 
 def not_carried(script, description) -> list[str]:
     """The settings that ``script`` changes and ``description``'s card has no channel for (they stay at the host's:
-    ``laser_ready`` and ``pattern_spacing`` are on no card), sorted."""
+    ``laser_ready``, ``pattern_spacing`` and the microscope's ``stereo_reduced`` are on no card), sorted."""
     import dataclasses
 
     names = {s.name for s in description.sensors}

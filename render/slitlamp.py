@@ -687,16 +687,29 @@ class SlitLampRenderer:
         depths = self._read_depth(len(nodes), ww, wh)
         t2 = clock()
         inner = (slice(y0 - yw, y1 - yw), slice(x0 - xw, x1 - xw))
+        # Each pixel of the lit part takes the view whose mask is the largest there, unmasked (a view is drawn over
+        # the whole window: its fundus goes on under the lens body), with that view's depth; the slit lights it, the
+        # aiming beam is added and the depth of field blurs it, and only then do the masks cut it out (their sum:
+        # the lens body black). So an out-of-focus fundus behind a lens edge blurs with more of itself, not with the
+        # lens body's black, and the edge is the mask's own (blurred by the edge's own circle: view_mask).
         lit = np.zeros((h, w, 3), np.uint8)
         depth = frame.depth_roi
+        near = np.full((h, w), s.zfar_mm, np.float32)  # the depth of the view each pixel takes
+        best = np.full((h, w), -1.0, np.float32)
+        cover = np.zeros((h, w), np.float32)
         for (name, poly, m), img, d in zip(shown, images, depths, strict=True):
             if m is not None:
                 img, d = img[:, ::-1], d[:, ::-1]
             frame.windows[name] = (img, xw, yw)
             alpha = view_mask(poly, (x0, y0, x1, y1), edge_sigma[name])
             frame.mask_roi[name] = alpha
-            lit = cv2.blendLinear(lit, np.ascontiguousarray(img[inner]), 1.0 - alpha, alpha)
+            take = alpha > best
+            np.copyto(lit, img[inner], where=take[..., None])
+            np.copyto(near, d[inner], where=take)
+            np.maximum(best, alpha, out=best)
+            cover += alpha
             np.copyto(depth, d[inner], where=alpha >= 0.5)
+        np.minimum(cover, 1.0, out=cover)
         t3 = clock()
         # The rest over the lit part alone: outside it the frame is black, and so is the margin the blur reads.
         lit = self._slit.apply_roi(lit, slit, (H, W), roi)
@@ -705,7 +718,8 @@ class SlitLampRenderer:
             self._draw_aim(lit, frame, camera, aim, {m.name: m for m in mirrors})
         t5 = clock()
         if self._dof is not None and lens is not None:
-            lit = self._dof(lit, depth, lens)
+            lit = self._dof(lit, near, lens)
+        lit = cv2.blendLinear(lit, np.zeros_like(lit), cover, 1.0 - cover)
         t6 = clock()
         frame.image[y0:y1, x0:x1] = lit
         frame.timings_ms = {k: 1000.0 * v for k, v in (("views", t1 - t0), ("depth", t2 - t1), ("composite", t3 - t2),

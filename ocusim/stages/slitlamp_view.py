@@ -30,10 +30,10 @@ __all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "STEREO_REDUCED_BASE_MM",
            "SlitLampDraw", "SlitLampSnapshot", "SlitLampViewStage",
            "SlitLampViewThread", "draw_views", "laser_status", "view_label", "with_status"]
 
-STEREO_BASE_MM = 22.0  # the binocular's objectives: a 13-degree convergence at a 100 mm working distance
-# with the stereo variator (SlitLampSettings.stereo_reduced): its reduced angle at the same distance
-STEREO_REDUCED_BASE_MM = STEREO_BASE_MM * math.tan(math.radians(STEREO_REDUCED_DEG) / 2) \
-    / math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
+# The binocular's objectives apart: converging on the focal plane at STEREO_ANGLE_DEG from the working distance
+# (22.8 mm), with the stereo variator (SlitLampSettings.stereo_reduced) at STEREO_REDUCED_DEG (7.9 mm)
+STEREO_BASE_MM = 2.0 * WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
+STEREO_REDUCED_BASE_MM = 2.0 * WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_REDUCED_DEG) / 2)
 FOV_DEG = 22.0  # the field at magnification 5 (the lowest)
 APERTURE_MM = 4.0  # the microscope's entrance pupil, for the depth of field
 
@@ -167,7 +167,8 @@ def view_label(view: str | None) -> str:
 def laser_status(s: SlitLampSettings, aim_view: str | None) -> str:
     """The laser console's line under the slit-lamp view: READY or STANDBY, FIRE while the pedal is down, the
     power, the exposure, the spot, the pattern (n x m, when not single shots), the view the aiming beam lands
-    through (:func:`view_label`) and the magnification; ASCII only (the window's Hershey font has no µ or °)."""
+    through (:func:`view_label`), the magnification and, when on, the stereo variator; ASCII only (the window's
+    Hershey font has no µ or °)."""
     state = "READY" if s.laser_ready else "STANDBY"
     if s.fire:
         state += " FIRE" if s.laser_ready else " aim only"
@@ -175,6 +176,8 @@ def laser_status(s: SlitLampSettings, aim_view: str | None) -> str:
     if s.pattern_rows * s.pattern_cols > 1:
         parts.append(f"{s.pattern_rows}x{s.pattern_cols}")
     parts += [f"aim: {view_label(aim_view)}", f"x{s.magnification:g}"]
+    if s.stereo_reduced:
+        parts.append(f"stereo {STEREO_REDUCED_DEG:g} deg")
     return "  ".join(parts)
 
 

@@ -363,21 +363,21 @@ def test_bad_input_is_one_line(capsys, tmp_path):
 
 
 def test_settings_no_card_carries_are_named():
-    """What the script changes and the card has no channel for: on the built-in card only the laser's ready state
-    and the pattern's spacing (on no card); on a card without its last four channels (link.toml before them) also
-    the lens's spin, the pattern, the laser's power and duration."""
+    """What the script changes and the card has no channel for: on the built-in card only the laser's ready state,
+    the pattern's spacing and the microscope's stereo variator (on no card); on a card without its last four channels
+    (link.toml before them) also the lens's spin, the pattern, the laser's power and duration."""
     from mechanical.link import load_link_description
     from ocusim.link_emulator import not_carried
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
     s0 = SlitLampSettings()
     s1 = s0.replace(laser_ready=False, pattern_spacing=0.5, lens_spin_rad=1.0, pattern_rows=3, pattern_cols=3,
-                    laser_duration_ms=20.0, laser_power_mw=300.0, x_mm=2.0, fire=True)
+                    laser_duration_ms=20.0, laser_power_mw=300.0, x_mm=2.0, fire=True, stereo_reduced=True)
     script = SlitLampScript([Keyframe(0.0, s0), Keyframe(1.0, s1)])
-    assert not_carried(script, CARD) == ["laser_ready", "pattern_spacing"]
+    assert not_carried(script, CARD) == ["laser_ready", "pattern_spacing", "stereo_reduced"]
     old = load_link_description(ROOT / "tests" / "mechanical" / "link" / "data" / "link_21_channels.toml")
     assert not_carried(script, old) == ["laser_duration_ms", "laser_power_mw", "laser_ready", "lens_spin_rad",
-                                        "pattern_cols", "pattern_rows", "pattern_spacing"]
+                                        "pattern_cols", "pattern_rows", "pattern_spacing", "stereo_reduced"]
 
 
 def test_an_emulator_that_cannot_start_says_why_in_one_line(tmp_path):

@@ -54,6 +54,8 @@ def test_the_status_line_says_what_the_console_would():
     pattern = dataclasses.replace(s, pattern_rows=3, pattern_cols=3, laser_duration_ms=20.0, fire=True)
     assert laser_status(pattern, None) == "READY FIRE  300 mW  20 ms  200 um  3x3  aim: off the lens  x8"
     assert [view_label(m.name) for m in MIRRORS] == ["73 deg mirror", "67 deg mirror", "59 deg mirror"]
+    variator = dataclasses.replace(s, stereo_reduced=True)  # the stereo variator on: said at the end
+    assert laser_status(variator, "mirror_1") == "READY  300 mW  150 ms  200 um  aim: 73 deg mirror  x8  stereo 4.5 deg"
     assert line.isascii()  # the window's Hershey font draws no micro or degree sign
 
 
@@ -101,7 +103,8 @@ def test_the_window_shows_the_laser_and_the_mirror_the_aiming_beam_goes_through(
     assert tr.view.startswith("mirror_") and tr.retina_mm is not None
     inclination = next(m.inclination_deg for m in MIRRORS if m.name == tr.view)
     raw, shown = _frame(draw, s)
-    assert draw.status == f"READY  300 mW  150 ms  200 um  aim: {inclination:g} deg mirror  x8"
+    assert s.stereo_reduced  # aimed through a mirror: the variator on, and said
+    assert draw.status == f"READY  300 mW  150 ms  200 um  aim: {inclination:g} deg mirror  x8  stereo 4.5 deg"
     for eye in ("left", "right"):
         assert _text_px(shown[eye], green=True) > 40, eye  # the line is drawn, in the ready green
         assert _text_px(raw[eye], green=True) == 0  # the recorded view itself is untouched

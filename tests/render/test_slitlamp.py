@@ -322,22 +322,34 @@ def test_depth_of_field_blurs_the_rendered_slit_by_its_circle(clean):
     assert width(blurred) == pytest.approx(disc, rel=0.15)
 
 
-def test_an_out_of_focus_outline_is_blurred_by_its_own_circle(lamp):
-    """The central lens's rim, 57.5 mm from the lamp, with the focus 30 mm beyond it (where the fundus is): its edge
+def test_an_out_of_focus_outline_is_blurred_by_its_own_circle(clean):
+    """A central lens's rim, 57.5 mm from the lamp, with the focus 30 mm beyond it (where the fundus is): its edge
     in the view's mask is the thin lens's circle at the rim's own depth (worked out here: ``A f (s - z) / (z s)``),
     a Gaussian of that second moment (sigma ``c / 4``; the rim's profile then that of a disc blurred by a
     Gaussian, from the non-central chi-squared distribution), about the same edge as the sharp one's; focused on
     the rim it stays sharp, and so it does without depth of field."""
+    lamp = clean
+    lamp.retina.write((0, 0, TEX, TEX), np.full((TEX, TEX, 3), 180, np.uint8))  # no texture to blur
     cam = _camera()
     z_rim, A = CAM_Z - 12.5, 4.0
-    radius_px = cam.fx * 5.0 / z_rim
+    rim_lens = circle_outline((0.0, 0.0, 12.5), 2.5)  # within the pupil as the lamp sees it: fundus behind the rim
+    radius_px = cam.fx * 2.5 / z_rim
     x = np.arange(W, dtype=float) - cam.cx
 
-    def edge(lens):
-        p = lamp.render(cam, WIDE, lens, (), CENTRAL_LENS).masks["central"][H // 2].astype(float)
+    def profile(p):
         right = x >= 0  # from the centre out across the rim: 1 .. 0
         xs, ps = x[right][::-1], p[right][::-1]
+        ps = (ps - ps.min()) / (ps.max() - ps.min())
         return float(np.interp(0.25, ps, xs) - np.interp(0.75, ps, xs)), float(np.interp(0.5, ps, xs))
+
+    def edge(lens):
+        f = lamp.render(cam, WIDE, lens, (), rim_lens)
+        mask = profile(f.masks["central"][H // 2].astype(float))
+        # what the image shows is that mask's edge: the lens body around it not blurred again (by the depth of
+        # field, as if at the far plane)
+        shown = profile(f.image[H // 2 - 1:H // 2 + 2].astype(float).mean(axis=(0, 2)))
+        assert shown[0] == pytest.approx(mask[0], rel=0.15, abs=0.6) and shown[1] == pytest.approx(mask[1], abs=1.0)
+        return mask
 
     sharp, rim = edge(ThinLens(A, z_rim, cam.fx))
     assert sharp < 1.2 and edge(None)[0] < 1.2
