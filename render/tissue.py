@@ -346,14 +346,14 @@ class MembraneLayer:
         if dye not in ILM_STAINS:
             raise SceneError(f"ILM stain {dye!r}: one of {', '.join(str(k) for k in ILM_STAINS)}")
         self.stain = dye
-        if self.kind == "ilm":
-            self.material.transmittance = ILM_DYE_TRANSMITTANCE[dye]  # (render.programs.sheet_transmittance)
 
     def _colors(self, detached: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         if self.kind == "erm":
             a, b = np.asarray(MEMBRANE_RGBA, np.float32), np.asarray(DETACHED_RGBA, np.float32)
         else:
             a, b = (np.asarray(c, np.float32) for c in ILM_STAINS[self.stain])
+            # the dye's transmittance with the colours it goes with (render.programs.sheet_transmittance)
+            self.material.transmittance = ILM_DYE_TRANSMITTANCE[self.stain]
         w = detached[:, None]
         c = a * (1.0 - w) + b * w
         edge = self._boundary
