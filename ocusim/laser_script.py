@@ -31,9 +31,9 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
     through the lens ``geometry`` (``mechanical.three_mirror.LensGeometry``) with the eye at rest, in focus: the
     central lens near the posterior pole, else the mirror opposite the target, the lens tilted on the cornea as
     needed. The beam stays along the slit lamp's axis (no micromanipulator tilt); the slit lamp's x, y are solved
-    (Gauss-Newton) and its height set so that the unfolded path's focus lies on the retina; through a mirror the
-    microscope's stereo variator is on (``stereo_reduced``), as a clinician sets it to see through a mirror with both
-    eyes.
+    (Gauss-Newton) and its height set so that the unfolded path's focus lies on the retina; the microscope's
+    stereo variator (``stereo_reduced``) is on through a mirror, and through the central lens where at full
+    convergence one eye would look past the pupil, as a clinician sets it to see with both eyes.
 
     Returns:
         The settings, or None when no view reaches the target.
@@ -106,13 +106,35 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
         else:
             corners = geometry.outline(view)
             margin = min(_edge_distances(tr.mirror_point_mm, corners))
-        # Through a mirror the stereo variator is on, as a clinician sets it: both eyes see the fundus through it.
-        found.append((margin, s.replace(z_mm=float(z), stereo_reduced=view != "central")))
+        # The stereo variator on where a clinician would: through a mirror (both eyes see the fundus through it),
+        # and through the central lens where at full convergence an eye's line of sight would pass the iris.
+        reduced = view != "central" or not _both_eyes_through_pupil(geometry, s.x_mm, s.y_mm, np.asarray(target_mm,
+                                                                                                       float))
+        found.append((margin, s.replace(z_mm=float(z), stereo_reduced=reduced)))
         if len(found) >= 12 or margin > 0.8:
             break
     if found:
         return max(found, key=lambda f: f[0])[1]
     return None
+
+
+def _both_eyes_through_pupil(geometry, x_mm: float, y_mm: float, target_mm: np.ndarray,
+                             margin_mm: float = 0.5) -> bool:
+    """Whether both of the binocular's objectives at full convergence (``mechanical.slitlamp.STEREO_ANGLE_DEG``),
+    the lamp at ``x_mm, y_mm`` and focused on ``target_mm`` (rig frame, the eye at rest), see it through the central
+    lens's pupil with ``margin_mm`` to spare: their straight lines to it cross the iris plane inside the pupil."""
+    from mechanical.slitlamp import STEREO_ANGLE_DEG, WORKING_DISTANCE_MM
+
+    c, front = geometry.center_mm, geometry.front
+    half = WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
+    iris = c[2] + front.iris_z_mm
+    for dx in (-half, half):
+        eye = np.array([x_mm + dx, y_mm, target_mm[2] + WORKING_DISTANCE_MM])
+        k = (iris - target_mm[2]) / (eye[2] - target_mm[2])
+        q = target_mm + k * (eye - target_mm)
+        if np.hypot(*(q[:2] - c[:2])) > front.pupil_radius_mm - margin_mm:
+            return False
+    return True
 
 
 def burn_width_mm(settings) -> float:

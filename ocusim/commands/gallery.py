@@ -46,10 +46,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     from render import ensure_offscreen_platform
 
     ensure_offscreen_platform()
+    from ocusim.stages.slitlamp_view import gallery_views
     from render.gallery import gallery
     from render.sinks import side_by_side, write_png
 
-    views = gallery(default_rig(), w, h, args.texture_px)
+    rig = default_rig()
+    views = gallery(rig, w, h, args.texture_px) + gallery_views(rig, w, h, args.texture_px)
     made = stamp(argv)
     rows = []
     for i, v in enumerate(views):

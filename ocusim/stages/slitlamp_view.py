@@ -27,7 +27,7 @@ from ocusim.stages.live_view import LiveViewStage
 from ocusim.state import Controls, InstrumentPoses, SimState
 
 __all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "STEREO_REDUCED_BASE_MM",
-           "SlitLampDraw", "SlitLampSnapshot", "SlitLampViewStage",
+           "SlitLampDraw", "gallery_views", "SlitLampSnapshot", "SlitLampViewStage",
            "SlitLampViewThread", "draw_views", "laser_status", "view_label", "with_status"]
 
 # The binocular's objectives apart: converging on the focal plane at STEREO_ANGLE_DEG from the working distance
@@ -148,6 +148,47 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
         out[side] = frame.image
         if info is not None:
             info.setdefault("aim_seen", {})[side] = frame.aim_px is not None
+    return out
+
+
+def gallery_views(rig, width: int, height: int, texture_px: int) -> list:
+    """The slit-lamp views of ``ocusim gallery`` (``render.gallery.GalleryView``, each a stereo pair): the scripted
+    barrage's slit lamp (:func:`ocusim.laser_script.script_settings`) aimed as its script aims (``aim``) at the
+    posterior pole through the central lens, at the built-in exercise's tear through the 73-degree mirror with the
+    stereo variator on, and there again without it (each eye another part of the fundus).
+
+    Raises:
+        ConfigError: the built-in exercise unreadable (it ships with the package).
+    """
+    from mechanical.three_mirror import EyeFront, LensGeometry
+    from ocusim.laser_exercise import load_exercise, sphere_point
+    from ocusim.laser_script import aim, script_settings
+    from render.gallery import GalleryView
+    from render.slitlamp import SlitLampRenderer
+    from render.slitlamp import SlitLampSettings as ViewSettings
+
+    c, radius = np.asarray(rig.eye_center_mm, float), float(rig.eye_radius_mm)
+    geometry = LensGeometry(EyeFront.for_radius(radius), c)
+    base = script_settings()
+    tear = next(t for t in load_exercise(None, radius, c).targets if t.kind == "barrage")
+    pole = aim(geometry, base, sphere_point(6.0, 200.0, radius, c))
+    mirror = aim(geometry, base, np.asarray(tear.center_mm, float))
+    central = "Slit lamp: the posterior pole through the central lens, the slit 6 x 12 mm at x8, the aiming beam"
+    if pole is not None and pole.stereo_reduced:
+        central += " (the stereo variator on: at 13 degrees one eye would look past the pupil's edge)"
+    shots = [("slitlamp_central", central, pole),
+             ("slitlamp_mirror", "Slit lamp: the tear through the 73-degree mirror, the stereo variator on (4.5 "
+              "degrees): both eyes see the fundus and the aiming beam", mirror),
+             ("slitlamp_mirror_13deg", "The same without the stereo variator (13 degrees): the eyes' lines of sight "
+              "are further apart at the mirror than it is wide, each sees another part", None if mirror is None
+              else mirror.replace(stereo_reduced=False))]
+    out = []
+    with SlitLampRenderer(settings=ViewSettings(width, height, texture_px)) as r:
+        for name, caption, s in shots:
+            if s is None:
+                continue
+            views = draw_views(r, geometry, c, s, np.eye(4))
+            out.append(GalleryView(name, caption, views["left"], views["right"]))
     return out
 
 

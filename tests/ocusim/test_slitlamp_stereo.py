@@ -112,3 +112,19 @@ def test_both_eyes_see_the_aiming_spot_through_a_mirror_with_the_stereo_variator
     assert checked >= 16
     assert sum(seen[True]) >= len(seen[True]) * 3 // 4  # (the script's aim keeps 0.8 mm inside the mirror, not more)
     assert sum(seen[False]) <= len(seen[False]) // 4
+
+
+@pytest.mark.parametrize(("polar", "azimuth"), [(0.0, 0.0), (4.0, 90.0), (6.0, 200.0), (10.0, 300.0)])
+def test_through_the_central_lens_the_variator_is_left_off_only_where_both_eyes_see_the_spot(scene, polar, azimuth):
+    """The script's aim through the central lens keeps full convergence only where both eyes' lines of sight pass the
+    pupil: there both eyes see the aiming spot as drawn; where it turns the variator on, both see it with it."""
+    from ocusim.laser_exercise import sphere_point
+
+    r, geometry, c, _ = scene
+    s = aim(geometry, script_settings(), sphere_point(polar, azimuth, 12.0, c))
+    geometry.pose = LensPose(s.lens_latitude_rad, s.lens_longitude_rad, s.lens_spin_rad)
+    tr = geometry.trace(*(lambda b: (b.origin_mm, b.direction))(laser_beam(s, None)))
+    assert tr.view == "central"
+    info = {}
+    draw_views(r, geometry, c, s, np.eye(4), info)
+    assert info["aim_seen"] == {"left": True, "right": True}, (polar, azimuth, s.stereo_reduced)
