@@ -143,8 +143,8 @@ def test_a_rim_cut_along_the_lattice_fades_along_a_smooth_curve(spacing):
     from render.tissue import MEMBRANE_RGBA, MembraneLayer
 
     uv, tri = lattice_disc(1.5, spacing)
-    surface = MembraneArrays(np.c_[uv, np.zeros(len(uv))].astype(np.float32), tri.astype(np.int32),
-                             np.zeros(len(uv), np.float32), 0)
+    on_retina = np.c_[uv, -np.sqrt(11.98 ** 2 - (uv ** 2).sum(axis=1))]  # about the posterior pole
+    surface = MembraneArrays(on_retina.astype(np.float32), tri.astype(np.int32), np.zeros(len(uv), np.float32), 0)
     alphas = {}
     kept = tissue.rim_coverage
     for name in ("smooth", "teeth"):
