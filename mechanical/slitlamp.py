@@ -36,8 +36,7 @@ from mechanical.settings import check_value, setting
 from mechanical.three_mirror import LATITUDE_STOP_RAD
 
 __all__ = ["MAGNIFICATIONS", "PATTERN_DURATION_MS", "STEREO_ANGLE_DEG", "STEREO_REDUCED_DEG", "WORKING_DISTANCE_MM",
-           "Beam", "PatientEye", "SlitLampError",
-           "SlitLampSettings", "laser_beam"]
+           "Beam", "PatientEye", "SlitLampError", "SlitLampSettings", "laser_beam", "stereo_base_mm"]
 
 WORKING_DISTANCE_MM = 100.0  # the objective above the focal plane: the micromanipulator's pivot
 MAGNIFICATIONS = (5.0, 8.0, 12.0, 20.0, 32.0)
@@ -48,6 +47,14 @@ PATTERN_DURATION_MS = (10.0, 30.0)  # a pattern's spots: short exposures, as pat
 # are 8 mm apart there, more than a mirror is wide, so each eye sees a different part of the fundus through it.
 STEREO_ANGLE_DEG = 13.0
 STEREO_REDUCED_DEG = 4.5
+
+
+def stereo_base_mm(reduced: bool = False) -> float:
+    """How far apart the binocular's objectives are, mm: converging on the focal plane from
+    :data:`WORKING_DISTANCE_MM` at :data:`STEREO_ANGLE_DEG` (22.8 mm), or with the stereo variator (``reduced``) at
+    :data:`STEREO_REDUCED_DEG` (7.9 mm)."""
+    angle = STEREO_REDUCED_DEG if reduced else STEREO_ANGLE_DEG
+    return 2.0 * WORKING_DISTANCE_MM * math.tan(math.radians(angle) / 2)
 
 
 class SlitLampError(MechanicalError, ValueError):

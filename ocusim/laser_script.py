@@ -120,13 +120,13 @@ def aim(geometry, base, target_mm: np.ndarray, tolerance_mm: float = 0.01):
 
 def _both_eyes_through_pupil(geometry, x_mm: float, y_mm: float, target_mm: np.ndarray,
                              margin_mm: float = 0.5) -> bool:
-    """Whether both of the binocular's objectives at full convergence (``mechanical.slitlamp.STEREO_ANGLE_DEG``),
-    the lamp at ``x_mm, y_mm`` and focused on ``target_mm`` (rig frame, the eye at rest), see it through the central
+    """Whether both of the binocular's objectives at full convergence (``mechanical.slitlamp.stereo_base_mm``), the
+    lamp at ``x_mm, y_mm`` and focused on ``target_mm`` (rig frame, the eye at rest), see it through the central
     lens's pupil with ``margin_mm`` to spare: their straight lines to it cross the iris plane inside the pupil."""
-    from mechanical.slitlamp import STEREO_ANGLE_DEG, WORKING_DISTANCE_MM
+    from mechanical.slitlamp import WORKING_DISTANCE_MM, stereo_base_mm
 
     c, front = geometry.center_mm, geometry.front
-    half = WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
+    half = stereo_base_mm(False) / 2
     iris = c[2] + front.iris_z_mm
     for dx in (-half, half):
         eye = np.array([x_mm + dx, y_mm, target_mm[2] + WORKING_DISTANCE_MM])

@@ -210,7 +210,7 @@ class ProgramCache:
     def material(self, material) -> tuple[Any, dict[str, Any], list]:
         """``(material, its constants (material_constants, float32), packed (pack_uniforms))``."""
         entry = self._materials.get(id(material))
-        dye = sheet_transmittance(material)  # (a membrane's stain changes it on the same material)
+        dye = getattr(material, "transmittance", None)  # (a membrane's stain changes it on the same material)
         if entry is None or entry[0] is not material or entry[3] != dye:
             constants = {k: v if isinstance(v, float) else np.ascontiguousarray(v, np.float32)
                          for k, v in material_constants(material).items()}

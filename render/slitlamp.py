@@ -627,20 +627,19 @@ class SlitLampRenderer:
         x0, y0, x1, y1 = roi
         front = None if front_outline_mm is None else project_outline(camera, front_outline_mm, s.znear_mm)
         # The views that show in the lit part: (name, polygon px, mirror or None).
+        # Each view's outline blurred by its own circle of confusion where the frame is blurred (edge_blur_px).
+        edge_lens = lens if self._dof is not None else None
         views = []
-        outlines = []
+        edge_sigma = {}
         if central_outline_mm is not None:
             views.append((CENTRAL, project_outline(camera, central_outline_mm, s.znear_mm), None))
-            outlines.append(central_outline_mm)
+            edge_sigma[CENTRAL] = edge_blur_px(camera, central_outline_mm, edge_lens, s.znear_mm)
         for m in mirrors:
             poly = project_outline(camera, m.outline_mm, s.znear_mm)
             if front is not None and len(poly) >= 3 and len(front) >= 3:
                 poly = clip_polygon(poly, front)
             views.append((m.name, poly, m))
-            outlines.append(m.outline_mm)
-        blur = self._dof is not None and lens is not None
-        edge_sigma = {name: edge_blur_px(camera, o, lens, s.znear_mm) if blur else 0.0
-                      for (name, _, _), o in zip(views, outlines, strict=True)}
+            edge_sigma[m.name] = edge_blur_px(camera, m.outline_mm, edge_lens, s.znear_mm)
         shown = []
         for name, poly, m in views:
             if len(poly) < 3 or x1 <= x0 or y1 <= y0:
@@ -650,7 +649,6 @@ class SlitLampRenderer:
             shown.append((name, poly, m))
         if shown:
             # Outside every view the frame is the lens body's black: the lit part shrinks to the views' bounds
-            # (grown by the blur's reach).
             # (grown by the blur's reach and by that of the views' out-of-focus edges).
             pts = np.concatenate([poly for _, poly, _ in shown])
             grow = margin + int(math.ceil(EDGE_REACH_SIGMAS * max(edge_sigma[name] for name, _, _ in shown)))

@@ -41,8 +41,8 @@ from render.errors import SceneError
 from render.platform import ensure_offscreen_platform
 
 __all__ = ["ILM_DYE_TRANSMITTANCE", "ILM_STAINS", "MEMBRANE_KINDS", "PATCH_GRID", "MembraneArrays", "MembraneLayer",
-           "MembraneSurface", "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane", "rim_coverage",
-           "flap_disc", "membrane_disc", "surface_from_rig_tissue", "vertex_normals"]
+           "MembraneSurface", "MeshUpdate", "SheetPatches", "boundary_vertices", "check_membrane", "flap_disc",
+           "membrane_disc", "rim_coverage", "rim_edges", "surface_from_rig_tissue", "vertex_normals"]
 
 MEMBRANE_RGBA = (0.93, 0.94, 0.97, 0.22)  # a thin whitish sheet: the vessels show through
 DETACHED_RGBA = (1.0, 1.0, 1.0, 0.6)  # a peeled flap scatters more light: whiter, less transparent
@@ -230,18 +230,23 @@ def surface_from_rig_tissue(tissue: Mapping[str, Any], T_rig_eye: np.ndarray, to
                           np.zeros(len(p), np.float32) if d is None else np.asarray(d, np.float32), topology)
 
 
-def boundary_vertices(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(N,) bool: the vertices on an edge that only one triangle has (the sheet's rim, a tear's, a hole's)."""
+def rim_edges(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(K, 2) the edges that only one triangle has (the sheet's rim, a tear's, a hole's), each as its two vertices
+    (lower index first)."""
     if len(triangles) == 0:
-        return np.zeros(n_vertices, bool)
+        return np.zeros((0, 2), np.int64)
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     e.sort(axis=1)
     key = e[:, 0].astype(np.int64) * n_vertices + e[:, 1]
     uniq, counts = np.unique(key, return_counts=True)
     once = uniq[counts == 1]
+    return np.stack([once // n_vertices, once % n_vertices], axis=1)
+
+
+def boundary_vertices(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(N,) bool: the vertices on an edge that only one triangle has (:func:`rim_edges`)."""
     out = np.zeros(n_vertices, bool)
-    out[once // n_vertices] = True
-    out[once % n_vertices] = True
+    out[rim_edges(triangles, n_vertices).ravel()] = True
     return out
 
 
@@ -256,12 +261,7 @@ def rim_coverage(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
     v = np.asarray(vertices, float)
     out = np.ones(len(v))
-    if len(triangles) == 0:
-        return out
-    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    e.sort(axis=1)
-    edges, counts = np.unique(e, axis=0, return_counts=True)
-    rim = edges[counts == 1]
+    rim = rim_edges(triangles, len(v))
     if len(rim) == 0:
         return out
     sigma = float(np.linalg.norm(v[rim[:, 0]] - v[rim[:, 1]], axis=1).mean())

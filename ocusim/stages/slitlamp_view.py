@@ -14,26 +14,25 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mechanical.slitlamp import STEREO_ANGLE_DEG, STEREO_REDUCED_DEG, WORKING_DISTANCE_MM, SlitLampSettings
+from mechanical.slitlamp import STEREO_REDUCED_DEG, WORKING_DISTANCE_MM, SlitLampSettings, stereo_base_mm
 from ocusim.events import EventLog
 from ocusim.loop import Tick
 from ocusim.stages.live_view import LiveViewStage
 from ocusim.state import Controls, InstrumentPoses, SimState
 
-__all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "STEREO_REDUCED_BASE_MM",
-           "SlitLampDraw", "gallery_views", "SlitLampSnapshot", "SlitLampViewStage",
-           "SlitLampViewThread", "draw_views", "laser_status", "view_label", "with_status"]
+__all__ = ["APERTURE_MM", "FOV_DEG", "STEREO_BASE_MM", "STEREO_REDUCED_BASE_MM", "SlitLampDraw", "SlitLampSnapshot",
+           "SlitLampViewStage", "SlitLampViewThread", "draw_views", "gallery_views", "laser_status", "view_label",
+           "with_status"]
 
-# The binocular's objectives apart: converging on the focal plane at STEREO_ANGLE_DEG from the working distance
-# (22.8 mm), with the stereo variator (SlitLampSettings.stereo_reduced) at STEREO_REDUCED_DEG (7.9 mm)
-STEREO_BASE_MM = 2.0 * WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_ANGLE_DEG) / 2)
-STEREO_REDUCED_BASE_MM = 2.0 * WORKING_DISTANCE_MM * math.tan(math.radians(STEREO_REDUCED_DEG) / 2)
+# The binocular's objectives apart (mechanical.slitlamp.stereo_base_mm), and with the stereo variator
+# (SlitLampSettings.stereo_reduced)
+STEREO_BASE_MM = stereo_base_mm(False)
+STEREO_REDUCED_BASE_MM = stereo_base_mm(True)
 FOV_DEG = 22.0  # the field at magnification 5 (the lowest)
 APERTURE_MM = 4.0  # the microscope's entrance pupil, for the depth of field
 
@@ -132,7 +131,7 @@ def draw_views(renderer, geometry, center_mm: np.ndarray, s: SlitLampSettings,
     if info is not None:
         info["aim_view"] = tr.view if tr.retina_mm is not None else None
     out = {}
-    base = STEREO_REDUCED_BASE_MM if s.stereo_reduced else STEREO_BASE_MM
+    base = stereo_base_mm(s.stereo_reduced)
     for side, dx in (("left", -base / 2), ("right", base / 2)):
         pos = (s.x_mm - c[0] + dx, s.y_mm - c[1], s.z_mm - c[2] + WORKING_DISTANCE_MM)
         cam = lamp_camera(w, h, pos, FOV_DEG, s.magnification / 5.0)
