@@ -53,7 +53,6 @@ class PortalCuller:
         self.vertices = v
         self.chunks = c
         self.portal_z_mm = float(portal_z_mm)
-        self.radius_mm = float(portal_radius_mm + margin_mm)
         # Each patch's vertex ids, padded to the largest patch by repeating its first vertex (a repeat changes
         # neither the patch's bounding disc nor its test, and keeps the per-view work one vectorised pass).
         patches = [np.unique(f[c[k]:c[k + 1]]) for k in range(len(c) - 1)]
@@ -65,10 +64,22 @@ class PortalCuller:
         pv = v[ids]  # (K, V, 3)
         self._centre = (pv * ((np.arange(width)[None, :] < count) / count)[..., None]).sum(axis=1)  # (K, 3)
         self._radius = np.sqrt(((pv - self._centre[:, None]) ** 2).sum(axis=2).max(axis=1))  # (K,)
+        self.set_radius(portal_radius_mm + margin_mm)
+
+    def set_radius(self, radius_mm: float) -> None:
+        """Make the portal's disc ``radius_mm`` (> 0) across from now on (a view that shows what lies just behind
+        the occluder's rim: an out-of-focus rim's blur reaches there).
+
+        Raises:
+            SceneError: a radius that is not a finite number > 0.
+        """
+        r = float(radius_mm)
+        if not (np.isfinite(r) and r > 0):
+            raise SceneError(f"portal radius_mm = {radius_mm!r}: must be a finite number > 0")
+        self.radius_mm = r
         # The disc's rim as the corners of a circumscribed polygon (it holds the disc).
         a = np.linspace(0.0, 2.0 * np.pi, RIM_CORNERS, endpoint=False)
-        self._rim = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1) * (self.radius_mm /
-                                                                                   np.cos(np.pi / RIM_CORNERS))
+        self._rim = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1) * (r / np.cos(np.pi / RIM_CORNERS))
         self._rim[:, 2] = self.portal_z_mm
 
     def visible(self, cam_mm: np.ndarray) -> np.ndarray:

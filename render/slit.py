@@ -22,6 +22,7 @@ vertical, counter-clockwise on the screen.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -99,6 +100,8 @@ class SlitLight:
     def __init__(self) -> None:
         self._key: tuple | None = None
         self._mask: np.ndarray | None = None
+        self._wide_key: tuple | None = None
+        self._wide: np.ndarray | None = None
 
     def mask(self, shape: tuple[int, int], beam: SlitBeam) -> np.ndarray:
         """The light (H, W, 3) uint8 (255 = full light) of ``beam`` over an image of ``shape`` (H, W)."""
@@ -107,6 +110,24 @@ class SlitLight:
             self._mask = self._make(shape, beam)
             self._key = key
         return self._mask
+
+    def window(self, shape: tuple[int, int], beam: SlitBeam, rect: tuple[int, int, int, int]) -> np.ndarray:
+        """The light (h, w, 3) uint8 of ``beam`` over ``rect`` (x0, y0, x1, y1) of an image of ``shape`` (H, W),
+        which may reach beyond the image (the slit's profile goes on there): a view of a mask kept until a setting
+        changes, made over the image grown by the reach rounded up to 32 px."""
+        H, W = shape
+        x0, y0, x1, y1 = rect
+        reach = max(0, -x0, -y0, x1 - W, y1 - H)
+        if reach == 0:
+            return self.mask(shape, beam)[y0:y1, x0:x1]
+        pad = -(-reach // 32) * 32
+        key = (tuple(shape), beam, pad)
+        if key != self._wide_key:
+            u, v = beam.center_px
+            grown = dataclasses.replace(beam, center_px=(u + pad, v + pad))
+            self._wide = self._make((H + 2 * pad, W + 2 * pad), grown)
+            self._wide_key = key
+        return self._wide[y0 + pad:y1 + pad, x0 + pad:x1 + pad]
 
     @staticmethod
     def _make(shape: tuple[int, int], beam: SlitBeam) -> np.ndarray:

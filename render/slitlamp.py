@@ -12,6 +12,11 @@ How one frame is made:
 - the central view: the slit lamp's microscope as a pinhole camera (:func:`lamp_camera`), which sees the fundus
   through the pupil (the contact lens's central lens neutralises the cornea) and the iris around it (both
   textured), clipped to the central lens's outline;
+- the iris is not drawn by GL: each view draws the fundus whole, and the iris is a layer over it
+  (:func:`iris_layer`: the iris plane's texels by one homography a view), lit by the slit and blurred by the
+  circle of confusion of the pupil's edge (as the view sees it: through a mirror, its mirror image), so that an
+  out-of-focus pupil hides the fundus from part of the aperture near its edge, and the fundus stays sharp
+  (partial occlusion, which the per-pixel depth of field cannot give);
 - one more view a mirror: a plane mirror shows the world as the camera reflected in its plane sees it. That camera
   ``M T_world_cam`` (``M`` the reflection, det -1) is left-handed; the renderer draws the right-handed camera whose
   x axis is turned back (``M T_world_cam diag(-1, 1, 1)``, principal point mirrored) and the image is flipped left
@@ -27,7 +32,8 @@ How one frame is made:
   the largest blur: the views composited by their masks (the mirrors
   over the central lens, the lens body black), lit by the slit (:class:`render.slit.SlitLight`), the aiming beam
   added where it lands (seen only where its spot is not hidden: the depth at its pixel must be its own), then
-  blurred by defocus (:class:`render.dof.DepthOfField`, the depth of each view along its own folded path).
+  blurred by defocus (:class:`render.dof.DepthOfField`, the depth of each view along its own folded path), then
+  the iris laid over it.
 
 Burns are painted into the retina's texture (:class:`render.retina.RetinaLayer`, ``renderer.retina``); the part
 written is uploaded before the next frame, and the views show it as any texel.
@@ -61,6 +67,8 @@ GL_FROM_MRCAL = np.diag([1.0, -1.0, -1.0, 1.0])
 MASK_FULL_SIGMA_PX = 6.0  # a view's outline blurred by more than this is blurred at a lower resolution
 EDGE_REACH_SIGMAS = 2.5  # how far beyond its outline a view's out-of-focus edge is drawn, in its blur's sigma
 AIM_DEPTH_TOLERANCE_MM = 0.5  # the aiming spot is seen where the depth buffer is within this of its own depth
+IRIS_FULL_SIGMA_PX = 3.0  # the iris layer is blurred at a lower resolution past this (it is smooth at that blur)
+IRIS_LIFT_MM = 0.02  # the iris's surface this far in front of the plane the eye's shell is cut at
 
 
 @dataclass(frozen=True)
@@ -176,6 +184,9 @@ class SlitLampFrame:
             ``depth`` (their depth), ``composite``, ``slit``, ``aim``, ``dof``.
         aim_px: (x, y) the pixel the aiming spot was drawn at, or None where it was not seen (no beam, outside the
             lit part, outside its view, behind the iris).
+        iris_roi: (y1 - y0, x1 - x0) float32 0..1 over ``roi``: the share of the microscope's aperture the iris
+            hides at each pixel (its edge blurred by its circle of confusion), 0 beyond every view's outline;
+            None where nothing was drawn.
 
     The full-frame arrays (:attr:`depth_mm`, :attr:`views`, :attr:`masks`) are made when asked for: a frame at
     1280x1024 works on its lit part only.
@@ -189,6 +200,7 @@ class SlitLampFrame:
     mask_roi: dict[str, np.ndarray] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
     aim_px: tuple[int, int] | None = None
+    iris_roi: np.ndarray | None = None
 
     @property
     def depth_mm(self) -> np.ndarray:
@@ -321,17 +333,14 @@ def edge_blur_px(camera: StereoCamera, outline_mm: np.ndarray, lens: ThinLens | 
 def view_mask(poly_px: np.ndarray, roi: tuple[int, int, int, int], sigma_px: float = 0.0) -> np.ndarray:
     """Where a view shows over ``roi`` (x0, y0, x1, y1): its outline ``poly_px`` (K, 2) rasterised with
     antialiased edges, float32 0..1 of shape (y1 - y0, x1 - x0); with ``sigma_px`` > 0.5 blurred by a Gaussian of
-    that standard deviation, as an out-of-focus edge is (:func:`edge_blur_px`), the outline rasterised over the
-    blur's reach beyond ``roi`` so that an edge just outside it blurs in. Past :data:`MASK_FULL_SIGMA_PX` the blur
-    is made at a lower resolution (``f`` = sigma / 3 px a pixel, at most 4): the mask's ``f x f`` area means, a
-    Gaussian there of what is left of sigma^2 once the area mean (``(f^2 - 1) / 12``) and the bilinear enlargement
-    back (``f^2 / 6``) are taken out, so that the cost stays that of a small kernel."""
+    that standard deviation (:func:`wide_blur`), as an out-of-focus edge is (:func:`edge_blur_px`), the outline
+    rasterised over the blur's reach beyond ``roi`` so that an edge just outside it blurs in."""
     import cv2
 
     x0, y0, x1, y1 = roi
     blur = sigma_px > 0.5
-    f = 1 if sigma_px <= MASK_FULL_SIGMA_PX else min(4, int(sigma_px // 3))
-    pad = int(math.ceil(3.0 * sigma_px)) if blur else 0
+    f = blur_factor(sigma_px)
+    pad = blur_pad_px(sigma_px)
     # the rasterised part's size a multiple of f
     h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
     h, w = -(-h // f) * f, -(-w // f) * f
@@ -341,16 +350,141 @@ def view_mask(poly_px: np.ndarray, roi: tuple[int, int, int, int], sigma_px: flo
     alpha = mask8.astype(np.float32) * np.float32(1.0 / 255.0)
     if not blur:
         return alpha
+    return np.ascontiguousarray(wide_blur(alpha, sigma_px)[pad:pad + y1 - y0, pad:pad + x1 - x0])
+
+
+def blur_pad_px(sigma_px: float) -> int:
+    """How far beyond a part an image must be made for :func:`wide_blur` of ``sigma_px`` to be right over the part
+    (three sigmas); 0 for a blur too small to make (sigma <= 0.5 px)."""
+    return int(math.ceil(3.0 * sigma_px)) if sigma_px > 0.5 else 0
+
+
+def wide_blur(img: np.ndarray, sigma_px: float, full_sigma_px: float = MASK_FULL_SIGMA_PX) -> np.ndarray:
+    """``img`` (h, w) or (h, w, C) float32 or uint8 blurred by a Gaussian of standard deviation ``sigma_px`` (edges
+    replicated): at full resolution up to ``full_sigma_px``, past it at a lower one (``f`` = sigma / 3 px a pixel,
+    at most 4: the image's ``f x f`` area means, a Gaussian there of what is left of sigma^2 once the area mean
+    (``(f^2 - 1) / 12``) and the bilinear enlargement back (``f^2 / 6``) are taken out), so that the cost stays that
+    of a small kernel. The size should be a multiple of ``f`` (:func:`blur_factor`; else the enlargement shifts by
+    a fraction of a pixel); a new array."""
+    import cv2
+
+    h, w = img.shape[:2]
+    f = blur_factor(sigma_px, full_sigma_px)
     if f == 1:
-        k = 2 * pad + 1
-        alpha = cv2.GaussianBlur(alpha, (k, k), sigma_px, borderType=cv2.BORDER_REPLICATE)
-    else:
-        small = cv2.resize(alpha, (w // f, h // f), interpolation=cv2.INTER_AREA)
-        s = math.sqrt(sigma_px * sigma_px - (f * f - 1) / 12.0 - f * f / 6.0) / f
-        k = 2 * int(math.ceil(3.0 * s)) + 1
-        small = cv2.GaussianBlur(small, (k, k), s, borderType=cv2.BORDER_REPLICATE)
-        alpha = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(alpha[pad:pad + y1 - y0, pad:pad + x1 - x0])
+        k = 2 * blur_pad_px(sigma_px) + 1
+        return cv2.GaussianBlur(img, (k, k), sigma_px, borderType=cv2.BORDER_REPLICATE)
+    small = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA)
+    s = math.sqrt(sigma_px * sigma_px - (f * f - 1) / 12.0 - f * f / 6.0) / f
+    k = 2 * int(math.ceil(3.0 * s)) + 1
+    small = cv2.GaussianBlur(small, (k, k), s, borderType=cv2.BORDER_REPLICATE)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def blur_factor(sigma_px: float, full_sigma_px: float = MASK_FULL_SIGMA_PX) -> int:
+    """The resolution :func:`wide_blur` works at for ``sigma_px``: 1 (full) or the factor it shrinks by."""
+    return 1 if sigma_px <= full_sigma_px else min(4, max(2, int(sigma_px // 3)))
+
+
+def iris_levels(anatomy: EyeAnatomy, size: int = 1024, levels: int = 4) -> list[np.ndarray]:
+    """The iris's texture as the views sample it: (N, N, 4) uint8 RGBA maps, ``size`` across and halved ``levels``
+    - 1 times, over the iris plane's square ``[-o, o]^2`` (eye frame mm, ``o`` the iris root's radius: the texel
+    ``(col, row)`` centred at ``x = (2 (col + 0.5) / N - 1) o``, ``y = (1 - 2 (row + 0.5) / N) o``, as GL samples
+    a texture that pyrender uploads, row 0 at ``v = 1``): the colour of
+    :func:`iris_texture` (its 512 texels enlarged), black beyond the iris root (no sclera: a ray through the
+    contact lens meets the iris or passes the pupil), and the coverage (alpha), 0 in the pupil and 255 elsewhere,
+    the pupil's edge antialiased over a texel."""
+    import cv2
+
+    o = iris_root_mm(anatomy)
+    c = ((np.arange(size) + 0.5) / size * 2.0 - 1.0) * o
+    r = np.hypot(c[None, :], c[:, None])
+    texel = 2.0 * o / size
+    inside = np.clip((o - r) / texel + 0.5, 0.0, 1.0)
+    rgb = cv2.resize(iris_texture(512), (size, size), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    alpha = np.clip((r - anatomy.pupil_radius_mm) / texel + 0.5, 0.0, 1.0)
+    top = np.dstack([rgb * inside[..., None], 255.0 * alpha]).round().astype(np.uint8)
+    out = [top]
+    for _ in range(levels - 1):
+        out.append(cv2.pyrDown(out[-1]))
+    return out
+
+
+def iris_root_mm(anatomy: EyeAnatomy) -> float:
+    """The iris's outer radius in its plane, mm: out to the shell's outside (no gap at its root)."""
+    return math.sqrt((anatomy.radius_mm + anatomy.sclera_mm) ** 2 - anatomy.iris_z_mm ** 2)
+
+
+def iris_layer(camera: StereoCamera, levels: Sequence[np.ndarray], root_mm: float, plane_z_mm: float,
+               T_world_eye: np.ndarray, reflection: np.ndarray | None, rect: tuple[int, int, int, int]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The iris as the pinhole ``camera`` sees it over ``rect`` (x0, y0, x1, y1) of its frame, through the view
+    whose world is reflected by ``reflection`` ((4, 4) world -> world; None: the central view): each pixel's ray met
+    with the iris plane (``z = plane_z_mm`` of the eye frame, ``T_world_eye`` (4, 4)) and the texel there, from
+    the level of ``levels`` (:func:`iris_levels`, over ``[-root_mm, root_mm]^2``) with at most two texels a
+    pixel. The plane's points map to pixels by one homography, so the layer is one perspective warp.
+
+    Returns:
+        ``(rgba, depth)``: (h, w, 4) uint8, the colour and the coverage (alpha 255: the iris or the dark beyond
+        its root; 0: the pupil, or a ray that meets the plane behind the camera); (h, w) float32 mm, the iris
+        plane's depth along the optical axis (inf where the ray meets it behind the camera).
+    """
+    import cv2
+
+    x0, y0, x1, y1 = rect
+    w, h = x1 - x0, y1 - y0
+    K = np.array([[camera.fx, 0.0, camera.cx - x0], [0.0, camera.fy, camera.cy - y0], [0.0, 0.0, 1.0]])
+    M = np.eye(4) if reflection is None else np.asarray(reflection, float)
+    P = K @ np.linalg.inv(camera.T_rig_cam)[:3] @ M @ np.asarray(T_world_eye, float)  # eye frame -> pixel
+    G = np.column_stack([P[:, 0], P[:, 1], P[:, 2] * plane_z_mm + P[:, 3]])  # plane (x, y, 1) -> pixel
+    Ginv = np.linalg.inv(G)  # pixel (u, v, 1) -> plane (x, y, 1) / depth
+    # The level: its texel no smaller than half the pixel's footprint at the rect's centre.
+    uc, vc = 0.5 * (w - 1), 0.5 * (h - 1)
+    q = Ginv @ np.array([[uc, uc + 1.0, uc], [vc, vc, vc + 1.0], [1.0, 1.0, 1.0]])
+    q = q[:2] / q[2]
+    mm_per_px = float(max(np.hypot(*(q[:, 1] - q[:, 0])), np.hypot(*(q[:, 2] - q[:, 0]))))
+    level = 0
+    while level + 1 < len(levels) and mm_per_px > 2.0 * 2.0 * root_mm / len(levels[level]):
+        level += 1
+    tex = levels[level]
+    n = len(tex)
+    a = 2.0 * root_mm / n
+    S_inv = np.array([[1.0 / a, 0.0, (root_mm - a / 2) / a], [0.0, -1.0 / a, (root_mm - a / 2) / a],
+                      [0.0, 0.0, 1.0]])  # plane (x, y, 1) -> texel (row 0 at y = root_mm)
+    rgba = cv2.warpPerspective(tex, S_inv @ Ginv, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 255))
+    # 1 / depth, affine in the pixel: its sign over the rectangle is that of its corners.
+    k = Ginv[2]
+    inv_depth = (k[0] * np.arange(w, dtype=np.float32)[None, :] + k[1] * np.arange(h, dtype=np.float32)[:, None]
+                 + np.float32(k[2]))
+    behind = inv_depth <= 0
+    if behind.any():
+        rgba[behind] = 0
+    with np.errstate(divide="ignore"):
+        depth = np.where(behind, np.float32(np.inf), 1.0 / np.where(behind, 1.0, inv_depth)).astype(np.float32)
+    return rgba, depth
+
+
+def _part(poly_px: np.ndarray, grow_px: float, roi: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+    """The bounds of ``poly_px`` (K, 2) grown by ``grow_px`` within ``roi`` (x0, y0, x1, y1, end-exclusive), or
+    None where they do not meet."""
+    x0 = max(roi[0], int(math.floor(poly_px[:, 0].min() - grow_px)))
+    y0 = max(roi[1], int(math.floor(poly_px[:, 1].min() - grow_px)))
+    x1 = min(roi[2], int(math.ceil(poly_px[:, 0].max() + grow_px)) + 1)
+    y1 = min(roi[3], int(math.ceil(poly_px[:, 1].max() + grow_px)) + 1)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def _within(poly_px: np.ndarray, rect: tuple[int, int, int, int], margin_px: float) -> bool:
+    """Whether the convex polygon ``poly_px`` (K, 2) holds the rectangle ``rect`` (x0, y0, x1, y1) with
+    ``margin_px`` to spare (its corners that far inside every edge)."""
+    import cv2
+
+    if len(poly_px) < 3:
+        return False
+    x0, y0, x1, y1 = rect
+    contour = np.asarray(poly_px, np.float32).reshape(-1, 1, 2)
+    return all(cv2.pointPolygonTest(contour, (float(x), float(y)), True) > margin_px
+               for x, y in ((x0, y0), (x1 - 1, y0), (x0, y1 - 1), (x1 - 1, y1 - 1)))
 
 
 def lens_views(lens: Any, T_world_eye: np.ndarray | None = None, segments: int = 64
@@ -481,16 +615,20 @@ class SlitLampRenderer:
         retina = self._add(pyrender.Node(name="eye/retina", matrix=np.eye(4), mesh=_mesh(
             "retina", r.vertices, r.normals, r.faces, uv=r.uv, texture=retina_texture(s.texture_px))), eye)
         self.retina = RetinaLayer(retina.mesh.primitives[0].material.baseColorTexture, np.zeros(3))
-        # No sclera: a ray through the contact lens enters the eye through the cornea, so it meets the iris (which
-        # reaches the iris root) or passes the pupil, never the sclera's outside.
-        iris = self._iris_mesh(anatomy)
-        self._add(pyrender.Node(name="eye/iris", matrix=np.eye(4), mesh=iris), eye)
+        # The iris is not drawn by GL: it is a layer of its own over the fundus (iris_layer), blurred by its own
+        # circle of confusion, and the views show the fundus behind it as well, which its out-of-focus edge lets
+        # through in part. No sclera: a ray through the contact lens enters the eye through the cornea, so it
+        # meets the iris (which reaches the iris root) or passes the pupil, never the sclera's outside.
+        self._iris = iris_levels(anatomy)
+        self._iris_root_mm = iris_root_mm(anatomy)
         self.gl = OffscreenGL(s.width, s.height, s.msaa_samples)
         culling = any(soft in self.gl.gl_renderer_name().lower() for soft in ("llvmpipe", "softpipe", "swrast"))
-        cullers = {retina.mesh: PortalCuller(r.vertices, r.faces, r.chunks, anatomy.iris_z_mm,
-                                             anatomy.pupil_radius_mm)} if culling else {}
-        self.gl.set_hints(DrawHints(shadow_casters=frozenset(), cullers=cullers,
-                                    draw_order={"eye/iris": 1, "eye/retina": 2}))
+        # On a software rasteriser the retina is drawn only where the pupil can show it, out to where the iris's
+        # blurred edge reaches (set each frame: PortalCuller.set_radius).
+        self._culler = PortalCuller(r.vertices, r.faces, r.chunks, anatomy.iris_z_mm,
+                                    anatomy.pupil_radius_mm) if culling else None
+        cullers = {retina.mesh: self._culler} if culling else {}
+        self.gl.set_hints(DrawHints(shadow_casters=frozenset(), cullers=cullers, draw_order={"eye/retina": 1}))
         self._slit = SlitLight()
         self.set_depth_of_field(s.dof_method, s.device)
 
@@ -502,21 +640,6 @@ class SlitLampRenderer:
             RenderError: an unknown method.
         """
         self._dof = None if method is None else DepthOfField(method, level_boxes(self.settings.width), device=device)
-
-    @staticmethod
-    def _iris_mesh(a: EyeAnatomy) -> Any:
-        # The iris's front, textured, out to the shell's outside (no gap at its root).
-        outer = math.sqrt((a.radius_mm + a.sclera_mm) ** 2 - a.iris_z_mm ** 2)
-        rr, pp = np.meshgrid(np.linspace(a.pupil_radius_mm, outer, 10), np.linspace(0, 2 * math.pi, 129),
-                             indexing="ij")
-        v = np.stack([rr * np.cos(pp), rr * np.sin(pp), np.full_like(rr, a.iris_z_mm + 0.02)], -1).reshape(-1, 3)
-        uv = np.stack([0.5 + 0.5 * (rr / outer) * np.cos(pp), 0.5 + 0.5 * (rr / outer) * np.sin(pp)], -1)
-        i, j = np.meshgrid(np.arange(9), np.arange(128), indexing="ij")
-        q = i * 129 + j
-        faces = np.concatenate([np.stack([q, q + 129, q + 130], -1).reshape(-1, 3),
-                                np.stack([q, q + 130, q + 1], -1).reshape(-1, 3)])
-        n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
-        return _mesh("iris", v, n, faces, uv=uv.reshape(-1, 2).astype(np.float32), texture=iris_texture(512))
 
     def _add(self, node, parent=None):
         self.scene.add_node(node, parent_node=parent)
@@ -662,6 +785,23 @@ class SlitLampRenderer:
                               np.full((max(h, 0), max(w, 0)), s.zfar_mm, np.float32))
         if not shown:
             return frame
+        # The pupil's edge as each view sees it (through a mirror, its image in the mirror): its blur, and how far
+        # behind the iris the fundus must be drawn for that blur and the depth of field to read it.
+        T_we = self.T_world_eye()
+        a = self.anatomy
+        ring = circle_outline((0.0, 0.0, a.iris_z_mm), a.pupil_radius_mm, n=32) @ T_we[:3, :3].T + T_we[:3, 3]
+        iris_sigma, pupil_px, reach_mm = {}, {}, 0.0
+        for name, _, m in shown:
+            pupil = ring if m is None else m.reflect(ring)
+            iris_sigma[name] = edge_blur_px(camera, pupil, edge_lens, s.znear_mm)
+            pupil_px[name] = project_outline(camera, pupil, s.znear_mm)
+            z = camera.depth_mm(pupil)
+            z = z[z > s.znear_mm]
+            if len(z):
+                reach_px = EDGE_REACH_SIGMAS * iris_sigma[name] + margin + 2.0
+                reach_mm = max(reach_mm, reach_px * float(z.max()) / camera.fx)
+        if self._culler is not None:
+            self._culler.set_radius(a.pupil_radius_mm + reach_mm + 0.05)
         # Only the lit part is drawn: each view's pinhole moved into that window (a mirror's proper camera sees the
         # window flipped left to right).
         xw, yw, ww, wh = self._window(roi, W, H)
@@ -695,6 +835,8 @@ class SlitLampRenderer:
         near = np.full((h, w), s.zfar_mm, np.float32)  # the depth of the view each pixel takes
         best = np.full((h, w), -1.0, np.float32)
         cover = np.zeros((h, w), np.float32)
+        iris = np.zeros((h, w, 4), np.uint8)  # the iris layer: its lit colour premultiplied by coverage, coverage
+        ti = 0.0
         for (name, poly, m), img, d in zip(shown, images, depths, strict=True):
             if m is not None:
                 img, d = img[:, ::-1], d[:, ::-1]
@@ -707,7 +849,19 @@ class SlitLampRenderer:
             np.maximum(best, alpha, out=best)
             cover += alpha
             np.copyto(depth, d[inner], where=alpha >= 0.5)
+            # The view's iris over the part of the lit part its mask reaches (none where that part lies within
+            # the pupil, clear of its edge's blur).
+            tv = clock()
+            part = _part(poly, 3.0 * edge_sigma[name] + 2.0, roi)
+            if part is not None and not _within(pupil_px[name], part, 3.0 * iris_sigma[name] + 2.0):
+                layer, sharp, z_iris = self._iris_layer(camera, slit, T_we, m, part, iris_sigma[name])
+                sub = (slice(part[1] - y0, part[3] - y0), slice(part[0] - x0, part[2] - x0))
+                np.copyto(iris[sub], layer, where=take[sub][..., None])
+                np.copyto(depth[sub], z_iris, where=(alpha[sub] >= 0.5) & (sharp >= 128))
+            ti += clock() - tv
         np.minimum(cover, 1.0, out=cover)
+        hidden = iris[..., 3].astype(np.float32) * np.float32(1.0 / 255.0)
+        frame.iris_roi = hidden
         t3 = clock()
         # The rest over the lit part alone: outside it the frame is black, and so is the margin the blur reads.
         lit = self._slit.apply_roi(lit, slit, (H, W), roi)
@@ -717,12 +871,42 @@ class SlitLampRenderer:
         t5 = clock()
         if self._dof is not None and lens is not None:
             lit = self._dof(lit, near, lens)
-        lit = cv2.blendLinear(lit, np.zeros_like(lit), cover, 1.0 - cover)
+        # The iris over the fundus it hides from part of the aperture (its blurred coverage), then the lens body.
+        zeros = np.zeros_like(lit)
+        lit = cv2.add(cv2.blendLinear(lit, zeros, 1.0 - hidden, hidden), np.ascontiguousarray(iris[..., :3]))
+        lit = cv2.blendLinear(lit, zeros, cover, 1.0 - cover)
         t6 = clock()
         frame.image[y0:y1, x0:x1] = lit
-        frame.timings_ms = {k: 1000.0 * v for k, v in (("views", t1 - t0), ("depth", t2 - t1), ("composite", t3 - t2),
-                                                      ("slit", t4 - t3), ("aim", t5 - t4), ("dof", t6 - t5))}
+        frame.timings_ms = {k: 1000.0 * v for k, v in (("views", t1 - t0), ("depth", t2 - t1),
+                                                      ("composite", t3 - t2 - ti), ("iris", ti), ("slit", t4 - t3),
+                                                      ("aim", t5 - t4), ("dof", t6 - t5))}
         return frame
+
+    def _iris_layer(self, camera: StereoCamera, slit: SlitBeam, T_world_eye: np.ndarray, mirror: Mirror | None,
+                    roi: tuple[int, int, int, int], sigma_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The iris of one view over ``roi``, lit by the slit and blurred by its edge's circle (``sigma_px``):
+        ``(layer, sharp, depth)``, the layer (h, w, 4) uint8 (the lit colour premultiplied by the coverage, then
+        the coverage: the share of the aperture's rays to each pixel that the iris stops), the pinhole's coverage
+        (h, w) uint8 and the iris plane's depth (h, w) mm (:func:`iris_layer`). The layer is made over the blur's
+        reach beyond ``roi``, so that an edge just outside it blurs in."""
+        import cv2
+
+        x0, y0, x1, y1 = roi
+        f, pad = blur_factor(sigma_px, IRIS_FULL_SIGMA_PX), blur_pad_px(sigma_px)
+        h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
+        h, w = -(-h // f) * f, -(-w // f) * f
+        rect = (x0 - pad, y0 - pad, x0 - pad + w, y0 - pad + h)
+        rgba, depth = iris_layer(camera, self._iris, self._iris_root_mm, self.anatomy.iris_z_mm + IRIS_LIFT_MM,
+                                 T_world_eye, None if mirror is None else mirror.reflection(), rect)
+        light = self._slit.window((self.settings.height, self.settings.width), slit, rect)
+        rgb, a = np.ascontiguousarray(rgba[..., :3]), np.ascontiguousarray(rgba[..., 3])
+        lit = cv2.multiply(rgb, np.ascontiguousarray(light), scale=1.0 / 255.0)
+        lit = cv2.multiply(lit, cv2.merge([a, a, a]), scale=1.0 / 255.0)
+        layer = cv2.merge([lit, a])
+        if sigma_px > 0.5:
+            layer = wide_blur(layer, sigma_px, IRIS_FULL_SIGMA_PX)
+        inner = (slice(pad, pad + y1 - y0), slice(pad, pad + x1 - x0))
+        return layer[inner], a[inner], depth[inner]
 
     def aim_pixel(self, camera: StereoCamera, aim: AimBeam, mirrors: dict[str, Mirror]) -> tuple[np.ndarray, float]:
         """Where the aiming spot is seen: its pixel (2,) and its depth along the view's path (mm)."""
