@@ -76,7 +76,8 @@ class SlitLampSettings:
             in spot widths.
         laser_ready: the laser is ready (False: standby, the pedal fires the aiming beam only).
         fire: the fire pedal.
-        stereo_reduced: the microscope's stereo variator (a lever on the binocular, on no sensor card): the
+        stereo_reduced: the microscope's stereo variator (a lever on the binocular; the built-in sensor card's
+            channel 25, a latching switch): the
             objectives' convergence angle reduced from :data:`STEREO_ANGLE_DEG` to :data:`STEREO_REDUCED_DEG`,
             so that both eyes' lines of sight fit through a mirror of the contact lens or a small pupil. The view
             alone reads it.

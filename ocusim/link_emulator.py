@@ -15,7 +15,8 @@ sends for a slit lamp's settings is the inverse of what the host's link stage
 (``ocusim.live_slitlamp.LinkSlitLampStage``) reads: the base's translations about the lamp's rest, the lens's tilt as
 the joystick's two axes (its size the latitude, its direction the longitude), the selectors' positions (the
 magnification's by its index among the lamp's five), the pedal as ``laser_fire``, the lens's spin, the pattern, the
-laser's power and duration (the built-in card's channels 18, 19, 23, 24: ``mechanical/link/data/link.toml``).
+laser's power and duration, the microscope's stereo variator and the laser's ready key (the built-in card's channels
+18, 19, 23-26: ``mechanical/link/data/link.toml``).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def slitlamp_values(settings, description) -> dict[str, float | bool]:
     value in its unit (see the module's text). Channels the settings do not drive (the power and duration
     interrupters) are left out: they send their rest."""
     from mechanical.slitlamp import MAGNIFICATIONS, SlitLampSettings
-    from ocusim.live_slitlamp import LINK_SENSORS
+    from ocusim.live_slitlamp import LINK_LATCHES, LINK_SENSORS
 
     rest = SlitLampSettings()
     s = settings
@@ -50,6 +51,7 @@ def slitlamp_values(settings, description) -> dict[str, float | bool]:
         if mag else 0.0,
         "laser_fire": bool(s.fire), "lens_spin_rad": s.lens_spin_rad, "pattern": float(s.pattern_rows),
         "laser_power_mw": s.laser_power_mw, "laser_duration_ms": s.laser_duration_ms,
+        **{name: bool(getattr(s, name)) for name in LINK_LATCHES},
     }
     names = {x.name for x in description.sensors}
     return {k: v for k, v in by_setting.items() if k in names}
@@ -61,18 +63,20 @@ def _has(description, name: str) -> bool:
 
 def _carriers() -> dict[str, tuple[str, ...]]:
     """Setting -> the channels that carry it to the host."""
-    from ocusim.live_slitlamp import LINK_SENSORS
+    from ocusim.live_slitlamp import LINK_LATCHES, LINK_SENSORS
 
     tilt = ("lens_tilt_x_rad", "lens_tilt_y_rad")
     return {**{setting: (name,) for name, setting in LINK_SENSORS.items()}, "lens_latitude_rad": tilt,
             "lens_longitude_rad": tilt, "magnification": ("magnification",), "fire": ("laser_fire",),
             "lens_spin_rad": ("lens_spin_rad",), "pattern_rows": ("pattern",), "pattern_cols": ("pattern",),
-            "laser_power_mw": ("laser_power_mw",), "laser_duration_ms": ("laser_duration_ms",)}
+            "laser_power_mw": ("laser_power_mw",), "laser_duration_ms": ("laser_duration_ms",),
+            **{name: (name,) for name in LINK_LATCHES}}
 
 
 def not_carried(script, description) -> list[str]:
     """The settings that ``script`` changes and ``description``'s card has no channel for (they stay at the host's:
-    ``laser_ready``, ``pattern_spacing`` and the microscope's ``stereo_reduced`` are on no card), sorted."""
+    ``pattern_spacing`` is on no card; a card made before its last channels lacks the lens's spin, the pattern, the
+    laser's power, duration and ready key and the microscope's stereo variator), sorted."""
     import dataclasses
 
     names = {s.name for s in description.sensors}

@@ -46,7 +46,8 @@ channels (``mechanical/link/data/link.toml``) set the slit lamp as the seed's po
 translations (about the lamp's rest position), the lens's three-axis joystick (its tilt's size is the latitude, its
 direction the longitude, its third axis the lens's spin), the micromanipulator, the slit's width, height and angle,
 the spot, the magnification and lamp selectors (the card's five positions are the lamp's five), the pattern
-selector, the power and duration interrupters (one step a press, as the keys) and their absolute knobs, and the
+selector, the power and duration interrupters (one step a press, as the keys) and their absolute knobs, the
+microscope's stereo variator and the laser's ready key (latching switches: the state they are in), and the
 pedal. Every change of the pedal and of the interrupters is played (``mechanical.link.SwitchTimeline``:
 spaced as the card sampled them, each held a tick at least), so a press released before the next poll still fires
 its shot or takes its step, and N presses between two polls are N. A card that sends changes faster than the ticks
@@ -275,6 +276,8 @@ _LINK_STEPS = {"laser_power_up": ("laser_power_mw", POWER_STEP_MW),
                "laser_duration_down": ("laser_duration_ms", -DURATION_STEP_MS)}
 # channels named as the settings they set (absolute)
 _LINK_ABSOLUTE = ("lens_spin_rad", "laser_power_mw", "laser_duration_ms")
+# latching switches named as the settings they set (the state the card sends, not its changes)
+LINK_LATCHES = ("stereo_reduced", "laser_ready")
 
 
 class LinkSlitLampStage:
@@ -282,9 +285,11 @@ class LinkSlitLampStage:
     (``mechanical.link.LinkReader``, never blocking) and applied to the settings (see the module docstring).
 
     The built-in card also sets the lens's spin (``lens_spin_rad``: the lens joystick's third axis), the pattern
-    (``pattern``: n x n) and the laser's power and duration absolutely (``laser_power_mw``, ``laser_duration_ms``),
-    beside the power and duration interrupters; a pattern's duration is held within its spots' range. A card
-    without some of these channels sends nothing for them, and those settings stay as the host has them.
+    (``pattern``: n x n), the laser's power and duration absolutely (``laser_power_mw``, ``laser_duration_ms``),
+    beside the power and duration interrupters, and by two latching switches the microscope's stereo variator
+    (``stereo_reduced``) and the laser's ready key (``laser_ready``); a pattern's duration is held within its spots'
+    range. A card without some of these channels sends nothing for them, and those settings stay as the host has
+    them.
 
     Args:
         lamp: the live settings. url: the link's pyserial URL (None: set :attr:`url` before :meth:`open`).
@@ -366,6 +371,8 @@ class LinkSlitLampStage:
                 ch[name] = _clamp(name, float(v.value))
             elif name == "pattern":
                 ch["pattern_rows"] = ch["pattern_cols"] = int(round(float(v.value)))
+            elif name in LINK_LATCHES:
+                ch[name] = bool(v.value)
         now = tick.t  # the changes spaced in the run's time, which the laser's pulses keep
         for name, timeline in self._switches.items():
             values = up.switches.get(name)

@@ -57,7 +57,7 @@ class LinkSettings:
 
     Attributes:
         baudrate: the serial port's rate (a pty or socket ignores it), baud. Three cameras at 1 kHz with five spots
-            each and the card at 500 Hz need some 3.8 Mbaud at 8N1 (PROTOCOL.md, Rates and line speed).
+            each and the card at 500 Hz need some 3.9 Mbaud at 8N1 (PROTOCOL.md, Rates and line speed).
         lost_after_s: a device that sends nothing intact for this long is lost, s.
         reconnect_s: how often a port that vanished is tried again, s.
         camera_hz: the cameras' exposure rate the emulator plays, Hz.

@@ -14,9 +14,10 @@ What turns a slit lamp's settings into channel values is the host's business (th
 its inverse live in ``ocusim``): this module knows channels, not settings.
 
 The card is the link's description: the built-in ``link.toml`` has every channel the slit-lamp mode reads, the
-lens's spin, the pattern selector and the laser's power and duration (as absolute potentiometers) among them
-(:data:`EMULATED_CHANNELS`: the channels that came last). :func:`slitlamp_description` completes a description
-made before them (one's own ``--link-config``) with the built-in card's, so that it still carries the whole slit lamp.
+lens's spin, the pattern selector, the laser's power and duration (as absolute potentiometers), the microscope's
+stereo variator and the laser's ready key among them (:data:`EMULATED_CHANNELS`: the channels that came last).
+:func:`slitlamp_description` completes a description made before them (one's own ``--link-config``) with the
+built-in card's, so that it still carries the whole slit lamp.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ __all__ = ["EMULATED_CHANNELS", "SlitLampCard", "slitlamp_card_source", "slitlam
 
 # the built-in card's channels that came after the others (the emulator played them before link.toml had them): a
 # description written before them lacks them
-EMULATED_CHANNELS = ("lens_spin_rad", "pattern", "laser_power_mw", "laser_duration_ms")
+EMULATED_CHANNELS = ("lens_spin_rad", "pattern", "laser_power_mw", "laser_duration_ms", "stereo_reduced",
+                     "laser_ready")
 
 
 def slitlamp_description(base: LinkDescription | None = None) -> LinkDescription:

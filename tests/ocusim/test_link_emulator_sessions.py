@@ -30,9 +30,10 @@ def test_a_session_made_before_reads_whole():
     assert sf.finished and sf.tampered is None and sf.damage == [] and sf.stamp["mode"] == "photocoagulation"
     kinds = [e["kind"] for e in sf.topic(EVENTS_TOPIC)]
     assert kinds.count("laser_shot") == 31 and kinds.count("laser_pattern") == 2
-    # its emulator played as many channels as the built-in card has now (the 21 and the four it added)
+    # its emulator played the 21 channels and the four it added, which the built-in card has now, without the two
+    # latching switches that came after them
     hello = [e["data"] for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "device_hello"]
-    assert {h["n_channels"] for h in hello} == {len(CARD.sensors)}
+    assert {h["n_channels"] for h in hello} == {25} and len(CARD.sensors) == 27
     assert main(["session", "info", str(OLD_SESSION)]) == 0
 
 

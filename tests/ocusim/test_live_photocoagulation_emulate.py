@@ -78,6 +78,7 @@ def assert_within_one_count(got: SlitLampSettings, want: SlitLampSettings, where
         d = (got.lens_longitude_rad - want.lens_longitude_rad + math.pi) % (2 * math.pi) - math.pi
         assert abs(d) <= tilt / want.lens_latitude_rad + 1e-9, (where, got.lens_longitude_rad)
     assert got.fire == want.fire and got.laser_ready == want.laser_ready, where
+    assert got.stereo_reduced == want.stereo_reduced, where
     assert (got.pattern_rows, got.pattern_cols) == (want.pattern_rows, want.pattern_cols), where
     assert got.slit_height_mm == _nearest(CARD.sensor("slit_height_mm").positions, want.slit_height_mm), where
     assert got.lamp == _nearest(CARD.sensor("lamp").positions, want.lamp), where
@@ -155,6 +156,31 @@ def test_the_card_plays_the_barrage_and_the_host_reads_it_sample_by_sample(barra
     assert edges == 2 * presses and presses > 20
     assert {(kf.settings.pattern_rows, kf.settings.laser_duration_ms) for kf in barrage.keyframes} >= {(3, 20.0),
                                                                                                        (1, 150.0)}
+    assert any(kf.settings.stereo_reduced for kf in barrage.keyframes)  # through the mirror: the variator on
+
+
+def test_the_stereo_variator_and_the_ready_key_travel_as_the_card_s_latching_switches():
+    """A script that turns the microscope's stereo variator on and off and puts the laser in standby and back,
+    through the card's wire and the host's link stage sample by sample: the lamp holds the script's state at every
+    sample (neither is a window key with a link, so only the card can set them)."""
+    from ocusim.stages.slitlamp import Keyframe, SlitLampScript
+
+    s0 = SlitLampSettings()
+    keys = [Keyframe(0.0, s0), Keyframe(0.2, s0.replace(stereo_reduced=True)),
+            Keyframe(0.5, s0.replace(stereo_reduced=True, laser_ready=False)),
+            Keyframe(0.8, s0.replace(laser_ready=False)), Keyframe(1.1, s0)]
+    script = SlitLampScript(keys)
+    port = MemoryPort()
+    emu = Emulator(script_source(script, CARD), port, CARD, realtime=False, keep_log=True)
+    emu.run()
+    lamp = LiveSlitLamp(SlitLampSettings(laser_ready=True, stereo_reduced=False), "link")
+    seen = set()
+    for t in played_sample_by_sample(emu, port, CARD, lamp, LinkParser(CARD, 0)):
+        want = script.at(t)
+        got = lamp.settings
+        assert (got.stereo_reduced, got.laser_ready) == (want.stereo_reduced, want.laser_ready), t
+        seen.add((got.stereo_reduced, got.laser_ready))
+    assert seen == {(False, True), (True, True), (True, False), (False, False)}
 
 
 def test_over_a_pty_with_faults_no_corrupt_setting_reaches_the_lamp(barrage):
@@ -363,9 +389,9 @@ def test_bad_input_is_one_line(capsys, tmp_path):
 
 
 def test_settings_no_card_carries_are_named():
-    """What the script changes and the card has no channel for: on the built-in card only the laser's ready state,
-    the pattern's spacing and the microscope's stereo variator (on no card); on a card without its last four channels
-    (link.toml before them) also the lens's spin, the pattern, the laser's power and duration."""
+    """What the script changes and the card has no channel for: on the built-in card only the pattern's spacing (on
+    no card); on a card without its last six channels (link.toml before them) also the lens's spin, the pattern, the
+    laser's power, duration and ready key and the microscope's stereo variator."""
     from mechanical.link import load_link_description
     from ocusim.link_emulator import not_carried
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
@@ -374,7 +400,7 @@ def test_settings_no_card_carries_are_named():
     s1 = s0.replace(laser_ready=False, pattern_spacing=0.5, lens_spin_rad=1.0, pattern_rows=3, pattern_cols=3,
                     laser_duration_ms=20.0, laser_power_mw=300.0, x_mm=2.0, fire=True, stereo_reduced=True)
     script = SlitLampScript([Keyframe(0.0, s0), Keyframe(1.0, s1)])
-    assert not_carried(script, CARD) == ["laser_ready", "pattern_spacing", "stereo_reduced"]
+    assert not_carried(script, CARD) == ["pattern_spacing"]
     old = load_link_description(ROOT / "tests" / "mechanical" / "link" / "data" / "link_21_channels.toml")
     assert not_carried(script, old) == ["laser_duration_ms", "laser_power_mw", "laser_ready", "lens_spin_rad",
                                         "pattern_cols", "pattern_rows", "pattern_spacing", "stereo_reduced"]

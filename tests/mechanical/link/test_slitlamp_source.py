@@ -64,16 +64,20 @@ def expected(s, v):
 
 
 def test_the_built_in_card_carries_the_whole_slit_lamp():
-    """The lens joystick's third axis (its spin), the pattern selector and the laser's power and duration knobs are
-    the built-in card's, each spanning its setting's range (``mechanical.slitlamp.SlitLampSettings``)."""
+    """The lens joystick's third axis (its spin), the pattern selector, the laser's power and duration knobs, the
+    stereo variator and the ready key are the built-in card's, each spanning its setting's range
+    (``mechanical.slitlamp.SlitLampSettings``)."""
     import dataclasses
 
     from mechanical.slitlamp import SlitLampSettings
 
     assert CARD == BUILTIN  # nothing to add to the built-in card
-    assert {BUILTIN.sensor(n).channel for n in EMULATED_CHANNELS} == {18, 19, 23, 24}
-    assert len({s.channel for s in BUILTIN.sensors}) == len(BUILTIN.sensors) == 25
+    assert {BUILTIN.sensor(n).channel for n in EMULATED_CHANNELS} == {18, 19, 23, 24, 25, 26}
+    assert len({s.channel for s in BUILTIN.sensors}) == len(BUILTIN.sensors) == 27
     ranges = {f.name: f.metadata.get("range") for f in dataclasses.fields(SlitLampSettings)}
+    # the stereo variator and the ready key: latching switches named as the settings they set
+    for name in ("stereo_reduced", "laser_ready"):
+        assert BUILTIN.sensor(name).kind == "switch" and name in ranges
     for name in ("lens_spin_rad", "laser_power_mw", "laser_duration_ms"):
         assert BUILTIN.sensor(name).range == (ranges[name].lo, ranges[name].hi), name
     rows = ranges["pattern_rows"]
@@ -87,9 +91,10 @@ def test_the_built_in_card_carries_the_whole_slit_lamp():
 
 
 def test_a_description_made_before_the_slit_lamp_s_last_channels_is_completed_from_the_built_in_one():
-    """The built-in description as it was at commit 810e1dc (21 channels; the emulator added the four): as one's own
-    ``--link-config`` it still reads, and for the slit lamp it gains the built-in card's four channels, after its
-    own, as the built-in card has them; its 21 channels are the built-in card's, unchanged."""
+    """The built-in description as it was at commit 810e1dc (21 channels; the emulator added the four, and the two
+    latching switches came later): as one's own ``--link-config`` it still reads, and for the slit lamp it gains
+    the built-in card's six channels, after its own, as the built-in card has them; its 21 channels are the
+    built-in card's, unchanged."""
     old = load_link_description(OLD_DESCRIPTION)
     assert len(old.sensors) == 21 and not {s.name for s in old.sensors} & set(EMULATED_CHANNELS)
     card = slitlamp_description(old)
