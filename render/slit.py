@@ -99,35 +99,36 @@ class SlitLight:
 
     def __init__(self) -> None:
         self._key: tuple | None = None
-        self._mask: np.ndarray | None = None
-        self._wide_key: tuple | None = None
-        self._wide: np.ndarray | None = None
+        self._grown: np.ndarray | None = None  # the light over the image grown by _pad on every side
+        self._pad = 0
 
     def mask(self, shape: tuple[int, int], beam: SlitBeam) -> np.ndarray:
         """The light (H, W, 3) uint8 (255 = full light) of ``beam`` over an image of ``shape`` (H, W)."""
-        key = (tuple(shape), beam)
-        if key != self._key:
-            self._mask = self._make(shape, beam)
-            self._key = key
-        return self._mask
+        H, W = shape
+        grown, p = self._over(shape, beam, 0)
+        return grown[p:p + H, p:p + W]
 
     def window(self, shape: tuple[int, int], beam: SlitBeam, rect: tuple[int, int, int, int]) -> np.ndarray:
         """The light (h, w, 3) uint8 of ``beam`` over ``rect`` (x0, y0, x1, y1) of an image of ``shape`` (H, W),
-        which may reach beyond the image (the slit's profile goes on there): a view of a mask kept until a setting
-        changes, made over the image grown by the reach rounded up to 32 px."""
+        which may reach beyond the image (the slit's profile goes on there)."""
         H, W = shape
         x0, y0, x1, y1 = rect
-        reach = max(0, -x0, -y0, x1 - W, y1 - H)
-        if reach == 0:
-            return self.mask(shape, beam)[y0:y1, x0:x1]
-        pad = -(-reach // 32) * 32
-        key = (tuple(shape), beam, pad)
-        if key != self._wide_key:
+        grown, p = self._over(shape, beam, max(0, -x0, -y0, x1 - W, y1 - H))
+        return grown[y0 + p:y1 + p, x0 + p:x1 + p]
+
+    def _over(self, shape: tuple[int, int], beam: SlitBeam, reach: int) -> tuple[np.ndarray, int]:
+        """The light over the image grown by at least ``reach`` px on every side, and by how much: made once a
+        setting changes (grown by the largest reach asked for since, rounded up to 32 px), so that the image's
+        mask and any window beyond it are views of one array."""
+        key = (tuple(shape), beam)
+        if key != self._key or reach > self._pad:
+            pad = max(self._pad if key == self._key else 0, -(-reach // 32) * 32)
+            H, W = shape
             u, v = beam.center_px
-            grown = dataclasses.replace(beam, center_px=(u + pad, v + pad))
-            self._wide = self._make((H + 2 * pad, W + 2 * pad), grown)
-            self._wide_key = key
-        return self._wide[y0 + pad:y1 + pad, x0 + pad:x1 + pad]
+            self._grown = self._make((H + 2 * pad, W + 2 * pad), dataclasses.replace(beam, center_px=(u + pad,
+                                                                                                     v + pad)))
+            self._key, self._pad = key, pad
+        return self._grown, self._pad
 
     @staticmethod
     def _make(shape: tuple[int, int], beam: SlitBeam) -> np.ndarray:
@@ -177,7 +178,7 @@ class SlitLight:
             raise RenderError(f"slit: rgb of shape {a.shape} dtype {a.dtype}, expected (H, W, 3) uint8")
         m = self.mask(a.shape[:2], beam)
         if roi is None:
-            return cv2.multiply(a, m, scale=1.0 / 255.0)
+            return cv2.multiply(a, np.ascontiguousarray(m), scale=1.0 / 255.0)
         x0, y0, x1, y1 = roi
         out = np.zeros_like(a)
         out[y0:y1, x0:x1] = cv2.multiply(np.ascontiguousarray(a[y0:y1, x0:x1]),

@@ -67,7 +67,7 @@ GL_FROM_MRCAL = np.diag([1.0, -1.0, -1.0, 1.0])
 MASK_FULL_SIGMA_PX = 6.0  # a view's outline blurred by more than this is blurred at a lower resolution
 EDGE_REACH_SIGMAS = 2.5  # how far beyond its outline a view's out-of-focus edge is drawn, in its blur's sigma
 AIM_DEPTH_TOLERANCE_MM = 0.5  # the aiming spot is seen where the depth buffer is within this of its own depth
-IRIS_FULL_SIGMA_PX = 3.0  # the iris layer is blurred at a lower resolution past this (it is smooth at that blur)
+IRIS_FULL_SIGMA_PX = 3.0  # the iris layer is blurred at a lower resolution past this (within 2.6 grey levels)
 IRIS_LIFT_MM = 0.02  # the iris's surface this far in front of the plane the eye's shell is cut at
 
 
@@ -185,8 +185,8 @@ class SlitLampFrame:
         aim_px: (x, y) the pixel the aiming spot was drawn at, or None where it was not seen (no beam, outside the
             lit part, outside its view, behind the iris).
         iris_roi: (y1 - y0, x1 - x0) float32 0..1 over ``roi``: the share of the microscope's aperture the iris
-            hides at each pixel (its edge blurred by its circle of confusion), 0 beyond every view's outline;
-            None where nothing was drawn.
+            hides at each pixel (its edge blurred by its circle of confusion), times the views' cover (0 on the
+            lens body); None where nothing was drawn.
 
     The full-frame arrays (:attr:`depth_mm`, :attr:`views`, :attr:`masks`) are made when asked for: a frame at
     1280x1024 works on its lit part only.
@@ -790,7 +790,9 @@ class SlitLampRenderer:
         T_we = self.T_world_eye()
         a = self.anatomy
         ring = circle_outline((0.0, 0.0, a.iris_z_mm), a.pupil_radius_mm, n=32) @ T_we[:3, :3].T + T_we[:3, 3]
+        # (the depth of field also reads across the seam between two views, out to the lens edges' blur)
         iris_sigma, pupil_px, reach_mm = {}, {}, 0.0
+        seam_sigma = max(edge_sigma[name] for name, _, _ in shown)
         for name, _, m in shown:
             pupil = ring if m is None else m.reflect(ring)
             iris_sigma[name] = edge_blur_px(camera, pupil, edge_lens, s.znear_mm)
@@ -798,7 +800,7 @@ class SlitLampRenderer:
             z = camera.depth_mm(pupil)
             z = z[z > s.znear_mm]
             if len(z):
-                reach_px = EDGE_REACH_SIGMAS * iris_sigma[name] + margin + 2.0
+                reach_px = EDGE_REACH_SIGMAS * max(iris_sigma[name], seam_sigma) + margin + 2.0
                 reach_mm = max(reach_mm, reach_px * float(z.max()) / camera.fx)
         if self._culler is not None:
             self._culler.set_radius(a.pupil_radius_mm + reach_mm + 0.05)
@@ -836,7 +838,7 @@ class SlitLampRenderer:
         best = np.full((h, w), -1.0, np.float32)
         cover = np.zeros((h, w), np.float32)
         iris = np.zeros((h, w, 4), np.uint8)  # the iris layer: its lit colour premultiplied by coverage, coverage
-        ti = 0.0
+        ti, drew = 0.0, False
         for (name, poly, m), img, d in zip(shown, images, depths, strict=True):
             if m is not None:
                 img, d = img[:, ::-1], d[:, ::-1]
@@ -852,16 +854,19 @@ class SlitLampRenderer:
             # The view's iris over the part of the lit part its mask reaches (none where that part lies within
             # the pupil, clear of its edge's blur).
             tv = clock()
+            if drew:
+                np.copyto(iris, 0, where=take[..., None])  # an earlier view's iris is not this view's
             part = _part(poly, 3.0 * edge_sigma[name] + 2.0, roi)
             if part is not None and not _within(pupil_px[name], part, 3.0 * iris_sigma[name] + 2.0):
                 layer, sharp, z_iris = self._iris_layer(camera, slit, T_we, m, part, iris_sigma[name])
                 sub = (slice(part[1] - y0, part[3] - y0), slice(part[0] - x0, part[2] - x0))
                 np.copyto(iris[sub], layer, where=take[sub][..., None])
                 np.copyto(depth[sub], z_iris, where=(alpha[sub] >= 0.5) & (sharp >= 128))
+                drew = True
             ti += clock() - tv
         np.minimum(cover, 1.0, out=cover)
         hidden = iris[..., 3].astype(np.float32) * np.float32(1.0 / 255.0)
-        frame.iris_roi = hidden
+        frame.iris_roi = hidden * cover
         t3 = clock()
         # The rest over the lit part alone: outside it the frame is black, and so is the margin the blur reads.
         lit = self._slit.apply_roi(lit, slit, (H, W), roi)
@@ -873,7 +878,8 @@ class SlitLampRenderer:
             lit = self._dof(lit, near, lens)
         # The iris over the fundus it hides from part of the aperture (its blurred coverage), then the lens body.
         zeros = np.zeros_like(lit)
-        lit = cv2.add(cv2.blendLinear(lit, zeros, 1.0 - hidden, hidden), np.ascontiguousarray(iris[..., :3]))
+        if drew:
+            lit = cv2.add(cv2.blendLinear(lit, zeros, 1.0 - hidden, hidden), np.ascontiguousarray(iris[..., :3]))
         lit = cv2.blendLinear(lit, zeros, cover, 1.0 - cover)
         t6 = clock()
         frame.image[y0:y1, x0:x1] = lit

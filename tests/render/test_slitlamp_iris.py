@@ -75,25 +75,25 @@ def _mirror() -> Mirror:
     return Mirror("m73", p0, n, np.array([p0 - 4 * tang, p0 + 4 * tang, p1 + 5 * tang, p1 - 5 * tang]))
 
 
-def _aperture(n: int) -> np.ndarray:
-    """``n`` points spread evenly over the aperture's disc (Vogel's spiral), (n, 2) mm."""
+def _aperture(n: int, aperture_mm: float) -> np.ndarray:
+    """``n`` points spread evenly over an aperture's disc (Vogel's spiral), (n, 2) mm."""
     k = np.arange(n) + 0.5
-    r = np.sqrt(k / n) * APERTURE_MM / 2
+    r = np.sqrt(k / n) * aperture_mm / 2
     t = k * math.pi * (3.0 - math.sqrt(5.0))
     return np.stack([r * np.cos(t), r * np.sin(t)], 1)
 
 
-def _accumulated(lamp, cam, mirrors, n: int = 128) -> np.ndarray:
+def _accumulated(lamp, cam, mirrors, beam: SlitBeam, aperture_mm: float = APERTURE_MM, n: int = 128) -> np.ndarray:
     """The thin lens's image focused at FUNDUS_DEPTH_MM as the mean of ``n`` pinhole images (no depth of field),
     each from a point of the aperture with its principal point moved so that the plane in focus projects where the
     centre's pinhole puts it."""
     acc = np.zeros((H, W, 3))
-    for dx, dy in _aperture(n):
+    for dx, dy in _aperture(n, aperture_mm):
         T = cam.T_rig_cam.copy()
         T[:3, 3] += T[:3, :3] @ [dx, dy, 0.0]
         moved = dataclasses.replace(cam, T_rig_cam=T, cx=cam.cx + cam.fx * dx / FUNDUS_DEPTH_MM,
                                     cy=cam.cy + cam.fy * dy / FUNDUS_DEPTH_MM)
-        acc += lamp.render(moved, WIDE, None, mirrors, CENTRAL_LENS).image
+        acc += lamp.render(moved, beam, None, mirrors, CENTRAL_LENS).image
     return acc / n
 
 
@@ -101,23 +101,24 @@ def _accumulated(lamp, cam, mirrors, n: int = 128) -> np.ndarray:
 def test_the_pupils_out_of_focus_edge_is_the_thin_lens_accumulated_over_its_aperture(lamp, view):
     # Focused on the fundus, the pupil's edge is 21 mm nearer: a circle of confusion of 21 px. The fundus seen
     # past it stays sharp but the iris hides part of the aperture from it, so the edge is a soft shadow over a
-    # sharp fundus. Our layer (a Gaussian of the circle's second moment) against the accumulated thin lens: within
-    # a third of the pinhole image's error wherever the pinhole is off by more than 4 levels, and on the central
-    # view's rings about the pupil within 1.5 levels, where the pinhole's edge is 5 and more off.
+    # sharp fundus. Our layer (a Gaussian of the circle's second moment) against the accumulated thin lens, in each
+    # view's own pixels (the view's mask the largest, clear of its rim's blur): within a third of the pinhole
+    # image's error wherever the pinhole is off by more than 4 levels; on the central view's rings about the pupil
+    # within 1.5 levels, where the pinhole's edge is 5 and more off.
     cam = _camera()
     mirrors = [] if view == "central" else [_mirror()]
     lamp.set_eye(np.eye(3) if view == "central" else _turned())
-    ref = _accumulated(lamp, cam, mirrors)
+    ref = _accumulated(lamp, cam, mirrors, WIDE)
     ours = lamp.render(cam, WIDE, ThinLens(APERTURE_MM, FUNDUS_DEPTH_MM, cam.fx), mirrors, CENTRAL_LENS)
     pinhole = lamp.render(cam, WIDE, None, mirrors, CENTRAL_LENS).image.astype(float)
     err_ours = np.abs(ours.image - ref).mean(axis=2)
     err_pin = np.abs(pinhole - ref).mean(axis=2)
-    lens_rim = np.hypot(*np.mgrid[0:H, 0:W][::-1] - cam.project(CENTRAL_LENS).mean(axis=0)[:, None, None])
-    band = (err_pin > 4.0) & (lens_rim < 55.0)  # where the pinhole is off, clear of the lens's own blurred rim
-    assert band.sum() > 400
+    own = _own_pixels(ours, view if view == "central" else "m73")
+    band = own & (err_pin > 4.0)  # where the pinhole is off
+    assert band.sum() > 300
     assert err_ours[band].mean() < err_pin[band].mean() / 3.0
-    shown = ours.iris_roi[band[ours.roi[1]:ours.roi[3], ours.roi[0]:ours.roi[2]]]
-    assert 0.1 < shown.mean() < 0.9  # the band is the edge: partly hidden
+    hidden = _hidden(ours)[band]
+    assert 0.05 < hidden.mean() < 0.95  # the band is the edge: partly hidden
     if view == "central":
         q = cam.project(np.array([0.0, 0.0, EyeAnatomy().iris_z_mm]))
         yy, xx = np.mgrid[0:H, 0:W]
@@ -128,6 +129,38 @@ def test_the_pupils_out_of_focus_edge_is_the_thin_lens_accumulated_over_its_aper
         assert np.abs(prof[2] - prof[0]).max() > 5.0
 
 
+def test_a_view_shows_its_own_iris_where_it_takes_a_pixel(lamp):
+    # A narrow slit across the seam of the central lens and the mirror: the mirror's part lies within the pupil
+    # (no iris of its own to draw), the central lens's does not. The mirror's pixels must not show the central
+    # view's iris (they did: a view skipped left the earlier view's layer in its pixels): against the accumulated
+    # thin lens they are as close as elsewhere.
+    cam = _camera()
+    mirrors = [_mirror()]
+    lamp.set_eye(_turned())
+    beam = SlitBeam(6.0, 30.0, 0.0, (160.0, 180.0), 1.0, 1.0, (1.0, 1.0, 1.0))
+    aperture = 4.0
+    ref = _accumulated(lamp, cam, mirrors, beam, aperture)
+    ours = lamp.render(cam, beam, ThinLens(aperture, FUNDUS_DEPTH_MM, cam.fx), mirrors, CENTRAL_LENS)
+    frame = ours.masks
+    taken = (frame["m73"] > frame["central"]) & (frame["m73"] > 0.3)
+    assert taken.sum() > 30
+    err = np.abs(ours.image - ref).mean(axis=2)[taken]
+    assert err.mean() < 4.0
+    assert _hidden(ours)[taken].max() < 0.05
+
+
+def _own_pixels(frame, name: str, clear_px: int = 4) -> np.ndarray:
+    """The pixels that show view ``name``: its mask the largest there (a later view takes a pixel where its mask
+    is larger) and above 0.9 within ``clear_px`` around."""
+    import cv2
+
+    masks = frame.masks
+    mine = masks[name]
+    others = [m for k, m in masks.items() if k != name]
+    full = ((mine > 0.9) & np.all([mine > m for m in others], axis=0)).astype(np.uint8)
+    return cv2.erode(full, np.ones((2 * clear_px + 1, 2 * clear_px + 1), np.uint8)).astype(bool)
+
+
 def test_focused_on_the_pupil_its_edge_is_the_pinholes(lamp):
     cam = _camera()
     lamp.set_eye(_turned())
@@ -135,7 +168,8 @@ def test_focused_on_the_pupil_its_edge_is_the_pinholes(lamp):
     sharp = lamp.render(cam, WIDE, None, [], CENTRAL_LENS)
     focused = lamp.render(cam, WIDE, ThinLens(APERTURE_MM, pupil_depth, cam.fx), [], CENTRAL_LENS)
     far = lamp.render(cam, WIDE, ThinLens(APERTURE_MM, FUNDUS_DEPTH_MM, cam.fx), [], CENTRAL_LENS)
-    seen = sharp.masks["central"] > 0.5  # within the central lens (the others' drawn parts grow by its blur)
+    # within the central lens, clear of its rim's blur (iris_roi is the share hidden times the lens's cover)
+    seen = np.logical_and.reduce([f.masks["central"] > 0.999 for f in (sharp, focused, far)])
     sharp, focused, far = (_hidden(f)[seen] for f in (sharp, focused, far))
     edge = (sharp > 0.02) & (sharp < 0.98)
     assert edge.sum() > 100  # the pinhole's edge: antialiased over a pixel
@@ -161,53 +195,71 @@ def _bilinear(tex: np.ndarray, col: float, row: float) -> np.ndarray:
                                                                           + fc * t[r0 + 1, c0 + 1]))
 
 
+def _hit(cam, m, T, u: float, v: float, plane_z: float) -> tuple[np.ndarray, float]:
+    """Pixel (u, v)'s ray from the camera, reflected at mirror ``m``'s plane (None: none), met with the plane
+    ``z = plane_z`` of the eye frame (``T`` eye -> world): the point (eye frame) and its depth along the camera's
+    axis (along the folded path)."""
+    d_cam = np.array([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0])
+    d = cam.T_rig_cam[:3, :3] @ d_cam
+    o = cam.T_rig_cam[:3, 3].copy()
+    travelled = 0.0
+    if m is not None:
+        t = ((m.point_mm - o) @ m.normal) / (d @ m.normal)
+        o, travelled = o + t * d, t
+        d = d - 2 * (d @ m.normal) * m.normal
+    normal, centre = T[:3, 2], T[:3, :3] @ [0.0, 0.0, plane_z]
+    t = ((centre - o) @ normal) / (d @ normal)
+    return T[:3, :3].T @ (o + t * d), travelled + t  # d_cam's z is 1: t is depth along the axis
+
+
 @pytest.mark.parametrize("view", ["central", "mirror"])
-def test_each_pixel_shows_the_texel_its_ray_meets_on_the_iris_plane(view):
+@pytest.mark.parametrize("levels_used", ["finest", "chosen"])
+def test_each_pixel_shows_the_texel_its_ray_meets_on_the_iris_plane(view, levels_used):
     # Rays worked out here: from the camera through the pixel's centre, reflected at the mirror's plane for the
     # mirror's view, met with the turned eye's iris plane; the texel there read bilinearly by hand, the texture's
     # row 0 at the top of the iris (+y). The layer must show that colour, and the plane's depth along the axis.
+    # With the whole pyramid, the level is the finest whose texel is at least half the pixel's footprint on the
+    # plane at the rectangle's centre (worked out here from the rays of the centre and its two neighbours).
     a = EyeAnatomy()
-    levels = iris_levels(a)[:1]
+    pyramid = iris_levels(a)
     root = iris_root_mm(a)
     cam = _camera()
     T = np.eye(4)
     T[:3, :3] = _turned()
     m = _mirror() if view == "mirror" else None
+    z = a.iris_z_mm + IRIS_LIFT_MM
     rect = (40, 30, 290, 220)
-    rgba, depth = iris_layer(cam, levels, root, a.iris_z_mm + IRIS_LIFT_MM, T, None if m is None else
-                             m.reflection(), rect)
+    if levels_used == "finest":
+        levels, level = pyramid[:1], 0
+    else:
+        levels = pyramid
+        uc, vc = rect[0] + 0.5 * (rect[2] - rect[0] - 1), rect[1] + 0.5 * (rect[3] - rect[1] - 1)
+        p0, p1, p2 = (_hit(cam, m, T, uc + du, vc + dv, z)[0] for du, dv in ((0, 0), (1, 0), (0, 1)))
+        footprint = max(np.linalg.norm(p1 - p0), np.linalg.norm(p2 - p0))
+        texels = [2 * root / len(t) for t in pyramid]
+        level = next((k for k, tx in enumerate(texels) if tx >= footprint / 2), len(pyramid) - 1)
+        assert level > 0  # the test's camera is far: 10 px a mm at the iris, against 65 texels a mm at the top
+    rgba, depth = iris_layer(cam, levels, root, z, T, None if m is None else m.reflection(), rect)
     assert rgba.shape == (190, 250, 4) and depth.shape == (190, 250)
-    n = len(levels[0])
+    tex = pyramid[level]
+    n = len(tex)
     rng = np.random.default_rng(3)
     checked = 0
     for _ in range(600):
-        u, v = rng.uniform(rect[0], rect[2] - 1), rng.uniform(rect[1], rect[3] - 1)
-        u, v = round(u), round(v)
-        d = cam.T_rig_cam[:3, :3] @ [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0]
-        o = cam.T_rig_cam[:3, 3].copy()
-        travelled = 0.0
-        if m is not None:
-            t = ((m.point_mm - o) @ m.normal) / (d @ m.normal)
-            o = o + t * d
-            travelled = t
-            d = d - 2 * (d @ m.normal) * m.normal
-        normal, centre = T[:3, 2], T[:3, :3] @ [0.0, 0.0, a.iris_z_mm + IRIS_LIFT_MM]
-        t = ((centre - o) @ normal) / (d @ normal)
-        p_eye = T[:3, :3].T @ (o + t * d)
+        u, v = round(rng.uniform(rect[0], rect[2] - 1)), round(rng.uniform(rect[1], rect[3] - 1))
+        p_eye, dist = _hit(cam, m, T, u, v, z)
         col = (p_eye[0] / root + 1.0) * n / 2 - 0.5
         row = (1.0 - p_eye[1] / root) * n / 2 - 0.5
         if not (2 <= col < n - 3 and 2 <= row < n - 3):
             continue
         r = math.hypot(p_eye[0], p_eye[1])
-        if abs(r - a.pupil_radius_mm) < 0.1 or abs(r - root) < 0.1:
+        if abs(r - a.pupil_radius_mm) < 0.1 * 2 ** level or abs(r - root) < 0.1 * 2 ** level:
             continue  # the antialiased rims
-        want = _bilinear(levels[0], col, row)
+        want = _bilinear(tex, col, row)
         got = rgba[v - rect[1], u - rect[0]].astype(float)
         assert np.abs(got - want).max() <= 2.0, (u, v, got, want)
         assert (got[3] > 128) == (r > a.pupil_radius_mm)
-        # the depth along the camera's axis of the point met (along the folded path through the mirror)
-        assert depth[v - rect[1], u - rect[0]] == pytest.approx(travelled + t * np.linalg.norm(d) / np.linalg.norm(
-            [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0]), rel=1e-4)
+        assert depth[v - rect[1], u - rect[0]] == pytest.approx(dist, rel=1e-4)
         checked += 1
     assert checked > 150  # of 600 pixels tried, the rest off the texture or on a rim
 
