@@ -67,7 +67,9 @@ class RenderConfig:
     The look (``render.MicroscopeSettings``, ``render.LIGHT_PIPES``, ``render.ILM_STAINS``): ``viewing`` the viewing
     system, ``light_pipe`` the pipe's beam, ``chandelier`` a fixed wide light besides, ``depth_of_field`` blur about
     the focus, ``stain_vitreous`` the triamcinolone specks of the gel drawn, ``ilm_stain`` the ILM's dye (empty:
-    unstained, invisible), ``msaa_samples`` multisampling (0 on a software GL).
+    unstained, invisible), ``msaa_samples`` multisampling (0 on a software GL), ``shadow_taps`` the soft
+    shadow's depth comparisons over its penumbra (4: grainy, 8, 16: smooth, dearer on a CPU; 0: by renderer, 4 on
+    a software GL and 8 on a GPU: ``render.RenderSettings.shadow_taps``).
     """
 
     enabled: bool = True
@@ -88,6 +90,7 @@ class RenderConfig:
     stain_vitreous: bool = True
     ilm_stain: str = settings.setting("", choices=("", "bbg", "icg"))
     msaa_samples: int = settings.setting(0, lo=0, hi=16)
+    shadow_taps: int = settings.setting(0, choices=(0, 4, 8, 16))
 
 
 @dataclass(frozen=True)

@@ -197,8 +197,8 @@ class FastRenderer(pyrender.Renderer):
         msaa_samples: multisampling; the framebuffer follows it on the next frame whose size changed (set
             ``_main_fb_dims = (None, None)`` to rebuild it at once).
         stack: views the framebuffer holds (grows to the largest frame asked for).
-        shadow_taps: depth comparisons a shadowed fragment takes over the penumbra (4 or 8; each is a bilinear 2x2
-            PCF).
+        shadow_taps: depth comparisons a shadowed fragment takes over the penumbra (4, 8 or 16; each is a
+            bilinear 2x2 PCF).
         point_size_px: the size of point primitives (the stained vitreous' specks), pixels.
             A mesh whose primitives' material has ``additive`` set true (the specks) is drawn last, as light added
             to what lies behind it (render/shaders/speck.vert; see the module docstring), and casts no shadow.

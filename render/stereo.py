@@ -33,8 +33,9 @@ class RenderSettings:
             GL (llvmpipe, where fragments are dear), off on a GPU, where the culling's CPU cost outweighs the
             fragments it saves (on an H100 at 800x600: 10.8 ms a stereo frame with it, 7.7 ms without, measured
             before the draw loop went through ctypes).
-        shadow_taps: depth comparisons over the soft shadow's penumbra, 4 or 8; None: 4 on software GL, 8 on a
-            GPU.
+        shadow_taps: depth comparisons over the soft shadow's penumbra, 4 (their square's size dithered: a
+            grainy penumbra), 8 (two squares) or 16 (four turned squares: a smooth penumbra; on llvmpipe about a
+            quarter more CPU a lit pass, README's Performance); None: 4 on software GL, 8 on a GPU.
         shadow_culling: draw the retina's patches that no caster's shadow can reach without the shadow's
             comparisons (:mod:`render.footprint`); None chooses by renderer: on for software GL, off on a GPU, where
             the footprint's read-back would stall the pipeline for fragments it does not wait on.
@@ -79,6 +80,7 @@ class RenderSettings:
 
 
 COARSE_CHANDELIER_PX = 256  # the chandelier's shadow map on software GL (RenderSettings.chandelier_shadow_px)
+SHADOW_TAPS = (4, 8, 16)  # RenderSettings.shadow_taps's choices
 LIGHT_PIPE_PER_VERTEX_MM = 6.0  # RenderSettings.light_pipe_per_vertex_mm on software GL
 
 
@@ -124,8 +126,8 @@ class StereoRenderer:
         from render.dof import DOF_METHODS, DepthOfField
 
         taps = settings.shadow_taps if settings.shadow_taps is not None else (4 if self.software else 8)
-        if taps not in (4, 8):
-            raise SceneError(f"shadow_taps = {taps}: 4 or 8")
+        if taps not in SHADOW_TAPS:
+            raise SceneError(f"shadow_taps = {taps!r}: one of {', '.join(map(str, SHADOW_TAPS))}")
         pipe_mm = settings.light_pipe_per_vertex_mm
         if pipe_mm is None:
             pipe_mm = LIGHT_PIPE_PER_VERTEX_MM if self.software else math.inf

@@ -455,6 +455,7 @@ def _breakdown(w: int, h: int, gpu: bool, frames: int, reps: int, log: Callable[
             knob("ours, every mesh lit per fragment", "vertex_lit", frozenset()),
             knob("ours, every mesh shadowed", "unshadowed", frozenset()),
             setting(f"ours, {4 if gpu else 8} shadow taps", shadow_taps=4 if gpu else 8),
+            setting("ours, 16 shadow taps (the smooth penumbra)", shadow_taps=16),
             setting(f"ours, shadow culling {'on' if gpu else 'off'}", shadow_culling=gpu),
             setting("ours, depth of field by full-resolution box levels", dof_method="box"),
             setting("ours, the eyes' depth of field one after the other", parallel_dof=False),

@@ -218,4 +218,4 @@ def look(r) -> dict:
     """The render stage's look from the ``[render]`` section ``r`` (``ocusim.config.RenderConfig``)."""
     return {"viewing": r.viewing, "light_pipe": r.light_pipe, "chandelier": r.chandelier,
             "depth_of_field": r.depth_of_field, "stain_vitreous": r.stain_vitreous, "ilm_stain": r.ilm_stain or None,
-            "msaa_samples": r.msaa_samples}
+            "msaa_samples": r.msaa_samples, "shadow_taps": r.shadow_taps or None}

@@ -51,6 +51,8 @@ class RenderStage:
         stain_vitreous: the gel stained with triamcinolone (its specks drawn); ilm_stain: the ILM's dye (``bbg``,
             ``icg`` or None) for a run that draws an ILM.
         msaa_samples: multisampling (0 on the CPU).
+        shadow_taps: the soft shadow's depth comparisons over its penumbra (``render.RenderSettings.shadow_taps``;
+            None: by renderer).
 
     Raises:
         render.WindowError: the window could not be opened (no display).
@@ -62,14 +64,15 @@ class RenderStage:
                  video: bool = True, snapshots_at_s: list[float] | tuple[float, ...] = (1.0, 2.5, 4.0),
                  fps: float = 30.0, window: str | None = None, texture_px: int = 2048, viewing: str = "pupil",
                  light_pipe: str = "standard", chandelier: bool = False, depth_of_field: bool = False,
-                 stain_vitreous: bool = True, ilm_stain: str | None = None, msaa_samples: int = 0):
+                 stain_vitreous: bool = True, ilm_stain: str | None = None, msaa_samples: int = 0,
+                 shadow_taps: int | None = None):
         self.rig = rig
         self.texture_px = int(texture_px)
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.settings = (width, height, shadows, video, fps, window)
         self.look = {"viewing": viewing, "light_pipe": light_pipe, "chandelier": chandelier,
                      "depth_of_field": depth_of_field, "stain_vitreous": stain_vitreous, "ilm_stain": ilm_stain,
-                     "msaa_samples": msaa_samples}
+                     "msaa_samples": msaa_samples, "shadow_taps": shadow_taps}
         self._events_seen = 0
         self._zoom = 1.0
         self._last_t: float | None = None
@@ -110,7 +113,8 @@ class RenderStage:
         self.scene.stain_vitreous(look["stain_vitreous"])
         self.scene.stain_ilm(look["ilm_stain"])
         self.renderer = StereoRenderer(self.scene, RenderSettings(shadows=shadows, msaa_samples=look["msaa_samples"],
-                                                                  depth_of_field=look["depth_of_field"]))
+                                                                  depth_of_field=look["depth_of_field"],
+                                                                  shadow_taps=look["shadow_taps"]))
         if self.out_dir is not None and video:
             self.video = VideoWriter(self.out_dir / "stereo.mkv", fps)
 
