@@ -62,6 +62,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -317,6 +318,9 @@ class LinkSlitLampStage:
         self._switches = {name: SwitchTimeline(hz) for name in ("laser_fire", *_LINK_STEPS)}
         self._drops = SwitchDropReport("link")
         self._tilt = [0.0, 0.0]
+        # the latching switches' changes in the card's sample order, each applied once every pedal or interrupter
+        # change sampled before it has played (a press then fires in the state the card had when it was pressed)
+        self._latched: deque = deque()
 
     def open(self, sim: SimState) -> None:
         from mechanical.link import LinkReader
@@ -354,7 +358,7 @@ class LinkSlitLampStage:
         ch: dict = {}
         arrival = None
         for name, v in up.sensors.items():
-            if v.held:
+            if v.held or name in LINK_LATCHES:  # the latches: below, in order with the pedal
                 continue
             arrival = v.arrival_s if arrival is None else min(arrival, v.arrival_s)
             if name in LINK_SENSORS:
@@ -371,13 +375,20 @@ class LinkSlitLampStage:
                 ch[name] = _clamp(name, float(v.value))
             elif name == "pattern":
                 ch["pattern_rows"] = ch["pattern_cols"] = int(round(float(v.value)))
-            elif name in LINK_LATCHES:
-                ch[name] = bool(v.value)
         now = tick.t  # the changes spaced in the run's time, which the laser's pulses keep
         for name, timeline in self._switches.items():
             values = up.switches.get(name)
             if values:
                 timeline.add(values, now, up.switches_unread.get(name, 0))
+        # A latch's change waits until the pedal's and the interrupters' changes sampled before it have played
+        # (looked at before this tick takes any: a latch does not join, in one tick, a press it came after).
+        self._latched.extend(sorted(((v.t, name, v) for name in LINK_LATCHES for v in up.switches.get(name, ())),
+                                    key=lambda e: e[0]))
+        while self._latched and not any(t.waiting_before(self._latched[0][0]) for t in self._switches.values()):
+            _, name, v = self._latched.popleft()
+            arrival = v.arrival_s if arrival is None else min(arrival, v.arrival_s)
+            ch[name] = bool(v.value)
+        for name, timeline in self._switches.items():
             v = timeline.take(now)
             if v is None:
                 continue

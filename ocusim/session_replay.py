@@ -648,11 +648,12 @@ class Tape:
                                      photo_.center_mm, keep_digests=self.keep_digests)
                 self.view = SlitLampViewThread(inner, None, None)
             else:
+                from ocusim.modes.vitrectomy import look
                 from ocusim.stages.render import RenderStage
 
                 inner = RenderStage(run.source.rig, None, width=r.width, height=r.height, shadows=r.shadows,
                                     video=False, snapshots_at_s=(), fps=r.display_hz, window=self.window,
-                                    texture_px=1024 if r.width <= 800 else 2048)
+                                    texture_px=1024 if r.width <= 800 else 2048, **look(r))
                 self.view = LiveViewStage(_TapeRender(inner, self.keep_digests))
             self.view.persistent = True
         if photo:

@@ -172,6 +172,11 @@ class SwitchTimeline:
                 self._due.popleft()
             self.dropped += over
 
+    def waiting_before(self, device_t: float) -> bool:
+        """Whether a change the device sampled before ``device_t`` (device s) waits to be taken: a latching switch
+        sampled after it is applied only once it has played (the order the card sampled them in)."""
+        return any(v.t < device_t for _, v in self._due)
+
     def take(self, now: float) -> SensorValue | None:
         """The next change due by ``now`` (host s), or None (none due, or one to the value the switch has)."""
         if not self._due or self._due[0][0] > now + 1e-9:

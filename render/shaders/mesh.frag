@@ -125,13 +125,13 @@ float lit_fraction(sampler2DShadow shadow_map, vec4 p, vec2 penumbra)
     float r = min(penumbra.x * max(p.w * penumbra.y - 1.0, 0.0) / p.w, 0.05) * size;
     float s = 0.0;
 #if SHADOW_TAPS >= 16
-    // Sixteen taps: the corners of four squares, from 0.35 to 1.25 times the penumbra's 0.7 (the 4-tap dither's
-    // mean), each turned an eighth of a turn from the last, all four turned together by an angle dithered over the
-    // map's sixteenth texels (every view of a point alike): a penumbra of sixteen levels, its bands a fine grain.
-    // Within 1.5 texels, as the others: the square whose bilinear pairs cancel a checkerboard. The outer square
-    // first: where its four taps agree the fragment is taken as lit or shadowed whole (a GPU skips the rest for a
-    // warp whose fragments all agree; a CPU rasteriser runs it anyway: on llvmpipe the 16 taps cost as much as a
-    // never-taken branch of them).
+    // Sixteen taps: the corners of four squares, from 0.55 to 1.45 times the penumbra's 0.7 (the 4-tap dither's
+    // range), each turned an eighth of a turn from the last, all four turned together by an angle dithered over the
+    // map's sixteenth texels (every view of a point alike): a penumbra of sixteen levels, its bands a fine grain. A
+    // screen-door caster's checkerboard shadows by its half on average, with a scatter of a few hundredths (8 taps
+    // cancel it exactly). Within 1.5 texels, as the others: the square whose bilinear pairs cancel it. Every tap is
+    // taken (a first square that agrees does not stand for the rest: a caster thinner than the squares would be
+    // missed), which on llvmpipe costs what a branch of them did.
     float q = 0.7 * r;
     float texel = p.w / size;
     if (q <= 1.5) {
@@ -144,21 +144,15 @@ float lit_fraction(sampler2DShadow shadow_map, vec4 p, vec2 penumbra)
     float h = fract(52.9829189 * fract(dot(cell, vec2(0.06711056, 0.00583715))));
     vec2 u = normalize(vec2(1.0 - h, h));  // a turn of 0 to a quarter, without trigonometry
     mat2 turn = mat2(u.x, u.y, -u.y, u.x);
-    for (int k = 0; k < 4; k++) {
-        s += textureProj(shadow_map, vec4(p.xy + turn * CORNER[k] * (1.25 * q * texel), p.zw));
-    }
-    if (s > 0.0 && s < 4.0) {
-        const mat2 EIGHTH = mat2(0.70710678, 0.70710678, -0.70710678, 0.70710678);
-        for (int j = 1; j < 4; j++) {
-            turn = EIGHTH * turn;
-            float o = (1.25 - 0.3 * float(j)) * q * texel;
-            for (int k = 0; k < 4; k++) {
-                s += textureProj(shadow_map, vec4(p.xy + turn * CORNER[k] * o, p.zw));
-            }
+    const mat2 EIGHTH = mat2(0.70710678, 0.70710678, -0.70710678, 0.70710678);
+    for (int j = 0; j < 4; j++) {
+        float o = (1.45 - 0.3 * float(j)) * q * texel;
+        for (int k = 0; k < 4; k++) {
+            s += textureProj(shadow_map, vec4(p.xy + turn * CORNER[k] * o, p.zw));
         }
-        return s * 0.0625;
+        turn = EIGHTH * turn;
     }
-    return s * 0.25;
+    return s * 0.0625;
 #elif SHADOW_TAPS >= 8
     float o1 = (floor(max(0.5 * r, 1.0)) + 0.5) * p.w / size;
     float o2 = (floor(max(r, 2.0)) + 0.5) * p.w / size;

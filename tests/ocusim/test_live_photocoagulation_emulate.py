@@ -162,7 +162,8 @@ def test_the_card_plays_the_barrage_and_the_host_reads_it_sample_by_sample(barra
 def test_the_stereo_variator_and_the_ready_key_travel_as_the_card_s_latching_switches():
     """A script that turns the microscope's stereo variator on and off and puts the laser in standby and back,
     through the card's wire and the host's link stage sample by sample: the lamp holds the script's state at every
-    sample (neither is a window key with a link, so only the card can set them)."""
+    sample, the first included, where the host had the other state of each (neither is a window key with a link,
+    so only the card can set them)."""
     from ocusim.stages.slitlamp import Keyframe, SlitLampScript
 
     s0 = SlitLampSettings()
@@ -173,7 +174,7 @@ def test_the_stereo_variator_and_the_ready_key_travel_as_the_card_s_latching_swi
     port = MemoryPort()
     emu = Emulator(script_source(script, CARD), port, CARD, realtime=False, keep_log=True)
     emu.run()
-    lamp = LiveSlitLamp(SlitLampSettings(laser_ready=True, stereo_reduced=False), "link")
+    lamp = LiveSlitLamp(SlitLampSettings(laser_ready=False, stereo_reduced=True), "link")  # not the card's state
     seen = set()
     for t in played_sample_by_sample(emu, port, CARD, lamp, LinkParser(CARD, 0)):
         want = script.at(t)
@@ -276,6 +277,57 @@ def emulated(tmp_path_factory):
 
 def _shots(events) -> list:
     return [e for e in events if e["kind"] == "laser_shot"]
+
+
+class _Polls:
+    """A reader whose polls are given: tick k's poll is ``updates.get(k)`` (else nothing new)."""
+
+    def __init__(self, updates: dict):
+        self.updates, self.k = updates, -1
+
+    def poll(self):
+        from mechanical.link import LinkUpdate
+
+        self.k += 1
+        return self.updates.get(self.k, LinkUpdate())
+
+    def close(self) -> None:
+        pass
+
+
+def _switch_values(card, name: str, changes) -> list:
+    from mechanical.link import SensorValue
+
+    s = card.sensor(name)
+    return [SensorValue(name, s.channel, s.raw[1] if on else s.raw[0], on, "", "", t, 0.0) for t, on in changes]
+
+
+@pytest.mark.parametrize("case", ["standby_after_the_press", "ready_after_the_press"])
+def test_a_latch_that_came_after_a_press_in_one_poll_waits_for_it(case):
+    """The card presses the pedal at 100 ms, lets go at 150 ms and turns the ready key at 160 ms, and a stalled
+    loop polls all of it at once: the press fires in the state the key had when it was pressed (ready, or
+    standby), and the key turns only once the release has played (it was applied at once before: a real shot
+    became the aiming beam's, or a press in standby burned)."""
+    from mechanical.link import LinkUpdate
+
+    ready_first = case == "standby_after_the_press"
+    start = {name: _switch_values(CARD, name, [(0.0, on)])
+             for name, on in (("laser_fire", False), ("laser_ready", ready_first), ("stereo_reduced", False))}
+    burst = {"laser_fire": _switch_values(CARD, "laser_fire", [(0.10, True), (0.15, False)]),
+             "laser_ready": _switch_values(CARD, "laser_ready", [(0.16, not ready_first)])}
+    lamp = LiveSlitLamp(SlitLampSettings(), "link")
+    stage = LinkSlitLampStage(lamp, None, CARD)
+    stage.reader = _Polls({0: LinkUpdate(switches=start), 5: LinkUpdate(switches=burst)})
+    sim = SimState()
+    seen = []
+    for k in range(200):
+        stage.run(Tick(k, k * 1e-3, k, 1e-3), sim)
+        seen.append((lamp.settings.fire, lamp.settings.laser_ready))
+    pressed = [ready for fire, ready in seen if fire]
+    assert pressed and set(pressed) == {ready_first}  # fired in the key's state at the press
+    turned = next(k for k, (_, ready) in enumerate(seen) if k > 5 and ready != ready_first)
+    released = next(k for k in range(6, len(seen)) if not seen[k][0] and seen[k - 1][0])
+    assert turned >= released and seen[-1] == (False, not ready_first)
 
 
 def test_an_emulated_run_fires_the_scripted_barrage_s_shots_and_replays_equal(emulated, barrage):

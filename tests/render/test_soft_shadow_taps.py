@@ -66,7 +66,7 @@ def test_sixteen_taps_draw_the_penumbra_without_the_grain_and_the_same_shadow(sh
     assert penumbra.sum() > 500  # the pipe's soft shadow of the forceps' shaft
     grain4 = np.abs(filled4 - _box(filled4, 3))[penumbra].mean()
     grain16 = np.abs(filled16 - _box(filled16, 3))[penumbra].mean()
-    assert grain16 < 0.6 * grain4, (grain16, grain4)  # (0.020 against 0.048 of the light)
+    assert grain16 < 0.6 * grain4, (grain16, grain4)  # (0.019 against 0.048 of the light)
     # the same shadow: its mean shape within a tenth of the light, its umbra and the lit retina as the 4 taps'
     assert np.abs(_box(filled16, 9) - _box(filled4, 9))[penumbra].mean() < 0.05
     assert np.abs(_box(filled16, 9) - _box(filled4, 9))[inner].max() < 0.15
