@@ -15,6 +15,15 @@ OCUSIM_TTY = [sys.executable, "-c", f"{TERMINAL_SIGINT}; import runpy; "
                           "runpy.run_module('ocusim', run_name='__main__', alter_sys=True)"]
 
 
+def terminal_signals() -> None:
+    """A child's ``preexec_fn``: SIGINT and SIGHUP at their defaults, as a terminal starts a command, whatever the
+    test runner ignores (a runner started in a script's background inherits SIGINT ignored, one started by
+    ``nohup`` SIGHUP, and ocusim rightly keeps a signal it was started ignoring ignored: a test that sends one
+    must start its child as a terminal would)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def signal_when(proc: subprocess.Popen, ready, never: str, poll_s: float = 0.05, settle_s: float = 0.0,
                 before=None, signum: int = signal.SIGINT, wait_s: float = 240.0, end_s: float = 120.0):
     """Send ``proc`` one ``signum`` as soon as ``ready()`` returns something true (polled every ``poll_s``, for

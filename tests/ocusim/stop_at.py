@@ -6,12 +6,13 @@ replay --check`` and ``record``."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from tests.ocusim.procs import terminal_signals
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -52,15 +53,13 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # as a terminal starts it, whatever the test runner ignores
 
 
 def signal_at_tick(module: str, cls: str, tick: int, args: list[str], sig: int) -> tuple[int, int, str, str]:
     """Run ``ocusim ARGS`` with ``module.cls``'s run stopping at ``tick`` (the first of its ticks from there), send it
     ``sig`` there; (the tick it stopped at, the exit code, stdout, stderr)."""
     proc = subprocess.Popen([sys.executable, "-c", STOP_AT_TICK, module, cls, str(tick), *args], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=terminal_signals)
     try:
         before = []
         for line in proc.stderr:

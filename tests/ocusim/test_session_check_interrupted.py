@@ -18,11 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.ocusim.procs import terminal_signals
 from tests.ocusim.stop_at import ROOT, signal_at_tick
-
-
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # as a terminal starts it, whatever the test runner ignores
 
 
 def _me() -> str:
@@ -36,7 +33,7 @@ def session(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("session") / "s1.mcap"
     subprocess.run([sys.executable, "-m", "ocusim", "run", "--maneuver", "peel", "--no-render", "--duration", "2",
                     "--session", str(path), "--quiet"], cwd=ROOT, check=True, capture_output=True, timeout=600,
-                   preexec_fn=_default_sigint)
+                   preexec_fn=terminal_signals)
     return path
 
 

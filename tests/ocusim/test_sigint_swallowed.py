@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.ocusim.procs import terminal_signals
+
 ROOT = Path(__file__).resolve().parents[2]
 
 # ocusim's command line with an import hook that, as TRIGGER is first imported (inside the library's try), sends
@@ -57,13 +59,11 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # as a terminal starts it, whatever the test runner ignores
 
 
 def _ocusim(trigger: str, args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", SIGNAL_IN_IMPORT, trigger, *args], cwd=ROOT,
-                          capture_output=True, text=True, preexec_fn=_default_sigint, timeout=300)
+                          capture_output=True, text=True, preexec_fn=terminal_signals, timeout=300)
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ with relay_sigint() as relay:
 
 def test_a_sigint_swallowed_while_a_run_is_built_reaches_the_run_s_handlers():
     proc = subprocess.run([sys.executable, "-c", SWALLOWED_THEN_RUN], cwd=ROOT, capture_output=True, text=True,
-                          preexec_fn=_default_sigint, timeout=300)
+                          preexec_fn=terminal_signals, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"run's handler got [{int(signal.SIGINT)}]" in proc.stdout, proc.stdout + proc.stderr[-3000:]
 

@@ -24,19 +24,17 @@ from pathlib import Path
 
 import pytest
 
-from tests.ocusim.procs import signal_when
+from tests.ocusim.procs import signal_when, terminal_signals
 
 ROOT = Path(__file__).resolve().parents[2]
 START_TIMEOUT_S = 240.0  # a loaded 2-core machine builds a run in 5-30 s
 SMALL = "[render]\nwidth = 160\nheight = 120\n"
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # as a terminal starts it, whatever the test runner ignores
 
 
 def _ignore_sigterm() -> None:
-    _default_sigint()
+    terminal_signals()
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
@@ -46,7 +44,7 @@ def _me() -> str:
     return f"process {os.getpid()} ({argv0} "
 
 
-def _run(args: list[str], env: dict | None = None, preexec=_default_sigint, code: str | None = None):
+def _run(args: list[str], env: dict | None = None, preexec=terminal_signals, code: str | None = None):
     cmd = [sys.executable, "-m", "ocusim", *args] if code is None else [sys.executable, "-c", code, *args]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=preexec, env=env)
@@ -92,7 +90,7 @@ def _starting(folder: Path, name: str):
     return list(folder.glob(f".{name}.*.starting"))
 
 
-def _signal_while_starting(session: Path, args: list[str], sig: int, timeout_s: float, preexec=_default_sigint,
+def _signal_while_starting(session: Path, args: list[str], sig: int, timeout_s: float, preexec=terminal_signals,
                            seen=None):
     """``ocusim run ARGS --session SESSION`` sent ``sig`` once its hidden starting file is there: its return code,
     stdout and stderr (``seen(proc)`` is called just before the signal is sent)."""
