@@ -339,18 +339,26 @@ def view_mask(poly_px: np.ndarray, roi: tuple[int, int, int, int], sigma_px: flo
 
     x0, y0, x1, y1 = roi
     blur = sigma_px > 0.5
-    f = blur_factor(sigma_px)
-    pad = blur_pad_px(sigma_px)
-    # the rasterised part's size a multiple of f
-    h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
-    h, w = -(-h // f) * f, -(-w // f) * f
-    mask8 = np.zeros((h, w), np.uint8)
-    pts = np.round((np.asarray(poly_px, float) - [x0 - pad, y0 - pad]) * 16.0).astype(np.int32)
+    (rx0, ry0, rx1, ry1), pad = blur_rect(roi, sigma_px)
+    mask8 = np.zeros((ry1 - ry0, rx1 - rx0), np.uint8)
+    pts = np.round((np.asarray(poly_px, float) - [rx0, ry0]) * 16.0).astype(np.int32)
     cv2.fillPoly(mask8, [pts], 255, cv2.LINE_AA, shift=4)
     alpha = mask8.astype(np.float32) * np.float32(1.0 / 255.0)
     if not blur:
         return alpha
     return np.ascontiguousarray(wide_blur(alpha, sigma_px)[pad:pad + y1 - y0, pad:pad + x1 - x0])
+
+
+def blur_rect(roi: tuple[int, int, int, int], sigma_px: float, full_sigma_px: float = MASK_FULL_SIGMA_PX
+              ) -> tuple[tuple[int, int, int, int], int]:
+    """Where a part ``roi`` (x0, y0, x1, y1) must be made for :func:`wide_blur` of ``sigma_px`` to be right over
+    it: grown by :func:`blur_pad_px` on every side, its size rounded up to a multiple of :func:`blur_factor` (at
+    the right and bottom); ``(rect, pad)``."""
+    x0, y0, x1, y1 = roi
+    f, pad = blur_factor(sigma_px, full_sigma_px), blur_pad_px(sigma_px)
+    h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
+    h, w = -(-h // f) * f, -(-w // f) * f
+    return (x0 - pad, y0 - pad, x0 - pad + w, y0 - pad + h), pad
 
 
 def blur_pad_px(sigma_px: float) -> int:
@@ -898,10 +906,7 @@ class SlitLampRenderer:
         import cv2
 
         x0, y0, x1, y1 = roi
-        f, pad = blur_factor(sigma_px, IRIS_FULL_SIGMA_PX), blur_pad_px(sigma_px)
-        h, w = y1 - y0 + 2 * pad, x1 - x0 + 2 * pad
-        h, w = -(-h // f) * f, -(-w // f) * f
-        rect = (x0 - pad, y0 - pad, x0 - pad + w, y0 - pad + h)
+        rect, pad = blur_rect(roi, sigma_px, IRIS_FULL_SIGMA_PX)
         rgba, depth = iris_layer(camera, self._iris, self._iris_root_mm, self.anatomy.iris_z_mm + IRIS_LIFT_MM,
                                  T_world_eye, None if mirror is None else mirror.reflection(), rect)
         light = self._slit.window((self.settings.height, self.settings.width), slit, rect)
