@@ -4,7 +4,8 @@ barrage), sent over a fresh pseudo-terminal pair as the hardware would, at its r
 (``mechanical.link.start_emulator``), with faults on demand.
 
 ``python -m ocusim.link_emulator [--mode vitrectomy] --maneuver NAME [--seed N] [--duration S] [--faults SPEC]
-[--rig RIG.toml]``, or ``--mode photocoagulation [--exercise FILE.toml]`` (the slit lamp), prints ``url PATH`` (the
+[--rig RIG.toml] [--link-config LINK.toml]``, or ``--mode photocoagulation [--exercise FILE.toml]`` (the slit lamp,
+its card ``--link-config``'s completed by ``mechanical.link.slitlamp_description``), prints ``url PATH`` (the
 pty's slave, for the reader) or ``error TEXT`` on its first line, waits for ``start`` on its stdin (the run's first
 tick: a device switched on before the run would have sent seconds of exposures nobody read), then sends until the
 source's end (or ``--duration``) and ends when its stdin closes (the run went away), whichever comes first. Its own
@@ -154,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float)
     p.add_argument("--faults", default="")
     p.add_argument("--rig")
+    p.add_argument("--link-config")
     args = p.parse_args(argv)
     import signal
 
@@ -162,11 +164,19 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     description = None
     try:
-        from mechanical.link import PtyPort, load_link_description, parse_faults, start_emulator, twin_source
+        from mechanical.link import (
+            PtyPort,
+            load_link_description,
+            parse_faults,
+            slitlamp_description,
+            start_emulator,
+            twin_source,
+        )
 
         faults = parse_faults(args.faults) if args.faults else None
+        description = load_link_description(args.link_config)
         if args.mode == "photocoagulation":
-            description = load_link_description()
+            description = slitlamp_description(description)
             source = _slitlamp_source(args, description)
         else:
             from mechanical.maneuvers import load_maneuver
@@ -174,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
 
             rig = load_rig(args.rig) if args.rig else default_rig()
             maneuver = load_maneuver(args.maneuver, rig.eye_radius_mm, seed=args.seed)
-            source = twin_source(rig, maneuver, seed=args.seed, duration_s=args.duration)
+            source = twin_source(rig, maneuver, description, seed=args.seed, duration_s=args.duration)
         port = PtyPort()
     except Exception as e:  # noqa: BLE001 - said to the parent in one line, which raises it
         print(f"error {type(e).__name__}: {e}".replace("\n", " "), flush=True)

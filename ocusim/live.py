@@ -62,6 +62,9 @@ class LiveOptions:
             starts; in the session's stamp, so that its replay tracks the same blocks).
         eager_view: the view starts a frame as soon as it is idle and an input waits, before its display rate's
             clock (``ocusim.stages.live_view``: for a view that draws faster than the display's interval).
+        link_config: with ``link`` or ``emulate``, the link's description (``mechanical.link.load_link_description``:
+            its rates, its sensor card's channels and calibration; None: the built-in ``link.toml``), which the
+            emulator plays too.
         view_nice: the niceness the view's threads take after its first frame (``ocusim.stages.live_view``; 0: the
             loop's priority). raster_threads: the software GL's threads (Mesa's ``LP_NUM_THREADS``; None: the
             environment's, else every core but one).
@@ -81,6 +84,7 @@ class LiveOptions:
     pipeline_tracking: bool = True
     tracking_block: int | None = None
     eager_view: bool = False
+    link_config: Path | None = None
     view_nice: int = 0
     raster_threads: int | None = None
     mode: str = "vitrectomy"
@@ -210,6 +214,7 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
     from ocusim.modes.vitrectomy import build, look
     from ocusim.session import Session
     from ocusim.sessionfile import HeldSession
+    from ocusim.stages.link import link_attachment
     from ocusim.stages.recorder import RecorderStage
     from ocusim.stages.session_checks import LatencyRecorderStage, TissueChecksumStage
     from ocusim.stages.tissue_rate import TissueRateStage
@@ -302,7 +307,8 @@ def run_live(config: Config, options: LiveOptions, stamp: dict[str, str],
         # the configuration as run (a maneuver's [vitreous], [endolaser] needs), so that the replay builds the same
         with sigint_held():  # the file is created whole (header, attachments, channels), a Ctrl-C handed on after
             session = HeldSession(options.session, rig, dict(stamp) | extra,
-                                  to_toml(as_run(config, getattr(src, "maneuver", None))), exercise)
+                                  to_toml(as_run(config, getattr(src, "maneuver", None))), exercise,
+                                  link_attachment(options))
         writer = session.writer
         if session.swept:
             notes.append(f"deleted {len(session.swept)} hidden file(s) left by runs killed while starting: "
@@ -600,7 +606,8 @@ def _source(config: Config, options: LiveOptions, rig, notes: list[str]):
         from ocusim.stages.link import LinkSource
 
         src = LinkSource(rig, config, url=options.link, emulate=options.source == "emulate", faults=options.faults,
-                         duration_s=options.duration_s, maneuver=options.maneuver, rig_path=config.rig or None)
+                         duration_s=options.duration_s, maneuver=options.maneuver, rig_path=config.rig or None,
+                         link_config=options.link_config)
         return src, src.exercise_toml
     raise ConfigError(f"source {options.source!r}: twin, cameras, link or emulate")
 

@@ -113,6 +113,7 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
     from ocusim.pacing import Governor
     from ocusim.session import Session
     from ocusim.sessionfile import HeldSession
+    from ocusim.stages.link import link_attachment
     from ocusim.stages.session_checks import LatencyRecorderStage, TissueChecksumStage
 
     t_main = process_age_s()
@@ -173,7 +174,8 @@ def run_live_photocoagulation(config: Config, options, stamp: dict[str, str],
 
         # held under a hidden name until the clock starts: a run that fails to start leaves no session file
         with sigint_held():  # the file is created whole (header, attachments, channels), a Ctrl-C handed on after
-            session = HeldSession(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text)
+            session = HeldSession(options.session, rig, dict(stamp) | extra, to_toml(config), exercise.text,
+                                  link_attachment(options))
         writer = session.writer
         if session.swept:
             notes.append(f"deleted {len(session.swept)} hidden file(s) left by runs killed while starting: "
@@ -359,7 +361,7 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     if options.source in ("link", "emulate"):
         from ocusim.live_slitlamp import LinkSlitLampStage
 
-        stage = LinkSlitLampStage(lamp, options.link, latency=latency)
+        stage = LinkSlitLampStage(lamp, options.link, link_description(options), latency=latency)
         first = [stage] if emulator is None else [_EmulatorStage(stage, emulator), stage]
         loop.replace("slitlamp", _Chain("slitlamp", *first, run.stages["slitlamp"]))
         run.stages[stage.name] = stage
@@ -380,6 +382,20 @@ def _session_stages(run, writer, options, latency, lamp, devices, extra_stages, 
     return link_end
 
 
+def link_description(options):
+    """The description the host reads the slit lamp's link with: ``options.link_config``'s (default the built-in
+    card's); the emulator's card (``--emulate``) is that one completed as the emulator completes it
+    (``mechanical.link.slitlamp_description``), so that both read one card.
+
+    Raises:
+        mechanical.link.LinkDescriptionError: the file cannot be read, or a key is wrong (named).
+    """
+    from mechanical.link import load_link_description, slitlamp_description
+
+    description = load_link_description(options.link_config)
+    return slitlamp_description(description) if options.source == "emulate" else description
+
+
 def _link_end(stage, emulated: bool):
     """The slit lamp's link's end (``ocusim.stages.link.LinkEnd``: its last events, a last ``link_errors``, all
     before ``run_end``), its line for the notes as the vitrectomy mode's."""
@@ -391,7 +407,7 @@ def _link_end(stage, emulated: bool):
                 f"{st.out_of_order} out of order; {st.sensor_packets} sensor packets"
                 + (f", {dropped} switch changes dropped" if dropped else ""))
 
-    return LinkEnd(stage, line, "the slit lamp held its settings", emulated=emulated)
+    return LinkEnd(stage, line, "the slit lamp held its settings", emulated=emulated, cameras=False)
 
 
 class _LaserEnd:
@@ -451,6 +467,8 @@ class SlitLampEmulator(EmulatorProcess):
             args += ["--rig", str(config.rig)]
         if options.exercise_file is not None:
             args += ["--exercise", str(options.exercise_file)]
+        if options.link_config is not None:
+            args += ["--link-config", str(Path(options.link_config).resolve())]
         self.notes: list[str] = []
         super().__init__(args, "the slit lamp's emulator")
 

@@ -17,6 +17,7 @@ also summed into a ``link_errors`` event at most once a second while they grow.
 
 from __future__ import annotations
 
+import math
 import os
 import stat
 import threading
@@ -29,7 +30,7 @@ from mechanical.link.parser import CommandResult, LinkParser, LinkStats, LinkUpd
 from mechanical.link.protocol import ACK_STATUS, Command, Hello, Opcode, encode
 from mechanical.link.sensors import LinkDescription, SensorValue, load_link_description
 
-__all__ = ["LinkError", "LinkReader"]
+__all__ = ["LinkError", "LinkReader", "description_notes"]
 
 READ_TIMEOUT_S = 0.01  # the longest a read blocks: the silence check's and the exposures' wait granularity
 ERRORS_EVERY_S = 1.0
@@ -39,6 +40,36 @@ ERROR_KEYS = ("corrupt", "skipped", "repeated", "out_of_order", "stale", "malfor
 
 class LinkError(MechanicalError):
     """The link cannot be opened or used; the message names the URL."""
+
+
+def description_notes(hello: Hello | None, description: LinkDescription, n_cameras: int | None,
+                      unknown_channels: int = 0) -> list[str]:
+    """Where the device and the host's link description disagree, a line each (none where they agree): the rates
+    and the cameras its hello gave against the description's (``n_cameras``: the cameras the host makes an exposure
+    of; None where the host reads no cameras, as the slit lamp's mode), and ``unknown_channels``, the channels it
+    sent that no sensor of the description reads. A description that is not the device's reads its channels
+    wrongly or not at all, with no error of the link's own: these lines are how a run says so."""
+    cfg, source = description.settings, description.source
+    notes = []
+    if hello is not None:
+        theirs, ours = [], []
+        if n_cameras is not None and hello.n_cameras != n_cameras:
+            theirs.append(f"{hello.n_cameras} cameras")
+            ours.append(f"{n_cameras} cameras (the rig's)")
+        if n_cameras is not None and hello.n_cameras and not math.isclose(hello.camera_hz, cfg.camera_hz,
+                                                                          rel_tol=1e-6):
+            theirs.append(f"cameras at {hello.camera_hz:g} Hz")
+            ours.append(f"camera_hz = {cfg.camera_hz:g}")
+        if hello.sensor_hz and not math.isclose(hello.sensor_hz, cfg.sensor_hz, rel_tol=1e-6):
+            theirs.append(f"a sensor card at {hello.sensor_hz:g} Hz")
+            ours.append(f"sensor_hz = {cfg.sensor_hz:g}")
+        if theirs:
+            notes.append(f"the device {hello.name!r} says {', '.join(theirs)}; the link description {source} has "
+                         f"{', '.join(ours)}: is it the device's? (--link-config)")
+    if unknown_channels:
+        notes.append(f"the device sent {unknown_channels} sensor channel(s) that no sensor of the link description "
+                     f"{source} reads (ocusim hw monitor lists what came): is it the device's? (--link-config)")
+    return notes
 
 
 @dataclass

@@ -79,6 +79,11 @@ def add_parser(sub) -> None:
     p.add_argument("--faults", metavar="SPEC", help="with --emulate: faults to inject, e.g. "
                                                     "drop=0.01,flip=0.001,garbage=0.001,dup=0.01,burst=0.001 "
                                                     "(mechanical/link/PROTOCOL.md)")
+    p.add_argument("--link-config", type=Path, metavar="LINK.toml",
+                   help="with --link or --emulate: the link's description, [link] (its rates) and [[sensors]] (the "
+                        "sensor card's channels and their calibration), for a rig whose card is not the built-in "
+                        "one (default mechanical/link/data/link.toml); the emulator plays it, and the session "
+                        "attaches it")
     p.add_argument("--input", metavar="LIST",
                    help="input devices moving the instruments (the slit lamp), comma-separated, from keyboard, "
                         "mouse, gamepad, spacemouse (default all; those absent are named and skipped); refused "
@@ -170,6 +175,9 @@ def _options(args: argparse.Namespace):
         raise CliError(f"--camera given {given}: give it three times, one per camera of the rig", EXIT_USAGE)
     if args.faults is not None and not args.emulate:
         raise CliError("--faults: only with --emulate", EXIT_USAGE)
+    if args.link_config is not None and not (args.link or args.emulate):
+        raise CliError("--link-config: only with --link or --emulate (it describes the serial link's device)",
+                       EXIT_USAGE)
     _refuse_ignored(args)
     if args.maneuver is not None and (args.link or args.camera):
         raise CliError("--maneuver: with the virtual rig or --emulate, not with --link or --camera", EXIT_USAGE)
@@ -193,7 +201,7 @@ def _options(args: argparse.Namespace):
                        devices=devices, cameras=list(args.camera or []), link=args.link, window=window,
                        igtl_port=args.igtl, igtl_host=args.igtl_host or "127.0.0.1", faults=args.faults or "",
                        pipeline_tracking=not args.inline_tracking, mode=args.mode, script=args.script,
-                       tracking_block=args.tracking_block, eager_view=args.eager_view)
+                       tracking_block=args.tracking_block, eager_view=args.eager_view, link_config=args.link_config)
 
 
 def _refuse_ignored(args: argparse.Namespace) -> None:
@@ -235,6 +243,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     _refuse_for_photocoagulation(args)
     options = _options(args)
     check_input_file("--maneuver", args.maneuver)
+    _check_link_config(options)
     # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video
     args.source, args.realtime, args.window = None, False, options.window
     config = _run_config(args)
@@ -286,6 +295,26 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     code = exit_code_for(result.stopped_by)
     # the run's only input source never spoke: its session holds nothing from it (hw monitor exits 1 the same way)
     return 1 if code == 0 and summary["silent_link"] is not None else code
+
+
+def _check_link_config(options) -> None:
+    """``--link-config`` read before anything is built or written, as the run will read it (the slit lamp's
+    emulator's card completed as the emulator completes it).
+
+    Raises:
+        CliError: not a file (exit 1). mechanical.link.LinkDescriptionError: not a description (file and key named).
+    """
+    if options.link_config is None:
+        return
+    check_input_file("--link-config", options.link_config)
+    if options.mode == "photocoagulation":
+        from ocusim.live_photocoagulation import link_description
+
+        link_description(options)
+    else:
+        from mechanical.link import load_link_description
+
+        load_link_description(options.link_config)
 
 
 def _run_config(args: argparse.Namespace):

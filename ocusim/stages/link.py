@@ -28,6 +28,7 @@ import subprocess
 import sys
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 
@@ -105,18 +106,21 @@ class LinkEnd:
         holder: what holds the ``mechanical.link.LinkReader`` as its ``reader`` (set to None once ended: its own
             close has nothing left to close). line: the link's line for the notes from its ``LinkStats``.
         held: what stood still for want of a link (the silent link's note). emulated: the link is an emulator's pty.
-        notes: the list the lines go to (default a list of its own).
+        notes: the list the lines go to (default a list of its own). cameras: the host makes exposures of the
+            device's cameras (the vitrectomy mode), so that a hello's cameras and their rate are checked against the
+            description's (``mechanical.link.reader.description_notes``).
     """
 
-    def __init__(self, holder, line, held: str, emulated: bool = False, notes: list[str] | None = None):
-        self.holder, self.line, self.held, self.emulated = holder, line, held, emulated
+    def __init__(self, holder, line, held: str, emulated: bool = False, notes: list[str] | None = None,
+                 cameras: bool = True):
+        self.holder, self.line, self.held, self.emulated, self.cameras = holder, line, held, emulated, cameras
         self.started_s: float | None = None  # time.monotonic() at the run's clock start (set by the run)
         self.notes: list[str] = [] if notes is None else notes
         self.counts: dict | None = None
 
     def finish(self, sim: SimState | None = None, t: float = 0.0) -> None:
         """End the link (once); with ``sim``, add its last events to ``sim``'s at ``t`` (s: the run's end)."""
-        from mechanical.link.reader import ERROR_KEYS
+        from mechanical.link.reader import ERROR_KEYS, description_notes
 
         reader = self.holder.reader
         if reader is None:
@@ -138,6 +142,8 @@ class LinkEnd:
         self.counts = {"frames": st.frames_ok, "bytes": st.bytes, "lost": st.lost,
                        **{k: getattr(st, k) for k in ERROR_KEYS}}
         self.notes.append(self.line(st))
+        self.notes.extend(description_notes(reader.hello, reader.description,
+                                            reader.n_cameras if self.cameras else None, st.unknown_channels))
         if self.started_s is not None:
             silent = silent_link_note(reader.url, time.monotonic() - self.started_s, st, self.held,
                                       emulated=self.emulated)
@@ -302,6 +308,21 @@ class EmulatorProcess:
         return note
 
 
+LINK_ATTACHMENT = "link.toml"
+
+
+def link_attachment(options) -> dict[str, tuple[str, bytes]]:
+    """What a live run over the link (``options.source`` ``link`` or ``emulate``) attaches to its session: the link's
+    description as read (``options.link_config``, else the built-in ``link.toml``), so that the session names the
+    rates and the sensor calibration its inputs came through; nothing for another source."""
+    from mechanical.link.sensors import default_link_path
+
+    if options.source not in ("link", "emulate"):
+        return {}
+    path = default_link_path() if options.link_config is None else Path(options.link_config)
+    return {LINK_ATTACHMENT: ("application/toml", path.read_bytes())}
+
+
 class LinkSource:
     """The link (or its emulator) as a mode's source: ``stages()``, ``camera_hz``, ``rig``, ``has_truth``.
 
@@ -311,20 +332,25 @@ class LinkSource:
         url: the link's pyserial URL (None with ``emulate``). emulate: start the emulator. faults: the emulator's
             fault spec (``mechanical.link.parse_faults``), "" for none. duration_s: the emulator's device time.
         maneuver: what the emulated rig does (a built-in name or a file; default ``[demo] maneuver``).
+        link_config: the link's description file (None: the built-in one), read by the host and played by the
+            emulator.
 
     Raises:
         mechanical.link.LinkError: the port cannot be opened. StageError: the emulator did not start (its reason).
+        mechanical.link.LinkDescriptionError: ``link_config`` cannot be read (its file and key named).
     """
 
     kind = "link"
     has_truth = False
 
     def __init__(self, rig: Rig, config, url: str | None = None, emulate: bool = False, faults: str = "",
-                 duration_s: float | None = None, maneuver: str | None = None, rig_path: str | None = None):
+                 duration_s: float | None = None, maneuver: str | None = None, rig_path: str | None = None,
+                 link_config: Path | None = None):
         from mechanical.link import load_link_description
 
         self.rig = rig
-        self.description = load_link_description()
+        self.description = load_link_description(link_config)
+        self.link_config = link_config
         self.camera_hz = float(self.description.settings.camera_hz)
         self.emulator: EmulatorProcess | None = None
         self.notes: list[str] = []
@@ -376,6 +402,8 @@ class LinkSource:
             args += ["--duration", repr(float(duration_s) + 1.0)]
         if rig_path:
             args += ["--rig", str(rig_path)]
+        if self.link_config is not None:
+            args += ["--link-config", str(Path(self.link_config).resolve())]
         self.emulator = EmulatorProcess(args, "the emulator")
 
     def start(self) -> None:

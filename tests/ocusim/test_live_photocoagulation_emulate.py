@@ -331,19 +331,26 @@ def test_a_latch_that_came_after_a_press_in_one_poll_waits_for_it(case):
 
 
 def test_an_emulated_run_fires_the_scripted_barrage_s_shots_and_replays_equal(emulated, barrage):
-    """The shots of the live run over the emulator against the mode running the same script itself (no link, not
-    paced): the same count, each through the same view, at the same place on the retina within 0.05 mm (a quarter
-    of the 200 µm spot: the card's counts and the patient's eye moving during the link's delay), each at most one
-    sensor tick and 50 ms after the script's (the pty, the reader and the loop), or by as much more as the scheduler
-    can hold the press's four hops (the run's start to the emulator, the card's paced write, the reader's thread, the
-    loop's tick) on this machine now (measured beside the run), and no earlier than one sensor tick before it, or by
-    as much more as the loop fell behind the wall clock or gave time up (a loop behind the card's clock applies a
-    press at an earlier tick of its own)."""
+    """The live run over the emulator fires the scripted barrage as the mode running the script itself does
+    (:func:`assert_fires_the_barrage`), and its session replays equal."""
+    session, summary, held_s = emulated
+    assert_fires_the_barrage(session, summary, held_s, barrage, CARD)
+
+
+def assert_fires_the_barrage(session: Path, summary: dict, held_s: float, barrage, card) -> None:
+    """The shots of a live run over the emulator (its ``session`` and ``summary``; ``card`` the link's description)
+    against the mode running the same script itself (no link, not paced): the same count, each through the same
+    view, at the same place on the retina within 0.05 mm (a quarter of the 200 µm spot: the card's counts and the
+    patient's eye moving during the link's delay), each at most one sensor tick and 50 ms after the script's (the
+    pty, the reader and the loop), or by as much more as the scheduler can hold the press's four hops (the run's
+    start to the emulator, the card's paced write, the reader's thread, the loop's tick) on this machine now
+    (``held_s``, measured beside the run), and no earlier than one sensor tick before it, or by as much more as the
+    loop fell behind the wall clock or gave time up (a loop behind the card's clock applies a press at an earlier
+    tick of its own); the session replays equal."""
     from ocusim.laser_exercise import load_exercise
     from ocusim.modes.photocoagulation import build
     from ocusim.session import Session
 
-    session, summary, held_s = emulated
     assert summary["inputs"]["devices"] == ["emulate"] and summary["inputs"]["moves"] > 10
     assert any(n.startswith("emulator: ") for n in summary["notes"])
     sf = read_session(session)
@@ -357,7 +364,7 @@ def test_an_emulated_run_fires_the_scripted_barrage_s_shots_and_replays_equal(em
     ref = [{"t": e.t, "data": e.data} for e in run.sim.events.events if e.kind == "laser_shot"]
 
     assert len(live) == len(ref) >= 5
-    tick = 1.0 / CARD.settings.sensor_hz
+    tick = 1.0 / card.settings.sensor_hz
     early = tick + summary["worst_behind_s"] + summary["set_back_s"]
     late = tick + 0.05 + 4 * held_s
     for a, b in zip(live, ref, strict=True):
@@ -467,7 +474,8 @@ def test_an_emulator_that_cannot_start_says_why_in_one_line(tmp_path):
 
     bad = tmp_path / "exercise.toml"
     bad.write_text("name = [\n")
-    emu = SlitLampEmulator(load_config(None), SimpleNamespace(faults="", duration_s=1.0, exercise_file=bad))
+    emu = SlitLampEmulator(load_config(None),
+                           SimpleNamespace(faults="", duration_s=1.0, exercise_file=bad, link_config=None))
     with pytest.raises(StageError, match=r"^the slit lamp's emulator did not start: ConfigError: .*exercise.toml") as e:
         emu.url()
     assert "\n" not in str(e.value)
