@@ -314,3 +314,54 @@ def test_the_slits_light_beyond_the_image_is_its_profile_there():
     assert np.abs(got - want).max() <= 1
     inside = light.window((H, W), beam, (0, 150, 60, 240))
     np.testing.assert_array_equal(inside, light.mask((H, W), beam)[150:240, 0:60])
+
+
+@pytest.fixture(scope="module")
+def lamp_640():
+    with SlitLampRenderer(settings=SlitLampSettings(640, 480, texture_px=2048, dof_method="box")) as r:
+        yield r
+        r.set_eye(np.eye(3))
+
+
+def _eye_turn(ax: float, ay: float) -> np.ndarray:
+    cx, sx, cy, sy = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay)
+    return np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]]) @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0],
+                                                                                 [-sy, 0.0, cy]])
+
+
+@pytest.mark.parametrize("mirror", ["mirror_1", "mirror_2", "mirror_3"])
+def test_through_each_mirror_the_cull_drops_nothing_that_shows(lamp_640, mirror, monkeypatch):
+    """The portal's cull against every retina patch drawn, through each mirror of the built-in three-mirror lens
+    (its real geometry, the central lens beside it, so that the seam between two views is in the frame), at 640x480
+    with two fields (28 and 14 degrees) and two apertures (4 and 8 mm) focused on the fundus the mirror shows, the
+    eye straight and turned three ways: 48 frames, each within one grey level of the one drawn whole (before the
+    cull reached across the seam, one was 6 levels off)."""
+    from mechanical.three_mirror import LensGeometry, LensPose
+    from render.slitlamp import lens_views
+
+    if lamp_640._culler is None:
+        pytest.skip("no portal cull on a hardware renderer")
+    w, h = 640, 480
+    mirrors, central, front = lens_views(LensGeometry(pose=LensPose(spin_rad=math.pi / 2)))
+    m = next(x for x in mirrors if x.name == mirror)
+    target = m.outline_mm.mean(axis=0)
+    original = PortalCuller.set_radius
+    slit = SlitBeam(4 * w, 4 * h, 0.0, ((w - 1) / 2, (h - 1) / 2), 1.0, 1.0, (1.0, 1.0, 1.0))
+    frames = 0
+    for fov in (28.0, 14.0):
+        cam = lamp_camera(w, h, (float(target[0]), float(target[1]), 70.0), fov)
+        q = cam.project(target)
+        for aperture in (4.0, 8.0):
+            for turn in ((0.0, 0.0), (0.15, 0.0), (0.0, -0.15), (-0.15, 0.1)):
+                lamp_640.set_eye(_eye_turn(*turn))
+                probe = lamp_640.render(cam, SlitBeam(8, 8, 0.0, tuple(q)), None, [m], central, front)
+                focus = float(probe.depth_mm[int(round(q[1])), int(round(q[0]))])
+                assert math.isfinite(focus) and focus < 500, (fov, turn)  # the mirror shows the fundus there
+                lens = ThinLens(aperture, focus, cam.fx)
+                culled = lamp_640.render(cam, slit, lens, [m], central, front).image.astype(int)
+                with monkeypatch.context() as mp:
+                    mp.setattr(PortalCuller, "set_radius", lambda self, r: original(self, 1e4))
+                    whole = lamp_640.render(cam, slit, lens, [m], central, front).image.astype(int)
+                assert np.abs(culled - whole).max() <= 1, (fov, aperture, turn)
+                frames += 1
+    assert frames == 16
