@@ -43,19 +43,20 @@ class LinkError(MechanicalError):
 
 
 def description_notes(hello: Hello | None, description: LinkDescription, n_cameras: int | None,
-                      unknown_channels: int = 0) -> list[str]:
+                      unknown_channels: int = 0, cameras_from: str = "the rig's") -> list[str]:
     """Where the device and the host's link description disagree, a line each (none where they agree): the rates
     and the cameras its hello gave against the description's (``n_cameras``: the cameras the host makes an exposure
-    of; None where the host reads no cameras, as the slit lamp's mode), and ``unknown_channels``, the channels it
-    sent that no sensor of the description reads. A description that is not the device's reads its channels
-    wrongly or not at all, with no error of the link's own: these lines are how a run says so."""
+    of, named as ``cameras_from``; None where the host reads no cameras, as the slit lamp's mode), and
+    ``unknown_channels``, the channels it sent that no sensor of the description reads. A description that is not
+    the device's reads its channels wrongly or not at all, with no error of the link's own: these lines are how a
+    run says so."""
     cfg, source = description.settings, description.source
     notes = []
     if hello is not None:
         theirs, ours = [], []
         if n_cameras is not None and hello.n_cameras != n_cameras:
             theirs.append(f"{hello.n_cameras} cameras")
-            ours.append(f"{n_cameras} cameras (the rig's)")
+            ours.append(f"{n_cameras} cameras ({cameras_from})")
         if n_cameras is not None and hello.n_cameras and not math.isclose(hello.camera_hz, cfg.camera_hz,
                                                                           rel_tol=1e-6):
             theirs.append(f"cameras at {hello.camera_hz:g} Hz")

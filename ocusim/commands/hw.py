@@ -507,6 +507,7 @@ class FaultsLog:
 
 def _monitor(args: argparse.Namespace) -> int:
     from mechanical.link import LinkReader, load_link_description
+    from mechanical.link.reader import description_notes
 
     _checks(args)
     check_link_named(args.link)
@@ -546,14 +547,20 @@ def _monitor(args: argparse.Namespace) -> int:
     events += u.events
     sensors.update(u.sensors)
     st = reader.stats
+    # a description that is not the device's reads wrong or missing values, and no error of the link's: said here
+    cameras = None if reader.hello is not None and reader.hello.n_cameras == 0 else args.cameras  # a bare card
+    mismatch = description_notes(reader.hello, description, cameras, st.unknown_channels, "--cameras")
     if args.json:
         print(json.dumps({"link": args.link, "seconds": time.monotonic() - t0, "exposures": exposures,
                           "stats": st.to_json(), "hello": None if reader.hello is None else reader.hello.__dict__,
+                          "description": {"source": description.source, "mismatch": mismatch},
                           "sensors": {k: v.value for k, v in reader.sensors().items()},
                           "events": [{"t": e.arrival_s - t0, "kind": e.kind, "data": e.data} for e in events]}))
     _say(f"{args.link}: {plural(exposures, 'exposure')}, {plural(st.frames_ok, 'frame')} ok, {st.corrupt} corrupt, "
          f"{st.lost} lost, "
          f"{st.repeated} repeated, {st.out_of_order} out of order, {st.bytes} bytes")
+    for line in mismatch:
+        _say(line)
     if stopped_by:
         _say(f"{stop_phrase(stopped_by[0])} at {time.monotonic() - t0:.3f} s")
         return STOP_CODES.get(stopped_by[0], 1)

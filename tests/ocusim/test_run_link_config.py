@@ -144,12 +144,24 @@ def test_a_vitrectomy_rig_whose_cameras_run_at_125_hz(tmp_path):
         p = subprocess.run([*OCUSIM, "run", "--link", str(link), "--duration", "1.0", "--no-render", "--session",
                             str(tmp_path / "B.mcap"), "--json", "--quiet"], cwd=ROOT, capture_output=True, text=True,
                            timeout=300)
+        # ocusim hw monitor says the same of the built-in description, and nothing of the device's own
+        monitored = {}
+        for given in ([], ["--link-config", str(path)]):
+            m = subprocess.run([*OCUSIM, "hw", "monitor", "--link", str(link), "--duration", "0.6", "--json",
+                                "--quiet", *given], cwd=ROOT, capture_output=True, text=True, timeout=120)
+            assert m.returncode == 0, m.stderr
+            monitored[bool(given)] = (json.loads(m.stdout)["description"], m.stderr)
     finally:
         emu.terminate()
         emu.wait(30)
     assert p.returncode == 0, p.stderr
     (line,) = _mismatch(json.loads(p.stdout)["notes"])
     assert "cameras at 125 Hz" in line and "camera_hz = 250" in line and str(default_link_path()) in line
+    (description, err) = monitored[False]
+    assert description["source"] == str(default_link_path()) and description["mismatch"] == [line]
+    assert line in err
+    (description, err) = monitored[True]
+    assert description == {"source": str(path), "mismatch": []} and "is it the device's?" not in err
 
 
 @pytest.mark.parametrize(("argv", "code", "says"), [
