@@ -63,7 +63,7 @@ def check_output(path: Path, force: bool, option: str = "--out", folder: bool = 
 
 # The options that name a run's input files (``--maneuver`` and ``--camera`` may also be a name or a device: only a
 # path that exists counts).
-INPUT_OPTIONS = ("--source", "--stream", "--maneuver", "--rig", "--config", "--exercise", "--camera")
+INPUT_OPTIONS = ("--source", "--stream", "--maneuver", "--rig", "--config", "--exercise", "--camera", "--link-config")
 
 
 def input_files(args: argparse.Namespace, *extra: tuple[str, Path | str | None]) -> list[tuple[str, Path]]:
@@ -311,8 +311,10 @@ def add_run_options(p: argparse.ArgumentParser, seconds_help: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def run_config(args: argparse.Namespace):
-    """The configuration file (``--config``) overlaid with the command line's options; every value is checked.
+def run_config(args: argparse.Namespace, exposures: bool = True):
+    """The configuration file (``--config``) overlaid with the command line's options; every value is checked
+    (``exposures`` False: not ``--duration`` and ``[demo]``'s times against ``[loop] camera_hz``, which a source of
+    its own rate checks against that).
 
     Raises:
         ocusim.ConfigError: a wrong key or value, named with its file (or ``command line``) and key.
@@ -325,7 +327,8 @@ def run_config(args: argparse.Namespace):
         check_input_file(option, value)
     config = load_config(args.config)
     source = getattr(args, "source", None)
-    if source is None:
+    exposures = exposures and source is None
+    if exposures:
         rate_from = source_of(config, "loop", "camera_hz")
         check_exposures(args, config.loop.camera_hz,
                         "[loop] camera_hz" + ("" if rate_from == "defaults" else f" of {rate_from}"),
@@ -353,7 +356,7 @@ def run_config(args: argparse.Namespace):
     if config.render.window and not config.render.enabled:
         raise CliError(f"a window ({config.render.window}) shows the render, which is off ([render] enabled = "
                        "false)", EXIT_USAGE)
-    check_config(config, duration=source is None)
+    check_config(config, duration=exposures)
     if getattr(args, "device", None) is not None:
         check_device(config.device, f"--device {config.device}")
     elif config.device != "cpu":

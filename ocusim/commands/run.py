@@ -12,6 +12,7 @@ from mechanical.settings import plural
 from ocusim.commands.common import (
     EXIT_USAGE,
     CliError,
+    check_exposures,
     check_input_file,
     check_link_named,
     check_number,
@@ -244,9 +245,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     options = _options(args)
     check_input_file("--maneuver", args.maneuver)
     _check_link_config(options)
-    # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video
+    # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video.
+    # Over the link the vitrectomy mode's cameras run at the link's rate, checked below instead of [loop]'s.
+    cameras_over_link = options.mode != "photocoagulation" and options.source in ("link", "emulate")
     args.source, args.realtime, args.window = None, False, options.window
-    config = _run_config(args)
+    config = _run_config(args, exposures=not cameras_over_link)
+    if cameras_over_link:
+        config = _link_camera_rate(args, options, config)
     overrides = {"render": {"video": False, "snapshots_at_s": []}}
     if args.images_every is None:
         overrides["demo"] = {"images_every_s": 0.0}
@@ -317,7 +322,37 @@ def _check_link_config(options) -> None:
         load_link_description(options.link_config)
 
 
-def _run_config(args: argparse.Namespace):
+def _link_camera_rate(args: argparse.Namespace, options, config):
+    """The vitrectomy mode over the link: its cameras expose at the link description's ``[link] camera_hz``, so that
+    rate is the run's ``[loop] camera_hz`` (in the session's configuration, which its replay builds from), checked as
+    that key is: at most the physics rate, ``--duration`` one exposure at least; a configuration file that sets
+    another ``[loop] camera_hz`` is refused, as the link's device, not the file, sets the rate.
+
+    Raises:
+        ocusim.ConfigError: the rate against the file's or the physics rate (one line, the files and keys named).
+        CliError: ``--duration`` shorter than one exposure at that rate.
+    """
+    from mechanical.link import load_link_description
+    from ocusim.config import apply, source_of
+    from ocusim.errors import ConfigError
+
+    d = load_link_description(options.link_config)
+    hz = float(d.settings.camera_hz)
+    rate = f"[link] camera_hz of {d.source}"
+    set_by = source_of(config, "loop", "camera_hz")
+    if set_by != "defaults" and config.loop.camera_hz != hz:
+        raise ConfigError(f"{set_by}: [loop] camera_hz = {config.loop.camera_hz:g}: over the link the cameras expose "
+                          f"at the link's rate, {rate} = {hz:g} Hz (give the device's in its description: "
+                          f"--link-config)")
+    physics = config.loop.physics_hz
+    if hz > physics:
+        raise ConfigError(f"{d.source}: [link] camera_hz = {hz:g}: above [loop] physics_hz = {physics:g} Hz of "
+                          f"{source_of(config, 'loop', 'physics_hz')}: a camera exposes at most once a physics tick")
+    check_exposures(args, hz, rate, 1 if options.link_config is not None else EXIT_USAGE)
+    return apply(config, {"loop": {"camera_hz": hz}}, d.source)
+
+
+def _run_config(args: argparse.Namespace, exposures: bool = True):
     """``run_config``; in the photocoagulation mode, which has no cameras, ``--duration`` is held to one physics tick
     at least (``[loop] physics_hz``), not to one exposure of ``[loop] camera_hz``.
 
@@ -325,7 +360,7 @@ def _run_config(args: argparse.Namespace):
         CliError: ``--duration`` shorter than a tick (exit 2; 1 where a file set the rate, as ``check_exposures``).
     """
     if args.mode != "photocoagulation" or args.duration is None:
-        return run_config(args)
+        return run_config(args, exposures)
     from ocusim.commands.common import check_run_options
     from ocusim.config import apply, source_of
 

@@ -10,8 +10,10 @@ import re
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mechanical.link import Hello, load_link_description
@@ -110,12 +112,17 @@ def test_the_slit_lamp_runs_on_a_card_of_its_own(own_card):
     sf = read_session(session)
     assert sf.attachments["link.toml"] == path.read_bytes()
     assert _mismatch(summary["notes"]) == [], summary["notes"]
+    # the emulator played the card of its own (the built-in card says 500 Hz)
+    hello = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "device_hello"]
+    assert hello and {e["data"]["sensor_hz"] for e in hello} == {250.0}
 
 
 def test_a_vitrectomy_rig_whose_cameras_run_at_125_hz(tmp_path):
     """``ocusim run --emulate --link-config`` of a rig whose cameras run at 125 Hz: the emulator sends them at
-    125 Hz, the run applies them at that rate (stamped), every exposure that came is applied, the session replays
-    equal; the same device read with the built-in description (250 Hz) is named in the run's notes."""
+    125 Hz, the run applies them at that rate (stamped, and the session's configuration's ``[loop] camera_hz``, so
+    that a replay with settings overlaid takes it), the session replays equal; a configuration that sets another
+    rate is refused; the same device read with the built-in description (250 Hz) is named in the run's notes, and
+    in ``ocusim hw monitor``'s report."""
     path = tmp_path / "rig125.toml"
     path.write_text(card_of_its_own({"camera_hz": 125.0}))
     session = tmp_path / "S.mcap"
@@ -129,7 +136,18 @@ def test_a_vitrectomy_rig_whose_cameras_run_at_125_hz(tmp_path):
     assert float(sf.stamp["camera_hz"]) == 125.0 and sf.attachments["link.toml"] == path.read_bytes()
     hello = [e for e in sf.topic(EVENTS_TOPIC) if e["kind"] == "device_hello"]
     assert hello and hello[0]["data"]["camera_hz"] == 125.0
+    applied = np.array([t for topic, t, _ in sf.messages if topic == "/cameras/0/spots"])
+    assert np.median(np.diff(applied)) == pytest.approx(1 / 125.0) and 0.9 * 1.6 * 125 <= len(applied) <= 1.6 * 125
+    assert tomllib.loads(sf.attachments["config.toml"].decode())["loop"]["camera_hz"] == 125.0
     assert main(["session", "replay", str(session), "--check"]) == 0
+    overlay = tmp_path / "overlay.toml"
+    overlay.write_text("[render]\ndisplay_hz = 30.0\n")
+    assert main(["session", "replay", str(session), "--check", "--config", str(overlay)]) == 0
+    other = tmp_path / "other.toml"
+    other.write_text("[loop]\ncamera_hz = 250.0\n")
+    assert main(["run", "--emulate", "--link-config", str(path), "--config", str(other), "--no-render",
+                 "--duration", "1", "--session", str(tmp_path / "R.mcap")]) == 1
+    assert not (tmp_path / "R.mcap").exists()
 
     # the same device, and a host that reads the built-in description
     link = tmp_path / "tty"
@@ -170,6 +188,11 @@ def test_a_vitrectomy_rig_whose_cameras_run_at_125_hz(tmp_path):
     (["--emulate", "--link-config", "{none}"], 1, "--link-config {none}: no such file"),
     (["--emulate", "--link-config", "{tmp}"], 1, "a folder, not a file"),
     (["--emulate", "--link-config", "{bad}"], 1, "{bad}: [link] camera_hz"),
+    (["--emulate", "--link-config", "{fast}"], 1,
+     "{fast}: [link] camera_hz = 2000: above [loop] physics_hz = 1000 Hz"),
+    (["--emulate", "--link-config", "{slow}", "--duration", "0.005"], 1,
+     "--duration 0.005: shorter than one exposure: must be at least 0.008 s (one exposure at [link] camera_hz of "
+     "{slow} = 125 Hz)"),
     (["--mode", "photocoagulation", "--emulate", "--link-config", "{taken}"], 1,
      "'laser_ready' (the built-in card's) needs that channel"),
 ])
@@ -182,10 +205,15 @@ def test_a_description_that_cannot_be_used_is_one_line_before_anything_is_writte
     taken = tmp_path / "taken.toml"  # a card made before channel 26, with a sensor of its own there
     taken.write_text(BUILTIN.split('\n[[sensors]]\nname = "laser_ready"')[0]
                      + '\n[[sensors]]\nname = "chin_rest"\nchannel = 26\nkind = "switch"\nraw = [0, 4095]\n')
-    names = {"card": card, "none": tmp_path / "none.toml", "tmp": tmp_path, "bad": bad, "taken": taken}
+    fast, slow = tmp_path / "fast.toml", tmp_path / "slow.toml"
+    fast.write_text(card_of_its_own({"camera_hz": 2000.0}))
+    slow.write_text(card_of_its_own({"camera_hz": 125.0}))
+    names = {"card": card, "none": tmp_path / "none.toml", "tmp": tmp_path, "bad": bad, "taken": taken, "fast": fast,
+             "slow": slow}
     argv = [a.format(**names) for a in argv]
     session = tmp_path / "S.mcap"
-    assert main(["run", *argv, "--no-render", "--duration", "1", "--session", str(session)]) == code
+    duration = [] if "--duration" in argv else ["--duration", "1"]
+    assert main(["run", *argv, "--no-render", *duration, "--session", str(session)]) == code
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and says.format(**names) in err, err
     assert not session.exists() and not list(tmp_path.glob(".S.mcap*"))
