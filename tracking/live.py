@@ -50,7 +50,20 @@ def _why_not_opened(source: str) -> str:
     import re
     from pathlib import Path
 
-    if source.isdigit() or "://" in source:
+    if source.isdigit():
+        # on Linux a device number is /dev/videoN (V4L2): the devices there are named, so a wrong number shows
+        import sys
+
+        if not sys.platform.startswith("linux"):
+            return ""
+        n = int(source)
+        devices = sorted(int(d.name[5:]) for d in Path("/dev").glob("video*") if d.name[5:].isdigit())
+        if not devices:
+            return ": no video device on this machine (no /dev/video*): is a camera plugged in?"
+        if n not in devices:
+            return f": no /dev/video{n} (this machine's: {', '.join(f'/dev/video{d}' for d in devices)})"
+        return f" (/dev/video{n} is there: another program may hold it, or it is not a capture device)"
+    if "://" in source:
         return ""
     path = Path(source)
     if path.is_dir():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -111,7 +112,11 @@ def test_a_source_that_does_not_open_is_one_line_without_opencvs_own(tmp_path, s
     # (an empty file name) above the error line
     p = subprocess.run([sys.executable, "-m", "ocusim", "record", "--out", str(tmp_path / "x.mcap"), "--camera",
                         source, "--camera", "98", "--camera", "99"], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 1 and p.stderr == f"ocusim: error: {said}\n", p.stderr
+    assert p.returncode == 1 and p.stderr.startswith(f"ocusim: error: {said}") and p.stderr.count("\n") == 1, p.stderr
+    if source.isdigit():  # the machine's video devices are named, so a wrong number shows
+        devices = list(Path("/dev").glob("video*"))
+        assert ("no video device on this machine (no /dev/video*)" if not devices else "no /dev/video97 (this "
+                "machine's: /dev/video") in p.stderr, p.stderr
     assert not (tmp_path / "x.mcap").exists()
 
 
