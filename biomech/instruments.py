@@ -30,6 +30,11 @@ INSTRUMENT_KINDS = ("light_pipe", "vitrector", "forceps", "endolaser")
 SLOTS = tuple(reversed(TROCARS))
 
 
+def _floats(v) -> list[float]:
+    """A 3-vector's coordinates as Python floats (an array's through ``tolist``, the fast way out of numpy)."""
+    return np.asarray(v, dtype=np.float64).tolist()
+
+
 @dataclass(frozen=True)
 class Instrument:
     """One instrument in the eye, eye frame.
@@ -53,16 +58,22 @@ class Instrument:
     suction: float = 0.0
 
     def check(self, what: str) -> None:
-        """Raise :class:`~biomech.errors.StepError` (starting with ``what``) for a non-finite or impossible pose."""
-        tip, axis = np.asarray(self.tip_mm, float), np.asarray(self.axis, float)
-        if tip.shape != (3,) or axis.shape != (3,):
+        """Raise :class:`~biomech.errors.StepError` (starting with ``what``) for a non-finite or impossible pose.
+        (Plain Python on the three coordinates: a tick checks every instrument, and numpy's calls on 3-vectors cost
+        more than the arithmetic.)"""
+        if np.shape(self.tip_mm) != (3,) or np.shape(self.axis) != (3,):
+            tip, axis = np.asarray(self.tip_mm, float), np.asarray(self.axis, float)
             raise StepError(f"{what}: tip and axis must be 3-vectors, got shapes {tip.shape}, {axis.shape}")
-        numbers = [*tip, *axis, self.radius_mm, self.length_mm, self.jaw_opening, self.suction]
-        if not all(math.isfinite(x) for x in numbers):
-            raise StepError(f"{what}: pose is not finite (tip {tip.tolist()}, axis {axis.tolist()}, "
+        tx, ty, tz = _floats(self.tip_mm)
+        ax, ay, az = _floats(self.axis)
+        isfinite = math.isfinite
+        if not (isfinite(tx) and isfinite(ty) and isfinite(tz) and isfinite(ax) and isfinite(ay) and isfinite(az)
+                and isfinite(self.radius_mm) and isfinite(self.length_mm) and isfinite(self.jaw_opening)
+                and isfinite(self.suction)):
+            raise StepError(f"{what}: pose is not finite (tip {[tx, ty, tz]}, axis {[ax, ay, az]}, "
                             f"jaw {self.jaw_opening}, suction {self.suction})")
-        if abs(np.linalg.norm(axis) - 1.0) > 1e-3:
-            raise StepError(f"{what}: axis {axis.tolist()} is not a unit vector")
+        if abs(math.sqrt(ax * ax + ay * ay + az * az) - 1.0) > 1e-3:
+            raise StepError(f"{what}: axis {[ax, ay, az]} is not a unit vector")
         if self.kind not in INSTRUMENT_KINDS:
             raise StepError(f"{what}: kind {self.kind!r} is not one of {', '.join(INSTRUMENT_KINDS)}")
 
@@ -116,9 +127,6 @@ class Instruments:
         s64 = 13 * t + (13 * t) % 2
         self.suction = view(s64, wp.float64, t)
         h = self._host
-        self._h_a, self._h_b = h[0:3 * t].reshape(t, 3), h[3 * t:6 * t].reshape(t, 3)
-        self._h_tip, self._h_port = h[6 * t:9 * t].reshape(t, 3), h[9 * t:12 * t].reshape(t, 3)
-        self._h_r = h[12 * t:13 * t]
         self._h_suction = h[s64:s64 + 2 * t].view(np.float64)
 
     def slot(self, trocar: str) -> int:
@@ -143,24 +151,29 @@ class Instruments:
             self.slot(name)
             if ins is not None:
                 ins.check(name)
-        a, b, tip, port = self._h_a, self._h_b, self._h_tip, self._h_port
-        a[...] = 0.0
-        b[...] = 0.0
-        tip[...] = 0.0
-        port[...] = 0.0
-        self._h_r[...] = 0.0
-        self._h_suction[...] = 0.0
+        # every slot's words in plain Python (the same double arithmetic as numpy's on 3-vectors, so the same
+        # float32 words), then written into the buffer at once
+        t = len(self.slots)
+        a, b, tip, port = [0.0] * (3 * t), [0.0] * (3 * t), [0.0] * (3 * t), [0.0] * (3 * t)
+        radius, suction = [0.0] * t, [0.0] * t
         for c, name in enumerate(self.slots):
             ins = instruments.get(name)
             self.host[name] = ins
             if ins is None:
                 continue
-            t_mm, axis = np.asarray(ins.tip_mm, float), np.asarray(ins.axis, float)
-            a[c], b[c], self._h_r[c], tip[c] = t_mm, t_mm - ins.length_mm * axis, ins.radius_mm, t_mm
+            p, u = _floats(ins.tip_mm), _floats(ins.axis)
+            k = 3 * c
+            tip[k:k + 3] = a[k:k + 3] = p
+            length = ins.length_mm
+            b[k:k + 3] = [p[i] - length * u[i] for i in range(3)]
+            radius[c] = ins.radius_mm
             if ins.kind == "forceps":
-                a[c] = t_mm - max(ins.jaw_length_mm, self.jaw_clearance_mm) * axis
+                back = max(ins.jaw_length_mm, self.jaw_clearance_mm)
+                a[k:k + 3] = [p[i] - back * u[i] for i in range(3)]
             elif ins.kind == "vitrector":
-                self._h_suction[c] = min(max(ins.suction, 0.0), 1.0)
-                port[c] = t_mm - ins.port_offset_mm * axis
+                suction[c] = min(max(ins.suction, 0.0), 1.0)
+                port[k:k + 3] = [p[i] - ins.port_offset_mm * u[i] for i in range(3)]
+        self._host[:13 * t] = a + b + tip + port + radius
+        self._h_suction[:] = suction
         if not self.device.is_cpu:
             wp.copy(self._buf, self._stage)
