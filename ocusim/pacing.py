@@ -136,10 +136,17 @@ class Governor:
         return " and ".join(parts) or "nothing left to shed"
 
     def verdict(self, simulated_s: float, wall_s: float) -> str | None:
-        """None when the run kept real time (within :data:`BEHIND_S` at the end of every window); else the line that
-        says it did not, even at its lowest steps, and by how much (``wall_s``: the loop's wall time, s)."""
-        if self.set_back_s <= 0.0:
+        """None when the run kept real time (within :data:`BEHIND_S` at its end, with no time given up); else the
+        line that says it did not, and by how much (``wall_s``: the loop's wall time, s): even at its lowest steps,
+        or, for a run that ended behind before the governor had shed every step (it sheds one a wall-clock second),
+        with the steps it had reached."""
+        behind = wall_s - simulated_s
+        if self.set_back_s <= 0.0 and behind <= BEHIND_S:
             return None
-        return (f"this machine did not keep real time even with {self.lowest_steps()}: {simulated_s:.2f} s "
-                f"simulated took {wall_s:.2f} s of wall clock ({simulated_s / wall_s:.2f} of real time; "
-                f"{self.set_back_s:.2f} s given up, each time a behind_real_time event)")
+        took = (f"{simulated_s:.2f} s simulated took {wall_s:.2f} s of wall clock ({simulated_s / wall_s:.2f} of "
+                f"real time")
+        if self.set_back_s > 0.0:
+            return (f"this machine did not keep real time even with {self.lowest_steps()}: {took}; "
+                    f"{self.set_back_s:.2f} s given up, each time a behind_real_time event)")
+        return (f"this machine did not keep real time: {took}), {behind:.2f} s behind at the end, with "
+                f"{self.lowest_steps()} (the governor sheds a step each second it is behind; the run ended first)")

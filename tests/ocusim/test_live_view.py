@@ -342,6 +342,32 @@ def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
     assert Governor(loop, sim, None, None).verdict(1.0, 1.0) is None
 
 
+def test_a_run_that_ended_behind_before_its_lowest_steps_says_so():
+    """A run too short for the governor to shed every step (one a wall-clock second) and give time up, that still
+    ended well behind the wall clock, is told it did not keep real time, with the steps it had reached (it said
+    nothing but its ratio before); one that ended within BEHIND_S of it is told nothing."""
+    from ocusim.pacing import BEHIND_S
+
+    loop = Loop(1000)
+    sim = SimState()
+    tissue = TissueRateStage(_Hopeless(), 1000, implicit=True)
+    loop.add(tissue, 1000)
+
+    class View:
+        stride, dropped, skipped, overlay = 1, 0, 0, ""
+
+    gov = Governor(loop, sim, View(), tissue, view_hz=30.0)
+    gov.begin()
+    start = time.perf_counter()
+    loop.run(300, sim, gov)  # 0.3 s simulated, about 1.8 s of wall clock
+    wall = time.perf_counter() - start
+    assert gov.set_back_s == 0.0 and "behind_real_time" not in [e.kind for e in sim.events.events]
+    verdict = gov.verdict(loop.t, wall)
+    assert verdict is not None and verdict.startswith("this machine did not keep real time: ")
+    assert f"({loop.t / wall:.2f} of real time), {wall - loop.t:.2f} s behind at the end, with the view at" in verdict
+    assert gov.verdict(1.0, 1.0 + 0.9 * BEHIND_S) is None
+
+
 def test_imports_without_a_bytecode_cache_are_named(tmp_path):
     """A start that compiles the heavy packages from source is said; once a cache is written, it is not."""
     import subprocess
