@@ -220,6 +220,17 @@ def _info(args: argparse.Namespace, console) -> int:
         console.print("channels: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(events.items())))
         console.print("attachments: " + ", ".join(out["attachments"]))
+        for sc in out["scores"]:
+            penalties = ", ".join(f"{p.get('complication') or p.get('metric') or p.get('kind') or '?'} "
+                                  f"{-abs(float(p.get('points', 0))):g}"
+                                  for p in sc.get("penalties") or [] if isinstance(p, dict))
+            passed = {True: ", passed", False: ", not passed"}.get(sc.get("passed"), "")
+            console.print(f"score: {sc['exercise']} {sc['score']:.1f} at t = {sc['t']:.3f} s{passed}"
+                          + (f" (penalties: {penalties})" if penalties else ""))
+        final = out["final_tissue"]
+        if final is not None:
+            console.print(f"tissue at t = {final['t']:.3f} s: "
+                          + ", ".join(f"{name} {digest[:16]}" for name, digest in sorted(final["tissues"].items())))
         if out["input_to_frame"]:
             lt = out["input_to_frame"]
             console.print(f"input to frame: median {lt['median_ms']:.1f} ms, p99 {lt['p99_ms']:.1f} ms over "

@@ -291,7 +291,7 @@ def test_latency_channel_schema(session):
     assert read_session(session).topic(LATENCY_TOPIC) == []
 
 
-def test_scores_are_written_checked_and_read_back(tmp_path):
+def test_scores_are_written_checked_and_read_back(tmp_path, capsys):
     from mechanical.rig import default_rig
     from ocusim.sessionfile import SCORES_TOPIC, open_session, write_score
     from ocusim.stages.recorder import RecorderStage
@@ -307,6 +307,19 @@ def test_scores_are_written_checked_and_read_back(tmp_path):
     recorder.close()  # the last checksum covers the score
     sf = read_session(path)
     assert sf.problem is None and sf.topic(SCORES_TOPIC) == [msg]
+    # session info says it in words too (it was in --json only)
+    capsys.readouterr()
+    assert main(["session", "info", str(path)]) == 0
+    said = " ".join(capsys.readouterr().out.split())
+    assert "score: peel 87.5 at t = 12.500 s (penalties: retina_contact -2.5)" in said, said
+
+
+def test_session_info_says_the_last_tissue_checksum(session, capsys):
+    last = read_session(session).topic(TISSUE_TOPIC)[-1]
+    assert main(["session", "info", str(session)]) == 0
+    said = " ".join(capsys.readouterr().out.split())
+    names = ", ".join(f"{name} {digest[:16]}" for name, digest in sorted(last["tissues"].items()))
+    assert f"tissue at t = {last['t']:.3f} s: {names}" in said and "score:" not in said, said
 
 
 def test_replay_in_the_window_plays_to_the_end(xdisplay, session, tmp_path):
