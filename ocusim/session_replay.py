@@ -343,7 +343,13 @@ def check_session(path: str | Path, progress: Callable[[float, float], None] | N
             raise ConfigError(f"{overlay}: [loop] camera_hz = {config.loop.camera_hz:g}: the session's exposures "
                               f"came at {float(hz):g} Hz, and its replay applies them at the ticks they came; that "
                               "key cannot change")
-    run, checks, closers = _build(sf, config, extra_stages=extra_stages)
+    try:
+        run, checks, closers = _build(sf, config, extra_stages=extra_stages)
+    except (ConfigError, SessionError):
+        # a file cut off before anything to compare lacks what the build reads too (a photocoagulation session its
+        # settings): the cut is the reason to give
+        _length(sf, int(round(config.loop.physics_hz)), unproven)
+        raise
     duration, notes, left = _length(sf, run.loop.base_hz, unproven)
     start = time.perf_counter()
     ticked = [0]  # events added by the end of the last tick run, before the stages' close adds theirs

@@ -101,3 +101,14 @@ def test_session_info_reports_on_stdout_and_its_problem_on_stderr(tmp_path, caps
     assert main(["session", "info", str(cut)]) == 1
     out, err = capsys.readouterr()
     assert "checksums:" in out and len(err.strip().splitlines()) == 1 and f"ocusim: error: {cut}: damaged" in err, err
+
+
+def test_a_photocoagulation_session_cut_off_before_its_first_checksum_is_refused_for_that(tmp_path, capsys):
+    """Cut off in its first second, before any tissue checksum: the check says so, as for a vitrectomy session (it
+    said that no slit-lamp settings were recorded, which the file holds, unproven)."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(OLD_SESSION.read_bytes()[:12000])
+    assert read_session(cut).unproven > 0
+    assert main(["session", "replay", str(cut), "--check"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{cut}: cut off before its first tissue checksum: nothing to compare" in err, err
