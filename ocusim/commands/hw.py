@@ -559,6 +559,12 @@ def _monitor(args: argparse.Namespace) -> int:
     _say(f"{args.link}: {plural(exposures, 'exposure')}, {plural(st.frames_ok, 'frame')} ok, {st.corrupt} corrupt, "
          f"{st.lost} lost, "
          f"{st.repeated} repeated, {st.out_of_order} out of order, {st.bytes} bytes")
+    last = reader.sensors()
+    if last:  # the card's last value of each channel, in its unit (--json: sensors)
+        def shown(v) -> str:
+            return str(v.value) if isinstance(v.value, bool) else f"{v.value:.4g}" + (f" {v.unit}" if v.unit else "")
+
+        _say("sensors: " + ", ".join(f"{name} {shown(v)}" for name, v in sorted(last.items())))
     for line in mismatch:
         _say(line)
     if stopped_by:

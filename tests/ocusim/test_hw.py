@@ -157,6 +157,13 @@ def test_the_emulator_on_a_localhost_socket_and_the_monitor_as_subprocesses():
     assert out["exposures"] > 10 and out["stats"]["corrupt"] == 0 and out["stats"]["lost"] == 0
     assert out["hello"]["n_cameras"] == 3 and out["hello"]["name"].endswith("navigate")
     assert out["sensors"]["jaw"] == pytest.approx(1.0, abs=1e-3)  # navigate holds a vitrector: no jaw moves it
+    # the text report says the same values, in their units
+    said = re.search(r"^sensors: (.*)$", mon.stderr, flags=re.M)
+    assert said, mon.stderr
+    values = dict(item.split(" ", 1) for item in said.group(1).split(", "))
+    assert set(values) == set(out["sensors"])
+    assert float(values["jaw"]) == pytest.approx(out["sensors"]["jaw"], rel=1e-3)
+    assert values["slit_lamp_x_mm"].endswith(" mm")
 
 
 def test_spawn_emulator_gives_a_pty_url_for_the_run():
