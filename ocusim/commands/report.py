@@ -63,6 +63,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                    f"{bad} of {report.checked} session files fail their SHA-256 check: {len(report.tampered)} "
                    f"tampered, {len(report.missing)} missing or unreadable (named in the report)")
         print(f"report of {', '.join(u.name for u in users)} -> {report.page} ({checked})")
+        if actor.role == "admin" and args.user is None:
+            print(f"ocusim: note: the report of {actor.name} alone (an admin trains no one): `ocusim report USER` "
+                  "reports a trainee, `ocusim user list` lists them", file=sys.stderr)
         return 0
     finally:
         records.close()

@@ -137,6 +137,21 @@ def test_expert_report_covers_students_and_refuses_tampered_moments(trained, cli
     assert code == 1 and "--out" in err and "not empty; pass --force" in err
 
 
+def test_an_admin_s_own_report_says_how_to_report_a_trainee(trained, cli, tmp_path):
+    from training.auth import hash_password
+    from training.records import open_records
+
+    r = open_records()
+    r.add_user("ada", "admin", hash_password("adapass12"))
+    r.close()
+    assert cli("login", "ada", "--password-stdin", stdin="adapass12\n")[0] == 0
+    code, out, err = cli("report", "--out", tmp_path / "own")
+    assert code == 0 and out.startswith("report of ada -> "), (out, err)
+    assert "the report of ada alone (an admin trains no one): `ocusim report USER`" in err, err
+    code, out, err = cli("report", "sam", "--out", tmp_path / "sam")
+    assert code == 0 and out.startswith("report of sam -> ") and "note" not in err, (out, err)
+
+
 def test_a_laser_sessions_moments_map_its_burns_on_the_fundus(user_env, tmp_path, write_session, cli):
     """A photocoagulation session has no tool path (the slit lamp is not a tracked instrument): its key-moment plot
     maps the burns from the shots' own positions on the fundus about the fovea (each at its distance along the retina
