@@ -246,6 +246,11 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
     if args.demo:
         if args.sources or args.corners_cache:
             raise CliError("--demo makes its own images: give no SOURCE or --corners-cache")
+        given = [o for o, v in (("--board", args.board), ("--square", args.square), ("--charuco", args.charuco),
+                                ("--marker", args.marker), ("--dictionary", args.dictionary),
+                                ("--board-file", args.board_file)) if v]
+        if given:  # checked as without --demo, and rendered
+            board = _board(args)
     else:
         board = _board(args)
         sources = args.sources
@@ -369,7 +374,8 @@ def _run_into(out, args: argparse.Namespace, console, command: str, board, sourc
         from calibration.synthetic import DETECTED_VIEW_ANGLE_DEG, make_synthetic_set, record_sweep
 
         # only views the detector finds: --views is the number of usable views, every one needed at the fewest
-        truth = make_synthetic_set(rig, args.views, seed=args.seed, max_view_angle_deg=DETECTED_VIEW_ANGLE_DEG)
+        kw = {} if board is None else {"board": board}  # the board given, else the demo's own
+        truth = make_synthetic_set(rig, args.views, seed=args.seed, max_view_angle_deg=DETECTED_VIEW_ANGLE_DEG, **kw)
         board = truth.board
         t0 = time.perf_counter()
         with _progress(console, args.quiet) as prog:

@@ -197,3 +197,21 @@ def test_demo_of_the_fewest_views_succeeds_and_force_renders_afresh(tmp_path):
         assert sorted(x.name for x in (out / "images" / f"cam{c}").iterdir()) == [f"frame{f:03d}.png" for f in range(6)]
     assert "frame077" not in (out / "corners.vnl").read_text()
     assert {"rig.toml", "sweep.mcap", "corners.vnl", "cameras/2.cameramodel"} <= set(_files(out))
+
+
+def test_demo_renders_the_board_it_is_given_and_checks_it_first(tmp_path):
+    """--demo took no notice of --board and --square, even of a board that cannot be (1x1): it rendered its own. A
+    board given is checked as without --demo, before anything is rendered, and is the board rendered, found and
+    solved with (the corners' count per view is its own)."""
+    bad = _run("--demo", "--board", "1x1", "--square", "2", "--out", str(tmp_path / "bad"))
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--board 1x1: at least 2x2 inner corners" in \
+        bad.stderr, bad.stderr
+    assert not (tmp_path / "bad").exists()
+    out = tmp_path / "demo"
+    p = _run("--demo", "--views", "6", "--board", "9x6", "--square", "3", "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert rep["board"] == "chessboard 9x6 inner corners, 3.0 mm squares"
+    corners = [line for line in (out / "corners.vnl").read_text().splitlines() if line and not line.startswith("#")]
+    views = {line.split()[0] for line in corners}
+    assert len(corners) == 9 * 6 * len(views) and len(views) >= 3 * 6
