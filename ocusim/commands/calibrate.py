@@ -228,7 +228,8 @@ def _progress(console, quiet: bool):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=console, disable=quiet, transient=True)
+                    TimeElapsedColumn(), console=console, disable=quiet or not console.is_terminal,
+                    transient=True)
 
 
 def _say(console, text: str) -> None:

@@ -388,7 +388,7 @@ def sim_progress(console, quiet: bool):
 
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(),
                     TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
-                    console=console, disable=quiet, transient=True)
+                    console=console, disable=quiet or not console.is_terminal, transient=True)
 
 
 def stage_rows(timings) -> list[dict]:

@@ -163,7 +163,7 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     loop.add(recorder, hz)
     duration = args.duration or (args.frames / hz if args.frames else MAX_DURATION_S)
     with Progress(SpinnerColumn(), TextColumn("recording: {task.completed} exposures"), console=console,
-                  disable=args.quiet, transient=True) as bar:
+                  disable=args.quiet or not console.is_terminal, transient=True) as bar:
         task = bar.add_task("record", total=None)
         sim = SimState()
         try:
