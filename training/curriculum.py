@@ -189,7 +189,12 @@ class Exercise:
 
 
 def _fail(where: str, key: str, why: str) -> CurriculumError:
-    return CurriculumError(f"{where}: {key}: {why}")
+    """``where`` (the file, or a table of it: ``x.toml: [pass]``, ``... #0``, ``... rules[0]``), its ``key`` and why,
+    read as the configuration's messages are: ``x.toml: [pass] score = 'seventy': expected a number``,
+    ``x.toml: duration_s: missing``."""
+    in_table = where.endswith("]") or re.search(r"#\d+$", where) is not None
+    sep = " " if why.startswith("= ") else ": "
+    return CurriculumError(f"{where}{' ' if in_table else ': '}{key}{sep}{why}")
 
 
 def _want(doc: dict, key: str, kind: type | tuple, where: str, default: Any = dataclasses.MISSING) -> Any:

@@ -67,7 +67,7 @@ def test_a_laser_exercise_names_its_targets_file(tmp_path):
     with pytest.raises(CurriculumError, match=r"x.toml: \[laser\] exercise: missing: the photocoagulation mode's"):
         load_exercise(f)
     f.write_text(text.replace("laser/slit_lamp_barrage.toml", "laser/none.toml"))
-    with pytest.raises(CurriculumError, match=r"x.toml: \[laser\] exercise: = 'laser/none.toml': no such file"):
+    with pytest.raises(CurriculumError, match=r"x.toml: \[laser\] exercise = 'laser/none.toml': no such file"):
         load_exercise(f)
     (tmp_path / "bad.toml").write_text('name = "b"\nduration_s = 10.0\ncolour = 1\n')
     f.write_text(text.replace("laser/slit_lamp_barrage.toml", "bad.toml"))
@@ -86,29 +86,29 @@ def _bad(text, match):
     (lambda s: s.replace("radius_mm = 0.4", "radius_mm = 0.4\nwidth = 1", 1),
      r"^ex.toml: \[\[targets\]\] #0\] width: unknown key|ex.toml: \[\[targets\] #0\] width: unknown key"),
     (lambda s: s.replace('metric = "task_time_s"', 'metric = "speed"'),
-     r"rules\[0\]: metric: = 'speed': unknown metric \(known: task_time_s, "),
-    (lambda s: s.replace("weight = 40.0", 'weight = "heavy"'), r"#0: weight: = 'heavy': expected a number"),
-    (lambda s: s.replace("weight = 40.0", "weight = -1.0"), r"#0: weight: = -1: must be in \(0, 1000\]"),
-    (lambda s: s.replace('mode = "vitrectomy"', 'mode = "cataract"'), r"mode: = 'cataract': must be one of"),
+     r"rules\[0\] metric = 'speed': unknown metric \(known: task_time_s, "),
+    (lambda s: s.replace("weight = 40.0", 'weight = "heavy"'), r"#0 weight = 'heavy': expected a number"),
+    (lambda s: s.replace("weight = 40.0", "weight = -1.0"), r"#0 weight = -1: must be in \(0, 1000\]"),
+    (lambda s: s.replace('mode = "vitrectomy"', 'mode = "cataract"'), r"mode = 'cataract': must be one of"),
     (lambda s: s.replace("height_mm = 0.6", "height_mm = 12.5", 1),
      r"\[targets\] #0\] height_mm = 12.5: out of range|height_mm = 12.5"),
     (lambda s: s.replace("height_mm = 0.6", "height_mm = 12.0", 1),
      r"\[\[targets\]\] #0: height_mm = 12: unreachable: the point would be past the eye's centre"),
     (lambda s: s.replace('metric = "retinal_breaks"', 'metric = "retinal_contact_time_s"'),
-     r"metric: = 'retinal_contact_time_s': already scored in a category"),
+     r"metric = 'retinal_contact_time_s': already scored in a category"),
     (lambda s: s.replace('{ metric = "targets_reached_share", full = 1.0, zero = 0.0 }',
                          '{ metric = "tears", full = 0.0, zero = 3.0 }'),
      r"the exercise has targets but no rule scores targets_reached_share"),
-    (lambda s: s.replace("full = 1.0, zero = 0.0", "full = 1.0, zero = 1.0"), r"zero: = 1: must differ from full"),
+    (lambda s: s.replace("full = 1.0, zero = 0.0", "full = 1.0, zero = 1.0"), r"zero = 1: must differ from full"),
     (lambda s: s.replace("[config]\n", "[config]\nloop = { camera_hz = -5.0 }\n"), r"\[config\].*camera_hz"),
-    (lambda s: s.replace('name = "navigation"', 'name = "Navigation!"'), r"name: = 'Navigation!': 1-64 characters"),
-    (lambda s: s.replace("[pass]\nscore = 70.0", "[pass]\nscore = 170.0"), r"\[pass\]: score: = 170: must be in"),
+    (lambda s: s.replace('name = "navigation"', 'name = "Navigation!"'), r"name = 'Navigation!': 1-64 characters"),
+    (lambda s: s.replace("[pass]\nscore = 70.0", "[pass]\nscore = 170.0"), r"\[pass\] score = 170: must be in"),
     (lambda s: s.replace("[pass]", "[pass]\nmood = 1"), r"\[pass\] mood: unknown key"),
-    (lambda s: s + "\n[laser]\nwanted_grades = ['scorched']\n", r"\[laser\] wanted_grades\[0\]: = 'scorched'"),
+    (lambda s: s + "\n[laser]\nwanted_grades = ['scorched']\n", r"\[laser\] wanted_grades\[0\] = 'scorched'"),
     (lambda s: s.replace("duration_s = 30.0", ""), r"^ex.toml: duration_s: missing$"),
     (lambda s: s + "\n[[[", r"^ex.toml: not TOML"),
     (lambda s: s.replace('void_without = "target achievement"', 'void_without = "luck"', 1),
-     r"#1: void_without: = 'luck': not another category of the exercise"),
+     r"#1 void_without = 'luck': not another category of the exercise"),
 ])
 def test_bad_exercise_files(edit, match):
     _bad(edit(GOOD), match)
@@ -237,7 +237,7 @@ def test_a_record_that_cannot_load_leaves_the_curriculum_working(user_env, tmp_p
     assert cli("login", "eve", "--password-stdin", stdin="evepass12\n")[0] == 0
     code, out, err = cli("exercise", "list")
     assert code == 0 and "slit_lamp_barrage\tphotocoagulation\tavailable" in out and "barrage_custom" not in out
-    assert err.startswith("ocusim: note: records: exercise barrage_custom: [laser] exercise: = 'laser/short.toml': "
+    assert err.startswith("ocusim: note: records: exercise barrage_custom: [laser] exercise = 'laser/short.toml': "
                           "no such file") and "left out of the curriculum" in err and err.count("\n") == 1, err
     code, out, err = cli("exercise", "show", "navigation")
     assert code == 0 and "navigation" in out, err
