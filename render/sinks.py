@@ -288,8 +288,10 @@ class WindowSink:
                         f"the viewer process exited with code {self._proc.returncode}"
                 else:
                     why = line.removeprefix("error ")
+                shown = os.environ.get("DISPLAY")
                 raise WindowError(f"window: could not open ({why}); a window needs a display "
-                                  f"(DISPLAY={os.environ.get('DISPLAY')!r})")
+                                  + (f"(DISPLAY={shown!r})" if shown else "(DISPLAY is not set: no X display; use "
+                                                                          "--no-window, or xvfb-run)"))
         except BaseException:
             self.close()  # no viewer left running, no shared memory left behind
             raise

@@ -36,7 +36,8 @@ def _fail(capsys, *argv) -> str:
 def test_no_display_leaves_no_session_file(no_display, tmp_path, capsys, mode):
     session = tmp_path / "w.mcap"
     line = _fail(capsys, "--mode", mode, "--session", session)
-    assert line.startswith("ocusim: error: window: could not open") and "DISPLAY=None" in line, line
+    assert line.startswith("ocusim: error: window: could not open"), line
+    assert "(DISPLAY is not set: no X display; use --no-window, or xvfb-run)" in line, line
     assert list(tmp_path.iterdir()) == []  # neither the session nor a hidden file it was written under
 
 
