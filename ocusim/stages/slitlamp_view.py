@@ -81,7 +81,7 @@ class SlitLampViewStage:
         while self.out_dir is not None and self.snapshots_at_s and tick.t + 1e-9 >= self.snapshots_at_s[0]:
             at = self.snapshots_at_s.pop(0)
             for side, img in views.items():
-                self.snapshots.append(write_png(self.out_dir / f"snapshot_{at:g}s_{side}.png", img))
+                self.snapshots.append(write_png(self.out_dir / f"snapshot_{at:.2f}s_{side}.png", img))
 
     def close(self) -> None:
         try:

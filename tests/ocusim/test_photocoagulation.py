@@ -283,7 +283,7 @@ def test_the_slit_lamp_view_is_drawn_and_burned(tmp_path):
     assert view.frames == 16 and (tmp_path / "stereo.mkv").stat().st_size > 0
     from render.sinks import read_png
 
-    left, right = (read_png(tmp_path / f"snapshot_1.5s_{side}.png") for side in ("left", "right"))
+    left, right = (read_png(tmp_path / f"snapshot_1.50s_{side}.png") for side in ("left", "right"))
     assert left.shape == (180, 240, 3) and left.max() > 60 and right.max() > 60
     assert any(e.kind == "laser_shot" for e in run.sim.events.events)
 
