@@ -41,7 +41,7 @@ __all__ = ["MAX_EPISODE_NOTES", "SILENT_LINK", "SWITCH_REPORT_S", "EmulatorProce
            "LinkControlsStage", "LinkEnd", "LinkSource", "RecorderAfterEnds", "SwitchDropReport", "emulator_url",
            "silent_link", "silent_link_note"]
 
-MAX_EPISODE_NOTES = 20  # episodes of stale exposures dropped noted one a line; the rest only counted
+MAX_EPISODE_NOTES = 5  # episodes of stale exposures dropped noted one a line; the rest only counted
 START_TIMEOUT_S = 60.0
 SWITCH_REPORT_S = 1.0  # a switch's dropped changes are one event at most this often while its flood lasts
 # how the note of a link that sent no intact frame in the whole run begins (silent_link_note): ocusim run exits 1
@@ -535,7 +535,8 @@ class LinkCameraStage:
         self._episode = None
         self.src.episodes += 1
         if self.src.episodes <= MAX_EPISODE_NOTES:
-            self.src.notes.append(f"the loop behind the link's device at t = {t0:.3f}-{t1:.3f} s: {n} stale "
+            when = f"{t0:.3f} s" if f"{t0:.3f}" == f"{t1:.3f}" else f"{t0:.3f}-{t1:.3f} s"
+            self.src.notes.append(f"the loop behind the link's device at t = {when}: {n} stale "
                                   f"exposure{'s' if n != 1 else ''} dropped, the newest taken")
         elif self.src.episodes == MAX_EPISODE_NOTES + 1:
             self.src.notes.append(f"the loop behind the link's device more than {MAX_EPISODE_NOTES} times: the "

@@ -16,7 +16,7 @@ from ocusim.config import apply, load_config
 from ocusim.live import LiveOptions, run_live
 from ocusim.loop import Tick
 from ocusim.session_replay import check_session
-from ocusim.stages.link import LinkSource
+from ocusim.stages.link import MAX_EPISODE_NOTES, LinkSource
 from ocusim.state import SimState
 
 CAMERA_HZ = 250.0
@@ -101,9 +101,9 @@ def test_a_loop_behind_the_device_takes_the_newest_exposure_and_drops_the_stale_
     assert len(delivered) + src.dropped == len(frames) - first_seen
     assert max(ages) < 4 * loop_period_s  # bounded: one tick, with room for a loaded machine's sleeps
     episodes = [n for n in src.notes if re.search(r"stale exposures? dropped, the newest taken", n)]
-    assert 1 <= len(episodes) == min(src.episodes, 20)
+    assert 1 <= len(episodes) == min(src.episodes, MAX_EPISODE_NOTES)
     total = sum(int(re.search(r" s: (\d+) stale", n).group(1)) for n in episodes)
-    assert total == src.dropped or src.episodes > 20
+    assert total == src.dropped or src.episodes > MAX_EPISODE_NOTES
     assert f"{src.dropped} exposures dropped behind in {src.episodes} episodes" in src.notes[-1]
 
 
