@@ -215,3 +215,8 @@ def test_demo_renders_the_board_it_is_given_and_checks_it_first(tmp_path):
     corners = [line for line in (out / "corners.vnl").read_text().splitlines() if line and not line.startswith("#")]
     views = {line.split()[0] for line in corners}
     assert len(corners) == 9 * 6 * len(views) and len(views) >= 3 * 6
+    # camera 0's position has no uncertainty of its own (the solve's reference), which the report says
+    report = (out / "report.txt").read_text().splitlines()
+    positions = [line for line in report if line.startswith("  position ")]
+    assert len(positions) == 3 and "± 0.000" in positions[0] and "the solve's reference" in positions[0]
+    assert not any("reference" in line for line in positions[1:])
