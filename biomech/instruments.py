@@ -164,15 +164,16 @@ class Instruments:
             p, u = _floats(ins.tip_mm), _floats(ins.axis)
             k = 3 * c
             tip[k:k + 3] = a[k:k + 3] = p
-            length = ins.length_mm
+            length = float(ins.length_mm)
             b[k:k + 3] = [p[i] - length * u[i] for i in range(3)]
             radius[c] = ins.radius_mm
             if ins.kind == "forceps":
-                back = max(ins.jaw_length_mm, self.jaw_clearance_mm)
+                back = float(max(ins.jaw_length_mm, self.jaw_clearance_mm))
                 a[k:k + 3] = [p[i] - back * u[i] for i in range(3)]
             elif ins.kind == "vitrector":
                 suction[c] = min(max(ins.suction, 0.0), 1.0)
-                port[k:k + 3] = [p[i] - ins.port_offset_mm * u[i] for i in range(3)]
+                offset = float(ins.port_offset_mm)
+                port[k:k + 3] = [p[i] - offset * u[i] for i in range(3)]
         self._host[:13 * t] = a + b + tip + port + radius
         self._h_suction[:] = suction
         if not self.device.is_cpu:

@@ -114,10 +114,13 @@ class Report:
             lines.append(f"  fx {c.fx:.2f} ± {_f(c.fx_stdev, 2)}, fy {c.fy:.2f} ± {_f(c.fy_stdev, 2)}, "
                          f"cx {c.cx:.2f} ± {_f(c.cx_stdev, 2)}, cy {c.cy:.2f} ± {_f(c.cy_stdev, 2)} px")
             reference = i == 0 and all(s is not None and s == 0.0 for s in c.position_stdev_mm)
+            remark = ""
+            if reference:
+                remark = (" (the solve's reference: every camera's ± is relative to it"
+                          + (", without the registration's error)" if self.frame != "camera 0" else ")"))
             lines.append("  position " + ", ".join(f"{p:.3f} ± {_f(s, 3)}" for p, s in
                                                  zip(c.position_mm, c.position_stdev_mm, strict=True)) + " mm"
-                         + (" (the solve's reference: the others' positions are relative to it, and carry its "
-                            "uncertainty)" if reference else ""))
+                         + remark)
             u = c.uncertainty_image_px
             lines.append(f"  projection uncertainty over the image at {u['distance_mm']:.0f} mm: "
                          + _uncertainty_text(u, "the image"))

@@ -62,6 +62,7 @@ class Governor:
         self.start: float | None = None
         self.notes: list[str] = []
         self.behind_s = 0.0  # the worst lag seen, s
+        self.last_lag_s = 0.0  # the lag at the last tick, s (0 while ahead of the wall clock)
         self.set_back_s = 0.0  # the wall-clock time given up (simulated time ran slower by this much)
         self._window_end = 0.0
         self._totals: dict[str, float] = {}
@@ -79,6 +80,7 @@ class Governor:
         simulated = (k + 1) / base
         now = time.perf_counter()
         ahead = simulated - (now - self.start)
+        self.last_lag_s = max(-ahead, 0.0)
         if ahead > 0.0005:
             time.sleep(ahead)
             return
@@ -139,8 +141,9 @@ class Governor:
         """None when the run kept real time (within :data:`BEHIND_S` at its end, with no time given up); else the
         line that says it did not, and by how much (``wall_s``: the loop's wall time, s): even at its lowest steps,
         or, for a run that ended behind before the governor had shed every step (it sheds one a wall-clock second),
-        with the steps it had reached."""
-        behind = wall_s - simulated_s
+        with the steps it had reached. Judged by the lag at the last tick (the stages' close after it, a tracking
+        worker's or a window's, is no lag of the loop's)."""
+        behind = self.last_lag_s
         if self.set_back_s <= 0.0 and behind <= BEHIND_S:
             return None
         took = (f"{simulated_s:.2f} s simulated took {wall_s:.2f} s of wall clock ({simulated_s / wall_s:.2f} of "

@@ -62,6 +62,10 @@ def _why_not_opened(source: str) -> str:
             return ": no video device on this machine (no /dev/video*): is a camera plugged in?"
         if n not in devices:
             return f": no /dev/video{n} (this machine's: {', '.join(f'/dev/video{d}' for d in devices)})"
+        import os
+
+        if not os.access(f"/dev/video{n}", os.R_OK | os.W_OK):
+            return f": /dev/video{n} is there, but not for this user (no permission: in the 'video' group?)"
         return f" (/dev/video{n} is there: another program may hold it, or it is not a capture device)"
     if "://" in source:
         return ""

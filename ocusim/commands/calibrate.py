@@ -252,6 +252,9 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
                                 ("--board-file", args.board_file)) if v]
         if given:  # checked as without --demo, and rendered
             board = _board(args)
+            if board.kind != "chessboard":
+                raise CliError(f"{given[0]} with --demo: the demo renders chessboards only (a ChArUco board's markers "
+                               "are not drawn); give --board and --square", EXIT_USAGE)
     else:
         board = _board(args)
         sources = args.sources
@@ -280,6 +283,8 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
                 if other != i:
                     raise CliError(f"SOURCE {s} and SOURCE {sources[other]}: both hold {image}: each camera's images "
                                    "are its own (one SOURCE per camera, in camera order)", EXIT_USAGE)
+    if args.demo and board is not None:
+        _demo_set(args, rig, board)  # a board that cannot be placed: said before --out is touched
     check_output(args.out, True, "--out", folder=True)
     inputs = [("SOURCE", s) for s in sources or ()] + [
         (option, p) for option, p in (("--corners-cache", args.corners_cache), ("--rig", args.rig),
@@ -300,6 +305,23 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
         raise
     finally:
         out.discard()  # a run that failed with nothing to keep, or was interrupted
+
+
+def _demo_set(args: argparse.Namespace, rig, board):
+    """``--demo``'s board views (the board given, else the demo's own), posed about the eye.
+
+    Raises:
+        CliError: a board too large for every camera to see it whole about the eye.
+    """
+    from calibration.synthetic import DETECTED_VIEW_ANGLE_DEG, make_synthetic_set
+
+    # only views the detector finds: --views is the number of usable views, every one needed at the fewest
+    kw = {} if board is None else {"board": board}
+    try:
+        return make_synthetic_set(rig, args.views, seed=args.seed, max_view_angle_deg=DETECTED_VIEW_ANGLE_DEG, **kw)
+    except RuntimeError as e:
+        raise CliError(f"--demo with {board.describe() if board is not None else 'its board'}: {e} (a board that "
+                       "every camera sees whole about the eye: fewer or smaller squares)") from None
 
 
 class _Failed(Exception):
@@ -372,11 +394,10 @@ def _run_into(out, args: argparse.Namespace, console, command: str, board, sourc
     sweep, rest_frames = args.register, args.rest_frames
     sweep_name = sweep
     if args.demo:
-        from calibration.synthetic import DETECTED_VIEW_ANGLE_DEG, make_synthetic_set, record_sweep
+        from calibration.synthetic import record_sweep
 
         # only views the detector finds: --views is the number of usable views, every one needed at the fewest
-        kw = {} if board is None else {"board": board}  # the board given, else the demo's own
-        truth = make_synthetic_set(rig, args.views, seed=args.seed, max_view_angle_deg=DETECTED_VIEW_ANGLE_DEG, **kw)
+        truth = _demo_set(args, rig, board)
         board = truth.board
         t0 = time.perf_counter()
         with _progress(console, args.quiet) as prog:

@@ -221,11 +221,14 @@ def _info(args: argparse.Namespace, console) -> int:
         console.print("events: " + ", ".join(f"{k} {v}" for k, v in sorted(events.items())))
         console.print("attachments: " + ", ".join(out["attachments"]))
         for sc in out["scores"]:
-            penalties = ", ".join(f"{p.get('complication') or p.get('metric') or p.get('kind') or '?'} "
-                                  f"{-abs(float(p.get('points', 0))):g}"
+            # a session of an older version may lack keys (its /scores had no t): each said where it is there
+            penalties = ", ".join(f"{p.get('complication') or p.get('metric') or p.get('kind') or '?'}"
+                                  + (f" {-abs(float(p['points'])):g}" if isinstance(p.get("points"), int | float)
+                                     else "")
                                   for p in sc.get("penalties") or [] if isinstance(p, dict))
             passed = {True: ", passed", False: ", not passed"}.get(sc.get("passed"), "")
-            console.print(f"score: {sc['exercise']} {sc['score']:.1f} at t = {sc['t']:.3f} s{passed}"
+            at = f" at t = {sc['t']:.3f} s" if isinstance(sc.get("t"), int | float) else ""
+            console.print(f"score: {sc['exercise']} {float(sc['score']):.1f}{at}{passed}"
                           + (f" (penalties: {penalties})" if penalties else ""))
         final = out["final_tissue"]
         if final is not None:

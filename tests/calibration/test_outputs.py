@@ -207,6 +207,13 @@ def test_demo_renders_the_board_it_is_given_and_checks_it_first(tmp_path):
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--board 1x1: at least 2x2 inner corners" in \
         bad.stderr, bad.stderr
     assert not (tmp_path / "bad").exists()
+    for argv, code, says in ((["--board", "9x6", "--square", "3", "--charuco", "--marker", "2"], 2,
+                              "--board with --demo: the demo renders chessboards only"),
+                             (["--board", "11x8", "--square", "20"], 1,
+                              "--demo with chessboard 11x8 inner corners, 20.0 mm squares: could only place 0 of 6")):
+        p = _run("--demo", "--views", "6", *argv, "--out", str(tmp_path / "bad"))
+        assert p.returncode == code and p.stderr.count("\n") == 1 and says in p.stderr, p.stderr
+        assert not (tmp_path / "bad").exists()
     out = tmp_path / "demo"
     p = _run("--demo", "--views", "6", "--board", "9x6", "--square", "3", "--out", str(out), "--json")
     assert p.returncode == 0, p.stderr
@@ -218,5 +225,7 @@ def test_demo_renders_the_board_it_is_given_and_checks_it_first(tmp_path):
     # camera 0's position has no uncertainty of its own (the solve's reference), which the report says
     report = (out / "report.txt").read_text().splitlines()
     positions = [line for line in report if line.startswith("  position ")]
-    assert len(positions) == 3 and "± 0.000" in positions[0] and "the solve's reference" in positions[0]
+    assert len(positions) == 3 and "± 0.000" in positions[0]
+    assert "(the solve's reference: every camera's ± is relative to it, without the registration's error)" in \
+        positions[0]  # --demo registers: the rig frame
     assert not any("reference" in line for line in positions[1:])

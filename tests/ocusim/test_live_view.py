@@ -364,8 +364,12 @@ def test_a_run_that_ended_behind_before_its_lowest_steps_says_so():
     assert gov.set_back_s == 0.0 and "behind_real_time" not in [e.kind for e in sim.events.events]
     verdict = gov.verdict(loop.t, wall)
     assert verdict is not None and verdict.startswith("this machine did not keep real time: ")
-    assert f"({loop.t / wall:.2f} of real time), {wall - loop.t:.2f} s behind at the end, with the view at" in verdict
-    assert gov.verdict(1.0, 1.0 + 0.9 * BEHIND_S) is None
+    assert gov.last_lag_s == pytest.approx(wall - loop.t, abs=0.05)
+    assert f"({loop.t / wall:.2f} of real time), {gov.last_lag_s:.2f} s behind at the end, with the view at" in verdict
+    # a loop that kept up is told nothing, whatever its stages' close added to the wall time after its last tick
+    kept = Governor(loop, sim, None, None)
+    kept.last_lag_s = 0.9 * BEHIND_S
+    assert kept.verdict(1.0, 1.5) is None
 
 
 def test_imports_without_a_bytecode_cache_are_named(tmp_path):

@@ -304,14 +304,18 @@ def test_scores_are_written_checked_and_read_back(tmp_path, capsys):
     msg = write_score(w, 12.5, "peel", 87.5, {"efficiency": 40.0}, [{"kind": "retina_contact", "points": -2.5}])
     with pytest.raises(SessionError, match="must be a number in 0..100"):
         write_score(w, 13.0, "peel", 101.0)
-    recorder.close()  # the last checksum covers the score
+    # as an older version wrote it: no t, a penalty without its points
+    old = {"exercise": "navigation", "score": 50.0, "penalties": [{"complication": "retinal break", "points": None}]}
+    w.message(SCORES_TOPIC, 13.0, old)
+    recorder.close()  # the last checksum covers the scores
     sf = read_session(path)
-    assert sf.problem is None and sf.topic(SCORES_TOPIC) == [msg]
-    # session info says it in words too (it was in --json only)
+    assert sf.problem is None and sf.topic(SCORES_TOPIC) == [msg, old]
+    # session info says them in words too (they were in --json only)
     capsys.readouterr()
     assert main(["session", "info", str(path)]) == 0
     said = " ".join(capsys.readouterr().out.split())
     assert "score: peel 87.5 at t = 12.500 s (penalties: retina_contact -2.5)" in said, said
+    assert "score: navigation 50.0 (penalties: retinal break)" in said, said
 
 
 def test_session_info_says_the_last_tissue_checksum(session, capsys):
