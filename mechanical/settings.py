@@ -176,14 +176,15 @@ def load(cls: type, values: Any, source: str, section: str, base: Any = None,
         cls: a settings dataclass whose fields carry :func:`setting` ranges (fields without one are type-checked).
         values: the parsed TOML table.
         source: the file (or ``command line``) the table came from, for the messages.
-        section: the table's name, e.g. ``loop`` (messages read ``source: [loop] key = value: ...``).
+        section: the table's name, e.g. ``loop`` (messages read ``source: [loop] key = value: ...``); an entry of an
+            array of tables is named as it is written, ``[[targets]] #0`` (its double brackets given).
         error: the error class to raise (a subclass of :class:`mechanical.errors.OcusimError`).
 
     Raises:
         error: the table is not a table, a key is unknown, or a value has the wrong type or is out of range.
     """
     base = cls() if base is None else base
-    where = f"{source}: [{section}]"
+    where = f"{source}: {section}" if section.startswith("[[") else f"{source}: [{section}]"
     if not isinstance(values, dict):
         raise error(f"{where}: expected a table, got {show(values)}")
     known = {f.name: f for f in dataclasses.fields(cls)}

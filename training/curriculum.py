@@ -283,7 +283,7 @@ def parse_exercise(text: str, source: str = "exercise", rig=None) -> Exercise:
         where = f"{source}: [[targets]] #{i}"
         if not isinstance(t, dict):
             raise CurriculumError(f"{where}: expected a table, got {show(t)}")
-        target = load(Target, t, source, f"[targets] #{i}", error=CurriculumError)
+        target = load(Target, t, source, f"[[targets]] #{i}", error=CurriculumError)
         _check_reachable(target, rig, instrument, where)
         targets.append(target)
 
@@ -494,7 +494,7 @@ def _check_reachable(target: Target, rig, instrument: str, where: str) -> None:
     instrument's length (the straight shaft pivots in the trocar)."""
     R = rig.eye_radius_mm
     if target.height_mm >= R:
-        raise CurriculumError(f"{where}: height_mm = {target.height_mm:g}: unreachable: the point would be past the "
+        raise CurriculumError(f"{where} height_mm = {target.height_mm:g}: unreachable: the point would be past the "
                               f"eye's centre (radius {R:g} mm)")
     spec = rig.instruments[instrument]
     p = target.point_mm(R)

@@ -84,7 +84,7 @@ def _bad(text, match):
 @pytest.mark.parametrize("edit, match", [
     (lambda s: "colour = 'red'\n" + s, r"^ex.toml: colour: unknown key \(known: name, "),
     (lambda s: s.replace("radius_mm = 0.4", "radius_mm = 0.4\nwidth = 1", 1),
-     r"^ex.toml: \[\[targets\]\] #0\] width: unknown key|ex.toml: \[\[targets\] #0\] width: unknown key"),
+     r"^ex.toml: \[\[targets\]\] #0 width: unknown key \(known: "),
     (lambda s: s.replace('metric = "task_time_s"', 'metric = "speed"'),
      r"rules\[0\] metric = 'speed': unknown metric \(known: task_time_s, "),
     (lambda s: s.replace("weight = 40.0", 'weight = "heavy"'), r"#0 weight = 'heavy': expected a number"),
@@ -93,7 +93,7 @@ def _bad(text, match):
     (lambda s: s.replace("height_mm = 0.6", "height_mm = 12.5", 1),
      r"\[targets\] #0\] height_mm = 12.5: out of range|height_mm = 12.5"),
     (lambda s: s.replace("height_mm = 0.6", "height_mm = 12.0", 1),
-     r"\[\[targets\]\] #0: height_mm = 12: unreachable: the point would be past the eye's centre"),
+     r"\[\[targets\]\] #0 height_mm = 12: unreachable: the point would be past the eye's centre"),
     (lambda s: s.replace('metric = "retinal_breaks"', 'metric = "retinal_contact_time_s"'),
      r"metric = 'retinal_contact_time_s': already scored in a category"),
     (lambda s: s.replace('{ metric = "targets_reached_share", full = 1.0, zero = 0.0 }',
@@ -307,3 +307,4 @@ def test_exercise_check_of_a_laser_exercise_says_what_its_laser_file_asks(tmp_pa
     code, shown, err = cli("exercise", "show", tomllib.loads(path.read_text())["name"])
     assert code == 0, err
     assert sum(line.startswith("  laser target ") for line in shown.splitlines()) == len(laser["targets"]), shown
+

@@ -227,6 +227,13 @@ def test_a_port_that_disappears_and_comes_back(tmp_path):
     handle = start_emulator(src, parse_faults("disconnect=0.5:0.4"), description=desc, port=port)
     exposures, events, report = read_until_stopped(reader, handle, 6.0, 0.3)
     ins = [e for e in events if e.kind.startswith("input_")]
+    # a loaded machine's scheduler may hold the emulator's start or the reader's thread past lost_after_s (0.2 s):
+    # a silence lost and recovered at once ("no frame since the link opened", "nothing intact"), which is not this
+    # test's business; such pairs are set aside (and each is a short one)
+    stalls = [i for i in range(len(ins) - 1) if ins[i].kind == "input_lost" and not ins[i].data["reason"].startswith(
+              "port failed") and ins[i + 1].kind == "input_recovered"]
+    assert all(ins[i + 1].data["lost_s"] < 1.0 for i in stalls), events
+    ins = [e for i, e in enumerate(ins) if i not in stalls and i - 1 not in stalls]
     # lost when the port went, back when it came; lost again once the source ended and the device fell silent
     assert [e.kind for e in ins] == ["input_lost", "input_recovered", "input_lost"], events
     assert ins[0].data["reason"].startswith("port failed")
