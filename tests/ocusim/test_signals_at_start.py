@@ -226,10 +226,20 @@ def test_the_space_bar_s_jaw_is_recorded_as_the_keyboard_s_and_replays_equal(xdi
     try:
         keys = _wait_for(lambda: list(tmp.glob("ocusim-keys-*/events")), proc)[0]
         _wait_for(session.is_file, proc)  # the clock started
+        started = time.monotonic()
+
+        def send(message: bytes) -> None:
+            try:
+                out.sendto(message, str(keys))
+            except OSError as e:  # the run closed its key socket: it ended, and says why
+                _, said = proc.communicate(timeout=300)
+                pytest.fail(f"the run's key socket went ({e}) {time.monotonic() - started:.2f} s after its clock "
+                            f"started; the run exited {proc.returncode}: {said[-3000:]}")
+
         time.sleep(0.5)
-        out.sendto(b"key_press SPACE", str(keys))
+        send(b"key_press SPACE")
         time.sleep(0.8)
-        out.sendto(b"key_release SPACE", str(keys))
+        send(b"key_release SPACE")
         stdout, err = proc.communicate(timeout=300)
     finally:
         out.close()
