@@ -58,9 +58,12 @@ class Instrument:
     suction: float = 0.0
 
     def check(self, what: str) -> None:
-        """Raise :class:`~biomech.errors.StepError` (starting with ``what``) for a non-finite or impossible pose.
-        (Plain Python on the three coordinates: a tick checks every instrument, and numpy's calls on 3-vectors cost
-        more than the arithmetic.)"""
+        """Raise :class:`~biomech.errors.StepError` (starting with ``what``) for a non-finite or impossible pose."""
+        self._pose(what)
+
+    def _pose(self, what: str) -> tuple[list[float], list[float]]:
+        """:meth:`check`'s work; the tip and axis as Python floats (plain Python on the three coordinates: a tick
+        checks every instrument, and numpy's calls on 3-vectors cost more than the arithmetic)."""
         if np.shape(self.tip_mm) != (3,) or np.shape(self.axis) != (3,):
             tip, axis = np.asarray(self.tip_mm, float), np.asarray(self.axis, float)
             raise StepError(f"{what}: tip and axis must be 3-vectors, got shapes {tip.shape}, {axis.shape}")
@@ -76,6 +79,7 @@ class Instrument:
             raise StepError(f"{what}: axis {[ax, ay, az]} is not a unit vector")
         if self.kind not in INSTRUMENT_KINDS:
             raise StepError(f"{what}: kind {self.kind!r} is not one of {', '.join(INSTRUMENT_KINDS)}")
+        return [tx, ty, tz], [ax, ay, az]
 
 
 class Instruments:
@@ -147,10 +151,11 @@ class Instruments:
         Raises:
             StepError: an unknown trocar, or a non-finite or impossible pose (the message starts with the trocar).
         """
+        poses = {}  # each instrument's tip and axis as floats, checked
         for name, ins in instruments.items():
             self.slot(name)
             if ins is not None:
-                ins.check(name)
+                poses[name] = ins._pose(name)
         # every slot's words in plain Python (the same double arithmetic as numpy's on 3-vectors, so the same
         # float32 words), then written into the buffer at once
         t = len(self.slots)
@@ -161,7 +166,7 @@ class Instruments:
             self.host[name] = ins
             if ins is None:
                 continue
-            p, u = _floats(ins.tip_mm), _floats(ins.axis)
+            p, u = poses[name]
             k = 3 * c
             tip[k:k + 3] = a[k:k + 3] = p
             length = float(ins.length_mm)

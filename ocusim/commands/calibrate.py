@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from ocusim.commands.common import EXIT_USAGE, CliError, check_number, check_output
+from ocusim.commands.common import EXIT_USAGE, CliError, check_number, check_output, no_bar
 
 DESCRIPTION = """\
 Calibrate the rig's cameras jointly with mrcal from synchronised images of a chessboard or ChArUco board, and put
@@ -228,8 +228,7 @@ def _progress(console, quiet: bool):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=console, disable=quiet or not console.is_terminal,
-                    transient=True)
+                    TimeElapsedColumn(), console=console, disable=no_bar(console, quiet), transient=True)
 
 
 def _say(console, text: str) -> None:
@@ -283,8 +282,8 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
                 if other != i:
                     raise CliError(f"SOURCE {s} and SOURCE {sources[other]}: both hold {image}: each camera's images "
                                    "are its own (one SOURCE per camera, in camera order)", EXIT_USAGE)
-    if args.demo and board is not None:
-        _demo_set(args, rig, board)  # a board that cannot be placed: said before --out is touched
+    # the demo's views posed before --out is touched: a board that cannot be placed is said first
+    truth = _demo_set(args, rig, board) if args.demo else None
     check_output(args.out, True, "--out", folder=True)
     inputs = [("SOURCE", s) for s in sources or ()] + [
         (option, p) for option, p in (("--corners-cache", args.corners_cache), ("--rig", args.rig),
@@ -295,7 +294,7 @@ def _run(args: argparse.Namespace, console, command: str) -> int:
     except CalibrationError as e:
         raise CliError(str(e)) from e
     try:
-        return _run_into(out, args, console, command, board, sources, cached, lensmodel, rig)
+        return _run_into(out, args, console, command, board, sources, cached, lensmodel, rig, truth)
     except _Failed as e:
         where = out.keep_failed()
         raise CliError(f"{e}; this failed run's report is in {where / 'report.txt'}") from None
@@ -377,8 +376,9 @@ def _at(path: str, stage: Path, out: Path) -> str:
 
 
 def _run_into(out, args: argparse.Namespace, console, command: str, board, sources, detections, lensmodel: str,
-              rig) -> int:
-    """Everything after the checks, written into ``out.stage``; commits ``out`` at the end.
+              rig, truth=None) -> int:
+    """Everything after the checks, written into ``out.stage``; commits ``out`` at the end (``truth``: ``--demo``'s
+    board views, :func:`_demo_set`).
 
     Raises:
         _Failed: the solve (or what follows it) failed; the diagnosis is in ``out.stage``.
@@ -390,14 +390,11 @@ def _run_into(out, args: argparse.Namespace, console, command: str, board, sourc
 
     stage = out.stage
     timings: dict[str, float] = {}
-    truth = None
     sweep, rest_frames = args.register, args.rest_frames
     sweep_name = sweep
     if args.demo:
         from calibration.synthetic import record_sweep
 
-        # only views the detector finds: --views is the number of usable views, every one needed at the fewest
-        truth = _demo_set(args, rig, board)
         board = truth.board
         t0 = time.perf_counter()
         with _progress(console, args.quiet) as prog:

@@ -382,13 +382,19 @@ def check_input_file(option: str | None, value) -> None:
     raise CliError(f"{value}: {what}" if option is None else f"{option} {value}: {what}")
 
 
+def no_bar(console, quiet: bool) -> bool:
+    """Whether a transient progress bar stays off: ``--quiet``, or a console that is no terminal (where a transient
+    bar shows nothing and leaves a blank line before the next one, an error's)."""
+    return quiet or not console.is_terminal
+
+
 def sim_progress(console, quiet: bool):
     """A progress bar in simulated seconds."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(),
                     TextColumn("{task.completed:.2f}/{task.total:.2f} s simulated"), TimeRemainingColumn(),
-                    console=console, disable=quiet or not console.is_terminal, transient=True)
+                    console=console, disable=no_bar(console, quiet), transient=True)
 
 
 def stage_rows(timings) -> list[dict]:

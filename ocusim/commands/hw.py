@@ -24,6 +24,7 @@ from ocusim.commands.common import (
     check_input_file,
     check_link_named,
     check_number,
+    no_bar,
     output_error,
     stamp,
 )
@@ -216,7 +217,7 @@ def _emulate(args: argparse.Namespace, argv: list[str]) -> int:
         from rich.progress import BarColumn, Progress, TextColumn
 
         with Progress(TextColumn("[bold]prepare[/]"), BarColumn(), TextColumn("{task.completed:.2f} s"),
-                      console=console, disable=args.quiet or not console.is_terminal, transient=True) as bar:
+                      console=console, disable=no_bar(console, args.quiet), transient=True) as bar:
             task = bar.add_task("prepare", total=source.duration_s)
             source.prepare(lambda t: bar.update(task, completed=t))
     if port is None:
@@ -320,7 +321,7 @@ def _play(emu, args, stop, console, total, log):
 
     with Progress(TextColumn("[bold]emulate[/]"), BarColumn(),
                   TextColumn("{task.completed:.2f}/{task.total:.2f} s device time"), console=console,
-                  disable=args.quiet or not console.is_terminal, transient=True) as bar:
+                  disable=no_bar(console, args.quiet), transient=True) as bar:
         task = bar.add_task("emulate", total=total)
 
         def progress(t: float) -> None:  # called every 0.2 s or so while the source plays

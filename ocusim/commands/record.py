@@ -18,6 +18,7 @@ from ocusim.commands.common import (
     check_run_options,
     exit_code_for,
     input_files,
+    no_bar,
     output_error,
     run_config,
     sim_progress,
@@ -163,7 +164,7 @@ def _live(args: argparse.Namespace, argv: list[str], console) -> int:
     loop.add(recorder, hz)
     duration = args.duration or (args.frames / hz if args.frames else MAX_DURATION_S)
     with Progress(SpinnerColumn(), TextColumn("recording: {task.completed} exposures"), console=console,
-                  disable=args.quiet or not console.is_terminal, transient=True) as bar:
+                  disable=no_bar(console, args.quiet), transient=True) as bar:
         task = bar.add_task("record", total=None)
         sim = SimState()
         try:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from mechanical.settings import plural
-from ocusim.commands.common import print_truth, stamp
+from ocusim.commands.common import no_bar, print_truth, stamp
 
 __all__ = ["add_parser", "run"]
 
@@ -131,7 +131,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     comparison = _comparison(args)
     console = Console(stderr=True)
     with Progress(SpinnerColumn(), TextColumn("replay {task.completed} frames"), console=console,
-                  disable=args.quiet or not console.is_terminal, transient=True) as bar:
+                  disable=no_bar(console, args.quiet), transient=True) as bar:
         task = bar.add_task("replay", total=None)
         try:
             result = replay(args.stream, args.out, args.rig, stamp(argv),

@@ -244,14 +244,14 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     _refuse_for_photocoagulation(args)
     options = _options(args)
     check_input_file("--maneuver", args.maneuver)
-    _check_link_config(options)
+    link = _link_description(options)
     # run_config reads the options every run shares; a live run has no --source and takes no snapshots or video.
     # Over the link the vitrectomy mode's cameras run at the link's rate, checked below instead of [loop]'s.
     cameras_over_link = options.mode != "photocoagulation" and options.source in ("link", "emulate")
     args.source, args.realtime, args.window = None, False, options.window
     config = _run_config(args, exposures=not cameras_over_link)
     if cameras_over_link:
-        config = _link_camera_rate(args, options, config)
+        config = _link_camera_rate(args, options, config, link)
     overrides = {"render": {"video": False, "snapshots_at_s": []}}
     if args.images_every is None:
         overrides["demo"] = {"images_every_s": 0.0}
@@ -302,41 +302,40 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     return 1 if code == 0 and summary["silent_link"] is not None else code
 
 
-def _check_link_config(options) -> None:
-    """``--link-config`` read before anything is built or written, as the run will read it (the slit lamp's
-    emulator's card completed as the emulator completes it).
+def _link_description(options):
+    """A run over the link (``--link``, ``--emulate``): its description (``--link-config``, else the built-in one)
+    read before anything is built or written, as the run will read it (the slit lamp's emulator's card completed as
+    the emulator completes it); None for another source.
 
     Raises:
         CliError: not a file (exit 1). mechanical.link.LinkDescriptionError: not a description (file and key named).
     """
-    if options.link_config is None:
-        return
+    if options.source not in ("link", "emulate"):
+        return None
     check_input_file("--link-config", options.link_config)
     if options.mode == "photocoagulation":
         from ocusim.live_photocoagulation import link_description
 
-        link_description(options)
-    else:
-        from mechanical.link import load_link_description
+        return link_description(options)
+    from mechanical.link import load_link_description
 
-        load_link_description(options.link_config)
+    return load_link_description(options.link_config)
 
 
-def _link_camera_rate(args: argparse.Namespace, options, config):
+def _link_camera_rate(args: argparse.Namespace, options, config, d):
     """The vitrectomy mode over the link: its cameras expose at the link description's ``[link] camera_hz``, so that
     rate is the run's ``[loop] camera_hz`` (in the session's configuration, which its replay builds from), checked as
     that key is: at most the physics rate, ``--duration`` one exposure at least; a configuration file that sets
-    another ``[loop] camera_hz`` is refused, as the link's device, not the file, sets the rate.
+    another ``[loop] camera_hz`` is refused, as the link's device, not the file, sets the rate (``d``: the link's
+    description, :func:`_link_description`).
 
     Raises:
         ocusim.ConfigError: the rate against the file's or the physics rate (one line, the files and keys named).
         CliError: ``--duration`` shorter than one exposure at that rate.
     """
-    from mechanical.link import load_link_description
     from ocusim.config import apply, source_of
     from ocusim.errors import ConfigError
 
-    d = load_link_description(options.link_config)
     hz = float(d.settings.camera_hz)
     rate = f"[link] camera_hz of {d.source}"
     set_by = source_of(config, "loop", "camera_hz")

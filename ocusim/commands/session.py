@@ -94,9 +94,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         exercise = _ExerciseReplay()
         from ocusim.commands.common import sim_progress
 
-        # a long session's check takes a while: its progress, on a terminal only (elsewhere the bar's end left a
-        # blank line above the one-line result that scripts read)
-        with sim_progress(console, args.quiet or not console.is_terminal) as bar:
+        # a long session's check takes a while: its progress, on a terminal only (sim_progress: elsewhere the bar's
+        # end left a blank line above the one-line result that scripts read)
+        with sim_progress(console, args.quiet) as bar:
             task = bar.add_task(f"check {args.file.name}", total=1.0)  # the length, from the first call
             res = check_session(args.file, config=args.config, extra_stages=exercise.stages,
                                 progress=lambda done, total: bar.update(task, completed=done, total=total))

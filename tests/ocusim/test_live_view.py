@@ -312,21 +312,29 @@ class _Hopeless:
         pass
 
 
-def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
+def _hopeless_run(ticks: int, dropped: int, say=None):
+    """A 1 kHz loop whose tissue (:class:`_Hopeless`) never keeps real time, run ``ticks`` ticks under a governor
+    with a 30 Hz view that had dropped ``dropped`` frames: (loop, sim, governor, wall s)."""
     loop = Loop(1000)
     sim = SimState()
     tissue = TissueRateStage(_Hopeless(), 1000, implicit=True)
     loop.add(tissue, 1000)
 
     class View:
-        stride, dropped, skipped, overlay = 1, 3, 0, ""
+        stride, skipped, overlay = 1, 0, ""
 
-    said: list[str] = []
-    gov = Governor(loop, sim, View(), tissue, view_hz=30.0, say=said.append)
+    view = View()
+    view.dropped = dropped
+    gov = Governor(loop, sim, view, tissue, view_hz=30.0, say=say)
     gov.begin()
     start = time.perf_counter()
-    loop.run(2000, sim, gov)
-    wall = time.perf_counter() - start
+    loop.run(ticks, sim, gov)
+    return loop, sim, gov, time.perf_counter() - start
+
+
+def test_when_even_the_lowest_steps_fall_behind_the_governor_says_so():
+    said: list[str] = []
+    loop, sim, gov, wall = _hopeless_run(2000, 3, said.append)
     kinds = [e.kind for e in sim.events.events]
     # every step first, in order, then the clock given up, each an event and a line
     assert kinds[:5] == ["view_degraded"] * 3 + ["tissue_rate"] * 2  # the view at 20, 15, 7.5 Hz
@@ -348,19 +356,7 @@ def test_a_run_that_ended_behind_before_its_lowest_steps_says_so():
     nothing but its ratio before); one that ended within BEHIND_S of it is told nothing."""
     from ocusim.pacing import BEHIND_S
 
-    loop = Loop(1000)
-    sim = SimState()
-    tissue = TissueRateStage(_Hopeless(), 1000, implicit=True)
-    loop.add(tissue, 1000)
-
-    class View:
-        stride, dropped, skipped, overlay = 1, 0, 0, ""
-
-    gov = Governor(loop, sim, View(), tissue, view_hz=30.0)
-    gov.begin()
-    start = time.perf_counter()
-    loop.run(300, sim, gov)  # 0.3 s simulated, about 1.8 s of wall clock
-    wall = time.perf_counter() - start
+    loop, sim, gov, wall = _hopeless_run(300, 0)  # 0.3 s simulated, about 1.8 s of wall clock
     assert gov.set_back_s == 0.0 and "behind_real_time" not in [e.kind for e in sim.events.events]
     verdict = gov.verdict(loop.t, wall)
     assert verdict is not None and verdict.startswith("this machine did not keep real time: ")
